@@ -1,0 +1,44 @@
+//! Typed errors of the library. Binaries wrap these in `anyhow`.
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum NdvgError {
+    #[error("no GPU adapter found{hint}")]
+    NoAdapter { hint: String },
+
+    #[error("could not open a device on adapter '{adapter}': {source}")]
+    RequestDevice {
+        adapter: String,
+        #[source]
+        source: wgpu::RequestDeviceError,
+    },
+
+    /// A wgpu validation or out-of-memory error, attributed to the kernel that caused it.
+    #[error("GPU error in kernel '{kernel}' ({sizes}): {message}")]
+    Gpu {
+        kernel: String,
+        sizes: String,
+        message: String,
+    },
+
+    #[error("reading back buffer '{label}' failed: {message}")]
+    Readback { label: String, message: String },
+
+    #[error("invalid argument to '{kernel}': {message}")]
+    InvalidArgument { kernel: String, message: String },
+
+    #[error("shader '{file}': {message}")]
+    Shader { file: String, message: String },
+}
+
+impl NdvgError {
+    pub fn invalid(kernel: &str, message: impl Into<String>) -> Self {
+        NdvgError::InvalidArgument {
+            kernel: kernel.to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+pub type Result<T, E = NdvgError> = std::result::Result<T, E>;

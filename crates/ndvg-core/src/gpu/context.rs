@@ -1,0 +1,215 @@
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::kernel::{ComputeKernel, KernelSpec};
+use super::profiler::{KernelTiming, Profiler};
+use crate::error::{NdvgError, Result};
+
+/// Choices made when opening the device.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Use the compare-exchange emulation of float atomics even where the adapter has native
+    /// `atomicAdd` on f32 (tests run both paths on one machine).
+    pub force_atomic_fallback: bool,
+}
+
+/// One opened device with its queue, the limits it was opened with, and a cache of compiled
+/// kernels. Create one per process and share it: on lavapipe device creation and shader
+/// compilation are slow.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    native_f32_atomics: bool,
+    uncaptured: Arc<Mutex<Vec<String>>>,
+    kernels: Mutex<HashMap<String, Arc<ComputeKernel>>>,
+    profiler: Mutex<Option<Profiler>>,
+}
+
+fn device_type_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+impl GpuContext {
+    /// Opens the best adapter: honours `WGPU_BACKEND` and `WGPU_ADAPTER_NAME` (a
+    /// case-insensitive substring), otherwise prefers a discrete GPU, then an integrated
+    /// one, and falls back to a software adapter such as lavapipe.
+    pub fn new(options: GpuOptions) -> Result<Self> {
+        pollster::block_on(Self::new_async(options))
+    }
+
+    async fn new_async(options: GpuOptions) -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
+        let mut adapters = instance.enumerate_adapters(backends).await;
+        let wanted_name = std::env::var("WGPU_ADAPTER_NAME").ok().map(|s| s.to_lowercase());
+        let all_names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+        if let Some(name) = &wanted_name {
+            adapters.retain(|a| a.get_info().name.to_lowercase().contains(name.as_str()));
+        }
+        // Only adapters that can run compute shaders.
+        adapters.retain(|a| a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS));
+        adapters.sort_by_key(|a| device_type_rank(a.get_info().device_type));
+        let Some(adapter) = adapters.into_iter().next() else {
+            let hint = match wanted_name {
+                Some(n) => format!(" matching WGPU_ADAPTER_NAME='{n}' (available: {all_names:?})"),
+                None => " (install a Vulkan driver, e.g. `apt-get install mesa-vulkan-drivers libvulkan1`)".to_string(),
+            };
+            return Err(NdvgError::NoAdapter { hint });
+        };
+        let adapter_info = adapter.get_info();
+        let available = adapter.features();
+        let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC | wgpu::Features::TIMESTAMP_QUERY;
+        let features = available & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("ndvg"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
+            .await
+            .map_err(|source| NdvgError::RequestDevice { adapter: adapter_info.name.clone(), source })?;
+
+        // wgpu panics on uncaptured errors by default; keep them as messages instead. Every
+        // submission runs inside error scopes, so this only sees stray errors.
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            log::error!("uncaptured GPU error: {e}");
+            if let Ok(mut v) = sink.lock() {
+                v.push(e.to_string());
+            }
+        }));
+        let native_f32_atomics = features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC) && !options.force_atomic_fallback;
+        log::info!(
+            "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB",
+            adapter_info.name,
+            adapter_info.device_type,
+            adapter_info.backend,
+            native_f32_atomics,
+            features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            limits.max_storage_buffer_binding_size >> 20
+        );
+        Ok(Self {
+            device,
+            queue,
+            adapter_info,
+            limits,
+            features,
+            native_f32_atomics,
+            uncaptured,
+            kernels: Mutex::new(HashMap::new()),
+            profiler: Mutex::new(None),
+        })
+    }
+
+    pub fn adapter_name(&self) -> &str {
+        &self.adapter_info.name
+    }
+
+    pub fn native_f32_atomics(&self) -> bool {
+        self.native_f32_atomics
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Largest byte size one storage binding may have on this device.
+    pub fn max_binding_bytes(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    /// Compiles (once per context) and returns the kernel described by `spec`.
+    pub fn kernel(&self, spec: &KernelSpec) -> Result<Arc<ComputeKernel>> {
+        let mut spec = spec.clone();
+        if self.native_f32_atomics {
+            spec.flags.push("NATIVE_F32_ATOMIC");
+        }
+        let key = spec.cache_key();
+        if let Some(k) = self.kernels.lock().ok().and_then(|m| m.get(&key).cloned()) {
+            return Ok(k);
+        }
+        let kernel = Arc::new(ComputeKernel::compile(self, &spec)?);
+        if let Ok(mut m) = self.kernels.lock() {
+            m.insert(key, kernel.clone());
+        }
+        Ok(kernel)
+    }
+
+    /// Runs `f` inside validation and out-of-memory error scopes and turns a captured error
+    /// into [`NdvgError::Gpu`] naming `kernel` and `sizes`.
+    pub fn scoped<T>(&self, kernel: &str, sizes: &dyn Fn() -> String, f: impl FnOnce() -> T) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let v = pollster::block_on(validation.pop());
+        let o = pollster::block_on(oom.pop());
+        if let Some(e) = v.or(o) {
+            return Err(NdvgError::Gpu { kernel: kernel.to_string(), sizes: sizes(), message: e.to_string() });
+        }
+        if let Some(msg) = self.uncaptured.lock().ok().and_then(|mut v| v.pop()) {
+            return Err(NdvgError::Gpu { kernel: kernel.to_string(), sizes: sizes(), message: msg });
+        }
+        Ok(out)
+    }
+
+    /// Finishes and submits an encoder, reporting validation errors against `label`.
+    pub fn submit(&self, label: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        self.scoped(label, &|| String::from("submission"), || {
+            self.queue.submit(Some(encoder.finish()));
+        })
+    }
+
+    pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
+        self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+    }
+
+    /// Blocks until all submitted work has finished.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+    }
+
+    /// Starts recording per-kernel GPU timestamps for every dispatch (if the adapter has
+    /// timestamp queries; otherwise this is a no-op and [`Self::end_profiling`] returns nothing).
+    pub fn begin_profiling(&self, max_dispatches: u32) {
+        if !self.has_timestamps() {
+            log::warn!("adapter '{}' has no timestamp queries: per-kernel times unavailable", self.adapter_info.name);
+            return;
+        }
+        if let Ok(mut p) = self.profiler.lock() {
+            *p = Some(Profiler::new(self, max_dispatches));
+        }
+    }
+
+    /// Stops profiling and returns the GPU time of every recorded dispatch, in order.
+    pub fn end_profiling(&self) -> Result<Vec<KernelTiming>> {
+        let profiler = self.profiler.lock().ok().and_then(|mut p| p.take());
+        match profiler {
+            Some(p) => p.finish(self),
+            None => Ok(Vec::new()),
+        }
+    }
+
+    /// Timestamp writes for the next dispatch named `name`, if profiling.
+    pub(crate) fn with_timestamps<T>(&self, name: &str, f: impl FnOnce(Option<wgpu::ComputePassTimestampWrites<'_>>) -> T) -> T {
+        let guard = self.profiler.lock().ok();
+        match guard.as_ref().and_then(|g| g.as_ref()) {
+            Some(p) => f(p.next_writes(name)),
+            None => f(None),
+        }
+    }
+}

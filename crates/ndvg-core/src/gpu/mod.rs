@@ -1,0 +1,15 @@
+//! The GPU runtime: adapter selection, device, buffers, kernel compilation and dispatch,
+//! error capture and timestamp profiling.
+
+mod context;
+mod kernel;
+mod profiler;
+mod shader;
+mod tensor;
+
+pub use context::{GpuContext, GpuOptions};
+pub use kernel::{groups_1d, ComputeKernel, KernelSpec};
+pub use profiler::KernelTiming;
+pub use shader::compose_shader;
+pub use tensor::GpuTensor;
+pub(crate) use tensor::uniform;

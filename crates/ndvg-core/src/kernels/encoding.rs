@@ -1,0 +1,92 @@
+//! Positional encoding, forward and backward (`shaders/encoding.wgsl`).
+
+use std::sync::Arc;
+
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, KernelSpec};
+use crate::kernels::MatrixView;
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n_rows: u32,
+    dims: u32,
+    n_freqs: u32,
+    in_stride: u32,
+    in_offset: u32,
+    out_stride: u32,
+    out_offset: u32,
+    accumulate: u32,
+}
+
+const WG: u32 = 64;
+
+pub struct PositionalEncoding {
+    forward: Arc<ComputeKernel>,
+    backward: Arc<ComputeKernel>,
+}
+
+impl PositionalEncoding {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Ok(Self {
+            forward: ctx.kernel(&KernelSpec::new("encoding", "forward"))?,
+            backward: ctx.kernel(&KernelSpec::new("encoding", "backward"))?,
+        })
+    }
+
+    /// Width of PE_L of a D-dimensional input: D * (1 + 2L).
+    pub fn width(dims: u32, n_freqs: u32) -> u32 {
+        dims * (1 + 2 * n_freqs)
+    }
+
+    fn params(n_rows: u32, dims: u32, n_freqs: u32, input: &MatrixView, output: &MatrixView, accumulate: bool) -> Params {
+        Params {
+            n_rows,
+            dims,
+            n_freqs,
+            in_stride: input.stride,
+            in_offset: input.offset,
+            out_stride: output.stride,
+            out_offset: output.offset,
+            accumulate: accumulate as u32,
+        }
+    }
+
+    /// output[r][..width] = PE_L(input[r][..dims]).
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rows: u32, dims: u32, n_freqs: u32, input: MatrixView, output: MatrixView) -> Result<()> {
+        input.check(&self.forward.name, "input", n_rows, dims)?;
+        output.check(&self.forward.name, "output", n_rows, Self::width(dims, n_freqs))?;
+        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, false));
+        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (2, output.tensor.binding())], groups_1d(n_rows as u64, WG))
+    }
+
+    /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n_rows: u32,
+        dims: u32,
+        n_freqs: u32,
+        input: MatrixView,
+        grad_output: MatrixView,
+        grad_input: MatrixView,
+        accumulate: bool,
+    ) -> Result<()> {
+        let name = &self.backward.name;
+        input.check(name, "input", n_rows, dims)?;
+        grad_output.check(name, "grad_output", n_rows, Self::width(dims, n_freqs))?;
+        grad_input.check(name, "grad_input", n_rows, dims)?;
+        if input.stride != grad_input.stride || input.offset != grad_input.offset {
+            return Err(crate::NdvgError::invalid(name, "grad_input must have the input's layout"));
+        }
+        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, accumulate));
+        self.backward.dispatch(
+            ctx,
+            enc,
+            &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (3, grad_output.tensor.binding()), (4, grad_input.tensor.binding())],
+            groups_1d(n_rows as u64, WG),
+        )
+    }
+}

@@ -1,0 +1,253 @@
+//! Dense voxel grids on the GPU and their trilinear interpolation (`shaders/grid_sample.wgsl`).
+
+use std::sync::Arc;
+
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::MatrixView;
+use crate::reference::grid::GridShape;
+use crate::{NdvgError, Result};
+
+/// A run of whole channels stored in one buffer (one storage binding).
+pub struct GridChunk {
+    pub first_channel: u32,
+    pub channels: u32,
+    pub data: GpuTensor,
+}
+
+/// A dense channel-major grid over an axis-aligned box, split into chunks of whole channels
+/// so that no buffer exceeds the device's storage-binding limit (190^3 x 12 floats is
+/// 316 MiB; lavapipe binds at most 128 MiB).
+pub struct DenseGrid {
+    pub channels: u32,
+    pub res: [u32; 3],
+    pub xyz_min: [f32; 3],
+    pub xyz_max: [f32; 3],
+    pub chunks: Vec<GridChunk>,
+}
+
+impl DenseGrid {
+    /// Channels per chunk for a grid of `res` under a binding limit of `max_bytes`.
+    pub fn channels_per_chunk(res: [u32; 3], channels: u32, max_bytes: u64) -> Result<u32> {
+        let channel_bytes = res.iter().map(|&r| r as u64).product::<u64>() * 4;
+        let per = (max_bytes / channel_bytes.max(1)).min(channels as u64) as u32;
+        if per == 0 {
+            return Err(NdvgError::invalid(
+                "DenseGrid",
+                format!("one channel of a {res:?} grid is {channel_bytes} bytes, over the {max_bytes}-byte binding limit"),
+            ));
+        }
+        Ok(per)
+    }
+
+    /// A grid filled from `data` (channel-major, length channels * voxels). `max_chunk_bytes`
+    /// lowers the chunk size below the device limit (tests use it to exercise splitting).
+    pub fn from_data(
+        ctx: &GpuContext,
+        label: &str,
+        channels: u32,
+        res: [u32; 3],
+        xyz_min: [f32; 3],
+        xyz_max: [f32; 3],
+        data: Option<&[f32]>,
+        max_chunk_bytes: Option<u64>,
+    ) -> Result<Self> {
+        if res.iter().any(|&r| r < 2) {
+            return Err(NdvgError::invalid("DenseGrid", format!("resolution {res:?}: every axis needs at least 2 voxels")));
+        }
+        if (0..3).any(|a| !(xyz_max[a] > xyz_min[a])) {
+            return Err(NdvgError::invalid("DenseGrid", format!("box {xyz_min:?}..{xyz_max:?} is empty")));
+        }
+        let nvox = res.iter().map(|&r| r as usize).product::<usize>();
+        if let Some(d) = data {
+            if d.len() != nvox * channels as usize {
+                return Err(NdvgError::invalid("DenseGrid", format!("data has {} values, grid needs {}", d.len(), nvox * channels as usize)));
+            }
+        }
+        let limit = max_chunk_bytes.unwrap_or(u64::MAX).min(ctx.max_binding_bytes());
+        let per = Self::channels_per_chunk(res, channels, limit)?;
+        let mut chunks = Vec::new();
+        let mut c0 = 0;
+        while c0 < channels {
+            let n = per.min(channels - c0);
+            let name = format!("{label}[{c0}..{}]", c0 + n);
+            let data = match data {
+                Some(d) => GpuTensor::from_slice(ctx, &name, &d[c0 as usize * nvox..(c0 + n) as usize * nvox])?,
+                None => GpuTensor::zeros(ctx, &name, n as usize * nvox)?,
+            };
+            chunks.push(GridChunk { first_channel: c0, channels: n, data });
+            c0 += n;
+        }
+        Ok(Self { channels, res, xyz_min, xyz_max, chunks })
+    }
+
+    pub fn zeros(ctx: &GpuContext, label: &str, channels: u32, res: [u32; 3], xyz_min: [f32; 3], xyz_max: [f32; 3]) -> Result<Self> {
+        Self::from_data(ctx, label, channels, res, xyz_min, xyz_max, None, None)
+    }
+
+    /// A zero grid with the same shape and chunking (for gradients and Adam moments).
+    pub fn zeros_like(&self, ctx: &GpuContext, label: &str) -> Result<Self> {
+        let per = self.chunks.first().map(|c| c.channels).unwrap_or(1);
+        let bytes = per as u64 * self.voxels() as u64 * 4;
+        Self::from_data(ctx, label, self.channels, self.res, self.xyz_min, self.xyz_max, None, Some(bytes))
+    }
+
+    pub fn voxels(&self) -> usize {
+        self.res.iter().map(|&r| r as usize).product()
+    }
+
+    pub fn len(&self) -> usize {
+        self.voxels() * self.channels as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn shape(&self) -> GridShape {
+        GridShape {
+            channels: self.channels as usize,
+            res: self.res.map(|r| r as usize),
+            xyz_min: self.xyz_min.map(|v| v as f64),
+            xyz_max: self.xyz_max.map(|v| v as f64),
+        }
+    }
+
+    /// All values, channel-major.
+    pub fn read(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        let mut out = Vec::with_capacity(self.len());
+        for c in &self.chunks {
+            out.extend(c.data.read_f32(ctx)?);
+        }
+        Ok(out)
+    }
+
+    pub fn write(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
+        if data.len() != self.len() {
+            return Err(NdvgError::invalid("DenseGrid::write", format!("{} values for a grid of {}", data.len(), self.len())));
+        }
+        let nvox = self.voxels();
+        for c in &self.chunks {
+            let a = c.first_channel as usize * nvox;
+            c.data.write(ctx, &data[a..a + c.channels as usize * nvox])?;
+        }
+        Ok(())
+    }
+
+    /// Records clearing every chunk to zero.
+    pub fn clear(&self, encoder: &mut wgpu::CommandEncoder) {
+        for c in &self.chunks {
+            encoder.clear_buffer(&c.data.buffer, 0, None);
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    res: [u32; 3],
+    n_points: u32,
+    xyz_min: [f32; 3],
+    channels: u32,
+    xyz_max: [f32; 3],
+    row_stride: u32,
+    first_channel: u32,
+    point_grad: u32,
+    _pad: [u32; 2],
+}
+
+const WG: u32 = 64;
+
+/// Trilinear interpolation of a [`DenseGrid`] at points, forward and backward.
+pub struct GridSample {
+    forward: Arc<ComputeKernel>,
+    backward: Arc<ComputeKernel>,
+}
+
+impl GridSample {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Ok(Self {
+            forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?,
+            backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))?,
+        })
+    }
+
+    fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
+        Params {
+            res: grid.res,
+            n_points,
+            xyz_min: grid.xyz_min,
+            channels: chunk.channels,
+            xyz_max: grid.xyz_max,
+            row_stride,
+            first_channel: col + chunk.first_channel,
+            point_grad: point_grad as u32,
+            _pad: [0; 2],
+        }
+    }
+
+    fn check_points(kernel: &str, points: &GpuTensor, n: u32) -> Result<()> {
+        if points.len < n as usize * 3 {
+            return Err(NdvgError::invalid(kernel, format!("{n} points need {} floats, '{}' has {}", n * 3, points.label, points.len)));
+        }
+        Ok(())
+    }
+
+    /// values[n][offset + c] = grid_c(points[n]) for all channels c.
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: &GpuTensor, n_points: u32, values: MatrixView) -> Result<()> {
+        Self::check_points(&self.forward.name, points, n_points)?;
+        values.check(&self.forward.name, "values", n_points, grid.channels)?;
+        for chunk in &grid.chunks {
+            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, values.stride, values.offset, false));
+            self.forward.dispatch(
+                ctx,
+                enc,
+                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.binding()), (3, values.tensor.binding())],
+                groups_1d(n_points as u64, WG),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points`, also
+    /// grad_points += d/dpoints of the same (needed where points depend on parameters).
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        grid: &DenseGrid,
+        points: &GpuTensor,
+        n_points: u32,
+        grad_values: MatrixView,
+        grad_grid: &DenseGrid,
+        grad_points: Option<&GpuTensor>,
+    ) -> Result<()> {
+        let name = &self.backward.name;
+        Self::check_points(name, points, n_points)?;
+        grad_values.check(name, "grad_values", n_points, grid.channels)?;
+        if grad_grid.res != grid.res || grad_grid.chunks.len() != grid.chunks.len() {
+            return Err(NdvgError::invalid(name, "gradient grid differs in shape or chunking from the grid"));
+        }
+        if let Some(gp) = grad_points {
+            Self::check_points(name, gp, n_points)?;
+        }
+        let unused = GpuTensor::empty(ctx, "unused grad_points", 4)?;
+        let gp = grad_points.unwrap_or(&unused);
+        for (chunk, gchunk) in grid.chunks.iter().zip(&grad_grid.chunks) {
+            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, grad_values.stride, grad_values.offset, grad_points.is_some()));
+            self.backward.dispatch(
+                ctx,
+                enc,
+                &[
+                    (0, u.as_entire_binding()),
+                    (1, chunk.data.binding()),
+                    (2, points.binding()),
+                    (4, grad_values.tensor.binding()),
+                    (5, gchunk.data.binding()),
+                    (6, gp.binding()),
+                ],
+                groups_1d(n_points as u64, WG),
+            )?;
+        }
+        Ok(())
+    }
+}

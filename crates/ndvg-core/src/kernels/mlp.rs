@@ -1,0 +1,193 @@
+//! Fused MLP forward and backward (`shaders/mlp.wgsl`).
+
+use std::sync::Arc;
+
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::MatrixView;
+use crate::{NdvgError, Result};
+
+pub use crate::reference::mlp::MlpShape;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n_rows: u32,
+    in_stride: u32,
+    in_offset: u32,
+    out_stride: u32,
+    out_offset: u32,
+    want_input_grad: u32,
+    n_slots: u32,
+    n_params_v4: u32,
+}
+
+/// Rows per forward workgroup.
+const WG: u32 = 64;
+/// Most workgroups (= gradient slots) one backward dispatch uses; each loops over row tiles.
+const MAX_SLOTS: u32 = 256;
+
+/// A compiled MLP of one shape.
+pub struct Mlp {
+    pub shape: MlpShape,
+    forward: Arc<ComputeKernel>,
+    backward: Arc<ComputeKernel>,
+    reduce: Arc<ComputeKernel>,
+    rows_per_tile: u32,
+}
+
+/// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots.
+pub struct MlpWorkspace {
+    slots: GpuTensor,
+}
+
+impl Mlp {
+    pub fn new(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
+        let bad = |m: String| NdvgError::invalid("Mlp", m);
+        if shape.in_dim % 4 != 0 || shape.hidden % 4 != 0 || shape.n_layers < 2 || shape.out_dim == 0 {
+            return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
+        }
+        // Workgroup memory: forward uses it all for weight tiles; backward also stages each
+        // row's layer input and output gradient.
+        let budget = ctx.limits.max_compute_workgroup_storage_size.min(32 * 1024);
+        let maxv = shape.in_dim.max(shape.hidden) as u32 / 4;
+        let gmaxv = (shape.hidden as u32 / 4).max((shape.out_dim as u32).div_ceil(4));
+        let min_tile = 4 * maxv * 16;
+        let tile_fwd = budget / 16;
+        let per_row = (maxv + gmaxv) * 16;
+        let wgb = [32u32, 16, 8, 4].into_iter().find(|&w| w * per_row + min_tile <= budget && w * per_row <= budget * 3 / 4).ok_or_else(|| {
+            bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory"))
+        })?;
+        let tile_bwd = (budget - wgb * per_row) / 16;
+        if tile_fwd * 16 < min_tile {
+            return Err(bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory")));
+        }
+        let spec = |entry: &'static str, tile: u32| {
+            KernelSpec::new("mlp", entry)
+                .with_const("IN_DIM", shape.in_dim as u32)
+                .with_const("HIDDEN", shape.hidden as u32)
+                .with_const("OUT_DIM", shape.out_dim as u32)
+                .with_const("N_LAYERS", shape.n_layers as u32)
+                .with_const("WG", WG)
+                .with_const("WGB", wgb)
+                .with_const("TILE_V4", tile)
+        };
+        Ok(Self {
+            shape,
+            forward: ctx.kernel(&spec("forward", tile_fwd))?,
+            backward: ctx.kernel(&spec("backward", tile_bwd))?,
+            reduce: ctx.kernel(&spec("reduce_slots", tile_bwd))?,
+            rows_per_tile: wgb,
+        })
+    }
+
+    pub fn n_params(&self) -> usize {
+        self.shape.n_params()
+    }
+
+    fn n_params_v4(&self) -> u32 {
+        self.shape.n_params().div_ceil(4) as u32
+    }
+
+    pub fn workspace(&self, ctx: &GpuContext) -> Result<MlpWorkspace> {
+        Ok(MlpWorkspace { slots: GpuTensor::empty(ctx, "mlp gradient slots", (MAX_SLOTS * self.n_params_v4() * 4) as usize)? })
+    }
+
+    fn check_params(&self, name: &str, params: &GpuTensor) -> Result<()> {
+        if params.len != self.n_params() {
+            return Err(NdvgError::invalid(name, format!("'{}' has {} values, {:?} has {} parameters", params.label, params.len, self.shape, self.n_params())));
+        }
+        Ok(())
+    }
+
+    /// output[r][..out_dim] = MLP(input[r][..in_dim]).
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &GpuTensor, n_rows: u32, input: MatrixView, output: MatrixView) -> Result<()> {
+        let name = &self.forward.name;
+        self.check_params(name, params)?;
+        input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
+        output.check(name, "output", n_rows, self.shape.out_dim as u32)?;
+        let p = Params {
+            n_rows,
+            in_stride: input.stride,
+            in_offset: input.offset,
+            out_stride: output.stride,
+            out_offset: output.offset,
+            want_input_grad: 0,
+            n_slots: 0,
+            n_params_v4: self.n_params_v4(),
+        };
+        let u = crate::gpu_uniform(ctx, &p);
+        self.forward.dispatch(
+            ctx,
+            enc,
+            &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (3, output.tensor.binding())],
+            groups_1d(n_rows as u64, WG),
+        )
+    }
+
+    /// grad_params += d/dparams, and (if given) grad_input = d/dinput, of
+    /// sum(grad_output * MLP(input)). Recomputes the forward activations.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        params: &GpuTensor,
+        n_rows: u32,
+        input: MatrixView,
+        grad_output: MatrixView,
+        grad_input: Option<MatrixView>,
+        grad_params: &GpuTensor,
+        workspace: &MlpWorkspace,
+    ) -> Result<()> {
+        let name = &self.backward.name;
+        self.check_params(name, params)?;
+        self.check_params(name, grad_params)?;
+        input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
+        grad_output.check(name, "grad_output", n_rows, self.shape.out_dim as u32)?;
+        if let Some(gi) = &grad_input {
+            gi.check(name, "grad_input", n_rows, self.shape.in_dim as u32)?;
+            if gi.stride != input.stride || gi.offset != input.offset {
+                return Err(NdvgError::invalid(name, "grad_input must have the input's layout"));
+            }
+        }
+        if n_rows == 0 {
+            return Ok(());
+        }
+        let n_tiles = n_rows.div_ceil(self.rows_per_tile);
+        let n_slots = n_tiles.min(MAX_SLOTS);
+        let p = Params {
+            n_rows,
+            in_stride: input.stride,
+            in_offset: input.offset,
+            out_stride: grad_output.stride,
+            out_offset: grad_output.offset,
+            want_input_grad: grad_input.is_some() as u32,
+            n_slots,
+            n_params_v4: self.n_params_v4(),
+        };
+        let unused = GpuTensor::empty(ctx, "unused grad_input", 4)?;
+        let gi = grad_input.map(|g| g.tensor).unwrap_or(&unused);
+        let u = crate::gpu_uniform(ctx, &p);
+        let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
+        enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
+        self.backward.dispatch(
+            ctx,
+            enc,
+            &[
+                (0, u.as_entire_binding()),
+                (1, params.binding()),
+                (2, input.tensor.binding()),
+                (4, grad_output.tensor.binding()),
+                (5, gi.binding()),
+                (6, workspace.slots.binding()),
+            ],
+            [n_slots, 1, 1],
+        )?;
+        self.reduce.dispatch(
+            ctx,
+            enc,
+            &[(0, u.as_entire_binding()), (6, workspace.slots.binding()), (7, grad_params.binding())],
+            groups_1d(self.n_params_v4() as u64, 64),
+        )
+    }
+}

@@ -1,0 +1,14 @@
+//! NDVG core library: the GPU context, the WGSL kernel library with its CPU reference
+//! twins, and (in later modules) the model, renderer and dataset.
+//!
+//! Every kernel in `shaders/<family>.wgsl` has a typed wrapper in [`kernels`] and a plain-Rust
+//! twin in [`reference`] that the tests compare against.
+
+pub mod error;
+pub mod gpu;
+pub mod kernels;
+pub mod reference;
+
+pub use error::{NdvgError, Result};
+pub use gpu::{GpuContext, GpuTensor};
+pub(crate) use gpu::uniform as gpu_uniform;

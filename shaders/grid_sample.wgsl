@@ -1,0 +1,133 @@
+// Trilinear interpolation of a dense voxel grid at points, forward and backward.
+//
+// The grid covers the box [xyz_min, xyz_max] with corners aligned: xyz_min is voxel 0 and
+// xyz_max is voxel res-1 (PyTorch's grid_sample with align_corners=True, zero padding: a
+// corner outside the grid contributes nothing). Storage is channel-major, z fastest:
+// index ((c * nx + x) * ny + y) * nz + z. A grid larger than one storage binding is split
+// into chunks of whole channels; one dispatch handles one chunk, writing channels
+// [first_channel, first_channel + channels) of each output row.
+#import common
+
+const WG: u32 = 64u;
+
+struct Params {
+    res: vec3<u32>,
+    n_points: u32,
+    xyz_min: vec3<f32>,
+    channels: u32,        // channels in this chunk
+    xyz_max: vec3<f32>,
+    row_stride: u32,      // floats per output row (>= all channels)
+    first_channel: u32,   // column of this chunk's first channel in an output row
+    point_grad: u32,      // backward: 1 to accumulate d/dpoint
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> grid: array<f32>;
+@group(0) @binding(2) var<storage, read> points: array<f32>;     // [n][3]
+@group(0) @binding(3) var<storage, read_write> values: array<f32>; // forward out: [n][row_stride]
+@group(0) @binding(4) var<storage, read> grad_values: array<f32>;  // backward in: [n][row_stride]
+@group(0) @binding(6) var<storage, read_write> grad_points: array<f32>; // [n][3], accumulated
+
+#ifdef NATIVE_F32_ATOMIC
+@group(0) @binding(5) var<storage, read_write> grad_grid: array<atomic<f32>>;
+fn grad_grid_add(i: u32, v: f32) {
+    atomicAdd(&grad_grid[i], v);
+}
+#else
+@group(0) @binding(5) var<storage, read_write> grad_grid: array<atomic<u32>>;
+fn grad_grid_add(i: u32, v: f32) {
+    // Compare-exchange emulation for adapters without float atomics.
+    var old = atomicLoad(&grad_grid[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&grad_grid[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged { break; }
+        old = r.old_value;
+    }
+}
+#endif
+
+// The 8 corners of the cell holding a point: flat voxel index (channel 0) and weight,
+// with weight 0 for corners outside the grid. Also the weight derivatives per axis.
+struct Cell {
+    index: array<u32, 8>,
+    weight: array<f32, 8>,
+    dweight: array<vec3<f32>, 8>,
+    scale: vec3<f32>,   // d(voxel coordinate)/d(world coordinate)
+}
+
+fn cell_of(p: vec3<f32>) -> Cell {
+    var cell: Cell;
+    let extent = vec3<f32>(P.res - vec3<u32>(1u));
+    cell.scale = extent / (P.xyz_max - P.xyz_min);
+    let finite = is_finite3(p);
+    // Clamp far-away points before the float->int conversion; they get zero weight anyway.
+    let u = clamp((p - P.xyz_min) * cell.scale, vec3<f32>(-2.0), extent + vec3<f32>(2.0));
+    let f = floor(u);
+    let t = u - f;
+    let i0 = vec3<i32>(f);
+    let res = vec3<i32>(P.res);
+    for (var k = 0u; k < 8u; k++) {
+        let o = vec3<u32>(k & 1u, (k >> 1u) & 1u, (k >> 2u) & 1u);
+        let c = i0 + vec3<i32>(o);
+        let w = select(vec3<f32>(1.0) - t, t, o == vec3<u32>(1u));
+        let dw = select(vec3<f32>(-1.0), vec3<f32>(1.0), o == vec3<u32>(1u));
+        let inside = finite && all(c >= vec3<i32>(0)) && all(c < res);
+        let cu = vec3<u32>(max(c, vec3<i32>(0)));
+        cell.index[k] = (cu.x * P.res.y + cu.y) * P.res.z + cu.z;
+        cell.weight[k] = select(0.0, w.x * w.y * w.z, inside);
+        cell.dweight[k] = select(vec3<f32>(0.0), dw * vec3<f32>(w.y * w.z, w.x * w.z, w.x * w.y), inside);
+    }
+    return cell;
+}
+
+fn load_point(n: u32) -> vec3<f32> {
+    return vec3<f32>(points[3u * n], points[3u * n + 1u], points[3u * n + 2u]);
+}
+
+@compute @workgroup_size(WG)
+fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = linear_index(gid, nwg, WG);
+    if n >= P.n_points { return; }
+    let cell = cell_of(load_point(n));
+    let nvox = P.res.x * P.res.y * P.res.z;
+    for (var c = 0u; c < P.channels; c++) {
+        var acc = 0.0;
+        for (var k = 0u; k < 8u; k++) {
+            if cell.weight[k] != 0.0 {
+                acc += cell.weight[k] * grid[c * nvox + cell.index[k]];
+            }
+        }
+        values[n * P.row_stride + P.first_channel + c] = acc;
+    }
+}
+
+// Scatter-adds w * grad into the grid gradient; with point_grad, also adds
+// sum_c grad_c * d(value_c)/d(point) to grad_points (one invocation per point, so no race).
+@compute @workgroup_size(WG)
+fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = linear_index(gid, nwg, WG);
+    if n >= P.n_points { return; }
+    let cell = cell_of(load_point(n));
+    let nvox = P.res.x * P.res.y * P.res.z;
+    var dp = vec3<f32>(0.0);
+    for (var c = 0u; c < P.channels; c++) {
+        let g = grad_values[n * P.row_stride + P.first_channel + c];
+        if g == 0.0 { continue; }
+        for (var k = 0u; k < 8u; k++) {
+            if cell.weight[k] != 0.0 {
+                grad_grid_add(c * nvox + cell.index[k], cell.weight[k] * g);
+            }
+            if P.point_grad != 0u && any(cell.dweight[k] != vec3<f32>(0.0)) {
+                dp += cell.dweight[k] * (g * grid[c * nvox + cell.index[k]]);
+            }
+        }
+    }
+    if P.point_grad != 0u {
+        dp *= cell.scale;
+        grad_points[3u * n] += dp.x;
+        grad_points[3u * n + 1u] += dp.y;
+        grad_points[3u * n + 2u] += dp.z;
+    }
+}

@@ -1,0 +1,243 @@
+// Fused MLP: IN_DIM -> HIDDEN (x N_LAYERS-1, ReLU) -> OUT_DIM (linear), forward and backward,
+// one dispatch per pass. Each invocation owns one row; layer weights are staged into
+// workgroup memory in tiles of whole rows, and each invocation accumulates four outputs at a
+// time in vec4 registers. Constants injected by the host: IN_DIM, HIDDEN, OUT_DIM, N_LAYERS
+// (multiples of 4 except OUT_DIM), WG (forward rows per workgroup), WGB (backward rows per
+// tile), TILE_V4 (weight tile, in vec4s).
+//
+// Parameters are one flat array, PyTorch Linear order per layer: W (out x in, row-major),
+// then b (out). All offsets are multiples of 4, so the array is read as vec4s.
+//
+// The backward recomputes the forward activations of its rows (no activation storage) and
+// accumulates weight gradients into a per-workgroup slot (each workgroup loops over many row
+// tiles and is the only writer of its slot, so no atomics); `reduce_slots` then sums the slots
+// into the parameter gradient.
+#import common
+
+const MAXW: u32 = max(IN_DIM, HIDDEN);
+const MAXV: u32 = MAXW / 4u;
+const OUT_V4: u32 = (OUT_DIM + 3u) / 4u;
+const GMAXV: u32 = max(HIDDEN / 4u, OUT_V4);
+const ACT_V4: u32 = IN_DIM / 4u + (N_LAYERS - 1u) * (HIDDEN / 4u);
+
+struct Params {
+    n_rows: u32,
+    in_stride: u32,
+    in_offset: u32,
+    out_stride: u32,
+    out_offset: u32,
+    want_input_grad: u32,
+    n_slots: u32,
+    n_params_v4: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> params: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> input: array<f32>;
+@group(0) @binding(3) var<storage, read_write> output: array<f32>;
+@group(0) @binding(4) var<storage, read> grad_output: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grad_input: array<f32>;
+@group(0) @binding(6) var<storage, read_write> slots: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> grad_params: array<vec4<f32>>;
+
+var<workgroup> wtile: array<vec4<f32>, TILE_V4>;
+
+fn layer_in(l: u32) -> u32 { return select(HIDDEN, IN_DIM, l == 0u); }
+fn layer_out(l: u32) -> u32 { return select(HIDDEN, OUT_DIM, l + 1u == N_LAYERS); }
+fn round4(x: u32) -> u32 { return (x + 3u) & ~3u; }
+fn weight_offset(l: u32) -> u32 {
+    if l == 0u { return 0u; }
+    return IN_DIM * HIDDEN + HIDDEN + (l - 1u) * (HIDDEN * HIDDEN + HIDDEN);
+}
+fn bias_offset(l: u32) -> u32 { return weight_offset(l) + layer_in(l) * layer_out(l); }
+fn act_offset(l: u32) -> u32 {
+    if l == 0u { return 0u; }
+    return IN_DIM / 4u + (l - 1u) * (HIDDEN / 4u);
+}
+// Rows of layer l's weights that fit one tile (a multiple of 4, at most the padded width).
+fn rows_per_tile(l: u32) -> u32 {
+    return min(round4(layer_out(l)), (TILE_V4 / (layer_in(l) / 4u)) & ~3u);
+}
+fn hsum(v: vec4<f32>) -> f32 { return v.x + v.y + v.z + v.w; }
+
+// Cooperatively copies rows [r0, r0 + nr) of layer l's weights into the tile (rows past
+// the layer's width are zero). Must be called by the whole workgroup.
+fn stage_rows(l: u32, r0: u32, nr: u32, lid: u32, group_size: u32) {
+    let nin4 = layer_in(l) / 4u;
+    let w4 = weight_offset(l) / 4u;
+    let nout = layer_out(l);
+    workgroupBarrier();
+    for (var k = lid; k < nr * nin4; k += group_size) {
+        let r = r0 + k / nin4;
+        var w = vec4<f32>(0.0);
+        if r < nout { w = params[w4 + r * nin4 + k % nin4]; }
+        wtile[k] = w;
+    }
+    workgroupBarrier();
+}
+
+// y = act(W_l x + b_l) for this invocation's row; ReLU on all but the last layer.
+fn dense_layer(l: u32, lid: u32, group_size: u32, x: ptr<function, array<vec4<f32>, MAXV>>,
+               y: ptr<function, array<vec4<f32>, MAXV>>) {
+    let nin4 = layer_in(l) / 4u;
+    let nout = layer_out(l);
+    let nout_pad = round4(nout);
+    let rpt = rows_per_tile(l);
+    let b4 = bias_offset(l) / 4u;
+    for (var r0 = 0u; r0 < nout_pad; r0 += rpt) {
+        let nr = min(rpt, nout_pad - r0);
+        stage_rows(l, r0, nr, lid, group_size);
+        for (var rr = 0u; rr < nr; rr += 4u) {
+            var a0 = vec4<f32>(0.0);
+            var a1 = vec4<f32>(0.0);
+            var a2 = vec4<f32>(0.0);
+            var a3 = vec4<f32>(0.0);
+            for (var i = 0u; i < nin4; i++) {
+                let xi = (*x)[i];
+                a0 += wtile[rr * nin4 + i] * xi;
+                a1 += wtile[(rr + 1u) * nin4 + i] * xi;
+                a2 += wtile[(rr + 2u) * nin4 + i] * xi;
+                a3 += wtile[(rr + 3u) * nin4 + i] * xi;
+            }
+            let o = r0 + rr;
+            let keep = vec4<u32>(o, o + 1u, o + 2u, o + 3u) < vec4<u32>(nout);
+            var s = vec4<f32>(hsum(a0), hsum(a1), hsum(a2), hsum(a3)) + select(vec4<f32>(0.0), params[b4 + o / 4u], keep);
+            if l + 1u < N_LAYERS { s = max(s, vec4<f32>(0.0)); }
+            (*y)[o / 4u] = s;
+        }
+    }
+}
+
+fn load_input_row(row: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>>) {
+    let base = row * P.in_stride + P.in_offset;
+    for (var i = 0u; i < IN_DIM / 4u; i++) {
+        var v = vec4<f32>(0.0);
+        if valid {
+            let b = base + 4u * i;
+            v = vec4<f32>(input[b], input[b + 1u], input[b + 2u], input[b + 3u]);
+        }
+        (*x)[i] = v;
+    }
+}
+
+@compute @workgroup_size(WG)
+fn forward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
+           @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = (wid.x + wid.y * nwg.x) * WG + lid;
+    let valid = row < P.n_rows;
+    var x: array<vec4<f32>, MAXV>;
+    var y: array<vec4<f32>, MAXV>;
+    load_input_row(row, valid, &x);
+    for (var l = 0u; l < N_LAYERS; l++) {
+        dense_layer(l, lid, WG, &x, &y);
+        for (var i = 0u; i < round4(layer_out(l)) / 4u; i++) { x[i] = y[i]; }
+    }
+    if valid {
+        let base = row * P.out_stride + P.out_offset;
+        for (var o = 0u; o < OUT_DIM; o++) { output[base + o] = x[o / 4u][o % 4u]; }
+    }
+}
+
+var<workgroup> stage_g: array<vec4<f32>, WGB * GMAXV>;  // d loss / d layer output, per row
+var<workgroup> stage_x: array<vec4<f32>, WGB * MAXV>;   // layer input, per row
+
+@compute @workgroup_size(WGB)
+fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
+            @builtin(num_workgroups) nwg: vec3<u32>) {
+    let slot = wid.x + wid.y * nwg.x;
+    let n_groups = nwg.x * nwg.y;
+    let n_tiles = (P.n_rows + WGB - 1u) / WGB;
+    let slot_base = slot * P.n_params_v4;
+    for (var tile = slot; tile < n_tiles; tile += n_groups) {
+        let row = tile * WGB + lid;
+        let valid = row < P.n_rows;
+
+        // Recompute the forward pass, keeping every layer's input.
+        var acts: array<vec4<f32>, ACT_V4>;
+        var x: array<vec4<f32>, MAXV>;
+        var y: array<vec4<f32>, MAXV>;
+        load_input_row(row, valid, &x);
+        for (var i = 0u; i < IN_DIM / 4u; i++) { acts[i] = x[i]; }
+        for (var l = 0u; l + 1u < N_LAYERS; l++) {
+            dense_layer(l, lid, WGB, &x, &y);
+            for (var i = 0u; i < HIDDEN / 4u; i++) { x[i] = y[i]; acts[act_offset(l + 1u) + i] = y[i]; }
+        }
+
+        var g: array<vec4<f32>, GMAXV>;
+        let gbase = row * P.out_stride + P.out_offset;
+        for (var o = 0u; o < OUT_V4 * 4u; o++) {
+            var v = 0.0;
+            if valid && o < OUT_DIM { v = grad_output[gbase + o]; }
+            g[o / 4u][o % 4u] = v;
+        }
+
+        for (var step = 0u; step < N_LAYERS; step++) {
+            let l = N_LAYERS - 1u - step;
+            let nin4 = layer_in(l) / 4u;
+            let nout = layer_out(l);
+            let nout4 = round4(nout) / 4u;
+            let a0 = act_offset(l);
+
+            // Weight and bias gradients of this tile, added into this workgroup's slot.
+            workgroupBarrier();
+            for (var v = 0u; v < nout4; v++) { stage_g[lid * GMAXV + v] = g[v]; }
+            for (var v = 0u; v < nin4; v++) { stage_x[lid * MAXV + v] = acts[a0 + v]; }
+            workgroupBarrier();
+            let n_w = nout * nin4;
+            let w4 = slot_base + weight_offset(l) / 4u;
+            let b4 = slot_base + bias_offset(l) / 4u;
+            for (var e = lid; e < n_w + nout4; e += WGB) {
+                var acc = vec4<f32>(0.0);
+                if e < n_w {
+                    let o = e / nin4;
+                    let i = e % nin4;
+                    for (var s = 0u; s < WGB; s++) {
+                        acc += stage_g[s * GMAXV + o / 4u][o % 4u] * stage_x[s * MAXV + i];
+                    }
+                    slots[w4 + e] += acc;
+                } else {
+                    let v = e - n_w;
+                    for (var s = 0u; s < WGB; s++) { acc += stage_g[s * GMAXV + v]; }
+                    slots[b4 + v] += acc;
+                }
+            }
+
+            // Input gradient: W^T g, through the ReLU that produced this layer's input.
+            if l > 0u || P.want_input_grad != 0u {
+                var gin: array<vec4<f32>, MAXV>;
+                for (var i = 0u; i < nin4; i++) { gin[i] = vec4<f32>(0.0); }
+                let rpt = rows_per_tile(l);
+                let nout_pad = nout4 * 4u;
+                for (var r0 = 0u; r0 < nout_pad; r0 += rpt) {
+                    let nr = min(rpt, nout_pad - r0);
+                    stage_rows(l, r0, nr, lid, WGB);
+                    for (var r = 0u; r < nr; r++) {
+                        let o = r0 + r;
+                        let go = g[o / 4u][o % 4u];
+                        if go != 0.0 {
+                            for (var i = 0u; i < nin4; i++) { gin[i] += go * wtile[r * nin4 + i]; }
+                        }
+                    }
+                }
+                if l > 0u {
+                    for (var i = 0u; i < nin4; i++) {
+                        g[i] = select(vec4<f32>(0.0), gin[i], acts[a0 + i] > vec4<f32>(0.0));
+                    }
+                } else if valid {
+                    let ib = row * P.in_stride + P.in_offset;
+                    for (var i = 0u; i < IN_DIM; i++) { grad_input[ib + i] = gin[i / 4u][i % 4u]; }
+                }
+            }
+        }
+    }
+}
+
+// grad_params += sum over slots. One invocation per vec4 of parameters.
+@compute @workgroup_size(64)
+fn reduce_slots(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let p = linear_index(gid, nwg, 64u);
+    if p >= P.n_params_v4 { return; }
+    var acc = vec4<f32>(0.0);
+    for (var s = 0u; s < P.n_slots; s++) { acc += slots[s * P.n_params_v4 + p]; }
+    grad_params[p] += acc;
+}

@@ -1,0 +1,10 @@
+//! GPU kernels against their f64 references and finite differences, on one shared device.
+
+mod adam;
+mod encoding;
+mod errors;
+mod grid_ops;
+mod grid_sample;
+mod mlp;
+mod scan;
+mod total_variation;

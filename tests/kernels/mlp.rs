@@ -1,0 +1,137 @@
+use ndvg_core::kernels::mlp::MlpShape;
+use ndvg_core::kernels::{MatrixView, Mlp};
+use ndvg_core::reference::finite_difference;
+use ndvg_core::reference::mlp::{mlp_backward, mlp_forward};
+use ndvg_tests::*;
+use rand::Rng;
+
+/// He-style init so activations stay O(1) through the layers, with biases nonzero.
+fn init_params(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
+    let mut p = vec![0.0f32; shape.n_params()];
+    for ((nin, nout), (w, b)) in shape.layers().into_iter().zip(shape.offsets()) {
+        let s = (6.0 / nin as f32).sqrt();
+        for v in &mut p[w..w + nin * nout] {
+            *v = r.random_range(-s..s);
+        }
+        for v in &mut p[b..b + nout] {
+            *v = r.random_range(-0.3..0.3);
+        }
+    }
+    p
+}
+
+fn check_shape(shape: MlpShape, n: usize, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let mlp = Mlp::new(ctx, shape).unwrap();
+    let params = init_params(&shape, &mut r);
+    let x = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
+    let p_gpu = upload(ctx, "params", &params);
+    let x_gpu = upload(ctx, "x", &x);
+    let out = noisy(ctx, &mut r, "y", n * shape.out_dim);
+    run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, shape.in_dim as u32), MatrixView::dense(&out, shape.out_dim as u32)));
+    let want = mlp_forward(&shape, &f64s(&params), &f64s(&x));
+    assert_close("mlp forward", &read(ctx, &out), &want, 1e-4, 1e-4);
+
+    let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
+    let go_gpu = upload(ctx, "gy", &go);
+    let gp_init = noise(&mut r, shape.n_params(), -1.0, 1.0);
+    let gp = upload(ctx, "gparams", &gp_init);
+    let gx = noisy(ctx, &mut r, "gx", n * shape.in_dim);
+    let ws = mlp.workspace(ctx).unwrap();
+    run(ctx, "mlp backward", |e| {
+        mlp.backward(
+            ctx,
+            e,
+            &p_gpu,
+            n as u32,
+            MatrixView::dense(&x_gpu, shape.in_dim as u32),
+            MatrixView::dense(&go_gpu, shape.out_dim as u32),
+            Some(MatrixView::dense(&gx, shape.in_dim as u32)),
+            &gp,
+            &ws,
+        )
+    });
+    let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
+    let got_p: Vec<f64> = read(ctx, &gp).iter().zip(&gp_init).map(|(a, b)| *a as f64 - *b as f64).collect();
+    let got_x = f64s(&read(ctx, &gx));
+    assert_rel("weight gradient vs reference", &got_p, &want_p, 1e-4);
+    assert_rel("input gradient vs reference", &got_x, &want_x, 1e-4);
+
+    // Central differences of the f64 forward on a few rows: every input, and a sample of
+    // parameters from every layer.
+    let rows = 4;
+    let loss = |p: &[f64], xs: &[f64]| -> f64 { mlp_forward(&shape, p, xs).iter().zip(&go).map(|(a, b)| a * *b as f64).sum() };
+    let xs = f64s(&x[..rows * shape.in_dim]);
+    let p64 = f64s(&params);
+    let fd_x = finite_difference(&xs, 1e-6, |v| loss(&p64, v));
+    let (ref_p_rows, ref_x_rows) = mlp_backward(&shape, &p64, &xs, &f64s(&go[..rows * shape.out_dim]));
+    assert_rel("reference input gradient vs finite differences", &ref_x_rows, &fd_x, 1e-6);
+    let picks: Vec<usize> = (0..60).map(|_| r.random_range(0..shape.n_params())).collect();
+    let fd_p: Vec<f64> = picks
+        .iter()
+        .map(|&i| {
+            let mut pp = p64.clone();
+            pp[i] += 1e-6;
+            let a = loss(&pp, &xs);
+            pp[i] -= 2e-6;
+            (a - loss(&pp, &xs)) / 2e-6
+        })
+        .collect();
+    let picked: Vec<f64> = picks.iter().map(|&i| ref_p_rows[i]).collect();
+    assert_rel("reference weight gradient vs finite differences", &picked, &fd_p, 1e-6);
+
+    // And the GPU backward of the same rows directly against the finite differences.
+    let gp_rows = upload(ctx, "gparams rows", &gp_init);
+    run(ctx, "mlp backward rows", |e| {
+        mlp.backward(
+            ctx,
+            e,
+            &p_gpu,
+            rows as u32,
+            MatrixView::dense(&x_gpu, shape.in_dim as u32),
+            MatrixView::dense(&go_gpu, shape.out_dim as u32),
+            Some(MatrixView::dense(&gx, shape.in_dim as u32)),
+            &gp_rows,
+            &ws,
+        )
+    });
+    let gpu_x = f64s(&read(ctx, &gx)[..rows * shape.in_dim]);
+    assert_rel("GPU input gradient vs finite differences", &gpu_x, &fd_x, 1e-3);
+    let gpu_p: Vec<f64> = read(ctx, &gp_rows).iter().zip(&gp_init).map(|(a, b)| *a as f64 - *b as f64).collect();
+    let gpu_picked: Vec<f64> = picks.iter().map(|&i| gpu_p[i]).collect();
+    assert_rel("GPU weight gradient vs finite differences", &gpu_picked, &fd_p, 1e-3);
+    let _ = ref_p_rows;
+}
+
+#[test]
+fn deformation_mlp_88_64_64_64_4() {
+    // More rows than 256 workgroups x 32 rows, so workgroups loop over several tiles.
+    check_shape(MlpShape::DEFORMATION, 9001, 20);
+}
+
+#[test]
+fn color_mlp_72_128_128_3() {
+    check_shape(MlpShape::COLOR, 777, 21);
+}
+
+#[test]
+fn backward_accumulates_across_calls() {
+    let ctx = ctx();
+    let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };
+    let mut r = rng(22);
+    let mlp = Mlp::new(ctx, shape).unwrap();
+    let n = 50;
+    let params = init_params(&shape, &mut r);
+    let x = noise(&mut r, n * 8, -1.0, 1.0);
+    let go = noise(&mut r, n * 5, -1.0, 1.0);
+    let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
+    let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
+    let ws = mlp.workspace(ctx).unwrap();
+    for _ in 0..2 {
+        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 8), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
+    }
+    let (want_p, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
+    let twice: Vec<f64> = want_p.iter().map(|v| 2.0 * v).collect();
+    assert_rel("two backward calls add up", &f64s(&read(ctx, &gp)), &twice, 1e-5);
+}
