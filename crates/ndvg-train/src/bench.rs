@@ -107,6 +107,11 @@ impl Bench<'_> {
     }
 }
 
+/// Rows of `width` floats per dispatch so one buffer fits a storage binding (at most 2^18).
+fn rows_per_binding(ctx: &GpuContext, width: u32, rows: u32) -> u32 {
+    ((ctx.max_binding_bytes() / (width as u64 * 4)) as u32).min(1 << 18).min(rows).max(1)
+}
+
 pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
     let ctx = GpuContext::new(GpuOptions::default())?;
     let s = args.shrink.max(1);
@@ -141,16 +146,26 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
         })?;
     }
 
-    // Positional encoding of positions (3 -> 33).
+    // Positional encoding of positions (3 -> 33), in row chunks that fit one binding.
     let pe = PositionalEncoding::new(&ctx)?;
-    let enc_out = GpuTensor::empty(&ctx, "pe out", n_samples as usize * 33)?;
+    let pe_chunk = rows_per_binding(&ctx, 33, n_samples);
+    let pe_chunks = n_samples.div_ceil(pe_chunk);
+    let enc_out = GpuTensor::empty(&ctx, "pe out", pe_chunk as usize * 33)?;
     let pe_bytes = n_samples as f64 * 4.0 * 36.0;
     b.case("encoding.forward", format!("{n_samples} x 3 -> 33"), n_samples as u64, None, Some(pe_bytes), &mut |e| {
-        pe.forward(&ctx, e, n_samples, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33))
+        for c in 0..pe_chunks {
+            let n = pe_chunk.min(n_samples - c * pe_chunk);
+            pe.forward(&ctx, e, n, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33))?;
+        }
+        Ok(())
     })?;
     let gpe = GpuTensor::empty(&ctx, "pe grad", n_samples as usize * 3)?;
     b.case("encoding.backward", format!("{n_samples} x 33 -> 3"), n_samples as u64, None, Some(pe_bytes), &mut |e| {
-        pe.backward(&ctx, e, n_samples, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33), MatrixView::dense(&gpe, 3), false)
+        for c in 0..pe_chunks {
+            let n = pe_chunk.min(n_samples - c * pe_chunk);
+            pe.backward(&ctx, e, n, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33), MatrixView::dense(&gpe, 3), false)?;
+        }
+        Ok(())
     })?;
     drop((enc_out, gpe));
 
@@ -158,7 +173,7 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
     for (shape, rows, label) in [(MlpShape::DEFORMATION, n_samples, "88-64-64-64-4"), (MlpShape::COLOR, n_samples / 4, "72-128-128-3")] {
         let mlp = Mlp::new(&ctx, shape)?;
         // Rows per dispatch so every buffer fits one storage binding.
-        let chunk = ((ctx.max_binding_bytes() / (shape.in_dim as u64 * 4)) as u32).min(1 << 18).min(rows);
+        let chunk = rows_per_binding(&ctx, shape.in_dim as u32, rows);
         let params = GpuTensor::from_slice(&ctx, "params", &noise(shape.n_params(), 4, -0.1, 0.1))?;
         let gparams = GpuTensor::zeros(&ctx, "grad params", shape.n_params())?;
         let input = GpuTensor::from_slice(&ctx, "input", &noise(chunk as usize * shape.in_dim, 5, -1.0, 1.0))?;

@@ -1,6 +1,7 @@
 //! `ndvg-train`: the command-line front end of NDVG.
 
 mod bench;
+mod inspect;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -14,6 +15,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
+    Inspect(inspect::InspectArgs),
     /// Measure the GPU kernels at NDVG's real sizes.
     Bench {
         #[command(subcommand)]
@@ -27,9 +30,20 @@ enum BenchWhat {
     Kernels(bench::KernelBenchArgs),
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
-    match Cli::parse().command {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Inspect(args) => inspect::run(&args),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args),
     }
 }

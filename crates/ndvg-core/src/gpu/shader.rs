@@ -14,6 +14,8 @@ const SOURCES: &[(&str, &str)] = &[
     ("mlp", include_str!("../../../../shaders/mlp.wgsl")),
     ("adam", include_str!("../../../../shaders/adam.wgsl")),
     ("scan", include_str!("../../../../shaders/scan.wgsl")),
+    ("rays", include_str!("../../../../shaders/rays.wgsl")),
+    ("composite", include_str!("../../../../shaders/composite.wgsl")),
 ];
 
 fn source(name: &str) -> Result<&'static str> {

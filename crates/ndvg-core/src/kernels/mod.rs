@@ -3,18 +3,22 @@
 //! encoder, so many kernels share one submission.
 
 pub mod adam;
+pub mod composite;
 pub mod encoding;
 pub mod grid;
 pub mod grid_ops;
 pub mod mlp;
+pub mod rays;
 pub mod scan;
 pub mod total_variation;
 
 pub use adam::{Adam, AdamHyper};
+pub use composite::{CompositeSettings, Compositor};
 pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridSample};
 pub use grid_ops::GridOps;
 pub use mlp::{Mlp, MlpWorkspace};
+pub use rays::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
 pub use scan::Scan;
 pub use total_variation::TotalVariation;
 

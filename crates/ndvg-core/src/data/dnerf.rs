@@ -1,0 +1,258 @@
+//! The D-NeRF synthetic format: `transforms_{train,val,test}.json` beside folders of RGBA
+//! PNGs (see ALGORITHM.md section 1). Every defect in the input is an error naming the file
+//! and what is wrong; nothing is skipped silently. Only the files the JSON lists are read,
+//! so stray files in the image folders (jumpingjacks has JSON files there) do not matter.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use thiserror::Error;
+
+use super::camera::{frustum_bounds, Aabb, Camera};
+use super::image_io;
+
+#[derive(Debug, Error)]
+pub enum DataError {
+    #[error("scene folder {0} does not exist or is not a folder")]
+    MissingFolder(PathBuf),
+    #[error("{path}: missing (every D-NeRF scene has transforms_train/val/test.json)")]
+    MissingJson { path: PathBuf },
+    #[error("{path}: cannot be read: {message}")]
+    UnreadableJson { path: PathBuf, message: String },
+    #[error("{path}: malformed: {message}")]
+    MalformedJson { path: PathBuf, message: String },
+    #[error("{path}: the split has no frames")]
+    EmptySplit { path: PathBuf },
+    #[error("{json}: frame {frame}: image {image} does not exist")]
+    MissingImage { json: PathBuf, frame: usize, image: PathBuf },
+    #[error("{path}: cannot decode image: {message}")]
+    ImageUnreadable { path: PathBuf, message: String },
+    #[error("{path}: unsupported channel layout {layout} (need RGB or RGBA)")]
+    UnsupportedChannels { path: PathBuf, layout: String },
+    #[error("{path}: image is {got_w}x{got_h} but {first} is {want_w}x{want_h}; all images of a scene must have one size")]
+    SizeMismatch { path: PathBuf, got_w: u32, got_h: u32, first: PathBuf, want_w: u32, want_h: u32 },
+    #[error("{json}: frame {frame}: transform_matrix {message}")]
+    BadCamera { json: PathBuf, frame: usize, message: String },
+    #[error("{json}: frame {frame}: time {time} is outside [0, 1]")]
+    TimeOutOfRange { json: PathBuf, frame: usize, time: f64 },
+    #[error("{json}: camera_angle_x {value} is not a field of view in (0, pi)")]
+    BadFieldOfView { json: PathBuf, value: f64 },
+    #[error("downscale factor {factor} is invalid for {width}x{height} images (need 1 <= factor <= the image size)")]
+    BadDownscale { factor: u32, width: u32, height: u32 },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum SplitKind {
+    Train,
+    Val,
+    Test,
+}
+
+impl SplitKind {
+    pub const ALL: [SplitKind; 3] = [SplitKind::Train, SplitKind::Val, SplitKind::Test];
+    pub fn name(self) -> &'static str {
+        match self {
+            SplitKind::Train => "train",
+            SplitKind::Val => "val",
+            SplitKind::Test => "test",
+        }
+    }
+}
+
+impl std::str::FromStr for SplitKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "train" => Ok(SplitKind::Train),
+            "val" => Ok(SplitKind::Val),
+            "test" => Ok(SplitKind::Test),
+            _ => Err(format!("unknown split '{s}' (train, val or test)")),
+        }
+    }
+}
+
+/// One image of a split.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub image_path: PathBuf,
+    pub time: f32,
+    pub camera: Camera,
+    /// RGB on white, row-major, at the loaded resolution.
+    pub rgb: Vec<f32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Split {
+    pub kind: SplitKind,
+    pub json_path: PathBuf,
+    pub camera_angle_x: f32,
+    pub frames: Vec<Frame>,
+}
+
+impl Split {
+    pub fn cameras(&self) -> Vec<Camera> {
+        self.frames.iter().map(|f| f.camera).collect()
+    }
+
+    /// The distinct frame times, sorted.
+    pub fn distinct_times(&self) -> Vec<f32> {
+        let set: BTreeSet<u32> = self.frames.iter().map(|f| f.time.to_bits()).collect();
+        let mut t: Vec<f32> = set.into_iter().map(f32::from_bits).collect();
+        t.sort_by(f32::total_cmp);
+        t
+    }
+}
+
+/// A loaded scene: all three splits at one resolution.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    pub name: String,
+    pub root: PathBuf,
+    pub width: u32,
+    pub height: u32,
+    /// Size of the image files before downscaling.
+    pub source_size: (u32, u32),
+    pub downscale: u32,
+    pub near: f32,
+    pub far: f32,
+    pub train: Split,
+    pub val: Split,
+    pub test: Split,
+}
+
+impl Scene {
+    pub fn split(&self, kind: SplitKind) -> &Split {
+        match kind {
+            SplitKind::Train => &self.train,
+            SplitKind::Val => &self.val,
+            SplitKind::Test => &self.test,
+        }
+    }
+
+    /// The box seen by the training cameras between near and far: the coarse stage's box.
+    pub fn frustum_box(&self) -> Aabb {
+        frustum_bounds(&self.train.cameras(), self.near, self.far)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct LoadOptions {
+    /// Integer area-downscale factor (2 gives the usual 400x400).
+    pub downscale: u32,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self { downscale: 2 }
+    }
+}
+
+#[derive(Deserialize)]
+struct TransformsJson {
+    camera_angle_x: f64,
+    frames: Vec<FrameJson>,
+}
+
+#[derive(Deserialize)]
+struct FrameJson {
+    file_path: String,
+    time: f64,
+    transform_matrix: Vec<Vec<f64>>,
+}
+
+fn parse_camera(json: &Path, frame: usize, m: &[Vec<f64>]) -> Result<[[f32; 4]; 4], DataError> {
+    let bad = |message: String| DataError::BadCamera { json: json.to_path_buf(), frame, message };
+    if m.len() != 4 || m.iter().any(|r| r.len() != 4) {
+        return Err(bad(format!("must be 4x4, got {} rows", m.len())));
+    }
+    if m.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(bad("has a non-finite entry".into()));
+    }
+    let r = |i: usize, j: usize| m[i][j];
+    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1)) - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
+        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+    if det.abs() < 1e-6 {
+        return Err(bad(format!("is singular (rotation determinant {det:.3e})")));
+    }
+    let mut out = [[0f32; 4]; 4];
+    for i in 0..4 {
+        for j in 0..4 {
+            out[i][j] = m[i][j] as f32;
+        }
+    }
+    Ok(out)
+}
+
+fn image_path(root: &Path, file_path: &str) -> PathBuf {
+    let p = root.join(file_path);
+    if p.extension().is_some() && p.exists() {
+        p
+    } else {
+        root.join(format!("{file_path}.png"))
+    }
+}
+
+/// First image's (path, width, height) at the original resolution, to check all agree.
+type SizeRef = Option<(PathBuf, u32, u32)>;
+
+fn load_split(root: &Path, kind: SplitKind, opts: &LoadOptions, size: &mut SizeRef) -> Result<Split, DataError> {
+    let json_path = root.join(format!("transforms_{}.json", kind.name()));
+    if !json_path.is_file() {
+        return Err(DataError::MissingJson { path: json_path });
+    }
+    let text = std::fs::read_to_string(&json_path).map_err(|e| DataError::UnreadableJson { path: json_path.clone(), message: e.to_string() })?;
+    let parsed: TransformsJson = serde_json::from_str(&text).map_err(|e| DataError::MalformedJson { path: json_path.clone(), message: e.to_string() })?;
+    if parsed.frames.is_empty() {
+        return Err(DataError::EmptySplit { path: json_path });
+    }
+    let fov = parsed.camera_angle_x;
+    if !(fov.is_finite() && fov > 0.0 && fov < std::f64::consts::PI) {
+        return Err(DataError::BadFieldOfView { json: json_path, value: fov });
+    }
+    let mut frames = Vec::with_capacity(parsed.frames.len());
+    for (i, f) in parsed.frames.iter().enumerate() {
+        if !(f.time.is_finite() && (0.0..=1.0).contains(&f.time)) {
+            return Err(DataError::TimeOutOfRange { json: json_path.clone(), frame: i, time: f.time });
+        }
+        let c2w = parse_camera(&json_path, i, &f.transform_matrix)?;
+        let path = image_path(root, &f.file_path);
+        if !path.is_file() {
+            return Err(DataError::MissingImage { json: json_path.clone(), frame: i, image: path });
+        }
+        let img = image_io::decode(&path)?;
+        match size {
+            Some((first, w, h)) if (*w, *h) != (img.width, img.height) => {
+                return Err(DataError::SizeMismatch { path, got_w: img.width, got_h: img.height, first: first.clone(), want_w: *w, want_h: *h });
+            }
+            Some(_) => {}
+            None => {
+                if opts.downscale == 0 || opts.downscale > img.width.min(img.height) {
+                    return Err(DataError::BadDownscale { factor: opts.downscale, width: img.width, height: img.height });
+                }
+                *size = Some((path.clone(), img.width, img.height));
+            }
+        }
+        let small = image_io::downscale(&img, opts.downscale);
+        // Focal length follows the width actually kept.
+        let focal = (0.5 * img.width as f64 / (0.5 * fov).tan()) as f32 * small.width as f32 / img.width as f32;
+        let camera = Camera::from_c2w(&c2w, small.width, small.height, focal);
+        frames.push(Frame { image_path: path, time: f.time as f32, camera, rgb: image_io::composite_white(&small) });
+    }
+    Ok(Split { kind, json_path, camera_angle_x: fov as f32, frames })
+}
+
+/// Loads a D-NeRF scene folder.
+pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
+    if !root.is_dir() {
+        return Err(DataError::MissingFolder(root.to_path_buf()));
+    }
+    let mut size = None;
+    let train = load_split(root, SplitKind::Train, opts, &mut size)?;
+    let val = load_split(root, SplitKind::Val, opts, &mut size)?;
+    let test = load_split(root, SplitKind::Test, opts, &mut size)?;
+    let cam = train.frames[0].camera;
+    let source_size = size.map(|(_, w, h)| (w, h)).unwrap_or((cam.width, cam.height));
+    let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "scene".into());
+    Ok(Scene { name, root: root.to_path_buf(), width: cam.width, height: cam.height, source_size, downscale: opts.downscale, near: 2.0, far: 6.0, train, val, test })
+}

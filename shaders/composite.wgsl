@@ -1,0 +1,148 @@
+// Volume compositing, segmented per ray over compacted samples, forward and backward.
+//
+// Per sample (row of `samples`, 6 floats): raw density, occlusion weight w_occ, rgb, and
+// the distance used for depth. Then
+//   alpha = w_occ * (1 - exp(-softplus(density + shift) * interval))
+//   T_1 = 1, T_{i+1} = T_i * max(1 - alpha_i, 1e-10), w_i = alpha_i T_i
+//   C = clamp(sum w_i w_occ_i rgb_i + T_end * bg, 0, 1), depth = sum w_i dist_i + T_end * far.
+// With t_stop > 0 a ray stops before the first sample at which T < t_stop (the reference
+// CUDA behaviour); the backward differentiates exactly the samples the forward used.
+//
+// Outputs: per sample (alpha, T, w); per ray (r, g, b, depth, T_end, samples used).
+// Backward inputs per ray: dL/d(r, g, b, depth, T_end); optionally dL/dw per sample.
+// Backward output per sample: dL/d(density, w_occ, r, g, b).
+#import common
+
+const WG: u32 = 64u;
+const MIN_TRANSMIT: f32 = 1e-10;
+
+struct Params {
+    n_rays: u32,
+    use_grad_weights: u32,
+    shift: f32,
+    interval: f32,
+    bg: f32,
+    far: f32,
+    t_stop: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> samples: array<f32>;          // [n][6]
+@group(0) @binding(2) var<storage, read> segments: array<vec2<u32>>;   // [rays]
+@group(0) @binding(3) var<storage, read_write> sample_out: array<f32>; // [n][3]
+@group(0) @binding(4) var<storage, read_write> ray_out: array<f32>;    // [rays][6]
+@group(0) @binding(5) var<storage, read> sample_fwd: array<f32>;       // [n][3]
+@group(0) @binding(6) var<storage, read> ray_fwd: array<f32>;          // [rays][6]
+@group(0) @binding(7) var<storage, read> ray_grad: array<f32>;         // [rays][5]
+@group(0) @binding(8) var<storage, read> grad_weights: array<f32>;     // [n]
+@group(0) @binding(9) var<storage, read_write> sample_grad: array<f32>; // [n][5]
+
+fn softplus(x: f32) -> f32 {
+    // max(x, 0) + log1p(exp(-|x|)), with an accurate log1p.
+    let e = exp(-abs(x));
+    let u = 1.0 + e;
+    let l = select(log(u) * e / (u - 1.0), e, u == 1.0);
+    return max(x, 0.0) + l;
+}
+
+fn sigmoid(x: f32) -> f32 {
+    let e = exp(-abs(x));
+    return select(e / (1.0 + e), 1.0 / (1.0 + e), x >= 0.0);
+}
+
+// exp(-softplus(density + shift) * interval): one minus the alpha before occlusion.
+fn raw_transmit(density: f32) -> f32 {
+    return exp(-softplus(density + P.shift) * P.interval);
+}
+
+fn rgb_of(s: u32) -> vec3<f32> {
+    return vec3<f32>(samples[6u * s + 2u], samples[6u * s + 3u], samples[6u * s + 4u]);
+}
+
+@compute @workgroup_size(WG)
+fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= P.n_rays { return; }
+    let seg = segments[r];
+    var t = 1.0;
+    var rgb = vec3<f32>(0.0);
+    var depth = 0.0;
+    var used = 0u;
+    var stopped = false;
+    for (var s = seg.x; s < seg.y; s++) {
+        if !stopped && P.t_stop > 0.0 && t < P.t_stop { stopped = true; }
+        if stopped {
+            sample_out[3u * s] = 0.0;
+            sample_out[3u * s + 1u] = t;
+            sample_out[3u * s + 2u] = 0.0;
+            continue;
+        }
+        let occ = samples[6u * s + 1u];
+        let a = occ * (1.0 - raw_transmit(samples[6u * s]));
+        let w = a * t;
+        rgb += w * occ * rgb_of(s);
+        depth += w * samples[6u * s + 5u];
+        sample_out[3u * s] = a;
+        sample_out[3u * s + 1u] = t;
+        sample_out[3u * s + 2u] = w;
+        t *= max(1.0 - a, MIN_TRANSMIT);
+        used++;
+    }
+    let c = clamp(rgb + t * P.bg, vec3<f32>(0.0), vec3<f32>(1.0));
+    ray_out[6u * r] = c.x;
+    ray_out[6u * r + 1u] = c.y;
+    ray_out[6u * r + 2u] = c.z;
+    ray_out[6u * r + 3u] = depth + t * P.far;
+    ray_out[6u * r + 4u] = t;
+    ray_out[6u * r + 5u] = f32(used);
+}
+
+@compute @workgroup_size(WG)
+fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= P.n_rays { return; }
+    let seg = segments[r];
+    let used = u32(ray_fwd[6u * r + 5u]);
+    let t_end = ray_fwd[6u * r + 4u];
+    let end = seg.x + used;
+
+    // The clamp passes gradient only where the unclamped colour lies in [0, 1].
+    var c_raw = vec3<f32>(t_end * P.bg);
+    for (var s = seg.x; s < end; s++) {
+        c_raw += sample_fwd[3u * s + 2u] * samples[6u * s + 1u] * rgb_of(s);
+    }
+    let inside = c_raw >= vec3<f32>(0.0) && c_raw <= vec3<f32>(1.0);
+    let g_rgb = select(vec3<f32>(0.0), vec3<f32>(ray_grad[5u * r], ray_grad[5u * r + 1u], ray_grad[5u * r + 2u]), inside);
+    let g_depth = ray_grad[5u * r + 3u];
+    let g_t_end = ray_grad[5u * r + 4u];
+
+    // S = sum over later samples of w_j v_j, plus T_end v_end, where v is what one unit of
+    // weight is worth to the loss.
+    var later = t_end * (dot(g_rgb, vec3<f32>(P.bg)) + g_depth * P.far + g_t_end);
+    for (var k = end; k > seg.x; k--) {
+        let s = k - 1u;
+        let density = samples[6u * s];
+        let occ = samples[6u * s + 1u];
+        let rgb = rgb_of(s);
+        let a = sample_fwd[3u * s];
+        let t = sample_fwd[3u * s + 1u];
+        let w = sample_fwd[3u * s + 2u];
+        var v = dot(g_rgb, occ * rgb) + g_depth * samples[6u * s + 5u];
+        if P.use_grad_weights != 0u { v += grad_weights[s]; }
+        var g_a = t * v;
+        if 1.0 - a >= MIN_TRANSMIT { g_a -= later / (1.0 - a); }
+        later += w * v;
+        let tr = raw_transmit(density);
+        let ar = 1.0 - tr;
+        let g_rgb_s = w * occ * g_rgb;
+        sample_grad[5u * s] = g_a * occ * tr * P.interval * sigmoid(density + P.shift);
+        sample_grad[5u * s + 1u] = g_a * ar + w * dot(g_rgb, rgb);
+        sample_grad[5u * s + 2u] = g_rgb_s.x;
+        sample_grad[5u * s + 3u] = g_rgb_s.y;
+        sample_grad[5u * s + 4u] = g_rgb_s.z;
+    }
+    for (var s = end; s < seg.y; s++) {
+        for (var q = 0u; q < 5u; q++) { sample_grad[5u * s + q] = 0.0; }
+    }
+}
