@@ -112,7 +112,7 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     for (var s = seg.x; s < end; s++) {
         c_raw += sample_fwd[3u * s + 2u] * samples[6u * s + 1u] * rgb_of(s);
     }
-    let inside = c_raw >= vec3<f32>(0.0) && c_raw <= vec3<f32>(1.0);
+    let inside = (c_raw >= vec3<f32>(0.0)) & (c_raw <= vec3<f32>(1.0));
     let g_rgb = select(vec3<f32>(0.0), vec3<f32>(ray_grad[5u * r], ray_grad[5u * r + 1u], ray_grad[5u * r + 2u]), inside);
     let g_depth = ray_grad[5u * r + 3u];
     let g_t_end = ray_grad[5u * r + 4u];

@@ -5,6 +5,8 @@ mod encoding;
 mod errors;
 mod grid_ops;
 mod grid_sample;
+mod composite;
+mod rays;
 mod mlp;
 mod scan;
 mod total_variation;
