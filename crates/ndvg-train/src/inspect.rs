@@ -13,6 +13,13 @@ pub struct InspectArgs {
     /// Integer area-downscale factor applied at load time.
     #[arg(long, default_value_t = 2)]
     downscale: u32,
+    /// Also measure on the GPU how many ray samples (at the coarse stage's spacing) the box
+    /// and a silhouette-based occupancy mask remove, over this many random training rays.
+    #[arg(long)]
+    sample_stats: Option<u32>,
+    /// With --sample-stats: a mask voxel is occupied when covered in at least this fraction of views.
+    #[arg(long, default_value_t = 0.5)]
+    mask_coverage: f32,
 }
 
 pub fn run(args: &InspectArgs) -> Result<()> {
@@ -36,5 +43,47 @@ pub fn run(args: &InspectArgs) -> Result<()> {
         "camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})",
         b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z
     );
+    if let Some(n_rays) = args.sample_stats {
+        sample_stats(&scene, n_rays, args.mask_coverage)?;
+    }
+    Ok(())
+}
+
+/// Share of candidate samples kept by the box test alone and with a silhouette mask.
+fn sample_stats(scene: &ndvg_core::data::Scene, n_rays: u32, coverage: f32) -> Result<()> {
+    use ndvg_core::kernels::rays::upload_cameras;
+    use ndvg_core::kernels::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+    let ctx = ndvg_core::GpuContext::new(Default::default())?;
+    let bounds = scene.frustum_box();
+    // The coarse stage's deformation grid: 1,664,000 voxels over the box, samples every half voxel.
+    let voxel = (bounds.volume() / 1_664_000.0).cbrt();
+    let world = (bounds.extent() / voxel).floor();
+    let steps = ((world + 1.0).length() / 0.5).floor() as u32 + 1;
+    let cams = upload_cameras(&ctx, &scene.train.cameras())?;
+    // Deterministic pseudo-random pixels over all training images.
+    let pixels = scene.width * scene.height;
+    let mut state = 0x9E3779B97F4A7C15u64;
+    let requests: Vec<[u32; 2]> = (0..n_rays)
+        .map(|_| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let v = (state >> 33) as u32;
+            [v % scene.train.frames.len() as u32, (state >> 1) as u32 % pixels]
+        })
+        .collect();
+    let settings = SampleSettings { bounds, near: scene.near, far: scene.far, step_dist: 0.5 * voxel, steps_per_ray: steps, jitter_seed: Some(1) };
+    let sampler = RaySampler::new(&ctx)?;
+    let mut batch = SampleBatch::new(&ctx, n_rays, steps)?;
+    sampler.sample(&ctx, &mut batch, &cams, &requests, &settings, None)?;
+    let box_kept = batch.kept_fraction();
+    let res = [64u32; 3];
+    let occ = scene.train.silhouette_occupancy(&bounds, res, coverage);
+    let occupied = occ.iter().filter(|&&o| o).count() as f64 / occ.len() as f64;
+    let mask = OccupancyMask::from_host(&ctx, res, bounds, &occ)?;
+    sampler.sample(&ctx, &mut batch, &cams, &requests, &settings, Some(&mask))?;
+    let mask_kept = batch.kept_fraction();
+    println!("sample stats  {n_rays} random training rays x {steps} candidate samples (spacing {:.4})", 0.5 * voxel);
+    println!("  box test keeps          {:6.2}% of candidates", 100.0 * box_kept);
+    println!("  + silhouette mask keeps {:6.2}% (mask {res:?}: {:.1}% of voxels covered in >= {:.0}% of views)", 100.0 * mask_kept, 100.0 * occupied, 100.0 * coverage);
+    println!("  the filter removes      {:6.2}% of candidates before any MLP runs", 100.0 * (1.0 - mask_kept));
     Ok(())
 }

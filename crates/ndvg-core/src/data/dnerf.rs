@@ -80,6 +80,8 @@ pub struct Frame {
     pub camera: Camera,
     /// RGB on white, row-major, at the loaded resolution.
     pub rgb: Vec<f32>,
+    /// Alpha (coverage) of each pixel, row-major.
+    pub alpha: Vec<f32>,
 }
 
 #[derive(Clone, Debug)]
@@ -93,6 +95,36 @@ pub struct Split {
 impl Split {
     pub fn cameras(&self) -> Vec<Camera> {
         self.frames.iter().map(|f| f.camera).collect()
+    }
+
+    /// A hand-built occupancy estimate without any model: a voxel of a `res` grid over
+    /// `bounds` is occupied when its centre projects onto a covered pixel (alpha > 0.5) in at
+    /// least `min_fraction` of the frames. Moving objects are covered at different places
+    /// in different frames, so this over-approximates the union of the scene over time.
+    pub fn silhouette_occupancy(&self, bounds: &Aabb, res: [u32; 3], min_fraction: f32) -> Vec<bool> {
+        let need = ((self.frames.len() as f32 * min_fraction).ceil() as usize).max(1);
+        let mut out = Vec::with_capacity(res.iter().map(|&r| r as usize).product());
+        let e = bounds.extent();
+        for x in 0..res[0] {
+            for y in 0..res[1] {
+                for z in 0..res[2] {
+                    let f = |i: u32, n: u32| i as f32 / (n - 1).max(1) as f32;
+                    let p = bounds.min + e * glam::Vec3::new(f(x, res[0]), f(y, res[1]), f(z, res[2]));
+                    let hits = self.frames.iter().filter(|fr| {
+                        let c = &fr.camera;
+                        let q = c.rotation.transpose() * (p - c.origin);
+                        if q.z >= 0.0 {
+                            return false;
+                        }
+                        let i = (q.x / -q.z * c.focal + c.width as f32 * 0.5).floor();
+                        let j = (-q.y / -q.z * c.focal + c.height as f32 * 0.5).floor();
+                        i >= 0.0 && j >= 0.0 && i < c.width as f32 && j < c.height as f32 && fr.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
+                    });
+                    out.push(hits.take(need).count() == need);
+                }
+            }
+        }
+        out
     }
 
     /// The distinct frame times, sorted.
@@ -237,7 +269,8 @@ fn load_split(root: &Path, kind: SplitKind, opts: &LoadOptions, size: &mut SizeR
         // Focal length follows the width actually kept.
         let focal = (0.5 * img.width as f64 / (0.5 * fov).tan()) as f32 * small.width as f32 / img.width as f32;
         let camera = Camera::from_c2w(&c2w, small.width, small.height, focal);
-        frames.push(Frame { image_path: path, time: f.time as f32, camera, rgb: image_io::composite_white(&small) });
+        let alpha = small.data.chunks_exact(4).map(|p| p[3]).collect();
+        frames.push(Frame { image_path: path, time: f.time as f32, camera, rgb: image_io::composite_white(&small), alpha });
     }
     Ok(Split { kind, json_path, camera_angle_x: fov as f32, frames })
 }
