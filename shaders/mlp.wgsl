@@ -76,13 +76,14 @@ fn stage_rows(l: u32, r0: u32, nr: u32, lid: u32, group_size: u32) {
     workgroupBarrier();
 }
 
-// y = act(W_l x + b_l) for this invocation's row; ReLU on all but the last layer.
-fn dense_layer(l: u32, lid: u32, group_size: u32, x: ptr<function, array<vec4<f32>, MAXV>>,
+// y = act(W_l x + b_l) for this invocation's row; ReLU on all but the last layer. Callers
+// pass the layer's widths as compile-time constants so that, once inlined, every loop has a
+// constant trip count and the private arrays can live in registers.
+fn dense_layer(l: u32, nin: u32, nout: u32, lid: u32, group_size: u32, x: ptr<function, array<vec4<f32>, MAXV>>,
                y: ptr<function, array<vec4<f32>, MAXV>>) {
-    let nin4 = layer_in(l) / 4u;
-    let nout = layer_out(l);
+    let nin4 = nin / 4u;
     let nout_pad = round4(nout);
-    let rpt = rows_per_tile(l);
+    let rpt = min(nout_pad, (TILE_V4 / nin4) & ~3u);
     let b4 = bias_offset(l) / 4u;
     for (var r0 = 0u; r0 < nout_pad; r0 += rpt) {
         let nr = min(rpt, nout_pad - r0);
@@ -108,6 +109,10 @@ fn dense_layer(l: u32, lid: u32, group_size: u32, x: ptr<function, array<vec4<f3
     }
 }
 
+fn copy4(n4: u32, src: ptr<function, array<vec4<f32>, MAXV>>, dst: ptr<function, array<vec4<f32>, MAXV>>) {
+    for (var i = 0u; i < n4; i++) { (*dst)[i] = (*src)[i]; }
+}
+
 fn load_input_row(row: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>>) {
     let base = row * P.in_stride + P.in_offset;
     for (var i = 0u; i < IN_DIM / 4u; i++) {
@@ -128,10 +133,14 @@ fn forward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid
     var x: array<vec4<f32>, MAXV>;
     var y: array<vec4<f32>, MAXV>;
     load_input_row(row, valid, &x);
-    for (var l = 0u; l < N_LAYERS; l++) {
-        dense_layer(l, lid, WG, &x, &y);
-        for (var i = 0u; i < round4(layer_out(l)) / 4u; i++) { x[i] = y[i]; }
+    dense_layer(0u, IN_DIM, HIDDEN, lid, WG, &x, &y);
+    copy4(HIDDEN / 4u, &y, &x);
+    for (var l = 1u; l + 1u < N_LAYERS; l++) {
+        dense_layer(l, HIDDEN, HIDDEN, lid, WG, &x, &y);
+        copy4(HIDDEN / 4u, &y, &x);
     }
+    dense_layer(N_LAYERS - 1u, HIDDEN, OUT_DIM, lid, WG, &x, &y);
+    copy4(OUT_V4, &y, &x);
     if valid {
         let base = row * P.out_stride + P.out_offset;
         for (var o = 0u; o < OUT_DIM; o++) { output[base + o] = x[o / 4u][o % 4u]; }
@@ -158,9 +167,10 @@ fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wi
         var y: array<vec4<f32>, MAXV>;
         load_input_row(row, valid, &x);
         for (var i = 0u; i < IN_DIM / 4u; i++) { acts[i] = x[i]; }
-        for (var l = 0u; l + 1u < N_LAYERS; l++) {
-            dense_layer(l, lid, WGB, &x, &y);
-            for (var i = 0u; i < HIDDEN / 4u; i++) { x[i] = y[i]; acts[act_offset(l + 1u) + i] = y[i]; }
+        dense_layer(0u, IN_DIM, HIDDEN, lid, WGB, &x, &y);
+        for (var l = 1u; l < N_LAYERS; l++) {
+            for (var i = 0u; i < HIDDEN / 4u; i++) { x[i] = y[i]; acts[act_offset(l) + i] = y[i]; }
+            if l + 1u < N_LAYERS { dense_layer(l, HIDDEN, HIDDEN, lid, WGB, &x, &y); }
         }
 
         var g: array<vec4<f32>, GMAXV>;
@@ -183,20 +193,36 @@ fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wi
             for (var v = 0u; v < nout4; v++) { stage_g[lid * GMAXV + v] = g[v]; }
             for (var v = 0u; v < nin4; v++) { stage_x[lid * MAXV + v] = acts[a0 + v]; }
             workgroupBarrier();
-            let n_w = nout * nin4;
+            // Each invocation owns 4x4 blocks (4 outputs x one vec4 of inputs): per row it
+            // loads one vec4 of g and one of x for 16 multiply-adds.
+            let n_blocks = nout4 * nin4;
             let w4 = slot_base + weight_offset(l) / 4u;
             let b4 = slot_base + bias_offset(l) / 4u;
-            for (var e = lid; e < n_w + nout4; e += WGB) {
-                var acc = vec4<f32>(0.0);
-                if e < n_w {
-                    let o = e / nin4;
+            for (var e = lid; e < n_blocks + nout4; e += WGB) {
+                if e < n_blocks {
+                    let o4 = e / nin4;
                     let i = e % nin4;
+                    var acc0 = vec4<f32>(0.0);
+                    var acc1 = vec4<f32>(0.0);
+                    var acc2 = vec4<f32>(0.0);
+                    var acc3 = vec4<f32>(0.0);
                     for (var s = 0u; s < WGB; s++) {
-                        acc += stage_g[s * GMAXV + o / 4u][o % 4u] * stage_x[s * MAXV + i];
+                        let gv = stage_g[s * GMAXV + o4];
+                        let xv = stage_x[s * MAXV + i];
+                        acc0 += gv.x * xv;
+                        acc1 += gv.y * xv;
+                        acc2 += gv.z * xv;
+                        acc3 += gv.w * xv;
                     }
-                    slots[w4 + e] += acc;
+                    // Row o of W starts at o * nin4 vec4s; rows past the layer's width are padding.
+                    let o = 4u * o4;
+                    slots[w4 + o * nin4 + i] += acc0;
+                    if o + 1u < nout { slots[w4 + (o + 1u) * nin4 + i] += acc1; }
+                    if o + 2u < nout { slots[w4 + (o + 2u) * nin4 + i] += acc2; }
+                    if o + 3u < nout { slots[w4 + (o + 3u) * nin4 + i] += acc3; }
                 } else {
-                    let v = e - n_w;
+                    let v = e - n_blocks;
+                    var acc = vec4<f32>(0.0);
                     for (var s = 0u; s < WGB; s++) { acc += stage_g[s * GMAXV + v]; }
                     slots[b4 + v] += acc;
                 }
