@@ -8,5 +8,6 @@ mod grid_sample;
 mod composite;
 mod rays;
 mod mlp;
+mod profiler;
 mod scan;
 mod total_variation;
