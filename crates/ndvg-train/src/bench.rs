@@ -23,6 +23,9 @@ pub struct KernelBenchArgs {
     /// Timed repetitions per kernel (the median is reported).
     #[arg(long, default_value_t = 3)]
     reps: u32,
+    /// Run only the kernels whose name contains this text (e.g. `mlp`, `grid_sample`).
+    #[arg(long)]
+    only: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -62,6 +65,7 @@ fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
 struct Bench<'a> {
     ctx: &'a GpuContext,
     reps: u32,
+    only: Option<String>,
     results: Vec<CaseResult>,
 }
 
@@ -69,6 +73,9 @@ impl Bench<'_> {
     /// Runs `record` once to warm up (pipeline compilation), then `reps` times timed; the
     /// case's time is the sum of its dispatches' GPU timestamps (wall time without them).
     fn case(&mut self, kernel: &str, size: String, items: u64, flops: Option<f64>, bytes: Option<f64>, record: &mut dyn FnMut(&mut wgpu::CommandEncoder) -> ndvg_core::Result<()>) -> Result<()> {
+        if self.only.as_deref().is_some_and(|o| !kernel.contains(o)) {
+            return Ok(());
+        }
         let ctx = self.ctx;
         let mut once = |profile: bool| -> Result<f64> {
             if profile {
@@ -117,7 +124,7 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
     let s = args.shrink.max(1);
     let timer = if ctx.has_timestamps() { "gpu-timestamps" } else { "wall-clock" };
     println!("adapter: {} ({:?}, {:?}); timer: {timer}; sizes / {s}", ctx.adapter_name(), ctx.adapter_info.device_type, ctx.adapter_info.backend);
-    let mut b = Bench { ctx: &ctx, reps: args.reps, results: Vec::new() };
+    let mut b = Bench { ctx: &ctx, reps: args.reps, only: args.only.clone(), results: Vec::new() };
 
     // Sizes from the reference schedule: 8192 rays x ~128 samples = 2^20 samples per step,
     // a 190^3 x 4 deformation grid, a 160^3 x 12 feature grid.
@@ -231,18 +238,12 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
 
     let ops = GridOps::new(&ctx)?;
     let half = DenseGrid::from_data(&ctx, "half", 4, [deform_res / 2; 3], lo, hi, Some(&noise((deform_res as usize / 2).pow(3) * 4, 8, -1.0, 1.0)), None)?;
-    let t0 = Instant::now();
-    let _ = ops.resample(&ctx, &half, [deform_res; 3], "upsampled")?;
-    ctx.wait()?;
-    let resample_s = t0.elapsed().as_secs_f64();
-    println!("{:<28} {:<26} {:>10.3} ms (wall, includes allocation)", "grid_ops.resample", format!("{}^3 -> {deform_res}^3 x4", deform_res / 2), resample_s * 1e3);
-    b.results.push(CaseResult { kernel: "grid_ops.resample (wall)".into(), size: format!("{}^3->{deform_res}^3x4", deform_res / 2), items: n as u64, gpu_ms: resample_s * 1e3, items_per_s: n as f64 / resample_s, gflops: None, gbytes_per_s: None });
-    let t0 = Instant::now();
-    let _ = ops.max_pool3(&ctx, &grid, "pooled")?;
-    ctx.wait()?;
-    let pool_s = t0.elapsed().as_secs_f64();
-    println!("{:<28} {:<26} {:>10.3} ms (wall, includes allocation)", "grid_ops.max_pool3", size, pool_s * 1e3);
-    b.results.push(CaseResult { kernel: "grid_ops.max_pool3 (wall)".into(), size: size.clone(), items: n as u64, gpu_ms: pool_s * 1e3, items_per_s: n as f64 / pool_s, gflops: None, gbytes_per_s: None });
+    let upsampled = DenseGrid::zeros(&ctx, "upsampled", 4, [deform_res; 3], lo, hi)?;
+    b.case("grid_ops.resample", format!("{}^3 -> {deform_res}^3 x4", deform_res / 2), n as u64, None, Some(n as f64 * 4.0 * 9.0), &mut |e| {
+        ops.resample_into(&ctx, e, &half, &upsampled)
+    })?;
+    b.case("grid_ops.max_pool3", size.clone(), n as u64, None, Some(n as f64 * 4.0 * 28.0), &mut |e| ops.max_pool3_into(&ctx, e, &grid, &upsampled))?;
+    drop(upsampled);
     drop((grid, grad, m, v, half));
 
     // Compaction of 4x the per-step samples (the candidate samples before filtering).

@@ -28,17 +28,35 @@ impl GridOps {
         })
     }
 
-    fn run(&self, kernel: &ComputeKernel, ctx: &GpuContext, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {
-        if src.channels != dst.channels || src.chunks.len() != dst.chunks.len() {
+    fn record(&self, kernel: &ComputeKernel, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {
+        if src.channels != dst.channels || src.chunks.len() != dst.chunks.len() || src.chunks.iter().zip(&dst.chunks).any(|(a, b)| a.channels != b.channels) {
             return Err(NdvgError::invalid(&kernel.name, "source and destination grids differ in channels or chunking"));
         }
-        let mut enc = ctx.encoder(&kernel.name);
         for (s, d) in src.chunks.iter().zip(&dst.chunks) {
             let n_out = d.channels * dst.voxels() as u32;
             let u = crate::gpu_uniform(ctx, &Params { src_res: src.res, channels: s.channels, dst_res: dst.res, n_out });
-            kernel.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (1, s.data.binding()), (2, d.data.binding())], groups_1d(n_out as u64, 256))?;
+            kernel.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, s.data.binding()), (2, d.data.binding())], groups_1d(n_out as u64, 256))?;
         }
+        Ok(())
+    }
+
+    fn run(&self, kernel: &ComputeKernel, ctx: &GpuContext, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {
+        let mut enc = ctx.encoder(&kernel.name);
+        self.record(kernel, ctx, &mut enc, src, dst)?;
         ctx.submit(&kernel.name, enc)
+    }
+
+    /// Records resampling `src` into `dst` (same channels and chunking, any resolution).
+    pub fn resample_into(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {
+        self.record(&self.resample, ctx, enc, src, dst)
+    }
+
+    /// Records 3x3x3 max-pooling of `src` into `dst` (same shape and chunking).
+    pub fn max_pool3_into(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {
+        if src.res != dst.res {
+            return Err(NdvgError::invalid(&self.max_pool.name, "max-pooling keeps the resolution"));
+        }
+        self.record(&self.max_pool, ctx, enc, src, dst)
     }
 
     /// A new grid of resolution `res` over the same box, trilinearly resampled with
