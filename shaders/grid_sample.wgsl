@@ -19,13 +19,13 @@ struct Params {
     row_stride: u32,      // floats per output row (>= all channels)
     first_channel: u32,   // column of this chunk's first channel in an output row
     point_grad: u32,      // backward: 1 to accumulate d/dpoint
-    _pad0: u32,
+    point_stride: u32,    // floats per point row (xyz first)
     _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> grid: array<f32>;
-@group(0) @binding(2) var<storage, read> points: array<f32>;     // [n][3]
+@group(0) @binding(2) var<storage, read> points: array<f32>;     // [n][point_stride], xyz first
 @group(0) @binding(3) var<storage, read_write> values: array<f32>; // forward out: [n][row_stride]
 @group(0) @binding(4) var<storage, read> grad_values: array<f32>;  // backward in: [n][row_stride]
 @group(0) @binding(6) var<storage, read_write> grad_points: array<f32>; // [n][3], accumulated
@@ -83,7 +83,8 @@ fn cell_of(p: vec3<f32>) -> Cell {
 }
 
 fn load_point(n: u32) -> vec3<f32> {
-    return vec3<f32>(points[3u * n], points[3u * n + 1u], points[3u * n + 2u]);
+    let b = n * P.point_stride;
+    return vec3<f32>(points[b], points[b + 1u], points[b + 2u]);
 }
 
 @compute @workgroup_size(WG)

@@ -12,7 +12,7 @@ fn undersized_buffers_are_rejected_with_the_kernel_name() {
     let small = GpuTensor::empty(ctx, "values", 10).unwrap();
     let k = GridSample::new(ctx).unwrap();
     let mut enc = ctx.encoder("t");
-    let err = k.forward(ctx, &mut enc, &grid, &points, 10, MatrixView::dense(&small, 4)).unwrap_err();
+    let err = k.forward(ctx, &mut enc, &grid, MatrixView::dense(&points, 3), 10, MatrixView::dense(&small, 4)).unwrap_err();
     let msg = err.to_string();
     assert!(msg.contains("grid_sample.forward") && msg.contains("values"), "{msg}");
 
@@ -41,7 +41,7 @@ fn gpu_validation_errors_become_results() {
     let t = GpuTensor::empty(ctx, "aliased", 64).unwrap();
     let k = GridSample::new(ctx).unwrap();
     let mut enc = ctx.encoder("aliasing");
-    let recorded = k.forward(ctx, &mut enc, &grid, &t, 4, MatrixView::dense(&t, 1));
+    let recorded = k.forward(ctx, &mut enc, &grid, MatrixView::dense(&t, 3), 4, MatrixView::dense(&t, 1));
     let submitted = recorded.and_then(|_| ctx.submit("aliasing", enc));
     let err = submitted.expect_err("aliased read/write binding must be reported");
     assert!(matches!(err, NdvgError::Gpu { .. }), "{err}");

@@ -57,7 +57,7 @@ fn forward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
     let out = noisy(ctx, &mut r, "values", n as usize * 11);
     let before = read(ctx, &out);
     let k = GridSample::new(ctx).unwrap();
-    run(ctx, "grid forward", |e| k.forward(ctx, e, &grid, &points, n, MatrixView::columns(&out, 11, 3)));
+    run(ctx, "grid forward", |e| k.forward(ctx, e, &grid, MatrixView::dense(&points, 3), n, MatrixView::columns(&out, 11, 3)));
     let got = read(ctx, &out);
     let want = grid_sample(&grid.shape(), &f64s(&data), &f64s(&pts));
     let mut expect = f64s(&before);
@@ -100,7 +100,7 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
     let grad_points = upload(ctx, "grad points", &gp_init);
     let k = GridSample::new(ctx).unwrap();
     run(ctx, "grid backward", |e| {
-        k.backward(ctx, e, &grid, &points, n as u32, MatrixView::dense(&grad_values, c), &grad_grid, Some(&grad_points))
+        k.backward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&grad_values, c), &grad_grid, Some(&grad_points))
     });
     let shape = grid.shape();
     let (want_g, want_p) = grid_sample_backward(&shape, &f64s(&data), &f64s(&pts), &f64s(&gv));
@@ -154,7 +154,7 @@ fn grid_larger_than_one_binding() {
     let points = upload(ctx, "points", &pts);
     let out = noisy(ctx, &mut r, "values", n * c as usize);
     let k = GridSample::new(ctx).unwrap();
-    run(ctx, "big forward", |e| k.forward(ctx, e, &grid, &points, n as u32, MatrixView::dense(&out, c)));
+    run(ctx, "big forward", |e| k.forward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&out, c)));
     let shape = GridShape { channels: 12, res: [190; 3], xyz_min: MIN.map(|v| v as f64), xyz_max: MAX.map(|v| v as f64) };
     let want: Vec<f64> = grid_sample(&shape, &f64s(&data), &f64s(&pts)).into_iter().map(|v| if v.is_nan() { 0.0 } else { v }).collect();
     // At 190 voxels per axis the f32 voxel coordinate carries ~1e-5 absolute error (189 * 2^-24 * a
@@ -165,7 +165,7 @@ fn grid_larger_than_one_binding() {
     let grad_grid = grid.zeros_like(ctx, "grad").unwrap();
     let gv = noise(&mut r, n * c as usize, -1.0, 1.0);
     let grad_values = upload(ctx, "grad values", &gv);
-    run(ctx, "big backward", |e| k.backward(ctx, e, &grid, &points, n as u32, MatrixView::dense(&grad_values, c), &grad_grid, None));
+    run(ctx, "big backward", |e| k.backward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&grad_values, c), &grad_grid, None));
     let (want_g, _) = grid_sample_backward(&shape, &f64s(&data), &f64s(&pts), &f64s(&gv));
     let got_g = f64s(&grad_grid.read(ctx).unwrap());
     assert_rel("big grid gradient", &got_g, &want_g, 1e-4);

@@ -8,6 +8,7 @@ mod grid_sample;
 mod composite;
 mod rays;
 mod mlp;
+mod model;
 mod profiler;
 mod scan;
 mod total_variation;

@@ -147,9 +147,9 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
         let size = format!("{n_samples} pts, {res}^3x{channels}");
         // Per point: 3 coords, 8 corners x C gathered, C written (gathers mostly hit cache).
         let bytes = n_samples as f64 * 4.0 * (3.0 + 9.0 * channels as f64);
-        b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| gs.forward(&ctx, e, &grid, &points, n_samples, MatrixView::dense(&values, channels)))?;
+        b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| gs.forward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&values, channels)))?;
         b.case("grid_sample.backward", size, n_samples as u64, None, Some(bytes * 2.0), &mut |e| {
-            gs.backward(&ctx, e, &grid, &points, n_samples, MatrixView::dense(&gv, channels), &grad, Some(&gp))
+            gs.backward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&gv, channels), &grad, Some(&gp))
         })?;
     }
 

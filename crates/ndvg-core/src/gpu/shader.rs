@@ -16,6 +16,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("scan", include_str!("../../../../shaders/scan.wgsl")),
     ("rays", include_str!("../../../../shaders/rays.wgsl")),
     ("composite", include_str!("../../../../shaders/composite.wgsl")),
+    ("ndvg", include_str!("../../../../shaders/ndvg.wgsl")),
 ];
 
 fn source(name: &str) -> Result<&'static str> {

@@ -152,7 +152,8 @@ struct Params {
     row_stride: u32,
     first_channel: u32,
     point_grad: u32,
-    _pad: [u32; 2],
+    point_stride: u32,
+    _pad: u32,
 }
 
 const WG: u32 = 64;
@@ -171,7 +172,7 @@ impl GridSample {
         })
     }
 
-    fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
+    fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, point_stride: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
         Params {
             res: grid.res,
             n_points,
@@ -181,66 +182,67 @@ impl GridSample {
             row_stride,
             first_channel: col + chunk.first_channel,
             point_grad: point_grad as u32,
-            _pad: [0; 2],
+            point_stride,
+            _pad: 0,
         }
     }
 
-    fn check_points(kernel: &str, points: &GpuTensor, n: u32) -> Result<()> {
-        if points.len < n as usize * 3 {
-            return Err(NdvgError::invalid(kernel, format!("{n} points need {} floats, '{}' has {}", n * 3, points.label, points.len)));
+    fn check_points(kernel: &str, points: &MatrixView, n: u32) -> Result<()> {
+        if points.offset != 0 || points.stride < 3 {
+            return Err(NdvgError::invalid(kernel, "points must be rows whose first three columns are xyz"));
         }
-        Ok(())
+        points.check(kernel, "points", n, 3)
     }
 
-    /// values[n][offset + c] = grid_c(points[n]) for all channels c.
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: &GpuTensor, n_points: u32, values: MatrixView) -> Result<()> {
-        Self::check_points(&self.forward.name, points, n_points)?;
+    /// values[n][offset + c] = grid_c(points[n]) for all channels c; `points` rows start with xyz.
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: MatrixView, n_points: u32, values: MatrixView) -> Result<()> {
+        Self::check_points(&self.forward.name, &points, n_points)?;
         values.check(&self.forward.name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
-            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, values.stride, values.offset, false));
+            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
             self.forward.dispatch(
                 ctx,
                 enc,
-                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.binding()), (3, values.tensor.binding())],
+                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (3, values.tensor.binding())],
                 groups_1d(n_points as u64, WG),
             )?;
         }
         Ok(())
     }
 
-    /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points`, also
-    /// grad_points += d/dpoints of the same (needed where points depend on parameters).
+    /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points` (dense [n][3]),
+    /// also grad_points += d/dpoints of the same (needed where points depend on parameters).
     pub fn backward(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         grid: &DenseGrid,
-        points: &GpuTensor,
+        points: MatrixView,
         n_points: u32,
         grad_values: MatrixView,
         grad_grid: &DenseGrid,
         grad_points: Option<&GpuTensor>,
     ) -> Result<()> {
         let name = &self.backward.name;
-        Self::check_points(name, points, n_points)?;
+        Self::check_points(name, &points, n_points)?;
         grad_values.check(name, "grad_values", n_points, grid.channels)?;
         if grad_grid.res != grid.res || grad_grid.chunks.len() != grid.chunks.len() {
             return Err(NdvgError::invalid(name, "gradient grid differs in shape or chunking from the grid"));
         }
         if let Some(gp) = grad_points {
-            Self::check_points(name, gp, n_points)?;
+            Self::check_points(name, &MatrixView::dense(gp, 3), n_points)?;
         }
         let unused = GpuTensor::empty(ctx, "unused grad_points", 4)?;
         let gp = grad_points.unwrap_or(&unused);
         for (chunk, gchunk) in grid.chunks.iter().zip(&grad_grid.chunks) {
-            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, grad_values.stride, grad_values.offset, grad_points.is_some()));
+            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, grad_values.stride, grad_values.offset, grad_points.is_some()));
             self.backward.dispatch(
                 ctx,
                 enc,
                 &[
                     (0, u.as_entire_binding()),
                     (1, chunk.data.binding()),
-                    (2, points.binding()),
+                    (2, points.tensor.binding()),
                     (4, grad_values.tensor.binding()),
                     (5, gchunk.data.binding()),
                     (6, gp.binding()),

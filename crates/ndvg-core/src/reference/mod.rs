@@ -6,6 +6,7 @@ pub mod adam;
 pub mod encoding;
 pub mod grid;
 pub mod mlp;
+pub mod model;
 pub mod render;
 pub mod scan;
 pub mod total_variation;

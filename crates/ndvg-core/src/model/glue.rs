@@ -1,0 +1,90 @@
+//! Wrappers of NDVG's per-sample glue kernels (`shaders/ndvg.wgsl`).
+
+use std::sync::Arc;
+
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    n_rays: u32,
+    bg_weight: f32,
+    _pad: u32,
+}
+
+pub struct Glue {
+    gather_time: Arc<ComputeKernel>,
+    warp_forward: Arc<ComputeKernel>,
+    warp_backward: Arc<ComputeKernel>,
+    color_forward: Arc<ComputeKernel>,
+    color_backward: Arc<ComputeKernel>,
+    ray_losses: Arc<ComputeKernel>,
+}
+
+fn u(ctx: &GpuContext, n: u32, n_rays: u32, bg_weight: f32) -> wgpu::Buffer {
+    crate::gpu_uniform(ctx, &Params { n, n_rays, bg_weight, _pad: 0 })
+}
+
+impl Glue {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        let k = |e| ctx.kernel(&KernelSpec::new("ndvg", e));
+        Ok(Self {
+            gather_time: k("gather_time")?,
+            warp_forward: k("warp_forward")?,
+            warp_backward: k("warp_backward")?,
+            color_forward: k("color_forward")?,
+            color_backward: k("color_backward")?,
+            ray_losses: k("ray_losses")?,
+        })
+    }
+
+    pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.gather_time.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (3, ray_time.binding()), (4, sample_time.binding())], groups_1d(n as u64, 64))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn warp_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, geom: &GpuTensor, sample_time: &GpuTensor, deform: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.warp_forward.dispatch(
+            ctx,
+            enc,
+            &[(0, b.as_entire_binding()), (1, geom.binding()), (16, sample_time.binding()), (5, deform.binding()), (6, warped.binding()), (7, comp.binding())],
+            groups_1d(n as u64, 64),
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn warp_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_time: &GpuTensor, deform: &GpuTensor, grad_warped: &GpuTensor, comp_grad: &GpuTensor, grad_deform: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.warp_backward.dispatch(
+            ctx,
+            enc,
+            &[(0, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (9, grad_warped.binding()), (8, comp_grad.binding()), (10, grad_deform.binding())],
+            groups_1d(n as u64, 64),
+        )
+    }
+
+    pub fn color_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.color_forward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding())], groups_1d(n as u64, 64))
+    }
+
+    pub fn color_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.color_backward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding()), (8, comp_grad.binding()), (11, grad_color_raw.binding())], groups_1d(n as u64, 64))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn ray_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, bg_weight: f32, ray_out: &GpuTensor, target: &GpuTensor, ray_grad: &GpuTensor, ray_loss: &GpuTensor) -> Result<()> {
+        let b = u(ctx, 0, n_rays, bg_weight);
+        self.ray_losses.dispatch(
+            ctx,
+            enc,
+            &[(0, b.as_entire_binding()), (12, ray_out.binding()), (13, target.binding()), (14, ray_grad.binding()), (15, ray_loss.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
+    }
+}

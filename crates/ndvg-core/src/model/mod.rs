@@ -1,0 +1,205 @@
+//! The NDVG model on the GPU. This module holds the coarse stage's forward and backward
+//! chain (deformation module -> canonical density and colour grids -> compositing ->
+//! losses); the fine stage, the schedule and the trainer build on it.
+//!
+//! Per batch, in order: each sample's time; deformation features at x; the MLP input
+//! [PE(features), PE(x), PE(t)] (44 + 33 + 11 = 88, the reference's order); dx and the
+//! occlusion logit; x' = x + dx; density and colour at x'; compositing; the photometric and
+//! background losses. The backward runs the same chain in reverse.
+
+mod glue;
+
+pub use glue::Glue;
+
+use crate::data::Aabb;
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
+use crate::kernels::mlp::MlpShape;
+use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpWorkspace, PositionalEncoding, SampleBatch, TotalVariation};
+use crate::Result;
+
+/// Positional-encoding frequencies (ALGORITHM.md section 2).
+pub const POS_FREQS: u32 = 5;
+pub const TIME_FREQS: u32 = 5;
+/// Channels of the deformation feature grid.
+pub const DEFORM_CHANNELS: u32 = 4;
+const MLP_IN: u32 = 88;
+const FEAT_COLS: u32 = 44;
+const POS_COLS: u32 = 33;
+
+/// Parameters of the coarse model, with gradient buffers of the same shapes.
+pub struct CoarseModel {
+    pub bounds: Aabb,
+    pub deform_grid: DenseGrid,
+    pub deform_mlp: GpuTensor,
+    pub density: DenseGrid,
+    pub color: DenseGrid,
+    pub grad_deform_grid: DenseGrid,
+    pub grad_deform_mlp: GpuTensor,
+    pub grad_density: DenseGrid,
+    pub grad_color: DenseGrid,
+}
+
+/// Loss weights of the terms this chain computes.
+#[derive(Clone, Copy, Debug)]
+pub struct LossWeights {
+    pub bg: f32,
+    pub deform_tv: f32,
+}
+
+/// Per-batch intermediate buffers, sized for a batch's capacity.
+pub struct StepBuffers {
+    capacity: u32,
+    max_rays: u32,
+    pub sample_time: GpuTensor,
+    feat: GpuTensor,
+    mlp_in: GpuTensor,
+    deform_out: GpuTensor,
+    warped: GpuTensor,
+    pub comp: GpuTensor,
+    pub sample_out: GpuTensor,
+    pub ray_out: GpuTensor,
+    ray_grad: GpuTensor,
+    pub ray_loss: GpuTensor,
+    comp_grad: GpuTensor,
+    grad_warped: GpuTensor,
+    grad_color_raw: GpuTensor,
+    grad_deform: GpuTensor,
+    grad_mlp_in: GpuTensor,
+    grad_feat: GpuTensor,
+    mlp_ws: MlpWorkspace,
+}
+
+/// The compiled kernels the chain uses.
+pub struct CoarseKernels {
+    grid: GridSample,
+    pe: PositionalEncoding,
+    pub mlp: Mlp,
+    glue: Glue,
+    compositor: Compositor,
+    tv: TotalVariation,
+}
+
+impl CoarseKernels {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Ok(Self {
+            grid: GridSample::new(ctx)?,
+            pe: PositionalEncoding::new(ctx)?,
+            mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?,
+            glue: Glue::new(ctx)?,
+            compositor: Compositor::new(ctx)?,
+            tv: TotalVariation::new(ctx)?,
+        })
+    }
+
+    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
+        let n = max_samples.max(1) as usize;
+        let r = max_rays.max(1) as usize;
+        let t = |label: &str, len: usize| GpuTensor::empty(ctx, label, len);
+        Ok(StepBuffers {
+            capacity: max_samples,
+            max_rays,
+            sample_time: t("sample time", n)?,
+            feat: t("deformation features", n * 4)?,
+            mlp_in: t("deformation MLP input", n * MLP_IN as usize)?,
+            deform_out: t("deformation MLP output", n * 4)?,
+            warped: t("warped points", n * 3)?,
+            comp: t("compositor input", n * SAMPLE_IN as usize)?,
+            sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
+            ray_out: t("ray outputs", r * RAY_OUT as usize)?,
+            ray_grad: t("ray gradients", r * RAY_GRAD as usize)?,
+            ray_loss: t("ray losses", r * 2)?,
+            comp_grad: t("sample gradients", n * SAMPLE_GRAD as usize)?,
+            grad_warped: t("warped point gradients", n * 3)?,
+            grad_color_raw: t("raw colour gradients", n * 3)?,
+            grad_deform: t("deformation output gradients", n * 4)?,
+            grad_mlp_in: t("MLP input gradients", n * MLP_IN as usize)?,
+            grad_feat: t("feature gradients", n * 4)?,
+            mlp_ws: self.mlp.workspace(ctx)?,
+        })
+    }
+
+    /// Records the forward chain and the losses for `batch` (rays with times `ray_time` and
+    /// target colours `target` [rays][3]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, ray_time: &GpuTensor, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        let n = batch.n_samples;
+        if n > b.capacity || batch.n_rays > b.max_rays {
+            return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
+        }
+        let geom = MatrixView::dense(&batch.sample_geom, 4);
+        if n > 0 {
+            self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
+            self.grid.forward(ctx, enc, &m.deform_grid, geom, n, MatrixView::dense(&b.feat, 4))?;
+            self.pe.forward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.mlp_in, MLP_IN, 0))?;
+            self.pe.forward(ctx, enc, n, 3, POS_FREQS, geom, MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS))?;
+            self.pe.forward(ctx, enc, n, 1, TIME_FREQS, MatrixView::dense(&b.sample_time, 1), MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS + POS_COLS))?;
+            self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.mlp_in, MLP_IN), MatrixView::dense(&b.deform_out, 4))?;
+            self.glue.warp_forward(ctx, enc, n, &batch.sample_geom, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
+            let warped = MatrixView::dense(&b.warped, 3);
+            self.grid.forward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))?;
+            self.grid.forward(ctx, enc, &m.color, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+            self.glue.color_forward(ctx, enc, n, &b.comp)?;
+        }
+        self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
+        self.glue.ray_losses(ctx, enc, batch.n_rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
+    }
+
+    /// Records the backward chain into the model's gradient buffers (cleared first).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+        let n = batch.n_samples;
+        m.grad_deform_grid.clear(enc);
+        m.grad_density.clear(enc);
+        m.grad_color.clear(enc);
+        enc.clear_buffer(&m.grad_deform_mlp.buffer, 0, None);
+        if n > 0 {
+            self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
+            enc.clear_buffer(&b.grad_warped.buffer, 0, None);
+            let warped = MatrixView::dense(&b.warped, 3);
+            self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
+            self.grid.backward(ctx, enc, &m.color, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &m.grad_color, Some(&b.grad_warped))?;
+            self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
+            self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
+            self.mlp.backward(
+                ctx,
+                enc,
+                &m.deform_mlp,
+                n,
+                MatrixView::dense(&b.mlp_in, MLP_IN),
+                MatrixView::dense(&b.grad_deform, 4),
+                Some(MatrixView::dense(&b.grad_mlp_in, MLP_IN)),
+                &m.grad_deform_mlp,
+                &b.mlp_ws,
+            )?;
+            self.pe.backward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.grad_mlp_in, MLP_IN, 0), MatrixView::dense(&b.grad_feat, 4), false)?;
+            self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &m.grad_deform_grid, None)?;
+        }
+        if w.deform_tv != 0.0 {
+            self.tv.add_grad(ctx, enc, &m.deform_grid, &m.grad_deform_grid, w.deform_tv)?;
+        }
+        Ok(())
+    }
+}
+
+impl CoarseModel {
+    /// A model whose tensors are given (channel-major grids, flat MLP parameters).
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
+        let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
+        let dg = DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, deform_res, lo, hi, Some(deform_grid), None)?;
+        let de = DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
+        let co = DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, lo, hi, Some(color), None)?;
+        Ok(Self {
+            bounds,
+            grad_deform_grid: dg.zeros_like(ctx, "grad deformation grid")?,
+            grad_density: de.zeros_like(ctx, "grad density")?,
+            grad_color: co.zeros_like(ctx, "grad colour grid")?,
+            deform_grid: dg,
+            density: de,
+            color: co,
+            grad_deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", deform_mlp.len())?,
+            deform_mlp: GpuTensor::from_slice(ctx, "deformation MLP", deform_mlp)?,
+        })
+    }
+}

@@ -1,0 +1,72 @@
+//! Twin of the coarse chain in `model` (and `shaders/ndvg.wgsl`), composed from the other
+//! references, for end-to-end gradient checks.
+
+use super::encoding::positional_encoding;
+use super::grid::{grid_sample, GridShape};
+use super::mlp::{mlp_forward, MlpShape};
+use super::render::{composite, sigmoid, CompositeSettings, Sample};
+use super::total_variation::total_variation;
+
+/// The coarse model's parameters in f64.
+#[derive(Clone, Debug)]
+pub struct CoarseParams {
+    pub deform_shape: GridShape,
+    pub radiance_shape: GridShape,
+    pub deform_grid: Vec<f64>,
+    pub deform_mlp: Vec<f64>,
+    pub density: Vec<f64>,
+    pub color: Vec<f64>,
+}
+
+/// The batch as the sampler produced it.
+pub struct CoarseBatch<'a> {
+    /// [n][4]: xyz, distance.
+    pub geom: &'a [f64],
+    pub sample_ray: &'a [u32],
+    /// [rays][2]: start, end.
+    pub segments: &'a [u32],
+    pub ray_time: &'a [f64],
+    /// [rays][3].
+    pub target: &'a [f64],
+}
+
+/// Total loss: photometric MSE + bg_weight * mean entropy(T_end) + tv_weight * TV(deformation grid).
+pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, bg_weight: f64, tv_weight: f64) -> f64 {
+    let n = b.sample_ray.len();
+    let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
+    let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();
+    let feat = grid_sample(&p.deform_shape, &p.deform_grid, &xyz);
+    let pe_f = positional_encoding(&feat, 4, 5);
+    let pe_x = positional_encoding(&xyz, 3, 5);
+    let pe_t = positional_encoding(&t, 1, 5);
+    let mut mlp_in = Vec::with_capacity(n * 88);
+    for i in 0..n {
+        mlp_in.extend_from_slice(&pe_f[i * 44..(i + 1) * 44]);
+        mlp_in.extend_from_slice(&pe_x[i * 33..(i + 1) * 33]);
+        mlp_in.extend_from_slice(&pe_t[i * 11..(i + 1) * 11]);
+    }
+    let out = mlp_forward(&MlpShape::DEFORMATION, &p.deform_mlp, &mlp_in);
+    let warped: Vec<f64> = (0..n)
+        .flat_map(|i| {
+            let keep = if t[i] == 0.0 { 0.0 } else { 1.0 };
+            [0, 1, 2].map(|a| xyz[3 * i + a] + keep * out[4 * i + a])
+        })
+        .collect();
+    let density = grid_sample(&p.radiance_shape, &p.density, &warped);
+    let rgb = grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped);
+    let samples: Vec<Sample> = (0..n)
+        .map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]])
+        .collect();
+    let n_rays = b.ray_time.len();
+    let mut loss = 0.0;
+    for r in 0..n_rays {
+        let (a, e) = (b.segments[2 * r] as usize, b.segments[2 * r + 1] as usize);
+        let res = composite(&samples[a..e], s);
+        for c in 0..3 {
+            loss += (res.rgb[c] - b.target[3 * r + c]).powi(2) / (3.0 * n_rays as f64);
+        }
+        let tt = res.t_end.clamp(1e-6, 1.0 - 1e-6);
+        loss += bg_weight * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
+    }
+    loss + tv_weight * total_variation(4, p.deform_shape.res, &p.deform_grid)
+}

@@ -1,0 +1,119 @@
+//! The coarse model's whole forward/backward chain against central differences of its f64 twin.
+use glam::Vec3;
+use ndvg_core::data::Aabb;
+use ndvg_core::kernels::mlp::MlpShape;
+use ndvg_core::kernels::rays::upload_cameras;
+use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use ndvg_core::model::{CoarseKernels, CoarseModel, LossWeights};
+use ndvg_core::reference::grid::GridShape;
+use ndvg_core::reference::model::{coarse_loss, CoarseBatch, CoarseParams};
+use ndvg_core::reference::render::alpha_shift;
+use ndvg_tests::*;
+use rand::Rng;
+
+#[test]
+fn coarse_chain_gradients_match_finite_differences() {
+    let ctx = ctx();
+    let mut r = rng(90);
+    let bounds = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
+    let cams = crate::rays::test_cameras();
+    let cam_buf = upload_cameras(ctx, &cams).unwrap();
+    let n_rays = 48;
+    let requests: Vec<[u32; 2]> = (0..n_rays).map(|_| {
+        let c = r.random_range(0..cams.len());
+        [c as u32, r.random_range(0..cams[c].width * cams[c].height)]
+    }).collect();
+    let steps = 40;
+    let settings = SampleSettings { bounds, near: 2.0, far: 6.0, step_dist: 0.1, steps_per_ray: steps, jitter_seed: Some(7) };
+    let sampler = RaySampler::new(ctx).unwrap();
+    let mut batch = SampleBatch::new(ctx, n_rays, steps).unwrap();
+    sampler.sample(ctx, &mut batch, &cam_buf, &requests, &settings, None).unwrap();
+    assert!(batch.n_samples > 100, "the test needs samples, got {}", batch.n_samples);
+
+    let (dres, rres) = ([5u32, 6, 4], [6u32, 5, 7]);
+    let nd = 5 * 6 * 4;
+    let nr = 6 * 5 * 7;
+    let shape = MlpShape::DEFORMATION;
+    let mut mlp = vec![0f32; shape.n_params()];
+    for ((nin, nout), (w, b)) in shape.layers().into_iter().zip(shape.offsets()) {
+        let s = (3.0 / nin as f32).sqrt();
+        for v in &mut mlp[w..w + nin * nout] {
+            *v = r.random_range(-s..s);
+        }
+        for v in &mut mlp[b..b + nout] {
+            *v = r.random_range(-0.1..0.1);
+        }
+    }
+    let dgrid = noise(&mut r, 4 * nd, -1.0, 1.0);
+    let density = noise(&mut r, nr, 0.0, 6.0);
+    let color = noise(&mut r, 3 * nr, -2.0, 2.0);
+    let model = CoarseModel::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap();
+    let mut ray_time: Vec<f32> = noise(&mut r, n_rays as usize, 0.0, 1.0);
+    for t in ray_time.iter_mut().step_by(5) {
+        *t = 0.0; // canonical time: no deformation
+    }
+    let target = noise(&mut r, n_rays as usize * 3, 0.0, 1.0);
+    let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
+    let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
+    let w = LossWeights { bg: 0.01, deform_tv: 0.5 };
+    let k = CoarseKernels::new(ctx).unwrap();
+    let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
+    run(ctx, "coarse step", |e| {
+        k.forward(ctx, e, &model, &s, &w, &batch, &rt, &tg, &bufs)?;
+        k.backward(ctx, e, &model, &s, &w, &batch, &bufs)
+    });
+
+    // The same batch on the host.
+    let n = batch.n_samples as usize;
+    let geom = f64s(&read(ctx, &batch.sample_geom)[..n * 4]);
+    let sample_ray = batch.sample_ray.read_u32(ctx).unwrap()[..n].to_vec();
+    let segments = batch.segments.read_u32(ctx).unwrap()[..2 * n_rays as usize].to_vec();
+    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target) };
+    let bmin = bounds.min.to_array().map(|v| v as f64);
+    let bmax = bounds.max.to_array().map(|v| v as f64);
+    let params = CoarseParams {
+        deform_shape: GridShape { channels: 4, res: [5, 6, 4], xyz_min: bmin, xyz_max: bmax },
+        radiance_shape: GridShape { channels: 1, res: [6, 5, 7], xyz_min: bmin, xyz_max: bmax },
+        deform_grid: f64s(&dgrid),
+        deform_mlp: f64s(&mlp),
+        density: f64s(&density),
+        color: f64s(&color),
+    };
+    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, w.bg as f64, w.deform_tv as f64);
+    let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
+        + k_tv(ctx, &model, w.deform_tv);
+    let want_loss = loss(&params);
+    assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
+
+    let groups: [(&str, Vec<f32>, fn(&mut CoarseParams) -> &mut Vec<f64>); 4] = [
+        ("deformation grid", model.grad_deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
+        ("deformation MLP", read(ctx, &model.grad_deform_mlp), |p| &mut p.deform_mlp),
+        ("density", model.grad_density.read(ctx).unwrap(), |p| &mut p.density),
+        ("colour grid", model.grad_color.read(ctx).unwrap(), |p| &mut p.color),
+    ];
+    for (name, grad, field) in groups {
+        // The 12 largest gradients and 6 random entries of each parameter group.
+        let mut order: Vec<usize> = (0..grad.len()).collect();
+        order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
+        let mut picks: Vec<usize> = order[..12.min(order.len())].to_vec();
+        picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
+        let h = 1e-5;
+        let fd: Vec<f64> = picks
+            .iter()
+            .map(|&i| {
+                let mut p = params.clone();
+                field(&mut p)[i] += h;
+                let a = loss(&p);
+                field(&mut p)[i] -= 2.0 * h;
+                (a - loss(&p)) / (2.0 * h)
+            })
+            .collect();
+        let got: Vec<f64> = picks.iter().map(|&i| grad[i] as f64).collect();
+        assert!(got.iter().any(|&g| g != 0.0), "{name}: no gradient reached it");
+        assert_rel(&format!("{name} gradient vs finite differences"), &got, &fd, 1e-3);
+    }
+}
+
+fn k_tv(ctx: &ndvg_core::GpuContext, m: &CoarseModel, weight: f32) -> f64 {
+    ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &m.deform_grid, weight).unwrap()
+}
