@@ -113,3 +113,38 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     ray_loss[2u * r] = photo * inv / 3.0;
     ray_loss[2u * r + 1u] = P.bg_weight * entropy * inv;
 }
+
+// Deformation regularisers, gradient and loss share per sample:
+//   d_norm = mean |dx| over the samples of non-canonical time (dx is forced to 0 at t = 0),
+//   can    = mean |dx| over the samples at t == 0 (before dx is zeroed there),
+// both as means over samples x 3 components. count_canonical must run first.
+@group(0) @binding(17) var<storage, read_write> canonical_count: array<atomic<u32>>;
+@group(0) @binding(18) var<storage, read> canonical_count_in: array<u32>;
+@group(0) @binding(19) var<storage, read_write> reg_loss: array<f32>;
+
+struct RegParams {
+    n: u32,
+    _pad: u32,
+    norm_weight: f32,
+    can_weight: f32,
+}
+@group(0) @binding(20) var<uniform> R: RegParams;
+
+@compute @workgroup_size(WG)
+fn count_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= R.n { return; }
+    if sample_time_in[s] == 0.0 { atomicAdd(&canonical_count[0], 1u); }
+}
+
+@compute @workgroup_size(WG)
+fn deform_reg_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= R.n { return; }
+    let dx = deform[s].xyz;
+    let canonical = sample_time_in[s] == 0.0;
+    let count = select(f32(R.n), f32(max(canonical_count_in[0], 1u)), canonical);
+    let w = select(R.norm_weight, R.can_weight, canonical) / (3.0 * count);
+    grad_deform[s] += vec4<f32>(w * sign(dx), 0.0);
+    reg_loss[s] = w * (abs(dx.x) + abs(dx.y) + abs(dx.z));
+}

@@ -6,7 +6,7 @@ use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use ndvg_core::model::{CoarseKernels, CoarseModel, LossWeights};
 use ndvg_core::reference::grid::GridShape;
-use ndvg_core::reference::model::{coarse_loss, CoarseBatch, CoarseParams};
+use ndvg_core::reference::model::{coarse_loss, CoarseBatch, CoarseParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
@@ -55,7 +55,7 @@ fn coarse_chain_gradients_match_finite_differences() {
     let target = noise(&mut r, n_rays as usize * 3, 0.0, 1.0);
     let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
-    let w = LossWeights { bg: 0.01, deform_tv: 0.5 };
+    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 0.0, canonical: 2.0 };
     let k = CoarseKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     run(ctx, "coarse step", |e| {
@@ -79,8 +79,10 @@ fn coarse_chain_gradients_match_finite_differences() {
         density: f64s(&density),
         color: f64s(&color),
     };
-    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, w.bg as f64, w.deform_tv as f64);
+    let hw = Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64 };
+    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, &hw);
     let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
+        + read(ctx, &bufs.reg_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + k_tv(ctx, &model, w.deform_tv);
     let want_loss = loss(&params);
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
@@ -97,18 +99,31 @@ fn coarse_chain_gradients_match_finite_differences() {
         order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
         let mut picks: Vec<usize> = order[..12.min(order.len())].to_vec();
         picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
-        let h = 1e-5;
-        let fd: Vec<f64> = picks
-            .iter()
-            .map(|&i| {
-                let mut p = params.clone();
-                field(&mut p)[i] += h;
-                let a = loss(&p);
-                field(&mut p)[i] -= 2.0 * h;
-                (a - loss(&p)) / (2.0 * h)
-            })
-            .collect();
-        let got: Vec<f64> = picks.iter().map(|&i| grad[i] as f64).collect();
+        // The loss has kinks (ReLU, |dx|, voxel faces). A pick whose central differences at h
+        // and at h/4 disagree sits on one; it is left out (at most two per group).
+        let fd_at = |i: usize, h: f64| {
+            let mut p = params.clone();
+            field(&mut p)[i] += h;
+            let a = loss(&p);
+            field(&mut p)[i] -= 2.0 * h;
+            (a - loss(&p)) / (2.0 * h)
+        };
+        let mut got = Vec::new();
+        let mut fd = Vec::new();
+        let mut on_kink = 0;
+        for &i in &picks {
+            let (a, b) = (fd_at(i, 1e-5), fd_at(i, 2.5e-6));
+            if (a - b).abs() > 1e-4 * a.abs().max(1e-3) {
+                on_kink += 1;
+                continue;
+            }
+            if std::env::var_os("NDVG_DEBUG_FD").is_some() {
+                println!("{name} idx {i}: gpu {:.6e} fd {a:.6e}", grad[i]);
+            }
+            got.push(grad[i] as f64);
+            fd.push(a);
+        }
+        assert!(on_kink <= 2, "{name}: {on_kink} of {} picks on kinks", picks.len());
         assert!(got.iter().any(|&g| g != 0.0), "{name}: no gradient reached it");
         assert_rel(&format!("{name} gradient vs finite differences"), &got, &fd, 1e-3);
     }

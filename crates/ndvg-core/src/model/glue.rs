@@ -21,6 +21,17 @@ pub struct Glue {
     color_forward: Arc<ComputeKernel>,
     color_backward: Arc<ComputeKernel>,
     ray_losses: Arc<ComputeKernel>,
+    count_canonical: Arc<ComputeKernel>,
+    deform_reg: Arc<ComputeKernel>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RegParams {
+    n: u32,
+    _pad: u32,
+    norm_weight: f32,
+    can_weight: f32,
 }
 
 fn u(ctx: &GpuContext, n: u32, n_rays: u32, bg_weight: f32) -> wgpu::Buffer {
@@ -37,6 +48,8 @@ impl Glue {
             color_forward: k("color_forward")?,
             color_backward: k("color_backward")?,
             ray_losses: k("ray_losses")?,
+            count_canonical: k("count_canonical")?,
+            deform_reg: k("deform_reg_backward")?,
         })
     }
 
@@ -85,6 +98,21 @@ impl Glue {
             enc,
             &[(0, b.as_entire_binding()), (12, ray_out.binding()), (13, target.binding()), (14, ray_grad.binding()), (15, ray_loss.binding())],
             groups_1d(n_rays as u64, 64),
+        )
+    }
+
+    /// Adds the d_norm and canonical regularisers' gradients to grad_deform and writes each
+    /// sample's loss share to reg_loss. `count` is a one-element scratch buffer.
+    #[allow(clippy::too_many_arguments)]
+    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, count: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RegParams { n, _pad: 0, norm_weight, can_weight });
+        enc.clear_buffer(&count.buffer, 0, Some(4));
+        self.count_canonical.dispatch(ctx, enc, &[(20, b.as_entire_binding()), (16, sample_time.binding()), (17, count.binding())], groups_1d(n as u64, 64))?;
+        self.deform_reg.dispatch(
+            ctx,
+            enc,
+            &[(20, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (10, grad_deform.binding()), (18, count.binding()), (19, reg_loss.binding())],
+            groups_1d(n as u64, 64),
         )
     }
 }

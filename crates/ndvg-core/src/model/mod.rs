@@ -45,6 +45,10 @@ pub struct CoarseModel {
 pub struct LossWeights {
     pub bg: f32,
     pub deform_tv: f32,
+    /// Mean |dx| over non-canonical samples.
+    pub deform_norm: f32,
+    /// Mean |dx| over samples at t == 0.
+    pub canonical: f32,
 }
 
 /// Per-batch intermediate buffers, sized for a batch's capacity.
@@ -67,6 +71,8 @@ pub struct StepBuffers {
     grad_deform: GpuTensor,
     grad_mlp_in: GpuTensor,
     grad_feat: GpuTensor,
+    canonical_count: GpuTensor,
+    pub reg_loss: GpuTensor,
     mlp_ws: MlpWorkspace,
 }
 
@@ -78,6 +84,13 @@ pub struct CoarseKernels {
     glue: Glue,
     compositor: Compositor,
     tv: TotalVariation,
+}
+
+impl StepBuffers {
+    /// (samples, rays) these buffers hold.
+    pub fn capacity(&self) -> (u32, u32) {
+        (self.capacity, self.max_rays)
+    }
 }
 
 impl CoarseKernels {
@@ -92,6 +105,7 @@ impl CoarseKernels {
         })
     }
 
+    /// Buffers for batches of up to `max_samples` samples and `max_rays` rays.
     pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
         let n = max_samples.max(1) as usize;
         let r = max_rays.max(1) as usize;
@@ -115,6 +129,8 @@ impl CoarseKernels {
             grad_deform: t("deformation output gradients", n * 4)?,
             grad_mlp_in: t("MLP input gradients", n * MLP_IN as usize)?,
             grad_feat: t("feature gradients", n * 4)?,
+            canonical_count: t("canonical sample count", 1)?,
+            reg_loss: t("regulariser losses", n)?,
             mlp_ws: self.mlp.workspace(ctx)?,
         })
     }
@@ -161,6 +177,7 @@ impl CoarseKernels {
             self.grid.backward(ctx, enc, &m.color, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &m.grad_color, Some(&b.grad_warped))?;
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
+            self.glue.deform_regularizers(ctx, enc, n, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.canonical_count, &b.reg_loss)?;
             self.mlp.backward(
                 ctx,
                 enc,

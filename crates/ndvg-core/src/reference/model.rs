@@ -30,8 +30,18 @@ pub struct CoarseBatch<'a> {
     pub target: &'a [f64],
 }
 
-/// Total loss: photometric MSE + bg_weight * mean entropy(T_end) + tv_weight * TV(deformation grid).
-pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, bg_weight: f64, tv_weight: f64) -> f64 {
+/// Loss weights, as in `model::LossWeights`.
+#[derive(Clone, Copy, Debug)]
+pub struct Weights {
+    pub bg: f64,
+    pub tv: f64,
+    pub norm: f64,
+    pub can: f64,
+}
+
+/// Total loss: photometric MSE + bg * mean entropy(T_end) + tv * TV(deformation grid)
+/// + norm * mean |dx| (t != 0 samples, over all samples) + can * mean |dx| (t == 0 samples).
+pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights) -> f64 {
     let n = b.sample_ray.len();
     let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
     let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();
@@ -52,6 +62,12 @@ pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, bg_
             [0, 1, 2].map(|a| xyz[3 * i + a] + keep * out[4 * i + a])
         })
         .collect();
+    let n0 = t.iter().filter(|&&v| v == 0.0).count().max(1) as f64;
+    let mut reg = 0.0;
+    for i in 0..n {
+        let l1: f64 = (0..3).map(|a| out[4 * i + a].abs()).sum();
+        reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n as f64) };
+    }
     let density = grid_sample(&p.radiance_shape, &p.density, &warped);
     let rgb = grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped);
     let samples: Vec<Sample> = (0..n)
@@ -66,7 +82,7 @@ pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, bg_
             loss += (res.rgb[c] - b.target[3 * r + c]).powi(2) / (3.0 * n_rays as f64);
         }
         let tt = res.t_end.clamp(1e-6, 1.0 - 1e-6);
-        loss += bg_weight * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
+        loss += w.bg * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
     }
-    loss + tv_weight * total_variation(4, p.deform_shape.res, &p.deform_grid)
+    loss + reg + w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid)
 }
