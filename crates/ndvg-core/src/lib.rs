@@ -10,6 +10,7 @@ pub mod gpu;
 pub mod kernels;
 pub mod model;
 pub mod reference;
+pub mod train;
 
 pub use error::{NdvgError, Result};
 pub use gpu::{GpuContext, GpuTensor};

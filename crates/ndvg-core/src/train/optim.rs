@@ -1,0 +1,68 @@
+//! Adam over named parameter groups, each with its own base learning rate, sharing one
+//! step counter and one exponential decay (lr = base * 0.1^(step / decay_steps)).
+
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::kernels::{Adam, AdamHyper};
+use crate::{NdvgError, Result};
+
+#[derive(Clone, Debug)]
+pub struct GroupSpec {
+    pub name: &'static str,
+    pub lr: f64,
+    /// The reference's masked update for voxel grids: elements with zero gradient keep
+    /// their value and moments.
+    pub skip_zero_grad: bool,
+}
+
+struct Group {
+    spec: GroupSpec,
+    /// (first moment, second moment) for each tensor of the group.
+    moments: Vec<(GpuTensor, GpuTensor)>,
+}
+
+pub struct Optimizer {
+    adam: Adam,
+    groups: Vec<Group>,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Steps taken since the optimiser was (re)built.
+    pub step: u32,
+}
+
+impl Optimizer {
+    /// `sizes[g]` lists the element count of each tensor of group g.
+    pub fn new(ctx: &GpuContext, specs: Vec<GroupSpec>, sizes: &[Vec<usize>]) -> Result<Self> {
+        if specs.len() != sizes.len() {
+            return Err(NdvgError::invalid("Optimizer", "one size list per group"));
+        }
+        let mut groups = Vec::new();
+        for (spec, sz) in specs.into_iter().zip(sizes) {
+            let moments = sz
+                .iter()
+                .map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?)))
+                .collect::<Result<Vec<_>>>()?;
+            groups.push(Group { spec, moments });
+        }
+        Ok(Self { adam: Adam::new(ctx)?, groups, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })
+    }
+
+    /// Records one step. `params[g]` lists (parameter, gradient) for each tensor of group g;
+    /// `lr_scale` multiplies every group's base rate (the decay).
+    pub fn step(&mut self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &[Vec<(&GpuTensor, &GpuTensor)>], lr_scale: f64) -> Result<()> {
+        if params.len() != self.groups.len() {
+            return Err(NdvgError::invalid("Optimizer::step", format!("{} groups given, {} built", params.len(), self.groups.len())));
+        }
+        self.step += 1;
+        for (g, ps) in self.groups.iter().zip(params) {
+            if ps.len() != g.moments.len() {
+                return Err(NdvgError::invalid("Optimizer::step", format!("group '{}': {} tensors given, {} built", g.spec.name, ps.len(), g.moments.len())));
+            }
+            let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
+            for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
+                self.adam.step(ctx, enc, &h, self.step, p, grad, m, v)?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,38 @@
+//! Training on a real scene, shortened to CI size.
+
+use std::path::Path;
+
+use ndvg_core::data::{load_dnerf, LoadOptions};
+use ndvg_core::train::{CoarseStage, TrainConfig};
+use ndvg_tests::ctx;
+
+#[test]
+fn coarse_stage_lowers_the_loss_on_a_real_scene() {
+    let ctx = ctx();
+    let scene = load_dnerf(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/lego"), &LoadOptions { downscale: 16 }).expect("lego");
+    let mut cfg = TrainConfig::tiny().coarse;
+    cfg.iters = std::env::var("NDVG_TEST_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(120);
+    // CI-sized: fewer rays and smaller grids, and a larger initial alpha so that density
+    // grows within the shortened run (the real schedule starts at 1e-6 and takes ~100 steps).
+    cfg.rays = 256;
+    cfg.deform_voxels = 20 * 20 * 20;
+    cfg.radiance_voxels = 16 * 16 * 16;
+    cfg.alpha_init = 1e-3;
+    let mut stage = CoarseStage::new(ctx, &scene, &cfg, 1).expect("stage");
+    let start = std::time::Instant::now();
+    let mut history = Vec::new();
+    for _ in 0..cfg.iters {
+        let s = stage.step(true).expect("step").expect("stats");
+        if s.step % 10 == 0 || s.step <= 3 {
+            println!("step {:4}  photo {:.5}  psnr {:6.2}  bg {:.5}  reg {:.5}  samples {}  kept {:.1}%  {:.1}s", s.step, s.photo, s.psnr, s.bg, s.deform_reg, s.samples, 100.0 * s.kept_fraction, start.elapsed().as_secs_f64());
+        }
+        history.push(s.photo);
+    }
+    let first: f64 = history[..5].iter().sum::<f64>() / 5.0;
+    let last: f64 = history[history.len() - 5..].iter().sum::<f64>() / 5.0;
+    let psnr = -10.0 * last.log10();
+    println!("photometric loss {first:.5} -> {last:.5} (batch PSNR {psnr:.2} dB)");
+    // Measured: 0.068 -> 0.013 (18.8 dB) in 120 steps on lavapipe; thresholds leave margin.
+    assert!(last < 0.4 * first, "photometric loss {first:.5} -> {last:.5} should fall below 40%");
+    assert!(psnr > 16.0, "batch PSNR {psnr:.2} dB after {} steps", cfg.iters);
+}
