@@ -8,6 +8,7 @@ pub mod data;
 pub mod error;
 pub mod gpu;
 pub mod kernels;
+pub mod metrics;
 pub mod model;
 pub mod reference;
 pub mod train;
