@@ -4,6 +4,7 @@
 //! Every kernel in `shaders/<family>.wgsl` has a typed wrapper in [`kernels`] and a plain-Rust
 //! twin in [`reference`] that the tests compare against.
 
+pub mod checkpoint;
 pub mod data;
 pub mod error;
 pub mod gpu;

@@ -1,0 +1,130 @@
+//! Checkpoints: a safetensors file (the ecosystem's tensor container) holding f32 tensors
+//! and string metadata, marked with a format name and version. Writes are atomic (a
+//! temporary file in the same folder, synced, then renamed), so an interrupted run never
+//! leaves a broken checkpoint; reads reject anything that is not a complete checkpoint of a
+//! version this build understands.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use thiserror::Error;
+
+pub const FORMAT: &str = "ndvg-checkpoint";
+pub const VERSION: u32 = 1;
+
+#[derive(Debug, Error)]
+pub enum CheckpointError {
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("{path}: not a readable safetensors file (truncated or corrupt?): {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path}: not an NDVG checkpoint (metadata 'format' is {found:?})")]
+    NotACheckpoint { path: PathBuf, found: Option<String> },
+    #[error("{path}: checkpoint version {found} is not supported (this build reads version {VERSION})")]
+    UnsupportedVersion { path: PathBuf, found: String },
+    #[error("{path}: missing {what} '{name}'")]
+    Missing { path: PathBuf, what: &'static str, name: String },
+    #[error("{path}: tensor '{name}' {message}")]
+    BadTensor { path: PathBuf, name: String, message: String },
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Checkpoint {
+    /// Free-form metadata (stage, iteration, scene, config, box...); `format` and
+    /// `version` are added on save.
+    pub meta: BTreeMap<String, String>,
+    pub tensors: Vec<NamedTensor>,
+    /// Where it was loaded from (for error messages).
+    pub path: PathBuf,
+}
+
+impl Checkpoint {
+    pub fn push(&mut self, name: impl Into<String>, shape: Vec<usize>, data: Vec<f32>) {
+        self.tensors.push(NamedTensor { name: name.into(), shape, data });
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let io = |e: std::io::Error| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() };
+        for t in &self.tensors {
+            if t.shape.iter().product::<usize>() != t.data.len() {
+                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name: t.name.clone(), message: format!("has {} values for shape {:?}", t.data.len(), t.shape) });
+            }
+        }
+        let bytes: Vec<Vec<u8>> = self.tensors.iter().map(|t| bytemuck::cast_slice::<f32, u8>(&t.data).to_vec()).collect();
+        let views = self
+            .tensors
+            .iter()
+            .zip(&bytes)
+            .map(|(t, b)| TensorView::new(Dtype::F32, t.shape.clone(), b).map(|v| (t.name.clone(), v)))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let mut meta: HashMap<String, String> = self.meta.clone().into_iter().collect();
+        meta.insert("format".into(), FORMAT.into());
+        meta.insert("version".into(), VERSION.to_string());
+        let data = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(dir).map_err(io)?;
+        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+        let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
+        let result = (|| {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&data)?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, path)
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        result.map_err(io)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let corrupt = |e: safetensors::SafeTensorError| CheckpointError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
+        let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
+        let format = meta.get("format").cloned();
+        if format.as_deref() != Some(FORMAT) {
+            return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), found: format });
+        }
+        match meta.get("version") {
+            Some(v) if v == &VERSION.to_string() => {}
+            Some(v) => return Err(CheckpointError::UnsupportedVersion { path: path.to_path_buf(), found: v.clone() }),
+            None => return Err(CheckpointError::Missing { path: path.to_path_buf(), what: "metadata", name: "version".into() }),
+        }
+        let st = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
+        let mut tensors = Vec::new();
+        let mut named = st.tensors();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, view) in named {
+            if view.dtype() != Dtype::F32 {
+                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message: format!("has dtype {:?}, expected F32", view.dtype()) });
+            }
+            let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            tensors.push(NamedTensor { name, shape: view.shape().to_vec(), data });
+        }
+        Ok(Self { meta, tensors, path: path.to_path_buf() })
+    }
+
+    /// The tensor `name`, which must have `shape`.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<&NamedTensor, CheckpointError> {
+        let t = self.tensors.iter().find(|t| t.name == name).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "tensor", name: name.into() })?;
+        if t.shape != shape {
+            return Err(CheckpointError::BadTensor { path: self.path.clone(), name: name.into(), message: format!("has shape {:?}, expected {shape:?}", t.shape) });
+        }
+        Ok(t)
+    }
+
+    pub fn get_meta(&self, key: &str) -> Result<&str, CheckpointError> {
+        self.meta.get(key).map(|s| s.as_str()).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "metadata", name: key.into() })
+    }
+}

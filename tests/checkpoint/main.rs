@@ -1,0 +1,91 @@
+use std::path::PathBuf;
+
+use ndvg_core::checkpoint::{Checkpoint, CheckpointError};
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ndvg-ckpt-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d.join("model.safetensors")
+}
+
+/// Replaces `from` by `to` (same length) in a file's bytes.
+fn patch(p: &std::path::Path, from: &[u8], to: &[u8]) {
+    assert_eq!(from.len(), to.len());
+    let mut bytes = std::fs::read(p).unwrap();
+    let at = bytes.windows(from.len()).position(|w| w == from).expect("pattern in file");
+    bytes[at..at + to.len()].copy_from_slice(to);
+    std::fs::write(p, bytes).unwrap();
+}
+
+fn sample() -> Checkpoint {
+    let mut c = Checkpoint::default();
+    c.meta.insert("stage".into(), "coarse".into());
+    c.meta.insert("iteration".into(), "42".into());
+    c.push("coarse.density", vec![1, 2, 3, 4], (0..24).map(|i| i as f32 * 0.5).collect());
+    c.push("coarse.mlp", vec![5], vec![1.0, -2.0, 3.5, f32::MIN_POSITIVE, 1e30]);
+    c
+}
+
+#[test]
+fn round_trip_keeps_tensors_and_metadata() {
+    let p = temp("roundtrip");
+    let c = sample();
+    c.save(&p).unwrap();
+    let back = Checkpoint::load(&p).unwrap();
+    assert_eq!(back.tensor("coarse.density", &[1, 2, 3, 4]).unwrap().data, c.tensors[0].data);
+    assert_eq!(back.tensor("coarse.mlp", &[5]).unwrap().data, c.tensors[1].data);
+    assert_eq!(back.get_meta("iteration").unwrap(), "42");
+    assert_eq!(back.get_meta("version").unwrap(), "1");
+    // No temporary file is left beside it, and saving again replaces it.
+    c.save(&p).unwrap();
+    let names: Vec<_> = std::fs::read_dir(p.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+}
+
+#[test]
+fn truncated_or_corrupt_files_are_rejected() {
+    let p = temp("truncated");
+    sample().save(&p).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    for cut in [4, 20, bytes.len() - 7] {
+        std::fs::write(&p, &bytes[..cut]).unwrap();
+        let e = Checkpoint::load(&p).unwrap_err();
+        assert!(matches!(e, CheckpointError::Corrupt { .. }), "cut at {cut}: {e}");
+        assert!(e.to_string().contains("model.safetensors"), "{e}");
+    }
+    std::fs::write(&p, b"definitely not a checkpoint").unwrap();
+    assert!(matches!(Checkpoint::load(&p).unwrap_err(), CheckpointError::Corrupt { .. }));
+    assert!(matches!(Checkpoint::load(&p.with_file_name("missing.safetensors")).unwrap_err(), CheckpointError::Io { .. }));
+}
+
+#[test]
+fn wrong_format_or_version_is_rejected() {
+    let p = temp("version");
+    let mut c = sample();
+    c.save(&p).unwrap();
+    // Rewrite the version inside the header (same length, so the file stays well-formed).
+    patch(&p, b"\"version\":\"1\"", b"\"version\":\"9\"");
+    let e = Checkpoint::load(&p).unwrap_err();
+    assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
+    assert!(e.to_string().contains("version 9"), "{e}");
+    // A safetensors file from elsewhere.
+    c.save(&p).unwrap();
+    patch(&p, b"ndvg-checkpoint", b"ndvg-otherthing");
+    assert!(matches!(Checkpoint::load(&p).unwrap_err(), CheckpointError::NotACheckpoint { .. }));
+    c.meta.clear();
+}
+
+#[test]
+fn missing_or_misshapen_tensors_are_named() {
+    let p = temp("shape");
+    sample().save(&p).unwrap();
+    let c = Checkpoint::load(&p).unwrap();
+    let e = c.tensor("coarse.color", &[3]).unwrap_err();
+    assert!(e.to_string().contains("coarse.color"), "{e}");
+    let e = c.tensor("coarse.mlp", &[6]).unwrap_err();
+    assert!(e.to_string().contains("[5]") && e.to_string().contains("[6]"), "{e}");
+    let mut bad = Checkpoint::default();
+    bad.push("x", vec![2, 2], vec![1.0; 3]);
+    assert!(matches!(bad.save(&p).unwrap_err(), CheckpointError::BadTensor { .. }));
+}
