@@ -148,3 +148,18 @@ fn deform_reg_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     grad_deform[s] += vec4<f32>(w * sign(dx), 0.0);
     reg_loss[s] = w * (abs(dx.x) + abs(dx.y) + abs(dx.z));
 }
+
+// Unit viewing direction of each sample, from its ray (rays.wgsl's 12-float records).
+@group(0) @binding(21) var<storage, read> rays: array<f32>;
+@group(0) @binding(22) var<storage, read_write> view_dir: array<f32>;
+
+@compute @workgroup_size(WG)
+fn view_dirs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= P.n { return; }
+    let r = 12u * sample_ray[s];
+    let d = normalize(vec3<f32>(rays[r + 4u], rays[r + 5u], rays[r + 6u]));
+    view_dir[3u * s] = d.x;
+    view_dir[3u * s + 1u] = d.y;
+    view_dir[3u * s + 2u] = d.z;
+}

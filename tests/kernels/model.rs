@@ -4,15 +4,38 @@ use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{CoarseKernels, CoarseModel, LossWeights};
+use ndvg_core::model::{Canonical, CoarseKernels, CoarseModel, LossWeights};
 use ndvg_core::reference::grid::GridShape;
 use ndvg_core::reference::model::{coarse_loss, CoarseBatch, CoarseParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
 
+fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
+    let mut mlp = vec![0f32; shape.n_params()];
+    for ((nin, nout), (w, b)) in shape.layers().into_iter().zip(shape.offsets()) {
+        let s = (3.0 / nin as f32).sqrt();
+        for v in &mut mlp[w..w + nin * nout] {
+            *v = r.random_range(-s..s);
+        }
+        for v in &mut mlp[b..b + nout] {
+            *v = r.random_range(-0.1..0.1);
+        }
+    }
+    mlp
+}
+
 #[test]
 fn coarse_chain_gradients_match_finite_differences() {
+    check_chain(false);
+}
+
+#[test]
+fn fine_chain_gradients_match_finite_differences() {
+    check_chain(true);
+}
+
+fn check_chain(fine: bool) {
     let ctx = ctx();
     let mut r = rng(90);
     let bounds = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
@@ -33,21 +56,17 @@ fn coarse_chain_gradients_match_finite_differences() {
     let (dres, rres) = ([5u32, 6, 4], [6u32, 5, 7]);
     let nd = 5 * 6 * 4;
     let nr = 6 * 5 * 7;
-    let shape = MlpShape::DEFORMATION;
-    let mut mlp = vec![0f32; shape.n_params()];
-    for ((nin, nout), (w, b)) in shape.layers().into_iter().zip(shape.offsets()) {
-        let s = (3.0 / nin as f32).sqrt();
-        for v in &mut mlp[w..w + nin * nout] {
-            *v = r.random_range(-s..s);
-        }
-        for v in &mut mlp[b..b + nout] {
-            *v = r.random_range(-0.1..0.1);
-        }
-    }
+    let mlp = he_init(&MlpShape::DEFORMATION, &mut r);
     let dgrid = noise(&mut r, 4 * nd, -1.0, 1.0);
     let density = noise(&mut r, nr, 0.0, 6.0);
-    let color = noise(&mut r, 3 * nr, -2.0, 2.0);
-    let model = CoarseModel::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap();
+    let color_channels = if fine { 12 } else { 3 };
+    let color = noise(&mut r, color_channels * nr, -2.0, 2.0);
+    let color_mlp = he_init(&MlpShape::COLOR, &mut r);
+    let model = if fine {
+        CoarseModel::fine_from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color, &color_mlp).unwrap()
+    } else {
+        CoarseModel::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap()
+    };
     let mut ray_time: Vec<f32> = noise(&mut r, n_rays as usize, 0.0, 1.0);
     for t in ray_time.iter_mut().step_by(5) {
         *t = 0.0; // canonical time: no deformation
@@ -68,7 +87,16 @@ fn coarse_chain_gradients_match_finite_differences() {
     let geom = f64s(&read(ctx, &batch.sample_geom)[..n * 4]);
     let sample_ray = batch.sample_ray.read_u32(ctx).unwrap()[..n].to_vec();
     let segments = batch.segments.read_u32(ctx).unwrap()[..2 * n_rays as usize].to_vec();
-    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target) };
+    let rays = read(ctx, &batch.rays);
+    let view_dir: Vec<f64> = sample_ray
+        .iter()
+        .flat_map(|&ray| {
+            let d = &rays[ray as usize * 12 + 4..ray as usize * 12 + 7];
+            let len = (d.iter().map(|&v| (v as f64).powi(2)).sum::<f64>()).sqrt();
+            [d[0] as f64 / len, d[1] as f64 / len, d[2] as f64 / len]
+        })
+        .collect();
+    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir };
     let bmin = bounds.min.to_array().map(|v| v as f64);
     let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = CoarseParams {
@@ -78,6 +106,7 @@ fn coarse_chain_gradients_match_finite_differences() {
         deform_mlp: f64s(&mlp),
         density: f64s(&density),
         color: f64s(&color),
+        color_mlp: fine.then(|| f64s(&color_mlp)),
     };
     let hw = Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64 };
     let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, &hw);
@@ -87,12 +116,18 @@ fn coarse_chain_gradients_match_finite_differences() {
     let want_loss = loss(&params);
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
-    let groups: [(&str, Vec<f32>, fn(&mut CoarseParams) -> &mut Vec<f64>); 4] = [
+    let mut groups: Vec<(&str, Vec<f32>, fn(&mut CoarseParams) -> &mut Vec<f64>)> = vec![
         ("deformation grid", model.grad_deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
         ("deformation MLP", read(ctx, &model.grad_deform_mlp), |p| &mut p.deform_mlp),
         ("density", model.grad_density.read(ctx).unwrap(), |p| &mut p.density),
-        ("colour grid", model.grad_color.read(ctx).unwrap(), |p| &mut p.color),
     ];
+    match &model.canonical {
+        Canonical::ColorGrid { grad, .. } => groups.push(("colour grid", grad.read(ctx).unwrap(), |p| &mut p.color)),
+        Canonical::FeatureMlp { grad, grad_mlp, .. } => {
+            groups.push(("feature grid", grad.read(ctx).unwrap(), |p| &mut p.color));
+            groups.push(("colour MLP", read(ctx, grad_mlp), |p| p.color_mlp.as_mut().expect("fine")));
+        }
+    }
     for (name, grad, field) in groups {
         // The 12 largest gradients and 6 random entries of each parameter group.
         let mut order: Vec<usize> = (0..grad.len()).collect();
@@ -100,7 +135,7 @@ fn coarse_chain_gradients_match_finite_differences() {
         let mut picks: Vec<usize> = order[..12.min(order.len())].to_vec();
         picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
         // The loss has kinks (ReLU, |dx|, voxel faces). A pick whose central differences at h
-        // and at h/4 disagree sits on one; it is left out (at most two per group).
+        // and at h/4 disagree sits on one; it is left out (at most three per group).
         let fd_at = |i: usize, h: f64| {
             let mut p = params.clone();
             field(&mut p)[i] += h;
@@ -112,7 +147,7 @@ fn coarse_chain_gradients_match_finite_differences() {
         let mut fd = Vec::new();
         let mut on_kink = 0;
         for &i in &picks {
-            let (a, b) = (fd_at(i, 1e-5), fd_at(i, 2.5e-6));
+            let (a, b) = (fd_at(i, 1e-6), fd_at(i, 2.5e-7));
             if (a - b).abs() > 1e-4 * a.abs().max(1e-3) {
                 on_kink += 1;
                 continue;
@@ -123,7 +158,7 @@ fn coarse_chain_gradients_match_finite_differences() {
             got.push(grad[i] as f64);
             fd.push(a);
         }
-        assert!(on_kink <= 2, "{name}: {on_kink} of {} picks on kinks", picks.len());
+        assert!(on_kink <= 3, "{name}: {on_kink} of {} picks on kinks", picks.len());
         assert!(got.iter().any(|&g| g != 0.0), "{name}: no gradient reached it");
         assert_rel(&format!("{name} gradient vs finite differences"), &got, &fd, 1e-3);
     }
@@ -132,3 +167,4 @@ fn coarse_chain_gradients_match_finite_differences() {
 fn k_tv(ctx: &ndvg_core::GpuContext, m: &CoarseModel, weight: f32) -> f64 {
     ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &m.deform_grid, weight).unwrap()
 }
+

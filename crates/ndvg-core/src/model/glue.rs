@@ -23,6 +23,7 @@ pub struct Glue {
     ray_losses: Arc<ComputeKernel>,
     count_canonical: Arc<ComputeKernel>,
     deform_reg: Arc<ComputeKernel>,
+    view_dirs: Arc<ComputeKernel>,
 }
 
 #[repr(C)]
@@ -50,6 +51,7 @@ impl Glue {
             ray_losses: k("ray_losses")?,
             count_canonical: k("count_canonical")?,
             deform_reg: k("deform_reg_backward")?,
+            view_dirs: k("view_dirs")?,
         })
     }
 
@@ -114,5 +116,11 @@ impl Glue {
             &[(20, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (10, grad_deform.binding()), (18, count.binding()), (19, reg_loss.binding())],
             groups_1d(n as u64, 64),
         )
+    }
+
+    /// Unit view direction [n][3] of each sample from its ray.
+    pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n, 0, 0.0);
+        self.view_dirs.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (21, rays.binding()), (22, view_dir.binding())], groups_1d(n as u64, 64))
     }
 }

@@ -1,11 +1,11 @@
-//! The NDVG model on the GPU. This module holds the coarse stage's forward and backward
-//! chain (deformation module -> canonical density and colour grids -> compositing ->
-//! losses); the fine stage, the schedule and the trainer build on it.
+//! The NDVG model on the GPU: the forward and backward chain of both stages (deformation
+//! module -> canonical module -> compositing -> losses).
 //!
 //! Per batch, in order: each sample's time; deformation features at x; the MLP input
 //! [PE(features), PE(x), PE(t)] (44 + 33 + 11 = 88, the reference's order); dx and the
-//! occlusion logit; x' = x + dx; density and colour at x'; compositing; the photometric and
-//! background losses. The backward runs the same chain in reverse.
+//! occlusion logit; x' = x + dx; density at x'; colour at x', from a 3-channel grid (coarse)
+//! or from the colour MLP on [k0 (12), PE_5(x') (33), PE_4(view dir) (27)] (fine);
+//! compositing; the photometric and background losses. The backward runs it in reverse.
 
 mod glue;
 
@@ -23,22 +23,37 @@ pub const POS_FREQS: u32 = 5;
 pub const TIME_FREQS: u32 = 5;
 /// Channels of the deformation feature grid.
 pub const DEFORM_CHANNELS: u32 = 4;
+/// Channels of the fine stage's feature grid k0.
+pub const FEATURE_CHANNELS: u32 = 12;
+/// View-direction encoding frequencies of the colour MLP.
+pub const VIEW_FREQS: u32 = 4;
 const MLP_IN: u32 = 88;
 const FEAT_COLS: u32 = 44;
 const POS_COLS: u32 = 33;
+const COLOR_IN: u32 = 72;
 
-/// Parameters of the coarse model, with gradient buffers of the same shapes.
+/// The canonical module's colour part.
+pub enum Canonical {
+    /// Coarse stage: colour = sigmoid(3-channel grid at x').
+    ColorGrid { grid: DenseGrid, grad: DenseGrid },
+    /// Fine stage: colour = sigmoid(colour MLP([k0(x'), PE(x'), PE(view dir)])).
+    FeatureMlp { grid: DenseGrid, grad: DenseGrid, mlp: GpuTensor, grad_mlp: GpuTensor },
+}
+
+/// Parameters of a model, with gradient buffers of the same shapes.
 pub struct CoarseModel {
     pub bounds: Aabb,
     pub deform_grid: DenseGrid,
     pub deform_mlp: GpuTensor,
     pub density: DenseGrid,
-    pub color: DenseGrid,
+    pub canonical: Canonical,
     pub grad_deform_grid: DenseGrid,
     pub grad_deform_mlp: GpuTensor,
     pub grad_density: DenseGrid,
-    pub grad_color: DenseGrid,
 }
+
+/// A model of either stage (the coarse one has a colour grid, the fine one a colour MLP).
+pub type Model = CoarseModel;
 
 /// Loss weights of the terms this chain computes.
 #[derive(Clone, Copy, Debug)]
@@ -73,7 +88,11 @@ pub struct StepBuffers {
     grad_feat: GpuTensor,
     canonical_count: GpuTensor,
     pub reg_loss: GpuTensor,
+    view_dir: GpuTensor,
+    color_in: GpuTensor,
+    grad_color_in: GpuTensor,
     mlp_ws: MlpWorkspace,
+    color_ws: MlpWorkspace,
 }
 
 /// The compiled kernels the chain uses.
@@ -81,6 +100,7 @@ pub struct CoarseKernels {
     grid: GridSample,
     pe: PositionalEncoding,
     pub mlp: Mlp,
+    pub color_mlp: Mlp,
     glue: Glue,
     compositor: Compositor,
     tv: TotalVariation,
@@ -99,6 +119,7 @@ impl CoarseKernels {
             grid: GridSample::new(ctx)?,
             pe: PositionalEncoding::new(ctx)?,
             mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?,
+            color_mlp: Mlp::new(ctx, MlpShape::COLOR)?,
             glue: Glue::new(ctx)?,
             compositor: Compositor::new(ctx)?,
             tv: TotalVariation::new(ctx)?,
@@ -131,7 +152,11 @@ impl CoarseKernels {
             grad_feat: t("feature gradients", n * 4)?,
             canonical_count: t("canonical sample count", 1)?,
             reg_loss: t("regulariser losses", n)?,
+            view_dir: t("view directions", n * 3)?,
+            color_in: t("colour MLP input", n * COLOR_IN as usize)?,
+            grad_color_in: t("colour MLP input gradients", n * COLOR_IN as usize)?,
             mlp_ws: self.mlp.workspace(ctx)?,
+            color_ws: self.color_mlp.workspace(ctx)?,
         })
     }
 
@@ -154,7 +179,17 @@ impl CoarseKernels {
             self.glue.warp_forward(ctx, enc, n, &batch.sample_geom, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
             let warped = MatrixView::dense(&b.warped, 3);
             self.grid.forward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))?;
-            self.grid.forward(ctx, enc, &m.color, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+            let raw_rgb = MatrixView::columns(&b.comp, SAMPLE_IN, 2);
+            match &m.canonical {
+                Canonical::ColorGrid { grid, .. } => self.grid.forward(ctx, enc, grid, warped, n, raw_rgb)?,
+                Canonical::FeatureMlp { grid, mlp, .. } => {
+                    self.grid.forward(ctx, enc, grid, warped, n, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
+                    self.pe.forward(ctx, enc, n, 3, POS_FREQS, warped, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
+                    self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
+                    self.pe.forward(ctx, enc, n, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
+                    self.color_mlp.forward(ctx, enc, mlp, n, MatrixView::dense(&b.color_in, COLOR_IN), raw_rgb)?;
+                }
+            }
             self.glue.color_forward(ctx, enc, n, &b.comp)?;
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
@@ -167,14 +202,29 @@ impl CoarseKernels {
         let n = batch.n_samples;
         m.grad_deform_grid.clear(enc);
         m.grad_density.clear(enc);
-        m.grad_color.clear(enc);
+        match &m.canonical {
+            Canonical::ColorGrid { grad, .. } => grad.clear(enc),
+            Canonical::FeatureMlp { grad, grad_mlp, .. } => {
+                grad.clear(enc);
+                enc.clear_buffer(&grad_mlp.buffer, 0, None);
+            }
+        }
         enc.clear_buffer(&m.grad_deform_mlp.buffer, 0, None);
         if n > 0 {
             self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
             enc.clear_buffer(&b.grad_warped.buffer, 0, None);
             let warped = MatrixView::dense(&b.warped, 3);
             self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
-            self.grid.backward(ctx, enc, &m.color, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &m.grad_color, Some(&b.grad_warped))?;
+            let g_raw = MatrixView::dense(&b.grad_color_raw, 3);
+            match &m.canonical {
+                Canonical::ColorGrid { grid, grad } => self.grid.backward(ctx, enc, grid, warped, n, g_raw, grad, Some(&b.grad_warped))?,
+                Canonical::FeatureMlp { grid, grad, mlp, grad_mlp } => {
+                    let color_in = MatrixView::dense(&b.color_in, COLOR_IN);
+                    self.color_mlp.backward(ctx, enc, mlp, n, color_in, g_raw, Some(MatrixView::dense(&b.grad_color_in, COLOR_IN)), grad_mlp, &b.color_ws)?;
+                    self.grid.backward(ctx, enc, grid, warped, n, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), grad, Some(&b.grad_warped))?;
+                    self.pe.backward(ctx, enc, n, 3, POS_FREQS, warped, MatrixView::columns(&b.grad_color_in, COLOR_IN, FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped, 3), true)?;
+                }
+            }
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
             self.glue.deform_regularizers(ctx, enc, n, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.canonical_count, &b.reg_loss)?;
@@ -199,24 +249,64 @@ impl CoarseKernels {
     }
 }
 
+fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'a GpuTensor)> {
+    p.chunks.iter().zip(&g.chunks).map(|(a, b)| (&a.data, &b.data)).collect()
+}
+
 impl CoarseModel {
-    /// A model whose tensors are given (channel-major grids, flat MLP parameters).
-    #[allow(clippy::too_many_arguments)]
-    pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
+    fn deformation(ctx: &GpuContext, bounds: &Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32]) -> Result<(DenseGrid, GpuTensor, DenseGrid)> {
         let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
-        let dg = DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, deform_res, lo, hi, Some(deform_grid), None)?;
-        let de = DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
-        let co = DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, lo, hi, Some(color), None)?;
+        Ok((
+            DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, deform_res, lo, hi, Some(deform_grid), None)?,
+            GpuTensor::from_slice(ctx, "deformation MLP", deform_mlp)?,
+            DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?,
+        ))
+    }
+
+    fn assemble(ctx: &GpuContext, bounds: Aabb, parts: (DenseGrid, GpuTensor, DenseGrid), canonical: Canonical) -> Result<Self> {
+        let (dg, mlp, de) = parts;
         Ok(Self {
             bounds,
             grad_deform_grid: dg.zeros_like(ctx, "grad deformation grid")?,
             grad_density: de.zeros_like(ctx, "grad density")?,
-            grad_color: co.zeros_like(ctx, "grad colour grid")?,
+            grad_deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", mlp.len)?,
             deform_grid: dg,
+            deform_mlp: mlp,
             density: de,
-            color: co,
-            grad_deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", deform_mlp.len())?,
-            deform_mlp: GpuTensor::from_slice(ctx, "deformation MLP", deform_mlp)?,
+            canonical,
         })
+    }
+
+    /// A coarse-stage model (colour grid) from host tensors (channel-major grids, flat MLP).
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
+        let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
+        let grid = DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(color), None)?;
+        let canonical = Canonical::ColorGrid { grad: grid.zeros_like(ctx, "grad colour grid")?, grid };
+        Self::assemble(ctx, bounds, parts, canonical)
+    }
+
+    /// A fine-stage model (feature grid + colour MLP) from host tensors.
+    #[allow(clippy::too_many_arguments)]
+    pub fn fine_from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], features: &[f32], color_mlp: &[f32]) -> Result<Self> {
+        let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
+        let grid = DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(features), None)?;
+        let mlp = GpuTensor::from_slice(ctx, "colour MLP", color_mlp)?;
+        let canonical = Canonical::FeatureMlp { grad: grid.zeros_like(ctx, "grad feature grid")?, grad_mlp: GpuTensor::zeros(ctx, "grad colour MLP", mlp.len)?, grid, mlp };
+        Self::assemble(ctx, bounds, parts, canonical)
+    }
+
+    /// (parameter, gradient) pairs of every optimised tensor, grouped as
+    /// [deformation grid, deformation MLP, density, colour grid or feature grid (+ colour MLP)].
+    pub fn param_groups(&self) -> Vec<Vec<(&GpuTensor, &GpuTensor)>> {
+        let mut groups = vec![chunk_pairs(&self.deform_grid, &self.grad_deform_grid), vec![(&self.deform_mlp, &self.grad_deform_mlp)], chunk_pairs(&self.density, &self.grad_density)];
+        match &self.canonical {
+            Canonical::ColorGrid { grid, grad } => groups.push(chunk_pairs(grid, grad)),
+            Canonical::FeatureMlp { grid, grad, mlp, grad_mlp } => {
+                groups.push(chunk_pairs(grid, grad));
+                groups.push(vec![(mlp, grad_mlp)]);
+            }
+        }
+        groups
     }
 }

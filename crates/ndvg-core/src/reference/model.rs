@@ -15,7 +15,10 @@ pub struct CoarseParams {
     pub deform_grid: Vec<f64>,
     pub deform_mlp: Vec<f64>,
     pub density: Vec<f64>,
+    /// Coarse: the 3-channel colour grid. Fine: the 12-channel feature grid k0.
     pub color: Vec<f64>,
+    /// Fine only: the colour MLP (72-128-128-3).
+    pub color_mlp: Option<Vec<f64>>,
 }
 
 /// The batch as the sampler produced it.
@@ -28,6 +31,8 @@ pub struct CoarseBatch<'a> {
     pub ray_time: &'a [f64],
     /// [rays][3].
     pub target: &'a [f64],
+    /// [n][3] unit view directions (used by the fine model).
+    pub view_dir: &'a [f64],
 }
 
 /// Loss weights, as in `model::LossWeights`.
@@ -69,7 +74,21 @@ pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: 
         reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n as f64) };
     }
     let density = grid_sample(&p.radiance_shape, &p.density, &warped);
-    let rgb = grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped);
+    let rgb = match &p.color_mlp {
+        None => grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped),
+        Some(mlp) => {
+            let k0 = grid_sample(&GridShape { channels: 12, ..p.radiance_shape }, &p.color, &warped);
+            let pe_w = positional_encoding(&warped, 3, 5);
+            let pe_v = positional_encoding(b.view_dir, 3, 4);
+            let mut input = Vec::with_capacity(n * 72);
+            for i in 0..n {
+                input.extend_from_slice(&k0[i * 12..(i + 1) * 12]);
+                input.extend_from_slice(&pe_w[i * 33..(i + 1) * 33]);
+                input.extend_from_slice(&pe_v[i * 27..(i + 1) * 27]);
+            }
+            mlp_forward(&MlpShape::COLOR, mlp, &input)
+        }
+    };
     let samples: Vec<Sample> = (0..n)
         .map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]])
         .collect();

@@ -75,12 +75,7 @@ impl<'a> CoarseStage<'a> {
         let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &vec![0.0; nr], &vec![0.0; 3 * nr])?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = CoarseKernels::new(ctx)?;
-        let sizes = vec![
-            model.deform_grid.chunks.iter().map(|c| c.data.len).collect(),
-            vec![model.deform_mlp.len],
-            model.density.chunks.iter().map(|c| c.data.len).collect(),
-            model.color.chunks.iter().map(|c| c.data.len).collect(),
-        ];
+        let sizes: Vec<Vec<usize>> = model.param_groups().iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
         let specs = vec![
             GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: true },
             GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false },
@@ -147,14 +142,7 @@ impl<'a> CoarseStage<'a> {
         let mut enc = ctx.encoder("coarse step");
         self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
         self.kernels.backward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.bufs)?;
-        let m = &self.model;
-        let params = vec![
-            m.deform_grid.chunks.iter().zip(&m.grad_deform_grid.chunks).map(|(p, g)| (&p.data, &g.data)).collect(),
-            vec![(&m.deform_mlp, &m.grad_deform_mlp)],
-            m.density.chunks.iter().zip(&m.grad_density.chunks).map(|(p, g)| (&p.data, &g.data)).collect(),
-            m.color.chunks.iter().zip(&m.grad_color.chunks).map(|(p, g)| (&p.data, &g.data)).collect(),
-        ];
-        self.optim.step(ctx, &mut enc, &params, self.cfg.lr_scale(self.step))?;
+        self.optim.step(ctx, &mut enc, &self.model.param_groups(), self.cfg.lr_scale(self.step))?;
         ctx.submit("coarse step", enc)?;
         self.step += 1;
         if !measure {
