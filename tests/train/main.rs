@@ -3,6 +3,8 @@
 use std::path::Path;
 
 use ndvg_core::data::{load_dnerf, LoadOptions};
+use ndvg_core::reference::render::alpha_shift;
+use ndvg_core::train::fine_prep::prepare_fine;
 use ndvg_core::train::{CoarseStage, TrainConfig};
 use ndvg_tests::ctx;
 
@@ -11,13 +13,13 @@ fn coarse_stage_lowers_the_loss_on_a_real_scene() {
     let ctx = ctx();
     let scene = load_dnerf(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/lego"), &LoadOptions { downscale: 16 }).expect("lego");
     let mut cfg = TrainConfig::tiny().coarse;
-    cfg.iters = std::env::var("NDVG_TEST_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(120);
+    cfg.iters = std::env::var("NDVG_TEST_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(150);
     // CI-sized: fewer rays and smaller grids, and a larger initial alpha so that density
     // grows within the shortened run (the real schedule starts at 1e-6 and takes ~100 steps).
     cfg.rays = 256;
     cfg.deform_voxels = 20 * 20 * 20;
     cfg.radiance_voxels = 16 * 16 * 16;
-    cfg.alpha_init = 1e-3;
+    cfg.alpha_init = 1e-4;
     let mut stage = CoarseStage::new(ctx, &scene, &cfg, 1).expect("stage");
     let start = std::time::Instant::now();
     let mut history = Vec::new();
@@ -32,7 +34,22 @@ fn coarse_stage_lowers_the_loss_on_a_real_scene() {
     let last: f64 = history[history.len() - 5..].iter().sum::<f64>() / 5.0;
     let psnr = -10.0 * last.log10();
     println!("photometric loss {first:.5} -> {last:.5} (batch PSNR {psnr:.2} dB)");
-    // Measured: 0.068 -> 0.013 (18.8 dB) in 120 steps on lavapipe; thresholds leave margin.
+    // Measured: 0.068 -> 0.014 (18.6 dB) in 150 steps on lavapipe; thresholds leave margin.
     assert!(last < 0.4 * first, "photometric loss {first:.5} -> {last:.5} should fall below 40%");
     assert!(psnr > 16.0, "batch PSNR {psnr:.2} dB after {} steps", cfg.iters);
+
+    // What the fine stage takes from it: a tighter box and two non-trivial masks.
+    let times = scene.train.distinct_times();
+    let kernels = ndvg_core::model::CoarseKernels::new(ctx).unwrap();
+    let t0 = std::time::Instant::now();
+    let prep = prepare_fine(ctx, &kernels, &stage.model, stage.deform_res, &times, alpha_shift(cfg.alpha_init), cfg.stepsize as f64, 1e-3).unwrap();
+    let (coarse, fine) = (stage.model.bounds, prep.bounds);
+    println!(
+        "fine box {:?}..{:?} ({:.1}% of the coarse box's volume); deformation mask {:.1}% and canonical mask {:.1}% occupied ({:.1}s)",
+        fine.min, fine.max, 100.0 * fine.volume() / coarse.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()
+    );
+    assert!(fine.volume() < coarse.volume(), "the fine box is tighter");
+    for m in [&prep.deform_mask, &prep.canonical_mask] {
+        assert!(m.fraction() > 0.0 && m.fraction() < 0.9, "mask occupancy {}", m.fraction());
+    }
 }

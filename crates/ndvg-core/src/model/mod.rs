@@ -168,17 +168,10 @@ impl CoarseKernels {
         if n > b.capacity || batch.n_rays > b.max_rays {
             return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
-        let geom = MatrixView::dense(&batch.sample_geom, 4);
         if n > 0 {
             self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
-            self.grid.forward(ctx, enc, &m.deform_grid, geom, n, MatrixView::dense(&b.feat, 4))?;
-            self.pe.forward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.mlp_in, MLP_IN, 0))?;
-            self.pe.forward(ctx, enc, n, 3, POS_FREQS, geom, MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS))?;
-            self.pe.forward(ctx, enc, n, 1, TIME_FREQS, MatrixView::dense(&b.sample_time, 1), MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS + POS_COLS))?;
-            self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.mlp_in, MLP_IN), MatrixView::dense(&b.deform_out, 4))?;
-            self.glue.warp_forward(ctx, enc, n, &batch.sample_geom, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
+            self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
             let warped = MatrixView::dense(&b.warped, 3);
-            self.grid.forward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))?;
             let raw_rgb = MatrixView::columns(&b.comp, SAMPLE_IN, 2);
             match &m.canonical {
                 Canonical::ColorGrid { grid, .. } => self.grid.forward(ctx, enc, grid, warped, n, raw_rgb)?,
@@ -194,6 +187,20 @@ impl CoarseKernels {
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
         self.glue.ray_losses(ctx, enc, batch.n_rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
+    }
+
+    /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
+    /// distance) at the times already in `b.sample_time`: fills the MLP input and output,
+    /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
+    pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+        let geom = MatrixView::dense(geom_t, 4);
+        self.grid.forward(ctx, enc, &m.deform_grid, geom, n, MatrixView::dense(&b.feat, 4))?;
+        self.pe.forward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.mlp_in, MLP_IN, 0))?;
+        self.pe.forward(ctx, enc, n, 3, POS_FREQS, geom, MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS))?;
+        self.pe.forward(ctx, enc, n, 1, TIME_FREQS, MatrixView::dense(&b.sample_time, 1), MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS + POS_COLS))?;
+        self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.mlp_in, MLP_IN), MatrixView::dense(&b.deform_out, 4))?;
+        self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
+        self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))
     }
 
     /// Records the backward chain into the model's gradient buffers (cleared first).

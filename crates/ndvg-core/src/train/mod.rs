@@ -3,6 +3,7 @@
 
 pub mod coarse;
 pub mod config;
+pub mod fine_prep;
 pub mod optim;
 mod rng;
 

@@ -1,0 +1,104 @@
+//! What the fine stage takes from the coarse model (ALGORITHM.md section 5): the tight box
+//! of everything ever occupied, and the two mask caches.
+
+use crate::data::Aabb;
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::model::{CoarseKernels, CoarseModel};
+use crate::reference::grid::max_pool3;
+use crate::reference::render::softplus;
+use crate::Result;
+
+/// A boolean occupancy grid over a box (z fastest), corners aligned.
+#[derive(Clone, Debug)]
+pub struct OccupancyGrid {
+    pub res: [u32; 3],
+    pub bounds: Aabb,
+    pub occupied: Vec<bool>,
+}
+
+impl OccupancyGrid {
+    pub fn fraction(&self) -> f64 {
+        self.occupied.iter().filter(|&&o| o).count() as f64 / self.occupied.len().max(1) as f64
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct FinePrep {
+    /// The fine stage's box: vertices ever occupied, enlarged by 5%.
+    pub bounds: Aabb,
+    /// World-space samples outside it are dropped before any MLP runs.
+    pub deform_mask: OccupancyGrid,
+    /// Warped samples outside it are dropped before the canonical module.
+    pub canonical_mask: OccupancyGrid,
+}
+
+/// Alpha of a raw density at the coarse stage's shift and interval.
+fn alpha(raw: f64, shift: f64, interval: f64) -> f64 {
+    1.0 - (-softplus(raw + shift) * interval).exp()
+}
+
+fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
+    let z = i % res[2] as usize;
+    let y = (i / res[2] as usize) % res[1] as usize;
+    let x = i / (res[1] as usize * res[2] as usize);
+    let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
+    [f(x, 0), f(y, 1), f(z, 2)]
+}
+
+/// Pools (3x3x3, stride 1) and thresholds an alpha grid.
+fn mask(res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> OccupancyGrid {
+    let pooled = max_pool3(1, res.map(|r| r as usize), alpha);
+    OccupancyGrid { res, bounds, occupied: pooled.iter().map(|&a| a >= thres).collect() }
+}
+
+/// Deforms every vertex of the coarse deformation grid at every training time and
+/// evaluates the coarse alpha there.
+#[allow(clippy::too_many_arguments)]
+pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
+    let bounds = model.bounds;
+    let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
+    let chunk = n.min(1 << 16);
+    let bufs = kernels.buffers(ctx, chunk as u32, 1)?;
+    let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;
+    let mut max_alpha = vec![0.0f64; n];
+    for start in (0..n).step_by(chunk) {
+        let m = chunk.min(n - start);
+        let g: Vec<f32> = (start..start + m).flat_map(|i| {
+            let v = vertex(&bounds, deform_res, i);
+            [v[0], v[1], v[2], 0.0]
+        }).collect();
+        geom.write(ctx, &g)?;
+        for &t in times {
+            bufs.sample_time.write(ctx, &vec![t; m])?;
+            let mut enc = ctx.encoder("deformed alpha");
+            kernels.deform_and_density(ctx, &mut enc, model, &geom, m as u32, &bufs)?;
+            ctx.submit("deformed alpha", enc)?;
+            let comp = bufs.comp.read_f32(ctx)?;
+            for k in 0..m {
+                let a = alpha(comp[6 * k] as f64, shift, interval);
+                if a > max_alpha[start + k] {
+                    max_alpha[start + k] = a;
+                }
+            }
+        }
+    }
+    let mut fine = Aabb::empty();
+    for (i, &a) in max_alpha.iter().enumerate() {
+        if a > thres {
+            fine.grow(vertex(&bounds, deform_res, i).into());
+        }
+    }
+    let fine = if fine.min.x.is_finite() {
+        fine.scaled(1.05)
+    } else {
+        log::warn!("the coarse model is empty everywhere (alpha <= {thres}); the fine stage keeps the coarse box");
+        bounds
+    };
+    let density = model.density.read(ctx)?;
+    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
+    Ok(FinePrep {
+        bounds: fine,
+        deform_mask: mask(deform_res, bounds, &max_alpha, thres),
+        canonical_mask: mask(model.density.res, bounds, &canonical_alpha, thres),
+    })
+}
