@@ -5,6 +5,7 @@
 // [n][6] = the compositor's input (density, w_occ, rgb, distance); comp_grad [n][5] its
 // gradient (density, w_occ, rgb).
 #import common
+#import occupancy
 
 const WG: u32 = 64u;
 
@@ -162,4 +163,26 @@ fn view_dirs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     view_dir[3u * s] = d.x;
     view_dir[3u * s + 1u] = d.y;
     view_dir[3u * s + 2u] = d.z;
+}
+
+// Canonical-space filtering: a warped sample in an empty voxel of the canonical mask gets a
+// density so low that its alpha is exactly 0 (and its gradients are 0).
+struct MaskParams {
+    lo: vec3<f32>,
+    n: u32,
+    hi: vec3<f32>,
+    _pad0: u32,
+    res: vec3<u32>,
+    _pad1: u32,
+}
+@group(0) @binding(23) var<uniform> M: MaskParams;
+@group(0) @binding(24) var<storage, read> mask: array<u32>;
+@group(0) @binding(25) var<storage, read> warped_in: array<f32>;
+
+@compute @workgroup_size(WG)
+fn mask_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= M.n { return; }
+    let p = vec3<f32>(warped_in[3u * s], warped_in[3u * s + 1u], warped_in[3u * s + 2u]);
+    if !occupancy_at(p, M.lo, M.hi, M.res) { comp[6u * s] = -1e30; }
 }

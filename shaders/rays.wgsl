@@ -12,6 +12,7 @@
 // ray_segments: start/end of each ray's run of samples in the compacted order (the
 //   compaction keeps candidates ordered by ray, then step).
 #import common
+#import occupancy
 
 const WG: u32 = 64u;
 
@@ -100,14 +101,6 @@ fn sample_t(ray: Ray, k: u32) -> f32 {
     return ray.t_min + P.step_dist * (f32(k) + ray.jitter) / length(ray.dir);
 }
 
-fn occupied(p: vec3<f32>) -> bool {
-    let u = (p - P.mask_min) / (P.mask_max - P.mask_min) * vec3<f32>(P.mask_res - vec3<u32>(1u));
-    let v = vec3<i32>(round(clamp(u, vec3<f32>(-1.0), vec3<f32>(P.mask_res))));
-    if any(v < vec3<i32>(0)) || any(v >= vec3<i32>(P.mask_res)) { return false; }
-    let vu = vec3<u32>(v);
-    return mask[(vu.x * P.mask_res.y + vu.y) * P.mask_res.z + vu.z] != 0u;
-}
-
 @compute @workgroup_size(WG)
 fn flag_samples(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let c = linear_index(gid, nwg, WG);
@@ -115,7 +108,7 @@ fn flag_samples(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let ray = rays[c / P.steps_per_ray];
     let p = ray.origin + ray.dir * sample_t(ray, c % P.steps_per_ray);
     var keep = ray.t_max > ray.t_min && all(p >= P.box_min) && all(p <= P.box_max);
-    if keep && P.use_mask != 0u { keep = occupied(p); }
+    if keep && P.use_mask != 0u { keep = occupancy_at(p, P.mask_min, P.mask_max, P.mask_res); }
     flags[c] = select(0u, 1u, keep);
 }
 

@@ -5,11 +5,11 @@ use std::path::Path;
 use ndvg_core::data::{load_dnerf, LoadOptions};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::train::fine_prep::prepare_fine;
-use ndvg_core::train::{CoarseStage, TrainConfig};
+use ndvg_core::train::{CoarseStage, Stage, TrainConfig};
 use ndvg_tests::ctx;
 
 #[test]
-fn coarse_stage_lowers_the_loss_on_a_real_scene() {
+fn coarse_then_fine_lowers_the_loss_on_a_real_scene() {
     let ctx = ctx();
     let scene = load_dnerf(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/lego"), &LoadOptions { downscale: 16 }).expect("lego");
     let mut cfg = TrainConfig::tiny().coarse;
@@ -52,4 +52,27 @@ fn coarse_stage_lowers_the_loss_on_a_real_scene() {
     for m in [&prep.deform_mask, &prep.canonical_mask] {
         assert!(m.fraction() > 0.0 && m.fraction() < 0.9, "mask occupancy {}", m.fraction());
     }
+
+    // The fine stage, CI-sized, with two progressive-scaling steps.
+    let mut fcfg = TrainConfig::tiny().fine;
+    fcfg.iters = std::env::var("NDVG_TEST_FINE_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(60);
+    fcfg.rays = 256;
+    fcfg.deform_voxels = 24 * 24 * 24;
+    fcfg.radiance_voxels = 20 * 20 * 20;
+    fcfg.scaling_steps = vec![10, 20];
+    let mut fine_stage = Stage::new_fine(&stage, &prep, &fcfg, 2).expect("fine stage");
+    let start = std::time::Instant::now();
+    let mut fine_hist = Vec::new();
+    for _ in 0..fcfg.iters {
+        let s = fine_stage.step(true).expect("step").expect("stats");
+        if s.step % 10 == 0 || s.step <= 2 {
+            println!("fine {:4}  photo {:.5}  psnr {:6.2}  samples {}  kept {:.1}%  {:.1}s", s.step, s.photo, s.psnr, s.samples, 100.0 * s.kept_fraction, start.elapsed().as_secs_f64());
+        }
+        fine_hist.push(s.photo);
+    }
+    let fine_first: f64 = fine_hist[..5].iter().sum::<f64>() / 5.0;
+    let fine_last: f64 = fine_hist[fine_hist.len() - 5..].iter().sum::<f64>() / 5.0;
+    println!("fine stage: photometric loss {fine_first:.5} -> {fine_last:.5} ({:.2} dB)", -10.0 * fine_last.log10());
+    // Measured: 0.062 -> ~0.016 over 60 steps (the radiance grids start empty).
+    assert!(fine_last < 0.6 * fine_first, "fine-stage loss {fine_first:.5} -> {fine_last:.5}");
 }

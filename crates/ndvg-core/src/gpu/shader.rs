@@ -7,6 +7,7 @@ use crate::error::{NdvgError, Result};
 /// Every shader file, embedded at build time so the binary runs from anywhere.
 const SOURCES: &[(&str, &str)] = &[
     ("common", include_str!("../../../../shaders/common.wgsl")),
+    ("occupancy", include_str!("../../../../shaders/occupancy.wgsl")),
     ("grid_sample", include_str!("../../../../shaders/grid_sample.wgsl")),
     ("grid_ops", include_str!("../../../../shaders/grid_ops.wgsl")),
     ("total_variation", include_str!("../../../../shaders/total_variation.wgsl")),

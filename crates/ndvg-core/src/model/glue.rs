@@ -24,6 +24,18 @@ pub struct Glue {
     count_canonical: Arc<ComputeKernel>,
     deform_reg: Arc<ComputeKernel>,
     view_dirs: Arc<ComputeKernel>,
+    mask_canonical: Arc<ComputeKernel>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MaskParams {
+    lo: [f32; 3],
+    n: u32,
+    hi: [f32; 3],
+    _pad0: u32,
+    res: [u32; 3],
+    _pad1: u32,
 }
 
 #[repr(C)]
@@ -52,6 +64,7 @@ impl Glue {
             count_canonical: k("count_canonical")?,
             deform_reg: k("deform_reg_backward")?,
             view_dirs: k("view_dirs")?,
+            mask_canonical: k("mask_canonical")?,
         })
     }
 
@@ -122,5 +135,13 @@ impl Glue {
     pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
         let b = u(ctx, n, 0, 0.0);
         self.view_dirs.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (21, rays.binding()), (22, view_dir.binding())], groups_1d(n as u64, 64))
+    }
+
+    /// Sets the density column of `comp` to "empty" where the warped point lies in an empty
+    /// voxel of `mask`.
+    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, mask: &crate::kernels::OccupancyMask, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let p = MaskParams { lo: mask.bounds.min.to_array(), n, hi: mask.bounds.max.to_array(), _pad0: 0, res: mask.res, _pad1: 0 };
+        let b = crate::gpu_uniform(ctx, &p);
+        self.mask_canonical.dispatch(ctx, enc, &[(23, b.as_entire_binding()), (24, mask.data.binding()), (25, warped.binding()), (7, comp.binding())], groups_1d(n as u64, 64))
     }
 }

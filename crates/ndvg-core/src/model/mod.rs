@@ -47,6 +47,8 @@ pub struct CoarseModel {
     pub deform_mlp: GpuTensor,
     pub density: DenseGrid,
     pub canonical: Canonical,
+    /// Fine stage: warped samples in empty voxels of this mask get alpha 0.
+    pub canonical_mask: Option<crate::kernels::OccupancyMask>,
     pub grad_deform_grid: DenseGrid,
     pub grad_deform_mlp: GpuTensor,
     pub grad_density: DenseGrid,
@@ -171,6 +173,9 @@ impl CoarseKernels {
         if n > 0 {
             self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
+            if let Some(mask) = &m.canonical_mask {
+                self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp)?;
+            }
             let warped = MatrixView::dense(&b.warped, 3);
             let raw_rgb = MatrixView::columns(&b.comp, SAMPLE_IN, 2);
             match &m.canonical {
@@ -281,6 +286,7 @@ impl CoarseModel {
             deform_mlp: mlp,
             density: de,
             canonical,
+            canonical_mask: None,
         })
     }
 

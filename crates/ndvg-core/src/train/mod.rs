@@ -1,13 +1,13 @@
 //! Training: the configuration (presets and files share one serde structure), the
 //! optimiser, and the stages of the schedule (ALGORITHM.md section 3).
 
-pub mod coarse;
 pub mod config;
 pub mod fine_prep;
 pub mod optim;
 mod rng;
+pub mod stage;
 
-pub use coarse::{CoarseStage, StepStats};
+pub use stage::{CoarseStage, Stage, StepStats};
 pub use config::{StageConfig, TrainConfig};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;

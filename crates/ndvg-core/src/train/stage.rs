@@ -1,0 +1,317 @@
+//! The two stages of the schedule. Coarse: the deformation module with a density grid and a
+//! 3-channel colour grid over the camera-frustum box, trained with progressive image
+//! sampling. Fine: over the tight box from the coarse model, with the mask caches filtering
+//! samples, a 12-channel feature grid and the colour MLP, the deformation module carried
+//! over from the coarse stage, and progressive scaling of the radiance grids.
+
+use crate::data::{Aabb, Scene};
+use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
+use crate::model::{Canonical, FEATURE_CHANNELS};
+use crate::train::fine_prep::{FinePrep, OccupancyGrid};
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::kernels::mlp::MlpShape;
+use crate::kernels::rays::upload_cameras;
+use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use crate::model::{CoarseKernels, CoarseModel, LossWeights, StepBuffers};
+use crate::reference::render::alpha_shift;
+use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
+use crate::Result;
+
+/// What one logged step measured.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct StepStats {
+    pub step: u32,
+    pub photo: f64,
+    pub bg: f64,
+    pub deform_reg: f64,
+    /// PSNR of the batch's rays against their pixels.
+    pub psnr: f64,
+    pub samples: u32,
+    pub kept_fraction: f64,
+}
+
+pub struct Stage<'a> {
+    ctx: &'a GpuContext,
+    scene: &'a Scene,
+    pub cfg: StageConfig,
+    pub model: CoarseModel,
+    pub deform_res: [u32; 3],
+    pub radiance_res: [u32; 3],
+    kernels: CoarseKernels,
+    sampler: RaySampler,
+    cameras: GpuTensor,
+    batch: SampleBatch,
+    bufs: StepBuffers,
+    optim: Optimizer,
+    rng: Pcg32,
+    sampling: SampleSettings,
+    composite: CompositeSettings,
+    weights: LossWeights,
+    ray_time: GpuTensor,
+    target: GpuTensor,
+    pub step: u32,
+    /// Fine stage: world-space samples in empty voxels of this mask are dropped.
+    deform_mask: Option<OccupancyMask>,
+    /// Radiance-grid resolutions still to come, with the step at which each starts.
+    pending_scales: Vec<(u32, [u32; 3])>,
+    /// Step of the last optimiser rebuild (the learning-rate decay restarts there).
+    lr_origin: u32,
+}
+
+/// The coarse stage's name for [`Stage`].
+pub type CoarseStage<'a> = Stage<'a>;
+
+fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
+    OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
+}
+
+fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &CoarseModel) -> Result<Optimizer> {
+    let sizes: Vec<Vec<usize>> = model.param_groups().iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
+    let mut specs = vec![
+        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: true },
+        GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false },
+        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: true },
+        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: true },
+    ];
+    if sizes.len() > 4 {
+        specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false });
+    }
+    Optimizer::new(ctx, specs, &sizes)
+}
+
+/// Values of `src` at the vertices of a grid of `res` over `bounds`, channel-major: how the
+/// fine stage inherits the coarse deformation grid over a different box.
+fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bounds: &Aabb) -> Result<Vec<f32>> {
+    let n = res.iter().map(|&r| r as usize).product::<usize>();
+    let c = src.channels as usize;
+    let mut out = vec![0.0f32; n * c];
+    let gs = GridSample::new(ctx)?;
+    let chunk = n.min(1 << 18);
+    for start in (0..n).step_by(chunk) {
+        let m = chunk.min(n - start);
+        let pts: Vec<f32> = (start..start + m)
+            .flat_map(|i| {
+                let z = i % res[2] as usize;
+                let y = (i / res[2] as usize) % res[1] as usize;
+                let x = i / (res[1] as usize * res[2] as usize);
+                let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
+                [f(x, 0), f(y, 1), f(z, 2)]
+            })
+            .collect();
+        let points = GpuTensor::from_slice(ctx, "vertices", &pts)?;
+        let values = GpuTensor::empty(ctx, "vertex values", m * c)?;
+        let mut enc = ctx.encoder("resample onto fine box");
+        gs.forward(ctx, &mut enc, src, MatrixView::dense(&points, 3), m as u32, MatrixView::dense(&values, c as u32))?;
+        ctx.submit("resample onto fine box", enc)?;
+        let v = values.read_f32(ctx)?;
+        for k in 0..m {
+            for ch in 0..c {
+                out[ch * n + start + k] = v[k * c + ch];
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// PyTorch's default Linear initialisation, U(-1/sqrt(in), 1/sqrt(in)) for weights and
+/// biases, with the last layer at zero (so training starts from dx = 0, w_occ = 0.5).
+/// With `zero_last_weights` false only the last bias is zero (the colour MLP, as in DVGO).
+pub fn init_mlp(shape: &MlpShape, rng: &mut Pcg32, zero_last_weights: bool) -> Vec<f32> {
+    let mut p = vec![0.0f32; shape.n_params()];
+    let layers = shape.layers();
+    for (l, ((nin, nout), (w, _))) in layers.iter().zip(shape.offsets()).enumerate() {
+        let last = l + 1 == layers.len();
+        if last && zero_last_weights {
+            continue;
+        }
+        let bound = 1.0 / (*nin as f32).sqrt();
+        let end = if last { w + nin * nout } else { w + nin * nout + nout };
+        for v in &mut p[w..end] {
+            *v = rng.uniform(-bound, bound);
+        }
+    }
+    p
+}
+
+impl<'a> Stage<'a> {
+    /// The coarse stage, from scratch.
+    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64) -> Result<Self> {
+        let bounds: Aabb = scene.frustum_box();
+        let (deform_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
+        let (radiance_res, _) = grid_for_budget(&bounds, cfg.radiance_voxels);
+        let mut rng = Pcg32::new(seed);
+        let mlp = init_mlp(&MlpShape::DEFORMATION, &mut rng, true);
+        let nd = deform_res.iter().map(|&r| r as usize).product::<usize>();
+        let nr = radiance_res.iter().map(|&r| r as usize).product::<usize>();
+        let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &vec![0.0; nr], &vec![0.0; 3 * nr])?;
+        let steps = steps_per_ray(deform_res, cfg.stepsize);
+        let kernels = CoarseKernels::new(ctx)?;
+        let optim = optimizer_for(ctx, cfg, &model)?;
+        let w = &cfg.weights;
+        log::info!(
+            "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray",
+            bounds.min,
+            bounds.max
+        );
+        Ok(Self {
+            ctx,
+            scene,
+            cfg: cfg.clone(),
+            deform_res,
+            radiance_res,
+            sampler: RaySampler::new(ctx)?,
+            cameras: upload_cameras(ctx, &scene.train.cameras())?,
+            batch: SampleBatch::new(ctx, cfg.rays, steps)?,
+            // Grown on demand to the batch's surviving samples.
+            bufs: kernels.buffers(ctx, cfg.rays * 16, cfg.rays)?,
+            kernels,
+            optim,
+            rng,
+            sampling: SampleSettings { bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
+            // No progressive scaling in this stage, so the voxel size ratio is 1.
+            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
+            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical },
+            ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
+            target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
+            model,
+            step: 0,
+            deform_mask: None,
+            pending_scales: Vec::new(),
+            lr_origin: 0,
+        })
+    }
+
+    /// The fine stage, initialised from a trained coarse stage and what was derived from it.
+    pub fn new_fine(coarse: &Stage<'a>, prep: &FinePrep, cfg: &StageConfig, seed: u64) -> Result<Self> {
+        let (ctx, scene) = (coarse.ctx, coarse.scene);
+        let bounds = prep.bounds;
+        let (deform_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
+        // Progressive scaling: the radiance grids start at 1/2^k of their voxels and double at
+        // each of the k scaling steps. The deformation grid keeps its size (it is inherited
+        // from the coarse stage), so the voxel-size ratio, and the interval, stay 1.
+        let k = cfg.scaling_steps.len() as u32;
+        let levels: Vec<[u32; 3]> = (0..=k).map(|i| grid_for_budget(&bounds, (cfg.radiance_voxels >> (k - i)).max(8)).0).collect();
+        let radiance_res = levels[0];
+        let mut rng = Pcg32::new(seed);
+        let deform_grid = sample_grid_at_vertices(ctx, &coarse.model.deform_grid, deform_res, &bounds)?;
+        let deform_mlp = coarse.model.deform_mlp.read_f32(ctx)?;
+        let nr = radiance_res.iter().map(|&r| r as usize).product::<usize>();
+        let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
+        let mut model = CoarseModel::fine_from_host(ctx, bounds, deform_res, radiance_res, &deform_grid, &deform_mlp, &vec![0.0; nr], &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
+        model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
+        let steps = steps_per_ray(deform_res, cfg.stepsize);
+        let kernels = CoarseKernels::new(ctx)?;
+        let optim = optimizer_for(ctx, cfg, &model)?;
+        let w = &cfg.weights;
+        log::info!("fine stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {levels:?}, {steps} samples per ray", bounds.min, bounds.max);
+        Ok(Self {
+            ctx,
+            scene,
+            cfg: cfg.clone(),
+            deform_res,
+            radiance_res,
+            sampler: RaySampler::new(ctx)?,
+            cameras: upload_cameras(ctx, &scene.train.cameras())?,
+            batch: SampleBatch::new(ctx, cfg.rays, steps)?,
+            bufs: kernels.buffers(ctx, cfg.rays * 16, cfg.rays)?,
+            kernels,
+            optim,
+            rng,
+            sampling: SampleSettings { bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
+            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
+            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical },
+            ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
+            target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
+            model,
+            step: 0,
+            deform_mask: Some(mask_on_gpu(ctx, &prep.deform_mask)?),
+            pending_scales: cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect(),
+            lr_origin: 0,
+        })
+    }
+
+    /// At a progressive-scaling step: resample the radiance grids (trilinear, corners
+    /// aligned), subtract 1 from the raw density, and rebuild the optimiser.
+    fn scale_radiance(&mut self, res: [u32; 3]) -> Result<()> {
+        let ctx = self.ctx;
+        let ops = GridOps::new(ctx)?;
+        let density = ops.resample(ctx, &self.model.density, res, "density")?;
+        let mut d = density.read(ctx)?;
+        for v in &mut d {
+            *v -= 1.0;
+        }
+        density.write(ctx, &d)?;
+        self.model.grad_density = density.zeros_like(ctx, "grad density")?;
+        self.model.density = density;
+        let canonical = match &self.model.canonical {
+            Canonical::ColorGrid { grid, .. } => {
+                let g = ops.resample(ctx, grid, res, "colour grid")?;
+                Canonical::ColorGrid { grad: g.zeros_like(ctx, "grad colour grid")?, grid: g }
+            }
+            Canonical::FeatureMlp { grid, mlp, .. } => {
+                let g = ops.resample(ctx, grid, res, "feature grid")?;
+                let mlp_host = mlp.read_f32(ctx)?;
+                Canonical::FeatureMlp {
+                    grad: g.zeros_like(ctx, "grad feature grid")?,
+                    grid: g,
+                    grad_mlp: GpuTensor::zeros(ctx, "grad colour MLP", mlp_host.len())?,
+                    mlp: GpuTensor::from_slice(ctx, "colour MLP", &mlp_host)?,
+                }
+            }
+        };
+        self.model.canonical = canonical;
+        self.radiance_res = res;
+        self.optim = optimizer_for(ctx, &self.cfg, &self.model)?;
+        self.lr_origin = self.step;
+        log::info!("step {}: radiance grids scaled to {res:?}", self.step);
+        Ok(())
+    }
+
+    /// One optimisation step; with `measure`, reads back the batch's losses.
+    pub fn step(&mut self, measure: bool) -> Result<Option<StepStats>> {
+        let ctx = self.ctx;
+        if let Some(&(at, res)) = self.pending_scales.first() {
+            if self.step >= at {
+                self.pending_scales.remove(0);
+                self.scale_radiance(res)?;
+            }
+        }
+        let split = &self.scene.train;
+        let n_images = self.cfg.images_at(self.step, split.frames.len() as u32);
+        let (w, h) = (self.scene.width, self.scene.height);
+        let mut requests = Vec::with_capacity(self.cfg.rays as usize);
+        let mut target = Vec::with_capacity(self.cfg.rays as usize * 3);
+        let mut times = Vec::with_capacity(self.cfg.rays as usize);
+        for _ in 0..self.cfg.rays {
+            let img = self.rng.below(n_images);
+            let px = self.rng.below(w * h);
+            let f = &split.frames[img as usize];
+            requests.push([img, px]);
+            target.extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
+            times.push(f.time);
+        }
+        self.sampling.jitter_seed = Some(self.rng.next_u32());
+        self.sampler.sample(ctx, &mut self.batch, &self.cameras, &requests, &self.sampling, self.deform_mask.as_ref())?;
+        let n = self.batch.n_samples;
+        if n > self.bufs.capacity().0 {
+            self.bufs = self.kernels.buffers(ctx, n + n / 4, self.cfg.rays)?;
+        }
+        self.ray_time.write(ctx, &times)?;
+        self.target.write(ctx, &target)?;
+        let mut enc = ctx.encoder("training step");
+        self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
+        self.kernels.backward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.bufs)?;
+        self.optim.step(ctx, &mut enc, &self.model.param_groups(), self.cfg.lr_scale(self.step - self.lr_origin))?;
+        ctx.submit("training step", enc)?;
+        self.step += 1;
+        if !measure {
+            return Ok(None);
+        }
+        let rays = self.cfg.rays as usize;
+        let losses = self.bufs.ray_loss.read_f32(ctx)?;
+        let photo: f64 = losses[..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
+        let bg: f64 = losses[1..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
+        let deform_reg: f64 = if n > 0 { self.bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum() } else { 0.0 };
+        Ok(Some(StepStats { step: self.step, photo, bg, deform_reg, psnr: -10.0 * photo.max(1e-12).log10(), samples: n, kept_fraction: self.batch.kept_fraction() }))
+    }
+}
