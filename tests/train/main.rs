@@ -75,4 +75,13 @@ fn coarse_then_fine_lowers_the_loss_on_a_real_scene() {
     println!("fine stage: photometric loss {fine_first:.5} -> {fine_last:.5} ({:.2} dB)", -10.0 * fine_last.log10());
     // Measured: 0.062 -> ~0.016 over 60 steps (the radiance grids start empty).
     assert!(fine_last < 0.6 * fine_first, "fine-stage loss {fine_first:.5} -> {fine_last:.5}");
+
+    // Held-out views (the first four of lego's val split, whose poses match training).
+    let mut val = scene.val.clone();
+    val.frames.truncate(4);
+    let m = fine_stage.evaluate(&val).expect("evaluate");
+    println!("val views: PSNR {:.2} dB, SSIM {:.3} ({:?}), {:.2} s per view", m.mean_psnr, m.mean_ssim, m.psnr, m.seconds_per_view);
+    assert!(m.psnr.iter().chain(&m.ssim).all(|v| v.is_finite()));
+    // Measured 16.1 dB after this shortened schedule.
+    assert!(m.mean_psnr > 14.0, "val PSNR {:.2} dB", m.mean_psnr);
 }

@@ -315,3 +315,79 @@ impl<'a> Stage<'a> {
         Ok(Some(StepStats { step: self.step, photo, bg, deform_reg, psnr: -10.0 * photo.max(1e-12).log10(), samples: n, kept_fraction: self.batch.kept_fraction() }))
     }
 }
+
+/// One rendered view: RGB (row-major, interleaved), depth and accumulated opacity.
+#[derive(Clone, Debug)]
+pub struct RenderedView {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<f32>,
+    pub depth: Vec<f32>,
+    pub opacity: Vec<f32>,
+}
+
+/// Per-view and mean quality of a rendered split.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SplitMetrics {
+    pub psnr: Vec<f64>,
+    pub ssim: Vec<f64>,
+    pub mean_psnr: f64,
+    pub mean_ssim: f64,
+    pub seconds_per_view: f64,
+}
+
+impl Stage<'_> {
+    /// Renders `camera` at `time` with the current model (no jitter), in batches of the
+    /// stage's ray count.
+    pub fn render(&mut self, camera: &crate::data::Camera, time: f32) -> Result<RenderedView> {
+        let ctx = self.ctx;
+        let cams = upload_cameras(ctx, std::slice::from_ref(camera))?;
+        let n_px = camera.width * camera.height;
+        let mut view = RenderedView { width: camera.width, height: camera.height, rgb: Vec::with_capacity(n_px as usize * 3), depth: Vec::new(), opacity: Vec::new() };
+        let mut settings = self.sampling;
+        settings.jitter_seed = None;
+        let batch_rays = self.cfg.rays;
+        for start in (0..n_px).step_by(batch_rays as usize) {
+            let rays = batch_rays.min(n_px - start);
+            let requests: Vec<[u32; 2]> = (start..start + rays).map(|p| [0, p]).collect();
+            self.sampler.sample(ctx, &mut self.batch, &cams, &requests, &settings, self.deform_mask.as_ref())?;
+            let n = self.batch.n_samples;
+            if n > self.bufs.capacity().0 {
+                self.bufs = self.kernels.buffers(ctx, n + n / 4, self.cfg.rays)?;
+            }
+            self.ray_time.write(ctx, &vec![time; rays as usize])?;
+            let mut enc = ctx.encoder("render");
+            // The losses against whatever target is loaded are computed and ignored.
+            self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
+            ctx.submit("render", enc)?;
+            let out = self.bufs.ray_out.read_f32(ctx)?;
+            for r in 0..rays as usize {
+                view.rgb.extend_from_slice(&out[6 * r..6 * r + 3]);
+                view.depth.push(out[6 * r + 3]);
+                view.opacity.push(1.0 - out[6 * r + 4]);
+            }
+        }
+        Ok(view)
+    }
+
+    /// Renders every frame of a split and scores it against the images (PSNR over the whole
+    /// image, SSIM with the 11-tap Gaussian window).
+    pub fn evaluate(&mut self, split: &crate::data::Split) -> Result<SplitMetrics> {
+        let start = std::time::Instant::now();
+        let (mut psnr, mut ssim) = (Vec::new(), Vec::new());
+        for f in &split.frames {
+            let v = self.render(&f.camera, f.time)?;
+            psnr.push(crate::metrics::psnr(&v.rgb, &f.rgb));
+            ssim.push(if v.width >= 11 && v.height >= 11 { crate::metrics::ssim(&v.rgb, &f.rgb, v.width as usize, v.height as usize) } else { f64::NAN });
+        }
+        let n = psnr.len().max(1) as f64;
+        Ok(SplitMetrics {
+            mean_psnr: psnr.iter().sum::<f64>() / n,
+            mean_ssim: ssim.iter().sum::<f64>() / n,
+            seconds_per_view: start.elapsed().as_secs_f64() / n,
+            psnr,
+            ssim,
+        })
+    }
+}
+
