@@ -2,6 +2,7 @@
 
 mod bench;
 mod inspect;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -15,6 +16,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train NDVG on a scene: coarse stage, fine stage, then evaluation on a split.
+    Train(train::TrainArgs),
     /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
     Inspect(inspect::InspectArgs),
     /// Measure the GPU kernels at NDVG's real sizes.
@@ -43,6 +46,7 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Train(args) => train::run(&args),
         Command::Inspect(args) => inspect::run(&args),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args),
     }

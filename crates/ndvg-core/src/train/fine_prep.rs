@@ -88,16 +88,16 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
             fine.grow(vertex(&bounds, deform_res, i).into());
         }
     }
-    let fine = if fine.min.x.is_finite() {
-        fine.scaled(1.05)
-    } else {
-        log::warn!("the coarse model is empty everywhere (alpha <= {thres}); the fine stage keeps the coarse box");
-        bounds
-    };
+    if !fine.min.x.is_finite() {
+        // Nothing is occupied yet (a very short coarse stage): filter nothing rather than everything.
+        log::warn!("the coarse model is empty everywhere (alpha <= {thres}); the fine stage keeps the coarse box and no masks");
+        let full = |res: [u32; 3]| OccupancyGrid { res, bounds, occupied: vec![true; res.iter().map(|&r| r as usize).product()] };
+        return Ok(FinePrep { bounds, deform_mask: full(deform_res), canonical_mask: full(model.density.res) });
+    }
     let density = model.density.read(ctx)?;
     let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
     Ok(FinePrep {
-        bounds: fine,
+        bounds: fine.scaled(1.05),
         deform_mask: mask(deform_res, bounds, &max_alpha, thres),
         canonical_mask: mask(model.density.res, bounds, &canonical_alpha, thres),
     })

@@ -391,3 +391,37 @@ impl Stage<'_> {
     }
 }
 
+
+impl Stage<'_> {
+    /// The model's tensors and what is needed to render it again: grids as [C, X, Y, Z],
+    /// MLPs flat, the mask caches as 0/1 grids; stage, step, box and shapes as metadata.
+    pub fn checkpoint(&self, stage_name: &str, config_json: &str) -> Result<crate::checkpoint::Checkpoint> {
+        let ctx = self.ctx;
+        let mut c = crate::checkpoint::Checkpoint::default();
+        let shape = |g: &DenseGrid| vec![g.channels as usize, g.res[0] as usize, g.res[1] as usize, g.res[2] as usize];
+        let m = &self.model;
+        c.push("deform_grid", shape(&m.deform_grid), m.deform_grid.read(ctx)?);
+        c.push("deform_mlp", vec![m.deform_mlp.len], m.deform_mlp.read_f32(ctx)?);
+        c.push("density", shape(&m.density), m.density.read(ctx)?);
+        match &m.canonical {
+            Canonical::ColorGrid { grid, .. } => c.push("color_grid", shape(grid), grid.read(ctx)?),
+            Canonical::FeatureMlp { grid, mlp, .. } => {
+                c.push("feature_grid", shape(grid), grid.read(ctx)?);
+                c.push("color_mlp", vec![mlp.len], mlp.read_f32(ctx)?);
+            }
+        }
+        for (name, mask) in [("deform_mask", &self.deform_mask), ("canonical_mask", &m.canonical_mask)] {
+            if let Some(mask) = mask {
+                let v: Vec<f32> = mask.data.read_u32(ctx)?.iter().map(|&o| o as f32).collect();
+                c.push(name, mask.res.iter().map(|&r| r as usize).collect(), v);
+                c.meta.insert(format!("{name}_box"), serde_json::to_string(&[mask.bounds.min.to_array(), mask.bounds.max.to_array()]).unwrap_or_default());
+            }
+        }
+        c.meta.insert("stage".into(), stage_name.into());
+        c.meta.insert("iteration".into(), self.step.to_string());
+        c.meta.insert("scene".into(), self.scene.name.clone());
+        c.meta.insert("box".into(), serde_json::to_string(&[m.bounds.min.to_array(), m.bounds.max.to_array()]).unwrap_or_default());
+        c.meta.insert("config".into(), config_json.into());
+        Ok(c)
+    }
+}
