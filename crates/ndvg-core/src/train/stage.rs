@@ -146,13 +146,31 @@ impl<'a> Stage<'a> {
         let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &vec![0.0; nr], &vec![0.0; 3 * nr])?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = CoarseKernels::new(ctx)?;
-        let optim = optimizer_for(ctx, cfg, &model)?;
-        let w = &cfg.weights;
         log::info!(
             "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray",
             bounds.min,
             bounds.max
         );
+        Self::assemble(ctx, scene, cfg, model, kernels, rng, deform_res, radiance_res, deform_voxel, None, Vec::new())
+    }
+
+    /// The parts both stages build the same way around their model.
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        ctx: &'a GpuContext,
+        scene: &'a Scene,
+        cfg: &StageConfig,
+        model: CoarseModel,
+        kernels: CoarseKernels,
+        rng: Pcg32,
+        deform_res: [u32; 3],
+        radiance_res: [u32; 3],
+        deform_voxel: f32,
+        deform_mask: Option<OccupancyMask>,
+        pending_scales: Vec<(u32, [u32; 3])>,
+    ) -> Result<Self> {
+        let steps = steps_per_ray(deform_res, cfg.stepsize);
+        let w = &cfg.weights;
         Ok(Self {
             ctx,
             scene,
@@ -164,19 +182,20 @@ impl<'a> Stage<'a> {
             batch: SampleBatch::new(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
             bufs: kernels.buffers(ctx, cfg.rays * 16, cfg.rays)?,
+            optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
-            optim,
             rng,
-            sampling: SampleSettings { bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
-            // No progressive scaling in this stage, so the voxel size ratio is 1.
+            sampling: SampleSettings { bounds: model.bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
+            // The interval uses the deformation grid's voxel-size ratio, which stays 1 (that
+            // grid is never rescaled).
             composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
             weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
             model,
             step: 0,
-            deform_mask: None,
-            pending_scales: Vec::new(),
+            deform_mask,
+            pending_scales,
             lr_origin: 0,
         })
     }
@@ -200,34 +219,10 @@ impl<'a> Stage<'a> {
         let mut model = CoarseModel::fine_from_host(ctx, bounds, deform_res, radiance_res, &deform_grid, &deform_mlp, &vec![0.0; nr], &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
         let steps = steps_per_ray(deform_res, cfg.stepsize);
-        let kernels = CoarseKernels::new(ctx)?;
-        let optim = optimizer_for(ctx, cfg, &model)?;
-        let w = &cfg.weights;
         log::info!("fine stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {levels:?}, {steps} samples per ray", bounds.min, bounds.max);
-        Ok(Self {
-            ctx,
-            scene,
-            cfg: cfg.clone(),
-            deform_res,
-            radiance_res,
-            sampler: RaySampler::new(ctx)?,
-            cameras: upload_cameras(ctx, &scene.train.cameras())?,
-            batch: SampleBatch::new(ctx, cfg.rays, steps)?,
-            bufs: kernels.buffers(ctx, cfg.rays * 16, cfg.rays)?,
-            kernels,
-            optim,
-            rng,
-            sampling: SampleSettings { bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
-            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
-            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical },
-            ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
-            target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
-            model,
-            step: 0,
-            deform_mask: Some(mask_on_gpu(ctx, &prep.deform_mask)?),
-            pending_scales: cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect(),
-            lr_origin: 0,
-        })
+        let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
+        let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
+        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, deform_res, radiance_res, deform_voxel, deform_mask, pending)
     }
 
     /// At a progressive-scaling step: resample the radiance grids (trilinear, corners
