@@ -40,6 +40,10 @@ pub struct TrainArgs {
     /// Split rendered and scored after training (test, val, train), or `none`.
     #[arg(long, default_value = "test")]
     eval_split: String,
+    /// Time every kernel of one iteration per stage with GPU timestamps (at iteration 10 or
+    /// the last) and write the breakdown to OUT/profile.json.
+    #[arg(long)]
+    profile: bool,
 }
 
 fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
@@ -110,11 +114,45 @@ impl Progress {
     }
 }
 
-fn run_stage(stage: &mut Stage, name: &str, cfg: &StageConfig, log_every: u32, progress: &mut Progress) -> Result<()> {
+/// GPU time per kernel over one profiled iteration, largest first.
+fn kernel_breakdown(timings: &[ndvg_core::gpu::KernelTiming]) -> Vec<(String, f64, u32)> {
+    let mut by: std::collections::BTreeMap<String, (f64, u32)> = Default::default();
+    for t in timings {
+        // Group instantiations of one kernel (their constants follow in brackets).
+        let name = t.kernel.split('[').next().unwrap_or(&t.kernel).to_string();
+        let e = by.entry(name).or_default();
+        e.0 += t.nanos * 1e-6;
+        e.1 += 1;
+    }
+    let mut v: Vec<(String, f64, u32)> = by.into_iter().map(|(k, (ms, n))| (k, ms, n)).collect();
+    v.sort_by(|a, b| b.1.total_cmp(&a.1));
+    v
+}
+
+fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig, log_every: u32, progress: &mut Progress, profile: &mut Option<Vec<serde_json::Value>>) -> Result<()> {
     let started = Instant::now();
+    let profile_at = cfg.iters.min(10);
     for it in 1..=cfg.iters {
         let measure = it % log_every.max(1) == 0 || it == cfg.iters;
-        if let Some(s) = stage.step(measure)? {
+        let profiling = profile.is_some() && it == profile_at;
+        if profiling {
+            ctx.begin_profiling(2048);
+        }
+        let stats = stage.step(measure)?;
+        if profiling {
+            ctx.wait()?;
+            let rows = kernel_breakdown(&ctx.end_profiling()?);
+            let total: f64 = rows.iter().map(|r| r.1).sum();
+            eprintln!("{name} iteration {it}: {total:.1} ms of GPU time");
+            for (k, ms, n) in &rows {
+                eprintln!("  {k:<32} {ms:9.2} ms {:5.1}%  ({n} dispatches)", 100.0 * ms / total.max(1e-12));
+            }
+            if let Some(p) = profile.as_mut() {
+                p.push(serde_json::json!({"stage": name, "iteration": it, "adapter": ctx.adapter_name(), "total_ms": total,
+                    "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
+            }
+        }
+        if let Some(s) = stats {
             if !s.photo.is_finite() {
                 bail!("{name} stage diverged at iteration {it}: loss {}", s.photo);
             }
@@ -173,8 +211,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let mut progress = Progress { log, started: Instant::now(), tty: std::io::stderr().is_terminal() };
     eprintln!("training '{}' ({}x{}, {} images) with the {} schedule on {}", scene.name, scene.width, scene.height, scene.train.frames.len(), cfg.preset, ctx.adapter_name());
 
+    let mut profile = args.profile.then(Vec::new);
     let mut coarse = Stage::new(&ctx, &scene, &cfg.coarse, cfg.seed)?;
-    run_stage(&mut coarse, "coarse", &cfg.coarse, cfg.log_every, &mut progress)?;
+    run_stage(&ctx, &mut coarse, "coarse", &cfg.coarse, cfg.log_every, &mut progress, &mut profile)?;
     coarse.checkpoint("coarse", &config_json)?.save(&args.out.join("coarse.safetensors"))?;
 
     let t0 = Instant::now();
@@ -187,7 +226,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     );
     let mut fine = Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?;
     drop(coarse);
-    run_stage(&mut fine, "fine", &cfg.fine, cfg.log_every, &mut progress)?;
+    run_stage(&ctx, &mut fine, "fine", &cfg.fine, cfg.log_every, &mut progress, &mut profile)?;
+    if let Some(p) = &profile {
+        let path = args.out.join("profile.json");
+        std::fs::write(&path, serde_json::to_string_pretty(p)?).with_context(|| format!("writing {}", path.display()))?;
+    }
     fine.checkpoint("fine", &config_json)?.save(&args.out.join("fine.safetensors"))?;
     eprintln!("trained in {:.1}s; checkpoints in {}", progress.started.elapsed().as_secs_f64(), args.out.display());
     if let Some(kind) = eval_split {
