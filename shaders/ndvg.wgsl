@@ -186,3 +186,86 @@ fn mask_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let p = vec3<f32>(warped_in[3u * s], warped_in[3u * s + 1u], warped_in[3u * s + 2u]);
     if !occupancy_at(p, M.lo, M.hi, M.res) { comp[6u * s] = -1e30; }
 }
+
+// Colour only where it matters (fast_color_thres): the fine stage evaluates the colour
+// branch on the samples whose weight w exceeds a threshold, packed by stream compaction.
+// A dropped sample keeps its alpha (it still attenuates later samples) but contributes no
+// colour, exactly as if its colour were 0. These kernels flag, gather and scatter rows
+// between the full sample list and the packed one.
+struct RowParams {
+    n: u32,        // rows processed (all samples for flags/ptc, packed rows otherwise)
+    width: u32,    // floats per row for gather / scatter
+    value: f32,    // threshold (flags, ptc) or loss weight (ptc)
+    scale: f32,    // ptc: weight / rays
+}
+@group(0) @binding(26) var<uniform> Q: RowParams;
+@group(0) @binding(27) var<storage, read> sample_w: array<f32>;        // compositor's [n][3] (alpha, T, w)
+@group(0) @binding(28) var<storage, read_write> flags: array<u32>;
+@group(0) @binding(29) var<storage, read> rows_idx: array<u32>;
+@group(0) @binding(30) var<storage, read> rows_src: array<f32>;
+@group(0) @binding(31) var<storage, read_write> rows_dst: array<f32>;
+
+@compute @workgroup_size(WG)
+fn color_keep_flags(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= Q.n { return; }
+    flags[s] = select(0u, 1u, sample_w[3u * s + 2u] > Q.value);
+}
+
+// dst[j] = src[idx[j]] for packed rows j.
+@compute @workgroup_size(WG)
+fn gather_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = linear_index(gid, nwg, WG);
+    if j >= Q.n { return; }
+    let i = rows_idx[j];
+    for (var c = 0u; c < Q.width; c++) { rows_dst[Q.width * j + c] = rows_src[Q.width * i + c]; }
+}
+
+// dst[idx[j]] += src[j] (indices are distinct, so no atomics are needed).
+@compute @workgroup_size(WG)
+fn scatter_add_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = linear_index(gid, nwg, WG);
+    if j >= Q.n { return; }
+    let i = rows_idx[j];
+    for (var c = 0u; c < Q.width; c++) { rows_dst[Q.width * i + c] += rows_src[Q.width * j + c]; }
+}
+
+// The compositor's colour columns: 0 for every sample, then sigmoid(raw) of the packed rows.
+@compute @workgroup_size(WG)
+fn clear_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= Q.n { return; }
+    for (var c = 2u; c < 5u; c++) { comp[6u * s + c] = 0.0; }
+}
+
+@compute @workgroup_size(WG)
+fn scatter_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = linear_index(gid, nwg, WG);
+    if j >= Q.n { return; }
+    let i = rows_idx[j];
+    for (var c = 0u; c < 3u; c++) { comp[6u * i + 2u + c] = sigmoid(rows_src[3u * j + c]); }
+}
+
+// Point-colour loss: ptc = sum over rays and kept samples of stopgrad(w_i) ||c_i - C_gt||^2,
+// divided by the rays and weighted. Adds its gradient to the colour columns of comp_grad
+// and writes each sample's share to rows_dst (the per-sample ptc loss).
+@group(0) @binding(32) var<storage, read_write> comp_grad_rw: array<f32>;
+
+@compute @workgroup_size(WG)
+fn ptc_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= Q.n { return; }
+    let w = sample_w[3u * s + 2u];
+    if !(w > Q.value) {
+        rows_dst[s] = 0.0;
+        return;
+    }
+    let r = sample_ray[s];
+    var loss = 0.0;
+    for (var c = 0u; c < 3u; c++) {
+        let d = comp[6u * s + 2u + c] - target_rgb[3u * r + c];
+        loss += d * d;
+        comp_grad_rw[5u * s + 2u + c] += 2.0 * Q.scale * w * d;
+    }
+    rows_dst[s] = Q.scale * w * loss;
+}

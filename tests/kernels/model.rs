@@ -6,7 +6,7 @@ use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use ndvg_core::model::{Canonical, CoarseKernels, CoarseModel, LossWeights};
 use ndvg_core::reference::grid::GridShape;
-use ndvg_core::reference::model::{coarse_loss, CoarseBatch, CoarseParams, Weights};
+use ndvg_core::reference::model::{coarse_loss, sample_weights, CoarseBatch, CoarseParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
@@ -74,13 +74,18 @@ fn check_chain(fine: bool) {
     let target = noise(&mut r, n_rays as usize * 3, 0.0, 1.0);
     let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
-    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 0.0, canonical: 2.0 };
+    // A colour threshold that drops a good share of the fine model's samples.
+    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 0.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
     let k = CoarseKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     run(ctx, "coarse step", |e| {
         k.forward(ctx, e, &model, &s, &w, &batch, &rt, &tg, &bufs)?;
-        k.backward(ctx, e, &model, &s, &w, &batch, &bufs)
+        k.backward(ctx, e, &model, &s, &w, &batch, &tg, &bufs)
     });
+    let n_coloured = bufs.color_rows();
+    if fine {
+        assert!(n_coloured > 20 && n_coloured < batch.n_samples * 9 / 10, "the colour threshold should drop some samples: {n_coloured} of {} coloured", batch.n_samples);
+    }
 
     // The same batch on the host.
     let n = batch.n_samples as usize;
@@ -108,10 +113,16 @@ fn check_chain(fine: bool) {
         color: f64s(&color),
         color_mlp: fine.then(|| f64s(&color_mlp)),
     };
-    let hw = Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64 };
-    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, &hw);
+    let hw = Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64, ptc: w.ptc as f64, color_thres: w.color_thres as f64 };
+    let frozen = sample_weights(&params, &hb, &s, &hw);
+    let thres = if fine { hw.color_thres } else { 0.0 };
+    // f32 and f64 weights may fall on either side of the threshold for a sample or two.
+    let host_coloured = frozen.iter().filter(|&&v| v > thres).count() as i64;
+    assert!((host_coloured - n_coloured as i64).abs() <= 2, "coloured samples: GPU {n_coloured}, host {host_coloured}");
+    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, &hw, Some(&frozen));
     let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.reg_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
+        + read(ctx, &bufs.ptc_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + k_tv(ctx, &model, w.deform_tv);
     let want_loss = loss(&params);
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");

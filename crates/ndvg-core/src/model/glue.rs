@@ -25,6 +25,25 @@ pub struct Glue {
     deform_reg: Arc<ComputeKernel>,
     view_dirs: Arc<ComputeKernel>,
     mask_canonical: Arc<ComputeKernel>,
+    color_keep_flags: Arc<ComputeKernel>,
+    gather_rows: Arc<ComputeKernel>,
+    scatter_add_rows: Arc<ComputeKernel>,
+    clear_color: Arc<ComputeKernel>,
+    scatter_color: Arc<ComputeKernel>,
+    ptc_backward: Arc<ComputeKernel>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RowParams {
+    n: u32,
+    width: u32,
+    value: f32,
+    scale: f32,
+}
+
+fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> wgpu::Buffer {
+    crate::gpu_uniform(ctx, &RowParams { n, width, value, scale })
 }
 
 #[repr(C)]
@@ -65,6 +84,12 @@ impl Glue {
             deform_reg: k("deform_reg_backward")?,
             view_dirs: k("view_dirs")?,
             mask_canonical: k("mask_canonical")?,
+            color_keep_flags: k("color_keep_flags")?,
+            gather_rows: k("gather_rows")?,
+            scatter_add_rows: k("scatter_add_rows")?,
+            clear_color: k("clear_color")?,
+            scatter_color: k("scatter_color")?,
+            ptc_backward: k("ptc_backward")?,
         })
     }
 
@@ -143,5 +168,51 @@ impl Glue {
         let p = MaskParams { lo: mask.bounds.min.to_array(), n, hi: mask.bounds.max.to_array(), _pad0: 0, res: mask.res, _pad1: 0 };
         let b = crate::gpu_uniform(ctx, &p);
         self.mask_canonical.dispatch(ctx, enc, &[(23, b.as_entire_binding()), (24, mask.data.binding()), (25, warped.binding()), (7, comp.binding())], groups_1d(n as u64, 64))
+    }
+
+    /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
+    pub fn color_keep_flags(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, n, 0, threshold, 0.0);
+        self.color_keep_flags.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (27, sample_out.binding()), (28, flags.binding())], groups_1d(n as u64, 64))
+    }
+
+    /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gather_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, m, width, 0.0, 0.0);
+        self.gather_rows.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, src.binding()), (31, dst.binding())], groups_1d(m as u64, 64))
+    }
+
+    /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
+    #[allow(clippy::too_many_arguments)]
+    pub fn scatter_add_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, m, width, 0.0, 0.0);
+        self.scatter_add_rows.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, src.binding()), (31, dst.binding())], groups_1d(m as u64, 64))
+    }
+
+    /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
+    /// `m` packed rows idx[j].
+    #[allow(clippy::too_many_arguments)]
+    pub fn scatter_color(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: u32, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, n, 0, 0.0, 0.0);
+        self.clear_color.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (7, comp.binding())], groups_1d(n as u64, 64))?;
+        if m == 0 {
+            return Ok(());
+        }
+        let b = rows(ctx, m, 3, 0.0, 0.0);
+        self.scatter_color.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, raw.binding()), (7, comp.binding())], groups_1d(m as u64, 64))
+    }
+
+    /// The point-colour loss over samples with weight above `threshold`: adds its gradient
+    /// to the colour columns of `comp_grad` and writes each sample's share to `loss`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn ptc_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, n_rays: u32, weight: f32, threshold: f32, sample_ray: &GpuTensor, target: &GpuTensor, comp: &GpuTensor, sample_out: &GpuTensor, comp_grad: &GpuTensor, loss: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, n, 0, threshold, weight / n_rays.max(1) as f32);
+        self.ptc_backward.dispatch(
+            ctx,
+            enc,
+            &[(26, b.as_entire_binding()), (27, sample_out.binding()), (2, sample_ray.binding()), (7, comp.binding()), (13, target.binding()), (32, comp_grad.binding()), (31, loss.binding())],
+            groups_1d(n as u64, 64),
+        )
     }
 }

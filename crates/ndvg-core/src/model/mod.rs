@@ -6,6 +6,12 @@
 //! occlusion logit; x' = x + dx; density at x'; colour at x', from a 3-channel grid (coarse)
 //! or from the colour MLP on [k0 (12), PE_5(x') (33), PE_4(view dir) (27)] (fine);
 //! compositing; the photometric and background losses. The backward runs it in reverse.
+//!
+//! The fine stage evaluates colour only for samples whose weight exceeds
+//! `LossWeights::color_thres` (the reference's `fast_color_thres`): a first compositing
+//! pass gives the weights, stream compaction packs the kept samples, the colour branch runs
+//! on those alone, and the second pass composites with colour 0 elsewhere. That needs one
+//! read-back of the kept count per batch (to size the colour MLP's dispatch).
 
 mod glue;
 
@@ -15,7 +21,7 @@ use crate::data::Aabb;
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 use crate::kernels::mlp::MlpShape;
-use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpWorkspace, PositionalEncoding, SampleBatch, TotalVariation};
+use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpWorkspace, PositionalEncoding, SampleBatch, Scan, TotalVariation};
 use crate::Result;
 
 /// Positional-encoding frequencies (ALGORITHM.md section 2).
@@ -66,6 +72,11 @@ pub struct LossWeights {
     pub deform_norm: f32,
     /// Mean |dx| over samples at t == 0.
     pub canonical: f32,
+    /// Point-colour loss: sum over rays and kept samples of stopgrad(w) |c - C_gt|^2 / rays.
+    pub ptc: f32,
+    /// Fine stage: colour is evaluated only where the sample weight exceeds this (0 keeps
+    /// every sample of non-zero weight, which is exact).
+    pub color_thres: f32,
 }
 
 /// Per-batch intermediate buffers, sized for a batch's capacity.
@@ -95,6 +106,20 @@ pub struct StepBuffers {
     grad_color_in: GpuTensor,
     mlp_ws: MlpWorkspace,
     color_ws: MlpWorkspace,
+    /// Fine stage: the samples that get colour, packed.
+    color_flags: GpuTensor,
+    color_prefix: GpuTensor,
+    color_idx: GpuTensor,
+    color_count: GpuTensor,
+    warped_k: GpuTensor,
+    view_dir_k: GpuTensor,
+    raw_k: GpuTensor,
+    grad_raw_k: GpuTensor,
+    grad_warped_k: GpuTensor,
+    /// Rows of the last forward's packed colour batch.
+    color_rows: std::cell::Cell<u32>,
+    /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
+    pub ptc_loss: GpuTensor,
 }
 
 /// The compiled kernels the chain uses.
@@ -106,12 +131,18 @@ pub struct CoarseKernels {
     glue: Glue,
     compositor: Compositor,
     tv: TotalVariation,
+    scan: Scan,
 }
 
 impl StepBuffers {
     /// (samples, rays) these buffers hold.
     pub fn capacity(&self) -> (u32, u32) {
         (self.capacity, self.max_rays)
+    }
+
+    /// Samples that got colour in the last forward (fine stage; all samples in the coarse one).
+    pub fn color_rows(&self) -> u32 {
+        self.color_rows.get()
     }
 }
 
@@ -125,6 +156,7 @@ impl CoarseKernels {
             glue: Glue::new(ctx)?,
             compositor: Compositor::new(ctx)?,
             tv: TotalVariation::new(ctx)?,
+            scan: Scan::new(ctx)?,
         })
     }
 
@@ -159,6 +191,17 @@ impl CoarseKernels {
             grad_color_in: t("colour MLP input gradients", n * COLOR_IN as usize)?,
             mlp_ws: self.mlp.workspace(ctx)?,
             color_ws: self.color_mlp.workspace(ctx)?,
+            color_flags: t("colour flags", n)?,
+            color_prefix: t("colour flag prefix", n)?,
+            color_idx: t("coloured samples", n)?,
+            color_count: t("coloured sample count", 1)?,
+            warped_k: t("coloured warped points", n * 3)?,
+            view_dir_k: t("coloured view directions", n * 3)?,
+            raw_k: t("coloured raw colours", n * 3)?,
+            grad_raw_k: t("coloured raw colour gradients", n * 3)?,
+            grad_warped_k: t("coloured warped point gradients", n * 3)?,
+            color_rows: std::cell::Cell::new(0),
+            ptc_loss: t("point-colour losses", n)?,
         })
     }
 
@@ -176,19 +219,35 @@ impl CoarseKernels {
             if let Some(mask) = &m.canonical_mask {
                 self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp)?;
             }
-            let warped = MatrixView::dense(&b.warped, 3);
-            let raw_rgb = MatrixView::columns(&b.comp, SAMPLE_IN, 2);
             match &m.canonical {
-                Canonical::ColorGrid { grid, .. } => self.grid.forward(ctx, enc, grid, warped, n, raw_rgb)?,
+                Canonical::ColorGrid { grid, .. } => {
+                    self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+                    self.glue.color_forward(ctx, enc, n, &b.comp)?;
+                    b.color_rows.set(n);
+                }
                 Canonical::FeatureMlp { grid, mlp, .. } => {
-                    self.grid.forward(ctx, enc, grid, warped, n, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
-                    self.pe.forward(ctx, enc, n, 3, POS_FREQS, warped, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
-                    self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
-                    self.pe.forward(ctx, enc, n, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
-                    self.color_mlp.forward(ctx, enc, mlp, n, MatrixView::dense(&b.color_in, COLOR_IN), raw_rgb)?;
+                    // Weights first (they do not depend on colour), then colour where they
+                    // exceed the threshold.
+                    self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
+                    self.glue.color_keep_flags(ctx, enc, n, w.color_thres, &b.sample_out, &b.color_flags)?;
+                    self.scan.compact(ctx, enc, &b.color_flags, n, &b.color_prefix, &b.color_idx, &b.color_count)?;
+                    let recorded = std::mem::replace(enc, ctx.encoder("colour branch"));
+                    ctx.submit("sample weights", recorded)?;
+                    let k = b.color_count.read_u32(ctx)?[0];
+                    b.color_rows.set(k);
+                    if k > 0 {
+                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.warped, &b.warped_k)?;
+                        self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
+                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.view_dir, &b.view_dir_k)?;
+                        let warped_k = MatrixView::dense(&b.warped_k, 3);
+                        self.grid.forward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
+                        self.pe.forward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
+                        self.pe.forward(ctx, enc, k, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir_k, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
+                        self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_in, COLOR_IN), MatrixView::dense(&b.raw_k, 3))?;
+                    }
+                    self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
                 }
             }
-            self.glue.color_forward(ctx, enc, n, &b.comp)?;
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
         self.glue.ray_losses(ctx, enc, batch.n_rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
@@ -210,7 +269,7 @@ impl CoarseKernels {
 
     /// Records the backward chain into the model's gradient buffers (cleared first).
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
         let n = batch.n_samples;
         m.grad_deform_grid.clear(enc);
         m.grad_density.clear(enc);
@@ -226,15 +285,25 @@ impl CoarseKernels {
             self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
             enc.clear_buffer(&b.grad_warped.buffer, 0, None);
             let warped = MatrixView::dense(&b.warped, 3);
+            let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
+            if w.ptc != 0.0 {
+                self.glue.ptc_backward(ctx, enc, n, batch.n_rays, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
+            }
             self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
-            let g_raw = MatrixView::dense(&b.grad_color_raw, 3);
             match &m.canonical {
-                Canonical::ColorGrid { grid, grad } => self.grid.backward(ctx, enc, grid, warped, n, g_raw, grad, Some(&b.grad_warped))?,
+                Canonical::ColorGrid { grid, grad } => self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), grad, Some(&b.grad_warped))?,
                 Canonical::FeatureMlp { grid, grad, mlp, grad_mlp } => {
-                    let color_in = MatrixView::dense(&b.color_in, COLOR_IN);
-                    self.color_mlp.backward(ctx, enc, mlp, n, color_in, g_raw, Some(MatrixView::dense(&b.grad_color_in, COLOR_IN)), grad_mlp, &b.color_ws)?;
-                    self.grid.backward(ctx, enc, grid, warped, n, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), grad, Some(&b.grad_warped))?;
-                    self.pe.backward(ctx, enc, n, 3, POS_FREQS, warped, MatrixView::columns(&b.grad_color_in, COLOR_IN, FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped, 3), true)?;
+                    let k = b.color_rows.get();
+                    if k > 0 {
+                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
+                        let color_in = MatrixView::dense(&b.color_in, COLOR_IN);
+                        self.color_mlp.backward(ctx, enc, mlp, k, color_in, MatrixView::dense(&b.grad_raw_k, 3), Some(MatrixView::dense(&b.grad_color_in, COLOR_IN)), grad_mlp, &b.color_ws)?;
+                        enc.clear_buffer(&b.grad_warped_k.buffer, 0, None);
+                        let warped_k = MatrixView::dense(&b.warped_k, 3);
+                        self.grid.backward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), grad, Some(&b.grad_warped_k))?;
+                        self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.grad_color_in, COLOR_IN, FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
+                        self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)?;
+                    }
                 }
             }
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;

@@ -42,11 +42,29 @@ pub struct Weights {
     pub tv: f64,
     pub norm: f64,
     pub can: f64,
+    pub ptc: f64,
+    /// Fine model: colour only for samples of weight above this.
+    pub color_thres: f64,
 }
 
 /// Total loss: photometric MSE + bg * mean entropy(T_end) + tv * TV(deformation grid)
-/// + norm * mean |dx| (t != 0 samples, over all samples) + can * mean |dx| (t == 0 samples).
-pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights) -> f64 {
+/// + norm * mean |dx| (t != 0 samples, over all samples) + can * mean |dx| (t == 0 samples)
+/// + ptc * sum of w_i |c_i - C_gt|^2 / rays.
+///
+/// The point-colour loss stops the gradient through its weights w_i, and the fine model's
+/// choice of coloured samples (w_i > color_thres) is not differentiable either: both use
+/// `frozen_weights` when given (the per-sample weights at the point of linearisation, from
+/// [`sample_weights`]), so central differences of this function match the GPU gradient.
+pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> f64 {
+    evaluate(p, b, s, w, frozen_weights).0
+}
+
+/// Each sample's compositing weight w_i = alpha_i T_i under `p`.
+pub fn sample_weights(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights) -> Vec<f64> {
+    evaluate(p, b, s, w, None).1
+}
+
+fn evaluate(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> (f64, Vec<f64>) {
     let n = b.sample_ray.len();
     let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
     let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();
@@ -89,11 +107,29 @@ pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: 
             mlp_forward(&MlpShape::COLOR, mlp, &input)
         }
     };
-    let samples: Vec<Sample> = (0..n)
+    let mut samples: Vec<Sample> = (0..n)
         .map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]])
         .collect();
     let n_rays = b.ray_time.len();
-    let mut loss = 0.0;
+    let mut weights = vec![0.0; n];
+    for r in 0..n_rays {
+        let (a, e) = (b.segments[2 * r] as usize, b.segments[2 * r + 1] as usize);
+        for (k, ps) in composite(&samples[a..e], s).per_sample.iter().enumerate() {
+            weights[a + k] = ps[2];
+        }
+    }
+    let frozen = frozen_weights.unwrap_or(&weights);
+    let thres = if p.color_mlp.is_some() { w.color_thres } else { 0.0 };
+    let mut ptc = 0.0;
+    for (i, x) in samples.iter_mut().enumerate() {
+        if frozen[i] > thres {
+            let r = b.sample_ray[i] as usize;
+            ptc += frozen[i] * (0..3).map(|c| (x[2 + c] - b.target[3 * r + c]).powi(2)).sum::<f64>();
+        } else if p.color_mlp.is_some() {
+            x[2..5].fill(0.0);
+        }
+    }
+    let mut loss = w.ptc * ptc / n_rays as f64;
     for r in 0..n_rays {
         let (a, e) = (b.segments[2 * r] as usize, b.segments[2 * r + 1] as usize);
         let res = composite(&samples[a..e], s);
@@ -103,5 +139,5 @@ pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: 
         let tt = res.t_end.clamp(1e-6, 1.0 - 1e-6);
         loss += w.bg * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
     }
-    loss + reg + w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid)
+    (loss + reg + w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid), weights)
 }
