@@ -26,6 +26,8 @@ pub enum CheckpointError {
     UnsupportedVersion { path: PathBuf, found: String },
     #[error("{path}: missing {what} '{name}'")]
     Missing { path: PathBuf, what: &'static str, name: String },
+    #[error("{path}: metadata '{key}' is invalid: {message}")]
+    BadMeta { path: PathBuf, key: String, message: String },
     #[error("{path}: tensor '{name}' {message}")]
     BadTensor { path: PathBuf, name: String, message: String },
 }
@@ -87,20 +89,49 @@ impl Checkpoint {
         result.map_err(io)
     }
 
-    pub fn load(path: &Path) -> Result<Self, CheckpointError> {
-        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let corrupt = |e: safetensors::SafeTensorError| CheckpointError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
-        let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
+    /// Only the metadata of the checkpoint at `path` (reads the header, not the tensors).
+    pub fn load_meta(path: &Path) -> Result<BTreeMap<String, String>, CheckpointError> {
+        use std::io::Read;
+        let io = |e: std::io::Error| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() };
+        let corrupt = |m: String| CheckpointError::Corrupt { path: path.to_path_buf(), message: m };
+        let mut f = std::fs::File::open(path).map_err(io)?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).map_err(|e| corrupt(e.to_string()))?;
+        let n = u64::from_le_bytes(len);
+        let file_len = f.metadata().map_err(io)?.len();
+        if n > 100 << 20 || n + 8 > file_len {
+            return Err(corrupt(format!("header of {n} bytes in a file of {file_len}")));
+        }
+        let mut header = vec![0u8; n as usize];
+        f.read_exact(&mut header).map_err(|e| corrupt(e.to_string()))?;
+        let v: serde_json::Value = serde_json::from_slice(&header).map_err(|e| corrupt(e.to_string()))?;
+        let meta: BTreeMap<String, String> = v
+            .get("__metadata__")
+            .and_then(|m| m.as_object())
+            .map(|m| m.iter().filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string()))).collect())
+            .unwrap_or_default();
+        Self::check_format(path, &meta)?;
+        Ok(meta)
+    }
+
+    fn check_format(path: &Path, meta: &BTreeMap<String, String>) -> Result<(), CheckpointError> {
         let format = meta.get("format").cloned();
         if format.as_deref() != Some(FORMAT) {
             return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), found: format });
         }
         match meta.get("version") {
-            Some(v) if v == &VERSION.to_string() => {}
-            Some(v) => return Err(CheckpointError::UnsupportedVersion { path: path.to_path_buf(), found: v.clone() }),
-            None => return Err(CheckpointError::Missing { path: path.to_path_buf(), what: "metadata", name: "version".into() }),
+            Some(v) if v == &VERSION.to_string() => Ok(()),
+            Some(v) => Err(CheckpointError::UnsupportedVersion { path: path.to_path_buf(), found: v.clone() }),
+            None => Err(CheckpointError::Missing { path: path.to_path_buf(), what: "metadata", name: "version".into() }),
         }
+    }
+
+    pub fn load(path: &Path) -> Result<Self, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let corrupt = |e: safetensors::SafeTensorError| CheckpointError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
+        let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
+        Self::check_format(path, &meta)?;
         let st = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
         let mut tensors = Vec::new();
         let mut named = st.tensors();
@@ -122,6 +153,16 @@ impl Checkpoint {
             return Err(CheckpointError::BadTensor { path: self.path.clone(), name: name.into(), message: format!("has shape {:?}, expected {shape:?}", t.shape) });
         }
         Ok(t)
+    }
+
+    /// The tensor `name` with whatever shape it has.
+    pub fn tensor_any(&self, name: &str) -> Result<&NamedTensor, CheckpointError> {
+        self.tensors.iter().find(|t| t.name == name).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "tensor", name: name.into() })
+    }
+
+    /// Metadata `key` parsed as JSON into `T`.
+    pub fn meta_json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, CheckpointError> {
+        serde_json::from_str(self.get_meta(key)?).map_err(|e| CheckpointError::BadMeta { path: self.path.clone(), key: key.into(), message: e.to_string() })
     }
 
     pub fn get_meta(&self, key: &str) -> Result<&str, CheckpointError> {

@@ -30,6 +30,9 @@ pub enum NdvgError {
 
     #[error("shader '{file}': {message}")]
     Shader { file: String, message: String },
+
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
 }
 
 impl NdvgError {

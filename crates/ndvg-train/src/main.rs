@@ -1,6 +1,7 @@
 //! `ndvg-train`: the command-line front end of NDVG.
 
 mod bench;
+mod eval;
 mod inspect;
 mod train;
 
@@ -18,6 +19,10 @@ struct Cli {
 enum Command {
     /// Train NDVG on a scene: coarse stage, fine stage, then evaluation on a split.
     Train(train::TrainArgs),
+    /// Render a split from a checkpoint and score it (PSNR, SSIM) into OUT/metrics.json.
+    Eval(eval::EvalArgs),
+    /// Render a checkpoint along a camera path: RGB PNGs, depth EXRs, disparity PNGs.
+    Render(eval::RenderArgs),
     /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
     Inspect(inspect::InspectArgs),
     /// Measure the GPU kernels at NDVG's real sizes.
@@ -37,6 +42,10 @@ fn main() -> std::process::ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<train::Interrupted>().is_some() => {
+            eprintln!("{e}");
+            std::process::ExitCode::from(130)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
@@ -47,6 +56,8 @@ fn main() -> std::process::ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => train::run(&args),
+        Command::Eval(args) => eval::run_eval(&args),
+        Command::Render(args) => eval::run_render(&args),
         Command::Inspect(args) => inspect::run(&args),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args),
     }

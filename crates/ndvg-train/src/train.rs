@@ -2,10 +2,12 @@
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use ndvg_core::data::{load_dnerf, LoadOptions, Scene, SplitKind};
+use ndvg_core::checkpoint::Checkpoint;
+use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
 use ndvg_core::model::CoarseKernels;
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::train::fine_prep::prepare_fine;
@@ -37,6 +39,11 @@ pub struct TrainArgs {
     rays: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
+    /// d_norm weights: `large` lowers them tenfold so points can move further (the reference
+    /// does this for hellwarrior, jumpingjacks and trex); `auto` picks `large` for scenes of
+    /// those names when training from a preset.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "normal", "large"])]
+    motion: String,
     /// Split rendered and scored after training (test, val, train), or `none`.
     #[arg(long, default_value = "test")]
     eval_split: String,
@@ -44,6 +51,13 @@ pub struct TrainArgs {
     /// the last) and write the breakdown to OUT/profile.json.
     #[arg(long)]
     profile: bool,
+    /// Continue the run in OUT from its newest checkpoint, with its saved configuration.
+    #[arg(long)]
+    resume: bool,
+    /// Save the rolling checkpoint OUT/checkpoint.safetensors every N iterations (0 = only
+    /// at the end of each stage and on Ctrl-C).
+    #[arg(long)]
+    checkpoint_every: Option<u32>,
 }
 
 fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
@@ -70,6 +84,16 @@ fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
+    let scene_name = args.data.file_name().map(|n| n.to_string_lossy().to_lowercase()).unwrap_or_default();
+    let large = match args.motion.as_str() {
+        "large" => true,
+        "auto" => args.config.is_none() && TrainConfig::LARGE_MOTION_SCENES.contains(&scene_name.as_str()),
+        _ => false,
+    };
+    if large {
+        cfg.set_large_motion();
+        eprintln!("large-motion scene: d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
+    }
     for (name, s) in [("coarse", &cfg.coarse), ("fine", &cfg.fine)] {
         if s.rays == 0 || s.radiance_voxels < 8 || s.deform_voxels < 8 || !(s.stepsize > 0.0) {
             bail!("config: the {name} stage needs rays > 0, voxel budgets >= 8 and a positive stepsize");
@@ -82,25 +106,32 @@ fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
 struct Progress {
     log: std::fs::File,
     started: Instant,
+    /// Wall seconds of the run before this process (when resumed).
+    wall_offset: f64,
     tty: bool,
 }
 
 impl Progress {
-    fn report(&mut self, stage: &str, cfg: &StageConfig, s: &ndvg_core::train::StepStats, stage_started: Instant) -> Result<()> {
-        let wall = self.started.elapsed().as_secs_f64();
+    /// Seconds of the whole run so far, across resumes.
+    fn wall(&self) -> f64 {
+        self.wall_offset + self.started.elapsed().as_secs_f64()
+    }
+
+    fn report(&mut self, stage: &str, cfg: &StageConfig, s: &ndvg_core::train::StepStats, first_step: u32, stage_started: Instant) -> Result<()> {
+        let wall = self.wall();
         let row = serde_json::json!({
             "stage": stage, "iteration": s.step, "wall_s": wall,
-            "loss": {"photo": s.photo, "bg": s.bg, "deform_reg": s.deform_reg},
-            "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction,
+            "loss": {"photo": s.photo, "bg": s.bg, "deform_reg": s.deform_reg, "ptc": s.ptc},
+            "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction, "color_fraction": s.color_fraction,
         });
         writeln!(self.log, "{row}")?;
         let el = stage_started.elapsed().as_secs_f64();
-        let rate = s.step as f64 / el.max(1e-9);
+        let rate = (s.step - first_step) as f64 / el.max(1e-9);
         let eta = (cfg.iters - s.step) as f64 / rate.max(1e-9);
         let rays_s = rate * cfg.rays as f64;
         let line = format!(
             "{stage:>6} {:>6}/{:<6} loss {:.5} psnr {:5.2} | {:>8.0} rays/s | elapsed {:>6.0}s eta {:>6.0}s",
-            s.step, cfg.iters, s.photo + s.bg + s.deform_reg, s.psnr, rays_s, wall, eta
+            s.step, cfg.iters, s.photo + s.bg + s.deform_reg + s.ptc, s.psnr, rays_s, wall, eta
         );
         if self.tty {
             eprint!("\r{line}");
@@ -129,10 +160,98 @@ fn kernel_breakdown(timings: &[ndvg_core::gpu::KernelTiming]) -> Vec<(String, f6
     v
 }
 
-fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig, log_every: u32, progress: &mut Progress, profile: &mut Option<Vec<serde_json::Value>>) -> Result<()> {
+/// Set by Ctrl-C: the training loop saves a checkpoint and stops at the next iteration.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// The run stopped on Ctrl-C after saving its state (`main` exits with 130).
+#[derive(Debug)]
+pub struct Interrupted {
+    pub checkpoint: PathBuf,
+}
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "interrupted; the run's state is saved in {} (continue with --resume)", self.checkpoint.display())
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+fn install_interrupt_handler() {
+    // A second Ctrl-C leaves at once: checkpoints are written to a temporary file and
+    // renamed, so even that never leaves a broken one.
+    let result = ctrlc::set_handler(|| {
+        if INTERRUPTED.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nCtrl-C: saving a checkpoint after this iteration (press again to quit at once)");
+    });
+    if let Err(e) = result {
+        log::warn!("Ctrl-C will not save a checkpoint: {e}");
+    }
+}
+
+/// Where and how the run saves its state.
+struct Saver<'p> {
+    out: &'p Path,
+    config_json: String,
+    data: PathBuf,
+    every: u32,
+}
+
+impl Saver<'_> {
+    /// The rolling checkpoint: the newest state of the run, for --resume.
+    fn latest(&self) -> PathBuf {
+        self.out.join(LATEST)
+    }
+
+    fn save(&self, stage: &Stage, name: &str, path: &Path, wall_s: f64) -> Result<()> {
+        let mut c = stage.checkpoint(name, &self.config_json)?;
+        c.meta.insert("wall_s".into(), format!("{wall_s:.3}"));
+        c.meta.insert("data".into(), self.data.display().to_string());
+        c.save(path)?;
+        log::info!("saved {} ({name} stage, iteration {})", path.display(), stage.step);
+        Ok(())
+    }
+}
+
+const LATEST: &str = "checkpoint.safetensors";
+const STAGE_FILES: [(&str, &str); 2] = [("coarse", "coarse.safetensors"), ("fine", "fine.safetensors")];
+
+/// The most advanced checkpoint in `out` (fine before coarse, then the higher iteration).
+fn newest_checkpoint(out: &Path) -> Result<Option<Checkpoint>> {
+    let mut best: Option<((u32, u32), PathBuf)> = None;
+    for file in [LATEST, STAGE_FILES[0].1, STAGE_FILES[1].1] {
+        let path = out.join(file);
+        if !path.exists() {
+            continue;
+        }
+        let meta = Checkpoint::load_meta(&path)?;
+        let stage = u32::from(meta.get("stage").map(|s| s.as_str()) == Some("fine"));
+        let iteration: u32 = meta.get("iteration").and_then(|s| s.parse().ok()).with_context(|| format!("{}: metadata 'iteration' is missing or invalid", path.display()))?;
+        if best.as_ref().is_none_or(|(k, _)| (stage, iteration) > *k) {
+            best = Some(((stage, iteration), path));
+        }
+    }
+    match best {
+        Some((_, path)) => Ok(Some(Checkpoint::load(&path)?)),
+        None => Ok(None),
+    }
+}
+
+/// Runs `stage` from its current step to the end of its schedule, saving the rolling
+/// checkpoint every `saver.every` steps and on Ctrl-C.
+#[allow(clippy::too_many_arguments)]
+fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig, log_every: u32, progress: &mut Progress, profile: &mut Option<Vec<serde_json::Value>>, saver: &Saver) -> Result<()> {
     let started = Instant::now();
-    let profile_at = cfg.iters.min(10);
-    for it in 1..=cfg.iters {
+    let first = stage.step;
+    let profile_at = cfg.iters.min(first + 10);
+    while stage.step < cfg.iters {
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            saver.save(stage, name, &saver.latest(), progress.wall())?;
+            return Err(Interrupted { checkpoint: saver.latest() }.into());
+        }
+        let it = stage.step + 1;
         let measure = it % log_every.max(1) == 0 || it == cfg.iters;
         let profiling = profile.is_some() && it == profile_at;
         if profiling {
@@ -156,85 +275,91 @@ fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig,
             if !s.photo.is_finite() {
                 bail!("{name} stage diverged at iteration {it}: loss {}", s.photo);
             }
-            progress.report(name, cfg, &s, started)?;
+            progress.report(name, cfg, &s, first, started)?;
+        }
+        if saver.every > 0 && stage.step % saver.every == 0 && stage.step < cfg.iters {
+            saver.save(stage, name, &saver.latest(), progress.wall())?;
         }
     }
     Ok(())
 }
 
-fn save_png(path: &Path, w: u32, h: u32, rgb: &[f32]) -> Result<()> {
-    let bytes: Vec<u8> = rgb.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    let img = image::RgbImage::from_raw(w, h, bytes).context("image buffer size")?;
-    img.save(path).with_context(|| format!("writing {}", path.display()))
-}
-
-fn evaluate(ctx: &GpuContext, stage: &mut Stage, scene: &Scene, kind: SplitKind, out: &Path) -> Result<()> {
-    let split = scene.split(kind);
-    let dir = out.join("eval").join(kind.name());
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let started = Instant::now();
-    let mut views = Vec::new();
-    for (i, f) in split.frames.iter().enumerate() {
-        let t0 = Instant::now();
-        let v = stage.render(&f.camera, f.time)?;
-        let secs = t0.elapsed().as_secs_f64();
-        let psnr = ndvg_core::metrics::psnr(&v.rgb, &f.rgb);
-        let ssim = if v.width >= 11 && v.height >= 11 { ndvg_core::metrics::ssim(&v.rgb, &f.rgb, v.width as usize, v.height as usize) } else { f64::NAN };
-        save_png(&dir.join(format!("r_{i:03}.png")), v.width, v.height, &v.rgb)?;
-        eprintln!("eval {} {:>3}/{}: PSNR {psnr:6.2} SSIM {ssim:.4} ({secs:.1}s)", kind.name(), i + 1, split.frames.len());
-        views.push(serde_json::json!({"view": i, "image": f.image_path, "time": f.time, "psnr": psnr, "ssim": ssim, "render_s": secs}));
-    }
-    let n = views.len().max(1) as f64;
-    let mean = |k: &str| views.iter().map(|v| v[k].as_f64().unwrap_or(f64::NAN)).sum::<f64>() / n;
-    let metrics = serde_json::json!({
-        "split": kind.name(), "adapter": ctx.adapter_name(), "views": views,
-        "mean_psnr": mean("psnr"), "mean_ssim": mean("ssim"), "render_s_per_view": started.elapsed().as_secs_f64() / n,
-    });
-    let path = out.join("metrics.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&metrics)?).with_context(|| format!("writing {}", path.display()))?;
-    println!("{} split: PSNR {:.2} dB, SSIM {:.4} over {} views -> {}", kind.name(), mean("psnr"), mean("ssim"), views.len(), path.display());
-    Ok(())
-}
-
 pub fn run(args: &TrainArgs) -> Result<()> {
-    let cfg = resolve_config(args)?;
     let eval_split = match args.eval_split.as_str() {
         "none" => None,
         s => Some(s.parse::<SplitKind>().map_err(anyhow::Error::msg)?),
     };
+    let config_path = args.out.join("config.json");
+    let mut cfg = if args.resume {
+        let text = std::fs::read_to_string(&config_path).with_context(|| format!("--resume: reading {} (is {} the output folder of a run?)", config_path.display(), args.out.display()))?;
+        serde_json::from_str::<TrainConfig>(&text).with_context(|| format!("--resume: {} is not a valid training configuration", config_path.display()))?
+    } else {
+        resolve_config(args)?
+    };
+    if let Some(n) = args.checkpoint_every {
+        cfg.checkpoint_every = n;
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let config_json = serde_json::to_string_pretty(&cfg)?;
-    std::fs::write(args.out.join("config.json"), &config_json).context("writing config.json")?;
+    std::fs::write(&config_path, &config_json).with_context(|| format!("writing {}", config_path.display()))?;
+    install_interrupt_handler();
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: cfg.downscale })?;
     let ctx = GpuContext::new(Default::default())?;
-    let log = std::fs::File::create(args.out.join("log.jsonl")).context("creating log.jsonl")?;
-    let mut progress = Progress { log, started: Instant::now(), tty: std::io::stderr().is_terminal() };
+    let resume_from = if args.resume { newest_checkpoint(&args.out)? } else { None };
+    let wall_offset: f64 = resume_from.as_ref().and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
+    let log_path = args.out.join("log.jsonl");
+    let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
+    let mut progress = Progress { log, started: Instant::now(), wall_offset, tty: std::io::stderr().is_terminal() };
+    let data = args.data.canonicalize().unwrap_or_else(|_| args.data.clone());
+    let saver = Saver { out: &args.out, config_json, data, every: cfg.checkpoint_every };
     eprintln!("training '{}' ({}x{}, {} images) with the {} schedule on {}", scene.name, scene.width, scene.height, scene.train.frames.len(), cfg.preset, ctx.adapter_name());
+    match &resume_from {
+        Some(c) => eprintln!("resuming from {} ({} stage, iteration {})", c.path.display(), c.get_meta("stage")?, c.get_meta("iteration")?),
+        None if args.resume => eprintln!("nothing to resume in {}: starting from scratch", args.out.display()),
+        None => {}
+    }
 
     let mut profile = args.profile.then(Vec::new);
-    let mut coarse = Stage::new(&ctx, &scene, &cfg.coarse, cfg.seed)?;
-    run_stage(&ctx, &mut coarse, "coarse", &cfg.coarse, cfg.log_every, &mut progress, &mut profile)?;
-    coarse.checkpoint("coarse", &config_json)?.save(&args.out.join("coarse.safetensors"))?;
-
-    let t0 = Instant::now();
-    let kernels = CoarseKernels::new(&ctx)?;
-    let times = scene.train.distinct_times();
-    let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), cfg.coarse.stepsize as f64, 1e-3)?;
-    eprintln!(
-        "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({:.1}s)",
-        prep.bounds.min, prep.bounds.max, 100.0 * prep.bounds.volume() / coarse.model.bounds.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()
-    );
-    let mut fine = Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?;
-    drop(coarse);
-    run_stage(&ctx, &mut fine, "fine", &cfg.fine, cfg.log_every, &mut progress, &mut profile)?;
+    let resumed_stage = resume_from.as_ref().map(|c| c.get_meta("stage").map(str::to_string)).transpose()?;
+    let mut fine = if resumed_stage.as_deref() == Some("fine") {
+        Stage::from_checkpoint(&ctx, &scene, resume_from.as_ref().context("checkpoint")?)?
+    } else {
+        let mut coarse = match &resume_from {
+            Some(c) => Stage::from_checkpoint(&ctx, &scene, c)?,
+            None => Stage::new(&ctx, &scene, &cfg.coarse, cfg.seed)?,
+        };
+        let resumed_at = coarse.step;
+        run_stage(&ctx, &mut coarse, "coarse", &cfg.coarse, cfg.log_every, &mut progress, &mut profile, &saver)?;
+        let coarse_file = args.out.join(STAGE_FILES[0].1);
+        if coarse.step > resumed_at || !coarse_file.exists() {
+            saver.save(&coarse, "coarse", &coarse_file, progress.wall())?;
+        }
+        let t0 = Instant::now();
+        let kernels = CoarseKernels::new(&ctx)?;
+        let times = scene.train.distinct_times();
+        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), cfg.coarse.stepsize as f64, 1e-3)?;
+        eprintln!(
+            "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({:.1}s)",
+            prep.bounds.min, prep.bounds.max, 100.0 * prep.bounds.volume() / coarse.model.bounds.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()
+        );
+        Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?
+    };
+    let resumed_at = fine.step;
+    run_stage(&ctx, &mut fine, "fine", &cfg.fine, cfg.log_every, &mut progress, &mut profile, &saver)?;
     if let Some(p) = &profile {
         let path = args.out.join("profile.json");
         std::fs::write(&path, serde_json::to_string_pretty(p)?).with_context(|| format!("writing {}", path.display()))?;
     }
-    fine.checkpoint("fine", &config_json)?.save(&args.out.join("fine.safetensors"))?;
-    eprintln!("trained in {:.1}s; checkpoints in {}", progress.started.elapsed().as_secs_f64(), args.out.display());
+    let fine_file = args.out.join(STAGE_FILES[1].1);
+    if fine.step > resumed_at || !fine_file.exists() {
+        saver.save(&fine, "fine", &fine_file, progress.wall())?;
+    }
+    // The rolling checkpoint is older than the final one now.
+    let _ = std::fs::remove_file(saver.latest());
+    eprintln!("trained in {:.1}s; checkpoints in {}", progress.wall(), args.out.display());
     if let Some(kind) = eval_split {
-        evaluate(&ctx, &mut fine, &scene, kind, &args.out)?;
+        let metrics = crate::eval::evaluate(&ctx, &mut fine, &scene, kind, &args.out, Some(&INTERRUPTED))?;
+        crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
     }
     Ok(())
 }

@@ -55,6 +55,14 @@ impl Camera {
         Self { rotation, origin: Vec3::new(m[0][3], m[1][3], m[2][3]), width, height, focal }
     }
 
+    /// A camera at `eye` looking at `target`, with `up` pointing up in the image.
+    pub fn look_at(eye: Vec3, target: Vec3, up: Vec3, width: u32, height: u32, focal: f32) -> Self {
+        let back = (eye - target).normalize();
+        let right = up.cross(back).normalize();
+        let true_up = back.cross(right);
+        Self { rotation: Mat3::from_cols(right, true_up, back), origin: eye, width, height, focal }
+    }
+
     /// Ray through the centre of pixel (i, j) (column, row): origin and unnormalised
     /// direction with camera-space z = -1.
     pub fn ray(&self, i: u32, j: u32) -> (Vec3, Vec3) {

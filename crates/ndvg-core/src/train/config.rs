@@ -38,6 +38,10 @@ pub struct StageConfig {
     /// Progressive scaling steps (grids start at 1/8 of their voxels, double at each).
     pub scaling_steps: Vec<u32>,
     pub weights: LossConfig,
+    /// Fine stage: colour is evaluated only for samples of weight above this (the
+    /// reference's fast_color_thres); 0 evaluates every sample of non-zero weight.
+    #[serde(default)]
+    pub fast_color_thres: f32,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,8 +51,16 @@ pub struct TrainConfig {
     pub downscale: u32,
     pub seed: u64,
     pub log_every: u32,
+    /// The rolling checkpoint is saved every this many iterations (0 = only at the end of
+    /// each stage and on Ctrl-C).
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every: u32,
     pub coarse: StageConfig,
     pub fine: StageConfig,
+}
+
+fn default_checkpoint_every() -> u32 {
+    500
 }
 
 fn cube(n: u64) -> u64 {
@@ -67,6 +79,7 @@ impl TrainConfig {
             downscale: 2,
             seed: 0,
             log_every: 100,
+            checkpoint_every: 1000,
             coarse: StageConfig {
                 iters: 5000,
                 rays: 8192,
@@ -81,6 +94,7 @@ impl TrainConfig {
                 images_every: 30,
                 scaling_steps: Vec::new(),
                 weights: weights_coarse,
+                fast_color_thres: 0.0,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -96,6 +110,7 @@ impl TrainConfig {
                 images_every: 0,
                 scaling_steps: vec![1000, 2000, 3000],
                 weights: weights_fine,
+                fast_color_thres: 1e-4,
             },
         }
     }
@@ -105,6 +120,7 @@ impl TrainConfig {
         c.preset = "small".into();
         c.downscale = 8;
         c.log_every = 50;
+        c.checkpoint_every = 250;
         for (s, iters, rad, def, scaling) in [(&mut c.coarse, 1000, 32, 40, vec![]), (&mut c.fine, 2000, 64, 72, vec![200, 400, 600])] {
             s.iters = iters;
             s.rays = 2048;
@@ -122,6 +138,7 @@ impl TrainConfig {
         c.preset = "tiny".into();
         c.downscale = 8;
         c.log_every = 20;
+        c.checkpoint_every = 100;
         for (s, iters, rad, def, scaling) in [(&mut c.coarse, 300, 24, 30, vec![]), (&mut c.fine, 600, 48, 54, vec![60, 120, 180])] {
             s.iters = iters;
             s.rays = 512;
@@ -139,6 +156,7 @@ impl TrainConfig {
     pub fn fast() -> Self {
         let mut c = Self::paper();
         c.preset = "fast".into();
+        c.checkpoint_every = 500;
         c.coarse.iters = 2500;
         c.coarse.images_every = 15;
         c.fine.iters = 5000;
@@ -158,6 +176,18 @@ impl TrainConfig {
             "paper" => Some(Self::paper()),
             _ => None,
         }
+    }
+}
+
+impl TrainConfig {
+    /// Scenes the reference trains with lowered d_norm weights (large motion).
+    pub const LARGE_MOTION_SCENES: [&'static str; 3] = ["hellwarrior", "jumpingjacks", "trex"];
+
+    /// The reference's large-motion setting: d_norm 0.01 (coarse) and 0.001 (fine), a tenth
+    /// of the default, so the deformation can move points further.
+    pub fn set_large_motion(&mut self) {
+        self.coarse.weights.deform_norm = 0.01;
+        self.fine.weights.deform_norm = 0.001;
     }
 }
 

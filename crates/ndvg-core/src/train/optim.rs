@@ -65,4 +65,28 @@ impl Optimizer {
         }
         Ok(())
     }
+
+    /// The moments as host tensors named `adam.{group}.{tensor}.{m|v}`, for checkpoints.
+    pub fn state(&self, ctx: &GpuContext) -> Result<Vec<(String, Vec<f32>)>> {
+        let mut out = Vec::new();
+        for (g, group) in self.groups.iter().enumerate() {
+            for (k, (m, v)) in group.moments.iter().enumerate() {
+                out.push((format!("adam.{g}.{k}.m"), m.read_f32(ctx)?));
+                out.push((format!("adam.{g}.{k}.v"), v.read_f32(ctx)?));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Restores moments saved by [`Optimizer::state`]; `get` returns the tensor of a name.
+    pub fn restore(&mut self, ctx: &GpuContext, step: u32, mut get: impl FnMut(&str, usize) -> Result<Vec<f32>>) -> Result<()> {
+        for (g, group) in self.groups.iter().enumerate() {
+            for (k, (m, v)) in group.moments.iter().enumerate() {
+                m.write(ctx, &get(&format!("adam.{g}.{k}.m"), m.len)?)?;
+                v.write(ctx, &get(&format!("adam.{g}.{k}.v"), v.len)?)?;
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
 }

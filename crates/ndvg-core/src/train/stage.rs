@@ -6,7 +6,7 @@
 
 use crate::data::{Aabb, Scene};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
-use crate::model::{Canonical, FEATURE_CHANNELS};
+use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::mlp::MlpShape;
@@ -24,10 +24,13 @@ pub struct StepStats {
     pub photo: f64,
     pub bg: f64,
     pub deform_reg: f64,
+    pub ptc: f64,
     /// PSNR of the batch's rays against their pixels.
     pub psnr: f64,
     pub samples: u32,
     pub kept_fraction: f64,
+    /// Share of the batch's samples that got colour (below 1 with fast_color_thres).
+    pub color_fraction: f64,
 }
 
 pub struct Stage<'a> {
@@ -189,7 +192,7 @@ impl<'a> Stage<'a> {
             // The interval uses the deformation grid's voxel-size ratio, which stays 1 (that
             // grid is never rescaled).
             composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
-            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical },
+            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: cfg.fast_color_thres },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
             model,
@@ -223,6 +226,89 @@ impl<'a> Stage<'a> {
         let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
         Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, deform_res, radiance_res, deform_voxel, deform_mask, pending)
+    }
+
+    /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
+    /// `scene` (the same data at the same downscale): for rendering, evaluating, and
+    /// resuming training (optimiser state and generator included, so the run continues as
+    /// if it had not stopped).
+    pub fn from_checkpoint(ctx: &'a GpuContext, scene: &'a Scene, ckpt: &crate::checkpoint::Checkpoint) -> Result<Self> {
+        use crate::checkpoint::CheckpointError;
+        let path = ckpt.path.clone();
+        let bad = |key: &str, message: String| CheckpointError::BadMeta { path: path.clone(), key: key.into(), message };
+        let config: crate::train::TrainConfig = ckpt.meta_json("config")?;
+        let stage_name = ckpt.get_meta("stage")?;
+        let fine = match stage_name {
+            "coarse" => false,
+            "fine" => true,
+            other => return Err(bad("stage", format!("'{other}' is neither 'coarse' nor 'fine'")).into()),
+        };
+        let cfg = if fine { config.fine.clone() } else { config.coarse.clone() };
+        let step: u32 = ckpt.get_meta("iteration")?.parse().map_err(|e| bad("iteration", format!("{e}")))?;
+        let to_box = |v: [[f32; 3]; 2]| Aabb { min: glam::Vec3::from_array(v[0]), max: glam::Vec3::from_array(v[1]) };
+        let bounds = to_box(ckpt.meta_json("box")?);
+        let grid_res = |name: &str, channels: usize| -> Result<([u32; 3], &[f32])> {
+            let t = ckpt.tensor_any(name)?;
+            if t.shape.len() != 4 || t.shape[0] != channels || t.shape[1..].iter().any(|&r| r < 2) {
+                return Err(CheckpointError::BadTensor { path: path.clone(), name: name.into(), message: format!("has shape {:?}, expected [{channels}, X, Y, Z]", t.shape) }.into());
+            }
+            Ok(([t.shape[1] as u32, t.shape[2] as u32, t.shape[3] as u32], &t.data))
+        };
+        let (deform_res, deform_grid) = grid_res("deform_grid", DEFORM_CHANNELS as usize)?;
+        let (radiance_res, density) = grid_res("density", 1)?;
+        let (want_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
+        if want_res != deform_res {
+            return Err(bad("config", format!("the deformation grid is {deform_res:?} but the config's budget over the box gives {want_res:?}")).into());
+        }
+        let deform_mlp = &ckpt.tensor("deform_mlp", &[MlpShape::DEFORMATION.n_params()])?.data;
+        let mut model = if fine {
+            let (res, features) = grid_res("feature_grid", FEATURE_CHANNELS as usize)?;
+            if res != radiance_res {
+                return Err(bad("feature_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
+            }
+            let color_mlp = &ckpt.tensor("color_mlp", &[MlpShape::COLOR.n_params()])?.data;
+            CoarseModel::fine_from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, features, color_mlp)?
+        } else {
+            let (res, color) = grid_res("color_grid", 3)?;
+            if res != radiance_res {
+                return Err(bad("color_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
+            }
+            CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
+        };
+        let mask = |name: &str| -> Result<Option<OccupancyMask>> {
+            let Ok(t) = ckpt.tensor_any(name) else { return Ok(None) };
+            if t.shape.len() != 3 {
+                return Err(CheckpointError::BadTensor { path: path.clone(), name: name.into(), message: format!("has shape {:?}, expected [X, Y, Z]", t.shape) }.into());
+            }
+            let res = [t.shape[0] as u32, t.shape[1] as u32, t.shape[2] as u32];
+            let occupied: Vec<bool> = t.data.iter().map(|&v| v != 0.0).collect();
+            Ok(Some(OccupancyMask::from_host(ctx, res, to_box(ckpt.meta_json(&format!("{name}_box"))?), &occupied)?))
+        };
+        model.canonical_mask = mask("canonical_mask")?;
+        let deform_mask = mask("deform_mask")?;
+        // Progressive scaling: which level the grids are at says which scalings are done.
+        let (pending, lr_origin) = if fine {
+            let k = cfg.scaling_steps.len() as u32;
+            let levels: Vec<[u32; 3]> = (0..=k).map(|i| grid_for_budget(&bounds, (cfg.radiance_voxels >> (k - i)).max(8)).0).collect();
+            let done = levels.iter().position(|&l| l == radiance_res).ok_or_else(|| bad("config", format!("radiance grids {radiance_res:?} match none of the schedule's levels {levels:?}")))?;
+            let pending: Vec<(u32, [u32; 3])> = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).skip(done).collect();
+            (pending, if done > 0 { cfg.scaling_steps[done - 1] } else { 0 })
+        } else {
+            (Vec::new(), 0)
+        };
+        let rng: Pcg32 = match ckpt.meta.get("rng") {
+            Some(_) => ckpt.meta_json("rng")?,
+            None => Pcg32::new(config.seed),
+        };
+        let kernels = CoarseKernels::new(ctx)?;
+        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, deform_res, radiance_res, deform_voxel, deform_mask, pending)?;
+        stage.step = step;
+        stage.lr_origin = lr_origin;
+        if let Some(adam_step) = ckpt.meta.get("adam_step") {
+            let adam_step: u32 = adam_step.parse().map_err(|e| bad("adam_step", format!("{e}")))?;
+            stage.optim.restore(ctx, adam_step, |name, len| Ok(ckpt.tensor(name, &[len])?.data.clone()))?;
+        }
+        Ok(stage)
     }
 
     /// At a progressive-scaling step: resample the radiance grids (trilinear, corners
@@ -295,7 +381,7 @@ impl<'a> Stage<'a> {
         self.target.write(ctx, &target)?;
         let mut enc = ctx.encoder("training step");
         self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
-        self.kernels.backward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.bufs)?;
+        self.kernels.backward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.target, &self.bufs)?;
         self.optim.step(ctx, &mut enc, &self.model.param_groups(), self.cfg.lr_scale(self.step - self.lr_origin))?;
         ctx.submit("training step", enc)?;
         self.step += 1;
@@ -307,7 +393,8 @@ impl<'a> Stage<'a> {
         let photo: f64 = losses[..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
         let bg: f64 = losses[1..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
         let deform_reg: f64 = if n > 0 { self.bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum() } else { 0.0 };
-        Ok(Some(StepStats { step: self.step, photo, bg, deform_reg, psnr: -10.0 * photo.max(1e-12).log10(), samples: n, kept_fraction: self.batch.kept_fraction() }))
+        let ptc: f64 = if n > 0 && self.weights.ptc != 0.0 { self.bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum() } else { 0.0 };
+        Ok(Some(StepStats { step: self.step, photo, bg, deform_reg, ptc, color_fraction: self.bufs.color_rows() as f64 / n.max(1) as f64, psnr: -10.0 * photo.max(1e-12).log10(), samples: n, kept_fraction: self.batch.kept_fraction() }))
     }
 }
 
@@ -412,6 +499,14 @@ impl Stage<'_> {
                 c.meta.insert(format!("{name}_box"), serde_json::to_string(&[mask.bounds.min.to_array(), mask.bounds.max.to_array()]).unwrap_or_default());
             }
         }
+        // What resuming needs to continue exactly: the optimiser's moments and step, the
+        // ray-selection generator.
+        for (name, data) in self.optim.state(ctx)? {
+            let n = data.len();
+            c.push(name, vec![n], data);
+        }
+        c.meta.insert("adam_step".into(), self.optim.step.to_string());
+        c.meta.insert("rng".into(), serde_json::to_string(&self.rng).unwrap_or_default());
         c.meta.insert("stage".into(), stage_name.into());
         c.meta.insert("iteration".into(), self.step.to_string());
         c.meta.insert("scene".into(), self.scene.name.clone());

@@ -1,0 +1,205 @@
+//! `ndvg-train eval` and `ndvg-train render`: a trained checkpoint, scored against a split
+//! or rendered along a camera path.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use glam::Vec3;
+use ndvg_core::checkpoint::Checkpoint;
+use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::train::{Stage, TrainConfig};
+use ndvg_core::GpuContext;
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// A checkpoint written by `ndvg-train train` (coarse.safetensors, fine.safetensors, ...).
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// The scene folder it was trained on.
+    #[arg(long)]
+    data: PathBuf,
+    /// Split to render and score: test, val or train.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Image downscale (default: the one the model was trained at).
+    #[arg(long)]
+    downscale: Option<u32>,
+    /// Output folder: the rendered images and metrics.json.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// Output folder for rgb_NNN.png, depth_NNN.exr and disparity_NNN.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Scene folder (for its cameras; default: the folder recorded in the checkpoint).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// `train:K`, `val:K` or `test:K` (camera K of that split), or `orbit` (once around the
+    /// scene at the training cameras' mean distance and height over the frames).
+    #[arg(long, default_value = "test:0")]
+    camera: String,
+    /// Number of images to render.
+    #[arg(long, default_value_t = 1)]
+    frames: u32,
+    /// One time for every frame, in [0, 1]. Without it the frames sweep t over [0, 1]
+    /// (one frame: the dataset camera's own time, or 0 for the orbit).
+    #[arg(long)]
+    time: Option<f32>,
+    /// Image downscale (default: the one the model was trained at).
+    #[arg(long)]
+    downscale: Option<u32>,
+}
+
+/// The checkpoint, its configuration, and the scene it is rendered over.
+fn load(ckpt_path: &Path, data: Option<&Path>, downscale: Option<u32>) -> Result<(Checkpoint, Scene)> {
+    let ckpt = Checkpoint::load(ckpt_path)?;
+    let cfg: TrainConfig = ckpt.meta_json("config")?;
+    let data = match data {
+        Some(d) => d.to_path_buf(),
+        None => PathBuf::from(ckpt.get_meta("data").context("the checkpoint records no scene folder: pass --data")?),
+    };
+    let scene = load_dnerf(&data, &LoadOptions { downscale: downscale.unwrap_or(cfg.downscale) })?;
+    if let Ok(name) = ckpt.get_meta("scene") {
+        if name != scene.name {
+            log::warn!("{} was trained on '{name}', rendering it over '{}'", ckpt_path.display(), scene.name);
+        }
+    }
+    Ok((ckpt, scene))
+}
+
+pub fn save_png(path: &Path, w: u32, h: u32, rgb: &[f32]) -> Result<()> {
+    let bytes: Vec<u8> = rgb.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let img = image::RgbImage::from_raw(w, h, bytes).context("image buffer size")?;
+    img.save(path).with_context(|| format!("writing {}", path.display()))
+}
+
+fn save_depth_exr(path: &Path, w: u32, h: u32, depth: &[f32]) -> Result<()> {
+    use exr::prelude::*;
+    let channels = SpecificChannels::build().with_channel("Z").with_pixel_fn(|p: Vec2<usize>| (depth[p.y() * w as usize + p.x()],));
+    Image::from_channels((w as usize, h as usize), channels).write().to_file(path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Disparity 1/depth, mapped so the far plane is black and the near plane white (the same
+/// scale for every frame of a path).
+fn save_disparity_png(path: &Path, w: u32, h: u32, depth: &[f32], near: f32, far: f32) -> Result<()> {
+    let (lo, hi) = (1.0 / far, 1.0 / near);
+    let bytes: Vec<u8> = depth.iter().map(|&d| ((1.0 / d.max(1e-6) - lo) / (hi - lo)).clamp(0.0, 1.0)).map(|v| (v * 255.0).round() as u8).collect();
+    let img = image::GrayImage::from_raw(w, h, bytes).context("image buffer size")?;
+    img.save(path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Renders every frame of `kind`, writes the images to `dir`, and returns the metrics
+/// (per view and mean PSNR and SSIM, render seconds per image). Stops early on `interrupt`.
+pub fn evaluate(ctx: &GpuContext, stage: &mut Stage, scene: &Scene, kind: SplitKind, out: &Path, interrupt: Option<&AtomicBool>) -> Result<serde_json::Value> {
+    let split = scene.split(kind);
+    let dir = out.join("eval").join(kind.name());
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut views = Vec::new();
+    let mut render_s = 0.0;
+    for (i, f) in split.frames.iter().enumerate() {
+        if interrupt.is_some_and(|flag| flag.load(Ordering::SeqCst)) {
+            bail!("evaluation interrupted after {i} of {} views", split.frames.len());
+        }
+        let t0 = Instant::now();
+        let v = stage.render(&f.camera, f.time)?;
+        let secs = t0.elapsed().as_secs_f64();
+        render_s += secs;
+        let psnr = ndvg_core::metrics::psnr(&v.rgb, &f.rgb);
+        let ssim = if v.width >= 11 && v.height >= 11 { ndvg_core::metrics::ssim(&v.rgb, &f.rgb, v.width as usize, v.height as usize) } else { f64::NAN };
+        save_png(&dir.join(format!("r_{i:03}.png")), v.width, v.height, &v.rgb)?;
+        eprintln!("eval {} {:>3}/{}: PSNR {psnr:6.2} SSIM {ssim:.4} ({secs:.1}s)", kind.name(), i + 1, split.frames.len());
+        views.push(serde_json::json!({"view": i, "image": f.image_path, "time": f.time, "psnr": psnr, "ssim": ssim, "render_s": secs}));
+    }
+    let n = views.len().max(1) as f64;
+    let mean = |k: &str| views.iter().map(|v| v[k].as_f64().unwrap_or(f64::NAN)).sum::<f64>() / n;
+    let (mean_psnr, mean_ssim) = (mean("psnr"), mean("ssim"));
+    println!("{} split: PSNR {mean_psnr:.2} dB, SSIM {mean_ssim:.4} over {} views at {}x{} ({:.2}s per view)", kind.name(), views.len(), scene.width, scene.height, render_s / n);
+    Ok(serde_json::json!({
+        "scene": scene.name, "split": kind.name(), "width": scene.width, "height": scene.height,
+        "adapter": ctx.adapter_name(), "stage_iteration": stage.step,
+        "mean_psnr": mean_psnr, "mean_ssim": mean_ssim, "render_s_per_view": render_s / n, "views": views,
+    }))
+}
+
+pub fn write_metrics(path: &Path, metrics: &serde_json::Value) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(metrics)?).with_context(|| format!("writing {}", path.display()))?;
+    eprintln!("metrics -> {}", path.display());
+    Ok(())
+}
+
+pub fn run_eval(args: &EvalArgs) -> Result<()> {
+    let kind: SplitKind = args.split.parse().map_err(anyhow::Error::msg)?;
+    let (ckpt, scene) = load(&args.ckpt, Some(&args.data), args.downscale)?;
+    let ctx = GpuContext::new(Default::default())?;
+    let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut metrics = evaluate(&ctx, &mut stage, &scene, kind, &args.out, None)?;
+    metrics["checkpoint"] = serde_json::json!(args.ckpt.display().to_string());
+    metrics["stage"] = serde_json::json!(ckpt.get_meta("stage")?);
+    write_metrics(&args.out.join("metrics.json"), &metrics)
+}
+
+/// The cameras and times of the requested path.
+fn camera_path(args: &RenderArgs, scene: &Scene) -> Result<Vec<(Camera, f32)>> {
+    let n = args.frames.max(1);
+    let sweep = |i: u32| if n == 1 { 0.0 } else { i as f32 / (n - 1) as f32 };
+    if let Some(t) = args.time {
+        if !(0.0..=1.0).contains(&t) {
+            bail!("--time {t} is outside [0, 1]");
+        }
+    }
+    if args.camera == "orbit" {
+        let cams = scene.train.cameras();
+        if cams.is_empty() {
+            bail!("the scene has no training cameras to place an orbit by");
+        }
+        let radius = cams.iter().map(|c| c.origin.truncate().length()).sum::<f32>() / cams.len() as f32;
+        let height = cams.iter().map(|c| c.origin.z).sum::<f32>() / cams.len() as f32;
+        let c0 = cams[0];
+        let start = c0.origin.y.atan2(c0.origin.x);
+        return Ok((0..n)
+            .map(|i| {
+                let a = start + std::f32::consts::TAU * i as f32 / n as f32;
+                let eye = Vec3::new(radius * a.cos(), radius * a.sin(), height);
+                (Camera::look_at(eye, Vec3::ZERO, Vec3::Z, c0.width, c0.height, c0.focal), args.time.unwrap_or(sweep(i)))
+            })
+            .collect());
+    }
+    let (split, index) = args.camera.split_once(':').with_context(|| format!("--camera '{}': expected train:K, val:K, test:K or orbit", args.camera))?;
+    let kind: SplitKind = split.parse().map_err(anyhow::Error::msg)?;
+    let frames = &scene.split(kind).frames;
+    let k: usize = index.parse().with_context(|| format!("--camera '{}': '{index}' is not an index", args.camera))?;
+    let f = frames.get(k).with_context(|| format!("--camera '{}': the {split} split has {} cameras", args.camera, frames.len()))?;
+    Ok((0..n).map(|i| (f.camera, args.time.unwrap_or(if n == 1 { f.time } else { sweep(i) }))).collect())
+}
+
+pub fn run_render(args: &RenderArgs) -> Result<()> {
+    let (ckpt, scene) = load(&args.ckpt, args.data.as_deref(), args.downscale)?;
+    let path = camera_path(args, &scene)?;
+    let ctx = GpuContext::new(Default::default())?;
+    let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut frames = Vec::new();
+    for (i, (camera, time)) in path.iter().enumerate() {
+        let t0 = Instant::now();
+        let v = stage.render(camera, *time)?;
+        save_png(&args.out.join(format!("rgb_{i:03}.png")), v.width, v.height, &v.rgb)?;
+        save_depth_exr(&args.out.join(format!("depth_{i:03}.exr")), v.width, v.height, &v.depth)?;
+        save_disparity_png(&args.out.join(format!("disparity_{i:03}.png")), v.width, v.height, &v.depth, scene.near, scene.far)?;
+        let secs = t0.elapsed().as_secs_f64();
+        eprintln!("frame {:>3}/{}: t = {time:.3} ({}x{}, {secs:.1}s)", i + 1, path.len(), v.width, v.height);
+        frames.push(serde_json::json!({"frame": i, "time": time, "origin": camera.origin.to_array(), "render_s": secs}));
+    }
+    let manifest = serde_json::json!({"checkpoint": args.ckpt.display().to_string(), "scene": scene.name, "camera": args.camera, "adapter": ctx.adapter_name(), "frames": frames});
+    let p = args.out.join("frames.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&manifest)?).with_context(|| format!("writing {}", p.display()))?;
+    println!("{} frames -> {}", path.len(), args.out.display());
+    Ok(())
+}
