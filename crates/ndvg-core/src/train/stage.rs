@@ -59,7 +59,13 @@ pub struct Stage<'a> {
     pending_scales: Vec<(u32, [u32; 3])>,
     /// Step of the last optimiser rebuild (the learning-rate decay restarts there).
     lr_origin: u32,
+    /// Rendering: a larger ray batch (and its per-ray inputs), made on first use.
+    render_batch: Option<(SampleBatch, GpuTensor, GpuTensor)>,
 }
+
+/// Rays per rendering batch (fewer when the rays have very many candidate samples): larger
+/// batches than training's amortise the per-batch read-backs.
+const RENDER_RAYS: u32 = 4096;
 
 /// The coarse stage's name for [`Stage`].
 pub type CoarseStage<'a> = Stage<'a>;
@@ -200,6 +206,7 @@ impl<'a> Stage<'a> {
             deform_mask,
             pending_scales,
             lr_origin: 0,
+            render_batch: None,
         })
     }
 
@@ -428,19 +435,26 @@ impl Stage<'_> {
         let mut view = RenderedView { width: camera.width, height: camera.height, rgb: Vec::with_capacity(n_px as usize * 3), depth: Vec::new(), opacity: Vec::new() };
         let mut settings = self.sampling;
         settings.jitter_seed = None;
-        let batch_rays = self.cfg.rays;
+        let steps = self.sampling.steps_per_ray;
+        let batch_rays = RENDER_RAYS.min((8u32 << 20) / steps.max(1)).max(self.cfg.rays);
+        if self.render_batch.is_none() {
+            let batch = SampleBatch::new(ctx, batch_rays, steps)?;
+            // The losses against this (zero) target are computed and ignored.
+            self.render_batch = Some((batch, GpuTensor::empty(ctx, "render ray times", batch_rays as usize)?, GpuTensor::zeros(ctx, "render targets", batch_rays as usize * 3)?));
+        }
+        let (batch, ray_time, target) = self.render_batch.as_mut().ok_or_else(|| crate::NdvgError::invalid("Stage::render", "no render batch"))?;
         for start in (0..n_px).step_by(batch_rays as usize) {
             let rays = batch_rays.min(n_px - start);
             let requests: Vec<[u32; 2]> = (start..start + rays).map(|p| [0, p]).collect();
-            self.sampler.sample(ctx, &mut self.batch, &cams, &requests, &settings, self.deform_mask.as_ref())?;
-            let n = self.batch.n_samples;
-            if n > self.bufs.capacity().0 {
-                self.bufs = self.kernels.buffers(ctx, n + n / 4, self.cfg.rays)?;
+            self.sampler.sample(ctx, batch, &cams, &requests, &settings, self.deform_mask.as_ref())?;
+            let n = batch.n_samples;
+            let (cap_samples, cap_rays) = self.bufs.capacity();
+            if n > cap_samples || rays > cap_rays {
+                self.bufs = self.kernels.buffers(ctx, (n + n / 4).max(cap_samples), cap_rays.max(batch_rays))?;
             }
-            self.ray_time.write(ctx, &vec![time; rays as usize])?;
+            ray_time.write(ctx, &vec![time; rays as usize])?;
             let mut enc = ctx.encoder("render");
-            // The losses against whatever target is loaded are computed and ignored.
-            self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
+            self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, batch, ray_time, target, &self.bufs)?;
             ctx.submit("render", enc)?;
             let out = self.bufs.ray_out.read_f32(ctx)?;
             for r in 0..rays as usize {
