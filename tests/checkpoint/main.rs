@@ -89,3 +89,39 @@ fn missing_or_misshapen_tensors_are_named() {
     bad.push("x", vec![2, 2], vec![1.0; 3]);
     assert!(matches!(bad.save(&p).unwrap_err(), CheckpointError::BadTensor { .. }));
 }
+
+#[test]
+fn metadata_alone_is_read_without_the_tensors_and_checked_the_same_way() {
+    let p = temp("meta");
+    sample().save(&p).unwrap();
+    let meta = Checkpoint::load_meta(&p).unwrap();
+    assert_eq!(meta.get("stage").map(String::as_str), Some("coarse"));
+    assert_eq!(meta.get("iteration").map(String::as_str), Some("42"));
+    // A header cut short, and a header length beyond the file, are corrupt.
+    let bytes = std::fs::read(&p).unwrap();
+    std::fs::write(&p, &bytes[..40]).unwrap();
+    assert!(matches!(Checkpoint::load_meta(&p), Err(CheckpointError::Corrupt { .. })), "truncated header");
+    std::fs::write(&p, &bytes[..5]).unwrap();
+    assert!(matches!(Checkpoint::load_meta(&p), Err(CheckpointError::Corrupt { .. })), "no header length");
+    // Another program's safetensors file and a newer version are refused by name.
+    std::fs::write(&p, &bytes).unwrap();
+    patch(&p, b"ndvg-checkpoint", b"some-other-tool");
+    assert!(matches!(Checkpoint::load_meta(&p), Err(CheckpointError::NotACheckpoint { .. })));
+    std::fs::write(&p, &bytes).unwrap();
+    patch(&p, b"\"version\":\"1\"", b"\"version\":\"7\"");
+    let e = Checkpoint::load_meta(&p).unwrap_err();
+    assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
+    assert!(e.to_string().contains("model.safetensors"), "the error names the file: {e}");
+}
+
+#[test]
+fn bad_metadata_is_named() {
+    let p = temp("badmeta");
+    let mut c = sample();
+    c.meta.insert("box".into(), "[[0, 0], nonsense".into());
+    c.save(&p).unwrap();
+    let back = Checkpoint::load(&p).unwrap();
+    let e = back.meta_json::<[[f32; 3]; 2]>("box").unwrap_err();
+    assert!(matches!(e, CheckpointError::BadMeta { ref key, .. } if key == "box"), "{e}");
+    assert!(matches!(back.meta_json::<u32>("absent"), Err(CheckpointError::Missing { .. })));
+}
