@@ -107,12 +107,9 @@ pub fn evaluate(ctx: &GpuContext, stage: &mut Stage, scene: &Scene, kind: SplitK
         if interrupt.is_some_and(|flag| flag.load(Ordering::SeqCst)) {
             bail!("evaluation interrupted after {i} of {} views", split.frames.len());
         }
-        let t0 = Instant::now();
-        let v = stage.render(&f.camera, f.time)?;
-        let secs = t0.elapsed().as_secs_f64();
+        let scored = stage.score_view(f)?;
+        let (v, psnr, ssim, secs) = (&scored.view, scored.psnr, scored.ssim, scored.render_s);
         render_s += secs;
-        let psnr = ndvg_core::metrics::psnr(&v.rgb, &f.rgb);
-        let ssim = if v.width >= 11 && v.height >= 11 { ndvg_core::metrics::ssim(&v.rgb, &f.rgb, v.width as usize, v.height as usize) } else { f64::NAN };
         save_png(&dir.join(format!("r_{i:03}.png")), v.width, v.height, &v.rgb)?;
         eprintln!("eval {} {:>3}/{}: PSNR {psnr:6.2} SSIM {ssim:.4} ({secs:.1}s)", kind.name(), i + 1, split.frames.len());
         views.push(serde_json::json!({"view": i, "image": f.image_path, "time": f.time, "psnr": psnr, "ssim": ssim, "render_s": secs}));

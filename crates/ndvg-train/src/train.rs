@@ -252,7 +252,7 @@ fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig,
             return Err(Interrupted { checkpoint: saver.latest() }.into());
         }
         let it = stage.step + 1;
-        let measure = it % log_every.max(1) == 0 || it == cfg.iters;
+        let measure = it.is_multiple_of(log_every.max(1)) || it == cfg.iters;
         let profiling = profile.is_some() && it == profile_at;
         if profiling {
             ctx.begin_profiling(2048);
@@ -277,7 +277,7 @@ fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig,
             }
             progress.report(name, cfg, &s, first, started)?;
         }
-        if saver.every > 0 && stage.step % saver.every == 0 && stage.step < cfg.iters {
+        if saver.every > 0 && stage.step.is_multiple_of(saver.every) && stage.step < cfg.iters {
             saver.save(stage, name, &saver.latest(), progress.wall())?;
         }
     }

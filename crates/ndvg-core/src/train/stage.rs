@@ -472,9 +472,9 @@ impl Stage<'_> {
         let start = std::time::Instant::now();
         let (mut psnr, mut ssim) = (Vec::new(), Vec::new());
         for f in &split.frames {
-            let v = self.render(&f.camera, f.time)?;
-            psnr.push(crate::metrics::psnr(&v.rgb, &f.rgb));
-            ssim.push(if v.width >= 11 && v.height >= 11 { crate::metrics::ssim(&v.rgb, &f.rgb, v.width as usize, v.height as usize) } else { f64::NAN });
+            let v = self.score_view(f)?;
+            psnr.push(v.psnr);
+            ssim.push(v.ssim);
         }
         let n = psnr.len().max(1) as f64;
         Ok(SplitMetrics {
@@ -485,8 +485,28 @@ impl Stage<'_> {
             ssim,
         })
     }
+
+    /// Renders one frame's camera at its time and scores it against its image (SSIM is NaN
+    /// below the 11-pixel window).
+    pub fn score_view(&mut self, frame: &crate::data::Frame) -> Result<ScoredView> {
+        let t0 = std::time::Instant::now();
+        let view = self.render(&frame.camera, frame.time)?;
+        let render_s = t0.elapsed().as_secs_f64();
+        let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
+        let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
+        Ok(ScoredView { view, psnr, ssim, render_s })
+    }
 }
 
+/// One rendered frame with its scores.
+#[derive(Clone, Debug)]
+pub struct ScoredView {
+    pub view: RenderedView,
+    pub psnr: f64,
+    pub ssim: f64,
+    /// Seconds spent rendering it.
+    pub render_s: f64,
+}
 
 impl Stage<'_> {
     /// The model's tensors and what is needed to render it again: grids as [C, X, Y, Z],
