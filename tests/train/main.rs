@@ -89,7 +89,7 @@ fn coarse_then_fine_lowers_the_loss_on_a_real_scene() {
     let times = scene.train.distinct_times();
     let kernels = ndvg_core::model::CoarseKernels::new(ctx).unwrap();
     let t0 = std::time::Instant::now();
-    let prep = prepare_fine(ctx, &kernels, &stage.model, stage.deform_res, &times, alpha_shift(cfg.alpha_init), cfg.stepsize as f64, 1e-3).unwrap();
+    let prep = prepare_fine(ctx, &kernels, &stage.model, stage.deform_res, &times, alpha_shift(cfg.alpha_init), 1e-3).unwrap();
     let (coarse, fine) = (stage.model.bounds, prep.bounds);
     println!(
         "fine box {:?}..{:?} ({:.1}% of the coarse box's volume); deformation mask {:.1}% and canonical mask {:.1}% occupied ({:.1}s)",

@@ -337,7 +337,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let t0 = Instant::now();
         let kernels = CoarseKernels::new(&ctx)?;
         let times = scene.train.distinct_times();
-        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), cfg.coarse.stepsize as f64, 1e-3)?;
+        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), 1e-3)?;
         eprintln!(
             "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({:.1}s)",
             prep.bounds.min, prep.bounds.max, 100.0 * prep.bounds.volume() / coarse.model.bounds.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()

@@ -17,6 +17,18 @@ pub struct OccupancyGrid {
 }
 
 impl OccupancyGrid {
+    /// Nearest-vertex lookup, exactly as the shaders' `occupancy_at` (rounding half to
+    /// even); points outside the grid are empty.
+    pub fn occupied_at(&self, p: glam::Vec3) -> bool {
+        let res = glam::Vec3::new(self.res[0] as f32, self.res[1] as f32, self.res[2] as f32);
+        let u = (p - self.bounds.min) / (self.bounds.max - self.bounds.min) * (res - 1.0);
+        let v = u.clamp(glam::Vec3::splat(-1.0), res).to_array().map(|c| c.round_ties_even() as i64);
+        if v.iter().zip(self.res).any(|(&c, r)| c < 0 || c >= r as i64) {
+            return false;
+        }
+        self.occupied[((v[0] * self.res[1] as i64 + v[1]) * self.res[2] as i64 + v[2]) as usize]
+    }
+
     pub fn fraction(&self) -> f64 {
         self.occupied.iter().filter(|&&o| o).count() as f64 / self.occupied.len().max(1) as f64
     }
@@ -32,17 +44,15 @@ pub struct FinePrep {
     pub canonical_mask: OccupancyGrid,
 }
 
-/// Alpha of a raw density at the coarse stage's shift and interval.
-fn alpha(raw: f64, shift: f64, interval: f64) -> f64 {
-    1.0 - (-softplus(raw + shift) * interval).exp()
+/// Alpha of a raw density at the coarse stage's shift, over an interval of one voxel-size
+/// ratio (1 for the coarse grid): the reference's mask cache and box search activate density
+/// with the grid's voxel-size ratio, not with the rendering interval (stepsize x ratio).
+fn alpha(raw: f64, shift: f64) -> f64 {
+    1.0 - (-softplus(raw + shift)).exp()
 }
 
 fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
-    let z = i % res[2] as usize;
-    let y = (i / res[2] as usize) % res[1] as usize;
-    let x = i / (res[1] as usize * res[2] as usize);
-    let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
-    [f(x, 0), f(y, 1), f(z, 2)]
+    crate::train::empty_space::grid_vertex(bounds, res, i).to_array()
 }
 
 /// Pools (3x3x3, stride 1) and thresholds an alpha grid.
@@ -54,7 +64,7 @@ fn mask(res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> OccupancyGrid
 /// Deforms every vertex of the coarse deformation grid at every training time and
 /// evaluates the coarse alpha there.
 #[allow(clippy::too_many_arguments)]
-pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
+pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, thres: f64) -> Result<FinePrep> {
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     let chunk = n.min(1 << 16);
@@ -75,7 +85,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
             ctx.submit("deformed alpha", enc)?;
             let comp = bufs.comp.read_f32(ctx)?;
             for k in 0..m {
-                let a = alpha(comp[6 * k] as f64, shift, interval);
+                let a = alpha(comp[6 * k] as f64, shift);
                 if a > max_alpha[start + k] {
                     max_alpha[start + k] = a;
                 }
@@ -95,7 +105,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
         return Ok(FinePrep { bounds, deform_mask: full(deform_res), canonical_mask: full(model.density.res) });
     }
     let density = model.density.read(ctx)?;
-    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
+    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift)).collect();
     Ok(FinePrep {
         bounds: fine.scaled(1.05),
         deform_mask: mask(deform_res, bounds, &max_alpha, thres),
