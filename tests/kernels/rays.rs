@@ -2,6 +2,7 @@ use glam::{Mat3, Vec3};
 use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::kernels::rays::{upload_cameras, RAY_FLOATS};
 use ndvg_core::kernels::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+use ndvg_core::train::fine_prep::OccupancyGrid;
 use ndvg_core::reference::render::{camera_ray, slab};
 use ndvg_tests::*;
 use rand::Rng;
@@ -63,7 +64,7 @@ fn rays_and_slab_match_reference() {
 }
 
 /// Host model of the filter: which candidates survive, in order.
-fn reference_survivors(req: &[[u32; 2]], s: &SampleSettings, rays: &[f32], mask: Option<(&[bool], [u32; 3], Aabb)>) -> Vec<(u32, [f64; 3])> {
+fn reference_survivors(req: &[[u32; 2]], s: &SampleSettings, rays: &[f32], mask: Option<&OccupancyGrid>) -> Vec<(u32, [f64; 3])> {
     let mut out = Vec::new();
     for (n, _) in req.iter().enumerate() {
         let g = &rays[n * RAY_FLOATS..(n + 1) * RAY_FLOATS];
@@ -75,13 +76,8 @@ fn reference_survivors(req: &[[u32; 2]], s: &SampleSettings, rays: &[f32], mask:
             let t = t0 + s.step_dist as f64 * (k as f64 + u) / len;
             let p = [0, 1, 2].map(|a| o[a] + d[a] * t);
             let inside = t1 > t0 && (0..3).all(|a| p[a] >= BOX.min[a] as f64 && p[a] <= BOX.max[a] as f64);
-            let occupied = match mask {
-                None => true,
-                Some((m, res, b)) => {
-                    let v: Vec<i64> = (0..3).map(|a| ((p[a] - b.min[a] as f64) / (b.max[a] - b.min[a]) as f64 * (res[a] - 1) as f64).round() as i64).collect();
-                    (0..3).all(|a| v[a] >= 0 && v[a] < res[a] as i64) && m[((v[0] as usize * res[1] as usize) + v[1] as usize) * res[2] as usize + v[2] as usize]
-                }
-            };
+            // The host lookup the fine stage's density prior uses: the shader must agree with it.
+            let occupied = mask.is_none_or(|m| m.occupied_at(Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32)));
             if inside && occupied {
                 out.push((n as u32, p));
             }
@@ -106,7 +102,8 @@ fn check_filter(mask_fill: Option<f64>) {
     sampler.sample(ctx, &mut batch, &cam_buf, &req, &s, mask.as_ref()).unwrap();
     let rays = read(ctx, &batch.rays);
     assert!(rays.chunks(RAY_FLOATS).all(|g| (0.0..1.0).contains(&g[8])), "jitter in [0, 1)");
-    let want = reference_survivors(&req, &s, &rays, mask_fill.map(|_| (&mask_bits[..], res, BOX)));
+    let host_mask = OccupancyGrid { res, bounds: BOX, occupied: mask_bits.clone() };
+    let want = reference_survivors(&req, &s, &rays, mask_fill.map(|_| &host_mask));
     let n = batch.n_samples as usize;
     // Points on the box or mask-voxel boundary can round either way in f32 vs f64.
     assert!((n as i64 - want.len() as i64).abs() <= 2 + want.len() as i64 / 500, "survivors {n} vs {}", want.len());

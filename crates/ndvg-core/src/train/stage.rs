@@ -2,11 +2,12 @@
 //! 3-channel colour grid over the camera-frustum box, trained with progressive image
 //! sampling. Fine: over the tight box from the coarse model, with the mask caches filtering
 //! samples, a 12-channel feature grid and the colour MLP, the deformation module carried
-//! over from the coarse stage, and progressive scaling of the radiance grids.
+//! over from the coarse stage, and progressive scaling of all the grids.
 
 use crate::data::{Aabb, Scene};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
+use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::mlp::MlpShape;
@@ -55,8 +56,14 @@ pub struct Stage<'a> {
     pub step: u32,
     /// Fine stage: world-space samples in empty voxels of this mask are dropped.
     deform_mask: Option<OccupancyMask>,
-    /// Radiance-grid resolutions still to come, with the step at which each starts.
-    pending_scales: Vec<(u32, [u32; 3])>,
+    /// Fine stage: the canonical mask on the host; density in its empty space is held at
+    /// [`crate::train::empty_space::EMPTY_DENSITY`] (set again after each scaling).
+    empty_prior: Option<OccupancyGrid>,
+    /// Voxel edge of the deformation grid at its full budget: the compositing interval is
+    /// stepsize x (current voxel / this), as the reference's voxel-size ratio.
+    deform_voxel_base: f32,
+    /// Grid levels still to come, with the step at which each starts.
+    pending_scales: Vec<(u32, GridLevel)>,
     /// Step of the last optimiser rebuild (the learning-rate decay restarts there).
     lr_origin: u32,
     /// Rendering: a larger ray batch (and its per-ray inputs), made on first use.
@@ -69,6 +76,30 @@ const RENDER_RAYS: u32 = 4096;
 
 /// The coarse stage's name for [`Stage`].
 pub type CoarseStage<'a> = Stage<'a>;
+
+/// Grid sizes at one level of progressive scaling.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridLevel {
+    pub radiance: [u32; 3],
+    pub deform: [u32; 3],
+    /// The deformation grid's voxel edge (samples are spaced on it).
+    pub deform_voxel: f32,
+}
+
+/// The levels of progressive scaling over `bounds`, the full budgets last. With k scaling
+/// steps every grid starts at 1/2^k of its voxel budget and doubles at each step: the
+/// reference scales the deformation grid along with the radiance grids, so early fine steps
+/// also take fewer, longer samples per ray.
+pub fn grid_levels(bounds: &Aabb, cfg: &StageConfig) -> Vec<GridLevel> {
+    let k = cfg.scaling_steps.len() as u32;
+    (0..=k)
+        .map(|i| {
+            let (radiance, _) = grid_for_budget(bounds, (cfg.radiance_voxels >> (k - i)).max(8));
+            let (deform, deform_voxel) = grid_for_budget(bounds, (cfg.deform_voxels >> (k - i)).max(8));
+            GridLevel { radiance, deform, deform_voxel }
+        })
+        .collect()
+}
 
 fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
     OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
@@ -99,13 +130,7 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
     for start in (0..n).step_by(chunk) {
         let m = chunk.min(n - start);
         let pts: Vec<f32> = (start..start + m)
-            .flat_map(|i| {
-                let z = i % res[2] as usize;
-                let y = (i / res[2] as usize) % res[1] as usize;
-                let x = i / (res[1] as usize * res[2] as usize);
-                let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
-                [f(x, 0), f(y, 1), f(z, 2)]
-            })
+            .flat_map(|i| crate::train::empty_space::grid_vertex(bounds, res, i).to_array())
             .collect();
         let points = GpuTensor::from_slice(ctx, "vertices", &pts)?;
         let values = GpuTensor::empty(ctx, "vertex values", m * c)?;
@@ -120,6 +145,12 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
         }
     }
     Ok(out)
+}
+
+/// The compositing interval: stepsize x the deformation grid's voxel-size ratio (its voxel
+/// against the full budget's; 1 outside progressive scaling).
+fn interval(stepsize: f32, voxel: f32, voxel_base: f32) -> f64 {
+    stepsize as f64 * (voxel as f64 / voxel_base as f64)
 }
 
 /// PyTorch's default Linear initialisation, U(-1/sqrt(in), 1/sqrt(in)) for weights and
@@ -148,19 +179,23 @@ impl<'a> Stage<'a> {
         let bounds: Aabb = scene.frustum_box();
         let (deform_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
         let (radiance_res, _) = grid_for_budget(&bounds, cfg.radiance_voxels);
+        let level = GridLevel { radiance: radiance_res, deform: deform_res, deform_voxel };
         let mut rng = Pcg32::new(seed);
         let mlp = init_mlp(&MlpShape::DEFORMATION, &mut rng, true);
         let nd = deform_res.iter().map(|&r| r as usize).product::<usize>();
         let nr = radiance_res.iter().map(|&r| r as usize).product::<usize>();
-        let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &vec![0.0; nr], &vec![0.0; 3 * nr])?;
+        let mut density = vec![0.0; nr];
+        let origins: Vec<glam::Vec3> = scene.train.frames.iter().map(|f| f.camera.origin).collect();
+        let near_cam = mask_near_cameras(&mut density, &bounds, radiance_res, &origins, scene.near);
+        let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &density, &vec![0.0; 3 * nr])?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = CoarseKernels::new(ctx)?;
         log::info!(
-            "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray",
+            "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray, {near_cam} density voxels nearer a camera than the near plane held empty",
             bounds.min,
             bounds.max
         );
-        Self::assemble(ctx, scene, cfg, model, kernels, rng, deform_res, radiance_res, deform_voxel, None, Vec::new())
+        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, deform_voxel, None, None, Vec::new())
     }
 
     /// The parts both stages build the same way around their model.
@@ -172,20 +207,20 @@ impl<'a> Stage<'a> {
         model: CoarseModel,
         kernels: CoarseKernels,
         rng: Pcg32,
-        deform_res: [u32; 3],
-        radiance_res: [u32; 3],
-        deform_voxel: f32,
+        level: GridLevel,
+        deform_voxel_base: f32,
         deform_mask: Option<OccupancyMask>,
-        pending_scales: Vec<(u32, [u32; 3])>,
+        empty_prior: Option<OccupancyGrid>,
+        pending_scales: Vec<(u32, GridLevel)>,
     ) -> Result<Self> {
-        let steps = steps_per_ray(deform_res, cfg.stepsize);
+        let steps = steps_per_ray(level.deform, cfg.stepsize);
         let w = &cfg.weights;
         Ok(Self {
             ctx,
             scene,
             cfg: cfg.clone(),
-            deform_res,
-            radiance_res,
+            deform_res: level.deform,
+            radiance_res: level.radiance,
             sampler: RaySampler::new(ctx)?,
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
             batch: SampleBatch::new(ctx, cfg.rays, steps)?,
@@ -194,16 +229,16 @@ impl<'a> Stage<'a> {
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
-            sampling: SampleSettings { bounds: model.bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
-            // The interval uses the deformation grid's voxel-size ratio, which stays 1 (that
-            // grid is never rescaled).
-            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: cfg.stepsize as f64, bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
+            sampling: SampleSettings { bounds: model.bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * level.deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
+            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: interval(cfg.stepsize, level.deform_voxel, deform_voxel_base), bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
             weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: cfg.fast_color_thres },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
             model,
             step: 0,
             deform_mask,
+            empty_prior,
+            deform_voxel_base,
             pending_scales,
             lr_origin: 0,
             render_batch: None,
@@ -214,25 +249,23 @@ impl<'a> Stage<'a> {
     pub fn new_fine(coarse: &Stage<'a>, prep: &FinePrep, cfg: &StageConfig, seed: u64) -> Result<Self> {
         let (ctx, scene) = (coarse.ctx, coarse.scene);
         let bounds = prep.bounds;
-        let (deform_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
-        // Progressive scaling: the radiance grids start at 1/2^k of their voxels and double at
-        // each of the k scaling steps. The deformation grid keeps its size (it is inherited
-        // from the coarse stage), so the voxel-size ratio, and the interval, stay 1.
-        let k = cfg.scaling_steps.len() as u32;
-        let levels: Vec<[u32; 3]> = (0..=k).map(|i| grid_for_budget(&bounds, (cfg.radiance_voxels >> (k - i)).max(8)).0).collect();
-        let radiance_res = levels[0];
+        let levels = grid_levels(&bounds, cfg);
+        let (first, full) = (levels[0], levels[levels.len() - 1]);
         let mut rng = Pcg32::new(seed);
-        let deform_grid = sample_grid_at_vertices(ctx, &coarse.model.deform_grid, deform_res, &bounds)?;
+        let deform_grid = sample_grid_at_vertices(ctx, &coarse.model.deform_grid, first.deform, &bounds)?;
         let deform_mlp = coarse.model.deform_mlp.read_f32(ctx)?;
-        let nr = radiance_res.iter().map(|&r| r as usize).product::<usize>();
+        let nr = first.radiance.iter().map(|&r| r as usize).product::<usize>();
         let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
-        let mut model = CoarseModel::fine_from_host(ctx, bounds, deform_res, radiance_res, &deform_grid, &deform_mlp, &vec![0.0; nr], &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
+        let mut density = vec![0.0; nr];
+        mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
+        let mut model = CoarseModel::fine_from_host(ctx, bounds, first.deform, first.radiance, &deform_grid, &deform_mlp, &density, &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
-        let steps = steps_per_ray(deform_res, cfg.stepsize);
-        log::info!("fine stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {levels:?}, {steps} samples per ray", bounds.min, bounds.max);
+        let steps: Vec<u32> = levels.iter().map(|l| steps_per_ray(l.deform, cfg.stepsize)).collect();
+        let show: Vec<([u32; 3], [u32; 3])> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
+        log::info!("fine stage: box {:?}..{:?}, (deformation, radiance) grids by level {show:?}, samples per ray {steps:?}", bounds.min, bounds.max);
         let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, deform_res, radiance_res, deform_voxel, deform_mask, pending)
+        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, first, full.deform_voxel, deform_mask, Some(prep.canonical_mask.clone()), pending)
     }
 
     /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
@@ -263,10 +296,14 @@ impl<'a> Stage<'a> {
         };
         let (deform_res, deform_grid) = grid_res("deform_grid", DEFORM_CHANNELS as usize)?;
         let (radiance_res, density) = grid_res("density", 1)?;
-        let (want_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
-        if want_res != deform_res {
-            return Err(bad("config", format!("the deformation grid is {deform_res:?} but the config's budget over the box gives {want_res:?}")).into());
-        }
+        // Progressive scaling: which level the grids are at says which scalings are done
+        // (the coarse stage has one level).
+        let levels = if fine { grid_levels(&bounds, &cfg) } else { grid_levels(&bounds, &StageConfig { scaling_steps: Vec::new(), ..cfg.clone() }) };
+        let done = levels.iter().position(|l| l.radiance == radiance_res && l.deform == deform_res).ok_or_else(|| {
+            let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
+            bad("config", format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
+        })?;
+        let (level, full) = (levels[done], levels[levels.len() - 1]);
         let deform_mlp = &ckpt.tensor("deform_mlp", &[MlpShape::DEFORMATION.n_params()])?.data;
         let mut model = if fine {
             let (res, features) = grid_res("feature_grid", FEATURE_CHANNELS as usize)?;
@@ -282,33 +319,27 @@ impl<'a> Stage<'a> {
             }
             CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
         };
-        let mask = |name: &str| -> Result<Option<OccupancyMask>> {
+        let mask = |name: &str| -> Result<Option<OccupancyGrid>> {
             let Ok(t) = ckpt.tensor_any(name) else { return Ok(None) };
             if t.shape.len() != 3 {
                 return Err(CheckpointError::BadTensor { path: path.clone(), name: name.into(), message: format!("has shape {:?}, expected [X, Y, Z]", t.shape) }.into());
             }
             let res = [t.shape[0] as u32, t.shape[1] as u32, t.shape[2] as u32];
             let occupied: Vec<bool> = t.data.iter().map(|&v| v != 0.0).collect();
-            Ok(Some(OccupancyMask::from_host(ctx, res, to_box(ckpt.meta_json(&format!("{name}_box"))?), &occupied)?))
+            Ok(Some(OccupancyGrid { res, bounds: to_box(ckpt.meta_json(&format!("{name}_box"))?), occupied }))
         };
-        model.canonical_mask = mask("canonical_mask")?;
-        let deform_mask = mask("deform_mask")?;
-        // Progressive scaling: which level the grids are at says which scalings are done.
-        let (pending, lr_origin) = if fine {
-            let k = cfg.scaling_steps.len() as u32;
-            let levels: Vec<[u32; 3]> = (0..=k).map(|i| grid_for_budget(&bounds, (cfg.radiance_voxels >> (k - i)).max(8)).0).collect();
-            let done = levels.iter().position(|&l| l == radiance_res).ok_or_else(|| bad("config", format!("radiance grids {radiance_res:?} match none of the schedule's levels {levels:?}")))?;
-            let pending: Vec<(u32, [u32; 3])> = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).skip(done).collect();
-            (pending, if done > 0 { cfg.scaling_steps[done - 1] } else { 0 })
-        } else {
-            (Vec::new(), 0)
-        };
+        let canonical_mask = mask("canonical_mask")?;
+        model.canonical_mask = canonical_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
+        let deform_mask = mask("deform_mask")?.map(|m| mask_on_gpu(ctx, &m)).transpose()?;
+        let pending: Vec<(u32, GridLevel)> = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).skip(done).collect();
+        let lr_origin = if done > 0 { cfg.scaling_steps[done - 1] } else { 0 };
         let rng: Pcg32 = match ckpt.meta.get("rng") {
             Some(_) => ckpt.meta_json("rng")?,
             None => Pcg32::new(config.seed),
         };
         let kernels = CoarseKernels::new(ctx)?;
-        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, deform_res, radiance_res, deform_voxel, deform_mask, pending)?;
+        let empty_prior = if fine { canonical_mask } else { None };
+        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, full.deform_voxel, deform_mask, empty_prior, pending)?;
         stage.step = step;
         stage.lr_origin = lr_origin;
         if let Some(adam_step) = ckpt.meta.get("adam_step") {
@@ -318,26 +349,30 @@ impl<'a> Stage<'a> {
         Ok(stage)
     }
 
-    /// At a progressive-scaling step: resample the radiance grids (trilinear, corners
-    /// aligned), subtract 1 from the raw density, and rebuild the optimiser.
-    fn scale_radiance(&mut self, res: [u32; 3]) -> Result<()> {
+    /// At a progressive-scaling step: resample every grid (trilinear, corners aligned),
+    /// subtract 1 from the raw density and hold the canonical mask's empty space empty again,
+    /// respace the samples on the new deformation grid, and rebuild the optimiser.
+    fn scale_grids(&mut self, level: GridLevel) -> Result<()> {
         let ctx = self.ctx;
         let ops = GridOps::new(ctx)?;
-        let density = ops.resample(ctx, &self.model.density, res, "density")?;
+        let density = ops.resample(ctx, &self.model.density, level.radiance, "density")?;
         let mut d = density.read(ctx)?;
         for v in &mut d {
             *v -= 1.0;
+        }
+        if let Some(prior) = &self.empty_prior {
+            mask_empty_space(&mut d, &self.model.bounds, level.radiance, prior);
         }
         density.write(ctx, &d)?;
         self.model.grad_density = density.zeros_like(ctx, "grad density")?;
         self.model.density = density;
         let canonical = match &self.model.canonical {
             Canonical::ColorGrid { grid, .. } => {
-                let g = ops.resample(ctx, grid, res, "colour grid")?;
+                let g = ops.resample(ctx, grid, level.radiance, "colour grid")?;
                 Canonical::ColorGrid { grad: g.zeros_like(ctx, "grad colour grid")?, grid: g }
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
-                let g = ops.resample(ctx, grid, res, "feature grid")?;
+                let g = ops.resample(ctx, grid, level.radiance, "feature grid")?;
                 let mlp_host = mlp.read_f32(ctx)?;
                 Canonical::FeatureMlp {
                     grad: g.zeros_like(ctx, "grad feature grid")?,
@@ -348,20 +383,39 @@ impl<'a> Stage<'a> {
             }
         };
         self.model.canonical = canonical;
-        self.radiance_res = res;
+        let deform = ops.resample(ctx, &self.model.deform_grid, level.deform, "deformation grid")?;
+        self.model.grad_deform_grid = deform.zeros_like(ctx, "grad deformation grid")?;
+        self.model.deform_grid = deform;
+        self.set_deform_geometry(level)?;
+        self.radiance_res = level.radiance;
         self.optim = optimizer_for(ctx, &self.cfg, &self.model)?;
         self.lr_origin = self.step;
-        log::info!("step {}: radiance grids scaled to {res:?}", self.step);
+        log::info!("step {}: grids scaled to deformation {:?}, radiance {:?}; {} samples per ray", self.step, level.deform, level.radiance, self.sampling.steps_per_ray);
+        Ok(())
+    }
+
+    /// Sample spacing, candidate count and compositing interval for the deformation grid of
+    /// `level`.
+    fn set_deform_geometry(&mut self, level: GridLevel) -> Result<()> {
+        let steps = steps_per_ray(level.deform, self.cfg.stepsize);
+        self.sampling.step_dist = self.cfg.stepsize * level.deform_voxel;
+        self.sampling.steps_per_ray = steps;
+        self.composite.interval = interval(self.cfg.stepsize, level.deform_voxel, self.deform_voxel_base);
+        if steps != self.batch.steps_per_ray {
+            self.batch = SampleBatch::new(self.ctx, self.cfg.rays, steps)?;
+        }
+        self.render_batch = None;
+        self.deform_res = level.deform;
         Ok(())
     }
 
     /// One optimisation step; with `measure`, reads back the batch's losses.
     pub fn step(&mut self, measure: bool) -> Result<Option<StepStats>> {
         let ctx = self.ctx;
-        if let Some(&(at, res)) = self.pending_scales.first() {
+        if let Some(&(at, level)) = self.pending_scales.first() {
             if self.step >= at {
                 self.pending_scales.remove(0);
-                self.scale_radiance(res)?;
+                self.scale_grids(level)?;
             }
         }
         let split = &self.scene.train;
@@ -547,5 +601,44 @@ impl Stage<'_> {
         c.meta.insert("box".into(), serde_json::to_string(&[m.bounds.min.to_array(), m.bounds.max.to_array()]).unwrap_or_default());
         c.meta.insert("config".into(), config_json.into());
         Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    #[test]
+    fn every_grid_scales_from_an_eighth_to_the_full_budget() {
+        let bounds = Aabb { min: Vec3::new(-1.0, -1.0, -0.5), max: Vec3::new(1.0, 1.5, 1.0) };
+        let cfg = crate::train::TrainConfig::tiny().fine;
+        let levels = grid_levels(&bounds, &cfg);
+        assert_eq!(levels.len(), cfg.scaling_steps.len() + 1);
+        let full = levels[levels.len() - 1];
+        assert_eq!(full.radiance, grid_for_budget(&bounds, cfg.radiance_voxels).0);
+        assert_eq!((full.deform, full.deform_voxel), grid_for_budget(&bounds, cfg.deform_voxels));
+        let voxels = |r: [u32; 3]| r.iter().map(|&v| v as f64).product::<f64>();
+        for pair in levels.windows(2) {
+            // Doubling the budget: voxel counts about double (floor per axis), edges shrink by 2^(1/3).
+            for (a, b) in [(pair[0].radiance, pair[1].radiance), (pair[0].deform, pair[1].deform)] {
+                let ratio = voxels(b) / voxels(a);
+                assert!((1.6..2.5).contains(&ratio), "{a:?} -> {b:?}: x{ratio}");
+            }
+            assert!((pair[0].deform_voxel / pair[1].deform_voxel - 2f32.cbrt()).abs() < 1e-3);
+        }
+        // The first level has 1/8 of the deformation budget: voxels twice the full edge, so
+        // samples twice as far apart and an interval of twice the stepsize.
+        assert!((levels[0].deform_voxel / full.deform_voxel - 2.0).abs() < 1e-3);
+        assert!((interval(cfg.stepsize, levels[0].deform_voxel, full.deform_voxel) - 2.0 * cfg.stepsize as f64).abs() < 1e-3);
+        assert_eq!(interval(cfg.stepsize, full.deform_voxel, full.deform_voxel), cfg.stepsize as f64);
+    }
+
+    #[test]
+    fn a_stage_without_scaling_has_one_level() {
+        let bounds = Aabb { min: Vec3::splat(-2.0), max: Vec3::splat(2.0) };
+        let cfg = crate::train::TrainConfig::tiny().coarse;
+        let (deform, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
+        assert_eq!(grid_levels(&bounds, &cfg), vec![GridLevel { radiance: grid_for_budget(&bounds, cfg.radiance_voxels).0, deform, deform_voxel }]);
     }
 }
