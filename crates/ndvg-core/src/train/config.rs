@@ -42,6 +42,13 @@ pub struct StageConfig {
     /// reference's fast_color_thres); 0 evaluates every sample of non-zero weight.
     #[serde(default)]
     pub fast_color_thres: f32,
+    /// Grid voxels whose gradient is exactly zero in a step keep their Adam moments and
+    /// value (DVGO's masked Adam, which ALGORITHM.md describes). The authors' released code,
+    /// which the quoted reference figures come from, runs plain Adam (lib/utils.py): every
+    /// voxel moves on its momentum, so a voxel a ray touched keeps moving for some ten steps
+    /// after. The presets follow the released code.
+    #[serde(default)]
+    pub skip_zero_grad: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -95,6 +102,7 @@ impl TrainConfig {
                 scaling_steps: Vec::new(),
                 weights: weights_coarse,
                 fast_color_thres: 0.0,
+                skip_zero_grad: false,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -111,6 +119,7 @@ impl TrainConfig {
                 scaling_steps: vec![1000, 2000, 3000],
                 weights: weights_fine,
                 fast_color_thres: 1e-4,
+                skip_zero_grad: false,
             },
         }
     }

@@ -108,10 +108,10 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
 fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &CoarseModel) -> Result<Optimizer> {
     let sizes: Vec<Vec<usize>> = model.param_groups().iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
     let mut specs = vec![
-        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: true },
+        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
         GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false },
-        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: true },
-        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: true },
+        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
+        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
     ];
     if sizes.len() > 4 {
         specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false });
