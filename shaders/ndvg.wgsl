@@ -116,26 +116,32 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 }
 
 // Deformation regularisers, gradient and loss share per sample:
-//   d_norm = mean |dx| over the samples of non-canonical time (dx is forced to 0 at t = 0),
-//   can    = mean |dx| over the samples at t == 0 (before dx is zeroed there),
-// both as means over samples x 3 components. count_canonical must run first.
+//   d_norm = mean |dx| over every candidate slot of every ray (dx is forced to 0 at t = 0,
+//            and dropped samples count as 0),
+//   can    = mean |dx| over the slots of the rays at t == 0 (before dx is zeroed there),
+// both as means over slots x 3 components, as the reference's dense [rays, N_max, 3]
+// tensors. count_canonical (over rays) must run first.
 @group(0) @binding(17) var<storage, read_write> canonical_count: array<atomic<u32>>;
 @group(0) @binding(18) var<storage, read> canonical_count_in: array<u32>;
 @group(0) @binding(19) var<storage, read_write> reg_loss: array<f32>;
+@group(0) @binding(33) var<storage, read> ray_time_in: array<f32>;
 
 struct RegParams {
     n: u32,
-    _pad: u32,
+    n_rays: u32,
+    slots_per_ray: u32,
+    _pad0: u32,
     norm_weight: f32,
     can_weight: f32,
+    _pad1: vec2<u32>,
 }
 @group(0) @binding(20) var<uniform> R: RegParams;
 
 @compute @workgroup_size(WG)
 fn count_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let s = linear_index(gid, nwg, WG);
-    if s >= R.n { return; }
-    if sample_time_in[s] == 0.0 { atomicAdd(&canonical_count[0], 1u); }
+    let r = linear_index(gid, nwg, WG);
+    if r >= R.n_rays { return; }
+    if ray_time_in[r] == 0.0 { atomicAdd(&canonical_count[0], 1u); }
 }
 
 @compute @workgroup_size(WG)
@@ -144,7 +150,8 @@ fn deform_reg_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     if s >= R.n { return; }
     let dx = deform[s].xyz;
     let canonical = sample_time_in[s] == 0.0;
-    let count = select(f32(R.n), f32(max(canonical_count_in[0], 1u)), canonical);
+    let rays = select(f32(R.n_rays), f32(max(canonical_count_in[0], 1u)), canonical);
+    let count = rays * f32(R.slots_per_ray);
     let w = select(R.norm_weight, R.can_weight, canonical) / (3.0 * count);
     grad_deform[s] += vec4<f32>(w * sign(dx), 0.0);
     reg_loss[s] = w * (abs(dx.x) + abs(dx.y) + abs(dx.z));

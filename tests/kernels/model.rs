@@ -75,7 +75,7 @@ fn check_chain(fine: bool) {
     let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
     // A colour threshold that drops a good share of the fine model's samples.
-    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 0.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
+    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
     let k = CoarseKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     run(ctx, "coarse step", |e| {
@@ -101,7 +101,7 @@ fn check_chain(fine: bool) {
             [d[0] as f64 / len, d[1] as f64 / len, d[2] as f64 / len]
         })
         .collect();
-    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir };
+    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir, slots_per_ray: batch.steps_per_ray as usize };
     let bmin = bounds.min.to_array().map(|v| v as f64);
     let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = CoarseParams {

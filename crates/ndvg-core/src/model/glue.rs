@@ -61,9 +61,12 @@ struct MaskParams {
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct RegParams {
     n: u32,
-    _pad: u32,
+    n_rays: u32,
+    slots_per_ray: u32,
+    _pad0: u32,
     norm_weight: f32,
     can_weight: f32,
+    _pad1: [u32; 2],
 }
 
 fn u(ctx: &GpuContext, n: u32, n_rays: u32, bg_weight: f32) -> wgpu::Buffer {
@@ -141,13 +144,22 @@ impl Glue {
         )
     }
 
-    /// Adds the d_norm and canonical regularisers' gradients to grad_deform and writes each
-    /// sample's loss share to reg_loss. `count` is a one-element scratch buffer.
-    #[allow(clippy::too_many_arguments)]
-    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, count: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RegParams { n, _pad: 0, norm_weight, can_weight });
+    /// Counts the rays at canonical time (t == 0) into the one-element `count`, which
+    /// [`Self::deform_regularizers`] reads.
+    pub fn count_canonical_rays(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, ray_time: &GpuTensor, count: &GpuTensor) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RegParams { n: 0, n_rays, slots_per_ray: 0, _pad0: 0, norm_weight: 0.0, can_weight: 0.0, _pad1: [0; 2] });
         enc.clear_buffer(&count.buffer, 0, Some(4));
-        self.count_canonical.dispatch(ctx, enc, &[(20, b.as_entire_binding()), (16, sample_time.binding()), (17, count.binding())], groups_1d(n as u64, 64))?;
+        self.count_canonical.dispatch(ctx, enc, &[(20, b.as_entire_binding()), (33, ray_time.binding()), (17, count.binding())], groups_1d(n_rays as u64, 64))
+    }
+
+    /// Adds the d_norm and canonical regularisers' gradients to grad_deform and writes each
+    /// sample's loss share to reg_loss. Both are means over every candidate sample slot of
+    /// the batch's rays (`slots_per_ray` each; dropped samples count as dx = 0), as the
+    /// reference takes them over its dense [rays, samples, 3] tensor; `count` holds the
+    /// number of canonical rays from [`Self::count_canonical_rays`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, n_rays: u32, slots_per_ray: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, count: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays, slots_per_ray, _pad0: 0, norm_weight, can_weight, _pad1: [0; 2] });
         self.deform_reg.dispatch(
             ctx,
             enc,

@@ -215,6 +215,7 @@ impl CoarseKernels {
         }
         if n > 0 {
             self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
+            self.glue.count_canonical_rays(ctx, enc, batch.n_rays, ray_time, &b.canonical_count)?;
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
             if let Some(mask) = &m.canonical_mask {
                 self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp)?;
@@ -308,7 +309,7 @@ impl CoarseKernels {
             }
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
-            self.glue.deform_regularizers(ctx, enc, n, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.canonical_count, &b.reg_loss)?;
+            self.glue.deform_regularizers(ctx, enc, n, batch.n_rays, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.canonical_count, &b.reg_loss)?;
             self.mlp.backward(
                 ctx,
                 enc,

@@ -33,6 +33,9 @@ pub struct CoarseBatch<'a> {
     pub target: &'a [f64],
     /// [n][3] unit view directions (used by the fine model).
     pub view_dir: &'a [f64],
+    /// Candidate sample slots per ray (the sampler's steps): the regularisers' means run
+    /// over rays x slots.
+    pub slots_per_ray: usize,
 }
 
 /// Loss weights, as in `model::LossWeights`.
@@ -48,7 +51,8 @@ pub struct Weights {
 }
 
 /// Total loss: photometric MSE + bg * mean entropy(T_end) + tv * TV(deformation grid)
-/// + norm * mean |dx| (t != 0 samples, over all samples) + can * mean |dx| (t == 0 samples)
+/// + norm * mean |dx| (over all rays' candidate slots, t != 0 samples only non-zero)
+/// + can * mean |dx| (over the slots of the t == 0 rays)
 /// + ptc * sum of w_i |c_i - C_gt|^2 / rays.
 ///
 /// The point-colour loss stops the gradient through its weights w_i, and the fine model's
@@ -85,11 +89,14 @@ fn evaluate(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weight
             [0, 1, 2].map(|a| xyz[3 * i + a] + keep * out[4 * i + a])
         })
         .collect();
-    let n0 = t.iter().filter(|&&v| v == 0.0).count().max(1) as f64;
+    // Means over every candidate slot of the rays (dropped samples count as dx = 0).
+    let slots = b.slots_per_ray as f64;
+    let n_all = b.ray_time.len() as f64 * slots;
+    let n0 = b.ray_time.iter().filter(|&&v| v == 0.0).count().max(1) as f64 * slots;
     let mut reg = 0.0;
     for i in 0..n {
         let l1: f64 = (0..3).map(|a| out[4 * i + a].abs()).sum();
-        reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n as f64) };
+        reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n_all) };
     }
     let density = grid_sample(&p.radiance_shape, &p.density, &warped);
     let rgb = match &p.color_mlp {
