@@ -93,12 +93,15 @@ pub struct GridLevel {
 pub fn grid_levels(bounds: &Aabb, cfg: &StageConfig) -> Vec<GridLevel> {
     let k = cfg.scaling_steps.len() as u32;
     (0..=k)
-        .map(|i| {
-            let (radiance, _) = grid_for_budget(bounds, (cfg.radiance_voxels >> (k - i)).max(8));
-            let (deform, deform_voxel) = grid_for_budget(bounds, (cfg.deform_voxels >> (k - i)).max(8));
-            GridLevel { radiance, deform, deform_voxel }
-        })
+        .map(|i| level_for(bounds, (cfg.radiance_voxels >> (k - i)).max(8), (cfg.deform_voxels >> (k - i)).max(8)))
         .collect()
+}
+
+/// Both grids' sizes for their voxel budgets over `bounds`.
+fn level_for(bounds: &Aabb, radiance_voxels: u64, deform_voxels: u64) -> GridLevel {
+    let (radiance, _) = grid_for_budget(bounds, radiance_voxels);
+    let (deform, deform_voxel) = grid_for_budget(bounds, deform_voxels);
+    GridLevel { radiance, deform, deform_voxel }
 }
 
 fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
@@ -177,9 +180,9 @@ impl<'a> Stage<'a> {
     /// The coarse stage, from scratch.
     pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64) -> Result<Self> {
         let bounds: Aabb = scene.frustum_box();
-        let (deform_res, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
-        let (radiance_res, _) = grid_for_budget(&bounds, cfg.radiance_voxels);
-        let level = GridLevel { radiance: radiance_res, deform: deform_res, deform_voxel };
+        // The coarse stage never scales: one level, the full budgets.
+        let level = level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels);
+        let (deform_res, radiance_res) = (level.deform, level.radiance);
         let mut rng = Pcg32::new(seed);
         let mlp = init_mlp(&MlpShape::DEFORMATION, &mut rng, true);
         let nd = deform_res.iter().map(|&r| r as usize).product::<usize>();
@@ -195,7 +198,7 @@ impl<'a> Stage<'a> {
             bounds.min,
             bounds.max
         );
-        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, deform_voxel, None, None, Vec::new())
+        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, level.deform_voxel, None, None, Vec::new())
     }
 
     /// The parts both stages build the same way around their model.
@@ -298,7 +301,7 @@ impl<'a> Stage<'a> {
         let (radiance_res, density) = grid_res("density", 1)?;
         // Progressive scaling: which level the grids are at says which scalings are done
         // (the coarse stage has one level).
-        let levels = if fine { grid_levels(&bounds, &cfg) } else { grid_levels(&bounds, &StageConfig { scaling_steps: Vec::new(), ..cfg.clone() }) };
+        let levels = if fine { grid_levels(&bounds, &cfg) } else { vec![level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels)] };
         let done = levels.iter().position(|l| l.radiance == radiance_res && l.deform == deform_res).ok_or_else(|| {
             let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
             bad("config", format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
