@@ -1,5 +1,5 @@
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{MatrixView, Mlp};
+use ndvg_core::kernels::{MatrixView, Mlp, MlpKernels};
 use ndvg_core::reference::finite_difference;
 use ndvg_core::reference::mlp::{mlp_backward, mlp_forward};
 use ndvg_tests::*;
@@ -20,10 +20,10 @@ fn init_params(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
     p
 }
 
-fn check_shape(shape: MlpShape, n: usize, seed: u64) {
+fn check_shape(shape: MlpShape, n: usize, seed: u64, kernels: MlpKernels) {
     let ctx = ctx();
     let mut r = rng(seed);
-    let mlp = Mlp::new(ctx, shape).unwrap();
+    let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap();
     let params = init_params(&shape, &mut r);
     let x = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
     let p_gpu = upload(ctx, "params", &params);
@@ -104,15 +104,37 @@ fn check_shape(shape: MlpShape, n: usize, seed: u64) {
     let _ = ref_p_rows;
 }
 
+/// The subgroup kernels, which `Mlp::new` picks wherever the adapter has subgroups of 8 or
+/// more lanes (lavapipe has 8).
+fn subgroup_kernels() -> MlpKernels {
+    let ctx = ctx();
+    let mlp = Mlp::new(ctx, MlpShape::DEFORMATION).unwrap();
+    match ctx.subgroup_min_size() {
+        Some(s) if s >= 8 => assert_eq!(mlp.kernels, MlpKernels::Subgroups, "subgroups of {s} lanes, but Mlp::new chose {:?}", mlp.kernels),
+        other => panic!("adapter '{}' has no subgroups of 8 or more lanes ({other:?}); the subgroup kernels cannot be tested here", ctx.adapter_name()),
+    }
+    MlpKernels::Subgroups
+}
+
 #[test]
 fn deformation_mlp_88_64_64_64_4() {
     // More rows than 256 workgroups x 32 rows, so workgroups loop over several tiles.
-    check_shape(MlpShape::DEFORMATION, 9001, 20);
+    check_shape(MlpShape::DEFORMATION, 9001, 20, subgroup_kernels());
+    check_shape(MlpShape::DEFORMATION, 9001, 23, MlpKernels::Portable);
 }
 
 #[test]
 fn color_mlp_72_128_128_3() {
-    check_shape(MlpShape::COLOR, 777, 21);
+    check_shape(MlpShape::COLOR, 777, 21, subgroup_kernels());
+    check_shape(MlpShape::COLOR, 777, 24, MlpKernels::Portable);
+}
+
+#[test]
+fn subgroup_kernels_with_partial_chunks() {
+    // Widths of 4 and 10 vec4s: no full chunk of 8 at the input, a partial one in the hidden
+    // layers; 37 rows leave the last workgroup partly empty.
+    let shape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
+    check_shape(shape, 37, 25, subgroup_kernels());
 }
 
 #[test]

@@ -189,7 +189,7 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
         let ws = mlp.workspace(&ctx)?;
         let n_chunks = rows.div_ceil(chunk);
         let flops = rows as f64 * shape.flops_forward() as f64;
-        let size = format!("{rows} rows, {label}");
+        let size = format!("{rows} rows, {label}, {:?} kernels", mlp.kernels);
         b.case(&format!("mlp.forward {label}"), size.clone(), rows as u64, Some(flops), None, &mut |e| {
             for c in 0..n_chunks {
                 let n = chunk.min(rows - c * chunk);

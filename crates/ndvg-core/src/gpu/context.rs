@@ -67,7 +67,7 @@ impl GpuContext {
         };
         let adapter_info = adapter.get_info();
         let available = adapter.features();
-        let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC | wgpu::Features::TIMESTAMP_QUERY;
+        let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
         let features = available & wanted;
         let limits = adapter.limits();
         let (device, queue) = adapter
@@ -119,6 +119,11 @@ impl GpuContext {
 
     pub fn native_f32_atomics(&self) -> bool {
         self.native_f32_atomics
+    }
+
+    /// The smallest subgroup the adapter may run, where WGSL subgroup operations are enabled.
+    pub fn subgroup_min_size(&self) -> Option<u32> {
+        self.features.contains(wgpu::Features::SUBGROUP).then_some(self.adapter_info.subgroup_min_size)
     }
 
     pub fn has_timestamps(&self) -> bool {

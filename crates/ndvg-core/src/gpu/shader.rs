@@ -1,6 +1,12 @@
 //! A small WGSL composer: `#import name` pulls in `shaders/name.wgsl` once, and
 //! `#ifdef FLAG` / `#ifndef FLAG` / `#else` / `#endif` select code by compile-time flags.
 //! Constants come in as WGSL `const` declarations at the top.
+//!
+//! `#unroll k COUNT` ... `#endunroll` repeats its lines COUNT times (a literal or one of the
+//! constants), with `$k` replaced by 0, 1, ...; blocks nest. Software adapters (llvmpipe)
+//! do not unroll loops themselves, and a private array indexed by a loop counter becomes a
+//! per-lane gather there; unrolled, every index is a constant and the values live in
+//! registers.
 
 use crate::error::{NdvgError, Result};
 
@@ -12,7 +18,9 @@ const SOURCES: &[(&str, &str)] = &[
     ("grid_ops", include_str!("../../../../shaders/grid_ops.wgsl")),
     ("total_variation", include_str!("../../../../shaders/total_variation.wgsl")),
     ("encoding", include_str!("../../../../shaders/encoding.wgsl")),
+    ("mlp_layout", include_str!("../../../../shaders/mlp_layout.wgsl")),
     ("mlp", include_str!("../../../../shaders/mlp.wgsl")),
+    ("mlp_subgroups", include_str!("../../../../shaders/mlp_subgroups.wgsl")),
     ("adam", include_str!("../../../../shaders/adam.wgsl")),
     ("scan", include_str!("../../../../shaders/scan.wgsl")),
     ("rays", include_str!("../../../../shaders/rays.wgsl")),
@@ -31,12 +39,66 @@ fn source(name: &str) -> Result<&'static str> {
 /// Returns the full WGSL text of `file` with its imports, constants and flags resolved.
 pub fn compose_shader(file: &str, consts: &[(&str, u32)], flags: &[&str]) -> Result<String> {
     let mut out = String::new();
+    let mut body = String::new();
+    let mut imported = Vec::new();
+    expand(file, flags, &mut imported, &mut body)?;
     for (name, value) in consts {
         out.push_str(&format!("const {name}: u32 = {value}u;\n"));
     }
-    let mut imported = Vec::new();
-    expand(file, flags, &mut imported, &mut out)?;
+    let lines: Vec<&str> = body.lines().collect();
+    unroll(file, &lines, consts, &mut out)?;
     Ok(out)
+}
+
+/// Expands `#unroll` blocks (see the module comment) of already composed lines.
+fn unroll(file: &str, lines: &[&str], consts: &[(&str, u32)], out: &mut String) -> Result<()> {
+    let err = |message: String| NdvgError::Shader { file: format!("{file}.wgsl"), message };
+    let mut i = 0;
+    while i < lines.len() {
+        let t = lines[i].trim();
+        if t == "#endunroll" {
+            return Err(err("#endunroll without #unroll".into()));
+        }
+        let Some(spec) = t.strip_prefix("#unroll ") else {
+            out.push_str(lines[i]);
+            out.push('\n');
+            i += 1;
+            continue;
+        };
+        let mut words = spec.split_whitespace();
+        let (Some(var), Some(count), None) = (words.next(), words.next(), words.next()) else {
+            return Err(err(format!("'{t}': expected '#unroll VAR COUNT'")));
+        };
+        let count = match count.parse::<u32>() {
+            Ok(n) => n,
+            Err(_) => consts.iter().find(|(n, _)| *n == count).map(|(_, v)| *v).ok_or_else(|| err(format!("'{t}': {count} is neither a number nor a constant")))?,
+        };
+        // Find the matching #endunroll.
+        let (mut depth, mut end) = (1, i + 1);
+        while end < lines.len() {
+            let e = lines[end].trim();
+            if e.starts_with("#unroll ") {
+                depth += 1;
+            } else if e == "#endunroll" {
+                depth -= 1;
+                if depth == 0 {
+                    break;
+                }
+            }
+            end += 1;
+        }
+        if depth != 0 {
+            return Err(err(format!("'{t}' has no #endunroll")));
+        }
+        let token = format!("${var}");
+        for k in 0..count {
+            let copy: Vec<String> = lines[i + 1..end].iter().map(|l| l.replace(&token, &k.to_string())).collect();
+            let refs: Vec<&str> = copy.iter().map(String::as_str).collect();
+            unroll(file, &refs, consts, out)?;
+        }
+        i = end + 1;
+    }
+    Ok(())
 }
 
 fn expand(file: &str, flags: &[&str], imported: &mut Vec<String>, out: &mut String) -> Result<()> {

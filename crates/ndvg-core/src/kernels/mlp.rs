@@ -1,4 +1,5 @@
-//! Fused MLP forward and backward (`shaders/mlp.wgsl`).
+//! Fused MLP forward and backward: `shaders/mlp_subgroups.wgsl` where the adapter has
+//! subgroups of 8 or more lanes, `shaders/mlp.wgsl` everywhere else (same layout and results).
 
 use std::sync::Arc;
 
@@ -26,13 +27,25 @@ const WG: u32 = 64;
 /// Most workgroups (= gradient slots) one backward dispatch uses; each loops over row tiles.
 const MAX_SLOTS: u32 = 256;
 
+/// Which kernel pair an [`Mlp`] runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MlpKernels {
+    /// Weights staged in workgroup memory; runs on every adapter.
+    Portable,
+    /// Weights shared across lanes with subgroupBroadcast. Needs subgroups of at least 8 lanes
+    /// and input and hidden widths that are multiples of 8; 2-3x faster on llvmpipe.
+    Subgroups,
+}
+
 /// A compiled MLP of one shape.
 pub struct Mlp {
     pub shape: MlpShape,
+    pub kernels: MlpKernels,
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
     reduce: Arc<ComputeKernel>,
     rows_per_tile: u32,
+    rows_per_group: u32,
 }
 
 /// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots.
@@ -41,43 +54,75 @@ pub struct MlpWorkspace {
 }
 
 impl Mlp {
+    /// The fastest kernels the adapter runs for this shape.
     pub fn new(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
+        let kernels = if Self::subgroups_fit(ctx, &shape) { MlpKernels::Subgroups } else { MlpKernels::Portable };
+        Self::with_kernels(ctx, shape, kernels)
+    }
+
+    fn subgroups_fit(ctx: &GpuContext, shape: &MlpShape) -> bool {
+        ctx.subgroup_min_size().is_some_and(|s| s >= 8) && shape.in_dim % 8 == 0 && shape.hidden % 8 == 0
+    }
+
+    /// Chosen kernels (tests run both on one adapter).
+    pub fn with_kernels(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels) -> Result<Self> {
         let bad = |m: String| NdvgError::invalid("Mlp", m);
         if shape.in_dim % 4 != 0 || shape.hidden % 4 != 0 || shape.n_layers < 2 || shape.out_dim == 0 {
             return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
         }
-        // Workgroup memory: forward uses it all for weight tiles; backward also stages each
-        // row's layer input and output gradient.
         let budget = ctx.limits.max_compute_workgroup_storage_size.min(32 * 1024);
-        let maxv = shape.in_dim.max(shape.hidden) as u32 / 4;
-        let gmaxv = (shape.hidden as u32 / 4).max((shape.out_dim as u32).div_ceil(4));
-        let min_tile = 4 * maxv * 16;
-        let tile_fwd = budget / 16;
-        let per_row = (maxv + gmaxv) * 16;
-        let wgb = [32u32, 16, 8, 4].into_iter().find(|&w| w * per_row + min_tile <= budget && w * per_row <= budget * 3 / 4).ok_or_else(|| {
-            bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory"))
-        })?;
-        let tile_bwd = (budget - wgb * per_row) / 16;
-        if tile_fwd * 16 < min_tile {
-            return Err(bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory")));
-        }
-        let spec = |entry: &'static str, tile: u32| {
-            KernelSpec::new("mlp", entry)
+        let no_fit = || bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory"));
+        let common = |file: &'static str, entry: &'static str| {
+            KernelSpec::new(file, entry)
                 .with_const("IN_DIM", shape.in_dim as u32)
                 .with_const("HIDDEN", shape.hidden as u32)
                 .with_const("OUT_DIM", shape.out_dim as u32)
                 .with_const("N_LAYERS", shape.n_layers as u32)
-                .with_const("WG", WG)
-                .with_const("WGB", wgb)
-                .with_const("TILE_V4", tile)
         };
-        Ok(Self {
-            shape,
-            forward: ctx.kernel(&spec("forward", tile_fwd))?,
-            backward: ctx.kernel(&spec("backward", tile_bwd))?,
-            reduce: ctx.kernel(&spec("reduce_slots", tile_bwd))?,
-            rows_per_tile: wgb,
-        })
+        let (forward, backward, rows_per_group, rows_per_tile) = match kernels {
+            MlpKernels::Portable => {
+                // Workgroup memory: forward uses it all for weight tiles; backward also stages
+                // each row's layer input and output gradient.
+                let maxv = shape.in_dim.max(shape.hidden) as u32 / 4;
+                let gmaxv = (shape.hidden as u32 / 4).max((shape.out_dim as u32).div_ceil(4));
+                let min_tile = 4 * maxv * 16;
+                let tile_fwd = budget / 16;
+                let per_row = (maxv + gmaxv) * 16;
+                let wgb = [32u32, 16, 8, 4].into_iter().find(|&w| w * per_row + min_tile <= budget && w * per_row <= budget * 3 / 4).ok_or_else(no_fit)?;
+                let tile_bwd = (budget - wgb * per_row) / 16;
+                if tile_fwd * 16 < min_tile {
+                    return Err(no_fit());
+                }
+                let spec = |entry: &'static str, tile: u32| common("mlp", entry).with_const("WG", WG).with_const("WGB", wgb).with_const("TILE_V4", tile);
+                (ctx.kernel(&spec("forward", tile_fwd))?, ctx.kernel(&spec("backward", tile_bwd))?, WG, wgb)
+            }
+            MlpKernels::Subgroups => {
+                if !Self::subgroups_fit(ctx, &shape) {
+                    return Err(bad(format!("{shape:?}: the subgroup kernels need subgroups of at least 8 lanes and input and hidden widths that are multiples of 8")));
+                }
+                // Workgroup memory per row: every layer's input (vec4s), and (backward) one
+                // layer's output gradient.
+                let act_bytes = (shape.in_dim + (shape.n_layers - 1) * shape.hidden) as u32 * 4;
+                let grad_bytes = shape.in_dim.max(shape.hidden) as u32 * 4;
+                let rows_fwd = [32u32, 16, 8].into_iter().find(|&r| r * act_bytes <= budget).ok_or_else(no_fit)?;
+                let rows_bwd = [32u32, 16, 8].into_iter().find(|&r| r * (act_bytes + grad_bytes) <= budget).ok_or_else(no_fit)?;
+                let spec = |entry: &'static str, rows: u32| {
+                    let (i4, h4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4);
+                    common("mlp_subgroups", entry)
+                        .with_const("ROWS", rows)
+                        .with_const("IN_V4", i4)
+                        .with_const("HID_V4", h4)
+                        .with_const("IN_F8", i4 / 8)
+                        .with_const("IN_T", i4 % 8)
+                        .with_const("HID_F8", h4 / 8)
+                        .with_const("HID_T", h4 % 8)
+                };
+                (ctx.kernel(&spec("forward_subgroups", rows_fwd))?, ctx.kernel(&spec("backward_subgroups", rows_bwd))?, rows_fwd, rows_bwd)
+            }
+        };
+        // Slot reduction: the same kernel for both.
+        let reduce = ctx.kernel(&common("mlp", "reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
+        Ok(Self { shape, kernels, forward, backward, reduce, rows_per_tile, rows_per_group })
     }
 
     pub fn n_params(&self) -> usize {
@@ -120,7 +165,7 @@ impl Mlp {
             ctx,
             enc,
             &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (3, output.tensor.binding())],
-            groups_1d(n_rows as u64, WG),
+            groups_1d(n_rows as u64, self.rows_per_group),
         )
     }
 
@@ -167,6 +212,7 @@ impl Mlp {
         };
         let unused = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let gi = grad_input.map(|g| g.tensor).unwrap_or(&unused);
+        let unused_out = GpuTensor::empty(ctx, "unused output", 4)?;
         let u = crate::gpu_uniform(ctx, &p);
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
@@ -180,7 +226,11 @@ impl Mlp {
                 (4, grad_output.tensor.binding()),
                 (5, gi.binding()),
                 (6, workspace.slots.binding()),
-            ],
+            ]
+            .into_iter()
+            // The subgroup backward shares the forward's layer code, which names `output`.
+            .chain((self.kernels == MlpKernels::Subgroups).then(|| (3, unused_out.binding())))
+            .collect::<Vec<_>>(),
             [n_slots, 1, 1],
         )?;
         self.reduce.dispatch(

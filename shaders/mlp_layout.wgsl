@@ -1,0 +1,54 @@
+// The MLP family's shared layout (imported by mlp.wgsl and mlp_subgroups.wgsl): an MLP
+// IN_DIM -> HIDDEN (x N_LAYERS-1, ReLU) -> OUT_DIM (linear). Constants injected by the host:
+// IN_DIM, HIDDEN, OUT_DIM, N_LAYERS (multiples of 4 except OUT_DIM), plus each kernel file's own.
+//
+// Parameters are one flat array, PyTorch Linear order per layer: W (out x in, row-major),
+// then b (out). All offsets are multiples of 4, so the array is read as vec4s.
+//
+// Both backward kernels recompute the forward activations of their rows (no activation
+// storage) and accumulate weight gradients into a per-workgroup slot (each workgroup loops
+// over many row tiles and is the only writer of its slot, so no atomics); `reduce_slots`
+// (mlp.wgsl) then sums the slots into the parameter gradient.
+#import common
+
+const MAXW: u32 = max(IN_DIM, HIDDEN);
+const MAXV: u32 = MAXW / 4u;
+const OUT_V4: u32 = (OUT_DIM + 3u) / 4u;
+const GMAXV: u32 = max(HIDDEN / 4u, OUT_V4);
+const ACT_V4: u32 = IN_DIM / 4u + (N_LAYERS - 1u) * (HIDDEN / 4u);
+
+struct Params {
+    n_rows: u32,
+    in_stride: u32,
+    in_offset: u32,
+    out_stride: u32,
+    out_offset: u32,
+    want_input_grad: u32,
+    n_slots: u32,
+    n_params_v4: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> params: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> input: array<f32>;
+@group(0) @binding(3) var<storage, read_write> output: array<f32>;
+@group(0) @binding(4) var<storage, read> grad_output: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grad_input: array<f32>;
+@group(0) @binding(6) var<storage, read_write> slots: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> grad_params: array<vec4<f32>>;
+
+fn layer_in(l: u32) -> u32 { return select(HIDDEN, IN_DIM, l == 0u); }
+fn layer_out(l: u32) -> u32 { return select(HIDDEN, OUT_DIM, l + 1u == N_LAYERS); }
+fn round4(x: u32) -> u32 { return (x + 3u) & ~3u; }
+fn weight_offset(l: u32) -> u32 {
+    if l == 0u { return 0u; }
+    return IN_DIM * HIDDEN + HIDDEN + (l - 1u) * (HIDDEN * HIDDEN + HIDDEN);
+}
+fn bias_offset(l: u32) -> u32 { return weight_offset(l) + layer_in(l) * layer_out(l); }
+fn act_offset(l: u32) -> u32 {
+    if l == 0u { return 0u; }
+    return IN_DIM / 4u + (l - 1u) * (HIDDEN / 4u);
+}
+fn hsum(v: vec4<f32>) -> f32 { return v.x + v.y + v.z + v.w; }
+
+fn param(i: u32) -> f32 { return params[i / 4u][i % 4u]; }
