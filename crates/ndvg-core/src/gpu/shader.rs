@@ -137,3 +137,36 @@ fn expand(file: &str, flags: &[&str], imported: &mut Vec<String>, out: &mut Stri
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unrolled(src: &str, consts: &[(&str, u32)]) -> Result<String> {
+        let lines: Vec<&str> = src.lines().collect();
+        let mut out = String::new();
+        unroll("test", &lines, consts, &mut out)?;
+        Ok(out)
+    }
+
+    #[test]
+    fn unroll_repeats_nested_blocks_with_constants() {
+        let out = unrolled("a\n#unroll i 2\n  #unroll k N\nx_$i_$k = $ku;\n  #endunroll\n#endunroll\nb", &[("N", 3)]).unwrap();
+        let want = "a\nx_0_0 = 0u;\nx_0_1 = 1u;\nx_0_2 = 2u;\nx_1_0 = 0u;\nx_1_1 = 1u;\nx_1_2 = 2u;\nb\n";
+        assert_eq!(out, want);
+    }
+
+    #[test]
+    fn unroll_zero_times_drops_the_block() {
+        assert_eq!(unrolled("a\n#unroll k ZERO\nnever\n#endunroll\nb", &[("ZERO", 0)]).unwrap(), "a\nb\n");
+    }
+
+    #[test]
+    fn unroll_errors_name_the_problem() {
+        let msg = |src: &str| unrolled(src, &[]).unwrap_err().to_string();
+        assert!(msg("#unroll k WIDTH\nx\n#endunroll").contains("WIDTH is neither a number nor a constant"));
+        assert!(msg("#unroll k 2\nx").contains("has no #endunroll"));
+        assert!(msg("x\n#endunroll").contains("#endunroll without #unroll"));
+        assert!(msg("#unroll k\nx\n#endunroll").contains("expected '#unroll VAR COUNT'"));
+    }
+}

@@ -61,7 +61,7 @@ impl Mlp {
     }
 
     fn subgroups_fit(ctx: &GpuContext, shape: &MlpShape) -> bool {
-        ctx.subgroup_min_size().is_some_and(|s| s >= 8) && shape.in_dim % 8 == 0 && shape.hidden % 8 == 0
+        ctx.subgroup_min_size().is_some_and(|s| s >= 8) && shape.in_dim.is_multiple_of(8) && shape.hidden.is_multiple_of(8)
     }
 
     /// Chosen kernels (tests run both on one adapter).
