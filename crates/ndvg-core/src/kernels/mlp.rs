@@ -43,6 +43,10 @@ pub struct Mlp {
     pub kernels: MlpKernels,
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
+    /// Bound where the backward has no grad_input, and (subgroup kernels) at `output`,
+    /// which their shared layer code names; allocated once, never read.
+    unused_grad_input: GpuTensor,
+    unused_output: GpuTensor,
     reduce: Arc<ComputeKernel>,
     rows_per_tile: u32,
     rows_per_group: u32,
@@ -122,7 +126,9 @@ impl Mlp {
         };
         // Slot reduction: the same kernel for both.
         let reduce = ctx.kernel(&common("mlp", "reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
-        Ok(Self { shape, kernels, forward, backward, reduce, rows_per_tile, rows_per_group })
+        let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
+        let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
+        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, rows_per_tile, rows_per_group })
     }
 
     pub fn n_params(&self) -> usize {
@@ -210,9 +216,7 @@ impl Mlp {
             n_slots,
             n_params_v4: self.n_params_v4(),
         };
-        let unused = GpuTensor::empty(ctx, "unused grad_input", 4)?;
-        let gi = grad_input.map(|g| g.tensor).unwrap_or(&unused);
-        let unused_out = GpuTensor::empty(ctx, "unused output", 4)?;
+        let gi = grad_input.map(|g| g.tensor).unwrap_or(&self.unused_grad_input);
         let u = crate::gpu_uniform(ctx, &p);
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
@@ -229,7 +233,7 @@ impl Mlp {
             ]
             .into_iter()
             // The subgroup backward shares the forward's layer code, which names `output`.
-            .chain((self.kernels == MlpKernels::Subgroups).then(|| (3, unused_out.binding())))
+            .chain((self.kernels == MlpKernels::Subgroups).then(|| (3, self.unused_output.binding())))
             .collect::<Vec<_>>(),
             [n_slots, 1, 1],
         )?;
