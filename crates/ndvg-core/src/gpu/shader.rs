@@ -7,6 +7,12 @@
 //! do not unroll loops themselves, and a private array indexed by a loop counter becomes a
 //! per-lane gather there; unrolled, every index is a constant and the values live in
 //! registers.
+//!
+//! `#macro NAME P1 P2 ...` ... `#endmacro` defines a block of lines, and `#expand NAME A1 A2
+//! ...` pastes it with every `$P1` replaced by `A1` and so on (arguments are single words;
+//! parameter names are upper case so they never clash with `#unroll` variables). A macro
+//! may expand others. Kernels use them for code that differs only in an unroll count,
+//! such as one layer of a fused MLP for two input widths.
 
 use crate::error::{NdvgError, Result};
 
@@ -46,8 +52,86 @@ pub fn compose_shader(file: &str, consts: &[(&str, u32)], flags: &[&str]) -> Res
         out.push_str(&format!("const {name}: u32 = {value}u;\n"));
     }
     let lines: Vec<&str> = body.lines().collect();
+    let expanded = expand_macros(file, &lines)?;
+    let lines: Vec<&str> = expanded.lines().collect();
     unroll(file, &lines, consts, &mut out)?;
     Ok(out)
+}
+
+struct Macro {
+    name: String,
+    params: Vec<String>,
+    body: Vec<String>,
+}
+
+/// Collects `#macro` blocks and replaces each `#expand` line with its macro's body (see the
+/// module comment).
+fn expand_macros(file: &str, lines: &[&str]) -> Result<String> {
+    let err = |message: String| NdvgError::Shader { file: format!("{file}.wgsl"), message };
+    let mut macros: Vec<Macro> = Vec::new();
+    let mut rest: Vec<&str> = Vec::new();
+    let mut i = 0;
+    while i < lines.len() {
+        let t = lines[i].trim();
+        if t == "#endmacro" {
+            return Err(err("#endmacro without #macro".into()));
+        }
+        let Some(spec) = t.strip_prefix("#macro ") else {
+            rest.push(lines[i]);
+            i += 1;
+            continue;
+        };
+        let mut words = spec.split_whitespace().map(str::to_string);
+        let name = words.next().ok_or_else(|| err(format!("'{t}': expected '#macro NAME PARAMS...'")))?;
+        let params: Vec<String> = words.collect();
+        if let Some(p) = params.iter().find(|p| p.chars().any(|c| c.is_ascii_lowercase())) {
+            return Err(err(format!("'{t}': parameter {p} must be upper case")));
+        }
+        let end = (i + 1..lines.len()).find(|&e| lines[e].trim() == "#endmacro").ok_or_else(|| err(format!("'{t}' has no #endmacro")))?;
+        if let Some(inner) = lines[i + 1..end].iter().find(|l| l.trim().starts_with("#macro ")) {
+            return Err(err(format!("'{}': macros do not nest", inner.trim())));
+        }
+        if macros.iter().any(|m| m.name == name) {
+            return Err(err(format!("macro {name} is defined twice")));
+        }
+        macros.push(Macro { name, params, body: lines[i + 1..end].iter().map(|l| l.to_string()).collect() });
+        i = end + 1;
+    }
+    let mut out = String::new();
+    for line in rest {
+        paste(&err, &macros, line, 0, &mut out)?;
+    }
+    Ok(out)
+}
+
+fn paste(err: &dyn Fn(String) -> NdvgError, macros: &[Macro], line: &str, depth: u32, out: &mut String) -> Result<()> {
+    let t = line.trim();
+    let Some(call) = t.strip_prefix("#expand ") else {
+        out.push_str(line);
+        out.push('\n');
+        return Ok(());
+    };
+    if depth > 16 {
+        return Err(err(format!("'{t}': macros expand each other more than 16 deep")));
+    }
+    let mut words = call.split_whitespace();
+    let name = words.next().unwrap_or_default();
+    let m = macros.iter().find(|m| m.name == name).ok_or_else(|| err(format!("'{t}': no macro named {name}")))?;
+    let args: Vec<&str> = words.collect();
+    if args.len() != m.params.len() {
+        return Err(err(format!("'{t}': {name} takes {} arguments ({}), got {}", m.params.len(), m.params.join(" "), args.len())));
+    }
+    // Longest parameter first, so that $AB is replaced before $A.
+    let mut order: Vec<usize> = (0..args.len()).collect();
+    order.sort_by_key(|&k| std::cmp::Reverse(m.params[k].len()));
+    for body_line in &m.body {
+        let mut l = body_line.clone();
+        for &k in &order {
+            l = l.replace(&format!("${}", m.params[k]), args[k]);
+        }
+        paste(err, macros, &l, depth + 1, out)?;
+    }
+    Ok(())
 }
 
 /// Expands `#unroll` blocks (see the module comment) of already composed lines.
@@ -159,6 +243,23 @@ mod tests {
     #[test]
     fn unroll_zero_times_drops_the_block() {
         assert_eq!(unrolled("a\n#unroll k ZERO\nnever\n#endunroll\nb", &[("ZERO", 0)]).unwrap(), "a\nb\n");
+    }
+
+    #[test]
+    fn macros_paste_arguments_and_expand_each_other() {
+        let src = "#macro ROW NAME W\nlet $NAME = $W;\n#endmacro\n#macro TWO A AB\n#expand ROW a_$AB $A\n#expand ROW b $AB\n#endmacro\nx\n#expand TWO 1 2\ny";
+        let lines: Vec<&str> = src.lines().collect();
+        assert_eq!(expand_macros("test", &lines).unwrap(), "x\nlet a_2 = 1;\nlet b = 2;\ny\n");
+    }
+
+    #[test]
+    fn macro_errors_name_the_problem() {
+        let msg = |src: &str| expand_macros("test", &src.lines().collect::<Vec<_>>()).unwrap_err().to_string();
+        assert!(msg("#expand NOPE 1").contains("no macro named NOPE"));
+        assert!(msg("#macro M A\nx\n#endmacro\n#expand M").contains("M takes 1 arguments (A), got 0"));
+        assert!(msg("#macro M a\nx\n#endmacro").contains("parameter a must be upper case"));
+        assert!(msg("#macro M A\nx").contains("has no #endmacro"));
+        assert!(msg("#macro M\n#expand M\n#endmacro\n#expand M").contains("more than 16 deep"));
     }
 
     #[test]

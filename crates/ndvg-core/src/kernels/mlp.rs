@@ -48,13 +48,17 @@ pub struct Mlp {
     unused_grad_input: GpuTensor,
     unused_output: GpuTensor,
     reduce: Arc<ComputeKernel>,
+    /// Subgroup kernels: writes W^T for the backward's input gradient.
+    transpose: Option<Arc<ComputeKernel>>,
     rows_per_tile: u32,
     rows_per_group: u32,
 }
 
-/// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots.
+/// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots, and (subgroup
+/// kernels) the transposed weights.
 pub struct MlpWorkspace {
     slots: GpuTensor,
+    params_t: GpuTensor,
 }
 
 impl Mlp {
@@ -83,6 +87,7 @@ impl Mlp {
                 .with_const("OUT_DIM", shape.out_dim as u32)
                 .with_const("N_LAYERS", shape.n_layers as u32)
         };
+        let mut transpose = None;
         let (forward, backward, rows_per_group, rows_per_tile) = match kernels {
             MlpKernels::Portable => {
                 // Workgroup memory: forward uses it all for weight tiles; backward also stages
@@ -111,7 +116,7 @@ impl Mlp {
                 let rows_fwd = [32u32, 16, 8].into_iter().find(|&r| r * act_bytes <= budget).ok_or_else(no_fit)?;
                 let rows_bwd = [32u32, 16, 8].into_iter().find(|&r| r * (act_bytes + grad_bytes) <= budget).ok_or_else(no_fit)?;
                 let spec = |entry: &'static str, rows: u32| {
-                    let (i4, h4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4);
+                    let (i4, h4, o4, r4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4), rows / 4);
                     common("mlp_subgroups", entry)
                         .with_const("ROWS", rows)
                         .with_const("IN_V4", i4)
@@ -120,7 +125,12 @@ impl Mlp {
                         .with_const("IN_T", i4 % 8)
                         .with_const("HID_F8", h4 / 8)
                         .with_const("HID_T", h4 % 8)
+                        .with_const("OUT_F8", o4 / 8)
+                        .with_const("OUT_T", o4 % 8)
+                        .with_const("ROW_F8", r4 / 8)
+                        .with_const("ROW_T", r4 % 8)
                 };
+                transpose = Some(ctx.kernel(&spec("transpose_weights", rows_bwd))?);
                 (ctx.kernel(&spec("forward_subgroups", rows_fwd))?, ctx.kernel(&spec("backward_subgroups", rows_bwd))?, rows_fwd, rows_bwd)
             }
         };
@@ -128,7 +138,7 @@ impl Mlp {
         let reduce = ctx.kernel(&common("mlp", "reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
         let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
-        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, rows_per_tile, rows_per_group })
+        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, rows_per_tile, rows_per_group })
     }
 
     pub fn n_params(&self) -> usize {
@@ -140,7 +150,17 @@ impl Mlp {
     }
 
     pub fn workspace(&self, ctx: &GpuContext) -> Result<MlpWorkspace> {
-        Ok(MlpWorkspace { slots: GpuTensor::empty(ctx, "mlp gradient slots", (MAX_SLOTS * self.n_params_v4() * 4) as usize)? })
+        Ok(MlpWorkspace {
+            slots: GpuTensor::empty(ctx, "mlp gradient slots", (MAX_SLOTS * self.n_params_v4() * 4) as usize)?,
+            params_t: GpuTensor::empty(ctx, "mlp transposed weights", self.transposed_v4() as usize * 4)?,
+        })
+    }
+
+    /// vec4s of W^T for every layer, each output width padded to vec4s (`wt_offset` in
+    /// mlp_subgroups.wgsl).
+    fn transposed_v4(&self) -> u32 {
+        let MlpShape { in_dim, hidden, n_layers, out_dim } = self.shape;
+        (in_dim * hidden / 4 + (n_layers - 2) * hidden * hidden / 4 + hidden * out_dim.div_ceil(4)) as u32
     }
 
     fn check_params(&self, name: &str, params: &GpuTensor) -> Result<()> {
@@ -220,6 +240,9 @@ impl Mlp {
         let u = crate::gpu_uniform(ctx, &p);
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
+        if let Some(transpose) = &self.transpose {
+            transpose.dispatch(ctx, enc, &[(1, params.binding()), (8, workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
+        }
         self.backward.dispatch(
             ctx,
             enc,
@@ -232,8 +255,9 @@ impl Mlp {
                 (6, workspace.slots.binding()),
             ]
             .into_iter()
-            // The subgroup backward shares the forward's layer code, which names `output`.
-            .chain((self.kernels == MlpKernels::Subgroups).then(|| (3, self.unused_output.binding())))
+            // The subgroup backward shares the forward's layer code, which names `output`,
+            // and reads W^T.
+            .chain((self.kernels == MlpKernels::Subgroups).then(|| [(3, self.unused_output.binding()), (8, workspace.params_t.binding())]).into_iter().flatten())
             .collect::<Vec<_>>(),
             [n_slots, 1, 1],
         )?;
