@@ -253,9 +253,11 @@ fn scatter_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     for (var c = 0u; c < 3u; c++) { comp[6u * i + 2u + c] = sigmoid(rows_src[3u * j + c]); }
 }
 
-// Point-colour loss: ptc = sum over rays and kept samples of stopgrad(w_i) ||c_i - C_gt||^2,
-// divided by the rays and weighted. Adds its gradient to the colour columns of comp_grad
-// and writes each sample's share to rows_dst (the per-sample ptc loss).
+// Point-colour loss: ptc = sum over rays and kept samples of stopgrad(w_i) ||occ_i c_i -
+// C_gt||^2, divided by the rays and weighted. The colour is the one the compositor uses,
+// after occlusion (as the reference's raw_rgb), so the loss also reaches w_occ. Adds its
+// gradient to the occlusion and colour columns of comp_grad and writes each sample's
+// share to rows_dst (the per-sample ptc loss).
 @group(0) @binding(32) var<storage, read_write> comp_grad_rw: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -268,11 +270,16 @@ fn ptc_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
         return;
     }
     let r = sample_ray[s];
+    let occ = comp[6u * s + 1u];
     var loss = 0.0;
+    var g_occ = 0.0;
     for (var c = 0u; c < 3u; c++) {
-        let d = comp[6u * s + 2u + c] - target_rgb[3u * r + c];
+        let v = comp[6u * s + 2u + c];
+        let d = occ * v - target_rgb[3u * r + c];
         loss += d * d;
-        comp_grad_rw[5u * s + 2u + c] += 2.0 * Q.scale * w * d;
+        comp_grad_rw[5u * s + 2u + c] += 2.0 * Q.scale * w * d * occ;
+        g_occ += 2.0 * Q.scale * w * d * v;
     }
+    comp_grad_rw[5u * s + 1u] += g_occ;
     rows_dst[s] = Q.scale * w * loss;
 }

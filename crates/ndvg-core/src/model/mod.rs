@@ -72,7 +72,8 @@ pub struct LossWeights {
     pub deform_norm: f32,
     /// Mean |dx| over samples at t == 0.
     pub canonical: f32,
-    /// Point-colour loss: sum over rays and kept samples of stopgrad(w) |c - C_gt|^2 / rays.
+    /// Point-colour loss: sum over rays and kept samples of stopgrad(w) |occ c - C_gt|^2 / rays
+    /// (the colour after occlusion, as the compositor uses it).
     pub ptc: f32,
     /// Fine stage: colour is evaluated only where the sample weight exceeds this (0 keeps
     /// every sample of non-zero weight, which is exact).

@@ -53,7 +53,7 @@ pub struct Weights {
 /// Total loss: photometric MSE + bg * mean entropy(T_end) + tv * TV(deformation grid)
 /// + norm * mean |dx| (over all rays' candidate slots, t != 0 samples only non-zero)
 /// + can * mean |dx| (over the slots of the t == 0 rays)
-/// + ptc * sum of w_i |c_i - C_gt|^2 / rays.
+/// + ptc * sum of w_i |occ_i c_i - C_gt|^2 / rays.
 ///
 /// The point-colour loss stops the gradient through its weights w_i, and the fine model's
 /// choice of coloured samples (w_i > color_thres) is not differentiable either: both use
@@ -131,7 +131,8 @@ fn evaluate(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weight
     for (i, x) in samples.iter_mut().enumerate() {
         if frozen[i] > thres {
             let r = b.sample_ray[i] as usize;
-            ptc += frozen[i] * (0..3).map(|c| (x[2 + c] - b.target[3 * r + c]).powi(2)).sum::<f64>();
+            // The colour after occlusion, as the compositor uses it.
+            ptc += frozen[i] * (0..3).map(|c| (x[1] * x[2 + c] - b.target[3 * r + c]).powi(2)).sum::<f64>();
         } else if p.color_mlp.is_some() {
             x[2..5].fill(0.0);
         }
