@@ -11,7 +11,7 @@ use ndvg_core::train::{CoarseStage, Stage, TrainConfig};
 use ndvg_tests::ctx;
 
 /// Test PSNR the shortened run must clear on the first four test views of bouncingballs
-/// at 50x50. Measured on lavapipe: 17.9 dB (views 17.1 / 17.7 / 18.4 / 18.5), so 16 dB
+/// at 50x50. Measured on lavapipe: 18.0 dB (views 17.2 / 17.7 / 18.5 / 18.7), so 16 dB
 /// leaves about 2 dB for run-to-run variation (float atomics reorder between runs).
 const TEST_PSNR_FLOOR: f64 = 16.0;
 
@@ -89,7 +89,7 @@ fn coarse_then_fine_lowers_the_loss_on_a_real_scene() {
     let times = scene.train.distinct_times();
     let kernels = ndvg_core::model::CoarseKernels::new(ctx).unwrap();
     let t0 = std::time::Instant::now();
-    let prep = prepare_fine(ctx, &kernels, &stage.model, stage.deform_res, &times, alpha_shift(cfg.alpha_init), 1e-3).unwrap();
+    let prep = prepare_fine(ctx, &kernels, &stage.model, stage.deform_res, &times, alpha_shift(cfg.alpha_init), ndvg_core::train::radiance_voxel_ratio(&stage.model.bounds, &cfg), 1e-3).unwrap();
     let (coarse, fine) = (stage.model.bounds, prep.bounds);
     println!(
         "fine box {:?}..{:?} ({:.1}% of the coarse box's volume); deformation mask {:.1}% and canonical mask {:.1}% occupied ({:.1}s)",

@@ -11,7 +11,7 @@ use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
 use ndvg_core::model::CoarseKernels;
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::train::fine_prep::prepare_fine;
-use ndvg_core::train::{Stage, StageConfig, TrainConfig};
+use ndvg_core::train::{radiance_voxel_ratio, Stage, StageConfig, TrainConfig};
 use ndvg_core::GpuContext;
 
 #[derive(clap::Args)]
@@ -95,8 +95,8 @@ fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
         eprintln!("large-motion scene: d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
     }
     for (name, s) in [("coarse", &cfg.coarse), ("fine", &cfg.fine)] {
-        if s.rays == 0 || s.radiance_voxels < 8 || s.deform_voxels < 8 || !(s.stepsize > 0.0) {
-            bail!("config: the {name} stage needs rays > 0, voxel budgets >= 8 and a positive stepsize");
+        if s.rays == 0 || s.radiance_voxels < 8 || s.deform_voxels < 8 || s.deform_voxels_base.is_some_and(|b| b < 8) || s.radiance_voxels_base.is_some_and(|b| b < 8) || !(s.stepsize > 0.0) {
+            bail!("config: the {name} stage needs rays > 0, voxel budgets (deform_voxels_base included) >= 8 and a positive stepsize");
         }
     }
     Ok(cfg)
@@ -337,7 +337,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let t0 = Instant::now();
         let kernels = CoarseKernels::new(&ctx)?;
         let times = scene.train.distinct_times();
-        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), 1e-3)?;
+        let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
+        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?;
         eprintln!(
             "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({:.1}s)",
             prep.bounds.min, prep.bounds.max, 100.0 * prep.bounds.volume() / coarse.model.bounds.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()

@@ -22,8 +22,18 @@ pub struct StageConfig {
     pub rays: u32,
     /// Voxel budget of the density / colour / feature grids.
     pub radiance_voxels: u64,
+    /// The budget whose voxel the radiance grid's voxel-size ratio is measured against (the
+    /// reference's num_voxels_base): the coarse stage's masks and fine box activate density
+    /// over that ratio. None: the stage's own `radiance_voxels` (ratio 1).
+    #[serde(default)]
+    pub radiance_voxels_base: Option<u64>,
     /// Voxel budget of the deformation grid (samples are spaced on it).
     pub deform_voxels: u64,
+    /// The budget whose voxel the compositing interval is measured in (the reference's
+    /// deform_num_voxels_base): interval = stepsize x voxel / base voxel, so a coarser grid
+    /// takes longer steps in optical depth. None: the stage's own `deform_voxels`.
+    #[serde(default)]
+    pub deform_voxels_base: Option<u64>,
     pub alpha_init: f64,
     /// Sample spacing in deformation voxels.
     pub stepsize: f32,
@@ -91,7 +101,12 @@ impl TrainConfig {
                 iters: 5000,
                 rays: 8192,
                 radiance_voxels: 1_024_000,
+                // The reference's *_num_voxels_base: separate settings that stay at the
+                // paper's budgets when a smaller preset shrinks the grids, so a coarser grid
+                // steps further in optical depth per sample (ALGORITHM.md's voxel_size_ratio).
+                radiance_voxels_base: Some(1_024_000),
                 deform_voxels: 1_664_000,
+                deform_voxels_base: Some(1_664_000),
                 alpha_init: 1e-6,
                 stepsize: 0.5,
                 lr_grid: 0.1,
@@ -108,7 +123,9 @@ impl TrainConfig {
                 iters: 10_000,
                 rays: 8192,
                 radiance_voxels: cube(160),
+                radiance_voxels_base: Some(cube(160)),
                 deform_voxels: cube(190),
+                deform_voxels_base: Some(cube(190)),
                 alpha_init: 1e-2,
                 stepsize: 0.5,
                 lr_grid: 0.1,

@@ -44,11 +44,11 @@ pub struct FinePrep {
     pub canonical_mask: OccupancyGrid,
 }
 
-/// Alpha of a raw density at the coarse stage's shift, over an interval of one voxel-size
-/// ratio (1 for the coarse grid): the reference's mask cache and box search activate density
-/// with the grid's voxel-size ratio, not with the rendering interval (stepsize x ratio).
-fn alpha(raw: f64, shift: f64) -> f64 {
-    1.0 - (-softplus(raw + shift)).exp()
+/// Alpha of a raw density at the coarse stage's shift over `interval`: the reference's mask
+/// cache and box search activate density over the coarse radiance grid's voxel-size ratio
+/// (1 when its base budget is its own), not over the rendering interval (stepsize x ratio).
+fn alpha(raw: f64, shift: f64, interval: f64) -> f64 {
+    1.0 - (-softplus(raw + shift) * interval).exp()
 }
 
 fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
@@ -62,9 +62,9 @@ fn mask(res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> OccupancyGrid
 }
 
 /// Deforms every vertex of the coarse deformation grid at every training time and
-/// evaluates the coarse alpha there.
+/// evaluates the coarse alpha there (density activated with `shift` over `interval`).
 #[allow(clippy::too_many_arguments)]
-pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, thres: f64) -> Result<FinePrep> {
+pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     let chunk = n.min(1 << 16);
@@ -85,7 +85,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
             ctx.submit("deformed alpha", enc)?;
             let comp = bufs.comp.read_f32(ctx)?;
             for k in 0..m {
-                let a = alpha(comp[6 * k] as f64, shift);
+                let a = alpha(comp[6 * k] as f64, shift, interval);
                 if a > max_alpha[start + k] {
                     max_alpha[start + k] = a;
                 }
@@ -105,7 +105,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
         return Ok(FinePrep { bounds, deform_mask: full(deform_res), canonical_mask: full(model.density.res) });
     }
     let density = model.density.read(ctx)?;
-    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift)).collect();
+    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
     Ok(FinePrep {
         bounds: fine.scaled(1.05),
         deform_mask: mask(deform_res, bounds, &max_alpha, thres),

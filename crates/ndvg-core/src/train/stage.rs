@@ -59,7 +59,7 @@ pub struct Stage<'a> {
     /// Fine stage: the canonical mask on the host; density in its empty space is held at
     /// [`crate::train::empty_space::EMPTY_DENSITY`] (set again after each scaling).
     empty_prior: Option<OccupancyGrid>,
-    /// Voxel edge of the deformation grid at its full budget: the compositing interval is
+    /// Voxel edge of the deformation grid at its base budget (`voxel_base`): the compositing interval is
     /// stepsize x (current voxel / this), as the reference's voxel-size ratio.
     deform_voxel_base: f32,
     /// Grid levels still to come, with the step at which each starts.
@@ -150,8 +150,22 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
     Ok(out)
 }
 
+/// The voxel the compositing interval is measured against: that of the stage's
+/// `deform_voxels_base` budget over its box (the reference's deform_num_voxels_base).
+fn voxel_base(bounds: &Aabb, cfg: &StageConfig) -> f32 {
+    grid_for_budget(bounds, cfg.deform_voxels_base.unwrap_or(cfg.deform_voxels)).1
+}
+
+/// The radiance grid's voxel-size ratio at the stage's full budget: its voxel over that of
+/// `radiance_voxels_base` (the interval the fine-stage masks activate coarse density over).
+pub fn radiance_voxel_ratio(bounds: &Aabb, cfg: &StageConfig) -> f64 {
+    let voxel = |n: u64| grid_for_budget(bounds, n).1 as f64;
+    voxel(cfg.radiance_voxels) / voxel(cfg.radiance_voxels_base.unwrap_or(cfg.radiance_voxels))
+}
+
 /// The compositing interval: stepsize x the deformation grid's voxel-size ratio (its voxel
-/// against the full budget's; 1 outside progressive scaling).
+/// against the base budget's; with the base at the stage's own budget, 1 outside
+/// progressive scaling).
 fn interval(stepsize: f32, voxel: f32, voxel_base: f32) -> f64 {
     stepsize as f64 * (voxel as f64 / voxel_base as f64)
 }
@@ -198,7 +212,7 @@ impl<'a> Stage<'a> {
             bounds.min,
             bounds.max
         );
-        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, level.deform_voxel, None, None, Vec::new())
+        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, voxel_base(&bounds, cfg), None, None, Vec::new())
     }
 
     /// The parts both stages build the same way around their model.
@@ -253,7 +267,7 @@ impl<'a> Stage<'a> {
         let (ctx, scene) = (coarse.ctx, coarse.scene);
         let bounds = prep.bounds;
         let levels = grid_levels(&bounds, cfg);
-        let (first, full) = (levels[0], levels[levels.len() - 1]);
+        let first = levels[0];
         let mut rng = Pcg32::new(seed);
         let deform_grid = sample_grid_at_vertices(ctx, &coarse.model.deform_grid, first.deform, &bounds)?;
         let deform_mlp = coarse.model.deform_mlp.read_f32(ctx)?;
@@ -268,7 +282,7 @@ impl<'a> Stage<'a> {
         log::info!("fine stage: box {:?}..{:?}, (deformation, radiance) grids by level {show:?}, samples per ray {steps:?}", bounds.min, bounds.max);
         let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, first, full.deform_voxel, deform_mask, Some(prep.canonical_mask.clone()), pending)
+        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, first, voxel_base(&bounds, cfg), deform_mask, Some(prep.canonical_mask.clone()), pending)
     }
 
     /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
@@ -306,7 +320,7 @@ impl<'a> Stage<'a> {
             let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
             bad("config", format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
         })?;
-        let (level, full) = (levels[done], levels[levels.len() - 1]);
+        let level = levels[done];
         let deform_mlp = &ckpt.tensor("deform_mlp", &[MlpShape::DEFORMATION.n_params()])?.data;
         let mut model = if fine {
             let (res, features) = grid_res("feature_grid", FEATURE_CHANNELS as usize)?;
@@ -342,7 +356,7 @@ impl<'a> Stage<'a> {
         };
         let kernels = CoarseKernels::new(ctx)?;
         let empty_prior = if fine { canonical_mask } else { None };
-        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, full.deform_voxel, deform_mask, empty_prior, pending)?;
+        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, voxel_base(&bounds, &cfg), deform_mask, empty_prior, pending)?;
         stage.step = step;
         stage.lr_origin = lr_origin;
         if let Some(adam_step) = ckpt.meta.get("adam_step") {
@@ -643,5 +657,19 @@ mod tests {
         let cfg = crate::train::TrainConfig::tiny().coarse;
         let (deform, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
         assert_eq!(grid_levels(&bounds, &cfg), vec![GridLevel { radiance: grid_for_budget(&bounds, cfg.radiance_voxels).0, deform, deform_voxel }]);
+    }
+
+    #[test]
+    fn the_interval_is_measured_in_the_base_budgets_voxel() {
+        let bounds = Aabb { min: Vec3::splat(-2.0), max: Vec3::new(2.0, 2.0, 1.0) };
+        let mut cfg = crate::train::TrainConfig::tiny().coarse;
+        cfg.deform_voxels_base = None;
+        let own = grid_for_budget(&bounds, cfg.deform_voxels).1;
+        assert_eq!(voxel_base(&bounds, &cfg), own);
+        // A base of 8x the voxels has voxels of half the edge: the grid's steps count double.
+        cfg.deform_voxels_base = Some(8 * cfg.deform_voxels);
+        let base = voxel_base(&bounds, &cfg);
+        assert!((own / base - 2.0).abs() < 1e-4, "{own} / {base}");
+        assert!((interval(cfg.stepsize, own, base) - 2.0 * cfg.stepsize as f64).abs() < 1e-4);
     }
 }
