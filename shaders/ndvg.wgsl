@@ -13,7 +13,7 @@ struct Params {
     n: u32,           // samples (or rays for the loss)
     n_rays: u32,
     bg_weight: f32,   // weight of the background-entropy loss
-    _pad: u32,
+    loss_rays: u32,   // rays the losses are means over (the whole step's, when run in parts)
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -98,7 +98,7 @@ fn color_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let r = linear_index(gid, nwg, WG);
     if r >= P.n_rays { return; }
-    let inv = 1.0 / f32(P.n_rays);
+    let inv = 1.0 / f32(P.loss_rays);
     var photo = 0.0;
     for (var c = 0u; c < 3u; c++) {
         let d = ray_out[6u * r + c] - target_rgb[3u * r + c];
@@ -120,17 +120,15 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 //            and dropped samples count as 0),
 //   can    = mean |dx| over the slots of the rays at t == 0 (before dx is zeroed there),
 // both as means over slots x 3 components, as the reference's dense [rays, N_max, 3]
-// tensors. count_canonical (over rays) must run first.
-@group(0) @binding(17) var<storage, read_write> canonical_count: array<atomic<u32>>;
-@group(0) @binding(18) var<storage, read> canonical_count_in: array<u32>;
+// tensors. n_rays is the step's ray count and canonical_rays how many of them are at t = 0
+// (counted on the host, which draws the rays).
 @group(0) @binding(19) var<storage, read_write> reg_loss: array<f32>;
-@group(0) @binding(33) var<storage, read> ray_time_in: array<f32>;
 
 struct RegParams {
     n: u32,
     n_rays: u32,
     slots_per_ray: u32,
-    _pad0: u32,
+    canonical_rays: u32,
     norm_weight: f32,
     can_weight: f32,
     _pad1: vec2<u32>,
@@ -138,19 +136,12 @@ struct RegParams {
 @group(0) @binding(20) var<uniform> R: RegParams;
 
 @compute @workgroup_size(WG)
-fn count_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let r = linear_index(gid, nwg, WG);
-    if r >= R.n_rays { return; }
-    if ray_time_in[r] == 0.0 { atomicAdd(&canonical_count[0], 1u); }
-}
-
-@compute @workgroup_size(WG)
 fn deform_reg_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= R.n { return; }
     let dx = deform[s].xyz;
     let canonical = sample_time_in[s] == 0.0;
-    let rays = select(f32(R.n_rays), f32(max(canonical_count_in[0], 1u)), canonical);
+    let rays = select(f32(R.n_rays), f32(max(R.canonical_rays, 1u)), canonical);
     let count = rays * f32(R.slots_per_ray);
     let w = select(R.norm_weight, R.can_weight, canonical) / (3.0 * count);
     grad_deform[s] += vec4<f32>(w * sign(dx), 0.0);

@@ -3,10 +3,14 @@
 // generate: one ray per request (camera index, pixel index j * W + i) in the Blender
 //   convention with the +0.5 pixel-centre offset; slab test against the box gives
 //   t_min/t_max clamped to [near, far] (a zero direction component is replaced by 1e-6);
-//   a per-ray jitter u in [0, 1) comes from a hash of (seed, ray) when jitter is on.
+//   a per-ray jitter u in [0, 1) comes from a hash of (seed, ray) when jitter is on, where
+//   ray counts from the first ray of the whole request list (ray_offset + r), so a list
+//   sampled in parts gets the jitter it gets in one piece.
 // flag_samples: candidate k of ray r sits at t = t_min + step_dist * (k + u) / |d|; it
 //   survives when its point lies inside the box and, with a mask, in an occupied voxel
-//   (nearest-voxel lookup; outside the mask's box counts as empty).
+//   (nearest-voxel lookup; outside the mask's box counts as empty). With a window
+//   (step_offset > 0 or step_limit < steps_per_ray: the renderer marches rays in windows of
+//   steps) candidate k is step step_offset + k, and steps from step_limit on do not exist.
 // gather_samples: for each surviving candidate (after compaction) writes its ray id, step,
 //   position and distance from the ray origin.
 // ray_segments: start/end of each ray's run of samples in the compacted order (the
@@ -31,6 +35,10 @@ struct Params {
     far: f32,
     step_dist: f32,     // stepsize * voxel size, world units between samples
     n_samples: u32,     // gather/segments: compacted sample count
+    ray_offset: u32,    // index of request 0 in the whole list (for the jitter hash)
+    step_offset: u32,   // flag/gather: candidate k of a ray is its step step_offset + k ...
+    step_limit: u32,    // ... and only steps below step_limit exist (a window of the ray)
+    _pad0: u32,
 }
 
 // Camera k: rows 0..2 of camera-to-world as vec4 (rotation | origin), then (focal, width, height, 0).
@@ -92,7 +100,7 @@ fn generate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     ray.t_max = clamp(min(min(hi.x, hi.y), hi.z), P.near, P.far);
     ray.jitter = 0.0;
     if P.jitter != 0u {
-        ray.jitter = f32(hash(hash(P.seed) ^ r) >> 8u) * (1.0 / 16777216.0);
+        ray.jitter = f32(hash(hash(P.seed) ^ (P.ray_offset + r)) >> 8u) * (1.0 / 16777216.0);
     }
     rays_out[r] = ray;
 }
@@ -106,8 +114,9 @@ fn flag_samples(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let c = linear_index(gid, nwg, WG);
     if c >= P.n_rays * P.steps_per_ray { return; }
     let ray = rays[c / P.steps_per_ray];
-    let p = ray.origin + ray.dir * sample_t(ray, c % P.steps_per_ray);
-    var keep = ray.t_max > ray.t_min && all(p >= P.box_min) && all(p <= P.box_max);
+    let step = P.step_offset + c % P.steps_per_ray;
+    let p = ray.origin + ray.dir * sample_t(ray, step);
+    var keep = step < P.step_limit && ray.t_max > ray.t_min && all(p >= P.box_min) && all(p <= P.box_max);
     if keep && P.use_mask != 0u { keep = occupancy_at(p, P.mask_min, P.mask_max, P.mask_res); }
     flags[c] = select(0u, 1u, keep);
 }
@@ -119,7 +128,7 @@ fn gather_samples(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let c = survivors[s];
     let r = c / P.steps_per_ray;
     let ray = rays[r];
-    let t = sample_t(ray, c % P.steps_per_ray);
+    let t = sample_t(ray, P.step_offset + c % P.steps_per_ray);
     sample_ray[s] = r;
     sample_geom[s] = vec4<f32>(ray.origin + ray.dir * t, t * length(ray.dir));
 }

@@ -4,7 +4,7 @@ use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{Canonical, CoarseKernels, CoarseModel, LossWeights};
+use ndvg_core::model::{Canonical, CoarseKernels, CoarseModel, LossScope, LossWeights};
 use ndvg_core::reference::grid::GridShape;
 use ndvg_core::reference::model::{coarse_loss, sample_weights, CoarseBatch, CoarseParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
@@ -76,11 +76,12 @@ fn check_chain(fine: bool) {
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
     // A colour threshold that drops a good share of the fine model's samples.
     let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
+    let scope = LossScope::of_times(&ray_time);
     let k = CoarseKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     run(ctx, "coarse step", |e| {
-        k.forward(ctx, e, &model, &s, &w, &batch, &rt, &tg, &bufs)?;
-        k.backward(ctx, e, &model, &s, &w, &batch, &tg, &bufs)
+        k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
+        k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)
     });
     let n_coloured = bufs.color_rows();
     if fine {

@@ -24,7 +24,7 @@ pub fn ctx() -> &'static GpuContext {
 /// A second device that always uses the compare-exchange emulation of float atomics.
 pub fn ctx_fallback() -> &'static GpuContext {
     static CTX: OnceLock<GpuContext> = OnceLock::new();
-    CTX.get_or_init(|| open(GpuOptions { force_atomic_fallback: true }))
+    CTX.get_or_init(|| open(GpuOptions { force_atomic_fallback: true, ..Default::default() }))
 }
 
 pub fn rng(seed: u64) -> StdRng {

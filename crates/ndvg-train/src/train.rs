@@ -359,8 +359,24 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let _ = std::fs::remove_file(saver.latest());
     eprintln!("trained in {:.1}s; checkpoints in {}", progress.wall(), args.out.display());
     if let Some(kind) = eval_split {
-        let metrics = crate::eval::evaluate(&ctx, &mut fine, &scene, kind, &args.out, Some(&INTERRUPTED))?;
-        crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
+        // Training is done and saved: a failure from here on must say so, and how to retry.
+        let scored = crate::eval::evaluate(&ctx, &mut fine, &scene, kind, &args.out, Some(&INTERRUPTED)).and_then(|metrics| crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics));
+        if let Err(e) = scored {
+            return Err(e.context(retry_eval_hint(&fine_file, &args.data, kind, &args.out)));
+        }
     }
     Ok(())
+}
+
+/// What a user reads when the evaluation after training fails: the model is safe, and the
+/// command that scores it again.
+fn retry_eval_hint(ckpt: &Path, data: &Path, split: SplitKind, out: &Path) -> String {
+    format!(
+        "training finished and its checkpoints are safe in {}, but the evaluation of the {split} split failed; retry it with\n  ndvg-train eval --ckpt {} --data {} --split {split} --out {}\nthe cause",
+        out.display(),
+        ckpt.display(),
+        data.display(),
+        out.display(),
+        split = split.name(),
+    )
 }

@@ -11,6 +11,10 @@ pub struct GpuOptions {
     /// Use the compare-exchange emulation of float atomics even where the adapter has native
     /// `atomicAdd` on f32 (tests run both paths on one machine).
     pub force_atomic_fallback: bool,
+    /// Opens the device with at most this many bytes per storage binding (and buffer), below
+    /// the adapter's own limit: tests use it to make every split-into-parts path run at small
+    /// sizes, as it would on an adapter with small bindings.
+    pub max_binding_bytes: Option<u64>,
 }
 
 /// One opened device with its queue, the limits it was opened with, and a cache of compiled
@@ -69,7 +73,14 @@ impl GpuContext {
         let available = adapter.features();
         let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
         let features = available & wanted;
-        let limits = adapter.limits();
+        let mut limits = adapter.limits();
+        if let Some(cap) = options.max_binding_bytes {
+            // Rounded to the storage-offset alignment; wgpu then enforces the lowered limit too.
+            let align = limits.min_storage_buffer_offset_alignment.max(4) as u64;
+            let cap = (cap / align).max(1) * align;
+            limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(cap);
+            limits.max_buffer_size = limits.max_buffer_size.min(cap);
+        }
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("ndvg"),

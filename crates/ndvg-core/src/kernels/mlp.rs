@@ -25,6 +25,7 @@ struct Params {
 /// Rows per forward workgroup.
 const WG: u32 = 64;
 /// Most workgroups (= gradient slots) one backward dispatch uses; each loops over row tiles.
+/// Fewer where the slots would exceed the device's storage binding (`Mlp::max_slots`).
 const MAX_SLOTS: u32 = 256;
 
 /// Which kernel pair an [`Mlp`] runs.
@@ -52,6 +53,8 @@ pub struct Mlp {
     transpose: Option<Arc<ComputeKernel>>,
     rows_per_tile: u32,
     rows_per_group: u32,
+    /// Gradient slots of the backward: [`MAX_SLOTS`], or as many as one binding holds.
+    max_slots: u32,
 }
 
 /// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots, and (subgroup
@@ -138,7 +141,12 @@ impl Mlp {
         let reduce = ctx.kernel(&common("mlp", "reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
         let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
-        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, rows_per_tile, rows_per_group })
+        let slot_bytes = shape.n_params().div_ceil(4) as u64 * 16;
+        let max_slots = (ctx.max_binding_bytes() / slot_bytes).min(MAX_SLOTS as u64) as u32;
+        if max_slots == 0 {
+            return Err(bad(format!("{shape:?}: one gradient slot ({slot_bytes} bytes) exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
+        }
+        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, rows_per_tile, rows_per_group, max_slots })
     }
 
     pub fn n_params(&self) -> usize {
@@ -151,7 +159,7 @@ impl Mlp {
 
     pub fn workspace(&self, ctx: &GpuContext) -> Result<MlpWorkspace> {
         Ok(MlpWorkspace {
-            slots: GpuTensor::empty(ctx, "mlp gradient slots", (MAX_SLOTS * self.n_params_v4() * 4) as usize)?,
+            slots: GpuTensor::empty(ctx, "mlp gradient slots", (self.max_slots * self.n_params_v4() * 4) as usize)?,
             params_t: GpuTensor::empty(ctx, "mlp transposed weights", self.transposed_v4() as usize * 4)?,
         })
     }
@@ -225,7 +233,7 @@ impl Mlp {
             return Ok(());
         }
         let n_tiles = n_rows.div_ceil(self.rows_per_tile);
-        let n_slots = n_tiles.min(MAX_SLOTS);
+        let n_slots = n_tiles.min(self.max_slots);
         let p = Params {
             n_rows,
             in_stride: input.stride,

@@ -18,7 +18,7 @@ pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridSample};
 pub use grid_ops::GridOps;
 pub use mlp::{Mlp, MlpKernels, MlpWorkspace};
-pub use rays::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+pub use rays::{OccupancyMask, PartsSummary, RaySampler, SampleBatch, SampleSettings};
 pub use scan::Scan;
 pub use total_variation::TotalVariation;
 

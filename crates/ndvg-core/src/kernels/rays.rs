@@ -3,6 +3,11 @@
 //! One call of [`RaySampler::sample`] turns a list of (camera, pixel) requests into the
 //! surviving samples of those rays, packed so that later kernels touch only them, each with
 //! its ray id, position and distance, plus every ray's [start, end) segment.
+//!
+//! [`RaySampler::sample_in_parts`] runs a request list of any length in parts whose
+//! candidates and surviving samples each fit one storage binding: the survivors are counted
+//! on the GPU, and a part with too many is split at ray boundaries by its rays' measured
+//! sample counts and sampled again, so per-sample buffers never outgrow the device.
 
 use std::sync::Arc;
 
@@ -28,6 +33,10 @@ struct Params {
     far: f32,
     step_dist: f32,
     n_samples: u32,
+    ray_offset: u32,
+    step_offset: u32,
+    step_limit: u32,
+    _pad: u32,
 }
 
 /// Floats per ray record on the GPU (origin, t_min, dir, t_max, jitter, padding).
@@ -86,6 +95,8 @@ pub struct SampleBatch {
     pub n_rays: u32,
     /// Surviving samples after filtering.
     pub n_samples: u32,
+    /// Index of the batch's first ray in the request list it is part of.
+    pub first_ray: u32,
     pub requests: GpuTensor,
     pub rays: GpuTensor,
     flags: GpuTensor,
@@ -100,18 +111,34 @@ pub struct SampleBatch {
     pub segments: GpuTensor,
 }
 
+/// Bytes per candidate sample in the largest candidate-sized buffer (`sample_geom`, a vec4).
+const CANDIDATE_BYTES: u64 = 16;
+
 impl SampleBatch {
+    /// The most rays of `steps_per_ray` candidates each that one batch holds on this device.
+    pub fn rays_that_fit(ctx: &GpuContext, steps_per_ray: u32) -> u32 {
+        let by_binding = ctx.max_binding_bytes() / (CANDIDATE_BYTES * steps_per_ray.max(1) as u64);
+        let by_index = (u32::MAX / 2) as u64 / steps_per_ray.max(1) as u64;
+        by_binding.min(by_index).min(u32::MAX as u64) as u32
+    }
+
+    /// A batch for up to `max_rays` rays; an error where their candidates exceed one binding
+    /// (see [`Self::rays_that_fit`]).
     pub fn new(ctx: &GpuContext, max_rays: u32, steps_per_ray: u32) -> Result<Self> {
-        let cand = max_rays as u64 * steps_per_ray as u64;
-        if cand > u32::MAX as u64 / 2 || cand * 4 > ctx.max_binding_bytes() || cand * 16 > ctx.max_binding_bytes() {
-            return Err(NdvgError::invalid("SampleBatch", format!("{max_rays} rays x {steps_per_ray} steps is too many candidates for one batch; use fewer rays")));
+        if max_rays > Self::rays_that_fit(ctx, steps_per_ray) {
+            return Err(NdvgError::invalid(
+                "SampleBatch",
+                format!("{max_rays} rays x {steps_per_ray} steps is too many candidates for one batch on this device (at most {} rays); use fewer rays", Self::rays_that_fit(ctx, steps_per_ray)),
+            ));
         }
+        let cand = max_rays as u64 * steps_per_ray as u64;
         let c = cand as usize;
         Ok(Self {
             max_rays,
             steps_per_ray,
             n_rays: 0,
             n_samples: 0,
+            first_ray: 0,
             requests: GpuTensor::empty(ctx, "ray requests", max_rays as usize * 2)?,
             rays: GpuTensor::empty(ctx, "rays", max_rays as usize * RAY_FLOATS)?,
             flags: GpuTensor::empty(ctx, "sample flags", c)?,
@@ -127,6 +154,50 @@ impl SampleBatch {
     /// Fraction of candidate samples that survived the last filtering.
     pub fn kept_fraction(&self) -> f64 {
         self.n_samples as f64 / (self.n_rays as f64 * self.steps_per_ray as f64).max(1.0)
+    }
+
+    /// Surviving samples of each ray of the last sampling (from the segments, read back).
+    pub fn samples_per_ray(&self, ctx: &GpuContext) -> Result<Vec<u32>> {
+        let seg = self.segments.read_u32(ctx)?;
+        Ok(seg[..2 * self.n_rays as usize].chunks(2).map(|s| s[1].saturating_sub(s[0])).collect())
+    }
+}
+
+/// Splits rays with `counts[i]` samples each into consecutive ranges (offsets into `counts`)
+/// of at most `max_samples` samples; `None` where one ray alone has more.
+pub fn split_by_samples(counts: &[u32], max_samples: u32) -> Option<Vec<std::ops::Range<usize>>> {
+    let mut parts = Vec::new();
+    let (mut start, mut total) = (0usize, 0u64);
+    for (i, &c) in counts.iter().enumerate() {
+        if c > max_samples {
+            return None;
+        }
+        if total + c as u64 > max_samples as u64 {
+            parts.push(start..i);
+            (start, total) = (i, 0);
+        }
+        total += c as u64;
+    }
+    if start < counts.len() {
+        parts.push(start..counts.len());
+    }
+    Some(parts)
+}
+
+/// What [`RaySampler::sample_in_parts`] measured over the whole request list.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PartsSummary {
+    /// Surviving samples over all rays.
+    pub samples: u64,
+    /// Candidate samples over all rays.
+    pub candidates: u64,
+    /// Parts the work was run in (1 where everything fit at once).
+    pub parts: u32,
+}
+
+impl PartsSummary {
+    pub fn kept_fraction(&self) -> f64 {
+        self.samples as f64 / (self.candidates as f64).max(1.0)
     }
 }
 
@@ -155,9 +226,69 @@ impl RaySampler {
     /// candidate samples by the box and `mask`, and packs the survivors into `batch`.
     /// Waits for the GPU once to learn the number of survivors.
     pub fn sample(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], s: &SampleSettings, mask: Option<&OccupancyMask>) -> Result<()> {
+        self.sample_range(ctx, batch, cameras, requests, 0, s, mask)
+    }
+
+    /// Runs `each(batch, range)` over `requests` in consecutive ranges of rays, with `batch`
+    /// holding the samples of `requests[range]` each time, such that no part has more than
+    /// `batch.max_rays` rays or `max_samples` surviving samples. Each ray's jitter is the one
+    /// it gets when the whole list is sampled at once. A part over `max_samples` is split by
+    /// its rays' measured sample counts and sampled again (one extra sampling per split part).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_in_parts(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut SampleBatch,
+        cameras: &GpuTensor,
+        requests: &[[u32; 2]],
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+        max_samples: u32,
+        mut each: impl FnMut(&mut SampleBatch, std::ops::Range<usize>) -> Result<()>,
+    ) -> Result<PartsSummary> {
+        let mut summary = PartsSummary::default();
+        let step = (batch.max_rays as usize).max(1);
+        for start in (0..requests.len()).step_by(step) {
+            let end = (start + step).min(requests.len());
+            self.sample_range(ctx, batch, cameras, &requests[start..end], start as u32, s, mask)?;
+            summary.samples += batch.n_samples as u64;
+            summary.candidates += (end - start) as u64 * s.steps_per_ray as u64;
+            if batch.n_samples <= max_samples {
+                summary.parts += 1;
+                each(batch, start..end)?;
+                continue;
+            }
+            let counts = batch.samples_per_ray(ctx)?;
+            let parts = split_by_samples(&counts, max_samples).ok_or_else(|| {
+                NdvgError::invalid(&self.gather.name, format!("a ray keeps {} samples, more than the {max_samples} one pass holds on this device", counts.iter().max().copied().unwrap_or(0)))
+            })?;
+            for part in parts {
+                let range = start + part.start..start + part.end;
+                self.sample_range(ctx, batch, cameras, &requests[range.clone()], range.start as u32, s, mask)?;
+                summary.parts += 1;
+                each(batch, range)?;
+            }
+        }
+        Ok(summary)
+    }
+
+    /// [`Self::sample`] for requests that start at index `first_ray` of a longer list (the
+    /// jitter hash counts rays from the list's start).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_range(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], first_ray: u32, s: &SampleSettings, mask: Option<&OccupancyMask>) -> Result<()> {
+        if s.steps_per_ray != batch.steps_per_ray {
+            return Err(NdvgError::invalid(&self.generate.name, format!("{} steps per ray for a batch of {} steps", s.steps_per_ray, batch.steps_per_ray)));
+        }
+        self.generate(ctx, batch, cameras, requests, first_ray, s)?;
+        self.filter_window(ctx, batch, s, mask, 0)
+    }
+
+    /// Generates the rays of `requests` into `batch.rays` (and clears its samples): the first
+    /// half of [`Self::sample_range`], for callers that then filter the rays window by window.
+    pub fn generate(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], first_ray: u32, s: &SampleSettings) -> Result<()> {
         let n_rays = requests.len() as u32;
-        if n_rays > batch.max_rays || s.steps_per_ray != batch.steps_per_ray {
-            return Err(NdvgError::invalid(&self.generate.name, format!("{n_rays} rays x {} steps for a batch of {} x {}", s.steps_per_ray, batch.max_rays, batch.steps_per_ray)));
+        if n_rays > batch.max_rays {
+            return Err(NdvgError::invalid(&self.generate.name, format!("{n_rays} rays for a batch of {}", batch.max_rays)));
         }
         if !(s.step_dist > 0.0) {
             return Err(NdvgError::invalid(&self.generate.name, format!("step distance {} must be positive", s.step_dist)));
@@ -167,19 +298,34 @@ impl RaySampler {
             return Err(NdvgError::invalid(&self.generate.name, format!("request for camera {} of {n_cams}", bad[0])));
         }
         batch.n_rays = n_rays;
-        let unused_mask;
-        let (mask_buf, mask_res, mask_bounds) = match mask {
-            Some(m) => (&m.data, m.res, m.bounds),
-            None => {
-                unused_mask = GpuTensor::empty(ctx, "no mask", 1)?;
-                (&unused_mask, [2, 2, 2], s.bounds)
-            }
+        batch.n_samples = 0;
+        batch.first_ray = first_ray;
+        if n_rays == 0 {
+            return Ok(());
+        }
+        batch.requests.write(ctx, requests)?;
+        let p = self.params(batch, s, None, 0);
+        let u = crate::gpu_uniform(ctx, &p);
+        let mut enc = ctx.encoder("ray generation");
+        self.generate.dispatch(
+            ctx,
+            &mut enc,
+            &[(0, u.as_entire_binding()), (1, cameras.binding()), (2, batch.requests.binding()), (3, batch.rays.binding())],
+            groups_1d(n_rays as u64, WG),
+        )?;
+        ctx.submit("ray generation", enc)
+    }
+
+    fn params(&self, batch: &SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, step_offset: u32) -> Params {
+        let (mask_res, mask_bounds) = match mask {
+            Some(m) => (m.res, m.bounds),
+            None => ([2, 2, 2], s.bounds),
         };
-        let mut p = Params {
+        Params {
             box_min: s.bounds.min.to_array(),
-            n_rays,
+            n_rays: batch.n_rays,
             box_max: s.bounds.max.to_array(),
-            steps_per_ray: s.steps_per_ray,
+            steps_per_ray: batch.steps_per_ray,
             mask_min: mask_bounds.min.to_array(),
             use_mask: mask.is_some() as u32,
             mask_max: mask_bounds.max.to_array(),
@@ -190,21 +336,34 @@ impl RaySampler {
             far: s.far,
             step_dist: s.step_dist,
             n_samples: 0,
-        };
+            ray_offset: batch.first_ray,
+            step_offset,
+            step_limit: s.steps_per_ray,
+            _pad: 0,
+        }
+    }
+
+    /// Filters the candidates of steps `step_offset .. step_offset + batch.steps_per_ray` (below
+    /// `s.steps_per_ray`) of the rays already in `batch` by the box and `mask`, and packs the
+    /// survivors with their segments. Waits for the GPU once to learn the number of survivors.
+    pub fn filter_window(&self, ctx: &GpuContext, batch: &mut SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, step_offset: u32) -> Result<()> {
+        batch.n_samples = 0;
+        let n_rays = batch.n_rays;
         if n_rays == 0 {
-            batch.n_samples = 0;
             return Ok(());
         }
-        batch.requests.write(ctx, requests)?;
-        let n_cand = n_rays * s.steps_per_ray;
+        let unused_mask;
+        let mask_buf = match mask {
+            Some(m) => &m.data,
+            None => {
+                unused_mask = GpuTensor::empty(ctx, "no mask", 1)?;
+                &unused_mask
+            }
+        };
+        let mut p = self.params(batch, s, mask, step_offset);
+        let n_cand = n_rays * batch.steps_per_ray;
         let mut enc = ctx.encoder("ray sampling");
         let u = crate::gpu_uniform(ctx, &p);
-        self.generate.dispatch(
-            ctx,
-            &mut enc,
-            &[(0, u.as_entire_binding()), (1, cameras.binding()), (2, batch.requests.binding()), (3, batch.rays.binding())],
-            groups_1d(n_rays as u64, WG),
-        )?;
         self.flag.dispatch(
             ctx,
             &mut enc,
@@ -234,5 +393,24 @@ impl RaySampler {
             )?;
         }
         ctx.submit("sample gather", enc)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::split_by_samples;
+
+    #[test]
+    fn rays_split_at_their_boundaries_into_parts_that_fit() {
+        let counts = [3, 0, 4, 2, 5, 1, 0, 0, 6];
+        let parts = split_by_samples(&counts, 7).expect("every ray fits");
+        assert_eq!(parts, vec![0..3, 3..5, 5..9]);
+        for p in &parts {
+            assert!(counts[p.clone()].iter().sum::<u32>() <= 7);
+        }
+        // One part where everything fits; nothing where a single ray is too long.
+        assert_eq!(split_by_samples(&counts, 100), Some(vec![0..9]));
+        assert_eq!(split_by_samples(&counts, 5), None);
+        assert_eq!(split_by_samples(&[], 5), Some(vec![]));
     }
 }

@@ -11,7 +11,8 @@ struct Params {
     n: u32,
     n_rays: u32,
     bg_weight: f32,
-    _pad: u32,
+    /// Rays the losses are means over (all rays of the step, where it runs in parts).
+    loss_rays: u32,
 }
 
 pub struct Glue {
@@ -21,7 +22,6 @@ pub struct Glue {
     color_forward: Arc<ComputeKernel>,
     color_backward: Arc<ComputeKernel>,
     ray_losses: Arc<ComputeKernel>,
-    count_canonical: Arc<ComputeKernel>,
     deform_reg: Arc<ComputeKernel>,
     view_dirs: Arc<ComputeKernel>,
     mask_canonical: Arc<ComputeKernel>,
@@ -63,14 +63,14 @@ struct RegParams {
     n: u32,
     n_rays: u32,
     slots_per_ray: u32,
-    _pad0: u32,
+    canonical_rays: u32,
     norm_weight: f32,
     can_weight: f32,
     _pad1: [u32; 2],
 }
 
 fn u(ctx: &GpuContext, n: u32, n_rays: u32, bg_weight: f32) -> wgpu::Buffer {
-    crate::gpu_uniform(ctx, &Params { n, n_rays, bg_weight, _pad: 0 })
+    crate::gpu_uniform(ctx, &Params { n, n_rays, bg_weight, loss_rays: n_rays })
 }
 
 impl Glue {
@@ -83,7 +83,6 @@ impl Glue {
             color_forward: k("color_forward")?,
             color_backward: k("color_backward")?,
             ray_losses: k("ray_losses")?,
-            count_canonical: k("count_canonical")?,
             deform_reg: k("deform_reg_backward")?,
             view_dirs: k("view_dirs")?,
             mask_canonical: k("mask_canonical")?,
@@ -133,9 +132,11 @@ impl Glue {
         self.color_backward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding()), (8, comp_grad.binding()), (11, grad_color_raw.binding())], groups_1d(n as u64, 64))
     }
 
+    /// Per-ray photometric and background losses and their gradients for `n_rays` rays, as
+    /// shares of means over `loss_rays` rays (the whole step's, where it runs in parts).
     #[allow(clippy::too_many_arguments)]
-    pub fn ray_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, bg_weight: f32, ray_out: &GpuTensor, target: &GpuTensor, ray_grad: &GpuTensor, ray_loss: &GpuTensor) -> Result<()> {
-        let b = u(ctx, 0, n_rays, bg_weight);
+    pub fn ray_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, loss_rays: u32, bg_weight: f32, ray_out: &GpuTensor, target: &GpuTensor, ray_grad: &GpuTensor, ray_loss: &GpuTensor) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &Params { n: 0, n_rays, bg_weight, loss_rays: loss_rays.max(1) });
         self.ray_losses.dispatch(
             ctx,
             enc,
@@ -144,26 +145,18 @@ impl Glue {
         )
     }
 
-    /// Counts the rays at canonical time (t == 0) into the one-element `count`, which
-    /// [`Self::deform_regularizers`] reads.
-    pub fn count_canonical_rays(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, ray_time: &GpuTensor, count: &GpuTensor) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RegParams { n: 0, n_rays, slots_per_ray: 0, _pad0: 0, norm_weight: 0.0, can_weight: 0.0, _pad1: [0; 2] });
-        enc.clear_buffer(&count.buffer, 0, Some(4));
-        self.count_canonical.dispatch(ctx, enc, &[(20, b.as_entire_binding()), (33, ray_time.binding()), (17, count.binding())], groups_1d(n_rays as u64, 64))
-    }
-
     /// Adds the d_norm and canonical regularisers' gradients to grad_deform and writes each
     /// sample's loss share to reg_loss. Both are means over every candidate sample slot of
-    /// the batch's rays (`slots_per_ray` each; dropped samples count as dx = 0), as the
-    /// reference takes them over its dense [rays, samples, 3] tensor; `count` holds the
-    /// number of canonical rays from [`Self::count_canonical_rays`].
+    /// the step's rays (`scope.rays` of `slots_per_ray` each; dropped samples count as
+    /// dx = 0), as the reference takes them over its dense [rays, samples, 3] tensor; the
+    /// canonical one over the `scope.canonical_rays` rays at t = 0.
     #[allow(clippy::too_many_arguments)]
-    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, n_rays: u32, slots_per_ray: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, count: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays, slots_per_ray, _pad0: 0, norm_weight, can_weight, _pad1: [0; 2] });
+    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, scope: &super::LossScope, slots_per_ray: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
         self.deform_reg.dispatch(
             ctx,
             enc,
-            &[(20, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (10, grad_deform.binding()), (18, count.binding()), (19, reg_loss.binding())],
+            &[(20, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (10, grad_deform.binding()), (19, reg_loss.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -218,8 +211,8 @@ impl Glue {
     /// The point-colour loss over samples with weight above `threshold`: adds its gradient
     /// to the colour columns of `comp_grad` and writes each sample's share to `loss`.
     #[allow(clippy::too_many_arguments)]
-    pub fn ptc_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, n_rays: u32, weight: f32, threshold: f32, sample_ray: &GpuTensor, target: &GpuTensor, comp: &GpuTensor, sample_out: &GpuTensor, comp_grad: &GpuTensor, loss: &GpuTensor) -> Result<()> {
-        let b = rows(ctx, n, 0, threshold, weight / n_rays.max(1) as f32);
+    pub fn ptc_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, loss_rays: u32, weight: f32, threshold: f32, sample_ray: &GpuTensor, target: &GpuTensor, comp: &GpuTensor, sample_out: &GpuTensor, comp_grad: &GpuTensor, loss: &GpuTensor) -> Result<()> {
+        let b = rows(ctx, n, 0, threshold, weight / loss_rays.max(1) as f32);
         self.ptc_backward.dispatch(
             ctx,
             enc,

@@ -12,6 +12,12 @@
 //! pass gives the weights, stream compaction packs the kept samples, the colour branch runs
 //! on those alone, and the second pass composites with colour 0 elsewhere. That needs one
 //! read-back of the kept count per batch (to size the colour MLP's dispatch).
+//!
+//! A step whose samples do not fit one storage binding runs as several batches (parts of its
+//! rays): [`LossScope`] keeps every loss a mean over the whole step, the gradients of the
+//! parts add up in the model's gradient buffers ([`CoarseKernels::clear_gradients`] once,
+//! [`CoarseKernels::accumulate_backward`] per part, [`CoarseKernels::add_step_terms`] once),
+//! and [`CoarseKernels::max_samples`] is the most samples one batch may have.
 
 mod glue;
 
@@ -80,6 +86,27 @@ pub struct LossWeights {
     pub color_thres: f32,
 }
 
+/// What the losses of a batch are means over: the whole step's rays, of which the batch may
+/// be one part.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LossScope {
+    /// Rays of the whole step (the photometric, background, point-colour and d_norm means).
+    pub rays: u32,
+    /// Of those, the rays at the canonical time t = 0 (the canonical regulariser's mean).
+    pub canonical_rays: u32,
+}
+
+impl LossScope {
+    /// The scope of a step whose rays have these times.
+    pub fn of_times(times: &[f32]) -> Self {
+        Self { rays: times.len() as u32, canonical_rays: times.iter().filter(|&&t| t == 0.0).count() as u32 }
+    }
+}
+
+/// Floats per sample in the widest per-sample buffer (the deformation MLP's input and its
+/// gradient): what bounds the samples one batch may hold.
+const WIDEST_SAMPLE_ROW: u32 = MLP_IN;
+
 /// Per-batch intermediate buffers, sized for a batch's capacity.
 pub struct StepBuffers {
     capacity: u32,
@@ -100,7 +127,6 @@ pub struct StepBuffers {
     grad_deform: GpuTensor,
     grad_mlp_in: GpuTensor,
     grad_feat: GpuTensor,
-    canonical_count: GpuTensor,
     pub reg_loss: GpuTensor,
     view_dir: GpuTensor,
     color_in: GpuTensor,
@@ -161,8 +187,21 @@ impl CoarseKernels {
         })
     }
 
-    /// Buffers for batches of up to `max_samples` samples and `max_rays` rays.
+    /// The most samples one batch's buffers may hold on this device (every per-sample buffer
+    /// stays within one storage binding).
+    pub fn max_samples(ctx: &GpuContext) -> u32 {
+        (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64)).min(u32::MAX as u64 / 2) as u32
+    }
+
+    /// Buffers for batches of up to `max_samples` samples (at most [`Self::max_samples`]) and
+    /// `max_rays` rays.
     pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
+        if max_samples > Self::max_samples(ctx) {
+            return Err(crate::NdvgError::invalid(
+                "CoarseKernels::buffers",
+                format!("{max_samples} samples exceed the {} one batch holds on this device (its largest storage binding is {} bytes); run the rays in parts", Self::max_samples(ctx), ctx.max_binding_bytes()),
+            ));
+        }
         let n = max_samples.max(1) as usize;
         let r = max_rays.max(1) as usize;
         let t = |label: &str, len: usize| GpuTensor::empty(ctx, label, len);
@@ -185,7 +224,6 @@ impl CoarseKernels {
             grad_deform: t("deformation output gradients", n * 4)?,
             grad_mlp_in: t("MLP input gradients", n * MLP_IN as usize)?,
             grad_feat: t("feature gradients", n * 4)?,
-            canonical_count: t("canonical sample count", 1)?,
             reg_loss: t("regulariser losses", n)?,
             view_dir: t("view directions", n * 3)?,
             color_in: t("colour MLP input", n * COLOR_IN as usize)?,
@@ -207,16 +245,15 @@ impl CoarseKernels {
     }
 
     /// Records the forward chain and the losses for `batch` (rays with times `ray_time` and
-    /// target colours `target` [rays][3]).
+    /// target colours `target` [rays][3]), as shares of means over `scope`.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, ray_time: &GpuTensor, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, ray_time: &GpuTensor, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
         let n = batch.n_samples;
         if n > b.capacity || batch.n_rays > b.max_rays {
             return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
         if n > 0 {
             self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
-            self.glue.count_canonical_rays(ctx, enc, batch.n_rays, ray_time, &b.canonical_count)?;
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
             if let Some(mask) = &m.canonical_mask {
                 self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp)?;
@@ -252,7 +289,7 @@ impl CoarseKernels {
             }
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
-        self.glue.ray_losses(ctx, enc, batch.n_rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
+        self.glue.ray_losses(ctx, enc, batch.n_rays, scope.rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
     }
 
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
@@ -269,10 +306,17 @@ impl CoarseKernels {
         self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))
     }
 
-    /// Records the backward chain into the model's gradient buffers (cleared first).
+    /// Records the backward chain of a step that is one batch: clears the model's gradient
+    /// buffers, accumulates the batch's gradients and adds the step-wide terms.
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
-        let n = batch.n_samples;
+    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        self.clear_gradients(enc, m);
+        self.accumulate_backward(ctx, enc, m, s, w, scope, batch, target, b)?;
+        self.add_step_terms(ctx, enc, m, w)
+    }
+
+    /// Zeroes every gradient buffer of `m` (once per step, before its batches' backwards).
+    pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &CoarseModel) {
         m.grad_deform_grid.clear(enc);
         m.grad_density.clear(enc);
         match &m.canonical {
@@ -283,13 +327,20 @@ impl CoarseKernels {
             }
         }
         enc.clear_buffer(&m.grad_deform_mlp.buffer, 0, None);
+    }
+
+    /// Adds the gradients of one batch's losses (its forward just recorded into `b`) to the
+    /// model's gradient buffers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn accumulate_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        let n = batch.n_samples;
         if n > 0 {
             self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
             enc.clear_buffer(&b.grad_warped.buffer, 0, None);
             let warped = MatrixView::dense(&b.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
             if w.ptc != 0.0 {
-                self.glue.ptc_backward(ctx, enc, n, batch.n_rays, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
+                self.glue.ptc_backward(ctx, enc, n, scope.rays, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
             }
             self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
             match &m.canonical {
@@ -310,7 +361,7 @@ impl CoarseKernels {
             }
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
-            self.glue.deform_regularizers(ctx, enc, n, batch.n_rays, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.canonical_count, &b.reg_loss)?;
+            self.glue.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)?;
             self.mlp.backward(
                 ctx,
                 enc,
@@ -325,6 +376,12 @@ impl CoarseKernels {
             self.pe.backward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.grad_mlp_in, MLP_IN, 0), MatrixView::dense(&b.grad_feat, 4), false)?;
             self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &m.grad_deform_grid, None)?;
         }
+        Ok(())
+    }
+
+    /// The gradient terms of a step that do not depend on its rays (the deformation grid's
+    /// total variation), added once per step.
+    pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, w: &LossWeights) -> Result<()> {
         if w.deform_tv != 0.0 {
             self.tv.add_grad(ctx, enc, &m.deform_grid, &m.grad_deform_grid, w.deform_tv)?;
         }

@@ -67,7 +67,8 @@ fn mask(res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> OccupancyGrid
 pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
-    let chunk = n.min(1 << 16);
+    // Vertices per pass: at most what one batch's buffers hold on this device.
+    let chunk = n.min(1 << 16).min(CoarseKernels::max_samples(ctx) as usize).max(1);
     let bufs = kernels.buffers(ctx, chunk as u32, 1)?;
     let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;
     let mut max_alpha = vec![0.0f64; n];

@@ -8,7 +8,7 @@ pub mod optim;
 mod rng;
 pub mod stage;
 
-pub use stage::{radiance_voxel_ratio, CoarseStage, Stage, StepStats};
+pub use stage::{radiance_voxel_ratio, CoarseStage, GradientPass, RayDraw, Stage, StepStats};
 pub use config::{StageConfig, TrainConfig};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;

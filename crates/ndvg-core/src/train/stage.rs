@@ -12,8 +12,9 @@ use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::mlp::MlpShape;
 use crate::kernels::rays::upload_cameras;
+use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use crate::model::{CoarseKernels, CoarseModel, LossWeights, StepBuffers};
+use crate::model::{CoarseKernels, CoarseModel, LossScope, LossWeights, StepBuffers};
 use crate::reference::render::alpha_shift;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
@@ -104,6 +105,49 @@ fn level_for(bounds: &Aabb, radiance_voxels: u64, deform_voxels: u64) -> GridLev
     GridLevel { radiance, deform, deform_voxel }
 }
 
+/// A sample batch for up to `rays` rays of `steps` candidates, fewer where their candidates
+/// exceed one storage binding (the step then samples its rays in several passes).
+fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<SampleBatch> {
+    let fit = SampleBatch::rays_that_fit(ctx, steps);
+    if fit == 0 {
+        return Err(crate::NdvgError::invalid("SampleBatch", format!("one ray of {steps} candidate samples exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
+    }
+    SampleBatch::new(ctx, rays.min(fit), steps)
+}
+
+/// Grows `bufs` to hold `samples` samples (with a quarter of headroom, within what one batch
+/// may hold) and `rays` rays.
+fn ensure_capacity(ctx: &GpuContext, kernels: &CoarseKernels, bufs: &mut StepBuffers, samples: u32, rays: u32) -> Result<()> {
+    let (cap_samples, cap_rays) = bufs.capacity();
+    if samples > cap_samples || rays > cap_rays {
+        let want = (samples + samples / 4).max(cap_samples).min(CoarseKernels::max_samples(ctx)).max(samples);
+        *bufs = kernels.buffers(ctx, want, rays.max(cap_rays))?;
+    }
+    Ok(())
+}
+
+/// The rays of one training step: (camera, pixel) requests, their pixels' colours [rays][3]
+/// and their frames' times.
+#[derive(Clone, Debug, Default)]
+pub struct RayDraw {
+    pub requests: Vec<[u32; 2]>,
+    pub target: Vec<f32>,
+    pub times: Vec<f32>,
+}
+
+/// What a step's forward and backward measured (losses only when asked for).
+#[derive(Clone, Debug, Default)]
+pub struct GradientPass {
+    pub photo: f64,
+    pub bg: f64,
+    pub deform_reg: f64,
+    pub ptc: f64,
+    /// Samples that got colour, over all parts.
+    pub coloured: u64,
+    /// Samples, candidates and parts of the step's rays.
+    pub parts: PartsSummary,
+}
+
 fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
     OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
 }
@@ -129,7 +173,8 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
     let c = src.channels as usize;
     let mut out = vec![0.0f32; n * c];
     let gs = GridSample::new(ctx)?;
-    let chunk = n.min(1 << 18);
+    // Points per pass: the points [m][3] and values [m][c] each within one storage binding.
+    let chunk = n.min(1 << 18).min((ctx.max_binding_bytes() / (4 * c.max(3) as u64)) as usize).max(1);
     for start in (0..n).step_by(chunk) {
         let m = chunk.min(n - start);
         let pts: Vec<f32> = (start..start + m)
@@ -240,9 +285,9 @@ impl<'a> Stage<'a> {
             radiance_res: level.radiance,
             sampler: RaySampler::new(ctx)?,
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
-            batch: SampleBatch::new(ctx, cfg.rays, steps)?,
+            batch: batch_for(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
-            bufs: kernels.buffers(ctx, cfg.rays * 16, cfg.rays)?,
+            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(CoarseKernels::max_samples(ctx)), cfg.rays)?,
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
@@ -419,7 +464,7 @@ impl<'a> Stage<'a> {
         self.sampling.steps_per_ray = steps;
         self.composite.interval = interval(self.cfg.stepsize, level.deform_voxel, self.deform_voxel_base);
         if steps != self.batch.steps_per_ray {
-            self.batch = SampleBatch::new(self.ctx, self.cfg.rays, steps)?;
+            self.batch = batch_for(self.ctx, self.cfg.rays, steps)?;
         }
         self.render_batch = None;
         self.deform_res = level.deform;
@@ -435,44 +480,87 @@ impl<'a> Stage<'a> {
                 self.scale_grids(level)?;
             }
         }
-        let split = &self.scene.train;
-        let n_images = self.cfg.images_at(self.step, split.frames.len() as u32);
-        let (w, h) = (self.scene.width, self.scene.height);
-        let mut requests = Vec::with_capacity(self.cfg.rays as usize);
-        let mut target = Vec::with_capacity(self.cfg.rays as usize * 3);
-        let mut times = Vec::with_capacity(self.cfg.rays as usize);
-        for _ in 0..self.cfg.rays {
-            let img = self.rng.below(n_images);
-            let px = self.rng.below(w * h);
-            let f = &split.frames[img as usize];
-            requests.push([img, px]);
-            target.extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
-            times.push(f.time);
-        }
-        self.sampling.jitter_seed = Some(self.rng.next_u32());
-        self.sampler.sample(ctx, &mut self.batch, &self.cameras, &requests, &self.sampling, self.deform_mask.as_ref())?;
-        let n = self.batch.n_samples;
-        if n > self.bufs.capacity().0 {
-            self.bufs = self.kernels.buffers(ctx, n + n / 4, self.cfg.rays)?;
-        }
-        self.ray_time.write(ctx, &times)?;
-        self.target.write(ctx, &target)?;
-        let mut enc = ctx.encoder("training step");
-        self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.ray_time, &self.target, &self.bufs)?;
-        self.kernels.backward(ctx, &mut enc, &self.model, &self.composite, &self.weights, &self.batch, &self.target, &self.bufs)?;
+        let rays = self.draw_rays();
+        let pass = self.compute_gradients(&rays, measure)?;
+        let mut enc = ctx.encoder("optimiser step");
+        self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
         self.optim.step(ctx, &mut enc, &self.model.param_groups(), self.cfg.lr_scale(self.step - self.lr_origin))?;
-        ctx.submit("training step", enc)?;
+        ctx.submit("optimiser step", enc)?;
         self.step += 1;
         if !measure {
             return Ok(None);
         }
-        let rays = self.cfg.rays as usize;
-        let losses = self.bufs.ray_loss.read_f32(ctx)?;
-        let photo: f64 = losses[..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
-        let bg: f64 = losses[1..2 * rays].iter().step_by(2).map(|&v| v as f64).sum();
-        let deform_reg: f64 = if n > 0 { self.bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum() } else { 0.0 };
-        let ptc: f64 = if n > 0 && self.weights.ptc != 0.0 { self.bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum() } else { 0.0 };
-        Ok(Some(StepStats { step: self.step, photo, bg, deform_reg, ptc, color_fraction: self.bufs.color_rows() as f64 / n.max(1) as f64, psnr: -10.0 * photo.max(1e-12).log10(), samples: n, kept_fraction: self.batch.kept_fraction() }))
+        let n = pass.parts.samples;
+        Ok(Some(StepStats {
+            step: self.step,
+            photo: pass.photo,
+            bg: pass.bg,
+            deform_reg: pass.deform_reg,
+            ptc: pass.ptc,
+            color_fraction: pass.coloured as f64 / n.max(1) as f64,
+            psnr: -10.0 * pass.photo.max(1e-12).log10(),
+            samples: n.min(u32::MAX as u64) as u32,
+            kept_fraction: pass.parts.kept_fraction(),
+        }))
+    }
+
+    /// Draws the next step's rays: an image among those the schedule uses so far, then a
+    /// pixel, per ray.
+    pub fn draw_rays(&mut self) -> RayDraw {
+        let split = &self.scene.train;
+        let n_images = self.cfg.images_at(self.step, split.frames.len() as u32);
+        let (w, h) = (self.scene.width, self.scene.height);
+        let n = self.cfg.rays as usize;
+        let mut draw = RayDraw { requests: Vec::with_capacity(n), target: Vec::with_capacity(n * 3), times: Vec::with_capacity(n) };
+        for _ in 0..n {
+            let img = self.rng.below(n_images);
+            let px = self.rng.below(w * h);
+            let f = &split.frames[img as usize];
+            draw.requests.push([img, px]);
+            draw.target.extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
+            draw.times.push(f.time);
+        }
+        self.sampling.jitter_seed = Some(self.rng.next_u32());
+        draw
+    }
+
+    /// The forward and backward of `rays` without the optimiser: leaves the step's gradients
+    /// (less the step-wide terms of [`CoarseKernels::add_step_terms`]) in the model's gradient
+    /// buffers. Rays whose samples exceed one batch run in parts whose gradients add up to
+    /// those of the whole; with `measure`, the losses are read back.
+    pub fn compute_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
+        let ctx = self.ctx;
+        let scope = LossScope::of_times(&rays.times);
+        let mut enc = ctx.encoder("clear gradients");
+        self.kernels.clear_gradients(&mut enc, &self.model);
+        ctx.submit("clear gradients", enc)?;
+        let mut pass = GradientPass::default();
+        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, .. } = self;
+        pass.parts = sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), CoarseKernels::max_samples(ctx), |batch, range| {
+            let n = batch.n_samples;
+            ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
+            ray_time.write(ctx, &rays.times[range.clone()])?;
+            target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
+            let mut enc = ctx.encoder("training step");
+            kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
+            kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
+            ctx.submit("training step", enc)?;
+            pass.coloured += bufs.color_rows() as u64;
+            if measure {
+                let r = range.len();
+                let losses = bufs.ray_loss.read_f32(ctx)?;
+                pass.photo += losses[..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
+                pass.bg += losses[1..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
+                if n > 0 {
+                    pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                    if weights.ptc != 0.0 {
+                        pass.ptc += bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        Ok(pass)
     }
 }
 
@@ -484,6 +572,10 @@ pub struct RenderedView {
     pub rgb: Vec<f32>,
     pub depth: Vec<f32>,
     pub opacity: Vec<f32>,
+    /// Samples that survived filtering over the whole view.
+    pub samples: u64,
+    /// Batches the view was rendered in.
+    pub parts: u32,
 }
 
 /// Per-view and mean quality of a rendered split.
@@ -497,43 +589,45 @@ pub struct SplitMetrics {
 }
 
 impl Stage<'_> {
-    /// Renders `camera` at `time` with the current model (no jitter), in batches of the
-    /// stage's ray count.
+    /// Renders `camera` at `time` with the current model (no jitter), in batches of up to
+    /// [`RENDER_RAYS`] rays, split further where their samples exceed one batch.
     pub fn render(&mut self, camera: &crate::data::Camera, time: f32) -> Result<RenderedView> {
         let ctx = self.ctx;
         let cams = upload_cameras(ctx, std::slice::from_ref(camera))?;
         let n_px = camera.width * camera.height;
-        let mut view = RenderedView { width: camera.width, height: camera.height, rgb: Vec::with_capacity(n_px as usize * 3), depth: Vec::new(), opacity: Vec::new() };
+        let mut view = RenderedView { width: camera.width, height: camera.height, rgb: Vec::with_capacity(n_px as usize * 3), depth: Vec::new(), opacity: Vec::new(), samples: 0, parts: 0 };
         let mut settings = self.sampling;
         settings.jitter_seed = None;
         let steps = self.sampling.steps_per_ray;
-        let batch_rays = RENDER_RAYS.min((8u32 << 20) / steps.max(1)).max(self.cfg.rays);
-        if self.render_batch.is_none() {
-            let batch = SampleBatch::new(ctx, batch_rays, steps)?;
+        let batch_rays = RENDER_RAYS.min((8u32 << 20) / steps.max(1)).max(self.cfg.rays).min(n_px.max(1));
+        if self.render_batch.as_ref().is_none_or(|(b, _, _)| b.max_rays < batch_rays.min(SampleBatch::rays_that_fit(ctx, steps))) {
+            let batch = batch_for(ctx, batch_rays, steps)?;
+            let rays = batch.max_rays as usize;
             // The losses against this (zero) target are computed and ignored.
-            self.render_batch = Some((batch, GpuTensor::empty(ctx, "render ray times", batch_rays as usize)?, GpuTensor::zeros(ctx, "render targets", batch_rays as usize * 3)?));
+            self.render_batch = Some((batch, GpuTensor::empty(ctx, "render ray times", rays)?, GpuTensor::zeros(ctx, "render targets", rays * 3)?));
         }
-        let (batch, ray_time, target) = self.render_batch.as_mut().ok_or_else(|| crate::NdvgError::invalid("Stage::render", "no render batch"))?;
-        for start in (0..n_px).step_by(batch_rays as usize) {
-            let rays = batch_rays.min(n_px - start);
-            let requests: Vec<[u32; 2]> = (start..start + rays).map(|p| [0, p]).collect();
-            self.sampler.sample(ctx, batch, &cams, &requests, &settings, self.deform_mask.as_ref())?;
-            let n = batch.n_samples;
-            let (cap_samples, cap_rays) = self.bufs.capacity();
-            if n > cap_samples || rays > cap_rays {
-                self.bufs = self.kernels.buffers(ctx, (n + n / 4).max(cap_samples), cap_rays.max(batch_rays))?;
-            }
-            ray_time.write(ctx, &vec![time; rays as usize])?;
+        let Some((batch, ray_time, target)) = self.render_batch.as_mut() else {
+            return Err(crate::NdvgError::invalid("Stage::render", "no render batch"));
+        };
+        let requests: Vec<[u32; 2]> = (0..n_px).map(|p| [0, p]).collect();
+        let Self { kernels, bufs, model, composite, weights, sampler, deform_mask, .. } = self;
+        let summary = sampler.sample_in_parts(ctx, batch, &cams, &requests, &settings, deform_mask.as_ref(), CoarseKernels::max_samples(ctx), |batch, range| {
+            let rays = range.len();
+            ensure_capacity(ctx, kernels, bufs, batch.n_samples, batch.n_rays)?;
+            ray_time.write(ctx, &vec![time; rays])?;
+            let scope = LossScope { rays: rays as u32, canonical_rays: 0 };
             let mut enc = ctx.encoder("render");
-            self.kernels.forward(ctx, &mut enc, &self.model, &self.composite, &self.weights, batch, ray_time, target, &self.bufs)?;
+            kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
             ctx.submit("render", enc)?;
-            let out = self.bufs.ray_out.read_f32(ctx)?;
-            for r in 0..rays as usize {
+            let out = bufs.ray_out.read_f32(ctx)?;
+            for r in 0..rays {
                 view.rgb.extend_from_slice(&out[6 * r..6 * r + 3]);
                 view.depth.push(out[6 * r + 3]);
                 view.opacity.push(1.0 - out[6 * r + 4]);
             }
-        }
+            Ok(())
+        })?;
+        (view.samples, view.parts) = (summary.samples, summary.parts);
         Ok(view)
     }
 
