@@ -146,3 +146,90 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         for (var q = 0u; q < 5u; q++) { sample_grad[5u * s + q] = 0.0; }
     }
 }
+
+// Marching (rendering only): a ray's samples arrive in windows of steps, front to back, and
+// its running state [rays][8] = (T, r, g, b, depth, samples used, sum w |dx|, 0) carries
+// across windows, so rays that are opaque stop before their later samples are ever
+// evaluated. With the same samples the result equals `forward` with the same t_stop.
+//   march_weights: (alpha, T, w) of the window's samples from the ray's T (w decides which
+//     samples get colour); samples past the stop get w = 0.
+//   march_accumulate: adds the window's samples to the state (colour, depth, |dx| from
+//     `deform` [n][4]); a ray whose T fell below t_stop gets t_max = -1 in `rays_rw` (the
+//     12-float records of rays.wgsl), so no later window samples it.
+//   march_finish: the state into ray_out [rays][6] as `forward` writes it.
+const STATE: u32 = 8u;
+@group(0) @binding(10) var<storage, read_write> state: array<f32>;
+@group(0) @binding(11) var<storage, read_write> rays_rw: array<f32>;
+@group(0) @binding(12) var<storage, read> deform: array<vec4<f32>>;
+
+fn stop_here(t: f32) -> bool {
+    return P.t_stop > 0.0 && t < P.t_stop;
+}
+
+@compute @workgroup_size(WG)
+fn march_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= P.n_rays { return; }
+    let seg = segments[r];
+    var t = state[STATE * r];
+    for (var s = seg.x; s < seg.y; s++) {
+        if stop_here(t) {
+            sample_out[3u * s] = 0.0;
+            sample_out[3u * s + 1u] = t;
+            sample_out[3u * s + 2u] = 0.0;
+            continue;
+        }
+        let a = samples[6u * s + 1u] * (1.0 - raw_transmit(samples[6u * s]));
+        sample_out[3u * s] = a;
+        sample_out[3u * s + 1u] = t;
+        sample_out[3u * s + 2u] = a * t;
+        t *= max(1.0 - a, MIN_TRANSMIT);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn march_accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= P.n_rays { return; }
+    let seg = segments[r];
+    let b = STATE * r;
+    var t = state[b];
+    var rgb = vec3<f32>(state[b + 1u], state[b + 2u], state[b + 3u]);
+    var depth = state[b + 4u];
+    var used = state[b + 5u];
+    var motion = state[b + 6u];
+    for (var s = seg.x; s < seg.y; s++) {
+        if stop_here(t) { break; }
+        let occ = samples[6u * s + 1u];
+        let a = sample_out[3u * s];
+        let w = a * t;
+        rgb += w * occ * rgb_of(s);
+        depth += w * samples[6u * s + 5u];
+        motion += w * length(deform[s].xyz);
+        t *= max(1.0 - a, MIN_TRANSMIT);
+        used += 1.0;
+    }
+    state[b] = t;
+    state[b + 1u] = rgb.x;
+    state[b + 2u] = rgb.y;
+    state[b + 3u] = rgb.z;
+    state[b + 4u] = depth;
+    state[b + 5u] = used;
+    state[b + 6u] = motion;
+    if stop_here(t) { rays_rw[12u * r + 7u] = -1.0; }
+}
+
+@compute @workgroup_size(WG)
+fn march_finish(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= P.n_rays { return; }
+    let b = STATE * r;
+    let t = state[b];
+    let c = clamp(vec3<f32>(state[b + 1u], state[b + 2u], state[b + 3u]) + t * P.bg, vec3<f32>(0.0), vec3<f32>(1.0));
+    ray_out[6u * r] = c.x;
+    ray_out[6u * r + 1u] = c.y;
+    ray_out[6u * r + 2u] = c.z;
+    ray_out[6u * r + 3u] = state[b + 4u] + t * P.far;
+    ray_out[6u * r + 4u] = t;
+    ray_out[6u * r + 5u] = state[b + 5u];
+}

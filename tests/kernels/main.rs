@@ -10,5 +10,6 @@ mod rays;
 mod mlp;
 mod model;
 mod profiler;
+mod render;
 mod scan;
 mod total_variation;

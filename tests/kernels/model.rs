@@ -11,7 +11,7 @@ use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
 
-fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
+pub(crate) fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
     let mut mlp = vec![0f32; shape.n_params()];
     for ((nin, nout), (w, b)) in shape.layers().into_iter().zip(shape.offsets()) {
         let s = (3.0 / nin as f32).sqrt();

@@ -12,6 +12,7 @@ pub mod kernels;
 pub mod metrics;
 pub mod model;
 pub mod reference;
+pub mod render;
 pub mod train;
 
 pub use error::{NdvgError, Result};

@@ -1,4 +1,5 @@
-//! Volume compositing forward and backward (`shaders/composite.wgsl`).
+//! Volume compositing forward and backward (`shaders/composite.wgsl`), and the marching
+//! compositor of the renderer (windows of samples front to back, stopping opaque rays).
 
 use std::sync::Arc;
 
@@ -17,6 +18,8 @@ pub const RAY_OUT: u32 = 6;
 pub const RAY_GRAD: u32 = 5;
 /// Floats per sample of the outgoing gradient: d/d(density, w_occ, r, g, b).
 pub const SAMPLE_GRAD: u32 = 5;
+/// Floats per ray of the marching state: T, r, g, b, depth, samples used, sum w |dx|, 0.
+pub const MARCH_STATE: u32 = 8;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -138,5 +141,77 @@ impl Compositor {
             ],
             groups_1d(n_rays as u64, 64),
         )
+    }
+}
+
+/// The marching compositor: a ray's samples arrive window by window, and a ray whose
+/// transmittance falls below `t_stop` is closed so no later window samples it. Over the same
+/// samples the result equals [`Compositor::forward`] with the same `t_stop`.
+pub struct Marcher {
+    weights: Arc<ComputeKernel>,
+    accumulate: Arc<ComputeKernel>,
+    finish: Arc<ComputeKernel>,
+}
+
+impl Marcher {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        let k = |e| ctx.kernel(&KernelSpec::new("composite", e));
+        Ok(Self { weights: k("march_weights")?, accumulate: k("march_accumulate")?, finish: k("march_finish")? })
+    }
+
+    /// The initial state of `n_rays` rays: nothing seen, T = 1.
+    pub fn initial_state(n_rays: u32) -> Vec<f32> {
+        let mut v = vec![0.0; (n_rays * MARCH_STATE) as usize];
+        for r in v.chunks_mut(MARCH_STATE as usize) {
+            r[0] = 1.0;
+        }
+        v
+    }
+
+    /// (alpha, T, w) of the window's samples into `sample_out`, from each ray's state.
+    #[allow(clippy::too_many_arguments)]
+    pub fn weights(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, n_samples: u32, samples: &GpuTensor, segments: &GpuTensor, state: &GpuTensor, sample_out: &GpuTensor) -> Result<()> {
+        let name = &self.weights.name;
+        check(name, samples, n_samples, SAMPLE_IN)?;
+        check(name, sample_out, n_samples, SAMPLE_OUT)?;
+        check(name, segments, n_rays, 2)?;
+        check(name, state, n_rays, MARCH_STATE)?;
+        let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
+        self.weights.dispatch(
+            ctx,
+            enc,
+            &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (10, state.binding()), (3, sample_out.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
+    }
+
+    /// Adds the window's samples (with their colours now in `samples`, and the deformation
+    /// `deform` [n][4]) to each ray's state, and closes the rays in `rays` (rays.wgsl's
+    /// records) whose T fell below `s.t_stop`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn accumulate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, n_samples: u32, samples: &GpuTensor, segments: &GpuTensor, sample_out: &GpuTensor, deform: &GpuTensor, state: &GpuTensor, rays: &GpuTensor) -> Result<()> {
+        let name = &self.accumulate.name;
+        check(name, samples, n_samples, SAMPLE_IN)?;
+        check(name, sample_out, n_samples, SAMPLE_OUT)?;
+        check(name, deform, n_samples, 4)?;
+        check(name, state, n_rays, MARCH_STATE)?;
+        check(name, rays, n_rays, crate::kernels::rays::RAY_FLOATS as u32)?;
+        let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
+        self.accumulate.dispatch(
+            ctx,
+            enc,
+            &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (3, sample_out.binding()), (12, deform.binding()), (10, state.binding()), (11, rays.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
+    }
+
+    /// Each ray's final colour (over the background), depth, T and samples used into
+    /// `ray_out` ([rays][6], as [`Compositor::forward`] writes it).
+    pub fn finish(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, state: &GpuTensor, ray_out: &GpuTensor) -> Result<()> {
+        let name = &self.finish.name;
+        check(name, state, n_rays, MARCH_STATE)?;
+        check(name, ray_out, n_rays, RAY_OUT)?;
+        let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
+        self.finish.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (10, state.binding()), (4, ray_out.binding())], groups_1d(n_rays as u64, 64))
     }
 }

@@ -13,7 +13,7 @@ pub mod scan;
 pub mod total_variation;
 
 pub use adam::{Adam, AdamHyper};
-pub use composite::{CompositeSettings, Compositor};
+pub use composite::{CompositeSettings, Compositor, Marcher};
 pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridSample};
 pub use grid_ops::GridOps;

@@ -112,10 +112,10 @@ pub struct StepBuffers {
     capacity: u32,
     max_rays: u32,
     pub sample_time: GpuTensor,
-    feat: GpuTensor,
-    mlp_in: GpuTensor,
-    deform_out: GpuTensor,
-    warped: GpuTensor,
+    pub feat: GpuTensor,
+    pub mlp_in: GpuTensor,
+    pub deform_out: GpuTensor,
+    pub warped: GpuTensor,
     pub comp: GpuTensor,
     pub sample_out: GpuTensor,
     pub ray_out: GpuTensor,
@@ -196,6 +196,15 @@ impl CoarseKernels {
     /// Buffers for batches of up to `max_samples` samples (at most [`Self::max_samples`]) and
     /// `max_rays` rays.
     pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, true)
+    }
+
+    /// Buffers for the forward chain alone (rendering): the gradient buffers hold one value.
+    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, false)
+    }
+
+    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool) -> Result<StepBuffers> {
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
                 "CoarseKernels::buffers",
@@ -205,6 +214,7 @@ impl CoarseKernels {
         let n = max_samples.max(1) as usize;
         let r = max_rays.max(1) as usize;
         let t = |label: &str, len: usize| GpuTensor::empty(ctx, label, len);
+        let g = |label: &str, len: usize| GpuTensor::empty(ctx, label, if gradients { len } else { 1 });
         Ok(StepBuffers {
             capacity: max_samples,
             max_rays,
@@ -216,18 +226,18 @@ impl CoarseKernels {
             comp: t("compositor input", n * SAMPLE_IN as usize)?,
             sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
             ray_out: t("ray outputs", r * RAY_OUT as usize)?,
-            ray_grad: t("ray gradients", r * RAY_GRAD as usize)?,
+            ray_grad: g("ray gradients", r * RAY_GRAD as usize)?,
             ray_loss: t("ray losses", r * 2)?,
-            comp_grad: t("sample gradients", n * SAMPLE_GRAD as usize)?,
-            grad_warped: t("warped point gradients", n * 3)?,
-            grad_color_raw: t("raw colour gradients", n * 3)?,
-            grad_deform: t("deformation output gradients", n * 4)?,
-            grad_mlp_in: t("MLP input gradients", n * MLP_IN as usize)?,
-            grad_feat: t("feature gradients", n * 4)?,
-            reg_loss: t("regulariser losses", n)?,
+            comp_grad: g("sample gradients", n * SAMPLE_GRAD as usize)?,
+            grad_warped: g("warped point gradients", n * 3)?,
+            grad_color_raw: g("raw colour gradients", n * 3)?,
+            grad_deform: g("deformation output gradients", n * 4)?,
+            grad_mlp_in: g("MLP input gradients", n * MLP_IN as usize)?,
+            grad_feat: g("feature gradients", n * 4)?,
+            reg_loss: g("regulariser losses", n)?,
             view_dir: t("view directions", n * 3)?,
             color_in: t("colour MLP input", n * COLOR_IN as usize)?,
-            grad_color_in: t("colour MLP input gradients", n * COLOR_IN as usize)?,
+            grad_color_in: g("colour MLP input gradients", n * COLOR_IN as usize)?,
             mlp_ws: self.mlp.workspace(ctx)?,
             color_ws: self.color_mlp.workspace(ctx)?,
             color_flags: t("colour flags", n)?,
@@ -237,10 +247,10 @@ impl CoarseKernels {
             warped_k: t("coloured warped points", n * 3)?,
             view_dir_k: t("coloured view directions", n * 3)?,
             raw_k: t("coloured raw colours", n * 3)?,
-            grad_raw_k: t("coloured raw colour gradients", n * 3)?,
-            grad_warped_k: t("coloured warped point gradients", n * 3)?,
+            grad_raw_k: g("coloured raw colour gradients", n * 3)?,
+            grad_warped_k: g("coloured warped point gradients", n * 3)?,
             color_rows: std::cell::Cell::new(0),
-            ptc_loss: t("point-colour losses", n)?,
+            ptc_loss: g("point-colour losses", n)?,
         })
     }
 
@@ -253,40 +263,15 @@ impl CoarseKernels {
             return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
         if n > 0 {
-            self.glue.gather_time(ctx, enc, n, &batch.sample_ray, ray_time, &b.sample_time)?;
+            self.gather_time(ctx, enc, batch, ray_time, b)?;
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
-            if let Some(mask) = &m.canonical_mask {
-                self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp)?;
+            self.mask_canonical(ctx, enc, m, n, b)?;
+            // The fine stage needs the weights first (they do not depend on colour), to
+            // colour only the samples whose weight exceeds the threshold.
+            if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
+                self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
             }
-            match &m.canonical {
-                Canonical::ColorGrid { grid, .. } => {
-                    self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
-                    self.glue.color_forward(ctx, enc, n, &b.comp)?;
-                    b.color_rows.set(n);
-                }
-                Canonical::FeatureMlp { grid, mlp, .. } => {
-                    // Weights first (they do not depend on colour), then colour where they
-                    // exceed the threshold.
-                    self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
-                    self.glue.color_keep_flags(ctx, enc, n, w.color_thres, &b.sample_out, &b.color_flags)?;
-                    self.scan.compact(ctx, enc, &b.color_flags, n, &b.color_prefix, &b.color_idx, &b.color_count)?;
-                    let recorded = std::mem::replace(enc, ctx.encoder("colour branch"));
-                    ctx.submit("sample weights", recorded)?;
-                    let k = b.color_count.read_u32(ctx)?[0];
-                    b.color_rows.set(k);
-                    if k > 0 {
-                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.warped, &b.warped_k)?;
-                        self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
-                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.view_dir, &b.view_dir_k)?;
-                        let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        self.grid.forward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
-                        self.pe.forward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
-                        self.pe.forward(ctx, enc, k, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir_k, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
-                        self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_in, COLOR_IN), MatrixView::dense(&b.raw_k, 3))?;
-                    }
-                    self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
-                }
-            }
+            self.color_weighted_samples(ctx, enc, m, w.color_thres, batch, b)?;
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
         self.glue.ray_losses(ctx, enc, batch.n_rays, scope.rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
@@ -302,8 +287,62 @@ impl CoarseKernels {
         self.pe.forward(ctx, enc, n, 3, POS_FREQS, geom, MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS))?;
         self.pe.forward(ctx, enc, n, 1, TIME_FREQS, MatrixView::dense(&b.sample_time, 1), MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS + POS_COLS))?;
         self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.mlp_in, MLP_IN), MatrixView::dense(&b.deform_out, 4))?;
+        self.warp_and_density(ctx, enc, m, geom_t, n, b)
+    }
+
+    /// x' = x + dx from the deformation output already in `b.deform_out`, and the density
+    /// there (the second half of [`Self::deform_and_density`]).
+    pub fn warp_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
         self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
         self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))
+    }
+
+    /// Canonical-space filtering (fine stage) and the colour of every sample of `batch`
+    /// whose weight in `b.sample_out` exceeds `color_thres` (the colour grid colours them
+    /// all): the colour columns of `b.comp`, 0 for the rest. The fine stage submits `enc`
+    /// and reads back the coloured count once, to size the colour MLP's dispatch.
+    pub fn color_weighted_samples(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+        let n = batch.n_samples;
+        match &m.canonical {
+            Canonical::ColorGrid { grid, .. } => {
+                self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+                self.glue.color_forward(ctx, enc, n, &b.comp)?;
+                b.color_rows.set(n);
+            }
+            Canonical::FeatureMlp { grid, mlp, .. } => {
+                self.glue.color_keep_flags(ctx, enc, n, color_thres, &b.sample_out, &b.color_flags)?;
+                self.scan.compact(ctx, enc, &b.color_flags, n, &b.color_prefix, &b.color_idx, &b.color_count)?;
+                let recorded = std::mem::replace(enc, ctx.encoder("colour branch"));
+                ctx.submit("sample weights", recorded)?;
+                let k = b.color_count.read_u32(ctx)?[0];
+                b.color_rows.set(k);
+                if k > 0 {
+                    self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.warped, &b.warped_k)?;
+                    self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
+                    self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.view_dir, &b.view_dir_k)?;
+                    let warped_k = MatrixView::dense(&b.warped_k, 3);
+                    self.grid.forward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
+                    self.pe.forward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
+                    self.pe.forward(ctx, enc, k, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir_k, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
+                    self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_in, COLOR_IN), MatrixView::dense(&b.raw_k, 3))?;
+                }
+                self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Fine stage: warped samples in empty voxels of the canonical mask get alpha 0.
+    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, n: u32, b: &StepBuffers) -> Result<()> {
+        match &m.canonical_mask {
+            Some(mask) => self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp),
+            None => Ok(()),
+        }
+    }
+
+    /// Each sample's time from its ray's (`ray_time` [rays]) into `b.sample_time`.
+    pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, batch: &SampleBatch, ray_time: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        self.glue.gather_time(ctx, enc, batch.n_samples, &batch.sample_ray, ray_time, &b.sample_time)
     }
 
     /// Records the backward chain of a step that is one batch: clears the model's gradient

@@ -15,6 +15,7 @@ use crate::kernels::rays::upload_cameras;
 use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use crate::model::{CoarseKernels, CoarseModel, LossScope, LossWeights, StepBuffers};
+use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use crate::reference::render::alpha_shift;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
@@ -67,13 +68,9 @@ pub struct Stage<'a> {
     pending_scales: Vec<(u32, GridLevel)>,
     /// Step of the last optimiser rebuild (the learning-rate decay restarts there).
     lr_origin: u32,
-    /// Rendering: a larger ray batch (and its per-ray inputs), made on first use.
-    render_batch: Option<(SampleBatch, GpuTensor, GpuTensor)>,
+    /// Rendering and evaluation, made on first use.
+    renderer: Option<Renderer>,
 }
-
-/// Rays per rendering batch (fewer when the rays have very many candidate samples): larger
-/// batches than training's amortise the per-batch read-backs.
-const RENDER_RAYS: u32 = 4096;
 
 /// The coarse stage's name for [`Stage`].
 pub type CoarseStage<'a> = Stage<'a>;
@@ -303,7 +300,7 @@ impl<'a> Stage<'a> {
             deform_voxel_base,
             pending_scales,
             lr_origin: 0,
-            render_batch: None,
+            renderer: None,
         })
     }
 
@@ -466,7 +463,6 @@ impl<'a> Stage<'a> {
         if steps != self.batch.steps_per_ray {
             self.batch = batch_for(self.ctx, self.cfg.rays, steps)?;
         }
-        self.render_batch = None;
         self.deform_res = level.deform;
         Ok(())
     }
@@ -564,19 +560,7 @@ impl<'a> Stage<'a> {
     }
 }
 
-/// One rendered view: RGB (row-major, interleaved), depth and accumulated opacity.
-#[derive(Clone, Debug)]
-pub struct RenderedView {
-    pub width: u32,
-    pub height: u32,
-    pub rgb: Vec<f32>,
-    pub depth: Vec<f32>,
-    pub opacity: Vec<f32>,
-    /// Samples that survived filtering over the whole view.
-    pub samples: u64,
-    /// Batches the view was rendered in.
-    pub parts: u32,
-}
+pub use crate::render::RenderedView;
 
 /// Per-view and mean quality of a rendered split.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -589,46 +573,27 @@ pub struct SplitMetrics {
 }
 
 impl Stage<'_> {
-    /// Renders `camera` at `time` with the current model (no jitter), in batches of up to
-    /// [`RENDER_RAYS`] rays, split further where their samples exceed one batch.
+    /// What the renderer needs of the current model: its parameters, mask and geometry.
+    pub fn render_model(&self) -> RenderModel<'_> {
+        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() }
+    }
+
+    /// Where the current model's rays are sampled and how they composite.
+    pub fn render_geometry(&self) -> RenderGeometry {
+        RenderGeometry { sampling: self.sampling, composite: self.composite, color_thres: self.weights.color_thres }
+    }
+
+    /// Renders `camera` at `time` with the current model through the stage's own
+    /// [`Renderer`] (made on first use).
     pub fn render(&mut self, camera: &crate::data::Camera, time: f32) -> Result<RenderedView> {
-        let ctx = self.ctx;
-        let cams = upload_cameras(ctx, std::slice::from_ref(camera))?;
-        let n_px = camera.width * camera.height;
-        let mut view = RenderedView { width: camera.width, height: camera.height, rgb: Vec::with_capacity(n_px as usize * 3), depth: Vec::new(), opacity: Vec::new(), samples: 0, parts: 0 };
-        let mut settings = self.sampling;
-        settings.jitter_seed = None;
-        let steps = self.sampling.steps_per_ray;
-        let batch_rays = RENDER_RAYS.min((8u32 << 20) / steps.max(1)).max(self.cfg.rays).min(n_px.max(1));
-        if self.render_batch.as_ref().is_none_or(|(b, _, _)| b.max_rays < batch_rays.min(SampleBatch::rays_that_fit(ctx, steps))) {
-            let batch = batch_for(ctx, batch_rays, steps)?;
-            let rays = batch.max_rays as usize;
-            // The losses against this (zero) target are computed and ignored.
-            self.render_batch = Some((batch, GpuTensor::empty(ctx, "render ray times", rays)?, GpuTensor::zeros(ctx, "render targets", rays * 3)?));
+        if self.renderer.is_none() {
+            self.renderer = Some(Renderer::new(self.ctx)?);
         }
-        let Some((batch, ray_time, target)) = self.render_batch.as_mut() else {
-            return Err(crate::NdvgError::invalid("Stage::render", "no render batch"));
-        };
-        let requests: Vec<[u32; 2]> = (0..n_px).map(|p| [0, p]).collect();
-        let Self { kernels, bufs, model, composite, weights, sampler, deform_mask, .. } = self;
-        let summary = sampler.sample_in_parts(ctx, batch, &cams, &requests, &settings, deform_mask.as_ref(), CoarseKernels::max_samples(ctx), |batch, range| {
-            let rays = range.len();
-            ensure_capacity(ctx, kernels, bufs, batch.n_samples, batch.n_rays)?;
-            ray_time.write(ctx, &vec![time; rays])?;
-            let scope = LossScope { rays: rays as u32, canonical_rays: 0 };
-            let mut enc = ctx.encoder("render");
-            kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
-            ctx.submit("render", enc)?;
-            let out = bufs.ray_out.read_f32(ctx)?;
-            for r in 0..rays {
-                view.rgb.extend_from_slice(&out[6 * r..6 * r + 3]);
-                view.depth.push(out[6 * r + 3]);
-                view.opacity.push(1.0 - out[6 * r + 4]);
-            }
-            Ok(())
-        })?;
-        (view.samples, view.parts) = (summary.samples, summary.parts);
-        Ok(view)
+        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() };
+        match self.renderer.as_mut() {
+            Some(r) => r.render(self.ctx, &model, camera, &RenderOptions::at(time)),
+            None => Err(crate::NdvgError::invalid("Stage::render", "no renderer")),
+        }
     }
 
     /// Renders every frame of a split and scores it against the images (PSNR over the whole

@@ -1,0 +1,195 @@
+//! The renderer: a trained model seen from a camera at a time, an inference path with no
+//! optimiser, loss or gradient buffers.
+//!
+//! Rays are marched front to back in windows of [`RenderOptions::window`] steps. Per window
+//! the surviving samples go through the deformation module and the density grid, the
+//! marching compositor gives their weights from each ray's running transmittance, colour is
+//! evaluated only where the weight exceeds the model's colour threshold, and the window is
+//! added to the ray's state. A ray whose transmittance falls below
+//! [`RenderOptions::t_stop`] is closed, so the samples behind a surface never reach either
+//! MLP. Batches of rays are sized so that one window's samples always fit one storage
+//! binding.
+
+use crate::data::Camera;
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::kernels::composite::MARCH_STATE;
+use crate::kernels::rays::{upload_cameras, RAY_FLOATS};
+use crate::kernels::{CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+use crate::model::{CoarseKernels, CoarseModel, StepBuffers};
+use crate::Result;
+
+/// Where a model's rays are sampled and how its samples composite: what rendering needs
+/// besides the parameters (a stage's settings at its current grid level).
+#[derive(Clone, Copy, Debug)]
+pub struct RenderGeometry {
+    pub sampling: SampleSettings,
+    pub composite: CompositeSettings,
+    /// Samples of weight at most this get no colour (the fine stage's fast_color_thres).
+    pub color_thres: f32,
+}
+
+/// A trained model as the renderer reads it.
+#[derive(Clone, Copy)]
+pub struct RenderModel<'m> {
+    pub model: &'m CoarseModel,
+    /// World-space samples in empty voxels of this mask are skipped (fine stage).
+    pub deform_mask: Option<&'m OccupancyMask>,
+    pub geometry: RenderGeometry,
+}
+
+/// Choices for one rendered view.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenderOptions {
+    /// Time in [0, 1].
+    pub time: f32,
+    /// With `false`, the canonical space: no deformation (x' = x) and no occlusion.
+    pub deformation: bool,
+    /// A ray stops once its transmittance is below this (0 marches every sample).
+    pub t_stop: f32,
+    /// Steps per marching window: smaller windows stop rays sooner, larger ones take
+    /// fewer passes.
+    pub window: u32,
+}
+
+impl RenderOptions {
+    pub fn at(time: f32) -> Self {
+        Self { time, deformation: true, t_stop: 1e-3, window: 32 }
+    }
+}
+
+/// One rendered view: RGB (row-major, interleaved), depth, accumulated opacity and the
+/// expected deformation magnitude (sum of w |dx|) per pixel.
+#[derive(Clone, Debug)]
+pub struct RenderedView {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<f32>,
+    pub depth: Vec<f32>,
+    pub opacity: Vec<f32>,
+    pub motion: Vec<f32>,
+    /// Samples that reached the model, over the whole view.
+    pub samples: u64,
+    /// Batches of samples the view took (windows of ray batches, or parts of them).
+    pub parts: u32,
+}
+
+impl RenderedView {
+    /// Samples that reached the model per pixel.
+    pub fn samples_per_ray(&self) -> f64 {
+        self.samples as f64 / (self.width as f64 * self.height as f64).max(1.0)
+    }
+}
+
+/// Most rays in one batch (fewer where a window of them would not fit one binding).
+const MAX_BATCH_RAYS: u32 = 8192;
+/// A deformation logit that makes w_occ = sigmoid(30) = 1 in f32 (the canonical view).
+const OPAQUE_LOGIT: f32 = 30.0;
+
+/// Renders views of trained models; owns its kernels and reusable buffers.
+pub struct Renderer {
+    kernels: CoarseKernels,
+    sampler: RaySampler,
+    marcher: Marcher,
+    /// Buffers sized for (rays per batch, window): rebuilt when either changes.
+    work: Option<Work>,
+}
+
+struct Work {
+    rays: u32,
+    window: u32,
+    batch: SampleBatch,
+    bufs: StepBuffers,
+    state: GpuTensor,
+    ray_time: GpuTensor,
+}
+
+impl Renderer {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Ok(Self { kernels: CoarseKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None })
+    }
+
+    fn work(&mut self, ctx: &GpuContext, window: u32) -> Result<&mut Work> {
+        let max_samples = CoarseKernels::max_samples(ctx);
+        let rays = MAX_BATCH_RAYS.min(max_samples / window).min(SampleBatch::rays_that_fit(ctx, window));
+        if rays == 0 {
+            return Err(crate::NdvgError::invalid("Renderer", format!("a window of {window} steps does not fit one storage binding ({} bytes); use a smaller window", ctx.max_binding_bytes())));
+        }
+        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window) {
+            self.work = Some(Work {
+                rays,
+                window,
+                batch: SampleBatch::new(ctx, rays, window)?,
+                bufs: self.kernels.inference_buffers(ctx, rays * window, rays)?,
+                state: GpuTensor::empty(ctx, "march state", (rays * MARCH_STATE) as usize)?,
+                ray_time: GpuTensor::empty(ctx, "render ray times", rays as usize)?,
+            });
+        }
+        self.work.as_mut().ok_or_else(|| crate::NdvgError::invalid("Renderer", "no work buffers"))
+    }
+
+    /// Renders `camera` (any resolution) at `opts.time`.
+    pub fn render(&mut self, ctx: &GpuContext, m: &RenderModel, camera: &Camera, opts: &RenderOptions) -> Result<RenderedView> {
+        let window = opts.window.clamp(1, m.geometry.sampling.steps_per_ray.max(1));
+        let cameras = upload_cameras(ctx, std::slice::from_ref(camera))?;
+        let n_px = camera.width * camera.height;
+        let mut view = RenderedView {
+            width: camera.width,
+            height: camera.height,
+            rgb: Vec::with_capacity(n_px as usize * 3),
+            depth: Vec::with_capacity(n_px as usize),
+            opacity: Vec::with_capacity(n_px as usize),
+            motion: Vec::with_capacity(n_px as usize),
+            samples: 0,
+            parts: 0,
+        };
+        let mut sampling = m.geometry.sampling;
+        sampling.jitter_seed = None;
+        let composite = CompositeSettings { t_stop: opts.t_stop as f64, ..m.geometry.composite };
+        let rays_per_batch = self.work(ctx, window)?.rays;
+        let (kernels, sampler, marcher) = (&self.kernels, &self.sampler, &self.marcher);
+        let Some(w) = self.work.as_mut() else { unreachable!("work buffers were just made") };
+        for start in (0..n_px).step_by(rays_per_batch as usize) {
+            let rays = rays_per_batch.min(n_px - start);
+            let requests: Vec<[u32; 2]> = (start..start + rays).map(|p| [0, p]).collect();
+            sampler.generate(ctx, &mut w.batch, &cameras, &requests, start, &sampling)?;
+            w.state.write(ctx, &Marcher::initial_state(rays))?;
+            w.ray_time.write(ctx, &vec![opts.time; rays as usize])?;
+            for step_offset in (0..sampling.steps_per_ray).step_by(window as usize) {
+                sampler.filter_window(ctx, &mut w.batch, &sampling, m.deform_mask, step_offset)?;
+                let n = w.batch.n_samples;
+                if n == 0 {
+                    continue;
+                }
+                view.samples += n as u64;
+                view.parts += 1;
+                let (batch, b) = (&w.batch, &w.bufs);
+                let mut enc = ctx.encoder("render window");
+                kernels.gather_time(ctx, &mut enc, batch, &w.ray_time, b)?;
+                if opts.deformation {
+                    kernels.deform_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
+                } else {
+                    b.deform_out.write(ctx, &[0.0, 0.0, 0.0, OPAQUE_LOGIT].repeat(n as usize))?;
+                    kernels.warp_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
+                }
+                kernels.mask_canonical(ctx, &mut enc, m.model, n, b)?;
+                marcher.weights(ctx, &mut enc, &composite, rays, n, &b.comp, &batch.segments, &w.state, &b.sample_out)?;
+                kernels.color_weighted_samples(ctx, &mut enc, m.model, m.geometry.color_thres, batch, b)?;
+                marcher.accumulate(ctx, &mut enc, &composite, rays, n, &b.comp, &batch.segments, &b.sample_out, &b.deform_out, &w.state, &batch.rays)?;
+                ctx.submit("render window", enc)?;
+            }
+            let mut enc = ctx.encoder("render finish");
+            marcher.finish(ctx, &mut enc, &composite, rays, &w.state, &w.bufs.ray_out)?;
+            ctx.submit("render finish", enc)?;
+            let out = w.bufs.ray_out.read_f32(ctx)?;
+            let state = w.state.read_f32(ctx)?;
+            for r in 0..rays as usize {
+                view.rgb.extend_from_slice(&out[6 * r..6 * r + 3]);
+                view.depth.push(out[6 * r + 3]);
+                view.opacity.push(1.0 - out[6 * r + 4]);
+                view.motion.push(state[MARCH_STATE as usize * r + 6]);
+            }
+        }
+        debug_assert_eq!(RAY_FLOATS, 12, "march_accumulate closes rays in 12-float records");
+        Ok(view)
+    }
+}

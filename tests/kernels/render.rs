@@ -1,0 +1,127 @@
+//! The renderer (windows of samples marched front to back, colour only where weighted)
+//! against the training forward over the same rays, on random coarse and fine models.
+use glam::Vec3;
+use ndvg_core::data::{Aabb, Camera};
+use ndvg_core::kernels::mlp::MlpShape;
+use ndvg_core::kernels::rays::upload_cameras;
+use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use ndvg_core::model::{CoarseKernels, CoarseModel, LossScope, LossWeights};
+use ndvg_core::reference::render::alpha_shift;
+use ndvg_core::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
+use ndvg_tests::*;
+
+const BOUNDS: Aabb = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
+const TIME: f32 = 0.4;
+
+fn model(fine: bool, deform_mlp: &[f32]) -> CoarseModel {
+    let ctx = ctx();
+    let mut r = rng(5);
+    let (dres, rres) = ([5u32, 6, 4], [7u32, 6, 8]);
+    let nd = 5 * 6 * 4;
+    let nr = 7 * 6 * 8;
+    let dgrid = noise(&mut r, 4 * nd, -1.0, 1.0);
+    // Dense enough that many rays become opaque part-way.
+    let density = noise(&mut r, nr, 2.0, 14.0);
+    if fine {
+        let features = noise(&mut r, 12 * nr, -2.0, 2.0);
+        let color_mlp = crate::model::he_init(&MlpShape::COLOR, &mut r);
+        CoarseModel::fine_from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp).unwrap()
+    } else {
+        let color = noise(&mut r, 3 * nr, -2.0, 2.0);
+        CoarseModel::from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color).unwrap()
+    }
+}
+
+fn geometry(t_stop: f64, color_thres: f32) -> RenderGeometry {
+    RenderGeometry {
+        sampling: SampleSettings { bounds: BOUNDS, near: 2.0, far: 6.0, step_dist: 0.04, steps_per_ray: 150, jitter_seed: None },
+        composite: CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop },
+        color_thres,
+    }
+}
+
+fn camera() -> Camera {
+    crate::rays::test_cameras()[1]
+}
+
+/// The training forward over every sample of the camera's rays: (rgb, depth, opacity).
+fn training_forward(m: &CoarseModel, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let ctx = ctx();
+    let cam = camera();
+    let n_rays = cam.width * cam.height;
+    let requests: Vec<[u32; 2]> = (0..n_rays).map(|p| [0, p]).collect();
+    let sampler = RaySampler::new(ctx).unwrap();
+    let mut batch = SampleBatch::new(ctx, n_rays, g.sampling.steps_per_ray).unwrap();
+    sampler.sample(ctx, &mut batch, &upload_cameras(ctx, &[cam]).unwrap(), &requests, &g.sampling, None).unwrap();
+    let k = CoarseKernels::new(ctx).unwrap();
+    let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
+    let times = vec![TIME; n_rays as usize];
+    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "targets", &vec![0.0; 3 * n_rays as usize]));
+    let w = LossWeights { bg: 0.0, deform_tv: 0.0, deform_norm: 0.0, canonical: 0.0, ptc: 0.0, color_thres: g.color_thres };
+    run(ctx, "training forward", |e| k.forward(ctx, e, m, &g.composite, &w, &LossScope::of_times(&times), &batch, &rt, &tg, &bufs));
+    let out = read(ctx, &bufs.ray_out);
+    let rays = out[..6 * n_rays as usize].chunks(6);
+    (rays.clone().flat_map(|r| r[..3].to_vec()).collect(), rays.clone().map(|r| r[3]).collect(), rays.map(|r| 1.0 - r[4]).collect())
+}
+
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs() / y.abs().max(1.0)).fold(0.0, f32::max)
+}
+
+fn render(m: &CoarseModel, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
+    let mut renderer = Renderer::new(ctx()).unwrap();
+    renderer.render(ctx(), &RenderModel { model: m, deform_mask: None, geometry: g }, &camera(), &opts).unwrap()
+}
+
+fn check(fine: bool) {
+    let deform_mlp = crate::model::he_init(&MlpShape::DEFORMATION, &mut rng(6));
+    let m = model(fine, &deform_mlp);
+    // The colour threshold drops samples only in the fine stage.
+    let thres = if fine { 1e-3 } else { 0.0 };
+    for t_stop in [0.0, 1e-3] {
+        let g = geometry(t_stop, thres);
+        let (rgb, depth, opacity) = training_forward(&m, &g);
+        // Windows of 7 steps: many windows, with rays stopping inside one.
+        let mut opts = RenderOptions::at(TIME);
+        opts.t_stop = t_stop as f32;
+        opts.window = 7;
+        let v = render(&m, g, opts);
+        let (e_rgb, e_depth, e_opacity) = (worst(&v.rgb, &rgb), worst(&v.depth, &depth), worst(&v.opacity, &opacity));
+        println!("fine {fine}, t_stop {t_stop}: {} samples in {} windows; worst differences rgb {e_rgb:.1e} depth {e_depth:.1e} opacity {e_opacity:.1e}", v.samples, v.parts);
+        assert!(e_rgb < 1e-5 && e_depth < 1e-5 && e_opacity < 1e-5, "renderer vs training forward (t_stop {t_stop})");
+        assert!(v.motion.iter().all(|d| d.is_finite() && *d >= 0.0));
+        assert!(v.motion.iter().any(|&d| d > 0.0), "the random deformation moves points");
+    }
+    // Stopping at T < 1e-3 skips samples and changes no pixel by more than about 1e-3.
+    let full = render(&m, geometry(0.0, thres), RenderOptions { t_stop: 0.0, ..RenderOptions::at(TIME) });
+    let stopped = render(&m, geometry(0.0, thres), RenderOptions::at(TIME));
+    println!("early stop: {} of {} samples", stopped.samples, full.samples);
+    assert!(stopped.samples < full.samples * 9 / 10, "opaque rays stop early: {} of {} samples", stopped.samples, full.samples);
+    let e = worst(&stopped.rgb, &full.rgb);
+    assert!(e < 2e-3, "early stop changed a pixel by {e}");
+
+    // Deformation off equals a model whose deformation is the identity with no occlusion
+    // (last layer zero, occlusion logit 30).
+    let shape = MlpShape::DEFORMATION;
+    let mut identity = deform_mlp.clone();
+    let (w_last, b_last) = *shape.offsets().last().unwrap();
+    identity[w_last..].iter_mut().for_each(|v| *v = 0.0);
+    identity[b_last + 3] = 30.0;
+    let canonical = render(&m, geometry(1e-3, thres), RenderOptions { deformation: false, ..RenderOptions::at(TIME) });
+    let still = render(&model(fine, &identity), geometry(1e-3, thres), RenderOptions::at(TIME));
+    let deformed = render(&m, geometry(1e-3, thres), RenderOptions::at(TIME));
+    assert!(worst(&canonical.rgb, &still.rgb) < 1e-5, "deformation off vs identity deformation");
+    assert!(canonical.motion.iter().all(|&d| d == 0.0), "no motion with deformation off");
+    assert!(worst(&canonical.rgb, &deformed.rgb) > 1e-2, "the deformation changes the image");
+}
+
+#[test]
+fn renderer_matches_the_training_forward_coarse() {
+    check(false);
+}
+
+#[test]
+fn renderer_matches_the_training_forward_fine() {
+    check(true);
+}
