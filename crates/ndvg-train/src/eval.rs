@@ -29,6 +29,9 @@ pub struct EvalArgs {
     /// Output folder: the rendered images and metrics.json.
     #[arg(long)]
     out: PathBuf,
+    /// Time every kernel of the first view with GPU timestamps and print the breakdown.
+    #[arg(long)]
+    profile: bool,
 }
 
 #[derive(clap::Args)]
@@ -137,6 +140,14 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let ctx = GpuContext::new(Default::default())?;
     let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    if args.profile {
+        let frame = scene.split(kind).frames.first().context("the split has no views")?;
+        ctx.begin_profiling(1 << 16);
+        let view = stage.render(&frame.camera, frame.time)?;
+        ctx.wait()?;
+        let rows = crate::profile::kernel_breakdown(&ctx.end_profiling()?);
+        crate::profile::print_breakdown(&format!("first {} view ({} samples, {:.1} per ray, {} windows)", kind.name(), view.samples, view.samples_per_ray(), view.parts), &rows);
+    }
     let mut metrics = evaluate(&ctx, &mut stage, &scene, kind, &args.out, None)?;
     metrics["checkpoint"] = serde_json::json!(args.ckpt.display().to_string());
     metrics["stage"] = serde_json::json!(ckpt.get_meta("stage")?);

@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod inspect;
+mod profile;
 mod train;
 
 use anyhow::Result;

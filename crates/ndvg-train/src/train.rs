@@ -145,21 +145,6 @@ impl Progress {
     }
 }
 
-/// GPU time per kernel over one profiled iteration, largest first.
-fn kernel_breakdown(timings: &[ndvg_core::gpu::KernelTiming]) -> Vec<(String, f64, u32)> {
-    let mut by: std::collections::BTreeMap<String, (f64, u32)> = Default::default();
-    for t in timings {
-        // Group instantiations of one kernel (their constants follow in brackets).
-        let name = t.kernel.split('[').next().unwrap_or(&t.kernel).to_string();
-        let e = by.entry(name).or_default();
-        e.0 += t.nanos * 1e-6;
-        e.1 += 1;
-    }
-    let mut v: Vec<(String, f64, u32)> = by.into_iter().map(|(k, (ms, n))| (k, ms, n)).collect();
-    v.sort_by(|a, b| b.1.total_cmp(&a.1));
-    v
-}
-
 /// Set by Ctrl-C: the training loop saves a checkpoint and stops at the next iteration.
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
@@ -260,7 +245,7 @@ fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig,
         let stats = stage.step(measure)?;
         if profiling {
             ctx.wait()?;
-            let rows = kernel_breakdown(&ctx.end_profiling()?);
+            let rows = crate::profile::kernel_breakdown(&ctx.end_profiling()?);
             let total: f64 = rows.iter().map(|r| r.1).sum();
             eprintln!("{name} iteration {it}: {total:.1} ms of GPU time");
             for (k, ms, n) in &rows {
