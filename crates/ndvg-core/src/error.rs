@@ -33,6 +33,24 @@ pub enum NdvgError {
 
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::CheckpointError),
+
+    #[error(transparent)]
+    Config(#[from] crate::train::ConfigError),
+
+    #[error("{}: {message}", path.display())]
+    Io { path: std::path::PathBuf, message: String },
+
+    /// A logged loss was not finite: the run stops rather than save a broken model.
+    #[error("the {stage} stage diverged at iteration {iteration}: loss {loss}")]
+    Diverged { stage: String, iteration: u32, loss: f64 },
+
+    /// Training finished and was saved, but scoring it failed.
+    #[error("training finished and is saved in {}, but its evaluation failed: {source}", checkpoint.display())]
+    EvaluationFailed {
+        checkpoint: std::path::PathBuf,
+        #[source]
+        source: Box<NdvgError>,
+    },
 }
 
 impl NdvgError {

@@ -2,13 +2,13 @@
 //! or rendered along a camera path.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
 use ndvg_core::train::{Stage, TrainConfig};
 use ndvg_core::GpuContext;
 
@@ -20,9 +20,9 @@ pub struct EvalArgs {
     /// The scene folder it was trained on.
     #[arg(long)]
     data: PathBuf,
-    /// Split to render and score: test, val or train.
-    #[arg(long, default_value = "test")]
-    split: String,
+    /// Split to render and score.
+    #[arg(long, value_enum, default_value_t = SplitKind::Test)]
+    split: SplitKind,
     /// Image downscale (default: the one the model was trained at).
     #[arg(long)]
     downscale: Option<u32>,
@@ -47,7 +47,7 @@ pub struct RenderArgs {
     /// `train:K`, `val:K` or `test:K` (camera K of that split), or `orbit` (once around the
     /// scene at the training cameras' mean distance and height over the frames).
     #[arg(long, default_value = "test:0")]
-    camera: String,
+    camera: CameraSpec,
     /// Number of images to render.
     #[arg(long, default_value_t = 1)]
     frames: u32,
@@ -58,6 +58,37 @@ pub struct RenderArgs {
     /// Image downscale (default: the one the model was trained at).
     #[arg(long)]
     downscale: Option<u32>,
+}
+
+/// Where `render` looks from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CameraSpec {
+    /// Camera K of a split.
+    Split(SplitKind, usize),
+    /// Once around the scene.
+    Orbit,
+}
+
+impl std::str::FromStr for CameraSpec {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        if s == "orbit" {
+            return Ok(CameraSpec::Orbit);
+        }
+        let (split, index) = s.split_once(':').ok_or_else(|| format!("'{s}': expected train:K, val:K, test:K or orbit"))?;
+        let kind: SplitKind = split.parse()?;
+        let k = index.parse().map_err(|_| format!("'{s}': '{index}' is not a camera index"))?;
+        Ok(CameraSpec::Split(kind, k))
+    }
+}
+
+impl std::fmt::Display for CameraSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CameraSpec::Split(kind, k) => write!(f, "{}:{k}", kind.name()),
+            CameraSpec::Orbit => f.write_str("orbit"),
+        }
+    }
 }
 
 /// The checkpoint, its configuration, and the scene it is rendered over.
@@ -98,34 +129,45 @@ fn save_disparity_png(path: &Path, w: u32, h: u32, depth: &[f32], near: f32, far
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Renders every frame of `kind`, writes the images to `dir`, and returns the metrics
-/// (per view and mean PSNR and SSIM, render seconds per image). Stops early on `interrupt`.
-pub fn evaluate(ctx: &GpuContext, stage: &mut Stage, scene: &Scene, kind: SplitKind, out: &Path, interrupt: Option<&AtomicBool>) -> Result<serde_json::Value> {
-    let split = scene.split(kind);
-    let dir = out.join("eval").join(kind.name());
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut views = Vec::new();
-    let mut render_s = 0.0;
-    for (i, f) in split.frames.iter().enumerate() {
-        if interrupt.is_some_and(|flag| flag.load(Ordering::SeqCst)) {
-            bail!("evaluation interrupted after {i} of {} views", split.frames.len());
-        }
-        let scored = stage.score_view(f)?;
-        let (v, psnr, ssim, secs) = (&scored.view, scored.psnr, scored.ssim, scored.render_s);
-        render_s += secs;
-        save_png(&dir.join(format!("r_{i:03}.png")), v.width, v.height, &v.rgb)?;
-        eprintln!("eval {} {:>3}/{}: PSNR {psnr:6.2} SSIM {ssim:.4} ({secs:.1}s)", kind.name(), i + 1, split.frames.len());
-        views.push(serde_json::json!({"view": i, "image": f.image_path, "time": f.time, "psnr": psnr, "ssim": ssim, "render_s": secs}));
+/// Writes what an evaluation reports: each view's image (where its event says) and a line,
+/// and then the metrics document (the keys of metrics.json).
+pub struct EvalReport {
+    scene: String,
+    size: (u32, u32),
+    adapter: String,
+    views: Vec<serde_json::Value>,
+    pub metrics: Option<serde_json::Value>,
+}
+
+impl EvalReport {
+    pub fn new(scene: &str, width: u32, height: u32, adapter: &str) -> Self {
+        Self { scene: scene.to_string(), size: (width, height), adapter: adapter.to_string(), views: Vec::new(), metrics: None }
     }
-    let n = views.len().max(1) as f64;
-    let mean = |k: &str| views.iter().map(|v| v[k].as_f64().unwrap_or(f64::NAN)).sum::<f64>() / n;
-    let (mean_psnr, mean_ssim) = (mean("psnr"), mean("ssim"));
-    println!("{} split: PSNR {mean_psnr:.2} dB, SSIM {mean_ssim:.4} over {} views at {}x{} ({:.2}s per view)", kind.name(), views.len(), scene.width, scene.height, render_s / n);
-    Ok(serde_json::json!({
-        "scene": scene.name, "split": kind.name(), "width": scene.width, "height": scene.height,
-        "adapter": ctx.adapter_name(), "stage_iteration": stage.step,
-        "mean_psnr": mean_psnr, "mean_ssim": mean_ssim, "render_s_per_view": render_s / n, "views": views,
-    }))
+
+    /// Handles the evaluation's events (others are ignored).
+    pub fn handle(&mut self, event: &TrainEvent) -> Result<()> {
+        match event {
+            TrainEvent::EvalView { split, index, total, view, time, image, truth, psnr, ssim, render_s } => {
+                if let Some(dir) = image.parent() {
+                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                }
+                save_png(image, view.width, view.height, &view.rgb)?;
+                eprintln!("eval {} {:>3}/{total}: PSNR {psnr:6.2} SSIM {ssim:.4} ({render_s:.1}s)", split.name(), index + 1);
+                self.views.push(serde_json::json!({"view": index, "image": truth, "render": image, "time": time, "psnr": psnr, "ssim": ssim, "render_s": render_s, "samples_per_ray": view.samples_per_ray()}));
+            }
+            TrainEvent::Evaluated { split, metrics } => {
+                let (w, h) = self.size;
+                println!("{} split: PSNR {:.2} dB, SSIM {:.4} over {} views at {w}x{h} ({:.2}s per view)", split.name(), metrics.mean_psnr, metrics.mean_ssim, metrics.psnr.len(), metrics.seconds_per_view);
+                self.metrics = Some(serde_json::json!({
+                    "scene": self.scene, "split": split.name(), "width": w, "height": h, "adapter": self.adapter,
+                    "mean_psnr": metrics.mean_psnr, "mean_ssim": metrics.mean_ssim, "render_s_per_view": metrics.seconds_per_view,
+                    "views": std::mem::take(&mut self.views),
+                }));
+            }
+            _ => {}
+        }
+        Ok(())
+    }
 }
 
 pub fn write_metrics(path: &Path, metrics: &serde_json::Value) -> Result<()> {
@@ -135,7 +177,7 @@ pub fn write_metrics(path: &Path, metrics: &serde_json::Value) -> Result<()> {
 }
 
 pub fn run_eval(args: &EvalArgs) -> Result<()> {
-    let kind: SplitKind = args.split.parse().map_err(anyhow::Error::msg)?;
+    let kind = args.split;
     let (ckpt, scene) = load(&args.ckpt, Some(&args.data), args.downscale)?;
     let ctx = GpuContext::new(Default::default())?;
     let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
@@ -148,44 +190,65 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         let rows = crate::profile::kernel_breakdown(&ctx.end_profiling()?);
         crate::profile::print_breakdown(&format!("first {} view ({} samples, {:.1} per ray, {} windows)", kind.name(), view.samples, view.samples_per_ray(), view.parts), &rows);
     }
-    let mut metrics = evaluate(&ctx, &mut stage, &scene, kind, &args.out, None)?;
+    let mut report = EvalReport::new(&scene.name, scene.width, scene.height, ctx.adapter_name());
+    let mut failed = None;
+    evaluate_split(&mut stage, &scene, kind, None, &args.out, &Control::default(), &mut |e| {
+        if let Err(err) = report.handle(&e) {
+            failed.get_or_insert(err);
+        }
+    })?;
+    if let Some(err) = failed {
+        return Err(err);
+    }
+    let mut metrics = report.metrics.context("the evaluation reported no metrics")?;
     metrics["checkpoint"] = serde_json::json!(args.ckpt.display().to_string());
     metrics["stage"] = serde_json::json!(ckpt.get_meta("stage")?);
+    metrics["stage_iteration"] = serde_json::json!(stage.step);
     write_metrics(&args.out.join("metrics.json"), &metrics)
 }
 
 /// The cameras and times of the requested path.
 fn camera_path(args: &RenderArgs, scene: &Scene) -> Result<Vec<(Camera, f32)>> {
     let n = args.frames.max(1);
-    let sweep = |i: u32| if n == 1 { 0.0 } else { i as f32 / (n - 1) as f32 };
     if let Some(t) = args.time {
         if !(0.0..=1.0).contains(&t) {
             bail!("--time {t} is outside [0, 1]");
         }
     }
-    if args.camera == "orbit" {
-        let cams = scene.train.cameras();
-        if cams.is_empty() {
-            bail!("the scene has no training cameras to place an orbit by");
-        }
-        let radius = cams.iter().map(|c| c.origin.truncate().length()).sum::<f32>() / cams.len() as f32;
-        let height = cams.iter().map(|c| c.origin.z).sum::<f32>() / cams.len() as f32;
-        let c0 = cams[0];
-        let start = c0.origin.y.atan2(c0.origin.x);
-        return Ok((0..n)
-            .map(|i| {
-                let a = start + std::f32::consts::TAU * i as f32 / n as f32;
-                let eye = Vec3::new(radius * a.cos(), radius * a.sin(), height);
-                (Camera::look_at(eye, Vec3::ZERO, Vec3::Z, c0.width, c0.height, c0.focal), args.time.unwrap_or(sweep(i)))
-            })
-            .collect());
-    }
-    let (split, index) = args.camera.split_once(':').with_context(|| format!("--camera '{}': expected train:K, val:K, test:K or orbit", args.camera))?;
-    let kind: SplitKind = split.parse().map_err(anyhow::Error::msg)?;
+    let (kind, k) = match args.camera {
+        CameraSpec::Split(kind, k) => (kind, k),
+        CameraSpec::Orbit => return orbit(args, scene, n),
+    };
     let frames = &scene.split(kind).frames;
-    let k: usize = index.parse().with_context(|| format!("--camera '{}': '{index}' is not an index", args.camera))?;
-    let f = frames.get(k).with_context(|| format!("--camera '{}': the {split} split has {} cameras", args.camera, frames.len()))?;
-    Ok((0..n).map(|i| (f.camera, args.time.unwrap_or(if n == 1 { f.time } else { sweep(i) }))).collect())
+    let f = frames.get(k).with_context(|| format!("--camera {}: the {} split has {} cameras", args.camera, kind.name(), frames.len()))?;
+    Ok((0..n).map(|i| (f.camera, args.time.unwrap_or(if n == 1 { f.time } else { sweep(n, i) }))).collect())
+}
+
+fn sweep(n: u32, i: u32) -> f32 {
+    if n == 1 {
+        0.0
+    } else {
+        i as f32 / (n - 1) as f32
+    }
+}
+
+/// Once around the scene at the training cameras' mean distance and height.
+fn orbit(args: &RenderArgs, scene: &Scene, n: u32) -> Result<Vec<(Camera, f32)>> {
+    let cams = scene.train.cameras();
+    if cams.is_empty() {
+        bail!("the scene has no training cameras to place an orbit by");
+    }
+    let radius = cams.iter().map(|c| c.origin.truncate().length()).sum::<f32>() / cams.len() as f32;
+    let height = cams.iter().map(|c| c.origin.z).sum::<f32>() / cams.len() as f32;
+    let c0 = cams[0];
+    let start = c0.origin.y.atan2(c0.origin.x);
+    Ok((0..n)
+        .map(|i| {
+            let a = start + std::f32::consts::TAU * i as f32 / n as f32;
+            let eye = Vec3::new(radius * a.cos(), radius * a.sin(), height);
+            (Camera::look_at(eye, Vec3::ZERO, Vec3::Z, c0.width, c0.height, c0.focal), args.time.unwrap_or(sweep(n, i)))
+        })
+        .collect())
 }
 
 pub fn run_render(args: &RenderArgs) -> Result<()> {
@@ -205,7 +268,7 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
         eprintln!("frame {:>3}/{}: t = {time:.3} ({}x{}, {secs:.1}s)", i + 1, path.len(), v.width, v.height);
         frames.push(serde_json::json!({"frame": i, "time": time, "origin": camera.origin.to_array(), "render_s": secs}));
     }
-    let manifest = serde_json::json!({"checkpoint": args.ckpt.display().to_string(), "scene": scene.name, "camera": args.camera, "adapter": ctx.adapter_name(), "frames": frames});
+    let manifest = serde_json::json!({"checkpoint": args.ckpt.display().to_string(), "scene": scene.name, "camera": args.camera.to_string(), "adapter": ctx.adapter_name(), "frames": frames});
     let p = args.out.join("frames.json");
     std::fs::write(&p, serde_json::to_string_pretty(&manifest)?).with_context(|| format!("writing {}", p.display()))?;
     println!("{} frames -> {}", path.len(), args.out.display());

@@ -1,18 +1,49 @@
-//! `ndvg-train train`: coarse stage, fine-stage preparation, fine stage, then evaluation.
+//! `ndvg-train train`: runs the library's training process (coarse stage, fine-stage
+//! preparation, fine stage, evaluation) and turns its events into a progress bar (plain
+//! lines when stderr is not a terminal), OUT/log.jsonl, the evaluation's images,
+//! OUT/metrics.json and OUT/profile.json.
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use ndvg_core::checkpoint::Checkpoint;
+use indicatif::{ProgressBar, ProgressStyle};
 use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
-use ndvg_core::model::CoarseKernels;
-use ndvg_core::reference::render::alpha_shift;
-use ndvg_core::train::fine_prep::prepare_fine;
-use ndvg_core::train::{radiance_voxel_ratio, Stage, StageConfig, TrainConfig};
-use ndvg_core::GpuContext;
+use ndvg_core::train::process::{newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
+use ndvg_core::train::{DeviceBudget, Preset, TrainConfig};
+use ndvg_core::{GpuContext, NdvgError};
+
+/// How far the deformation may carry points (the d_norm regulariser's weights).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Motion {
+    /// `large` for the scenes the reference trains that way (hellwarrior, jumpingjacks,
+    /// trex), when training from a preset.
+    Auto,
+    Normal,
+    /// d_norm weights a tenth of the default.
+    Large,
+}
+
+/// The split scored after training.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalSplit {
+    Test,
+    Val,
+    Train,
+    None,
+}
+
+impl EvalSplit {
+    fn kind(self) -> Option<SplitKind> {
+        match self {
+            EvalSplit::Test => Some(SplitKind::Test),
+            EvalSplit::Val => Some(SplitKind::Val),
+            EvalSplit::Train => Some(SplitKind::Train),
+            EvalSplit::None => None,
+        }
+    }
+}
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -22,12 +53,16 @@ pub struct TrainArgs {
     /// Output folder (config, log, checkpoints, evaluation).
     #[arg(long)]
     out: PathBuf,
-    /// Schedule preset: tiny, small, fast or paper.
-    #[arg(long, default_value = "tiny")]
-    preset: String,
+    /// Schedule preset (default: tiny).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
     /// A JSON file with the full configuration (the structure the run writes to OUT/config.json).
     #[arg(long, conflicts_with = "preset")]
     config: Option<PathBuf>,
+    /// Any configuration field by its dotted path, e.g. `--set fine.deform_voxels=157464`
+    /// (repeatable; values are JSON).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
     #[arg(long)]
     downscale: Option<u32>,
     #[arg(long)]
@@ -39,19 +74,18 @@ pub struct TrainArgs {
     rays: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
-    /// d_norm weights: `large` lowers them tenfold so points can move further (the reference
-    /// does this for hellwarrior, jumpingjacks and trex); `auto` picks `large` for scenes of
-    /// those names when training from a preset.
-    #[arg(long, default_value = "auto", value_parser = ["auto", "normal", "large"])]
-    motion: String,
-    /// Split rendered and scored after training (test, val, train), or `none`.
-    #[arg(long, default_value = "test")]
-    eval_split: String,
+    /// d_norm weights: `large` lowers them tenfold so points can move further.
+    #[arg(long, value_enum, default_value_t = Motion::Auto)]
+    motion: Motion,
+    /// Split rendered and scored after training.
+    #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
+    eval_split: EvalSplit,
     /// Time every kernel of one iteration per stage with GPU timestamps (at iteration 10 or
     /// the last) and write the breakdown to OUT/profile.json.
     #[arg(long)]
     profile: bool,
-    /// Continue the run in OUT from its newest checkpoint, with its saved configuration.
+    /// Continue the run in OUT from its newest checkpoint, with its saved configuration
+    /// (flags that would change it are refused).
     #[arg(long)]
     resume: bool,
     /// Save the rolling checkpoint OUT/checkpoint.safetensors every N iterations (0 = only
@@ -60,14 +94,9 @@ pub struct TrainArgs {
     checkpoint_every: Option<u32>,
 }
 
-fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
-    let mut cfg = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("config {} is not a valid training configuration", path.display()))?
-        }
-        None => TrainConfig::preset(&args.preset).with_context(|| format!("unknown preset '{}' (choose one of {:?})", args.preset, TrainConfig::PRESETS))?,
-    };
+/// The configuration the flags ask for, on top of `base` (a preset, a file, or the saved
+/// configuration of a run being resumed).
+fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig, from_preset: bool) -> Result<TrainConfig> {
     if let Some(d) = args.downscale {
         cfg.downscale = d;
     }
@@ -85,68 +114,160 @@ fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
         cfg.seed = s;
     }
     let scene_name = args.data.file_name().map(|n| n.to_string_lossy().to_lowercase()).unwrap_or_default();
-    let large = match args.motion.as_str() {
-        "large" => true,
-        "auto" => args.config.is_none() && TrainConfig::LARGE_MOTION_SCENES.contains(&scene_name.as_str()),
-        _ => false,
+    let large = match args.motion {
+        Motion::Large => true,
+        Motion::Auto => from_preset && TrainConfig::LARGE_MOTION_SCENES.contains(&scene_name.as_str()),
+        Motion::Normal => false,
     };
     if large {
         cfg.set_large_motion();
         eprintln!("large-motion scene: d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
     }
-    for (name, s) in [("coarse", &cfg.coarse), ("fine", &cfg.fine)] {
-        if s.rays == 0 || s.radiance_voxels < 8 || s.deform_voxels < 8 || s.deform_voxels_base.is_some_and(|b| b < 8) || s.radiance_voxels_base.is_some_and(|b| b < 8) || !(s.stepsize > 0.0) {
-            bail!("config: the {name} stage needs rays > 0, voxel budgets (deform_voxels_base included) >= 8 and a positive stepsize");
-        }
+    for kv in &args.set {
+        let (key, value) = kv.split_once('=').with_context(|| format!("--set '{kv}': expected KEY=VALUE, e.g. fine.deform_voxels=157464"))?;
+        cfg.set(key.trim(), value.trim())?;
     }
     Ok(cfg)
 }
 
-/// Progress on a terminal (one rewritten line) or plain lines elsewhere, plus OUT/log.jsonl.
-struct Progress {
-    log: std::fs::File,
-    started: Instant,
-    /// Wall seconds of the run before this process (when resumed).
-    wall_offset: f64,
-    tty: bool,
+fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
+    let base = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("config {} is not a valid training configuration", path.display()))?
+        }
+        None => args.preset.unwrap_or(Preset::Tiny).config(),
+    };
+    apply_overrides(args, base, args.config.is_none())
 }
 
-impl Progress {
-    /// Seconds of the whole run so far, across resumes.
-    fn wall(&self) -> f64 {
-        self.wall_offset + self.started.elapsed().as_secs_f64()
+/// The saved configuration of the run in OUT; an error naming the first flag that would
+/// change it (a resumed run continues exactly the run it was).
+fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
+    if args.config.is_some() {
+        bail!("--resume continues the run with its saved configuration; --config cannot change it");
+    }
+    if let Some(p) = args.preset {
+        if p.config().preset != saved.preset {
+            bail!("--resume: --preset {p:?} contradicts the saved run (preset '{}')", saved.preset);
+        }
+    }
+    let mut probe = apply_overrides(args, saved.clone(), false)?;
+    probe.checkpoint_every = saved.checkpoint_every;
+    if probe != saved {
+        let flag = [
+            ("--downscale", probe.downscale != saved.downscale),
+            ("--coarse-iters", probe.coarse.iters != saved.coarse.iters),
+            ("--fine-iters", probe.fine.iters != saved.fine.iters),
+            ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
+            ("--seed", probe.seed != saved.seed),
+            ("--motion", probe.coarse.weights != saved.coarse.weights || probe.fine.weights != saved.fine.weights),
+        ]
+        .into_iter()
+        .find(|(_, differs)| *differs)
+        .map(|(f, _)| f)
+        .unwrap_or("--set");
+        bail!("--resume: {flag} contradicts the saved configuration of {}; resume without it, or start a new run in another folder", args.out.display());
+    }
+    Ok(saved)
+}
+
+/// Turns training events into what a person and a script read: a progress bar or plain
+/// lines on stderr, one OUT/log.jsonl row per logged step, the evaluation's images and
+/// metrics, the profiled steps.
+struct Reporter {
+    log: std::fs::File,
+    tty: bool,
+    bar: Option<ProgressBar>,
+    profile: Vec<serde_json::Value>,
+    eval: Option<crate::eval::EvalReport>,
+    adapter: String,
+    /// The first failure to write a file (reported when the run returns).
+    error: Option<anyhow::Error>,
+}
+
+impl Reporter {
+    fn line(&self, text: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(text),
+            None => eprintln!("{text}"),
+        }
     }
 
-    fn report(&mut self, stage: &str, cfg: &StageConfig, s: &ndvg_core::train::StepStats, first_step: u32, stage_started: Instant) -> Result<()> {
-        let wall = self.wall();
-        let row = serde_json::json!({
-            "stage": stage, "iteration": s.step, "wall_s": wall,
-            "loss": {"photo": s.photo, "bg": s.bg, "deform_reg": s.deform_reg, "ptc": s.ptc},
-            "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction, "color_fraction": s.color_fraction,
-        });
-        writeln!(self.log, "{row}")?;
-        let el = stage_started.elapsed().as_secs_f64();
-        let rate = (s.step - first_step) as f64 / el.max(1e-9);
-        let eta = (cfg.iters - s.step) as f64 / rate.max(1e-9);
-        let rays_s = rate * cfg.rays as f64;
-        let line = format!(
-            "{stage:>6} {:>6}/{:<6} loss {:.5} psnr {:5.2} | {:>8.0} rays/s | elapsed {:>6.0}s eta {:>6.0}s",
-            s.step, cfg.iters, s.photo + s.bg + s.deform_reg + s.ptc, s.psnr, rays_s, wall, eta
-        );
-        if self.tty {
-            eprint!("\r{line}");
-            if s.step == cfg.iters {
-                eprintln!();
+    fn on_event(&mut self, event: TrainEvent) {
+        if let Err(e) = self.handle(event) {
+            self.error.get_or_insert(e);
+        }
+    }
+
+    fn handle(&mut self, event: TrainEvent) -> Result<()> {
+        match event {
+            TrainEvent::Started { scene, width, height, images, preset, adapter, resumed } => {
+                eprintln!("training '{scene}' ({width}x{height}, {images} images) with the {preset} schedule on {adapter}");
+                if let Some((stage, it)) = resumed {
+                    eprintln!("resuming from the {stage} stage at iteration {it}");
+                }
+                self.eval = Some(crate::eval::EvalReport::new(&scene, width, height, &adapter));
+                self.adapter = adapter;
             }
-        } else {
-            eprintln!("{line}");
+            TrainEvent::StageStarted { stage, first, iters } => {
+                if self.tty {
+                    let bar = ProgressBar::new(iters as u64).with_prefix(format!("{stage:>6}")).with_position(first as u64);
+                    let style = ProgressStyle::with_template("{prefix} [{bar:28}] {pos:>6}/{len:<6} {msg} | {per_sec} | elapsed {elapsed} eta {eta}").unwrap_or_else(|_| ProgressStyle::default_bar());
+                    bar.set_style(style.progress_chars("=> "));
+                    self.bar = Some(bar);
+                }
+            }
+            TrainEvent::Step { stage, stats: s, iters, rays_per_step: _, wall_s, rays_per_s, eta_s } => {
+                let row = serde_json::json!({
+                    "stage": stage, "iteration": s.step, "wall_s": wall_s,
+                    "loss": {"photo": s.photo, "bg": s.bg, "deform_reg": s.deform_reg, "ptc": s.ptc},
+                    "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction, "color_fraction": s.color_fraction,
+                });
+                writeln!(self.log, "{row}")?;
+                let loss = s.photo + s.bg + s.deform_reg + s.ptc;
+                match &self.bar {
+                    Some(bar) => {
+                        bar.set_position(s.step as u64);
+                        bar.set_message(format!("loss {loss:.5} psnr {:5.2} | {rays_per_s:>7.0} rays/s", s.psnr));
+                    }
+                    None => eprintln!("{stage:>6} {:>6}/{iters:<6} loss {loss:.5} psnr {:5.2} | {rays_per_s:>8.0} rays/s | elapsed {wall_s:>6.0}s eta {eta_s:>6.0}s", s.step, s.psnr),
+                }
+                if s.step == iters {
+                    if let Some(bar) = self.bar.take() {
+                        bar.finish();
+                    }
+                }
+            }
+            TrainEvent::Profiled { stage, iteration, timings } => {
+                let rows = crate::profile::kernel_breakdown(&timings);
+                crate::profile::print_breakdown(&format!("{stage} iteration {iteration}"), &rows);
+                let total: f64 = rows.iter().map(|r| r.1).sum();
+                self.profile.push(serde_json::json!({"stage": stage, "iteration": iteration, "adapter": self.adapter, "total_ms": total,
+                    "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
+            }
+            TrainEvent::FinePrepared { bounds, coarse_bounds, deform_mask_occupied, canonical_mask_occupied, seconds } => self.line(&format!(
+                "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({seconds:.1}s)",
+                bounds.min,
+                bounds.max,
+                100.0 * bounds.volume() / coarse_bounds.volume(),
+                100.0 * deform_mask_occupied,
+                100.0 * canonical_mask_occupied
+            )),
+            TrainEvent::CheckpointWritten { path, stage, iteration } => log::info!("saved {} ({stage} stage, iteration {iteration})", path.display()),
+            TrainEvent::Paused { stage, iteration } => self.line(&format!("paused in the {stage} stage at iteration {iteration}")),
+            TrainEvent::Resumed { stage, iteration } => self.line(&format!("continuing the {stage} stage at iteration {iteration}")),
+            TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
+            TrainEvent::Trained { wall_s, checkpoint } => eprintln!("trained in {wall_s:.1}s; final checkpoint {}", checkpoint.display()),
+            e @ (TrainEvent::EvalView { .. } | TrainEvent::Evaluated { .. }) => {
+                if let Some(report) = self.eval.as_mut() {
+                    report.handle(&e)?;
+                }
+            }
         }
         Ok(())
     }
 }
-
-/// Set by Ctrl-C: the training loop saves a checkpoint and stops at the next iteration.
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// The run stopped on Ctrl-C after saving its state (`main` exits with 130).
 #[derive(Debug)]
@@ -162,13 +283,14 @@ impl std::fmt::Display for Interrupted {
 
 impl std::error::Error for Interrupted {}
 
-fn install_interrupt_handler() {
-    // A second Ctrl-C leaves at once: checkpoints are written to a temporary file and
-    // renamed, so even that never leaves a broken one.
-    let result = ctrlc::set_handler(|| {
-        if INTERRUPTED.swap(true, Ordering::SeqCst) {
+/// Ctrl-C asks the run to save and stop; a second one leaves at once (checkpoints are
+/// written to a temporary file and renamed, so even that never leaves a broken one).
+fn install_interrupt_handler(control: Arc<Control>) {
+    let result = ctrlc::set_handler(move || {
+        if control.stop_requested() {
             std::process::exit(130);
         }
+        control.stop();
         eprintln!("\nCtrl-C: saving a checkpoint after this iteration (press again to quit at once)");
     });
     if let Err(e) = result {
@@ -176,181 +298,66 @@ fn install_interrupt_handler() {
     }
 }
 
-/// Where and how the run saves its state.
-struct Saver<'p> {
-    out: &'p Path,
-    config_json: String,
-    data: PathBuf,
-    every: u32,
-}
-
-impl Saver<'_> {
-    /// The rolling checkpoint: the newest state of the run, for --resume.
-    fn latest(&self) -> PathBuf {
-        self.out.join(LATEST)
-    }
-
-    fn save(&self, stage: &Stage, name: &str, path: &Path, wall_s: f64) -> Result<()> {
-        let mut c = stage.checkpoint(name, &self.config_json)?;
-        c.meta.insert("wall_s".into(), format!("{wall_s:.3}"));
-        c.meta.insert("data".into(), self.data.display().to_string());
-        c.save(path)?;
-        log::info!("saved {} ({name} stage, iteration {})", path.display(), stage.step);
-        Ok(())
-    }
-}
-
-const LATEST: &str = "checkpoint.safetensors";
-const STAGE_FILES: [(&str, &str); 2] = [("coarse", "coarse.safetensors"), ("fine", "fine.safetensors")];
-
-/// The most advanced checkpoint in `out` (fine before coarse, then the higher iteration).
-fn newest_checkpoint(out: &Path) -> Result<Option<Checkpoint>> {
-    let mut best: Option<((u32, u32), PathBuf)> = None;
-    for file in [LATEST, STAGE_FILES[0].1, STAGE_FILES[1].1] {
-        let path = out.join(file);
-        if !path.exists() {
-            continue;
-        }
-        let meta = Checkpoint::load_meta(&path)?;
-        let stage = u32::from(meta.get("stage").map(|s| s.as_str()) == Some("fine"));
-        let iteration: u32 = meta.get("iteration").and_then(|s| s.parse().ok()).with_context(|| format!("{}: metadata 'iteration' is missing or invalid", path.display()))?;
-        if best.as_ref().is_none_or(|(k, _)| (stage, iteration) > *k) {
-            best = Some(((stage, iteration), path));
-        }
-    }
-    match best {
-        Some((_, path)) => Ok(Some(Checkpoint::load(&path)?)),
-        None => Ok(None),
-    }
-}
-
-/// Runs `stage` from its current step to the end of its schedule, saving the rolling
-/// checkpoint every `saver.every` steps and on Ctrl-C.
-#[allow(clippy::too_many_arguments)]
-fn run_stage(ctx: &GpuContext, stage: &mut Stage, name: &str, cfg: &StageConfig, log_every: u32, progress: &mut Progress, profile: &mut Option<Vec<serde_json::Value>>, saver: &Saver) -> Result<()> {
-    let started = Instant::now();
-    let first = stage.step;
-    let profile_at = cfg.iters.min(first + 10);
-    while stage.step < cfg.iters {
-        if INTERRUPTED.load(Ordering::SeqCst) {
-            saver.save(stage, name, &saver.latest(), progress.wall())?;
-            return Err(Interrupted { checkpoint: saver.latest() }.into());
-        }
-        let it = stage.step + 1;
-        let measure = it.is_multiple_of(log_every.max(1)) || it == cfg.iters;
-        let profiling = profile.is_some() && it == profile_at;
-        if profiling {
-            ctx.begin_profiling(2048);
-        }
-        let stats = stage.step(measure)?;
-        if profiling {
-            ctx.wait()?;
-            let rows = crate::profile::kernel_breakdown(&ctx.end_profiling()?);
-            let total: f64 = rows.iter().map(|r| r.1).sum();
-            eprintln!("{name} iteration {it}: {total:.1} ms of GPU time");
-            for (k, ms, n) in &rows {
-                eprintln!("  {k:<32} {ms:9.2} ms {:5.1}%  ({n} dispatches)", 100.0 * ms / total.max(1e-12));
-            }
-            if let Some(p) = profile.as_mut() {
-                p.push(serde_json::json!({"stage": name, "iteration": it, "adapter": ctx.adapter_name(), "total_ms": total,
-                    "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
-            }
-        }
-        if let Some(s) = stats {
-            if !s.photo.is_finite() {
-                bail!("{name} stage diverged at iteration {it}: loss {}", s.photo);
-            }
-            progress.report(name, cfg, &s, first, started)?;
-        }
-        if saver.every > 0 && stage.step.is_multiple_of(saver.every) && stage.step < cfg.iters {
-            saver.save(stage, name, &saver.latest(), progress.wall())?;
-        }
-    }
-    Ok(())
-}
-
 pub fn run(args: &TrainArgs) -> Result<()> {
-    let eval_split = match args.eval_split.as_str() {
-        "none" => None,
-        s => Some(s.parse::<SplitKind>().map_err(anyhow::Error::msg)?),
-    };
+    let eval_split = args.eval_split.kind();
     let config_path = args.out.join("config.json");
     let mut cfg = if args.resume {
         let text = std::fs::read_to_string(&config_path).with_context(|| format!("--resume: reading {} (is {} the output folder of a run?)", config_path.display(), args.out.display()))?;
-        serde_json::from_str::<TrainConfig>(&text).with_context(|| format!("--resume: {} is not a valid training configuration", config_path.display()))?
+        let saved = serde_json::from_str::<TrainConfig>(&text).with_context(|| format!("--resume: {} is not a valid training configuration", config_path.display()))?;
+        resumed_config(args, saved)?
     } else {
         resolve_config(args)?
     };
     if let Some(n) = args.checkpoint_every {
         cfg.checkpoint_every = n;
     }
+    cfg.validate(None)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let config_json = serde_json::to_string_pretty(&cfg)?;
-    std::fs::write(&config_path, &config_json).with_context(|| format!("writing {}", config_path.display()))?;
-    install_interrupt_handler();
+    std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
+    let control = Arc::new(Control::default());
+    install_interrupt_handler(control.clone());
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: cfg.downscale })?;
     let ctx = GpuContext::new(Default::default())?;
-    let resume_from = if args.resume { newest_checkpoint(&args.out)? } else { None };
-    let wall_offset: f64 = resume_from.as_ref().and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
+    cfg.validate(Some(DeviceBudget { max_buffer_bytes: ctx.max_binding_bytes() }))?;
+    let resume = if args.resume { newest_checkpoint(&args.out)? } else { None };
+    if args.resume && resume.is_none() {
+        eprintln!("nothing to resume in {}: starting from scratch", args.out.display());
+    }
     let log_path = args.out.join("log.jsonl");
     let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
-    let mut progress = Progress { log, started: Instant::now(), wall_offset, tty: std::io::stderr().is_terminal() };
     let data = args.data.canonicalize().unwrap_or_else(|_| args.data.clone());
-    let saver = Saver { out: &args.out, config_json, data, every: cfg.checkpoint_every };
-    eprintln!("training '{}' ({}x{}, {} images) with the {} schedule on {}", scene.name, scene.width, scene.height, scene.train.frames.len(), cfg.preset, ctx.adapter_name());
-    match &resume_from {
-        Some(c) => eprintln!("resuming from {} ({} stage, iteration {})", c.path.display(), c.get_meta("stage")?, c.get_meta("iteration")?),
-        None if args.resume => eprintln!("nothing to resume in {}: starting from scratch", args.out.display()),
-        None => {}
+    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume };
+    let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
+    let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
+    if let Some(bar) = reporter.bar.take() {
+        bar.abandon();
     }
-
-    let mut profile = args.profile.then(Vec::new);
-    let resumed_stage = resume_from.as_ref().map(|c| c.get_meta("stage").map(str::to_string)).transpose()?;
-    let mut fine = if resumed_stage.as_deref() == Some("fine") {
-        Stage::from_checkpoint(&ctx, &scene, resume_from.as_ref().context("checkpoint")?)?
-    } else {
-        let mut coarse = match &resume_from {
-            Some(c) => Stage::from_checkpoint(&ctx, &scene, c)?,
-            None => Stage::new(&ctx, &scene, &cfg.coarse, cfg.seed)?,
-        };
-        let resumed_at = coarse.step;
-        run_stage(&ctx, &mut coarse, "coarse", &cfg.coarse, cfg.log_every, &mut progress, &mut profile, &saver)?;
-        let coarse_file = args.out.join(STAGE_FILES[0].1);
-        if coarse.step > resumed_at || !coarse_file.exists() {
-            saver.save(&coarse, "coarse", &coarse_file, progress.wall())?;
-        }
-        let t0 = Instant::now();
-        let kernels = CoarseKernels::new(&ctx)?;
-        let times = scene.train.distinct_times();
-        let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
-        let prep = prepare_fine(&ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?;
-        eprintln!(
-            "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({:.1}s)",
-            prep.bounds.min, prep.bounds.max, 100.0 * prep.bounds.volume() / coarse.model.bounds.volume(), 100.0 * prep.deform_mask.fraction(), 100.0 * prep.canonical_mask.fraction(), t0.elapsed().as_secs_f64()
-        );
-        Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?
-    };
-    let resumed_at = fine.step;
-    run_stage(&ctx, &mut fine, "fine", &cfg.fine, cfg.log_every, &mut progress, &mut profile, &saver)?;
-    if let Some(p) = &profile {
+    if !reporter.profile.is_empty() {
         let path = args.out.join("profile.json");
-        std::fs::write(&path, serde_json::to_string_pretty(p)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&reporter.profile)?).with_context(|| format!("writing {}", path.display()))?;
     }
-    let fine_file = args.out.join(STAGE_FILES[1].1);
-    if fine.step > resumed_at || !fine_file.exists() {
-        saver.save(&fine, "fine", &fine_file, progress.wall())?;
+    let outcome = match outcome {
+        Ok(o) => o,
+        Err(NdvgError::EvaluationFailed { checkpoint, source }) => {
+            return Err(anyhow::Error::new(*source).context(retry_eval_hint(&checkpoint, &data, eval_split.unwrap_or(SplitKind::Test), &args.out)));
+        }
+        Err(e) => return Err(e.into()),
+    };
+    if let Some(e) = reporter.error.take() {
+        return Err(e.context("training finished, but writing its outputs failed"));
     }
-    // The rolling checkpoint is older than the final one now.
-    let _ = std::fs::remove_file(saver.latest());
-    eprintln!("trained in {:.1}s; checkpoints in {}", progress.wall(), args.out.display());
-    if let Some(kind) = eval_split {
-        // Training is done and saved: a failure from here on must say so, and how to retry.
-        let scored = crate::eval::evaluate(&ctx, &mut fine, &scene, kind, &args.out, Some(&INTERRUPTED)).and_then(|metrics| crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics));
-        if let Err(e) = scored {
-            return Err(e.context(retry_eval_hint(&fine_file, &args.data, kind, &args.out)));
+    match outcome {
+        Outcome::Stopped { checkpoint } => Err(Interrupted { checkpoint }.into()),
+        Outcome::Finished { checkpoint, .. } => {
+            if let Some(mut metrics) = reporter.eval.and_then(|r| r.metrics) {
+                metrics["checkpoint"] = serde_json::json!(checkpoint.display().to_string());
+                metrics["stage"] = serde_json::json!(StageKind::Fine.name());
+                metrics["stage_iteration"] = serde_json::json!(cfg.fine.iters);
+                crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
+            }
+            Ok(())
         }
     }
-    Ok(())
 }
 
 /// What a user reads when the evaluation after training fails: the model is safe, and the

@@ -42,7 +42,7 @@ pub enum DataError {
     BadDownscale { factor: u32, width: u32, height: u32 },
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum SplitKind {
     Train,
     Val,

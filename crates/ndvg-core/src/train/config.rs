@@ -1,7 +1,57 @@
 //! Training configuration. Presets and `--config` files are the same structure, and a run
-//! writes its resolved configuration beside its outputs.
+//! writes its resolved configuration beside its outputs. Any field can be set by its dotted
+//! path ([`TrainConfig::set`], the command line's `--set fine.deform_voxels=157464`), and
+//! [`TrainConfig::validate`] refuses nonsensical values with the field's name and the
+//! allowed range.
 
 use serde::{Deserialize, Serialize};
+
+/// The named schedules.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// 100x100, 300 + 600 steps: the schedule the issues compare against on a CPU.
+    Tiny,
+    /// 100x100, 1000 + 2000 steps.
+    Small,
+    /// 400x400, half the paper's steps on smaller grids: a real GPU in a few minutes.
+    Fast,
+    /// 400x400, the reference schedule.
+    Paper,
+}
+
+impl Preset {
+    pub fn config(self) -> TrainConfig {
+        match self {
+            Preset::Tiny => TrainConfig::tiny(),
+            Preset::Small => TrainConfig::small(),
+            Preset::Fast => TrainConfig::fast(),
+            Preset::Paper => TrainConfig::paper(),
+        }
+    }
+}
+
+/// A configuration value that cannot be used, named by its dotted path.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config: '{key}' {message}")]
+    Invalid { key: String, message: String },
+    #[error("config: no field '{key}' (fields here: {known})")]
+    UnknownKey { key: String, known: String },
+    #[error("config: '{key}' cannot be {value:?}: {message}")]
+    BadValue { key: String, value: String, message: String },
+}
+
+fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid { key: key.into(), message: message.into() }
+}
+
+/// What [`TrainConfig::validate`] checks sizes against.
+#[derive(Clone, Copy, Debug)]
+pub struct DeviceBudget {
+    /// The largest buffer one grid channel may take.
+    pub max_buffer_bytes: u64,
+}
 
 /// Loss weights of one stage (ALGORITHM.md section 4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,7 +135,6 @@ fn cube(n: u64) -> u64 {
 }
 
 impl TrainConfig {
-    pub const PRESETS: [&'static str; 4] = ["tiny", "small", "fast", "paper"];
 
     /// The reference schedule at 400x400 (ALGORITHM.md section 3).
     pub fn paper() -> Self {
@@ -194,15 +243,6 @@ impl TrainConfig {
         c
     }
 
-    pub fn preset(name: &str) -> Option<Self> {
-        match name {
-            "tiny" => Some(Self::tiny()),
-            "small" => Some(Self::small()),
-            "fast" => Some(Self::fast()),
-            "paper" => Some(Self::paper()),
-            _ => None,
-        }
-    }
 }
 
 impl TrainConfig {
@@ -217,7 +257,99 @@ impl TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Sets the field at `key` (a dotted path such as `fine.deform_voxels`) from `value`
+    /// (JSON, or a bare string), keeping the result a valid configuration document.
+    pub fn set(&mut self, key: &str, value: &str) -> Result<(), ConfigError> {
+        let mut doc = serde_json::to_value(&*self).map_err(|e| invalid(key, e.to_string()))?;
+        let mut node = &mut doc;
+        let mut path = Vec::new();
+        for part in key.split('.') {
+            path.push(part);
+            let here = path.join(".");
+            let obj = node.as_object_mut().ok_or_else(|| invalid(&here, "is not a group of fields"))?;
+            let known = obj.keys().cloned().collect::<Vec<_>>().join(", ");
+            node = obj.get_mut(part).ok_or_else(|| ConfigError::UnknownKey { key: here.clone(), known })?;
+        }
+        let parsed = serde_json::from_str::<serde_json::Value>(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        *node = parsed;
+        *self = serde_json::from_value(doc).map_err(|e| ConfigError::BadValue { key: key.into(), value: value.into(), message: e.to_string() })?;
+        Ok(())
+    }
+
+    /// Refuses values that cannot train: zero steps, rays or budgets, non-positive learning
+    /// rates or decay, alpha_init outside (0, 1), scaling steps out of order or past the
+    /// stage's end, and (with `budget`) a grid channel over the device's largest buffer.
+    pub fn validate(&self, budget: Option<DeviceBudget>) -> Result<(), ConfigError> {
+        if self.downscale == 0 {
+            return Err(invalid("downscale", "must be at least 1"));
+        }
+        if self.log_every == 0 {
+            return Err(invalid("log_every", "must be at least 1"));
+        }
+        for (name, s) in [("coarse", &self.coarse), ("fine", &self.fine)] {
+            s.validate(name, budget)?;
+        }
+        Ok(())
+    }
+}
+
 impl StageConfig {
+    fn validate(&self, stage: &str, budget: Option<DeviceBudget>) -> Result<(), ConfigError> {
+        let key = |f: &str| format!("{stage}.{f}");
+        let positive = |f: &str, v: f64| if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key(f), format!("is {v}; it must be a positive number"))) };
+        if self.iters == 0 {
+            return Err(invalid(key("iters"), "is 0; a stage needs at least one step"));
+        }
+        if self.rays == 0 {
+            return Err(invalid(key("rays"), "is 0; a batch needs at least one ray"));
+        }
+        positive("lr_grid", self.lr_grid)?;
+        positive("lr_mlp", self.lr_mlp)?;
+        positive("lr_decay_steps", self.lr_decay_steps)?;
+        positive("stepsize", self.stepsize as f64)?;
+        if !(self.alpha_init > 0.0 && self.alpha_init < 1.0) {
+            return Err(invalid(key("alpha_init"), format!("is {}; it must lie in (0, 1)", self.alpha_init)));
+        }
+        if !(0.0..1.0).contains(&self.fast_color_thres) {
+            return Err(invalid(key("fast_color_thres"), format!("is {}; it must lie in [0, 1)", self.fast_color_thres)));
+        }
+        for (f, v) in [("radiance_voxels", Some(self.radiance_voxels)), ("deform_voxels", Some(self.deform_voxels)), ("radiance_voxels_base", self.radiance_voxels_base), ("deform_voxels_base", self.deform_voxels_base)] {
+            if let Some(v) = v {
+                if v < 8 {
+                    return Err(invalid(key(f), format!("is {v}; a grid needs at least 8 voxels (2 per axis)")));
+                }
+            }
+        }
+        let w = &self.weights;
+        for (f, v) in [("bg", w.bg), ("deform_norm", w.deform_norm), ("deform_tv", w.deform_tv), ("canonical", w.canonical), ("ptc", w.ptc)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(invalid(key(&format!("weights.{f}")), format!("is {v}; a loss weight must be finite and at least 0")));
+            }
+        }
+        let mut last = 0;
+        for &s in &self.scaling_steps {
+            if s <= last {
+                return Err(invalid(key("scaling_steps"), format!("{:?} must be increasing and above 0", self.scaling_steps)));
+            }
+            if s >= self.iters {
+                return Err(invalid(key("scaling_steps"), format!("step {s} is past the stage's end (iters = {})", self.iters)));
+            }
+            last = s;
+        }
+        if let Some(b) = budget {
+            // One channel of a grid is one buffer; the largest is a radiance or deformation
+            // channel at the full budget (about budget voxels, up to a few percent more).
+            for (f, v) in [("radiance_voxels", self.radiance_voxels), ("deform_voxels", self.deform_voxels)] {
+                let bytes = v.saturating_mul(4) + v / 8;
+                if bytes > b.max_buffer_bytes {
+                    return Err(invalid(key(f), format!("is {v}: one grid channel would take about {} MiB, over the device's largest buffer of {} MiB", bytes >> 20, b.max_buffer_bytes >> 20)));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Learning-rate factor at `step`.
     pub fn lr_scale(&self, step: u32) -> f64 {
         0.1f64.powf(step as f64 / self.lr_decay_steps)
@@ -229,5 +361,54 @@ impl StageConfig {
             return n_images;
         }
         self.images_min.max(step / self.images_every).clamp(1, n_images)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_field_is_set_by_its_dotted_path() {
+        let mut c = TrainConfig::tiny();
+        c.set("fine.deform_voxels", "157464").unwrap();
+        assert_eq!(c.fine.deform_voxels, 157_464);
+        c.set("coarse.weights.deform_norm", "0.5").unwrap();
+        assert_eq!(c.coarse.weights.deform_norm, 0.5);
+        c.set("fine.scaling_steps", "[10, 20]").unwrap();
+        assert_eq!(c.fine.scaling_steps, vec![10, 20]);
+        c.set("preset", "mine").unwrap();
+        assert_eq!(c.preset, "mine");
+        let e = c.set("fine.deform_voxel", "3").unwrap_err().to_string();
+        assert!(e.contains("fine.deform_voxel") && e.contains("deform_voxels"), "{e}");
+        let e = c.set("fine.rays", "-3").unwrap_err().to_string();
+        assert!(e.contains("fine.rays") && e.contains("-3"), "{e}");
+    }
+
+    #[test]
+    fn nonsense_is_refused_with_the_field_and_its_range() {
+        assert!(TrainConfig::tiny().validate(None).is_ok());
+        for p in [Preset::Tiny, Preset::Small, Preset::Fast, Preset::Paper] {
+            p.config().validate(None).unwrap();
+        }
+        let cases: [(&str, &str, &str); 8] = [
+            ("coarse.iters", "0", "at least one step"),
+            ("fine.rays", "0", "at least one ray"),
+            ("fine.lr_grid", "-0.1", "positive"),
+            ("coarse.lr_decay_steps", "0", "positive"),
+            ("coarse.alpha_init", "1.0", "(0, 1)"),
+            ("fine.scaling_steps", "[100, 50]", "increasing"),
+            ("fine.scaling_steps", "[600]", "past the stage's end"),
+            ("fine.weights.ptc", "-1", "at least 0"),
+        ];
+        for (key, value, says) in cases {
+            let mut c = TrainConfig::tiny();
+            c.set(key, value).unwrap();
+            let e = c.validate(None).unwrap_err().to_string();
+            assert!(e.contains(key.split('.').take(2).collect::<Vec<_>>().join(".").as_str()) && e.contains(says), "{key}={value}: {e}");
+        }
+        let small_device = DeviceBudget { max_buffer_bytes: 1 << 20 };
+        let e = TrainConfig::paper().validate(Some(small_device)).unwrap_err().to_string();
+        assert!(e.contains("voxels") && e.contains("largest buffer"), "{e}");
     }
 }

@@ -5,11 +5,12 @@ pub mod config;
 pub mod empty_space;
 pub mod fine_prep;
 pub mod optim;
+pub mod process;
 mod rng;
 pub mod stage;
 
 pub use stage::{radiance_voxel_ratio, CoarseStage, GradientPass, RayDraw, Stage, StepStats};
-pub use config::{StageConfig, TrainConfig};
+pub use config::{ConfigError, DeviceBudget, Preset, StageConfig, TrainConfig};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;
 

@@ -596,26 +596,6 @@ impl Stage<'_> {
         }
     }
 
-    /// Renders every frame of a split and scores it against the images (PSNR over the whole
-    /// image, SSIM with the 11-tap Gaussian window).
-    pub fn evaluate(&mut self, split: &crate::data::Split) -> Result<SplitMetrics> {
-        let start = std::time::Instant::now();
-        let (mut psnr, mut ssim) = (Vec::new(), Vec::new());
-        for f in &split.frames {
-            let v = self.score_view(f)?;
-            psnr.push(v.psnr);
-            ssim.push(v.ssim);
-        }
-        let n = psnr.len().max(1) as f64;
-        Ok(SplitMetrics {
-            mean_psnr: psnr.iter().sum::<f64>() / n,
-            mean_ssim: ssim.iter().sum::<f64>() / n,
-            seconds_per_view: start.elapsed().as_secs_f64() / n,
-            psnr,
-            ssim,
-        })
-    }
-
     /// Renders one frame's camera at its time and scores it against its image (SSIM is NaN
     /// below the 11-pixel window).
     pub fn score_view(&mut self, frame: &crate::data::Frame) -> Result<ScoredView> {

@@ -1,0 +1,355 @@
+//! Training as a process: the one driver of a run (coarse stage -> fine preparation -> fine
+//! stage -> evaluation), which the command line, the tests and the viewer all run. It
+//! reports what happens as typed [`TrainEvent`]s through a callback, takes pause and stop
+//! requests through a shared [`Control`], saves the rolling checkpoint every
+//! `checkpoint_every` steps and on stop, and resumes from any checkpoint it wrote.
+//!
+//! The driver writes only checkpoints; everything a person reads (progress bars, logs,
+//! images, metrics files) is made by the consumer from the events.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use crate::checkpoint::Checkpoint;
+use crate::data::{Aabb, Scene, SplitKind};
+use crate::gpu::{GpuContext, KernelTiming};
+use crate::model::CoarseKernels;
+use crate::reference::render::alpha_shift;
+use crate::render::RenderedView;
+use crate::train::fine_prep::prepare_fine;
+use crate::train::stage::SplitMetrics;
+use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
+use crate::{NdvgError, Result};
+
+/// The two stages of a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageKind {
+    Coarse,
+    Fine,
+}
+
+impl StageKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            StageKind::Coarse => "coarse",
+            StageKind::Fine => "fine",
+        }
+    }
+
+    /// The file a finished stage is saved to.
+    pub fn file(self) -> &'static str {
+        match self {
+            StageKind::Coarse => "coarse.safetensors",
+            StageKind::Fine => "fine.safetensors",
+        }
+    }
+
+    fn parse(name: &str) -> Option<Self> {
+        match name {
+            "coarse" => Some(StageKind::Coarse),
+            "fine" => Some(StageKind::Fine),
+            _ => None,
+        }
+    }
+}
+
+impl std::fmt::Display for StageKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The rolling checkpoint of a run folder: its newest state, for resuming.
+pub const LATEST_CHECKPOINT: &str = "checkpoint.safetensors";
+
+/// What happened, in the order it happened.
+#[derive(Clone, Debug)]
+pub enum TrainEvent {
+    Started { scene: String, width: u32, height: u32, images: usize, preset: String, adapter: String, resumed: Option<(StageKind, u32)> },
+    StageStarted { stage: StageKind, first: u32, iters: u32 },
+    /// A logged step: its losses and the stage's rates.
+    Step { stage: StageKind, stats: StepStats, iters: u32, rays_per_step: u32, wall_s: f64, rays_per_s: f64, eta_s: f64 },
+    /// GPU time of every dispatch of one profiled step (with `RunOptions::profile`).
+    Profiled { stage: StageKind, iteration: u32, timings: Vec<KernelTiming> },
+    /// The fine stage's box and masks, derived from the coarse model.
+    FinePrepared { bounds: Aabb, coarse_bounds: Aabb, deform_mask_occupied: f64, canonical_mask_occupied: f64, seconds: f64 },
+    CheckpointWritten { path: PathBuf, stage: StageKind, iteration: u32 },
+    Paused { stage: StageKind, iteration: u32 },
+    Resumed { stage: StageKind, iteration: u32 },
+    Warning(String),
+    /// Both stages are done and saved.
+    Trained { wall_s: f64, checkpoint: PathBuf },
+    /// One scored view: `image` is where its render belongs (`out/eval/<split>/r_NNN.png`),
+    /// `truth` the dataset's image it was scored against.
+    EvalView { split: SplitKind, index: usize, total: usize, view: std::sync::Arc<RenderedView>, time: f32, image: PathBuf, truth: PathBuf, psnr: f64, ssim: f64, render_s: f64 },
+    Evaluated { split: SplitKind, metrics: SplitMetrics },
+}
+
+/// Pause and stop requests, shared with whoever drives the run (Ctrl-C, a viewer, a test).
+#[derive(Debug, Default)]
+pub struct Control {
+    stop: AtomicBool,
+    pause: AtomicBool,
+}
+
+impl Control {
+    /// Asks the run to save its state and return at the next step.
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+    }
+
+    pub fn set_paused(&self, paused: bool) {
+        self.pause.store(paused, Ordering::SeqCst);
+    }
+
+    pub fn paused(&self) -> bool {
+        self.pause.load(Ordering::SeqCst)
+    }
+}
+
+/// How a run is set up besides its configuration.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Where checkpoints are written.
+    pub out: PathBuf,
+    /// The scene folder, recorded in checkpoints (so eval and render find it).
+    pub data: PathBuf,
+    /// Split rendered and scored after training.
+    pub eval_split: Option<SplitKind>,
+    /// Score only the first N views of the split.
+    pub eval_limit: Option<usize>,
+    /// Time every kernel of one step per stage (step 10, or the stage's last).
+    pub profile: bool,
+    /// Continue from this checkpoint (of this run's configuration).
+    pub resume: Option<Checkpoint>,
+}
+
+/// How a run ended.
+#[derive(Clone, Debug)]
+pub enum Outcome {
+    Finished { checkpoint: PathBuf, metrics: Option<SplitMetrics> },
+    /// Stopped on request; the state is in `checkpoint` (resume from it).
+    Stopped { checkpoint: PathBuf },
+}
+
+/// The newest checkpoint in a run folder (fine before coarse, then the higher iteration),
+/// read in full; `None` where the folder has none.
+pub fn newest_checkpoint(out: &Path) -> Result<Option<Checkpoint>> {
+    let mut best: Option<((StageKind, u32), PathBuf)> = None;
+    for file in [LATEST_CHECKPOINT, StageKind::Coarse.file(), StageKind::Fine.file()] {
+        let path = out.join(file);
+        if !path.exists() {
+            continue;
+        }
+        let meta = Checkpoint::load_meta(&path)?;
+        let bad = |key: &str, message: String| crate::checkpoint::CheckpointError::BadMeta { path: path.clone(), key: key.into(), message };
+        let stage = meta.get("stage").and_then(|s| StageKind::parse(s)).ok_or_else(|| bad("stage", "missing, or neither 'coarse' nor 'fine'".into()))?;
+        let iteration: u32 = meta.get("iteration").and_then(|s| s.parse().ok()).ok_or_else(|| bad("iteration", "missing or not a number".into()))?;
+        if best.as_ref().is_none_or(|(k, _)| (stage, iteration) > *k) {
+            best = Some(((stage, iteration), path));
+        }
+    }
+    match best {
+        Some((_, path)) => Ok(Some(Checkpoint::load(&path)?)),
+        None => Ok(None),
+    }
+}
+
+/// A run in progress: the parts the stages share.
+struct Run<'r> {
+    ctx: &'r GpuContext,
+    cfg: &'r TrainConfig,
+    opts: &'r RunOptions,
+    control: &'r Control,
+    config_json: String,
+    started: Instant,
+    /// Wall seconds of the run before this process (when resumed).
+    wall_offset: f64,
+}
+
+impl Run<'_> {
+    fn wall(&self) -> f64 {
+        self.wall_offset + self.started.elapsed().as_secs_f64()
+    }
+
+    fn save(&self, stage: &Stage, kind: StageKind, path: &Path, emit: &mut dyn FnMut(TrainEvent)) -> Result<()> {
+        let mut c = stage.checkpoint(kind.name(), &self.config_json)?;
+        c.meta.insert("wall_s".into(), format!("{:.3}", self.wall()));
+        c.meta.insert("data".into(), self.opts.data.display().to_string());
+        c.save(path)?;
+        emit(TrainEvent::CheckpointWritten { path: path.to_path_buf(), stage: kind, iteration: stage.step });
+        Ok(())
+    }
+
+    /// Runs `stage` to the end of its schedule; `false` where it stopped on request (its
+    /// state then saved in the rolling checkpoint).
+    fn run_stage(&self, stage: &mut Stage, kind: StageKind, cfg: &StageConfig, emit: &mut dyn FnMut(TrainEvent)) -> Result<bool> {
+        let started = Instant::now();
+        let first = stage.step;
+        emit(TrainEvent::StageStarted { stage: kind, first, iters: cfg.iters });
+        let profile_at = cfg.iters.min(first + 10);
+        let log_every = self.cfg.log_every.max(1);
+        while stage.step < cfg.iters {
+            if self.control.paused() {
+                emit(TrainEvent::Paused { stage: kind, iteration: stage.step });
+                while self.control.paused() && !self.control.stop_requested() {
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                emit(TrainEvent::Resumed { stage: kind, iteration: stage.step });
+            }
+            if self.control.stop_requested() {
+                self.save(stage, kind, &self.opts.out.join(LATEST_CHECKPOINT), emit)?;
+                return Ok(false);
+            }
+            let it = stage.step + 1;
+            let measure = it.is_multiple_of(log_every) || it == cfg.iters;
+            let profiling = self.opts.profile && it == profile_at;
+            if profiling {
+                self.ctx.begin_profiling(1 << 14);
+            }
+            let stats = stage.step(measure)?;
+            if profiling {
+                self.ctx.wait()?;
+                emit(TrainEvent::Profiled { stage: kind, iteration: it, timings: self.ctx.end_profiling()? });
+            }
+            if let Some(stats) = stats {
+                let total = stats.photo + stats.bg + stats.deform_reg + stats.ptc;
+                if !total.is_finite() {
+                    return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total });
+                }
+                let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                emit(TrainEvent::Step {
+                    stage: kind,
+                    iters: cfg.iters,
+                    rays_per_step: cfg.rays,
+                    wall_s: self.wall(),
+                    rays_per_s: rate * cfg.rays as f64,
+                    eta_s: (cfg.iters - stats.step) as f64 / rate.max(1e-9),
+                    stats,
+                });
+            }
+            let every = self.cfg.checkpoint_every;
+            if every > 0 && stage.step.is_multiple_of(every) && stage.step < cfg.iters {
+                self.save(stage, kind, &self.opts.out.join(LATEST_CHECKPOINT), emit)?;
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// Trains `scene` with `cfg` (coarse stage, fine preparation, fine stage), then renders and
+/// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
+pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| NdvgError::Io { path: opts.out.clone(), message: format!("creating the run folder: {e}") })?;
+    let config_json = serde_json::to_string_pretty(cfg).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))?;
+    let resume = opts.resume.as_ref();
+    let resumed = match resume {
+        Some(c) => {
+            let stage = StageKind::parse(c.get_meta("stage")?).ok_or_else(|| crate::checkpoint::CheckpointError::BadMeta { path: c.path.clone(), key: "stage".into(), message: "neither 'coarse' nor 'fine'".into() })?;
+            Some((stage, c.get_meta("iteration")?.parse().unwrap_or(0)))
+        }
+        None => None,
+    };
+    let wall_offset = resume.and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
+    let run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset };
+    emit(TrainEvent::Started {
+        scene: scene.name.clone(),
+        width: scene.width,
+        height: scene.height,
+        images: scene.train.frames.len(),
+        preset: cfg.preset.clone(),
+        adapter: ctx.adapter_name().to_string(),
+        resumed,
+    });
+
+    let mut fine = match (resume, resumed) {
+        (Some(c), Some((StageKind::Fine, _))) => Stage::from_checkpoint(ctx, scene, c)?,
+        _ => {
+            let mut coarse = match resume {
+                Some(c) => Stage::from_checkpoint(ctx, scene, c)?,
+                None => Stage::new(ctx, scene, &cfg.coarse, cfg.seed)?,
+            };
+            let resumed_at = coarse.step;
+            if !run.run_stage(&mut coarse, StageKind::Coarse, &cfg.coarse, emit)? {
+                return Ok(Outcome::Stopped { checkpoint: opts.out.join(LATEST_CHECKPOINT) });
+            }
+            let coarse_file = opts.out.join(StageKind::Coarse.file());
+            if coarse.step > resumed_at || !coarse_file.exists() {
+                run.save(&coarse, StageKind::Coarse, &coarse_file, emit)?;
+            }
+            let t0 = Instant::now();
+            let kernels = CoarseKernels::new(ctx)?;
+            let times = scene.train.distinct_times();
+            let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
+            let prep = prepare_fine(ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?;
+            emit(TrainEvent::FinePrepared {
+                bounds: prep.bounds,
+                coarse_bounds: coarse.model.bounds,
+                deform_mask_occupied: prep.deform_mask.fraction(),
+                canonical_mask_occupied: prep.canonical_mask.fraction(),
+                seconds: t0.elapsed().as_secs_f64(),
+            });
+            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?
+        }
+    };
+    let resumed_at = fine.step;
+    if !run.run_stage(&mut fine, StageKind::Fine, &cfg.fine, emit)? {
+        return Ok(Outcome::Stopped { checkpoint: opts.out.join(LATEST_CHECKPOINT) });
+    }
+    let fine_file = opts.out.join(StageKind::Fine.file());
+    if fine.step > resumed_at || !fine_file.exists() {
+        run.save(&fine, StageKind::Fine, &fine_file, emit)?;
+    }
+    // The rolling checkpoint is older than the final one now.
+    let _ = std::fs::remove_file(opts.out.join(LATEST_CHECKPOINT));
+    emit(TrainEvent::Trained { wall_s: run.wall(), checkpoint: fine_file.clone() });
+    let metrics = match opts.eval_split {
+        Some(kind) => {
+            let m = evaluate_split(&mut fine, scene, kind, opts.eval_limit, &opts.out, control, emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
+            Some(m)
+        }
+        None => None,
+    };
+    Ok(Outcome::Finished { checkpoint: fine_file, metrics })
+}
+
+/// Renders and scores the views of `kind` (the first `limit` of them), emitting one
+/// [`TrainEvent::EvalView`] per view (its image path names `out/eval/<split>/r_NNN.png`, for the
+/// consumer to write) and then [`TrainEvent::Evaluated`]. Stops early when `control` asks.
+pub fn evaluate_split(stage: &mut Stage, scene: &Scene, kind: SplitKind, limit: Option<usize>, out: &Path, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<SplitMetrics> {
+    let split = scene.split(kind);
+    let total = limit.unwrap_or(usize::MAX).min(split.frames.len());
+    let dir = out.join("eval").join(kind.name());
+    let (mut psnr, mut ssim, mut seconds) = (Vec::new(), Vec::new(), 0.0);
+    for (i, f) in split.frames.iter().take(total).enumerate() {
+        if control.stop_requested() {
+            return Err(NdvgError::invalid("evaluation", format!("stopped after {i} of {total} views")));
+        }
+        let scored = stage.score_view(f)?;
+        seconds += scored.render_s;
+        psnr.push(scored.psnr);
+        ssim.push(scored.ssim);
+        emit(TrainEvent::EvalView {
+            split: kind,
+            index: i,
+            total,
+            time: f.time,
+            image: dir.join(format!("r_{i:03}.png")),
+            truth: f.image_path.clone(),
+            psnr: scored.psnr,
+            ssim: scored.ssim,
+            render_s: scored.render_s,
+            view: std::sync::Arc::new(scored.view),
+        });
+    }
+    let n = psnr.len().max(1) as f64;
+    let metrics = SplitMetrics { mean_psnr: psnr.iter().sum::<f64>() / n, mean_ssim: ssim.iter().sum::<f64>() / n, seconds_per_view: seconds / n, psnr, ssim };
+    emit(TrainEvent::Evaluated { split: kind, metrics: metrics.clone() });
+    Ok(metrics)
+}
