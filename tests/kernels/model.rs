@@ -128,7 +128,8 @@ fn check_chain(fine: bool) {
     let want_loss = loss(&params);
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
-    let mut groups: Vec<(&str, Vec<f32>, fn(&mut CoarseParams) -> &mut Vec<f64>)> = vec![
+    type Field = fn(&mut CoarseParams) -> &mut Vec<f64>;
+    let mut groups: Vec<(&str, Vec<f32>, Field)> = vec![
         ("deformation grid", model.grad_deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
         ("deformation MLP", read(ctx, &model.grad_deform_mlp), |p| &mut p.deform_mlp),
         ("density", model.grad_density.read(ctx).unwrap(), |p| &mut p.density),

@@ -91,6 +91,19 @@ impl GpuContext {
             .await
             .map_err(|source| NdvgError::RequestDevice { adapter: adapter_info.name.clone(), source })?;
 
+        Ok(Self::adopt(device, queue, adapter_info, &options))
+    }
+
+    /// A context over a device and queue someone else opened (a viewer's eframe device),
+    /// with the features and limits that device has: kernels that need a missing feature
+    /// fall back as they do on such an adapter.
+    pub fn adopt(device: wgpu::Device, queue: wgpu::Queue, adapter_info: wgpu::AdapterInfo, options: &GpuOptions) -> Self {
+        let features = device.features();
+        let mut limits = device.limits();
+        if let Some(cap) = options.max_binding_bytes {
+            limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(cap);
+            limits.max_buffer_size = limits.max_buffer_size.min(cap);
+        }
         // wgpu panics on uncaptured errors by default; keep them as messages instead. Every
         // submission runs inside error scopes, so this only sees stray errors.
         let uncaptured = Arc::new(Mutex::new(Vec::new()));
@@ -111,7 +124,7 @@ impl GpuContext {
             features.contains(wgpu::Features::TIMESTAMP_QUERY),
             limits.max_storage_buffer_binding_size >> 20
         );
-        Ok(Self {
+        Self {
             device,
             queue,
             adapter_info,
@@ -121,7 +134,7 @@ impl GpuContext {
             uncaptured,
             kernels: Mutex::new(HashMap::new()),
             profiler: Mutex::new(None),
-        })
+        }
     }
 
     pub fn adapter_name(&self) -> &str {
@@ -143,7 +156,7 @@ impl GpuContext {
 
     /// Largest byte size one storage binding may have on this device.
     pub fn max_binding_bytes(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 
     /// Compiles (once per context) and returns the kernel described by `spec`.

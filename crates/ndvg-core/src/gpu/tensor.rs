@@ -58,7 +58,7 @@ impl GpuTensor {
 
     pub fn write<T: bytemuck::Pod>(&self, ctx: &GpuContext, data: &[T]) -> Result<()> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
-        if bytes.len() > self.len * 4 || bytes.len() % 4 != 0 {
+        if bytes.len() > self.len * 4 || !bytes.len().is_multiple_of(4) {
             return Err(NdvgError::invalid(&self.label, format!("write of {} bytes into {} elements", bytes.len(), self.len)));
         }
         ctx.queue.write_buffer(&self.buffer, 0, bytes);

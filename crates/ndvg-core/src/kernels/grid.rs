@@ -54,7 +54,8 @@ impl DenseGrid {
         if res.iter().any(|&r| r < 2) {
             return Err(NdvgError::invalid("DenseGrid", format!("resolution {res:?}: every axis needs at least 2 voxels")));
         }
-        if (0..3).any(|a| !(xyz_max[a] > xyz_min[a])) {
+        // Written so that NaN bounds fail too.
+        if (0..3).any(|a| xyz_max[a].partial_cmp(&xyz_min[a]) != Some(std::cmp::Ordering::Greater)) {
             return Err(NdvgError::invalid("DenseGrid", format!("box {xyz_min:?}..{xyz_max:?} is empty")));
         }
         let nvox = res.iter().map(|&r| r as usize).product::<usize>();

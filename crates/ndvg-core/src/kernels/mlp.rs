@@ -78,7 +78,7 @@ impl Mlp {
     /// Chosen kernels (tests run both on one adapter).
     pub fn with_kernels(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels) -> Result<Self> {
         let bad = |m: String| NdvgError::invalid("Mlp", m);
-        if shape.in_dim % 4 != 0 || shape.hidden % 4 != 0 || shape.n_layers < 2 || shape.out_dim == 0 {
+        if !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 || shape.out_dim == 0 {
             return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
         }
         let budget = ctx.limits.max_compute_workgroup_storage_size.min(32 * 1024);

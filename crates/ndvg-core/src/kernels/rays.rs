@@ -290,7 +290,8 @@ impl RaySampler {
         if n_rays > batch.max_rays {
             return Err(NdvgError::invalid(&self.generate.name, format!("{n_rays} rays for a batch of {}", batch.max_rays)));
         }
-        if !(s.step_dist > 0.0) {
+        // Written so that a NaN distance fails too.
+        if s.step_dist.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return Err(NdvgError::invalid(&self.generate.name, format!("step distance {} must be positive", s.step_dist)));
         }
         let n_cams = (cameras.len / 16) as u32;
@@ -409,7 +410,7 @@ mod tests {
             assert!(counts[p.clone()].iter().sum::<u32>() <= 7);
         }
         // One part where everything fits; nothing where a single ray is too long.
-        assert_eq!(split_by_samples(&counts, 100), Some(vec![0..9]));
+        assert_eq!(split_by_samples(&counts, 100), Some(std::iter::once(0..9).collect()));
         assert_eq!(split_by_samples(&counts, 5), None);
         assert_eq!(split_by_samples(&[], 5), Some(vec![]));
     }

@@ -24,9 +24,12 @@ impl GridShape {
     }
 }
 
+/// One corner of a point's cell: flat voxel index, trilinear weight, d weight / d voxel coordinate.
+pub type Corner = (usize, f64, [f64; 3]);
+
 /// For one point: the 8 corners as (flat voxel index, weight, d weight / d voxel coordinate),
 /// corners outside the grid omitted. Also d voxel coordinate / d world coordinate.
-pub fn cell(shape: &GridShape, p: [f64; 3]) -> (Vec<(usize, f64, [f64; 3])>, [f64; 3]) {
+pub fn cell(shape: &GridShape, p: [f64; 3]) -> (Vec<Corner>, [f64; 3]) {
     let mut scale = [0.0; 3];
     let mut i0 = [0i64; 3];
     let mut t = [0.0; 3];
