@@ -7,10 +7,10 @@ use std::path::Path;
 
 use ndvg_core::data::{load_dnerf, LoadOptions, Scene};
 use ndvg_core::gpu::GpuOptions;
+use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::model::{Canonical, CoarseKernels};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::train::fine_prep::prepare_fine;
-use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::train::stage::init_mlp;
 use ndvg_core::train::{radiance_voxel_ratio, Pcg32, Stage, StageConfig, TrainConfig};
 use ndvg_core::GpuContext;
@@ -36,11 +36,7 @@ fn coarse_config() -> StageConfig {
 /// Every gradient buffer of the stage's model, by name, channel-major.
 fn gradients(ctx: &GpuContext, s: &Stage) -> Vec<(&'static str, Vec<f32>)> {
     let m = &s.model;
-    let mut v = vec![
-        ("deformation grid", m.grad_deform_grid.read(ctx).unwrap()),
-        ("deformation MLP", m.grad_deform_mlp.read_f32(ctx).unwrap()),
-        ("density", m.grad_density.read(ctx).unwrap()),
-    ];
+    let mut v = vec![("deformation grid", m.grad_deform_grid.read(ctx).unwrap()), ("deformation MLP", m.grad_deform_mlp.read_f32(ctx).unwrap()), ("density", m.grad_density.read(ctx).unwrap())];
     match &m.canonical {
         Canonical::ColorGrid { grad, .. } => v.push(("colour grid", grad.read(ctx).unwrap())),
         Canonical::FeatureMlp { grad, grad_mlp, .. } => {
@@ -73,7 +69,13 @@ fn compare_step(label: &str, big_ctx: &GpuContext, big: &mut Stage, small_ctx: &
     assert_eq!(rays_a.requests, rays_b.requests, "same seed, same rays");
     let a = big.compute_gradients(&rays_a, true).expect("whole step");
     let b = small.compute_gradients(&rays_b, true).expect("step in parts");
-    println!("{label}: {} samples; {} part(s) on the ordinary device, {} with {SMALL_BINDING}-byte bindings (at most {} samples a part)", a.parts.samples, a.parts.parts, b.parts.parts, CoarseKernels::max_samples(small_ctx));
+    println!(
+        "{label}: {} samples; {} part(s) on the ordinary device, {} with {SMALL_BINDING}-byte bindings (at most {} samples a part)",
+        a.parts.samples,
+        a.parts.parts,
+        b.parts.parts,
+        CoarseKernels::max_samples(small_ctx)
+    );
     assert_eq!(a.parts.parts, 1, "the ordinary device runs the step at once");
     assert!(b.parts.parts >= 3, "the small device must split the step: {} parts", b.parts.parts);
     assert_eq!(a.parts.samples, b.parts.samples, "same samples");

@@ -1,6 +1,6 @@
 use ndvg_core::kernels::{DenseGrid, GridSample, MatrixView};
-use ndvg_core::reference::grid::{grid_sample, grid_sample_backward, GridShape};
 use ndvg_core::reference::finite_difference;
+use ndvg_core::reference::grid::{grid_sample, grid_sample_backward, GridShape};
 use ndvg_core::GpuContext;
 use ndvg_tests::*;
 use rand::Rng;
@@ -99,9 +99,7 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
     let gp_init = noise(&mut r, n * 3, -1.0, 1.0);
     let grad_points = upload(ctx, "grad points", &gp_init);
     let k = GridSample::new(ctx).unwrap();
-    run(ctx, "grid backward", |e| {
-        k.backward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&grad_values, c), &grad_grid, Some(&grad_points))
-    });
+    run(ctx, "grid backward", |e| k.backward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&grad_values, c), &grad_grid, Some(&grad_points)));
     let shape = grid.shape();
     let (want_g, want_p) = grid_sample_backward(&shape, &f64s(&data), &f64s(&pts), &f64s(&gv));
     let got_g: Vec<f64> = grad_grid.read(ctx).unwrap().iter().zip(&grad_init).map(|(a, b)| (*a - *b) as f64).collect();

@@ -1,15 +1,15 @@
 //! GPU kernels against their f64 references and finite differences, on one shared device.
 
 mod adam;
+mod composite;
 mod encoding;
 mod errors;
 mod grid_ops;
 mod grid_sample;
-mod composite;
-mod rays;
 mod mlp;
 mod model;
 mod profiler;
+mod rays;
 mod render;
 mod scan;
 mod total_variation;

@@ -42,10 +42,12 @@ fn check_chain(fine: bool) {
     let cams = crate::rays::test_cameras();
     let cam_buf = upload_cameras(ctx, &cams).unwrap();
     let n_rays = 48;
-    let requests: Vec<[u32; 2]> = (0..n_rays).map(|_| {
-        let c = r.random_range(0..cams.len());
-        [c as u32, r.random_range(0..cams[c].width * cams[c].height)]
-    }).collect();
+    let requests: Vec<[u32; 2]> = (0..n_rays)
+        .map(|_| {
+            let c = r.random_range(0..cams.len());
+            [c as u32, r.random_range(0..cams[c].width * cams[c].height)]
+        })
+        .collect();
     let steps = 40;
     let settings = SampleSettings { bounds, near: 2.0, far: 6.0, step_dist: 0.1, steps_per_ray: steps, jitter_seed: Some(7) };
     let sampler = RaySampler::new(ctx).unwrap();
@@ -102,7 +104,8 @@ fn check_chain(fine: bool) {
             [d[0] as f64 / len, d[1] as f64 / len, d[2] as f64 / len]
         })
         .collect();
-    let hb = CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir, slots_per_ray: batch.steps_per_ray as usize };
+    let hb =
+        CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir, slots_per_ray: batch.steps_per_ray as usize };
     let bmin = bounds.min.to_array().map(|v| v as f64);
     let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = CoarseParams {
@@ -180,4 +183,3 @@ fn check_chain(fine: bool) {
 fn k_tv(ctx: &ndvg_core::GpuContext, m: &CoarseModel, weight: f32) -> f64 {
     ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &m.deform_grid, weight).unwrap()
 }
-

@@ -2,8 +2,8 @@ use glam::{Mat3, Vec3};
 use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::kernels::rays::{upload_cameras, RAY_FLOATS};
 use ndvg_core::kernels::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::train::fine_prep::OccupancyGrid;
 use ndvg_core::reference::render::{camera_ray, slab};
+use ndvg_core::train::fine_prep::OccupancyGrid;
 use ndvg_tests::*;
 use rand::Rng;
 

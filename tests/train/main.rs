@@ -82,7 +82,15 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         match &e {
             TrainEvent::Step { stage, stats, .. } => {
                 if stats.step % 10 == 0 {
-                    println!("{stage} {:4}  photo {:.5}  psnr {:6.2}  samples {}  kept {:.1}%  coloured {:.1}%", stats.step, stats.photo, stats.psnr, stats.samples, 100.0 * stats.kept_fraction, 100.0 * stats.color_fraction);
+                    println!(
+                        "{stage} {:4}  photo {:.5}  psnr {:6.2}  samples {}  kept {:.1}%  coloured {:.1}%",
+                        stats.step,
+                        stats.photo,
+                        stats.psnr,
+                        stats.samples,
+                        100.0 * stats.kept_fraction,
+                        100.0 * stats.color_fraction
+                    );
                 }
                 match stage {
                     StageKind::Coarse => coarse_loss.push(stats.photo),
@@ -103,7 +111,9 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
                     std::fs::copy(path, kept(stage.name())).expect("keep the checkpoint");
                 }
             }
-            TrainEvent::FinePrepared { bounds, coarse_bounds, deform_mask_occupied, canonical_mask_occupied, .. } => prepared = Some((*bounds, *coarse_bounds, *deform_mask_occupied, *canonical_mask_occupied)),
+            TrainEvent::FinePrepared { bounds, coarse_bounds, deform_mask_occupied, canonical_mask_occupied, .. } => {
+                prepared = Some((*bounds, *coarse_bounds, *deform_mask_occupied, *canonical_mask_occupied))
+            }
             TrainEvent::Evaluated { metrics: m, .. } => metrics = Some(m.clone()),
             _ => {}
         }

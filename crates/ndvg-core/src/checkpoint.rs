@@ -105,11 +105,8 @@ impl Checkpoint {
         let mut header = vec![0u8; n as usize];
         f.read_exact(&mut header).map_err(|e| corrupt(e.to_string()))?;
         let v: serde_json::Value = serde_json::from_slice(&header).map_err(|e| corrupt(e.to_string()))?;
-        let meta: BTreeMap<String, String> = v
-            .get("__metadata__")
-            .and_then(|m| m.as_object())
-            .map(|m| m.iter().filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string()))).collect())
-            .unwrap_or_default();
+        let meta: BTreeMap<String, String> =
+            v.get("__metadata__").and_then(|m| m.as_object()).map(|m| m.iter().filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string()))).collect()).unwrap_or_default();
         Self::check_format(path, &meta)?;
         Ok(meta)
     }

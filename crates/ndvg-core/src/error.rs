@@ -16,11 +16,7 @@ pub enum NdvgError {
 
     /// A wgpu validation or out-of-memory error, attributed to the kernel that caused it.
     #[error("GPU error in kernel '{kernel}' ({sizes}): {message}")]
-    Gpu {
-        kernel: String,
-        sizes: String,
-        message: String,
-    },
+    Gpu { kernel: String, sizes: String, message: String },
 
     #[error("reading back buffer '{label}' failed: {message}")]
     Readback { label: String, message: String },
@@ -55,10 +51,7 @@ pub enum NdvgError {
 
 impl NdvgError {
     pub fn invalid(kernel: &str, message: impl Into<String>) -> Self {
-        NdvgError::InvalidArgument {
-            kernel: kernel.to_string(),
-            message: message.into(),
-        }
+        NdvgError::InvalidArgument { kernel: kernel.to_string(), message: message.into() }
     }
 }
 

@@ -16,5 +16,5 @@ pub mod render;
 pub mod train;
 
 pub use error::{NdvgError, Result};
-pub use gpu::{GpuContext, GpuTensor};
 pub(crate) use gpu::uniform as gpu_uniform;
+pub use gpu::{GpuContext, GpuTensor};

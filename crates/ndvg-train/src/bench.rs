@@ -94,15 +94,7 @@ impl Bench<'_> {
         let mut times: Vec<f64> = (0..self.reps.max(1)).map(|_| once(true)).collect::<Result<_>>()?;
         times.sort_by(f64::total_cmp);
         let t = times[times.len() / 2];
-        let r = CaseResult {
-            kernel: kernel.to_string(),
-            size,
-            items,
-            gpu_ms: t * 1e3,
-            items_per_s: items as f64 / t,
-            gflops: flops.map(|f| f / t * 1e-9),
-            gbytes_per_s: bytes.map(|b| b / t * 1e-9),
-        };
+        let r = CaseResult { kernel: kernel.to_string(), size, items, gpu_ms: t * 1e3, items_per_s: items as f64 / t, gflops: flops.map(|f| f / t * 1e-9), gbytes_per_s: bytes.map(|b| b / t * 1e-9) };
         let rate = match (r.gflops, r.gbytes_per_s) {
             (Some(g), _) => format!("{g:8.2} GFLOP/s"),
             (_, Some(b)) => format!("{b:8.2} GB/s"),
@@ -147,7 +139,9 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
         let size = format!("{n_samples} pts, {res}^3x{channels}");
         // Per point: 3 coords, 8 corners x C gathered, C written (gathers mostly hit cache).
         let bytes = n_samples as f64 * 4.0 * (3.0 + 9.0 * channels as f64);
-        b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| gs.forward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&values, channels)))?;
+        b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| {
+            gs.forward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&values, channels))
+        })?;
         b.case("grid_sample.backward", size, n_samples as u64, None, Some(bytes * 2.0), &mut |e| {
             gs.backward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&gv, channels), &grad, Some(&gp))
         })?;
@@ -239,9 +233,7 @@ pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
     let ops = GridOps::new(&ctx)?;
     let half = DenseGrid::from_data(&ctx, "half", 4, [deform_res / 2; 3], lo, hi, Some(&noise((deform_res as usize / 2).pow(3) * 4, 8, -1.0, 1.0)), None)?;
     let upsampled = DenseGrid::zeros(&ctx, "upsampled", 4, [deform_res; 3], lo, hi)?;
-    b.case("grid_ops.resample", format!("{}^3 -> {deform_res}^3 x4", deform_res / 2), n as u64, None, Some(n as f64 * 4.0 * 9.0), &mut |e| {
-        ops.resample_into(&ctx, e, &half, &upsampled)
-    })?;
+    b.case("grid_ops.resample", format!("{}^3 -> {deform_res}^3 x4", deform_res / 2), n as u64, None, Some(n as f64 * 4.0 * 9.0), &mut |e| ops.resample_into(&ctx, e, &half, &upsampled))?;
     b.case("grid_ops.max_pool3", size.clone(), n as u64, None, Some(n as f64 * 4.0 * 28.0), &mut |e| ops.max_pool3_into(&ctx, e, &grid, &upsampled))?;
     drop(upsampled);
     drop((grid, grad, m, v, half));

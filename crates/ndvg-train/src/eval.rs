@@ -153,11 +153,20 @@ impl EvalReport {
                 }
                 save_png(image, view.width, view.height, &view.rgb)?;
                 eprintln!("eval {} {:>3}/{total}: PSNR {psnr:6.2} SSIM {ssim:.4} ({render_s:.1}s)", split.name(), index + 1);
-                self.views.push(serde_json::json!({"view": index, "image": truth, "render": image, "time": time, "psnr": psnr, "ssim": ssim, "render_s": render_s, "samples_per_ray": view.samples_per_ray()}));
+                self.views.push(
+                    serde_json::json!({"view": index, "image": truth, "render": image, "time": time, "psnr": psnr, "ssim": ssim, "render_s": render_s, "samples_per_ray": view.samples_per_ray()}),
+                );
             }
             TrainEvent::Evaluated { split, metrics } => {
                 let (w, h) = self.size;
-                println!("{} split: PSNR {:.2} dB, SSIM {:.4} over {} views at {w}x{h} ({:.2}s per view)", split.name(), metrics.mean_psnr, metrics.mean_ssim, metrics.psnr.len(), metrics.seconds_per_view);
+                println!(
+                    "{} split: PSNR {:.2} dB, SSIM {:.4} over {} views at {w}x{h} ({:.2}s per view)",
+                    split.name(),
+                    metrics.mean_psnr,
+                    metrics.mean_ssim,
+                    metrics.psnr.len(),
+                    metrics.seconds_per_view
+                );
                 self.metrics = Some(serde_json::json!({
                     "scene": self.scene, "split": split.name(), "width": w, "height": h, "adapter": self.adapter,
                     "mean_psnr": metrics.mean_psnr, "mean_ssim": metrics.mean_ssim, "render_s_per_view": metrics.seconds_per_view,

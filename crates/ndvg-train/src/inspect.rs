@@ -39,10 +39,7 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     }
     let b = scene.frustum_box();
     let e = b.extent();
-    println!(
-        "camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})",
-        b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z
-    );
+    println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
     if let Some(n_rays) = args.sample_stats {
         sample_stats(&scene, n_rays, args.mask_coverage)?;
     }

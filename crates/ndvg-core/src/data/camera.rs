@@ -47,11 +47,7 @@ impl Camera {
     /// Builds a camera from a 4x4 camera-to-world matrix (rows).
     pub fn from_c2w(m: &[[f32; 4]; 4], width: u32, height: u32, focal: f32) -> Self {
         // glam is column-major: column k holds m[0..3][k].
-        let rotation = Mat3::from_cols(
-            Vec3::new(m[0][0], m[1][0], m[2][0]),
-            Vec3::new(m[0][1], m[1][1], m[2][1]),
-            Vec3::new(m[0][2], m[1][2], m[2][2]),
-        );
+        let rotation = Mat3::from_cols(Vec3::new(m[0][0], m[1][0], m[2][0]), Vec3::new(m[0][1], m[1][1], m[2][1]), Vec3::new(m[0][2], m[1][2], m[2][2]));
         Self { rotation, origin: Vec3::new(m[0][3], m[1][3], m[2][3]), width, height, focal }
     }
 
@@ -66,11 +62,7 @@ impl Camera {
     /// Ray through the centre of pixel (i, j) (column, row): origin and unnormalised
     /// direction with camera-space z = -1.
     pub fn ray(&self, i: u32, j: u32) -> (Vec3, Vec3) {
-        let d_cam = Vec3::new(
-            (i as f32 + 0.5 - self.width as f32 * 0.5) / self.focal,
-            -(j as f32 + 0.5 - self.height as f32 * 0.5) / self.focal,
-            -1.0,
-        );
+        let d_cam = Vec3::new((i as f32 + 0.5 - self.width as f32 * 0.5) / self.focal, -(j as f32 + 0.5 - self.height as f32 * 0.5) / self.focal, -1.0);
         (self.origin, self.rotation * d_cam)
     }
 }

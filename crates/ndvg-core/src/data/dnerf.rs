@@ -202,8 +202,7 @@ fn parse_camera(json: &Path, frame: usize, m: &[Vec<f64>]) -> Result<[[f32; 4]; 
         return Err(bad("has a non-finite entry".into()));
     }
     let r = |i: usize, j: usize| m[i][j];
-    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1)) - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1)) - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0)) + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
     if det.abs() < 1e-6 {
         return Err(bad(format!("is singular (rotation determinant {det:.3e})")));
     }

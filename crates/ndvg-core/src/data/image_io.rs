@@ -60,8 +60,11 @@ pub(crate) fn downscale(img: &Rgba, factor: u32) -> Rgba {
 
 /// rgb * a + (1 - a): RGB on a white background.
 pub(crate) fn composite_white(img: &Rgba) -> Vec<f32> {
-    img.data.chunks_exact(4).flat_map(|p| {
-        let a = p[3];
-        [p[0] * a + 1.0 - a, p[1] * a + 1.0 - a, p[2] * a + 1.0 - a]
-    }).collect()
+    img.data
+        .chunks_exact(4)
+        .flat_map(|p| {
+            let a = p[3];
+            [p[0] * a + 1.0 - a, p[1] * a + 1.0 - a, p[2] * a + 1.0 - a]
+        })
+        .collect()
 }

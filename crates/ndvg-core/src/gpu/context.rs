@@ -82,12 +82,7 @@ impl GpuContext {
             limits.max_buffer_size = limits.max_buffer_size.min(cap);
         }
         let (device, queue) = adapter
-            .request_device(&wgpu::DeviceDescriptor {
-                label: Some("ndvg"),
-                required_features: features,
-                required_limits: limits.clone(),
-                ..Default::default()
-            })
+            .request_device(&wgpu::DeviceDescriptor { label: Some("ndvg"), required_features: features, required_limits: limits.clone(), ..Default::default() })
             .await
             .map_err(|source| NdvgError::RequestDevice { adapter: adapter_info.name.clone(), source })?;
 
@@ -124,17 +119,7 @@ impl GpuContext {
             features.contains(wgpu::Features::TIMESTAMP_QUERY),
             limits.max_storage_buffer_binding_size >> 20
         );
-        Self {
-            device,
-            queue,
-            adapter_info,
-            limits,
-            features,
-            native_f32_atomics,
-            uncaptured,
-            kernels: Mutex::new(HashMap::new()),
-            profiler: Mutex::new(None),
-        }
+        Self { device, queue, adapter_info, limits, features, native_f32_atomics, uncaptured, kernels: Mutex::new(HashMap::new()), profiler: Mutex::new(None) }
     }
 
     pub fn adapter_name(&self) -> &str {
@@ -206,10 +191,7 @@ impl GpuContext {
 
     /// Blocks until all submitted work has finished.
     pub fn wait(&self) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map(|_| ())
-            .map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
     }
 
     /// Starts recording per-kernel GPU timestamps for every dispatch (if the adapter has

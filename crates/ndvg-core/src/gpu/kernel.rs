@@ -69,10 +69,7 @@ impl ComputeKernel {
         let source = compose_shader(spec.file, &spec.consts, &spec.flags)?;
         let started = std::time::Instant::now();
         let (pipeline, layout) = ctx.scoped(&name, &|| "pipeline creation".into(), || {
-            let module = ctx.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(&name),
-                source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
-            });
+            let module = ctx.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) });
             let pipeline = ctx.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&name),
                 layout: None,
@@ -93,25 +90,12 @@ impl ComputeKernel {
     }
 
     /// Records one dispatch in its own compute pass (so the profiler can time it).
-    pub fn dispatch(
-        &self,
-        ctx: &GpuContext,
-        encoder: &mut wgpu::CommandEncoder,
-        bindings: &[(u32, wgpu::BindingResource<'_>)],
-        groups: [u32; 3],
-    ) -> Result<()> {
+    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(u32, wgpu::BindingResource<'_>)], groups: [u32; 3]) -> Result<()> {
         let max = ctx.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
-            return Err(NdvgError::Gpu {
-                kernel: self.name.clone(),
-                sizes: format!("workgroups {groups:?}"),
-                message: format!("more than {max} workgroups in one dimension"),
-            });
+            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
         }
-        let entries: Vec<wgpu::BindGroupEntry> = bindings
-            .iter()
-            .map(|(b, r)| wgpu::BindGroupEntry { binding: *b, resource: r.clone() })
-            .collect();
+        let entries: Vec<wgpu::BindGroupEntry> = bindings.iter().map(|(b, r)| wgpu::BindGroupEntry { binding: *b, resource: r.clone() }).collect();
         let bind_group = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })
         })?;

@@ -11,5 +11,5 @@ pub use context::{GpuContext, GpuOptions};
 pub use kernel::{groups_1d, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;
 pub use shader::compose_shader;
-pub use tensor::GpuTensor;
 pub(crate) use tensor::uniform;
+pub use tensor::GpuTensor;

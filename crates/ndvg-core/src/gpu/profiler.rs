@@ -21,11 +21,7 @@ pub(crate) struct Profiler {
 impl Profiler {
     pub(crate) fn new(ctx: &GpuContext, max_dispatches: u32) -> Self {
         let capacity = max_dispatches.clamp(1, 2048);
-        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-            label: Some("kernel timestamps"),
-            ty: wgpu::QueryType::Timestamp,
-            count: capacity * 2,
-        });
+        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("kernel timestamps"), ty: wgpu::QueryType::Timestamp, count: capacity * 2 });
         Self { queries, capacity, labels: Mutex::new(Vec::new()) }
     }
 
@@ -40,11 +36,7 @@ impl Profiler {
             return None;
         }
         labels.push(name.to_string());
-        Some(wgpu::ComputePassTimestampWrites {
-            query_set: &self.queries,
-            beginning_of_pass_write_index: Some(2 * i),
-            end_of_pass_write_index: Some(2 * i + 1),
-        })
+        Some(wgpu::ComputePassTimestampWrites { query_set: &self.queries, beginning_of_pass_write_index: Some(2 * i), end_of_pass_write_index: Some(2 * i + 1) })
     }
 
     pub(crate) fn finish(self, ctx: &GpuContext) -> Result<Vec<KernelTiming>> {

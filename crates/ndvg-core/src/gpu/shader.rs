@@ -35,11 +35,7 @@ const SOURCES: &[(&str, &str)] = &[
 ];
 
 fn source(name: &str) -> Result<&'static str> {
-    SOURCES
-        .iter()
-        .find(|(n, _)| *n == name)
-        .map(|(_, s)| *s)
-        .ok_or_else(|| NdvgError::Shader { file: format!("{name}.wgsl"), message: "no such shader".into() })
+    SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).ok_or_else(|| NdvgError::Shader { file: format!("{name}.wgsl"), message: "no such shader".into() })
 }
 
 /// Returns the full WGSL text of `file` with its imports, constants and flags resolved.

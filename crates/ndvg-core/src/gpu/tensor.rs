@@ -10,18 +10,13 @@ pub struct GpuTensor {
     pub label: String,
 }
 
-const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
-    .union(wgpu::BufferUsages::COPY_SRC)
-    .union(wgpu::BufferUsages::COPY_DST);
+const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
 impl GpuTensor {
     fn check_size(ctx: &GpuContext, label: &str, len: usize) -> Result<()> {
         let bytes = len as u64 * 4;
         if bytes > ctx.max_binding_bytes() {
-            return Err(NdvgError::invalid(
-                label,
-                format!("{bytes} bytes exceed the device's largest storage binding ({} bytes); split it", ctx.max_binding_bytes()),
-            ));
+            return Err(NdvgError::invalid(label, format!("{bytes} bytes exceed the device's largest storage binding ({} bytes); split it", ctx.max_binding_bytes())));
         }
         Ok(())
     }
@@ -31,9 +26,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         // Zero-length bindings are invalid; keep at least one element.
         let size = (len.max(1) as u64 * 4).next_multiple_of(16);
-        let buffer = ctx.scoped(label, &|| format!("{len} elements"), || {
-            ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage: USAGE, mapped_at_creation: false })
-        })?;
+        let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage: USAGE, mapped_at_creation: false }))?;
         Ok(Self { buffer, len, label: label.to_string() })
     }
 
@@ -42,9 +35,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         let mut bytes = bytemuck::cast_slice::<T, u8>(data).to_vec();
         bytes.resize((bytes.len().max(4)).next_multiple_of(16), 0);
-        let buffer = ctx.scoped(label, &|| format!("{len} elements"), || {
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: &bytes, usage: USAGE })
-        })?;
+        let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: &bytes, usage: USAGE }))?;
         Ok(Self { buffer, len, label: label.to_string() })
     }
 
@@ -92,12 +83,8 @@ pub(crate) fn read_buffer<T: bytemuck::Pod>(ctx: &GpuContext, buffer: &wgpu::Buf
         return Ok(Vec::new());
     }
     let padded = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
-    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("readback"),
-        size: padded,
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    });
+    let staging =
+        ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some("readback"), size: padded, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
     let mut enc = ctx.encoder("readback");
     enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, padded);
     ctx.submit(label, enc)?;

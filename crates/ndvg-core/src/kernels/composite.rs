@@ -40,16 +40,7 @@ pub struct Compositor {
 }
 
 fn params(s: &CompositeSettings, n_rays: u32, use_grad_weights: bool) -> Params {
-    Params {
-        n_rays,
-        use_grad_weights: use_grad_weights as u32,
-        shift: s.shift as f32,
-        interval: s.interval as f32,
-        bg: s.bg as f32,
-        far: s.far as f32,
-        t_stop: s.t_stop as f32,
-        _pad: 0,
-    }
+    Params { n_rays, use_grad_weights: use_grad_weights as u32, shift: s.shift as f32, interval: s.interval as f32, bg: s.bg as f32, far: s.far as f32, t_stop: s.t_stop as f32, _pad: 0 }
 }
 
 fn check(kernel: &str, t: &GpuTensor, n: u32, width: u32) -> Result<()> {
@@ -61,10 +52,7 @@ fn check(kernel: &str, t: &GpuTensor, n: u32, width: u32) -> Result<()> {
 
 impl Compositor {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self {
-            forward: ctx.kernel(&KernelSpec::new("composite", "forward"))?,
-            backward: ctx.kernel(&KernelSpec::new("composite", "backward"))?,
-        })
+        Ok(Self { forward: ctx.kernel(&KernelSpec::new("composite", "forward"))?, backward: ctx.kernel(&KernelSpec::new("composite", "backward"))? })
     }
 
     /// Composites every ray's segment of `samples` ([n][6]) into `ray_out` ([rays][6]) and
@@ -88,12 +76,7 @@ impl Compositor {
         check(name, segments, n_rays, 2)?;
         check(name, ray_out, n_rays, RAY_OUT)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.forward.dispatch(
-            ctx,
-            enc,
-            &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (3, sample_out.binding()), (4, ray_out.binding())],
-            groups_1d(n_rays as u64, 64),
-        )
+        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (3, sample_out.binding()), (4, ray_out.binding())], groups_1d(n_rays as u64, 64))
     }
 
     /// Gradients per sample ([n][5]: density, w_occ, rgb) from per-ray gradients ([rays][5])
@@ -170,26 +153,45 @@ impl Marcher {
 
     /// (alpha, T, w) of the window's samples into `sample_out`, from each ray's state.
     #[allow(clippy::too_many_arguments)]
-    pub fn weights(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, n_samples: u32, samples: &GpuTensor, segments: &GpuTensor, state: &GpuTensor, sample_out: &GpuTensor) -> Result<()> {
+    pub fn weights(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        s: &CompositeSettings,
+        n_rays: u32,
+        n_samples: u32,
+        samples: &GpuTensor,
+        segments: &GpuTensor,
+        state: &GpuTensor,
+        sample_out: &GpuTensor,
+    ) -> Result<()> {
         let name = &self.weights.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;
         check(name, segments, n_rays, 2)?;
         check(name, state, n_rays, MARCH_STATE)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.weights.dispatch(
-            ctx,
-            enc,
-            &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (10, state.binding()), (3, sample_out.binding())],
-            groups_1d(n_rays as u64, 64),
-        )
+        self.weights.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (10, state.binding()), (3, sample_out.binding())], groups_1d(n_rays as u64, 64))
     }
 
     /// Adds the window's samples (with their colours now in `samples`, and the deformation
     /// `deform` [n][4]) to each ray's state, and closes the rays in `rays` (rays.wgsl's
     /// records) whose T fell below `s.t_stop`.
     #[allow(clippy::too_many_arguments)]
-    pub fn accumulate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, n_samples: u32, samples: &GpuTensor, segments: &GpuTensor, sample_out: &GpuTensor, deform: &GpuTensor, state: &GpuTensor, rays: &GpuTensor) -> Result<()> {
+    pub fn accumulate(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        s: &CompositeSettings,
+        n_rays: u32,
+        n_samples: u32,
+        samples: &GpuTensor,
+        segments: &GpuTensor,
+        sample_out: &GpuTensor,
+        deform: &GpuTensor,
+        state: &GpuTensor,
+        rays: &GpuTensor,
+    ) -> Result<()> {
         let name = &self.accumulate.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;

@@ -28,10 +28,7 @@ pub struct PositionalEncoding {
 
 impl PositionalEncoding {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self {
-            forward: ctx.kernel(&KernelSpec::new("encoding", "forward"))?,
-            backward: ctx.kernel(&KernelSpec::new("encoding", "backward"))?,
-        })
+        Ok(Self { forward: ctx.kernel(&KernelSpec::new("encoding", "forward"))?, backward: ctx.kernel(&KernelSpec::new("encoding", "backward"))? })
     }
 
     /// Width of PE_L of a D-dimensional input: D * (1 + 2L).
@@ -40,16 +37,7 @@ impl PositionalEncoding {
     }
 
     fn params(n_rows: u32, dims: u32, n_freqs: u32, input: &MatrixView, output: &MatrixView, accumulate: bool) -> Params {
-        Params {
-            n_rows,
-            dims,
-            n_freqs,
-            in_stride: input.stride,
-            in_offset: input.offset,
-            out_stride: output.stride,
-            out_offset: output.offset,
-            accumulate: accumulate as u32,
-        }
+        Params { n_rows, dims, n_freqs, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, accumulate: accumulate as u32 }
     }
 
     /// output[r][..width] = PE_L(input[r][..dims]).
@@ -82,11 +70,6 @@ impl PositionalEncoding {
             return Err(crate::NdvgError::invalid(name, "grad_input must have the input's layout"));
         }
         let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, accumulate));
-        self.backward.dispatch(
-            ctx,
-            enc,
-            &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (3, grad_output.tensor.binding()), (4, grad_input.tensor.binding())],
-            groups_1d(n_rows as u64, WG),
-        )
+        self.backward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (3, grad_output.tensor.binding()), (4, grad_input.tensor.binding())], groups_1d(n_rows as u64, WG))
     }
 }

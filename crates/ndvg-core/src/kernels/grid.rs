@@ -31,26 +31,14 @@ impl DenseGrid {
         let channel_bytes = res.iter().map(|&r| r as u64).product::<u64>() * 4;
         let per = (max_bytes / channel_bytes.max(1)).min(channels as u64) as u32;
         if per == 0 {
-            return Err(NdvgError::invalid(
-                "DenseGrid",
-                format!("one channel of a {res:?} grid is {channel_bytes} bytes, over the {max_bytes}-byte binding limit"),
-            ));
+            return Err(NdvgError::invalid("DenseGrid", format!("one channel of a {res:?} grid is {channel_bytes} bytes, over the {max_bytes}-byte binding limit")));
         }
         Ok(per)
     }
 
     /// A grid filled from `data` (channel-major, length channels * voxels). `max_chunk_bytes`
     /// lowers the chunk size below the device limit (tests use it to exercise splitting).
-    pub fn from_data(
-        ctx: &GpuContext,
-        label: &str,
-        channels: u32,
-        res: [u32; 3],
-        xyz_min: [f32; 3],
-        xyz_max: [f32; 3],
-        data: Option<&[f32]>,
-        max_chunk_bytes: Option<u64>,
-    ) -> Result<Self> {
+    pub fn from_data(ctx: &GpuContext, label: &str, channels: u32, res: [u32; 3], xyz_min: [f32; 3], xyz_max: [f32; 3], data: Option<&[f32]>, max_chunk_bytes: Option<u64>) -> Result<Self> {
         if res.iter().any(|&r| r < 2) {
             return Err(NdvgError::invalid("DenseGrid", format!("resolution {res:?}: every axis needs at least 2 voxels")));
         }
@@ -105,12 +93,7 @@ impl DenseGrid {
     }
 
     pub fn shape(&self) -> GridShape {
-        GridShape {
-            channels: self.channels as usize,
-            res: self.res.map(|r| r as usize),
-            xyz_min: self.xyz_min.map(|v| v as f64),
-            xyz_max: self.xyz_max.map(|v| v as f64),
-        }
+        GridShape { channels: self.channels as usize, res: self.res.map(|r| r as usize), xyz_min: self.xyz_min.map(|v| v as f64), xyz_max: self.xyz_max.map(|v| v as f64) }
     }
 
     /// All values, channel-major.
@@ -167,10 +150,7 @@ pub struct GridSample {
 
 impl GridSample {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self {
-            forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?,
-            backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))?,
-        })
+        Ok(Self { forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?, backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))? })
     }
 
     fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, point_stride: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
@@ -201,12 +181,7 @@ impl GridSample {
         values.check(&self.forward.name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
-            self.forward.dispatch(
-                ctx,
-                enc,
-                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (3, values.tensor.binding())],
-                groups_1d(n_points as u64, WG),
-            )?;
+            self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (3, values.tensor.binding())], groups_1d(n_points as u64, WG))?;
         }
         Ok(())
     }
@@ -240,14 +215,7 @@ impl GridSample {
             self.backward.dispatch(
                 ctx,
                 enc,
-                &[
-                    (0, u.as_entire_binding()),
-                    (1, chunk.data.binding()),
-                    (2, points.tensor.binding()),
-                    (4, grad_values.tensor.binding()),
-                    (5, gchunk.data.binding()),
-                    (6, gp.binding()),
-                ],
+                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (4, grad_values.tensor.binding()), (5, gchunk.data.binding()), (6, gp.binding())],
                 groups_1d(n_points as u64, WG),
             )?;
         }

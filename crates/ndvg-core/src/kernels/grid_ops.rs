@@ -22,10 +22,7 @@ pub struct GridOps {
 
 impl GridOps {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self {
-            resample: ctx.kernel(&KernelSpec::new("grid_ops", "resample"))?,
-            max_pool: ctx.kernel(&KernelSpec::new("grid_ops", "max_pool3"))?,
-        })
+        Ok(Self { resample: ctx.kernel(&KernelSpec::new("grid_ops", "resample"))?, max_pool: ctx.kernel(&KernelSpec::new("grid_ops", "max_pool3"))? })
     }
 
     fn record(&self, kernel: &ComputeKernel, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, src: &DenseGrid, dst: &DenseGrid) -> Result<()> {

@@ -184,23 +184,10 @@ impl Mlp {
         self.check_params(name, params)?;
         input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
         output.check(name, "output", n_rows, self.shape.out_dim as u32)?;
-        let p = Params {
-            n_rows,
-            in_stride: input.stride,
-            in_offset: input.offset,
-            out_stride: output.stride,
-            out_offset: output.offset,
-            want_input_grad: 0,
-            n_slots: 0,
-            n_params_v4: self.n_params_v4(),
-        };
+        let p =
+            Params { n_rows, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, want_input_grad: 0, n_slots: 0, n_params_v4: self.n_params_v4() };
         let u = crate::gpu_uniform(ctx, &p);
-        self.forward.dispatch(
-            ctx,
-            enc,
-            &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (3, output.tensor.binding())],
-            groups_1d(n_rows as u64, self.rows_per_group),
-        )
+        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (3, output.tensor.binding())], groups_1d(n_rows as u64, self.rows_per_group))
     }
 
     /// grad_params += d/dparams, and (if given) grad_input = d/dinput, of
@@ -254,26 +241,14 @@ impl Mlp {
         self.backward.dispatch(
             ctx,
             enc,
-            &[
-                (0, u.as_entire_binding()),
-                (1, params.binding()),
-                (2, input.tensor.binding()),
-                (4, grad_output.tensor.binding()),
-                (5, gi.binding()),
-                (6, workspace.slots.binding()),
-            ]
-            .into_iter()
-            // The subgroup backward shares the forward's layer code, which names `output`,
-            // and reads W^T.
-            .chain((self.kernels == MlpKernels::Subgroups).then(|| [(3, self.unused_output.binding()), (8, workspace.params_t.binding())]).into_iter().flatten())
-            .collect::<Vec<_>>(),
+            &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (4, grad_output.tensor.binding()), (5, gi.binding()), (6, workspace.slots.binding())]
+                .into_iter()
+                // The subgroup backward shares the forward's layer code, which names `output`,
+                // and reads W^T.
+                .chain((self.kernels == MlpKernels::Subgroups).then(|| [(3, self.unused_output.binding()), (8, workspace.params_t.binding())]).into_iter().flatten())
+                .collect::<Vec<_>>(),
             [n_slots, 1, 1],
         )?;
-        self.reduce.dispatch(
-            ctx,
-            enc,
-            &[(0, u.as_entire_binding()), (6, workspace.slots.binding()), (7, grad_params.binding())],
-            groups_1d(self.n_params_v4() as u64, 64),
-        )
+        self.reduce.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (6, workspace.slots.binding()), (7, grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
     }
 }

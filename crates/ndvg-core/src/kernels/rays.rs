@@ -308,12 +308,7 @@ impl RaySampler {
         let p = self.params(batch, s, None, 0);
         let u = crate::gpu_uniform(ctx, &p);
         let mut enc = ctx.encoder("ray generation");
-        self.generate.dispatch(
-            ctx,
-            &mut enc,
-            &[(0, u.as_entire_binding()), (1, cameras.binding()), (2, batch.requests.binding()), (3, batch.rays.binding())],
-            groups_1d(n_rays as u64, WG),
-        )?;
+        self.generate.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (1, cameras.binding()), (2, batch.requests.binding()), (3, batch.rays.binding())], groups_1d(n_rays as u64, WG))?;
         ctx.submit("ray generation", enc)
     }
 
@@ -365,12 +360,7 @@ impl RaySampler {
         let n_cand = n_rays * batch.steps_per_ray;
         let mut enc = ctx.encoder("ray sampling");
         let u = crate::gpu_uniform(ctx, &p);
-        self.flag.dispatch(
-            ctx,
-            &mut enc,
-            &[(0, u.as_entire_binding()), (4, batch.rays.binding()), (5, mask_buf.binding()), (6, batch.flags.binding())],
-            groups_1d(n_cand as u64, WG),
-        )?;
+        self.flag.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (4, batch.rays.binding()), (5, mask_buf.binding()), (6, batch.flags.binding())], groups_1d(n_cand as u64, WG))?;
         self.scan.compact(ctx, &mut enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
         ctx.submit("ray sampling", enc)?;
         batch.n_samples = batch.count.read_u32(ctx)?[0];
@@ -386,12 +376,7 @@ impl RaySampler {
                 &[(0, u.as_entire_binding()), (4, batch.rays.binding()), (7, batch.survivors.binding()), (8, batch.sample_ray.binding()), (9, batch.sample_geom.binding())],
                 groups_1d(batch.n_samples as u64, WG),
             )?;
-            self.segments.dispatch(
-                ctx,
-                &mut enc,
-                &[(0, u.as_entire_binding()), (10, batch.sample_ray.binding()), (11, batch.segments.binding())],
-                groups_1d(batch.n_samples as u64, WG),
-            )?;
+            self.segments.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (10, batch.sample_ray.binding()), (11, batch.segments.binding())], groups_1d(batch.n_samples as u64, WG))?;
         }
         ctx.submit("sample gather", enc)
     }

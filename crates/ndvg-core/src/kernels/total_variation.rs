@@ -25,10 +25,7 @@ pub struct TotalVariation {
 
 impl TotalVariation {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self {
-            add_grad: ctx.kernel(&KernelSpec::new("total_variation", "add_grad"))?,
-            value: ctx.kernel(&KernelSpec::new("total_variation", "value"))?,
-        })
+        Ok(Self { add_grad: ctx.kernel(&KernelSpec::new("total_variation", "add_grad"))?, value: ctx.kernel(&KernelSpec::new("total_variation", "value"))? })
     }
 
     fn params(grid: &DenseGrid, chunk_channels: u32, weight: f32) -> Params {

@@ -101,7 +101,17 @@ impl Glue {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn warp_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, geom: &GpuTensor, sample_time: &GpuTensor, deform: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+    pub fn warp_forward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        geom: &GpuTensor,
+        sample_time: &GpuTensor,
+        deform: &GpuTensor,
+        warped: &GpuTensor,
+        comp: &GpuTensor,
+    ) -> Result<()> {
         let b = u(ctx, n, 0, 0.0);
         self.warp_forward.dispatch(
             ctx,
@@ -112,7 +122,17 @@ impl Glue {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn warp_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_time: &GpuTensor, deform: &GpuTensor, grad_warped: &GpuTensor, comp_grad: &GpuTensor, grad_deform: &GpuTensor) -> Result<()> {
+    pub fn warp_backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        sample_time: &GpuTensor,
+        deform: &GpuTensor,
+        grad_warped: &GpuTensor,
+        comp_grad: &GpuTensor,
+        grad_deform: &GpuTensor,
+    ) -> Result<()> {
         let b = u(ctx, n, 0, 0.0);
         self.warp_backward.dispatch(
             ctx,
@@ -135,7 +155,18 @@ impl Glue {
     /// Per-ray photometric and background losses and their gradients for `n_rays` rays, as
     /// shares of means over `loss_rays` rays (the whole step's, where it runs in parts).
     #[allow(clippy::too_many_arguments)]
-    pub fn ray_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rays: u32, loss_rays: u32, bg_weight: f32, ray_out: &GpuTensor, target: &GpuTensor, ray_grad: &GpuTensor, ray_loss: &GpuTensor) -> Result<()> {
+    pub fn ray_losses(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n_rays: u32,
+        loss_rays: u32,
+        bg_weight: f32,
+        ray_out: &GpuTensor,
+        target: &GpuTensor,
+        ray_grad: &GpuTensor,
+        ray_loss: &GpuTensor,
+    ) -> Result<()> {
         let b = crate::gpu_uniform(ctx, &Params { n: 0, n_rays, bg_weight, loss_rays: loss_rays.max(1) });
         self.ray_losses.dispatch(
             ctx,
@@ -151,7 +182,20 @@ impl Glue {
     /// dx = 0), as the reference takes them over its dense [rays, samples, 3] tensor; the
     /// canonical one over the `scope.canonical_rays` rays at t = 0.
     #[allow(clippy::too_many_arguments)]
-    pub fn deform_regularizers(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, scope: &super::LossScope, slots_per_ray: u32, norm_weight: f32, can_weight: f32, sample_time: &GpuTensor, deform: &GpuTensor, grad_deform: &GpuTensor, reg_loss: &GpuTensor) -> Result<()> {
+    pub fn deform_regularizers(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        scope: &super::LossScope,
+        slots_per_ray: u32,
+        norm_weight: f32,
+        can_weight: f32,
+        sample_time: &GpuTensor,
+        deform: &GpuTensor,
+        grad_deform: &GpuTensor,
+        reg_loss: &GpuTensor,
+    ) -> Result<()> {
         let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
         self.deform_reg.dispatch(
             ctx,
@@ -211,7 +255,21 @@ impl Glue {
     /// The point-colour loss over samples with weight above `threshold`: adds its gradient
     /// to the colour columns of `comp_grad` and writes each sample's share to `loss`.
     #[allow(clippy::too_many_arguments)]
-    pub fn ptc_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, loss_rays: u32, weight: f32, threshold: f32, sample_ray: &GpuTensor, target: &GpuTensor, comp: &GpuTensor, sample_out: &GpuTensor, comp_grad: &GpuTensor, loss: &GpuTensor) -> Result<()> {
+    pub fn ptc_backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        loss_rays: u32,
+        weight: f32,
+        threshold: f32,
+        sample_ray: &GpuTensor,
+        target: &GpuTensor,
+        comp: &GpuTensor,
+        sample_out: &GpuTensor,
+        comp_grad: &GpuTensor,
+        loss: &GpuTensor,
+    ) -> Result<()> {
         let b = rows(ctx, n, 0, threshold, weight / loss_rays.max(1) as f32);
         self.ptc_backward.dispatch(
             ctx,

@@ -208,7 +208,11 @@ impl CoarseKernels {
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
                 "CoarseKernels::buffers",
-                format!("{max_samples} samples exceed the {} one batch holds on this device (its largest storage binding is {} bytes); run the rays in parts", Self::max_samples(ctx), ctx.max_binding_bytes()),
+                format!(
+                    "{max_samples} samples exceed the {} one batch holds on this device (its largest storage binding is {} bytes); run the rays in parts",
+                    Self::max_samples(ctx),
+                    ctx.max_binding_bytes()
+                ),
             ));
         }
         let n = max_samples.max(1) as usize;
@@ -257,7 +261,19 @@ impl CoarseKernels {
     /// Records the forward chain and the losses for `batch` (rays with times `ray_time` and
     /// target colours `target` [rays][3]), as shares of means over `scope`.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, ray_time: &GpuTensor, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+    pub fn forward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &CoarseModel,
+        s: &CompositeSettings,
+        w: &LossWeights,
+        scope: &LossScope,
+        batch: &SampleBatch,
+        ray_time: &GpuTensor,
+        target: &GpuTensor,
+        b: &StepBuffers,
+    ) -> Result<()> {
         let n = batch.n_samples;
         if n > b.capacity || batch.n_rays > b.max_rays {
             return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
@@ -348,7 +364,18 @@ impl CoarseKernels {
     /// Records the backward chain of a step that is one batch: clears the model's gradient
     /// buffers, accumulates the batch's gradients and adds the step-wide terms.
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &CoarseModel,
+        s: &CompositeSettings,
+        w: &LossWeights,
+        scope: &LossScope,
+        batch: &SampleBatch,
+        target: &GpuTensor,
+        b: &StepBuffers,
+    ) -> Result<()> {
         self.clear_gradients(enc, m);
         self.accumulate_backward(ctx, enc, m, s, w, scope, batch, target, b)?;
         self.add_step_terms(ctx, enc, m, w)
@@ -371,7 +398,18 @@ impl CoarseKernels {
     /// Adds the gradients of one batch's losses (its forward just recorded into `b`) to the
     /// model's gradient buffers.
     #[allow(clippy::too_many_arguments)]
-    pub fn accumulate_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, s: &CompositeSettings, w: &LossWeights, scope: &LossScope, batch: &SampleBatch, target: &GpuTensor, b: &StepBuffers) -> Result<()> {
+    pub fn accumulate_backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &CoarseModel,
+        s: &CompositeSettings,
+        w: &LossWeights,
+        scope: &LossScope,
+        batch: &SampleBatch,
+        target: &GpuTensor,
+        b: &StepBuffers,
+    ) -> Result<()> {
         let n = batch.n_samples;
         if n > 0 {
             self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
@@ -433,7 +471,15 @@ fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'
 }
 
 impl CoarseModel {
-    fn deformation(ctx: &GpuContext, bounds: &Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32]) -> Result<(DenseGrid, GpuTensor, DenseGrid)> {
+    fn deformation(
+        ctx: &GpuContext,
+        bounds: &Aabb,
+        deform_res: [u32; 3],
+        radiance_res: [u32; 3],
+        deform_grid: &[f32],
+        deform_mlp: &[f32],
+        density: &[f32],
+    ) -> Result<(DenseGrid, GpuTensor, DenseGrid)> {
         let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
         Ok((
             DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, deform_res, lo, hi, Some(deform_grid), None)?,
@@ -468,7 +514,17 @@ impl CoarseModel {
 
     /// A fine-stage model (feature grid + colour MLP) from host tensors.
     #[allow(clippy::too_many_arguments)]
-    pub fn fine_from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], features: &[f32], color_mlp: &[f32]) -> Result<Self> {
+    pub fn fine_from_host(
+        ctx: &GpuContext,
+        bounds: Aabb,
+        deform_res: [u32; 3],
+        radiance_res: [u32; 3],
+        deform_grid: &[f32],
+        deform_mlp: &[f32],
+        density: &[f32],
+        features: &[f32],
+        color_mlp: &[f32],
+    ) -> Result<Self> {
         let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
         let grid = DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(features), None)?;
         let mlp = GpuTensor::from_slice(ctx, "colour MLP", color_mlp)?;

@@ -114,9 +114,7 @@ fn evaluate(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weight
             mlp_forward(&MlpShape::COLOR, mlp, &input)
         }
     };
-    let mut samples: Vec<Sample> = (0..n)
-        .map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]])
-        .collect();
+    let mut samples: Vec<Sample> = (0..n).map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]]).collect();
     let n_rays = b.ray_time.len();
     let mut weights = vec![0.0; n];
     for r in 0..n_rays {

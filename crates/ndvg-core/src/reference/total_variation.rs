@@ -43,7 +43,13 @@ pub fn total_variation_grad(channels: usize, res: [usize; 3], grid: &[f64]) -> V
         for a in 0..3 {
             if x[a] >= 1 && x[a] + 1 < res[a] {
                 let d = grid[i + s[a]] - 2.0 * grid[i] + grid[i - s[a]];
-                let sg = if d > 0.0 { 1.0 } else if d < 0.0 { -1.0 } else { 0.0 };
+                let sg = if d > 0.0 {
+                    1.0
+                } else if d < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                };
                 let c = sg / (3.0 * counts[a] as f64);
                 g[i + s[a]] += c;
                 g[i] -= 2.0 * c;

@@ -135,7 +135,6 @@ fn cube(n: u64) -> u64 {
 }
 
 impl TrainConfig {
-
     /// The reference schedule at 400x400 (ALGORITHM.md section 3).
     pub fn paper() -> Self {
         let weights_coarse = LossConfig { bg: 0.01, deform_norm: 0.1, deform_tv: 1.0, canonical: 1000.0, ptc: 0.1 };
@@ -242,7 +241,6 @@ impl TrainConfig {
         c.fine.lr_decay_steps = 10_000.0;
         c
     }
-
 }
 
 impl TrainConfig {
@@ -314,7 +312,12 @@ impl StageConfig {
         if !(0.0..1.0).contains(&self.fast_color_thres) {
             return Err(invalid(key("fast_color_thres"), format!("is {}; it must lie in [0, 1)", self.fast_color_thres)));
         }
-        for (f, v) in [("radiance_voxels", Some(self.radiance_voxels)), ("deform_voxels", Some(self.deform_voxels)), ("radiance_voxels_base", self.radiance_voxels_base), ("deform_voxels_base", self.deform_voxels_base)] {
+        for (f, v) in [
+            ("radiance_voxels", Some(self.radiance_voxels)),
+            ("deform_voxels", Some(self.deform_voxels)),
+            ("radiance_voxels_base", self.radiance_voxels_base),
+            ("deform_voxels_base", self.deform_voxels_base),
+        ] {
             if let Some(v) = v {
                 if v < 8 {
                     return Err(invalid(key(f), format!("is {v}; a grid needs at least 8 voxels (2 per axis)")));

@@ -74,10 +74,12 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
     let mut max_alpha = vec![0.0f64; n];
     for start in (0..n).step_by(chunk) {
         let m = chunk.min(n - start);
-        let g: Vec<f32> = (start..start + m).flat_map(|i| {
-            let v = vertex(&bounds, deform_res, i);
-            [v[0], v[1], v[2], 0.0]
-        }).collect();
+        let g: Vec<f32> = (start..start + m)
+            .flat_map(|i| {
+                let v = vertex(&bounds, deform_res, i);
+                [v[0], v[1], v[2], 0.0]
+            })
+            .collect();
         geom.write(ctx, &g)?;
         for &t in times {
             bufs.sample_time.write(ctx, &vec![t; m])?;
@@ -107,9 +109,5 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
     }
     let density = model.density.read(ctx)?;
     let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
-    Ok(FinePrep {
-        bounds: fine.scaled(1.05),
-        deform_mask: mask(deform_res, bounds, &max_alpha, thres),
-        canonical_mask: mask(model.density.res, bounds, &canonical_alpha, thres),
-    })
+    Ok(FinePrep { bounds: fine.scaled(1.05), deform_mask: mask(deform_res, bounds, &max_alpha, thres), canonical_mask: mask(model.density.res, bounds, &canonical_alpha, thres) })
 }

@@ -9,10 +9,10 @@ pub mod process;
 mod rng;
 pub mod stage;
 
-pub use stage::{radiance_voxel_ratio, CoarseStage, GradientPass, RayDraw, Stage, StepStats};
 pub use config::{ConfigError, DeviceBudget, Preset, StageConfig, TrainConfig};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;
+pub use stage::{radiance_voxel_ratio, CoarseStage, GradientPass, RayDraw, Stage, StepStats};
 
 use crate::data::Aabb;
 

@@ -38,10 +38,7 @@ impl Optimizer {
         }
         let mut groups = Vec::new();
         for (spec, sz) in specs.into_iter().zip(sizes) {
-            let moments = sz
-                .iter()
-                .map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?)))
-                .collect::<Result<Vec<_>>>()?;
+            let moments = sz.iter().map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?))).collect::<Result<Vec<_>>>()?;
             groups.push(Group { spec, moments });
         }
         Ok(Self { adam: Adam::new(ctx)?, groups, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })

@@ -67,24 +67,81 @@ pub const LATEST_CHECKPOINT: &str = "checkpoint.safetensors";
 /// What happened, in the order it happened.
 #[derive(Clone, Debug)]
 pub enum TrainEvent {
-    Started { scene: String, width: u32, height: u32, images: usize, preset: String, adapter: String, resumed: Option<(StageKind, u32)> },
-    StageStarted { stage: StageKind, first: u32, iters: u32 },
+    Started {
+        scene: String,
+        width: u32,
+        height: u32,
+        images: usize,
+        preset: String,
+        adapter: String,
+        resumed: Option<(StageKind, u32)>,
+    },
+    StageStarted {
+        stage: StageKind,
+        first: u32,
+        iters: u32,
+    },
     /// A logged step: its losses and the stage's rates.
-    Step { stage: StageKind, stats: StepStats, iters: u32, rays_per_step: u32, wall_s: f64, rays_per_s: f64, eta_s: f64 },
+    Step {
+        stage: StageKind,
+        stats: StepStats,
+        iters: u32,
+        rays_per_step: u32,
+        wall_s: f64,
+        rays_per_s: f64,
+        eta_s: f64,
+    },
     /// GPU time of every dispatch of one profiled step (with `RunOptions::profile`).
-    Profiled { stage: StageKind, iteration: u32, timings: Vec<KernelTiming> },
+    Profiled {
+        stage: StageKind,
+        iteration: u32,
+        timings: Vec<KernelTiming>,
+    },
     /// The fine stage's box and masks, derived from the coarse model.
-    FinePrepared { bounds: Aabb, coarse_bounds: Aabb, deform_mask_occupied: f64, canonical_mask_occupied: f64, seconds: f64 },
-    CheckpointWritten { path: PathBuf, stage: StageKind, iteration: u32 },
-    Paused { stage: StageKind, iteration: u32 },
-    Resumed { stage: StageKind, iteration: u32 },
+    FinePrepared {
+        bounds: Aabb,
+        coarse_bounds: Aabb,
+        deform_mask_occupied: f64,
+        canonical_mask_occupied: f64,
+        seconds: f64,
+    },
+    CheckpointWritten {
+        path: PathBuf,
+        stage: StageKind,
+        iteration: u32,
+    },
+    Paused {
+        stage: StageKind,
+        iteration: u32,
+    },
+    Resumed {
+        stage: StageKind,
+        iteration: u32,
+    },
     Warning(String),
     /// Both stages are done and saved.
-    Trained { wall_s: f64, checkpoint: PathBuf },
+    Trained {
+        wall_s: f64,
+        checkpoint: PathBuf,
+    },
     /// One scored view: `image` is where its render belongs (`out/eval/<split>/r_NNN.png`),
     /// `truth` the dataset's image it was scored against.
-    EvalView { split: SplitKind, index: usize, total: usize, view: std::sync::Arc<RenderedView>, time: f32, image: PathBuf, truth: PathBuf, psnr: f64, ssim: f64, render_s: f64 },
-    Evaluated { split: SplitKind, metrics: SplitMetrics },
+    EvalView {
+        split: SplitKind,
+        index: usize,
+        total: usize,
+        view: std::sync::Arc<RenderedView>,
+        time: f32,
+        image: PathBuf,
+        truth: PathBuf,
+        psnr: f64,
+        ssim: f64,
+        render_s: f64,
+    },
+    Evaluated {
+        split: SplitKind,
+        metrics: SplitMetrics,
+    },
 }
 
 /// Pause and stop requests, shared with whoever drives the run (Ctrl-C, a viewer, a test).
@@ -133,9 +190,14 @@ pub struct RunOptions {
 /// How a run ended.
 #[derive(Clone, Debug)]
 pub enum Outcome {
-    Finished { checkpoint: PathBuf, metrics: Option<SplitMetrics> },
+    Finished {
+        checkpoint: PathBuf,
+        metrics: Option<SplitMetrics>,
+    },
     /// Stopped on request; the state is in `checkpoint` (resume from it).
-    Stopped { checkpoint: PathBuf },
+    Stopped {
+        checkpoint: PathBuf,
+    },
 }
 
 /// The newest checkpoint in a run folder (fine before coarse, then the higher iteration),
@@ -251,7 +313,11 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     let resume = opts.resume.as_ref();
     let resumed = match resume {
         Some(c) => {
-            let stage = StageKind::parse(c.get_meta("stage")?).ok_or_else(|| crate::checkpoint::CheckpointError::BadMeta { path: c.path.clone(), key: "stage".into(), message: "neither 'coarse' nor 'fine'".into() })?;
+            let stage = StageKind::parse(c.get_meta("stage")?).ok_or_else(|| crate::checkpoint::CheckpointError::BadMeta {
+                path: c.path.clone(),
+                key: "stage".into(),
+                message: "neither 'coarse' nor 'fine'".into(),
+            })?;
             Some((stage, c.get_meta("iteration")?.parse().unwrap_or(0)))
         }
         None => None,
@@ -311,7 +377,8 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     emit(TrainEvent::Trained { wall_s: run.wall(), checkpoint: fine_file.clone() });
     let metrics = match opts.eval_split {
         Some(kind) => {
-            let m = evaluate_split(&mut fine, scene, kind, opts.eval_limit, &opts.out, control, emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
+            let m =
+                evaluate_split(&mut fine, scene, kind, opts.eval_limit, &opts.out, control, emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
             Some(m)
         }
         None => None,

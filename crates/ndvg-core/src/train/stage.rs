@@ -5,18 +5,18 @@
 //! over from the coarse stage, and progressive scaling of all the grids.
 
 use crate::data::{Aabb, Scene};
-use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
-use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
-use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
-use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::mlp::MlpShape;
 use crate::kernels::rays::upload_cameras;
 use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
+use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::model::{CoarseKernels, CoarseModel, LossScope, LossWeights, StepBuffers};
-use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use crate::reference::render::alpha_shift;
+use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
+use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
+use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
 
@@ -90,9 +90,7 @@ pub struct GridLevel {
 /// also take fewer, longer samples per ray.
 pub fn grid_levels(bounds: &Aabb, cfg: &StageConfig) -> Vec<GridLevel> {
     let k = cfg.scaling_steps.len() as u32;
-    (0..=k)
-        .map(|i| level_for(bounds, (cfg.radiance_voxels >> (k - i)).max(8), (cfg.deform_voxels >> (k - i)).max(8)))
-        .collect()
+    (0..=k).map(|i| level_for(bounds, (cfg.radiance_voxels >> (k - i)).max(8), (cfg.deform_voxels >> (k - i)).max(8))).collect()
 }
 
 /// Both grids' sizes for their voxel budgets over `bounds`.
@@ -174,9 +172,7 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
     let chunk = n.min(1 << 18).min((ctx.max_binding_bytes() / (4 * c.max(3) as u64)) as usize).max(1);
     for start in (0..n).step_by(chunk) {
         let m = chunk.min(n - start);
-        let pts: Vec<f32> = (start..start + m)
-            .flat_map(|i| crate::train::empty_space::grid_vertex(bounds, res, i).to_array())
-            .collect();
+        let pts: Vec<f32> = (start..start + m).flat_map(|i| crate::train::empty_space::grid_vertex(bounds, res, i).to_array()).collect();
         let points = GpuTensor::from_slice(ctx, "vertices", &pts)?;
         let values = GpuTensor::empty(ctx, "vertex values", m * c)?;
         let mut enc = ctx.encoder("resample onto fine box");
