@@ -36,7 +36,7 @@ fn round_trip_keeps_tensors_and_metadata() {
     assert_eq!(back.tensor("coarse.density", &[1, 2, 3, 4]).unwrap().data, c.tensors[0].data);
     assert_eq!(back.tensor("coarse.mlp", &[5]).unwrap().data, c.tensors[1].data);
     assert_eq!(back.get_meta("iteration").unwrap(), "42");
-    assert_eq!(back.get_meta("version").unwrap(), "1");
+    assert_eq!(back.get_meta("version").unwrap(), "2");
     // No temporary file is left beside it, and saving again replaces it.
     c.save(&p).unwrap();
     let names: Vec<_> = std::fs::read_dir(p.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
@@ -65,7 +65,7 @@ fn wrong_format_or_version_is_rejected() {
     let mut c = sample();
     c.save(&p).unwrap();
     // Rewrite the version inside the header (same length, so the file stays well-formed).
-    patch(&p, b"\"version\":\"1\"", b"\"version\":\"9\"");
+    patch(&p, b"\"version\":\"2\"", b"\"version\":\"9\"");
     let e = Checkpoint::load(&p).unwrap_err();
     assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
     assert!(e.to_string().contains("version 9"), "{e}");
@@ -108,7 +108,7 @@ fn metadata_alone_is_read_without_the_tensors_and_checked_the_same_way() {
     patch(&p, b"ndvg-checkpoint", b"some-other-tool");
     assert!(matches!(Checkpoint::load_meta(&p), Err(CheckpointError::NotACheckpoint { .. })));
     std::fs::write(&p, &bytes).unwrap();
-    patch(&p, b"\"version\":\"1\"", b"\"version\":\"7\"");
+    patch(&p, b"\"version\":\"2\"", b"\"version\":\"7\"");
     let e = Checkpoint::load_meta(&p).unwrap_err();
     assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
     assert!(e.to_string().contains("model.safetensors"), "the error names the file: {e}");
@@ -124,4 +124,30 @@ fn bad_metadata_is_named() {
     let e = back.meta_json::<[[f32; 3]; 2]>("box").unwrap_err();
     assert!(matches!(e, CheckpointError::BadMeta { ref key, .. } if key == "box"), "{e}");
     assert!(matches!(back.meta_json::<u32>("absent"), Err(CheckpointError::Missing { .. })));
+}
+
+/// A checkpoint written by the release before the library redesign (commit 5dc993c, format
+/// version 1: a shortened coarse stage on bouncingballs at 50x50) loads through the
+/// migration and renders the image that release rendered of it (`ndvg-train render
+/// --camera test:3`, kept beside it), to within a level of 8-bit rounding: the new renderer
+/// stops rays at T < 1e-3, the old one did not.
+#[test]
+fn a_version_1_checkpoint_loads_and_renders_as_it_did() {
+    use ndvg_core::data::{load_dnerf, LoadOptions};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/checkpoint/fixtures");
+    let ckpt = Checkpoint::load(&dir.join("coarse-v1.safetensors")).expect("version-1 checkpoint");
+    assert_eq!(ckpt.written_version(), 1);
+    assert_eq!(ckpt.get_meta("version").unwrap(), ndvg_core::checkpoint::VERSION.to_string());
+    let scene = load_dnerf(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/bouncingballs"), &LoadOptions { downscale: 16 }).expect("bouncingballs");
+    let ctx = ndvg_tests::ctx();
+    let mut stage = ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &ckpt).expect("stage from a version-1 checkpoint");
+    let frame = &scene.test.frames[3];
+    let view = stage.render(&frame.camera, frame.time).expect("render");
+    let old = image::open(dir.join("coarse-v1-test3.png")).expect("the old release's render").to_rgb8();
+    assert_eq!((old.width(), old.height()), (view.width, view.height));
+    let worst = old.as_raw().iter().zip(&view.rgb).map(|(&o, &n)| (o as f32 - (n.clamp(0.0, 1.0) * 255.0).round()).abs()).fold(0.0, f32::max);
+    let darkest = *old.as_raw().iter().min().unwrap();
+    println!("version-1 checkpoint: worst pixel difference {worst} levels of 255 (darkest old pixel {darkest})");
+    assert!(darkest < 250, "the fixture shows something besides the background");
+    assert!(worst <= 1.0, "the old and new renders differ by {worst} levels");
 }

@@ -2,7 +2,12 @@
 //! and string metadata, marked with a format name and version. Writes are atomic (a
 //! temporary file in the same folder, synced, then renamed), so an interrupted run never
 //! leaves a broken checkpoint; reads reject anything that is not a complete checkpoint of a
-//! version this build understands.
+//! version this build understands, and bring older versions up to the current one
+//! ([`Checkpoint::migrate`]).
+//!
+//! Versions: 1 (until the library redesign) and 2, which records the scene's near and far
+//! planes (`near`, `far`), so a model renders without its scene folder. A version-1 file
+//! loads as version 2 without them (readers then take them from the scene).
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -12,7 +17,9 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use thiserror::Error;
 
 pub const FORMAT: &str = "ndvg-checkpoint";
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
+/// The oldest version this build reads (and migrates).
+pub const OLDEST_VERSION: u32 = 1;
 
 #[derive(Debug, Error)]
 pub enum CheckpointError {
@@ -22,7 +29,7 @@ pub enum CheckpointError {
     Corrupt { path: PathBuf, message: String },
     #[error("{path}: not an NDVG checkpoint (metadata 'format' is {found:?})")]
     NotACheckpoint { path: PathBuf, found: Option<String> },
-    #[error("{path}: checkpoint version {found} is not supported (this build reads version {VERSION})")]
+    #[error("{path}: checkpoint version {found} is not supported (this build reads versions {OLDEST_VERSION} to {VERSION})")]
     UnsupportedVersion { path: PathBuf, found: String },
     #[error("{path}: missing {what} '{name}'")]
     Missing { path: PathBuf, what: &'static str, name: String },
@@ -117,7 +124,7 @@ impl Checkpoint {
             return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), found: format });
         }
         match meta.get("version") {
-            Some(v) if v == &VERSION.to_string() => Ok(()),
+            Some(v) if v.parse::<u32>().is_ok_and(|v| (OLDEST_VERSION..=VERSION).contains(&v)) => Ok(()),
             Some(v) => Err(CheckpointError::UnsupportedVersion { path: path.to_path_buf(), found: v.clone() }),
             None => Err(CheckpointError::Missing { path: path.to_path_buf(), what: "metadata", name: "version".into() }),
         }
@@ -140,7 +147,26 @@ impl Checkpoint {
             let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
             tensors.push(NamedTensor { name, shape: view.shape().to_vec(), data });
         }
-        Ok(Self { meta, tensors, path: path.to_path_buf() })
+        let mut c = Self { meta, tensors, path: path.to_path_buf() };
+        c.migrate();
+        Ok(c)
+    }
+
+    /// Brings a checkpoint of an older version up to [`VERSION`] in memory, recording the
+    /// version it came from under `migrated_from`.
+    pub fn migrate(&mut self) {
+        let found: u32 = self.meta.get("version").and_then(|v| v.parse().ok()).unwrap_or(VERSION);
+        if found < VERSION {
+            // 1 -> 2: nothing moves; the near and far planes that version 2 records are
+            // unknown and stay absent (readers fall back to the scene's).
+            self.meta.insert("migrated_from".into(), found.to_string());
+            self.meta.insert("version".into(), VERSION.to_string());
+        }
+    }
+
+    /// The version the file was written in (before any migration).
+    pub fn written_version(&self) -> u32 {
+        self.meta.get("migrated_from").or(self.meta.get("version")).and_then(|v| v.parse().ok()).unwrap_or(VERSION)
     }
 
     /// The tensor `name`, which must have `shape`.

@@ -650,6 +650,8 @@ impl Stage<'_> {
         c.meta.insert("stage".into(), stage_name.into());
         c.meta.insert("iteration".into(), self.step.to_string());
         c.meta.insert("scene".into(), self.scene.name.clone());
+        c.meta.insert("near".into(), self.scene.near.to_string());
+        c.meta.insert("far".into(), self.scene.far.to_string());
         c.meta.insert("box".into(), serde_json::to_string(&[m.bounds.min.to_array(), m.bounds.max.to_array()]).unwrap_or_default());
         c.meta.insert("config".into(), config_json.into());
         Ok(c)
