@@ -8,7 +8,7 @@ use std::path::Path;
 use ndvg_core::data::{load_dnerf, LoadOptions, Scene};
 use ndvg_core::gpu::GpuOptions;
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::model::{Canonical, CoarseKernels};
+use ndvg_core::model::{Canonical, ModelKernels};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::train::fine_prep::prepare_fine;
 use ndvg_core::train::stage::init_mlp;
@@ -74,7 +74,7 @@ fn compare_step(label: &str, big_ctx: &GpuContext, big: &mut Stage, small_ctx: &
         a.parts.samples,
         a.parts.parts,
         b.parts.parts,
-        CoarseKernels::max_samples(small_ctx)
+        ModelKernels::max_samples(small_ctx)
     );
     assert_eq!(a.parts.parts, 1, "the ordinary device runs the step at once");
     assert!(b.parts.parts >= 3, "the small device must split the step: {} parts", b.parts.parts);
@@ -123,8 +123,8 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     let times = scene.train.distinct_times();
     let shift = alpha_shift(cfg.alpha_init);
     let ratio = radiance_voxel_ratio(&big.model.bounds, &cfg);
-    let prep_big = prepare_fine(big_ctx, &CoarseKernels::new(big_ctx).unwrap(), &big.model, big.deform_res, &times, shift, ratio, 1e-3).unwrap();
-    let prep_small = prepare_fine(&small_ctx, &CoarseKernels::new(&small_ctx).unwrap(), &small.model, small.deform_res, &times, shift, ratio, 1e-3).unwrap();
+    let prep_big = prepare_fine(big_ctx, &ModelKernels::new(big_ctx).unwrap(), &big.model, big.deform_res, &times, shift, ratio, 1e-3).unwrap();
+    let prep_small = prepare_fine(&small_ctx, &ModelKernels::new(&small_ctx).unwrap(), &small.model, small.deform_res, &times, shift, ratio, 1e-3).unwrap();
     assert_eq!(prep_big.bounds, prep_small.bounds, "fine box");
     assert_eq!(prep_big.deform_mask.occupied, prep_small.deform_mask.occupied, "deformation mask");
     let mut fcfg = TrainConfig::tiny().fine;

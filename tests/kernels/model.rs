@@ -4,9 +4,9 @@ use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{Canonical, CoarseKernels, CoarseModel, LossScope, LossWeights};
+use ndvg_core::model::{Canonical, LossScope, LossWeights, Model, ModelKernels};
 use ndvg_core::reference::grid::GridShape;
-use ndvg_core::reference::model::{coarse_loss, sample_weights, CoarseBatch, CoarseParams, Weights};
+use ndvg_core::reference::model::{model_loss, sample_weights, ModelBatch, ModelParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
@@ -65,9 +65,9 @@ fn check_chain(fine: bool) {
     let color = noise(&mut r, color_channels * nr, -2.0, 2.0);
     let color_mlp = he_init(&MlpShape::COLOR, &mut r);
     let model = if fine {
-        CoarseModel::fine_from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color, &color_mlp).unwrap()
+        Model::fine_from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color, &color_mlp).unwrap()
     } else {
-        CoarseModel::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap()
+        Model::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap()
     };
     let mut ray_time: Vec<f32> = noise(&mut r, n_rays as usize, 0.0, 1.0);
     for t in ray_time.iter_mut().step_by(5) {
@@ -79,7 +79,7 @@ fn check_chain(fine: bool) {
     // A colour threshold that drops a good share of the fine model's samples.
     let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
     let scope = LossScope::of_times(&ray_time);
-    let k = CoarseKernels::new(ctx).unwrap();
+    let k = ModelKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     run(ctx, "coarse step", |e| {
         k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
@@ -105,10 +105,10 @@ fn check_chain(fine: bool) {
         })
         .collect();
     let hb =
-        CoarseBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir, slots_per_ray: batch.steps_per_ray as usize };
+        ModelBatch { geom: &geom, sample_ray: &sample_ray, segments: &segments, ray_time: &f64s(&ray_time), target: &f64s(&target), view_dir: &view_dir, slots_per_ray: batch.steps_per_ray as usize };
     let bmin = bounds.min.to_array().map(|v| v as f64);
     let bmax = bounds.max.to_array().map(|v| v as f64);
-    let params = CoarseParams {
+    let params = ModelParams {
         deform_shape: GridShape { channels: 4, res: [5, 6, 4], xyz_min: bmin, xyz_max: bmax },
         radiance_shape: GridShape { channels: 1, res: [6, 5, 7], xyz_min: bmin, xyz_max: bmax },
         deform_grid: f64s(&dgrid),
@@ -123,7 +123,7 @@ fn check_chain(fine: bool) {
     // f32 and f64 weights may fall on either side of the threshold for a sample or two.
     let host_coloured = frozen.iter().filter(|&&v| v > thres).count() as i64;
     assert!((host_coloured - n_coloured as i64).abs() <= 2, "coloured samples: GPU {n_coloured}, host {host_coloured}");
-    let loss = |p: &CoarseParams| coarse_loss(p, &hb, &s, &hw, Some(&frozen));
+    let loss = |p: &ModelParams| model_loss(p, &hb, &s, &hw, Some(&frozen));
     let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.reg_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.ptc_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
@@ -131,7 +131,7 @@ fn check_chain(fine: bool) {
     let want_loss = loss(&params);
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
-    type Field = fn(&mut CoarseParams) -> &mut Vec<f64>;
+    type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
     let mut groups: Vec<(&str, Vec<f32>, Field)> = vec![
         ("deformation grid", model.grad_deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
         ("deformation MLP", read(ctx, &model.grad_deform_mlp), |p| &mut p.deform_mlp),
@@ -180,6 +180,6 @@ fn check_chain(fine: bool) {
     }
 }
 
-fn k_tv(ctx: &ndvg_core::GpuContext, m: &CoarseModel, weight: f32) -> f64 {
+fn k_tv(ctx: &ndvg_core::GpuContext, m: &Model, weight: f32) -> f64 {
     ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &m.deform_grid, weight).unwrap()
 }

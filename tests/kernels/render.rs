@@ -5,7 +5,7 @@ use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{CoarseKernels, CoarseModel, LossScope, LossWeights};
+use ndvg_core::model::{LossScope, LossWeights, Model, ModelKernels};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use ndvg_tests::*;
@@ -13,7 +13,7 @@ use ndvg_tests::*;
 const BOUNDS: Aabb = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
 const TIME: f32 = 0.4;
 
-fn model(fine: bool, deform_mlp: &[f32]) -> CoarseModel {
+fn model(fine: bool, deform_mlp: &[f32]) -> Model {
     let ctx = ctx();
     let mut r = rng(5);
     let (dres, rres) = ([5u32, 6, 4], [7u32, 6, 8]);
@@ -25,10 +25,10 @@ fn model(fine: bool, deform_mlp: &[f32]) -> CoarseModel {
     if fine {
         let features = noise(&mut r, 12 * nr, -2.0, 2.0);
         let color_mlp = crate::model::he_init(&MlpShape::COLOR, &mut r);
-        CoarseModel::fine_from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp).unwrap()
+        Model::fine_from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp).unwrap()
     } else {
         let color = noise(&mut r, 3 * nr, -2.0, 2.0);
-        CoarseModel::from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color).unwrap()
+        Model::from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color).unwrap()
     }
 }
 
@@ -45,7 +45,7 @@ fn camera() -> Camera {
 }
 
 /// The training forward over every sample of the camera's rays: (rgb, depth, opacity).
-fn training_forward(m: &CoarseModel, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let ctx = ctx();
     let cam = camera();
     let n_rays = cam.width * cam.height;
@@ -53,7 +53,7 @@ fn training_forward(m: &CoarseModel, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>,
     let sampler = RaySampler::new(ctx).unwrap();
     let mut batch = SampleBatch::new(ctx, n_rays, g.sampling.steps_per_ray).unwrap();
     sampler.sample(ctx, &mut batch, &upload_cameras(ctx, &[cam]).unwrap(), &requests, &g.sampling, None).unwrap();
-    let k = CoarseKernels::new(ctx).unwrap();
+    let k = ModelKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
     let times = vec![TIME; n_rays as usize];
     let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "targets", &vec![0.0; 3 * n_rays as usize]));
@@ -69,7 +69,7 @@ fn worst(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs() / y.abs().max(1.0)).fold(0.0, f32::max)
 }
 
-fn render(m: &CoarseModel, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
+fn render(m: &Model, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
     let mut renderer = Renderer::new(ctx()).unwrap();
     renderer.render(ctx(), &RenderModel { model: m, deform_mask: None, geometry: g }, &camera(), &opts).unwrap()
 }

@@ -74,7 +74,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     let out = out_dir("full");
     let control = Arc::new(Control::default());
     let opts = RunOptions { out: out.clone(), data: PathBuf::from("bouncingballs"), eval_split: Some(SplitKind::Test), eval_limit: Some(4), profile: false, resume: None };
-    let (mut coarse_loss, mut fine_loss, mut events) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut model_loss, mut fine_loss, mut events) = (Vec::new(), Vec::new(), Vec::new());
     let mut prepared = None;
     let mut metrics = None;
     let kept = |stage: &str| out.join(format!("kept-{stage}.safetensors"));
@@ -93,7 +93,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
                     );
                 }
                 match stage {
-                    StageKind::Coarse => coarse_loss.push(stats.photo),
+                    StageKind::Coarse => model_loss.push(stats.photo),
                     StageKind::Fine => fine_loss.push(stats.photo),
                 }
                 if *stage == StageKind::Coarse && stats.step == 20 {
@@ -126,7 +126,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
 
     // The coarse stage learns.
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&coarse_loss[..5]), mean(&coarse_loss[coarse_loss.len() - 5..]));
+    let (first, last) = (mean(&model_loss[..5]), mean(&model_loss[model_loss.len() - 5..]));
     println!("coarse photometric loss {first:.5} -> {last:.5} (batch PSNR {:.2} dB)", -10.0 * last.log10());
     // Measured: 0.044 -> 0.0095 (20.2 dB) in 150 steps on lavapipe; thresholds leave margin.
     assert!(last < 0.4 * first, "photometric loss {first:.5} -> {last:.5} should fall below 40%");

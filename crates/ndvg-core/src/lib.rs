@@ -13,6 +13,7 @@ pub mod metrics;
 pub mod model;
 pub mod reference;
 pub mod render;
+pub mod shared;
 pub mod train;
 
 pub use error::{NdvgError, Result};

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::{NdvgError, Result};
 
-pub use crate::reference::adam::AdamHyper;
+pub use crate::shared::AdamHyper;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]

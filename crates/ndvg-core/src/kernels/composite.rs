@@ -6,7 +6,7 @@ use std::sync::Arc;
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::{NdvgError, Result};
 
-pub use crate::reference::render::CompositeSettings;
+pub use crate::shared::CompositeSettings;
 
 /// Floats per sample row of the compositor's input: density, w_occ, r, g, b, distance.
 pub const SAMPLE_IN: u32 = 6;

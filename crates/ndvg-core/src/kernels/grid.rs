@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::kernels::MatrixView;
-use crate::reference::grid::GridShape;
+use crate::shared::GridShape;
 use crate::{NdvgError, Result};
 
 /// A run of whole channels stored in one buffer (one storage binding).

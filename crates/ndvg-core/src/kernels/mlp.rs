@@ -7,7 +7,7 @@ use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
-pub use crate::reference::mlp::MlpShape;
+pub use crate::shared::MlpShape;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]

@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::kernels::DenseGrid;
-use crate::reference::total_variation::stencil_counts;
+use crate::shared::stencil_counts;
 use crate::{NdvgError, Result};
 
 #[repr(C)]

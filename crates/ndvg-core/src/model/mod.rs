@@ -15,9 +15,9 @@
 //!
 //! A step whose samples do not fit one storage binding runs as several batches (parts of its
 //! rays): [`LossScope`] keeps every loss a mean over the whole step, the gradients of the
-//! parts add up in the model's gradient buffers ([`CoarseKernels::clear_gradients`] once,
-//! [`CoarseKernels::accumulate_backward`] per part, [`CoarseKernels::add_step_terms`] once),
-//! and [`CoarseKernels::max_samples`] is the most samples one batch may have.
+//! parts add up in the model's gradient buffers ([`ModelKernels::clear_gradients`] once,
+//! [`ModelKernels::accumulate_backward`] per part, [`ModelKernels::add_step_terms`] once),
+//! and [`ModelKernels::max_samples`] is the most samples one batch may have.
 
 mod glue;
 
@@ -52,8 +52,9 @@ pub enum Canonical {
     FeatureMlp { grid: DenseGrid, grad: DenseGrid, mlp: GpuTensor, grad_mlp: GpuTensor },
 }
 
-/// Parameters of a model, with gradient buffers of the same shapes.
-pub struct CoarseModel {
+/// Parameters of a model of either stage (the coarse one has a colour grid, the fine one a
+/// feature grid and the colour MLP), with gradient buffers of the same shapes.
+pub struct Model {
     pub bounds: Aabb,
     pub deform_grid: DenseGrid,
     pub deform_mlp: GpuTensor,
@@ -65,9 +66,6 @@ pub struct CoarseModel {
     pub grad_deform_mlp: GpuTensor,
     pub grad_density: DenseGrid,
 }
-
-/// A model of either stage (the coarse one has a colour grid, the fine one a colour MLP).
-pub type Model = CoarseModel;
 
 /// Loss weights of the terms this chain computes.
 #[derive(Clone, Copy, Debug)]
@@ -150,7 +148,7 @@ pub struct StepBuffers {
 }
 
 /// The compiled kernels the chain uses.
-pub struct CoarseKernels {
+pub struct ModelKernels {
     grid: GridSample,
     pe: PositionalEncoding,
     pub mlp: Mlp,
@@ -173,7 +171,7 @@ impl StepBuffers {
     }
 }
 
-impl CoarseKernels {
+impl ModelKernels {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
         Ok(Self {
             grid: GridSample::new(ctx)?,
@@ -207,7 +205,7 @@ impl CoarseKernels {
     fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool) -> Result<StepBuffers> {
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
-                "CoarseKernels::buffers",
+                "ModelKernels::buffers",
                 format!(
                     "{max_samples} samples exceed the {} one batch holds on this device (its largest storage binding is {} bytes); run the rays in parts",
                     Self::max_samples(ctx),
@@ -265,7 +263,7 @@ impl CoarseKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &CoarseModel,
+        m: &Model,
         s: &CompositeSettings,
         w: &LossWeights,
         scope: &LossScope,
@@ -276,7 +274,7 @@ impl CoarseKernels {
     ) -> Result<()> {
         let n = batch.n_samples;
         if n > b.capacity || batch.n_rays > b.max_rays {
-            return Err(crate::NdvgError::invalid("CoarseKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
+            return Err(crate::NdvgError::invalid("ModelKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
         if n > 0 {
             self.gather_time(ctx, enc, batch, ray_time, b)?;
@@ -296,7 +294,7 @@ impl CoarseKernels {
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
     /// distance) at the times already in `b.sample_time`: fills the MLP input and output,
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
-    pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
         let geom = MatrixView::dense(geom_t, 4);
         self.grid.forward(ctx, enc, &m.deform_grid, geom, n, MatrixView::dense(&b.feat, 4))?;
         self.pe.forward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.mlp_in, MLP_IN, 0))?;
@@ -308,7 +306,7 @@ impl CoarseKernels {
 
     /// x' = x + dx from the deformation output already in `b.deform_out`, and the density
     /// there (the second half of [`Self::deform_and_density`]).
-    pub fn warp_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn warp_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
         self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
         self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))
     }
@@ -317,7 +315,7 @@ impl CoarseKernels {
     /// whose weight in `b.sample_out` exceeds `color_thres` (the colour grid colours them
     /// all): the colour columns of `b.comp`, 0 for the rest. The fine stage submits `enc`
     /// and reads back the coloured count once, to size the colour MLP's dispatch.
-    pub fn color_weighted_samples(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+    pub fn color_weighted_samples(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
         let n = batch.n_samples;
         match &m.canonical {
             Canonical::ColorGrid { grid, .. } => {
@@ -349,7 +347,7 @@ impl CoarseKernels {
     }
 
     /// Fine stage: warped samples in empty voxels of the canonical mask get alpha 0.
-    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
         match &m.canonical_mask {
             Some(mask) => self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp),
             None => Ok(()),
@@ -368,7 +366,7 @@ impl CoarseKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &CoarseModel,
+        m: &Model,
         s: &CompositeSettings,
         w: &LossWeights,
         scope: &LossScope,
@@ -382,7 +380,7 @@ impl CoarseKernels {
     }
 
     /// Zeroes every gradient buffer of `m` (once per step, before its batches' backwards).
-    pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &CoarseModel) {
+    pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &Model) {
         m.grad_deform_grid.clear(enc);
         m.grad_density.clear(enc);
         match &m.canonical {
@@ -402,7 +400,7 @@ impl CoarseKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &CoarseModel,
+        m: &Model,
         s: &CompositeSettings,
         w: &LossWeights,
         scope: &LossScope,
@@ -458,7 +456,7 @@ impl CoarseKernels {
 
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's
     /// total variation), added once per step.
-    pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &CoarseModel, w: &LossWeights) -> Result<()> {
+    pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
         if w.deform_tv != 0.0 {
             self.tv.add_grad(ctx, enc, &m.deform_grid, &m.grad_deform_grid, w.deform_tv)?;
         }
@@ -470,7 +468,7 @@ fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'
     p.chunks.iter().zip(&g.chunks).map(|(a, b)| (&a.data, &b.data)).collect()
 }
 
-impl CoarseModel {
+impl Model {
     fn deformation(
         ctx: &GpuContext,
         bounds: &Aabb,

@@ -1,13 +1,6 @@
 //! Twin of `shaders/adam.wgsl`.
 
-#[derive(Clone, Copy, Debug)]
-pub struct AdamHyper {
-    pub lr: f64,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
-    pub skip_zero_grad: bool,
-}
+pub use crate::shared::AdamHyper;
 
 /// One Adam step at step number `t` (1-based).
 pub fn adam_step(h: &AdamHyper, t: u32, param: &mut [f64], grad: &[f64], m: &mut [f64], v: &mut [f64]) {

@@ -1,28 +1,6 @@
 //! Twin of `shaders/grid_sample.wgsl` and `shaders/grid_ops.wgsl`.
 
-/// Shape and placement of a dense channel-major grid (z fastest).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct GridShape {
-    pub channels: usize,
-    pub res: [usize; 3],
-    pub xyz_min: [f64; 3],
-    pub xyz_max: [f64; 3],
-}
-
-impl GridShape {
-    pub fn voxels(&self) -> usize {
-        self.res[0] * self.res[1] * self.res[2]
-    }
-    pub fn len(&self) -> usize {
-        self.channels * self.voxels()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    pub fn index(&self, c: usize, x: usize, y: usize, z: usize) -> usize {
-        ((c * self.res[0] + x) * self.res[1] + y) * self.res[2] + z
-    }
-}
+pub use crate::shared::GridShape;
 
 /// One corner of a point's cell: flat voxel index, trilinear weight, d weight / d voxel coordinate.
 pub type Corner = (usize, f64, [f64; 3]);

@@ -1,52 +1,6 @@
 //! Twin of `shaders/mlp.wgsl`: IN -> HIDDEN (ReLU, n_layers - 1 times) -> OUT (linear).
 
-/// Shape of a plain ReLU MLP with `n_layers` linear layers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct MlpShape {
-    pub in_dim: usize,
-    pub hidden: usize,
-    pub n_layers: usize,
-    pub out_dim: usize,
-}
-
-impl MlpShape {
-    /// NDVG's deformation network: 88 -> 64 -> 64 -> 64 -> 4.
-    pub const DEFORMATION: MlpShape = MlpShape { in_dim: 88, hidden: 64, n_layers: 4, out_dim: 4 };
-    /// NDVG's fine-stage colour network: 72 -> 128 -> 128 -> 3.
-    pub const COLOR: MlpShape = MlpShape { in_dim: 72, hidden: 128, n_layers: 3, out_dim: 3 };
-
-    /// (in, out) of each linear layer.
-    pub fn layers(&self) -> Vec<(usize, usize)> {
-        (0..self.n_layers)
-            .map(|l| {
-                let i = if l == 0 { self.in_dim } else { self.hidden };
-                let o = if l + 1 == self.n_layers { self.out_dim } else { self.hidden };
-                (i, o)
-            })
-            .collect()
-    }
-
-    /// (weight offset, bias offset) of each layer in the flat parameter array.
-    pub fn offsets(&self) -> Vec<(usize, usize)> {
-        let mut off = 0;
-        self.layers()
-            .into_iter()
-            .map(|(i, o)| {
-                let w = off;
-                off += i * o + o;
-                (w, w + i * o)
-            })
-            .collect()
-    }
-
-    pub fn n_params(&self) -> usize {
-        self.layers().iter().map(|(i, o)| i * o + o).sum()
-    }
-
-    pub fn flops_forward(&self) -> usize {
-        self.layers().iter().map(|(i, o)| 2 * i * o).sum()
-    }
-}
+pub use crate::shared::MlpShape;
 
 fn layer(params: &[f64], w: usize, b: usize, nin: usize, nout: usize, x: &[f64], relu: bool) -> Vec<f64> {
     (0..nout)

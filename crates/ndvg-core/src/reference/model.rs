@@ -9,7 +9,7 @@ use super::total_variation::total_variation;
 
 /// The coarse model's parameters in f64.
 #[derive(Clone, Debug)]
-pub struct CoarseParams {
+pub struct ModelParams {
     pub deform_shape: GridShape,
     pub radiance_shape: GridShape,
     pub deform_grid: Vec<f64>,
@@ -22,7 +22,7 @@ pub struct CoarseParams {
 }
 
 /// The batch as the sampler produced it.
-pub struct CoarseBatch<'a> {
+pub struct ModelBatch<'a> {
     /// [n][4]: xyz, distance.
     pub geom: &'a [f64],
     pub sample_ray: &'a [u32],
@@ -59,16 +59,16 @@ pub struct Weights {
 /// choice of coloured samples (w_i > color_thres) is not differentiable either: both use
 /// `frozen_weights` when given (the per-sample weights at the point of linearisation, from
 /// [`sample_weights`]), so central differences of this function match the GPU gradient.
-pub fn coarse_loss(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> f64 {
+pub fn model_loss(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> f64 {
     evaluate(p, b, s, w, frozen_weights).0
 }
 
 /// Each sample's compositing weight w_i = alpha_i T_i under `p`.
-pub fn sample_weights(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights) -> Vec<f64> {
+pub fn sample_weights(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights) -> Vec<f64> {
     evaluate(p, b, s, w, None).1
 }
 
-fn evaluate(p: &CoarseParams, b: &CoarseBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> (f64, Vec<f64>) {
+fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> (f64, Vec<f64>) {
     let n = b.sample_ray.len();
     let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
     let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();

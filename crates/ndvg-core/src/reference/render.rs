@@ -1,5 +1,7 @@
 //! Twin of `shaders/rays.wgsl` and `shaders/composite.wgsl`, in f64.
 
+pub use crate::shared::{alpha_shift, sigmoid, softplus, CompositeSettings};
+
 /// Ray through pixel (i, j) of a camera given by its rotation rows, origin and intrinsics.
 pub fn camera_ray(rot: [[f64; 3]; 3], origin: [f64; 3], focal: f64, width: u32, height: u32, i: u32, j: u32) -> ([f64; 3], [f64; 3]) {
     let d_cam = [(i as f64 + 0.5 - width as f64 * 0.5) / focal, -(j as f64 + 0.5 - height as f64 * 0.5) / focal, -1.0];
@@ -21,32 +23,8 @@ pub fn slab(o: [f64; 3], d: [f64; 3], min: [f64; 3], max: [f64; 3], near: f64, f
     (lo.clamp(near, far), hi.clamp(near, far))
 }
 
-/// Settings of the compositing kernel.
-#[derive(Clone, Copy, Debug)]
-pub struct CompositeSettings {
-    pub shift: f64,
-    pub interval: f64,
-    pub bg: f64,
-    pub far: f64,
-    /// Early termination threshold on T (0 = off).
-    pub t_stop: f64,
-}
-
 /// One sample of a ray: raw density, occlusion weight, rgb, distance.
 pub type Sample = [f64; 6];
-
-pub fn softplus(x: f64) -> f64 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
-}
-
-pub fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// The shift that makes a zero raw density have alpha `alpha_init` at interval 1.
-pub fn alpha_shift(alpha_init: f64) -> f64 {
-    (1.0 / (1.0 - alpha_init) - 1.0).ln()
-}
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct RayResult {

@@ -1,17 +1,9 @@
 //! Twin of `shaders/total_variation.wgsl`: L = (1/3) sum_axes mean |second difference|.
 
+pub use crate::shared::stencil_counts;
+
 fn strides(res: [usize; 3]) -> [usize; 3] {
     [res[1] * res[2], res[2], 1]
-}
-
-/// Number of stencil centres along each axis, over all channels.
-pub fn stencil_counts(channels: usize, res: [usize; 3]) -> [usize; 3] {
-    let vox: usize = res.iter().product();
-    let mut n = [0; 3];
-    for a in 0..3 {
-        n[a] = if res[a] >= 3 { channels * vox / res[a] * (res[a] - 2) } else { 0 };
-    }
-    n
 }
 
 fn coords(i: usize, res: [usize; 3]) -> [usize; 3] {

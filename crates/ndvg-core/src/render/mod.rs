@@ -15,7 +15,7 @@ use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::MARCH_STATE;
 use crate::kernels::rays::{upload_cameras, RAY_FLOATS};
 use crate::kernels::{CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
-use crate::model::{CoarseKernels, CoarseModel, StepBuffers};
+use crate::model::{Model, ModelKernels, StepBuffers};
 use crate::Result;
 
 /// Where a model's rays are sampled and how its samples composite: what rendering needs
@@ -31,7 +31,7 @@ pub struct RenderGeometry {
 /// A trained model as the renderer reads it.
 #[derive(Clone, Copy)]
 pub struct RenderModel<'m> {
-    pub model: &'m CoarseModel,
+    pub model: &'m Model,
     /// World-space samples in empty voxels of this mask are skipped (fine stage).
     pub deform_mask: Option<&'m OccupancyMask>,
     pub geometry: RenderGeometry,
@@ -87,7 +87,7 @@ const OPAQUE_LOGIT: f32 = 30.0;
 
 /// Renders views of trained models; owns its kernels and reusable buffers.
 pub struct Renderer {
-    kernels: CoarseKernels,
+    kernels: ModelKernels,
     sampler: RaySampler,
     marcher: Marcher,
     /// Buffers sized for (rays per batch, window): rebuilt when either changes.
@@ -105,11 +105,11 @@ struct Work {
 
 impl Renderer {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { kernels: CoarseKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None })
+        Ok(Self { kernels: ModelKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None })
     }
 
     fn work(&mut self, ctx: &GpuContext, window: u32) -> Result<&mut Work> {
-        let max_samples = CoarseKernels::max_samples(ctx);
+        let max_samples = ModelKernels::max_samples(ctx);
         let rays = MAX_BATCH_RAYS.min(max_samples / window).min(SampleBatch::rays_that_fit(ctx, window));
         if rays == 0 {
             return Err(crate::NdvgError::invalid("Renderer", format!("a window of {window} steps does not fit one storage binding ({} bytes); use a smaller window", ctx.max_binding_bytes())));

@@ -3,9 +3,9 @@
 
 use crate::data::Aabb;
 use crate::gpu::{GpuContext, GpuTensor};
-use crate::model::{CoarseKernels, CoarseModel};
-use crate::reference::grid::max_pool3;
-use crate::reference::render::softplus;
+use crate::kernels::{DenseGrid, GridOps};
+use crate::model::{Model, ModelKernels};
+use crate::shared::softplus;
 use crate::Result;
 
 /// A boolean occupancy grid over a box (z fastest), corners aligned.
@@ -55,20 +55,22 @@ fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
     crate::train::empty_space::grid_vertex(bounds, res, i).to_array()
 }
 
-/// Pools (3x3x3, stride 1) and thresholds an alpha grid.
-fn mask(res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> OccupancyGrid {
-    let pooled = max_pool3(1, res.map(|r| r as usize), alpha);
-    OccupancyGrid { res, bounds, occupied: pooled.iter().map(|&a| a >= thres).collect() }
+/// Pools (3x3x3, stride 1, the grid_ops kernel) and thresholds an alpha grid.
+fn mask(ctx: &GpuContext, res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> Result<OccupancyGrid> {
+    let values: Vec<f32> = alpha.iter().map(|&a| a as f32).collect();
+    let grid = DenseGrid::from_data(ctx, "alpha", 1, res, bounds.min.to_array(), bounds.max.to_array(), Some(&values), None)?;
+    let pooled = GridOps::new(ctx)?.max_pool3(ctx, &grid, "pooled alpha")?.read(ctx)?;
+    Ok(OccupancyGrid { res, bounds, occupied: pooled.iter().map(|&a| a as f64 >= thres).collect() })
 }
 
 /// Deforms every vertex of the coarse deformation grid at every training time and
 /// evaluates the coarse alpha there (density activated with `shift` over `interval`).
 #[allow(clippy::too_many_arguments)]
-pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseModel, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
+pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     // Vertices per pass: at most what one batch's buffers hold on this device.
-    let chunk = n.min(1 << 16).min(CoarseKernels::max_samples(ctx) as usize).max(1);
+    let chunk = n.min(1 << 16).min(ModelKernels::max_samples(ctx) as usize).max(1);
     let bufs = kernels.buffers(ctx, chunk as u32, 1)?;
     let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;
     let mut max_alpha = vec![0.0f64; n];
@@ -109,5 +111,5 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &CoarseKernels, model: &CoarseMod
     }
     let density = model.density.read(ctx)?;
     let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
-    Ok(FinePrep { bounds: fine.scaled(1.05), deform_mask: mask(deform_res, bounds, &max_alpha, thres), canonical_mask: mask(model.density.res, bounds, &canonical_alpha, thres) })
+    Ok(FinePrep { bounds: fine.scaled(1.05), deform_mask: mask(ctx, deform_res, bounds, &max_alpha, thres)?, canonical_mask: mask(ctx, model.density.res, bounds, &canonical_alpha, thres)? })
 }

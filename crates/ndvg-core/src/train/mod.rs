@@ -12,7 +12,7 @@ pub mod stage;
 pub use config::{ConfigError, DeviceBudget, Preset, StageConfig, TrainConfig};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;
-pub use stage::{radiance_voxel_ratio, CoarseStage, GradientPass, RayDraw, Stage, StepStats};
+pub use stage::{radiance_voxel_ratio, GradientPass, RayDraw, Stage, StepStats};
 
 use crate::data::Aabb;
 

@@ -14,9 +14,9 @@ use std::time::{Duration, Instant};
 use crate::checkpoint::Checkpoint;
 use crate::data::{Aabb, Scene, SplitKind};
 use crate::gpu::{GpuContext, KernelTiming};
-use crate::model::CoarseKernels;
-use crate::reference::render::alpha_shift;
+use crate::model::ModelKernels;
 use crate::render::RenderedView;
+use crate::shared::alpha_shift;
 use crate::train::fine_prep::prepare_fine;
 use crate::train::stage::SplitMetrics;
 use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
@@ -350,7 +350,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 run.save(&coarse, StageKind::Coarse, &coarse_file, emit)?;
             }
             let t0 = Instant::now();
-            let kernels = CoarseKernels::new(ctx)?;
+            let kernels = ModelKernels::new(ctx)?;
             let times = scene.train.distinct_times();
             let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
             let prep = prepare_fine(ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?;

@@ -12,9 +12,9 @@ use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
-use crate::model::{CoarseKernels, CoarseModel, LossScope, LossWeights, StepBuffers};
-use crate::reference::render::alpha_shift;
+use crate::model::{LossScope, LossWeights, Model, ModelKernels, StepBuffers};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
+use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
@@ -40,10 +40,10 @@ pub struct Stage<'a> {
     ctx: &'a GpuContext,
     scene: &'a Scene,
     pub cfg: StageConfig,
-    pub model: CoarseModel,
+    pub model: Model,
     pub deform_res: [u32; 3],
     pub radiance_res: [u32; 3],
-    kernels: CoarseKernels,
+    kernels: ModelKernels,
     sampler: RaySampler,
     cameras: GpuTensor,
     batch: SampleBatch,
@@ -71,9 +71,6 @@ pub struct Stage<'a> {
     /// Rendering and evaluation, made on first use.
     renderer: Option<Renderer>,
 }
-
-/// The coarse stage's name for [`Stage`].
-pub type CoarseStage<'a> = Stage<'a>;
 
 /// Grid sizes at one level of progressive scaling.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -112,10 +109,10 @@ fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<SampleBatch> {
 
 /// Grows `bufs` to hold `samples` samples (with a quarter of headroom, within what one batch
 /// may hold) and `rays` rays.
-fn ensure_capacity(ctx: &GpuContext, kernels: &CoarseKernels, bufs: &mut StepBuffers, samples: u32, rays: u32) -> Result<()> {
+fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuffers, samples: u32, rays: u32) -> Result<()> {
     let (cap_samples, cap_rays) = bufs.capacity();
     if samples > cap_samples || rays > cap_rays {
-        let want = (samples + samples / 4).max(cap_samples).min(CoarseKernels::max_samples(ctx)).max(samples);
+        let want = (samples + samples / 4).max(cap_samples).min(ModelKernels::max_samples(ctx)).max(samples);
         *bufs = kernels.buffers(ctx, want, rays.max(cap_rays))?;
     }
     Ok(())
@@ -147,7 +144,7 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
     OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
 }
 
-fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &CoarseModel) -> Result<Optimizer> {
+fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &Model) -> Result<Optimizer> {
     let sizes: Vec<Vec<usize>> = model.param_groups().iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
     let mut specs = vec![
         GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
@@ -242,9 +239,9 @@ impl<'a> Stage<'a> {
         let mut density = vec![0.0; nr];
         let origins: Vec<glam::Vec3> = scene.train.frames.iter().map(|f| f.camera.origin).collect();
         let near_cam = mask_near_cameras(&mut density, &bounds, radiance_res, &origins, scene.near);
-        let model = CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &density, &vec![0.0; 3 * nr])?;
+        let model = Model::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &density, &vec![0.0; 3 * nr])?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
-        let kernels = CoarseKernels::new(ctx)?;
+        let kernels = ModelKernels::new(ctx)?;
         log::info!(
             "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray, {near_cam} density voxels nearer a camera than the near plane held empty",
             bounds.min,
@@ -259,8 +256,8 @@ impl<'a> Stage<'a> {
         ctx: &'a GpuContext,
         scene: &'a Scene,
         cfg: &StageConfig,
-        model: CoarseModel,
-        kernels: CoarseKernels,
+        model: Model,
+        kernels: ModelKernels,
         rng: Pcg32,
         level: GridLevel,
         deform_voxel_base: f32,
@@ -280,7 +277,7 @@ impl<'a> Stage<'a> {
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
             batch: batch_for(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
-            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(CoarseKernels::max_samples(ctx)), cfg.rays)?,
+            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays)?,
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
@@ -313,14 +310,14 @@ impl<'a> Stage<'a> {
         let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
         let mut density = vec![0.0; nr];
         mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
-        let mut model = CoarseModel::fine_from_host(ctx, bounds, first.deform, first.radiance, &deform_grid, &deform_mlp, &density, &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
+        let mut model = Model::fine_from_host(ctx, bounds, first.deform, first.radiance, &deform_grid, &deform_mlp, &density, &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
         let steps: Vec<u32> = levels.iter().map(|l| steps_per_ray(l.deform, cfg.stepsize)).collect();
         let show: Vec<([u32; 3], [u32; 3])> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
         log::info!("fine stage: box {:?}..{:?}, (deformation, radiance) grids by level {show:?}, samples per ray {steps:?}", bounds.min, bounds.max);
         let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(ctx, scene, cfg, model, CoarseKernels::new(ctx)?, rng, first, voxel_base(&bounds, cfg), deform_mask, Some(prep.canonical_mask.clone()), pending)
+        Self::assemble(ctx, scene, cfg, model, ModelKernels::new(ctx)?, rng, first, voxel_base(&bounds, cfg), deform_mask, Some(prep.canonical_mask.clone()), pending)
     }
 
     /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
@@ -366,13 +363,13 @@ impl<'a> Stage<'a> {
                 return Err(bad("feature_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
             }
             let color_mlp = &ckpt.tensor("color_mlp", &[MlpShape::COLOR.n_params()])?.data;
-            CoarseModel::fine_from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, features, color_mlp)?
+            Model::fine_from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, features, color_mlp)?
         } else {
             let (res, color) = grid_res("color_grid", 3)?;
             if res != radiance_res {
                 return Err(bad("color_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
             }
-            CoarseModel::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
+            Model::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
         };
         let mask = |name: &str| -> Result<Option<OccupancyGrid>> {
             let Ok(t) = ckpt.tensor_any(name) else { return Ok(None) };
@@ -392,7 +389,7 @@ impl<'a> Stage<'a> {
             Some(_) => ckpt.meta_json("rng")?,
             None => Pcg32::new(config.seed),
         };
-        let kernels = CoarseKernels::new(ctx)?;
+        let kernels = ModelKernels::new(ctx)?;
         let empty_prior = if fine { canonical_mask } else { None };
         let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, voxel_base(&bounds, &cfg), deform_mask, empty_prior, pending)?;
         stage.step = step;
@@ -517,7 +514,7 @@ impl<'a> Stage<'a> {
     }
 
     /// The forward and backward of `rays` without the optimiser: leaves the step's gradients
-    /// (less the step-wide terms of [`CoarseKernels::add_step_terms`]) in the model's gradient
+    /// (less the step-wide terms of [`ModelKernels::add_step_terms`]) in the model's gradient
     /// buffers. Rays whose samples exceed one batch run in parts whose gradients add up to
     /// those of the whole; with `measure`, the losses are read back.
     pub fn compute_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
@@ -528,7 +525,7 @@ impl<'a> Stage<'a> {
         ctx.submit("clear gradients", enc)?;
         let mut pass = GradientPass::default();
         let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, .. } = self;
-        pass.parts = sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), CoarseKernels::max_samples(ctx), |batch, range| {
+        pass.parts = sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
             let n = batch.n_samples;
             ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
             ray_time.write(ctx, &rays.times[range.clone()])?;

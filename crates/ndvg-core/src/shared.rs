@@ -1,0 +1,119 @@
+//! Types and formulas shared by the GPU kernels, the model and their f64 twins: the shapes of
+//! MLPs and grids, the compositor's settings and activations, Adam's hyper-parameters. They
+//! live here, in a neutral place, so production code never imports the test oracle
+//! (`reference`), and both sides read the same definition.
+
+/// Shape of a plain ReLU MLP with `n_layers` linear layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MlpShape {
+    pub in_dim: usize,
+    pub hidden: usize,
+    pub n_layers: usize,
+    pub out_dim: usize,
+}
+
+impl MlpShape {
+    /// NDVG's deformation network: 88 -> 64 -> 64 -> 64 -> 4.
+    pub const DEFORMATION: MlpShape = MlpShape { in_dim: 88, hidden: 64, n_layers: 4, out_dim: 4 };
+    /// NDVG's fine-stage colour network: 72 -> 128 -> 128 -> 3.
+    pub const COLOR: MlpShape = MlpShape { in_dim: 72, hidden: 128, n_layers: 3, out_dim: 3 };
+
+    /// (in, out) of each linear layer.
+    pub fn layers(&self) -> Vec<(usize, usize)> {
+        (0..self.n_layers)
+            .map(|l| {
+                let i = if l == 0 { self.in_dim } else { self.hidden };
+                let o = if l + 1 == self.n_layers { self.out_dim } else { self.hidden };
+                (i, o)
+            })
+            .collect()
+    }
+
+    /// (weight offset, bias offset) of each layer in the flat parameter array.
+    pub fn offsets(&self) -> Vec<(usize, usize)> {
+        let mut off = 0;
+        self.layers()
+            .into_iter()
+            .map(|(i, o)| {
+                let w = off;
+                off += i * o + o;
+                (w, w + i * o)
+            })
+            .collect()
+    }
+
+    pub fn n_params(&self) -> usize {
+        self.layers().iter().map(|(i, o)| i * o + o).sum()
+    }
+
+    pub fn flops_forward(&self) -> usize {
+        self.layers().iter().map(|(i, o)| 2 * i * o).sum()
+    }
+}
+
+/// Shape and placement of a dense channel-major grid (z fastest).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridShape {
+    pub channels: usize,
+    pub res: [usize; 3],
+    pub xyz_min: [f64; 3],
+    pub xyz_max: [f64; 3],
+}
+
+impl GridShape {
+    pub fn voxels(&self) -> usize {
+        self.res[0] * self.res[1] * self.res[2]
+    }
+    pub fn len(&self) -> usize {
+        self.channels * self.voxels()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn index(&self, c: usize, x: usize, y: usize, z: usize) -> usize {
+        ((c * self.res[0] + x) * self.res[1] + y) * self.res[2] + z
+    }
+}
+
+/// Settings of the compositing kernel.
+#[derive(Clone, Copy, Debug)]
+pub struct CompositeSettings {
+    pub shift: f64,
+    pub interval: f64,
+    pub bg: f64,
+    pub far: f64,
+    /// Early termination threshold on T (0 = off).
+    pub t_stop: f64,
+}
+
+pub fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+pub fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The shift that makes a zero raw density have alpha `alpha_init` at interval 1.
+pub fn alpha_shift(alpha_init: f64) -> f64 {
+    (1.0 / (1.0 - alpha_init) - 1.0).ln()
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct AdamHyper {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub skip_zero_grad: bool,
+}
+
+/// Number of stencil centres along each axis, over all channels.
+pub fn stencil_counts(channels: usize, res: [usize; 3]) -> [usize; 3] {
+    let vox: usize = res.iter().product();
+    let mut n = [0; 3];
+    for a in 0..3 {
+        n[a] = if res[a] >= 3 { channels * vox / res[a] * (res[a] - 2) } else { 0 };
+    }
+    n
+}
