@@ -20,6 +20,8 @@ use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
 
+mod checkpoint;
+
 /// What one logged step measured.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct StepStats {
@@ -320,87 +322,6 @@ impl<'a> Stage<'a> {
         Self::assemble(ctx, scene, cfg, model, ModelKernels::new(ctx)?, rng, first, voxel_base(&bounds, cfg), deform_mask, Some(prep.canonical_mask.clone()), pending)
     }
 
-    /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
-    /// `scene` (the same data at the same downscale): for rendering, evaluating, and
-    /// resuming training (optimiser state and generator included, so the run continues as
-    /// if it had not stopped).
-    pub fn from_checkpoint(ctx: &'a GpuContext, scene: &'a Scene, ckpt: &crate::checkpoint::Checkpoint) -> Result<Self> {
-        use crate::checkpoint::CheckpointError;
-        let path = ckpt.path.clone();
-        let bad = |key: &str, message: String| CheckpointError::BadMeta { path: path.clone(), key: key.into(), message };
-        let config: crate::train::TrainConfig = ckpt.meta_json("config")?;
-        let stage_name = ckpt.get_meta("stage")?;
-        let fine = match stage_name {
-            "coarse" => false,
-            "fine" => true,
-            other => return Err(bad("stage", format!("'{other}' is neither 'coarse' nor 'fine'")).into()),
-        };
-        let cfg = if fine { config.fine.clone() } else { config.coarse.clone() };
-        let step: u32 = ckpt.get_meta("iteration")?.parse().map_err(|e| bad("iteration", format!("{e}")))?;
-        let to_box = |v: [[f32; 3]; 2]| Aabb { min: glam::Vec3::from_array(v[0]), max: glam::Vec3::from_array(v[1]) };
-        let bounds = to_box(ckpt.meta_json("box")?);
-        let grid_res = |name: &str, channels: usize| -> Result<([u32; 3], &[f32])> {
-            let t = ckpt.tensor_any(name)?;
-            if t.shape.len() != 4 || t.shape[0] != channels || t.shape[1..].iter().any(|&r| r < 2) {
-                return Err(CheckpointError::BadTensor { path: path.clone(), name: name.into(), message: format!("has shape {:?}, expected [{channels}, X, Y, Z]", t.shape) }.into());
-            }
-            Ok(([t.shape[1] as u32, t.shape[2] as u32, t.shape[3] as u32], &t.data))
-        };
-        let (deform_res, deform_grid) = grid_res("deform_grid", DEFORM_CHANNELS as usize)?;
-        let (radiance_res, density) = grid_res("density", 1)?;
-        // Progressive scaling: which level the grids are at says which scalings are done
-        // (the coarse stage has one level).
-        let levels = if fine { grid_levels(&bounds, &cfg) } else { vec![level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels)] };
-        let done = levels.iter().position(|l| l.radiance == radiance_res && l.deform == deform_res).ok_or_else(|| {
-            let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
-            bad("config", format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
-        })?;
-        let level = levels[done];
-        let deform_mlp = &ckpt.tensor("deform_mlp", &[MlpShape::DEFORMATION.n_params()])?.data;
-        let mut model = if fine {
-            let (res, features) = grid_res("feature_grid", FEATURE_CHANNELS as usize)?;
-            if res != radiance_res {
-                return Err(bad("feature_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
-            }
-            let color_mlp = &ckpt.tensor("color_mlp", &[MlpShape::COLOR.n_params()])?.data;
-            Model::fine_from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, features, color_mlp)?
-        } else {
-            let (res, color) = grid_res("color_grid", 3)?;
-            if res != radiance_res {
-                return Err(bad("color_grid", format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
-            }
-            Model::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
-        };
-        let mask = |name: &str| -> Result<Option<OccupancyGrid>> {
-            let Ok(t) = ckpt.tensor_any(name) else { return Ok(None) };
-            if t.shape.len() != 3 {
-                return Err(CheckpointError::BadTensor { path: path.clone(), name: name.into(), message: format!("has shape {:?}, expected [X, Y, Z]", t.shape) }.into());
-            }
-            let res = [t.shape[0] as u32, t.shape[1] as u32, t.shape[2] as u32];
-            let occupied: Vec<bool> = t.data.iter().map(|&v| v != 0.0).collect();
-            Ok(Some(OccupancyGrid { res, bounds: to_box(ckpt.meta_json(&format!("{name}_box"))?), occupied }))
-        };
-        let canonical_mask = mask("canonical_mask")?;
-        model.canonical_mask = canonical_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
-        let deform_mask = mask("deform_mask")?.map(|m| mask_on_gpu(ctx, &m)).transpose()?;
-        let pending: Vec<(u32, GridLevel)> = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).skip(done).collect();
-        let lr_origin = if done > 0 { cfg.scaling_steps[done - 1] } else { 0 };
-        let rng: Pcg32 = match ckpt.meta.get("rng") {
-            Some(_) => ckpt.meta_json("rng")?,
-            None => Pcg32::new(config.seed),
-        };
-        let kernels = ModelKernels::new(ctx)?;
-        let empty_prior = if fine { canonical_mask } else { None };
-        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, voxel_base(&bounds, &cfg), deform_mask, empty_prior, pending)?;
-        stage.step = step;
-        stage.lr_origin = lr_origin;
-        if let Some(adam_step) = ckpt.meta.get("adam_step") {
-            let adam_step: u32 = adam_step.parse().map_err(|e| bad("adam_step", format!("{e}")))?;
-            stage.optim.restore(ctx, adam_step, |name, len| Ok(ckpt.tensor(name, &[len])?.data.clone()))?;
-        }
-        Ok(stage)
-    }
-
     /// At a progressive-scaling step: resample every grid (trilinear, corners aligned),
     /// subtract 1 from the raw density and hold the canonical mask's empty space empty again,
     /// respace the samples on the new deformation grid, and rebuild the optimiser.
@@ -609,50 +530,6 @@ pub struct ScoredView {
     pub ssim: f64,
     /// Seconds spent rendering it.
     pub render_s: f64,
-}
-
-impl Stage<'_> {
-    /// The model's tensors and what is needed to render it again: grids as [C, X, Y, Z],
-    /// MLPs flat, the mask caches as 0/1 grids; stage, step, box and shapes as metadata.
-    pub fn checkpoint(&self, stage_name: &str, config_json: &str) -> Result<crate::checkpoint::Checkpoint> {
-        let ctx = self.ctx;
-        let mut c = crate::checkpoint::Checkpoint::default();
-        let shape = |g: &DenseGrid| vec![g.channels as usize, g.res[0] as usize, g.res[1] as usize, g.res[2] as usize];
-        let m = &self.model;
-        c.push("deform_grid", shape(&m.deform_grid), m.deform_grid.read(ctx)?);
-        c.push("deform_mlp", vec![m.deform_mlp.len], m.deform_mlp.read_f32(ctx)?);
-        c.push("density", shape(&m.density), m.density.read(ctx)?);
-        match &m.canonical {
-            Canonical::ColorGrid { grid, .. } => c.push("color_grid", shape(grid), grid.read(ctx)?),
-            Canonical::FeatureMlp { grid, mlp, .. } => {
-                c.push("feature_grid", shape(grid), grid.read(ctx)?);
-                c.push("color_mlp", vec![mlp.len], mlp.read_f32(ctx)?);
-            }
-        }
-        for (name, mask) in [("deform_mask", &self.deform_mask), ("canonical_mask", &m.canonical_mask)] {
-            if let Some(mask) = mask {
-                let v: Vec<f32> = mask.data.read_u32(ctx)?.iter().map(|&o| o as f32).collect();
-                c.push(name, mask.res.iter().map(|&r| r as usize).collect(), v);
-                c.meta.insert(format!("{name}_box"), serde_json::to_string(&[mask.bounds.min.to_array(), mask.bounds.max.to_array()]).unwrap_or_default());
-            }
-        }
-        // What resuming needs to continue exactly: the optimiser's moments and step, the
-        // ray-selection generator.
-        for (name, data) in self.optim.state(ctx)? {
-            let n = data.len();
-            c.push(name, vec![n], data);
-        }
-        c.meta.insert("adam_step".into(), self.optim.step.to_string());
-        c.meta.insert("rng".into(), serde_json::to_string(&self.rng).unwrap_or_default());
-        c.meta.insert("stage".into(), stage_name.into());
-        c.meta.insert("iteration".into(), self.step.to_string());
-        c.meta.insert("scene".into(), self.scene.name.clone());
-        c.meta.insert("near".into(), self.scene.near.to_string());
-        c.meta.insert("far".into(), self.scene.far.to_string());
-        c.meta.insert("box".into(), serde_json::to_string(&[m.bounds.min.to_array(), m.bounds.max.to_array()]).unwrap_or_default());
-        c.meta.insert("config".into(), config_json.into());
-        Ok(c)
-    }
 }
 
 #[cfg(test)]
