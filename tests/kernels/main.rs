@@ -2,6 +2,7 @@
 
 mod adam;
 mod composite;
+mod contract;
 mod encoding;
 mod errors;
 mod grid_ops;

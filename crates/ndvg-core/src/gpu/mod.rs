@@ -2,6 +2,7 @@
 //! error capture and timestamp profiling.
 
 mod context;
+pub mod contract;
 mod kernel;
 mod profiler;
 mod shader;
@@ -10,6 +11,6 @@ mod tensor;
 pub use context::{GpuContext, GpuOptions};
 pub use kernel::{groups_1d, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;
-pub use shader::compose_shader;
+pub use shader::{compose_shader, shader_source};
 pub(crate) use tensor::uniform;
 pub use tensor::GpuTensor;

@@ -34,6 +34,11 @@ const SOURCES: &[(&str, &str)] = &[
     ("ndvg", include_str!("../../../../shaders/ndvg.wgsl")),
 ];
 
+/// The raw text of shader `name` (`shaders/<name>.wgsl`), before composition.
+pub fn shader_source(name: &str) -> Result<&'static str> {
+    source(name)
+}
+
 fn source(name: &str) -> Result<&'static str> {
     SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).ok_or_else(|| NdvgError::Shader { file: format!("{name}.wgsl"), message: "no such shader".into() })
 }

@@ -49,3 +49,8 @@ impl Adam {
         self.step.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, param.binding()), (2, grad.binding()), (3, m.binding()), (4, v.binding())], groups_1d(n as u64, 256))
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("adam", "Params", Params { n, skip_zero_grad, lr, beta1, beta2, eps, bias_correction1, bias_correction2 })]
+}

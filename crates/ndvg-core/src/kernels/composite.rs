@@ -217,3 +217,8 @@ impl Marcher {
         self.finish.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (10, state.binding()), (4, ray_out.binding())], groups_1d(n_rays as u64, 64))
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("composite", "Params", Params { n_rays, use_grad_weights, shift, interval, bg, far, t_stop })]
+}

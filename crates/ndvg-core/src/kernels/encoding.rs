@@ -73,3 +73,8 @@ impl PositionalEncoding {
         self.backward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (3, grad_output.tensor.binding()), (4, grad_input.tensor.binding())], groups_1d(n_rows as u64, WG))
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("encoding", "Params", Params { n_rows, dims, n_freqs, in_stride, in_offset, out_stride, out_offset, accumulate })]
+}

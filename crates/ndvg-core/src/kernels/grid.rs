@@ -222,3 +222,8 @@ impl GridSample {
         Ok(())
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("grid_sample", "Params", Params { res, n_points, xyz_min, channels, xyz_max, row_stride, first_channel, point_grad, point_stride })]
+}

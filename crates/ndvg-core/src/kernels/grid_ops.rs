@@ -79,3 +79,8 @@ impl GridOps {
         Ok(dst)
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("grid_ops", "Params", Params { src_res, channels, dst_res, n_out })]
+}

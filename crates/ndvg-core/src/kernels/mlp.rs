@@ -252,3 +252,8 @@ impl Mlp {
         self.reduce.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (6, workspace.slots.binding()), (7, grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, want_input_grad, n_slots, n_params_v4 })]
+}

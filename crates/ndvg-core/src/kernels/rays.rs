@@ -382,6 +382,15 @@ impl RaySampler {
     }
 }
 
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!(
+        "rays",
+        "Params",
+        Params { box_min, n_rays, box_max, steps_per_ray, mask_min, use_mask, mask_max, seed, mask_res, jitter, near, far, step_dist, n_samples, ray_offset, step_offset, step_limit }
+    )]
+}
+
 #[cfg(test)]
 mod tests {
     use super::split_by_samples;

@@ -67,3 +67,8 @@ impl Scan {
         self.compact.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (5, flags.binding()), (6, prefix.binding()), (7, indices.binding()), (8, count.binding())], groups_1d(n as u64, 256))
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("scan", "Params", Params { n, binarize })]
+}

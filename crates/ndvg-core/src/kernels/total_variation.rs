@@ -67,3 +67,8 @@ impl TotalVariation {
         Ok(total)
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![crate::gpu::contract::uniform_layout!("total_variation", "Params", Params { res, n, coef })]
+}

@@ -279,3 +279,13 @@ impl Glue {
         )
     }
 }
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![
+        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n, n_rays, bg_weight, loss_rays }),
+        crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
+        crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, res }),
+        crate::gpu::contract::uniform_layout!("ndvg", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
+    ]
+}

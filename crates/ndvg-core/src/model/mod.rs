@@ -19,7 +19,7 @@
 //! [`ModelKernels::accumulate_backward`] per part, [`ModelKernels::add_step_terms`] once),
 //! and [`ModelKernels::max_samples`] is the most samples one batch may have.
 
-mod glue;
+pub(crate) mod glue;
 
 pub use glue::Glue;
 
