@@ -38,7 +38,7 @@ fn every_uniform_struct_matches_its_shader() {
         assert_eq!(named.len(), l.fields.len(), "{what}: WGSL members {named:?}, Rust fields {:?}", l.fields);
     }
     // Every `var<uniform> X: T;` of every shader is covered.
-    for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "mlp_layout", "ndvg", "rays", "scan", "total_variation"] {
+    for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "losses", "mlp_layout", "ndvg", "rays", "scan", "total_variation"] {
         let source = shader_source(shader).unwrap();
         for line in source.lines().filter(|l| l.contains("var<uniform>")) {
             let ty = line.rsplit(':').next().unwrap().trim().trim_end_matches(';').trim();

@@ -42,5 +42,6 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
     v.extend(crate::kernels::scan::uniform_layouts());
     v.extend(crate::kernels::total_variation::uniform_layouts());
     v.extend(crate::model::glue::uniform_layouts());
+    v.extend(crate::model::losses::uniform_layouts());
     v
 }

@@ -32,6 +32,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("rays", include_str!("../../../../shaders/rays.wgsl")),
     ("composite", include_str!("../../../../shaders/composite.wgsl")),
     ("ndvg", include_str!("../../../../shaders/ndvg.wgsl")),
+    ("losses", include_str!("../../../../shaders/losses.wgsl")),
 ];
 
 /// The raw text of shader `name` (`shaders/<name>.wgsl`), before composition.

@@ -1,4 +1,5 @@
-//! Wrappers of NDVG's per-sample glue kernels (`shaders/ndvg.wgsl`).
+//! Wrappers of NDVG's per-sample glue kernels (`shaders/ndvg.wgsl`); the loss terms are in
+//! [`super::losses`].
 
 use std::sync::Arc;
 
@@ -9,10 +10,7 @@ use crate::Result;
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
     n: u32,
-    n_rays: u32,
-    bg_weight: f32,
-    /// Rays the losses are means over (all rays of the step, where it runs in parts).
-    loss_rays: u32,
+    _pad: [u32; 3],
 }
 
 pub struct Glue {
@@ -21,8 +19,6 @@ pub struct Glue {
     warp_backward: Arc<ComputeKernel>,
     color_forward: Arc<ComputeKernel>,
     color_backward: Arc<ComputeKernel>,
-    ray_losses: Arc<ComputeKernel>,
-    deform_reg: Arc<ComputeKernel>,
     view_dirs: Arc<ComputeKernel>,
     mask_canonical: Arc<ComputeKernel>,
     color_keep_flags: Arc<ComputeKernel>,
@@ -30,7 +26,6 @@ pub struct Glue {
     scatter_add_rows: Arc<ComputeKernel>,
     clear_color: Arc<ComputeKernel>,
     scatter_color: Arc<ComputeKernel>,
-    ptc_backward: Arc<ComputeKernel>,
 }
 
 #[repr(C)]
@@ -57,20 +52,8 @@ struct MaskParams {
     _pad1: u32,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RegParams {
-    n: u32,
-    n_rays: u32,
-    slots_per_ray: u32,
-    canonical_rays: u32,
-    norm_weight: f32,
-    can_weight: f32,
-    _pad1: [u32; 2],
-}
-
-fn u(ctx: &GpuContext, n: u32, n_rays: u32, bg_weight: f32) -> wgpu::Buffer {
-    crate::gpu_uniform(ctx, &Params { n, n_rays, bg_weight, loss_rays: n_rays })
+fn u(ctx: &GpuContext, n: u32) -> wgpu::Buffer {
+    crate::gpu_uniform(ctx, &Params { n, _pad: [0; 3] })
 }
 
 impl Glue {
@@ -82,8 +65,6 @@ impl Glue {
             warp_backward: k("warp_backward")?,
             color_forward: k("color_forward")?,
             color_backward: k("color_backward")?,
-            ray_losses: k("ray_losses")?,
-            deform_reg: k("deform_reg_backward")?,
             view_dirs: k("view_dirs")?,
             mask_canonical: k("mask_canonical")?,
             color_keep_flags: k("color_keep_flags")?,
@@ -91,12 +72,11 @@ impl Glue {
             scatter_add_rows: k("scatter_add_rows")?,
             clear_color: k("clear_color")?,
             scatter_color: k("scatter_color")?,
-            ptc_backward: k("ptc_backward")?,
         })
     }
 
     pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.gather_time.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (3, ray_time.binding()), (4, sample_time.binding())], groups_1d(n as u64, 64))
     }
 
@@ -112,7 +92,7 @@ impl Glue {
         warped: &GpuTensor,
         comp: &GpuTensor,
     ) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.warp_forward.dispatch(
             ctx,
             enc,
@@ -133,7 +113,7 @@ impl Glue {
         comp_grad: &GpuTensor,
         grad_deform: &GpuTensor,
     ) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.warp_backward.dispatch(
             ctx,
             enc,
@@ -143,71 +123,18 @@ impl Glue {
     }
 
     pub fn color_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.color_forward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding())], groups_1d(n as u64, 64))
     }
 
     pub fn color_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.color_backward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding()), (8, comp_grad.binding()), (11, grad_color_raw.binding())], groups_1d(n as u64, 64))
-    }
-
-    /// Per-ray photometric and background losses and their gradients for `n_rays` rays, as
-    /// shares of means over `loss_rays` rays (the whole step's, where it runs in parts).
-    #[allow(clippy::too_many_arguments)]
-    pub fn ray_losses(
-        &self,
-        ctx: &GpuContext,
-        enc: &mut wgpu::CommandEncoder,
-        n_rays: u32,
-        loss_rays: u32,
-        bg_weight: f32,
-        ray_out: &GpuTensor,
-        target: &GpuTensor,
-        ray_grad: &GpuTensor,
-        ray_loss: &GpuTensor,
-    ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &Params { n: 0, n_rays, bg_weight, loss_rays: loss_rays.max(1) });
-        self.ray_losses.dispatch(
-            ctx,
-            enc,
-            &[(0, b.as_entire_binding()), (12, ray_out.binding()), (13, target.binding()), (14, ray_grad.binding()), (15, ray_loss.binding())],
-            groups_1d(n_rays as u64, 64),
-        )
-    }
-
-    /// Adds the d_norm and canonical regularisers' gradients to grad_deform and writes each
-    /// sample's loss share to reg_loss. Both are means over every candidate sample slot of
-    /// the step's rays (`scope.rays` of `slots_per_ray` each; dropped samples count as
-    /// dx = 0), as the reference takes them over its dense [rays, samples, 3] tensor; the
-    /// canonical one over the `scope.canonical_rays` rays at t = 0.
-    #[allow(clippy::too_many_arguments)]
-    pub fn deform_regularizers(
-        &self,
-        ctx: &GpuContext,
-        enc: &mut wgpu::CommandEncoder,
-        n: u32,
-        scope: &super::LossScope,
-        slots_per_ray: u32,
-        norm_weight: f32,
-        can_weight: f32,
-        sample_time: &GpuTensor,
-        deform: &GpuTensor,
-        grad_deform: &GpuTensor,
-        reg_loss: &GpuTensor,
-    ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
-        self.deform_reg.dispatch(
-            ctx,
-            enc,
-            &[(20, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (10, grad_deform.binding()), (19, reg_loss.binding())],
-            groups_1d(n as u64, 64),
-        )
     }
 
     /// Unit view direction [n][3] of each sample from its ray.
     pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n, 0, 0.0);
+        let b = u(ctx, n);
         self.view_dirs.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (21, rays.binding()), (22, view_dir.binding())], groups_1d(n as u64, 64))
     }
 
@@ -251,41 +178,13 @@ impl Glue {
         let b = rows(ctx, m, 3, 0.0, 0.0);
         self.scatter_color.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, raw.binding()), (7, comp.binding())], groups_1d(m as u64, 64))
     }
-
-    /// The point-colour loss over samples with weight above `threshold`: adds its gradient
-    /// to the colour columns of `comp_grad` and writes each sample's share to `loss`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn ptc_backward(
-        &self,
-        ctx: &GpuContext,
-        enc: &mut wgpu::CommandEncoder,
-        n: u32,
-        loss_rays: u32,
-        weight: f32,
-        threshold: f32,
-        sample_ray: &GpuTensor,
-        target: &GpuTensor,
-        comp: &GpuTensor,
-        sample_out: &GpuTensor,
-        comp_grad: &GpuTensor,
-        loss: &GpuTensor,
-    ) -> Result<()> {
-        let b = rows(ctx, n, 0, threshold, weight / loss_rays.max(1) as f32);
-        self.ptc_backward.dispatch(
-            ctx,
-            enc,
-            &[(26, b.as_entire_binding()), (27, sample_out.binding()), (2, sample_ray.binding()), (7, comp.binding()), (13, target.binding()), (32, comp_grad.binding()), (31, loss.binding())],
-            groups_1d(n as u64, 64),
-        )
-    }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
-        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n, n_rays, bg_weight, loss_rays }),
+        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n }),
         crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
         crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, res }),
-        crate::gpu::contract::uniform_layout!("ndvg", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
     ]
 }

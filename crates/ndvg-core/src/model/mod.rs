@@ -20,6 +20,7 @@
 //! and [`ModelKernels::max_samples`] is the most samples one batch may have.
 
 pub(crate) mod glue;
+pub(crate) mod losses;
 
 pub use glue::Glue;
 
@@ -154,6 +155,7 @@ pub struct ModelKernels {
     pub mlp: Mlp,
     pub color_mlp: Mlp,
     glue: Glue,
+    losses: losses::Losses,
     compositor: Compositor,
     tv: TotalVariation,
     scan: Scan,
@@ -179,6 +181,7 @@ impl ModelKernels {
             mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?,
             color_mlp: Mlp::new(ctx, MlpShape::COLOR)?,
             glue: Glue::new(ctx)?,
+            losses: losses::Losses::new(ctx)?,
             compositor: Compositor::new(ctx)?,
             tv: TotalVariation::new(ctx)?,
             scan: Scan::new(ctx)?,
@@ -288,7 +291,7 @@ impl ModelKernels {
             self.color_weighted_samples(ctx, enc, m, w.color_thres, batch, b)?;
         }
         self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
-        self.glue.ray_losses(ctx, enc, batch.n_rays, scope.rays, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
+        self.losses.ray_losses(ctx, enc, batch.n_rays, scope, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
     }
 
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
@@ -415,7 +418,7 @@ impl ModelKernels {
             let warped = MatrixView::dense(&b.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
             if w.ptc != 0.0 {
-                self.glue.ptc_backward(ctx, enc, n, scope.rays, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
+                self.losses.ptc_backward(ctx, enc, n, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
             }
             self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
             match &m.canonical {
@@ -436,7 +439,7 @@ impl ModelKernels {
             }
             self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
-            self.glue.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)?;
+            self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)?;
             self.mlp.backward(
                 ctx,
                 enc,

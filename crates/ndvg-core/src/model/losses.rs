@@ -1,0 +1,140 @@
+//! The loss terms of a training step (`shaders/losses.wgsl`): photometric and background
+//! per ray, the deformation regularisers and the point-colour loss per sample. Each writes
+//! its gradient and its share of the loss; every term is a mean over the whole step
+//! ([`LossScope`]), also when the step runs in parts. Their f64 twin is
+//! `reference::model::model_loss`.
+
+use std::sync::Arc;
+
+use super::LossScope;
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RayLossParams {
+    n_rays: u32,
+    loss_rays: u32,
+    bg_weight: f32,
+    _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RegParams {
+    n: u32,
+    n_rays: u32,
+    slots_per_ray: u32,
+    canonical_rays: u32,
+    norm_weight: f32,
+    can_weight: f32,
+    _pad1: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PtcParams {
+    n: u32,
+    threshold: f32,
+    scale: f32,
+    _pad: u32,
+}
+
+pub struct Losses {
+    ray_losses: Arc<ComputeKernel>,
+    deform_reg: Arc<ComputeKernel>,
+    ptc_backward: Arc<ComputeKernel>,
+}
+
+impl Losses {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        let k = |e| ctx.kernel(&KernelSpec::new("losses", e));
+        Ok(Self { ray_losses: k("ray_losses")?, deform_reg: k("deform_reg_backward")?, ptc_backward: k("ptc_backward")? })
+    }
+
+    /// Per-ray photometric and background losses and their gradients for `n_rays` rays
+    /// (`ray_out` [rays][6] against `target` [rays][3]), as shares of means over
+    /// `scope.rays`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn ray_losses(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n_rays: u32,
+        scope: &LossScope,
+        bg_weight: f32,
+        ray_out: &GpuTensor,
+        target: &GpuTensor,
+        ray_grad: &GpuTensor,
+        ray_loss: &GpuTensor,
+    ) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RayLossParams { n_rays, loss_rays: scope.rays.max(1), bg_weight, _pad: 0 });
+        self.ray_losses.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (1, ray_out.binding()), (2, target.binding()), (3, ray_grad.binding()), (4, ray_loss.binding())], groups_1d(n_rays as u64, 64))
+    }
+
+    /// Adds the d_norm and canonical regularisers' gradients to `grad_deform` and writes each
+    /// sample's loss share to `reg_loss`: means over every candidate sample slot of the
+    /// step's rays (`scope.rays` of `slots_per_ray` each; dropped samples count as dx = 0),
+    /// as the reference takes them over its dense [rays, samples, 3] tensor, the canonical
+    /// one over the `scope.canonical_rays` rays at t = 0.
+    #[allow(clippy::too_many_arguments)]
+    pub fn deform_regularizers(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        scope: &LossScope,
+        slots_per_ray: u32,
+        norm_weight: f32,
+        can_weight: f32,
+        sample_time: &GpuTensor,
+        deform: &GpuTensor,
+        grad_deform: &GpuTensor,
+        reg_loss: &GpuTensor,
+    ) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
+        self.deform_reg.dispatch(
+            ctx,
+            enc,
+            &[(5, b.as_entire_binding()), (6, sample_time.binding()), (7, deform.binding()), (8, grad_deform.binding()), (9, reg_loss.binding())],
+            groups_1d(n as u64, 64),
+        )
+    }
+
+    /// The point-colour loss over the samples with weight above `threshold`: adds its
+    /// gradient to the occlusion and colour columns of `comp_grad` and writes each sample's
+    /// share to `loss`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn ptc_backward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        scope: &LossScope,
+        weight: f32,
+        threshold: f32,
+        sample_ray: &GpuTensor,
+        target: &GpuTensor,
+        comp: &GpuTensor,
+        sample_out: &GpuTensor,
+        comp_grad: &GpuTensor,
+        loss: &GpuTensor,
+    ) -> Result<()> {
+        let b = crate::gpu_uniform(ctx, &PtcParams { n, threshold, scale: weight / scope.rays.max(1) as f32, _pad: 0 });
+        self.ptc_backward.dispatch(
+            ctx,
+            enc,
+            &[(10, b.as_entire_binding()), (11, sample_out.binding()), (12, sample_ray.binding()), (13, comp.binding()), (2, target.binding()), (14, comp_grad.binding()), (15, loss.binding())],
+            groups_1d(n as u64, 64),
+        )
+    }
+}
+
+/// The uniform structs this module uploads (checked against the shaders by a test).
+pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
+    vec![
+        crate::gpu::contract::uniform_layout!("losses", "RayLossParams", RayLossParams { n_rays, loss_rays, bg_weight }),
+        crate::gpu::contract::uniform_layout!("losses", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
+        crate::gpu::contract::uniform_layout!("losses", "PtcParams", PtcParams { n, threshold, scale }),
+    ]
+}
