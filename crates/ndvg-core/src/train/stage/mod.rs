@@ -441,10 +441,9 @@ impl<'a> Stage<'a> {
     pub fn compute_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
         let ctx = self.ctx;
         let scope = LossScope::of_times(&rays.times);
-        let mut enc = ctx.encoder("clear gradients");
-        self.kernels.clear_gradients(&mut enc, &self.model);
-        ctx.submit("clear gradients", enc)?;
         let mut pass = GradientPass::default();
+        // The gradients are cleared in the first part's encoder: no submit of its own.
+        let mut cleared = false;
         let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, .. } = self;
         pass.parts = sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
             let n = batch.n_samples;
@@ -452,6 +451,10 @@ impl<'a> Stage<'a> {
             ray_time.write(ctx, &rays.times[range.clone()])?;
             target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
             let mut enc = ctx.encoder("training step");
+            if !cleared {
+                kernels.clear_gradients(&mut enc, model);
+                cleared = true;
+            }
             kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
             kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
             ctx.submit("training step", enc)?;
@@ -470,6 +473,11 @@ impl<'a> Stage<'a> {
             }
             Ok(())
         })?;
+        if !cleared {
+            let mut enc = ctx.encoder("clear gradients");
+            self.kernels.clear_gradients(&mut enc, &self.model);
+            ctx.submit("clear gradients", enc)?;
+        }
         Ok(pass)
     }
 }
