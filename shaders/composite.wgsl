@@ -57,7 +57,7 @@ fn raw_transmit(density: f32) -> f32 {
 }
 
 fn rgb_of(s: u32) -> vec3<f32> {
-    return vec3<f32>(samples[6u * s + 2u], samples[6u * s + 3u], samples[6u * s + 4u]);
+    return vec3<f32>(samples[SAMPLE_IN * s + 2u], samples[SAMPLE_IN * s + 3u], samples[SAMPLE_IN * s + 4u]);
 }
 
 @compute @workgroup_size(WG)
@@ -73,29 +73,29 @@ fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     for (var s = seg.x; s < seg.y; s++) {
         if !stopped && P.t_stop > 0.0 && t < P.t_stop { stopped = true; }
         if stopped {
-            sample_out[3u * s] = 0.0;
-            sample_out[3u * s + 1u] = t;
-            sample_out[3u * s + 2u] = 0.0;
+            sample_out[SAMPLE_OUT * s] = 0.0;
+            sample_out[SAMPLE_OUT * s + 1u] = t;
+            sample_out[SAMPLE_OUT * s + 2u] = 0.0;
             continue;
         }
-        let occ = samples[6u * s + 1u];
-        let a = occ * (1.0 - raw_transmit(samples[6u * s]));
+        let occ = samples[SAMPLE_IN * s + 1u];
+        let a = occ * (1.0 - raw_transmit(samples[SAMPLE_IN * s]));
         let w = a * t;
         rgb += w * occ * rgb_of(s);
-        depth += w * samples[6u * s + 5u];
-        sample_out[3u * s] = a;
-        sample_out[3u * s + 1u] = t;
-        sample_out[3u * s + 2u] = w;
+        depth += w * samples[SAMPLE_IN * s + 5u];
+        sample_out[SAMPLE_OUT * s] = a;
+        sample_out[SAMPLE_OUT * s + 1u] = t;
+        sample_out[SAMPLE_OUT * s + 2u] = w;
         t *= max(1.0 - a, MIN_TRANSMIT);
         used++;
     }
     let c = clamp(rgb + t * P.bg, vec3<f32>(0.0), vec3<f32>(1.0));
-    ray_out[6u * r] = c.x;
-    ray_out[6u * r + 1u] = c.y;
-    ray_out[6u * r + 2u] = c.z;
-    ray_out[6u * r + 3u] = depth + t * P.far;
-    ray_out[6u * r + 4u] = t;
-    ray_out[6u * r + 5u] = f32(used);
+    ray_out[RAY_OUT * r] = c.x;
+    ray_out[RAY_OUT * r + 1u] = c.y;
+    ray_out[RAY_OUT * r + 2u] = c.z;
+    ray_out[RAY_OUT * r + 3u] = depth + t * P.far;
+    ray_out[RAY_OUT * r + 4u] = t;
+    ray_out[RAY_OUT * r + 5u] = f32(used);
 }
 
 @compute @workgroup_size(WG)
@@ -103,32 +103,32 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let r = linear_index(gid, nwg, WG);
     if r >= P.n_rays { return; }
     let seg = segments[r];
-    let used = u32(ray_fwd[6u * r + 5u]);
-    let t_end = ray_fwd[6u * r + 4u];
+    let used = u32(ray_fwd[RAY_OUT * r + 5u]);
+    let t_end = ray_fwd[RAY_OUT * r + 4u];
     let end = seg.x + used;
 
     // The clamp passes gradient only where the unclamped colour lies in [0, 1].
     var c_raw = vec3<f32>(t_end * P.bg);
     for (var s = seg.x; s < end; s++) {
-        c_raw += sample_fwd[3u * s + 2u] * samples[6u * s + 1u] * rgb_of(s);
+        c_raw += sample_fwd[SAMPLE_OUT * s + 2u] * samples[SAMPLE_IN * s + 1u] * rgb_of(s);
     }
     let inside = (c_raw >= vec3<f32>(0.0)) & (c_raw <= vec3<f32>(1.0));
-    let g_rgb = select(vec3<f32>(0.0), vec3<f32>(ray_grad[5u * r], ray_grad[5u * r + 1u], ray_grad[5u * r + 2u]), inside);
-    let g_depth = ray_grad[5u * r + 3u];
-    let g_t_end = ray_grad[5u * r + 4u];
+    let g_rgb = select(vec3<f32>(0.0), vec3<f32>(ray_grad[RAY_GRAD * r], ray_grad[RAY_GRAD * r + 1u], ray_grad[RAY_GRAD * r + 2u]), inside);
+    let g_depth = ray_grad[RAY_GRAD * r + 3u];
+    let g_t_end = ray_grad[RAY_GRAD * r + 4u];
 
     // S = sum over later samples of w_j v_j, plus T_end v_end, where v is what one unit of
     // weight is worth to the loss.
     var later = t_end * (dot(g_rgb, vec3<f32>(P.bg)) + g_depth * P.far + g_t_end);
     for (var k = end; k > seg.x; k--) {
         let s = k - 1u;
-        let density = samples[6u * s];
-        let occ = samples[6u * s + 1u];
+        let density = samples[SAMPLE_IN * s];
+        let occ = samples[SAMPLE_IN * s + 1u];
         let rgb = rgb_of(s);
-        let a = sample_fwd[3u * s];
-        let t = sample_fwd[3u * s + 1u];
-        let w = sample_fwd[3u * s + 2u];
-        var v = dot(g_rgb, occ * rgb) + g_depth * samples[6u * s + 5u];
+        let a = sample_fwd[SAMPLE_OUT * s];
+        let t = sample_fwd[SAMPLE_OUT * s + 1u];
+        let w = sample_fwd[SAMPLE_OUT * s + 2u];
+        var v = dot(g_rgb, occ * rgb) + g_depth * samples[SAMPLE_IN * s + 5u];
         if P.use_grad_weights != 0u { v += grad_weights[s]; }
         var g_a = t * v;
         if 1.0 - a >= MIN_TRANSMIT { g_a -= later / (1.0 - a); }
@@ -136,14 +136,14 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         let tr = raw_transmit(density);
         let ar = 1.0 - tr;
         let g_rgb_s = w * occ * g_rgb;
-        sample_grad[5u * s] = g_a * occ * tr * P.interval * sigmoid(density + P.shift);
-        sample_grad[5u * s + 1u] = g_a * ar + w * dot(g_rgb, rgb);
-        sample_grad[5u * s + 2u] = g_rgb_s.x;
-        sample_grad[5u * s + 3u] = g_rgb_s.y;
-        sample_grad[5u * s + 4u] = g_rgb_s.z;
+        sample_grad[SAMPLE_GRAD * s] = g_a * occ * tr * P.interval * sigmoid(density + P.shift);
+        sample_grad[SAMPLE_GRAD * s + 1u] = g_a * ar + w * dot(g_rgb, rgb);
+        sample_grad[SAMPLE_GRAD * s + 2u] = g_rgb_s.x;
+        sample_grad[SAMPLE_GRAD * s + 3u] = g_rgb_s.y;
+        sample_grad[SAMPLE_GRAD * s + 4u] = g_rgb_s.z;
     }
     for (var s = end; s < seg.y; s++) {
-        for (var q = 0u; q < 5u; q++) { sample_grad[5u * s + q] = 0.0; }
+        for (var q = 0u; q < SAMPLE_GRAD; q++) { sample_grad[SAMPLE_GRAD * s + q] = 0.0; }
     }
 }
 
@@ -157,7 +157,6 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 //     `deform` [n][4]); a ray whose T fell below t_stop gets t_max = -1 in `rays_rw` (the
 //     12-float records of rays.wgsl), so no later window samples it.
 //   march_finish: the state into ray_out [rays][6] as `forward` writes it.
-const STATE: u32 = 8u;
 @group(0) @binding(10) var<storage, read_write> state: array<f32>;
 @group(0) @binding(11) var<storage, read_write> rays_rw: array<f32>;
 @group(0) @binding(12) var<storage, read> deform: array<vec4<f32>>;
@@ -171,18 +170,18 @@ fn march_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let r = linear_index(gid, nwg, WG);
     if r >= P.n_rays { return; }
     let seg = segments[r];
-    var t = state[STATE * r];
+    var t = state[MARCH_STATE * r];
     for (var s = seg.x; s < seg.y; s++) {
         if stop_here(t) {
-            sample_out[3u * s] = 0.0;
-            sample_out[3u * s + 1u] = t;
-            sample_out[3u * s + 2u] = 0.0;
+            sample_out[SAMPLE_OUT * s] = 0.0;
+            sample_out[SAMPLE_OUT * s + 1u] = t;
+            sample_out[SAMPLE_OUT * s + 2u] = 0.0;
             continue;
         }
-        let a = samples[6u * s + 1u] * (1.0 - raw_transmit(samples[6u * s]));
-        sample_out[3u * s] = a;
-        sample_out[3u * s + 1u] = t;
-        sample_out[3u * s + 2u] = a * t;
+        let a = samples[SAMPLE_IN * s + 1u] * (1.0 - raw_transmit(samples[SAMPLE_IN * s]));
+        sample_out[SAMPLE_OUT * s] = a;
+        sample_out[SAMPLE_OUT * s + 1u] = t;
+        sample_out[SAMPLE_OUT * s + 2u] = a * t;
         t *= max(1.0 - a, MIN_TRANSMIT);
     }
 }
@@ -192,7 +191,7 @@ fn march_accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let r = linear_index(gid, nwg, WG);
     if r >= P.n_rays { return; }
     let seg = segments[r];
-    let b = STATE * r;
+    let b = MARCH_STATE * r;
     var t = state[b];
     var rgb = vec3<f32>(state[b + 1u], state[b + 2u], state[b + 3u]);
     var depth = state[b + 4u];
@@ -200,11 +199,11 @@ fn march_accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     var motion = state[b + 6u];
     for (var s = seg.x; s < seg.y; s++) {
         if stop_here(t) { break; }
-        let occ = samples[6u * s + 1u];
-        let a = sample_out[3u * s];
+        let occ = samples[SAMPLE_IN * s + 1u];
+        let a = sample_out[SAMPLE_OUT * s];
         let w = a * t;
         rgb += w * occ * rgb_of(s);
-        depth += w * samples[6u * s + 5u];
+        depth += w * samples[SAMPLE_IN * s + 5u];
         motion += w * length(deform[s].xyz);
         t *= max(1.0 - a, MIN_TRANSMIT);
         used += 1.0;
@@ -216,20 +215,20 @@ fn march_accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     state[b + 4u] = depth;
     state[b + 5u] = used;
     state[b + 6u] = motion;
-    if stop_here(t) { rays_rw[12u * r + 7u] = -1.0; }
+    if stop_here(t) { rays_rw[RAY_FLOATS * r + 7u] = -1.0; }
 }
 
 @compute @workgroup_size(WG)
 fn march_finish(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let r = linear_index(gid, nwg, WG);
     if r >= P.n_rays { return; }
-    let b = STATE * r;
+    let b = MARCH_STATE * r;
     let t = state[b];
     let c = clamp(vec3<f32>(state[b + 1u], state[b + 2u], state[b + 3u]) + t * P.bg, vec3<f32>(0.0), vec3<f32>(1.0));
-    ray_out[6u * r] = c.x;
-    ray_out[6u * r + 1u] = c.y;
-    ray_out[6u * r + 2u] = c.z;
-    ray_out[6u * r + 3u] = state[b + 4u] + t * P.far;
-    ray_out[6u * r + 4u] = t;
-    ray_out[6u * r + 5u] = state[b + 5u];
+    ray_out[RAY_OUT * r] = c.x;
+    ray_out[RAY_OUT * r + 1u] = c.y;
+    ray_out[RAY_OUT * r + 2u] = c.z;
+    ray_out[RAY_OUT * r + 3u] = state[b + 4u] + t * P.far;
+    ray_out[RAY_OUT * r + 4u] = t;
+    ray_out[RAY_OUT * r + 5u] = state[b + 5u];
 }

@@ -36,18 +36,18 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let inv = 1.0 / f32(L.loss_rays);
     var photo = 0.0;
     for (var c = 0u; c < 3u; c++) {
-        let d = ray_out[6u * r + c] - target_rgb[3u * r + c];
+        let d = ray_out[RAY_OUT * r + c] - target_rgb[3u * r + c];
         photo += d * d;
-        ray_grad[5u * r + c] = 2.0 * d * inv / 3.0;
+        ray_grad[RAY_GRAD * r + c] = 2.0 * d * inv / 3.0;
     }
-    ray_grad[5u * r + 3u] = 0.0;
-    let t_raw = ray_out[6u * r + 4u];
+    ray_grad[RAY_GRAD * r + 3u] = 0.0;
+    let t_raw = ray_out[RAY_OUT * r + 4u];
     let t = clamp(t_raw, 1e-6, 1.0 - 1e-6);
     let entropy = -(t * log(t) + (1.0 - t) * log(1.0 - t));
     let inside = t_raw > 1e-6 && t_raw < 1.0 - 1e-6;
-    ray_grad[5u * r + 4u] = select(0.0, L.bg_weight * inv * (log(1.0 - t) - log(t)), inside);
-    ray_loss[2u * r] = photo * inv / 3.0;
-    ray_loss[2u * r + 1u] = L.bg_weight * entropy * inv;
+    ray_grad[RAY_GRAD * r + 4u] = select(0.0, L.bg_weight * inv * (log(1.0 - t) - log(t)), inside);
+    ray_loss[RAY_LOSS * r] = photo * inv / 3.0;
+    ray_loss[RAY_LOSS * r + 1u] = L.bg_weight * entropy * inv;
 }
 
 struct RegParams {
@@ -95,22 +95,22 @@ struct PtcParams {
 fn ptc_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= Q.n { return; }
-    let w = sample_w[3u * s + 2u];
+    let w = sample_w[SAMPLE_OUT * s + 2u];
     if !(w > Q.threshold) {
         ptc_loss[s] = 0.0;
         return;
     }
     let r = sample_ray[s];
-    let occ = comp[6u * s + 1u];
+    let occ = comp[SAMPLE_IN * s + 1u];
     var loss = 0.0;
     var g_occ = 0.0;
     for (var c = 0u; c < 3u; c++) {
-        let v = comp[6u * s + 2u + c];
+        let v = comp[SAMPLE_IN * s + 2u + c];
         let d = occ * v - target_rgb[3u * r + c];
         loss += d * d;
-        comp_grad[5u * s + 2u + c] += 2.0 * Q.scale * w * d * occ;
+        comp_grad[SAMPLE_GRAD * s + 2u + c] += 2.0 * Q.scale * w * d * occ;
         g_occ += 2.0 * Q.scale * w * d * v;
     }
-    comp_grad[5u * s + 1u] += g_occ;
+    comp_grad[SAMPLE_GRAD * s + 1u] += g_occ;
     ptc_loss[s] = Q.scale * w * loss;
 }

@@ -56,8 +56,8 @@ fn warp_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     warped[3u * s] = x.x;
     warped[3u * s + 1u] = x.y;
     warped[3u * s + 2u] = x.z;
-    comp[6u * s + 1u] = sigmoid(d.w);
-    comp[6u * s + 5u] = g.w;
+    comp[SAMPLE_IN * s + 1u] = sigmoid(d.w);
+    comp[SAMPLE_IN * s + 5u] = g.w;
 }
 
 @compute @workgroup_size(WG)
@@ -67,7 +67,7 @@ fn warp_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let occ = sigmoid(deform[s].w);
     let gx = vec3<f32>(grad_warped[3u * s], grad_warped[3u * s + 1u], grad_warped[3u * s + 2u]);
     let gdx = select(gx, vec3<f32>(0.0), sample_time_in[s] == 0.0);
-    grad_deform[s] = vec4<f32>(gdx, comp_grad[5u * s + 1u] * occ * (1.0 - occ));
+    grad_deform[s] = vec4<f32>(gdx, comp_grad[SAMPLE_GRAD * s + 1u] * occ * (1.0 - occ));
 }
 
 // Colour columns of the compositor input hold the raw colour grid values; squash them.
@@ -75,7 +75,7 @@ fn warp_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
 fn color_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= P.n { return; }
-    for (var c = 2u; c < 5u; c++) { comp[6u * s + c] = sigmoid(comp[6u * s + c]); }
+    for (var c = 2u; c < 5u; c++) { comp[SAMPLE_IN * s + c] = sigmoid(comp[SAMPLE_IN * s + c]); }
 }
 
 @compute @workgroup_size(WG)
@@ -83,8 +83,8 @@ fn color_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let s = linear_index(gid, nwg, WG);
     if s >= P.n { return; }
     for (var c = 0u; c < 3u; c++) {
-        let v = comp[6u * s + 2u + c];
-        grad_color_raw[3u * s + c] = comp_grad[5u * s + 2u + c] * v * (1.0 - v);
+        let v = comp[SAMPLE_IN * s + 2u + c];
+        grad_color_raw[3u * s + c] = comp_grad[SAMPLE_GRAD * s + 2u + c] * v * (1.0 - v);
     }
 }
 
@@ -96,7 +96,7 @@ fn color_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 fn view_dirs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= P.n { return; }
-    let r = 12u * sample_ray[s];
+    let r = RAY_FLOATS * sample_ray[s];
     let d = normalize(vec3<f32>(rays[r + 4u], rays[r + 5u], rays[r + 6u]));
     view_dir[3u * s] = d.x;
     view_dir[3u * s + 1u] = d.y;
@@ -122,7 +122,7 @@ fn mask_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let s = linear_index(gid, nwg, WG);
     if s >= M.n { return; }
     let p = vec3<f32>(warped_in[3u * s], warped_in[3u * s + 1u], warped_in[3u * s + 2u]);
-    if !occupancy_at(p, M.lo, M.hi, M.res) { comp[6u * s] = -1e30; }
+    if !occupancy_at(p, M.lo, M.hi, M.res) { comp[SAMPLE_IN * s] = -1e30; }
 }
 
 // (The loss terms are in losses.wgsl.)
@@ -149,7 +149,7 @@ struct RowParams {
 fn color_keep_flags(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= Q.n { return; }
-    flags[s] = select(0u, 1u, sample_w[3u * s + 2u] > Q.value);
+    flags[s] = select(0u, 1u, sample_w[SAMPLE_OUT * s + 2u] > Q.value);
 }
 
 // dst[j] = src[idx[j]] for packed rows j.
@@ -175,7 +175,7 @@ fn scatter_add_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
 fn clear_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
     if s >= Q.n { return; }
-    for (var c = 2u; c < 5u; c++) { comp[6u * s + c] = 0.0; }
+    for (var c = 2u; c < 5u; c++) { comp[SAMPLE_IN * s + c] = 0.0; }
 }
 
 @compute @workgroup_size(WG)
@@ -183,5 +183,5 @@ fn scatter_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let j = linear_index(gid, nwg, WG);
     if j >= Q.n { return; }
     let i = rows_idx[j];
-    for (var c = 0u; c < 3u; c++) { comp[6u * i + 2u + c] = sigmoid(rows_src[3u * j + c]); }
+    for (var c = 0u; c < 3u; c++) { comp[SAMPLE_IN * i + 2u + c] = sigmoid(rows_src[3u * j + c]); }
 }

@@ -35,13 +35,13 @@ fn coarse_config() -> StageConfig {
 
 /// Every gradient buffer of the stage's model, by name, channel-major.
 fn gradients(ctx: &GpuContext, s: &Stage) -> Vec<(&'static str, Vec<f32>)> {
-    let m = &s.model;
-    let mut v = vec![("deformation grid", m.grad_deform_grid.read(ctx).unwrap()), ("deformation MLP", m.grad_deform_mlp.read_f32(ctx).unwrap()), ("density", m.grad_density.read(ctx).unwrap())];
-    match &m.canonical {
-        Canonical::ColorGrid { grad, .. } => v.push(("colour grid", grad.read(ctx).unwrap())),
-        Canonical::FeatureMlp { grad, grad_mlp, .. } => {
-            v.push(("feature grid", grad.read(ctx).unwrap()));
-            v.push(("colour MLP", grad_mlp.read_f32(ctx).unwrap()));
+    let g = s.model.gradients().unwrap();
+    let mut v = vec![("deformation grid", g.deform_grid.read(ctx).unwrap()), ("deformation MLP", g.deform_mlp.read_f32(ctx).unwrap()), ("density", g.density.read(ctx).unwrap())];
+    match &s.model.canonical {
+        Canonical::ColorGrid { .. } => v.push(("colour grid", g.canonical_grid.read(ctx).unwrap())),
+        Canonical::FeatureMlp { .. } => {
+            v.push(("feature grid", g.canonical_grid.read(ctx).unwrap()));
+            v.push(("colour MLP", g.color_mlp.as_ref().unwrap().read_f32(ctx).unwrap()));
         }
     }
     v

@@ -140,9 +140,18 @@ fn a_version_1_checkpoint_loads_and_renders_as_it_did() {
     assert_eq!(ckpt.get_meta("version").unwrap(), ndvg_core::checkpoint::VERSION.to_string());
     let scene = load_dnerf(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/bouncingballs"), &LoadOptions { downscale: 16 }).expect("bouncingballs");
     let ctx = ndvg_tests::ctx();
-    let mut stage = ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &ckpt).expect("stage from a version-1 checkpoint");
+    use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
+    // Version 1 did not record the near and far planes: without the scene's, the file is
+    // refused with a message naming them.
+    let e = TrainedModel::from_checkpoint(ctx, &ckpt, None).expect_err("no planes");
+    assert!(e.to_string().contains("'near' and 'far'"), "{e}");
+    let model = TrainedModel::from_checkpoint(ctx, &ckpt, Some((scene.near, scene.far))).expect("a version-1 checkpoint for rendering");
+    assert!(model.model.grads.is_none(), "an inference model has no gradient buffers");
     let frame = &scene.test.frames[3];
-    let view = stage.render(&frame.camera, frame.time).expect("render");
+    let view = Renderer::new(ctx).unwrap().render(ctx, &model.view(), &frame.camera, &RenderOptions::at(frame.time)).expect("render");
+    // The training path loads it too (for resuming) and renders the same image.
+    let mut stage = ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &ckpt).expect("stage from a version-1 checkpoint");
+    assert_eq!(stage.render(&frame.camera, frame.time).expect("stage render").rgb, view.rgb);
     let old = image::open(dir.join("coarse-v1-test3.png")).expect("the old release's render").to_rgb8();
     assert_eq!((old.width(), old.height()), (view.width, view.height));
     let worst = old.as_raw().iter().zip(&view.rgb).map(|(&o, &n)| (o as f32 - (n.clamp(0.0, 1.0) * 255.0).round()).abs()).fold(0.0, f32::max);

@@ -47,3 +47,53 @@ fn every_uniform_struct_matches_its_shader() {
     }
     println!("{} uniform structs match their shaders", layouts.len());
 }
+
+/// Binding numbers live only in the shaders: kernels bind buffers by variable name
+/// (`ComputeKernel::dispatch`), resolved from the composed shader with naga. Every shader's
+/// group-0 variables reflect with unique numbers, a name the shader lacks is an error that
+/// names the kernel and lists what it has, and a real kernel binds by name.
+#[test]
+fn buffers_bind_by_the_names_their_shaders_declare() {
+    use ndvg_core::gpu::{compose_shader, reflect_bindings, KernelSpec};
+    for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "losses", "ndvg", "rays", "scan", "total_variation"] {
+        let source = compose_shader(shader, &[], &[]).expect("compose");
+        let b = reflect_bindings(shader, &source).expect("reflect");
+        assert!(!b.is_empty(), "{shader}.wgsl declares no bindings");
+        let mut numbers: Vec<u32> = b.iter().map(|(_, n)| *n).collect();
+        numbers.sort_unstable();
+        numbers.dedup();
+        assert_eq!(numbers.len(), b.len(), "{shader}.wgsl: two variables share a binding number: {b:?}");
+    }
+    let ctx = ndvg_tests::ctx();
+    let adam = ctx.kernel(&KernelSpec::new("adam", "step")).expect("adam kernel");
+    assert_eq!(adam.binding("grad").unwrap(), 2);
+    let e = adam.binding("gradient").unwrap_err().to_string();
+    assert!(e.contains("adam.step") && e.contains("'gradient'") && e.contains("\"grad\""), "{e}");
+}
+
+/// Row widths reach the shaders from `ndvg_core::shared::rows`: no shader indexes a shared
+/// buffer with a literal width, and the ray record struct is RAY_FLOATS floats.
+#[test]
+fn row_widths_come_from_one_table() {
+    use ndvg_core::shared::rows;
+    let shared = ["samples", "comp", "ray_out", "ray_fwd", "sample_out", "sample_fwd", "sample_w", "ray_grad", "sample_grad", "comp_grad", "rays_rw", "rays", "ray_loss", "state"];
+    for shader in ["composite", "losses", "ndvg", "rays"] {
+        let source = shader_source(shader).unwrap();
+        for (i, line) in source.lines().enumerate() {
+            for buf in shared {
+                let at = format!("{buf}[");
+                if let Some(p) = line.find(&at) {
+                    let index = &line[p + at.len()..];
+                    let literal_width = index.split(" * ").next().is_some_and(|w| w.ends_with('u') && w[..w.len() - 1].chars().all(|c| c.is_ascii_digit()) && !w[..w.len() - 1].is_empty());
+                    assert!(!literal_width, "{shader}.wgsl line {}: `{}` indexes {buf} with a literal row width", i + 1, line.trim());
+                }
+            }
+        }
+    }
+    let (size, _) = reflect(shader_source("rays").unwrap(), "Ray");
+    assert_eq!(size, 4 * rows::RAY_FLOATS, "rays.wgsl struct Ray is {size} bytes");
+    let composed = ndvg_core::gpu::compose_shader("composite", &[], &[]).unwrap();
+    for (name, value) in rows::ALL {
+        assert!(composed.contains(&format!("const {name}: u32 = {value}u;")), "composite.wgsl does not receive {name}");
+    }
+}

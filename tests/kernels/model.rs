@@ -132,16 +132,17 @@ fn check_chain(fine: bool) {
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
     type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
+    let grads = model.gradients().unwrap();
     let mut groups: Vec<(&str, Vec<f32>, Field)> = vec![
-        ("deformation grid", model.grad_deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
-        ("deformation MLP", read(ctx, &model.grad_deform_mlp), |p| &mut p.deform_mlp),
-        ("density", model.grad_density.read(ctx).unwrap(), |p| &mut p.density),
+        ("deformation grid", grads.deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
+        ("deformation MLP", read(ctx, &grads.deform_mlp), |p| &mut p.deform_mlp),
+        ("density", grads.density.read(ctx).unwrap(), |p| &mut p.density),
     ];
     match &model.canonical {
-        Canonical::ColorGrid { grad, .. } => groups.push(("colour grid", grad.read(ctx).unwrap(), |p| &mut p.color)),
-        Canonical::FeatureMlp { grad, grad_mlp, .. } => {
-            groups.push(("feature grid", grad.read(ctx).unwrap(), |p| &mut p.color));
-            groups.push(("colour MLP", read(ctx, grad_mlp), |p| p.color_mlp.as_mut().expect("fine")));
+        Canonical::ColorGrid { .. } => groups.push(("colour grid", grads.canonical_grid.read(ctx).unwrap(), |p| &mut p.color)),
+        Canonical::FeatureMlp { .. } => {
+            groups.push(("feature grid", grads.canonical_grid.read(ctx).unwrap(), |p| &mut p.color));
+            groups.push(("colour MLP", read(ctx, grads.color_mlp.as_ref().expect("fine")), |p| p.color_mlp.as_mut().expect("fine")));
         }
     }
     for (name, grad, field) in groups {

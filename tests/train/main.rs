@@ -1,12 +1,14 @@
 //! Training on a real scene through the library's training process, shortened to CI size:
 //! coarse and fine stages, held-out test PSNR, pausing, and stopping mid-stage then
-//! resuming from the checkpoint it leaves (which must end where the uninterrupted run ends).
+//! resuming from the checkpoint it leaves (which must end where the uninterrupted run ends),
+//! and a live view: snapshots of the model rendered on another thread while it trains.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, LoadOptions, Scene, SplitKind};
+use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
 use ndvg_core::train::process::{run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::TrainConfig;
 use ndvg_tests::ctx;
@@ -73,7 +75,20 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     // and it is paused once (from another thread) on the way.
     let out = out_dir("full");
     let control = Arc::new(Control::default());
-    let opts = RunOptions { out: out.clone(), data: PathBuf::from("bouncingballs"), eval_split: Some(SplitKind::Test), eval_limit: Some(4), profile: false, resume: None };
+    let opts = RunOptions { out: out.clone(), data: PathBuf::from("bouncingballs"), eval_split: Some(SplitKind::Test), eval_limit: Some(4), profile: false, resume: None, snapshot_every: 50 };
+    // The live view: a thread that renders the first test view of every snapshot it is sent,
+    // with its own renderer, while the training thread goes on.
+    let (to_viewer, snapshots) = std::sync::mpsc::channel::<Arc<TrainedModel>>();
+    let frame = scene.test.frames[0].clone();
+    let viewer = std::thread::spawn(move || {
+        let mut renderer = Renderer::new(ctx).expect("viewer renderer");
+        let mut seen = Vec::new();
+        for model in snapshots {
+            let view = renderer.render(ctx, &model.view(), &frame.camera, &RenderOptions::at(frame.time)).expect("render a snapshot");
+            seen.push((model.stage.clone(), model.step, ndvg_core::metrics::psnr(&view.rgb, &frame.rgb)));
+        }
+        seen
+    });
     let (mut model_loss, mut fine_loss, mut events) = (Vec::new(), Vec::new(), Vec::new());
     let mut prepared = None;
     let mut metrics = None;
@@ -115,6 +130,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
                 prepared = Some((*bounds, *coarse_bounds, *deform_mask_occupied, *canonical_mask_occupied))
             }
             TrainEvent::Evaluated { metrics: m, .. } => metrics = Some(m.clone()),
+            TrainEvent::Snapshot { model, .. } => to_viewer.send(model.clone()).expect("the viewer thread is listening"),
             _ => {}
         }
         events.push(format!("{e:?}").chars().take(40).collect::<String>());
@@ -149,10 +165,20 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     assert!(m.psnr.iter().chain(&m.ssim).all(|v| v.is_finite()));
     assert!(m.mean_psnr > TEST_PSNR_FLOOR, "test PSNR {:.2} dB", m.mean_psnr);
 
+    // The live view saw the coarse model every 50 steps and the final fine model, and its
+    // render of the last snapshot is the evaluation's render of the same view.
+    drop(to_viewer);
+    let seen = viewer.join().expect("viewer thread");
+    println!("live view: {seen:?}");
+    let steps: Vec<(&str, u32)> = seen.iter().map(|(s, i, _)| (s.as_str(), *i)).collect();
+    assert_eq!(steps, [("coarse", 50), ("coarse", 100), ("coarse", 150), ("fine", 50), ("fine", 60)], "snapshots");
+    let (.., last_psnr) = seen[seen.len() - 1];
+    assert!((last_psnr - m.psnr[0]).abs() < 1e-3, "final snapshot renders at {last_psnr:.4} dB, the evaluation at {:.4} dB", m.psnr[0]);
+
     // Resumed mid-fine from the kept checkpoint: the same final model (only the order of
     // float atomics differs between the two runs).
     let resume_out = out_dir("resumed-fine");
-    let opts_b = RunOptions { out: resume_out.clone(), eval_split: None, resume: Some(Checkpoint::load(&kept("fine")).expect("kept fine checkpoint")), ..opts.clone() };
+    let opts_b = RunOptions { out: resume_out.clone(), eval_split: None, snapshot_every: 0, resume: Some(Checkpoint::load(&kept("fine")).expect("kept fine checkpoint")), ..opts.clone() };
     run_training(ctx, &scene, &cfg, &opts_b, &Control::default(), &mut |_| {}).expect("resumed fine run");
     let drift = distance(&out.join("fine.safetensors"), &resume_out.join("fine.safetensors"));
     println!("fine: resumed vs uninterrupted model differ by {drift:.2e} (relative L2)");
@@ -162,7 +188,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     // model, and a rolling checkpoint to continue from.
     let resume_out = out_dir("resumed-coarse");
     let control = Control::default();
-    let opts_c = RunOptions { out: resume_out.clone(), eval_split: None, resume: Some(Checkpoint::load(&kept("coarse")).expect("kept coarse checkpoint")), ..opts.clone() };
+    let opts_c = RunOptions { out: resume_out.clone(), eval_split: None, snapshot_every: 0, resume: Some(Checkpoint::load(&kept("coarse")).expect("kept coarse checkpoint")), ..opts.clone() };
     let outcome = run_training(ctx, &scene, &cfg, &opts_c, &control, &mut |e| {
         if let TrainEvent::StageStarted { stage: StageKind::Fine, .. } = e {
             control.stop();

@@ -3,6 +3,41 @@
 //! live here, in a neutral place, so production code never imports the test oracle
 //! (`reference`), and both sides read the same definition.
 
+/// Row widths (floats per row) of the buffers that kernels of different families pass to
+/// each other. This table is the one definition: the Rust wrappers size buffers from these
+/// constants, and [`ALL`](rows::ALL) reaches every shader as WGSL `const`s of the same names,
+/// so no shader writes a width as a literal.
+pub mod rows {
+    /// A ray record: origin, t_min, dir, t_max, jitter, padding.
+    pub const RAY_FLOATS: u32 = 12;
+    /// The compositor's input per sample: density, w_occ, r, g, b, distance.
+    pub const SAMPLE_IN: u32 = 6;
+    /// Its output per sample: alpha, T, weight.
+    pub const SAMPLE_OUT: u32 = 3;
+    /// Its output per ray: r, g, b, depth, T_end, samples used.
+    pub const RAY_OUT: u32 = 6;
+    /// The incoming gradient per ray: d/d(r, g, b, depth, T_end).
+    pub const RAY_GRAD: u32 = 5;
+    /// The outgoing gradient per sample: d/d(density, w_occ, r, g, b).
+    pub const SAMPLE_GRAD: u32 = 5;
+    /// The marching state per ray: T, r, g, b, depth, samples used, sum w |dx|, 0.
+    pub const MARCH_STATE: u32 = 8;
+    /// Per-ray losses: photometric, background entropy.
+    pub const RAY_LOSS: u32 = 2;
+
+    /// Every width by its WGSL name.
+    pub const ALL: &[(&str, u32)] = &[
+        ("RAY_FLOATS", RAY_FLOATS),
+        ("SAMPLE_IN", SAMPLE_IN),
+        ("SAMPLE_OUT", SAMPLE_OUT),
+        ("RAY_OUT", RAY_OUT),
+        ("RAY_GRAD", RAY_GRAD),
+        ("SAMPLE_GRAD", SAMPLE_GRAD),
+        ("MARCH_STATE", MARCH_STATE),
+        ("RAY_LOSS", RAY_LOSS),
+    ];
+}
+
 /// Shape of a plain ReLU MLP with `n_layers` linear layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpShape {

@@ -8,8 +8,9 @@ use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
 use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
-use ndvg_core::train::{Stage, TrainConfig};
+use ndvg_core::train::TrainConfig;
 use ndvg_core::GpuContext;
 
 #[derive(clap::Args)]
@@ -32,6 +33,32 @@ pub struct EvalArgs {
     /// Time every kernel of the first view with GPU timestamps and print the breakdown.
     #[arg(long)]
     profile: bool,
+    #[command(flatten)]
+    march: MarchArgs,
+}
+
+/// How rays are marched: what early termination trades between time and accuracy.
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct MarchArgs {
+    /// A ray stops once its transmittance is below this (0: every sample is evaluated).
+    #[arg(long, default_value_t = RenderOptions::at(0.0).t_stop)]
+    t_stop: f32,
+    /// Steps per marching window (ray termination is checked between windows: smaller
+    /// windows stop rays sooner, larger ones take fewer passes).
+    #[arg(long, default_value_t = RenderOptions::at(0.0).window)]
+    march_window: u32,
+}
+
+impl MarchArgs {
+    fn options(&self, time: f32) -> Result<RenderOptions> {
+        if !(0.0..1.0).contains(&self.t_stop) {
+            bail!("--t-stop {} is outside [0, 1)", self.t_stop);
+        }
+        if self.march_window == 0 {
+            bail!("--march-window must be at least 1");
+        }
+        Ok(RenderOptions { t_stop: self.t_stop, window: self.march_window, ..RenderOptions::at(time) })
+    }
 }
 
 #[derive(clap::Args)]
@@ -58,6 +85,16 @@ pub struct RenderArgs {
     /// Image downscale (default: the one the model was trained at).
     #[arg(long)]
     downscale: Option<u32>,
+    /// Render the canonical space: no deformation (x' = x), as the model sees t = 0's
+    /// reference shape.
+    #[arg(long)]
+    canonical: bool,
+    /// Also write motion_NNN.png: the expected deformation magnitude |dx| per pixel (white
+    /// is the path's largest).
+    #[arg(long)]
+    motion: bool,
+    #[command(flatten)]
+    march: MarchArgs,
 }
 
 /// Where `render` looks from.
@@ -189,19 +226,20 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let kind = args.split;
     let (ckpt, scene) = load(&args.ckpt, Some(&args.data), args.downscale)?;
     let ctx = GpuContext::new(Default::default())?;
-    let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
+    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    let mut renderer = Renderer::new(&ctx)?.with_options(args.march.options(0.0)?);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     if args.profile {
         let frame = scene.split(kind).frames.first().context("the split has no views")?;
         ctx.begin_profiling(1 << 16);
-        let view = stage.render(&frame.camera, frame.time)?;
+        let view = renderer.render(&ctx, &model.view(), &frame.camera, &args.march.options(frame.time)?)?;
         ctx.wait()?;
         let rows = crate::profile::kernel_breakdown(&ctx.end_profiling()?);
         crate::profile::print_breakdown(&format!("first {} view ({} samples, {:.1} per ray, {} windows)", kind.name(), view.samples, view.samples_per_ray(), view.parts), &rows);
     }
     let mut report = EvalReport::new(&scene.name, scene.width, scene.height, ctx.adapter_name());
     let mut failed = None;
-    evaluate_split(&mut stage, &scene, kind, None, &args.out, &Control::default(), &mut |e| {
+    evaluate_split(&ctx, &mut renderer, &model.view(), &scene, kind, None, &args.out, &Control::default(), &mut |e| {
         if let Err(err) = report.handle(&e) {
             failed.get_or_insert(err);
         }
@@ -212,7 +250,9 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let mut metrics = report.metrics.context("the evaluation reported no metrics")?;
     metrics["checkpoint"] = serde_json::json!(args.ckpt.display().to_string());
     metrics["stage"] = serde_json::json!(ckpt.get_meta("stage")?);
-    metrics["stage_iteration"] = serde_json::json!(stage.step);
+    metrics["stage_iteration"] = serde_json::json!(model.step);
+    metrics["t_stop"] = serde_json::json!(args.march.t_stop);
+    metrics["march_window"] = serde_json::json!(args.march.march_window);
     write_metrics(&args.out.join("metrics.json"), &metrics)
 }
 
@@ -264,20 +304,34 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
     let (ckpt, scene) = load(&args.ckpt, args.data.as_deref(), args.downscale)?;
     let path = camera_path(args, &scene)?;
     let ctx = GpuContext::new(Default::default())?;
-    let mut stage = Stage::from_checkpoint(&ctx, &scene, &ckpt)?;
+    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    let mut renderer = Renderer::new(&ctx)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut frames = Vec::new();
+    let mut motions = Vec::new();
     for (i, (camera, time)) in path.iter().enumerate() {
         let t0 = Instant::now();
-        let v = stage.render(camera, *time)?;
+        let opts = RenderOptions { deformation: !args.canonical, ..args.march.options(*time)? };
+        let v = renderer.render(&ctx, &model.view(), camera, &opts)?;
         save_png(&args.out.join(format!("rgb_{i:03}.png")), v.width, v.height, &v.rgb)?;
         save_depth_exr(&args.out.join(format!("depth_{i:03}.exr")), v.width, v.height, &v.depth)?;
         save_disparity_png(&args.out.join(format!("disparity_{i:03}.png")), v.width, v.height, &v.depth, scene.near, scene.far)?;
+        if args.motion {
+            motions.push((i, v.width, v.height, v.motion.clone()));
+        }
         let secs = t0.elapsed().as_secs_f64();
         eprintln!("frame {:>3}/{}: t = {time:.3} ({}x{}, {secs:.1}s)", i + 1, path.len(), v.width, v.height);
         frames.push(serde_json::json!({"frame": i, "time": time, "origin": camera.origin.to_array(), "render_s": secs}));
     }
-    let manifest = serde_json::json!({"checkpoint": args.ckpt.display().to_string(), "scene": scene.name, "camera": args.camera.to_string(), "adapter": ctx.adapter_name(), "frames": frames});
+    // One scale for the whole path, so frames compare.
+    let peak = motions.iter().flat_map(|(.., m)| m.iter().copied()).fold(0.0f32, f32::max);
+    for (i, w, h, m) in &motions {
+        let bytes: Vec<u8> = m.iter().map(|&v| ((v / peak.max(1e-12)).clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+        let path = args.out.join(format!("motion_{i:03}.png"));
+        image::GrayImage::from_raw(*w, *h, bytes).context("image buffer size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let manifest = serde_json::json!({"checkpoint": args.ckpt.display().to_string(), "scene": scene.name, "camera": args.camera.to_string(), "adapter": ctx.adapter_name(),
+        "canonical": args.canonical, "motion_peak": if args.motion { Some(peak) } else { None }, "frames": frames});
     let p = args.out.join("frames.json");
     std::fs::write(&p, serde_json::to_string_pretty(&manifest)?).with_context(|| format!("writing {}", p.display()))?;
     println!("{} frames -> {}", path.len(), args.out.display());

@@ -258,6 +258,8 @@ impl Reporter {
             TrainEvent::Paused { stage, iteration } => self.line(&format!("paused in the {stage} stage at iteration {iteration}")),
             TrainEvent::Resumed { stage, iteration } => self.line(&format!("continuing the {stage} stage at iteration {iteration}")),
             TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
+            // The command line asks for none (RunOptions::snapshot_every is 0); a viewer does.
+            TrainEvent::Snapshot { .. } => {}
             TrainEvent::Trained { wall_s, checkpoint } => eprintln!("trained in {wall_s:.1}s; final checkpoint {}", checkpoint.display()),
             e @ (TrainEvent::EvalView { .. } | TrainEvent::Evaluated { .. }) => {
                 if let Some(report) = self.eval.as_mut() {
@@ -326,7 +328,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let log_path = args.out.join("log.jsonl");
     let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
     let data = args.data.canonicalize().unwrap_or_else(|_| args.data.clone());
-    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume };
+    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume, snapshot_every: 0 };
     let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {

@@ -44,13 +44,23 @@ impl KernelSpec {
     }
 }
 
-/// A compiled compute pipeline. Binding convention: each entry point's bindings are listed
-/// explicitly by number in [`ComputeKernel::dispatch`]; the bind group layout is derived from
-/// the shader, so every declared binding of an entry point must be used by it.
+/// A compiled compute pipeline. Binding convention: [`ComputeKernel::dispatch`] names each
+/// buffer by the variable its shader declares; the numbers come from the shader itself
+/// (reflected when the pipeline is built), so the Rust side never repeats them. The bind
+/// group layout is derived from the shader, so every declared binding of an entry point must
+/// be used by it.
 pub struct ComputeKernel {
     pub name: String,
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
+    /// Group-0 binding number of every resource variable the composed shader declares.
+    bindings: Vec<(String, u32)>,
+}
+
+/// The group-0 resource variables of a composed shader with their binding numbers.
+pub fn reflect_bindings(file: &str, source: &str) -> Result<Vec<(String, u32)>> {
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| NdvgError::Shader { file: format!("{file}.wgsl"), message: e.emit_to_string(source) })?;
+    Ok(module.global_variables.iter().filter_map(|(_, v)| Some((v.name.clone()?, v.binding.as_ref().filter(|b| b.group == 0)?.binding))).collect())
 }
 
 /// Workgroup counts for `n_items` one-per-invocation items in workgroups of `wg_size`,
@@ -86,16 +96,26 @@ impl ComputeKernel {
             (pipeline, layout)
         })?;
         log::debug!("compiled {name} in {:.2}s", started.elapsed().as_secs_f64());
-        Ok(Self { name, pipeline, layout })
+        let bindings = reflect_bindings(spec.file, &source)?;
+        Ok(Self { name, pipeline, layout, bindings })
     }
 
-    /// Records one dispatch in its own compute pass (so the profiler can time it).
-    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(u32, wgpu::BindingResource<'_>)], groups: [u32; 3]) -> Result<()> {
+    /// The binding number of the shader variable `var`.
+    pub fn binding(&self, var: &str) -> Result<u32> {
+        self.bindings.iter().find(|(n, _)| n == var).map(|(_, b)| *b).ok_or_else(|| {
+            let known: Vec<&str> = self.bindings.iter().map(|(n, _)| n.as_str()).collect();
+            NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("the shader declares no binding '{var}' (it has {known:?})") }
+        })
+    }
+
+    /// Records one dispatch in its own compute pass (so the profiler can time it), with each
+    /// buffer bound to the shader variable it is named after.
+    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, wgpu::BindingResource<'_>)], groups: [u32; 3]) -> Result<()> {
         let max = ctx.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
             return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
         }
-        let entries: Vec<wgpu::BindGroupEntry> = bindings.iter().map(|(b, r)| wgpu::BindGroupEntry { binding: *b, resource: r.clone() }).collect();
+        let entries = bindings.iter().map(|(var, r)| Ok(wgpu::BindGroupEntry { binding: self.binding(var)?, resource: r.clone() })).collect::<Result<Vec<_>>>()?;
         let bind_group = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })
         })?;

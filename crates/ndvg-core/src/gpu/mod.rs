@@ -9,7 +9,7 @@ mod shader;
 mod tensor;
 
 pub use context::{GpuContext, GpuOptions};
-pub use kernel::{groups_1d, ComputeKernel, KernelSpec};
+pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;
 pub use shader::{compose_shader, shader_source};
 pub(crate) use tensor::uniform;

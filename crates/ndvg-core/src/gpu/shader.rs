@@ -1,6 +1,7 @@
 //! A small WGSL composer: `#import name` pulls in `shaders/name.wgsl` once, and
 //! `#ifdef FLAG` / `#ifndef FLAG` / `#else` / `#endif` select code by compile-time flags.
-//! Constants come in as WGSL `const` declarations at the top.
+//! Constants come in as WGSL `const` declarations at the top: the kernel's own, and the
+//! shared row widths of [`crate::shared::rows`] in every shader.
 //!
 //! `#unroll k COUNT` ... `#endunroll` repeats its lines COUNT times (a literal or one of the
 //! constants), with `$k` replaced by 0, 1, ...; blocks nest. Software adapters (llvmpipe)
@@ -40,7 +41,15 @@ pub fn shader_source(name: &str) -> Result<&'static str> {
     source(name)
 }
 
+/// Kernel development: with `NDVG_SHADER_DIR` set, shaders are read from that folder at run
+/// time instead of the copies embedded at build time, so a WGSL edit needs no rebuild.
 fn source(name: &str) -> Result<&'static str> {
+    if let Some(dir) = std::env::var_os("NDVG_SHADER_DIR") {
+        let path = std::path::Path::new(&dir).join(format!("{name}.wgsl"));
+        let text = std::fs::read_to_string(&path).map_err(|e| NdvgError::Shader { file: path.display().to_string(), message: format!("NDVG_SHADER_DIR is set but the file cannot be read: {e}") })?;
+        // Leaked on purpose: a development switch, read once per pipeline.
+        return Ok(Box::leak(text.into_boxed_str()));
+    }
     SOURCES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).ok_or_else(|| NdvgError::Shader { file: format!("{name}.wgsl"), message: "no such shader".into() })
 }
 
@@ -50,7 +59,7 @@ pub fn compose_shader(file: &str, consts: &[(&str, u32)], flags: &[&str]) -> Res
     let mut body = String::new();
     let mut imported = Vec::new();
     expand(file, flags, &mut imported, &mut body)?;
-    for (name, value) in consts {
+    for (name, value) in crate::shared::rows::ALL.iter().chain(consts) {
         out.push_str(&format!("const {name}: u32 = {value}u;\n"));
     }
     let lines: Vec<&str> = body.lines().collect();

@@ -47,6 +47,14 @@ impl GpuTensor {
         Ok(t)
     }
 
+    /// A new buffer holding a copy of this one, recorded into `enc` (a GPU-side copy: nothing
+    /// passes through the host).
+    pub fn duplicate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, label: &str) -> Result<Self> {
+        let t = Self::empty(ctx, label, self.len)?;
+        enc.copy_buffer_to_buffer(&self.buffer, 0, &t.buffer, 0, self.buffer.size());
+        Ok(t)
+    }
+
     pub fn write<T: bytemuck::Pod>(&self, ctx: &GpuContext, data: &[T]) -> Result<()> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         if bytes.len() > self.len * 4 || !bytes.len().is_multiple_of(4) {

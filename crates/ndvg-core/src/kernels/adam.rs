@@ -46,7 +46,12 @@ impl Adam {
             bias_correction2: (1.0 - h.beta2.powi(t as i32)) as f32,
         };
         let u = crate::gpu_uniform(ctx, &p);
-        self.step.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, param.binding()), (2, grad.binding()), (3, m.binding()), (4, v.binding())], groups_1d(n as u64, 256))
+        self.step.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("param", param.binding()), ("grad", grad.binding()), ("moment1", m.binding()), ("moment2", v.binding())],
+            groups_1d(n as u64, 256),
+        )
     }
 }
 

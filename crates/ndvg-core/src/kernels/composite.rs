@@ -8,18 +8,8 @@ use crate::{NdvgError, Result};
 
 pub use crate::shared::CompositeSettings;
 
-/// Floats per sample row of the compositor's input: density, w_occ, r, g, b, distance.
-pub const SAMPLE_IN: u32 = 6;
-/// Floats per sample row of its output: alpha, T, weight.
-pub const SAMPLE_OUT: u32 = 3;
-/// Floats per ray of its output: r, g, b, depth, T_end, samples used.
-pub const RAY_OUT: u32 = 6;
-/// Floats per ray of the incoming gradient: d/d(r, g, b, depth, T_end).
-pub const RAY_GRAD: u32 = 5;
-/// Floats per sample of the outgoing gradient: d/d(density, w_occ, r, g, b).
-pub const SAMPLE_GRAD: u32 = 5;
-/// Floats per ray of the marching state: T, r, g, b, depth, samples used, sum w |dx|, 0.
-pub const MARCH_STATE: u32 = 8;
+/// The compositor's row widths (defined in [`crate::shared::rows`], which every shader sees).
+pub use crate::shared::rows::{MARCH_STATE, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -76,7 +66,12 @@ impl Compositor {
         check(name, segments, n_rays, 2)?;
         check(name, ray_out, n_rays, RAY_OUT)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (3, sample_out.binding()), (4, ray_out.binding())], groups_1d(n_rays as u64, 64))
+        self.forward.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("sample_out", sample_out.binding()), ("ray_out", ray_out.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
     }
 
     /// Gradients per sample ([n][5]: density, w_occ, rgb) from per-ray gradients ([rays][5])
@@ -113,14 +108,14 @@ impl Compositor {
             ctx,
             enc,
             &[
-                (0, u.as_entire_binding()),
-                (1, samples.binding()),
-                (2, segments.binding()),
-                (5, sample_out.binding()),
-                (6, ray_out.binding()),
-                (7, ray_grad.binding()),
-                (8, gw.binding()),
-                (9, sample_grad.binding()),
+                ("P", u.as_entire_binding()),
+                ("samples", samples.binding()),
+                ("segments", segments.binding()),
+                ("sample_fwd", sample_out.binding()),
+                ("ray_fwd", ray_out.binding()),
+                ("ray_grad", ray_grad.binding()),
+                ("grad_weights", gw.binding()),
+                ("sample_grad", sample_grad.binding()),
             ],
             groups_1d(n_rays as u64, 64),
         )
@@ -171,7 +166,12 @@ impl Marcher {
         check(name, segments, n_rays, 2)?;
         check(name, state, n_rays, MARCH_STATE)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.weights.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (10, state.binding()), (3, sample_out.binding())], groups_1d(n_rays as u64, 64))
+        self.weights.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("state", state.binding()), ("sample_out", sample_out.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
     }
 
     /// Adds the window's samples (with their colours now in `samples`, and the deformation
@@ -202,7 +202,15 @@ impl Marcher {
         self.accumulate.dispatch(
             ctx,
             enc,
-            &[(0, u.as_entire_binding()), (1, samples.binding()), (2, segments.binding()), (3, sample_out.binding()), (12, deform.binding()), (10, state.binding()), (11, rays.binding())],
+            &[
+                ("P", u.as_entire_binding()),
+                ("samples", samples.binding()),
+                ("segments", segments.binding()),
+                ("sample_out", sample_out.binding()),
+                ("deform", deform.binding()),
+                ("state", state.binding()),
+                ("rays_rw", rays.binding()),
+            ],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -214,7 +222,7 @@ impl Marcher {
         check(name, state, n_rays, MARCH_STATE)?;
         check(name, ray_out, n_rays, RAY_OUT)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.finish.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (10, state.binding()), (4, ray_out.binding())], groups_1d(n_rays as u64, 64))
+        self.finish.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("state", state.binding()), ("ray_out", ray_out.binding())], groups_1d(n_rays as u64, 64))
     }
 }
 

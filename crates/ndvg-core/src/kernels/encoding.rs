@@ -45,7 +45,7 @@ impl PositionalEncoding {
         input.check(&self.forward.name, "input", n_rows, dims)?;
         output.check(&self.forward.name, "output", n_rows, Self::width(dims, n_freqs))?;
         let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, false));
-        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (2, output.tensor.binding())], groups_1d(n_rows as u64, WG))
+        self.forward.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())], groups_1d(n_rows as u64, WG))
     }
 
     /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
@@ -70,7 +70,12 @@ impl PositionalEncoding {
             return Err(crate::NdvgError::invalid(name, "grad_input must have the input's layout"));
         }
         let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, accumulate));
-        self.backward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, input.tensor.binding()), (3, grad_output.tensor.binding()), (4, grad_input.tensor.binding())], groups_1d(n_rows as u64, WG))
+        self.backward.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())],
+            groups_1d(n_rows as u64, WG),
+        )
     }
 }
 

@@ -80,6 +80,12 @@ impl DenseGrid {
         Self::from_data(ctx, label, self.channels, self.res, self.xyz_min, self.xyz_max, None, Some(bytes))
     }
 
+    /// A copy of this grid with the same chunking, recorded into `enc` (GPU to GPU).
+    pub fn duplicate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, label: &str) -> Result<Self> {
+        let chunks = self.chunks.iter().map(|c| Ok(GridChunk { first_channel: c.first_channel, channels: c.channels, data: c.data.duplicate(ctx, enc, label)? })).collect::<Result<Vec<_>>>()?;
+        Ok(Self { channels: self.channels, res: self.res, xyz_min: self.xyz_min, xyz_max: self.xyz_max, chunks })
+    }
+
     pub fn voxels(&self) -> usize {
         self.res.iter().map(|&r| r as usize).product()
     }
@@ -181,7 +187,12 @@ impl GridSample {
         values.check(&self.forward.name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
-            self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (3, values.tensor.binding())], groups_1d(n_points as u64, WG))?;
+            self.forward.dispatch(
+                ctx,
+                enc,
+                &[("P", u.as_entire_binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())],
+                groups_1d(n_points as u64, WG),
+            )?;
         }
         Ok(())
     }
@@ -215,7 +226,14 @@ impl GridSample {
             self.backward.dispatch(
                 ctx,
                 enc,
-                &[(0, u.as_entire_binding()), (1, chunk.data.binding()), (2, points.tensor.binding()), (4, grad_values.tensor.binding()), (5, gchunk.data.binding()), (6, gp.binding())],
+                &[
+                    ("P", u.as_entire_binding()),
+                    ("grid", chunk.data.binding()),
+                    ("points", points.tensor.binding()),
+                    ("grad_values", grad_values.tensor.binding()),
+                    ("grad_grid", gchunk.data.binding()),
+                    ("grad_points", gp.binding()),
+                ],
                 groups_1d(n_points as u64, WG),
             )?;
         }

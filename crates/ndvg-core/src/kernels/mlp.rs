@@ -187,7 +187,12 @@ impl Mlp {
         let p =
             Params { n_rows, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, want_input_grad: 0, n_slots: 0, n_params_v4: self.n_params_v4() };
         let u = crate::gpu_uniform(ctx, &p);
-        self.forward.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (3, output.tensor.binding())], groups_1d(n_rows as u64, self.rows_per_group))
+        self.forward.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())],
+            groups_1d(n_rows as u64, self.rows_per_group),
+        )
     }
 
     /// grad_params += d/dparams, and (if given) grad_input = d/dinput, of
@@ -236,20 +241,27 @@ impl Mlp {
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
         if let Some(transpose) = &self.transpose {
-            transpose.dispatch(ctx, enc, &[(1, params.binding()), (8, workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
+            transpose.dispatch(ctx, enc, &[("params", params.binding()), ("params_t", workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
         }
         self.backward.dispatch(
             ctx,
             enc,
-            &[(0, u.as_entire_binding()), (1, params.binding()), (2, input.tensor.binding()), (4, grad_output.tensor.binding()), (5, gi.binding()), (6, workspace.slots.binding())]
-                .into_iter()
-                // The subgroup backward shares the forward's layer code, which names `output`,
-                // and reads W^T.
-                .chain((self.kernels == MlpKernels::Subgroups).then(|| [(3, self.unused_output.binding()), (8, workspace.params_t.binding())]).into_iter().flatten())
-                .collect::<Vec<_>>(),
+            &[
+                ("P", u.as_entire_binding()),
+                ("params", params.binding()),
+                ("input", input.tensor.binding()),
+                ("grad_output", grad_output.tensor.binding()),
+                ("grad_input", gi.binding()),
+                ("slots", workspace.slots.binding()),
+            ]
+            .into_iter()
+            // The subgroup backward shares the forward's layer code, which names `output`,
+            // and reads W^T.
+            .chain((self.kernels == MlpKernels::Subgroups).then(|| [("output", self.unused_output.binding()), ("params_t", workspace.params_t.binding())]).into_iter().flatten())
+            .collect::<Vec<_>>(),
             [n_slots, 1, 1],
         )?;
-        self.reduce.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (6, workspace.slots.binding()), (7, grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
+        self.reduce.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
     }
 }
 

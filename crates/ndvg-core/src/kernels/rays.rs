@@ -40,7 +40,7 @@ struct Params {
 }
 
 /// Floats per ray record on the GPU (origin, t_min, dir, t_max, jitter, padding).
-pub const RAY_FLOATS: usize = 12;
+pub const RAY_FLOATS: usize = crate::shared::rows::RAY_FLOATS as usize;
 
 /// Uploads cameras as 4 vec4 each: camera-to-world rows (rotation | origin), then
 /// (focal, width, height, 0).
@@ -65,6 +65,11 @@ pub struct OccupancyMask {
 }
 
 impl OccupancyMask {
+    /// A copy of this mask, recorded into `enc` (GPU to GPU).
+    pub fn duplicate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder) -> Result<Self> {
+        Ok(Self { res: self.res, bounds: self.bounds, data: self.data.duplicate(ctx, enc, &self.data.label)? })
+    }
+
     pub fn from_host(ctx: &GpuContext, res: [u32; 3], bounds: Aabb, occupied: &[bool]) -> Result<Self> {
         let n = res.iter().map(|&r| r as usize).product::<usize>();
         if occupied.len() != n || res.iter().any(|&r| r < 2) {
@@ -308,7 +313,12 @@ impl RaySampler {
         let p = self.params(batch, s, None, 0);
         let u = crate::gpu_uniform(ctx, &p);
         let mut enc = ctx.encoder("ray generation");
-        self.generate.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (1, cameras.binding()), (2, batch.requests.binding()), (3, batch.rays.binding())], groups_1d(n_rays as u64, WG))?;
+        self.generate.dispatch(
+            ctx,
+            &mut enc,
+            &[("P", u.as_entire_binding()), ("cameras", cameras.binding()), ("requests", batch.requests.binding()), ("rays_out", batch.rays.binding())],
+            groups_1d(n_rays as u64, WG),
+        )?;
         ctx.submit("ray generation", enc)
     }
 
@@ -360,7 +370,12 @@ impl RaySampler {
         let n_cand = n_rays * batch.steps_per_ray;
         let mut enc = ctx.encoder("ray sampling");
         let u = crate::gpu_uniform(ctx, &p);
-        self.flag.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (4, batch.rays.binding()), (5, mask_buf.binding()), (6, batch.flags.binding())], groups_1d(n_cand as u64, WG))?;
+        self.flag.dispatch(
+            ctx,
+            &mut enc,
+            &[("P", u.as_entire_binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())],
+            groups_1d(n_cand as u64, WG),
+        )?;
         self.scan.compact(ctx, &mut enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
         ctx.submit("ray sampling", enc)?;
         batch.n_samples = batch.count.read_u32(ctx)?[0];
@@ -373,10 +388,21 @@ impl RaySampler {
             self.gather.dispatch(
                 ctx,
                 &mut enc,
-                &[(0, u.as_entire_binding()), (4, batch.rays.binding()), (7, batch.survivors.binding()), (8, batch.sample_ray.binding()), (9, batch.sample_geom.binding())],
+                &[
+                    ("P", u.as_entire_binding()),
+                    ("rays", batch.rays.binding()),
+                    ("survivors", batch.survivors.binding()),
+                    ("sample_ray", batch.sample_ray.binding()),
+                    ("sample_geom", batch.sample_geom.binding()),
+                ],
                 groups_1d(batch.n_samples as u64, WG),
             )?;
-            self.segments.dispatch(ctx, &mut enc, &[(0, u.as_entire_binding()), (10, batch.sample_ray.binding()), (11, batch.segments.binding())], groups_1d(batch.n_samples as u64, WG))?;
+            self.segments.dispatch(
+                ctx,
+                &mut enc,
+                &[("P", u.as_entire_binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())],
+                groups_1d(batch.n_samples as u64, WG),
+            )?;
         }
         ctx.submit("sample gather", enc)
     }

@@ -43,11 +43,16 @@ impl Scan {
         let n_blocks = n.div_ceil(BLOCK);
         let block_sums = GpuTensor::empty(ctx, "scan block sums", n_blocks as usize)?;
         let u = crate::gpu_uniform(ctx, &Params { n, binarize: binarize as u32, _pad: [0; 2] });
-        self.scan_blocks.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (1, values.binding()), (2, prefix.binding()), (3, block_sums.binding())], groups_1d(n_blocks as u64, 1))?;
+        self.scan_blocks.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("values", values.binding()), ("prefix", prefix.binding()), ("block_sums", block_sums.binding())],
+            groups_1d(n_blocks as u64, 1),
+        )?;
         if n_blocks > 1 {
             let block_prefix = GpuTensor::empty(ctx, "scan block offsets", n_blocks as usize)?;
             self.exclusive_scan(ctx, enc, &block_sums, &block_prefix, n_blocks, false)?;
-            self.add_offsets.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (2, prefix.binding()), (4, block_prefix.binding())], groups_1d(n as u64, 256))?;
+            self.add_offsets.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("prefix", prefix.binding()), ("block_offsets", block_prefix.binding())], groups_1d(n as u64, 256))?;
         }
         Ok(())
     }
@@ -64,7 +69,12 @@ impl Scan {
         }
         self.exclusive_scan(ctx, enc, flags, prefix, n, true)?;
         let u = crate::gpu_uniform(ctx, &Params { n, binarize: 1, _pad: [0; 2] });
-        self.compact.dispatch(ctx, enc, &[(0, u.as_entire_binding()), (5, flags.binding()), (6, prefix.binding()), (7, indices.binding()), (8, count.binding())], groups_1d(n as u64, 256))
+        self.compact.dispatch(
+            ctx,
+            enc,
+            &[("P", u.as_entire_binding()), ("flags", flags.binding()), ("flag_prefix", prefix.binding()), ("indices", indices.binding()), ("count", count.binding())],
+            groups_1d(n as u64, 256),
+        )
     }
 }
 

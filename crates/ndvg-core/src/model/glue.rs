@@ -77,7 +77,12 @@ impl Glue {
 
     pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.gather_time.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (3, ray_time.binding()), (4, sample_time.binding())], groups_1d(n as u64, 64))
+        self.gather_time.dispatch(
+            ctx,
+            enc,
+            &[("P", b.as_entire_binding()), ("sample_ray", sample_ray.binding()), ("ray_time", ray_time.binding()), ("sample_time", sample_time.binding())],
+            groups_1d(n as u64, 64),
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -96,7 +101,7 @@ impl Glue {
         self.warp_forward.dispatch(
             ctx,
             enc,
-            &[(0, b.as_entire_binding()), (1, geom.binding()), (16, sample_time.binding()), (5, deform.binding()), (6, warped.binding()), (7, comp.binding())],
+            &[("P", b.as_entire_binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -117,25 +122,37 @@ impl Glue {
         self.warp_backward.dispatch(
             ctx,
             enc,
-            &[(0, b.as_entire_binding()), (16, sample_time.binding()), (5, deform.binding()), (9, grad_warped.binding()), (8, comp_grad.binding()), (10, grad_deform.binding())],
+            &[
+                ("P", b.as_entire_binding()),
+                ("sample_time_in", sample_time.binding()),
+                ("deform", deform.binding()),
+                ("grad_warped", grad_warped.binding()),
+                ("comp_grad", comp_grad.binding()),
+                ("grad_deform", grad_deform.binding()),
+            ],
             groups_1d(n as u64, 64),
         )
     }
 
     pub fn color_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.color_forward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding())], groups_1d(n as u64, 64))
+        self.color_forward.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     pub fn color_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.color_backward.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (7, comp.binding()), (8, comp_grad.binding()), (11, grad_color_raw.binding())], groups_1d(n as u64, 64))
+        self.color_backward.dispatch(
+            ctx,
+            enc,
+            &[("P", b.as_entire_binding()), ("comp", comp.binding()), ("comp_grad", comp_grad.binding()), ("grad_color_raw", grad_color_raw.binding())],
+            groups_1d(n as u64, 64),
+        )
     }
 
     /// Unit view direction [n][3] of each sample from its ray.
     pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.view_dirs.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (2, sample_ray.binding()), (21, rays.binding()), (22, view_dir.binding())], groups_1d(n as u64, 64))
+        self.view_dirs.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], groups_1d(n as u64, 64))
     }
 
     /// Sets the density column of `comp` to "empty" where the warped point lies in an empty
@@ -143,27 +160,27 @@ impl Glue {
     pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, mask: &crate::kernels::OccupancyMask, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
         let p = MaskParams { lo: mask.bounds.min.to_array(), n, hi: mask.bounds.max.to_array(), _pad0: 0, res: mask.res, _pad1: 0 };
         let b = crate::gpu_uniform(ctx, &p);
-        self.mask_canonical.dispatch(ctx, enc, &[(23, b.as_entire_binding()), (24, mask.data.binding()), (25, warped.binding()), (7, comp.binding())], groups_1d(n as u64, 64))
+        self.mask_canonical.dispatch(ctx, enc, &[("M", b.as_entire_binding()), ("mask", mask.data.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
     pub fn color_keep_flags(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
         let b = rows(ctx, n, 0, threshold, 0.0);
-        self.color_keep_flags.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (27, sample_out.binding()), (28, flags.binding())], groups_1d(n as u64, 64))
+        self.color_keep_flags.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], groups_1d(n as u64, 64))
     }
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
     pub fn gather_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
         let b = rows(ctx, m, width, 0.0, 0.0);
-        self.gather_rows.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, src.binding()), (31, dst.binding())], groups_1d(m as u64, 64))
+        self.gather_rows.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
     pub fn scatter_add_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
         let b = rows(ctx, m, width, 0.0, 0.0);
-        self.scatter_add_rows.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, src.binding()), (31, dst.binding())], groups_1d(m as u64, 64))
+        self.scatter_add_rows.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
     }
 
     /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
@@ -171,12 +188,12 @@ impl Glue {
     #[allow(clippy::too_many_arguments)]
     pub fn scatter_color(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: u32, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
         let b = rows(ctx, n, 0, 0.0, 0.0);
-        self.clear_color.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (7, comp.binding())], groups_1d(n as u64, 64))?;
+        self.clear_color.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))?;
         if m == 0 {
             return Ok(());
         }
         let b = rows(ctx, m, 3, 0.0, 0.0);
-        self.scatter_color.dispatch(ctx, enc, &[(26, b.as_entire_binding()), (29, idx.binding()), (30, raw.binding()), (7, comp.binding())], groups_1d(m as u64, 64))
+        self.scatter_color.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())], groups_1d(m as u64, 64))
     }
 }
 

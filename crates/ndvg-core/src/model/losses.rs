@@ -69,7 +69,12 @@ impl Losses {
         ray_loss: &GpuTensor,
     ) -> Result<()> {
         let b = crate::gpu_uniform(ctx, &RayLossParams { n_rays, loss_rays: scope.rays.max(1), bg_weight, _pad: 0 });
-        self.ray_losses.dispatch(ctx, enc, &[(0, b.as_entire_binding()), (1, ray_out.binding()), (2, target.binding()), (3, ray_grad.binding()), (4, ray_loss.binding())], groups_1d(n_rays as u64, 64))
+        self.ray_losses.dispatch(
+            ctx,
+            enc,
+            &[("L", b.as_entire_binding()), ("ray_out", ray_out.binding()), ("target_rgb", target.binding()), ("ray_grad", ray_grad.binding()), ("ray_loss", ray_loss.binding())],
+            groups_1d(n_rays as u64, 64),
+        )
     }
 
     /// Adds the d_norm and canonical regularisers' gradients to `grad_deform` and writes each
@@ -96,7 +101,7 @@ impl Losses {
         self.deform_reg.dispatch(
             ctx,
             enc,
-            &[(5, b.as_entire_binding()), (6, sample_time.binding()), (7, deform.binding()), (8, grad_deform.binding()), (9, reg_loss.binding())],
+            &[("R", b.as_entire_binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -124,7 +129,15 @@ impl Losses {
         self.ptc_backward.dispatch(
             ctx,
             enc,
-            &[(10, b.as_entire_binding()), (11, sample_out.binding()), (12, sample_ray.binding()), (13, comp.binding()), (2, target.binding()), (14, comp_grad.binding()), (15, loss.binding())],
+            &[
+                ("Q", b.as_entire_binding()),
+                ("sample_w", sample_out.binding()),
+                ("sample_ray", sample_ray.binding()),
+                ("comp", comp.binding()),
+                ("target_rgb", target.binding()),
+                ("comp_grad", comp_grad.binding()),
+                ("ptc_loss", loss.binding()),
+            ],
             groups_1d(n as u64, 64),
         )
     }

@@ -48,13 +48,31 @@ const COLOR_IN: u32 = 72;
 /// The canonical module's colour part.
 pub enum Canonical {
     /// Coarse stage: colour = sigmoid(3-channel grid at x').
-    ColorGrid { grid: DenseGrid, grad: DenseGrid },
+    ColorGrid { grid: DenseGrid },
     /// Fine stage: colour = sigmoid(colour MLP([k0(x'), PE(x'), PE(view dir)])).
-    FeatureMlp { grid: DenseGrid, grad: DenseGrid, mlp: GpuTensor, grad_mlp: GpuTensor },
+    FeatureMlp { grid: DenseGrid, mlp: GpuTensor },
+}
+
+impl Canonical {
+    /// The colour grid (coarse) or the feature grid k0 (fine).
+    pub fn grid(&self) -> &DenseGrid {
+        match self {
+            Canonical::ColorGrid { grid } | Canonical::FeatureMlp { grid, .. } => grid,
+        }
+    }
+
+    /// The colour MLP (fine stage).
+    pub fn mlp(&self) -> Option<&GpuTensor> {
+        match self {
+            Canonical::ColorGrid { .. } => None,
+            Canonical::FeatureMlp { mlp, .. } => Some(mlp),
+        }
+    }
 }
 
 /// Parameters of a model of either stage (the coarse one has a colour grid, the fine one a
-/// feature grid and the colour MLP), with gradient buffers of the same shapes.
+/// feature grid and the colour MLP). A model being trained has gradient buffers of the same
+/// shapes; one loaded for rendering has none.
 pub struct Model {
     pub bounds: Aabb,
     pub deform_grid: DenseGrid,
@@ -63,9 +81,32 @@ pub struct Model {
     pub canonical: Canonical,
     /// Fine stage: warped samples in empty voxels of this mask get alpha 0.
     pub canonical_mask: Option<crate::kernels::OccupancyMask>,
-    pub grad_deform_grid: DenseGrid,
-    pub grad_deform_mlp: GpuTensor,
-    pub grad_density: DenseGrid,
+    /// `None` for an inference model ([`Model::without_gradients`]).
+    pub grads: Option<ModelGrads>,
+}
+
+/// A model's gradient buffers, one per parameter tensor.
+pub struct ModelGrads {
+    pub deform_grid: DenseGrid,
+    pub deform_mlp: GpuTensor,
+    pub density: DenseGrid,
+    /// Of the colour grid (coarse) or the feature grid (fine).
+    pub canonical_grid: DenseGrid,
+    /// Of the colour MLP (fine).
+    pub color_mlp: Option<GpuTensor>,
+}
+
+impl ModelGrads {
+    /// Zeroed gradients shaped like `m`'s parameters.
+    pub fn for_model(ctx: &GpuContext, m: &Model) -> Result<Self> {
+        Ok(Self {
+            deform_grid: m.deform_grid.zeros_like(ctx, "grad deformation grid")?,
+            deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", m.deform_mlp.len)?,
+            density: m.density.zeros_like(ctx, "grad density")?,
+            canonical_grid: m.canonical.grid().zeros_like(ctx, "grad canonical colour grid")?,
+            color_mlp: m.canonical.mlp().map(|mlp| GpuTensor::zeros(ctx, "grad colour MLP", mlp.len)).transpose()?,
+        })
+    }
 }
 
 /// Loss weights of the terms this chain computes.
@@ -232,7 +273,7 @@ impl ModelKernels {
             sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
             ray_out: t("ray outputs", r * RAY_OUT as usize)?,
             ray_grad: g("ray gradients", r * RAY_GRAD as usize)?,
-            ray_loss: t("ray losses", r * 2)?,
+            ray_loss: t("ray losses", r * crate::shared::rows::RAY_LOSS as usize)?,
             comp_grad: g("sample gradients", n * SAMPLE_GRAD as usize)?,
             grad_warped: g("warped point gradients", n * 3)?,
             grad_color_raw: g("raw colour gradients", n * 3)?,
@@ -377,23 +418,22 @@ impl ModelKernels {
         target: &GpuTensor,
         b: &StepBuffers,
     ) -> Result<()> {
-        self.clear_gradients(enc, m);
+        self.clear_gradients(enc, m)?;
         self.accumulate_backward(ctx, enc, m, s, w, scope, batch, target, b)?;
         self.add_step_terms(ctx, enc, m, w)
     }
 
     /// Zeroes every gradient buffer of `m` (once per step, before its batches' backwards).
-    pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &Model) {
-        m.grad_deform_grid.clear(enc);
-        m.grad_density.clear(enc);
-        match &m.canonical {
-            Canonical::ColorGrid { grad, .. } => grad.clear(enc),
-            Canonical::FeatureMlp { grad, grad_mlp, .. } => {
-                grad.clear(enc);
-                enc.clear_buffer(&grad_mlp.buffer, 0, None);
-            }
+    pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &Model) -> Result<()> {
+        let g = m.gradients()?;
+        g.deform_grid.clear(enc);
+        g.density.clear(enc);
+        g.canonical_grid.clear(enc);
+        if let Some(grad_mlp) = &g.color_mlp {
+            enc.clear_buffer(&grad_mlp.buffer, 0, None);
         }
-        enc.clear_buffer(&m.grad_deform_mlp.buffer, 0, None);
+        enc.clear_buffer(&g.deform_mlp.buffer, 0, None);
+        Ok(())
     }
 
     /// Adds the gradients of one batch's losses (its forward just recorded into `b`) to the
@@ -412,6 +452,7 @@ impl ModelKernels {
         b: &StepBuffers,
     ) -> Result<()> {
         let n = batch.n_samples;
+        let g = m.gradients()?;
         if n > 0 {
             self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
             enc.clear_buffer(&b.grad_warped.buffer, 0, None);
@@ -422,8 +463,9 @@ impl ModelKernels {
             }
             self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
             match &m.canonical {
-                Canonical::ColorGrid { grid, grad } => self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), grad, Some(&b.grad_warped))?,
-                Canonical::FeatureMlp { grid, grad, mlp, grad_mlp } => {
+                Canonical::ColorGrid { grid } => self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, Some(&b.grad_warped))?,
+                Canonical::FeatureMlp { grid, mlp } => {
+                    let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
                     let k = b.color_rows.get();
                     if k > 0 {
                         self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
@@ -431,13 +473,13 @@ impl ModelKernels {
                         self.color_mlp.backward(ctx, enc, mlp, k, color_in, MatrixView::dense(&b.grad_raw_k, 3), Some(MatrixView::dense(&b.grad_color_in, COLOR_IN)), grad_mlp, &b.color_ws)?;
                         enc.clear_buffer(&b.grad_warped_k.buffer, 0, None);
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        self.grid.backward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), grad, Some(&b.grad_warped_k))?;
+                        self.grid.backward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), &g.canonical_grid, Some(&b.grad_warped_k))?;
                         self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.grad_color_in, COLOR_IN, FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
                         self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)?;
                     }
                 }
             }
-            self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &m.grad_density, Some(&b.grad_warped))?;
+            self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, Some(&b.grad_warped))?;
             self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
             self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)?;
             self.mlp.backward(
@@ -448,11 +490,11 @@ impl ModelKernels {
                 MatrixView::dense(&b.mlp_in, MLP_IN),
                 MatrixView::dense(&b.grad_deform, 4),
                 Some(MatrixView::dense(&b.grad_mlp_in, MLP_IN)),
-                &m.grad_deform_mlp,
+                &g.deform_mlp,
                 &b.mlp_ws,
             )?;
             self.pe.backward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.grad_mlp_in, MLP_IN, 0), MatrixView::dense(&b.grad_feat, 4), false)?;
-            self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &m.grad_deform_grid, None)?;
+            self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)?;
         }
         Ok(())
     }
@@ -461,7 +503,7 @@ impl ModelKernels {
     /// total variation), added once per step.
     pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
         if w.deform_tv != 0.0 {
-            self.tv.add_grad(ctx, enc, &m.deform_grid, &m.grad_deform_grid, w.deform_tv)?;
+            self.tv.add_grad(ctx, enc, &m.deform_grid, &m.gradients()?.deform_grid, w.deform_tv)?;
         }
         Ok(())
     }
@@ -490,18 +532,40 @@ impl Model {
     }
 
     fn assemble(ctx: &GpuContext, bounds: Aabb, parts: (DenseGrid, GpuTensor, DenseGrid), canonical: Canonical) -> Result<Self> {
-        let (dg, mlp, de) = parts;
+        let (deform_grid, deform_mlp, density) = parts;
+        let mut m = Self { bounds, deform_grid, deform_mlp, density, canonical, canonical_mask: None, grads: None };
+        m.grads = Some(ModelGrads::for_model(ctx, &m)?);
+        Ok(m)
+    }
+
+    /// A copy of the parameters and canonical mask for inference (no gradient buffers),
+    /// recorded into `enc`: GPU to GPU, so a training run can hand its current model to a
+    /// renderer on another thread without a trip through the host.
+    pub fn duplicate_for_inference(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder) -> Result<Self> {
+        let canonical = match &self.canonical {
+            Canonical::ColorGrid { grid } => Canonical::ColorGrid { grid: grid.duplicate(ctx, enc, "colour grid")? },
+            Canonical::FeatureMlp { grid, mlp } => Canonical::FeatureMlp { grid: grid.duplicate(ctx, enc, "feature grid")?, mlp: mlp.duplicate(ctx, enc, "colour MLP")? },
+        };
         Ok(Self {
-            bounds,
-            grad_deform_grid: dg.zeros_like(ctx, "grad deformation grid")?,
-            grad_density: de.zeros_like(ctx, "grad density")?,
-            grad_deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", mlp.len)?,
-            deform_grid: dg,
-            deform_mlp: mlp,
-            density: de,
+            bounds: self.bounds,
+            deform_grid: self.deform_grid.duplicate(ctx, enc, "deformation grid")?,
+            deform_mlp: self.deform_mlp.duplicate(ctx, enc, "deformation MLP")?,
+            density: self.density.duplicate(ctx, enc, "density")?,
             canonical,
-            canonical_mask: None,
+            canonical_mask: self.canonical_mask.as_ref().map(|m| m.duplicate(ctx, enc)).transpose()?,
+            grads: None,
         })
+    }
+
+    /// The same model for inference only: its gradient buffers are released.
+    pub fn without_gradients(mut self) -> Self {
+        self.grads = None;
+        self
+    }
+
+    /// The gradient buffers, or an error for an inference model.
+    pub fn gradients(&self) -> Result<&ModelGrads> {
+        self.grads.as_ref().ok_or_else(|| crate::NdvgError::invalid("Model", "an inference model has no gradient buffers (it was loaded for rendering)"))
     }
 
     /// A coarse-stage model (colour grid) from host tensors (channel-major grids, flat MLP).
@@ -509,7 +573,7 @@ impl Model {
     pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
         let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
         let grid = DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(color), None)?;
-        let canonical = Canonical::ColorGrid { grad: grid.zeros_like(ctx, "grad colour grid")?, grid };
+        let canonical = Canonical::ColorGrid { grid };
         Self::assemble(ctx, bounds, parts, canonical)
     }
 
@@ -529,21 +593,19 @@ impl Model {
         let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
         let grid = DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(features), None)?;
         let mlp = GpuTensor::from_slice(ctx, "colour MLP", color_mlp)?;
-        let canonical = Canonical::FeatureMlp { grad: grid.zeros_like(ctx, "grad feature grid")?, grad_mlp: GpuTensor::zeros(ctx, "grad colour MLP", mlp.len)?, grid, mlp };
+        let canonical = Canonical::FeatureMlp { grid, mlp };
         Self::assemble(ctx, bounds, parts, canonical)
     }
 
     /// (parameter, gradient) pairs of every optimised tensor, grouped as
     /// [deformation grid, deformation MLP, density, colour grid or feature grid (+ colour MLP)].
-    pub fn param_groups(&self) -> Vec<Vec<(&GpuTensor, &GpuTensor)>> {
-        let mut groups = vec![chunk_pairs(&self.deform_grid, &self.grad_deform_grid), vec![(&self.deform_mlp, &self.grad_deform_mlp)], chunk_pairs(&self.density, &self.grad_density)];
-        match &self.canonical {
-            Canonical::ColorGrid { grid, grad } => groups.push(chunk_pairs(grid, grad)),
-            Canonical::FeatureMlp { grid, grad, mlp, grad_mlp } => {
-                groups.push(chunk_pairs(grid, grad));
-                groups.push(vec![(mlp, grad_mlp)]);
-            }
+    pub fn param_groups(&self) -> Result<Vec<Vec<(&GpuTensor, &GpuTensor)>>> {
+        let g = self.gradients()?;
+        let mut groups = vec![chunk_pairs(&self.deform_grid, &g.deform_grid), vec![(&self.deform_mlp, &g.deform_mlp)], chunk_pairs(&self.density, &g.density)];
+        groups.push(chunk_pairs(self.canonical.grid(), &g.canonical_grid));
+        if let (Some(mlp), Some(grad_mlp)) = (self.canonical.mlp(), &g.color_mlp) {
+            groups.push(vec![(mlp, grad_mlp)]);
         }
-        groups
+        Ok(groups)
     }
 }

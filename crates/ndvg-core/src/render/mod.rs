@@ -9,6 +9,11 @@
 //! [`RenderOptions::t_stop`] is closed, so the samples behind a surface never reach either
 //! MLP. Batches of rays are sized so that one window's samples always fit one storage
 //! binding.
+//!
+//! [`TrainedModel`] is a model the renderer can own: loaded from a checkpoint
+//! (`TrainedModel::from_checkpoint`) or copied on the GPU from a running stage
+//! (`Stage::snapshot`), without gradient or optimiser buffers, and `Send + Sync`, so one
+//! `Arc<TrainedModel>` can pass from a training thread to a viewer's renderer.
 
 use crate::data::Camera;
 use crate::gpu::{GpuContext, GpuTensor};
@@ -35,6 +40,37 @@ pub struct RenderModel<'m> {
     /// World-space samples in empty voxels of this mask are skipped (fine stage).
     pub deform_mask: Option<&'m OccupancyMask>,
     pub geometry: RenderGeometry,
+}
+
+/// A trained model that owns its parameters: what a renderer needs and nothing a training
+/// step needs (no gradients, optimiser state or scene).
+pub struct TrainedModel {
+    /// Parameters only ([`Model::grads`] is `None`).
+    pub model: Model,
+    pub deform_mask: Option<OccupancyMask>,
+    pub geometry: RenderGeometry,
+    /// The stage ("coarse" or "fine") and iteration the parameters are from.
+    pub stage: String,
+    pub step: u32,
+}
+
+// A viewer shares one model between its training thread and its renderer.
+const _: () = {
+    const fn shareable<T: Send + Sync>() {}
+    shareable::<TrainedModel>()
+};
+
+impl std::fmt::Debug for TrainedModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainedModel").field("stage", &self.stage).field("step", &self.step).field("bounds", &self.model.bounds).field("geometry", &self.geometry).finish_non_exhaustive()
+    }
+}
+
+impl TrainedModel {
+    /// The model as [`Renderer::render`] reads it.
+    pub fn view(&self) -> RenderModel<'_> {
+        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.geometry }
+    }
 }
 
 /// Choices for one rendered view.
@@ -80,6 +116,17 @@ impl RenderedView {
     }
 }
 
+/// One rendered frame with its scores against the frame's image.
+#[derive(Clone, Debug)]
+pub struct ScoredView {
+    pub view: RenderedView,
+    pub psnr: f64,
+    /// NaN below SSIM's 11-pixel window.
+    pub ssim: f64,
+    /// Seconds spent rendering it.
+    pub render_s: f64,
+}
+
 /// Most rays in one batch (fewer where a window of them would not fit one binding).
 const MAX_BATCH_RAYS: u32 = 8192;
 /// A deformation logit that makes w_occ = sigmoid(30) = 1 in f32 (the canonical view).
@@ -92,6 +139,8 @@ pub struct Renderer {
     marcher: Marcher,
     /// Buffers sized for (rays per batch, window): rebuilt when either changes.
     work: Option<Work>,
+    /// What [`Renderer::score_view`] renders with (its time is the frame's).
+    defaults: RenderOptions,
 }
 
 struct Work {
@@ -105,7 +154,13 @@ struct Work {
 
 impl Renderer {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { kernels: ModelKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None })
+        Ok(Self { kernels: ModelKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None, defaults: RenderOptions::at(0.0) })
+    }
+
+    /// The options [`Renderer::score_view`] uses (all but the time).
+    pub fn with_options(mut self, defaults: RenderOptions) -> Self {
+        self.defaults = defaults;
+        self
     }
 
     fn work(&mut self, ctx: &GpuContext, window: u32) -> Result<&mut Work> {
@@ -125,6 +180,16 @@ impl Renderer {
             });
         }
         self.work.as_mut().ok_or_else(|| crate::NdvgError::invalid("Renderer", "no work buffers"))
+    }
+
+    /// Renders a dataset frame's camera at its time and scores it against its image.
+    pub fn score_view(&mut self, ctx: &GpuContext, m: &RenderModel, frame: &crate::data::Frame) -> Result<ScoredView> {
+        let t0 = std::time::Instant::now();
+        let view = self.render(ctx, m, &frame.camera, &RenderOptions { time: frame.time, ..self.defaults })?;
+        let render_s = t0.elapsed().as_secs_f64();
+        let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
+        let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
+        Ok(ScoredView { view, psnr, ssim, render_s })
     }
 
     /// Renders `camera` (any resolution) at `opts.time`.

@@ -9,13 +9,14 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::checkpoint::Checkpoint;
 use crate::data::{Aabb, Scene, SplitKind};
 use crate::gpu::{GpuContext, KernelTiming};
 use crate::model::ModelKernels;
-use crate::render::RenderedView;
+use crate::render::{RenderModel, RenderedView, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::fine_prep::prepare_fine;
 use crate::train::stage::SplitMetrics;
@@ -119,6 +120,14 @@ pub enum TrainEvent {
         iteration: u32,
     },
     Warning(String),
+    /// A copy of the model being trained, made on the GPU every
+    /// [`RunOptions::snapshot_every`] steps and at the end of each stage: a viewer renders
+    /// it on its own thread while training goes on.
+    Snapshot {
+        stage: StageKind,
+        iteration: u32,
+        model: Arc<TrainedModel>,
+    },
     /// Both stages are done and saved.
     Trained {
         wall_s: f64,
@@ -130,7 +139,7 @@ pub enum TrainEvent {
         split: SplitKind,
         index: usize,
         total: usize,
-        view: std::sync::Arc<RenderedView>,
+        view: Arc<RenderedView>,
         time: f32,
         image: PathBuf,
         truth: PathBuf,
@@ -185,6 +194,8 @@ pub struct RunOptions {
     pub profile: bool,
     /// Continue from this checkpoint (of this run's configuration).
     pub resume: Option<Checkpoint>,
+    /// Emit a [`TrainEvent::Snapshot`] every this many steps (0: never).
+    pub snapshot_every: u32,
 }
 
 /// How a run ended.
@@ -296,6 +307,10 @@ impl Run<'_> {
                     stats,
                 });
             }
+            let snap = self.opts.snapshot_every;
+            if snap > 0 && (stage.step.is_multiple_of(snap) || stage.step == cfg.iters) {
+                emit(TrainEvent::Snapshot { stage: kind, iteration: stage.step, model: Arc::new(stage.snapshot(kind.name())?) });
+            }
             let every = self.cfg.checkpoint_every;
             if every > 0 && stage.step.is_multiple_of(every) && stage.step < cfg.iters {
                 self.save(stage, kind, &self.opts.out.join(LATEST_CHECKPOINT), emit)?;
@@ -377,8 +392,9 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     emit(TrainEvent::Trained { wall_s: run.wall(), checkpoint: fine_file.clone() });
     let metrics = match opts.eval_split {
         Some(kind) => {
-            let m =
-                evaluate_split(&mut fine, scene, kind, opts.eval_limit, &opts.out, control, emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
+            let mut renderer = Renderer::new(ctx)?;
+            let m = evaluate_split(ctx, &mut renderer, &fine.render_model(), scene, kind, opts.eval_limit, &opts.out, control, emit)
+                .map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
             Some(m)
         }
         None => None,
@@ -389,7 +405,18 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
 /// Renders and scores the views of `kind` (the first `limit` of them), emitting one
 /// [`TrainEvent::EvalView`] per view (its image path names `out/eval/<split>/r_NNN.png`, for the
 /// consumer to write) and then [`TrainEvent::Evaluated`]. Stops early when `control` asks.
-pub fn evaluate_split(stage: &mut Stage, scene: &Scene, kind: SplitKind, limit: Option<usize>, out: &Path, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<SplitMetrics> {
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_split(
+    ctx: &GpuContext,
+    renderer: &mut Renderer,
+    model: &RenderModel,
+    scene: &Scene,
+    kind: SplitKind,
+    limit: Option<usize>,
+    out: &Path,
+    control: &Control,
+    emit: &mut dyn FnMut(TrainEvent),
+) -> Result<SplitMetrics> {
     let split = scene.split(kind);
     let total = limit.unwrap_or(usize::MAX).min(split.frames.len());
     let dir = out.join("eval").join(kind.name());
@@ -398,7 +425,7 @@ pub fn evaluate_split(stage: &mut Stage, scene: &Scene, kind: SplitKind, limit: 
         if control.stop_requested() {
             return Err(NdvgError::invalid("evaluation", format!("stopped after {i} of {total} views")));
         }
-        let scored = stage.score_view(f)?;
+        let scored = renderer.score_view(ctx, model, f)?;
         seconds += scored.render_s;
         psnr.push(scored.psnr);
         ssim.push(scored.ssim);
@@ -412,7 +439,7 @@ pub fn evaluate_split(stage: &mut Stage, scene: &Scene, kind: SplitKind, limit: 
             psnr: scored.psnr,
             ssim: scored.ssim,
             render_s: scored.render_s,
-            view: std::sync::Arc::new(scored.view),
+            view: Arc::new(scored.view),
         });
     }
     let n = psnr.len().max(1) as f64;

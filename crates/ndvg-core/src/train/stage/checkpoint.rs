@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::checkpoint::{Checkpoint, CheckpointError};
+use crate::render::TrainedModel;
 
 /// The names of a stage checkpoint's tensors and metadata.
 pub mod keys {
@@ -26,12 +27,23 @@ pub mod keys {
     pub const RNG: &str = "rng";
 }
 
-impl<'a> Stage<'a> {
-    /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
-    /// `scene` (the same data at the same downscale): for rendering, evaluating, and
-    /// resuming training (optimiser state and generator included, so the run continues as
-    /// if it had not stopped).
-    pub fn from_checkpoint(ctx: &'a GpuContext, scene: &'a Scene, ckpt: &Checkpoint) -> Result<Self> {
+/// What a stage checkpoint holds of its model, read and checked against its schedule.
+struct SavedModel {
+    config: crate::train::TrainConfig,
+    cfg: StageConfig,
+    stage_name: String,
+    fine: bool,
+    step: u32,
+    model: Model,
+    canonical_mask: Option<OccupancyGrid>,
+    deform_mask: Option<OccupancyGrid>,
+    /// The schedule's grid levels and how many scalings the saved grids have been through.
+    levels: Vec<GridLevel>,
+    done: usize,
+}
+
+impl SavedModel {
+    fn read(ctx: &GpuContext, ckpt: &Checkpoint) -> Result<Self> {
         let path = ckpt.path.clone();
         let bad = |key: &str, message: String| CheckpointError::BadMeta { path: path.clone(), key: key.into(), message };
         let config: crate::train::TrainConfig = ckpt.meta_json(keys::CONFIG)?;
@@ -61,9 +73,8 @@ impl<'a> Stage<'a> {
             let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
             bad(keys::CONFIG, format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
         })?;
-        let level = levels[done];
         let deform_mlp = &ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data;
-        let mut model = if fine {
+        let model = if fine {
             let (res, features) = grid_res(keys::FEATURE_GRID, FEATURE_CHANNELS as usize)?;
             if res != radiance_res {
                 return Err(bad(keys::FEATURE_GRID, format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
@@ -86,9 +97,52 @@ impl<'a> Stage<'a> {
             let occupied: Vec<bool> = t.data.iter().map(|&v| v != 0.0).collect();
             Ok(Some(OccupancyGrid { res, bounds: to_box(ckpt.meta_json(&format!("{name}_box"))?), occupied }))
         };
-        let canonical_mask = mask(keys::CANONICAL_MASK)?;
-        model.canonical_mask = canonical_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
-        let deform_mask = mask(keys::DEFORM_MASK)?.map(|m| mask_on_gpu(ctx, &m)).transpose()?;
+        let mut saved = Self { config, cfg, stage_name: stage_name.into(), fine, step, model, canonical_mask: mask(keys::CANONICAL_MASK)?, deform_mask: mask(keys::DEFORM_MASK)?, levels, done };
+        saved.model.canonical_mask = saved.canonical_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
+        Ok(saved)
+    }
+}
+
+impl TrainedModel {
+    /// The model a stage checkpoint holds, for rendering: parameters and masks only (no
+    /// gradient or optimiser buffers). Its near and far planes are the ones the checkpoint
+    /// recorded; files from before they were recorded (version 1) take `scene_planes`, the
+    /// scene's (near, far), and are refused without them.
+    pub fn from_checkpoint(ctx: &GpuContext, ckpt: &Checkpoint, scene_planes: Option<(f32, f32)>) -> Result<Self> {
+        let saved = SavedModel::read(ctx, ckpt)?;
+        let plane = |key: &str| -> Result<Option<f32>> {
+            match ckpt.meta.get(key) {
+                Some(v) => Ok(Some(v.parse().map_err(|e| CheckpointError::BadMeta { path: ckpt.path.clone(), key: key.into(), message: format!("'{v}': {e}") })?)),
+                None => Ok(None),
+            }
+        };
+        let (near, far) = match (plane(keys::NEAR)?, plane(keys::FAR)?, scene_planes) {
+            (Some(n), Some(f), _) => (n, f),
+            (_, _, Some(planes)) => planes,
+            _ => {
+                return Err(CheckpointError::Missing {
+                    path: ckpt.path.clone(),
+                    what: "metadata (written since version 2; an older file needs the scene it was trained on)",
+                    name: format!("{}' and '{}", keys::NEAR, keys::FAR),
+                }
+                .into())
+            }
+        };
+        let geometry = geometry_at(&saved.cfg, &saved.model.bounds, saved.levels[saved.done], near, far);
+        let deform_mask = saved.deform_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
+        Ok(Self { model: saved.model.without_gradients(), deform_mask, geometry, stage: saved.stage_name, step: saved.step })
+    }
+}
+
+impl<'a> Stage<'a> {
+    /// A stage of the run `ckpt` was saved from, at the iteration it was saved at, over
+    /// `scene` (the same data at the same downscale): for resuming training (optimiser state
+    /// and generator included, so the run continues as if it had not stopped).
+    pub fn from_checkpoint(ctx: &'a GpuContext, scene: &'a Scene, ckpt: &Checkpoint) -> Result<Self> {
+        let SavedModel { config, cfg, fine, step, model, canonical_mask, deform_mask, levels, done, .. } = SavedModel::read(ctx, ckpt)?;
+        let bad = |key: &str, message: String| CheckpointError::BadMeta { path: ckpt.path.clone(), key: key.into(), message };
+        let level = levels[done];
+        let deform_mask = deform_mask.map(|m| mask_on_gpu(ctx, &m)).transpose()?;
         let pending: Vec<(u32, GridLevel)> = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).skip(done).collect();
         let lr_origin = if done > 0 { cfg.scaling_steps[done - 1] } else { 0 };
         let rng: Pcg32 = match ckpt.meta.get(keys::RNG) {
@@ -97,7 +151,7 @@ impl<'a> Stage<'a> {
         };
         let kernels = ModelKernels::new(ctx)?;
         let empty_prior = if fine { canonical_mask } else { None };
-        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, voxel_base(&bounds, &cfg), deform_mask, empty_prior, pending)?;
+        let mut stage = Self::assemble(ctx, scene, &cfg, model, kernels, rng, level, deform_mask, empty_prior, pending)?;
         stage.step = step;
         stage.lr_origin = lr_origin;
         if let Some(adam_step) = ckpt.meta.get(keys::ADAM_STEP) {

@@ -12,8 +12,8 @@ use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
-use crate::model::{LossScope, LossWeights, Model, ModelKernels, StepBuffers};
-use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
+use crate::model::{LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
+use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, ScoredView, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
@@ -147,7 +147,7 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
 }
 
 fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &Model) -> Result<Optimizer> {
-    let sizes: Vec<Vec<usize>> = model.param_groups().iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
+    let sizes: Vec<Vec<usize>> = model.param_groups()?.iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
     let mut specs = vec![
         GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
         GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false },
@@ -185,6 +185,16 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
         }
     }
     Ok(out)
+}
+
+/// How a stage's model at grid `level` samples and composites its rays over `bounds`
+/// between the scene's `near` and `far` planes (no jitter: rendering).
+pub(crate) fn geometry_at(cfg: &StageConfig, bounds: &Aabb, level: GridLevel, near: f32, far: f32) -> RenderGeometry {
+    RenderGeometry {
+        sampling: SampleSettings { bounds: *bounds, near, far, step_dist: cfg.stepsize * level.deform_voxel, steps_per_ray: steps_per_ray(level.deform, cfg.stepsize), jitter_seed: None },
+        composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: interval(cfg.stepsize, level.deform_voxel, voxel_base(bounds, cfg)), bg: 1.0, far: far as f64, t_stop: 0.0 },
+        color_thres: cfg.fast_color_thres,
+    }
 }
 
 /// The voxel the compositing interval is measured against: that of the stage's
@@ -249,7 +259,7 @@ impl<'a> Stage<'a> {
             bounds.min,
             bounds.max
         );
-        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, voxel_base(&bounds, cfg), None, None, Vec::new())
+        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, None, None, Vec::new())
     }
 
     /// The parts both stages build the same way around their model.
@@ -262,13 +272,16 @@ impl<'a> Stage<'a> {
         kernels: ModelKernels,
         rng: Pcg32,
         level: GridLevel,
-        deform_voxel_base: f32,
         deform_mask: Option<OccupancyMask>,
         empty_prior: Option<OccupancyGrid>,
         pending_scales: Vec<(u32, GridLevel)>,
     ) -> Result<Self> {
         let steps = steps_per_ray(level.deform, cfg.stepsize);
         let w = &cfg.weights;
+        let model_bounds = model.bounds;
+        let mut geometry = geometry_at(cfg, &model.bounds, level, scene.near, scene.far);
+        // Training jitters every ray's first sample (a new seed per step).
+        geometry.sampling.jitter_seed = Some(0);
         Ok(Self {
             ctx,
             scene,
@@ -283,16 +296,16 @@ impl<'a> Stage<'a> {
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
-            sampling: SampleSettings { bounds: model.bounds, near: scene.near, far: scene.far, step_dist: cfg.stepsize * level.deform_voxel, steps_per_ray: steps, jitter_seed: Some(0) },
-            composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: interval(cfg.stepsize, level.deform_voxel, deform_voxel_base), bg: 1.0, far: scene.far as f64, t_stop: 0.0 },
-            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: cfg.fast_color_thres },
+            sampling: geometry.sampling,
+            composite: geometry.composite,
+            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: geometry.color_thres },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
             model,
             step: 0,
             deform_mask,
             empty_prior,
-            deform_voxel_base,
+            deform_voxel_base: voxel_base(&model_bounds, cfg),
             pending_scales,
             lr_origin: 0,
             renderer: None,
@@ -319,7 +332,7 @@ impl<'a> Stage<'a> {
         log::info!("fine stage: box {:?}..{:?}, (deformation, radiance) grids by level {show:?}, samples per ray {steps:?}", bounds.min, bounds.max);
         let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(ctx, scene, cfg, model, ModelKernels::new(ctx)?, rng, first, voxel_base(&bounds, cfg), deform_mask, Some(prep.canonical_mask.clone()), pending)
+        Self::assemble(ctx, scene, cfg, model, ModelKernels::new(ctx)?, rng, first, deform_mask, Some(prep.canonical_mask.clone()), pending)
     }
 
     /// At a progressive-scaling step: resample every grid (trilinear, corners aligned),
@@ -337,28 +350,19 @@ impl<'a> Stage<'a> {
             mask_empty_space(&mut d, &self.model.bounds, level.radiance, prior);
         }
         density.write(ctx, &d)?;
-        self.model.grad_density = density.zeros_like(ctx, "grad density")?;
         self.model.density = density;
         let canonical = match &self.model.canonical {
-            Canonical::ColorGrid { grid, .. } => {
-                let g = ops.resample(ctx, grid, level.radiance, "colour grid")?;
-                Canonical::ColorGrid { grad: g.zeros_like(ctx, "grad colour grid")?, grid: g }
-            }
-            Canonical::FeatureMlp { grid, mlp, .. } => {
-                let g = ops.resample(ctx, grid, level.radiance, "feature grid")?;
+            Canonical::ColorGrid { grid } => Canonical::ColorGrid { grid: ops.resample(ctx, grid, level.radiance, "colour grid")? },
+            Canonical::FeatureMlp { grid, mlp } => {
                 let mlp_host = mlp.read_f32(ctx)?;
-                Canonical::FeatureMlp {
-                    grad: g.zeros_like(ctx, "grad feature grid")?,
-                    grid: g,
-                    grad_mlp: GpuTensor::zeros(ctx, "grad colour MLP", mlp_host.len())?,
-                    mlp: GpuTensor::from_slice(ctx, "colour MLP", &mlp_host)?,
-                }
+                Canonical::FeatureMlp { grid: ops.resample(ctx, grid, level.radiance, "feature grid")?, mlp: GpuTensor::from_slice(ctx, "colour MLP", &mlp_host)? }
             }
         };
         self.model.canonical = canonical;
-        let deform = ops.resample(ctx, &self.model.deform_grid, level.deform, "deformation grid")?;
-        self.model.grad_deform_grid = deform.zeros_like(ctx, "grad deformation grid")?;
-        self.model.deform_grid = deform;
+        self.model.deform_grid = ops.resample(ctx, &self.model.deform_grid, level.deform, "deformation grid")?;
+        // Gradient buffers for the new shapes (the old ones are released first).
+        self.model.grads = None;
+        self.model.grads = Some(ModelGrads::for_model(ctx, &self.model)?);
         self.set_deform_geometry(level)?;
         self.radiance_res = level.radiance;
         self.optim = optimizer_for(ctx, &self.cfg, &self.model)?;
@@ -394,7 +398,7 @@ impl<'a> Stage<'a> {
         let pass = self.compute_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
-        self.optim.step(ctx, &mut enc, &self.model.param_groups(), self.cfg.lr_scale(self.step - self.lr_origin))?;
+        self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin))?;
         ctx.submit("optimiser step", enc)?;
         self.step += 1;
         if !measure {
@@ -452,7 +456,7 @@ impl<'a> Stage<'a> {
             target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
             let mut enc = ctx.encoder("training step");
             if !cleared {
-                kernels.clear_gradients(&mut enc, model);
+                kernels.clear_gradients(&mut enc, model)?;
                 cleared = true;
             }
             kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
@@ -475,7 +479,7 @@ impl<'a> Stage<'a> {
         })?;
         if !cleared {
             let mut enc = ctx.encoder("clear gradients");
-            self.kernels.clear_gradients(&mut enc, &self.model);
+            self.kernels.clear_gradients(&mut enc, &self.model)?;
             ctx.submit("clear gradients", enc)?;
         }
         Ok(pass)
@@ -518,26 +522,30 @@ impl Stage<'_> {
         }
     }
 
-    /// Renders one frame's camera at its time and scores it against its image (SSIM is NaN
-    /// below the 11-pixel window).
+    /// Scores one frame with the current model through the stage's own renderer.
     pub fn score_view(&mut self, frame: &crate::data::Frame) -> Result<ScoredView> {
-        let t0 = std::time::Instant::now();
-        let view = self.render(&frame.camera, frame.time)?;
-        let render_s = t0.elapsed().as_secs_f64();
-        let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
-        let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
-        Ok(ScoredView { view, psnr, ssim, render_s })
+        if self.renderer.is_none() {
+            self.renderer = Some(Renderer::new(self.ctx)?);
+        }
+        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() };
+        match self.renderer.as_mut() {
+            Some(r) => r.score_view(self.ctx, &model, frame),
+            None => Err(crate::NdvgError::invalid("Stage::score_view", "no renderer")),
+        }
     }
-}
 
-/// One rendered frame with its scores.
-#[derive(Clone, Debug)]
-pub struct ScoredView {
-    pub view: RenderedView,
-    pub psnr: f64,
-    pub ssim: f64,
-    /// Seconds spent rendering it.
-    pub render_s: f64,
+    /// A copy of the current model that owns its parameters (made on the GPU, without
+    /// gradients): a renderer on another thread can show it while training goes on.
+    pub fn snapshot(&self, stage_name: &str) -> Result<TrainedModel> {
+        let ctx = self.ctx;
+        let mut enc = ctx.encoder("model snapshot");
+        let model = self.model.duplicate_for_inference(ctx, &mut enc)?;
+        let deform_mask = self.deform_mask.as_ref().map(|m| m.duplicate(ctx, &mut enc)).transpose()?;
+        ctx.submit("model snapshot", enc)?;
+        let mut geometry = self.render_geometry();
+        geometry.sampling.jitter_seed = None;
+        Ok(TrainedModel { model, deform_mask, geometry, stage: stage_name.into(), step: self.step })
+    }
 }
 
 #[cfg(test)]
