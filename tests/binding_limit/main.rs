@@ -1,7 +1,10 @@
 //! Work that outgrows one storage binding runs in parts with the same result: a device
 //! opened with a 512 KiB binding limit (`GpuOptions::max_binding_bytes`) renders a view and
 //! computes a training step's gradients in many parts, and both equal those of the ordinary
-//! device, which does each in one piece. (This process opens two devices on purpose.)
+//! device, which does each in one piece. (This process opens two devices on purpose.) The
+//! small device also builds its shaders with wgpu's run-time checks on (`checked_shaders`)
+//! and the ordinary one without them, so every kernel of both stages' steps and of a render
+//! runs both ways here and must agree.
 
 use std::path::Path;
 
@@ -18,7 +21,7 @@ use ndvg_core::GpuContext;
 const SMALL_BINDING: u64 = 512 << 10;
 
 fn small_device() -> GpuContext {
-    GpuContext::new(GpuOptions { max_binding_bytes: Some(SMALL_BINDING), ..Default::default() }).expect("a device with small bindings")
+    GpuContext::new(GpuOptions { max_binding_bytes: Some(SMALL_BINDING), checked_shaders: true, ..Default::default() }).expect("a device with small bindings")
 }
 
 fn scene() -> Scene {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use ndvg_core::gpu::{GpuContext, GpuOptions};
+use ndvg_core::gpu::GpuContext;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{Adam, AdamHyper, DenseGrid, GridOps, GridSample, MatrixView, Mlp, PositionalEncoding, Scan, TotalVariation};
 use ndvg_core::GpuTensor;
@@ -111,8 +111,8 @@ fn rows_per_binding(ctx: &GpuContext, width: u32, rows: u32) -> u32 {
     ((ctx.max_binding_bytes() / (width as u64 * 4)) as u32).min(1 << 18).min(rows).max(1)
 }
 
-pub fn run_kernels(args: &KernelBenchArgs) -> Result<()> {
-    let ctx = GpuContext::new(GpuOptions::default())?;
+pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
+    let ctx = GpuContext::new(gpu.clone())?;
     let s = args.shrink.max(1);
     let timer = if ctx.has_timestamps() { "gpu-timestamps" } else { "wall-clock" };
     println!("adapter: {} ({:?}, {:?}); timer: {timer}; sizes / {s}", ctx.adapter_name(), ctx.adapter_info.device_type, ctx.adapter_info.backend);

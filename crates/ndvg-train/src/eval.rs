@@ -222,10 +222,10 @@ pub fn write_metrics(path: &Path, metrics: &serde_json::Value) -> Result<()> {
     Ok(())
 }
 
-pub fn run_eval(args: &EvalArgs) -> Result<()> {
+pub fn run_eval(args: &EvalArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let kind = args.split;
     let (ckpt, scene) = load(&args.ckpt, Some(&args.data), args.downscale)?;
-    let ctx = GpuContext::new(Default::default())?;
+    let ctx = GpuContext::new(gpu.clone())?;
     let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
     let mut renderer = Renderer::new(&ctx)?.with_options(args.march.options(0.0)?);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -300,10 +300,10 @@ fn orbit(args: &RenderArgs, scene: &Scene, n: u32) -> Result<Vec<(Camera, f32)>>
         .collect())
 }
 
-pub fn run_render(args: &RenderArgs) -> Result<()> {
+pub fn run_render(args: &RenderArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let (ckpt, scene) = load(&args.ckpt, args.data.as_deref(), args.downscale)?;
     let path = camera_path(args, &scene)?;
-    let ctx = GpuContext::new(Default::default())?;
+    let ctx = GpuContext::new(gpu.clone())?;
     let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
     let mut renderer = Renderer::new(&ctx)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;

@@ -22,7 +22,7 @@ pub struct InspectArgs {
     mask_coverage: f32,
 }
 
-pub fn run(args: &InspectArgs) -> Result<()> {
+pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: args.downscale })?;
     let (sw, sh) = scene.source_size;
     println!("scene        {} ({})", scene.name, scene.root.display());
@@ -41,16 +41,16 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     let e = b.extent();
     println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
     if let Some(n_rays) = args.sample_stats {
-        sample_stats(&scene, n_rays, args.mask_coverage)?;
+        sample_stats(&scene, n_rays, args.mask_coverage, gpu)?;
     }
     Ok(())
 }
 
 /// Share of candidate samples kept by the box test alone and with a silhouette mask.
-fn sample_stats(scene: &ndvg_core::data::Scene, n_rays: u32, coverage: f32) -> Result<()> {
+fn sample_stats(scene: &ndvg_core::data::Scene, n_rays: u32, coverage: f32, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     use ndvg_core::kernels::rays::upload_cameras;
     use ndvg_core::kernels::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
-    let ctx = ndvg_core::GpuContext::new(Default::default())?;
+    let ctx = ndvg_core::GpuContext::new(gpu.clone())?;
     let bounds = scene.frustum_box();
     // The coarse stage's deformation grid: 1,664,000 voxels over the box, samples every half voxel.
     let voxel = (bounds.volume() / 1_664_000.0).cbrt();

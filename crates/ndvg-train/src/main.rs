@@ -14,6 +14,10 @@ use clap::{Parser, Subcommand};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Build shaders with wgpu's run-time checks (index clamping, loop bounding, division
+    /// guards): slower, for debugging a kernel.
+    #[arg(long, global = true)]
+    checked_shaders: bool,
 }
 
 #[derive(Subcommand)]
@@ -55,11 +59,12 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, ..Default::default() };
     match cli.command {
-        Command::Train(args) => train::run(&args),
-        Command::Eval(args) => eval::run_eval(&args),
-        Command::Render(args) => eval::run_render(&args),
-        Command::Inspect(args) => inspect::run(&args),
-        Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args),
+        Command::Train(args) => train::run(&args, &gpu),
+        Command::Eval(args) => eval::run_eval(&args, &gpu),
+        Command::Render(args) => eval::run_render(&args, &gpu),
+        Command::Inspect(args) => inspect::run(&args, &gpu),
+        Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
     }
 }

@@ -300,7 +300,7 @@ fn install_interrupt_handler(control: Arc<Control>) {
     }
 }
 
-pub fn run(args: &TrainArgs) -> Result<()> {
+pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let eval_split = args.eval_split.kind();
     let config_path = args.out.join("config.json");
     let mut cfg = if args.resume {
@@ -319,7 +319,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let control = Arc::new(Control::default());
     install_interrupt_handler(control.clone());
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: cfg.downscale })?;
-    let ctx = GpuContext::new(Default::default())?;
+    let ctx = GpuContext::new(gpu.clone())?;
     cfg.validate(Some(DeviceBudget { max_buffer_bytes: ctx.max_binding_bytes() }))?;
     let resume = if args.resume { newest_checkpoint(&args.out)? } else { None };
     if args.resume && resume.is_none() {

@@ -15,6 +15,11 @@ pub struct GpuOptions {
     /// the adapter's own limit: tests use it to make every split-into-parts path run at small
     /// sizes, as it would on an adapter with small bindings.
     pub max_binding_bytes: Option<u64>,
+    /// Build shaders with wgpu's run-time checks (naga's index clamping, loop bounding and
+    /// integer-division guards). Off by default: every kernel bounds its own indices and
+    /// loops (the tests run both ways and compare), and on Vulkan the driver's robust buffer
+    /// access still confines every access to its binding. On for debugging a kernel.
+    pub checked_shaders: bool,
 }
 
 /// One opened device with its queue, the limits it was opened with, and a cache of compiled
@@ -27,6 +32,7 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
     native_f32_atomics: bool,
+    checked_shaders: bool,
     uncaptured: Arc<Mutex<Vec<String>>>,
     kernels: Mutex<HashMap<String, Arc<ComputeKernel>>>,
     profiler: Mutex<Option<Profiler>>,
@@ -111,15 +117,27 @@ impl GpuContext {
         }));
         let native_f32_atomics = features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC) && !options.force_atomic_fallback;
         log::info!(
-            "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB",
+            "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB; shader run-time checks: {}",
             adapter_info.name,
             adapter_info.device_type,
             adapter_info.backend,
             native_f32_atomics,
             features.contains(wgpu::Features::TIMESTAMP_QUERY),
-            limits.max_storage_buffer_binding_size >> 20
+            limits.max_storage_buffer_binding_size >> 20,
+            if options.checked_shaders { "on" } else { "off" }
         );
-        Self { device, queue, adapter_info, limits, features, native_f32_atomics, uncaptured, kernels: Mutex::new(HashMap::new()), profiler: Mutex::new(None) }
+        Self {
+            device,
+            queue,
+            adapter_info,
+            limits,
+            features,
+            native_f32_atomics,
+            checked_shaders: options.checked_shaders,
+            uncaptured,
+            kernels: Mutex::new(HashMap::new()),
+            profiler: Mutex::new(None),
+        }
     }
 
     pub fn adapter_name(&self) -> &str {
@@ -128,6 +146,11 @@ impl GpuContext {
 
     pub fn native_f32_atomics(&self) -> bool {
         self.native_f32_atomics
+    }
+
+    /// Whether shaders are built with wgpu's run-time checks ([`GpuOptions::checked_shaders`]).
+    pub fn checked_shaders(&self) -> bool {
+        self.checked_shaders
     }
 
     /// The smallest subgroup the adapter may run, where WGSL subgroup operations are enabled.

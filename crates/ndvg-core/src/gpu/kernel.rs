@@ -79,7 +79,17 @@ impl ComputeKernel {
         let source = compose_shader(spec.file, &spec.consts, &spec.flags)?;
         let started = std::time::Instant::now();
         let (pipeline, layout) = ctx.scoped(&name, &|| "pipeline creation".into(), || {
-            let module = ctx.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) });
+            let desc = wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) };
+            let module = if ctx.checked_shaders() {
+                ctx.device.create_shader_module(desc)
+            } else {
+                // SAFETY: every kernel guards its own indices against its sizes (the tests
+                // compare each against its reference with checks on and off), every loop has
+                // a bounded trip count, and no divisor can be zero; on Vulkan the driver's
+                // robust buffer access (which wgpu always enables) still confines accesses to
+                // their bindings.
+                unsafe { ctx.device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+            };
             let pipeline = ctx.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&name),
                 layout: None,
