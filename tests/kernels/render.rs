@@ -71,7 +71,7 @@ fn worst(a: &[f32], b: &[f32]) -> f32 {
 
 fn render(m: &Model, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
     let mut renderer = Renderer::new(ctx()).unwrap();
-    renderer.render(ctx(), &RenderModel { model: m, deform_mask: None, geometry: g }, &camera(), &opts).unwrap()
+    renderer.render(ctx(), &RenderModel { model: m, deform_mask: None, time_masks: None, geometry: g }, &camera(), &opts).unwrap()
 }
 
 fn check(fine: bool) {
@@ -124,4 +124,48 @@ fn renderer_matches_the_training_forward_coarse() {
 #[test]
 fn renderer_matches_the_training_forward_fine() {
     check(true);
+}
+
+/// Render-time occupancy masks (`TimeMasks`) skip samples where the model has no density at
+/// any time of their bucket and change no pixel there: a model whose density is empty over
+/// the lower-x half of its box (and dense elsewhere), with a moving deformation, renders the
+/// same image from far fewer samples with the masks as without them.
+#[test]
+fn time_masks_skip_empty_space_and_keep_the_image() {
+    use ndvg_core::render::{TimeMaskSettings, TimeMasks};
+    let ctx = ctx();
+    let mut r = rng(7);
+    // A deformation grid (and so mask) finer than the density grid: one voxel of dilation.
+    let (dres, rres) = ([12u32, 10, 10], [9u32, 7, 8]);
+    let dgrid = noise(&mut r, 4 * 12 * 10 * 10, -1.0, 1.0);
+    let mut density = noise(&mut r, 9 * 7 * 8, 2.0, 14.0);
+    // Vertices with x index below 4 of 9: empty (the EMPTY_DENSITY prior of training).
+    for (i, d) in density.iter_mut().enumerate() {
+        if i / (7 * 8) < 4 {
+            *d = -100.0;
+        }
+    }
+    let color = noise(&mut r, 3 * 9 * 7 * 8, -2.0, 2.0);
+    // A small deformation that changes with time (its last layer scaled down).
+    let shape = MlpShape::DEFORMATION;
+    let mut mlp = crate::model::he_init(&shape, &mut r);
+    let (w_last, _) = *shape.offsets().last().unwrap();
+    mlp[w_last..].iter_mut().for_each(|v| *v *= 0.05);
+    let m = Model::from_host(ctx, BOUNDS, dres, rres, &dgrid, &mlp, &density, &color).unwrap();
+    let g = geometry(0.0, 0.0);
+    let settings = TimeMaskSettings { buckets: 4, times_per_bucket: 2, alpha_thres: 1e-6 };
+    let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx).unwrap(), &RenderModel { model: &m, deform_mask: None, time_masks: None, geometry: g }, &settings).unwrap();
+    println!("time masks occupied: {:?}", masks.occupied);
+    assert_eq!(masks.buckets.len(), 4);
+    assert!(masks.occupied.iter().all(|&o| o > 0.2 && o < 0.9), "about half the box is empty: {:?}", masks.occupied);
+    let mut renderer = Renderer::new(ctx).unwrap();
+    for time in [0.0, 0.4, 1.0] {
+        let opts = RenderOptions { t_stop: 0.0, ..RenderOptions::at(time) };
+        let plain = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: None, geometry: g }, &camera(), &opts).unwrap();
+        let masked = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: Some(&masks), geometry: g }, &camera(), &opts).unwrap();
+        let e = worst(&masked.rgb, &plain.rgb).max(worst(&masked.depth, &plain.depth)).max(worst(&masked.opacity, &plain.opacity));
+        println!("t = {time}: {} of {} samples with the masks, worst difference {e:.1e}", masked.samples, plain.samples);
+        assert!(masked.samples < plain.samples * 3 / 4, "the masks skip the empty half: {} of {} samples", masked.samples, plain.samples);
+        assert!(e < 1e-5, "the masks changed the image by {e} at t = {time}");
+    }
 }

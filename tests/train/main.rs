@@ -75,7 +75,16 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     // and it is paused once (from another thread) on the way.
     let out = out_dir("full");
     let control = Arc::new(Control::default());
-    let opts = RunOptions { out: out.clone(), data: PathBuf::from("bouncingballs"), eval_split: Some(SplitKind::Test), eval_limit: Some(4), profile: false, resume: None, snapshot_every: 50 };
+    let opts = RunOptions {
+        out: out.clone(),
+        data: PathBuf::from("bouncingballs"),
+        eval_split: Some(SplitKind::Test),
+        eval_limit: Some(4),
+        profile: false,
+        resume: None,
+        snapshot_every: 50,
+        time_masks: None,
+    };
     // The live view: a thread that renders the first test view of every snapshot it is sent,
     // with its own renderer, while the training thread goes on.
     let (to_viewer, snapshots) = std::sync::mpsc::channel::<Arc<TrainedModel>>();

@@ -38,6 +38,28 @@ pub mod rows {
     ];
 }
 
+/// Vertex `i` (z fastest) of a grid of `res` over `bounds`, corners aligned: where grids,
+/// masks and the fine-stage preparation place their values.
+pub fn grid_vertex(bounds: &crate::data::Aabb, res: [u32; 3], i: usize) -> glam::Vec3 {
+    let z = i % res[2] as usize;
+    let y = (i / res[2] as usize) % res[1] as usize;
+    let x = i / (res[1] as usize * res[2] as usize);
+    let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
+    glam::Vec3::new(f(x, 0), f(y, 1), f(z, 2))
+}
+
+/// The index of the vertex nearest `p` in a grid of `res` over `bounds`, exactly as the
+/// shaders' `occupancy_at` finds it (rounding half to even); `None` outside the grid.
+pub fn nearest_vertex(bounds: &crate::data::Aabb, res: [u32; 3], p: glam::Vec3) -> Option<usize> {
+    let r = glam::Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32);
+    let u = (p - bounds.min) / (bounds.max - bounds.min) * (r - 1.0);
+    let v = u.clamp(glam::Vec3::splat(-1.0), r).to_array().map(|c| c.round_ties_even() as i64);
+    if v.iter().zip(res).any(|(&c, n)| c < 0 || c >= n as i64) {
+        return None;
+    }
+    Some(((v[0] * res[1] as i64 + v[1]) * res[2] as i64 + v[2]) as usize)
+}
+
 /// Shape of a plain ReLU MLP with `n_layers` linear layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpShape {

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
-use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
+use ndvg_core::render::{RenderOptions, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
 use ndvg_core::train::TrainConfig;
 use ndvg_core::GpuContext;
@@ -47,6 +47,16 @@ pub struct MarchArgs {
     /// windows stop rays sooner, larger ones take fewer passes).
     #[arg(long, default_value_t = RenderOptions::at(0.0).window)]
     march_window: u32,
+    /// Skip samples by render-time occupancy masks built from the model, one per this many
+    /// equal time buckets (0: only the training masks, every sample they keep is evaluated).
+    #[arg(long, default_value_t = TimeMaskSettings::default().buckets)]
+    time_buckets: u32,
+    /// Times at which each bucket's occupancy is evaluated, besides its start.
+    #[arg(long, default_value_t = TimeMaskSettings::default().times_per_bucket)]
+    mask_times: u32,
+    /// Alpha above which a vertex counts as occupied in the time masks.
+    #[arg(long, default_value_t = TimeMaskSettings::default().alpha_thres)]
+    mask_alpha: f64,
 }
 
 impl MarchArgs {
@@ -58,6 +68,18 @@ impl MarchArgs {
             bail!("--march-window must be at least 1");
         }
         Ok(RenderOptions { t_stop: self.t_stop, window: self.march_window, ..RenderOptions::at(time) })
+    }
+
+    /// Builds the time masks of `model` when asked for, reporting their cost and occupancy.
+    fn prepare(&self, ctx: &GpuContext, model: &mut TrainedModel) -> Result<Option<f64>> {
+        if self.time_buckets == 0 {
+            return Ok(None);
+        }
+        let settings = TimeMaskSettings { buckets: self.time_buckets, times_per_bucket: self.mask_times, alpha_thres: self.mask_alpha };
+        let secs = model.build_time_masks(ctx, &settings)?;
+        let occ = model.time_masks.as_ref().map(|m| m.occupied.clone()).unwrap_or_default();
+        eprintln!("time masks: {} buckets in {secs:.1}s, occupied {:.1}% of vertices on average", occ.len(), 100.0 * occ.iter().sum::<f64>() / occ.len().max(1) as f64);
+        Ok(Some(secs))
     }
 }
 
@@ -226,7 +248,8 @@ pub fn run_eval(args: &EvalArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()>
     let kind = args.split;
     let (ckpt, scene) = load(&args.ckpt, Some(&args.data), args.downscale)?;
     let ctx = GpuContext::new(gpu.clone())?;
-    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    let mut model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    let mask_s = args.march.prepare(&ctx, &mut model)?;
     let mut renderer = Renderer::new(&ctx)?.with_options(args.march.options(0.0)?);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     if args.profile {
@@ -253,6 +276,8 @@ pub fn run_eval(args: &EvalArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()>
     metrics["stage_iteration"] = serde_json::json!(model.step);
     metrics["t_stop"] = serde_json::json!(args.march.t_stop);
     metrics["march_window"] = serde_json::json!(args.march.march_window);
+    metrics["time_buckets"] = serde_json::json!(args.march.time_buckets);
+    metrics["time_masks_s"] = serde_json::json!(mask_s);
     write_metrics(&args.out.join("metrics.json"), &metrics)
 }
 
@@ -304,7 +329,8 @@ pub fn run_render(args: &RenderArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result
     let (ckpt, scene) = load(&args.ckpt, args.data.as_deref(), args.downscale)?;
     let path = camera_path(args, &scene)?;
     let ctx = GpuContext::new(gpu.clone())?;
-    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    let mut model = TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+    args.march.prepare(&ctx, &mut model)?;
     let mut renderer = Renderer::new(&ctx)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut frames = Vec::new();
@@ -320,8 +346,8 @@ pub fn run_render(args: &RenderArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result
             motions.push((i, v.width, v.height, v.motion.clone()));
         }
         let secs = t0.elapsed().as_secs_f64();
-        eprintln!("frame {:>3}/{}: t = {time:.3} ({}x{}, {secs:.1}s)", i + 1, path.len(), v.width, v.height);
-        frames.push(serde_json::json!({"frame": i, "time": time, "origin": camera.origin.to_array(), "render_s": secs}));
+        eprintln!("frame {:>3}/{}: t = {time:.3} ({}x{}, {secs:.1}s, {:.1} samples per ray)", i + 1, path.len(), v.width, v.height, v.samples_per_ray());
+        frames.push(serde_json::json!({"frame": i, "time": time, "origin": camera.origin.to_array(), "render_s": secs, "samples_per_ray": v.samples_per_ray()}));
     }
     // One scale for the whole path, so frames compare.
     let peak = motions.iter().flat_map(|(.., m)| m.iter().copied()).fold(0.0f32, f32::max);

@@ -260,6 +260,10 @@ impl Reporter {
             TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
             // The command line asks for none (RunOptions::snapshot_every is 0); a viewer does.
             TrainEvent::Snapshot { .. } => {}
+            TrainEvent::TimeMasksBuilt { buckets, occupied, seconds } => self.line(&format!(
+                "render-time occupancy: {buckets} time buckets in {seconds:.1}s, {:.1}% of vertices occupied on average",
+                100.0 * occupied.iter().sum::<f64>() / occupied.len().max(1) as f64
+            )),
             TrainEvent::Trained { wall_s, checkpoint } => eprintln!("trained in {wall_s:.1}s; final checkpoint {}", checkpoint.display()),
             e @ (TrainEvent::EvalView { .. } | TrainEvent::Evaluated { .. }) => {
                 if let Some(report) = self.eval.as_mut() {
@@ -328,7 +332,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let log_path = args.out.join("log.jsonl");
     let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
     let data = args.data.canonicalize().unwrap_or_else(|_| args.data.clone());
-    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume, snapshot_every: 0 };
+    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume, snapshot_every: 0, time_masks: Some(Default::default()) };
     let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {

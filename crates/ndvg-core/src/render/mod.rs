@@ -15,6 +15,10 @@
 //! (`Stage::snapshot`), without gradient or optimiser buffers, and `Send + Sync`, so one
 //! `Arc<TrainedModel>` can pass from a training thread to a viewer's renderer.
 
+pub mod occupancy;
+
+pub use occupancy::{TimeMaskSettings, TimeMasks};
+
 use crate::data::Camera;
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::MARCH_STATE;
@@ -39,6 +43,9 @@ pub struct RenderModel<'m> {
     pub model: &'m Model,
     /// World-space samples in empty voxels of this mask are skipped (fine stage).
     pub deform_mask: Option<&'m OccupancyMask>,
+    /// Where present (and the deformation is on), samples are skipped in the empty voxels of
+    /// their time's bucket instead: a tighter mask built from the trained model.
+    pub time_masks: Option<&'m TimeMasks>,
     pub geometry: RenderGeometry,
 }
 
@@ -48,6 +55,8 @@ pub struct TrainedModel {
     /// Parameters only ([`Model::grads`] is `None`).
     pub model: Model,
     pub deform_mask: Option<OccupancyMask>,
+    /// Render-time occupancy by time ([`TrainedModel::build_time_masks`]).
+    pub time_masks: Option<TimeMasks>,
     pub geometry: RenderGeometry,
     /// The stage ("coarse" or "fine") and iteration the parameters are from.
     pub stage: String,
@@ -69,7 +78,16 @@ impl std::fmt::Debug for TrainedModel {
 impl TrainedModel {
     /// The model as [`Renderer::render`] reads it.
     pub fn view(&self) -> RenderModel<'_> {
-        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.geometry }
+        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: self.time_masks.as_ref(), geometry: self.geometry }
+    }
+
+    /// Builds the render-time occupancy masks ([`TimeMasks`]) of this model; returns the
+    /// seconds it took.
+    pub fn build_time_masks(&mut self, ctx: &GpuContext, settings: &TimeMaskSettings) -> Result<f64> {
+        let t0 = std::time::Instant::now();
+        let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx)?, &self.view(), settings)?;
+        self.time_masks = Some(masks);
+        Ok(t0.elapsed().as_secs_f64())
     }
 }
 
@@ -219,8 +237,12 @@ impl Renderer {
             sampler.generate(ctx, &mut w.batch, &cameras, &requests, start, &sampling)?;
             w.state.write(ctx, &Marcher::initial_state(rays))?;
             w.ray_time.write(ctx, &vec![opts.time; rays as usize])?;
+            let mask = match m.time_masks {
+                Some(t) if opts.deformation => Some(t.at(opts.time)),
+                _ => m.deform_mask,
+            };
             for step_offset in (0..sampling.steps_per_ray).step_by(window as usize) {
-                sampler.filter_window(ctx, &mut w.batch, &sampling, m.deform_mask, step_offset)?;
+                sampler.filter_window(ctx, &mut w.batch, &sampling, mask, step_offset)?;
                 let n = w.batch.n_samples;
                 if n == 0 {
                     continue;

@@ -14,14 +14,7 @@ use crate::train::fine_prep::OccupancyGrid;
 /// such a voxel gets no gradient and stays empty.
 pub const EMPTY_DENSITY: f32 = -100.0;
 
-/// Vertex `i` (z fastest) of a grid of `res` over `bounds`, corners aligned.
-pub fn grid_vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> Vec3 {
-    let z = i % res[2] as usize;
-    let y = (i / res[2] as usize) % res[1] as usize;
-    let x = i / (res[1] as usize * res[2] as usize);
-    let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
-    Vec3::new(f(x, 0), f(y, 1), f(z, 2))
-}
+pub use crate::shared::grid_vertex;
 
 /// Sets to [`EMPTY_DENSITY`] every vertex of `density` (a grid of `res` over `bounds`) within
 /// `near` of one of `origins` (the reference's maskout_near_cam_vox). Returns how many.

@@ -20,13 +20,7 @@ impl OccupancyGrid {
     /// Nearest-vertex lookup, exactly as the shaders' `occupancy_at` (rounding half to
     /// even); points outside the grid are empty.
     pub fn occupied_at(&self, p: glam::Vec3) -> bool {
-        let res = glam::Vec3::new(self.res[0] as f32, self.res[1] as f32, self.res[2] as f32);
-        let u = (p - self.bounds.min) / (self.bounds.max - self.bounds.min) * (res - 1.0);
-        let v = u.clamp(glam::Vec3::splat(-1.0), res).to_array().map(|c| c.round_ties_even() as i64);
-        if v.iter().zip(self.res).any(|(&c, r)| c < 0 || c >= r as i64) {
-            return false;
-        }
-        self.occupied[((v[0] * self.res[1] as i64 + v[1]) * self.res[2] as i64 + v[2]) as usize]
+        crate::shared::nearest_vertex(&self.bounds, self.res, p).is_some_and(|i| self.occupied[i])
     }
 
     pub fn fraction(&self) -> f64 {

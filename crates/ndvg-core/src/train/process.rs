@@ -16,7 +16,7 @@ use crate::checkpoint::Checkpoint;
 use crate::data::{Aabb, Scene, SplitKind};
 use crate::gpu::{GpuContext, KernelTiming};
 use crate::model::ModelKernels;
-use crate::render::{RenderModel, RenderedView, Renderer, TrainedModel};
+use crate::render::{RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::fine_prep::prepare_fine;
 use crate::train::stage::SplitMetrics;
@@ -128,6 +128,13 @@ pub enum TrainEvent {
         iteration: u32,
         model: Arc<TrainedModel>,
     },
+    /// The render-time occupancy masks of the final model, built for its evaluation.
+    TimeMasksBuilt {
+        buckets: u32,
+        /// Occupied share of each bucket's vertices.
+        occupied: Vec<f64>,
+        seconds: f64,
+    },
     /// Both stages are done and saved.
     Trained {
         wall_s: f64,
@@ -196,6 +203,9 @@ pub struct RunOptions {
     pub resume: Option<Checkpoint>,
     /// Emit a [`TrainEvent::Snapshot`] every this many steps (0: never).
     pub snapshot_every: u32,
+    /// The evaluation after training renders with these render-time occupancy masks
+    /// ([`TimeMasks`]); `None` renders every sample the training masks keep.
+    pub time_masks: Option<TimeMaskSettings>,
 }
 
 /// How a run ended.
@@ -392,10 +402,21 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     emit(TrainEvent::Trained { wall_s: run.wall(), checkpoint: fine_file.clone() });
     let metrics = match opts.eval_split {
         Some(kind) => {
-            let mut renderer = Renderer::new(ctx)?;
-            let m = evaluate_split(ctx, &mut renderer, &fine.render_model(), scene, kind, opts.eval_limit, &opts.out, control, emit)
-                .map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?;
-            Some(m)
+            let evaluate = |emit: &mut dyn FnMut(TrainEvent)| -> Result<SplitMetrics> {
+                let mut renderer = Renderer::new(ctx)?;
+                let masks = match &opts.time_masks {
+                    Some(settings) => {
+                        let t0 = Instant::now();
+                        let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx)?, &fine.render_model(), settings)?;
+                        emit(TrainEvent::TimeMasksBuilt { buckets: settings.buckets, occupied: masks.occupied.clone(), seconds: t0.elapsed().as_secs_f64() });
+                        Some(masks)
+                    }
+                    None => None,
+                };
+                let model = RenderModel { time_masks: masks.as_ref(), ..fine.render_model() };
+                evaluate_split(ctx, &mut renderer, &model, scene, kind, opts.eval_limit, &opts.out, control, emit)
+            };
+            Some(evaluate(emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?)
         }
         None => None,
     };

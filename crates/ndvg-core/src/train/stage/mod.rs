@@ -501,7 +501,7 @@ pub struct SplitMetrics {
 impl Stage<'_> {
     /// What the renderer needs of the current model: its parameters, mask and geometry.
     pub fn render_model(&self) -> RenderModel<'_> {
-        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() }
+        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() }
     }
 
     /// Where the current model's rays are sampled and how they composite.
@@ -515,7 +515,7 @@ impl Stage<'_> {
         if self.renderer.is_none() {
             self.renderer = Some(Renderer::new(self.ctx)?);
         }
-        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() };
+        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() };
         match self.renderer.as_mut() {
             Some(r) => r.render(self.ctx, &model, camera, &RenderOptions::at(time)),
             None => Err(crate::NdvgError::invalid("Stage::render", "no renderer")),
@@ -527,7 +527,7 @@ impl Stage<'_> {
         if self.renderer.is_none() {
             self.renderer = Some(Renderer::new(self.ctx)?);
         }
-        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), geometry: self.render_geometry() };
+        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() };
         match self.renderer.as_mut() {
             Some(r) => r.score_view(self.ctx, &model, frame),
             None => Err(crate::NdvgError::invalid("Stage::score_view", "no renderer")),
@@ -544,7 +544,7 @@ impl Stage<'_> {
         ctx.submit("model snapshot", enc)?;
         let mut geometry = self.render_geometry();
         geometry.sampling.jitter_seed = None;
-        Ok(TrainedModel { model, deform_mask, geometry, stage: stage_name.into(), step: self.step })
+        Ok(TrainedModel { model, deform_mask, time_masks: None, geometry, stage: stage_name.into(), step: self.step })
     }
 }
 

@@ -1,0 +1,129 @@
+//! Render-time occupancy by time: for each of a few time buckets over [0, 1], which world-space
+//! voxels can hold density at some moment of the bucket under the trained deformation. The
+//! renderer skips samples in empty voxels of their time's bucket, so the deformation MLP (most
+//! of a view's cost) runs only where something is.
+//!
+//! The training masks cannot do this: the deformation mask comes from the coarse model on the
+//! coarse grid (a few voxels across the fine box) and covers everything that moves at any
+//! time. These masks are built from the trained model itself, on the fine deformation grid's
+//! vertices (those the deformation mask keeps; a coarser grid where that has over 2^18), at `times_per_bucket + 1` evenly spaced times
+//! per bucket (its two ends included): a vertex is occupied when alpha at its deformed
+//! position exceeds `alpha_thres` at any of them, and a 3x3x3 max-pool then dilates the
+//! result by one voxel (for samples between vertices and motion between the times). It is
+//! an approximation, measured against rendering without it.
+
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::kernels::{DenseGrid, GridOps, OccupancyMask};
+use crate::model::ModelKernels;
+use crate::render::RenderModel;
+use crate::shared::{grid_vertex as vertex, nearest_vertex, softplus};
+use crate::Result;
+
+/// How the time masks are built.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TimeMaskSettings {
+    /// Equal buckets over [0, 1].
+    pub buckets: u32,
+    /// Intervals per bucket: alpha is evaluated at this many + 1 times per bucket.
+    pub times_per_bucket: u32,
+    /// A vertex is occupied above this alpha (density activated over the rendering interval).
+    pub alpha_thres: f64,
+}
+
+impl Default for TimeMaskSettings {
+    fn default() -> Self {
+        // Measured on the tiny bouncingballs model at 80x80: 30% of vertices occupied, a
+        // third of the samples, every test view within 45 dB of the unmasked render.
+        Self { buckets: 8, times_per_bucket: 2, alpha_thres: 5e-3 }
+    }
+}
+
+/// One world-space occupancy mask per time bucket.
+pub struct TimeMasks {
+    pub settings: TimeMaskSettings,
+    pub buckets: Vec<OccupancyMask>,
+    /// Occupied share of each bucket's vertices.
+    pub occupied: Vec<f64>,
+}
+
+impl TimeMasks {
+    /// The mask of the bucket holding time `t` (clamped to [0, 1]).
+    pub fn at(&self, t: f32) -> &OccupancyMask {
+        let b = self.buckets.len();
+        let k = ((t.clamp(0.0, 1.0) * b as f32) as usize).min(b - 1);
+        &self.buckets[k]
+    }
+
+    /// Builds the masks of `m` (its deformation grid's vertices over its box).
+    pub fn build(ctx: &GpuContext, kernels: &ModelKernels, m: &RenderModel, settings: &TimeMaskSettings) -> Result<Self> {
+        if settings.buckets == 0 || settings.times_per_bucket == 0 || !(settings.alpha_thres >= 0.0) {
+            return Err(crate::NdvgError::invalid("TimeMasks", format!("{settings:?}: buckets and times per bucket must be at least 1 and the threshold at least 0")));
+        }
+        let bounds = m.model.bounds;
+        let res = mask_resolution(m.model.deform_grid.res);
+        let n = res.iter().map(|&r| r as usize).product::<usize>();
+        // Vertices the deformation mask drops are never sampled: leave them empty.
+        let keep: Vec<usize> = match m.deform_mask {
+            Some(mask) => {
+                let bits = mask.data.read_u32(ctx)?;
+                (0..n).filter(|&i| occupied_at(mask, &bits, vertex(&bounds, res, i))).collect()
+            }
+            None => (0..n).collect(),
+        };
+        let steps = settings.buckets * settings.times_per_bucket;
+        let times: Vec<f32> = (0..=steps).map(|i| i as f32 / steps as f32).collect();
+        let (shift, interval) = (m.geometry.composite.shift, m.geometry.composite.interval);
+        // max alpha per vertex and time step.
+        let mut alpha = vec![vec![0.0f32; n]; times.len()];
+        let chunk = keep.len().clamp(1, 1 << 16).min(ModelKernels::max_samples(ctx) as usize);
+        let bufs = kernels.inference_buffers(ctx, chunk as u32, 1)?;
+        let geom = GpuTensor::empty(ctx, "mask vertices", chunk * 4)?;
+        for part in keep.chunks(chunk) {
+            let g: Vec<f32> = part.iter().flat_map(|&i| vertex(&bounds, res, i).extend(0.0).to_array()).collect();
+            geom.write(ctx, &g)?;
+            for (ti, &t) in times.iter().enumerate() {
+                bufs.sample_time.write(ctx, &vec![t; part.len()])?;
+                let mut enc = ctx.encoder("time mask");
+                kernels.deform_and_density(ctx, &mut enc, m.model, &geom, part.len() as u32, &bufs)?;
+                kernels.mask_canonical(ctx, &mut enc, m.model, part.len() as u32, &bufs)?;
+                ctx.submit("time mask", enc)?;
+                let comp = bufs.comp.read_f32(ctx)?;
+                for (k, &i) in part.iter().enumerate() {
+                    let raw = comp[crate::shared::rows::SAMPLE_IN as usize * k] as f64;
+                    alpha[ti][i] = (1.0 - (-softplus(raw + shift) * interval).exp()) as f32;
+                }
+            }
+        }
+        let ops = GridOps::new(ctx)?;
+        let (mut buckets, mut occupied) = (Vec::new(), Vec::new());
+        for b in 0..settings.buckets as usize {
+            let per = settings.times_per_bucket as usize;
+            let max: Vec<f32> = (0..n).map(|i| (b * per..=(b + 1) * per).map(|ti| alpha[ti][i]).fold(0.0, f32::max)).collect();
+            let grid = DenseGrid::from_data(ctx, "bucket alpha", 1, res, bounds.min.to_array(), bounds.max.to_array(), Some(&max), None)?;
+            let pooled = ops.max_pool3(ctx, &grid, "pooled bucket alpha")?.read(ctx)?;
+            // Occupied after dilation, and never where the deformation mask drops samples.
+            let mut bits = vec![false; n];
+            for &i in &keep {
+                bits[i] = pooled[i] as f64 > settings.alpha_thres;
+            }
+            occupied.push(bits.iter().filter(|&&o| o).count() as f64 / n.max(1) as f64);
+            buckets.push(OccupancyMask::from_host(ctx, res, bounds, &bits)?);
+        }
+        Ok(Self { settings: *settings, buckets, occupied })
+    }
+}
+
+/// Most vertices a mask has: the deformation grid's, or a coarser grid over the same box
+/// where that has more (the build evaluates the deformation MLP at every vertex and time).
+const MAX_MASK_VERTICES: f64 = (1 << 18) as f64;
+
+fn mask_resolution(deform: [u32; 3]) -> [u32; 3] {
+    let n: f64 = deform.iter().map(|&r| r as f64).product();
+    let scale = (MAX_MASK_VERTICES / n).cbrt().min(1.0);
+    deform.map(|r| ((r as f64 * scale).floor() as u32).max(2))
+}
+
+/// The shaders' nearest-vertex lookup (`occupancy_at`) on a mask's bits read back.
+fn occupied_at(mask: &OccupancyMask, bits: &[u32], p: glam::Vec3) -> bool {
+    nearest_vertex(&mask.bounds, mask.res, p).is_some_and(|i| bits[i] != 0)
+}
