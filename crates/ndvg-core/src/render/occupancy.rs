@@ -56,7 +56,7 @@ impl TimeMasks {
 
     /// Builds the masks of `m` (its deformation grid's vertices over its box).
     pub fn build(ctx: &GpuContext, kernels: &ModelKernels, m: &RenderModel, settings: &TimeMaskSettings) -> Result<Self> {
-        if settings.buckets == 0 || settings.times_per_bucket == 0 || !(settings.alpha_thres >= 0.0) {
+        if settings.buckets == 0 || settings.times_per_bucket == 0 || settings.alpha_thres.is_nan() || settings.alpha_thres < 0.0 {
             return Err(crate::NdvgError::invalid("TimeMasks", format!("{settings:?}: buckets and times per bucket must be at least 1 and the threshold at least 0")));
         }
         let bounds = m.model.bounds;
