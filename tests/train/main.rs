@@ -100,6 +100,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     });
     let (mut model_loss, mut fine_loss, mut events) = (Vec::new(), Vec::new(), Vec::new());
     let mut prepared = None;
+    let mut step_counts = Vec::new();
     let mut metrics = None;
     let kept = |stage: &str| out.join(format!("kept-{stage}.safetensors"));
     let outcome = run_training(ctx, &scene, &cfg, &opts, &control, &mut |e| {
@@ -140,6 +141,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
             }
             TrainEvent::Evaluated { metrics: m, .. } => metrics = Some(m.clone()),
             TrainEvent::Snapshot { model, .. } => to_viewer.send(model.clone()).expect("the viewer thread is listening"),
+            TrainEvent::StepCounts { stage, iteration, counts } => step_counts.push((*stage, *iteration, *counts)),
             _ => {}
         }
         events.push(format!("{e:?}").chars().take(40).collect::<String>());
@@ -173,6 +175,14 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     assert_eq!(m.psnr.len(), 4, "eval_limit");
     assert!(m.psnr.iter().chain(&m.ssim).all(|v| v.is_finite()));
     assert!(m.mean_psnr > TEST_PSNR_FLOOR, "test PSNR {:.2} dB", m.mean_psnr);
+
+    // --profile counted what the host asked of the device in one non-logging step per stage.
+    println!("per-step host counts: {step_counts:?}");
+    assert_eq!(step_counts.iter().map(|(s, ..)| *s).collect::<Vec<_>>(), [StageKind::Coarse, StageKind::Fine]);
+    for (stage, iteration, c) in &step_counts {
+        assert!(*iteration > 5, "{stage} counted at {iteration}, before warm-up");
+        assert!(c.dispatches > 10 && c.submits >= 1 && c.bind_groups_created == c.dispatches, "{stage}: {c:?}");
+    }
 
     // The live view saw the coarse model every 50 steps and the final fine model, and its
     // render of the last snapshot is the evaluation's render of the same view.

@@ -81,7 +81,9 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
     eval_split: EvalSplit,
     /// Time every kernel of one iteration per stage with GPU timestamps (at iteration 10 or
-    /// the last) and write the breakdown to OUT/profile.json.
+    /// the last) and write the breakdown to OUT/profile.json, with the counts of one step that
+    /// does not log (buffers and bind groups created, submits, blocking waits, dispatches) under
+    /// `per_step`.
     #[arg(long)]
     profile: bool,
     /// Continue the run in OUT from its newest checkpoint, with its saved configuration
@@ -260,6 +262,10 @@ impl Reporter {
             TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
             // The command line asks for none (RunOptions::snapshot_every is 0); a viewer does.
             TrainEvent::Snapshot { .. } => {}
+            TrainEvent::StepCounts { stage, iteration, counts } => {
+                self.line(&format!("{stage} iteration {iteration} on the host: {counts:?}"));
+                self.profile.push(serde_json::json!({"stage": stage, "iteration": iteration, "adapter": self.adapter, "per_step": counts}));
+            }
             TrainEvent::TimeMasksBuilt { buckets, occupied, seconds } => self.line(&format!(
                 "render-time occupancy: {buckets} time buckets in {seconds:.1}s, {:.1}% of vertices occupied on average",
                 100.0 * occupied.iter().sum::<f64>() / occupied.len().max(1) as f64

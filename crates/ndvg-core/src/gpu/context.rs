@@ -1,4 +1,5 @@
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::kernel::{ComputeKernel, KernelSpec};
@@ -36,6 +37,51 @@ pub struct GpuContext {
     uncaptured: Arc<Mutex<Vec<String>>>,
     kernels: Mutex<HashMap<String, Arc<ComputeKernel>>>,
     profiler: Mutex<Option<Profiler>>,
+    pub(crate) counters: Counters,
+}
+
+/// What the host has asked of the device so far: the work a training step does on the CPU
+/// besides recording (what a GPU waits on). [`GpuContext::host_counts`] reads them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct HostCounts {
+    pub buffers_created: u64,
+    pub bind_groups_created: u64,
+    pub submits: u64,
+    /// Host waits for the device to finish (read-backs and explicit waits).
+    pub blocking_waits: u64,
+    pub dispatches: u64,
+    /// Validation and out-of-memory error scopes pushed and popped (two per scoped call).
+    pub error_scopes: u64,
+}
+
+impl HostCounts {
+    /// The counts between `earlier` and `self`.
+    pub fn since(&self, earlier: &HostCounts) -> HostCounts {
+        HostCounts {
+            buffers_created: self.buffers_created - earlier.buffers_created,
+            bind_groups_created: self.bind_groups_created - earlier.bind_groups_created,
+            submits: self.submits - earlier.submits,
+            blocking_waits: self.blocking_waits - earlier.blocking_waits,
+            dispatches: self.dispatches - earlier.dispatches,
+            error_scopes: self.error_scopes - earlier.error_scopes,
+        }
+    }
+}
+
+#[derive(Default)]
+pub(crate) struct Counters {
+    pub buffers: AtomicU64,
+    pub bind_groups: AtomicU64,
+    pub submits: AtomicU64,
+    pub waits: AtomicU64,
+    pub dispatches: AtomicU64,
+    pub scopes: AtomicU64,
+}
+
+impl Counters {
+    pub fn add(c: &AtomicU64) {
+        c.fetch_add(1, Ordering::Relaxed);
+    }
 }
 
 fn device_type_rank(t: wgpu::DeviceType) -> u32 {
@@ -137,6 +183,7 @@ impl GpuContext {
             uncaptured,
             kernels: Mutex::new(HashMap::new()),
             profiler: Mutex::new(None),
+            counters: Counters::default(),
         }
     }
 
@@ -187,6 +234,7 @@ impl GpuContext {
     /// Runs `f` inside validation and out-of-memory error scopes and turns a captured error
     /// into [`NdvgError::Gpu`] naming `kernel` and `sizes`.
     pub fn scoped<T>(&self, kernel: &str, sizes: &dyn Fn() -> String, f: impl FnOnce() -> T) -> Result<T> {
+        self.counters.scopes.fetch_add(2, Ordering::Relaxed);
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let out = f();
@@ -203,6 +251,7 @@ impl GpuContext {
 
     /// Finishes and submits an encoder, reporting validation errors against `label`.
     pub fn submit(&self, label: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        Counters::add(&self.counters.submits);
         self.scoped(label, &|| String::from("submission"), || {
             self.queue.submit(Some(encoder.finish()));
         })
@@ -214,7 +263,22 @@ impl GpuContext {
 
     /// Blocks until all submitted work has finished.
     pub fn wait(&self) -> Result<()> {
+        Counters::add(&self.counters.waits);
         self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+    }
+
+    /// The host's requests to the device so far (subtract two readings for a span).
+    pub fn host_counts(&self) -> HostCounts {
+        let c = &self.counters;
+        let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        HostCounts {
+            buffers_created: r(&c.buffers),
+            bind_groups_created: r(&c.bind_groups),
+            submits: r(&c.submits),
+            blocking_waits: r(&c.waits),
+            dispatches: r(&c.dispatches),
+            error_scopes: r(&c.scopes),
+        }
     }
 
     /// Starts recording per-kernel GPU timestamps for every dispatch (if the adapter has

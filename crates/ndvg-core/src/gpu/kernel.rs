@@ -125,6 +125,8 @@ impl ComputeKernel {
         if groups.iter().any(|&g| g > max) {
             return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
         }
+        super::context::Counters::add(&ctx.counters.bind_groups);
+        super::context::Counters::add(&ctx.counters.dispatches);
         let entries = bindings.iter().map(|(var, r)| Ok(wgpu::BindGroupEntry { binding: self.binding(var)?, resource: r.clone() })).collect::<Result<Vec<_>>>()?;
         let bind_group = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })

@@ -8,7 +8,7 @@ mod profiler;
 mod shader;
 mod tensor;
 
-pub use context::{GpuContext, GpuOptions};
+pub use context::{GpuContext, GpuOptions, HostCounts};
 pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;
 pub use shader::{compose_shader, shader_source};

@@ -26,6 +26,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         // Zero-length bindings are invalid; keep at least one element.
         let size = (len.max(1) as u64 * 4).next_multiple_of(16);
+        super::context::Counters::add(&ctx.counters.buffers);
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage: USAGE, mapped_at_creation: false }))?;
         Ok(Self { buffer, len, label: label.to_string() })
     }
@@ -35,6 +36,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         let mut bytes = bytemuck::cast_slice::<T, u8>(data).to_vec();
         bytes.resize((bytes.len().max(4)).next_multiple_of(16), 0);
+        super::context::Counters::add(&ctx.counters.buffers);
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: &bytes, usage: USAGE }))?;
         Ok(Self { buffer, len, label: label.to_string() })
     }
@@ -81,6 +83,7 @@ impl GpuTensor {
 pub(crate) fn uniform<T: bytemuck::Pod>(ctx: &GpuContext, value: &T) -> wgpu::Buffer {
     let mut bytes = bytemuck::bytes_of(value).to_vec();
     bytes.resize(bytes.len().next_multiple_of(16), 0);
+    super::context::Counters::add(&ctx.counters.buffers);
     ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("kernel params"), contents: &bytes, usage: wgpu::BufferUsages::UNIFORM })
 }
 
@@ -91,6 +94,7 @@ pub(crate) fn read_buffer<T: bytemuck::Pod>(ctx: &GpuContext, buffer: &wgpu::Buf
         return Ok(Vec::new());
     }
     let padded = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+    super::context::Counters::add(&ctx.counters.buffers);
     let staging =
         ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some("readback"), size: padded, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
     let mut enc = ctx.encoder("readback");

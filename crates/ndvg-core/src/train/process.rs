@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use crate::checkpoint::Checkpoint;
 use crate::data::{Aabb, Scene, SplitKind};
-use crate::gpu::{GpuContext, KernelTiming};
+use crate::gpu::{GpuContext, HostCounts, KernelTiming};
 use crate::model::ModelKernels;
 use crate::render::{RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel};
 use crate::shared::alpha_shift;
@@ -91,6 +91,14 @@ pub enum TrainEvent {
         wall_s: f64,
         rays_per_s: f64,
         eta_s: f64,
+    },
+    /// What the host asked of the device during one step after warm-up that does not log
+    /// (with `RunOptions::profile`): buffers and bind groups created, submits, blocking
+    /// waits, dispatches.
+    StepCounts {
+        stage: StageKind,
+        iteration: u32,
+        counts: HostCounts,
     },
     /// GPU time of every dispatch of one profiled step (with `RunOptions::profile`).
     Profiled {
@@ -278,6 +286,7 @@ impl Run<'_> {
         emit(TrainEvent::StageStarted { stage: kind, first, iters: cfg.iters });
         let profile_at = cfg.iters.min(first + 10);
         let log_every = self.cfg.log_every.max(1);
+        let mut counted = false;
         while stage.step < cfg.iters {
             if self.control.paused() {
                 emit(TrainEvent::Paused { stage: kind, iteration: stage.step });
@@ -296,7 +305,15 @@ impl Run<'_> {
             if profiling {
                 self.ctx.begin_profiling(1 << 14);
             }
+            // The counts of the first step past five that does not log (warm-up done:
+            // buffers grown, pipelines built), or that logs where every step does.
+            let counting = self.opts.profile && !counted && (!measure || log_every == 1) && !profiling && it > first + 5;
+            let before = self.ctx.host_counts();
             let stats = stage.step(measure)?;
+            if counting {
+                counted = true;
+                emit(TrainEvent::StepCounts { stage: kind, iteration: it, counts: self.ctx.host_counts().since(&before) });
+            }
             if profiling {
                 self.ctx.wait()?;
                 emit(TrainEvent::Profiled { stage: kind, iteration: it, timings: self.ctx.end_profiling()? });
