@@ -80,7 +80,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         data: PathBuf::from("bouncingballs"),
         eval_split: Some(SplitKind::Test),
         eval_limit: Some(4),
-        profile: false,
+        profile: true,
         resume: None,
         snapshot_every: 50,
         time_masks: None,
