@@ -13,7 +13,7 @@ use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings}
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::model::{LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
-use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, ScoredView, TrainedModel};
+use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
@@ -519,18 +519,6 @@ impl Stage<'_> {
         match self.renderer.as_mut() {
             Some(r) => r.render(self.ctx, &model, camera, &RenderOptions::at(time)),
             None => Err(crate::NdvgError::invalid("Stage::render", "no renderer")),
-        }
-    }
-
-    /// Scores one frame with the current model through the stage's own renderer.
-    pub fn score_view(&mut self, frame: &crate::data::Frame) -> Result<ScoredView> {
-        if self.renderer.is_none() {
-            self.renderer = Some(Renderer::new(self.ctx)?);
-        }
-        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() };
-        match self.renderer.as_mut() {
-            Some(r) => r.score_view(self.ctx, &model, frame),
-            None => Err(crate::NdvgError::invalid("Stage::score_view", "no renderer")),
         }
     }
 
