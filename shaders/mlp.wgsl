@@ -180,7 +180,7 @@ fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wi
             }
 
             // Input gradient: W^T g, through the ReLU that produced this layer's input.
-            if l > 0u || P.want_input_grad != 0u {
+            if l > 0u || P.input_grad_v4 != 0u {
                 var gin: array<vec4<f32>, MAXV>;
                 for (var i = 0u; i < nin4; i++) { gin[i] = vec4<f32>(0.0); }
                 let rpt = rows_per_tile(l);
@@ -202,7 +202,7 @@ fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wi
                     }
                 } else if valid {
                     let ib = row * P.in_stride + P.in_offset;
-                    for (var i = 0u; i < IN_DIM; i++) { grad_input[ib + i] = gin[i / 4u][i % 4u]; }
+                    for (var i = 0u; i < min(IN_DIM, 4u * P.input_grad_v4); i++) { grad_input[ib + i] = gin[i / 4u][i % 4u]; }
                 }
             }
         }

@@ -23,7 +23,8 @@ struct Params {
     in_offset: u32,
     out_stride: u32,
     out_offset: u32,
-    want_input_grad: u32,
+    // Input-gradient columns the backward writes, in vec4s from column 0 (0: none).
+    input_grad_v4: u32,
     n_slots: u32,
     n_params_v4: u32,
 }

@@ -1,30 +1,33 @@
 // Fused MLP, forward and backward for adapters with subgroups of at least 8 lanes and
 // widths that are multiples of 8. Layout, bindings and slot scheme: mlp_layout.wgsl.
 //
-// Why this shape: on a software adapter (llvmpipe) every invocation is a SIMD lane, and a
-// load whose address depends on a loop counter is done lane by lane, even when every lane
-// reads the same word; a loop-carried private value that does not fit the CPU's vector
-// registers is spilled and reloaded every iteration. So every matrix product here is one
-// pattern (DOT4 below):
-// - each invocation holds one vector in named vec4 registers (`#unroll`: constant indices,
-//   no per-lane indexing) that it dots with matrix rows;
+// Why this shape: on a software adapter (llvmpipe, Mesa 25) every invocation is a SIMD lane,
+// and a storage or workgroup load whose address differs between lanes is done lane by lane
+// with a branch per lane and component; so is one inside a loop even when every lane reads
+// the same word. A uniform-buffer load with per-lane addresses is a branch-free gather, and
+// a loop-carried private value that does not fit the CPU's vector registers is spilled. So:
+// - each invocation holds vectors in named vec4 registers (`#unroll`: constant indices, no
+//   per-lane indexing) that it dots with matrix rows (DOT4X2 below);
 // - the matrix is read 8 vec4s at a time, one per lane, and handed to every lane with
-//   subgroupBroadcast: one lane-by-lane load feeds 8 lanes' worth of weights;
-// - four rows at a time, so only four vec4 accumulators live across the unrolled code.
+//   subgroupBroadcast: one gather feeds 8 lanes' worth of weights;
+// - the weights come from uniform buffers where they fit (flag UNIFORM_WEIGHTS; the host
+//   binds each layer group's range of the parameters and of W^T), else from storage;
+// - a workgroup is one subgroup of LANES = 8 invocations and each owns two rows of the
+//   tile's ROWS = 16 (rows lid and lid + LANES), so each gathered and broadcast weight
+//   feeds two rows, and the weight gradient can take every row's inputs from the lanes'
+//   registers by broadcast instead of from workgroup memory.
 // The forward dots a row's activations with W's rows; the backward dots a row's output
-// gradient with the rows of W^T (`transpose_weights`) for the input gradient, and an
-// output neuron's gradients over the tile's rows with the tile's input columns for the
-// weight gradient. On a GPU the same code is a register-blocked matrix product with
-// coalesced loads.
+// gradient with the rows of W^T (`transpose_weights`) for the input gradient, and sums
+// g[s][o] x[s][.] over the tile's rows for the weight gradient, with lane o holding the
+// column g[.][o] and x[s] broadcast from the lane that owns row s.
 //
-// Host constants of this file: ROWS (rows per workgroup, a multiple of 8); IN_V4, HID_V4
-// (widths in vec4s); and as full chunks of 8 vec4s then the rest (the unroll counts):
-// IN_F8 / IN_T, HID_F8 / HID_T, OUT_F8 / OUT_T (the output width, padded to vec4s) and
-// ROW_F8 / ROW_T (ROWS / 4). naga 30 takes the subgroup builtins without an `enable`.
+// Host constants of this file: ROWS (16); IN_V4, HID_V4 (widths in vec4s); and as full
+// chunks of 8 vec4s then the rest (the unroll counts): IN_F8 / IN_T, HID_F8 / HID_T and
+// OUT_F8 / OUT_T (the output width, padded to vec4s). naga 30 takes the subgroup builtins
+// without an `enable`.
 #import mlp_layout
 
-// vec4s per feature column of a tile.
-const RV4: u32 = ROWS / 4u;
+const LANES: u32 = 8u;
 // Every layer's input for the tile's rows: acts[v * ROWS + s] holds features 4v..4v+3 of
 // row s (as in a row's registers, so loading them is one vec4 per register).
 var<workgroup> acts: array<vec4<f32>, ACT_V4 * ROWS>;
@@ -54,15 +57,6 @@ fn grad_col4(v: u32, o: u32) -> vec4<f32> {
     let i = o * ROWS + 4u * v;
     return vec4<f32>(grads[i], grads[i + 1u], grads[i + 2u], grads[i + 3u]);
 }
-// The matrices DOT4 reads, by vec4 index i and matrix row r mod 4: W, W^T, and the
-// columns of acts: feature 4v + r of tile rows 4q..4q+3 for i = v * ROWS / 4 + q (r is
-// a constant there, so no runtime component index).
-fn w4(i: u32, r: u32) -> vec4<f32> { return params[i]; }
-fn wt4(i: u32, r: u32) -> vec4<f32> { return params_t[i]; }
-fn act_col4(i: u32, r: u32) -> vec4<f32> {
-    let a = (i / RV4) * ROWS + 4u * (i % RV4);
-    return vec4<f32>(acts[a][r], acts[a + 1u][r], acts[a + 2u][r], acts[a + 3u][r]);
-}
 
 // W^T of layer l starts at vec4 wt_offset(l): layer_in(l) rows of ceil(layer_out(l) / 4)
 // vec4s, zero past layer_out(l). Every layer but the last has HIDDEN outputs.
@@ -71,6 +65,42 @@ fn wt_offset(l: u32) -> u32 {
     return IN_DIM * HIDDEN / 4u + (l - 1u) * HIDDEN * HIDDEN / 4u;
 }
 const WT_V4: u32 = IN_DIM * HIDDEN / 4u + (N_LAYERS - 2u) * HIDDEN * HIDDEN / 4u + HIDDEN * OUT_V4;
+
+// The weights in three groups: layer 0, the hidden layers 1..N_LAYERS-2 (from the first
+// one's W to the last one's, biases between included), and the last layer; and W^T in the
+// same groups. `*4(i, r)` reads vec4 i of a group (r: see DOT4X2); `w_base` and `wt_base`
+// give where layer l starts in its group.
+#ifdef UNIFORM_WEIGHTS
+// Host constants W0_V4, WH_V4, WL_V4, WT0_V4, WTH_V4, WTL_V4: each group's length in vec4s
+// (at least 1); the host binds those ranges of the parameters and of params_t.
+@group(0) @binding(9) var<uniform> w_first: array<vec4<f32>, W0_V4>;
+@group(0) @binding(10) var<uniform> w_hidden: array<vec4<f32>, WH_V4>;
+@group(0) @binding(11) var<uniform> w_last: array<vec4<f32>, WL_V4>;
+@group(0) @binding(12) var<uniform> wt_first: array<vec4<f32>, WT0_V4>;
+@group(0) @binding(13) var<uniform> wt_hidden: array<vec4<f32>, WTH_V4>;
+@group(0) @binding(14) var<uniform> wt_last: array<vec4<f32>, WTL_V4>;
+fn w_first4(i: u32, r: u32) -> vec4<f32> { return w_first[i]; }
+fn w_hidden4(i: u32, r: u32) -> vec4<f32> { return w_hidden[i]; }
+fn w_last4(i: u32, r: u32) -> vec4<f32> { return w_last[i]; }
+fn wt_first4(i: u32, r: u32) -> vec4<f32> { return wt_first[i]; }
+fn wt_hidden4(i: u32, r: u32) -> vec4<f32> { return wt_hidden[i]; }
+fn wt_last4(i: u32, r: u32) -> vec4<f32> { return wt_last[i]; }
+#else
+fn w_first4(i: u32, r: u32) -> vec4<f32> { return params[i]; }
+fn w_hidden4(i: u32, r: u32) -> vec4<f32> { return params[weight_offset(1u) / 4u + i]; }
+fn w_last4(i: u32, r: u32) -> vec4<f32> { return params[weight_offset(N_LAYERS - 1u) / 4u + i]; }
+fn wt_first4(i: u32, r: u32) -> vec4<f32> { return params_t[i]; }
+fn wt_hidden4(i: u32, r: u32) -> vec4<f32> { return params_t[wt_offset(1u) + i]; }
+fn wt_last4(i: u32, r: u32) -> vec4<f32> { return params_t[wt_offset(N_LAYERS - 1u) + i]; }
+#endif
+fn w_base(l: u32) -> u32 {
+    if l == 0u || l + 1u == N_LAYERS { return 0u; }
+    return (weight_offset(l) - weight_offset(1u)) / 4u;
+}
+fn wt_base(l: u32) -> u32 {
+    if l == 0u || l + 1u == N_LAYERS { return 0u; }
+    return wt_offset(l) - wt_offset(1u);
+}
 
 // REG_c_k (c < F8, k < 8) and REG_t_k (k < T) = FN(BASE + their index, ARG): one vector of
 // 8 F8 + T vec4s in named registers.
@@ -85,114 +115,156 @@ const WT_V4: u32 = IN_DIM * HIDDEN / 4u + (N_LAYERS - 2u) * HIDDEN * HIDDEN / 4u
 #endunroll
 #endmacro
 
-// s = vec4(dot(SRC(at_r ..), REG) for r < 4): the vector REG (see LOAD) against four rows
-// of a vec4 matrix, which start at at_0..at_3 and are read through SRC(vec4 index, r).
-// Lane k of each 8 loads the k-th vec4 of a chunk; subgroupBroadcast hands it to all.
-#macro DOT4 SRC REG F8 T
+// s = vec4(dot(SRC(at_r ..), REG) for r < 4) and sb the same with REGB: two vectors (see
+// LOAD) against four rows of a vec4 matrix, which start at at_0..at_3 and are read through
+// SRC(vec4 index, r). Lane k of each 8 loads the k-th vec4 of a chunk; subgroupBroadcast
+// hands it to all, and each broadcast feeds both vectors.
+#macro DOT4X2 SRC REG REGB F8 T
 #unroll r 4
     var acc_$r = vec4<f32>(0.0);
+    var bcc_$r = vec4<f32>(0.0);
 #unroll c $F8
     {
         let w = $SRC(at_$r + 8u * $cu + lane8, $ru);
 #unroll k 8
-        acc_$r = fma(subgroupBroadcast(w, $ku), $REG_$c_$k, acc_$r);
+        {
+            let wk = subgroupBroadcast(w, $ku);
+            acc_$r = fma(wk, $REG_$c_$k, acc_$r);
+            bcc_$r = fma(wk, $REGB_$c_$k, bcc_$r);
+        }
 #endunroll
     }
 #endunroll
     if $T > 0u {
         let w = $SRC(at_$r + 8u * $F8 + lane8 % max($T, 1u), $ru);
 #unroll k $T
-        acc_$r = fma(subgroupBroadcast(w, $ku), $REG_t_$k, acc_$r);
+        {
+            let wk = subgroupBroadcast(w, $ku);
+            acc_$r = fma(wk, $REG_t_$k, acc_$r);
+            bcc_$r = fma(wk, $REGB_t_$k, bcc_$r);
+        }
 #endunroll
     }
 #endunroll
     let s = vec4<f32>(hsum(acc_0), hsum(acc_1), hsum(acc_2), hsum(acc_3));
+    let sb = vec4<f32>(hsum(bcc_0), hsum(bcc_1), hsum(bcc_2), hsum(bcc_3));
 #endmacro
 
-// Layer l's forward for an input width of NV = 8 F8 + T vec4s. Hidden layers write
-// ReLU(W x + b) to the next layer's acts; the output layer writes W x + b to `output`.
-#macro DENSE NAME F8 T NV
-fn dense_$NAME(l: u32, lid: u32, lane8: u32, row: u32, valid: bool) {
+// Layer l's forward for an input width of NV = 8 F8 + T vec4s, weights read through WSRC,
+// for both of this invocation's rows. Hidden layers write ReLU(W x + b) to the next layer's
+// acts; the output layer writes W x + b to `output`.
+#macro DENSE NAME F8 T NV WSRC
+fn dense_$NAME(l: u32, lid: u32, lane8: u32, row: u32, valid: bool, valid_b: bool) {
     let src = act_offset(l);
+    let lid_b = lid + LANES;
 #expand LOAD x act_row4 src lid $F8 $T
-    let w0 = weight_offset(l) / 4u;
+#expand LOAD y act_row4 src lid_b $F8 $T
+    let w0 = w_base(l);
     let nout = layer_out(l);
     let last = l + 1u == N_LAYERS;
     let obase = row * P.out_stride + P.out_offset;
+    let obase_b = (row + LANES) * P.out_stride + P.out_offset;
     for (var o4 = 0u; 4u * o4 < nout; o4++) {
 #unroll r 4
         // Rows past the output layer's width repeat its last row (and are not stored).
         let at_$r = w0 + min(4u * o4 + $ru, nout - 1u) * $NV;
 #endunroll
-#expand DOT4 w4 x $F8 $T
+#expand DOT4X2 $WSRC x y $F8 $T
         let b = bias_offset(l) + 4u * o4;
         if last {
-            if valid {
-                for (var j = 0u; j < 4u && 4u * o4 + j < nout; j++) { output[obase + 4u * o4 + j] = s[j] + param(b + j); }
+            for (var j = 0u; j < 4u && 4u * o4 + j < nout; j++) {
+                let bj = param(b + j);
+                if valid { output[obase + 4u * o4 + j] = s[j] + bj; }
+                if valid_b { output[obase_b + 4u * o4 + j] = sb[j] + bj; }
             }
         } else {
-            set_act_row4(act_offset(l + 1u) + o4, lid, max(s + params[b / 4u], vec4<f32>(0.0)));
+            let bias = params[b / 4u];
+            set_act_row4(act_offset(l + 1u) + o4, lid, max(s + bias, vec4<f32>(0.0)));
+            set_act_row4(act_offset(l + 1u) + o4, lid_b, max(sb + bias, vec4<f32>(0.0)));
         }
     }
 }
 #endmacro
-#expand DENSE first IN_F8 IN_T IN_V4
-#expand DENSE hidden HID_F8 HID_T HID_V4
+#expand DENSE first IN_F8 IN_T IN_V4 w_first4
+#expand DENSE hidden HID_F8 HID_T HID_V4 w_hidden4
+#expand DENSE last HID_F8 HID_T HID_V4 w_last4
+
+// One input vec4 V of the weight gradient for lane o's output: sum over the tile's 16 rows
+// of g[s][o] x[s][V], x[s] broadcast from the lane that owns row s (XA: the lanes' first
+// rows 0..7, XB: their second rows 8..15), added into this workgroup's slot.
+#macro WGRAD XA XB V
+    {
+        var acc = vec4<f32>(0.0);
+#unroll q 4
+        acc = fma(vec4<f32>(ca0[$q]), subgroupBroadcast($XA, $qu), acc);
+        acc = fma(vec4<f32>(ca1[$q]), subgroupBroadcast($XA, $qu + 4u), acc);
+        acc = fma(vec4<f32>(cb0[$q]), subgroupBroadcast($XB, $qu), acc);
+        acc = fma(vec4<f32>(cb1[$q]), subgroupBroadcast($XB, $qu + 4u), acc);
+#endunroll
+        if o < nout { slots[wrow + $V] += acc; }
+    }
+#endmacro
 
 // Layer l's backward, for an input width of NV = 8 F8 + T vec4s and an output width of
-// ONV = 8 OF8 + OT vec4s, given grads of its output for every row of the tile: adds its
-// weight and bias gradients into this workgroup's slot, then replaces grads with the
-// gradient of its input (through the ReLU that produced it). Layer 0 writes its input
-// gradient to grad_input instead, when asked for.
-#macro BACKPROP NAME F8 T NV OF8 OT ONV
-fn backprop_$NAME(l: u32, lid: u32, lane8: u32, slot_base: u32, row: u32, valid: bool) {
+// ONV = 8 OF8 + OT vec4s, W^T read through WTSRC, given grads of its output for every row
+// of the tile: adds its weight and bias gradients into this workgroup's slot, then replaces
+// grads with the gradient of its input (through the ReLU that produced it). Layer 0 writes
+// its input gradient to grad_input instead, when asked for.
+#macro BACKPROP NAME F8 T NV OF8 OT ONV WTSRC
+fn backprop_$NAME(l: u32, lid: u32, lane8: u32, slot_base: u32, row: u32, valid: bool, valid_b: bool) {
     let nout = layer_out(l);
     let src = act_offset(l);
-    let w0 = weight_offset(l) / 4u;
-    // This row's output gradient, for the input gradient below.
-#expand LOAD g grad_row4 0u lid $OF8 $OT
-    // Weight gradient dW[o][i] = sum over the tile's rows s of g[s][o] x[s][i]: invocation
-    // o holds g[.][o] in registers and dots it with the input columns, four at a time.
-    for (var b = 0u; b < nout; b += ROWS) {
-        let o = b + lid;
+    let lid_b = lid + LANES;
+    // Weight gradient: lane o holds the column g[.][o] of the tile (ca: rows 0..7, cb: rows
+    // 8..15, four per vec4).
+    for (var ob = 0u; ob < nout; ob += LANES) {
+        let o = ob + lid;
         let og = min(o, nout - 1u);
-#expand LOAD gc grad_col4 0u og ROW_F8 ROW_T
-        for (var i4 = 0u; i4 < $NV; i4++) {
-#unroll r 4
-            let at_$r = (src + i4) * RV4;
-#endunroll
-#expand DOT4 act_col4 gc ROW_F8 ROW_T
-            if o < nout { slots[slot_base + w0 + o * $NV + i4] += s; }
+        let ca0 = grad_col4(0u, og);
+        let ca1 = grad_col4(1u, og);
+        let cb0 = grad_col4(2u, og);
+        let cb1 = grad_col4(3u, og);
+        let wrow = slot_base + weight_offset(l) / 4u + o * $NV;
+        for (var v = 0u; v < $NV; v++) {
+            let xa = act_row4(src + v, lid);
+            let xb = act_row4(src + v, lid_b);
+#expand WGRAD xa xb v
         }
-        var bias_acc = vec4<f32>(0.0);
-        for (var v = 0u; v < RV4; v++) { bias_acc += grad_col4(v, og); }
         if o < nout {
             let bo = bias_offset(l) + o;
-            slots[slot_base + bo / 4u][bo % 4u] += hsum(bias_acc);
+            slots[slot_base + bo / 4u][bo % 4u] += hsum(ca0 + ca1 + cb0 + cb1);
         }
     }
+    // Both rows' output gradients, for the input gradient below.
+#expand LOAD ga grad_row4 0u lid $OF8 $OT
+#expand LOAD gb grad_row4 0u lid_b $OF8 $OT
     // Every row's output gradients have been read: replace them with input gradients.
     workgroupBarrier();
-    if l > 0u || P.want_input_grad != 0u {
-        let t0 = wt_offset(l);
+    if l > 0u || P.input_grad_v4 != 0u {
+        let t0 = wt_base(l);
         let ib = row * P.in_stride + P.in_offset;
-        for (var i4 = 0u; i4 < $NV; i4++) {
+        let ib_b = (row + LANES) * P.in_stride + P.in_offset;
+        // Layer 0: only the columns whose gradient is asked for.
+        let n4 = select($NV, min($NV, P.input_grad_v4), l == 0u);
+        for (var i4 = 0u; i4 < n4; i4++) {
 #unroll r 4
             let at_$r = t0 + (4u * i4 + $ru) * $ONV;
 #endunroll
-#expand DOT4 wt4 g $OF8 $OT
+#expand DOT4X2 $WTSRC ga gb $OF8 $OT
             if l > 0u {
                 set_grad_row4(i4, lid, relu_mask(s, act_row4(src + i4, lid)));
-            } else if valid {
-                store_row4(ib + 4u * i4, s);
+                set_grad_row4(i4, lid_b, relu_mask(sb, act_row4(src + i4, lid_b)));
+            } else {
+                if valid { store_row4(ib + 4u * i4, s); }
+                if valid_b { store_row4(ib_b + 4u * i4, sb); }
             }
         }
     }
 }
 #endmacro
-#expand BACKPROP first IN_F8 IN_T IN_V4 HID_F8 HID_T HID_V4
-#expand BACKPROP hidden HID_F8 HID_T HID_V4 HID_F8 HID_T HID_V4
-#expand BACKPROP last HID_F8 HID_T HID_V4 OUT_F8 OUT_T OUT_V4
+#expand BACKPROP first IN_F8 IN_T IN_V4 HID_F8 HID_T HID_V4 wt_first4
+#expand BACKPROP hidden HID_F8 HID_T HID_V4 HID_F8 HID_T HID_V4 wt_hidden4
+#expand BACKPROP last HID_F8 HID_T HID_V4 OUT_F8 OUT_T OUT_V4 wt_last4
 
 fn relu_mask(g: vec4<f32>, a: vec4<f32>) -> vec4<f32> { return select(vec4<f32>(0.0), g, a > vec4<f32>(0.0)); }
 fn store_row4(base: u32, g: vec4<f32>) {
@@ -202,8 +274,8 @@ fn store_row4(base: u32, g: vec4<f32>) {
     grad_input[base + 3u] = g.w;
 }
 
-// Loads this invocation's input row into acts (zeros past the last row).
-fn load_input(row: u32, valid: bool, lid: u32) {
+// Loads input row `row` into tile row s of acts (zeros past the last row).
+fn load_input(row: u32, valid: bool, s: u32) {
     let base = row * P.in_stride + P.in_offset;
     for (var i = 0u; i < IN_V4; i++) {
         var v = vec4<f32>(0.0);
@@ -211,24 +283,39 @@ fn load_input(row: u32, valid: bool, lid: u32) {
             let b = base + 4u * i;
             v = vec4<f32>(input[b], input[b + 1u], input[b + 2u], input[b + 3u]);
         }
-        set_act_row4(i, lid, v);
+        set_act_row4(i, s, v);
     }
 }
 
-// Forward of this invocation's row through every layer but the last, into acts.
-fn recompute_hidden(row: u32, valid: bool, lid: u32, lane8: u32) {
-    load_input(row, valid, lid);
-    dense_first(0u, lid, lane8, row, valid);
-    for (var l = 1u; l + 1u < N_LAYERS; l++) { dense_hidden(l, lid, lane8, row, valid); }
+// Loads the output gradient of row `row` into tile row s of grads (zeros past the last row
+// and past OUT_DIM).
+fn load_grad_output(row: u32, valid: bool, s: u32) {
+    let gbase = row * P.out_stride + P.out_offset;
+    for (var o4 = 0u; o4 < OUT_V4; o4++) {
+        var g = vec4<f32>(0.0);
+        for (var j = 0u; j < 4u; j++) {
+            if valid && 4u * o4 + j < OUT_DIM { g[j] = grad_output[gbase + 4u * o4 + j]; }
+        }
+        set_grad_row4(o4, s, g);
+    }
 }
 
-@compute @workgroup_size(ROWS)
+// Forward of this invocation's two rows through every layer but the last, into acts.
+fn recompute_hidden(row: u32, valid: bool, valid_b: bool, lid: u32, lane8: u32) {
+    load_input(row, valid, lid);
+    load_input(row + LANES, valid_b, lid + LANES);
+    dense_first(0u, lid, lane8, row, valid, valid_b);
+    for (var l = 1u; l + 1u < N_LAYERS; l++) { dense_hidden(l, lid, lane8, row, valid, valid_b); }
+}
+
+@compute @workgroup_size(LANES)
 fn forward_subgroups(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
                      @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let row = (wid.x + wid.y * nwg.x) * ROWS + lid;
     let valid = row < P.n_rows;
-    recompute_hidden(row, valid, lid, lane % 8u);
-    dense_hidden(N_LAYERS - 1u, lid, lane % 8u, row, valid);
+    let valid_b = row + LANES < P.n_rows;
+    recompute_hidden(row, valid, valid_b, lid, lane % 8u);
+    dense_last(N_LAYERS - 1u, lid, lane % 8u, row, valid, valid_b);
 }
 
 // params_t = W^T of every layer (see wt_offset), one vec4 per invocation.
@@ -251,7 +338,7 @@ fn transpose_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num
     params_t[e] = v;
 }
 
-@compute @workgroup_size(ROWS)
+@compute @workgroup_size(LANES)
 fn backward_subgroups(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
                       @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let slot = wid.x + wid.y * nwg.x;
@@ -262,24 +349,19 @@ fn backward_subgroups(@builtin(local_invocation_index) lid: u32, @builtin(workgr
     for (var tile = slot; tile < n_tiles; tile += n_groups) {
         let row = tile * ROWS + lid;
         let valid = row < P.n_rows;
+        let valid_b = row + LANES < P.n_rows;
         // The previous tile's last readers of acts and grads are done.
         workgroupBarrier();
-        recompute_hidden(row, valid, lid, lane8);
-        let gbase = row * P.out_stride + P.out_offset;
-        for (var o4 = 0u; o4 < OUT_V4; o4++) {
-            var g = vec4<f32>(0.0);
-            for (var j = 0u; j < 4u; j++) {
-                if valid && 4u * o4 + j < OUT_DIM { g[j] = grad_output[gbase + 4u * o4 + j]; }
-            }
-            set_grad_row4(o4, lid, g);
-        }
+        recompute_hidden(row, valid, valid_b, lid, lane8);
+        load_grad_output(row, valid, lid);
+        load_grad_output(row + LANES, valid_b, lid + LANES);
         workgroupBarrier();
-        backprop_last(N_LAYERS - 1u, lid, lane8, slot_base, row, valid);
+        backprop_last(N_LAYERS - 1u, lid, lane8, slot_base, row, valid, valid_b);
         for (var l = N_LAYERS - 2u; l > 0u; l--) {
             workgroupBarrier();
-            backprop_hidden(l, lid, lane8, slot_base, row, valid);
+            backprop_hidden(l, lid, lane8, slot_base, row, valid, valid_b);
         }
         workgroupBarrier();
-        backprop_first(0u, lid, lane8, slot_base, row, valid);
+        backprop_first(0u, lid, lane8, slot_base, row, valid, valid_b);
     }
 }

@@ -21,9 +21,13 @@ fn init_params(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> {
 }
 
 fn check_shape(shape: MlpShape, n: usize, seed: u64, kernels: MlpKernels) {
+    check_mlp(Mlp::with_kernels(ctx(), shape, kernels).unwrap(), n, seed);
+}
+
+fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
     let ctx = ctx();
+    let shape = mlp.shape;
     let mut r = rng(seed);
-    let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap();
     let params = init_params(&shape, &mut r);
     let x = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
     let p_gpu = upload(ctx, "params", &params);
@@ -118,15 +122,28 @@ fn subgroup_kernels() -> MlpKernels {
 
 #[test]
 fn deformation_mlp_88_64_64_64_4() {
-    // More rows than 256 workgroups x 32 rows, so workgroups loop over several tiles.
-    check_shape(MlpShape::DEFORMATION, 9001, 20, subgroup_kernels());
+    // More rows than 256 workgroups x 16 rows, so workgroups loop over several tiles.
+    let kernels = subgroup_kernels();
+    assert!(Mlp::with_kernels(ctx(), MlpShape::DEFORMATION, kernels).unwrap().uniform_weights(), "the deformation MLP's weights fit lavapipe's 64 KiB uniform bindings");
+    check_shape(MlpShape::DEFORMATION, 9001, 20, kernels);
     check_shape(MlpShape::DEFORMATION, 9001, 23, MlpKernels::Portable);
 }
 
 #[test]
 fn color_mlp_72_128_128_3() {
-    check_shape(MlpShape::COLOR, 777, 21, subgroup_kernels());
+    let kernels = subgroup_kernels();
+    assert!(Mlp::with_kernels(ctx(), MlpShape::COLOR, kernels).unwrap().uniform_weights(), "each of the colour MLP's weight groups fits a 64 KiB uniform binding");
+    check_shape(MlpShape::COLOR, 777, 21, kernels);
     check_shape(MlpShape::COLOR, 777, 24, MlpKernels::Portable);
+}
+
+#[test]
+fn subgroup_kernels_with_storage_weights() {
+    // The same kernels where the weights do not fit uniform bindings: read from storage.
+    let _ = subgroup_kernels();
+    let mlp = Mlp::with_storage_weights(ctx(), MlpShape::DEFORMATION).unwrap();
+    assert!(!mlp.uniform_weights());
+    check_mlp(mlp, 3001, 26);
 }
 
 #[test]
@@ -156,4 +173,42 @@ fn backward_accumulates_across_calls() {
     let (want_p, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
     let twice: Vec<f64> = want_p.iter().map(|v| 2.0 * v).collect();
     assert_rel("two backward calls add up", &f64s(&read(ctx, &gp)), &twice, 1e-5);
+}
+
+#[test]
+fn input_gradient_of_the_asked_columns_only() {
+    // The deformation MLP's use: only the first 44 input columns lead to a parameter. Those
+    // match the reference; the others keep what the buffer held.
+    let ctx = ctx();
+    let shape = MlpShape::DEFORMATION;
+    let n = 300;
+    let mut r = rng(27);
+    let params = init_params(&shape, &mut r);
+    let x = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
+    let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
+    let before = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
+    let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
+    for kernels in [subgroup_kernels(), MlpKernels::Portable] {
+        let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap().with_input_grad_columns(44).unwrap();
+        let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
+        let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
+        let gx = upload(ctx, "gx", &before);
+        let ws = mlp.workspace(ctx).unwrap();
+        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 88), MatrixView::dense(&go_gpu, 4), Some(MatrixView::dense(&gx, 88)), &gp, &ws));
+        let got = read(ctx, &gx);
+        let (mut asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
+        for (i, (g, w)) in got.iter().zip(&want_x).enumerate() {
+            if i % 88 < 44 {
+                asked.push(*g as f64);
+                want_asked.push(*w);
+            } else {
+                rest.push(*g);
+                want_rest.push(before[i]);
+            }
+        }
+        assert_rel(&format!("{kernels:?}: asked input-gradient columns"), &asked, &want_asked, 1e-4);
+        assert_eq!(rest, want_rest, "{kernels:?}: the columns not asked for are left as they were");
+        assert_rel(&format!("{kernels:?}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
+    }
+    assert!(Mlp::new(ctx, shape).unwrap().with_input_grad_columns(89).is_err());
 }

@@ -163,13 +163,15 @@ impl GpuContext {
         }));
         let native_f32_atomics = features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC) && !options.force_atomic_fallback;
         log::info!(
-            "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB; shader run-time checks: {}",
+            "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB; max uniform binding {} KiB; workgroup memory {} KiB; shader run-time checks: {}",
             adapter_info.name,
             adapter_info.device_type,
             adapter_info.backend,
             native_f32_atomics,
             features.contains(wgpu::Features::TIMESTAMP_QUERY),
             limits.max_storage_buffer_binding_size >> 20,
+            limits.max_uniform_buffer_binding_size >> 10,
+            limits.max_compute_workgroup_storage_size >> 10,
             if options.checked_shaders { "on" } else { "off" }
         );
         Self {

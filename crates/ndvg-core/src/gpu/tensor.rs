@@ -10,7 +10,9 @@ pub struct GpuTensor {
     pub label: String,
 }
 
-const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
+/// UNIFORM too: the MLP kernels bind ranges of their parameter buffers as uniform buffers
+/// (faster per-lane loads on llvmpipe; see kernels::mlp).
+const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::UNIFORM).union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
 impl GpuTensor {
     fn check_size(ctx: &GpuContext, label: &str, len: usize) -> Result<()> {

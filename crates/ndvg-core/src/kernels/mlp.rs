@@ -17,7 +17,7 @@ struct Params {
     in_offset: u32,
     out_stride: u32,
     out_offset: u32,
-    want_input_grad: u32,
+    input_grad_v4: u32,
     n_slots: u32,
     n_params_v4: u32,
 }
@@ -34,7 +34,8 @@ pub enum MlpKernels {
     /// Weights staged in workgroup memory; runs on every adapter.
     Portable,
     /// Weights shared across lanes with subgroupBroadcast. Needs subgroups of at least 8 lanes
-    /// and input and hidden widths that are multiples of 8; 2-3x faster on llvmpipe.
+    /// and input and hidden widths that are multiples of 8; workgroups of one 8-lane subgroup
+    /// with two rows per lane, weights from uniform buffers where they fit. Written for llvmpipe.
     Subgroups,
 }
 
@@ -51,6 +52,11 @@ pub struct Mlp {
     reduce: Arc<ComputeKernel>,
     /// Subgroup kernels: writes W^T for the backward's input gradient.
     transpose: Option<Arc<ComputeKernel>>,
+    /// Subgroup kernels: the ranges of the parameters and of W^T that they read as uniform
+    /// buffers, where those fit the device's limits.
+    uniform_weights: Option<UniformWeights>,
+    /// The backward's input gradient covers columns 0..this (rounded up to a multiple of 4).
+    input_grad_columns: usize,
     rows_per_tile: u32,
     rows_per_group: u32,
     /// Gradient slots of the backward: [`MAX_SLOTS`], or as many as one binding holds.
@@ -75,8 +81,36 @@ impl Mlp {
         ctx.subgroup_min_size().is_some_and(|s| s >= 8) && shape.in_dim.is_multiple_of(8) && shape.hidden.is_multiple_of(8)
     }
 
-    /// Chosen kernels (tests run both on one adapter).
+    /// Chosen kernels (tests run both on one adapter); the subgroup kernels read their
+    /// weights from uniform buffers where they fit.
     pub fn with_kernels(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels) -> Result<Self> {
+        Self::build(ctx, shape, kernels, true)
+    }
+
+    /// The subgroup kernels with every weight read from storage, as on devices whose uniform
+    /// bindings are too small for them (tests run both ways).
+    pub fn with_storage_weights(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
+        Self::build(ctx, shape, MlpKernels::Subgroups, false)
+    }
+
+    /// Only the first `columns` columns of the backward's input gradient are wanted: it
+    /// writes columns 0..columns rounded up to a multiple of 4 and leaves the others as they
+    /// were (their inputs have no trained parameter upstream, e.g. positional encodings of
+    /// sample positions, times and view directions).
+    pub fn with_input_grad_columns(mut self, columns: usize) -> Result<Self> {
+        if columns == 0 || columns > self.shape.in_dim {
+            return Err(NdvgError::invalid("Mlp::with_input_grad_columns", format!("{columns} columns of an input {} wide", self.shape.in_dim)));
+        }
+        self.input_grad_columns = columns;
+        Ok(self)
+    }
+
+    /// Whether the kernels read their weights from uniform buffers.
+    pub fn uniform_weights(&self) -> bool {
+        self.uniform_weights.is_some()
+    }
+
+    fn build(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels, allow_uniform_weights: bool) -> Result<Self> {
         let bad = |m: String| NdvgError::invalid("Mlp", m);
         if !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 || shape.out_dim == 0 {
             return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
@@ -91,6 +125,7 @@ impl Mlp {
                 .with_const("N_LAYERS", shape.n_layers as u32)
         };
         let mut transpose = None;
+        let mut uniform_weights = None;
         let (forward, backward, rows_per_group, rows_per_tile) = match kernels {
             MlpKernels::Portable => {
                 // Workgroup memory: forward uses it all for weight tiles; backward also stages
@@ -112,16 +147,18 @@ impl Mlp {
                 if !Self::subgroups_fit(ctx, &shape) {
                     return Err(bad(format!("{shape:?}: the subgroup kernels need subgroups of at least 8 lanes and input and hidden widths that are multiples of 8")));
                 }
-                // Workgroup memory per row: every layer's input (vec4s), and (backward) one
-                // layer's output gradient.
+                // Workgroup memory: every layer's input and one layer's output gradient, for
+                // the tile's rows.
                 let act_bytes = (shape.in_dim + (shape.n_layers - 1) * shape.hidden) as u32 * 4;
                 let grad_bytes = shape.in_dim.max(shape.hidden) as u32 * 4;
-                let rows_fwd = [32u32, 16, 8].into_iter().find(|&r| r * act_bytes <= budget).ok_or_else(no_fit)?;
-                let rows_bwd = [32u32, 16, 8].into_iter().find(|&r| r * (act_bytes + grad_bytes) <= budget).ok_or_else(no_fit)?;
-                let spec = |entry: &'static str, rows: u32| {
-                    let (i4, h4, o4, r4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4), rows / 4);
-                    common("mlp_subgroups", entry)
-                        .with_const("ROWS", rows)
+                if SUBGROUP_TILE_ROWS * (act_bytes + grad_bytes) > budget {
+                    return Err(no_fit());
+                }
+                uniform_weights = UniformWeights::fit(ctx, &shape).filter(|_| allow_uniform_weights);
+                let spec = |entry: &'static str| {
+                    let (i4, h4, o4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4));
+                    let spec = common("mlp_subgroups", entry)
+                        .with_const("ROWS", SUBGROUP_TILE_ROWS)
                         .with_const("IN_V4", i4)
                         .with_const("HID_V4", h4)
                         .with_const("IN_F8", i4 / 8)
@@ -129,12 +166,14 @@ impl Mlp {
                         .with_const("HID_F8", h4 / 8)
                         .with_const("HID_T", h4 % 8)
                         .with_const("OUT_F8", o4 / 8)
-                        .with_const("OUT_T", o4 % 8)
-                        .with_const("ROW_F8", r4 / 8)
-                        .with_const("ROW_T", r4 % 8)
+                        .with_const("OUT_T", o4 % 8);
+                    match &uniform_weights {
+                        Some(u) => u.consts().into_iter().fold(spec.with_flag("UNIFORM_WEIGHTS"), |spec, (name, v)| spec.with_const(name, v)),
+                        None => spec,
+                    }
                 };
-                transpose = Some(ctx.kernel(&spec("transpose_weights", rows_bwd))?);
-                (ctx.kernel(&spec("forward_subgroups", rows_fwd))?, ctx.kernel(&spec("backward_subgroups", rows_bwd))?, rows_fwd, rows_bwd)
+                transpose = Some(ctx.kernel(&spec("transpose_weights"))?);
+                (ctx.kernel(&spec("forward_subgroups"))?, ctx.kernel(&spec("backward_subgroups"))?, SUBGROUP_TILE_ROWS, SUBGROUP_TILE_ROWS)
             }
         };
         // Slot reduction: the same kernel for both.
@@ -146,7 +185,7 @@ impl Mlp {
         if max_slots == 0 {
             return Err(bad(format!("{shape:?}: one gradient slot ({slot_bytes} bytes) exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
         }
-        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, rows_per_tile, rows_per_group, max_slots })
+        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, uniform_weights, input_grad_columns: shape.in_dim, rows_per_tile, rows_per_group, max_slots })
     }
 
     pub fn n_params(&self) -> usize {
@@ -185,17 +224,17 @@ impl Mlp {
         input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
         output.check(name, "output", n_rows, self.shape.out_dim as u32)?;
         let p =
-            Params { n_rows, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, want_input_grad: 0, n_slots: 0, n_params_v4: self.n_params_v4() };
+            Params { n_rows, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, input_grad_v4: 0, n_slots: 0, n_params_v4: self.n_params_v4() };
         let u = crate::gpu_uniform(ctx, &p);
-        self.forward.dispatch(
-            ctx,
-            enc,
-            &[("P", u.as_entire_binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())],
-            groups_1d(n_rows as u64, self.rows_per_group),
-        )
+        let mut bindings = vec![("P", u.as_entire_binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())];
+        if let Some(uw) = &self.uniform_weights {
+            bindings.extend(uw.weight_bindings(params, &["w_first", "w_hidden", "w_last"]));
+        }
+        self.forward.dispatch(ctx, enc, &bindings, groups_1d(n_rows as u64, self.rows_per_group))
     }
 
-    /// grad_params += d/dparams, and (if given) grad_input = d/dinput, of
+    /// grad_params += d/dparams, and (if given) grad_input = d/dinput (the columns of
+    /// [`Mlp::with_input_grad_columns`]), of
     /// sum(grad_output * MLP(input)). Recomputes the forward activations.
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
@@ -232,7 +271,7 @@ impl Mlp {
             in_offset: input.offset,
             out_stride: grad_output.stride,
             out_offset: grad_output.offset,
-            want_input_grad: grad_input.is_some() as u32,
+            input_grad_v4: if grad_input.is_some() { self.input_grad_columns.div_ceil(4) as u32 } else { 0 },
             n_slots,
             n_params_v4: self.n_params_v4(),
         };
@@ -243,29 +282,91 @@ impl Mlp {
         if let Some(transpose) = &self.transpose {
             transpose.dispatch(ctx, enc, &[("params", params.binding()), ("params_t", workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
         }
-        self.backward.dispatch(
-            ctx,
-            enc,
-            &[
-                ("P", u.as_entire_binding()),
-                ("params", params.binding()),
-                ("input", input.tensor.binding()),
-                ("grad_output", grad_output.tensor.binding()),
-                ("grad_input", gi.binding()),
-                ("slots", workspace.slots.binding()),
-            ]
-            .into_iter()
-            // The subgroup backward shares the forward's layer code, which names `output`,
-            // and reads W^T.
-            .chain((self.kernels == MlpKernels::Subgroups).then(|| [("output", self.unused_output.binding()), ("params_t", workspace.params_t.binding())]).into_iter().flatten())
-            .collect::<Vec<_>>(),
-            [n_slots, 1, 1],
-        )?;
+        let mut bindings = vec![
+            ("P", u.as_entire_binding()),
+            ("params", params.binding()),
+            ("input", input.tensor.binding()),
+            ("grad_output", grad_output.tensor.binding()),
+            ("grad_input", gi.binding()),
+            ("slots", workspace.slots.binding()),
+        ];
+        if self.kernels == MlpKernels::Subgroups {
+            // The subgroup backward shares the forward's layer code, which names `output`.
+            bindings.push(("output", self.unused_output.binding()));
+            match &self.uniform_weights {
+                Some(uw) => {
+                    bindings.extend(uw.weight_bindings(params, &["w_first", "w_hidden"]));
+                    bindings.extend(uw.transposed_bindings(&workspace.params_t));
+                }
+                None => bindings.push(("params_t", workspace.params_t.binding())),
+            }
+        }
+        self.backward.dispatch(ctx, enc, &bindings, [n_slots, 1, 1])?;
         self.reduce.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
+    }
+}
+
+/// Rows of a tile of the subgroup kernels: two per invocation of a workgroup of 8.
+const SUBGROUP_TILE_ROWS: u32 = 16;
+
+/// Where the subgroup kernels read their weights as uniform buffers (flag `UNIFORM_WEIGHTS`
+/// of mlp_subgroups.wgsl): on llvmpipe a uniform-buffer load with per-lane addresses is a
+/// branch-free gather, a storage load a branch per lane and component (the forward ran 1.6x
+/// faster on the deformation MLP). Three groups each of the parameters and of W^T: layer 0,
+/// the hidden layers, the last layer; byte ranges (offset, size). Used only where every
+/// range fits one uniform binding and starts at an allowed offset.
+#[derive(Clone, Debug)]
+struct UniformWeights {
+    weights: [(u64, u64); 3],
+    transposed: [(u64, u64); 3],
+}
+
+impl UniformWeights {
+    fn fit(ctx: &GpuContext, shape: &MlpShape) -> Option<Self> {
+        let MlpShape { in_dim, hidden, n_layers, out_dim } = *shape;
+        let offsets = shape.offsets();
+        let floats = |start: usize, len: usize| (start as u64 * 4, len as u64 * 4);
+        let last = n_layers - 1;
+        // The hidden group runs from the first hidden layer's W to the end of the last one's
+        // (the biases between included); with no hidden layer, any valid 16 bytes.
+        let hidden_w = if n_layers >= 3 { floats(offsets[1].0, offsets[n_layers - 2].0 + hidden * hidden - offsets[1].0) } else { (0, 16) };
+        let weights = [floats(0, in_dim * hidden), hidden_w, floats(offsets[last].0, hidden * out_dim)];
+        // W^T (mlp_subgroups.wgsl, wt_offset): layer_in rows of padded vec4s per layer.
+        let vec4s = |start: usize, len: usize| (start as u64 * 16, len as u64 * 16);
+        let wt_hidden_start = in_dim * hidden / 4;
+        let wt_last_start = wt_hidden_start + (n_layers - 2) * hidden * hidden / 4;
+        let hidden_t = if n_layers >= 3 { vec4s(wt_hidden_start, wt_last_start - wt_hidden_start) } else { (0, 16) };
+        let transposed = [vec4s(0, in_dim * hidden / 4), hidden_t, vec4s(wt_last_start, hidden * out_dim.div_ceil(4))];
+        let max = ctx.limits.max_uniform_buffer_binding_size;
+        let align = ctx.limits.min_uniform_buffer_offset_alignment.max(1) as u64;
+        let ok = weights.iter().chain(&transposed).all(|&(offset, size)| size > 0 && size <= max && size.is_multiple_of(16) && offset.is_multiple_of(align));
+        ok.then_some(Self { weights, transposed })
+    }
+
+    /// Each group's length in vec4s, as the shader's array sizes.
+    fn consts(&self) -> [(&'static str, u32); 6] {
+        let v4 = |r: (u64, u64)| (r.1 / 16) as u32;
+        let [w0, wh, wl] = self.weights;
+        let [t0, th, tl] = self.transposed;
+        [("W0_V4", v4(w0)), ("WH_V4", v4(wh)), ("WL_V4", v4(wl)), ("WT0_V4", v4(t0)), ("WTH_V4", v4(th)), ("WTL_V4", v4(tl))]
+    }
+
+    fn range<'a>(buffer: &'a GpuTensor, (offset, size): (u64, u64)) -> wgpu::BindingResource<'a> {
+        wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &buffer.buffer, offset, size: std::num::NonZeroU64::new(size) })
+    }
+
+    /// The first `names.len()` of the weight groups (w_first, w_hidden, w_last), bound to
+    /// their ranges of `params`.
+    fn weight_bindings<'a>(&self, params: &'a GpuTensor, names: &[&'static str]) -> Vec<(&'static str, wgpu::BindingResource<'a>)> {
+        names.iter().zip(self.weights).map(|(&n, r)| (n, Self::range(params, r))).collect()
+    }
+
+    fn transposed_bindings<'a>(&self, params_t: &'a GpuTensor) -> Vec<(&'static str, wgpu::BindingResource<'a>)> {
+        ["wt_first", "wt_hidden", "wt_last"].into_iter().zip(self.transposed).map(|(n, r)| (n, Self::range(params_t, r))).collect()
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, want_input_grad, n_slots, n_params_v4 })]
+    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, input_grad_v4, n_slots, n_params_v4 })]
 }

@@ -219,8 +219,11 @@ impl ModelKernels {
         Ok(Self {
             grid: GridSample::new(ctx)?,
             pe: PositionalEncoding::new(ctx)?,
-            mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?,
-            color_mlp: Mlp::new(ctx, MlpShape::COLOR)?,
+            // Only the grid features' encodings (columns 0..FEAT_COLS) lead to a parameter.
+            mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?.with_input_grad_columns(FEAT_COLS as usize)?,
+            // The features and the warped position's encoding lead to parameters, the view
+            // direction's encoding does not.
+            color_mlp: Mlp::new(ctx, MlpShape::COLOR)?.with_input_grad_columns((FEATURE_CHANNELS + POS_COLS) as usize)?,
             glue: Glue::new(ctx)?,
             losses: losses::Losses::new(ctx)?,
             compositor: Compositor::new(ctx)?,
