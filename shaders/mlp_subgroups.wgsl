@@ -34,7 +34,9 @@ var<workgroup> acts: array<vec4<f32>, ACT_V4 * ROWS>;
 // d loss / d (one layer's output, then its input), feature-major: feature o of row s is
 // grads[o * ROWS + s], so four rows of one feature are four neighbours. A scalar array:
 // llvmpipe turns a runtime component index into a vec4 into a load of the whole vec4.
-var<workgroup> grads: array<f32, MAXW * ROWS>;
+// Features: the widest layer input, or the output padded to vec4s.
+const GRAD_W: u32 = max(MAXW, 4u * OUT_V4);
+var<workgroup> grads: array<f32, GRAD_W * ROWS>;
 // W^T of every layer (see wt_offset), written by transpose_weights for the backward.
 @group(0) @binding(8) var<storage, read_write> params_t: array<vec4<f32>>;
 
@@ -309,8 +311,11 @@ fn recompute_hidden(row: u32, valid: bool, valid_b: bool, lid: u32, lane8: u32) 
 }
 
 @compute @workgroup_size(LANES)
-fn forward_subgroups(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                     @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+fn forward_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                     @builtin(subgroup_invocation_id) lane: u32) {
+    // Rows belong to subgroup lanes (a workgroup is one subgroup), so that a broadcast from
+    // lane s reaches row s's values.
+    let lid = lane;
     let row = (wid.x + wid.y * nwg.x) * ROWS + lid;
     let valid = row < P.n_rows;
     let valid_b = row + LANES < P.n_rows;
@@ -339,8 +344,10 @@ fn transpose_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num
 }
 
 @compute @workgroup_size(LANES)
-fn backward_subgroups(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                      @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+fn backward_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                      @builtin(subgroup_invocation_id) lane: u32) {
+    // Rows belong to subgroup lanes, as in the forward.
+    let lid = lane;
     let slot = wid.x + wid.y * nwg.x;
     let n_groups = nwg.x * nwg.y;
     let n_tiles = (P.n_rows + ROWS - 1u) / ROWS;

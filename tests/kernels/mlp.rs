@@ -155,6 +155,13 @@ fn subgroup_kernels_with_partial_chunks() {
 }
 
 #[test]
+fn subgroup_kernels_with_one_hidden_width_and_a_wide_output() {
+    // Two layers (no hidden-to-hidden weights), and an output wider than every layer input.
+    let shape = MlpShape { in_dim: 16, hidden: 64, n_layers: 2, out_dim: 70 };
+    check_shape(shape, 45, 28, subgroup_kernels());
+}
+
+#[test]
 fn backward_accumulates_across_calls() {
     let ctx = ctx();
     let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };

@@ -150,7 +150,7 @@ impl Mlp {
                 // Workgroup memory: every layer's input and one layer's output gradient, for
                 // the tile's rows.
                 let act_bytes = (shape.in_dim + (shape.n_layers - 1) * shape.hidden) as u32 * 4;
-                let grad_bytes = shape.in_dim.max(shape.hidden) as u32 * 4;
+                let grad_bytes = shape.in_dim.max(shape.hidden).max(4 * shape.out_dim.div_ceil(4)) as u32 * 4;
                 if SUBGROUP_TILE_ROWS * (act_bytes + grad_bytes) > budget {
                     return Err(no_fit());
                 }
@@ -339,7 +339,9 @@ impl UniformWeights {
         let transposed = [vec4s(0, in_dim * hidden / 4), hidden_t, vec4s(wt_last_start, hidden * out_dim.div_ceil(4))];
         let max = ctx.limits.max_uniform_buffer_binding_size;
         let align = ctx.limits.min_uniform_buffer_offset_alignment.max(1) as u64;
-        let ok = weights.iter().chain(&transposed).all(|&(offset, size)| size > 0 && size <= max && size.is_multiple_of(16) && offset.is_multiple_of(align));
+        // The backward binds six uniform buffers (its parameters and five weight groups).
+        let ok = ctx.limits.max_uniform_buffers_per_shader_stage >= 6
+            && weights.iter().chain(&transposed).all(|&(offset, size)| size > 0 && size <= max && size.is_multiple_of(16) && offset.is_multiple_of(align));
         ok.then_some(Self { weights, transposed })
     }
 
