@@ -4,19 +4,22 @@
 // within an invocation, then a Hillis-Steele scan of the invocation totals) and writes the
 // block's total to block_sums. The host scans block_sums recursively and add_block_offsets
 // adds them back. compact then writes, for every i whose flag is non-zero, i to
-// indices[prefix[i]], and the total count to count[0].
+// indices[prefix[i] + block_offsets[i / BLOCK]] (the offsets are added there, not by a pass
+// of their own), and the total count to count[0].
+//
+// Host constant ITEMS: values per invocation. Many per invocation keep the number of
+// workgroups, and so of the scan's barrier rounds, small (on llvmpipe a barrier switches
+// every fibre of the workgroup); the sequential part costs the same at any ITEMS.
 #import common
 
 const WG: u32 = 256u;
-const ITEMS: u32 = 4u;
 const BLOCK: u32 = WG * ITEMS;
 
 struct Params {
     n: u32,
     binarize: u32,      // scan (value != 0) instead of the values
-
-    _pad1: u32,
-    _pad2: u32,
+    has_offsets: u32,   // compact: flag_prefix is per block, block_offsets completes it
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -73,6 +76,8 @@ fn add_block_offsets(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num
 fn compact(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = linear_index(gid, nwg, WG);
     if i >= P.n { return; }
-    if flags[i] != 0u { indices[flag_prefix[i]] = i; }
-    if i + 1u == P.n { count[0] = flag_prefix[i] + select(0u, 1u, flags[i] != 0u); }
+    var at = flag_prefix[i];
+    if P.has_offsets != 0u { at += block_offsets[i / BLOCK]; }
+    if flags[i] != 0u { indices[at] = i; }
+    if i + 1u == P.n { count[0] = at + select(0u, 1u, flags[i] != 0u); }
 }

@@ -56,7 +56,9 @@ fn every_uniform_struct_matches_its_shader() {
 fn buffers_bind_by_the_names_their_shaders_declare() {
     use ndvg_core::gpu::{compose_shader, reflect_bindings, KernelSpec};
     for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "losses", "ndvg", "rays", "scan", "total_variation"] {
-        let source = compose_shader(shader, &[], &[]).expect("compose");
+        // The scan's one host constant: values per invocation.
+        let consts: &[(&str, u32)] = if shader == "scan" { &[("ITEMS", 16)] } else { &[] };
+        let source = compose_shader(shader, consts, &[]).expect("compose");
         let b = reflect_bindings(shader, &source).expect("reflect");
         assert!(!b.is_empty(), "{shader}.wgsl declares no bindings");
         let mut numbers: Vec<u32> = b.iter().map(|(_, n)| *n).collect();

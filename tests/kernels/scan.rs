@@ -8,14 +8,17 @@ use rand::Rng;
 fn exclusive_scan_matches_reference_at_block_edges() {
     let ctx = ctx();
     let mut r = rng(60);
-    let scan = Scan::new(ctx).unwrap();
-    // One block is 1024 values; 1024 * 1024 + 3 needs three levels.
-    for n in [1usize, 5, 1023, 1024, 1025, 4097, 300_001, 1024 * 1024 + 3] {
-        let values: Vec<u32> = (0..n).map(|_| r.random_range(0..5)).collect();
-        let v = GpuTensor::from_slice(ctx, "values", &values).unwrap();
-        let prefix = GpuTensor::from_slice(ctx, "prefix", &(0..n as u32).map(|i| i ^ 0xdead).collect::<Vec<_>>()).unwrap();
-        run(ctx, "scan", |e| scan.exclusive_scan(ctx, e, &v, &prefix, n as u32, false));
-        assert_eq!(prefix.read_u32(ctx).unwrap(), exclusive_scan(&values), "scan of {n}");
+    // The default block, and one of 256 values (one per invocation), where 256 * 256 + 3
+    // values need three levels.
+    for scan in [Scan::new(ctx).unwrap(), Scan::with_block_items(ctx, 1).unwrap()] {
+        let b = scan.block_len() as usize;
+        for n in [1usize, 5, b - 1, b, b + 1, 4 * b + 1, 300_001, b * b + 3].into_iter().filter(|&n| n <= 1 << 20) {
+            let values: Vec<u32> = (0..n).map(|_| r.random_range(0..5)).collect();
+            let v = GpuTensor::from_slice(ctx, "values", &values).unwrap();
+            let prefix = GpuTensor::from_slice(ctx, "prefix", &(0..n as u32).map(|i| i ^ 0xdead).collect::<Vec<_>>()).unwrap();
+            run(ctx, "scan", |e| scan.exclusive_scan(ctx, e, &v, &prefix, n as u32, false));
+            assert_eq!(prefix.read_u32(ctx).unwrap(), exclusive_scan(&values), "scan of {n} in blocks of {b}");
+        }
     }
 }
 
@@ -24,7 +27,8 @@ fn compaction_keeps_flagged_indices_in_order() {
     let ctx = ctx();
     let mut r = rng(61);
     let scan = Scan::new(ctx).unwrap();
-    for (n, density) in [(1usize, 1.0), (2000, 0.3), (70_000, 0.05), (5000, 0.0), (3000, 1.0)] {
+    // One block (4096 values) and several, where the compaction adds the block offsets.
+    for (n, density) in [(1usize, 1.0), (2000, 0.3), (4096, 0.5), (70_000, 0.05), (5000, 0.0), (3000, 1.0), (9000, 1.0)] {
         // Flags are any non-zero value, not just 1.
         let flags: Vec<u32> = (0..n).map(|_| if r.random_bool(density) { r.random_range(1..9) } else { 0 }).collect();
         let f = GpuTensor::from_slice(ctx, "flags", &flags).unwrap();
