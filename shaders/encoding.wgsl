@@ -15,6 +15,10 @@ struct Params {
     out_stride: u32,
     out_offset: u32,
     accumulate: u32,    // backward: 1 adds into grad_in instead of overwriting
+    gin_stride: u32,    // backward: grad_input's layout
+    gin_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -49,8 +53,8 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let base = n * P.out_stride + P.out_offset;
     let dl = P.dims * P.n_freqs;
     for (var d = 0u; d < P.dims; d++) {
-        let at = n * P.in_stride + P.in_offset + d;
-        let v = input[at];
+        let v = input[n * P.in_stride + P.in_offset + d];
+        let at = n * P.gin_stride + P.gin_offset + d;
         var g = grad_output[base + d];
         var freq = 1.0;
         for (var l = 0u; l < P.n_freqs; l++) {

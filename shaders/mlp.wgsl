@@ -66,6 +66,9 @@ fn copy4(n4: u32, src: ptr<function, array<vec4<f32>, MAXV>>, dst: ptr<function,
 
 fn load_input_row(row: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>>) {
     let base = row * P.in_stride + P.in_offset;
+#ifdef ENCODED_INPUT
+    encode_input(base, valid, x);
+#else
     for (var i = 0u; i < IN_DIM / 4u; i++) {
         var v = vec4<f32>(0.0);
         if valid {
@@ -74,6 +77,7 @@ fn load_input_row(row: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>
         }
         (*x)[i] = v;
     }
+#endif
 }
 
 @compute @workgroup_size(WG)
@@ -201,7 +205,7 @@ fn backward(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wi
                         g[i] = select(vec4<f32>(0.0), gin[i], acts[a0 + i] > vec4<f32>(0.0));
                     }
                 } else if valid {
-                    let ib = row * P.in_stride + P.in_offset;
+                    let ib = row * P.gin_stride + P.gin_offset;
                     for (var i = 0u; i < min(IN_DIM, 4u * P.input_grad_v4); i++) { grad_input[ib + i] = gin[i / 4u][i % 4u]; }
                 }
             }

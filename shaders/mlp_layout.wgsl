@@ -2,6 +2,12 @@
 // IN_DIM -> HIDDEN (x N_LAYERS-1, ReLU) -> OUT_DIM (linear). Constants injected by the host:
 // IN_DIM, HIDDEN, OUT_DIM, N_LAYERS (multiples of 4 except OUT_DIM), plus each kernel file's own.
 //
+// Flag ENCODED_INPUT: the input rows are raw values and the kernels positionally encode
+// them as they load a row (`encode_input`), so no encoded matrix is written or read. Host
+// constants ENC_D0..3, ENC_L0..3 (each segment's raw columns and frequencies; 0 columns for
+// an unused one), ENC_SRC0..3 and ENC_COL0..3 (its first raw and encoded column). The
+// input gradient stays in encoded columns (grad_input, with its own stride and offset).
+//
 // Parameters are one flat array, PyTorch Linear order per layer: W (out x in, row-major),
 // then b (out). All offsets are multiples of 4, so the array is read as vec4s.
 //
@@ -27,6 +33,11 @@ struct Params {
     input_grad_v4: u32,
     n_slots: u32,
     n_params_v4: u32,
+    // grad_input's layout (the input's, unless the input is encoded).
+    gin_stride: u32,
+    gin_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -53,3 +64,34 @@ fn act_offset(l: u32) -> u32 {
 fn hsum(v: vec4<f32>) -> f32 { return v.x + v.y + v.z + v.w; }
 
 fn param(i: u32) -> f32 { return params[i / 4u][i % 4u]; }
+
+#ifdef ENCODED_INPUT
+// Segment K of the encoded row: its ENC_DK raw values at base + ENC_SRCK into columns
+// ENC_COLK.., then their sines and cosines at 2^l (l < ENC_LK), in the layout of
+// encoding.wgsl. Unrolled: every column index is a constant, so the row stays in registers.
+#macro ENCODE_SEGMENT K
+#unroll d ENC_D$K
+    {
+        var v = 0.0;
+        if valid { v = input[base + ENC_SRC$K + $du]; }
+        (*x)[(ENC_COL$K + $du) / 4u][(ENC_COL$K + $du) % 4u] = v;
+#unroll l ENC_L$K
+        {
+            let a = v * f32(1u << $lu);
+            (*x)[(ENC_COL$K + ENC_D$K + $du * ENC_L$K + $lu) / 4u][(ENC_COL$K + ENC_D$K + $du * ENC_L$K + $lu) % 4u] = sin(a);
+            (*x)[(ENC_COL$K + ENC_D$K * (1u + ENC_L$K) + $du * ENC_L$K + $lu) / 4u][(ENC_COL$K + ENC_D$K * (1u + ENC_L$K) + $du * ENC_L$K + $lu) % 4u] = cos(a);
+        }
+#endunroll
+    }
+#endunroll
+#endmacro
+
+// The encoded input row whose raw values start at `base` (zeros for an invalid row), as
+// IN_DIM / 4 vec4s of *x.
+fn encode_input(base: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>>) {
+#expand ENCODE_SEGMENT 0
+#expand ENCODE_SEGMENT 1
+#expand ENCODE_SEGMENT 2
+#expand ENCODE_SEGMENT 3
+}
+#endif

@@ -244,8 +244,8 @@ fn backprop_$NAME(l: u32, lid: u32, lane8: u32, slot_base: u32, row: u32, valid:
     workgroupBarrier();
     if l > 0u || P.input_grad_v4 != 0u {
         let t0 = wt_base(l);
-        let ib = row * P.in_stride + P.in_offset;
-        let ib_b = (row + LANES) * P.in_stride + P.in_offset;
+        let ib = row * P.gin_stride + P.gin_offset;
+        let ib_b = (row + LANES) * P.gin_stride + P.gin_offset;
         // Layer 0: only the columns whose gradient is asked for.
         let n4 = select($NV, min($NV, P.input_grad_v4), l == 0u);
         for (var i4 = 0u; i4 < n4; i4++) {
@@ -276,9 +276,17 @@ fn store_row4(base: u32, g: vec4<f32>) {
     grad_input[base + 3u] = g.w;
 }
 
-// Loads input row `row` into tile row s of acts (zeros past the last row).
+// Loads input row `row` into tile row s of acts (zeros past the last row), encoding it
+// where the input is raw (ENCODED_INPUT).
 fn load_input(row: u32, valid: bool, s: u32) {
     let base = row * P.in_stride + P.in_offset;
+#ifdef ENCODED_INPUT
+    var x: array<vec4<f32>, MAXV>;
+    encode_input(base, valid, &x);
+#unroll i IN_V4
+    set_act_row4($iu, s, x[$iu]);
+#endunroll
+#else
     for (var i = 0u; i < IN_V4; i++) {
         var v = vec4<f32>(0.0);
         if valid {
@@ -287,6 +295,7 @@ fn load_input(row: u32, valid: bool, s: u32) {
         }
         set_act_row4(i, s, v);
     }
+#endif
 }
 
 // Loads the output gradient of row `row` into tile row s of grads (zeros past the last row

@@ -185,3 +185,27 @@ fn scatter_color(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let i = rows_idx[j];
     for (var c = 0u; c < 3u; c++) { comp[SAMPLE_IN * i + 2u + c] = sigmoid(rows_src[3u * j + c]); }
 }
+
+// Columns between matrices: dst[r][dst_offset + c] = src[i][src_offset + c] for c < width,
+// with i = rows_idx[r] where `gather` is set and i = r otherwise. Fills the raw input
+// matrices that the MLP kernels encode as they load them.
+struct CopyParams {
+    n: u32,
+    width: u32,
+    src_stride: u32,
+    src_offset: u32,
+    dst_stride: u32,
+    dst_offset: u32,
+    gather: u32,
+    _pad: u32,
+}
+@group(0) @binding(32) var<uniform> C: CopyParams;
+
+@compute @workgroup_size(WG)
+fn copy_columns(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_index(gid, nwg, WG);
+    if r >= C.n { return; }
+    var i = r;
+    if C.gather != 0u { i = rows_idx[r]; }
+    for (var c = 0u; c < C.width; c++) { rows_dst[r * C.dst_stride + C.dst_offset + c] = rows_src[i * C.src_stride + C.src_offset + c]; }
+}

@@ -219,3 +219,48 @@ fn input_gradient_of_the_asked_columns_only() {
     }
     assert!(Mlp::new(ctx, shape).unwrap().with_input_grad_columns(89).is_err());
 }
+
+#[test]
+fn encoded_input_matches_the_encoding_then_the_mlp() {
+    // Raw rows (in a wider matrix, at an offset) that the kernels encode as they load them:
+    // the same outputs and gradients as the f64 MLP on the encoded rows, the input gradient
+    // in encoded columns.
+    use ndvg_core::kernels::{InputEncoding, MlpOptions};
+    use ndvg_core::reference::encoding::encode_rows;
+    let ctx = ctx();
+    for (shape, encoding, n, seed) in [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 2001, 30), (MlpShape::COLOR, InputEncoding::COLOR, 333, 31)] {
+        let (rw, ew) = (encoding.raw_width(), encoding.encoded_width());
+        let mut r = rng(seed);
+        let params = init_params(&shape, &mut r);
+        let raw = noise(&mut r, n * rw, -1.5, 1.5);
+        let (stride, offset) = (rw + 3, 2);
+        let mut wide = noise(&mut r, n * stride + offset, 50.0, 60.0);
+        for row in 0..n {
+            wide[offset + row * stride..offset + row * stride + rw].copy_from_slice(&raw[row * rw..(row + 1) * rw]);
+        }
+        let encoded = encode_rows(&encoding, &f64s(&raw));
+        let want_y = mlp_forward(&shape, &f64s(&params), &encoded);
+        let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
+        let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &encoded, &f64s(&go));
+        for kernels in [subgroup_kernels(), MlpKernels::Portable] {
+            let what = format!("{kernels:?} {:?} encoded", shape);
+            let mlp = Mlp::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), encoding: Some(encoding), ..Default::default() }).unwrap();
+            assert_eq!(mlp.input_width(), rw);
+            let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "raw", &wide), upload(ctx, "g", &go));
+            let input = MatrixView { tensor: &x_gpu, stride: stride as u32, offset: offset as u32 };
+            let y = noisy(ctx, &mut r, "y", n * shape.out_dim);
+            run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&y, shape.out_dim as u32)));
+            assert_close(&format!("{what}: forward"), &read(ctx, &y), &want_y, 1e-4, 1e-4);
+            let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
+            let gx = noisy(ctx, &mut r, "gx", n * ew);
+            let ws = mlp.workspace(ctx).unwrap();
+            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&go_gpu, shape.out_dim as u32), Some(MatrixView::dense(&gx, ew as u32)), &gp, &ws));
+            assert_rel(&format!("{what}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
+            assert_rel(&format!("{what}: encoded input gradient"), &f64s(&read(ctx, &gx)), &want_x, 1e-4);
+        }
+    }
+    // An encoding must produce the shape's input width.
+    let wrong = MlpOptions { encoding: Some(InputEncoding::COLOR), ..Default::default() };
+    let e = Mlp::with_options(ctx, MlpShape::DEFORMATION, wrong).err().expect("a 72-wide encoding for an 88-wide input").to_string();
+    assert!(e.contains("88") && e.contains("72"), "{e}");
+}

@@ -60,6 +60,71 @@ pub fn nearest_vertex(bounds: &crate::data::Aabb, res: [u32; 3], p: glam::Vec3) 
     Some(((v[0] * res[1] as i64 + v[1]) * res[2] as i64 + v[2]) as usize)
 }
 
+/// Most segments an [`InputEncoding`] has (the MLP kernels' constants ENC_*0..3).
+pub const MAX_ENCODED_SEGMENTS: usize = 4;
+
+/// `dims` consecutive raw columns written as PE_freqs: the `dims` values, then `dims * freqs`
+/// sines (index d * freqs + l, argument v 2^l), then as many cosines (`freqs` 0 copies).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EncodedSegment {
+    pub dims: usize,
+    pub freqs: usize,
+}
+
+impl EncodedSegment {
+    pub const fn encoded_width(&self) -> usize {
+        self.dims * (1 + 2 * self.freqs)
+    }
+}
+
+/// How an MLP input row is made from a narrower raw row: consecutive segments of raw
+/// columns, each positionally encoded, side by side. The MLP kernels compute it as they
+/// load a row (no encoded matrix in memory).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct InputEncoding {
+    pub segments: &'static [EncodedSegment],
+}
+
+impl InputEncoding {
+    /// NDVG's deformation input: [PE_5(features) 44, PE_5(x) 33, PE_5(t) 11] from
+    /// [features 4, x 3, t 1].
+    pub const DEFORMATION: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 5 }, EncodedSegment { dims: 3, freqs: 5 }, EncodedSegment { dims: 1, freqs: 5 }] };
+    /// NDVG's colour input: [k0 12, PE_5(x') 33, PE_4(view dir) 27] from [k0 12, x' 3, dir 3].
+    pub const COLOR: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 12, freqs: 0 }, EncodedSegment { dims: 3, freqs: 5 }, EncodedSegment { dims: 3, freqs: 4 }] };
+
+    pub const fn raw_width(&self) -> usize {
+        let (mut w, mut k) = (0, 0);
+        while k < self.segments.len() {
+            w += self.segments[k].dims;
+            k += 1;
+        }
+        w
+    }
+
+    pub const fn encoded_width(&self) -> usize {
+        let (mut w, mut k) = (0, 0);
+        while k < self.segments.len() {
+            w += self.segments[k].encoded_width();
+            k += 1;
+        }
+        w
+    }
+
+    /// (first raw column, first encoded column) of each segment.
+    pub fn starts(&self) -> Vec<(usize, usize)> {
+        let (mut raw, mut enc) = (0, 0);
+        self.segments
+            .iter()
+            .map(|s| {
+                let at = (raw, enc);
+                raw += s.dims;
+                enc += s.encoded_width();
+                at
+            })
+            .collect()
+    }
+}
+
 /// Shape of a plain ReLU MLP with `n_layers` linear layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpShape {

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use ndvg_core::gpu::GpuContext;
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{Adam, AdamHyper, DenseGrid, GridOps, GridSample, MatrixView, Mlp, PositionalEncoding, Scan, TotalVariation};
+use ndvg_core::kernels::{Adam, AdamHyper, DenseGrid, GridOps, GridSample, InputEncoding, MatrixView, Mlp, MlpOptions, PositionalEncoding, Scan, TotalVariation};
 use ndvg_core::GpuTensor;
 use serde::Serialize;
 
@@ -147,19 +147,13 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         })?;
     }
 
-    // Positional encoding of positions (3 -> 33), in row chunks that fit one binding.
+    // The backward of the positional encoding of positions (33 -> 3), in row chunks that fit
+    // one binding (the forward is fused into the MLPs' input loads).
     let pe = PositionalEncoding::new(&ctx)?;
     let pe_chunk = rows_per_binding(&ctx, 33, n_samples);
     let pe_chunks = n_samples.div_ceil(pe_chunk);
-    let enc_out = GpuTensor::empty(&ctx, "pe out", pe_chunk as usize * 33)?;
+    let enc_out = GpuTensor::from_slice(&ctx, "pe grad out", &noise(pe_chunk as usize * 33, 3, -1.0, 1.0))?;
     let pe_bytes = n_samples as f64 * 4.0 * 36.0;
-    b.case("encoding.forward", format!("{n_samples} x 3 -> 33"), n_samples as u64, None, Some(pe_bytes), &mut |e| {
-        for c in 0..pe_chunks {
-            let n = pe_chunk.min(n_samples - c * pe_chunk);
-            pe.forward(&ctx, e, n, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33))?;
-        }
-        Ok(())
-    })?;
     let gpe = GpuTensor::empty(&ctx, "pe grad", n_samples as usize * 3)?;
     b.case("encoding.backward", format!("{n_samples} x 33 -> 3"), n_samples as u64, None, Some(pe_bytes), &mut |e| {
         for c in 0..pe_chunks {
@@ -170,24 +164,28 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     })?;
     drop((enc_out, gpe));
 
-    // MLPs: all samples through the deformation net; a quarter reach the colour net.
-    for (shape, rows, label) in [(MlpShape::DEFORMATION, n_samples, "88-64-64-64-4"), (MlpShape::COLOR, n_samples / 4, "72-128-128-3")] {
-        let mlp = Mlp::new(&ctx, shape)?;
+    // MLPs as a step runs them: raw rows encoded as they load, the input gradient of the
+    // columns that lead to a parameter. All samples go through the deformation net; a
+    // quarter reach the colour net.
+    let nets = [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 44, n_samples, "88-64-64-64-4"), (MlpShape::COLOR, InputEncoding::COLOR, 45, n_samples / 4, "72-128-128-3")];
+    for (shape, encoding, grad_cols, rows, label) in nets {
+        let mlp = Mlp::with_options(&ctx, shape, MlpOptions { encoding: Some(encoding), ..Default::default() })?.with_input_grad_columns(grad_cols)?;
+        let (raw_w, grad_w) = (encoding.raw_width() as u32, grad_cols.div_ceil(4) as u32 * 4);
         // Rows per dispatch so every buffer fits one storage binding.
-        let chunk = rows_per_binding(&ctx, shape.in_dim as u32, rows);
+        let chunk = rows_per_binding(&ctx, grad_w, rows);
         let params = GpuTensor::from_slice(&ctx, "params", &noise(shape.n_params(), 4, -0.1, 0.1))?;
         let gparams = GpuTensor::zeros(&ctx, "grad params", shape.n_params())?;
-        let input = GpuTensor::from_slice(&ctx, "input", &noise(chunk as usize * shape.in_dim, 5, -1.0, 1.0))?;
+        let input = GpuTensor::from_slice(&ctx, "input", &noise(chunk as usize * raw_w as usize, 5, -1.0, 1.0))?;
         let output = GpuTensor::empty(&ctx, "output", chunk as usize * shape.out_dim)?;
-        let ginput = GpuTensor::empty(&ctx, "grad input", chunk as usize * shape.in_dim)?;
+        let ginput = GpuTensor::empty(&ctx, "grad input", chunk as usize * grad_w as usize)?;
         let ws = mlp.workspace(&ctx)?;
         let n_chunks = rows.div_ceil(chunk);
         let flops = rows as f64 * shape.flops_forward() as f64;
-        let size = format!("{rows} rows, {label}, {:?} kernels", mlp.kernels);
+        let size = format!("{rows} rows, {label} from {raw_w} raw columns, {:?} kernels", mlp.kernels);
         b.case(&format!("mlp.forward {label}"), size.clone(), rows as u64, Some(flops), None, &mut |e| {
             for c in 0..n_chunks {
                 let n = chunk.min(rows - c * chunk);
-                mlp.forward(&ctx, e, &params, n, MatrixView::dense(&input, shape.in_dim as u32), MatrixView::dense(&output, shape.out_dim as u32))?;
+                mlp.forward(&ctx, e, &params, n, MatrixView::dense(&input, raw_w), MatrixView::dense(&output, shape.out_dim as u32))?;
             }
             Ok(())
         })?;
@@ -195,17 +193,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         b.case(&format!("mlp.backward {label}"), size, rows as u64, Some(3.0 * flops), None, &mut |e| {
             for c in 0..n_chunks {
                 let n = chunk.min(rows - c * chunk);
-                mlp.backward(
-                    &ctx,
-                    e,
-                    &params,
-                    n,
-                    MatrixView::dense(&input, shape.in_dim as u32),
-                    MatrixView::dense(&output, shape.out_dim as u32),
-                    Some(MatrixView::dense(&ginput, shape.in_dim as u32)),
-                    &gparams,
-                    &ws,
-                )?;
+                mlp.backward(&ctx, e, &params, n, MatrixView::dense(&input, raw_w), MatrixView::dense(&output, shape.out_dim as u32), Some(MatrixView::dense(&ginput, grad_w)), &gparams, &ws)?;
             }
             Ok(())
         })?;

@@ -17,6 +17,9 @@ struct Params {
     out_stride: u32,
     out_offset: u32,
     accumulate: u32,
+    gin_stride: u32,
+    gin_offset: u32,
+    _pad: [u32; 2],
 }
 
 const WG: u32 = 64;
@@ -36,15 +39,27 @@ impl PositionalEncoding {
         dims * (1 + 2 * n_freqs)
     }
 
-    fn params(n_rows: u32, dims: u32, n_freqs: u32, input: &MatrixView, output: &MatrixView, accumulate: bool) -> Params {
-        Params { n_rows, dims, n_freqs, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, accumulate: accumulate as u32 }
+    fn params(n_rows: u32, dims: u32, n_freqs: u32, input: &MatrixView, output: &MatrixView, grad_input: &MatrixView, accumulate: bool) -> Params {
+        Params {
+            n_rows,
+            dims,
+            n_freqs,
+            in_stride: input.stride,
+            in_offset: input.offset,
+            out_stride: output.stride,
+            out_offset: output.offset,
+            accumulate: accumulate as u32,
+            gin_stride: grad_input.stride,
+            gin_offset: grad_input.offset,
+            _pad: [0; 2],
+        }
     }
 
     /// output[r][..width] = PE_L(input[r][..dims]).
     pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rows: u32, dims: u32, n_freqs: u32, input: MatrixView, output: MatrixView) -> Result<()> {
         input.check(&self.forward.name, "input", n_rows, dims)?;
         output.check(&self.forward.name, "output", n_rows, Self::width(dims, n_freqs))?;
-        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, false));
+        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, &input, false));
         self.forward.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())], groups_1d(n_rows as u64, WG))
     }
 
@@ -66,10 +81,7 @@ impl PositionalEncoding {
         input.check(name, "input", n_rows, dims)?;
         grad_output.check(name, "grad_output", n_rows, Self::width(dims, n_freqs))?;
         grad_input.check(name, "grad_input", n_rows, dims)?;
-        if input.stride != grad_input.stride || input.offset != grad_input.offset {
-            return Err(crate::NdvgError::invalid(name, "grad_input must have the input's layout"));
-        }
-        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, accumulate));
+        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, &grad_input, accumulate));
         self.backward.dispatch(
             ctx,
             enc,
@@ -81,5 +93,5 @@ impl PositionalEncoding {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("encoding", "Params", Params { n_rows, dims, n_freqs, in_stride, in_offset, out_stride, out_offset, accumulate })]
+    vec![crate::gpu::contract::uniform_layout!("encoding", "Params", Params { n_rows, dims, n_freqs, in_stride, in_offset, out_stride, out_offset, accumulate, gin_stride, gin_offset })]
 }

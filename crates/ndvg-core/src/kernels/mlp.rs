@@ -1,5 +1,7 @@
 //! Fused MLP forward and backward: `shaders/mlp_subgroups.wgsl` where the adapter has
 //! subgroups of 8 or more lanes, `shaders/mlp.wgsl` everywhere else (same layout and results).
+//! Either can take raw input rows and positionally encode them as it loads them
+//! ([`MlpOptions::encoding`]).
 
 use std::sync::Arc;
 
@@ -7,7 +9,7 @@ use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
-pub use crate::shared::MlpShape;
+pub use crate::shared::{EncodedSegment, InputEncoding, MlpShape};
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -20,6 +22,9 @@ struct Params {
     input_grad_v4: u32,
     n_slots: u32,
     n_params_v4: u32,
+    gin_stride: u32,
+    gin_offset: u32,
+    _pad: [u32; 2],
 }
 
 /// Rows per forward workgroup.
@@ -39,10 +44,24 @@ pub enum MlpKernels {
     Subgroups,
 }
 
+/// How an [`Mlp`] is built.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MlpOptions {
+    /// `None`: the fastest kernels the adapter runs for the shape.
+    pub kernels: Option<MlpKernels>,
+    /// Subgroup kernels: read every weight from storage, as on devices whose uniform bindings
+    /// are too small for them (tests run both ways).
+    pub storage_weights: bool,
+    /// Input rows are raw values the kernels encode as they load them; the encoded width is
+    /// the shape's `in_dim`. The input gradient is still of the encoded columns.
+    pub encoding: Option<InputEncoding>,
+}
+
 /// A compiled MLP of one shape.
 pub struct Mlp {
     pub shape: MlpShape,
     pub kernels: MlpKernels,
+    pub encoding: Option<InputEncoding>,
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
     /// Bound where the backward has no grad_input, and (subgroup kernels) at `output`,
@@ -73,8 +92,12 @@ pub struct MlpWorkspace {
 impl Mlp {
     /// The fastest kernels the adapter runs for this shape.
     pub fn new(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
-        let kernels = if Self::subgroups_fit(ctx, &shape) { MlpKernels::Subgroups } else { MlpKernels::Portable };
-        Self::with_kernels(ctx, shape, kernels)
+        Self::with_options(ctx, shape, MlpOptions::default())
+    }
+
+    pub fn with_options(ctx: &GpuContext, shape: MlpShape, opts: MlpOptions) -> Result<Self> {
+        let kernels = opts.kernels.unwrap_or(if Self::subgroups_fit(ctx, &shape) { MlpKernels::Subgroups } else { MlpKernels::Portable });
+        Self::build(ctx, shape, kernels, !opts.storage_weights, opts.encoding)
     }
 
     fn subgroups_fit(ctx: &GpuContext, shape: &MlpShape) -> bool {
@@ -84,13 +107,13 @@ impl Mlp {
     /// Chosen kernels (tests run both on one adapter); the subgroup kernels read their
     /// weights from uniform buffers where they fit.
     pub fn with_kernels(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels) -> Result<Self> {
-        Self::build(ctx, shape, kernels, true)
+        Self::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), ..Default::default() })
     }
 
     /// The subgroup kernels with every weight read from storage, as on devices whose uniform
     /// bindings are too small for them (tests run both ways).
     pub fn with_storage_weights(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
-        Self::build(ctx, shape, MlpKernels::Subgroups, false)
+        Self::with_options(ctx, shape, MlpOptions { kernels: Some(MlpKernels::Subgroups), storage_weights: true, ..Default::default() })
     }
 
     /// Only the first `columns` columns of the backward's input gradient are wanted: it
@@ -110,19 +133,32 @@ impl Mlp {
         self.uniform_weights.is_some()
     }
 
-    fn build(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels, allow_uniform_weights: bool) -> Result<Self> {
+    /// Columns of an input row: the raw width where the input is encoded.
+    pub fn input_width(&self) -> usize {
+        self.encoding.map_or(self.shape.in_dim, |e| e.raw_width())
+    }
+
+    fn build(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels, allow_uniform_weights: bool, encoding: Option<InputEncoding>) -> Result<Self> {
         let bad = |m: String| NdvgError::invalid("Mlp", m);
         if !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 || shape.out_dim == 0 {
             return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
         }
+        let encoding_consts = match &encoding {
+            Some(e) => Some(encoding_consts(e, &shape).map_err(bad)?),
+            None => None,
+        };
         let budget = ctx.limits.max_compute_workgroup_storage_size.min(32 * 1024);
         let no_fit = || bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory"));
         let common = |file: &'static str, entry: &'static str| {
-            KernelSpec::new(file, entry)
+            let spec = KernelSpec::new(file, entry)
                 .with_const("IN_DIM", shape.in_dim as u32)
                 .with_const("HIDDEN", shape.hidden as u32)
                 .with_const("OUT_DIM", shape.out_dim as u32)
-                .with_const("N_LAYERS", shape.n_layers as u32)
+                .with_const("N_LAYERS", shape.n_layers as u32);
+            match &encoding_consts {
+                Some(consts) => consts.iter().fold(spec.with_flag("ENCODED_INPUT"), |spec, &(name, v)| spec.with_const(name, v)),
+                None => spec,
+            }
         };
         let mut transpose = None;
         let mut uniform_weights = None;
@@ -176,8 +212,15 @@ impl Mlp {
                 (ctx.kernel(&spec("forward_subgroups"))?, ctx.kernel(&spec("backward_subgroups"))?, SUBGROUP_TILE_ROWS, SUBGROUP_TILE_ROWS)
             }
         };
-        // Slot reduction: the same kernel for both.
-        let reduce = ctx.kernel(&common("mlp", "reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
+        // Slot reduction: the same kernel for both (and for any input encoding).
+        let plain = |entry| {
+            KernelSpec::new("mlp", entry)
+                .with_const("IN_DIM", shape.in_dim as u32)
+                .with_const("HIDDEN", shape.hidden as u32)
+                .with_const("OUT_DIM", shape.out_dim as u32)
+                .with_const("N_LAYERS", shape.n_layers as u32)
+        };
+        let reduce = ctx.kernel(&plain("reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
         let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
         let slot_bytes = shape.n_params().div_ceil(4) as u64 * 16;
@@ -185,7 +228,22 @@ impl Mlp {
         if max_slots == 0 {
             return Err(bad(format!("{shape:?}: one gradient slot ({slot_bytes} bytes) exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
         }
-        Ok(Self { shape, kernels, forward, backward, unused_grad_input, unused_output, reduce, transpose, uniform_weights, input_grad_columns: shape.in_dim, rows_per_tile, rows_per_group, max_slots })
+        Ok(Self {
+            shape,
+            kernels,
+            encoding,
+            forward,
+            backward,
+            unused_grad_input,
+            unused_output,
+            reduce,
+            transpose,
+            uniform_weights,
+            input_grad_columns: shape.in_dim,
+            rows_per_tile,
+            rows_per_group,
+            max_slots,
+        })
     }
 
     pub fn n_params(&self) -> usize {
@@ -221,10 +279,21 @@ impl Mlp {
     pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &GpuTensor, n_rows: u32, input: MatrixView, output: MatrixView) -> Result<()> {
         let name = &self.forward.name;
         self.check_params(name, params)?;
-        input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
+        input.check(name, "input", n_rows, self.input_width() as u32)?;
         output.check(name, "output", n_rows, self.shape.out_dim as u32)?;
-        let p =
-            Params { n_rows, in_stride: input.stride, in_offset: input.offset, out_stride: output.stride, out_offset: output.offset, input_grad_v4: 0, n_slots: 0, n_params_v4: self.n_params_v4() };
+        let p = Params {
+            n_rows,
+            in_stride: input.stride,
+            in_offset: input.offset,
+            out_stride: output.stride,
+            out_offset: output.offset,
+            input_grad_v4: 0,
+            n_slots: 0,
+            n_params_v4: self.n_params_v4(),
+            gin_stride: input.stride,
+            gin_offset: input.offset,
+            _pad: [0; 2],
+        };
         let u = crate::gpu_uniform(ctx, &p);
         let mut bindings = vec![("P", u.as_entire_binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())];
         if let Some(uw) = &self.uniform_weights {
@@ -252,13 +321,11 @@ impl Mlp {
         let name = &self.backward.name;
         self.check_params(name, params)?;
         self.check_params(name, grad_params)?;
-        input.check(name, "input", n_rows, self.shape.in_dim as u32)?;
+        input.check(name, "input", n_rows, self.input_width() as u32)?;
         grad_output.check(name, "grad_output", n_rows, self.shape.out_dim as u32)?;
         if let Some(gi) = &grad_input {
-            gi.check(name, "grad_input", n_rows, self.shape.in_dim as u32)?;
-            if gi.stride != input.stride || gi.offset != input.offset {
-                return Err(NdvgError::invalid(name, "grad_input must have the input's layout"));
-            }
+            // Only the asked columns are written, so the matrix may be that narrow.
+            gi.check(name, "grad_input", n_rows, (self.input_grad_columns.div_ceil(4) * 4).min(self.shape.in_dim) as u32)?;
         }
         if n_rows == 0 {
             return Ok(());
@@ -274,6 +341,9 @@ impl Mlp {
             input_grad_v4: if grad_input.is_some() { self.input_grad_columns.div_ceil(4) as u32 } else { 0 },
             n_slots,
             n_params_v4: self.n_params_v4(),
+            gin_stride: grad_input.as_ref().map_or(input.stride, |g| g.stride),
+            gin_offset: grad_input.as_ref().map_or(input.offset, |g| g.offset),
+            _pad: [0; 2],
         };
         let gi = grad_input.map(|g| g.tensor).unwrap_or(&self.unused_grad_input);
         let u = crate::gpu_uniform(ctx, &p);
@@ -304,6 +374,26 @@ impl Mlp {
         self.backward.dispatch(ctx, enc, &bindings, [n_slots, 1, 1])?;
         self.reduce.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
     }
+}
+
+/// The host constants of `encode_input` (mlp_layout.wgsl) for `e`, or why `e` does not
+/// fit `shape`.
+fn encoding_consts(e: &InputEncoding, shape: &MlpShape) -> std::result::Result<Vec<(&'static str, u32)>, String> {
+    if e.segments.is_empty() || e.segments.len() > crate::shared::MAX_ENCODED_SEGMENTS || e.encoded_width() != shape.in_dim {
+        return Err(format!("{e:?}: 1 to {} segments whose encoded width is the input width {}, not {}", crate::shared::MAX_ENCODED_SEGMENTS, shape.in_dim, e.encoded_width()));
+    }
+    const NAMES: [[&str; 4]; 4] =
+        [["ENC_D0", "ENC_L0", "ENC_SRC0", "ENC_COL0"], ["ENC_D1", "ENC_L1", "ENC_SRC1", "ENC_COL1"], ["ENC_D2", "ENC_L2", "ENC_SRC2", "ENC_COL2"], ["ENC_D3", "ENC_L3", "ENC_SRC3", "ENC_COL3"]];
+    let starts = e.starts();
+    Ok(NAMES
+        .iter()
+        .enumerate()
+        .flat_map(|(k, names)| {
+            // Unused segments encode nothing.
+            let (seg, (src, col)) = e.segments.get(k).map_or((EncodedSegment { dims: 0, freqs: 0 }, (0, 0)), |s| (*s, starts[k]));
+            names.iter().copied().zip([seg.dims, seg.freqs, src, col].map(|v| v as u32)).collect::<Vec<_>>()
+        })
+        .collect())
 }
 
 /// Rows of a tile of the subgroup kernels: two per invocation of a workgroup of 8.
@@ -370,5 +460,5 @@ impl UniformWeights {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, input_grad_v4, n_slots, n_params_v4 })]
+    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, input_grad_v4, n_slots, n_params_v4, gin_stride, gin_offset })]
 }

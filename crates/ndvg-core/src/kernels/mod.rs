@@ -17,7 +17,7 @@ pub use composite::{CompositeSettings, Compositor, Marcher};
 pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridSample};
 pub use grid_ops::GridOps;
-pub use mlp::{Mlp, MlpKernels, MlpWorkspace};
+pub use mlp::{InputEncoding, Mlp, MlpKernels, MlpOptions, MlpWorkspace};
 pub use rays::{OccupancyMask, PartsSummary, RaySampler, SampleBatch, SampleSettings};
 pub use scan::Scan;
 pub use total_variation::TotalVariation;

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::MatrixView;
 use crate::Result;
 
 #[repr(C)]
@@ -26,6 +27,20 @@ pub struct Glue {
     scatter_add_rows: Arc<ComputeKernel>,
     clear_color: Arc<ComputeKernel>,
     scatter_color: Arc<ComputeKernel>,
+    copy_columns: Arc<ComputeKernel>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CopyParams {
+    n: u32,
+    width: u32,
+    src_stride: u32,
+    src_offset: u32,
+    dst_stride: u32,
+    dst_offset: u32,
+    gather: u32,
+    _pad: u32,
 }
 
 #[repr(C)]
@@ -72,6 +87,7 @@ impl Glue {
             scatter_add_rows: k("scatter_add_rows")?,
             clear_color: k("clear_color")?,
             scatter_color: k("scatter_color")?,
+            copy_columns: k("copy_columns")?,
         })
     }
 
@@ -183,6 +199,26 @@ impl Glue {
         self.scatter_add_rows.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
     }
 
+    /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
+    /// from the rows `idx[r]` of `src` where an index is given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn copy_columns(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, width: u32, idx: Option<&GpuTensor>, src: MatrixView, dst: MatrixView) -> Result<()> {
+        let name = &self.copy_columns.name;
+        dst.check(name, "dst", n, width)?;
+        if idx.is_none() {
+            src.check(name, "src", n, width)?;
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        let p = CopyParams { n, width, src_stride: src.stride, src_offset: src.offset, dst_stride: dst.stride, dst_offset: dst.offset, gather: idx.is_some() as u32, _pad: 0 };
+        let u = crate::gpu_uniform(ctx, &p);
+        // Without an index the kernel never reads rows_idx, but it is bound: src stands in.
+        let rows_idx = idx.unwrap_or(src.tensor);
+        let bindings = [("C", u.as_entire_binding()), ("rows_idx", rows_idx.binding()), ("rows_src", src.tensor.binding()), ("rows_dst", dst.tensor.binding())];
+        self.copy_columns.dispatch(ctx, enc, &bindings, groups_1d(n as u64, 64))
+    }
+
     /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
     /// `m` packed rows idx[j].
     #[allow(clippy::too_many_arguments)]
@@ -203,5 +239,6 @@ pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
         crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n }),
         crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
         crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, res }),
+        crate::gpu::contract::uniform_layout!("ndvg", "CopyParams", CopyParams { n, width, src_stride, src_offset, dst_stride, dst_offset, gather }),
     ]
 }

@@ -7,6 +7,10 @@
 //! or from the colour MLP on [k0 (12), PE_5(x') (33), PE_4(view dir) (27)] (fine);
 //! compositing; the photometric and background losses. The backward runs it in reverse.
 //!
+//! The MLPs encode their inputs as they load them ([`InputEncoding`]): the chain writes only
+//! the raw rows ([features, x, t] and [k0, x', view dir]), and the input gradients only of
+//! the encoded columns that lead to a parameter (the features', and x''s for the warp).
+//!
 //! The fine stage evaluates colour only for samples whose weight exceeds
 //! `LossWeights::color_thres` (the reference's `fast_color_thres`): a first compositing
 //! pass gives the weights, stream compaction packs the kept samples, the colour branch runs
@@ -27,8 +31,8 @@ pub use glue::Glue;
 use crate::data::Aabb;
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
-use crate::kernels::mlp::MlpShape;
-use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpWorkspace, PositionalEncoding, SampleBatch, Scan, TotalVariation};
+use crate::kernels::mlp::{InputEncoding, MlpShape};
+use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding, SampleBatch, Scan, TotalVariation};
 use crate::Result;
 
 /// Positional-encoding frequencies (ALGORITHM.md section 2).
@@ -40,10 +44,23 @@ pub const DEFORM_CHANNELS: u32 = 4;
 pub const FEATURE_CHANNELS: u32 = 12;
 /// View-direction encoding frequencies of the colour MLP.
 pub const VIEW_FREQS: u32 = 4;
-const MLP_IN: u32 = 88;
+/// The deformation MLP's raw input row: [features 4, x 3, t 1].
+const DEFORM_RAW: u32 = 8;
+/// Encoded columns of the features: the deformation MLP's input gradient covers these.
 const FEAT_COLS: u32 = 44;
 const POS_COLS: u32 = 33;
-const COLOR_IN: u32 = 72;
+/// The colour MLP's raw input row: [k0 12, x' 3, view dir 3].
+const COLOR_RAW: u32 = 18;
+/// The colour MLP's input-gradient columns: k0 and PE(x'), 45, padded to vec4s.
+const COLOR_GRAD_COLS: u32 = 48;
+const _: () = {
+    assert!(InputEncoding::DEFORMATION.raw_width() == DEFORM_RAW as usize && InputEncoding::COLOR.raw_width() == COLOR_RAW as usize);
+    assert!(COLOR_GRAD_COLS == (FEATURE_CHANNELS + POS_COLS).div_ceil(4) * 4);
+    let (d, c) = (InputEncoding::DEFORMATION.segments, InputEncoding::COLOR.segments);
+    assert!(d[0].freqs == TIME_FREQS as usize && d[1].freqs == POS_FREQS as usize && d[2].freqs == TIME_FREQS as usize);
+    assert!(c[0].dims == FEATURE_CHANNELS as usize && c[1].freqs == POS_FREQS as usize && c[2].freqs == VIEW_FREQS as usize);
+    assert!(d[0].encoded_width() == FEAT_COLS as usize && c[1].encoded_width() == POS_COLS as usize);
+};
 
 /// The canonical module's colour part.
 pub enum Canonical {
@@ -143,17 +160,17 @@ impl LossScope {
     }
 }
 
-/// Floats per sample in the widest per-sample buffer (the deformation MLP's input and its
-/// gradient): what bounds the samples one batch may hold.
-const WIDEST_SAMPLE_ROW: u32 = MLP_IN;
+/// Floats per sample in the widest per-sample buffer (the colour MLP's input gradient): what
+/// bounds the samples one batch may hold.
+const WIDEST_SAMPLE_ROW: u32 = COLOR_GRAD_COLS;
 
 /// Per-batch intermediate buffers, sized for a batch's capacity.
 pub struct StepBuffers {
     capacity: u32,
     max_rays: u32,
     pub sample_time: GpuTensor,
-    pub feat: GpuTensor,
-    pub mlp_in: GpuTensor,
+    /// The deformation MLP's raw input rows [features, x, t].
+    pub deform_raw: GpuTensor,
     pub deform_out: GpuTensor,
     pub warped: GpuTensor,
     pub comp: GpuTensor,
@@ -169,7 +186,8 @@ pub struct StepBuffers {
     grad_feat: GpuTensor,
     pub reg_loss: GpuTensor,
     view_dir: GpuTensor,
-    color_in: GpuTensor,
+    /// The colour MLP's raw input rows [k0, x', view dir] of the coloured samples.
+    color_raw: GpuTensor,
     grad_color_in: GpuTensor,
     mlp_ws: MlpWorkspace,
     color_ws: MlpWorkspace,
@@ -179,7 +197,6 @@ pub struct StepBuffers {
     color_idx: GpuTensor,
     color_count: GpuTensor,
     warped_k: GpuTensor,
-    view_dir_k: GpuTensor,
     raw_k: GpuTensor,
     grad_raw_k: GpuTensor,
     grad_warped_k: GpuTensor,
@@ -187,6 +204,11 @@ pub struct StepBuffers {
     color_rows: std::cell::Cell<u32>,
     /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
     pub ptc_loss: GpuTensor,
+}
+
+/// Options of an MLP that encodes its raw input rows with `e`.
+fn encoded(e: InputEncoding) -> MlpOptions {
+    MlpOptions { encoding: Some(e), ..Default::default() }
 }
 
 /// The compiled kernels the chain uses.
@@ -220,10 +242,10 @@ impl ModelKernels {
             grid: GridSample::new(ctx)?,
             pe: PositionalEncoding::new(ctx)?,
             // Only the grid features' encodings (columns 0..FEAT_COLS) lead to a parameter.
-            mlp: Mlp::new(ctx, MlpShape::DEFORMATION)?.with_input_grad_columns(FEAT_COLS as usize)?,
+            mlp: Mlp::with_options(ctx, MlpShape::DEFORMATION, encoded(InputEncoding::DEFORMATION))?.with_input_grad_columns(FEAT_COLS as usize)?,
             // The features and the warped position's encoding lead to parameters, the view
             // direction's encoding does not.
-            color_mlp: Mlp::new(ctx, MlpShape::COLOR)?.with_input_grad_columns((FEATURE_CHANNELS + POS_COLS) as usize)?,
+            color_mlp: Mlp::with_options(ctx, MlpShape::COLOR, encoded(InputEncoding::COLOR))?.with_input_grad_columns((FEATURE_CHANNELS + POS_COLS) as usize)?,
             glue: Glue::new(ctx)?,
             losses: losses::Losses::new(ctx)?,
             compositor: Compositor::new(ctx)?,
@@ -268,8 +290,7 @@ impl ModelKernels {
             capacity: max_samples,
             max_rays,
             sample_time: t("sample time", n)?,
-            feat: t("deformation features", n * 4)?,
-            mlp_in: t("deformation MLP input", n * MLP_IN as usize)?,
+            deform_raw: t("deformation MLP raw input", n * DEFORM_RAW as usize)?,
             deform_out: t("deformation MLP output", n * 4)?,
             warped: t("warped points", n * 3)?,
             comp: t("compositor input", n * SAMPLE_IN as usize)?,
@@ -281,12 +302,12 @@ impl ModelKernels {
             grad_warped: g("warped point gradients", n * 3)?,
             grad_color_raw: g("raw colour gradients", n * 3)?,
             grad_deform: g("deformation output gradients", n * 4)?,
-            grad_mlp_in: g("MLP input gradients", n * MLP_IN as usize)?,
+            grad_mlp_in: g("deformation MLP input gradients", n * FEAT_COLS as usize)?,
             grad_feat: g("feature gradients", n * 4)?,
             reg_loss: g("regulariser losses", n)?,
             view_dir: t("view directions", n * 3)?,
-            color_in: t("colour MLP input", n * COLOR_IN as usize)?,
-            grad_color_in: g("colour MLP input gradients", n * COLOR_IN as usize)?,
+            color_raw: t("colour MLP raw input", n * COLOR_RAW as usize)?,
+            grad_color_in: g("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
             mlp_ws: self.mlp.workspace(ctx)?,
             color_ws: self.color_mlp.workspace(ctx)?,
             color_flags: t("colour flags", n)?,
@@ -294,7 +315,6 @@ impl ModelKernels {
             color_idx: t("coloured samples", n)?,
             color_count: t("coloured sample count", 1)?,
             warped_k: t("coloured warped points", n * 3)?,
-            view_dir_k: t("coloured view directions", n * 3)?,
             raw_k: t("coloured raw colours", n * 3)?,
             grad_raw_k: g("coloured raw colour gradients", n * 3)?,
             grad_warped_k: g("coloured warped point gradients", n * 3)?,
@@ -343,11 +363,11 @@ impl ModelKernels {
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
     pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
         let geom = MatrixView::dense(geom_t, 4);
-        self.grid.forward(ctx, enc, &m.deform_grid, geom, n, MatrixView::dense(&b.feat, 4))?;
-        self.pe.forward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.mlp_in, MLP_IN, 0))?;
-        self.pe.forward(ctx, enc, n, 3, POS_FREQS, geom, MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS))?;
-        self.pe.forward(ctx, enc, n, 1, TIME_FREQS, MatrixView::dense(&b.sample_time, 1), MatrixView::columns(&b.mlp_in, MLP_IN, FEAT_COLS + POS_COLS))?;
-        self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.mlp_in, MLP_IN), MatrixView::dense(&b.deform_out, 4))?;
+        let raw = |column| MatrixView::columns(&b.deform_raw, DEFORM_RAW, column);
+        self.grid.forward(ctx, enc, &m.deform_grid, geom, n, raw(0))?;
+        self.glue.copy_columns(ctx, enc, n, 3, None, geom, raw(DEFORM_CHANNELS))?;
+        self.glue.copy_columns(ctx, enc, n, 1, None, MatrixView::dense(&b.sample_time, 1), raw(DEFORM_CHANNELS + 3))?;
+        self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4))?;
         self.warp_and_density(ctx, enc, m, geom_t, n, b)
     }
 
@@ -378,14 +398,16 @@ impl ModelKernels {
                 let k = b.color_count.read_u32(ctx)?[0];
                 b.color_rows.set(k);
                 if k > 0 {
-                    self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.warped, &b.warped_k)?;
+                    // x' of the coloured samples stays in a buffer of its own too: the grid
+                    // lookup writes k0 into the raw rows, so it cannot read x' there.
+                    let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
+                    let (warped, warped_k) = (MatrixView::dense(&b.warped, 3), MatrixView::dense(&b.warped_k, 3));
+                    self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), warped, warped_k)?;
+                    self.glue.copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
                     self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
-                    self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.view_dir, &b.view_dir_k)?;
-                    let warped_k = MatrixView::dense(&b.warped_k, 3);
-                    self.grid.forward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.color_in, COLOR_IN, 0))?;
-                    self.pe.forward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS))?;
-                    self.pe.forward(ctx, enc, k, 3, VIEW_FREQS, MatrixView::dense(&b.view_dir_k, 3), MatrixView::columns(&b.color_in, COLOR_IN, FEATURE_CHANNELS + POS_COLS))?;
-                    self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_in, COLOR_IN), MatrixView::dense(&b.raw_k, 3))?;
+                    self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), MatrixView::dense(&b.view_dir, 3), raw(FEATURE_CHANNELS + 3))?;
+                    self.grid.forward(ctx, enc, grid, warped_k, k, raw(0))?;
+                    self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
                 }
                 self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
             }
@@ -472,12 +494,13 @@ impl ModelKernels {
                     let k = b.color_rows.get();
                     if k > 0 {
                         self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
-                        let color_in = MatrixView::dense(&b.color_in, COLOR_IN);
-                        self.color_mlp.backward(ctx, enc, mlp, k, color_in, MatrixView::dense(&b.grad_raw_k, 3), Some(MatrixView::dense(&b.grad_color_in, COLOR_IN)), grad_mlp, &b.color_ws)?;
+                        let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
+                        let grad_in = |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
+                        self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, &b.color_ws)?;
                         enc.clear_buffer(&b.grad_warped_k.buffer, 0, None);
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        self.grid.backward(ctx, enc, grid, warped_k, k, MatrixView::columns(&b.grad_color_in, COLOR_IN, 0), &g.canonical_grid, Some(&b.grad_warped_k))?;
-                        self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, MatrixView::columns(&b.grad_color_in, COLOR_IN, FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
+                        self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, Some(&b.grad_warped_k))?;
+                        self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
                         self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)?;
                     }
                 }
@@ -490,13 +513,14 @@ impl ModelKernels {
                 enc,
                 &m.deform_mlp,
                 n,
-                MatrixView::dense(&b.mlp_in, MLP_IN),
+                MatrixView::dense(&b.deform_raw, DEFORM_RAW),
                 MatrixView::dense(&b.grad_deform, 4),
-                Some(MatrixView::dense(&b.grad_mlp_in, MLP_IN)),
+                Some(MatrixView::dense(&b.grad_mlp_in, FEAT_COLS)),
                 &g.deform_mlp,
                 &b.mlp_ws,
             )?;
-            self.pe.backward(ctx, enc, n, 4, TIME_FREQS, MatrixView::dense(&b.feat, 4), MatrixView::columns(&b.grad_mlp_in, MLP_IN, 0), MatrixView::dense(&b.grad_feat, 4), false)?;
+            let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
+            self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
             self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)?;
         }
         Ok(())

@@ -38,3 +38,16 @@ pub fn positional_encoding_backward(input: &[f64], dims: usize, n_freqs: usize, 
     }
     g
 }
+
+/// The MLP kernels' fused input encoding (`encode_input` in `shaders/mlp_layout.wgsl`):
+/// rows of `enc.raw_width()` raw values to rows of `enc.encoded_width()`.
+pub fn encode_rows(enc: &crate::shared::InputEncoding, raw: &[f64]) -> Vec<f64> {
+    let (rw, ew) = (enc.raw_width(), enc.encoded_width());
+    let mut out = Vec::with_capacity(raw.len() / rw * ew);
+    for row in raw.chunks_exact(rw) {
+        for (seg, (r0, _)) in enc.segments.iter().zip(enc.starts()) {
+            out.extend(positional_encoding(&row[r0..r0 + seg.dims], seg.dims, seg.freqs));
+        }
+    }
+    out
+}
