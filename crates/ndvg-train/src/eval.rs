@@ -8,7 +8,8 @@ use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
-use ndvg_core::render::{RenderOptions, Renderer, TimeMaskSettings, TrainedModel};
+use ndvg_core::render::images::unit_to_u8;
+use ndvg_core::render::{Channel, ChannelScale, RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
 use ndvg_core::train::TrainConfig;
 use ndvg_core::GpuContext;
@@ -168,7 +169,7 @@ fn load(ckpt_path: &Path, data: Option<&Path>, downscale: Option<u32>) -> Result
 }
 
 pub fn save_png(path: &Path, w: u32, h: u32, rgb: &[f32]) -> Result<()> {
-    let bytes: Vec<u8> = rgb.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let bytes: Vec<u8> = rgb.iter().map(|&v| unit_to_u8(v)).collect();
     let img = image::RgbImage::from_raw(w, h, bytes).context("image buffer size")?;
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }
@@ -181,10 +182,9 @@ fn save_depth_exr(path: &Path, w: u32, h: u32, depth: &[f32]) -> Result<()> {
 
 /// Disparity 1/depth, mapped so the far plane is black and the near plane white (the same
 /// scale for every frame of a path).
-fn save_disparity_png(path: &Path, w: u32, h: u32, depth: &[f32], near: f32, far: f32) -> Result<()> {
-    let (lo, hi) = (1.0 / far, 1.0 / near);
-    let bytes: Vec<u8> = depth.iter().map(|&d| ((1.0 / d.max(1e-6) - lo) / (hi - lo)).clamp(0.0, 1.0)).map(|v| (v * 255.0).round() as u8).collect();
-    let img = image::GrayImage::from_raw(w, h, bytes).context("image buffer size")?;
+fn save_disparity_png(path: &Path, view: &RenderedView, near: f32, far: f32) -> Result<()> {
+    let bytes = view.channel_u8(Channel::Disparity, &ChannelScale { near, far, motion_peak: None });
+    let img = image::GrayImage::from_raw(view.width, view.height, bytes).context("image buffer size")?;
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }
 
@@ -341,7 +341,7 @@ pub fn run_render(args: &RenderArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result
         let v = renderer.render(&ctx, &model.view(), camera, &opts)?;
         save_png(&args.out.join(format!("rgb_{i:03}.png")), v.width, v.height, &v.rgb)?;
         save_depth_exr(&args.out.join(format!("depth_{i:03}.exr")), v.width, v.height, &v.depth)?;
-        save_disparity_png(&args.out.join(format!("disparity_{i:03}.png")), v.width, v.height, &v.depth, scene.near, scene.far)?;
+        save_disparity_png(&args.out.join(format!("disparity_{i:03}.png")), &v, scene.near, scene.far)?;
         if args.motion {
             motions.push((i, v.width, v.height, v.motion.clone()));
         }
@@ -352,7 +352,7 @@ pub fn run_render(args: &RenderArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result
     // One scale for the whole path, so frames compare.
     let peak = motions.iter().flat_map(|(.., m)| m.iter().copied()).fold(0.0f32, f32::max);
     for (i, w, h, m) in &motions {
-        let bytes: Vec<u8> = m.iter().map(|&v| ((v / peak.max(1e-12)).clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+        let bytes: Vec<u8> = m.iter().map(|&v| unit_to_u8(v / peak.max(1e-12))).collect();
         let path = args.out.join(format!("motion_{i:03}.png"));
         image::GrayImage::from_raw(*w, *h, bytes).context("image buffer size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;
     }

@@ -95,6 +95,10 @@ fn device_type_rank(t: wgpu::DeviceType) -> u32 {
 }
 
 impl GpuContext {
+    /// The optional features the kernels use where an adapter has them (a device opened
+    /// elsewhere for [`GpuContext::adopt`] should ask for these).
+    pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_FLOAT32_ATOMIC.union(wgpu::Features::TIMESTAMP_QUERY).union(wgpu::Features::SUBGROUP);
+
     /// Opens the best adapter: honours `WGPU_BACKEND` and `WGPU_ADAPTER_NAME` (a
     /// case-insensitive substring), otherwise prefers a discrete GPU, then an integrated
     /// one, and falls back to a software adapter such as lavapipe.
@@ -123,8 +127,7 @@ impl GpuContext {
         };
         let adapter_info = adapter.get_info();
         let available = adapter.features();
-        let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
-        let features = available & wanted;
+        let features = available & Self::WANTED_FEATURES;
         let mut limits = adapter.limits();
         if let Some(cap) = options.max_binding_bytes {
             // Rounded to the storage-offset alignment; wgpu then enforces the lowered limit too.

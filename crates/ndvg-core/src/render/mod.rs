@@ -15,8 +15,10 @@
 //! (`Stage::snapshot`), without gradient or optimiser buffers, and `Send + Sync`, so one
 //! `Arc<TrainedModel>` can pass from a training thread to a viewer's renderer.
 
+pub mod images;
 pub mod occupancy;
 
+pub use images::{Channel, ChannelScale};
 pub use occupancy::{TimeMaskSettings, TimeMasks};
 
 use crate::data::Camera;

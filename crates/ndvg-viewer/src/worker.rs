@@ -1,0 +1,304 @@
+//! The viewer's render thread: it owns the opened model and the library's `Renderer`, and
+//! answers the interface's requests with frames, so the interface never waits on the GPU.
+//!
+//! Requests queue up while a frame renders; the thread takes only the newest. A request
+//! with a preview scale below 1 is rendered small first, then at full size unless a newer
+//! request has arrived meanwhile (moving the camera or the time shows previews; the image
+//! refines once it is still).
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{channel, Receiver, Sender, TryRecvError};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use ndvg_core::checkpoint::Checkpoint;
+use ndvg_core::data::{load_dnerf, Aabb, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::render::{RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel};
+use ndvg_core::train::TrainConfig;
+use ndvg_core::GpuContext;
+
+use crate::state::RenderRequest;
+
+/// What to open: a checkpoint file or a run folder, and the scene folder where the
+/// checkpoint's own record is not wanted.
+#[derive(Clone, Debug)]
+pub struct OpenRequest {
+    pub path: PathBuf,
+    pub data: Option<PathBuf>,
+}
+
+/// One dataset camera: where it is, its frame's time, and its split.
+#[derive(Clone, Debug)]
+pub struct DatasetCamera {
+    pub split: SplitKind,
+    pub index: usize,
+    pub camera: Camera,
+    pub time: f32,
+}
+
+/// What the interface shows about an opened checkpoint.
+#[derive(Clone, Debug)]
+pub struct SessionInfo {
+    pub checkpoint: PathBuf,
+    pub stage: String,
+    pub step: u32,
+    /// (name, resolution, channels) of each grid.
+    pub grids: Vec<(String, [u32; 3], u32)>,
+    pub bounds: Aabb,
+    pub near: f32,
+    pub far: f32,
+    pub scene_name: Option<String>,
+    /// Every camera of the scene, when its folder was found.
+    pub cameras: Vec<DatasetCamera>,
+    /// Seconds the render-time occupancy masks took to build.
+    pub time_masks_s: f64,
+    /// Things the user should know (a scene folder that did not load, ...).
+    pub warnings: Vec<String>,
+}
+
+impl SessionInfo {
+    pub fn training_times(&self) -> Vec<f32> {
+        self.cameras.iter().filter(|c| c.split == SplitKind::Train).map(|c| c.time).collect()
+    }
+
+    /// Where the view starts: the first test camera, else the first camera, else a view of
+    /// the box from outside.
+    pub fn initial_camera(&self) -> (Camera, Option<&DatasetCamera>) {
+        let first = self.cameras.iter().find(|c| c.split == SplitKind::Test).or(self.cameras.first());
+        match first {
+            Some(c) => (c.camera, Some(c)),
+            None => {
+                let centre = 0.5 * (self.bounds.min + self.bounds.max);
+                let eye = centre + 1.5 * (self.bounds.max - self.bounds.min).length() * glam::Vec3::new(0.0, -0.9, 0.45).normalize();
+                (Camera::look_at(eye, centre, glam::Vec3::Z, 200, 200, 240.0), None)
+            }
+        }
+    }
+}
+
+/// A rendered image and what it took.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub request: RenderRequest,
+    pub view: RenderedView,
+    pub preview: bool,
+    pub render_s: f64,
+    /// The compared frame's image (RGB) and the render's PSNR against it.
+    pub ground_truth: Option<(Vec<f32>, f64)>,
+}
+
+pub enum WorkerEvent {
+    Opened(Box<SessionInfo>),
+    Frame(Box<Frame>),
+    /// A checkpoint that did not open or a frame that did not render: shown, never fatal.
+    Error(String),
+}
+
+enum Job {
+    Open(OpenRequest),
+    Render(RenderRequest),
+}
+
+/// The opened model and what renders it.
+struct Session {
+    model: TrainedModel,
+    scene: Option<Scene>,
+}
+
+/// Handle of the render thread (stops it when dropped).
+pub struct RenderWorker {
+    jobs: Option<Sender<Job>>,
+    pub events: Receiver<WorkerEvent>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl RenderWorker {
+    /// Starts the thread; `notify` runs after every event it sends (an interface's
+    /// repaint request).
+    pub fn spawn(ctx: Arc<GpuContext>, notify: impl Fn() + Send + 'static) -> Self {
+        let (job_tx, job_rx) = channel();
+        let (event_tx, event_rx) = channel();
+        let thread = std::thread::Builder::new()
+            .name("ndvg-viewer render".into())
+            .spawn(move || {
+                let send = |e: WorkerEvent| {
+                    let _ = event_tx.send(e);
+                    notify();
+                };
+                run(&ctx, &job_rx, &send);
+            })
+            .expect("spawning the render thread");
+        Self { jobs: Some(job_tx), events: event_rx, thread: Some(thread) }
+    }
+
+    pub fn open(&self, req: OpenRequest) {
+        self.send(Job::Open(req));
+    }
+
+    pub fn render(&self, req: RenderRequest) {
+        self.send(Job::Render(req));
+    }
+
+    fn send(&self, job: Job) {
+        if let Some(tx) = &self.jobs {
+            // A closed channel means the thread ended; its last event said why.
+            let _ = tx.send(job);
+        }
+    }
+
+    /// Blocks for the next event (tests and headless use).
+    pub fn next_event(&self, timeout: std::time::Duration) -> Option<WorkerEvent> {
+        self.events.recv_timeout(timeout).ok()
+    }
+}
+
+impl Drop for RenderWorker {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
+    let mut renderer = match Renderer::new(ctx) {
+        Ok(r) => r,
+        Err(e) => return send(WorkerEvent::Error(format!("the renderer did not start: {e}"))),
+    };
+    let mut session: Option<Session> = None;
+    let mut pending: Option<Job> = None;
+    loop {
+        let job = match pending.take() {
+            Some(j) => j,
+            None => match jobs.recv() {
+                Ok(j) => j,
+                Err(_) => return,
+            },
+        };
+        // Only the newest of the queued renders matters; an open is never skipped.
+        let job = match job {
+            Job::Render(mut req) => loop {
+                match jobs.try_recv() {
+                    Ok(Job::Render(newer)) => req = newer,
+                    Ok(open @ Job::Open(_)) => {
+                        pending = Some(open);
+                        break Job::Render(req);
+                    }
+                    Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break Job::Render(req),
+                }
+            },
+            open => open,
+        };
+        match job {
+            Job::Open(req) => match open(ctx, &req) {
+                Ok((s, info)) => {
+                    session = Some(s);
+                    send(WorkerEvent::Opened(Box::new(info)));
+                }
+                Err(e) => send(WorkerEvent::Error(format!("{}: {e:#}", req.path.display()))),
+            },
+            Job::Render(req) => {
+                let Some(s) = &session else { continue };
+                if req.preview_scale < 1.0 {
+                    let preview = RenderRequest { camera: req.preview_camera(), ..req };
+                    match render(ctx, &mut renderer, s, &preview, true) {
+                        Ok(f) => send(WorkerEvent::Frame(Box::new(Frame { request: req, ..f }))),
+                        Err(e) => {
+                            send(WorkerEvent::Error(format!("rendering: {e:#}")));
+                            continue;
+                        }
+                    }
+                    // A newer request replaces the refinement.
+                    match jobs.try_recv() {
+                        Ok(j) => {
+                            pending = Some(j);
+                            continue;
+                        }
+                        Err(TryRecvError::Disconnected) => return,
+                        Err(TryRecvError::Empty) => {}
+                    }
+                }
+                let full = RenderRequest { preview_scale: 1.0, ..req };
+                match render(ctx, &mut renderer, s, &full, false) {
+                    Ok(f) => send(WorkerEvent::Frame(Box::new(Frame { request: req, ..f }))),
+                    Err(e) => send(WorkerEvent::Error(format!("rendering: {e:#}"))),
+                }
+            }
+        }
+    }
+}
+
+/// The checkpoint file of `path`: itself, or a run folder's newest.
+pub fn checkpoint_of(path: &Path) -> Result<Checkpoint> {
+    if path.is_dir() {
+        return ndvg_core::train::process::newest_checkpoint(path)?.with_context(|| format!("{} holds no checkpoint (coarse.safetensors, fine.safetensors)", path.display()));
+    }
+    Ok(Checkpoint::load(path)?)
+}
+
+fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
+    let ckpt = checkpoint_of(&req.path)?;
+    let mut warnings = Vec::new();
+    // The scene, for its cameras and images: the folder given, else the one recorded.
+    let data = req.data.clone().or_else(|| ckpt.get_meta("data").ok().map(PathBuf::from));
+    let downscale = ckpt.meta_json::<TrainConfig>("config").map(|c| c.downscale).unwrap_or(8);
+    let scene = match &data {
+        Some(d) => match load_dnerf(d, &LoadOptions { downscale }) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                warnings.push(format!("scene folder {}: {e} (no dataset cameras or ground truth)", d.display()));
+                None
+            }
+        },
+        None => {
+            warnings.push("the checkpoint records no scene folder (no dataset cameras or ground truth)".into());
+            None
+        }
+    };
+    let mut model = TrainedModel::from_checkpoint(ctx, &ckpt, scene.as_ref().map(|s| (s.near, s.far)))?;
+    // As `ndvg-train render` does by default, so the two show the same image.
+    let time_masks_s = model.build_time_masks(ctx, &TimeMaskSettings::default())?;
+    let m = &model.model;
+    let mut grids = vec![("deformation".to_string(), m.deform_grid.res, m.deform_grid.channels), ("density".to_string(), m.density.res, m.density.channels)];
+    let canonical = m.canonical.grid();
+    grids.push((if m.canonical.mlp().is_some() { "features k0" } else { "colour" }.to_string(), canonical.res, canonical.channels));
+    let cameras = scene
+        .iter()
+        .flat_map(|s| {
+            [SplitKind::Train, SplitKind::Val, SplitKind::Test]
+                .into_iter()
+                .flat_map(move |k| s.split(k).frames.iter().enumerate().map(move |(i, f)| DatasetCamera { split: k, index: i, camera: f.camera, time: f.time }))
+        })
+        .collect();
+    let sampling = model.geometry.sampling;
+    let info = SessionInfo {
+        checkpoint: ckpt.path.clone(),
+        stage: model.stage.clone(),
+        step: model.step,
+        grids,
+        bounds: m.bounds,
+        near: sampling.near,
+        far: sampling.far,
+        scene_name: scene.as_ref().map(|s| s.name.clone()),
+        cameras,
+        time_masks_s,
+        warnings,
+    };
+    Ok((Session { model, scene }, info))
+}
+
+fn render(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &RenderRequest, preview: bool) -> Result<Frame> {
+    let t0 = Instant::now();
+    let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(req.time) };
+    let view = renderer.render(ctx, &s.model.view(), &req.camera, &opts)?;
+    let render_s = t0.elapsed().as_secs_f64();
+    let ground_truth = match (req.compare, &s.scene) {
+        (Some((split, index)), Some(scene)) if !preview => {
+            scene.split(split).frames.get(index).filter(|f| f.rgb.len() == view.rgb.len()).map(|f| (f.rgb.clone(), ndvg_core::metrics::psnr(&view.rgb, &f.rgb)))
+        }
+        _ => None,
+    };
+    Ok(Frame { request: *req, view, preview, render_s, ground_truth })
+}

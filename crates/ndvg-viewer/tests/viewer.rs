@@ -1,0 +1,178 @@
+//! The viewer without a display: its state and render thread on the version-1 fixture
+//! checkpoint (a short coarse stage of bouncingballs at 50x50), on one device.
+
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use ndvg_core::checkpoint::Checkpoint;
+use ndvg_core::gpu::GpuOptions;
+use ndvg_core::render::{RenderOptions, Renderer, TimeMaskSettings, TrainedModel};
+use ndvg_core::GpuContext;
+use ndvg_viewer::state::Snapped;
+use ndvg_viewer::worker::{Frame, SessionInfo};
+use ndvg_viewer::{OpenRequest, RenderRequest, RenderWorker, ViewerState, WorkerEvent};
+
+fn ctx() -> Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
+    CTX.get_or_init(|| Arc::new(GpuContext::new(GpuOptions::default()).expect("tests need a GPU adapter (lavapipe works: see README)"))).clone()
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn fixture() -> PathBuf {
+    root().join("tests/checkpoint/fixtures/coarse-v1.safetensors")
+}
+
+fn scene_dir() -> PathBuf {
+    root().join("../shared/data/dnerf/bouncingballs")
+}
+
+const WAIT: Duration = Duration::from_secs(600);
+
+fn open(worker: &RenderWorker, path: PathBuf) -> Result<SessionInfo, String> {
+    worker.open(OpenRequest { path, data: Some(scene_dir()) });
+    match worker.next_event(WAIT) {
+        Some(WorkerEvent::Opened(info)) => Ok(*info),
+        Some(WorkerEvent::Error(e)) => Err(e),
+        Some(WorkerEvent::Frame(_)) => panic!("a frame before anything was asked"),
+        None => panic!("the render thread did not answer"),
+    }
+}
+
+/// Renders `req` and returns its frames (a preview first where asked).
+fn frames(worker: &RenderWorker, req: RenderRequest) -> Vec<Frame> {
+    worker.render(req);
+    let mut out = Vec::new();
+    loop {
+        match worker.next_event(WAIT) {
+            Some(WorkerEvent::Frame(f)) => {
+                let last = !f.preview;
+                out.push(*f);
+                if last {
+                    return out;
+                }
+            }
+            Some(WorkerEvent::Error(e)) => panic!("render failed: {e}"),
+            Some(WorkerEvent::Opened(_)) => panic!("unexpected open"),
+            None => panic!("no frame"),
+        }
+    }
+}
+
+fn state_at_test_camera(info: &SessionInfo, k: usize) -> ViewerState {
+    let (camera, _) = info.initial_camera();
+    let mut s = ViewerState::new(&camera, info.training_times());
+    let c = info.cameras.iter().find(|c| c.split == ndvg_core::data::SplitKind::Test && c.index == k).expect("test camera");
+    s.snap(Snapped { split: c.split, index: c.index, camera: c.camera, time: c.time });
+    s
+}
+
+fn max_difference(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// The fixture with a deformation that moves everything along x in proportion to time
+/// (dx = (0.6 t, 0, 0), no occlusion): the short coarse stage it comes from learned almost
+/// no motion. The deformation MLP passes its input's raw t column (encoded column 77, after
+/// PE(features) and PE(x)) through one ReLU unit per layer.
+fn moving_fixture(dir: &std::path::Path) -> PathBuf {
+    use ndvg_core::kernels::mlp::MlpShape;
+    let mut ckpt = Checkpoint::load(&fixture()).unwrap();
+    let shape = MlpShape::DEFORMATION;
+    let mut p = vec![0.0f32; shape.n_params()];
+    // Row 0 of each layer's W (row-major, out x in) takes t through; the last layer's row 0
+    // is dx along x, and its bias makes the occlusion weight 1.
+    for (l, (w, b)) in shape.offsets().into_iter().enumerate() {
+        let last = l + 1 == shape.n_layers;
+        p[w + if l == 0 { 77 } else { 0 }] = if last { 0.6 } else { 1.0 };
+        if last {
+            p[b + 3] = 30.0;
+        }
+    }
+    let t = ckpt.tensors.iter_mut().find(|t| t.name == "deform_mlp").expect("the deformation MLP");
+    t.data = p;
+    let path = dir.join("moving.safetensors");
+    ckpt.save(&path).unwrap();
+    path
+}
+
+#[test]
+fn the_time_slider_moves_the_scene_but_not_the_canonical_space() {
+    let worker = RenderWorker::spawn(ctx(), || {});
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-moving-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let info = open(&worker, moving_fixture(&dir)).expect("the moving fixture opens");
+    assert!(!info.cameras.is_empty() && info.training_times().len() > 10, "the scene's cameras and times");
+    let mut s = state_at_test_camera(&info, 0);
+    let mut at = |t: f32, canonical: bool| {
+        s.set_time(t);
+        s.canonical = canonical;
+        frames(&worker, s.request(true)).pop().unwrap().view
+    };
+    let (a, b) = (at(0.1, false), at(0.9, false));
+    let moved = max_difference(&a.rgb, &b.rgb);
+    let (ca, cb) = (at(0.1, true), at(0.9, true));
+    let canonical = max_difference(&ca.rgb, &cb.rgb);
+    println!("largest pixel change from t = 0.1 to 0.9: {moved:.3} (canonical space: {canonical})");
+    assert!(moved > 0.05, "the balls move between the two times: {moved}");
+    assert_eq!(canonical, 0.0, "the canonical space does not depend on time");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_viewer_shows_what_the_library_renders_with_a_preview_first() {
+    let worker = RenderWorker::spawn(ctx(), || {});
+    let info = open(&worker, fixture()).expect("the fixture opens");
+    let mut s = state_at_test_camera(&info, 3);
+    let req = s.request(false);
+    let got = frames(&worker, req);
+    assert_eq!(got.len(), 2, "a preview, then the refined frame");
+    assert!(got[0].preview && got[0].view.width < got[1].view.width, "the preview is smaller");
+    let refined = &got[1];
+    assert_eq!((refined.view.width, refined.view.height), (req.camera.width, req.camera.height));
+    let (_, psnr) = refined.ground_truth.as_ref().expect("a dataset camera at its frame's time is compared with its image");
+    println!("test:3 at t = {}: PSNR {psnr:.2} dB against the dataset; preview {:.0} ms, refined {:.0} ms", req.time, 1e3 * got[0].render_s, 1e3 * refined.render_s);
+    assert!(*psnr > 15.0, "{psnr}");
+    // `ndvg-train render` renders with the library's Renderer and the default time masks.
+    let ctx = ctx();
+    let scene = ndvg_core::data::load_dnerf(&scene_dir(), &ndvg_core::data::LoadOptions { downscale: 16 }).unwrap();
+    let mut model = TrainedModel::from_checkpoint(&ctx, &Checkpoint::load(&fixture()).unwrap(), Some((scene.near, scene.far))).unwrap();
+    model.build_time_masks(&ctx, &TimeMaskSettings::default()).unwrap();
+    let direct = Renderer::new(&ctx).unwrap().render(&ctx, &model.view(), &req.camera, &RenderOptions::at(req.time)).unwrap();
+    assert_eq!(direct.rgb, refined.view.rgb, "the viewer's frame is the library's render");
+    // Moving the camera drops the comparison; a newer request replaces an older one.
+    s.unsnap();
+    s.orbit.orbit(0.3, 0.1);
+    let moved = frames(&worker, s.request(true));
+    assert!(moved[0].ground_truth.is_none());
+}
+
+#[test]
+fn a_bad_or_newer_checkpoint_is_an_error_the_viewer_survives() {
+    let worker = RenderWorker::spawn(ctx(), || {});
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let garbage = dir.join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a checkpoint at all").unwrap();
+    let e = open(&worker, garbage.clone()).expect_err("garbage");
+    assert!(e.contains("garbage.safetensors"), "the error names the file: {e}");
+    let newer = dir.join("newer.safetensors");
+    let bytes = std::fs::read(fixture()).unwrap();
+    let at = bytes.windows(13).position(|w| w == b"\"version\":\"1\"").expect("the fixture's version");
+    let mut patched = bytes.clone();
+    patched[at..at + 13].copy_from_slice(b"\"version\":\"9\"");
+    std::fs::write(&newer, patched).unwrap();
+    let e = open(&worker, newer).expect_err("a newer format");
+    assert!(e.contains("version 9"), "the error names the version: {e}");
+    let e = open(&worker, dir.clone()).expect_err("a folder without checkpoints");
+    assert!(e.contains("holds no checkpoint"), "{e}");
+    // The same render thread still opens and renders a good one.
+    let info = open(&worker, fixture()).expect("the fixture opens after the failures");
+    let f = frames(&worker, state_at_test_camera(&info, 0).request(true));
+    assert_eq!(f.len(), 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
