@@ -132,6 +132,9 @@ impl ViewerApp {
             // One refined frame is all a screenshot needs.
             state.preview_scale = 1.0;
         }
+        if let Some(s) = &state.snapped {
+            (self.snap_split, self.snap_index) = (s.split, s.index);
+        }
         self.errors.extend(info.warnings.iter().cloned());
         self.state = Some(state);
         self.info = Some(info);
@@ -350,7 +353,8 @@ impl ViewerApp {
         let camera = state.camera();
         let avail = ui.available_size();
         let n_images = if self.truth.is_some() { 2.0 } else { 1.0 };
-        let fit = (avail.x / n_images / camera.width as f32).min(avail.y / camera.height as f32).max(0.1);
+        let spacing = ui.spacing().item_spacing.x * (n_images - 1.0);
+        let fit = ((avail.x - spacing) / n_images / camera.width as f32).min(avail.y / camera.height as f32).max(0.1);
         let size = egui::vec2(camera.width as f32, camera.height as f32) * fit;
         ui.horizontal(|ui| {
             let response = ui.add(egui::Image::new((tex.id(), size)).sense(egui::Sense::click_and_drag()));
