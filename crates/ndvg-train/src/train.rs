@@ -94,6 +94,21 @@ pub struct TrainArgs {
     /// at the end of each stage and on Ctrl-C).
     #[arg(long)]
     checkpoint_every: Option<u32>,
+    /// Watch the run in ndvg-viewer (started on OUT: it shows each checkpoint as it is
+    /// written, and the log's curves). Looked for next to this binary: build it with
+    /// `cargo build --release -p ndvg-viewer`.
+    #[arg(long)]
+    view: bool,
+}
+
+/// Starts `ndvg-viewer OUT` beside the training (it outlives a failed start of neither).
+fn start_viewer(out: &std::path::Path) -> Result<std::process::Child> {
+    let exe = std::env::current_exe().context("finding this binary's folder")?;
+    let viewer = exe.with_file_name(format!("ndvg-viewer{}", std::env::consts::EXE_SUFFIX));
+    if !viewer.exists() {
+        anyhow::bail!("--view: {} does not exist; build it with `cargo build --release -p ndvg-viewer`", viewer.display());
+    }
+    std::process::Command::new(&viewer).arg(out).spawn().with_context(|| format!("--view: starting {}", viewer.display()))
 }
 
 /// The configuration the flags ask for, on top of `base` (a preset, a file, or the saved
@@ -326,6 +341,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     cfg.validate(None)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
+    let _viewer = if args.view { Some(start_viewer(&args.out)?) } else { None };
     let control = Arc::new(Control::default());
     install_interrupt_handler(control.clone());
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: cfg.downscale })?;

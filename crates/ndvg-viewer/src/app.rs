@@ -9,6 +9,7 @@ use eframe::egui;
 use ndvg_core::data::SplitKind;
 use ndvg_core::render::{Channel, ChannelScale};
 
+use crate::run::RunFollower;
 use crate::state::{RenderRequest, Snapped, ViewerState};
 use crate::worker::{Frame, OpenRequest, RenderWorker, SessionInfo, WorkerEvent};
 
@@ -48,6 +49,12 @@ pub struct ViewerApp {
     screenshot_state: ScreenshotState,
     /// Filled by the screenshot callback.
     screenshot_outcome: Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>>,
+    /// The scene folder given on the command line (kept for reloads).
+    data: Option<PathBuf>,
+    /// A run folder being followed: its newest checkpoint is reopened as it is written.
+    follower: Option<RunFollower>,
+    /// The next open replaces the model under the current view instead of resetting it.
+    keep_view: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -59,10 +66,18 @@ enum ScreenshotState {
 }
 
 impl ViewerApp {
+    /// Opens `open.path`: a checkpoint, or a run folder that is then followed (its newest
+    /// checkpoint, reopened under the same view whenever a newer one is written).
     pub fn new(worker: RenderWorker, open: OpenRequest, startup: Startup) -> Self {
-        let opening = Some(open.path.clone());
         let open_path = open.path.display().to_string();
-        worker.open(open);
+        let follower = open.path.is_dir().then(|| RunFollower::new(&open.path));
+        let opening = if follower.is_none() {
+            let p = open.path.clone();
+            worker.open(open.clone());
+            Some(p)
+        } else {
+            None
+        };
         let screenshot_state = if startup.screenshot.is_some() { ScreenshotState::Waiting } else { ScreenshotState::None };
         Self {
             worker,
@@ -85,6 +100,9 @@ impl ViewerApp {
             status: String::new(),
             screenshot_state,
             screenshot_outcome: Arc::default(),
+            data: open.data,
+            follower,
+            keep_view: false,
         }
     }
 
@@ -104,11 +122,37 @@ impl ViewerApp {
     }
 
     fn open(&mut self, path: PathBuf) {
-        self.opening = Some(path.clone());
-        self.worker.open(OpenRequest { path, data: None });
+        self.follower = path.is_dir().then(|| RunFollower::new(&path));
+        self.keep_view = false;
+        if self.follower.is_none() {
+            self.opening = Some(path.clone());
+            self.worker.open(OpenRequest { path, data: None });
+        }
+    }
+
+    /// Following a run: opens its newest checkpoint when a newer one is written.
+    fn follow(&mut self, ctx: &egui::Context) {
+        let Some(f) = &mut self.follower else { return };
+        if let Some(path) = f.poll(false) {
+            // The first checkpoint sets the view up; later ones keep it.
+            self.keep_view = self.state.is_some();
+            self.opening = Some(path.clone());
+            self.worker.open(OpenRequest { path, data: self.data.clone() });
+        }
+        ctx.request_repaint_after(std::time::Duration::from_secs(2));
     }
 
     fn on_opened(&mut self, info: SessionInfo) {
+        if self.keep_view {
+            if let Some(state) = &mut self.state {
+                state.training_times = ViewerState::new(&state.camera(), info.training_times()).training_times;
+                self.info = Some(info);
+                self.opening = None;
+                // The same view of the newer model.
+                self.last_sent = None;
+                return;
+            }
+        }
         let (camera, dataset) = info.initial_camera();
         let mut state = ViewerState::new(&camera, info.training_times());
         if let Some(c) = dataset {
@@ -233,6 +277,7 @@ impl ViewerApp {
         if dismiss {
             self.errors.clear();
         }
+        self.run_panel(ui);
         let Some(state) = &mut self.state else { return };
         ui.separator();
         ui.label("Time");
@@ -307,6 +352,23 @@ impl ViewerApp {
         }
         ui.separator();
         self.info_panel(ui);
+    }
+
+    /// The followed run: where it is and its curves so far.
+    fn run_panel(&self, ui: &mut egui::Ui) {
+        let Some(f) = &self.follower else { return };
+        ui.separator();
+        ui.label(format!("Following {}", f.dir.display()));
+        match (&self.info, f.points.last()) {
+            (None, _) => ui.small("waiting for the run's first checkpoint"),
+            (Some(info), Some(p)) => ui.small(format!("showing {} @ {}; the log is at {} {} ({:.0} s)", info.stage, info.step, p.stage, p.iteration, p.wall_s)),
+            (Some(info), None) => ui.small(format!("showing {} @ {}", info.stage, info.step)),
+        };
+        plot(ui, "photometric loss (log10)", &f.series(|p| p.photo.log10()));
+        plot(ui, "batch PSNR (dB)", &f.series(|p| p.psnr));
+        if let Some(psnr) = f.test_psnr {
+            ui.label(format!("test PSNR {psnr:.2} dB"));
+        }
     }
 
     fn info_panel(&self, ui: &mut egui::Ui) {
@@ -461,6 +523,7 @@ impl eframe::App for ViewerApp {
             self.open_path = p.display().to_string();
             self.open(p);
         }
+        self.follow(ctx);
         self.keys(ctx);
         let dt = ctx.input(|i| i.stable_dt).min(0.1);
         if let Some(state) = &mut self.state {
@@ -480,4 +543,27 @@ impl eframe::App for ViewerApp {
         // After the input of this pass has moved the state.
         self.request_render();
     }
+}
+
+/// A small line plot of `points` (x, y), with its title and last value.
+fn plot(ui: &mut egui::Ui, title: &str, points: &[(f64, f64)]) {
+    let (rect, _) = ui.allocate_exact_size(egui::vec2(ui.available_width().max(100.0), 70.0), egui::Sense::hover());
+    let painter = ui.painter_at(rect);
+    painter.rect_filled(rect, 2.0, ui.visuals().extreme_bg_color);
+    let pts: Vec<(f64, f64)> = points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let colour = ui.visuals().text_color();
+    let last = pts.last().map_or(String::new(), |(_, y)| format!(": {y:.3}"));
+    painter.text(rect.left_top() + egui::vec2(4.0, 2.0), egui::Align2::LEFT_TOP, format!("{title}{last}"), egui::FontId::proportional(11.0), colour);
+    if pts.len() < 2 {
+        return;
+    }
+    let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(*x), b.max(*x)));
+    let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| (a.min(*y), b.max(*y)));
+    let inner = rect.shrink2(egui::vec2(4.0, 6.0)).with_min_y(rect.top() + 16.0);
+    let at = |(x, y): (f64, f64)| {
+        let u = ((x - x0) / (x1 - x0).max(1e-12)) as f32;
+        let v = ((y - y0) / (y1 - y0).max(1e-12)) as f32;
+        egui::pos2(inner.left() + u * inner.width(), inner.bottom() - v * inner.height())
+    };
+    painter.add(egui::Shape::line(pts.iter().map(|&p| at(p)).collect(), egui::Stroke::new(1.5, egui::Color32::from_rgb(90, 170, 240))));
 }

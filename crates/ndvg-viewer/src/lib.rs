@@ -4,10 +4,12 @@
 //!   makes; no egui, so tests drive it.
 //! - [`orbit`]: the free camera.
 //! - [`worker`]: the render thread that owns the model and the library's `Renderer`.
+//! - [`run`]: following a training run's folder (newest checkpoint, log curves).
 //! - [`app`]: the eframe interface over them.
 
 pub mod app;
 pub mod orbit;
+pub mod run;
 pub mod state;
 pub mod worker;
 
