@@ -11,7 +11,7 @@ use ndvg_core::render::{Channel, ChannelScale};
 
 use crate::run::RunFollower;
 use crate::state::{RenderRequest, Snapped, ViewerState};
-use crate::worker::{Frame, OpenRequest, RenderWorker, SessionInfo, WorkerEvent};
+use crate::worker::{Frame, OpenRequest, RenderWorker, SessionInfo, SweepRequest, WorkerEvent};
 
 /// Choices from the command line, applied once the checkpoint is open.
 #[derive(Clone, Debug, Default)]
@@ -55,6 +55,8 @@ pub struct ViewerApp {
     follower: Option<RunFollower>,
     /// The next open replaces the model under the current view instead of resetting it.
     keep_view: bool,
+    sweep_dir: String,
+    sweep_frames: u32,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -103,6 +105,8 @@ impl ViewerApp {
             data: open.data,
             follower,
             keep_view: false,
+            sweep_dir: "sweep".into(),
+            sweep_frames: 48,
         }
     }
 
@@ -199,6 +203,12 @@ impl ViewerApp {
                         self.refined_s = Some(f.render_s);
                     }
                     self.frame = Some(*f);
+                }
+                WorkerEvent::Exported { dir, frames, video } => {
+                    self.status = match video {
+                        Some(v) => format!("{frames} frames in {} and {}", dir.display(), v.display()),
+                        None => format!("{frames} frames in {} (no ffmpeg for an MP4)", dir.display()),
+                    };
                 }
                 WorkerEvent::Error(e) => {
                     self.opening = None;
@@ -347,11 +357,26 @@ impl ViewerApp {
                 self.save_view();
             }
         });
+        ui.horizontal(|ui| {
+            ui.text_edit_singleline(&mut self.sweep_dir);
+            ui.add(egui::DragValue::new(&mut self.sweep_frames).range(2..=1000).suffix(" frames"));
+        });
+        if ui.button("Export time sweep").on_hover_text("frames over t in [0, 1] from this camera, and an MP4 where ffmpeg is installed").clicked() {
+            self.export_sweep();
+        }
         if !self.status.is_empty() {
             ui.small(&self.status);
         }
         ui.separator();
         self.info_panel(ui);
+    }
+
+    /// Queues a time sweep from the current camera.
+    fn export_sweep(&mut self) {
+        let Some(state) = &self.state else { return };
+        let req = SweepRequest { camera: state.camera(), canonical: state.canonical, frames: self.sweep_frames, out: PathBuf::from(self.sweep_dir.trim()) };
+        self.status = format!("rendering {} frames to {}...", req.frames, req.out.display());
+        self.worker.sweep(req);
     }
 
     /// The followed run: where it is and its curves so far.

@@ -88,9 +88,25 @@ pub struct Frame {
     pub ground_truth: Option<(Vec<f32>, f64)>,
 }
 
+/// A time sweep from one camera to a folder of frames (and an MP4 where ffmpeg is installed).
+#[derive(Clone, Debug)]
+pub struct SweepRequest {
+    pub camera: Camera,
+    pub canonical: bool,
+    /// Frames over t in [0, 1], both ends included (at least 2).
+    pub frames: u32,
+    pub out: PathBuf,
+}
+
 pub enum WorkerEvent {
     Opened(Box<SessionInfo>),
     Frame(Box<Frame>),
+    /// A finished sweep: its folder, frame count, and the video where one was made.
+    Exported {
+        dir: PathBuf,
+        frames: u32,
+        video: Option<PathBuf>,
+    },
     /// A checkpoint that did not open or a frame that did not render: shown, never fatal.
     Error(String),
 }
@@ -98,6 +114,7 @@ pub enum WorkerEvent {
 enum Job {
     Open(OpenRequest),
     Render(RenderRequest),
+    Sweep(SweepRequest),
 }
 
 /// The opened model and what renders it.
@@ -140,6 +157,10 @@ impl RenderWorker {
         self.send(Job::Render(req));
     }
 
+    pub fn sweep(&self, req: SweepRequest) {
+        self.send(Job::Sweep(req));
+    }
+
     fn send(&self, job: Job) {
         if let Some(tx) = &self.jobs {
             // A closed channel means the thread ended; its last event said why.
@@ -177,13 +198,13 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
                 Err(_) => return,
             },
         };
-        // Only the newest of the queued renders matters; an open is never skipped.
+        // Only the newest of the queued renders matters; opens and sweeps are never skipped.
         let job = match job {
             Job::Render(mut req) => loop {
                 match jobs.try_recv() {
                     Ok(Job::Render(newer)) => req = newer,
-                    Ok(open @ Job::Open(_)) => {
-                        pending = Some(open);
+                    Ok(other) => {
+                        pending = Some(other);
                         break Job::Render(req);
                     }
                     Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break Job::Render(req),
@@ -199,6 +220,13 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
                 }
                 Err(e) => send(WorkerEvent::Error(format!("{}: {e:#}", req.path.display()))),
             },
+            Job::Sweep(req) => {
+                let Some(s) = &session else { continue };
+                match sweep(ctx, &mut renderer, s, &req) {
+                    Ok(video) => send(WorkerEvent::Exported { dir: req.out.clone(), frames: req.frames, video }),
+                    Err(e) => send(WorkerEvent::Error(format!("time sweep to {}: {e:#}", req.out.display()))),
+                }
+            }
             Job::Render(req) => {
                 let Some(s) = &session else { continue };
                 if req.preview_scale < 1.0 {
@@ -301,4 +329,27 @@ fn render(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &RenderRe
         _ => None,
     };
     Ok(Frame { request: *req, view, preview, render_s, ground_truth })
+}
+
+/// Renders the sweep's frames to OUT/rgb_NNN.png, then OUT/sweep.mp4 where `ffmpeg` runs.
+fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequest) -> Result<Option<PathBuf>> {
+    if req.frames < 2 {
+        anyhow::bail!("a sweep needs at least 2 frames, not {}", req.frames);
+    }
+    std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
+    for i in 0..req.frames {
+        let time = i as f32 / (req.frames - 1) as f32;
+        let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(time) };
+        let view = renderer.render(ctx, &s.model.view(), &req.camera, &opts)?;
+        let rgb = view.channel_u8(ndvg_core::render::Channel::Rgb, &ndvg_core::render::ChannelScale { near: 0.0, far: 1.0, motion_peak: None });
+        let path = req.out.join(format!("rgb_{i:03}.png"));
+        image::RgbImage::from_raw(view.width, view.height, rgb).context("frame size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let video = req.out.join("sweep.mp4");
+    let made = std::process::Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-framerate", "24", "-i", "rgb_%03d.png", "-pix_fmt", "yuv420p", "sweep.mp4"])
+        .current_dir(&req.out)
+        .status()
+        .is_ok_and(|st| st.success());
+    Ok(made.then_some(video))
 }

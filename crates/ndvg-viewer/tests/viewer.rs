@@ -10,7 +10,7 @@ use ndvg_core::gpu::GpuOptions;
 use ndvg_core::render::{RenderOptions, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::GpuContext;
 use ndvg_viewer::state::Snapped;
-use ndvg_viewer::worker::{Frame, SessionInfo};
+use ndvg_viewer::worker::{Frame, SessionInfo, SweepRequest};
 use ndvg_viewer::{OpenRequest, RenderRequest, RenderWorker, ViewerState, WorkerEvent};
 
 fn ctx() -> Arc<GpuContext> {
@@ -37,7 +37,7 @@ fn open(worker: &RenderWorker, path: PathBuf) -> Result<SessionInfo, String> {
     match worker.next_event(WAIT) {
         Some(WorkerEvent::Opened(info)) => Ok(*info),
         Some(WorkerEvent::Error(e)) => Err(e),
-        Some(WorkerEvent::Frame(_)) => panic!("a frame before anything was asked"),
+        Some(WorkerEvent::Frame(_)) | Some(WorkerEvent::Exported { .. }) => panic!("an answer to something not asked"),
         None => panic!("the render thread did not answer"),
     }
 }
@@ -56,7 +56,7 @@ fn frames(worker: &RenderWorker, req: RenderRequest) -> Vec<Frame> {
                 }
             }
             Some(WorkerEvent::Error(e)) => panic!("render failed: {e}"),
-            Some(WorkerEvent::Opened(_)) => panic!("unexpected open"),
+            Some(WorkerEvent::Opened(_)) | Some(WorkerEvent::Exported { .. }) => panic!("unexpected answer"),
             None => panic!("no frame"),
         }
     }
@@ -175,4 +175,25 @@ fn a_bad_or_newer_checkpoint_is_an_error_the_viewer_survives() {
     let f = frames(&worker, state_at_test_camera(&info, 0).request(true));
     assert_eq!(f.len(), 1);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_time_sweep_writes_its_frames() {
+    let worker = RenderWorker::spawn(ctx(), || {});
+    let info = open(&worker, fixture()).expect("the fixture opens");
+    let out = std::env::temp_dir().join(format!("ndvg-viewer-sweep-{}", std::process::id()));
+    let camera = state_at_test_camera(&info, 0).camera();
+    worker.sweep(SweepRequest { camera, canonical: false, frames: 3, out: out.clone() });
+    match worker.next_event(WAIT) {
+        Some(WorkerEvent::Exported { dir, frames, .. }) => assert_eq!((dir, frames), (out.clone(), 3)),
+        Some(WorkerEvent::Error(e)) => panic!("sweep failed: {e}"),
+        _ => panic!("no answer"),
+    }
+    for i in 0..3 {
+        let img = image::open(out.join(format!("rgb_{i:03}.png"))).expect("a frame").to_rgb8();
+        assert_eq!((img.width(), img.height()), (camera.width, camera.height));
+    }
+    worker.sweep(SweepRequest { camera, canonical: false, frames: 1, out: out.clone() });
+    assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Error(e)) if e.contains("at least 2 frames")));
+    std::fs::remove_dir_all(&out).ok();
 }
