@@ -5,6 +5,7 @@ mod composite;
 mod contract;
 mod encoding;
 mod errors;
+mod export;
 mod grid_ops;
 mod grid_sample;
 mod mlp;

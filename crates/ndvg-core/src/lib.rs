@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod data;
 pub mod error;
+pub mod export;
 pub mod gpu;
 pub mod kernels;
 pub mod metrics;

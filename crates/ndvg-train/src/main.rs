@@ -2,6 +2,7 @@
 
 mod bench;
 mod eval;
+mod export;
 mod inspect;
 mod profile;
 mod train;
@@ -28,6 +29,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Render a checkpoint along a camera path: RGB PNGs, depth EXRs, disparity PNGs.
     Render(eval::RenderArgs),
+    /// The scene at one time as a coloured mesh (PLY, marching cubes) and its density volume (.npy).
+    Export(export::ExportArgs),
     /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
     Inspect(inspect::InspectArgs),
     /// Measure the GPU kernels at NDVG's real sizes.
@@ -64,6 +67,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train::run(&args, &gpu),
         Command::Eval(args) => eval::run_eval(&args, &gpu),
         Command::Render(args) => eval::run_render(&args, &gpu),
+        Command::Export(args) => export::run(&args, &gpu),
         Command::Inspect(args) => inspect::run(&args, &gpu),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
     }

@@ -415,6 +415,33 @@ impl ModelKernels {
         Ok(())
     }
 
+    /// The colour of `n` points already deformed by [`Self::deform_and_density`] (x' in
+    /// `b.warped`), each seen along its unit direction in `dirs` [n][3]: the compositor's
+    /// colour columns of `b.comp`, after the sigmoid. What a scene export colours its mesh
+    /// with; no weights or threshold are involved.
+    pub fn colors_at(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, dirs: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        if n > b.capacity || dirs.len < 3 * n as usize {
+            return Err(crate::NdvgError::invalid("ModelKernels::colors_at", format!("{n} points with {} direction floats exceed buffers for {}", dirs.len, b.capacity)));
+        }
+        let warped = MatrixView::dense(&b.warped, 3);
+        match &m.canonical {
+            Canonical::ColorGrid { grid, .. } => {
+                self.grid.forward(ctx, enc, grid, warped, n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+                self.glue.color_forward(ctx, enc, n, &b.comp)
+            }
+            Canonical::FeatureMlp { grid, mlp, .. } => {
+                let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
+                self.glue.copy_columns(ctx, enc, n, 3, None, warped, raw(FEATURE_CHANNELS))?;
+                self.glue.copy_columns(ctx, enc, n, 3, None, MatrixView::dense(dirs, 3), raw(FEATURE_CHANNELS + 3))?;
+                self.grid.forward(ctx, enc, grid, warped, n, raw(0))?;
+                self.color_mlp.forward(ctx, enc, mlp, n, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
+                // Every point is "coloured": the packed rows are the identity.
+                b.color_idx.write(ctx, &(0..n).collect::<Vec<u32>>())?;
+                self.glue.scatter_color(ctx, enc, n, n, &b.color_idx, &b.raw_k, &b.comp)
+            }
+        }
+    }
+
     /// Fine stage: warped samples in empty voxels of the canonical mask get alpha 0.
     pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
         match &m.canonical_mask {

@@ -17,6 +17,7 @@
 
 pub mod images;
 pub mod occupancy;
+pub mod probe;
 
 pub use images::{Channel, ChannelScale};
 pub use occupancy::{TimeMaskSettings, TimeMasks};

@@ -12,11 +12,12 @@
 //! result by one voxel (for samples between vertices and motion between the times). It is
 //! an approximation, measured against rendering without it.
 
-use crate::gpu::{GpuContext, GpuTensor};
+use crate::gpu::GpuContext;
 use crate::kernels::{DenseGrid, GridOps, OccupancyMask};
 use crate::model::ModelKernels;
+use crate::render::probe::PointProbe;
 use crate::render::RenderModel;
-use crate::shared::{grid_vertex as vertex, nearest_vertex, softplus};
+use crate::shared::grid_vertex as vertex;
 use crate::Result;
 
 /// How the time masks are built.
@@ -62,38 +63,14 @@ impl TimeMasks {
         let bounds = m.model.bounds;
         let res = mask_resolution(m.model.deform_grid.res);
         let n = res.iter().map(|&r| r as usize).product::<usize>();
-        // Vertices the deformation mask drops are never sampled: leave them empty.
-        let keep: Vec<usize> = match m.deform_mask {
-            Some(mask) => {
-                let bits = mask.data.read_u32(ctx)?;
-                (0..n).filter(|&i| occupied_at(mask, &bits, vertex(&bounds, res, i))).collect()
-            }
-            None => (0..n).collect(),
-        };
+        let vertices: Vec<glam::Vec3> = (0..n).map(|i| vertex(&bounds, res, i)).collect();
+        // Vertices the deformation mask drops are never sampled: they stay empty.
+        let kept = PointProbe::kept(ctx, m, &vertices)?;
+        let keep: Vec<usize> = (0..n).filter(|&i| kept[i]).collect();
         let steps = settings.buckets * settings.times_per_bucket;
-        let times: Vec<f32> = (0..=steps).map(|i| i as f32 / steps as f32).collect();
-        let (shift, interval) = (m.geometry.composite.shift, m.geometry.composite.interval);
-        // max alpha per vertex and time step.
-        let mut alpha = vec![vec![0.0f32; n]; times.len()];
-        let chunk = keep.len().clamp(1, 1 << 16).min(ModelKernels::max_samples(ctx) as usize);
-        let bufs = kernels.inference_buffers(ctx, chunk as u32, 1)?;
-        let geom = GpuTensor::empty(ctx, "mask vertices", chunk * 4)?;
-        for part in keep.chunks(chunk) {
-            let g: Vec<f32> = part.iter().flat_map(|&i| vertex(&bounds, res, i).extend(0.0).to_array()).collect();
-            geom.write(ctx, &g)?;
-            for (ti, &t) in times.iter().enumerate() {
-                bufs.sample_time.write(ctx, &vec![t; part.len()])?;
-                let mut enc = ctx.encoder("time mask");
-                kernels.deform_and_density(ctx, &mut enc, m.model, &geom, part.len() as u32, &bufs)?;
-                kernels.mask_canonical(ctx, &mut enc, m.model, part.len() as u32, &bufs)?;
-                ctx.submit("time mask", enc)?;
-                let comp = bufs.comp.read_f32(ctx)?;
-                for (k, &i) in part.iter().enumerate() {
-                    let raw = comp[crate::shared::rows::SAMPLE_IN as usize * k] as f64;
-                    alpha[ti][i] = (1.0 - (-softplus(raw + shift) * interval).exp()) as f32;
-                }
-            }
-        }
+        let probe = PointProbe::new(ctx, kernels)?;
+        // Alpha per time step and vertex.
+        let alpha = (0..=steps).map(|i| probe.alpha(ctx, m, &vertices, i as f32 / steps as f32)).collect::<Result<Vec<_>>>()?;
         let ops = GridOps::new(ctx)?;
         let (mut buckets, mut occupied) = (Vec::new(), Vec::new());
         for b in 0..settings.buckets as usize {
@@ -121,9 +98,4 @@ fn mask_resolution(deform: [u32; 3]) -> [u32; 3] {
     let n: f64 = deform.iter().map(|&r| r as f64).product();
     let scale = (MAX_MASK_VERTICES / n).cbrt().min(1.0);
     deform.map(|r| ((r as f64 * scale).floor() as u32).max(2))
-}
-
-/// The shaders' nearest-vertex lookup (`occupancy_at`) on a mask's bits read back.
-fn occupied_at(mask: &OccupancyMask, bits: &[u32], p: glam::Vec3) -> bool {
-    nearest_vertex(&mask.bounds, mask.res, p).is_some_and(|i| bits[i] != 0)
 }

@@ -1,0 +1,110 @@
+//! Point queries of a trained model at one time: the density and the colour at given world
+//! points, in chunks that fit one batch's buffers. The time masks and the scene export read
+//! the model through it.
+//!
+//! Points are deformed exactly as the renderer's samples are (deformation module, then the
+//! canonical mask); a point in an empty voxel of the model's world-space deformation mask,
+//! which the renderer never samples, has density 0 and is not evaluated.
+
+use glam::Vec3;
+
+use crate::gpu::{GpuContext, GpuTensor};
+use crate::model::{ModelKernels, StepBuffers};
+use crate::render::RenderModel;
+use crate::shared::{nearest_vertex, rows::SAMPLE_IN, softplus};
+use crate::Result;
+
+/// Most points one submission evaluates.
+const CHUNK: usize = 1 << 16;
+
+/// Reusable buffers for querying one model.
+pub struct PointProbe<'k> {
+    kernels: &'k ModelKernels,
+    bufs: StepBuffers,
+    geom: GpuTensor,
+    dirs: GpuTensor,
+    chunk: usize,
+}
+
+impl<'k> PointProbe<'k> {
+    pub fn new(ctx: &GpuContext, kernels: &'k ModelKernels) -> Result<Self> {
+        let chunk = CHUNK.min(ModelKernels::max_samples(ctx) as usize).max(1);
+        Ok(Self {
+            kernels,
+            bufs: kernels.inference_buffers(ctx, chunk as u32, 1)?,
+            geom: GpuTensor::empty(ctx, "probe points", chunk * 4)?,
+            dirs: GpuTensor::empty(ctx, "probe directions", chunk * 3)?,
+            chunk,
+        })
+    }
+
+    /// Which of `points` the renderer samples at all (inside the deformation mask).
+    pub fn kept(ctx: &GpuContext, m: &RenderModel, points: &[Vec3]) -> Result<Vec<bool>> {
+        Ok(match m.deform_mask {
+            Some(mask) => {
+                let bits = mask.data.read_u32(ctx)?;
+                points.iter().map(|&p| nearest_vertex(&mask.bounds, mask.res, p).is_some_and(|i| bits[i] != 0)).collect()
+            }
+            None => vec![true; points.len()],
+        })
+    }
+
+    /// Activated density sigma = softplus(raw + shift) at `points` at time `t`: a sample of
+    /// the renderer's interval has alpha 1 - exp(-sigma * interval) there.
+    pub fn density(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Vec<f32>> {
+        let kept = Self::kept(ctx, m, points)?;
+        let shift = m.geometry.composite.shift;
+        let mut out = vec![0.0f32; points.len()];
+        self.for_chunks(ctx, m, points, &kept, t, None, |k, i, comp| {
+            out[i] = softplus(comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
+        })?;
+        Ok(out)
+    }
+
+    /// Alpha of one rendering interval at `points` at time `t`.
+    pub fn alpha(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Vec<f32>> {
+        let interval = m.geometry.composite.interval;
+        Ok(self.density(ctx, m, points, t)?.into_iter().map(|s| (1.0 - (-(s as f64) * interval).exp()) as f32).collect())
+    }
+
+    /// RGB in [0, 1] at `points` at time `t`, seen along the unit directions `dirs` (from
+    /// the eye towards the point, as a ray travels).
+    pub fn colors(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], dirs: &[Vec3], t: f32) -> Result<Vec<[f32; 3]>> {
+        if dirs.len() != points.len() {
+            return Err(crate::NdvgError::invalid("PointProbe::colors", format!("{} points but {} directions", points.len(), dirs.len())));
+        }
+        let mut out = vec![[0.0f32; 3]; points.len()];
+        self.for_chunks(ctx, m, points, &vec![true; points.len()], t, Some(dirs), |k, i, comp| {
+            let row = SAMPLE_IN as usize * k;
+            out[i] = [comp[row + 2], comp[row + 3], comp[row + 4]];
+        })?;
+        Ok(out)
+    }
+
+    /// Runs the chain on the kept points, a chunk per submission, and hands `read` each
+    /// point's (row in the chunk, index in `points`, compositor input of the chunk).
+    #[allow(clippy::too_many_arguments)]
+    fn for_chunks(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], kept: &[bool], t: f32, dirs: Option<&[Vec3]>, mut read: impl FnMut(usize, usize, &[f32])) -> Result<()> {
+        let todo: Vec<usize> = (0..points.len()).filter(|&i| kept[i]).collect();
+        for part in todo.chunks(self.chunk) {
+            let n = part.len() as u32;
+            let g: Vec<f32> = part.iter().flat_map(|&i| points[i].extend(0.0).to_array()).collect();
+            self.geom.write(ctx, &g)?;
+            self.bufs.sample_time.write(ctx, &vec![t; part.len()])?;
+            let mut enc = ctx.encoder("point probe");
+            self.kernels.deform_and_density(ctx, &mut enc, m.model, &self.geom, n, &self.bufs)?;
+            self.kernels.mask_canonical(ctx, &mut enc, m.model, n, &self.bufs)?;
+            if let Some(dirs) = dirs {
+                let d: Vec<f32> = part.iter().flat_map(|&i| dirs[i].normalize_or_zero().to_array()).collect();
+                self.dirs.write(ctx, &d)?;
+                self.kernels.colors_at(ctx, &mut enc, m.model, n, &self.dirs, &self.bufs)?;
+            }
+            ctx.submit("point probe", enc)?;
+            let comp = self.bufs.comp.read_f32(ctx)?;
+            for (k, &i) in part.iter().enumerate() {
+                read(k, i, &comp);
+            }
+        }
+        Ok(())
+    }
+}
