@@ -123,8 +123,8 @@ fn fine_vertex_colours_match_the_reference_colour_mlp() {
         raw.extend(x);
         raw.extend((-n.as_dvec3()).normalize().to_array());
         let out = mlp_forward(&MlpShape::COLOR, &params, &encode_rows(&InputEncoding::COLOR, &raw));
-        for c in 0..3 {
-            worst = worst.max((s.colors[k][c] as f64 - sigmoid(out[c])).abs());
+        for (got, raw) in s.colors[k].iter().zip(&out) {
+            worst = worst.max((*got as f64 - sigmoid(*raw)).abs());
         }
     }
     println!("fine vertex colours: worst difference {worst:.2e}");

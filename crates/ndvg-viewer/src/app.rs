@@ -9,9 +9,10 @@ use eframe::egui;
 use ndvg_core::data::SplitKind;
 use ndvg_core::render::{Channel, ChannelScale};
 
+use crate::browser::FileBrowser;
 use crate::run::RunFollower;
-use crate::state::{RenderRequest, Snapped, ViewerState};
-use crate::worker::{Frame, OpenRequest, RenderWorker, SessionInfo, SweepRequest, WorkerEvent};
+use crate::state::{RenderRequest, Snapped, SweepKind, ViewerState};
+use crate::worker::{Frame, MeshRequest, OpenRequest, RenderWorker, SessionInfo, SweepRequest, WorkerEvent};
 
 /// Choices from the command line, applied once the checkpoint is open.
 #[derive(Clone, Debug, Default)]
@@ -57,6 +58,11 @@ pub struct ViewerApp {
     keep_view: bool,
     sweep_dir: String,
     sweep_frames: u32,
+    sweep_kind: SweepKind,
+    mesh_path: String,
+    mesh_resolution: u32,
+    /// The in-window file browser, while open.
+    browser: Option<FileBrowser>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -107,6 +113,10 @@ impl ViewerApp {
             keep_view: false,
             sweep_dir: "sweep".into(),
             sweep_frames: 48,
+            sweep_kind: SweepKind::Time,
+            mesh_path: "scene.ply".into(),
+            mesh_resolution: ndvg_core::export::ExportSettings::default().resolution,
+            browser: None,
         }
     }
 
@@ -204,6 +214,9 @@ impl ViewerApp {
                     }
                     self.frame = Some(*f);
                 }
+                WorkerEvent::MeshExported { ply, volume, vertices, triangles } => {
+                    self.status = format!("{vertices} vertices, {triangles} triangles in {}; density volume in {}", ply.display(), volume.display());
+                }
                 WorkerEvent::Exported { dir, frames, video } => {
                     self.status = match video {
                         Some(v) => format!("{frames} frames in {} and {}", dir.display(), v.display()),
@@ -265,9 +278,12 @@ impl ViewerApp {
     fn controls(&mut self, ui: &mut egui::Ui) {
         ui.heading("ndvg-viewer");
         ui.horizontal(|ui| {
-            ui.text_edit_singleline(&mut self.open_path);
+            path_field(ui, "path", &mut self.open_path);
             if ui.button("Open").clicked() {
                 self.open(PathBuf::from(self.open_path.trim()));
+            }
+            if ui.button("Browse...").clicked() {
+                self.browser = Some(FileBrowser::new(std::path::Path::new(self.open_path.trim())));
             }
         });
         ui.small("or drop a checkpoint or run folder on the window");
@@ -352,17 +368,31 @@ impl ViewerApp {
         ui.small("drag: orbit; right or middle drag (or shift): pan; wheel: zoom; arrows, +/-");
         ui.separator();
         ui.horizontal(|ui| {
-            ui.text_edit_singleline(&mut self.save_path);
+            path_field(ui, "image", &mut self.save_path);
             if ui.button("Save PNG").clicked() {
                 self.save_view();
             }
         });
         ui.horizontal(|ui| {
-            ui.text_edit_singleline(&mut self.sweep_dir);
+            path_field(ui, "folder", &mut self.sweep_dir);
             ui.add(egui::DragValue::new(&mut self.sweep_frames).range(2..=1000).suffix(" frames"));
         });
-        if ui.button("Export time sweep").on_hover_text("frames over t in [0, 1] from this camera, and an MP4 where ffmpeg is installed").clicked() {
-            self.export_sweep();
+        ui.horizontal(|ui| {
+            egui::ComboBox::from_id_salt("sweep kind").selected_text(self.sweep_kind.name()).show_ui(ui, |ui| {
+                for k in SweepKind::ALL {
+                    ui.selectable_value(&mut self.sweep_kind, k, k.name());
+                }
+            });
+            if ui.button("Export sweep").on_hover_text("frames from this view (over t in [0, 1], one turn around the target, or both) to the folder, and an MP4 where ffmpeg is installed").clicked() {
+                self.export_sweep();
+            }
+        });
+        ui.horizontal(|ui| {
+            path_field(ui, "mesh", &mut self.mesh_path);
+            ui.add(egui::DragValue::new(&mut self.mesh_resolution).range(8..=512).suffix(" vertices"));
+        });
+        if ui.button("Export mesh at this time").on_hover_text("marching cubes on the density at t: a coloured PLY, and the density volume as .npy beside it").clicked() {
+            self.export_mesh();
         }
         if !self.status.is_empty() {
             ui.small(&self.status);
@@ -371,12 +401,21 @@ impl ViewerApp {
         self.info_panel(ui);
     }
 
-    /// Queues a time sweep from the current camera.
+    /// Queues a sweep from the current view.
     fn export_sweep(&mut self) {
         let Some(state) = &self.state else { return };
-        let req = SweepRequest { camera: state.camera(), canonical: state.canonical, frames: self.sweep_frames, out: PathBuf::from(self.sweep_dir.trim()) };
-        self.status = format!("rendering {} frames to {}...", req.frames, req.out.display());
+        let req = SweepRequest { path: state.sweep_path(self.sweep_kind, self.sweep_frames), canonical: state.canonical, out: PathBuf::from(self.sweep_dir.trim()) };
+        self.status = format!("rendering {} frames to {}...", req.path.len(), req.out.display());
         self.worker.sweep(req);
+    }
+
+    /// Queues the mesh export of the scene at the current time.
+    fn export_mesh(&mut self) {
+        let Some(state) = &self.state else { return };
+        let settings = ndvg_core::export::ExportSettings { time: state.time, resolution: self.mesh_resolution, ..Default::default() };
+        let out = PathBuf::from(self.mesh_path.trim());
+        self.status = format!("sampling the scene at t = {:.3} for {}...", state.time, out.display());
+        self.worker.export_mesh(MeshRequest { settings, out });
     }
 
     /// The followed run: where it is and its curves so far.
@@ -540,8 +579,10 @@ impl ViewerApp {
     }
 }
 
-impl eframe::App for ViewerApp {
-    fn logic(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
+impl ViewerApp {
+    /// Everything of a frame but drawing: events from the render thread, dropped files,
+    /// the followed run, keys, playback, textures.
+    pub fn logic_pass(&mut self, ctx: &egui::Context) {
         self.handle_events();
         let dropped: Option<PathBuf> = ctx.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).find(|p| !p.as_os_str().is_empty()));
         if let Some(p) = dropped {
@@ -560,7 +601,20 @@ impl eframe::App for ViewerApp {
         self.screenshot(ctx);
     }
 
-    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+    /// Draws the interface (and sends the render its view asks for).
+    pub fn draw(&mut self, ui: &mut egui::Ui) {
+        if let Some(browser) = &mut self.browser {
+            let mut open = true;
+            let chosen = browser.show(ui.ctx(), &mut open);
+            if let Some(path) = chosen {
+                self.open_path = path.display().to_string();
+                self.open(path);
+                open = false;
+            }
+            if !open {
+                self.browser = None;
+            }
+        }
         egui::Panel::left("controls").resizable(true).default_size(320.0).show(ui, |ui| {
             egui::ScrollArea::vertical().show(ui, |ui| self.controls(ui));
         });
@@ -568,6 +622,27 @@ impl eframe::App for ViewerApp {
         // After the input of this pass has moved the state.
         self.request_render();
     }
+
+    /// Errors shown in the interface.
+    pub fn errors(&self) -> &[String] {
+        &self.errors
+    }
+}
+
+impl eframe::App for ViewerApp {
+    fn logic(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
+        self.logic_pass(ctx);
+    }
+
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.draw(ui);
+    }
+}
+
+/// A labelled one-line text field (the label is also its accessible name).
+fn path_field(ui: &mut egui::Ui, label: &str, value: &mut String) -> egui::Response {
+    let l = ui.label(label);
+    ui.add(egui::TextEdit::singleline(value).desired_width(170.0)).labelled_by(l.id)
 }
 
 /// A small line plot of `points` (x, y), with its title and last value.

@@ -5,9 +5,11 @@
 //! - [`orbit`]: the free camera.
 //! - [`worker`]: the render thread that owns the model and the library's `Renderer`.
 //! - [`run`]: following a training run's folder (newest checkpoint, log curves).
+//! - [`browser`]: the in-window file browser for opening checkpoints and runs.
 //! - [`app`]: the eframe interface over them.
 
 pub mod app;
+pub mod browser;
 pub mod orbit;
 pub mod run;
 pub mod state;

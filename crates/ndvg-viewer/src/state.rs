@@ -137,6 +137,57 @@ impl ViewerState {
     }
 }
 
+/// What an exported sweep moves through.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SweepKind {
+    /// The current camera, t from 0 to 1.
+    Time,
+    /// One turn around the orbit's target at the current time.
+    Orbit,
+    /// One turn around the target while t goes from 0 to 1.
+    OrbitThroughTime,
+}
+
+impl SweepKind {
+    pub const ALL: [SweepKind; 3] = [SweepKind::Time, SweepKind::Orbit, SweepKind::OrbitThroughTime];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SweepKind::Time => "time",
+            SweepKind::Orbit => "orbit",
+            SweepKind::OrbitThroughTime => "orbit through time",
+        }
+    }
+}
+
+impl ViewerState {
+    /// The cameras and times of a sweep of `frames` frames from the current view. Time runs
+    /// over [0, 1] with both ends included; an orbit turns once, its last frame one step
+    /// short of the first (so the video loops).
+    pub fn sweep_path(&self, kind: SweepKind, frames: u32) -> Vec<(Camera, f32)> {
+        let n = frames.max(1);
+        let time_at = |i: u32| if n > 1 { i as f32 / (n - 1) as f32 } else { 0.0 };
+        // The orbit through the shown camera, at its resolution.
+        let (mut orbit, size) = match &self.snapped {
+            Some(s) => (OrbitCamera::from_camera(&s.camera, self.orbit.target), (s.camera.width, s.camera.height)),
+            None => (self.orbit, self.size),
+        };
+        let yaw0 = orbit.yaw;
+        (0..n)
+            .map(|i| {
+                let turn = std::f32::consts::TAU * i as f32 / n as f32;
+                match kind {
+                    SweepKind::Time => (self.camera(), time_at(i)),
+                    SweepKind::Orbit | SweepKind::OrbitThroughTime => {
+                        orbit.yaw = (yaw0 + turn).rem_euclid(std::f32::consts::TAU);
+                        (orbit.camera(size.0, size.1), if kind == SweepKind::Orbit { self.time } else { time_at(i) })
+                    }
+                }
+            })
+            .collect()
+    }
+}
+
 impl RenderRequest {
     /// Whether two requests show the same image (the preview scale aside).
     pub fn same_image(&self, other: &RenderRequest) -> bool {
@@ -152,6 +203,27 @@ impl RenderRequest {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sweeps_cover_time_or_one_turn_from_the_shown_view() {
+        let mut s = state();
+        s.set_time(0.3);
+        let time = s.sweep_path(SweepKind::Time, 5);
+        assert!(time.iter().all(|(c, _)| *c == s.camera()));
+        assert_eq!(time.iter().map(|(_, t)| *t).collect::<Vec<_>>(), vec![0.0, 0.25, 0.5, 0.75, 1.0]);
+        let orbit = s.sweep_path(SweepKind::Orbit, 8);
+        assert!(orbit[0].0.origin.distance(s.camera().origin) < 1e-5, "the turn starts at the shown camera");
+        assert!(orbit.iter().all(|(_, t)| *t == 0.3));
+        let d0 = (orbit[0].0.origin - s.orbit.target).length();
+        for (c, _) in &orbit {
+            assert!(((c.origin - s.orbit.target).length() - d0).abs() < 1e-4, "the distance stays");
+        }
+        // Frame 4 of 8 is half a turn: opposite the first across the target's vertical axis.
+        let (a, b) = (orbit[0].0.origin - s.orbit.target, orbit[4].0.origin - s.orbit.target);
+        assert!((a.x + b.x).abs() < 1e-4 && (a.y + b.y).abs() < 1e-4 && (a.z - b.z).abs() < 1e-4);
+        let both = s.sweep_path(SweepKind::OrbitThroughTime, 5);
+        assert_eq!((both[0].1, both[4].1), (0.0, 1.0));
+    }
 
     fn state() -> ViewerState {
         let c = Camera::look_at(Vec3::new(0.0, -4.0, 1.0), Vec3::ZERO, Vec3::Z, 40, 30, 50.0);

@@ -14,6 +14,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, Aabb, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::export::{scene_at_time, ExportSettings};
 use ndvg_core::render::{RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::train::TrainConfig;
 use ndvg_core::GpuContext;
@@ -88,13 +89,21 @@ pub struct Frame {
     pub ground_truth: Option<(Vec<f32>, f64)>,
 }
 
-/// A time sweep from one camera to a folder of frames (and an MP4 where ffmpeg is installed).
+/// A sweep (cameras and times, e.g. from [`crate::ViewerState::sweep_path`]) to a folder of
+/// frames, and an MP4 where ffmpeg is installed.
 #[derive(Clone, Debug)]
 pub struct SweepRequest {
-    pub camera: Camera,
+    /// One (camera, time) per frame (at least 2).
+    pub path: Vec<(Camera, f32)>,
     pub canonical: bool,
-    /// Frames over t in [0, 1], both ends included (at least 2).
-    pub frames: u32,
+    pub out: PathBuf,
+}
+
+/// The scene at one time as a mesh (PLY) and density volume (`.npy` beside it), as
+/// `ndvg-train export` writes them.
+#[derive(Clone, Debug)]
+pub struct MeshRequest {
+    pub settings: ExportSettings,
     pub out: PathBuf,
 }
 
@@ -107,6 +116,13 @@ pub enum WorkerEvent {
         frames: u32,
         video: Option<PathBuf>,
     },
+    /// A finished mesh export.
+    MeshExported {
+        ply: PathBuf,
+        volume: PathBuf,
+        vertices: usize,
+        triangles: usize,
+    },
     /// A checkpoint that did not open or a frame that did not render: shown, never fatal.
     Error(String),
 }
@@ -115,6 +131,7 @@ enum Job {
     Open(OpenRequest),
     Render(RenderRequest),
     Sweep(SweepRequest),
+    Mesh(MeshRequest),
 }
 
 /// The opened model and what renders it.
@@ -159,6 +176,10 @@ impl RenderWorker {
 
     pub fn sweep(&self, req: SweepRequest) {
         self.send(Job::Sweep(req));
+    }
+
+    pub fn export_mesh(&self, req: MeshRequest) {
+        self.send(Job::Mesh(req));
     }
 
     fn send(&self, job: Job) {
@@ -223,8 +244,15 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
             Job::Sweep(req) => {
                 let Some(s) = &session else { continue };
                 match sweep(ctx, &mut renderer, s, &req) {
-                    Ok(video) => send(WorkerEvent::Exported { dir: req.out.clone(), frames: req.frames, video }),
-                    Err(e) => send(WorkerEvent::Error(format!("time sweep to {}: {e:#}", req.out.display()))),
+                    Ok(video) => send(WorkerEvent::Exported { dir: req.out.clone(), frames: req.path.len() as u32, video }),
+                    Err(e) => send(WorkerEvent::Error(format!("sweep to {}: {e:#}", req.out.display()))),
+                }
+            }
+            Job::Mesh(req) => {
+                let Some(s) = &session else { continue };
+                match export_mesh(ctx, s, &req) {
+                    Ok(event) => send(event),
+                    Err(e) => send(WorkerEvent::Error(format!("mesh export to {}: {e:#}", req.out.display()))),
                 }
             }
             Job::Render(req) => {
@@ -331,16 +359,30 @@ fn render(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &RenderRe
     Ok(Frame { request: *req, view, preview, render_s, ground_truth })
 }
 
+/// The mesh and density volume of the open model at the request's time.
+fn export_mesh(ctx: &GpuContext, s: &Session, req: &MeshRequest) -> Result<WorkerEvent> {
+    if req.out.extension().and_then(|e| e.to_str()) != Some("ply") {
+        anyhow::bail!("the mesh is written as PLY: give a path ending in .ply");
+    }
+    if let Some(dir) = req.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let scene = scene_at_time(ctx, &s.model, &req.settings)?;
+    let volume = req.out.with_extension("density.npy");
+    scene.write_ply(&req.out)?;
+    scene.write_volume(&volume)?;
+    Ok(WorkerEvent::MeshExported { ply: req.out.clone(), volume, vertices: scene.mesh.positions.len(), triangles: scene.mesh.triangles.len() })
+}
+
 /// Renders the sweep's frames to OUT/rgb_NNN.png, then OUT/sweep.mp4 where `ffmpeg` runs.
 fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequest) -> Result<Option<PathBuf>> {
-    if req.frames < 2 {
-        anyhow::bail!("a sweep needs at least 2 frames, not {}", req.frames);
+    if req.path.len() < 2 {
+        anyhow::bail!("a sweep needs at least 2 frames, not {}", req.path.len());
     }
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
-    for i in 0..req.frames {
-        let time = i as f32 / (req.frames - 1) as f32;
-        let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(time) };
-        let view = renderer.render(ctx, &s.model.view(), &req.camera, &opts)?;
+    for (i, (camera, time)) in req.path.iter().enumerate() {
+        let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(*time) };
+        let view = renderer.render(ctx, &s.model.view(), camera, &opts)?;
         let rgb = view.channel_u8(ndvg_core::render::Channel::Rgb, &ndvg_core::render::ChannelScale { near: 0.0, far: 1.0, motion_peak: None });
         let path = req.out.join(format!("rgb_{i:03}.png"));
         image::RgbImage::from_raw(view.width, view.height, rgb).context("frame size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;

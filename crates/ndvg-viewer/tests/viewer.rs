@@ -9,7 +9,7 @@ use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::gpu::GpuOptions;
 use ndvg_core::render::{RenderOptions, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::GpuContext;
-use ndvg_viewer::state::Snapped;
+use ndvg_viewer::state::{Snapped, SweepKind};
 use ndvg_viewer::worker::{Frame, SessionInfo, SweepRequest};
 use ndvg_viewer::{OpenRequest, RenderRequest, RenderWorker, ViewerState, WorkerEvent};
 
@@ -37,7 +37,7 @@ fn open(worker: &RenderWorker, path: PathBuf) -> Result<SessionInfo, String> {
     match worker.next_event(WAIT) {
         Some(WorkerEvent::Opened(info)) => Ok(*info),
         Some(WorkerEvent::Error(e)) => Err(e),
-        Some(WorkerEvent::Frame(_)) | Some(WorkerEvent::Exported { .. }) => panic!("an answer to something not asked"),
+        Some(WorkerEvent::Frame(_)) | Some(WorkerEvent::Exported { .. }) | Some(WorkerEvent::MeshExported { .. }) => panic!("an answer to something not asked"),
         None => panic!("the render thread did not answer"),
     }
 }
@@ -56,7 +56,7 @@ fn frames(worker: &RenderWorker, req: RenderRequest) -> Vec<Frame> {
                 }
             }
             Some(WorkerEvent::Error(e)) => panic!("render failed: {e}"),
-            Some(WorkerEvent::Opened(_)) | Some(WorkerEvent::Exported { .. }) => panic!("unexpected answer"),
+            Some(WorkerEvent::Opened(_)) | Some(WorkerEvent::Exported { .. }) | Some(WorkerEvent::MeshExported { .. }) => panic!("unexpected answer"),
             None => panic!("no frame"),
         }
     }
@@ -182,8 +182,9 @@ fn a_time_sweep_writes_its_frames() {
     let worker = RenderWorker::spawn(ctx(), || {});
     let info = open(&worker, fixture()).expect("the fixture opens");
     let out = std::env::temp_dir().join(format!("ndvg-viewer-sweep-{}", std::process::id()));
-    let camera = state_at_test_camera(&info, 0).camera();
-    worker.sweep(SweepRequest { camera, canonical: false, frames: 3, out: out.clone() });
+    let state = state_at_test_camera(&info, 0);
+    let camera = state.camera();
+    worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Time, 3), canonical: false, out: out.clone() });
     match worker.next_event(WAIT) {
         Some(WorkerEvent::Exported { dir, frames, .. }) => assert_eq!((dir, frames), (out.clone(), 3)),
         Some(WorkerEvent::Error(e)) => panic!("sweep failed: {e}"),
@@ -193,7 +194,118 @@ fn a_time_sweep_writes_its_frames() {
         let img = image::open(out.join(format!("rgb_{i:03}.png"))).expect("a frame").to_rgb8();
         assert_eq!((img.width(), img.height()), (camera.width, camera.height));
     }
-    worker.sweep(SweepRequest { camera, canonical: false, frames: 1, out: out.clone() });
+    // Half a turn apart, the frames differ.
+    worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Orbit, 4), canonical: false, out: out.clone() });
+    assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Exported { frames: 4, .. })));
+    let frame = |i: usize| image::open(out.join(format!("rgb_{i:03}.png"))).expect("an orbit frame").to_rgb8().into_raw();
+    let differing = frame(0).iter().zip(frame(2)).filter(|(a, b)| a.abs_diff(*b) > 8).count();
+    assert!(differing > 50, "{differing} pixels differ half a turn apart");
+    worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Orbit, 1), canonical: false, out: out.clone() });
     assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Error(e)) if e.contains("at least 2 frames")));
     std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn a_mesh_export_writes_the_scene_at_its_time() {
+    use ndvg_core::export::ExportSettings;
+    use ndvg_viewer::worker::MeshRequest;
+    let worker = RenderWorker::spawn(ctx(), || {});
+    open(&worker, fixture()).expect("the fixture opens");
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-mesh-{}", std::process::id()));
+    let out = dir.join("scene.ply");
+    let settings = ExportSettings { time: 0.5, resolution: 48, ..Default::default() };
+    worker.export_mesh(MeshRequest { settings, out: out.clone() });
+    match worker.next_event(WAIT) {
+        Some(WorkerEvent::MeshExported { ply, volume, vertices, triangles }) => {
+            println!("fixture mesh at t = 0.5: {vertices} vertices, {triangles} triangles");
+            assert_eq!(ply, out);
+            assert!(vertices > 0 && triangles > 0);
+            let header = std::fs::read(&ply).unwrap();
+            let text = String::from_utf8_lossy(&header[..400.min(header.len())]).into_owned();
+            assert!(text.contains(&format!("element vertex {vertices}\n")), "{text}");
+            assert!(volume.exists() && ndvg_core::export::sidecar(&volume).exists());
+        }
+        Some(WorkerEvent::Error(e)) => panic!("mesh export failed: {e}"),
+        _ => panic!("no answer"),
+    }
+    worker.export_mesh(MeshRequest { settings, out: dir.join("scene.obj") });
+    assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Error(e)) if e.contains("PLY")));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A file dropped on the window, as an integration hands it to egui.
+#[derive(Debug)]
+struct Dropped(PathBuf);
+
+impl eframe::egui::DroppedFile for Dropped {
+    fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+
+    fn bytes(&self) -> Result<Vec<u8>, String> {
+        std::fs::read(&self.0).map_err(|e| e.to_string())
+    }
+}
+
+/// Steps the interface until a label containing `text` is on screen (or fails after `WAIT`).
+fn wait_for_label(harness: &mut egui_kittest::Harness<'_, ndvg_viewer::ViewerApp>, text: &str) {
+    use egui_kittest::kittest::Queryable;
+    let deadline = std::time::Instant::now() + WAIT;
+    loop {
+        harness.step();
+        if harness.query_by_label_contains(text).is_some() {
+            return;
+        }
+        assert!(std::time::Instant::now() < deadline, "no label with '{text}'; errors: {:?}", harness.state().errors());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn the_interface_shows_a_bad_or_newer_checkpoint_as_an_error_and_opens_the_next() {
+    use egui_kittest::kittest::Queryable;
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-ui-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let newer = dir.join("newer.safetensors");
+    let bytes = std::fs::read(fixture()).unwrap();
+    let at = bytes.windows(13).position(|w| w == b"\"version\":\"1\"").expect("the fixture's version");
+    let mut patched = bytes;
+    patched[at..at + 13].copy_from_slice(b"\"version\":\"9\"");
+    std::fs::write(&newer, patched).unwrap();
+    let garbage = dir.join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a checkpoint").unwrap();
+
+    // The real interface (the app's own logic and drawing passes), with no window.
+    let app = ndvg_viewer::ViewerApp::new(RenderWorker::spawn(ctx(), || {}), OpenRequest { path: newer, data: Some(scene_dir()) }, Default::default());
+    let mut harness = egui_kittest::Harness::builder().with_size([1100.0, 800.0]).build_ui_state(
+        |ui, app: &mut ndvg_viewer::ViewerApp| {
+            app.logic_pass(ui.ctx());
+            app.draw(ui);
+        },
+        app,
+    );
+    wait_for_label(&mut harness, "version 9");
+    // A file dropped on the window opens next: garbage is an error too, named by file.
+    let drop = |harness: &mut egui_kittest::Harness<'_, ndvg_viewer::ViewerApp>, path: PathBuf| {
+        harness.input_mut().dropped_files.push(Arc::new(Dropped(path)));
+    };
+    drop(&mut harness, garbage);
+    wait_for_label(&mut harness, "garbage.safetensors: ");
+    // Dismissed, then the fixture: the interface shows its stage and the errors are gone.
+    harness.get_by_label("dismiss").click();
+    // One pass takes the click, the next draws without the errors.
+    harness.run_steps(2);
+    assert!(harness.query_by_label_contains("version 9").is_none());
+    drop(&mut harness, fixture());
+    wait_for_label(&mut harness, "coarse @ iteration");
+    assert!(harness.state().errors().is_empty(), "{:?}", harness.state().errors());
+    // The in-window browser starts in the open file's folder and opens what is clicked.
+    harness.get_by_label("Browse...").click();
+    wait_for_label(&mut harness, "Open a checkpoint or run folder");
+    harness.get_by_role_and_label(eframe::egui::accesskit::Role::Button, "coarse-v1.safetensors").click();
+    harness.run_steps(2);
+    assert!(harness.query_by_label_contains("Open a checkpoint or run folder").is_none(), "the browser closes on a choice");
+    wait_for_label(&mut harness, "coarse @ iteration");
+    assert!(harness.state().errors().is_empty(), "{:?}", harness.state().errors());
+    std::fs::remove_dir_all(&dir).ok();
 }
