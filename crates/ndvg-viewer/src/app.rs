@@ -219,8 +219,8 @@ impl ViewerApp {
                 }
                 WorkerEvent::Exported { dir, frames, video } => {
                     self.status = match video {
-                        Some(v) => format!("{frames} frames in {} and {}", dir.display(), v.display()),
-                        None => format!("{frames} frames in {} (no ffmpeg for an MP4)", dir.display()),
+                        Ok(v) => format!("{frames} frames in {} and {}", dir.display(), v.display()),
+                        Err(why) => format!("{frames} frames in {} ({why})", dir.display()),
                     };
                 }
                 WorkerEvent::Error(e) => {

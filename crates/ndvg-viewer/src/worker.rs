@@ -110,11 +110,11 @@ pub struct MeshRequest {
 pub enum WorkerEvent {
     Opened(Box<SessionInfo>),
     Frame(Box<Frame>),
-    /// A finished sweep: its folder, frame count, and the video where one was made.
+    /// A finished sweep: its folder, frame count, and the video, or why there is none.
     Exported {
         dir: PathBuf,
         frames: u32,
-        video: Option<PathBuf>,
+        video: Result<PathBuf, String>,
     },
     /// A finished mesh export.
     MeshExported {
@@ -374,8 +374,9 @@ fn export_mesh(ctx: &GpuContext, s: &Session, req: &MeshRequest) -> Result<Worke
     Ok(WorkerEvent::MeshExported { ply: req.out.clone(), volume, vertices: scene.mesh.positions.len(), triangles: scene.mesh.triangles.len() })
 }
 
-/// Renders the sweep's frames to OUT/rgb_NNN.png, then OUT/sweep.mp4 where `ffmpeg` runs.
-fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequest) -> Result<Option<PathBuf>> {
+/// Renders the sweep's frames to OUT/rgb_NNN.png, then OUT/sweep.mp4 where `ffmpeg` runs
+/// (the video's error is a message, not a failed sweep: the frames are written).
+fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequest) -> Result<Result<PathBuf, String>> {
     if req.path.len() < 2 {
         anyhow::bail!("a sweep needs at least 2 frames, not {}", req.path.len());
     }
@@ -387,11 +388,18 @@ fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequ
         let path = req.out.join(format!("rgb_{i:03}.png"));
         image::RgbImage::from_raw(view.width, view.height, rgb).context("frame size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;
     }
-    let video = req.out.join("sweep.mp4");
-    let made = std::process::Command::new("ffmpeg")
-        .args(["-y", "-loglevel", "error", "-framerate", "24", "-i", "rgb_%03d.png", "-pix_fmt", "yuv420p", "sweep.mp4"])
-        .current_dir(&req.out)
-        .status()
-        .is_ok_and(|st| st.success());
-    Ok(made.then_some(video))
+    Ok(encode_video(&req.out, req.path.len()))
+}
+
+/// OUT/sweep.mp4 from the first `frames` of OUT/rgb_NNN.png (older frames past them, from a
+/// longer sweep into the same folder, are left out), H.264 in yuv420p, padded to even sizes.
+fn encode_video(dir: &Path, frames: usize) -> Result<PathBuf, String> {
+    let frames = frames.to_string();
+    let args = ["-y", "-loglevel", "error", "-framerate", "24", "-i", "rgb_%03d.png", "-frames:v", &frames, "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "sweep.mp4"];
+    match std::process::Command::new("ffmpeg").args(args).current_dir(dir).output() {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err("no ffmpeg on the PATH for an MP4".into()),
+        Err(e) => Err(format!("ffmpeg did not start: {e}")),
+        Ok(out) if !out.status.success() => Err(format!("ffmpeg failed ({}): {}", out.status, String::from_utf8_lossy(&out.stderr).trim())),
+        Ok(_) => Ok(dir.join("sweep.mp4")),
+    }
 }

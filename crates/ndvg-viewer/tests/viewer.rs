@@ -196,13 +196,36 @@ fn a_time_sweep_writes_its_frames() {
     }
     // Half a turn apart, the frames differ.
     worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Orbit, 4), canonical: false, out: out.clone() });
-    assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Exported { frames: 4, .. })));
+    let Some(WorkerEvent::Exported { frames: 4, video, .. }) = worker.next_event(WAIT) else { panic!("no orbit sweep") };
+    check_video(&video, 4);
     let frame = |i: usize| image::open(out.join(format!("rgb_{i:03}.png"))).expect("an orbit frame").to_rgb8().into_raw();
     let differing = frame(0).iter().zip(frame(2)).filter(|(a, b)| a.abs_diff(*b) > 8).count();
     assert!(differing > 50, "{differing} pixels differ half a turn apart");
+    // A shorter sweep into the same folder: its video leaves the older frames out.
+    worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Time, 2), canonical: false, out: out.clone() });
+    let Some(WorkerEvent::Exported { frames: 2, video, .. }) = worker.next_event(WAIT) else { panic!("no second sweep") };
+    check_video(&video, 2);
     worker.sweep(SweepRequest { path: state.sweep_path(SweepKind::Orbit, 1), canonical: false, out: out.clone() });
     assert!(matches!(worker.next_event(WAIT), Some(WorkerEvent::Error(e)) if e.contains("at least 2 frames")));
     std::fs::remove_dir_all(&out).ok();
+}
+
+/// Where ffmpeg is installed, the sweep's MP4 holds exactly its `frames` (counted by
+/// ffprobe); elsewhere the sweep says there is no ffmpeg.
+fn check_video(video: &Result<PathBuf, String>, frames: usize) {
+    let has_ffmpeg = std::process::Command::new("ffmpeg").arg("-version").output().is_ok_and(|o| o.status.success());
+    match (video, has_ffmpeg) {
+        (Ok(mp4), true) => {
+            let probe = std::process::Command::new("ffprobe")
+                .args(["-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
+                .arg(mp4)
+                .output()
+                .expect("ffprobe comes with ffmpeg");
+            assert_eq!(String::from_utf8_lossy(&probe.stdout).trim(), frames.to_string(), "frames in {}", mp4.display());
+        }
+        (Err(why), false) => assert!(why.contains("no ffmpeg"), "{why}"),
+        (v, has) => panic!("video {v:?} with ffmpeg installed: {has}"),
+    }
 }
 
 #[test]
