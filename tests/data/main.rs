@@ -197,3 +197,36 @@ fn bad_downscale_factor() {
         assert!(err.to_string().contains("downscale factor"), "{err}");
     }
 }
+
+/// Every synthetic kind loads as a D-NeRF scene whose images show its balls where its
+/// cameras look (the origin projects to the image centre, covered) and nothing in the
+/// corners, with train times from 0 to 1 and val/test times between them.
+#[test]
+fn synthetic_scenes_load_with_their_balls_in_view() {
+    use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
+    for kind in SynthKind::ALL {
+        let dir = temp_dir(kind.name());
+        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3 };
+        let summary = synth(&dir, &opts).expect("writes");
+        assert_eq!(summary.images, 9);
+        let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("loads");
+        assert_eq!((scene.width, scene.height), (32, 32));
+        let times: Vec<f32> = scene.train.frames.iter().map(|f| f.time).collect();
+        assert_eq!(times, vec![0.0, 0.25, 0.5, 0.75, 1.0], "{kind:?}");
+        assert!(scene.test.frames.iter().chain(&scene.val.frames).all(|f| f.time > 0.0 && f.time < 1.0));
+        for f in scene.train.frames.iter().chain(&scene.test.frames) {
+            let at = |i: usize, j: usize| f.alpha[j * 32 + i];
+            assert!(at(0, 0) == 0.0 && at(31, 31) == 0.0, "{kind:?}: corners are background");
+            let covered = f.alpha.iter().filter(|&&a| a > 0.5).count();
+            assert!(covered > 32 * 32 / 20, "{kind:?}: only {covered} pixels show a ball");
+        }
+        let record: Value = serde_json::from_slice(&std::fs::read(dir.join("synth.json")).unwrap()).unwrap();
+        assert_eq!(record["effects"]["motion"], json!(kind.truth().motion));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+    // Sizes that make no scene are refused with the reason.
+    let e = ndvg_core::data::synth::write_scene(&temp_dir("bad"), &SynthOptions { size: 2, ..ndvg_core::data::synth::SynthOptions::new(ndvg_core::data::synth::SynthKind::Static) })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("synth") && e.contains("size 2"), "{e}");
+}

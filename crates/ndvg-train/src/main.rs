@@ -5,6 +5,7 @@ mod eval;
 mod export;
 mod inspect;
 mod profile;
+mod synth;
 mod train;
 
 use anyhow::Result;
@@ -31,6 +32,8 @@ enum Command {
     Render(eval::RenderArgs),
     /// The scene at one time as a coloured mesh (PLY, marching cubes) and its density volume (.npy).
     Export(export::ExportArgs),
+    /// Write a procedural scene in the D-NeRF format (static, moving, large motion, specular, appearing).
+    Synth(synth::SynthArgs),
     /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
     Inspect(inspect::InspectArgs),
     /// Measure the GPU kernels at NDVG's real sizes.
@@ -68,6 +71,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval::run_eval(&args, &gpu),
         Command::Render(args) => eval::run_render(&args, &gpu),
         Command::Export(args) => export::run(&args, &gpu),
+        Command::Synth(args) => synth::run(&args),
         Command::Inspect(args) => inspect::run(&args, &gpu),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
     }

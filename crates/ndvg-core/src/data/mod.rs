@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod dnerf;
 mod image_io;
+pub mod synth;
 
 pub use camera::{Aabb, Camera};
 pub use dnerf::{load_dnerf, DataError, Frame, LoadOptions, Scene, Split, SplitKind};

@@ -1,0 +1,37 @@
+//! `ndvg-train synth`: a procedural scene in the D-NeRF format, one kind per effect.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
+
+#[derive(clap::Args)]
+pub struct SynthArgs {
+    /// Scene folder to write (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// What the scene shows.
+    #[arg(long, value_enum, default_value_t = SynthKind::Moving)]
+    pub kind: SynthKind,
+    /// Width and height of the images.
+    #[arg(long, default_value_t = SynthOptions::new(SynthKind::Moving).size)]
+    pub size: u32,
+    /// Training frames (val and test get a tenth and a fifth as many, at least 2).
+    #[arg(long, default_value_t = SynthOptions::new(SynthKind::Moving).train)]
+    pub frames: usize,
+    #[arg(long, default_value_t = SynthOptions::new(SynthKind::Moving).seed)]
+    pub seed: u64,
+}
+
+impl SynthArgs {
+    pub fn options(&self) -> SynthOptions {
+        SynthOptions { kind: self.kind, size: self.size, train: self.frames, val: (self.frames / 10).max(2), test: (self.frames / 5).max(2), seed: self.seed }
+    }
+}
+
+pub fn run(args: &SynthArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let s = write_scene(&args.out, &args.options())?;
+    println!("{} scene: {} images of {}x{} -> {} in {:.1}s; it calls for {:?}", args.kind.name(), s.images, args.size, args.size, s.root.display(), t0.elapsed().as_secs_f64(), s.truth);
+    Ok(())
+}
