@@ -230,3 +230,40 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
         .to_string();
     assert!(e.contains("synth") && e.contains("size 2"), "{e}");
 }
+
+/// `auto` effects are decided from the images, never from the folder's name: on synthetic
+/// scenes of each kind (100 frames at 48x48) the silhouette measure turns large motion on
+/// exactly where the balls cross the scene, explicit settings pass through, and images
+/// without alpha leave it at the default with the reason.
+#[test]
+fn large_motion_is_decided_from_the_silhouettes() {
+    use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
+    use ndvg_core::train::effects::{EffectSettings, Switch};
+    for kind in [SynthKind::Static, SynthKind::Moving, SynthKind::LargeMotion] {
+        // A name that says the opposite of what the scene is.
+        let dir = temp_dir(if kind == SynthKind::LargeMotion { "static" } else { "hellwarrior" });
+        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7 }).unwrap();
+        let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
+        let mut effects = EffectSettings::default();
+        let decisions = effects.resolve(&scene);
+        let d = &decisions[0];
+        println!("{kind:?}: {}", d.line());
+        assert_eq!(d.on, kind.truth().large_motion, "{kind:?}: {}", d.line());
+        assert_eq!(effects.large_motion, if d.on { Switch::On } else { Switch::Off }, "the choice is written back");
+        assert!(d.evidence.contains("silhouette motion") && effects.decisions == vec![d.line()]);
+        for asked in [Switch::On, Switch::Off] {
+            let mut e = EffectSettings { large_motion: asked, ..Default::default() };
+            assert_eq!(e.resolve(&scene)[0].on, asked == Switch::On);
+        }
+        if kind == SynthKind::Static {
+            // Every pixel covered: nothing to carve with.
+            let mut opaque = scene.clone();
+            for f in &mut opaque.train.frames {
+                f.alpha.iter_mut().for_each(|a| *a = 1.0);
+            }
+            let d = EffectSettings::default().resolve(&opaque).remove(0);
+            assert!(!d.on && d.evidence.contains("no silhouettes"), "{}", d.line());
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

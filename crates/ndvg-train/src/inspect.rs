@@ -20,6 +20,10 @@ pub struct InspectArgs {
     /// With --sample-stats: a mask voxel is occupied when covered in at least this fraction of views.
     #[arg(long, default_value_t = 0.5)]
     mask_coverage: f32,
+    /// Also measure the motion of a coarse checkpoint trained on this scene (what `auto`
+    /// decides the effects from).
+    #[arg(long)]
+    ckpt: Option<PathBuf>,
 }
 
 pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
@@ -40,8 +44,27 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let b = scene.frustum_box();
     let e = b.extent();
     println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
+    match ndvg_core::train::effects::silhouette_motion(&scene.train, &b) {
+        Some(e) => println!(
+            "silhouettes  motion {:.1}%: hulls of the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}% ({} frames tested, {} per hull)",
+            100.0 * e.motion,
+            100.0 * e.local_explained,
+            100.0 * e.spread_explained,
+            e.tested_frames,
+            e.frames_per_hull
+        ),
+        None => println!("silhouettes  none to carve with (no alpha, or under 16 training frames)"),
+    }
     if let Some(n_rays) = args.sample_stats {
         sample_stats(&scene, n_rays, args.mask_coverage, gpu)?;
+    }
+    if let Some(path) = &args.ckpt {
+        let ckpt = ndvg_core::checkpoint::Checkpoint::load(path)?;
+        let ctx = ndvg_core::GpuContext::new(gpu.clone())?;
+        let model = ndvg_core::render::TrainedModel::from_checkpoint(&ctx, &ckpt, Some((scene.near, scene.far)))?;
+        let evidence = ndvg_core::train::effects::measure_motion(&ctx, &model, scene.train.distinct_times().len())?;
+        println!("motion       {}", evidence.describe());
+        println!("{}", serde_json::to_string(&evidence)?);
     }
     Ok(())
 }

@@ -9,21 +9,12 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
 use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
+use ndvg_core::train::effects::Switch;
 use ndvg_core::train::process::{newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::{DeviceBudget, Preset, TrainConfig};
 use ndvg_core::{GpuContext, NdvgError};
-
-/// How far the deformation may carry points (the d_norm regulariser's weights).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Motion {
-    /// `large` for the scenes the reference trains that way (hellwarrior, jumpingjacks,
-    /// trex), when training from a preset.
-    Auto,
-    Normal,
-    /// d_norm weights a tenth of the default.
-    Large,
-}
 
 /// The split scored after training.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -48,8 +39,13 @@ impl EvalSplit {
 #[derive(clap::Args)]
 pub struct TrainArgs {
     /// Scene folder in the D-NeRF format.
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "demo")]
+    data: Option<PathBuf>,
+    /// Train on a procedural scene written to OUT/scene first (`ndvg-train synth --kind
+    /// moving`, 100x100 images, trained at full size unless --downscale says otherwise):
+    /// needs no data on the machine.
+    #[arg(long, conflicts_with = "data")]
+    demo: bool,
     /// Output folder (config, log, checkpoints, evaluation).
     #[arg(long)]
     out: PathBuf,
@@ -74,9 +70,11 @@ pub struct TrainArgs {
     rays: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
-    /// d_norm weights: `large` lowers them tenfold so points can move further.
-    #[arg(long, value_enum, default_value_t = Motion::Auto)]
-    motion: Motion,
+    /// Large motion: d_norm weights a tenth of the default, so points can move further.
+    /// `auto` (the presets' setting) decides from the training images' silhouettes and
+    /// prints the evidence.
+    #[arg(long, value_enum)]
+    large_motion: Option<Switch>,
     /// Split rendered and scored after training.
     #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
     eval_split: EvalSplit,
@@ -113,7 +111,7 @@ fn start_viewer(out: &std::path::Path) -> Result<std::process::Child> {
 
 /// The configuration the flags ask for, on top of `base` (a preset, a file, or the saved
 /// configuration of a run being resumed).
-fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig, from_preset: bool) -> Result<TrainConfig> {
+fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig> {
     if let Some(d) = args.downscale {
         cfg.downscale = d;
     }
@@ -130,21 +128,34 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig, from_preset: bool) ->
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
-    let scene_name = args.data.file_name().map(|n| n.to_string_lossy().to_lowercase()).unwrap_or_default();
-    let large = match args.motion {
-        Motion::Large => true,
-        Motion::Auto => from_preset && TrainConfig::LARGE_MOTION_SCENES.contains(&scene_name.as_str()),
-        Motion::Normal => false,
-    };
-    if large {
-        cfg.set_large_motion();
-        eprintln!("large-motion scene: d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
+    if let Some(s) = args.large_motion {
+        cfg.effects.large_motion = s;
     }
+    apply_sets(args, &mut cfg)?;
+    Ok(cfg)
+}
+
+/// The `--set KEY=VALUE` overrides, last (so they win over presets and effects).
+fn apply_sets(args: &TrainArgs, cfg: &mut TrainConfig) -> Result<()> {
     for kv in &args.set {
         let (key, value) = kv.split_once('=').with_context(|| format!("--set '{kv}': expected KEY=VALUE, e.g. fine.deform_voxels=157464"))?;
         cfg.set(key.trim(), value.trim())?;
     }
-    Ok(cfg)
+    Ok(())
+}
+
+/// Resolves the `auto` effects from the scene (printing each decision with its evidence)
+/// and applies what they change in the configuration.
+fn decide_effects(args: &TrainArgs, cfg: &mut TrainConfig, scene: &ndvg_core::data::Scene) -> Result<()> {
+    for d in cfg.effects.resolve(scene) {
+        eprintln!("{}", d.line());
+    }
+    if cfg.effects.large_motion == Switch::On {
+        cfg.set_large_motion();
+        apply_sets(args, cfg)?;
+        eprintln!("  d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
+    }
+    Ok(())
 }
 
 fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
@@ -155,7 +166,7 @@ fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
         }
         None => args.preset.unwrap_or(Preset::Tiny).config(),
     };
-    apply_overrides(args, base, args.config.is_none())
+    apply_overrides(args, base)
 }
 
 /// The saved configuration of the run in OUT; an error naming the first flag that would
@@ -169,7 +180,7 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             bail!("--resume: --preset {p:?} contradicts the saved run (preset '{}')", saved.preset);
         }
     }
-    let mut probe = apply_overrides(args, saved.clone(), false)?;
+    let mut probe = apply_overrides(args, saved.clone())?;
     probe.checkpoint_every = saved.checkpoint_every;
     if probe != saved {
         let flag = [
@@ -178,7 +189,7 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--fine-iters", probe.fine.iters != saved.fine.iters),
             ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
             ("--seed", probe.seed != saved.seed),
-            ("--motion", probe.coarse.weights != saved.coarse.weights || probe.fine.weights != saved.fine.weights),
+            ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
         ]
         .into_iter()
         .find(|(_, differs)| *differs)
@@ -338,13 +349,31 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     if let Some(n) = args.checkpoint_every {
         cfg.checkpoint_every = n;
     }
+    let data_dir = match &args.data {
+        Some(d) => d.clone(),
+        None => {
+            let dir = args.out.join("scene");
+            if !dir.join("transforms_train.json").exists() {
+                let opts = SynthOptions::new(SynthKind::Moving);
+                let s = write_scene(&dir, &opts)?;
+                eprintln!("demo: a procedural scene of moving balls ({} images of {}x{}) in {}", s.images, opts.size, opts.size, dir.display());
+            }
+            if args.downscale.is_none() && !args.resume {
+                cfg.downscale = 1;
+            }
+            dir
+        }
+    };
     cfg.validate(None)?;
+    let scene = load_dnerf(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    if !args.resume {
+        decide_effects(args, &mut cfg, &scene)?;
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
     let _viewer = if args.view { Some(start_viewer(&args.out)?) } else { None };
     let control = Arc::new(Control::default());
     install_interrupt_handler(control.clone());
-    let scene = load_dnerf(&args.data, &LoadOptions { downscale: cfg.downscale })?;
     let ctx = GpuContext::new(gpu.clone())?;
     cfg.validate(Some(DeviceBudget { max_buffer_bytes: ctx.max_binding_bytes() }))?;
     let resume = if args.resume { newest_checkpoint(&args.out)? } else { None };
@@ -353,7 +382,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     }
     let log_path = args.out.join("log.jsonl");
     let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
-    let data = args.data.canonicalize().unwrap_or_else(|_| args.data.clone());
+    let data = data_dir.canonicalize().unwrap_or_else(|_| data_dir.clone());
     let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume, snapshot_every: 0, time_masks: Some(Default::default()) };
     let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));

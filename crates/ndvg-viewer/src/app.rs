@@ -455,6 +455,11 @@ impl ViewerApp {
             row("box", format!("[{:.2} {:.2} {:.2}] .. [{:.2} {:.2} {:.2}]", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z));
             row("near / far", format!("{:.2} / {:.2}", info.near, info.far));
             row("time masks", format!("built in {:.1} s", info.time_masks_s));
+            for e in &info.effects {
+                let (name, rest) = e.split_once(": ").unwrap_or(("effect", e.as_str()));
+                // The decision and its headline number; the full evidence is in config.json.
+                row(name, rest.split_once(':').map_or(rest.to_string(), |(head, _)| format!("{head})")));
+            }
             if let Some(f) = &self.frame {
                 row("frame", format!("{}x{}{}", f.view.width, f.view.height, if f.preview { " (preview)" } else { "" }));
                 row("samples per ray", format!("{:.1}", f.view.samples_per_ray()));

@@ -54,6 +54,8 @@ pub struct SessionInfo {
     pub cameras: Vec<DatasetCamera>,
     /// Seconds the render-time occupancy masks took to build.
     pub time_masks_s: f64,
+    /// The effects the model was trained with, each with the evidence of its decision.
+    pub effects: Vec<String>,
     /// Things the user should know (a scene folder that did not load, ...).
     pub warnings: Vec<String>,
 }
@@ -299,7 +301,13 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
     let mut warnings = Vec::new();
     // The scene, for its cameras and images: the folder given, else the one recorded.
     let data = req.data.clone().or_else(|| ckpt.get_meta("data").ok().map(PathBuf::from));
-    let downscale = ckpt.meta_json::<TrainConfig>("config").map(|c| c.downscale).unwrap_or(8);
+    let config = ckpt.meta_json::<TrainConfig>("config").ok();
+    let downscale = config.as_ref().map_or(8, |c| c.downscale);
+    let effects = match &config {
+        Some(c) if !c.effects.decisions.is_empty() => c.effects.decisions.clone(),
+        Some(c) => vec![format!("large motion: {:?} (d_norm {} / {})", c.effects.large_motion, c.coarse.weights.deform_norm, c.fine.weights.deform_norm).to_lowercase()],
+        None => Vec::new(),
+    };
     let scene = match &data {
         Some(d) => match load_dnerf(d, &LoadOptions { downscale }) {
             Ok(s) => Some(s),
@@ -340,6 +348,7 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
         scene_name: scene.as_ref().map(|s| s.name.clone()),
         cameras,
         time_masks_s,
+        effects,
         warnings,
     };
     Ok((Session { model, scene }, info))

@@ -17,6 +17,14 @@ use crate::Result;
 /// Most points one submission evaluates.
 const CHUNK: usize = 1 << 16;
 
+/// What one chunk's chain left on the GPU, read back.
+struct ChunkOutputs {
+    /// The compositor input rows (density, occlusion, colour, ...).
+    comp: Vec<f32>,
+    /// The deformation MLP's output rows (dx, occlusion logit), where asked for.
+    deform: Vec<f32>,
+}
+
 /// Reusable buffers for querying one model.
 pub struct PointProbe<'k> {
     kernels: &'k ModelKernels,
@@ -55,10 +63,23 @@ impl<'k> PointProbe<'k> {
         let kept = Self::kept(ctx, m, points)?;
         let shift = m.geometry.composite.shift;
         let mut out = vec![0.0f32; points.len()];
-        self.for_chunks(ctx, m, points, &kept, t, None, |k, i, comp| {
-            out[i] = softplus(comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
+        self.for_chunks(ctx, m, points, &kept, t, None, false, |k, i, c| {
+            out[i] = softplus(c.comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
         })?;
         Ok(out)
+    }
+
+    /// Density sigma (as [`Self::density`]) and the deformation's offset dx (x' = x + dx;
+    /// zero at t = 0, the canonical time) at `points` at time `t`.
+    pub fn density_and_offset(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<(Vec<f32>, Vec<Vec3>)> {
+        let kept = Self::kept(ctx, m, points)?;
+        let shift = m.geometry.composite.shift;
+        let (mut sigma, mut offset) = (vec![0.0f32; points.len()], vec![Vec3::ZERO; points.len()]);
+        self.for_chunks(ctx, m, points, &kept, t, None, true, |k, i, c| {
+            sigma[i] = softplus(c.comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
+            offset[i] = if t == 0.0 { Vec3::ZERO } else { Vec3::from_slice(&c.deform[4 * k..4 * k + 3]) };
+        })?;
+        Ok((sigma, offset))
     }
 
     /// Alpha of one rendering interval at `points` at time `t`.
@@ -74,17 +95,27 @@ impl<'k> PointProbe<'k> {
             return Err(crate::NdvgError::invalid("PointProbe::colors", format!("{} points but {} directions", points.len(), dirs.len())));
         }
         let mut out = vec![[0.0f32; 3]; points.len()];
-        self.for_chunks(ctx, m, points, &vec![true; points.len()], t, Some(dirs), |k, i, comp| {
+        self.for_chunks(ctx, m, points, &vec![true; points.len()], t, Some(dirs), false, |k, i, c| {
             let row = SAMPLE_IN as usize * k;
-            out[i] = [comp[row + 2], comp[row + 3], comp[row + 4]];
+            out[i] = [c.comp[row + 2], c.comp[row + 3], c.comp[row + 4]];
         })?;
         Ok(out)
     }
 
     /// Runs the chain on the kept points, a chunk per submission, and hands `read` each
-    /// point's (row in the chunk, index in `points`, compositor input of the chunk).
+    /// point's (row in the chunk, index in `points`, the chunk's outputs).
     #[allow(clippy::too_many_arguments)]
-    fn for_chunks(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], kept: &[bool], t: f32, dirs: Option<&[Vec3]>, mut read: impl FnMut(usize, usize, &[f32])) -> Result<()> {
+    fn for_chunks(
+        &self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        points: &[Vec3],
+        kept: &[bool],
+        t: f32,
+        dirs: Option<&[Vec3]>,
+        offsets: bool,
+        mut read: impl FnMut(usize, usize, &ChunkOutputs),
+    ) -> Result<()> {
         let todo: Vec<usize> = (0..points.len()).filter(|&i| kept[i]).collect();
         for part in todo.chunks(self.chunk) {
             let n = part.len() as u32;
@@ -100,9 +131,9 @@ impl<'k> PointProbe<'k> {
                 self.kernels.colors_at(ctx, &mut enc, m.model, n, &self.dirs, &self.bufs)?;
             }
             ctx.submit("point probe", enc)?;
-            let comp = self.bufs.comp.read_f32(ctx)?;
+            let out = ChunkOutputs { comp: self.bufs.comp.read_f32(ctx)?, deform: if offsets { self.bufs.deform_out.read_f32(ctx)? } else { Vec::new() } };
             for (k, &i) in part.iter().enumerate() {
-                read(k, i, &comp);
+                read(k, i, &out);
             }
         }
         Ok(())

@@ -124,6 +124,10 @@ pub struct TrainConfig {
     pub checkpoint_every: u32,
     pub coarse: StageConfig,
     pub fine: StageConfig,
+    /// Which effects the model simulates (`auto` ones are decided from the data before
+    /// training and written back as `on` or `off`, with the evidence).
+    #[serde(default)]
+    pub effects: crate::train::effects::EffectSettings,
 }
 
 fn default_checkpoint_every() -> u32 {
@@ -186,6 +190,7 @@ impl TrainConfig {
                 fast_color_thres: 1e-4,
                 skip_zero_grad: false,
             },
+            effects: Default::default(),
         }
     }
 
@@ -244,9 +249,6 @@ impl TrainConfig {
 }
 
 impl TrainConfig {
-    /// Scenes the reference trains with lowered d_norm weights (large motion).
-    pub const LARGE_MOTION_SCENES: [&'static str; 3] = ["hellwarrior", "jumpingjacks", "trex"];
-
     /// The reference's large-motion setting: d_norm 0.01 (coarse) and 0.001 (fine), a tenth
     /// of the default, so the deformation can move points further.
     pub fn set_large_motion(&mut self) {

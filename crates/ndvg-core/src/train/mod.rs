@@ -2,6 +2,7 @@
 //! optimiser, and the stages of the schedule (ALGORITHM.md section 3).
 
 pub mod config;
+pub mod effects;
 pub mod empty_space;
 pub mod fine_prep;
 pub mod optim;

@@ -1,0 +1,294 @@
+//! Effects a scene may call for, decided from the data and the coarse model, never from a
+//! file or folder name.
+//!
+//! Motion is measured on the trained coarse model: world points on a grid over its box, at
+//! evenly spaced times, go through the deformation and the density grid
+//! ([`crate::render::probe::PointProbe`]). A point is on the scene at time t when its alpha
+//! over the rendering interval exceeds [`SURFACE_ALPHA`]; how far the deformation carries
+//! those points (|dx|, since x' = x + dx maps them to the canonical time 0) relative to the
+//! diagonal of what is occupied at time 0 measures the motion, and how much the occupied
+//! set itself changes (1 - IoU with time 0's) measures things appearing and disappearing.
+
+use glam::Vec3;
+
+use crate::gpu::GpuContext;
+use crate::model::ModelKernels;
+use crate::render::probe::PointProbe;
+use crate::render::TrainedModel;
+use crate::shared::grid_vertex;
+use crate::Result;
+
+/// An effect's setting on the command line and in the configuration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Switch {
+    /// Decided from the data and the coarse model.
+    #[default]
+    Auto,
+    On,
+    Off,
+}
+
+/// What the model simulates. `Auto` settings are resolved by [`EffectSettings::resolve`]
+/// before training; a saved configuration holds the resolved `on` or `off`, so a resumed run
+/// continues with the same choice.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EffectSettings {
+    /// Weaker d_norm regularisation (a tenth), so the deformation can carry points further.
+    #[serde(default)]
+    pub large_motion: Switch,
+    /// Each resolved decision with its evidence, as printed.
+    #[serde(default)]
+    pub decisions: Vec<String>,
+}
+
+/// Carving motion (see [`SilhouetteEvidence`]) from which a scene counts as large-motion.
+/// Measured at 100x100 (`tiny`'s downscale 8): hellwarrior 12.1% (12.9% at 200x200; the
+/// paper trains it as large-motion), hook 7.1% (7.6%), standup 5.9%, lego 1.3%,
+/// bouncingballs 0.5% (the paper's default for those four); synthetic scenes of 100 frames
+/// at 48x48 over three camera seeds: large motion 19.5-22.6%, moving 1.2-4.3%, static 0.0%.
+pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
+
+/// One resolved decision.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    pub effect: &'static str,
+    pub on: bool,
+    /// Why, with the numbers.
+    pub evidence: String,
+}
+
+impl Decision {
+    pub fn line(&self) -> String {
+        format!("{}: {} ({})", self.effect, if self.on { "on" } else { "off" }, self.evidence)
+    }
+}
+
+impl EffectSettings {
+    /// Resolves every `auto` setting from `scene` (its training frames' silhouettes), writes
+    /// the choice back (`on` or `off`) with its evidence, and returns every effect's decision.
+    pub fn resolve(&mut self, scene: &crate::data::Scene) -> Vec<Decision> {
+        let large_motion = match self.large_motion {
+            Switch::On => Decision { effect: "large motion", on: true, evidence: "asked for".into() },
+            Switch::Off => Decision { effect: "large motion", on: false, evidence: "asked for".into() },
+            Switch::Auto => match silhouette_motion(&scene.train, &scene.frustum_box()) {
+                Some(e) => Decision {
+                    effect: "large motion",
+                    on: e.motion >= LARGE_MOTION_SILHOUETTE,
+                    evidence: format!(
+                        "silhouette motion {:.1}% {} {:.0}%: hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
+                        100.0 * e.motion,
+                        if e.motion >= LARGE_MOTION_SILHOUETTE { ">=" } else { "<" },
+                        100.0 * LARGE_MOTION_SILHOUETTE,
+                        100.0 * e.local_explained,
+                        100.0 * e.spread_explained
+                    ),
+                },
+                None => Decision {
+                    effect: "large motion",
+                    on: false,
+                    evidence: format!("no silhouettes to measure motion with (images without alpha, or under {} training frames): the default", 2 * CARVE_FRAMES + 1),
+                },
+            },
+        };
+        self.large_motion = if large_motion.on { Switch::On } else { Switch::Off };
+        let decisions = vec![large_motion];
+        self.decisions = decisions.iter().map(Decision::line).collect();
+        decisions
+    }
+}
+
+/// Alpha over one rendering interval above which a probed point counts as part of the scene.
+pub const SURFACE_ALPHA: f64 = 0.1;
+/// Vertices along each axis of the probing grid.
+const PROBE_RES: u32 = 48;
+/// Times probed, evenly over [0, 1].
+const PROBE_TIMES: usize = 9;
+
+/// How the coarse model moves, measured on a grid of points.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MotionEvidence {
+    /// Distinct times among the training frames.
+    pub distinct_times: usize,
+    /// Grid points on the scene at some probed time.
+    pub surface_points: usize,
+    /// Diagonal of the box of the points on the scene at time 0 (world units).
+    pub extent: f64,
+    /// Mean |dx| of the points on the scene, over the probed times after 0, relative to `extent`.
+    pub mean_offset: f64,
+    /// The 90th percentile of the same.
+    pub p90_offset: f64,
+    /// 1 - the mean IoU of each probed time's occupied points with time 0's.
+    pub occupancy_change: f64,
+}
+
+impl MotionEvidence {
+    /// A one-line account of the numbers.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} training times; {} points on the scene, extent {:.2}; their offset to the canonical time: mean {:.1}% and 90th percentile {:.1}% of the extent; occupancy change {:.1}%",
+            self.distinct_times,
+            self.surface_points,
+            self.extent,
+            100.0 * self.mean_offset,
+            100.0 * self.p90_offset,
+            100.0 * self.occupancy_change
+        )
+    }
+}
+
+/// Measures the motion of `model` (a trained coarse model) over [0, 1].
+pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: usize) -> Result<MotionEvidence> {
+    let bounds = model.model.bounds;
+    let res = [PROBE_RES; 3];
+    let points: Vec<Vec3> = (0..(PROBE_RES as usize).pow(3)).map(|i| grid_vertex(&bounds, res, i)).collect();
+    let kernels = ModelKernels::new(ctx)?;
+    let probe = PointProbe::new(ctx, &kernels)?;
+    let view = model.view();
+    let interval = view.geometry.composite.interval;
+    let on_scene = |sigma: &[f32]| -> Vec<bool> { sigma.iter().map(|&s| 1.0 - (-(s as f64) * interval).exp() > SURFACE_ALPHA).collect() };
+    let (sigma0, _) = probe.density_and_offset(ctx, &view, &points, 0.0)?;
+    let occupied0 = on_scene(&sigma0);
+    let mut lo = Vec3::splat(f32::INFINITY);
+    let mut hi = Vec3::splat(f32::NEG_INFINITY);
+    for (p, _) in points.iter().zip(&occupied0).filter(|(_, &o)| o) {
+        lo = lo.min(*p);
+        hi = hi.max(*p);
+    }
+    let extent = if lo.x <= hi.x { (hi - lo).length() as f64 } else { 0.0 };
+    let mut any = occupied0.clone();
+    let (mut offsets, mut ious) = (Vec::new(), Vec::new());
+    for k in 1..PROBE_TIMES {
+        let t = k as f32 / (PROBE_TIMES - 1) as f32;
+        let (sigma, dx) = probe.density_and_offset(ctx, &view, &points, t)?;
+        let occupied = on_scene(&sigma);
+        let (mut inter, mut union) = (0usize, 0usize);
+        for i in 0..points.len() {
+            inter += (occupied[i] && occupied0[i]) as usize;
+            union += (occupied[i] || occupied0[i]) as usize;
+            any[i] |= occupied[i];
+            if occupied[i] {
+                offsets.push(dx[i].length() as f64);
+            }
+        }
+        ious.push(if union == 0 { 1.0 } else { inter as f64 / union as f64 });
+    }
+    offsets.sort_by(f64::total_cmp);
+    let scale = extent.max(1e-9);
+    let mean = if offsets.is_empty() { 0.0 } else { offsets.iter().sum::<f64>() / offsets.len() as f64 };
+    let p90 = offsets.get((offsets.len() as f64 * 0.9) as usize).copied().unwrap_or(0.0);
+    Ok(MotionEvidence {
+        distinct_times,
+        surface_points: any.iter().filter(|&&o| o).count(),
+        extent,
+        mean_offset: mean / scale,
+        p90_offset: p90 / scale,
+        occupancy_change: 1.0 - ious.iter().sum::<f64>() / ious.len().max(1) as f64,
+    })
+}
+
+/// Motion seen in the images alone, by space carving: a voxel is carved from a set of frames
+/// when one of them sees it on an uncovered pixel (alpha <= 0.5). A frame's silhouette is
+/// explained by a hull where its covered pixels see a kept voxel. Carved with the frames
+/// nearest in time, a moving object is kept where it was then and explains the frame;
+/// carved with as many frames spread over all times, it is removed wherever it did not stay.
+/// The cameras do not depend on the time, so for a static scene both explain alike; the share
+/// of the explained silhouette that the spread hulls lose measures how much of the scene moves
+/// further than its own size.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SilhouetteEvidence {
+    /// Frames whose silhouettes were tested.
+    pub tested_frames: usize,
+    /// Frames carving each hull (the tested one excluded).
+    pub frames_per_hull: usize,
+    /// Mean share of the tested silhouettes explained by hulls of the nearest times.
+    pub local_explained: f64,
+    /// The same for hulls of frames spread over all times.
+    pub spread_explained: f64,
+    /// 1 - spread / local: about 0 for a static scene, towards 1 when everything moves
+    /// further than its size.
+    pub motion: f64,
+}
+
+/// Vertices along each axis of the carving grid.
+const CARVE_RES: u32 = 64;
+/// Frames carving each hull.
+const CARVE_FRAMES: usize = 12;
+/// Frames whose silhouettes are tested.
+const TESTED_FRAMES: usize = 48;
+
+/// (pixel index, footprint radius in pixels) of `p` in `c`, where it is in front of it.
+fn project(c: &crate::data::Camera, p: Vec3, voxel: f32) -> Option<(f32, f32, f32)> {
+    let q = c.rotation.transpose() * (p - c.origin);
+    if q.z >= 0.0 {
+        return None;
+    }
+    let i = q.x / -q.z * c.focal + c.width as f32 * 0.5;
+    let j = -q.y / -q.z * c.focal + c.height as f32 * 0.5;
+    Some((i, j, 0.5 * voxel * c.focal / -q.z))
+}
+
+/// Carving evidence of `split` over `bounds`; `None` when the frames have no alpha (every
+/// pixel covered) or are too few.
+pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb) -> Option<SilhouetteEvidence> {
+    let n = split.frames.len();
+    if n < 2 * CARVE_FRAMES + 1 || split.frames.iter().all(|f| f.alpha.iter().all(|&a| a > 0.5)) {
+        return None;
+    }
+    let res = [CARVE_RES; 3];
+    let voxels: Vec<Vec3> = (0..(CARVE_RES as usize).pow(3)).map(|i| grid_vertex(bounds, res, i)).collect();
+    let voxel = bounds.extent().max_element() / (CARVE_RES - 1) as f32;
+    let covered = |f: &crate::data::Frame, i: f32, j: f32| {
+        let c = &f.camera;
+        i >= 0.0 && j >= 0.0 && i < c.width as f32 && j < c.height as f32 && f.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
+    };
+    let inside = |f: &crate::data::Frame, i: f32, j: f32| i >= 0.0 && j >= 0.0 && i < f.camera.width as f32 && j < f.camera.height as f32;
+    // Per frame: the voxels it carves (seen on an uncovered pixel).
+    let carves: Vec<Vec<bool>> = split.frames.iter().map(|f| voxels.iter().map(|&p| project(&f.camera, p, voxel).is_some_and(|(i, j, _)| inside(f, i, j) && !covered(f, i, j))).collect()).collect();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| split.frames[a].time.total_cmp(&split.frames[b].time));
+    // Share of frame f's covered pixels that see a voxel none of `members` carves.
+    let explained = |f: usize, members: &[usize]| -> f64 {
+        let fr = &split.frames[f];
+        let (w, h) = (fr.camera.width as usize, fr.camera.height as usize);
+        let mut seen = vec![false; w * h];
+        for (v, &p) in voxels.iter().enumerate() {
+            if members.iter().any(|&m| carves[m][v]) {
+                continue;
+            }
+            let Some((i, j, r)) = project(&fr.camera, p, voxel) else { continue };
+            let (i0, i1) = ((i - r).floor().max(0.0) as usize, ((i + r).ceil().max(0.0) as usize).min(w));
+            let (j0, j1) = ((j - r).floor().max(0.0) as usize, ((j + r).ceil().max(0.0) as usize).min(h));
+            for y in j0..j1 {
+                for x in i0..i1 {
+                    seen[y * w + x] = true;
+                }
+            }
+        }
+        let cov: Vec<usize> = (0..w * h).filter(|&k| fr.alpha[k] > 0.5).collect();
+        if cov.is_empty() {
+            return 1.0;
+        }
+        cov.iter().filter(|&&k| seen[k]).count() as f64 / cov.len() as f64
+    };
+    let (mut local, mut spread) = (0.0, 0.0);
+    for t in 0..TESTED_FRAMES {
+        // Tested frames spread over the time order; hulls from the nearest times, or from
+        // frames evenly spread over all times, the tested one left out either way.
+        let pos = (t * (n - 1)) / (TESTED_FRAMES - 1).max(1);
+        let f = order[pos];
+        let start = pos.saturating_sub(CARVE_FRAMES / 2).min(n - CARVE_FRAMES - 1);
+        let near: Vec<usize> = (start..start + CARVE_FRAMES + 1).map(|k| order[k]).filter(|&m| m != f).take(CARVE_FRAMES).collect();
+        let far: Vec<usize> = (0..CARVE_FRAMES).map(|k| order[(k * n / CARVE_FRAMES + pos / CARVE_FRAMES + 1) % n]).filter(|&m| m != f).collect();
+        local += explained(f, &near);
+        spread += explained(f, &far);
+    }
+    let (local, spread) = (local / TESTED_FRAMES as f64, spread / TESTED_FRAMES as f64);
+    Some(SilhouetteEvidence {
+        tested_frames: TESTED_FRAMES,
+        frames_per_hull: CARVE_FRAMES,
+        local_explained: local,
+        spread_explained: spread,
+        motion: if local > 0.0 { 1.0 - spread / local } else { 0.0 },
+    })
+}
