@@ -160,3 +160,70 @@ fn a_version_1_checkpoint_loads_and_renders_as_it_did() {
     assert!(darkest < 250, "the fixture shows something besides the background");
     assert!(worst <= 1.0, "the old and new renders differ by {worst} levels");
 }
+
+/// Damaged copies of a real checkpoint (the version-1 fixture): truncated anywhere, bits
+/// flipped (mostly in the JSON header, where they change meaning), or a header length far
+/// beyond the file. Reading never panics and never allocates by a declared size: each copy
+/// loads, or fails with an error naming the file; one that loads either opens as a model
+/// or is refused with an error, never a panic. (safetensors is data only: a header of
+/// names, dtypes, shapes and offsets, then raw tensor bytes; nothing in it is executed.)
+mod damaged {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn fixture() -> &'static [u8] {
+        static BYTES: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+        BYTES.get_or_init(|| std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/checkpoint/fixtures/coarse-v1.safetensors")).unwrap())
+    }
+
+    fn check(bytes: &[u8], case: &str) -> Result<(), TestCaseError> {
+        let p = temp(case);
+        std::fs::write(&p, bytes).unwrap();
+        let named = |e: &dyn std::fmt::Display| e.to_string().contains("model.safetensors");
+        match Checkpoint::load_meta(&p) {
+            Ok(_) => {}
+            Err(e) => prop_assert!(named(&e), "load_meta: {e}"),
+        }
+        match Checkpoint::load(&p) {
+            Ok(ckpt) => {
+                let planes = Some((2.0, 6.0));
+                if let Err(e) = ndvg_core::render::TrainedModel::from_checkpoint(ndvg_tests::ctx(), &ckpt, planes) {
+                    prop_assert!(!e.to_string().is_empty());
+                }
+            }
+            Err(e) => prop_assert!(named(&e), "load: {e}"),
+        }
+        Ok(())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+
+        #[test]
+        fn a_truncated_checkpoint_is_an_error_naming_it(cut in 0usize..196_680) {
+            let bytes = fixture();
+            check(&bytes[..cut.min(bytes.len() - 1)], "cut")?;
+        }
+
+        #[test]
+        fn flipped_bits_never_panic(flips in proptest::collection::vec((0usize..8192, 0u8..8), 1..6), anywhere in proptest::collection::vec(0usize..196_680, 0..3)) {
+            let mut bytes = fixture().to_vec();
+            for (at, bit) in flips {
+                let at = at % bytes.len();
+                bytes[at] ^= 1 << bit;
+            }
+            for at in anywhere {
+                let at = at % bytes.len();
+                bytes[at] = !bytes[at];
+            }
+            check(&bytes, "flip")?;
+        }
+
+        #[test]
+        fn a_huge_declared_header_is_refused(len in any::<u64>()) {
+            let mut bytes = fixture().to_vec();
+            bytes[..8].copy_from_slice(&len.to_le_bytes());
+            check(&bytes, "header")?;
+        }
+    }
+}

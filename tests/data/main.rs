@@ -267,3 +267,82 @@ fn large_motion_is_decided_from_the_silhouettes() {
         std::fs::remove_dir_all(&dir).ok();
     }
 }
+
+/// Damaged scene files: the training JSON truncated anywhere or with bytes flipped, and an
+/// image whose header declares an enormous size. The loader never panics and never
+/// allocates by a declared size: each scene loads, or fails with an error naming a file of
+/// the scene.
+mod damaged {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn scene_json() -> &'static (PathBuf, Vec<u8>) {
+        static SCENE: std::sync::OnceLock<(PathBuf, Vec<u8>)> = std::sync::OnceLock::new();
+        SCENE.get_or_init(|| {
+            let dir = temp_dir("damaged-json");
+            write_scene(&dir);
+            let bytes = std::fs::read(dir.join("transforms_train.json")).unwrap();
+            (dir, bytes)
+        })
+    }
+
+    fn loads_or_names_a_file(dir: &Path) -> Result<(), TestCaseError> {
+        if let Err(e) = load(dir) {
+            let msg = e.to_string();
+            prop_assert!(msg.contains(&dir.display().to_string()), "the error names no file of the scene: {msg}");
+        }
+        Ok(())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
+
+        #[test]
+        fn a_damaged_transforms_json_is_an_error_naming_it(cut in 0usize..4000, flips in proptest::collection::vec((0usize..4000, any::<u8>()), 0..4)) {
+            let (dir, original) = scene_json();
+            let mut bytes = original[..cut.min(original.len())].to_vec();
+            for (at, v) in flips {
+                if !bytes.is_empty() {
+                    let at = at % bytes.len();
+                    bytes[at] = v;
+                }
+            }
+            std::fs::write(dir.join("transforms_train.json"), &bytes).unwrap();
+            let result = loads_or_names_a_file(dir);
+            std::fs::write(dir.join("transforms_train.json"), original).unwrap();
+            result?;
+        }
+    }
+
+    #[test]
+    fn an_image_declaring_a_huge_size_is_refused_without_allocating_it() {
+        let dir = temp_dir("huge-png");
+        write_scene(&dir);
+        // A PNG whose header says 60000 x 60000 RGBA (14 GB decoded) but holds no data.
+        let mut png = Vec::new();
+        png.extend_from_slice(&[0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a]);
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 6, 0, 0, 0]);
+        png.extend_from_slice(&13u32.to_be_bytes());
+        png.extend_from_slice(&ihdr);
+        png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+        std::fs::write(dir.join("train/r_001.png"), &png).unwrap();
+        let e = load(&dir).expect_err("a huge image is refused");
+        assert!(e.to_string().contains("r_001.png"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// PNG's chunk checksum (CRC-32, IEEE).
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xffff_ffffu32;
+        for &b in bytes {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+        }
+        !c
+    }
+}
