@@ -227,3 +227,25 @@ mod damaged {
         }
     }
 }
+
+/// A model with NaN or an infinity is never written (the file already there stays as it
+/// was), and a file holding one is refused on loading, naming the tensor.
+#[test]
+fn non_finite_values_are_neither_saved_nor_loaded() {
+    let p = temp("nonfinite");
+    let good = sample();
+    good.save(&p).unwrap();
+    let before = std::fs::read(&p).unwrap();
+    for bad_value in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut bad = sample();
+        bad.tensors[1].data[2] = bad_value;
+        let e = bad.save(&p).expect_err("a non-finite model is not saved");
+        assert!(e.to_string().contains("coarse.mlp") && e.to_string().contains("index 2"), "{e}");
+        assert_eq!(std::fs::read(&p).unwrap(), before, "the last good file stays");
+    }
+    // A file written by another tool (or damaged into a NaN): -2.0 is only in the MLP.
+    patch(&p, &(-2.0f32).to_le_bytes(), &f32::NAN.to_le_bytes());
+    let e = Checkpoint::load(&p).expect_err("a NaN in the file");
+    assert!(matches!(e, CheckpointError::BadTensor { ref name, .. } if name == "coarse.mlp"), "{e}");
+    assert!(e.to_string().contains("non-finite"), "{e}");
+}

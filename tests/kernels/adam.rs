@@ -40,3 +40,51 @@ fn adam_matches_reference() {
 fn masked_adam_leaves_zero_gradient_elements_untouched() {
     check(true);
 }
+
+/// Hard gradients: a NaN or an infinity leaves its element's parameter and moments as they
+/// were (one NaN would otherwise poison the moments for good); a spike of 1e30 keeps the
+/// moments finite and the element trains on afterwards; many zero gradients in a row decay
+/// the moments without a NaN. GPU against the f64 twin, every value finite.
+#[test]
+fn adam_survives_nan_huge_and_long_zero_gradients() {
+    let ctx = ctx();
+    let h = AdamHyper { lr: 0.01, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
+    let n = 6;
+    let (mut p, mut m, mut v) = (vec![0.5f64; n], vec![0.0f64; n], vec![0.0f64; n]);
+    let to32 = |x: &[f64]| x.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+    let (pg, mg, vg) = (upload(ctx, "p", &to32(&p)), upload(ctx, "m", &to32(&m)), upload(ctx, "v", &to32(&v)));
+    let adam = Adam::new(ctx).unwrap();
+    let mut worst = 0.0f64;
+    for t in 1..=300u32 {
+        // Elements: steady, NaN at step 5, +inf at step 6, a 1e30 spike at step 7, zero
+        // after step 10, and -1e30 at every step.
+        let g: Vec<f32> = (0..n)
+            .map(|i| match (i, t) {
+                (1, 5) => f32::NAN,
+                (2, 6) => f32::INFINITY,
+                (3, 7) => 1e30,
+                (4, t) if t > 10 => 0.0,
+                (5, _) => -1e30,
+                _ => 0.1,
+            })
+            .collect();
+        let gg = upload(ctx, "g", &g);
+        run(ctx, "adam", |e| adam.step(ctx, e, &h, t, &pg, &gg, &mg, &vg));
+        adam_step(&h, t, &mut p, &f64s(&g), &mut m, &mut v);
+        let (gp, gm, gv) = (read(ctx, &pg), read(ctx, &mg), read(ctx, &vg));
+        for (got, want) in [(&gp, &p), (&gm, &m), (&gv, &v)] {
+            assert!(got.iter().all(|x| x.is_finite()), "step {t}: a non-finite value on the GPU: {got:?}");
+            for (a, b) in got.iter().zip(want.iter()) {
+                worst = worst.max((*a as f64 - b).abs() / b.abs().max(1.0));
+            }
+        }
+    }
+    println!("adam with NaN, inf, 1e30 and 290 zero gradients: worst relative difference to f64 {worst:.2e}");
+    assert!(worst < 1e-4, "worst relative difference {worst}");
+    // The elements hit by NaN and inf train on like the steady one; the spiked one keeps
+    // moving the right way, with steps shrunk by the spike's second moment until it decays
+    // (0.99 per step), as in PyTorch's Adam.
+    let gp = read(ctx, &pg);
+    assert!(gp[1] < 0.5 - 2.0 && gp[2] < 0.5 - 2.0, "NaN/inf elements kept training: {gp:?}");
+    assert!(gp[3] < 0.5 - 0.05, "the spiked element trains on: {gp:?}");
+}

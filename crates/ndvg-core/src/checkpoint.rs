@@ -67,6 +67,10 @@ impl Checkpoint {
             if t.shape.iter().product::<usize>() != t.data.len() {
                 return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name: t.name.clone(), message: format!("has {} values for shape {:?}", t.data.len(), t.shape) });
             }
+            // A diverged model is never saved (the last good file stays).
+            if let Some(message) = non_finite(&t.data) {
+                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name: t.name.clone(), message: format!("{message}; not saved") });
+            }
         }
         let bytes: Vec<Vec<u8>> = self.tensors.iter().map(|t| bytemuck::cast_slice::<f32, u8>(&t.data).to_vec()).collect();
         let views = self
@@ -145,6 +149,9 @@ impl Checkpoint {
                 return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message: format!("has dtype {:?}, expected F32", view.dtype()) });
             }
             let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            if let Some(message) = non_finite(&data) {
+                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message });
+            }
             tensors.push(NamedTensor { name, shape: view.shape().to_vec(), data });
         }
         let mut c = Self { meta, tensors, path: path.to_path_buf() };
@@ -191,4 +198,11 @@ impl Checkpoint {
     pub fn get_meta(&self, key: &str) -> Result<&str, CheckpointError> {
         self.meta.get(key).map(|s| s.as_str()).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "metadata", name: key.into() })
     }
+}
+
+/// Where `data` holds NaN or an infinity, a message saying how many and the first index.
+fn non_finite(data: &[f32]) -> Option<String> {
+    let first = data.iter().position(|v| !v.is_finite())?;
+    let count = data.iter().filter(|v| !v.is_finite()).count();
+    Some(format!("holds {count} non-finite values (the first, {}, at index {first})", data[first]))
 }

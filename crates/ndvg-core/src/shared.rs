@@ -221,6 +221,10 @@ pub fn alpha_shift(alpha_init: f64) -> f64 {
     (1.0 / (1.0 - alpha_init) - 1.0).ln()
 }
 
+/// Adam clamps |gradient| to this before the step (`GRAD_LIMIT` in `shaders/adam.wgsl`):
+/// its square, 1e36, is still finite in f32.
+pub const ADAM_GRAD_LIMIT: f64 = 1e18;
+
 #[derive(Clone, Copy, Debug)]
 pub struct AdamHyper {
     pub lr: f64,
