@@ -13,10 +13,13 @@ fn profiler_times_every_dispatch_by_kernel_name() {
     let h = AdamHyper { lr: 0.1, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
     ctx.begin_profiling(16);
     run(ctx, "profiled", |e| {
-        for step in 1..=3 {
-            adam.step(ctx, e, &h, step, &p, &g, &m, &v)?;
-        }
-        Ok(())
+        adam.step(ctx, e, &h, 1, &p, &g, &m, &v)?;
+        // Dispatches are attributed to the innermost module around them, and the outer one
+        // is restored after.
+        ctx.in_module("outer", || -> ndvg_core::Result<()> {
+            ctx.in_module("inner", || adam.step(ctx, e, &h, 2, &p, &g, &m, &v))?;
+            adam.step(ctx, e, &h, 3, &p, &g, &m, &v)
+        })
     });
     let timings = ctx.end_profiling().unwrap();
     if !ctx.has_timestamps() {
@@ -25,6 +28,7 @@ fn profiler_times_every_dispatch_by_kernel_name() {
     }
     assert_eq!(timings.len(), 3, "{timings:?}");
     assert!(timings.iter().all(|t| t.kernel == "adam.step" && t.nanos > 0.0 && t.nanos.is_finite()), "{timings:?}");
+    assert_eq!(timings.iter().map(|t| t.module.as_str()).collect::<Vec<_>>(), ["", "inner", "outer"]);
     // Profiling is off again: nothing more is recorded.
     assert!(ctx.end_profiling().unwrap().is_empty());
 }

@@ -1,6 +1,7 @@
 //! `ndvg-train`: the command-line front end of NDVG.
 
 mod bench;
+mod bench_train;
 mod eval;
 mod export;
 mod inspect;
@@ -47,6 +48,8 @@ enum Command {
 enum BenchWhat {
     /// Time every kernel (GPU timestamps where the adapter has them) and report throughput.
     Kernels(bench::KernelBenchArgs),
+    /// Time one training step of each stage per module of the model (GPU timestamps).
+    Train(bench_train::TrainBenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -74,5 +77,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Synth(args) => synth::run(&args),
         Command::Inspect(args) => inspect::run(&args, &gpu),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
+        Command::Bench { what: BenchWhat::Train(args) } => bench_train::run(&args, &gpu),
     }
 }

@@ -37,6 +37,8 @@ pub struct GpuContext {
     uncaptured: Arc<Mutex<Vec<String>>>,
     kernels: Mutex<HashMap<String, Arc<ComputeKernel>>>,
     profiler: Mutex<Option<Profiler>>,
+    /// The part of the model being recorded ([`GpuContext::in_module`]), for the profiler.
+    module: Mutex<&'static str>,
     pub(crate) counters: Counters,
 }
 
@@ -188,6 +190,7 @@ impl GpuContext {
             uncaptured,
             kernels: Mutex::new(HashMap::new()),
             profiler: Mutex::new(None),
+            module: Mutex::new(""),
             counters: Counters::default(),
         }
     }
@@ -309,10 +312,22 @@ impl GpuContext {
 
     /// Timestamp writes for the next dispatch named `name`, if profiling.
     pub(crate) fn with_timestamps<T>(&self, name: &str, f: impl FnOnce(Option<wgpu::ComputePassTimestampWrites<'_>>) -> T) -> T {
+        let module = self.module.lock().map(|m| *m).unwrap_or("");
         let guard = self.profiler.lock().ok();
         match guard.as_ref().and_then(|g| g.as_ref()) {
-            Some(p) => f(p.next_writes(name)),
+            Some(p) => f(p.next_writes(name, module)),
             None => f(None),
         }
+    }
+
+    /// Runs `f` with its dispatches attributed to `module` (a part of the model, such as
+    /// "deformation MLP"), in the profiler's timings; the previous module is restored after.
+    pub fn in_module<T>(&self, module: &'static str, f: impl FnOnce() -> T) -> T {
+        let previous = self.module.lock().map(|mut m| std::mem::replace(&mut *m, module)).unwrap_or("");
+        let out = f();
+        if let Ok(mut m) = self.module.lock() {
+            *m = previous;
+        }
+        out
     }
 }

@@ -7,6 +7,8 @@ use crate::error::{NdvgError, Result};
 #[derive(Clone, Debug)]
 pub struct KernelTiming {
     pub kernel: String,
+    /// The part of the model it was recorded for (`GpuContext::in_module`; empty outside any).
+    pub module: String,
     pub nanos: f64,
 }
 
@@ -15,7 +17,7 @@ pub struct KernelTiming {
 pub(crate) struct Profiler {
     queries: wgpu::QuerySet,
     capacity: u32,
-    labels: Mutex<Vec<String>>,
+    labels: Mutex<Vec<(String, &'static str)>>,
 }
 
 impl Profiler {
@@ -25,17 +27,17 @@ impl Profiler {
         Self { queries, capacity, labels: Mutex::new(Vec::new()) }
     }
 
-    pub(crate) fn next_writes(&self, name: &str) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
+    pub(crate) fn next_writes(&self, name: &str, module: &'static str) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
         let mut labels = self.labels.lock().ok()?;
         let i = labels.len() as u32;
         if i >= self.capacity {
             if i == self.capacity {
                 log::warn!("profiler full after {} dispatches; later ones are untimed", self.capacity);
-                labels.push(String::new());
+                labels.push((String::new(), ""));
             }
             return None;
         }
-        labels.push(name.to_string());
+        labels.push((name.to_string(), module));
         Some(wgpu::ComputePassTimestampWrites { query_set: &self.queries, beginning_of_pass_write_index: Some(2 * i), end_of_pass_write_index: Some(2 * i + 1) })
     }
 
@@ -61,9 +63,9 @@ impl Profiler {
             .into_iter()
             .take(n as usize)
             .enumerate()
-            .map(|(i, kernel)| {
+            .map(|(i, (kernel, module))| {
                 let (a, b) = (raw[2 * i], raw[2 * i + 1]);
-                KernelTiming { kernel, nanos: b.saturating_sub(a) as f64 * period }
+                KernelTiming { kernel, module: module.to_string(), nanos: b.saturating_sub(a) as f64 * period }
             })
             .collect();
         if raw.is_empty() {

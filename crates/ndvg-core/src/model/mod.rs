@@ -206,6 +206,40 @@ pub struct StepBuffers {
     pub ptc_loss: GpuTensor,
 }
 
+/// The parts of the model a step's dispatches are attributed to in the profiler
+/// ([`GpuContext::in_module`]): the rows of `ndvg-train bench train`'s table.
+pub mod modules {
+    pub const SAMPLING: &str = "sampling and filtering";
+    pub const DEFORM_GRID: &str = "deformation grid";
+    pub const DEFORM_MLP: &str = "deformation MLP";
+    pub const CANONICAL_GRIDS: &str = "canonical grids";
+    pub const COLOR_MLP: &str = "colour MLP";
+    pub const COMPOSITING: &str = "compositing";
+    pub const LOSSES: &str = "losses";
+    pub const COMPOSITING_BACKWARD: &str = "compositing backward";
+    pub const COLOR_MLP_BACKWARD: &str = "colour MLP backward";
+    pub const CANONICAL_GRIDS_BACKWARD: &str = "canonical grids backward";
+    pub const DEFORM_MLP_BACKWARD: &str = "deformation MLP backward";
+    pub const DEFORM_GRID_BACKWARD: &str = "deformation grid backward";
+    pub const OPTIMISER: &str = "optimiser";
+    /// Every module in the order of a step.
+    pub const ALL: [&str; 13] = [
+        SAMPLING,
+        DEFORM_GRID,
+        DEFORM_MLP,
+        CANONICAL_GRIDS,
+        COLOR_MLP,
+        COMPOSITING,
+        LOSSES,
+        COMPOSITING_BACKWARD,
+        COLOR_MLP_BACKWARD,
+        CANONICAL_GRIDS_BACKWARD,
+        DEFORM_MLP_BACKWARD,
+        DEFORM_GRID_BACKWARD,
+        OPTIMISER,
+    ];
+}
+
 /// Options of an MLP that encodes its raw input rows with `e`.
 fn encoded(e: InputEncoding) -> MlpOptions {
     MlpOptions { encoding: Some(e), ..Default::default() }
@@ -344,18 +378,18 @@ impl ModelKernels {
             return Err(crate::NdvgError::invalid("ModelKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
         if n > 0 {
-            self.gather_time(ctx, enc, batch, ray_time, b)?;
+            ctx.in_module(modules::DEFORM_GRID, || self.gather_time(ctx, enc, batch, ray_time, b))?;
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
-            self.mask_canonical(ctx, enc, m, n, b)?;
+            ctx.in_module(modules::CANONICAL_GRIDS, || self.mask_canonical(ctx, enc, m, n, b))?;
             // The fine stage needs the weights first (they do not depend on colour), to
             // colour only the samples whose weight exceeds the threshold.
             if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
-                self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
+                ctx.in_module(modules::COMPOSITING, || self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out))?;
             }
             self.color_weighted_samples(ctx, enc, m, w.color_thres, batch, b)?;
         }
-        self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out)?;
-        self.losses.ray_losses(ctx, enc, batch.n_rays, scope, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss)
+        ctx.in_module(modules::COMPOSITING, || self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out))?;
+        ctx.in_module(modules::LOSSES, || self.losses.ray_losses(ctx, enc, batch.n_rays, scope, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss))
     }
 
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
@@ -364,18 +398,20 @@ impl ModelKernels {
     pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
         let geom = MatrixView::dense(geom_t, 4);
         let raw = |column| MatrixView::columns(&b.deform_raw, DEFORM_RAW, column);
-        self.grid.forward(ctx, enc, &m.deform_grid, geom, n, raw(0))?;
-        self.glue.copy_columns(ctx, enc, n, 3, None, geom, raw(DEFORM_CHANNELS))?;
-        self.glue.copy_columns(ctx, enc, n, 1, None, MatrixView::dense(&b.sample_time, 1), raw(DEFORM_CHANNELS + 3))?;
-        self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4))?;
+        ctx.in_module(modules::DEFORM_GRID, || -> Result<()> {
+            self.grid.forward(ctx, enc, &m.deform_grid, geom, n, raw(0))?;
+            self.glue.copy_columns(ctx, enc, n, 3, None, geom, raw(DEFORM_CHANNELS))?;
+            self.glue.copy_columns(ctx, enc, n, 1, None, MatrixView::dense(&b.sample_time, 1), raw(DEFORM_CHANNELS + 3))
+        })?;
+        ctx.in_module(modules::DEFORM_MLP, || self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4)))?;
         self.warp_and_density(ctx, enc, m, geom_t, n, b)
     }
 
     /// x' = x + dx from the deformation output already in `b.deform_out`, and the density
     /// there (the second half of [`Self::deform_and_density`]).
     pub fn warp_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
-        self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)?;
-        self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0))
+        ctx.in_module(modules::DEFORM_MLP, || self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp))?;
+        ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0)))
     }
 
     /// Canonical-space filtering (fine stage) and the colour of every sample of `batch`
@@ -383,6 +419,11 @@ impl ModelKernels {
     /// all): the colour columns of `b.comp`, 0 for the rest. The fine stage submits `enc`
     /// and reads back the coloured count once, to size the colour MLP's dispatch.
     pub fn color_weighted_samples(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+        let module = if matches!(m.canonical, Canonical::ColorGrid { .. }) { modules::CANONICAL_GRIDS } else { modules::COLOR_MLP };
+        ctx.in_module(module, || self.color_weighted_samples_inner(ctx, enc, m, color_thres, batch, b))
+    }
+
+    fn color_weighted_samples_inner(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
         let n = batch.n_samples;
         match &m.canonical {
             Canonical::ColorGrid { grid, .. } => {
@@ -406,7 +447,7 @@ impl ModelKernels {
                     self.glue.copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
                     self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
                     self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), MatrixView::dense(&b.view_dir, 3), raw(FEATURE_CHANNELS + 3))?;
-                    self.grid.forward(ctx, enc, grid, warped_k, k, raw(0))?;
+                    ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, grid, warped_k, k, raw(0)))?;
                     self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
                 }
                 self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
@@ -506,49 +547,65 @@ impl ModelKernels {
         let n = batch.n_samples;
         let g = m.gradients()?;
         if n > 0 {
-            self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)?;
+            ctx.in_module(modules::COMPOSITING_BACKWARD, || {
+                self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)
+            })?;
             enc.clear_buffer(&b.grad_warped.buffer, 0, None);
             let warped = MatrixView::dense(&b.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
             if w.ptc != 0.0 {
-                self.losses.ptc_backward(ctx, enc, n, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss)?;
+                ctx.in_module(modules::LOSSES, || self.losses.ptc_backward(ctx, enc, n, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss))?;
             }
-            self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw)?;
+            ctx.in_module(modules::COMPOSITING_BACKWARD, || self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw))?;
             match &m.canonical {
-                Canonical::ColorGrid { grid } => self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, Some(&b.grad_warped))?,
+                Canonical::ColorGrid { grid } => ctx
+                    .in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, Some(&b.grad_warped)))?,
                 Canonical::FeatureMlp { grid, mlp } => {
                     let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
                     let k = b.color_rows.get();
                     if k > 0 {
-                        self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
-                        let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
                         let grad_in = |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
-                        self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, &b.color_ws)?;
+                        ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
+                            self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
+                            let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
+                            self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, &b.color_ws)
+                        })?;
                         enc.clear_buffer(&b.grad_warped_k.buffer, 0, None);
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, Some(&b.grad_warped_k))?;
-                        self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
-                        self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)?;
+                        ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, Some(&b.grad_warped_k)))?;
+                        ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
+                            self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
+                            self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)
+                        })?;
                     }
                 }
             }
-            self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, Some(&b.grad_warped))?;
-            self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform)?;
-            self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)?;
-            self.mlp.backward(
-                ctx,
-                enc,
-                &m.deform_mlp,
-                n,
-                MatrixView::dense(&b.deform_raw, DEFORM_RAW),
-                MatrixView::dense(&b.grad_deform, 4),
-                Some(MatrixView::dense(&b.grad_mlp_in, FEAT_COLS)),
-                &g.deform_mlp,
-                &b.mlp_ws,
-            )?;
-            let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
-            self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
-            self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)?;
+            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || {
+                self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, Some(&b.grad_warped))
+            })?;
+            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
+            ctx.in_module(modules::LOSSES, || {
+                self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
+            })?;
+            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
+                self.mlp.backward(
+                    ctx,
+                    enc,
+                    &m.deform_mlp,
+                    n,
+                    MatrixView::dense(&b.deform_raw, DEFORM_RAW),
+                    MatrixView::dense(&b.grad_deform, 4),
+                    Some(MatrixView::dense(&b.grad_mlp_in, FEAT_COLS)),
+                    &g.deform_mlp,
+                    &b.mlp_ws,
+                )?;
+                let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
+                self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
+                Ok(())
+            })?;
+            ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
+                self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)
+            })?;
         }
         Ok(())
     }
@@ -557,7 +614,7 @@ impl ModelKernels {
     /// total variation), added once per step.
     pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
         if w.deform_tv != 0.0 {
-            self.tv.add_grad(ctx, enc, &m.deform_grid, &m.gradients()?.deform_grid, w.deform_tv)?;
+            ctx.in_module(modules::DEFORM_GRID_BACKWARD, || self.tv.add_grad(ctx, enc, &m.deform_grid, &m.gradients()?.deform_grid, w.deform_tv))?;
         }
         Ok(())
     }

@@ -398,7 +398,7 @@ impl<'a> Stage<'a> {
         let pass = self.compute_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
-        self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin))?;
+        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin)))?;
         ctx.submit("optimiser step", enc)?;
         self.step += 1;
         if !measure {
@@ -449,33 +449,35 @@ impl<'a> Stage<'a> {
         // The gradients are cleared in the first part's encoder: no submit of its own.
         let mut cleared = false;
         let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, .. } = self;
-        pass.parts = sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
-            let n = batch.n_samples;
-            ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
-            ray_time.write(ctx, &rays.times[range.clone()])?;
-            target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
-            let mut enc = ctx.encoder("training step");
-            if !cleared {
-                kernels.clear_gradients(&mut enc, model)?;
-                cleared = true;
-            }
-            kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
-            kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
-            ctx.submit("training step", enc)?;
-            pass.coloured += bufs.color_rows() as u64;
-            if measure {
-                let r = range.len();
-                let losses = bufs.ray_loss.read_f32(ctx)?;
-                pass.photo += losses[..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
-                pass.bg += losses[1..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
-                if n > 0 {
-                    pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
-                    if weights.ptc != 0.0 {
-                        pass.ptc += bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+        pass.parts = ctx.in_module(crate::model::modules::SAMPLING, || {
+            sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
+                let n = batch.n_samples;
+                ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
+                ray_time.write(ctx, &rays.times[range.clone()])?;
+                target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
+                let mut enc = ctx.encoder("training step");
+                if !cleared {
+                    kernels.clear_gradients(&mut enc, model)?;
+                    cleared = true;
+                }
+                kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
+                kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
+                ctx.submit("training step", enc)?;
+                pass.coloured += bufs.color_rows() as u64;
+                if measure {
+                    let r = range.len();
+                    let losses = bufs.ray_loss.read_f32(ctx)?;
+                    pass.photo += losses[..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
+                    pass.bg += losses[1..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
+                    if n > 0 {
+                        pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                        if weights.ptc != 0.0 {
+                            pass.ptc += bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                        }
                     }
                 }
-            }
-            Ok(())
+                Ok(())
+            })
         })?;
         if !cleared {
             let mut enc = ctx.encoder("clear gradients");

@@ -1,0 +1,135 @@
+//! `ndvg-train bench train`: one training step of each stage, timed per module of the model
+//! from GPU timestamps (a table like the paper's Table 2), with the host's per-step counts.
+//!
+//! It trains the coarse stage of the preset (the fine stage's box and masks come from it),
+//! then a few fine steps at the preset's full grid sizes (no progressive scaling), and
+//! profiles step 10 of each.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
+use ndvg_core::data::{load_dnerf, LoadOptions};
+use ndvg_core::gpu::KernelTiming;
+use ndvg_core::model::modules;
+use ndvg_core::train::process::{run_training, Control, RunOptions, StageKind, TrainEvent};
+use ndvg_core::train::Preset;
+use ndvg_core::GpuContext;
+
+#[derive(clap::Args)]
+pub struct TrainBenchArgs {
+    /// Scene folder (default: a procedural scene of moving balls, written to a temporary folder).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = Preset::Tiny)]
+    preset: Preset,
+    /// Image downscale (default: the preset's; 1 for the procedural scene).
+    #[arg(long)]
+    downscale: Option<u32>,
+    /// Coarse iterations before the fine stage (default: the preset's).
+    #[arg(long)]
+    coarse_iters: Option<u32>,
+    /// Write the table as JSON to this file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// Milliseconds per module of one profiled step, in [`modules::ALL`] order (others last).
+fn by_module(timings: &[KernelTiming]) -> Vec<(String, f64, u32)> {
+    let mut rows: Vec<(String, f64, u32)> = modules::ALL.iter().map(|m| (m.to_string(), 0.0, 0)).collect();
+    for t in timings {
+        let name = if t.module.is_empty() { "other" } else { t.module.as_str() };
+        let row = match rows.iter().position(|r| r.0 == name) {
+            Some(i) => i,
+            None => {
+                rows.push((name.to_string(), 0.0, 0));
+                rows.len() - 1
+            }
+        };
+        rows[row].1 += t.nanos * 1e-6;
+        rows[row].2 += 1;
+    }
+    rows.retain(|r| r.2 > 0);
+    rows
+}
+
+pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
+    let tmp = std::env::temp_dir().join(format!("ndvg-bench-train-{}", std::process::id()));
+    let (data, default_downscale) = match &args.data {
+        Some(d) => (d.clone(), None),
+        None => {
+            let dir = tmp.join("scene");
+            write_scene(&dir, &SynthOptions::new(SynthKind::Moving))?;
+            (dir, Some(1))
+        }
+    };
+    let mut cfg = args.preset.config();
+    if let Some(d) = args.downscale.or(default_downscale) {
+        cfg.downscale = d;
+    }
+    if let Some(n) = args.coarse_iters {
+        cfg.coarse.iters = n;
+    }
+    // The fine stage at its full grids from the first step, profiled at step 10.
+    cfg.fine.scaling_steps.clear();
+    cfg.fine.iters = 12;
+    cfg.checkpoint_every = 0;
+    cfg.validate(None)?;
+    let scene = load_dnerf(&data, &LoadOptions { downscale: cfg.downscale })?;
+    cfg.effects.resolve(&scene);
+    if cfg.effects.large_motion == ndvg_core::train::effects::Switch::On {
+        cfg.set_large_motion();
+    }
+    let ctx = Arc::new(GpuContext::new(gpu.clone())?);
+    let opts = RunOptions { out: tmp.join("run"), data: data.clone(), eval_split: None, eval_limit: None, profile: true, resume: None, snapshot_every: 0, time_masks: None };
+    eprintln!(
+        "bench train: {} at {}x{} with the {} schedule's grids on {} (coarse {} iterations, then fine steps at full size)",
+        scene.name,
+        scene.width,
+        scene.height,
+        cfg.preset,
+        ctx.adapter_name(),
+        cfg.coarse.iters
+    );
+    let mut profiles: Vec<(StageKind, u32, Vec<KernelTiming>)> = Vec::new();
+    let mut counts = Vec::new();
+    let control = Control::default();
+    run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| match e {
+        TrainEvent::Profiled { stage, iteration, timings } => profiles.push((stage, iteration, timings)),
+        TrainEvent::StepCounts { stage, counts: c, .. } => counts.push((stage, c)),
+        TrainEvent::StageStarted { stage, .. } => eprintln!("  {stage} stage..."),
+        _ => {}
+    })?;
+    let mut report = Vec::new();
+    for (stage, iteration, timings) in &profiles {
+        let rows = by_module(timings);
+        let total: f64 = rows.iter().map(|r| r.1).sum();
+        println!("{stage} stage, step {iteration}: {total:.1} ms of GPU time");
+        println!("  {:<28} {:>10} {:>7} {:>11}", "module", "ms", "share", "dispatches");
+        for (m, ms, n) in &rows {
+            println!("  {m:<28} {ms:>10.2} {:>6.1}% {n:>11}", 100.0 * ms / total.max(1e-12));
+        }
+        let step_counts = counts.iter().find(|(s, _)| s == stage).map(|(_, c)| *c);
+        if let Some(c) = step_counts {
+            println!(
+                "  per step on the host: {} buffers and {} bind groups created, {} submits, {} blocking waits, {} dispatches",
+                c.buffers_created, c.bind_groups_created, c.submits, c.blocking_waits, c.dispatches
+            );
+        }
+        report.push(serde_json::json!({
+            "stage": stage.name(), "iteration": iteration, "total_ms": total,
+            "modules": rows.iter().map(|(m, ms, n)| serde_json::json!({"module": m, "ms": ms, "share": ms / total.max(1e-12), "dispatches": n})).collect::<Vec<_>>(),
+            "per_step": step_counts,
+        }));
+    }
+    if profiles.is_empty() {
+        eprintln!("warning: adapter '{}' has no timestamp queries: no per-module times", ctx.adapter_name());
+    }
+    if let Some(path) = &args.json {
+        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "stages": report});
+        std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+    Ok(())
+}
