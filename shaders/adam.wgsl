@@ -23,6 +23,11 @@ struct Params {
     eps: f32,
     bias_correction1: f32,   // 1 - beta1^t
     bias_correction2: f32,   // 1 - beta2^t
+    // Slots of `guard` to consult: any set means this step is not applied (0: unguarded).
+    guard_len: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -30,15 +35,36 @@ struct Params {
 @group(0) @binding(2) var<storage, read> grad: array<f32>;
 @group(0) @binding(3) var<storage, read_write> moment1: array<f32>;
 @group(0) @binding(4) var<storage, read_write> moment2: array<f32>;
+// The step guard: one slot per parameter group, set by check_finite where a gradient
+// of the group is NaN or infinite this step.
+@group(0) @binding(5) var<storage, read_write> guard: array<atomic<u32>>;
+
+// check_finite: which slot the checked gradient's group sets. tally_guard: n = groups.
+struct GuardParams {
+    n: u32,
+    slot: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+@group(0) @binding(6) var<uniform> G: GuardParams;
+// Per group, the steps not applied because of it; the last entry counts the steps.
+@group(0) @binding(7) var<storage, read_write> totals: array<u32>;
+
+fn non_finite(x: f32) -> bool {
+    // Exponent bits all set: infinite or NaN (a bit test, which no float optimisation
+    // may assume away).
+    return (bitcast<u32>(x) & 0x7f800000u) == 0x7f800000u;
+}
 
 @compute @workgroup_size(WG)
 fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = linear_index(gid, nwg, WG);
     if i >= P.n { return; }
+    for (var k = 0u; k < P.guard_len; k++) {
+        if atomicLoad(&guard[k]) != 0u { return; }
+    }
     let raw = grad[i];
-    // Exponent bits all set: infinite or NaN (a bit test, which no float optimisation
-    // may assume away).
-    if (bitcast<u32>(raw) & 0x7f800000u) == 0x7f800000u { return; }
+    if non_finite(raw) { return; }
     if P.skip_zero_grad != 0u && raw == 0.0 { return; }
     let g = clamp(raw, -GRAD_LIMIT, GRAD_LIMIT);
     let m = P.beta1 * moment1[i] + (1.0 - P.beta1) * g;
@@ -47,4 +73,25 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     moment2[i] = v;
     let denom = sqrt(v) / sqrt(P.bias_correction2) + P.eps;
     param[i] -= (P.lr / P.bias_correction1) * m / denom;
+}
+
+// Sets the guard slot of the checked gradient's group where any of its values is not finite.
+@compute @workgroup_size(WG)
+fn check_finite(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_index(gid, nwg, WG);
+    if i >= G.n { return; }
+    if non_finite(grad[i]) { atomicOr(&guard[G.slot], 1u); }
+}
+
+// After the step: adds the set slots to the totals, counts the step if any was set, and
+// clears the guard for the next step. One invocation.
+@compute @workgroup_size(1)
+fn tally_guard() {
+    var any = 0u;
+    for (var k = 0u; k < G.n; k++) {
+        let f = atomicExchange(&guard[k], 0u);
+        totals[k] += f;
+        any = any | f;
+    }
+    totals[G.n] += any;
 }

@@ -88,3 +88,43 @@ fn adam_survives_nan_huge_and_long_zero_gradients() {
     assert!(gp[1] < 0.5 - 2.0 && gp[2] < 0.5 - 2.0, "NaN/inf elements kept training: {gp:?}");
     assert!(gp[3] < 0.5 - 0.05, "the spiked element trains on: {gp:?}");
 }
+
+/// The optimiser's guard: a step in which any group's gradient holds a NaN or an infinity
+/// changes no parameter and no moment of any group, and is counted against the groups that
+/// caused it; the next finite step is applied as usual (the same as the f64 twin's).
+#[test]
+fn a_step_with_a_non_finite_gradient_is_not_applied_anywhere() {
+    use ndvg_core::train::optim::SkippedSteps;
+    use ndvg_core::train::{GroupSpec, Optimizer};
+    let ctx = ctx();
+    let specs = vec![GroupSpec { name: "grid", lr: 0.1, skip_zero_grad: false }, GroupSpec { name: "mlp", lr: 0.01, skip_zero_grad: false }];
+    let mut opt = Optimizer::new(ctx, specs, &[vec![300, 200], vec![100]]).unwrap();
+    let mut r = rng(4);
+    let params: Vec<_> = [300, 200, 100].iter().map(|&n| upload(ctx, "p", &noise(&mut r, n, -1.0, 1.0))).collect();
+    let finite: Vec<Vec<f32>> = [300, 200, 100].iter().map(|&n| noise(&mut r, n, -1.0, 1.0)).collect();
+    let before: Vec<Vec<f32>> = params.iter().map(|p| read(ctx, p)).collect();
+    let step = |opt: &mut Optimizer, grads: &[Vec<f32>]| {
+        let g: Vec<_> = grads.iter().map(|g| upload(ctx, "g", g)).collect();
+        let groups = vec![vec![(&params[0], &g[0]), (&params[1], &g[1])], vec![(&params[2], &g[2])]];
+        run(ctx, "guarded step", |e| opt.step(ctx, e, &groups, 1.0));
+    };
+    for bad in [f32::NAN, f32::INFINITY] {
+        let mut grads = finite.clone();
+        grads[2][37] = bad;
+        step(&mut opt, &grads);
+        for (p, b) in params.iter().zip(&before) {
+            assert_eq!(&read(ctx, p), b, "a refused step changed a parameter");
+        }
+        assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![("mlp", 1)] });
+    }
+    // A finite step is applied: the same as the twin's first step (the moments are still
+    // zero; the refused steps moved nothing but the step counter).
+    step(&mut opt, &finite);
+    assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps::default());
+    for (k, (lr, t)) in [(0.1, 0usize), (0.1, 1), (0.01, 2)].into_iter().enumerate() {
+        let h = AdamHyper { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
+        let (mut p, mut m, mut v) = (f64s(&before[t]), vec![0.0; before[t].len()], vec![0.0; before[t].len()]);
+        adam_step(&h, 3, &mut p, &f64s(&finite[t]), &mut m, &mut v);
+        assert_close(&format!("tensor {k} after the finite step"), &read(ctx, &params[t]), &p, 1e-5, 1e-5);
+    }
+}

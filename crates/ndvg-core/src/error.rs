@@ -40,6 +40,10 @@ pub enum NdvgError {
     #[error("the {stage} stage diverged at iteration {iteration}: loss {loss}")]
     Diverged { stage: String, iteration: u32, loss: f64 },
 
+    /// Steps kept producing non-finite gradients after the learning rates were lowered.
+    #[error("the {stage} stage stopped at iteration {iteration}: its gradients held NaN or infinite values in {groups} again after the learning rates were halved {incidents} times; the checkpoints written so far hold the last good state")]
+    NonFinite { stage: String, iteration: u32, groups: String, incidents: u32 },
+
     /// Training finished and was saved, but scoring it failed.
     #[error("training finished and is saved in {}, but its evaluation failed: {source}", checkpoint.display())]
     EvaluationFailed {

@@ -1,5 +1,10 @@
 //! Adam over named parameter groups, each with its own base learning rate, sharing one
 //! step counter and one exponential decay (lr = base * 0.1^(step / decay_steps)).
+//!
+//! Every step is guarded on the GPU: each gradient is checked for NaN and infinities first,
+//! and where any is found no group is updated (parameters and moments keep their values).
+//! The device counts such steps per group; [`Optimizer::take_skipped`] reads and resets the
+//! counts (at a step that synchronises anyway), so the guard costs no host wait.
 
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::{Adam, AdamHyper};
@@ -20,9 +25,21 @@ struct Group {
     moments: Vec<(GpuTensor, GpuTensor)>,
 }
 
+/// Steps the guard did not apply since the last [`Optimizer::take_skipped`].
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct SkippedSteps {
+    pub steps: u32,
+    /// (group, steps in which its gradient was not finite), for the groups with any.
+    pub groups: Vec<(&'static str, u32)>,
+}
+
 pub struct Optimizer {
     adam: Adam,
     groups: Vec<Group>,
+    /// One slot per group, set where its gradient is not finite this step.
+    guard: GpuTensor,
+    /// Per group, then in all, the steps not applied.
+    totals: GpuTensor,
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
@@ -41,7 +58,9 @@ impl Optimizer {
             let moments = sz.iter().map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?))).collect::<Result<Vec<_>>>()?;
             groups.push(Group { spec, moments });
         }
-        Ok(Self { adam: Adam::new(ctx)?, groups, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })
+        let guard = GpuTensor::zeros(ctx, "optimiser guard", groups.len().max(1))?;
+        let totals = GpuTensor::zeros(ctx, "optimiser skipped steps", groups.len() + 1)?;
+        Ok(Self { adam: Adam::new(ctx)?, groups, guard, totals, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })
     }
 
     /// Records one step. `params[g]` lists (parameter, gradient) for each tensor of group g;
@@ -51,16 +70,34 @@ impl Optimizer {
             return Err(NdvgError::invalid("Optimizer::step", format!("{} groups given, {} built", params.len(), self.groups.len())));
         }
         self.step += 1;
-        for (g, ps) in self.groups.iter().zip(params) {
+        for (slot, (g, ps)) in self.groups.iter().zip(params).enumerate() {
             if ps.len() != g.moments.len() {
                 return Err(NdvgError::invalid("Optimizer::step", format!("group '{}': {} tensors given, {} built", g.spec.name, ps.len(), g.moments.len())));
             }
-            let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
-            for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
-                self.adam.step(ctx, enc, &h, self.step, p, grad, m, v)?;
+            for (_, grad) in ps {
+                self.adam.check_finite(ctx, enc, grad, &self.guard, slot as u32)?;
             }
         }
-        Ok(())
+        let n_groups = self.groups.len() as u32;
+        for (g, ps) in self.groups.iter().zip(params) {
+            let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
+            for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
+                self.adam.guarded_step(ctx, enc, &h, self.step, p, grad, m, v, &self.guard, n_groups)?;
+            }
+        }
+        self.adam.tally(ctx, enc, &self.guard, &self.totals, n_groups)
+    }
+
+    /// The steps the guard did not apply since the last call, and the groups whose
+    /// gradients caused it; resets the counts. Reads from the device (a blocking wait).
+    pub fn take_skipped(&self, ctx: &GpuContext) -> Result<SkippedSteps> {
+        let t = self.totals.read_u32(ctx)?;
+        let n = self.groups.len();
+        if t.iter().all(|&c| c == 0) {
+            return Ok(SkippedSteps::default());
+        }
+        self.totals.write(ctx, &vec![0u32; n + 1])?;
+        Ok(SkippedSteps { steps: t[n], groups: self.groups.iter().zip(&t).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect() })
     }
 
     /// The moments as host tensors named `adam.{group}.{tensor}.{m|v}`, for checkpoints.

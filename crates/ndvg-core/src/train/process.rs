@@ -62,6 +62,10 @@ impl std::fmt::Display for StageKind {
     }
 }
 
+/// Times a stage lowers its learning rates after steps the optimiser's guard refused, before
+/// it stops.
+pub const MAX_GUARD_INCIDENTS: u32 = 3;
+
 /// The rolling checkpoint of a run folder: its newest state, for resuming.
 pub const LATEST_CHECKPOINT: &str = "checkpoint.safetensors";
 
@@ -287,6 +291,7 @@ impl Run<'_> {
         let profile_at = cfg.iters.min(first + 10);
         let log_every = self.cfg.log_every.max(1);
         let mut counted = false;
+        let mut incidents = 0u32;
         while stage.step < cfg.iters {
             if self.control.paused() {
                 emit(TrainEvent::Paused { stage: kind, iteration: stage.step });
@@ -322,6 +327,19 @@ impl Run<'_> {
                 let total = stats.photo + stats.bg + stats.deform_reg + stats.ptc;
                 if !total.is_finite() {
                     return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total });
+                }
+                if stats.skipped.steps > 0 {
+                    let groups = stats.skipped.groups.iter().map(|(g, n)| format!("{g} ({n})")).collect::<Vec<_>>().join(", ");
+                    incidents += 1;
+                    if incidents > MAX_GUARD_INCIDENTS {
+                        return Err(NdvgError::NonFinite { stage: kind.name().into(), iteration: it, groups, incidents: incidents - 1 });
+                    }
+                    // The refused steps changed nothing: the state is the last good one.
+                    stage.lr_factor *= 0.5;
+                    emit(TrainEvent::Warning(format!(
+                        "{kind} stage: {} of the steps up to iteration {it} were not applied, their gradients holding NaN or infinite values in {groups}; continuing from the last good state with the learning rates at {} of the schedule's ({incidents} of {MAX_GUARD_INCIDENTS} such reductions)",
+                        stats.skipped.steps, stage.lr_factor
+                    )));
                 }
                 let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
                 emit(TrainEvent::Step {

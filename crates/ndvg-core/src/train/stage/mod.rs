@@ -17,6 +17,7 @@ use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, Traine
 use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
+use crate::train::optim::SkippedSteps;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
 
@@ -36,6 +37,9 @@ pub struct StepStats {
     pub kept_fraction: f64,
     /// Share of the batch's samples that got colour (below 1 with fast_color_thres).
     pub color_fraction: f64,
+    /// Steps since the last logged one that the optimiser's guard did not apply
+    /// (non-finite gradients), with the groups that caused them.
+    pub skipped: SkippedSteps,
 }
 
 pub struct Stage<'a> {
@@ -70,6 +74,8 @@ pub struct Stage<'a> {
     pending_scales: Vec<(u32, GridLevel)>,
     /// Step of the last optimiser rebuild (the learning-rate decay restarts there).
     lr_origin: u32,
+    /// Multiplies the learning rates: lowered after steps the guard refused.
+    pub lr_factor: f64,
     /// Rendering and evaluation, made on first use.
     renderer: Option<Renderer>,
 }
@@ -308,6 +314,7 @@ impl<'a> Stage<'a> {
             deform_voxel_base: voxel_base(&model_bounds, cfg),
             pending_scales,
             lr_origin: 0,
+            lr_factor: 1.0,
             renderer: None,
         })
     }
@@ -398,14 +405,16 @@ impl<'a> Stage<'a> {
         let pass = self.compute_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
-        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin)))?;
+        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor))?;
         ctx.submit("optimiser step", enc)?;
         self.step += 1;
         if !measure {
             return Ok(None);
         }
         let n = pass.parts.samples;
+        let skipped = self.optim.take_skipped(ctx)?;
         Ok(Some(StepStats {
+            skipped,
             step: self.step,
             photo: pass.photo,
             bg: pass.bg,
