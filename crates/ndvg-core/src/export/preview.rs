@@ -83,7 +83,9 @@ mod tests {
         let bounds = Aabb { min: Vec3::splat(-1.0), max: Vec3::splat(1.0) };
         let img = draw_mesh(&mesh, &[[1.0, 0.0, 0.0]; 4], &bounds, Vec3::Z, (32, 32), [0.0, 0.0, 1.0]);
         let px = |x: usize, y: usize| &img[3 * (y * 32 + x)..3 * (y * 32 + x) + 3];
-        assert_eq!(px(16, 16), &[255, 0, 0], "the square, lit head-on");
+        // Lit head-on (the headlight's angle is taken at each triangle's centre).
+        let centre = px(16, 16);
+        assert!(centre[0] >= 245 && centre[1] == 0 && centre[2] == 0, "the square, lit head-on: {centre:?}");
         assert_eq!(px(0, 0), &[0, 0, 255], "the background in the corner");
     }
 }
