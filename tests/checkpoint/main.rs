@@ -249,3 +249,32 @@ fn non_finite_values_are_neither_saved_nor_loaded() {
     assert!(matches!(e, CheckpointError::BadTensor { ref name, .. } if name == "coarse.mlp"), "{e}");
     assert!(e.to_string().contains("non-finite"), "{e}");
 }
+
+/// A model trained on a black background renders its empty space black: the renderer takes
+/// the background from the checkpoint's configuration (white where it says nothing).
+#[test]
+fn the_checkpoint_background_reaches_the_renderer() {
+    use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/checkpoint/fixtures");
+    let mut ckpt = Checkpoint::load(&dir.join("coarse-v1.safetensors")).unwrap();
+    let ctx = ndvg_tests::ctx();
+    let camera = ndvg_core::data::Camera::look_at(glam::Vec3::new(0.0, -4.0, 1.0), glam::Vec3::ZERO, glam::Vec3::Z, 24, 24, 30.0);
+    let mut corners = Vec::new();
+    for background in [None, Some("black")] {
+        let mut config: serde_json::Value = serde_json::from_str(ckpt.get_meta("config").unwrap()).unwrap();
+        if let Some(b) = background {
+            config["effects"]["background"] = serde_json::json!(b);
+        }
+        ckpt.meta.insert("config".into(), config.to_string());
+        let model = TrainedModel::from_checkpoint(ctx, &ckpt, Some((2.0, 6.0))).unwrap();
+        let view = Renderer::new(ctx).unwrap().render(ctx, &model.view(), &camera, &RenderOptions::at(0.5)).unwrap();
+        corners.push((model.geometry.composite.bg, view.rgb[..3].to_vec(), view.opacity[0]));
+    }
+    println!("background white then black: {corners:?}");
+    assert_eq!((corners[0].0, corners[1].0), (1.0, 0.0));
+    // The corner ray sees (almost) nothing: its colour is the background's.
+    for (bg, rgb, opacity) in &corners {
+        assert!(*opacity < 0.05, "the corner ray is empty: opacity {opacity}");
+        assert!(rgb.iter().all(|c| (c - *bg as f32).abs() < 0.06), "{rgb:?} on a background of {bg}");
+    }
+}

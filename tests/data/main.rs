@@ -346,3 +346,49 @@ mod damaged {
         !c
     }
 }
+
+/// The background: recompositing keeps covered pixels and moves transparent ones to the new
+/// grey (and back), and `auto` picks white for images with alpha and the border colour for
+/// images without it.
+#[test]
+fn background_is_recomposited_and_decided_from_the_images() {
+    use ndvg_core::train::effects::{Background, EffectSettings};
+    let dir = temp_dir("background");
+    write_scene(&dir);
+    let white = load(&dir).unwrap();
+    assert_eq!(white.background, 1.0);
+    let black = white.clone().with_background(0.0);
+    let (fw, fb) = (&white.train.frames[1], &black.train.frames[1]);
+    for (k, &a) in fw.alpha.iter().enumerate() {
+        for c in 0..3 {
+            let (w, b) = (fw.rgb[3 * k + c], fb.rgb[3 * k + c]);
+            assert!((b - (w - (1.0 - a))).abs() < 1e-6, "pixel {k}: {w} on white, {b} on black, alpha {a}");
+        }
+    }
+    let back = black.with_background(1.0);
+    assert!(back.train.frames[1].rgb.iter().zip(&fw.rgb).all(|(a, b)| (a - b).abs() < 1e-6), "black and back to white");
+    let decide = |scene: &ndvg_core::data::Scene| {
+        let mut e = EffectSettings::default();
+        let d = e.resolve(scene).into_iter().find(|d| d.effect == "background").unwrap();
+        (e.background, d.line())
+    };
+    let (b, line) = decide(&white);
+    assert_eq!(b, Background::White, "{line}");
+    assert!(line.contains("alpha"), "{line}");
+    // Opaque RGB images on a black, then a white, border.
+    for (edge, want) in [(0u8, Background::Black), (255u8, Background::White)] {
+        for split in ["train", "val", "test"] {
+            for k in 0..3 {
+                let img = image::RgbImage::from_fn(16, 16, |x, y| if x == 0 || y == 0 || x == 15 || y == 15 { image::Rgb([edge; 3]) } else { image::Rgb([200, 40, 40]) });
+                img.save(dir.join(format!("{split}/r_{k:03}.png"))).unwrap();
+            }
+        }
+        let (b, line) = decide(&load(&dir).unwrap());
+        assert_eq!(b, want, "{line}");
+        assert!(line.contains("no alpha"), "{line}");
+    }
+    let mut asked = EffectSettings { background: Background::Black, ..Default::default() };
+    asked.resolve(&white);
+    assert_eq!(asked.background, Background::Black, "an explicit choice stays");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -78,6 +78,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     cfg.validate(None)?;
     let scene = load_dnerf(&data, &LoadOptions { downscale: cfg.downscale })?;
     cfg.effects.resolve(&scene);
+    let scene = scene.with_background(cfg.effects.background.level());
     if cfg.effects.large_motion == ndvg_core::train::effects::Switch::On {
         cfg.set_large_motion();
     }

@@ -159,7 +159,8 @@ fn load(ckpt_path: &Path, data: Option<&Path>, downscale: Option<u32>) -> Result
         Some(d) => d.to_path_buf(),
         None => PathBuf::from(ckpt.get_meta("data").context("the checkpoint records no scene folder: pass --data")?),
     };
-    let scene = load_dnerf(&data, &LoadOptions { downscale: downscale.unwrap_or(cfg.downscale) })?;
+    // The images composited on the background the model was trained with.
+    let scene = load_dnerf(&data, &LoadOptions { downscale: downscale.unwrap_or(cfg.downscale) })?.with_background(cfg.effects.background.level());
     if let Ok(name) = ckpt.get_meta("scene") {
         if name != scene.name {
             log::warn!("{} was trained on '{name}', rendering it over '{}'", ckpt_path.display(), scene.name);

@@ -44,16 +44,9 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let b = scene.frustum_box();
     let e = b.extent();
     println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
-    match ndvg_core::train::effects::silhouette_motion(&scene.train, &b) {
-        Some(e) => println!(
-            "silhouettes  motion {:.1}%: hulls of the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}% ({} frames tested, {} per hull)",
-            100.0 * e.motion,
-            100.0 * e.local_explained,
-            100.0 * e.spread_explained,
-            e.tested_frames,
-            e.frames_per_hull
-        ),
-        None => println!("silhouettes  none to carve with (no alpha, or under 16 training frames)"),
+    // What `train` would decide for each `auto` effect, with the evidence.
+    for d in ndvg_core::train::effects::EffectSettings::default().resolve(&scene) {
+        println!("effect       {}", d.line());
     }
     if let Some(n_rays) = args.sample_stats {
         sample_stats(&scene, n_rays, args.mask_coverage, gpu)?;

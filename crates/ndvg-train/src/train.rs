@@ -75,6 +75,10 @@ pub struct TrainArgs {
     /// prints the evidence.
     #[arg(long, value_enum)]
     large_motion: Option<Switch>,
+    /// The colour behind the scene: `auto` takes white where the images have alpha, else
+    /// the colour of their borders.
+    #[arg(long, value_enum)]
+    background: Option<ndvg_core::train::effects::Background>,
     /// Split rendered and scored after training.
     #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
     eval_split: EvalSplit,
@@ -130,6 +134,9 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
     }
     if let Some(s) = args.large_motion {
         cfg.effects.large_motion = s;
+    }
+    if let Some(b) = args.background {
+        cfg.effects.background = b;
     }
     apply_sets(args, &mut cfg)?;
     Ok(cfg)
@@ -190,6 +197,7 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
             ("--seed", probe.seed != saved.seed),
             ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
+            ("--background", probe.effects.background != saved.effects.background),
         ]
         .into_iter()
         .find(|(_, differs)| *differs)
@@ -365,10 +373,11 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         }
     };
     cfg.validate(None)?;
-    let scene = load_dnerf(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    let mut scene = load_dnerf(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
     if !args.resume {
         decide_effects(args, &mut cfg, &scene)?;
     }
+    scene = scene.with_background(cfg.effects.background.level());
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
     let _viewer = if args.view { Some(start_viewer(&args.out)?) } else { None };

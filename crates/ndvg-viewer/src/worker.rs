@@ -310,7 +310,8 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
     };
     let scene = match &data {
         Some(d) => match load_dnerf(d, &LoadOptions { downscale }) {
-            Ok(s) => Some(s),
+            // On the background the model was trained with, so the ground truth compares.
+            Ok(s) => Some(s.with_background(config.as_ref().map_or(1.0, |c| c.effects.background.level()))),
             Err(e) => {
                 warnings.push(format!("scene folder {}: {e} (no dataset cameras or ground truth)", d.display()));
                 None

@@ -151,9 +151,26 @@ pub struct Scene {
     pub train: Split,
     pub val: Split,
     pub test: Split,
+    /// Grey level the images are composited on (1: white, as loaded; 0: black).
+    pub background: f32,
 }
 
 impl Scene {
+    /// The scene with its images composited on grey level `level` instead (their alpha is
+    /// kept): c a + (1 - a) level, from the loader's c a + (1 - a).
+    pub fn with_background(mut self, level: f32) -> Self {
+        let shift = self.background - level;
+        for split in [&mut self.train, &mut self.val, &mut self.test] {
+            for f in &mut split.frames {
+                for (px, &a) in f.rgb.chunks_exact_mut(3).zip(&f.alpha) {
+                    px.iter_mut().for_each(|c| *c -= (1.0 - a) * shift);
+                }
+            }
+        }
+        self.background = level;
+        self
+    }
+
     pub fn split(&self, kind: SplitKind) -> &Split {
         match kind {
             SplitKind::Train => &self.train,
@@ -286,5 +303,5 @@ pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
     let cam = train.frames[0].camera;
     let source_size = size.map(|(_, w, h)| (w, h)).unwrap_or((cam.width, cam.height));
     let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "scene".into());
-    Ok(Scene { name, root: root.to_path_buf(), width: cam.width, height: cam.height, source_size, downscale: opts.downscale, near: 2.0, far: 6.0, train, val, test })
+    Ok(Scene { name, root: root.to_path_buf(), width: cam.width, height: cam.height, source_size, downscale: opts.downscale, near: 2.0, far: 6.0, train, val, test, background: 1.0 })
 }

@@ -29,6 +29,28 @@ pub enum Switch {
     Off,
 }
 
+/// The colour behind the scene, which empty rays composite to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Background {
+    /// From the data: white where the images have alpha (D-NeRF's convention), else the
+    /// colour their borders show.
+    #[default]
+    Auto,
+    White,
+    Black,
+}
+
+impl Background {
+    /// The grey level images are composited on (`Auto`, unresolved, is white).
+    pub fn level(self) -> f32 {
+        match self {
+            Background::Black => 0.0,
+            Background::White | Background::Auto => 1.0,
+        }
+    }
+}
+
 /// What the model simulates. `Auto` settings are resolved by [`EffectSettings::resolve`]
 /// before training; a saved configuration holds the resolved `on` or `off`, so a resumed run
 /// continues with the same choice.
@@ -37,6 +59,8 @@ pub struct EffectSettings {
     /// Weaker d_norm regularisation (a tenth), so the deformation can carry points further.
     #[serde(default)]
     pub large_motion: Switch,
+    #[serde(default)]
+    pub background: Background,
     /// Each resolved decision with its evidence, as printed.
     #[serde(default)]
     pub decisions: Vec<String>,
@@ -92,10 +116,44 @@ impl EffectSettings {
             },
         };
         self.large_motion = if large_motion.on { Switch::On } else { Switch::Off };
-        let decisions = vec![large_motion];
+        let (background, evidence) = match self.background {
+            Background::Auto => background_from(&scene.train),
+            asked => (asked, "asked for".into()),
+        };
+        self.background = background;
+        let background = Decision { effect: "background", on: background == Background::Black, evidence: format!("{}; {evidence}", if background == Background::Black { "black" } else { "white" }) };
+        let decisions = vec![large_motion, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
     }
+}
+
+/// The background the frames call for, with the evidence: white where any pixel is
+/// transparent (the images carry their own alpha, composited on white as D-NeRF does), else
+/// the grey the frames' border pixels are nearer to.
+fn background_from(split: &crate::data::Split) -> (Background, String) {
+    let (mut transparent, mut pixels) = (0usize, 0usize);
+    let (mut border, mut border_n) = (0.0f64, 0usize);
+    for f in &split.frames {
+        transparent += f.alpha.iter().filter(|&&a| a < 1.0).count();
+        pixels += f.alpha.len();
+        let (w, h) = (f.camera.width as usize, f.camera.height as usize);
+        for j in 0..h {
+            for i in 0..w {
+                if i == 0 || j == 0 || i + 1 == w || j + 1 == h {
+                    let p = &f.rgb[3 * (j * w + i)..3 * (j * w + i) + 3];
+                    border += (p[0] + p[1] + p[2]) as f64 / 3.0;
+                    border_n += 1;
+                }
+            }
+        }
+    }
+    if transparent > 0 {
+        return (Background::White, format!("the images have alpha ({:.1}% of the pixels are not opaque): composited on white", 100.0 * transparent as f64 / pixels.max(1) as f64));
+    }
+    let grey = border / border_n.max(1) as f64;
+    let b = if grey < 0.5 { Background::Black } else { Background::White };
+    (b, format!("the images have no alpha; their border pixels average a grey of {grey:.2}"))
 }
 
 /// Alpha over one rendering interval above which a probed point counts as part of the scene.

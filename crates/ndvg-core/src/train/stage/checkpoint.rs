@@ -128,7 +128,7 @@ impl TrainedModel {
                 .into())
             }
         };
-        let geometry = geometry_at(&saved.cfg, &saved.model.bounds, saved.levels[saved.done], near, far);
+        let geometry = geometry_at(&saved.cfg, &saved.model.bounds, saved.levels[saved.done], near, far, saved.config.effects.background.level());
         let deform_mask = saved.deform_mask.as_ref().map(|m| mask_on_gpu(ctx, m)).transpose()?;
         Ok(Self { model: saved.model.without_gradients(), deform_mask, time_masks: None, geometry, stage: saved.stage_name, step: saved.step })
     }

@@ -195,10 +195,16 @@ fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bou
 
 /// How a stage's model at grid `level` samples and composites its rays over `bounds`
 /// between the scene's `near` and `far` planes (no jitter: rendering).
-pub(crate) fn geometry_at(cfg: &StageConfig, bounds: &Aabb, level: GridLevel, near: f32, far: f32) -> RenderGeometry {
+pub(crate) fn geometry_at(cfg: &StageConfig, bounds: &Aabb, level: GridLevel, near: f32, far: f32, background: f32) -> RenderGeometry {
     RenderGeometry {
         sampling: SampleSettings { bounds: *bounds, near, far, step_dist: cfg.stepsize * level.deform_voxel, steps_per_ray: steps_per_ray(level.deform, cfg.stepsize), jitter_seed: None },
-        composite: CompositeSettings { shift: alpha_shift(cfg.alpha_init), interval: interval(cfg.stepsize, level.deform_voxel, voxel_base(bounds, cfg)), bg: 1.0, far: far as f64, t_stop: 0.0 },
+        composite: CompositeSettings {
+            shift: alpha_shift(cfg.alpha_init),
+            interval: interval(cfg.stepsize, level.deform_voxel, voxel_base(bounds, cfg)),
+            bg: background as f64,
+            far: far as f64,
+            t_stop: 0.0,
+        },
         color_thres: cfg.fast_color_thres,
     }
 }
@@ -285,7 +291,7 @@ impl<'a> Stage<'a> {
         let steps = steps_per_ray(level.deform, cfg.stepsize);
         let w = &cfg.weights;
         let model_bounds = model.bounds;
-        let mut geometry = geometry_at(cfg, &model.bounds, level, scene.near, scene.far);
+        let mut geometry = geometry_at(cfg, &model.bounds, level, scene.near, scene.far, scene.background);
         // Training jitters every ray's first sample (a new seed per step).
         geometry.sampling.jitter_seed = Some(0);
         Ok(Self {
