@@ -250,7 +250,7 @@ fn large_motion_is_decided_from_the_silhouettes() {
         println!("{kind:?}: {}", d.line());
         assert_eq!(d.on, kind.truth().large_motion, "{kind:?}: {}", d.line());
         assert_eq!(effects.large_motion, if d.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert!(d.evidence.contains("silhouette motion") && effects.decisions == vec![d.line()]);
+        assert!(d.evidence.contains("silhouette motion") && effects.decisions.contains(&d.line()));
         for asked in [Switch::On, Switch::Off] {
             let mut e = EffectSettings { large_motion: asked, ..Default::default() };
             assert_eq!(e.resolve(&scene)[0].on, asked == Switch::On);

@@ -77,14 +77,17 @@ pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
 #[derive(Clone, Debug, PartialEq)]
 pub struct Decision {
     pub effect: &'static str,
+    /// For an on/off effect, whether it is on; for the background, whether it is black.
     pub on: bool,
+    /// The choice as printed: "on" or "off", "white" or "black".
+    pub value: &'static str,
     /// Why, with the numbers.
     pub evidence: String,
 }
 
 impl Decision {
     pub fn line(&self) -> String {
-        format!("{}: {} ({})", self.effect, if self.on { "on" } else { "off" }, self.evidence)
+        format!("{}: {} ({})", self.effect, self.value, self.evidence)
     }
 }
 
@@ -93,12 +96,13 @@ impl EffectSettings {
     /// the choice back (`on` or `off`) with its evidence, and returns every effect's decision.
     pub fn resolve(&mut self, scene: &crate::data::Scene) -> Vec<Decision> {
         let large_motion = match self.large_motion {
-            Switch::On => Decision { effect: "large motion", on: true, evidence: "asked for".into() },
-            Switch::Off => Decision { effect: "large motion", on: false, evidence: "asked for".into() },
+            Switch::On => Decision { effect: "large motion", on: true, value: "on", evidence: "asked for".into() },
+            Switch::Off => Decision { effect: "large motion", on: false, value: "off", evidence: "asked for".into() },
             Switch::Auto => match silhouette_motion(&scene.train, &scene.frustum_box()) {
                 Some(e) => Decision {
                     effect: "large motion",
                     on: e.motion >= LARGE_MOTION_SILHOUETTE,
+                    value: if e.motion >= LARGE_MOTION_SILHOUETTE { "on" } else { "off" },
                     evidence: format!(
                         "silhouette motion {:.1}% {} {:.0}%: hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
                         100.0 * e.motion,
@@ -111,6 +115,7 @@ impl EffectSettings {
                 None => Decision {
                     effect: "large motion",
                     on: false,
+                    value: "off",
                     evidence: format!("no silhouettes to measure motion with (images without alpha, or under {} training frames): the default", 2 * CARVE_FRAMES + 1),
                 },
             },
@@ -121,7 +126,8 @@ impl EffectSettings {
             asked => (asked, "asked for".into()),
         };
         self.background = background;
-        let background = Decision { effect: "background", on: background == Background::Black, evidence: format!("{}; {evidence}", if background == Background::Black { "black" } else { "white" }) };
+        let black = background == Background::Black;
+        let background = Decision { effect: "background", on: black, value: if black { "black" } else { "white" }, evidence };
         let decisions = vec![large_motion, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
