@@ -84,6 +84,8 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         resume: None,
         snapshot_every: 50,
         time_masks: None,
+        test_every: 50,
+        test_views: 2,
     };
     // The live view: a thread that renders the first test view of every snapshot it is sent,
     // with its own renderer, while the training thread goes on.
@@ -99,6 +101,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         seen
     });
     let (mut model_loss, mut fine_loss, mut events) = (Vec::new(), Vec::new(), Vec::new());
+    let mut test_points = Vec::new();
     let mut prepared = None;
     let mut step_counts = Vec::new();
     let mut metrics = None;
@@ -142,12 +145,20 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
             TrainEvent::Evaluated { metrics: m, .. } => metrics = Some(m.clone()),
             TrainEvent::Snapshot { model, .. } => to_viewer.send(model.clone()).expect("the viewer thread is listening"),
             TrainEvent::StepCounts { stage, iteration, counts } => step_counts.push((*stage, *iteration, *counts)),
+            TrainEvent::TestViews { stage, iteration, wall_s, psnr, views } => test_points.push((stage.name(), *iteration, *wall_s, *psnr, *views)),
             _ => {}
         }
         events.push(format!("{e:?}").chars().take(40).collect::<String>());
     })
     .expect("training run");
     assert!(matches!(outcome, Outcome::Finished { .. }), "{outcome:?}");
+    // The PSNR-against-time curve: every 50 steps of each stage and at its end, 2 views,
+    // on a clock that leaves the scoring out.
+    println!("test-view curve: {test_points:?}");
+    let at: Vec<(&str, u32)> = test_points.iter().map(|p| (p.0, p.1)).collect();
+    assert_eq!(at, [("coarse", 50), ("coarse", 100), ("coarse", 150), ("fine", 50), ("fine", 60)]);
+    assert!(test_points.iter().all(|p| p.3.is_finite() && p.3 > 5.0 && p.4 == 2), "{test_points:?}");
+    assert!(test_points.windows(2).all(|w| w[1].2 >= w[0].2), "the wall clock runs forward: {test_points:?}");
     let paused = events.iter().position(|e| e.starts_with("Paused")).expect("a Paused event");
     assert!(events[paused + 1].starts_with("Resumed"), "Paused is followed by Resumed");
 

@@ -79,6 +79,14 @@ pub struct TrainArgs {
     /// the colour of their borders.
     #[arg(long, value_enum)]
     background: Option<ndvg_core::train::effects::Background>,
+    /// Every N iterations of each stage (and at its end), score a fixed subset of the test
+    /// views and log it (`test_psnr` rows in log.jsonl, on a clock that leaves the scoring
+    /// out): the PSNR-against-time curve. 0: never.
+    #[arg(long, default_value_t = 0)]
+    test_every: u32,
+    /// Test views in that subset (evenly spread over the split).
+    #[arg(long, default_value_t = 4)]
+    test_views: usize,
     /// Split rendered and scored after training.
     #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
     eval_split: EvalSplit,
@@ -294,6 +302,10 @@ impl Reporter {
             TrainEvent::Paused { stage, iteration } => self.line(&format!("paused in the {stage} stage at iteration {iteration}")),
             TrainEvent::Resumed { stage, iteration } => self.line(&format!("continuing the {stage} stage at iteration {iteration}")),
             TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
+            TrainEvent::TestViews { stage, iteration, wall_s, psnr, views } => {
+                writeln!(self.log, "{}", serde_json::json!({"stage": stage, "iteration": iteration, "wall_s": wall_s, "test_psnr": psnr, "test_views": views}))?;
+                self.line(&format!("{stage:>6} {iteration:>6}: test PSNR {psnr:.2} dB over {views} views at {wall_s:.0}s"));
+            }
             // The command line asks for none (RunOptions::snapshot_every is 0); a viewer does.
             TrainEvent::Snapshot { .. } => {}
             TrainEvent::StepCounts { stage, iteration, counts } => {
@@ -392,7 +404,18 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let log_path = args.out.join("log.jsonl");
     let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
     let data = data_dir.canonicalize().unwrap_or_else(|_| data_dir.clone());
-    let opts = RunOptions { out: args.out.clone(), data: data.clone(), eval_split, eval_limit: None, profile: args.profile, resume, snapshot_every: 0, time_masks: Some(Default::default()) };
+    let opts = RunOptions {
+        out: args.out.clone(),
+        data: data.clone(),
+        eval_split,
+        eval_limit: None,
+        profile: args.profile,
+        resume,
+        snapshot_every: 0,
+        time_masks: Some(Default::default()),
+        test_every: args.test_every,
+        test_views: args.test_views,
+    };
     let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {

@@ -430,6 +430,10 @@ impl ViewerApp {
         };
         plot(ui, "photometric loss (log10)", &f.series(|p| p.photo.log10()));
         plot(ui, "batch PSNR (dB)", &f.series(|p| p.psnr));
+        let test: Vec<(f64, f64)> = f.series(|p| p.test_psnr.unwrap_or(f64::NAN)).into_iter().filter(|(_, y)| y.is_finite()).collect();
+        if !test.is_empty() {
+            plot(ui, "test-view PSNR (dB)", &test);
+        }
         if let Some(psnr) = f.test_psnr {
             ui.label(format!("test PSNR {psnr:.2} dB"));
         }

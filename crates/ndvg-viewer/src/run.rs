@@ -20,6 +20,8 @@ pub struct LogPoint {
     pub photo: f64,
     /// PSNR of the step's batch.
     pub psnr: f64,
+    /// Mean PSNR of the run's fixed test views, on rows that score them (`--test-every`).
+    pub test_psnr: Option<f64>,
 }
 
 pub struct RunFollower {
@@ -95,6 +97,7 @@ fn parse_row(line: &str) -> Option<LogPoint> {
         wall_s: v["wall_s"].as_f64().unwrap_or(f64::NAN),
         photo: v["loss"]["photo"].as_f64().unwrap_or(f64::NAN),
         psnr: v["psnr"].as_f64().unwrap_or(f64::NAN),
+        test_psnr: v["test_psnr"].as_f64(),
     })
 }
 

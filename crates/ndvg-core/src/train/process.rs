@@ -104,6 +104,16 @@ pub enum TrainEvent {
         iteration: u32,
         counts: HostCounts,
     },
+    /// The mean PSNR of the fixed subset of test views at a step (`RunOptions::test_every`):
+    /// the points of a PSNR-against-wall-time curve.
+    TestViews {
+        stage: StageKind,
+        iteration: u32,
+        /// Training seconds so far (these evaluations left out).
+        wall_s: f64,
+        psnr: f64,
+        views: usize,
+    },
     /// GPU time of every dispatch of one profiled step (with `RunOptions::profile`).
     Profiled {
         stage: StageKind,
@@ -218,6 +228,12 @@ pub struct RunOptions {
     /// The evaluation after training renders with these render-time occupancy masks
     /// ([`TimeMasks`]); `None` renders every sample the training masks keep.
     pub time_masks: Option<TimeMaskSettings>,
+    /// Every this many steps of each stage (and at its end), score a fixed subset of the
+    /// test views ([`TrainEvent::TestViews`]; 0: never). Their time is left out of the
+    /// run's wall time.
+    pub test_every: u32,
+    /// Test views in that subset (evenly spread over the split).
+    pub test_views: usize,
 }
 
 /// How a run ended.
@@ -266,11 +282,30 @@ struct Run<'r> {
     started: Instant,
     /// Wall seconds of the run before this process (when resumed).
     wall_offset: f64,
+    /// Seconds spent scoring test views during training (left out of the wall time).
+    scoring_s: std::cell::Cell<f64>,
 }
 
 impl Run<'_> {
     fn wall(&self) -> f64 {
-        self.wall_offset + self.started.elapsed().as_secs_f64()
+        self.wall_offset + self.started.elapsed().as_secs_f64() - self.scoring_s.get()
+    }
+
+    /// The mean PSNR of the fixed test subset under the stage's current model; its time is
+    /// kept out of [`Self::wall`].
+    fn score_test_views(&self, stage: &mut Stage, kind: StageKind, emit: &mut dyn FnMut(TrainEvent)) -> Result<()> {
+        let t0 = Instant::now();
+        let frames = &stage.scene().test.frames;
+        let k = self.opts.test_views.clamp(1, frames.len().max(1));
+        let picked: Vec<(crate::data::Camera, f32, Vec<f32>)> = (0..k).filter_map(|i| frames.get(i * frames.len() / k)).map(|f| (f.camera, f.time, f.rgb.clone())).collect();
+        let mut sum = 0.0;
+        for (camera, time, rgb) in &picked {
+            let view = stage.render(camera, *time)?;
+            sum += crate::metrics::psnr(&view.rgb, rgb);
+        }
+        self.scoring_s.set(self.scoring_s.get() + t0.elapsed().as_secs_f64());
+        emit(TrainEvent::TestViews { stage: kind, iteration: stage.step, wall_s: self.wall(), psnr: sum / picked.len().max(1) as f64, views: picked.len() });
+        Ok(())
     }
 
     fn save(&self, stage: &Stage, kind: StageKind, path: &Path, emit: &mut dyn FnMut(TrainEvent)) -> Result<()> {
@@ -352,6 +387,10 @@ impl Run<'_> {
                     stats,
                 });
             }
+            let test_every = self.opts.test_every;
+            if test_every > 0 && (stage.step.is_multiple_of(test_every) || stage.step == cfg.iters) {
+                self.score_test_views(stage, kind, emit)?;
+            }
             let snap = self.opts.snapshot_every;
             if snap > 0 && (stage.step.is_multiple_of(snap) || stage.step == cfg.iters) {
                 emit(TrainEvent::Snapshot { stage: kind, iteration: stage.step, model: Arc::new(stage.snapshot(kind.name())?) });
@@ -383,7 +422,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         None => None,
     };
     let wall_offset = resume.and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
-    let run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset };
+    let run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0) };
     emit(TrainEvent::Started {
         scene: scene.name.clone(),
         width: scene.width,

@@ -521,6 +521,11 @@ impl Stage<'_> {
         RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() }
     }
 
+    /// The scene the stage trains on.
+    pub fn scene(&self) -> &Scene {
+        self.scene
+    }
+
     /// Where the current model's rays are sampled and how they composite.
     pub fn render_geometry(&self) -> RenderGeometry {
         RenderGeometry { sampling: self.sampling, composite: self.composite, color_thres: self.weights.color_thres }
