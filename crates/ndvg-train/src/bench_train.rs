@@ -83,7 +83,8 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         cfg.set_large_motion();
     }
     let ctx = Arc::new(GpuContext::new(gpu.clone())?);
-    let opts = RunOptions { out: tmp.join("run"), data: data.clone(), eval_split: None, eval_limit: None, profile: true, resume: None, snapshot_every: 0, time_masks: None, test_every: 0, test_views: 0 };
+    let opts =
+        RunOptions { out: tmp.join("run"), data: data.clone(), eval_split: None, eval_limit: None, profile: true, resume: None, snapshot_every: 0, time_masks: None, test_every: 0, test_views: 0 };
     eprintln!(
         "bench train: {} at {}x{} with the {} schedule's grids on {} (coarse {} iterations, then fine steps at full size)",
         scene.name,
