@@ -6,6 +6,7 @@ mod eval;
 mod export;
 mod inspect;
 mod profile;
+mod sweep;
 mod synth;
 mod train;
 
@@ -33,6 +34,9 @@ enum Command {
     Render(eval::RenderArgs),
     /// The scene at one time as a coloured mesh (PLY, marching cubes) and its density volume (.npy).
     Export(export::ExportArgs),
+    /// Train one run per setting and report test PSNR against training time (the Pareto
+    /// front and the cheapest setting within 0.5 dB of the best) in sweep.csv and sweep.json.
+    Sweep(sweep::SweepArgs),
     /// Write a procedural scene in the D-NeRF format (static, moving, large motion, specular, appearing).
     Synth(synth::SynthArgs),
     /// Summarise a D-NeRF scene folder (exits non-zero with the loader's error on bad data).
@@ -75,6 +79,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => eval::run_render(&args, &gpu),
         Command::Export(args) => export::run(&args, &gpu),
         Command::Synth(args) => synth::run(&args),
+        Command::Sweep(args) => sweep::run(&args),
         Command::Inspect(args) => inspect::run(&args, &gpu),
         Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
         Command::Bench { what: BenchWhat::Train(args) } => bench_train::run(&args, &gpu),

@@ -1,0 +1,297 @@
+//! `ndvg-train sweep`: what accuracy costs in time on the user's scene and machine. Trains
+//! one run per setting (each in a child `ndvg-train train` process, so its memory and time
+//! are its own), with the same seed, and writes `sweep.csv` and `sweep.json`: one row per
+//! run, the Pareto front of test PSNR against training seconds, and the cheapest setting
+//! within 0.5 dB of the best. An interrupted sweep resumes: finished runs are read back.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use ndvg_core::train::{Preset, TrainConfig};
+use serde::{Deserialize, Serialize};
+
+#[derive(clap::Args)]
+pub struct SweepArgs {
+    /// Scene folder (D-NeRF format); without it, the procedural demo scene.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Sweep folder: runs/<setting>/ per run, sweep.csv and sweep.json.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Preset::Tiny)]
+    preset: Preset,
+    #[arg(long)]
+    downscale: Option<u32>,
+    /// A swept setting: NAME=V1,V2,... (repeatable; the runs are every combination). NAME is
+    /// a configuration field by its dotted path (`fine.deform_voxels`) or one of
+    /// `deform_voxels`, `radiance_voxels` (the fine stage's budgets), `fine_iters` (the fine
+    /// stage's length, its scaling steps scaled along) and `rays` (both stages).
+    /// Without any: the preset, and its fine voxel budgets halved and doubled.
+    #[arg(long = "axis", value_name = "NAME=V1,V2,...")]
+    axes: Vec<String>,
+    /// Runs per setting, with seeds 0..K (their mean is reported).
+    #[arg(long, default_value_t = 1)]
+    seeds: u32,
+    /// Extra `train` flags for every run, e.g. `--coarse-iters 100` (repeatable, one token each).
+    #[arg(long = "train-arg", allow_hyphen_values = true)]
+    train_args: Vec<String>,
+}
+
+/// One finished run.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Row {
+    pub setting: String,
+    pub seed: u32,
+    pub coarse_s: f64,
+    pub fine_s: f64,
+    pub total_s: f64,
+    /// Peak resident memory of the run's process (MiB), read from /proc where there is one.
+    pub peak_host_mib: Option<f64>,
+    /// The final checkpoint's size on disk (MiB; parameters, masks and optimiser moments).
+    pub checkpoint_mib: f64,
+    pub test_psnr: f64,
+    pub test_ssim: f64,
+    pub render_s_per_image: f64,
+    /// Candidate samples per ray before the fine stage's filtering, and kept after it (the
+    /// last logged step).
+    pub samples_per_ray_before: f64,
+    pub samples_per_ray_after: f64,
+}
+
+/// The settings of a sweep: (slug, [(key, value)]) per run.
+fn settings(axes: &[String], preset: &TrainConfig) -> Result<Vec<(String, Vec<(String, String)>)>> {
+    let mut parsed: Vec<(String, Vec<String>)> = Vec::new();
+    for a in axes {
+        let (name, values) = a.split_once('=').with_context(|| format!("--axis '{a}': expected NAME=V1,V2,..."))?;
+        let values: Vec<String> = values.split(',').map(|v| v.trim().to_string()).filter(|v| !v.is_empty()).collect();
+        if values.is_empty() {
+            bail!("--axis '{a}': no values");
+        }
+        parsed.push((name.trim().to_string(), values));
+    }
+    if parsed.is_empty() {
+        // The preset, and each fine voxel budget halved and doubled.
+        let (r, d) = (preset.fine.radiance_voxels, preset.fine.deform_voxels);
+        let mut runs = vec![("preset".to_string(), Vec::new())];
+        for (name, base) in [("radiance_voxels", r), ("deform_voxels", d)] {
+            for v in [base / 2, base * 2] {
+                runs.push((format!("{name}={v}"), vec![(name.to_string(), v.to_string())]));
+            }
+        }
+        return Ok(runs);
+    }
+    let mut runs: Vec<Vec<(String, String)>> = vec![Vec::new()];
+    for (name, values) in &parsed {
+        runs = runs.into_iter().flat_map(|run| values.iter().map(move |v| [run.clone(), vec![(name.clone(), v.clone())]].concat())).collect();
+    }
+    Ok(runs.into_iter().map(|r| (r.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(","), r)).collect())
+}
+
+/// The `train` flags that set (key, value), through the aliases.
+fn train_flags(key: &str, value: &str, preset: &TrainConfig) -> Result<Vec<String>> {
+    let set = |k: &str, v: &str| vec!["--set".to_string(), format!("{k}={v}")];
+    Ok(match key {
+        "deform_voxels" => set("fine.deform_voxels", value),
+        "radiance_voxels" => set("fine.radiance_voxels", value),
+        "rays" => vec!["--rays".into(), value.into()],
+        "fine_iters" => {
+            let n: u32 = value.parse().with_context(|| format!("fine_iters={value}: not a whole number"))?;
+            let scale = n as f64 / preset.fine.iters.max(1) as f64;
+            let steps: Vec<u32> = preset.fine.scaling_steps.iter().map(|&s| ((s as f64 * scale).round() as u32).max(1)).collect();
+            let mut f = vec!["--fine-iters".into(), value.into()];
+            f.extend(set("fine.scaling_steps", &serde_json::to_string(&steps)?));
+            f
+        }
+        other => set(other, value),
+    })
+}
+
+/// A folder name for a setting.
+fn slug(setting: &str, seed: u32) -> String {
+    let s: String = setting.chars().map(|c| if c.is_ascii_alphanumeric() || c == '.' || c == '-' { c } else { '_' }).collect();
+    format!("{s}_seed{seed}")
+}
+
+/// Peak resident memory (MiB) of a live process, from /proc (Linux).
+fn peak_rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Reads a finished run's row from its folder.
+fn read_run(dir: &Path, setting: &str, seed: u32, peak: Option<f64>) -> Result<Row> {
+    let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).with_context(|| format!("{}: no metrics.json", dir.display()))?)?;
+    let config: TrainConfig = serde_json::from_slice(&std::fs::read(dir.join("config.json"))?).with_context(|| format!("{}/config.json", dir.display()))?;
+    let log = std::fs::read_to_string(dir.join("log.jsonl")).with_context(|| format!("{}/log.jsonl", dir.display()))?;
+    let rows: Vec<serde_json::Value> = log.lines().filter_map(|l| serde_json::from_str(l).ok()).filter(|r: &serde_json::Value| r.get("loss").is_some()).collect();
+    let last_wall = |stage: &str| rows.iter().filter(|r| r["stage"] == stage).filter_map(|r| r["wall_s"].as_f64()).fold(f64::NAN, f64::max);
+    let coarse_s = last_wall("coarse");
+    let total_s = last_wall("fine");
+    let last_fine = rows.iter().rev().find(|r| r["stage"] == "fine").context("the log has no fine-stage row")?;
+    let after = last_fine["samples"].as_f64().unwrap_or(f64::NAN) / config.fine.rays.max(1) as f64;
+    let kept = last_fine["kept_fraction"].as_f64().unwrap_or(f64::NAN);
+    let ckpt = std::fs::metadata(dir.join("fine.safetensors")).map(|m| m.len() as f64 / (1 << 20) as f64).unwrap_or(f64::NAN);
+    Ok(Row {
+        setting: setting.to_string(),
+        seed,
+        coarse_s,
+        fine_s: total_s - coarse_s,
+        total_s,
+        peak_host_mib: peak,
+        checkpoint_mib: ckpt,
+        test_psnr: metrics["mean_psnr"].as_f64().unwrap_or(f64::NAN),
+        test_ssim: metrics["mean_ssim"].as_f64().unwrap_or(f64::NAN),
+        render_s_per_image: metrics["render_s_per_view"].as_f64().unwrap_or(f64::NAN),
+        samples_per_ray_before: after / kept,
+        samples_per_ray_after: after,
+    })
+}
+
+/// Indices of the rows no other row beats in both PSNR (higher) and seconds (lower).
+pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
+    (0..points.len())
+        .filter(|&i| {
+            let (s, p) = points[i];
+            !points.iter().any(|&(s2, p2)| s2 <= s && p2 >= p && (s2 < s || p2 > p))
+        })
+        .collect()
+}
+
+pub fn run(args: &SweepArgs) -> Result<()> {
+    let preset = args.preset.config();
+    let runs = settings(&args.axes, &preset)?;
+    let exe = std::env::current_exe().context("finding this binary")?;
+    std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("creating {}", args.out.display()))?;
+    let data = match &args.data {
+        Some(d) => d.clone(),
+        None => {
+            let dir = args.out.join("scene");
+            if !dir.join("transforms_train.json").exists() {
+                ndvg_core::data::synth::write_scene(&dir, &ndvg_core::data::synth::SynthOptions::new(ndvg_core::data::synth::SynthKind::Moving))?;
+            }
+            dir
+        }
+    };
+    let downscale = args.downscale.or(if args.data.is_none() { Some(1) } else { None });
+    let total = runs.len() * args.seeds as usize;
+    let mut rows: Vec<Row> = Vec::new();
+    let t0 = Instant::now();
+    for (k, ((setting, pairs), seed)) in runs.iter().flat_map(|r| (0..args.seeds).map(move |s| (r, s))).enumerate() {
+        let dir = args.out.join("runs").join(slug(setting, seed));
+        let row_path = dir.join("row.json");
+        if let Some(row) = std::fs::read(&row_path).ok().and_then(|b| serde_json::from_slice::<Row>(&b).ok()) {
+            eprintln!("[{}/{total}] {setting} (seed {seed}): done before, {:.1} s, {:.2} dB", k + 1, row.total_s, row.test_psnr);
+            rows.push(row);
+            continue;
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut cmd = std::process::Command::new(&exe);
+        cmd.arg("train").arg("--data").arg(&data).arg("--out").arg(&dir).arg("--preset").arg(format!("{:?}", args.preset).to_lowercase()).arg("--seed").arg(seed.to_string());
+        if let Some(d) = downscale {
+            cmd.arg("--downscale").arg(d.to_string());
+        }
+        for (key, value) in pairs {
+            cmd.args(train_flags(key, value, &preset)?);
+        }
+        cmd.args(&args.train_args);
+        eprintln!("[{}/{total}] {setting} (seed {seed}) -> {} ({:.0} s into the sweep)", k + 1, dir.display(), t0.elapsed().as_secs_f64());
+        std::fs::create_dir_all(&dir)?;
+        let log = std::fs::File::create(dir.join("train.log"))?;
+        let mut child = cmd.stdout(log.try_clone()?).stderr(log).spawn().with_context(|| format!("starting {}", exe.display()))?;
+        let mut peak = None;
+        let status = loop {
+            if let Some(st) = child.try_wait()? {
+                break st;
+            }
+            peak = peak_rss_mib(child.id()).or(peak);
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        };
+        if !status.success() {
+            bail!("run {setting} (seed {seed}) failed ({status}); its output is in {}", dir.join("train.log").display());
+        }
+        let row = read_run(&dir, setting, seed, peak)?;
+        std::fs::write(&row_path, serde_json::to_string_pretty(&row)?)?;
+        eprintln!("    {:.1} s ({:.1} coarse + {:.1} fine), test PSNR {:.2} dB", row.total_s, row.coarse_s, row.fine_s, row.test_psnr);
+        rows.push(row);
+    }
+    write_outputs(&args.out, &rows)
+}
+
+/// sweep.csv, sweep.json (rows, front, recommendation) and the printed table.
+fn write_outputs(out: &Path, rows: &[Row]) -> Result<()> {
+    // Per setting: the mean over its seeds.
+    let mut settings: Vec<String> = Vec::new();
+    for r in rows {
+        if !settings.contains(&r.setting) {
+            settings.push(r.setting.clone());
+        }
+    }
+    let mean = |s: &str, f: fn(&Row) -> f64| {
+        let v: Vec<f64> = rows.iter().filter(|r| r.setting == s).map(f).collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    let points: Vec<(f64, f64)> = settings.iter().map(|s| (mean(s, |r| r.total_s), mean(s, |r| r.test_psnr))).collect();
+    let front = pareto_front(&points);
+    let best = points.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+    let cheapest = (0..points.len()).filter(|&i| points[i].1 >= best - 0.5).min_by(|&a, &b| points[a].0.total_cmp(&points[b].0));
+    let mut csv = String::from("setting,seed,coarse_s,fine_s,total_s,peak_host_mib,checkpoint_mib,test_psnr,test_ssim,render_s_per_image,samples_per_ray_before,samples_per_ray_after\n");
+    for r in rows {
+        csv.push_str(&format!(
+            "\"{}\",{},{:.3},{:.3},{:.3},{},{:.3},{:.4},{:.4},{:.4},{:.2},{:.2}\n",
+            r.setting,
+            r.seed,
+            r.coarse_s,
+            r.fine_s,
+            r.total_s,
+            r.peak_host_mib.map_or(String::new(), |m| format!("{m:.1}")),
+            r.checkpoint_mib,
+            r.test_psnr,
+            r.test_ssim,
+            r.render_s_per_image,
+            r.samples_per_ray_before,
+            r.samples_per_ray_after
+        ));
+    }
+    std::fs::write(out.join("sweep.csv"), csv).with_context(|| format!("writing {}", out.join("sweep.csv").display()))?;
+    let doc = serde_json::json!({
+        "rows": rows,
+        "settings": settings.iter().zip(&points).map(|(s, (sec, psnr))| serde_json::json!({"setting": s, "total_s": sec, "test_psnr": psnr})).collect::<Vec<_>>(),
+        "pareto_front": front.iter().map(|&i| &settings[i]).collect::<Vec<_>>(),
+        "cheapest_within_0.5_db": cheapest.map(|i| &settings[i]),
+    });
+    std::fs::write(out.join("sweep.json"), serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", out.join("sweep.json").display()))?;
+    println!("{:<40} {:>10} {:>10} {:>8}", "setting", "seconds", "PSNR dB", "front");
+    for (i, s) in settings.iter().enumerate() {
+        println!("{s:<40} {:>10.1} {:>10.2} {:>8}", points[i].0, points[i].1, if front.contains(&i) { "*" } else { "" });
+    }
+    if let Some(i) = cheapest {
+        println!("cheapest within 0.5 dB of the best ({best:.2} dB): {} ({:.1} s, {:.2} dB)", settings[i], points[i].0, points[i].1);
+    }
+    println!("-> {} and {}", out.join("sweep.csv").display(), out.join("sweep.json").display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_front_keeps_exactly_the_undominated_points() {
+        let pts = [(10.0, 20.0), (20.0, 25.0), (15.0, 19.0), (30.0, 25.0), (5.0, 18.0)];
+        assert_eq!(pareto_front(&pts), vec![0, 1, 4]);
+    }
+
+    #[test]
+    fn axes_combine_and_aliases_expand() {
+        let preset = Preset::Tiny.config();
+        let runs = settings(&["rays=256,512".into(), "fine.stepsize=0.5".into()], &preset).unwrap();
+        assert_eq!(runs.iter().map(|r| r.0.as_str()).collect::<Vec<_>>(), ["rays=256,fine.stepsize=0.5", "rays=512,fine.stepsize=0.5"]);
+        assert_eq!(settings(&[], &preset).unwrap().len(), 5, "the default sweep");
+        let f = train_flags("fine_iters", "300", &preset).unwrap();
+        assert_eq!(f[..2], ["--fine-iters".to_string(), "300".to_string()]);
+        assert!(settings(&["rays".into()], &preset).is_err());
+    }
+}

@@ -1,0 +1,82 @@
+//! `ndvg-train sweep` end to end at a tiny size: two runs on a 24x24 procedural scene, the
+//! files a person and a script read, and the resumption of a finished sweep.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_ndvg-train"))
+}
+
+fn run(args: &[&str]) -> String {
+    let out = Command::new(bin()).args(args).output().expect("runs ndvg-train");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "ndvg-train {args:?} failed:\n{text}");
+    text
+}
+
+#[test]
+fn a_two_point_sweep_writes_its_rows_front_and_choice_and_resumes() {
+    let root = std::env::temp_dir().join(format!("ndvg-sweep-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (scene, out) = (root.join("scene"), root.join("sweep"));
+    run(&["synth", "--out", scene.to_str().unwrap(), "--kind", "moving", "--size", "24", "--frames", "30"]);
+    let sweep = [
+        "sweep",
+        "--data",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--downscale",
+        "1",
+        "--axis",
+        "fine.radiance_voxels=4096,32768",
+        "--train-arg=--coarse-iters",
+        "--train-arg=30",
+        "--train-arg=--fine-iters",
+        "--train-arg=20",
+        "--train-arg=--rays",
+        "--train-arg=512",
+        "--train-arg=--set",
+        "--train-arg=fine.scaling_steps=[]",
+    ];
+    let first = run(&sweep);
+    // The CSV: a header and one row per run, every number finite.
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 3, "{csv}");
+    let header: Vec<&str> = lines[0].split(',').collect();
+    for col in ["total_s", "test_psnr", "test_ssim", "peak_host_mib", "checkpoint_mib", "render_s_per_image", "samples_per_ray_after"] {
+        assert!(header.contains(&col), "column {col} in {header:?}");
+    }
+    for line in &lines[1..] {
+        // The setting is quoted and holds no comma here.
+        let cells: Vec<&str> = line.split(',').collect();
+        assert_eq!(cells.len(), header.len(), "{line}");
+        for (name, cell) in header.iter().zip(&cells).skip(1) {
+            let v: f64 = cell.parse().unwrap_or_else(|_| panic!("{name} = '{cell}' in {line}"));
+            assert!(v.is_finite() && v >= 0.0, "{name} = {v}");
+        }
+    }
+    // The JSON: the front is really non-dominated, and the choice is within 0.5 dB of the best.
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("sweep.json")).unwrap()).unwrap();
+    let points: Vec<(String, f64, f64)> =
+        doc["settings"].as_array().unwrap().iter().map(|s| (s["setting"].as_str().unwrap().to_string(), s["total_s"].as_f64().unwrap(), s["test_psnr"].as_f64().unwrap())).collect();
+    assert_eq!(points.len(), 2);
+    let front: Vec<&str> = doc["pareto_front"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert!(!front.is_empty());
+    for (name, s, p) in &points {
+        let dominated = points.iter().any(|(_, s2, p2)| s2 <= s && p2 >= p && (s2 < s || p2 > p));
+        assert_eq!(front.contains(&name.as_str()), !dominated, "{name}: {points:?} front {front:?}");
+    }
+    let best = points.iter().map(|p| p.2).fold(f64::NEG_INFINITY, f64::max);
+    let chosen = doc["cheapest_within_0.5_db"].as_str().unwrap();
+    let c = points.iter().find(|p| p.0 == chosen).unwrap();
+    assert!(c.2 >= best - 0.5 && points.iter().filter(|p| p.2 >= best - 0.5).all(|p| p.1 >= c.1), "{chosen} in {points:?}");
+    assert!(first.contains("cheapest within 0.5 dB"), "{first}");
+    // Run again: both runs are read back, none retrained, the same files.
+    let again = run(&sweep);
+    assert_eq!(again.matches("done before").count(), 2, "{again}");
+    assert_eq!(std::fs::read_to_string(out.join("sweep.csv")).unwrap(), csv);
+    std::fs::remove_dir_all(&root).ok();
+}
