@@ -59,8 +59,11 @@ pub struct Row {
     pub samples_per_ray_after: f64,
 }
 
-/// The settings of a sweep: (slug, [(key, value)]) per run.
-fn settings(axes: &[String], preset: &TrainConfig) -> Result<Vec<(String, Vec<(String, String)>)>> {
+/// One run's setting: its name, and the (key, value) pairs it sets.
+type Setting = (String, Vec<(String, String)>);
+
+/// The settings of a sweep, one per run.
+fn settings(axes: &[String], preset: &TrainConfig) -> Result<Vec<Setting>> {
     let mut parsed: Vec<(String, Vec<String>)> = Vec::new();
     for a in axes {
         let (name, values) = a.split_once('=').with_context(|| format!("--axis '{a}': expected NAME=V1,V2,..."))?;
