@@ -103,15 +103,21 @@ fn view_dirs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     view_dir[3u * s + 2u] = d.z;
 }
 
-// Canonical-space filtering: a warped sample in an empty voxel of the canonical mask gets a
-// density so low that its alpha is exactly 0 (and its gradients are 0).
+// Canonical-space filtering: a warped sample outside the model's box (a deformation that
+// carries it out), or in an empty voxel of the canonical mask where there is one, gets a
+// density so low that its alpha is exactly 0 (and its gradients are 0). Without the box
+// test such a sample would read raw density 0, which the alpha shift makes non-empty.
 struct MaskParams {
     lo: vec3<f32>,
     n: u32,
     hi: vec3<f32>,
-    _pad0: u32,
+    has_mask: u32,
     res: vec3<u32>,
     _pad1: u32,
+    box_lo: vec3<f32>,
+    _pad2: u32,
+    box_hi: vec3<f32>,
+    _pad3: u32,
 }
 @group(0) @binding(23) var<uniform> M: MaskParams;
 @group(0) @binding(24) var<storage, read> mask: array<u32>;
@@ -122,7 +128,8 @@ fn mask_canonical(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let s = linear_index(gid, nwg, WG);
     if s >= M.n { return; }
     let p = vec3<f32>(warped_in[3u * s], warped_in[3u * s + 1u], warped_in[3u * s + 2u]);
-    if !occupancy_at(p, M.lo, M.hi, M.res) { comp[SAMPLE_IN * s] = -1e30; }
+    let outside = any(p < M.box_lo) || any(p > M.box_hi);
+    if outside || (M.has_mask != 0u && !occupancy_at(p, M.lo, M.hi, M.res)) { comp[SAMPLE_IN * s] = -1e30; }
 }
 
 // (The loss terms are in losses.wgsl.)

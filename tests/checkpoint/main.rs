@@ -278,3 +278,21 @@ fn the_checkpoint_background_reaches_the_renderer() {
         assert!(rgb.iter().all(|c| (c - *bg as f32).abs() < 0.06), "{rgb:?} on a background of {bg}");
     }
 }
+
+/// A write that fails part-way (here its temporary file cannot be created: a folder is in
+/// the way) is an error naming the file, and the last good checkpoint stays as it was.
+#[test]
+fn a_failed_write_never_replaces_the_last_good_checkpoint() {
+    let p = temp("failed-write");
+    let good = sample();
+    good.save(&p).unwrap();
+    let before = std::fs::read(&p).unwrap();
+    let blocker = p.parent().unwrap().join(format!(".model.safetensors.tmp-{}", std::process::id()));
+    std::fs::create_dir_all(blocker.join("inside")).unwrap();
+    let mut newer = sample();
+    newer.meta.insert("iteration".into(), "43".into());
+    let err = newer.save(&p).unwrap_err();
+    assert!(err.to_string().contains("model.safetensors"), "{err}");
+    assert_eq!(std::fs::read(&p).unwrap(), before, "the last good checkpoint changed");
+    assert_eq!(Checkpoint::load(&p).unwrap().get_meta("iteration").unwrap(), "42");
+}

@@ -97,7 +97,7 @@ fn a_step_with_a_non_finite_gradient_is_not_applied_anywhere() {
     use ndvg_core::train::optim::SkippedSteps;
     use ndvg_core::train::{GroupSpec, Optimizer};
     let ctx = ctx();
-    let specs = vec![GroupSpec { name: "grid", lr: 0.1, skip_zero_grad: false }, GroupSpec { name: "mlp", lr: 0.01, skip_zero_grad: false }];
+    let specs = vec![GroupSpec { name: "grid", lr: 0.1, skip_zero_grad: false, frozen: false }, GroupSpec { name: "mlp", lr: 0.01, skip_zero_grad: false, frozen: false }];
     let mut opt = Optimizer::new(ctx, specs, &[vec![300, 200], vec![100]]).unwrap();
     let mut r = rng(4);
     let params: Vec<_> = [300, 200, 100].iter().map(|&n| upload(ctx, "p", &noise(&mut r, n, -1.0, 1.0))).collect();

@@ -14,4 +14,5 @@ mod profiler;
 mod rays;
 mod render;
 mod scan;
+mod stability;
 mod total_variation;

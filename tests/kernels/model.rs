@@ -3,10 +3,10 @@ use glam::Vec3;
 use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
-use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use ndvg_core::kernels::{CompositeSettings, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
 use ndvg_core::model::{Canonical, LossScope, LossWeights, Model, ModelKernels};
 use ndvg_core::reference::grid::GridShape;
-use ndvg_core::reference::model::{model_loss, sample_weights, ModelBatch, ModelParams, Weights};
+use ndvg_core::reference::model::{model_loss, sample_weights, CanonicalMask, ModelBatch, ModelParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_tests::*;
 use rand::Rng;
@@ -25,19 +25,44 @@ pub(crate) fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> 
     mlp
 }
 
+/// One configuration of the chain check.
+pub(crate) struct ChainCase {
+    pub fine: bool,
+    pub seed: u64,
+    pub weights: LossWeights,
+    /// Compare the gradient of `weights`' loss minus this one's (one loss term on its own).
+    pub minus: Option<LossWeights>,
+    /// The sampler's deformation mask and the model's canonical mask, each 70% occupied.
+    pub masks: bool,
+    /// Per element |gpu - fd| <= abs max|fd| + rel |fd| (besides the norm check), the max
+    /// over the group's checked elements.
+    pub per_element: Option<(f64, f64)>,
+}
+
+/// What a chain check measured: per group, the worst |gpu - fd| and the worst
+/// |gpu - fd| / (abs + rel |fd|) over the checked elements.
+pub(crate) type ChainReport = Vec<(&'static str, f64, f64)>;
+
+/// The default weights of the coarse or fine check: every term on.
+pub(crate) fn all_terms(fine: bool) -> LossWeights {
+    // A colour threshold that drops a good share of the fine model's samples.
+    LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 }, deform_grid: true }
+}
+
 #[test]
 fn coarse_chain_gradients_match_finite_differences() {
-    check_chain(false);
+    check_chain(&ChainCase { fine: false, seed: 90, weights: all_terms(false), minus: None, masks: false, per_element: None });
 }
 
 #[test]
 fn fine_chain_gradients_match_finite_differences() {
-    check_chain(true);
+    check_chain(&ChainCase { fine: true, seed: 90, weights: all_terms(true), minus: None, masks: false, per_element: None });
 }
 
-fn check_chain(fine: bool) {
+pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
+    let fine = case.fine;
     let ctx = ctx();
-    let mut r = rng(90);
+    let mut r = rng(case.seed);
     let bounds = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
     let cams = crate::rays::test_cameras();
     let cam_buf = upload_cameras(ctx, &cams).unwrap();
@@ -52,7 +77,11 @@ fn check_chain(fine: bool) {
     let settings = SampleSettings { bounds, near: 2.0, far: 6.0, step_dist: 0.1, steps_per_ray: steps, jitter_seed: Some(7) };
     let sampler = RaySampler::new(ctx).unwrap();
     let mut batch = SampleBatch::new(ctx, n_rays, steps).unwrap();
-    sampler.sample(ctx, &mut batch, &cam_buf, &requests, &settings, None).unwrap();
+    let mask_res = [6u32, 5, 7];
+    let mut mask_bits = || (0..6 * 5 * 7).map(|_| r.random_bool(0.7)).collect::<Vec<bool>>();
+    let (deform_bits, canonical_bits) = if case.masks { (Some(mask_bits()), Some(mask_bits())) } else { (None, None) };
+    let deform_mask = deform_bits.as_ref().map(|b| OccupancyMask::from_host(ctx, mask_res, bounds, b).unwrap());
+    sampler.sample(ctx, &mut batch, &cam_buf, &requests, &settings, deform_mask.as_ref()).unwrap();
     assert!(batch.n_samples > 100, "the test needs samples, got {}", batch.n_samples);
 
     let (dres, rres) = ([5u32, 6, 4], [6u32, 5, 7]);
@@ -64,27 +93,38 @@ fn check_chain(fine: bool) {
     let color_channels = if fine { 12 } else { 3 };
     let color = noise(&mut r, color_channels * nr, -2.0, 2.0);
     let color_mlp = he_init(&MlpShape::COLOR, &mut r);
-    let model = if fine {
+    let mut model = if fine {
         Model::fine_from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color, &color_mlp).unwrap()
     } else {
         Model::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap()
     };
+    model.canonical_mask = canonical_bits.as_ref().map(|b| OccupancyMask::from_host(ctx, mask_res, bounds, b).unwrap());
     let mut ray_time: Vec<f32> = noise(&mut r, n_rays as usize, 0.0, 1.0);
     for t in ray_time.iter_mut().step_by(5) {
         *t = 0.0; // canonical time: no deformation
     }
+    for t in ray_time.iter_mut().skip(2).step_by(7) {
+        *t = 1.0; // the last time: the encoding's edge
+    }
     let target = noise(&mut r, n_rays as usize * 3, 0.0, 1.0);
     let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
-    // A colour threshold that drops a good share of the fine model's samples.
-    let w = LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 } };
+    let w = case.weights;
     let scope = LossScope::of_times(&ray_time);
     let k = ModelKernels::new(ctx).unwrap();
     let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
-    run(ctx, "coarse step", |e| {
-        k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
-        k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)
+    let step = |w: &LossWeights| {
+        run(ctx, "model step", |e| {
+            k.forward(ctx, e, &model, &s, w, &scope, &batch, &rt, &tg, &bufs)?;
+            k.backward(ctx, e, &model, &s, w, &scope, &batch, &tg, &bufs)
+        })
+    };
+    // With a term on its own: the gradients without it first, subtracted below.
+    let base_grads = case.minus.map(|m| {
+        step(&m);
+        gradient_groups(ctx, &model)
     });
+    step(&w);
     let n_coloured = bufs.color_rows();
     if fine {
         assert!(n_coloured > 20 && n_coloured < batch.n_samples * 9 / 10, "the colour threshold should drop some samples: {n_coloured} of {} coloured", batch.n_samples);
@@ -116,35 +156,41 @@ fn check_chain(fine: bool) {
         density: f64s(&density),
         color: f64s(&color),
         color_mlp: fine.then(|| f64s(&color_mlp)),
+        canonical_mask: canonical_bits.map(|occupied| CanonicalMask { res: mask_res, bounds, occupied }),
     };
-    let hw = Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64, ptc: w.ptc as f64, color_thres: w.color_thres as f64 };
+    let host_weights = |w: &LossWeights| Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64, ptc: w.ptc as f64, color_thres: w.color_thres as f64 };
+    let hw = host_weights(&w);
     let frozen = sample_weights(&params, &hb, &s, &hw);
-    let thres = if fine { hw.color_thres } else { 0.0 };
-    // f32 and f64 weights may fall on either side of the threshold for a sample or two.
-    let host_coloured = frozen.iter().filter(|&&v| v > thres).count() as i64;
-    assert!((host_coloured - n_coloured as i64).abs() <= 2, "coloured samples: GPU {n_coloured}, host {host_coloured}");
-    let loss = |p: &ModelParams| model_loss(p, &hb, &s, &hw, Some(&frozen));
+    // The fine model colours the samples above the threshold (the coarse one colours all):
+    // f32 and f64 weights may fall on either side of it for a sample or two.
+    if fine {
+        let host_coloured = frozen.iter().filter(|&&v| v > hw.color_thres).count() as i64;
+        assert!((host_coloured - n_coloured as i64).abs() <= 2, "coloured samples: GPU {n_coloured}, host {host_coloured}");
+    }
+    let hminus = case.minus.map(|m| host_weights(&m));
+    let loss = |p: &ModelParams| model_loss(p, &hb, &s, &hw, Some(&frozen)) - hminus.map_or(0.0, |m| model_loss(p, &hb, &s, &m, Some(&frozen)));
     let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.reg_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.ptc_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + k_tv(ctx, &model, w.deform_tv);
-    let want_loss = loss(&params);
+    let want_loss = model_loss(&params, &hb, &s, &hw, Some(&frozen));
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
     type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
-    let grads = model.gradients().unwrap();
-    let mut groups: Vec<(&str, Vec<f32>, Field)> = vec![
-        ("deformation grid", grads.deform_grid.read(ctx).unwrap(), |p| &mut p.deform_grid),
-        ("deformation MLP", read(ctx, &grads.deform_mlp), |p| &mut p.deform_mlp),
-        ("density", grads.density.read(ctx).unwrap(), |p| &mut p.density),
-    ];
-    match &model.canonical {
-        Canonical::ColorGrid { .. } => groups.push(("colour grid", grads.canonical_grid.read(ctx).unwrap(), |p| &mut p.color)),
-        Canonical::FeatureMlp { .. } => {
-            groups.push(("feature grid", grads.canonical_grid.read(ctx).unwrap(), |p| &mut p.color));
-            groups.push(("colour MLP", read(ctx, grads.color_mlp.as_ref().expect("fine")), |p| p.color_mlp.as_mut().expect("fine")));
+    let fields: Vec<Field> = if fine {
+        vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp, |p| &mut p.density, |p| &mut p.color, |p| p.color_mlp.as_mut().expect("fine")]
+    } else {
+        vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp, |p| &mut p.density, |p| &mut p.color]
+    };
+    let mut groups: Vec<(&'static str, Vec<f32>, Field)> = gradient_groups(ctx, &model).into_iter().zip(fields).map(|((name, g), f)| (name, g, f)).collect();
+    if let Some(base) = &base_grads {
+        for ((_, g, _), (_, b)) in groups.iter_mut().zip(base) {
+            for (v, b) in g.iter_mut().zip(b) {
+                *v -= b;
+            }
         }
     }
+    let mut report = Vec::new();
     for (name, grad, field) in groups {
         // The 12 largest gradients and 6 random entries of each parameter group.
         let mut order: Vec<usize> = (0..grad.len()).collect();
@@ -176,9 +222,47 @@ fn check_chain(fine: bool) {
             fd.push(a);
         }
         assert!(on_kink <= 3, "{name}: {on_kink} of {} picks on kinks", picks.len());
+        // A term on its own may not reach every group (d_tv touches only the deformation
+        // grid). Its GPU difference is then zero, up to the order of the float atomics in the
+        // two runs' gradient scatters: at most 1e-5 of the group's gradient without the term.
+        // (The differences of the two f64 losses carry rounding of about 1e-10 themselves.)
+        let base_scale = base_grads.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(0.0, |(_, g)| g.iter().fold(0.0f64, |m, v| m.max(v.abs() as f64)));
+        if case.minus.is_some() && fd.iter().all(|&f| f.abs() <= 1e-6 * base_scale + 1e-9) {
+            let worst = got.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            assert!(worst <= 1e-5 * base_scale + 1e-12, "{name}: the term does not reach it, yet its GPU gradient is {worst:.2e} (group's scale {base_scale:.2e})");
+            report.push((name, worst, 0.0));
+            continue;
+        }
         assert!(got.iter().any(|&g| g != 0.0), "{name}: no gradient reached it");
         assert_rel(&format!("{name} gradient vs finite differences"), &got, &fd, 1e-3);
+        let (mut worst_abs, mut worst_ratio) = (0.0f64, 0.0f64);
+        // The absolute part is relative to the group's largest checked gradient.
+        let scale = fd.iter().fold(0.0f64, |m, f| m.max(f.abs()));
+        for (g, f) in got.iter().zip(&fd) {
+            worst_abs = worst_abs.max((g - f).abs());
+            if let Some((abs, rel)) = case.per_element {
+                let ratio = (g - f).abs() / (abs * scale + rel * f.abs());
+                assert!(ratio <= 1.0, "{name}: element gradient {g:.6e} against {f:.6e} (|diff| {:.2e} over {abs:.0e} x {scale:.2e} + {rel:.0e} |fd|)", (g - f).abs());
+                worst_ratio = worst_ratio.max(ratio);
+            }
+        }
+        report.push((name, worst_abs, worst_ratio));
     }
+    report
+}
+
+/// Every gradient buffer of the model, by group name, channel-major, in [`ModelParams`]' order.
+fn gradient_groups(ctx: &ndvg_core::GpuContext, model: &Model) -> Vec<(&'static str, Vec<f32>)> {
+    let grads = model.gradients().unwrap();
+    let mut groups = vec![("deformation grid", grads.deform_grid.read(ctx).unwrap()), ("deformation MLP", read(ctx, &grads.deform_mlp)), ("density", grads.density.read(ctx).unwrap())];
+    match &model.canonical {
+        Canonical::ColorGrid { .. } => groups.push(("colour grid", grads.canonical_grid.read(ctx).unwrap())),
+        Canonical::FeatureMlp { .. } => {
+            groups.push(("feature grid", grads.canonical_grid.read(ctx).unwrap()));
+            groups.push(("colour MLP", read(ctx, grads.color_mlp.as_ref().expect("fine"))));
+        }
+    }
+    groups
 }
 
 fn k_tv(ctx: &ndvg_core::GpuContext, m: &Model, weight: f32) -> f64 {

@@ -12,7 +12,6 @@ use anyhow::{Context, Result};
 use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
 use ndvg_core::data::{load_dnerf, LoadOptions};
 use ndvg_core::gpu::KernelTiming;
-use ndvg_core::model::modules;
 use ndvg_core::train::process::{run_training, Control, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::Preset;
 use ndvg_core::GpuContext;
@@ -33,25 +32,6 @@ pub struct TrainBenchArgs {
     /// Write the table as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
-}
-
-/// Milliseconds per module of one profiled step, in [`modules::ALL`] order (others last).
-fn by_module(timings: &[KernelTiming]) -> Vec<(String, f64, u32)> {
-    let mut rows: Vec<(String, f64, u32)> = modules::ALL.iter().map(|m| (m.to_string(), 0.0, 0)).collect();
-    for t in timings {
-        let name = if t.module.is_empty() { "other" } else { t.module.as_str() };
-        let row = match rows.iter().position(|r| r.0 == name) {
-            Some(i) => i,
-            None => {
-                rows.push((name.to_string(), 0.0, 0));
-                rows.len() - 1
-            }
-        };
-        rows[row].1 += t.nanos * 1e-6;
-        rows[row].2 += 1;
-    }
-    rows.retain(|r| r.2 > 0);
-    rows
 }
 
 pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
@@ -105,7 +85,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     })?;
     let mut report = Vec::new();
     for (stage, iteration, timings) in &profiles {
-        let rows = by_module(timings);
+        let rows = crate::profile::module_breakdown(timings);
         let total: f64 = rows.iter().map(|r| r.1).sum();
         println!("{stage} stage, step {iteration}: {total:.1} ms of GPU time");
         println!("  {:<28} {:>10} {:>7} {:>11}", "module", "ms", "share", "dispatches");

@@ -5,6 +5,7 @@ mod bench_train;
 mod eval;
 mod export;
 mod inspect;
+mod plots;
 mod profile;
 mod sweep;
 mod synth;

@@ -30,6 +30,11 @@ pub struct SweepArgs {
     /// Without any: the preset, and its fine voxel budgets halved and doubled.
     #[arg(long = "axis", value_name = "NAME=V1,V2,...")]
     axes: Vec<String>,
+    /// Add the paper's ablations (its Table 1): `no-filter` (the fine stage keeps the coarse
+    /// box, masks nothing and colours every sample) and `no-deformation-grid` (the
+    /// deformation MLP alone, on the encoded point and time).
+    #[arg(long)]
+    ablations: bool,
     /// Runs per setting, with seeds 0..K (their mean is reported).
     #[arg(long, default_value_t = 1)]
     seeds: u32,
@@ -57,6 +62,30 @@ pub struct Row {
     /// last logged step).
     pub samples_per_ray_before: f64,
     pub samples_per_ray_after: f64,
+    /// (wall seconds, test PSNR) of the run's scored test subset during training.
+    #[serde(default)]
+    pub curve: Vec<(f64, f64)>,
+    /// GPU milliseconds per module of the profiled step of each stage.
+    #[serde(default)]
+    pub modules: Vec<ModuleTime>,
+}
+
+/// One module's GPU time in one stage's profiled step.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ModuleTime {
+    pub stage: String,
+    pub iteration: u32,
+    pub module: String,
+    pub ms: f64,
+}
+
+/// The ablations of the paper's Table 1, as settings.
+fn ablation_settings() -> Vec<Setting> {
+    let pairs = |p: &[(&str, &str)]| p.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    vec![
+        ("no-filter".into(), pairs(&[("fine.empty_space_filter", "false"), ("fine.fast_color_thres", "0")])),
+        ("no-deformation-grid".into(), pairs(&[("coarse.deform_grid", "false"), ("fine.deform_grid", "false")])),
+    ]
 }
 
 /// One run's setting: its name, and the (key, value) pairs it sets.
@@ -129,7 +158,23 @@ fn read_run(dir: &Path, setting: &str, seed: u32, peak: Option<f64>) -> Result<R
     let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).with_context(|| format!("{}: no metrics.json", dir.display()))?)?;
     let config: TrainConfig = serde_json::from_slice(&std::fs::read(dir.join("config.json"))?).with_context(|| format!("{}/config.json", dir.display()))?;
     let log = std::fs::read_to_string(dir.join("log.jsonl")).with_context(|| format!("{}/log.jsonl", dir.display()))?;
-    let rows: Vec<serde_json::Value> = log.lines().filter_map(|l| serde_json::from_str(l).ok()).filter(|r: &serde_json::Value| r.get("loss").is_some()).collect();
+    let entries: Vec<serde_json::Value> = log.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let curve = entries.iter().filter_map(|r| Some((r.get("wall_s")?.as_f64()?, r.get("test_psnr")?.as_f64()?))).collect();
+    let rows: Vec<&serde_json::Value> = entries.iter().filter(|r| r.get("loss").is_some()).collect();
+    let mut modules = Vec::new();
+    if let Ok(bytes) = std::fs::read(dir.join("profile.json")) {
+        let profile: Vec<serde_json::Value> = serde_json::from_slice(&bytes).with_context(|| format!("{}/profile.json", dir.display()))?;
+        for p in &profile {
+            for m in p.get("modules").and_then(|m| m.as_array()).into_iter().flatten() {
+                modules.push(ModuleTime {
+                    stage: p["stage"].as_str().unwrap_or("").to_string(),
+                    iteration: p["iteration"].as_u64().unwrap_or(0) as u32,
+                    module: m["module"].as_str().unwrap_or("").to_string(),
+                    ms: m["ms"].as_f64().unwrap_or(f64::NAN),
+                });
+            }
+        }
+    }
     let last_wall = |stage: &str| rows.iter().filter(|r| r["stage"] == stage).filter_map(|r| r["wall_s"].as_f64()).fold(f64::NAN, f64::max);
     let coarse_s = last_wall("coarse");
     let total_s = last_wall("fine");
@@ -150,6 +195,8 @@ fn read_run(dir: &Path, setting: &str, seed: u32, peak: Option<f64>) -> Result<R
         render_s_per_image: metrics["render_s_per_view"].as_f64().unwrap_or(f64::NAN),
         samples_per_ray_before: after / kept,
         samples_per_ray_after: after,
+        curve,
+        modules,
     })
 }
 
@@ -165,7 +212,12 @@ pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
 
 pub fn run(args: &SweepArgs) -> Result<()> {
     let preset = args.preset.config();
-    let runs = settings(&args.axes, &preset)?;
+    let mut runs = settings(&args.axes, &preset)?;
+    if args.ablations {
+        runs.extend(ablation_settings());
+    }
+    // Six scored points per stage, for the PSNR-against-time curves.
+    let test_every = (preset.fine.iters / 6).max(1);
     let exe = std::env::current_exe().context("finding this binary")?;
     std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("creating {}", args.out.display()))?;
     let data = match &args.data {
@@ -199,6 +251,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         for (key, value) in pairs {
             cmd.args(train_flags(key, value, &preset)?);
         }
+        cmd.args(["--profile", "--test-views", "4", "--test-every"]).arg(test_every.to_string());
         cmd.args(&args.train_args);
         eprintln!("[{}/{total}] {setting} (seed {seed}) -> {} ({:.0} s into the sweep)", k + 1, dir.display(), t0.elapsed().as_secs_f64());
         std::fs::create_dir_all(&dir)?;
@@ -273,8 +326,34 @@ fn write_outputs(out: &Path, rows: &[Row]) -> Result<()> {
     if let Some(i) = cheapest {
         println!("cheapest within 0.5 dB of the best ({best:.2} dB): {} ({:.1} s, {:.2} dB)", settings[i], points[i].0, points[i].1);
     }
-    println!("-> {} and {}", out.join("sweep.csv").display(), out.join("sweep.json").display());
+    write_plots(out, rows, &settings, &points, &front)?;
+    println!("-> {} and {}; charts front.png, curves.png, modules.png", out.join("sweep.csv").display(), out.join("sweep.json").display());
     Ok(())
+}
+
+/// The charts: test PSNR against seconds per setting with the front marked, each run's
+/// PSNR-against-time curve, and GPU time per module of each setting's profiled steps.
+fn write_plots(out: &Path, rows: &[Row], settings: &[String], points: &[(f64, f64)], front: &[usize]) -> Result<()> {
+    use crate::plots::{front_chart, line_chart, stacked_bars, Labelled, Series, StackedBar};
+    let labelled: Vec<Labelled> = settings.iter().zip(points).map(|(s, &(x, y))| Labelled { label: s.clone(), x, y }).collect();
+    front_chart(&out.join("front.png"), "Test PSNR against training time (the Pareto front in red)", "training seconds", "test PSNR (dB)", &labelled, front)?;
+    let series: Vec<Series> = rows.iter().filter(|r| !r.curve.is_empty()).map(|r| Series { name: format!("{} (seed {})", r.setting, r.seed), points: r.curve.clone() }).collect();
+    line_chart(&out.join("curves.png"), "Test-subset PSNR during training", "wall seconds (scoring left out)", "test PSNR (dB)", &series)?;
+    let mut bars = Vec::new();
+    for s in settings {
+        let Some(r) = rows.iter().find(|r| &r.setting == s) else { continue };
+        let mut stages: Vec<(&str, u32)> = Vec::new();
+        for m in &r.modules {
+            if !stages.contains(&(m.stage.as_str(), m.iteration)) {
+                stages.push((m.stage.as_str(), m.iteration));
+            }
+        }
+        for (stage, iteration) in stages {
+            let parts = r.modules.iter().filter(|m| m.stage == stage && m.iteration == iteration).map(|m| (m.module.clone(), m.ms)).collect();
+            bars.push(StackedBar { label: format!("{s}: {stage} step {iteration}"), parts });
+        }
+    }
+    stacked_bars(&out.join("modules.png"), "GPU time per module of one training step", "milliseconds", &bars)
 }
 
 #[cfg(test)]

@@ -287,8 +287,10 @@ impl Reporter {
                 let rows = crate::profile::kernel_breakdown(&timings);
                 crate::profile::print_breakdown(&format!("{stage} iteration {iteration}"), &rows);
                 let total: f64 = rows.iter().map(|r| r.1).sum();
+                let by_module = crate::profile::module_breakdown(&timings);
                 self.profile.push(serde_json::json!({"stage": stage, "iteration": iteration, "adapter": self.adapter, "total_ms": total,
-                    "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
+                    "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>(),
+                    "modules": by_module.iter().map(|(m, ms, n)| serde_json::json!({"module": m, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
             }
             TrainEvent::FinePrepared { bounds, coarse_bounds, deform_mask_occupied, canonical_mask_occupied, seconds } => self.line(&format!(
                 "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({seconds:.1}s)",
@@ -356,6 +358,23 @@ fn install_interrupt_handler(control: Arc<Control>) {
     }
 }
 
+/// Refuses, before any training, an output folder that cannot take the run's files: one
+/// that cannot be written (read-only, or not a folder), or one on a disk with less free
+/// space than the run's checkpoints need.
+pub fn check_output_folder(out: &Path, needed: u64) -> Result<()> {
+    let probe = out.join(".ndvg-write-test");
+    std::fs::write(&probe, b"ndvg").with_context(|| format!("{} cannot be written, so the run could not save its checkpoints", out.display()))?;
+    std::fs::remove_file(&probe).with_context(|| format!("removing {}", probe.display()))?;
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    // A disk that cannot say how much is free is not refused.
+    if let Ok(free) = fs4::available_space(out) {
+        if free < needed {
+            bail!("{}: {:.0} MiB free on its disk, and this run's checkpoints need about {:.0} MiB; free some space or choose another --out", out.display(), mib(free), mib(needed));
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let eval_split = args.eval_split.kind();
     let config_path = args.out.join("config.json");
@@ -391,6 +410,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     }
     scene = scene.with_background(cfg.effects.background.level());
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    check_output_folder(&args.out, cfg.checkpoint_disk_bytes())?;
     std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
     let _viewer = if args.view { Some(start_viewer(&args.out)?) } else { None };
     let control = Arc::new(Control::default());

@@ -28,6 +28,8 @@ pub struct Glue {
     clear_color: Arc<ComputeKernel>,
     scatter_color: Arc<ComputeKernel>,
     copy_columns: Arc<ComputeKernel>,
+    /// Bound as the mask where there is none (the kernel then tests the box alone).
+    no_mask: GpuTensor,
 }
 
 #[repr(C)]
@@ -62,9 +64,13 @@ struct MaskParams {
     lo: [f32; 3],
     n: u32,
     hi: [f32; 3],
-    _pad0: u32,
+    has_mask: u32,
     res: [u32; 3],
     _pad1: u32,
+    box_lo: [f32; 3],
+    _pad2: u32,
+    box_hi: [f32; 3],
+    _pad3: u32,
 }
 
 fn u(ctx: &GpuContext, n: u32) -> wgpu::Buffer {
@@ -88,6 +94,7 @@ impl Glue {
             clear_color: k("clear_color")?,
             scatter_color: k("scatter_color")?,
             copy_columns: k("copy_columns")?,
+            no_mask: GpuTensor::from_slice(ctx, "no canonical mask", &[1u32])?,
         })
     }
 
@@ -171,12 +178,24 @@ impl Glue {
         self.view_dirs.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], groups_1d(n as u64, 64))
     }
 
-    /// Sets the density column of `comp` to "empty" where the warped point lies in an empty
-    /// voxel of `mask`.
-    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, mask: &crate::kernels::OccupancyMask, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
-        let p = MaskParams { lo: mask.bounds.min.to_array(), n, hi: mask.bounds.max.to_array(), _pad0: 0, res: mask.res, _pad1: 0 };
+    /// Sets the density column of `comp` to "empty" where the warped point lies outside
+    /// `bounds` (the model's box) or, with a mask, in an empty voxel of it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mask_canonical(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        bounds: &crate::data::Aabb,
+        mask: Option<&crate::kernels::OccupancyMask>,
+        warped: &GpuTensor,
+        comp: &GpuTensor,
+    ) -> Result<()> {
+        let (lo, hi, res) = mask.map_or(([0.0; 3], [1.0; 3], [2; 3]), |m| (m.bounds.min.to_array(), m.bounds.max.to_array(), m.res));
+        let p = MaskParams { lo, n, hi, has_mask: mask.is_some() as u32, res, _pad1: 0, box_lo: bounds.min.to_array(), _pad2: 0, box_hi: bounds.max.to_array(), _pad3: 0 };
         let b = crate::gpu_uniform(ctx, &p);
-        self.mask_canonical.dispatch(ctx, enc, &[("M", b.as_entire_binding()), ("mask", mask.data.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+        let bits = mask.map_or(&self.no_mask, |m| &m.data);
+        self.mask_canonical.dispatch(ctx, enc, &[("M", b.as_entire_binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
@@ -238,7 +257,7 @@ pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
         crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n }),
         crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
-        crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, res }),
+        crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, has_mask, res, box_lo, box_hi }),
         crate::gpu::contract::uniform_layout!("ndvg", "CopyParams", CopyParams { n, width, src_stride, src_offset, dst_stride, dst_offset, gather }),
     ]
 }

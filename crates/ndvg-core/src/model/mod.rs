@@ -141,6 +141,11 @@ pub struct LossWeights {
     /// Fine stage: colour is evaluated only where the sample weight exceeds this (0 keeps
     /// every sample of non-zero weight, which is exact).
     pub color_thres: f32,
+    /// Whether the deformation grid is trained. False is the paper's "without the
+    /// deformation grid" ablation: the grid stays zero, so the MLP sees constant feature
+    /// columns (the same function class as an MLP on [PE(x), PE(t)] alone), and its
+    /// backward, total variation and input gradient are not dispatched.
+    pub deform_grid: bool,
 }
 
 /// What the losses of a batch are means over: the whole step's rays, of which the batch may
@@ -483,12 +488,10 @@ impl ModelKernels {
         }
     }
 
-    /// Fine stage: warped samples in empty voxels of the canonical mask get alpha 0.
+    /// Warped samples outside the model's box, or (fine stage) in empty voxels of the
+    /// canonical mask, get alpha 0.
     pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
-        match &m.canonical_mask {
-            Some(mask) => self.glue.mask_canonical(ctx, enc, n, mask, &b.warped, &b.comp),
-            None => Ok(()),
-        }
+        self.glue.mask_canonical(ctx, enc, n, &m.bounds, m.canonical_mask.as_ref(), &b.warped, &b.comp)
     }
 
     /// Each sample's time from its ray's (`ray_time` [rays]) into `b.sample_time`.
@@ -588,24 +591,20 @@ impl ModelKernels {
                 self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
             })?;
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
-                self.mlp.backward(
-                    ctx,
-                    enc,
-                    &m.deform_mlp,
-                    n,
-                    MatrixView::dense(&b.deform_raw, DEFORM_RAW),
-                    MatrixView::dense(&b.grad_deform, 4),
-                    Some(MatrixView::dense(&b.grad_mlp_in, FEAT_COLS)),
-                    &g.deform_mlp,
-                    &b.mlp_ws,
-                )?;
-                let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
-                self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
+                // The input gradient leads only to the deformation grid.
+                let grad_in = w.deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
+                self.mlp.backward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &g.deform_mlp, &b.mlp_ws)?;
+                if w.deform_grid {
+                    let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
+                    self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
+                }
                 Ok(())
             })?;
-            ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
-                self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)
-            })?;
+            if w.deform_grid {
+                ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
+                    self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)
+                })?;
+            }
         }
         Ok(())
     }
@@ -613,7 +612,7 @@ impl ModelKernels {
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's
     /// total variation), added once per step.
     pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
-        if w.deform_tv != 0.0 {
+        if w.deform_tv != 0.0 && w.deform_grid {
             ctx.in_module(modules::DEFORM_GRID_BACKWARD, || self.tv.add_grad(ctx, enc, &m.deform_grid, &m.gradients()?.deform_grid, w.deform_tv))?;
         }
         Ok(())

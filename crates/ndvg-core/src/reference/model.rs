@@ -19,6 +19,24 @@ pub struct ModelParams {
     pub color: Vec<f64>,
     /// Fine only: the colour MLP (72-128-128-3).
     pub color_mlp: Option<Vec<f64>>,
+    /// Warped points in empty voxels of this mask get alpha 0 (the GPU's `mask_canonical`,
+    /// nearest-vertex lookup), as do those outside the radiance grid's box, mask or not.
+    pub canonical_mask: Option<CanonicalMask>,
+}
+
+/// An occupancy grid over a box (z fastest, corners aligned), as the canonical mask.
+#[derive(Clone, Debug)]
+pub struct CanonicalMask {
+    pub res: [u32; 3],
+    pub bounds: crate::data::Aabb,
+    pub occupied: Vec<bool>,
+}
+
+impl CanonicalMask {
+    fn empty_at(&self, p: [f64; 3]) -> bool {
+        let q = glam::Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32);
+        !crate::shared::nearest_vertex(&self.bounds, self.res, q).is_some_and(|i| self.occupied[i])
+    }
 }
 
 /// The batch as the sampler produced it.
@@ -98,7 +116,16 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         let l1: f64 = (0..3).map(|a| out[4 * i + a].abs()).sum();
         reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n_all) };
     }
-    let density = grid_sample(&p.radiance_shape, &p.density, &warped);
+    // Warped points outside the box, or in empty voxels of the canonical mask, are empty.
+    let mut density = grid_sample(&p.radiance_shape, &p.density, &warped);
+    let (lo, hi) = (p.radiance_shape.xyz_min, p.radiance_shape.xyz_max);
+    for (i, d) in density.iter_mut().enumerate() {
+        let x = [warped[3 * i], warped[3 * i + 1], warped[3 * i + 2]];
+        let outside = (0..3).any(|a| x[a] < lo[a] || x[a] > hi[a]);
+        if outside || p.canonical_mask.as_ref().is_some_and(|m| m.empty_at(x)) {
+            *d = -1e30;
+        }
+    }
     let rgb = match &p.color_mlp {
         None => grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped),
         Some(mlp) => {

@@ -109,6 +109,19 @@ pub struct StageConfig {
     /// after. The presets follow the released code.
     #[serde(default)]
     pub skip_zero_grad: bool,
+    /// Train the deformation grid (false: the paper's "without the deformation grid"
+    /// ablation; the deformation MLP alone maps (x, t) to the offset).
+    #[serde(default = "yes")]
+    pub deform_grid: bool,
+    /// Fine stage: empty-space filtering (the tight box from the coarse model and the
+    /// canonical and deformation masks). False is the paper's "without the filters"
+    /// ablation: the fine stage keeps the coarse box and masks nothing.
+    #[serde(default = "yes")]
+    pub empty_space_filter: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -170,6 +183,8 @@ impl TrainConfig {
                 weights: weights_coarse,
                 fast_color_thres: 0.0,
                 skip_zero_grad: false,
+                deform_grid: true,
+                empty_space_filter: true,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -189,6 +204,8 @@ impl TrainConfig {
                 weights: weights_fine,
                 fast_color_thres: 1e-4,
                 skip_zero_grad: false,
+                deform_grid: true,
+                empty_space_filter: true,
             },
             effects: Default::default(),
         }
@@ -291,6 +308,21 @@ impl TrainConfig {
             s.validate(name, budget)?;
         }
         Ok(())
+    }
+}
+
+impl TrainConfig {
+    /// An upper bound on the disk space the run's checkpoints take at once (bytes): the
+    /// coarse file, and twice the fine one (the rolling checkpoint and the new copy that
+    /// replaces it). Parameters with their two Adam moments in f32, 10% and 1 MiB over for
+    /// grid rounding, masks and metadata.
+    pub fn checkpoint_disk_bytes(&self) -> u64 {
+        use crate::shared::MlpShape;
+        let stage = |s: &StageConfig, colour_channels: u64, colour_mlp: u64| {
+            let params = s.radiance_voxels * (1 + colour_channels) + s.deform_voxels * crate::model::DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 + colour_mlp;
+            params * 3 * 4 * 11 / 10 + (1 << 20)
+        };
+        stage(&self.coarse, 3, 0) + 2 * stage(&self.fine, crate::model::FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64)
     }
 }
 

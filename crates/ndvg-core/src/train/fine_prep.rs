@@ -38,6 +38,15 @@ pub struct FinePrep {
     pub canonical_mask: OccupancyGrid,
 }
 
+impl FinePrep {
+    /// No filtering: the coarse box, and masks that keep everything (the fine stage's
+    /// "without the filters" ablation, and the fallback for an empty coarse model).
+    pub fn unfiltered(bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3]) -> Self {
+        let full = |res: [u32; 3]| OccupancyGrid { res, bounds, occupied: vec![true; res.iter().map(|&r| r as usize).product()] };
+        Self { bounds, deform_mask: full(deform_res), canonical_mask: full(radiance_res) }
+    }
+}
+
 /// Alpha of a raw density at the coarse stage's shift over `interval`: the reference's mask
 /// cache and box search activate density over the coarse radiance grid's voxel-size ratio
 /// (1 when its base budget is its own), not over the rendering interval (stepsize x ratio).
@@ -100,8 +109,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, def
     if !fine.min.x.is_finite() {
         // Nothing is occupied yet (a very short coarse stage): filter nothing rather than everything.
         log::warn!("the coarse model is empty everywhere (alpha <= {thres}); the fine stage keeps the coarse box and no masks");
-        let full = |res: [u32; 3]| OccupancyGrid { res, bounds, occupied: vec![true; res.iter().map(|&r| r as usize).product()] };
-        return Ok(FinePrep { bounds, deform_mask: full(deform_res), canonical_mask: full(model.density.res) });
+        return Ok(FinePrep::unfiltered(bounds, deform_res, model.density.res));
     }
     let density = model.density.read(ctx)?;
     let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();

@@ -17,6 +17,8 @@ pub struct GroupSpec {
     /// The reference's masked update for voxel grids: elements with zero gradient keep
     /// their value and moments.
     pub skip_zero_grad: bool,
+    /// A frozen group is neither checked nor updated (an ablation that leaves a part out).
+    pub frozen: bool,
 }
 
 struct Group {
@@ -74,12 +76,15 @@ impl Optimizer {
             if ps.len() != g.moments.len() {
                 return Err(NdvgError::invalid("Optimizer::step", format!("group '{}': {} tensors given, {} built", g.spec.name, ps.len(), g.moments.len())));
             }
+            if g.spec.frozen {
+                continue;
+            }
             for (_, grad) in ps {
                 self.adam.check_finite(ctx, enc, grad, &self.guard, slot as u32)?;
             }
         }
         let n_groups = self.groups.len() as u32;
-        for (g, ps) in self.groups.iter().zip(params) {
+        for (g, ps) in self.groups.iter().zip(params).filter(|(g, _)| !g.spec.frozen) {
             let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
             for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
                 self.adam.guarded_step(ctx, enc, &h, self.step, p, grad, m, v, &self.guard, n_groups)?;

@@ -18,7 +18,7 @@ use crate::gpu::{GpuContext, HostCounts, KernelTiming};
 use crate::model::ModelKernels;
 use crate::render::{RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel};
 use crate::shared::alpha_shift;
-use crate::train::fine_prep::prepare_fine;
+use crate::train::fine_prep::{prepare_fine, FinePrep};
 use crate::train::stage::SplitMetrics;
 use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
 use crate::{NdvgError, Result};
@@ -452,7 +452,12 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
             let kernels = ModelKernels::new(ctx)?;
             let times = scene.train.distinct_times();
             let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
-            let prep = prepare_fine(ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?;
+            let prep = if cfg.fine.empty_space_filter {
+                prepare_fine(ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?
+            } else {
+                log::info!("empty-space filtering is off: the fine stage keeps the coarse box and masks nothing");
+                FinePrep::unfiltered(coarse.model.bounds, coarse.deform_res, coarse.model.density.res)
+            };
             emit(TrainEvent::FinePrepared {
                 bounds: prep.bounds,
                 coarse_bounds: coarse.model.bounds,

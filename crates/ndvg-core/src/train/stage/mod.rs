@@ -155,13 +155,13 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
 fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &Model) -> Result<Optimizer> {
     let sizes: Vec<Vec<usize>> = model.param_groups()?.iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
     let mut specs = vec![
-        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
-        GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false },
-        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
-        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad },
+        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: !cfg.deform_grid },
+        GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false },
+        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false },
+        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false },
     ];
     if sizes.len() > 4 {
-        specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false });
+        specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false });
     }
     Optimizer::new(ctx, specs, &sizes)
 }
@@ -310,7 +310,7 @@ impl<'a> Stage<'a> {
             rng,
             sampling: geometry.sampling,
             composite: geometry.composite,
-            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: geometry.color_thres },
+            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: geometry.color_thres, deform_grid: cfg.deform_grid },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
             model,

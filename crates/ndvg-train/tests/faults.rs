@@ -1,0 +1,107 @@
+//! Faults never lose work: a run killed with SIGKILL at several moments leaves checkpoints
+//! that load, and `--resume` finishes it with the quality of an uninterrupted run; an output
+//! folder that cannot be written, or a disk too small for the checkpoints, is refused
+//! before training starts.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use ndvg_core::checkpoint::Checkpoint;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_ndvg-train"))
+}
+
+fn output(cmd: &mut Command) -> (bool, String) {
+    let out = cmd.output().expect("runs ndvg-train");
+    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+}
+
+/// A short run of both stages on `scene` into `out`, logging every 5 iterations and
+/// checkpointing every 10.
+fn train(scene: &Path, out: &Path) -> Command {
+    let mut cmd = Command::new(bin());
+    cmd.args(["train", "--data"]).arg(scene).arg("--out").arg(out);
+    cmd.args(["--downscale", "1", "--coarse-iters", "60", "--fine-iters", "60", "--rays", "512", "--seed", "3", "--checkpoint-every", "10"]);
+    cmd.args(["--set", "fine.scaling_steps=[]", "--set", "log_every=5"]);
+    cmd
+}
+
+fn test_psnr(out: &Path) -> f64 {
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).expect("metrics.json")).unwrap();
+    m["mean_psnr"].as_f64().unwrap()
+}
+
+/// The (stage, iteration) of the newest training row of the run's log.
+fn progress(out: &Path) -> Option<(String, u64)> {
+    let log = std::fs::read_to_string(out.join("log.jsonl")).ok()?;
+    let row: serde_json::Value = log.lines().rev().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).find(|r| r.get("loss").is_some())?;
+    Some((row["stage"].as_str()?.to_string(), row["iteration"].as_u64().or(row["step"].as_u64())?))
+}
+
+#[test]
+fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
+    let root = std::env::temp_dir().join(format!("ndvg-faults-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let scene = root.join("scene");
+    let (ok, text) = output(Command::new(bin()).args(["synth", "--out"]).arg(&scene).args(["--kind", "moving", "--size", "24", "--frames", "30"]));
+    assert!(ok, "{text}");
+    let full = root.join("full");
+    let (ok, text) = output(&mut train(&scene, &full));
+    assert!(ok, "{text}");
+    let want = test_psnr(&full);
+    // Kill points: in the coarse stage, in the fine stage, and near the end (with a random
+    // extra delay, so some land inside a checkpoint write or the evaluation).
+    let points: [(&str, u64, u64); 3] = [("coarse", 25, 37), ("fine", 15, 113), ("fine", 55, 211)];
+    for (k, (stage, after, extra_ms)) in points.into_iter().enumerate() {
+        let out = root.join(format!("killed{k}"));
+        let mut child = train(&scene, &out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start a run");
+        let t0 = Instant::now();
+        loop {
+            if let Some((s, it)) = progress(&out) {
+                if (s == stage && it >= after) || (stage == "coarse" && s == "fine") {
+                    break;
+                }
+            }
+            assert!(child.try_wait().unwrap().is_none(), "the run ended before kill point {k}");
+            assert!(t0.elapsed() < Duration::from_secs(600), "no progress to kill point {k}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(extra_ms));
+        child.kill().expect("SIGKILL");
+        child.wait().unwrap();
+        // Every checkpoint left behind loads (no torn file under a checkpoint's name).
+        let ckpts: Vec<PathBuf> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "safetensors")).collect();
+        assert!(!ckpts.is_empty(), "kill point {k}: no checkpoint left");
+        for c in &ckpts {
+            Checkpoint::load(c).unwrap_or_else(|e| panic!("kill point {k}: {} does not load: {e}", c.display()));
+        }
+        let (ok, text) = output(Command::new(bin()).args(["train", "--resume", "--data"]).arg(&scene).arg("--out").arg(&out));
+        assert!(ok, "kill point {k}: the resume failed:\n{text}");
+        let got = test_psnr(&out);
+        println!("killed in the {stage} stage after iteration {after} (+{extra_ms} ms), resumed: test PSNR {got:.3} dB against {want:.3} dB uninterrupted");
+        assert!((got - want).abs() < 0.05, "kill point {k}: {got:.3} dB after resuming, {want:.3} dB uninterrupted");
+    }
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn an_output_folder_that_cannot_take_the_run_is_refused_before_training() {
+    let root = std::env::temp_dir().join(format!("ndvg-faults-out-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let scene = root.join("scene");
+    let (ok, text) = output(Command::new(bin()).args(["synth", "--out"]).arg(&scene).args(["--kind", "static", "--size", "16", "--frames", "10"]));
+    assert!(ok, "{text}");
+    // A folder that cannot be made (a file is in the way; root ignores permission bits).
+    let file = root.join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let (ok, text) = output(&mut train(&scene, &file.join("run")));
+    assert!(!ok && text.contains("a-file") && !text.contains("coarse stage"), "{text}");
+    // A disk too small for the checkpoints: a model whose checkpoints need petabytes.
+    let out = root.join("huge");
+    let (ok, text) = output(train(&scene, &out).args(["--set", "fine.radiance_voxels=100000000000000"]));
+    assert!(!ok && text.contains("MiB free") && text.contains("need about"), "{text}");
+    assert!(!out.join("log.jsonl").exists(), "training started");
+    std::fs::remove_dir_all(&root).ok();
+}
