@@ -53,6 +53,10 @@ pub struct Row {
     pub total_s: f64,
     /// Peak resident memory of the run's process (MiB), read from /proc where there is one.
     pub peak_host_mib: Option<f64>,
+    /// The most device memory the run's tensors held at once (MiB; on lavapipe this is host
+    /// memory too, inside the figure above).
+    #[serde(default)]
+    pub peak_gpu_mib: Option<f64>,
     /// The final checkpoint's size on disk (MiB; parameters, masks and optimiser moments).
     pub checkpoint_mib: f64,
     pub test_psnr: f64,
@@ -189,6 +193,7 @@ fn read_run(dir: &Path, setting: &str, seed: u32, peak: Option<f64>) -> Result<R
         fine_s: total_s - coarse_s,
         total_s,
         peak_host_mib: peak,
+        peak_gpu_mib: metrics["peak_gpu_mib"].as_f64(),
         checkpoint_mib: ckpt,
         test_psnr: metrics["mean_psnr"].as_f64().unwrap_or(f64::NAN),
         test_ssim: metrics["mean_ssim"].as_f64().unwrap_or(f64::NAN),
@@ -293,16 +298,17 @@ fn write_outputs(out: &Path, rows: &[Row]) -> Result<()> {
     let front = pareto_front(&points);
     let best = points.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
     let cheapest = (0..points.len()).filter(|&i| points[i].1 >= best - 0.5).min_by(|&a, &b| points[a].0.total_cmp(&points[b].0));
-    let mut csv = String::from("setting,seed,coarse_s,fine_s,total_s,peak_host_mib,checkpoint_mib,test_psnr,test_ssim,render_s_per_image,samples_per_ray_before,samples_per_ray_after\n");
+    let mut csv = String::from("setting,seed,coarse_s,fine_s,total_s,peak_host_mib,peak_gpu_mib,checkpoint_mib,test_psnr,test_ssim,render_s_per_image,samples_per_ray_before,samples_per_ray_after\n");
     for r in rows {
         csv.push_str(&format!(
-            "\"{}\",{},{:.3},{:.3},{:.3},{},{:.3},{:.4},{:.4},{:.4},{:.2},{:.2}\n",
+            "\"{}\",{},{:.3},{:.3},{:.3},{},{},{:.3},{:.4},{:.4},{:.4},{:.2},{:.2}\n",
             r.setting,
             r.seed,
             r.coarse_s,
             r.fine_s,
             r.total_s,
             r.peak_host_mib.map_or(String::new(), |m| format!("{m:.1}")),
+            r.peak_gpu_mib.map_or(String::new(), |m| format!("{m:.1}")),
             r.checkpoint_mib,
             r.test_psnr,
             r.test_ssim,

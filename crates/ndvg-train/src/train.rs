@@ -462,6 +462,8 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
                 metrics["checkpoint"] = serde_json::json!(checkpoint.display().to_string());
                 metrics["stage"] = serde_json::json!(StageKind::Fine.name());
                 metrics["stage_iteration"] = serde_json::json!(cfg.fine.iters);
+                // The most device memory the run's tensors held at once (both stages and the evaluation).
+                metrics["peak_gpu_mib"] = serde_json::json!(ctx.tensor_bytes().1 as f64 / (1 << 20) as f64);
                 crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
             }
             Ok(())

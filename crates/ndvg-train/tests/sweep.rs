@@ -48,7 +48,7 @@ fn a_sweep_with_ablations_writes_its_rows_front_choice_and_charts_and_resumes() 
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 4, "{csv}");
     let header: Vec<&str> = lines[0].split(',').collect();
-    for col in ["total_s", "test_psnr", "test_ssim", "peak_host_mib", "checkpoint_mib", "render_s_per_image", "samples_per_ray_after"] {
+    for col in ["total_s", "test_psnr", "test_ssim", "peak_host_mib", "peak_gpu_mib", "checkpoint_mib", "render_s_per_image", "samples_per_ray_after"] {
         assert!(header.contains(&col), "column {col} in {header:?}");
     }
     for line in &lines[1..] {
@@ -59,6 +59,15 @@ fn a_sweep_with_ablations_writes_its_rows_front_choice_and_charts_and_resumes() 
             let v: f64 = cell.parse().unwrap_or_else(|_| panic!("{name} = '{cell}' in {line}"));
             assert!(v.is_finite() && v >= 0.0, "{name} = {v}");
         }
+    }
+    // The device memory of the run's tensors: more than the checkpoint (parameters and
+    // moments; the device holds the gradients and batches too), and less than the process's
+    // peak (lavapipe's device memory is host memory).
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for line in &lines[1..] {
+        let cells: Vec<f64> = line.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
+        let (gpu, host, ckpt) = (cells[col("peak_gpu_mib") - 1], cells[col("peak_host_mib") - 1], cells[col("checkpoint_mib") - 1]);
+        assert!(gpu > ckpt && gpu < host, "peak GPU {gpu} MiB, host {host} MiB, checkpoint {ckpt} MiB: {line}");
     }
     // The JSON: the front is really non-dominated, and the choice is within 0.5 dB of the best.
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("sweep.json")).unwrap()).unwrap();

@@ -40,6 +40,7 @@ pub struct GpuContext {
     /// The part of the model being recorded ([`GpuContext::in_module`]), for the profiler.
     module: Mutex<&'static str>,
     pub(crate) counters: Counters,
+    pub(crate) memory: std::sync::Arc<TensorMemory>,
 }
 
 /// What the host has asked of the device so far: the work a training step does on the CPU
@@ -83,6 +84,26 @@ pub(crate) struct Counters {
 impl Counters {
     pub fn add(c: &AtomicU64) {
         c.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Bytes held by live [`super::GpuTensor`]s, and the most held at once: the device memory a
+/// run takes for its own data (parameters, gradients, moments, batches, masks), without the
+/// driver's overhead, shaders and short-lived staging buffers.
+#[derive(Default)]
+pub(crate) struct TensorMemory {
+    live: AtomicU64,
+    peak: AtomicU64,
+}
+
+impl TensorMemory {
+    pub fn hold(&self, bytes: u64) {
+        let now = self.live.fetch_add(bytes, Ordering::Relaxed) + bytes;
+        self.peak.fetch_max(now, Ordering::Relaxed);
+    }
+
+    pub fn release(&self, bytes: u64) {
+        self.live.fetch_sub(bytes, Ordering::Relaxed);
     }
 }
 
@@ -192,6 +213,7 @@ impl GpuContext {
             profiler: Mutex::new(None),
             module: Mutex::new(""),
             counters: Counters::default(),
+            memory: Default::default(),
         }
     }
 
@@ -273,6 +295,12 @@ impl GpuContext {
     pub fn wait(&self) -> Result<()> {
         Counters::add(&self.counters.waits);
         self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+    }
+
+    /// (live, peak) bytes of the tensors this context created: the peak is the most device
+    /// memory the run's own data took at once.
+    pub fn tensor_bytes(&self) -> (u64, u64) {
+        (self.memory.live.load(Ordering::Relaxed), self.memory.peak.load(Ordering::Relaxed))
     }
 
     /// The host's requests to the device so far (subtract two readings for a span).

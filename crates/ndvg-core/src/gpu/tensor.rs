@@ -8,6 +8,26 @@ pub struct GpuTensor {
     /// Number of 4-byte elements.
     pub len: usize,
     pub label: String,
+    _held: Held,
+}
+
+/// The tensor's share of its context's memory tally, given back when it is dropped.
+struct Held {
+    memory: std::sync::Arc<super::context::TensorMemory>,
+    bytes: u64,
+}
+
+impl Held {
+    fn new(ctx: &GpuContext, bytes: u64) -> Self {
+        ctx.memory.hold(bytes);
+        Self { memory: ctx.memory.clone(), bytes }
+    }
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.memory.release(self.bytes);
+    }
 }
 
 /// UNIFORM too: the MLP kernels bind ranges of their parameter buffers as uniform buffers
@@ -30,7 +50,7 @@ impl GpuTensor {
         let size = (len.max(1) as u64 * 4).next_multiple_of(16);
         super::context::Counters::add(&ctx.counters.buffers);
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage: USAGE, mapped_at_creation: false }))?;
-        Ok(Self { buffer, len, label: label.to_string() })
+        Ok(Self { buffer, len, label: label.to_string(), _held: Held::new(ctx, size) })
     }
 
     pub fn from_slice<T: bytemuck::Pod>(ctx: &GpuContext, label: &str, data: &[T]) -> Result<Self> {
@@ -39,8 +59,9 @@ impl GpuTensor {
         let mut bytes = bytemuck::cast_slice::<T, u8>(data).to_vec();
         bytes.resize((bytes.len().max(4)).next_multiple_of(16), 0);
         super::context::Counters::add(&ctx.counters.buffers);
+        let size = bytes.len() as u64;
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: &bytes, usage: USAGE }))?;
-        Ok(Self { buffer, len, label: label.to_string() })
+        Ok(Self { buffer, len, label: label.to_string(), _held: Held::new(ctx, size) })
     }
 
     pub fn zeros(ctx: &GpuContext, label: &str, len: usize) -> Result<Self> {
