@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
+use ndvg_core::data::synth::ensure_demo_scene;
 use ndvg_core::data::{load_dnerf, LoadOptions};
 use ndvg_core::gpu::KernelTiming;
 use ndvg_core::train::process::{run_training, Control, RunOptions, StageKind, TrainEvent};
@@ -40,7 +40,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         Some(d) => (d.clone(), None),
         None => {
             let dir = tmp.join("scene");
-            write_scene(&dir, &SynthOptions::new(SynthKind::Moving))?;
+            ensure_demo_scene(&dir)?;
             (dir, Some(1))
         }
     };

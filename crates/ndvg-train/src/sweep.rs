@@ -229,9 +229,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         Some(d) => d.clone(),
         None => {
             let dir = args.out.join("scene");
-            if !dir.join("transforms_train.json").exists() {
-                ndvg_core::data::synth::write_scene(&dir, &ndvg_core::data::synth::SynthOptions::new(ndvg_core::data::synth::SynthKind::Moving))?;
-            }
+            ndvg_core::data::synth::ensure_demo_scene(&dir)?;
             dir
         }
     };

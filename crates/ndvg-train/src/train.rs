@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use ndvg_core::data::synth::{write_scene, SynthKind, SynthOptions};
+use ndvg_core::data::synth::{ensure_demo_scene, SynthKind, SynthOptions};
 use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
 use ndvg_core::train::effects::Switch;
 use ndvg_core::train::process::{newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
@@ -392,10 +392,9 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         Some(d) => d.clone(),
         None => {
             let dir = args.out.join("scene");
-            if !dir.join("transforms_train.json").exists() {
-                let opts = SynthOptions::new(SynthKind::Moving);
-                let s = write_scene(&dir, &opts)?;
-                eprintln!("demo: a procedural scene of moving balls ({} images of {}x{}) in {}", s.images, opts.size, opts.size, dir.display());
+            if let Some(s) = ensure_demo_scene(&dir)? {
+                let size = SynthOptions::new(SynthKind::Moving).size;
+                eprintln!("demo: a procedural scene of moving balls ({} images of {size}x{size}) in {}", s.images, dir.display());
             }
             if args.downscale.is_none() && !args.resume {
                 cfg.downscale = 1;

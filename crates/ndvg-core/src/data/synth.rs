@@ -209,6 +209,16 @@ fn io_error(path: &Path, e: impl std::fmt::Display) -> crate::NdvgError {
     crate::NdvgError::Io { path: path.to_path_buf(), message: e.to_string() }
 }
 
+/// The procedural demo scene (moving balls, [`SynthKind::Moving`]) in `dir`, written unless
+/// a scene is there already: what `train --demo`, `sweep` and `bench train` use without
+/// `--data`. Returns what was written, or `None` where the scene was there.
+pub fn ensure_demo_scene(dir: &Path) -> crate::Result<Option<SynthSummary>> {
+    if dir.join("transforms_train.json").exists() {
+        return Ok(None);
+    }
+    write_scene(dir, &SynthOptions::new(SynthKind::Moving)).map(Some)
+}
+
 /// Writes the scene of `opts` into `root` (created if missing): `transforms_{train,val,test}.json`,
 /// `{train,val,test}/r_NNN.png` and `synth.json`. Train times run evenly over [0, 1]; val and
 /// test times fall between them.
