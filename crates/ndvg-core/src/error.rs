@@ -44,6 +44,10 @@ pub enum NdvgError {
     #[error("the {stage} stage stopped at iteration {iteration}: its gradients held NaN or infinite values in {groups} again after the learning rates were halved {incidents} times; the checkpoints written so far hold the last good state")]
     NonFinite { stage: String, iteration: u32, groups: String, incidents: u32 },
 
+    /// The run would need more device memory than the device has (or than was allowed).
+    #[error("this run needs about {needed_mib} MiB of device memory ({parameters_mib} MiB of parameters with their gradients and Adam moments, {batches_mib} MiB of batch buffers), and {limit_source} is {limit_mib} MiB; lower the voxel budgets or --rays")]
+    TooLargeForDevice { needed_mib: u64, parameters_mib: u64, batches_mib: u64, limit_mib: u64, limit_source: String },
+
     /// Training finished and was saved, but scoring it failed.
     #[error("training finished and is saved in {}, but its evaluation failed: {source}", checkpoint.display())]
     EvaluationFailed {

@@ -23,6 +23,10 @@ struct Cli {
     /// guards): slower, for debugging a kernel.
     #[arg(long, global = true)]
     checked_shaders: bool,
+    /// The most device memory (MiB) a run may take, below what the device has (a shared GPU):
+    /// a run that needs more is refused before it starts.
+    #[arg(long, global = true, value_name = "MIB")]
+    gpu_memory: Option<u64>,
 }
 
 #[derive(Subcommand)]
@@ -73,7 +77,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, ..Default::default() };
+    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, memory_limit_bytes: cli.gpu_memory.map(|m| m << 20), ..Default::default() };
     match cli.command {
         Command::Train(args) => train::run(&args, &gpu),
         Command::Eval(args) => eval::run_eval(&args, &gpu),

@@ -436,6 +436,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         test_views: args.test_views,
     };
     let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
+    let needs = ndvg_core::train::stage::device_needs(&ctx, &scene, &cfg)?;
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {
         bar.abandon();
@@ -463,6 +464,8 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
                 metrics["stage_iteration"] = serde_json::json!(cfg.fine.iters);
                 // The most device memory the run's tensors held at once (both stages and the evaluation).
                 metrics["peak_gpu_mib"] = serde_json::json!(ctx.tensor_bytes().1 as f64 / (1 << 20) as f64);
+                // What was estimated before training, against which the device was checked.
+                metrics["estimated_gpu_mib"] = serde_json::json!(needs.total as f64 / (1 << 20) as f64);
                 crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
             }
             Ok(())

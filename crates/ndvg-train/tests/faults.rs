@@ -1,7 +1,7 @@
 //! Faults never lose work: a run killed with SIGKILL at several moments leaves checkpoints
 //! that load, and `--resume` finishes it with the quality of an uninterrupted run; an output
-//! folder that cannot be written, or a disk too small for the checkpoints, is refused
-//! before training starts.
+//! folder that cannot be written, a disk too small for the checkpoints, or a device with
+//! less memory than the run needs is refused before training starts.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -51,6 +51,11 @@ fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
     let (ok, text) = output(&mut train(&scene, &full));
     assert!(ok, "{text}");
     let want = test_psnr(&full);
+    // The device memory estimated before training bounds what the run's tensors took.
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(full.join("metrics.json")).unwrap()).unwrap();
+    let (peak, estimate) = (m["peak_gpu_mib"].as_f64().unwrap(), m["estimated_gpu_mib"].as_f64().unwrap());
+    println!("device memory: peak {peak:.1} MiB of tensors, estimated {estimate:.1} MiB before training");
+    assert!(peak > 0.0 && peak <= estimate, "peak {peak} MiB, estimate {estimate} MiB");
     // Kill points: in the coarse stage, in the fine stage, and near the end (with a random
     // extra delay, so some land inside a checkpoint write or the evaluation).
     let points: [(&str, u64, u64); 3] = [("coarse", 25, 37), ("fine", 15, 113), ("fine", 55, 211)];
@@ -87,7 +92,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
 }
 
 #[test]
-fn an_output_folder_that_cannot_take_the_run_is_refused_before_training() {
+fn a_folder_disk_or_device_that_cannot_take_the_run_is_refused_before_training() {
     let root = std::env::temp_dir().join(format!("ndvg-faults-out-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let scene = root.join("scene");
@@ -103,5 +108,17 @@ fn an_output_folder_that_cannot_take_the_run_is_refused_before_training() {
     let (ok, text) = output(train(&scene, &out).args(["--set", "fine.radiance_voxels=100000000000000"]));
     assert!(!ok && text.contains("MiB free") && text.contains("need about"), "{text}");
     assert!(!out.join("log.jsonl").exists(), "training started");
+    // A run larger than the device memory it may use: refused with both figures, untrained.
+    let out = root.join("small-device");
+    let (ok, text) = output(train(&scene, &out).args(["--gpu-memory", "8"]));
+    assert!(!ok && text.contains("MiB of device memory") && text.contains("(--gpu-memory) is 8 MiB"), "{text}");
+    assert!(std::fs::read_to_string(out.join("log.jsonl")).map_or(true, |l| l.trim().is_empty()), "training started");
+    // Room for the parameters but not for every candidate sample: the batches are split
+    // finer, with a warning, and the run's tensors stay within the limit.
+    let out = root.join("tight-device");
+    let (ok, text) = output(train(&scene, &out).args(["--gpu-memory", "600"]));
+    assert!(ok && text.contains("a batch holds at most"), "{text}");
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(m["peak_gpu_mib"].as_f64().unwrap() <= 600.0, "{m}");
     std::fs::remove_dir_all(&root).ok();
 }

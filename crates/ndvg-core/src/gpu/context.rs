@@ -21,6 +21,9 @@ pub struct GpuOptions {
     /// loops (the tests run both ways and compare), and on Vulkan the driver's robust buffer
     /// access still confines every access to its binding. On for debugging a kernel.
     pub checked_shaders: bool,
+    /// The most device memory a run may take (bytes), below what the device has: a shared
+    /// GPU, or a test of the refusal. A run that needs more is refused before it starts.
+    pub memory_limit_bytes: Option<u64>,
 }
 
 /// One opened device with its queue, the limits it was opened with, and a cache of compiled
@@ -41,6 +44,12 @@ pub struct GpuContext {
     module: Mutex<&'static str>,
     pub(crate) counters: Counters,
     pub(crate) memory: std::sync::Arc<TensorMemory>,
+    /// The device memory a run may use: the largest device-local heap where the backend
+    /// reports one (Vulkan), lowered to [`GpuOptions::memory_limit_bytes`].
+    memory_limit: Option<(u64, &'static str)>,
+    /// The most samples one batch may hold, lowered below the binding limit where a run's
+    /// batches must be split finer to fit the device's memory.
+    batch_sample_cap: std::sync::atomic::AtomicU32,
 }
 
 /// What the host has asked of the device so far: the work a training step does on the CPU
@@ -107,6 +116,23 @@ impl TensorMemory {
     }
 }
 
+/// The size of the adapter's largest device-local memory heap, where the backend tells it:
+/// Vulkan, through wgpu-hal (wgpu itself exposes no memory size). Other backends: `None`.
+#[cfg(any(target_os = "linux", target_os = "windows", target_os = "android"))]
+fn device_local_heap_bytes(adapter: &wgpu::Adapter) -> Option<u64> {
+    // SAFETY: only reads the physical device's memory properties; no object is created or
+    // destroyed, and the guard is dropped before the function returns.
+    let hal = unsafe { adapter.as_hal::<wgpu::hal::api::Vulkan>() }?;
+    let props = unsafe { hal.shared_instance().raw_instance().get_physical_device_memory_properties(hal.raw_physical_device()) };
+    let heaps = props.memory_heaps.get(..props.memory_heap_count as usize)?;
+    heaps.iter().filter(|h| h.flags.contains(ash::vk::MemoryHeapFlags::DEVICE_LOCAL)).map(|h| h.size).max()
+}
+
+#[cfg(not(any(target_os = "linux", target_os = "windows", target_os = "android")))]
+fn device_local_heap_bytes(_adapter: &wgpu::Adapter) -> Option<u64> {
+    None
+}
+
 fn device_type_rank(t: wgpu::DeviceType) -> u32 {
     match t {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -164,7 +190,17 @@ impl GpuContext {
             .await
             .map_err(|source| NdvgError::RequestDevice { adapter: adapter_info.name.clone(), source })?;
 
-        Ok(Self::adopt(device, queue, adapter_info, &options))
+        let mut ctx = Self::adopt(device, queue, adapter_info, &options);
+        if let Some(heap) = device_local_heap_bytes(&adapter) {
+            ctx.memory_limit = match ctx.memory_limit {
+                Some((user, why)) if user <= heap => Some((user, why)),
+                _ => Some((heap, "the device's largest device-local memory heap")),
+            };
+        }
+        if let Some((bytes, source)) = ctx.memory_limit {
+            log::info!("device memory a run may use: {} MiB ({source})", bytes >> 20);
+        }
+        Ok(ctx)
     }
 
     /// A context over a device and queue someone else opened (a viewer's eframe device),
@@ -214,6 +250,8 @@ impl GpuContext {
             module: Mutex::new(""),
             counters: Counters::default(),
             memory: Default::default(),
+            memory_limit: options.memory_limit_bytes.map(|b| (b, "the memory limit asked for (--gpu-memory)")),
+            batch_sample_cap: std::sync::atomic::AtomicU32::new(u32::MAX),
         }
     }
 
@@ -295,6 +333,23 @@ impl GpuContext {
     pub fn wait(&self) -> Result<()> {
         Counters::add(&self.counters.waits);
         self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+    }
+
+    /// The most device memory a run may use, and where that figure comes from; `None` where
+    /// neither the backend nor the options say.
+    pub fn memory_limit(&self) -> Option<(u64, &'static str)> {
+        self.memory_limit
+    }
+
+    /// The most samples one batch may hold for memory's sake (`u32::MAX`: no cap).
+    pub fn batch_sample_cap(&self) -> u32 {
+        self.batch_sample_cap.load(Ordering::Relaxed)
+    }
+
+    /// Caps the samples of one batch (work beyond it is split into more parts), so that a
+    /// run's batch buffers fit the device's memory.
+    pub fn cap_batch_samples(&self, samples: u32) {
+        self.batch_sample_cap.store(samples.max(1), Ordering::Relaxed);
     }
 
     /// (live, peak) bytes of the tensors this context created: the peak is the most device

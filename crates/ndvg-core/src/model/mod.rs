@@ -294,9 +294,9 @@ impl ModelKernels {
     }
 
     /// The most samples one batch's buffers may hold on this device (every per-sample buffer
-    /// stays within one storage binding).
+    /// stays within one storage binding, and the batch within the context's memory cap).
     pub fn max_samples(ctx: &GpuContext) -> u32 {
-        (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64)).min(u32::MAX as u64 / 2) as u32
+        (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64)).min(u32::MAX as u64 / 2).min(ctx.batch_sample_cap() as u64) as u32
     }
 
     /// Buffers for batches of up to `max_samples` samples (at most [`Self::max_samples`]) and

@@ -174,6 +174,7 @@ pub enum TrainEvent {
         truth: PathBuf,
         psnr: f64,
         ssim: f64,
+        silhouette_iou: f64,
         render_s: f64,
     },
     Evaluated {
@@ -407,6 +408,33 @@ impl Run<'_> {
 /// Trains `scene` with `cfg` (coarse stage, fine preparation, fine stage), then renders and
 /// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
 pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
+    // A run too large for the device is refused here, not by an out-of-memory error midway;
+    // one whose batches alone are too large has them split into more parts.
+    let needs = crate::train::stage::device_needs(ctx, scene, cfg)?;
+    if let Some((limit, source)) = ctx.memory_limit() {
+        if needs.total > limit {
+            let mib = |b: u64| b.div_ceil(1 << 20);
+            // Two stages' batches may be alive at once (while the fine stage is built).
+            let smallest = needs.parameters + needs.fixed + 2 * crate::train::stage::MIN_BATCH_SAMPLES * needs.per_sample;
+            if smallest > limit {
+                return Err(NdvgError::TooLargeForDevice {
+                    needed_mib: mib(smallest),
+                    parameters_mib: mib(needs.parameters),
+                    batches_mib: mib(smallest - needs.parameters),
+                    limit_mib: limit >> 20,
+                    limit_source: source.to_string(),
+                });
+            }
+            // Both stages' batches share what the parameters leave.
+            let samples = (limit - needs.parameters - needs.fixed) / needs.per_sample.max(1) / 2;
+            ctx.cap_batch_samples(samples.min(u32::MAX as u64) as u32);
+            emit(TrainEvent::Warning(format!(
+                "the batches could take {} MiB with every candidate sample kept, more than the {} MiB of {source}: a batch holds at most {samples} samples (more parts per step)",
+                mib(needs.total),
+                limit >> 20
+            )));
+        }
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| NdvgError::Io { path: opts.out.clone(), message: format!("creating the run folder: {e}") })?;
     let config_json = serde_json::to_string_pretty(cfg).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))?;
     let resume = opts.resume.as_ref();
@@ -520,7 +548,7 @@ pub fn evaluate_split(
     let split = scene.split(kind);
     let total = limit.unwrap_or(usize::MAX).min(split.frames.len());
     let dir = out.join("eval").join(kind.name());
-    let (mut psnr, mut ssim, mut seconds) = (Vec::new(), Vec::new(), 0.0);
+    let (mut psnr, mut ssim, mut iou, mut seconds) = (Vec::new(), Vec::new(), Vec::new(), 0.0);
     for (i, f) in split.frames.iter().take(total).enumerate() {
         if control.stop_requested() {
             return Err(NdvgError::invalid("evaluation", format!("stopped after {i} of {total} views")));
@@ -529,6 +557,7 @@ pub fn evaluate_split(
         seconds += scored.render_s;
         psnr.push(scored.psnr);
         ssim.push(scored.ssim);
+        iou.push(scored.silhouette_iou);
         emit(TrainEvent::EvalView {
             split: kind,
             index: i,
@@ -538,12 +567,14 @@ pub fn evaluate_split(
             truth: f.image_path.clone(),
             psnr: scored.psnr,
             ssim: scored.ssim,
+            silhouette_iou: scored.silhouette_iou,
             render_s: scored.render_s,
             view: Arc::new(scored.view),
         });
     }
     let n = psnr.len().max(1) as f64;
-    let metrics = SplitMetrics { mean_psnr: psnr.iter().sum::<f64>() / n, mean_ssim: ssim.iter().sum::<f64>() / n, seconds_per_view: seconds / n, psnr, ssim };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
+    let metrics = SplitMetrics { mean_psnr: mean(&psnr), mean_ssim: mean(&ssim), mean_silhouette_iou: mean(&iou), seconds_per_view: seconds / n, psnr, ssim, silhouette_iou: iou };
     emit(TrainEvent::Evaluated { split: kind, metrics: metrics.clone() });
     Ok(metrics)
 }

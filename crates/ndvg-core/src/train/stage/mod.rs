@@ -105,6 +105,59 @@ fn level_for(bounds: &Aabb, radiance_voxels: u64, deform_voxels: u64) -> GridLev
     GridLevel { radiance, deform, deform_voxel }
 }
 
+/// What a run needs of the device at most (bytes), before it starts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DeviceNeeds {
+    /// Parameters, gradients and both Adam moments of the coarse and the fine model (the
+    /// coarse one is alive while the fine one is built from it).
+    pub parameters: u64,
+    /// The candidate buffers of both stages' ray batches, and the masks.
+    pub fixed: u64,
+    /// Per-step buffers of both stages, sized as if every candidate sample of every ray
+    /// survived the filters (where they do not, the run takes less).
+    pub batches: u64,
+    /// Bytes of step buffers per sample one batch holds.
+    pub per_sample: u64,
+    pub total: u64,
+}
+
+/// The fewest samples a batch may be split down to before a run is refused for memory.
+pub const MIN_BATCH_SAMPLES: u64 = 1 << 14;
+
+/// Estimates [`DeviceNeeds`] for `cfg` on `scene`: the parameter counts from the voxel
+/// budgets over the scene's box, and the bytes per sample and per candidate measured by
+/// allocating small step buffers and batches on `ctx` (so the estimate follows the code).
+pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainConfig) -> Result<DeviceNeeds> {
+    let held = || ctx.tensor_bytes().0;
+    let kernels = ModelKernels::new(ctx)?;
+    let (samples, rays) = (4096u64, 64u32);
+    let before = held();
+    let bufs = kernels.buffers(ctx, samples as u32, rays)?;
+    let per_sample = held().saturating_sub(before).div_ceil(samples);
+    drop(bufs);
+    let before = held();
+    let batch = SampleBatch::new(ctx, rays, 64)?;
+    let per_candidate = held().saturating_sub(before).div_ceil(rays as u64 * 64);
+    drop(batch);
+    let bounds = scene.frustum_box();
+    let (mut parameters, mut fixed, mut batches) = (0u64, 0u64, 0u64);
+    for (s, fine) in [(&cfg.coarse, false), (&cfg.fine, true)] {
+        let level = level_for(&bounds, s.radiance_voxels, s.deform_voxels);
+        let count = |r: [u32; 3]| r.iter().map(|&v| v as u64).product::<u64>();
+        let (nd, nr) = (count(level.deform), count(level.radiance));
+        let (colour_channels, colour_mlp) = if fine { (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64) } else { (3, 0) };
+        let params = nr * (1 + colour_channels) + nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 + colour_mlp;
+        parameters += params * 4 * 4;
+        let steps = steps_per_ray(level.deform, s.stepsize);
+        let candidates = s.rays.min(SampleBatch::rays_that_fit(ctx, steps)) as u64 * steps as u64;
+        let survivors = (s.rays as u64 * steps as u64).min(ModelKernels::max_samples(ctx) as u64);
+        // The masks: one word per vertex of each grid.
+        fixed += candidates * per_candidate + (nd + nr) * 4;
+        batches += survivors * per_sample;
+    }
+    Ok(DeviceNeeds { parameters, fixed, batches, per_sample, total: parameters + fixed + batches })
+}
+
 /// A sample batch for up to `rays` rays of `steps` candidates, fewer where their candidates
 /// exceed one storage binding (the step then samples its rays in several passes).
 fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<SampleBatch> {
@@ -510,8 +563,11 @@ pub use crate::render::RenderedView;
 pub struct SplitMetrics {
     pub psnr: Vec<f64>,
     pub ssim: Vec<f64>,
+    /// Per view, the silhouette IoU of the rendered opacity against the frame's alpha.
+    pub silhouette_iou: Vec<f64>,
     pub mean_psnr: f64,
     pub mean_ssim: f64,
+    pub mean_silhouette_iou: f64,
     pub seconds_per_view: f64,
 }
 
