@@ -1,4 +1,4 @@
-use ndvg_core::metrics::{psnr, ssim};
+use ndvg_core::metrics::{psnr, silhouette_iou, ssim};
 use ndvg_tests::{noise, rng};
 
 /// SSIM straight from its definition: a direct 11x11 Gaussian-weighted window per pixel.
@@ -65,4 +65,16 @@ fn ssim_matches_the_direct_definition_and_falls_with_noise() {
     assert!((s2 - naive_ssim(&a, &b2, w, h)).abs() < 1e-10);
     assert!(1.0 > s1 && s1 > s2 && s2 > 0.0, "{s1} {s2}");
     assert!((ssim(&b1, &a, w, h) - s1).abs() < 1e-12, "SSIM is symmetric");
+}
+
+#[test]
+fn silhouette_iou_counts_pixels_over_one_half() {
+    // Opacity covers pixels 0..6, alpha 2..8: 4 in both of 8 in either.
+    let opacity: Vec<f32> = (0..10).map(|i| if i < 6 { 0.9 } else { 0.1 }).collect();
+    let alpha: Vec<f32> = (0..10).map(|i| if (2..8).contains(&i) { 1.0 } else { 0.0 }).collect();
+    assert_eq!(silhouette_iou(&opacity, &alpha), 0.5);
+    assert_eq!(silhouette_iou(&alpha, &alpha), 1.0);
+    // A vanished object: the render is empty where the data is opaque.
+    assert_eq!(silhouette_iou(&[0.0; 10], &alpha), 0.0);
+    assert_eq!(silhouette_iou(&[0.0; 4], &[0.2; 4]), 1.0, "both empty");
 }

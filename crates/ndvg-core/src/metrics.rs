@@ -9,6 +9,25 @@ pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
     -10.0 * mse.log10()
 }
 
+/// Intersection over union of two silhouettes: the pixels where the rendered opacity and
+/// the dataset's alpha exceed one half. 1 where both are empty. It sees what PSNR on a
+/// white background cannot: a white object that vanished (bouncingballs' plate) leaves the
+/// colour right and the silhouette wrong.
+pub fn silhouette_iou(opacity: &[f32], alpha: &[f32]) -> f64 {
+    assert_eq!(opacity.len(), alpha.len(), "silhouette_iou: images differ in size");
+    let (mut both, mut either) = (0usize, 0usize);
+    for (&o, &a) in opacity.iter().zip(alpha) {
+        let (p, q) = (o > 0.5, a > 0.5);
+        both += (p && q) as usize;
+        either += (p || q) as usize;
+    }
+    if either == 0 {
+        1.0
+    } else {
+        both as f64 / either as f64
+    }
+}
+
 fn gaussian_taps() -> [f64; 11] {
     let mut t = [0.0; 11];
     for (i, v) in t.iter_mut().enumerate() {

@@ -207,29 +207,35 @@ impl EvalReport {
     /// Handles the evaluation's events (others are ignored).
     pub fn handle(&mut self, event: &TrainEvent) -> Result<()> {
         match event {
-            TrainEvent::EvalView { split, index, total, view, time, image, truth, psnr, ssim, render_s } => {
+            TrainEvent::EvalView { split, index, total, view, time, image, truth, psnr, ssim, silhouette_iou, render_s } => {
                 if let Some(dir) = image.parent() {
                     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
                 }
                 save_png(image, view.width, view.height, &view.rgb)?;
+                // The rendered opacity beside it (a_NNN.png, white = opaque): what the
+                // silhouette score compares with the dataset's alpha.
+                let opacity: Vec<f32> = view.opacity.iter().flat_map(|&o| [o; 3]).collect();
+                let name = image.file_name().map(|n| n.to_string_lossy().replacen("r_", "a_", 1)).unwrap_or_else(|| "opacity.png".into());
+                save_png(&image.with_file_name(name), view.width, view.height, &opacity)?;
                 eprintln!("eval {} {:>3}/{total}: PSNR {psnr:6.2} SSIM {ssim:.4} ({render_s:.1}s)", split.name(), index + 1);
                 self.views.push(
-                    serde_json::json!({"view": index, "image": truth, "render": image, "time": time, "psnr": psnr, "ssim": ssim, "render_s": render_s, "samples_per_ray": view.samples_per_ray()}),
+                    serde_json::json!({"view": index, "image": truth, "render": image, "time": time, "psnr": psnr, "ssim": ssim, "silhouette_iou": silhouette_iou, "render_s": render_s, "samples_per_ray": view.samples_per_ray()}),
                 );
             }
             TrainEvent::Evaluated { split, metrics } => {
                 let (w, h) = self.size;
                 println!(
-                    "{} split: PSNR {:.2} dB, SSIM {:.4} over {} views at {w}x{h} ({:.2}s per view)",
+                    "{} split: PSNR {:.2} dB, SSIM {:.4}, silhouette IoU {:.3} over {} views at {w}x{h} ({:.2}s per view)",
                     split.name(),
                     metrics.mean_psnr,
                     metrics.mean_ssim,
+                    metrics.mean_silhouette_iou,
                     metrics.psnr.len(),
                     metrics.seconds_per_view
                 );
                 self.metrics = Some(serde_json::json!({
                     "scene": self.scene, "split": split.name(), "width": w, "height": h, "adapter": self.adapter,
-                    "mean_psnr": metrics.mean_psnr, "mean_ssim": metrics.mean_ssim, "render_s_per_view": metrics.seconds_per_view,
+                    "mean_psnr": metrics.mean_psnr, "mean_ssim": metrics.mean_ssim, "mean_silhouette_iou": metrics.mean_silhouette_iou, "render_s_per_view": metrics.seconds_per_view,
                     "views": std::mem::take(&mut self.views),
                 }));
             }

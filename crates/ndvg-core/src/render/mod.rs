@@ -144,6 +144,8 @@ pub struct ScoredView {
     pub psnr: f64,
     /// NaN below SSIM's 11-pixel window.
     pub ssim: f64,
+    /// The rendered opacity's silhouette against the frame's alpha ([`crate::metrics::silhouette_iou`]).
+    pub silhouette_iou: f64,
     /// Seconds spent rendering it.
     pub render_s: f64,
 }
@@ -210,7 +212,8 @@ impl Renderer {
         let render_s = t0.elapsed().as_secs_f64();
         let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
         let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
-        Ok(ScoredView { view, psnr, ssim, render_s })
+        let silhouette_iou = crate::metrics::silhouette_iou(&view.opacity, &frame.alpha);
+        Ok(ScoredView { view, psnr, ssim, silhouette_iou, render_s })
     }
 
     /// Renders `camera` (any resolution) at `opts.time`.
