@@ -228,6 +228,8 @@ struct Reporter {
     adapter: String,
     /// The first failure to write a file (reported when the run returns).
     error: Option<anyhow::Error>,
+    /// The device memory the run was estimated to need before it started.
+    estimate: Option<ndvg_core::train::stage::DeviceNeeds>,
 }
 
 impl Reporter {
@@ -304,6 +306,7 @@ impl Reporter {
             TrainEvent::Paused { stage, iteration } => self.line(&format!("paused in the {stage} stage at iteration {iteration}")),
             TrainEvent::Resumed { stage, iteration } => self.line(&format!("continuing the {stage} stage at iteration {iteration}")),
             TrainEvent::Warning(w) => self.line(&format!("warning: {w}")),
+            TrainEvent::DeviceEstimated { needs } => self.estimate = Some(needs),
             TrainEvent::TestViews { stage, iteration, wall_s, psnr, views } => {
                 writeln!(self.log, "{}", serde_json::json!({"stage": stage, "iteration": iteration, "wall_s": wall_s, "test_psnr": psnr, "test_views": views}))?;
                 self.line(&format!("{stage:>6} {iteration:>6}: test PSNR {psnr:.2} dB over {views} views at {wall_s:.0}s"));
@@ -435,8 +438,7 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         test_every: args.test_every,
         test_views: args.test_views,
     };
-    let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None };
-    let needs = ndvg_core::train::stage::device_needs(&ctx, &scene, &cfg)?;
+    let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None, estimate: None };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {
         bar.abandon();
@@ -465,7 +467,9 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
                 // The most device memory the run's tensors held at once (both stages and the evaluation).
                 metrics["peak_gpu_mib"] = serde_json::json!(ctx.tensor_bytes().1 as f64 / (1 << 20) as f64);
                 // What was estimated before training, against which the device was checked.
-                metrics["estimated_gpu_mib"] = serde_json::json!(needs.total as f64 / (1 << 20) as f64);
+                if let Some(needs) = reporter.estimate {
+                    metrics["estimated_gpu_mib"] = serde_json::json!(needs.total as f64 / (1 << 20) as f64);
+                }
                 crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
             }
             Ok(())

@@ -142,6 +142,11 @@ pub enum TrainEvent {
         iteration: u32,
     },
     Warning(String),
+    /// What the run was estimated to need of the device before it started (and was checked
+    /// against the device's memory).
+    DeviceEstimated {
+        needs: crate::train::stage::DeviceNeeds,
+    },
     /// A copy of the model being trained, made on the GPU every
     /// [`RunOptions::snapshot_every`] steps and at the end of each stage: a viewer renders
     /// it on its own thread while training goes on.
@@ -409,8 +414,11 @@ impl Run<'_> {
 /// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
 pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
     // A run too large for the device is refused here, not by an out-of-memory error midway;
-    // one whose batches alone are too large has them split into more parts.
+    // one whose batches alone are too large has them split into more parts. A cap left by an
+    // earlier run on this context does not carry over.
+    ctx.cap_batch_samples(u32::MAX);
     let needs = crate::train::stage::device_needs(ctx, scene, cfg)?;
+    emit(TrainEvent::DeviceEstimated { needs });
     if let Some((limit, source)) = ctx.memory_limit() {
         if needs.total > limit {
             let mib = |b: u64| b.div_ceil(1 << 20);
