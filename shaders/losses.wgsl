@@ -2,8 +2,11 @@
 // (the log sums the shares). Every term is a mean over the whole step's rays (`loss_rays`,
 // `n_rays` of RegParams), which a step run in parts passes to each part.
 //
-// ray_losses: photometric MSE over rays and channels, plus the background-entropy term on
-//   T_end: per-ray gradients for the compositor [rays][5] and loss shares [rays][2].
+// ray_losses: photometric MSE over rays and channels, the background-entropy term on T_end
+//   and the silhouette term, the squared difference of the opacity 1 - T_end and the
+//   pixel's alpha (what keeps a white object on a white background: its colour tells the
+//   photometric loss nothing): per-ray gradients for the compositor [rays][5] and loss
+//   shares [rays][3].
 // deform_reg_backward: d_norm = mean |dx| over every candidate slot of every ray (dx is
 //   forced to 0 at t = 0, dropped samples count as 0) and can = mean |dx| over the slots
 //   of the rays at t == 0 (before dx is zeroed there), both means over slots x 3
@@ -21,13 +24,13 @@ struct RayLossParams {
     n_rays: u32,      // rays of this batch
     loss_rays: u32,   // rays the means are over
     bg_weight: f32,
-    _pad: u32,
+    alpha_weight: f32,
 }
 @group(0) @binding(0) var<uniform> L: RayLossParams;
 @group(0) @binding(1) var<storage, read> ray_out: array<f32>;          // [rays][6]
-@group(0) @binding(2) var<storage, read> target_rgb: array<f32>;       // [rays][3]
+@group(0) @binding(2) var<storage, read> target_rgb: array<f32>;       // [rays][4] (r, g, b, alpha)
 @group(0) @binding(3) var<storage, read_write> ray_grad: array<f32>;   // [rays][5]
-@group(0) @binding(4) var<storage, read_write> ray_loss: array<f32>;   // [rays][2] (photo, bg)
+@group(0) @binding(4) var<storage, read_write> ray_loss: array<f32>;   // [rays][3] (photo, bg, alpha)
 
 @compute @workgroup_size(WG)
 fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -36,7 +39,7 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let inv = 1.0 / f32(L.loss_rays);
     var photo = 0.0;
     for (var c = 0u; c < 3u; c++) {
-        let d = ray_out[RAY_OUT * r + c] - target_rgb[3u * r + c];
+        let d = ray_out[RAY_OUT * r + c] - target_rgb[RAY_TARGET * r + c];
         photo += d * d;
         ray_grad[RAY_GRAD * r + c] = 2.0 * d * inv / 3.0;
     }
@@ -45,9 +48,13 @@ fn ray_losses(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let t = clamp(t_raw, 1e-6, 1.0 - 1e-6);
     let entropy = -(t * log(t) + (1.0 - t) * log(1.0 - t));
     let inside = t_raw > 1e-6 && t_raw < 1.0 - 1e-6;
-    ray_grad[RAY_GRAD * r + 4u] = select(0.0, L.bg_weight * inv * (log(1.0 - t) - log(t)), inside);
+    let g_entropy = select(0.0, L.bg_weight * inv * (log(1.0 - t) - log(t)), inside);
+    // Silhouette: opacity 1 - T_end against alpha, so d/dT_end = -2 (1 - T_end - alpha).
+    let miss = 1.0 - t_raw - target_rgb[RAY_TARGET * r + 3u];
+    ray_grad[RAY_GRAD * r + 4u] = g_entropy - 2.0 * L.alpha_weight * inv * miss;
     ray_loss[RAY_LOSS * r] = photo * inv / 3.0;
     ray_loss[RAY_LOSS * r + 1u] = L.bg_weight * entropy * inv;
+    ray_loss[RAY_LOSS * r + 2u] = L.alpha_weight * miss * miss * inv;
 }
 
 struct RegParams {
@@ -106,7 +113,7 @@ fn ptc_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     var g_occ = 0.0;
     for (var c = 0u; c < 3u; c++) {
         let v = comp[SAMPLE_IN * s + 2u + c];
-        let d = occ * v - target_rgb[3u * r + c];
+        let d = occ * v - target_rgb[RAY_TARGET * r + c];
         loss += d * d;
         comp_grad[SAMPLE_GRAD * s + 2u + c] += 2.0 * Q.scale * w * d * occ;
         g_occ += 2.0 * Q.scale * w * d * v;

@@ -60,6 +60,20 @@ fn warp_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     comp[SAMPLE_IN * s + 5u] = g.w;
 }
 
+// A model without a deformation module (a static scene), or rendered in canonical space:
+// x' = x, w_occ = 1; the distance column of the compositor input.
+@compute @workgroup_size(WG)
+fn identity_warp(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = linear_index(gid, nwg, WG);
+    if s >= P.n { return; }
+    let g = geom[s];
+    warped[3u * s] = g.x;
+    warped[3u * s + 1u] = g.y;
+    warped[3u * s + 2u] = g.z;
+    comp[SAMPLE_IN * s + 1u] = 1.0;
+    comp[SAMPLE_IN * s + 5u] = g.w;
+}
+
 @compute @workgroup_size(WG)
 fn warp_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);

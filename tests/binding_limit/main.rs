@@ -39,7 +39,8 @@ fn coarse_config() -> StageConfig {
 /// Every gradient buffer of the stage's model, by name, channel-major.
 fn gradients(ctx: &GpuContext, s: &Stage) -> Vec<(&'static str, Vec<f32>)> {
     let g = s.model.gradients().unwrap();
-    let mut v = vec![("deformation grid", g.deform_grid.read(ctx).unwrap()), ("deformation MLP", g.deform_mlp.read_f32(ctx).unwrap()), ("density", g.density.read(ctx).unwrap())];
+    let d = g.deformation.as_ref().expect("a model with motion");
+    let mut v = vec![("deformation grid", d.grid.read(ctx).unwrap()), ("deformation MLP", d.mlp.read_f32(ctx).unwrap()), ("density", g.density.read(ctx).unwrap())];
     match &s.model.canonical {
         Canonical::ColorGrid { .. } => v.push(("colour grid", g.canonical_grid.read(ctx).unwrap())),
         Canonical::FeatureMlp { .. } => {
@@ -111,13 +112,13 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     let small_ctx = small_device();
     assert!(small_ctx.max_binding_bytes() <= SMALL_BINDING, "the override lowers the limit");
     let cfg = coarse_config();
-    let mut big = Stage::new(big_ctx, &scene, &cfg, 3).expect("coarse stage");
-    let mut small = Stage::new(&small_ctx, &scene, &cfg, 3).expect("coarse stage, small bindings");
+    let mut big = Stage::new(big_ctx, &scene, &cfg, 3, true).expect("coarse stage");
+    let mut small = Stage::new(&small_ctx, &scene, &cfg, 3, true).expect("coarse stage, small bindings");
     // A deformation MLP whose last layer is not zero (as it is at initialisation), so the
     // gradient reaches the deformation grid too.
     let deform_mlp = init_mlp(&MlpShape::DEFORMATION, &mut Pcg32::new(9), false);
     for (ctx, s) in [(big_ctx, &big), (&small_ctx, &small)] {
-        s.model.deform_mlp.write(ctx, &deform_mlp).unwrap();
+        s.model.deformation.as_ref().expect("a model with motion").mlp.write(ctx, &deform_mlp).unwrap();
     }
     compare_step("coarse step", big_ctx, &mut big, &small_ctx, &mut small);
     compare_render("coarse", &mut big, &mut small, &scene);

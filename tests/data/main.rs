@@ -232,37 +232,57 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
 }
 
 /// `auto` effects are decided from the images, never from the folder's name: on synthetic
-/// scenes of each kind (100 frames at 48x48) the silhouette measure turns large motion on
-/// exactly where the balls cross the scene, explicit settings pass through, and images
-/// without alpha leave it at the default with the reason.
+/// scenes of each kind (100 frames at 48x48) the silhouettes turn motion off exactly where
+/// nothing moves or appears (static, specular) and large motion on exactly where the balls
+/// cross the scene; one distinct time means static; explicit settings pass through (large
+/// motion goes with motion), and images without alpha leave both at the default with the
+/// reason.
 #[test]
-fn large_motion_is_decided_from_the_silhouettes() {
+fn motion_and_large_motion_are_decided_from_the_data() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     use ndvg_core::train::effects::{EffectSettings, Switch};
-    for kind in [SynthKind::Static, SynthKind::Moving, SynthKind::LargeMotion] {
+    let find = |ds: &[ndvg_core::train::effects::Decision], effect: &str| ds.iter().find(|d| d.effect == effect).cloned().unwrap_or_else(|| panic!("no {effect} decision"));
+    for kind in SynthKind::ALL {
+        let truth = kind.truth();
         // A name that says the opposite of what the scene is.
-        let dir = temp_dir(if kind == SynthKind::LargeMotion { "static" } else { "hellwarrior" });
+        let dir = temp_dir(if truth.motion { "static" } else { "hellwarrior" });
         synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7 }).unwrap();
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
         let mut effects = EffectSettings::default();
         let decisions = effects.resolve(&scene);
-        let d = &decisions[0];
-        println!("{kind:?}: {}", d.line());
-        assert_eq!(d.on, kind.truth().large_motion, "{kind:?}: {}", d.line());
-        assert_eq!(effects.large_motion, if d.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert!(d.evidence.contains("silhouette motion") && effects.decisions.contains(&d.line()));
+        let (motion, large) = (find(&decisions, "motion"), find(&decisions, "large motion"));
+        println!("{kind:?}: {}\n    {}", motion.line(), large.line());
+        assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
+        assert_eq!(large.on, truth.large_motion, "{kind:?}: {}", large.line());
+        assert_eq!(effects.motion, if motion.on { Switch::On } else { Switch::Off }, "the choice is written back");
+        assert_eq!(effects.large_motion, if large.on { Switch::On } else { Switch::Off }, "the choice is written back");
+        assert!(motion.evidence.contains("silhouette") && effects.decisions.contains(&motion.line()) && effects.decisions.contains(&large.line()));
+        assert!(if truth.motion { large.evidence.contains("silhouette motion") } else { large.evidence.contains("motion is off") }, "{}", large.line());
         for asked in [Switch::On, Switch::Off] {
-            let mut e = EffectSettings { large_motion: asked, ..Default::default() };
-            assert_eq!(e.resolve(&scene)[0].on, asked == Switch::On);
+            let mut e = EffectSettings { motion: asked, large_motion: asked, ..Default::default() };
+            let ds = e.resolve(&scene);
+            assert_eq!(find(&ds, "motion").on, asked == Switch::On);
+            assert_eq!(find(&ds, "large motion").on, asked == Switch::On, "large motion as asked (and off with motion)");
         }
         if kind == SynthKind::Static {
-            // Every pixel covered: nothing to carve with.
+            // Every pixel covered: nothing to carve with, so motion stays on (the default).
             let mut opaque = scene.clone();
             for f in &mut opaque.train.frames {
                 f.alpha.iter_mut().for_each(|a| *a = 1.0);
             }
-            let d = EffectSettings::default().resolve(&opaque).remove(0);
-            assert!(!d.on && d.evidence.contains("no silhouettes"), "{}", d.line());
+            let ds = EffectSettings::default().resolve(&opaque);
+            let (m, l) = (find(&ds, "motion"), find(&ds, "large motion"));
+            assert!(m.on && m.evidence.contains("no silhouettes"), "{}", m.line());
+            assert!(!l.on && l.evidence.contains("no silhouettes"), "{}", l.line());
+        }
+        if kind == SynthKind::Moving {
+            // One time for every frame: nothing can move, whatever the images show.
+            let mut still = scene.clone();
+            for f in &mut still.train.frames {
+                f.time = 0.5;
+            }
+            let m = find(&EffectSettings::default().resolve(&still), "motion");
+            assert!(!m.on && m.evidence.contains("1 distinct time"), "{}", m.line());
         }
         std::fs::remove_dir_all(&dir).ok();
     }

@@ -4,7 +4,7 @@ use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{Canonical, LossScope, LossWeights, Model, ModelKernels};
+use ndvg_core::model::{Canonical, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelKernels};
 use ndvg_core::reference::grid::GridShape;
 use ndvg_core::reference::model::{model_loss, sample_weights, CanonicalMask, ModelBatch, ModelParams, Weights};
 use ndvg_core::reference::render::alpha_shift;
@@ -27,6 +27,8 @@ pub(crate) fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> 
 
 /// One configuration of the chain check.
 pub(crate) struct ChainCase {
+    /// With the deformation module (false: a static model, x' = x and w_occ = 1).
+    pub motion: bool,
     pub fine: bool,
     pub seed: u64,
     pub weights: LossWeights,
@@ -46,17 +48,30 @@ pub(crate) type ChainReport = Vec<(&'static str, f64, f64)>;
 /// The default weights of the coarse or fine check: every term on.
 pub(crate) fn all_terms(fine: bool) -> LossWeights {
     // A colour threshold that drops a good share of the fine model's samples.
-    LossWeights { bg: 0.01, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 }, deform_grid: true }
+    LossWeights { bg: 0.01, alpha: 0.3, deform_tv: 0.5, deform_norm: 3.0, canonical: 2.0, ptc: 0.1, color_thres: if fine { 0.03 } else { 0.0 }, deform_grid: true }
 }
 
 #[test]
 fn coarse_chain_gradients_match_finite_differences() {
-    check_chain(&ChainCase { fine: false, seed: 90, weights: all_terms(false), minus: None, masks: false, per_element: None });
+    check_chain(&ChainCase { motion: true, fine: false, seed: 90, weights: all_terms(false), minus: None, masks: false, per_element: None });
+}
+
+/// A static model (motion off): no deformation module, x' = x and w_occ = 1; the gradients
+/// of the canonical module alone against the f64 twin, per element, with the masks on.
+#[test]
+fn static_chain_gradients_match_finite_differences() {
+    for fine in [false, true] {
+        let report = check_chain(&ChainCase { motion: false, fine, seed: 95, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
+        assert!(report.iter().all(|(group, _, _)| !group.starts_with("deformation")), "a static model has no deformation gradients: {report:?}");
+        for (group, abs, ratio) in report {
+            println!("static {} {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound", if fine { "fine" } else { "coarse" });
+        }
+    }
 }
 
 #[test]
 fn fine_chain_gradients_match_finite_differences() {
-    check_chain(&ChainCase { fine: true, seed: 90, weights: all_terms(true), minus: None, masks: false, per_element: None });
+    check_chain(&ChainCase { motion: true, fine: true, seed: 90, weights: all_terms(true), minus: None, masks: false, per_element: None });
 }
 
 pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
@@ -93,11 +108,9 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     let color_channels = if fine { 12 } else { 3 };
     let color = noise(&mut r, color_channels * nr, -2.0, 2.0);
     let color_mlp = he_init(&MlpShape::COLOR, &mut r);
-    let mut model = if fine {
-        Model::fine_from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color, &color_mlp).unwrap()
-    } else {
-        Model::from_host(ctx, bounds, dres, rres, &dgrid, &mlp, &density, &color).unwrap()
-    };
+    let deformation = case.motion.then_some(HostDeformation { res: dres, grid: &dgrid, mlp: &mlp });
+    let host_color = if fine { HostColor::FeatureMlp { features: &color, mlp: &color_mlp } } else { HostColor::Grid(&color) };
+    let mut model = Model::build(ctx, bounds, deformation, rres, &density, host_color).unwrap();
     model.canonical_mask = canonical_bits.as_ref().map(|b| OccupancyMask::from_host(ctx, mask_res, bounds, b).unwrap());
     let mut ray_time: Vec<f32> = noise(&mut r, n_rays as usize, 0.0, 1.0);
     for t in ray_time.iter_mut().step_by(5) {
@@ -106,13 +119,14 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     for t in ray_time.iter_mut().skip(2).step_by(7) {
         *t = 1.0; // the last time: the encoding's edge
     }
-    let target = noise(&mut r, n_rays as usize * 3, 0.0, 1.0);
+    // [rays][4]: colour and alpha.
+    let target = noise(&mut r, n_rays as usize * 4, 0.0, 1.0);
     let (rt, tg) = (upload(ctx, "ray time", &ray_time), upload(ctx, "target", &target));
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
     let w = case.weights;
     let scope = LossScope::of_times(&ray_time);
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, batch.n_samples, n_rays).unwrap();
+    let bufs = k.buffers(ctx, batch.n_samples, n_rays, case.motion).unwrap();
     let step = |w: &LossWeights| {
         run(ctx, "model step", |e| {
             k.forward(ctx, e, &model, &s, w, &scope, &batch, &rt, &tg, &bufs)?;
@@ -149,6 +163,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     let bmin = bounds.min.to_array().map(|v| v as f64);
     let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = ModelParams {
+        motion: case.motion,
         deform_shape: GridShape { channels: 4, res: [5, 6, 4], xyz_min: bmin, xyz_max: bmax },
         radiance_shape: GridShape { channels: 1, res: [6, 5, 7], xyz_min: bmin, xyz_max: bmax },
         deform_grid: f64s(&dgrid),
@@ -158,7 +173,15 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         color_mlp: fine.then(|| f64s(&color_mlp)),
         canonical_mask: canonical_bits.map(|occupied| CanonicalMask { res: mask_res, bounds, occupied }),
     };
-    let host_weights = |w: &LossWeights| Weights { bg: w.bg as f64, tv: w.deform_tv as f64, norm: w.deform_norm as f64, can: w.canonical as f64, ptc: w.ptc as f64, color_thres: w.color_thres as f64 };
+    let host_weights = |w: &LossWeights| Weights {
+        bg: w.bg as f64,
+        alpha: w.alpha as f64,
+        tv: w.deform_tv as f64,
+        norm: w.deform_norm as f64,
+        can: w.canonical as f64,
+        ptc: w.ptc as f64,
+        color_thres: w.color_thres as f64,
+    };
     let hw = host_weights(&w);
     let frozen = sample_weights(&params, &hb, &s, &hw);
     // The fine model colours the samples above the threshold (the coarse one colours all):
@@ -169,7 +192,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     }
     let hminus = case.minus.map(|m| host_weights(&m));
     let loss = |p: &ModelParams| model_loss(p, &hb, &s, &hw, Some(&frozen)) - hminus.map_or(0.0, |m| model_loss(p, &hb, &s, &m, Some(&frozen)));
-    let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(2 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
+    let gpu_loss: f64 = read(ctx, &bufs.ray_loss).iter().take(3 * n_rays as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.reg_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + read(ctx, &bufs.ptc_loss).iter().take(batch.n_samples as usize).map(|&v| v as f64).sum::<f64>()
         + k_tv(ctx, &model, w.deform_tv);
@@ -177,11 +200,11 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     assert!((gpu_loss - want_loss).abs() < 1e-4 * want_loss.abs().max(1.0), "loss {gpu_loss} vs {want_loss}");
 
     type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
-    let fields: Vec<Field> = if fine {
-        vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp, |p| &mut p.density, |p| &mut p.color, |p| p.color_mlp.as_mut().expect("fine")]
-    } else {
-        vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp, |p| &mut p.density, |p| &mut p.color]
-    };
+    let mut fields: Vec<Field> = if case.motion { vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp] } else { Vec::new() };
+    fields.extend([|p: &mut ModelParams| &mut p.density, |p: &mut ModelParams| &mut p.color] as [Field; 2]);
+    if fine {
+        fields.push(|p| p.color_mlp.as_mut().expect("fine"));
+    }
     let mut groups: Vec<(&'static str, Vec<f32>, Field)> = gradient_groups(ctx, &model).into_iter().zip(fields).map(|((name, g), f)| (name, g, f)).collect();
     if let Some(base) = &base_grads {
         for ((_, g, _), (_, b)) in groups.iter_mut().zip(base) {
@@ -254,7 +277,12 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
 /// Every gradient buffer of the model, by group name, channel-major, in [`ModelParams`]' order.
 fn gradient_groups(ctx: &ndvg_core::GpuContext, model: &Model) -> Vec<(&'static str, Vec<f32>)> {
     let grads = model.gradients().unwrap();
-    let mut groups = vec![("deformation grid", grads.deform_grid.read(ctx).unwrap()), ("deformation MLP", read(ctx, &grads.deform_mlp)), ("density", grads.density.read(ctx).unwrap())];
+    let mut groups = Vec::new();
+    if let Some(d) = &grads.deformation {
+        groups.push(("deformation grid", d.grid.read(ctx).unwrap()));
+        groups.push(("deformation MLP", read(ctx, &d.mlp)));
+    }
+    groups.push(("density", grads.density.read(ctx).unwrap()));
     match &model.canonical {
         Canonical::ColorGrid { .. } => groups.push(("colour grid", grads.canonical_grid.read(ctx).unwrap())),
         Canonical::FeatureMlp { .. } => {
@@ -266,5 +294,5 @@ fn gradient_groups(ctx: &ndvg_core::GpuContext, model: &Model) -> Vec<(&'static 
 }
 
 fn k_tv(ctx: &ndvg_core::GpuContext, m: &Model, weight: f32) -> f64 {
-    ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &m.deform_grid, weight).unwrap()
+    m.deformation.as_ref().map_or(0.0, |d| ndvg_core::kernels::TotalVariation::new(ctx).unwrap().value(ctx, &d.grid, weight).unwrap())
 }

@@ -278,11 +278,11 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
     let specs = ["deformation grid", "deformation MLP", "density", "colour grid"].map(|name| GroupSpec { name, lr: 0.1, skip_zero_grad: false, frozen: false }).to_vec();
     let mut optim = Optimizer::new(ctx, specs, &sizes).unwrap();
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, 64 * 32, 64).unwrap();
+    let bufs = k.buffers(ctx, 64 * 32, 64, true).unwrap();
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 8.0, t_stop: 0.0 };
     let w = LossWeights { color_thres: 0.0, deform_tv: 0.0, ..all_terms(false) };
     let times: Vec<f32> = (0..64).map(|i| i as f32 / 63.0).collect();
-    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "target", &noise(&mut r, 192, 0.0, 1.0)));
+    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "target", &noise(&mut r, 256, 0.0, 1.0)));
     let scope = LossScope::of_times(&times);
     for _ in 0..50 {
         sampler.sample(ctx, &mut batch, &cam_buf, &req, &settings, None).unwrap();
@@ -293,7 +293,7 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
             optim.step(ctx, e, &model.param_groups()?, 1.0)
         });
         let loss = read(ctx, &bufs.ray_loss);
-        assert!(loss.iter().take(128).all(|v| v.is_finite()), "a non-finite loss");
+        assert!(loss.iter().take(192).all(|v| v.is_finite()), "a non-finite loss");
     }
     let after: Vec<Vec<f32>> = model.param_groups().unwrap().iter().flat_map(|g| g.iter().map(|(p, _)| read(ctx, p))).collect();
     assert_eq!(before, after, "a batch without samples moved a parameter");
@@ -307,23 +307,24 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
 /// in a norm. Bound per element: 2e-4 |fd| + 2e-5 x the group's largest.
 #[test]
 fn each_loss_term_on_its_own_matches_finite_differences_per_element_with_masks() {
-    let none = LossWeights { bg: 0.0, deform_tv: 0.0, deform_norm: 0.0, canonical: 0.0, ptc: 0.0, color_thres: 0.03, deform_grid: true };
-    let terms: [(&str, LossWeights); 5] = [
+    let none = LossWeights { bg: 0.0, alpha: 0.0, deform_tv: 0.0, deform_norm: 0.0, canonical: 0.0, ptc: 0.0, color_thres: 0.03, deform_grid: true };
+    let terms: [(&str, LossWeights); 6] = [
         ("bg", LossWeights { bg: 0.05, ..none }),
+        ("silhouette", LossWeights { alpha: 0.4, ..none }),
         ("point colour", LossWeights { ptc: 0.5, ..none }),
         ("canonical", LossWeights { canonical: 2.0, ..none }),
         ("d_norm", LossWeights { deform_norm: 3.0, ..none }),
         ("d_tv", LossWeights { deform_tv: 0.5, ..none }),
     ];
     for (seed, (term, w)) in terms.into_iter().enumerate() {
-        let report = check_chain(&ChainCase { fine: true, seed: 310 + seed as u64, weights: w, minus: Some(none), masks: true, per_element: Some((2e-5, 2e-4)) });
+        let report = check_chain(&ChainCase { motion: true, fine: true, seed: 310 + seed as u64, weights: w, minus: Some(none), masks: true, per_element: Some((2e-5, 2e-4)) });
         for (group, abs, ratio) in report {
             println!("term {term:<12} {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound");
         }
     }
     // And the whole loss of each stage with the masks on.
     for fine in [false, true] {
-        let report = check_chain(&ChainCase { fine, seed: 320, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
+        let report = check_chain(&ChainCase { motion: true, fine, seed: 320, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
         for (group, abs, ratio) in report {
             println!("{} all terms {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound", if fine { "fine" } else { "coarse" });
         }
@@ -351,7 +352,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
     let n = batch.n_samples as usize;
     assert!(n > 100, "{n} samples");
     let times = vec![0.5f32; 64];
-    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "target", &[0.2f32; 192]));
+    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "target", &[0.2f32; 256]));
     let scope = LossScope::of_times(&times);
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 8.0, t_stop: 0.0 };
     let (dres, rres) = ([4u32, 4, 4], [5u32, 5, 5]);
@@ -376,7 +377,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 model.canonical_mask = Some(OccupancyMask::from_host(ctx, rres, bounds, &[true; 125]).unwrap());
             }
             let k = ModelKernels::new(ctx).unwrap();
-            let bufs = k.buffers(ctx, batch.n_samples, 64).unwrap();
+            let bufs = k.buffers(ctx, batch.n_samples, 64, true).unwrap();
             let w = LossWeights { color_thres: if fine { 1e-4 } else { 0.0 }, ..all_terms(fine) };
             run(ctx, "deformed step", |e| {
                 k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;

@@ -44,6 +44,14 @@ fn config() -> TrainConfig {
     cfg
 }
 
+/// The training tests of this file take turns: the GPU profiler is the context's, so a run
+/// profiled beside another would time the other's dispatches too.
+static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_run_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn out_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ndvg-train-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -66,6 +74,7 @@ fn distance(a: &Path, b: &Path) -> f64 {
 
 #[test]
 fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() {
+    let _turn = one_run_at_a_time();
     let ctx = ctx();
     let scene = scene();
     let cfg = config();
@@ -231,6 +240,144 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     println!("coarse: resumed vs uninterrupted model differ by {drift:.2e} (relative L2)");
     assert!(drift < 1e-4, "the resumed coarse run drifted by {drift:.2e}");
     for d in [out, resume_out] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+/// The silhouette loss compares the rendered opacity with the images' alpha: on images
+/// without alpha (every pixel opaque) it is refused before training, naming the field and
+/// the scene.
+#[test]
+fn the_silhouette_loss_is_refused_on_images_without_alpha() {
+    let ctx = ctx();
+    let mut scene = scene();
+    for f in &mut scene.train.frames {
+        f.alpha.fill(1.0);
+    }
+    let mut cfg = config();
+    cfg.fine.weights.alpha = 0.1;
+    let opts = RunOptions {
+        out: out_dir("opaque"),
+        data: PathBuf::from("bouncingballs"),
+        eval_split: None,
+        eval_limit: None,
+        profile: false,
+        resume: None,
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    };
+    let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect_err("refused");
+    let msg = err.to_string();
+    assert!(msg.contains("fine.weights.alpha") && msg.contains("no alpha channel") && msg.contains("bouncingballs"), "{msg}");
+    assert!(!opts.out.join("config.json").exists(), "refused before anything was written");
+}
+
+/// What one short run on a synthetic scene gave: test PSNR, GPU milliseconds of the
+/// profiled step per stage, and the modules those steps dispatched to.
+struct EffectRun {
+    psnr: f64,
+    gpu_ms: Vec<(StageKind, f64)>,
+    modules: std::collections::BTreeSet<String>,
+    out: PathBuf,
+}
+
+fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
+    use ndvg_core::data::synth::{write_scene, SynthOptions};
+    let dir = out_dir(name);
+    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3 }).expect("synthetic scene");
+    let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("synthetic scene loads");
+    (dir, scene)
+}
+
+/// A short schedule on `scene` with `effects`, scored on its four test views.
+fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train::effects::EffectSettings) -> EffectRun {
+    let mut cfg = config();
+    // Long enough for the coarse stage to pass 20 dB on these scenes.
+    cfg.coarse.iters = 250;
+    cfg.fine.iters = 60;
+    cfg.fine.scaling_steps.clear();
+    cfg.log_every = 10;
+    cfg.checkpoint_every = 15;
+    cfg.effects = effects;
+    let out = out_dir(name);
+    let opts = RunOptions {
+        out: out.clone(),
+        data: data.to_path_buf(),
+        eval_split: Some(SplitKind::Test),
+        eval_limit: None,
+        profile: true,
+        resume: None,
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    };
+    let (mut gpu_ms, mut modules, mut psnr) = (Vec::new(), std::collections::BTreeSet::new(), f64::NAN);
+    run_training(ctx(), scene, &cfg, &opts, &Control::default(), &mut |e| match e {
+        TrainEvent::Profiled { stage, timings, .. } => {
+            gpu_ms.push((stage, timings.iter().map(|t| t.nanos).sum::<f64>() / 1e6));
+            modules.extend(timings.into_iter().map(|t| t.module));
+        }
+        TrainEvent::Evaluated { metrics, .. } => psnr = metrics.mean_psnr,
+        _ => {}
+    })
+    .expect("training run");
+    EffectRun { psnr, gpu_ms, modules, out }
+}
+
+/// Motion off on a static scene: the model has no deformation module, so its checkpoints
+/// hold none of its tensors and its profiled steps dispatch none of its kernels; each
+/// profiled step takes less GPU time than with motion on, at a test PSNR at least motion
+/// on's (less 0.5 dB of run-to-run variation); and its rolling checkpoint resumes.
+#[test]
+fn a_static_scene_trains_faster_without_the_deformation_module() {
+    use ndvg_core::data::synth::SynthKind;
+    use ndvg_core::train::effects::{EffectSettings, Switch};
+    let _turn = one_run_at_a_time();
+    let (data, scene) = synthetic_scene(SynthKind::Static, "static-scene");
+    let with = |motion| EffectSettings { motion, large_motion: Switch::Off, ..Default::default() };
+    let on = effect_run(&scene, &data, "static-motion-on", with(Switch::On));
+    let off = effect_run(&scene, &data, "static-motion-off", with(Switch::Off));
+    println!("static scene: motion on {:.2} dB, GPU ms per step {:?}; motion off {:.2} dB, {:?}", on.psnr, on.gpu_ms, off.psnr, off.gpu_ms);
+    let deformation_modules = |r: &EffectRun| r.modules.iter().filter(|m| m.starts_with("deformation")).cloned().collect::<Vec<_>>();
+    assert!(!deformation_modules(&on).is_empty(), "motion on dispatches the deformation module: {:?}", on.modules);
+    assert!(deformation_modules(&off).is_empty(), "motion off dispatched {:?}", deformation_modules(&off));
+    assert_eq!(on.gpu_ms.len(), 2, "a profiled step per stage");
+    for ((stage, a), (_, b)) in on.gpu_ms.iter().zip(&off.gpu_ms) {
+        assert!(b < &(0.8 * a), "{stage}: motion off takes {b:.1} ms of GPU time per step, motion on {a:.1} ms");
+    }
+    assert!(on.psnr > 18.0 && off.psnr >= on.psnr - 0.5, "test PSNR: motion off {:.2} dB against on {:.2} dB", off.psnr, on.psnr);
+    for stage in ["coarse", "fine"] {
+        let c = Checkpoint::load(&off.out.join(format!("{stage}.safetensors"))).expect("checkpoint");
+        assert!(c.tensor_any("deform_grid").is_err() && c.tensor_any("deform_mlp").is_err(), "{stage}: a static checkpoint holds deformation tensors");
+        let c = Checkpoint::load(&on.out.join(format!("{stage}.safetensors"))).expect("checkpoint");
+        assert!(c.tensor_any("deform_grid").is_ok(), "{stage}: motion on saves its deformation grid");
+    }
+    // The static model renders, and a run resumes from its coarse checkpoint into the fine stage.
+    let latest = Checkpoint::load(&off.out.join("coarse.safetensors")).expect("coarse checkpoint");
+    let model = TrainedModel::from_checkpoint(ctx(), &latest, None).expect("a static checkpoint loads for rendering");
+    assert!(model.model.deformation.is_none());
+    let frame = &scene.test.frames[0];
+    let view = Renderer::new(ctx()).unwrap().render(ctx(), &model.view(), &frame.camera, &RenderOptions::at(frame.time)).expect("render");
+    assert!(view.rgb.iter().all(|v| v.is_finite()));
+    let cfg: ndvg_core::train::TrainConfig = latest.meta_json("config").expect("config");
+    let opts = RunOptions {
+        out: out_dir("static-resumed"),
+        data: data.clone(),
+        eval_split: None,
+        eval_limit: None,
+        profile: false,
+        resume: Some(latest),
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    };
+    let outcome = run_training(ctx(), &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect("the static run resumes");
+    assert!(matches!(outcome, Outcome::Finished { .. }));
+    for d in [data, on.out, off.out, opts.out] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

@@ -22,8 +22,10 @@ pub mod rows {
     pub const SAMPLE_GRAD: u32 = 5;
     /// The marching state per ray: T, r, g, b, depth, samples used, sum w |dx|, 0.
     pub const MARCH_STATE: u32 = 8;
-    /// Per-ray losses: photometric, background entropy.
-    pub const RAY_LOSS: u32 = 2;
+    /// Per-ray losses: photometric, background entropy, silhouette.
+    pub const RAY_LOSS: u32 = 3;
+    /// A ray's training target: r, g, b and the pixel's alpha.
+    pub const RAY_TARGET: u32 = 4;
 
     /// Every width by its WGSL name.
     pub const ALL: &[(&str, u32)] = &[
@@ -35,6 +37,7 @@ pub mod rows {
         ("SAMPLE_GRAD", SAMPLE_GRAD),
         ("MARCH_STATE", MARCH_STATE),
         ("RAY_LOSS", RAY_LOSS),
+        ("RAY_TARGET", RAY_TARGET),
     ];
 }
 

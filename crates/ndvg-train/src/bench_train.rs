@@ -32,6 +32,10 @@ pub struct TrainBenchArgs {
     /// Write the table as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// The deformation module (default: decided from the data, as `train` does): `off`
+    /// shows what a static model's step costs.
+    #[arg(long, value_enum)]
+    motion: Option<ndvg_core::train::effects::Switch>,
 }
 
 pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
@@ -57,7 +61,12 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     cfg.checkpoint_every = 0;
     cfg.validate(None)?;
     let scene = load_dnerf(&data, &LoadOptions { downscale: cfg.downscale })?;
-    cfg.effects.resolve(&scene);
+    if let Some(m) = args.motion {
+        cfg.effects.motion = m;
+    }
+    for d in cfg.effects.resolve(&scene) {
+        eprintln!("  {}", d.line());
+    }
     let scene = scene.with_background(cfg.effects.background.level());
     if cfg.effects.large_motion == ndvg_core::train::effects::Switch::On {
         cfg.set_large_motion();
@@ -105,11 +114,13 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
             "per_step": step_counts,
         }));
     }
+    let peak_mib = ctx.tensor_bytes().1 as f64 / (1 << 20) as f64;
+    println!("peak device memory in tensors: {peak_mib:.1} MiB");
     if profiles.is_empty() {
         eprintln!("warning: adapter '{}' has no timestamp queries: no per-module times", ctx.adapter_name());
     }
     if let Some(path) = &args.json {
-        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "stages": report});
+        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "peak_gpu_mib": peak_mib, "stages": report});
         std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
     }
     std::fs::remove_dir_all(&tmp).ok();

@@ -70,6 +70,12 @@ pub struct TrainArgs {
     rays: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Motion: the deformation module. `off` trains a static model (no deformation grid or
+    /// MLP: nothing of them is allocated, run or saved); `auto` (the presets' setting) turns
+    /// it off where the training frames have one time or every silhouette agrees with one
+    /// still shape, and prints the evidence.
+    #[arg(long, value_enum)]
+    motion: Option<Switch>,
     /// Large motion: d_norm weights a tenth of the default, so points can move further.
     /// `auto` (the presets' setting) decides from the training images' silhouettes and
     /// prints the evidence.
@@ -140,6 +146,9 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
+    if let Some(s) = args.motion {
+        cfg.effects.motion = s;
+    }
     if let Some(s) = args.large_motion {
         cfg.effects.large_motion = s;
     }
@@ -204,6 +213,7 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--fine-iters", probe.fine.iters != saved.fine.iters),
             ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
             ("--seed", probe.seed != saved.seed),
+            ("--motion", probe.effects.motion != saved.effects.motion),
             ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
             ("--background", probe.effects.background != saved.effects.background),
         ]
@@ -267,11 +277,11 @@ impl Reporter {
             TrainEvent::Step { stage, stats: s, iters, rays_per_step: _, wall_s, rays_per_s, eta_s } => {
                 let row = serde_json::json!({
                     "stage": stage, "iteration": s.step, "wall_s": wall_s,
-                    "loss": {"photo": s.photo, "bg": s.bg, "deform_reg": s.deform_reg, "ptc": s.ptc},
+                    "loss": {"photo": s.photo, "bg": s.bg, "alpha": s.alpha, "deform_reg": s.deform_reg, "ptc": s.ptc},
                     "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction, "color_fraction": s.color_fraction,
                 });
                 writeln!(self.log, "{row}")?;
-                let loss = s.photo + s.bg + s.deform_reg + s.ptc;
+                let loss = s.photo + s.bg + s.alpha + s.deform_reg + s.ptc;
                 match &self.bar {
                     Some(bar) => {
                         bar.set_position(s.step as u64);

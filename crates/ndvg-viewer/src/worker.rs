@@ -326,7 +326,8 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
     // As `ndvg-train render` does by default, so the two show the same image.
     let time_masks_s = model.build_time_masks(ctx, &TimeMaskSettings::default())?;
     let m = &model.model;
-    let mut grids = vec![("deformation".to_string(), m.deform_grid.res, m.deform_grid.channels), ("density".to_string(), m.density.res, m.density.channels)];
+    let mut grids: Vec<_> = m.deformation.iter().map(|d| ("deformation".to_string(), d.grid.res, d.grid.channels)).collect();
+    grids.push(("density".to_string(), m.density.res, m.density.channels));
     let canonical = m.canonical.grid();
     grids.push((if m.canonical.mlp().is_some() { "features k0" } else { "colour" }.to_string(), canonical.res, canonical.channels));
     let cameras = scene

@@ -17,6 +17,7 @@ struct Params {
 pub struct Glue {
     gather_time: Arc<ComputeKernel>,
     warp_forward: Arc<ComputeKernel>,
+    identity_warp: Arc<ComputeKernel>,
     warp_backward: Arc<ComputeKernel>,
     color_forward: Arc<ComputeKernel>,
     color_backward: Arc<ComputeKernel>,
@@ -83,6 +84,7 @@ impl Glue {
         Ok(Self {
             gather_time: k("gather_time")?,
             warp_forward: k("warp_forward")?,
+            identity_warp: k("identity_warp")?,
             warp_backward: k("warp_backward")?,
             color_forward: k("color_forward")?,
             color_backward: k("color_backward")?,
@@ -127,6 +129,13 @@ impl Glue {
             &[("P", b.as_entire_binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
             groups_1d(n as u64, 64),
         )
+    }
+
+    /// x' = x and w_occ = 1 (no deformation module, or the canonical view), and the
+    /// distance column of `comp`.
+    pub fn identity_warp(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, geom: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let b = u(ctx, n);
+        self.identity_warp.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     #[allow(clippy::too_many_arguments)]

@@ -16,7 +16,7 @@ struct RayLossParams {
     n_rays: u32,
     loss_rays: u32,
     bg_weight: f32,
-    _pad: u32,
+    alpha_weight: f32,
 }
 
 #[repr(C)]
@@ -52,9 +52,9 @@ impl Losses {
         Ok(Self { ray_losses: k("ray_losses")?, deform_reg: k("deform_reg_backward")?, ptc_backward: k("ptc_backward")? })
     }
 
-    /// Per-ray photometric and background losses and their gradients for `n_rays` rays
-    /// (`ray_out` [rays][6] against `target` [rays][3]), as shares of means over
-    /// `scope.rays`.
+    /// Per-ray photometric, background and silhouette losses and their gradients for
+    /// `n_rays` rays (`ray_out` [rays][6] against `target` [rays][4], rgb and alpha), as
+    /// shares of means over `scope.rays`.
     #[allow(clippy::too_many_arguments)]
     pub fn ray_losses(
         &self,
@@ -63,12 +63,13 @@ impl Losses {
         n_rays: u32,
         scope: &LossScope,
         bg_weight: f32,
+        alpha_weight: f32,
         ray_out: &GpuTensor,
         target: &GpuTensor,
         ray_grad: &GpuTensor,
         ray_loss: &GpuTensor,
     ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RayLossParams { n_rays, loss_rays: scope.rays.max(1), bg_weight, _pad: 0 });
+        let b = crate::gpu_uniform(ctx, &RayLossParams { n_rays, loss_rays: scope.rays.max(1), bg_weight, alpha_weight });
         self.ray_losses.dispatch(
             ctx,
             enc,
@@ -146,7 +147,7 @@ impl Losses {
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
-        crate::gpu::contract::uniform_layout!("losses", "RayLossParams", RayLossParams { n_rays, loss_rays, bg_weight }),
+        crate::gpu::contract::uniform_layout!("losses", "RayLossParams", RayLossParams { n_rays, loss_rays, bg_weight, alpha_weight }),
         crate::gpu::contract::uniform_layout!("losses", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
         crate::gpu::contract::uniform_layout!("losses", "PtcParams", PtcParams { n, threshold, scale }),
     ]

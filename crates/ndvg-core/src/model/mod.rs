@@ -87,13 +87,40 @@ impl Canonical {
     }
 }
 
+/// The deformation module's tensors (its parameters, or their gradients): the feature grid
+/// over the box and the MLP that maps [PE(features), PE(x), PE(t)] to the offset dx into
+/// canonical space and the occlusion logit.
+pub struct Deformation {
+    pub grid: DenseGrid,
+    pub mlp: GpuTensor,
+}
+
+/// A deformation module's host tensors: the grid's resolution, the grid (channel-major) and
+/// the flat MLP.
+#[derive(Clone, Copy)]
+pub struct HostDeformation<'a> {
+    pub res: [u32; 3],
+    pub grid: &'a [f32],
+    pub mlp: &'a [f32],
+}
+
+/// The canonical module's colour part as host tensors.
+#[derive(Clone, Copy)]
+pub enum HostColor<'a> {
+    /// The coarse stage's 3-channel colour grid.
+    Grid(&'a [f32]),
+    /// The fine stage's feature grid k0 and colour MLP.
+    FeatureMlp { features: &'a [f32], mlp: &'a [f32] },
+}
+
 /// Parameters of a model of either stage (the coarse one has a colour grid, the fine one a
 /// feature grid and the colour MLP). A model being trained has gradient buffers of the same
 /// shapes; one loaded for rendering has none.
 pub struct Model {
     pub bounds: Aabb,
-    pub deform_grid: DenseGrid,
-    pub deform_mlp: GpuTensor,
+    /// `None` for a static scene (motion off): x' = x and w_occ = 1, and nothing of the
+    /// module is allocated, dispatched or saved.
+    pub deformation: Option<Deformation>,
     pub density: DenseGrid,
     pub canonical: Canonical,
     /// Fine stage: warped samples in empty voxels of this mask get alpha 0.
@@ -104,8 +131,7 @@ pub struct Model {
 
 /// A model's gradient buffers, one per parameter tensor.
 pub struct ModelGrads {
-    pub deform_grid: DenseGrid,
-    pub deform_mlp: GpuTensor,
+    pub deformation: Option<Deformation>,
     pub density: DenseGrid,
     /// Of the colour grid (coarse) or the feature grid (fine).
     pub canonical_grid: DenseGrid,
@@ -117,8 +143,11 @@ impl ModelGrads {
     /// Zeroed gradients shaped like `m`'s parameters.
     pub fn for_model(ctx: &GpuContext, m: &Model) -> Result<Self> {
         Ok(Self {
-            deform_grid: m.deform_grid.zeros_like(ctx, "grad deformation grid")?,
-            deform_mlp: GpuTensor::zeros(ctx, "grad deformation MLP", m.deform_mlp.len)?,
+            deformation: m
+                .deformation
+                .as_ref()
+                .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.zeros_like(ctx, "grad deformation grid")?, mlp: GpuTensor::zeros(ctx, "grad deformation MLP", d.mlp.len)? }) })
+                .transpose()?,
             density: m.density.zeros_like(ctx, "grad density")?,
             canonical_grid: m.canonical.grid().zeros_like(ctx, "grad canonical colour grid")?,
             color_mlp: m.canonical.mlp().map(|mlp| GpuTensor::zeros(ctx, "grad colour MLP", mlp.len)).transpose()?,
@@ -130,6 +159,9 @@ impl ModelGrads {
 #[derive(Clone, Copy, Debug)]
 pub struct LossWeights {
     pub bg: f32,
+    /// Silhouette: mean (1 - T_end - alpha)^2 over rays, the rendered opacity against the
+    /// pixel's alpha (0 in the paper; it keeps objects the background colour hides).
+    pub alpha: f32,
     pub deform_tv: f32,
     /// Mean |dx| over non-canonical samples.
     pub deform_norm: f32,
@@ -173,6 +205,8 @@ const WIDEST_SAMPLE_ROW: u32 = COLOR_GRAD_COLS;
 pub struct StepBuffers {
     capacity: u32,
     max_rays: u32,
+    /// Whether the deformation module's buffers are allocated.
+    motion: bool,
     pub sample_time: GpuTensor,
     /// The deformation MLP's raw input rows [features, x, t].
     pub deform_raw: GpuTensor,
@@ -194,7 +228,8 @@ pub struct StepBuffers {
     /// The colour MLP's raw input rows [k0, x', view dir] of the coloured samples.
     color_raw: GpuTensor,
     grad_color_in: GpuTensor,
-    mlp_ws: MlpWorkspace,
+    /// The deformation MLP's backward workspace (none for a static model).
+    mlp_ws: Option<MlpWorkspace>,
     color_ws: MlpWorkspace,
     /// Fine stage: the samples that get colour, packed.
     color_flags: GpuTensor,
@@ -269,6 +304,11 @@ impl StepBuffers {
         (self.capacity, self.max_rays)
     }
 
+    /// Whether these buffers serve a model with a deformation module.
+    pub fn motion(&self) -> bool {
+        self.motion
+    }
+
     /// Samples that got colour in the last forward (fine stage; all samples in the coarse one).
     pub fn color_rows(&self) -> u32 {
         self.color_rows.get()
@@ -299,18 +339,19 @@ impl ModelKernels {
         (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64)).min(u32::MAX as u64 / 2).min(ctx.batch_sample_cap() as u64) as u32
     }
 
-    /// Buffers for batches of up to `max_samples` samples (at most [`Self::max_samples`]) and
-    /// `max_rays` rays.
-    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
-        self.buffers_for(ctx, max_samples, max_rays, true)
+    /// Buffers for training batches of up to `max_samples` samples (at most
+    /// [`Self::max_samples`]) and `max_rays` rays, of a model with a deformation module
+    /// (`motion`) or without (its buffers then hold one value).
+    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, motion: bool) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, true, motion)
     }
 
     /// Buffers for the forward chain alone (rendering): the gradient buffers hold one value.
-    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32) -> Result<StepBuffers> {
-        self.buffers_for(ctx, max_samples, max_rays, false)
+    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, motion: bool) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, false, motion)
     }
 
-    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool) -> Result<StepBuffers> {
+    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool, motion: bool) -> Result<StepBuffers> {
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
                 "ModelKernels::buffers",
@@ -325,12 +366,17 @@ impl ModelKernels {
         let r = max_rays.max(1) as usize;
         let t = |label: &str, len: usize| GpuTensor::empty(ctx, label, len);
         let g = |label: &str, len: usize| GpuTensor::empty(ctx, label, if gradients { len } else { 1 });
+        // The deformation module's buffers, and their gradients.
+        let d = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion { len } else { 1 });
+        let dg = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion && gradients { len } else { 1 });
         Ok(StepBuffers {
             capacity: max_samples,
             max_rays,
-            sample_time: t("sample time", n)?,
-            deform_raw: t("deformation MLP raw input", n * DEFORM_RAW as usize)?,
-            deform_out: t("deformation MLP output", n * 4)?,
+            motion,
+            sample_time: d("sample time", n)?,
+            deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
+            // The renderer's marcher reads the offsets (zero for a static model).
+            deform_out: if gradients { d("deformation MLP output", n * 4)? } else { t("deformation MLP output", n * 4)? },
             warped: t("warped points", n * 3)?,
             comp: t("compositor input", n * SAMPLE_IN as usize)?,
             sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
@@ -338,16 +384,16 @@ impl ModelKernels {
             ray_grad: g("ray gradients", r * RAY_GRAD as usize)?,
             ray_loss: t("ray losses", r * crate::shared::rows::RAY_LOSS as usize)?,
             comp_grad: g("sample gradients", n * SAMPLE_GRAD as usize)?,
-            grad_warped: g("warped point gradients", n * 3)?,
+            grad_warped: dg("warped point gradients", n * 3)?,
             grad_color_raw: g("raw colour gradients", n * 3)?,
-            grad_deform: g("deformation output gradients", n * 4)?,
-            grad_mlp_in: g("deformation MLP input gradients", n * FEAT_COLS as usize)?,
-            grad_feat: g("feature gradients", n * 4)?,
-            reg_loss: g("regulariser losses", n)?,
+            grad_deform: dg("deformation output gradients", n * 4)?,
+            grad_mlp_in: dg("deformation MLP input gradients", n * FEAT_COLS as usize)?,
+            grad_feat: dg("feature gradients", n * 4)?,
+            reg_loss: dg("regulariser losses", n)?,
             view_dir: t("view directions", n * 3)?,
             color_raw: t("colour MLP raw input", n * COLOR_RAW as usize)?,
             grad_color_in: g("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
-            mlp_ws: self.mlp.workspace(ctx)?,
+            mlp_ws: if motion && gradients { Some(self.mlp.workspace(ctx)?) } else { None },
             color_ws: self.color_mlp.workspace(ctx)?,
             color_flags: t("colour flags", n)?,
             color_prefix: t("colour flag prefix", n)?,
@@ -356,7 +402,7 @@ impl ModelKernels {
             warped_k: t("coloured warped points", n * 3)?,
             raw_k: t("coloured raw colours", n * 3)?,
             grad_raw_k: g("coloured raw colour gradients", n * 3)?,
-            grad_warped_k: g("coloured warped point gradients", n * 3)?,
+            grad_warped_k: dg("coloured warped point gradients", n * 3)?,
             color_rows: std::cell::Cell::new(0),
             ptc_loss: g("point-colour losses", n)?,
         })
@@ -383,7 +429,9 @@ impl ModelKernels {
             return Err(crate::NdvgError::invalid("ModelKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
         if n > 0 {
-            ctx.in_module(modules::DEFORM_GRID, || self.gather_time(ctx, enc, batch, ray_time, b))?;
+            if m.deformation.is_some() {
+                ctx.in_module(modules::DEFORM_GRID, || self.gather_time(ctx, enc, batch, ray_time, b))?;
+            }
             self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
             ctx.in_module(modules::CANONICAL_GRIDS, || self.mask_canonical(ctx, enc, m, n, b))?;
             // The fine stage needs the weights first (they do not depend on colour), to
@@ -394,28 +442,39 @@ impl ModelKernels {
             self.color_weighted_samples(ctx, enc, m, w.color_thres, batch, b)?;
         }
         ctx.in_module(modules::COMPOSITING, || self.compositor.forward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out))?;
-        ctx.in_module(modules::LOSSES, || self.losses.ray_losses(ctx, enc, batch.n_rays, scope, w.bg, &b.ray_out, target, &b.ray_grad, &b.ray_loss))
+        ctx.in_module(modules::LOSSES, || self.losses.ray_losses(ctx, enc, batch.n_rays, scope, w.bg, w.alpha, &b.ray_out, target, &b.ray_grad, &b.ray_loss))
     }
 
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
     /// distance) at the times already in `b.sample_time`: fills the MLP input and output,
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
+    /// A model without a deformation module takes x' = x (see [`Self::canonical_and_density`]).
     pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+        let Some(d) = &m.deformation else {
+            return self.canonical_and_density(ctx, enc, m, geom_t, n, b);
+        };
         let geom = MatrixView::dense(geom_t, 4);
         let raw = |column| MatrixView::columns(&b.deform_raw, DEFORM_RAW, column);
         ctx.in_module(modules::DEFORM_GRID, || -> Result<()> {
-            self.grid.forward(ctx, enc, &m.deform_grid, geom, n, raw(0))?;
+            self.grid.forward(ctx, enc, &d.grid, geom, n, raw(0))?;
             self.glue.copy_columns(ctx, enc, n, 3, None, geom, raw(DEFORM_CHANNELS))?;
             self.glue.copy_columns(ctx, enc, n, 1, None, MatrixView::dense(&b.sample_time, 1), raw(DEFORM_CHANNELS + 3))
         })?;
-        ctx.in_module(modules::DEFORM_MLP, || self.mlp.forward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4)))?;
-        self.warp_and_density(ctx, enc, m, geom_t, n, b)
+        ctx.in_module(modules::DEFORM_MLP, || -> Result<()> {
+            self.mlp.forward(ctx, enc, &d.mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4))?;
+            self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)
+        })?;
+        self.density_at_warped(ctx, enc, m, n, b)
     }
 
-    /// x' = x + dx from the deformation output already in `b.deform_out`, and the density
-    /// there (the second half of [`Self::deform_and_density`]).
-    pub fn warp_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
-        ctx.in_module(modules::DEFORM_MLP, || self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp))?;
+    /// The density at x' = x, with w_occ = 1: a model without a deformation module, or any
+    /// model seen in its canonical space.
+    pub fn canonical_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+        ctx.in_module(modules::CANONICAL_GRIDS, || self.glue.identity_warp(ctx, enc, n, geom_t, &b.warped, &b.comp))?;
+        self.density_at_warped(ctx, enc, m, n, b)
+    }
+
+    fn density_at_warped(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
         ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0)))
     }
 
@@ -522,13 +581,15 @@ impl ModelKernels {
     /// Zeroes every gradient buffer of `m` (once per step, before its batches' backwards).
     pub fn clear_gradients(&self, enc: &mut wgpu::CommandEncoder, m: &Model) -> Result<()> {
         let g = m.gradients()?;
-        g.deform_grid.clear(enc);
+        if let Some(d) = &g.deformation {
+            d.grid.clear(enc);
+            enc.clear_buffer(&d.mlp.buffer, 0, None);
+        }
         g.density.clear(enc);
         g.canonical_grid.clear(enc);
         if let Some(grad_mlp) = &g.color_mlp {
             enc.clear_buffer(&grad_mlp.buffer, 0, None);
         }
-        enc.clear_buffer(&g.deform_mlp.buffer, 0, None);
         Ok(())
     }
 
@@ -553,7 +614,12 @@ impl ModelKernels {
             ctx.in_module(modules::COMPOSITING_BACKWARD, || {
                 self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)
             })?;
-            enc.clear_buffer(&b.grad_warped.buffer, 0, None);
+            // The gradient to x' leads to a parameter only through the deformation module.
+            let motion = m.deformation.as_ref().zip(g.deformation.as_ref());
+            let grad_warped = motion.map(|_| &b.grad_warped);
+            if let Some(gw) = grad_warped {
+                enc.clear_buffer(&gw.buffer, 0, None);
+            }
             let warped = MatrixView::dense(&b.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
             if w.ptc != 0.0 {
@@ -561,8 +627,9 @@ impl ModelKernels {
             }
             ctx.in_module(modules::COMPOSITING_BACKWARD, || self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw))?;
             match &m.canonical {
-                Canonical::ColorGrid { grid } => ctx
-                    .in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, Some(&b.grad_warped)))?,
+                Canonical::ColorGrid { grid } => {
+                    ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, grad_warped))?
+                }
                 Canonical::FeatureMlp { grid, mlp } => {
                     let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
                     let k = b.color_rows.get();
@@ -573,19 +640,26 @@ impl ModelKernels {
                             let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
                             self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, &b.color_ws)
                         })?;
-                        enc.clear_buffer(&b.grad_warped_k.buffer, 0, None);
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, Some(&b.grad_warped_k)))?;
-                        ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
-                            self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(&b.grad_warped_k, 3), true)?;
-                            self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_warped_k, &b.grad_warped)
-                        })?;
+                        let grad_warped_k = grad_warped.map(|_| &b.grad_warped_k);
+                        if let Some(gk) = grad_warped_k {
+                            enc.clear_buffer(&gk.buffer, 0, None);
+                        }
+                        ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, grad_warped_k))?;
+                        if let (Some(gk), Some(gw)) = (grad_warped_k, grad_warped) {
+                            ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
+                                self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(gk, 3), true)?;
+                                self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, gk, gw)
+                            })?;
+                        }
                     }
                 }
             }
-            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || {
-                self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, Some(&b.grad_warped))
-            })?;
+            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, grad_warped))?;
+            let Some((d, gd)) = motion else {
+                return Ok(());
+            };
+            let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without motion"))?;
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
             ctx.in_module(modules::LOSSES, || {
                 self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
@@ -593,7 +667,7 @@ impl ModelKernels {
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
                 // The input gradient leads only to the deformation grid.
                 let grad_in = w.deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
-                self.mlp.backward(ctx, enc, &m.deform_mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &g.deform_mlp, &b.mlp_ws)?;
+                self.mlp.backward(ctx, enc, &d.mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &gd.mlp, mlp_ws)?;
                 if w.deform_grid {
                     let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
                     self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
@@ -602,7 +676,7 @@ impl ModelKernels {
             })?;
             if w.deform_grid {
                 ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
-                    self.grid.backward(ctx, enc, &m.deform_grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &g.deform_grid, None)
+                    self.grid.backward(ctx, enc, &d.grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &gd.grid, None)
                 })?;
             }
         }
@@ -612,8 +686,10 @@ impl ModelKernels {
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's
     /// total variation), added once per step.
     pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
-        if w.deform_tv != 0.0 && w.deform_grid {
-            ctx.in_module(modules::DEFORM_GRID_BACKWARD, || self.tv.add_grad(ctx, enc, &m.deform_grid, &m.gradients()?.deform_grid, w.deform_tv))?;
+        if let (Some(d), Some(gd)) = (&m.deformation, &m.gradients()?.deformation) {
+            if w.deform_tv != 0.0 && w.deform_grid {
+                ctx.in_module(modules::DEFORM_GRID_BACKWARD, || self.tv.add_grad(ctx, enc, &d.grid, &gd.grid, w.deform_tv))?;
+            }
         }
         Ok(())
     }
@@ -624,26 +700,25 @@ fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'
 }
 
 impl Model {
-    fn deformation(
-        ctx: &GpuContext,
-        bounds: &Aabb,
-        deform_res: [u32; 3],
-        radiance_res: [u32; 3],
-        deform_grid: &[f32],
-        deform_mlp: &[f32],
-        density: &[f32],
-    ) -> Result<(DenseGrid, GpuTensor, DenseGrid)> {
+    /// A model from host tensors (channel-major grids, flat MLPs), with gradient buffers:
+    /// the deformation module where there is one, the density and the colour part over the
+    /// radiance grid's `radiance_res`.
+    pub fn build(ctx: &GpuContext, bounds: Aabb, deformation: Option<HostDeformation>, radiance_res: [u32; 3], density: &[f32], color: HostColor) -> Result<Self> {
         let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
-        Ok((
-            DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, deform_res, lo, hi, Some(deform_grid), None)?,
-            GpuTensor::from_slice(ctx, "deformation MLP", deform_mlp)?,
-            DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?,
-        ))
-    }
-
-    fn assemble(ctx: &GpuContext, bounds: Aabb, parts: (DenseGrid, GpuTensor, DenseGrid), canonical: Canonical) -> Result<Self> {
-        let (deform_grid, deform_mlp, density) = parts;
-        let mut m = Self { bounds, deform_grid, deform_mlp, density, canonical, canonical_mask: None, grads: None };
+        let deformation = deformation
+            .map(|d| -> Result<Deformation> {
+                Ok(Deformation { grid: DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, d.res, lo, hi, Some(d.grid), None)?, mlp: GpuTensor::from_slice(ctx, "deformation MLP", d.mlp)? })
+            })
+            .transpose()?;
+        let density = DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
+        let canonical = match color {
+            HostColor::Grid(c) => Canonical::ColorGrid { grid: DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, lo, hi, Some(c), None)? },
+            HostColor::FeatureMlp { features, mlp } => Canonical::FeatureMlp {
+                grid: DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, lo, hi, Some(features), None)?,
+                mlp: GpuTensor::from_slice(ctx, "colour MLP", mlp)?,
+            },
+        };
+        let mut m = Self { bounds, deformation, density, canonical, canonical_mask: None, grads: None };
         m.grads = Some(ModelGrads::for_model(ctx, &m)?);
         Ok(m)
     }
@@ -656,10 +731,14 @@ impl Model {
             Canonical::ColorGrid { grid } => Canonical::ColorGrid { grid: grid.duplicate(ctx, enc, "colour grid")? },
             Canonical::FeatureMlp { grid, mlp } => Canonical::FeatureMlp { grid: grid.duplicate(ctx, enc, "feature grid")?, mlp: mlp.duplicate(ctx, enc, "colour MLP")? },
         };
+        let deformation = self
+            .deformation
+            .as_ref()
+            .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.duplicate(ctx, enc, "deformation grid")?, mlp: d.mlp.duplicate(ctx, enc, "deformation MLP")? }) })
+            .transpose()?;
         Ok(Self {
             bounds: self.bounds,
-            deform_grid: self.deform_grid.duplicate(ctx, enc, "deformation grid")?,
-            deform_mlp: self.deform_mlp.duplicate(ctx, enc, "deformation MLP")?,
+            deformation,
             density: self.density.duplicate(ctx, enc, "density")?,
             canonical,
             canonical_mask: self.canonical_mask.as_ref().map(|m| m.duplicate(ctx, enc)).transpose()?,
@@ -678,16 +757,15 @@ impl Model {
         self.grads.as_ref().ok_or_else(|| crate::NdvgError::invalid("Model", "an inference model has no gradient buffers (it was loaded for rendering)"))
     }
 
-    /// A coarse-stage model (colour grid) from host tensors (channel-major grids, flat MLP).
+    /// A coarse-stage model (colour grid) with a deformation module from host tensors
+    /// (channel-major grids, flat MLP).
     #[allow(clippy::too_many_arguments)]
     pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
-        let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
-        let grid = DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(color), None)?;
-        let canonical = Canonical::ColorGrid { grid };
-        Self::assemble(ctx, bounds, parts, canonical)
+        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp }), radiance_res, density, HostColor::Grid(color))
     }
 
-    /// A fine-stage model (feature grid + colour MLP) from host tensors.
+    /// A fine-stage model (feature grid + colour MLP) with a deformation module from host
+    /// tensors.
     #[allow(clippy::too_many_arguments)]
     pub fn fine_from_host(
         ctx: &GpuContext,
@@ -700,18 +778,20 @@ impl Model {
         features: &[f32],
         color_mlp: &[f32],
     ) -> Result<Self> {
-        let parts = Self::deformation(ctx, &bounds, deform_res, radiance_res, deform_grid, deform_mlp, density)?;
-        let grid = DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, bounds.min.to_array(), bounds.max.to_array(), Some(features), None)?;
-        let mlp = GpuTensor::from_slice(ctx, "colour MLP", color_mlp)?;
-        let canonical = Canonical::FeatureMlp { grid, mlp };
-        Self::assemble(ctx, bounds, parts, canonical)
+        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp }), radiance_res, density, HostColor::FeatureMlp { features, mlp: color_mlp })
     }
 
     /// (parameter, gradient) pairs of every optimised tensor, grouped as
-    /// [deformation grid, deformation MLP, density, colour grid or feature grid (+ colour MLP)].
+    /// [deformation grid, deformation MLP (both where the model has motion), density, colour
+    /// grid or feature grid (+ colour MLP)].
     pub fn param_groups(&self) -> Result<Vec<Vec<(&GpuTensor, &GpuTensor)>>> {
         let g = self.gradients()?;
-        let mut groups = vec![chunk_pairs(&self.deform_grid, &g.deform_grid), vec![(&self.deform_mlp, &g.deform_mlp)], chunk_pairs(&self.density, &g.density)];
+        let mut groups = Vec::new();
+        if let (Some(d), Some(gd)) = (&self.deformation, &g.deformation) {
+            groups.push(chunk_pairs(&d.grid, &gd.grid));
+            groups.push(vec![(&d.mlp, &gd.mlp)]);
+        }
+        groups.push(chunk_pairs(&self.density, &g.density));
         groups.push(chunk_pairs(self.canonical.grid(), &g.canonical_grid));
         if let (Some(mlp), Some(grad_mlp)) = (self.canonical.mlp(), &g.color_mlp) {
             groups.push(vec![(mlp, grad_mlp)]);

@@ -10,6 +10,9 @@ use super::total_variation::total_variation;
 /// The coarse model's parameters in f64.
 #[derive(Clone, Debug)]
 pub struct ModelParams {
+    /// Whether the deformation module is used; without it (a static model) x' = x, w_occ = 1,
+    /// and its regularisers are zero (`deform_grid` and `deform_mlp` are ignored).
+    pub motion: bool,
     pub deform_shape: GridShape,
     pub radiance_shape: GridShape,
     pub deform_grid: Vec<f64>,
@@ -47,7 +50,7 @@ pub struct ModelBatch<'a> {
     /// [rays][2]: start, end.
     pub segments: &'a [u32],
     pub ray_time: &'a [f64],
-    /// [rays][3].
+    /// [rays][4]: r, g, b, alpha.
     pub target: &'a [f64],
     /// [n][3] unit view directions (used by the fine model).
     pub view_dir: &'a [f64],
@@ -60,6 +63,8 @@ pub struct ModelBatch<'a> {
 #[derive(Clone, Copy, Debug)]
 pub struct Weights {
     pub bg: f64,
+    /// Silhouette: mean (1 - T_end - alpha)^2.
+    pub alpha: f64,
     pub tv: f64,
     pub norm: f64,
     pub can: f64,
@@ -68,7 +73,8 @@ pub struct Weights {
     pub color_thres: f64,
 }
 
-/// Total loss: photometric MSE + bg * mean entropy(T_end) + tv * TV(deformation grid)
+/// Total loss: photometric MSE + bg * mean entropy(T_end) + alpha * mean (1 - T_end - alpha_gt)^2
+/// + tv * TV(deformation grid)
 /// + norm * mean |dx| (over all rays' candidate slots, t != 0 samples only non-zero)
 /// + can * mean |dx| (over the slots of the t == 0 rays)
 /// + ptc * sum of w_i |occ_i c_i - C_gt|^2 / rays.
@@ -90,17 +96,24 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
     let n = b.sample_ray.len();
     let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
     let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();
-    let feat = grid_sample(&p.deform_shape, &p.deform_grid, &xyz);
-    let pe_f = positional_encoding(&feat, 4, 5);
-    let pe_x = positional_encoding(&xyz, 3, 5);
-    let pe_t = positional_encoding(&t, 1, 5);
-    let mut mlp_in = Vec::with_capacity(n * 88);
-    for i in 0..n {
-        mlp_in.extend_from_slice(&pe_f[i * 44..(i + 1) * 44]);
-        mlp_in.extend_from_slice(&pe_x[i * 33..(i + 1) * 33]);
-        mlp_in.extend_from_slice(&pe_t[i * 11..(i + 1) * 11]);
-    }
-    let out = mlp_forward(&MlpShape::DEFORMATION, &p.deform_mlp, &mlp_in);
+    // The deformation output per sample (dx, occlusion logit); a static model's is dx = 0
+    // with w_occ = 1.
+    let out = if p.motion {
+        let feat = grid_sample(&p.deform_shape, &p.deform_grid, &xyz);
+        let pe_f = positional_encoding(&feat, 4, 5);
+        let pe_x = positional_encoding(&xyz, 3, 5);
+        let pe_t = positional_encoding(&t, 1, 5);
+        let mut mlp_in = Vec::with_capacity(n * 88);
+        for i in 0..n {
+            mlp_in.extend_from_slice(&pe_f[i * 44..(i + 1) * 44]);
+            mlp_in.extend_from_slice(&pe_x[i * 33..(i + 1) * 33]);
+            mlp_in.extend_from_slice(&pe_t[i * 11..(i + 1) * 11]);
+        }
+        mlp_forward(&MlpShape::DEFORMATION, &p.deform_mlp, &mlp_in)
+    } else {
+        vec![0.0; 4 * n]
+    };
+    let occlusion = |i: usize| if p.motion { sigmoid(out[4 * i + 3]) } else { 1.0 };
     let warped: Vec<f64> = (0..n)
         .flat_map(|i| {
             let keep = if t[i] == 0.0 { 0.0 } else { 1.0 };
@@ -141,7 +154,7 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
             mlp_forward(&MlpShape::COLOR, mlp, &input)
         }
     };
-    let mut samples: Vec<Sample> = (0..n).map(|i| [density[i], sigmoid(out[4 * i + 3]), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]]).collect();
+    let mut samples: Vec<Sample> = (0..n).map(|i| [density[i], occlusion(i), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]]).collect();
     let n_rays = b.ray_time.len();
     let mut weights = vec![0.0; n];
     for r in 0..n_rays {
@@ -157,7 +170,7 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         if frozen[i] > thres {
             let r = b.sample_ray[i] as usize;
             // The colour after occlusion, as the compositor uses it.
-            ptc += frozen[i] * (0..3).map(|c| (x[1] * x[2 + c] - b.target[3 * r + c]).powi(2)).sum::<f64>();
+            ptc += frozen[i] * (0..3).map(|c| (x[1] * x[2 + c] - b.target[4 * r + c]).powi(2)).sum::<f64>();
         } else if p.color_mlp.is_some() {
             x[2..5].fill(0.0);
         }
@@ -167,10 +180,12 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         let (a, e) = (b.segments[2 * r] as usize, b.segments[2 * r + 1] as usize);
         let res = composite(&samples[a..e], s);
         for c in 0..3 {
-            loss += (res.rgb[c] - b.target[3 * r + c]).powi(2) / (3.0 * n_rays as f64);
+            loss += (res.rgb[c] - b.target[4 * r + c]).powi(2) / (3.0 * n_rays as f64);
         }
+        loss += w.alpha * (1.0 - res.t_end - b.target[4 * r + 3]).powi(2) / n_rays as f64;
         let tt = res.t_end.clamp(1e-6, 1.0 - 1e-6);
         loss += w.bg * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
     }
-    (loss + reg + w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid), weights)
+    let tv = if p.motion { w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid) } else { 0.0 };
+    (loss + reg + tv, weights)
 }

@@ -152,15 +152,13 @@ pub struct ScoredView {
 
 /// Most rays in one batch (fewer where a window of them would not fit one binding).
 const MAX_BATCH_RAYS: u32 = 8192;
-/// A deformation logit that makes w_occ = sigmoid(30) = 1 in f32 (the canonical view).
-const OPAQUE_LOGIT: f32 = 30.0;
 
 /// Renders views of trained models; owns its kernels and reusable buffers.
 pub struct Renderer {
     kernels: ModelKernels,
     sampler: RaySampler,
     marcher: Marcher,
-    /// Buffers sized for (rays per batch, window): rebuilt when either changes.
+    /// Buffers sized for (rays per batch, window, motion): rebuilt when one changes.
     work: Option<Work>,
     /// What [`Renderer::score_view`] renders with (its time is the frame's).
     defaults: RenderOptions,
@@ -169,6 +167,8 @@ pub struct Renderer {
 struct Work {
     rays: u32,
     window: u32,
+    /// Whether the buffers hold a deformation module's intermediates.
+    motion: bool,
     batch: SampleBatch,
     bufs: StepBuffers,
     state: GpuTensor,
@@ -186,18 +186,21 @@ impl Renderer {
         self
     }
 
-    fn work(&mut self, ctx: &GpuContext, window: u32) -> Result<&mut Work> {
+    fn work(&mut self, ctx: &GpuContext, window: u32, motion: bool) -> Result<&mut Work> {
         let max_samples = ModelKernels::max_samples(ctx);
         let rays = MAX_BATCH_RAYS.min(max_samples / window).min(SampleBatch::rays_that_fit(ctx, window));
         if rays == 0 {
             return Err(crate::NdvgError::invalid("Renderer", format!("a window of {window} steps does not fit one storage binding ({} bytes); use a smaller window", ctx.max_binding_bytes())));
         }
-        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window) {
+        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window || w.motion != motion) {
+            // The old buffers go first, so both sets are never alive at once.
+            self.work = None;
             self.work = Some(Work {
                 rays,
                 window,
+                motion,
                 batch: SampleBatch::new(ctx, rays, window)?,
-                bufs: self.kernels.inference_buffers(ctx, rays * window, rays)?,
+                bufs: self.kernels.inference_buffers(ctx, rays * window, rays, motion)?,
                 state: GpuTensor::empty(ctx, "march state", (rays * MARCH_STATE) as usize)?,
                 ray_time: GpuTensor::empty(ctx, "render ray times", rays as usize)?,
             });
@@ -234,7 +237,8 @@ impl Renderer {
         let mut sampling = m.geometry.sampling;
         sampling.jitter_seed = None;
         let composite = CompositeSettings { t_stop: opts.t_stop as f64, ..m.geometry.composite };
-        let rays_per_batch = self.work(ctx, window)?.rays;
+        let motion = m.model.deformation.is_some();
+        let rays_per_batch = self.work(ctx, window, motion)?.rays;
         let (kernels, sampler, marcher) = (&self.kernels, &self.sampler, &self.marcher);
         let Some(w) = self.work.as_mut() else { unreachable!("work buffers were just made") };
         for start in (0..n_px).step_by(rays_per_batch as usize) {
@@ -257,12 +261,13 @@ impl Renderer {
                 view.parts += 1;
                 let (batch, b) = (&w.batch, &w.bufs);
                 let mut enc = ctx.encoder("render window");
-                kernels.gather_time(ctx, &mut enc, batch, &w.ray_time, b)?;
-                if opts.deformation {
+                if opts.deformation && motion {
+                    kernels.gather_time(ctx, &mut enc, batch, &w.ray_time, b)?;
                     kernels.deform_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
                 } else {
-                    b.deform_out.write(ctx, &[0.0, 0.0, 0.0, OPAQUE_LOGIT].repeat(n as usize))?;
-                    kernels.warp_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
+                    // The canonical space (or a static model): no offsets to accumulate.
+                    enc.clear_buffer(&b.deform_out.buffer, 0, None);
+                    kernels.canonical_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
                 }
                 kernels.mask_canonical(ctx, &mut enc, m.model, n, b)?;
                 marcher.weights(ctx, &mut enc, &composite, rays, n, &b.comp, &batch.segments, &w.state, &b.sample_out)?;

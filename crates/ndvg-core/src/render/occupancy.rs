@@ -61,7 +61,8 @@ impl TimeMasks {
             return Err(crate::NdvgError::invalid("TimeMasks", format!("{settings:?}: buckets and times per bucket must be at least 1 and the threshold at least 0")));
         }
         let bounds = m.model.bounds;
-        let res = mask_resolution(m.model.deform_grid.res);
+        // The deformation grid's resolution (the sampling's), or the density's for a static model.
+        let res = mask_resolution(m.model.deformation.as_ref().map_or(m.model.density.res, |d| d.grid.res));
         let n = res.iter().map(|&r| r as usize).product::<usize>();
         let vertices: Vec<glam::Vec3> = (0..n).map(|i| vertex(&bounds, res, i)).collect();
         // Vertices the deformation mask drops are never sampled: they stay empty.

@@ -39,7 +39,8 @@ impl<'k> PointProbe<'k> {
         let chunk = CHUNK.min(ModelKernels::max_samples(ctx) as usize).max(1);
         Ok(Self {
             kernels,
-            bufs: kernels.inference_buffers(ctx, chunk as u32, 1)?,
+            // Sized for a model with motion, so one probe serves both kinds.
+            bufs: kernels.inference_buffers(ctx, chunk as u32, 1, true)?,
             geom: GpuTensor::empty(ctx, "probe points", chunk * 4)?,
             dirs: GpuTensor::empty(ctx, "probe directions", chunk * 3)?,
             chunk,
@@ -131,7 +132,15 @@ impl<'k> PointProbe<'k> {
                 self.kernels.colors_at(ctx, &mut enc, m.model, n, &self.dirs, &self.bufs)?;
             }
             ctx.submit("point probe", enc)?;
-            let out = ChunkOutputs { comp: self.bufs.comp.read_f32(ctx)?, deform: if offsets { self.bufs.deform_out.read_f32(ctx)? } else { Vec::new() } };
+            let out = ChunkOutputs {
+                comp: self.bufs.comp.read_f32(ctx)?,
+                deform: match (offsets, &m.model.deformation) {
+                    (true, Some(_)) => self.bufs.deform_out.read_f32(ctx)?,
+                    // A static model moves nothing.
+                    (true, None) => vec![0.0; 4 * part.len()],
+                    (false, _) => Vec::new(),
+                },
+            };
             for (k, &i) in part.iter().enumerate() {
                 read(k, i, &out);
             }

@@ -58,6 +58,11 @@ pub struct DeviceBudget {
 #[serde(deny_unknown_fields)]
 pub struct LossConfig {
     pub bg: f32,
+    /// Silhouette loss: the rendered opacity against the images' alpha (0, off, in the
+    /// paper). It keeps objects whose colour is close to the background's, which
+    /// empty-space filtering otherwise removes; it needs images with alpha.
+    #[serde(default)]
+    pub alpha: f32,
     pub deform_norm: f32,
     pub deform_tv: f32,
     pub canonical: f32,
@@ -154,8 +159,8 @@ fn cube(n: u64) -> u64 {
 impl TrainConfig {
     /// The reference schedule at 400x400 (ALGORITHM.md section 3).
     pub fn paper() -> Self {
-        let weights_coarse = LossConfig { bg: 0.01, deform_norm: 0.1, deform_tv: 1.0, canonical: 1000.0, ptc: 0.1 };
-        let weights_fine = LossConfig { bg: 0.001, deform_norm: 0.01, deform_tv: 1.0, canonical: 1000.0, ptc: 0.01 };
+        let weights_coarse = LossConfig { bg: 0.01, alpha: 0.0, deform_norm: 0.1, deform_tv: 1.0, canonical: 1000.0, ptc: 0.1 };
+        let weights_fine = LossConfig { bg: 0.001, alpha: 0.0, deform_norm: 0.01, deform_tv: 1.0, canonical: 1000.0, ptc: 0.01 };
         Self {
             preset: "paper".into(),
             downscale: 2,
@@ -359,7 +364,7 @@ impl StageConfig {
             }
         }
         let w = &self.weights;
-        for (f, v) in [("bg", w.bg), ("deform_norm", w.deform_norm), ("deform_tv", w.deform_tv), ("canonical", w.canonical), ("ptc", w.ptc)] {
+        for (f, v) in [("bg", w.bg), ("alpha", w.alpha), ("deform_norm", w.deform_norm), ("deform_tv", w.deform_tv), ("canonical", w.canonical), ("ptc", w.ptc)] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(invalid(key(&format!("weights.{f}")), format!("is {v}; a loss weight must be finite and at least 0")));
             }

@@ -56,6 +56,10 @@ impl Background {
 /// continues with the same choice.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EffectSettings {
+    /// The deformation module. Off: a static model, with no deformation grid or MLP (x' = x,
+    /// w_occ = 1), so nothing of it is allocated, dispatched or saved.
+    #[serde(default)]
+    pub motion: Switch,
     /// Weaker d_norm regularisation (a tenth), so the deformation can carry points further.
     #[serde(default)]
     pub large_motion: Switch,
@@ -72,6 +76,10 @@ pub struct EffectSettings {
 /// bouncingballs 0.5% (the paper's default for those four); synthetic scenes of 100 frames
 /// at 48x48 over three camera seeds: large motion 19.5-22.6%, moving 1.2-4.3%, static 0.0%.
 pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
+
+/// The worst tested frame's share of silhouette that hulls spread over all times lose (see
+/// [`SilhouetteEvidence::worst_frame_motion`]) below which a scene counts as static.
+pub const STATIC_SILHOUETTE: f64 = 0.01;
 
 /// One resolved decision.
 #[derive(Clone, Debug, PartialEq)]
@@ -91,14 +99,57 @@ impl Decision {
     }
 }
 
+fn switch_decision(effect: &'static str, on: bool, evidence: String) -> Decision {
+    Decision { effect, on, value: if on { "on" } else { "off" }, evidence }
+}
+
 impl EffectSettings {
-    /// Resolves every `auto` setting from `scene` (its training frames' silhouettes), writes
-    /// the choice back (`on` or `off`) with its evidence, and returns every effect's decision.
+    /// Whether the model has a deformation module (`auto`, before it is resolved, counts
+    /// as on).
+    pub fn motion_on(&self) -> bool {
+        self.motion != Switch::Off
+    }
+
+    /// Resolves every `auto` setting from `scene` (its training frames' times and
+    /// silhouettes), writes the choice back (`on` or `off`) with its evidence, and returns
+    /// every effect's decision.
     pub fn resolve(&mut self, scene: &crate::data::Scene) -> Vec<Decision> {
+        let needs_silhouettes = self.motion == Switch::Auto || self.large_motion == Switch::Auto;
+        let silhouettes = if needs_silhouettes { silhouette_motion(&scene.train, &scene.frustum_box()) } else { None };
+        let times = scene.train.distinct_times().len();
+        let motion = match self.motion {
+            Switch::On => switch_decision("motion", true, "asked for".into()),
+            Switch::Off => switch_decision("motion", false, "asked for".into()),
+            Switch::Auto if times <= 1 => switch_decision("motion", false, format!("the training frames have {times} distinct time")),
+            Switch::Auto => match &silhouettes {
+                Some(e) => {
+                    let on = e.worst_frame_motion >= STATIC_SILHOUETTE;
+                    switch_decision(
+                        "motion",
+                        on,
+                        format!(
+                            "{times} training times; the worst of {} frames loses {:.2}% of its silhouette to hulls carved over all times ({} {:.0}%{})",
+                            e.tested_frames,
+                            100.0 * e.worst_frame_motion,
+                            if on { ">=" } else { "<" },
+                            100.0 * STATIC_SILHOUETTE,
+                            if on { "" } else { ": every silhouette agrees with one still shape" }
+                        ),
+                    )
+                }
+                None => switch_decision(
+                    "motion",
+                    true,
+                    format!("{times} training times and no silhouettes to test them with (images without alpha, or under {} frames): the default", 2 * CARVE_FRAMES + 1),
+                ),
+            },
+        };
+        self.motion = if motion.on { Switch::On } else { Switch::Off };
         let large_motion = match self.large_motion {
+            _ if !motion.on => switch_decision("large motion", false, "motion is off".into()),
             Switch::On => Decision { effect: "large motion", on: true, value: "on", evidence: "asked for".into() },
             Switch::Off => Decision { effect: "large motion", on: false, value: "off", evidence: "asked for".into() },
-            Switch::Auto => match silhouette_motion(&scene.train, &scene.frustum_box()) {
+            Switch::Auto => match &silhouettes {
                 Some(e) => Decision {
                     effect: "large motion",
                     on: e.motion >= LARGE_MOTION_SILHOUETTE,
@@ -128,7 +179,7 @@ impl EffectSettings {
         self.background = background;
         let black = background == Background::Black;
         let background = Decision { effect: "background", on: black, value: if black { "black" } else { "white" }, evidence };
-        let decisions = vec![large_motion, background];
+        let decisions = vec![motion, large_motion, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
     }
@@ -272,6 +323,11 @@ pub struct SilhouetteEvidence {
     /// 1 - spread / local: about 0 for a static scene, towards 1 when everything moves
     /// further than its size.
     pub motion: f64,
+    /// The largest share of one tested frame's explained silhouette that the spread hulls
+    /// lose: 0 only where every frame's silhouette agrees with one still shape, so it sees
+    /// what the mean hides (an object present in a few frames, a small part that moves).
+    #[serde(default)]
+    pub worst_frame_motion: f64,
 }
 
 /// Vertices along each axis of the carving grid.
@@ -335,7 +391,7 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         }
         cov.iter().filter(|&&k| seen[k]).count() as f64 / cov.len() as f64
     };
-    let (mut local, mut spread) = (0.0, 0.0);
+    let (mut local, mut spread, mut worst) = (0.0, 0.0, 0.0f64);
     for t in 0..TESTED_FRAMES {
         // Tested frames spread over the time order; hulls from the nearest times, or from
         // frames evenly spread over all times, the tested one left out either way.
@@ -344,8 +400,12 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         let start = pos.saturating_sub(CARVE_FRAMES / 2).min(n - CARVE_FRAMES - 1);
         let near: Vec<usize> = (start..start + CARVE_FRAMES + 1).map(|k| order[k]).filter(|&m| m != f).take(CARVE_FRAMES).collect();
         let far: Vec<usize> = (0..CARVE_FRAMES).map(|k| order[(k * n / CARVE_FRAMES + pos / CARVE_FRAMES + 1) % n]).filter(|&m| m != f).collect();
-        local += explained(f, &near);
-        spread += explained(f, &far);
+        let (l, s) = (explained(f, &near), explained(f, &far));
+        local += l;
+        spread += s;
+        if l > 0.0 {
+            worst = worst.max(1.0 - s / l);
+        }
     }
     let (local, spread) = (local / TESTED_FRAMES as f64, spread / TESTED_FRAMES as f64);
     Some(SilhouetteEvidence {
@@ -354,5 +414,6 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         local_explained: local,
         spread_explained: spread,
         motion: if local > 0.0 { 1.0 - spread / local } else { 0.0 },
+        worst_frame_motion: worst,
     })
 }

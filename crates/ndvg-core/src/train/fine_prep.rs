@@ -74,7 +74,10 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, def
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     // Vertices per pass: at most what one batch's buffers hold on this device.
     let chunk = n.min(1 << 16).min(ModelKernels::max_samples(ctx) as usize).max(1);
-    let bufs = kernels.buffers(ctx, chunk as u32, 1)?;
+    let motion = model.deformation.is_some();
+    let bufs = kernels.buffers(ctx, chunk as u32, 1, motion)?;
+    // A static model looks the same at every time.
+    let times = if motion { times } else { &times[..times.len().min(1)] };
     let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;
     let mut max_alpha = vec![0.0f64; n];
     for start in (0..n).step_by(chunk) {
@@ -87,7 +90,9 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, def
             .collect();
         geom.write(ctx, &g)?;
         for &t in times {
-            bufs.sample_time.write(ctx, &vec![t; m])?;
+            if motion {
+                bufs.sample_time.write(ctx, &vec![t; m])?;
+            }
             let mut enc = ctx.encoder("deformed alpha");
             kernels.deform_and_density(ctx, &mut enc, model, &geom, m as u32, &bufs)?;
             ctx.submit("deformed alpha", enc)?;

@@ -365,7 +365,7 @@ impl Run<'_> {
                 emit(TrainEvent::Profiled { stage: kind, iteration: it, timings: self.ctx.end_profiling()? });
             }
             if let Some(stats) = stats {
-                let total = stats.photo + stats.bg + stats.deform_reg + stats.ptc;
+                let total = stats.photo + stats.bg + stats.alpha + stats.deform_reg + stats.ptc;
                 if !total.is_finite() {
                     return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total });
                 }
@@ -410,6 +410,21 @@ impl Run<'_> {
     }
 }
 
+/// The silhouette loss needs images with alpha: on fully opaque images it would make
+/// every ray opaque, background included.
+fn check_alpha_supervision(scene: &Scene, cfg: &TrainConfig) -> Result<()> {
+    let has_alpha = scene.train.frames.iter().any(|f| f.alpha.iter().any(|&a| a < 1.0));
+    for (stage, w) in [("coarse", cfg.coarse.weights.alpha), ("fine", cfg.fine.weights.alpha)] {
+        if w > 0.0 && !has_alpha {
+            return Err(NdvgError::invalid(
+                "configuration",
+                format!("{stage}.weights.alpha is {w}, but the training images of {} have no alpha channel (every pixel is opaque): the silhouette loss needs one", scene.root.display()),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Trains `scene` with `cfg` (coarse stage, fine preparation, fine stage), then renders and
 /// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
 pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
@@ -417,6 +432,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     // one whose batches alone are too large has them split into more parts. A cap left by an
     // earlier run on this context does not carry over.
     ctx.cap_batch_samples(u32::MAX);
+    check_alpha_supervision(scene, cfg)?;
     let needs = crate::train::stage::device_needs(ctx, scene, cfg)?;
     emit(TrainEvent::DeviceEstimated { needs });
     if let Some((limit, source)) = ctx.memory_limit() {
@@ -474,7 +490,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         _ => {
             let mut coarse = match resume {
                 Some(c) => Stage::from_checkpoint(ctx, scene, c)?,
-                None => Stage::new(ctx, scene, &cfg.coarse, cfg.seed)?,
+                None => Stage::new(ctx, scene, &cfg.coarse, cfg.seed, cfg.effects.motion_on())?,
             };
             let resumed_at = coarse.step;
             if !run.run_stage(&mut coarse, StageKind::Coarse, &cfg.coarse, emit)? {

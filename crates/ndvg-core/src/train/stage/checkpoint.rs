@@ -64,30 +64,35 @@ impl SavedModel {
             }
             Ok(([t.shape[1] as u32, t.shape[2] as u32, t.shape[3] as u32], &t.data))
         };
-        let (deform_res, deform_grid) = grid_res(keys::DEFORM_GRID, DEFORM_CHANNELS as usize)?;
+        // A model without motion (the configuration says so) has no deformation module.
+        let motion = config.effects.motion_on();
+        let deformation = if motion { Some(grid_res(keys::DEFORM_GRID, DEFORM_CHANNELS as usize)?) } else { None };
+        let deform_res = deformation.map(|(res, _)| res);
         let (radiance_res, density) = grid_res(keys::DENSITY, 1)?;
         // Progressive scaling: which level the grids are at says which scalings are done
         // (the coarse stage has one level).
         let levels = if fine { grid_levels(&bounds, &cfg) } else { vec![level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels)] };
-        let done = levels.iter().position(|l| l.radiance == radiance_res && l.deform == deform_res).ok_or_else(|| {
+        let done = levels.iter().position(|l| l.radiance == radiance_res && deform_res.is_none_or(|d| l.deform == d)).ok_or_else(|| {
             let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
             bad(keys::CONFIG, format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
         })?;
-        let deform_mlp = &ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data;
-        let model = if fine {
+        let deform_mlp = if motion { Some(&ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data) } else { None };
+        let deformation = deformation.zip(deform_mlp).map(|((res, grid), mlp)| HostDeformation { res, grid, mlp });
+        let color = if fine {
             let (res, features) = grid_res(keys::FEATURE_GRID, FEATURE_CHANNELS as usize)?;
             if res != radiance_res {
                 return Err(bad(keys::FEATURE_GRID, format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
             }
             let color_mlp = &ckpt.tensor(keys::COLOR_MLP, &[MlpShape::COLOR.n_params()])?.data;
-            Model::fine_from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, features, color_mlp)?
+            HostColor::FeatureMlp { features, mlp: color_mlp }
         } else {
             let (res, color) = grid_res(keys::COLOR_GRID, 3)?;
             if res != radiance_res {
                 return Err(bad(keys::COLOR_GRID, format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());
             }
-            Model::from_host(ctx, bounds, deform_res, radiance_res, deform_grid, deform_mlp, density, color)?
+            HostColor::Grid(color)
         };
+        let model = Model::build(ctx, bounds, deformation, radiance_res, density, color)?;
         let mask = |name: &str| -> Result<Option<OccupancyGrid>> {
             let Ok(t) = ckpt.tensor_any(name) else { return Ok(None) };
             if t.shape.len() != 3 {
@@ -170,8 +175,10 @@ impl Stage<'_> {
         let mut c = Checkpoint::default();
         let shape = |g: &DenseGrid| vec![g.channels as usize, g.res[0] as usize, g.res[1] as usize, g.res[2] as usize];
         let m = &self.model;
-        c.push(keys::DEFORM_GRID, shape(&m.deform_grid), m.deform_grid.read(ctx)?);
-        c.push(keys::DEFORM_MLP, vec![m.deform_mlp.len], m.deform_mlp.read_f32(ctx)?);
+        if let Some(d) = &m.deformation {
+            c.push(keys::DEFORM_GRID, shape(&d.grid), d.grid.read(ctx)?);
+            c.push(keys::DEFORM_MLP, vec![d.mlp.len], d.mlp.read_f32(ctx)?);
+        }
         c.push(keys::DENSITY, shape(&m.density), m.density.read(ctx)?);
         match &m.canonical {
             Canonical::ColorGrid { grid, .. } => c.push(keys::COLOR_GRID, shape(grid), grid.read(ctx)?),

@@ -12,7 +12,7 @@ use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
-use crate::model::{LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
+use crate::model::{HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
@@ -20,6 +20,9 @@ use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::optim::SkippedSteps;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
+
+const RAY_TARGET: usize = crate::shared::rows::RAY_TARGET as usize;
+const RAY_LOSS: usize = crate::shared::rows::RAY_LOSS as usize;
 
 mod checkpoint;
 
@@ -29,6 +32,8 @@ pub struct StepStats {
     pub step: u32,
     pub photo: f64,
     pub bg: f64,
+    /// The silhouette term (0 unless its weight is set).
+    pub alpha: f64,
     pub deform_reg: f64,
     pub ptc: f64,
     /// PSNR of the batch's rays against their pixels.
@@ -132,7 +137,8 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
     let kernels = ModelKernels::new(ctx)?;
     let (samples, rays) = (4096u64, 64u32);
     let before = held();
-    let bufs = kernels.buffers(ctx, samples as u32, rays)?;
+    let motion = cfg.effects.motion_on();
+    let bufs = kernels.buffers(ctx, samples as u32, rays, motion)?;
     let per_sample = held().saturating_sub(before).div_ceil(samples);
     drop(bufs);
     let before = held();
@@ -146,7 +152,8 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
         let count = |r: [u32; 3]| r.iter().map(|&v| v as u64).product::<u64>();
         let (nd, nr) = (count(level.deform), count(level.radiance));
         let (colour_channels, colour_mlp) = if fine { (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64) } else { (3, 0) };
-        let params = nr * (1 + colour_channels) + nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 + colour_mlp;
+        let deformation = if motion { nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 } else { 0 };
+        let params = nr * (1 + colour_channels) + deformation + colour_mlp;
         parameters += params * 4 * 4;
         let steps = steps_per_ray(level.deform, s.stepsize);
         let candidates = s.rays.min(SampleBatch::rays_that_fit(ctx, steps)) as u64 * steps as u64;
@@ -174,13 +181,16 @@ fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuff
     let (cap_samples, cap_rays) = bufs.capacity();
     if samples > cap_samples || rays > cap_rays {
         let want = (samples + samples / 4).max(cap_samples).min(ModelKernels::max_samples(ctx)).max(samples);
-        *bufs = kernels.buffers(ctx, want, rays.max(cap_rays))?;
+        let motion = bufs.motion();
+        // The old buffers go first, so both sets are never alive at once.
+        *bufs = kernels.buffers(ctx, 1, 1, motion)?;
+        *bufs = kernels.buffers(ctx, want, rays.max(cap_rays), motion)?;
     }
     Ok(())
 }
 
-/// The rays of one training step: (camera, pixel) requests, their pixels' colours [rays][3]
-/// and their frames' times.
+/// The rays of one training step: (camera, pixel) requests, their pixels' colours and alpha
+/// [rays][4] and their frames' times.
 #[derive(Clone, Debug, Default)]
 pub struct RayDraw {
     pub requests: Vec<[u32; 2]>,
@@ -193,6 +203,8 @@ pub struct RayDraw {
 pub struct GradientPass {
     pub photo: f64,
     pub bg: f64,
+    /// The silhouette term (0 unless its weight is set).
+    pub alpha: f64,
     pub deform_reg: f64,
     pub ptc: f64,
     /// Samples that got colour, over all parts.
@@ -207,13 +219,14 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
 
 fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &Model) -> Result<Optimizer> {
     let sizes: Vec<Vec<usize>> = model.param_groups()?.iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
-    let mut specs = vec![
-        GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: !cfg.deform_grid },
-        GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false },
-        GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false },
-        GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false },
-    ];
-    if sizes.len() > 4 {
+    let mut specs = Vec::new();
+    if model.deformation.is_some() {
+        specs.push(GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: !cfg.deform_grid });
+        specs.push(GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false });
+    }
+    specs.push(GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false });
+    specs.push(GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false });
+    if model.canonical.mlp().is_some() {
         specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false });
     }
     Optimizer::new(ctx, specs, &sizes)
@@ -303,8 +316,9 @@ pub fn init_mlp(shape: &MlpShape, rng: &mut Pcg32, zero_last_weights: bool) -> V
 }
 
 impl<'a> Stage<'a> {
-    /// The coarse stage, from scratch.
-    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64) -> Result<Self> {
+    /// The coarse stage, from scratch; with `motion`, a deformation module (without, the
+    /// model is static and has none).
+    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64, motion: bool) -> Result<Self> {
         let bounds: Aabb = scene.frustum_box();
         // The coarse stage never scales: one level, the full budgets.
         let level = level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels);
@@ -316,13 +330,16 @@ impl<'a> Stage<'a> {
         let mut density = vec![0.0; nr];
         let origins: Vec<glam::Vec3> = scene.train.frames.iter().map(|f| f.camera.origin).collect();
         let near_cam = mask_near_cameras(&mut density, &bounds, radiance_res, &origins, scene.near);
-        let model = Model::from_host(ctx, bounds, deform_res, radiance_res, &vec![0.0; 4 * nd], &mlp, &density, &vec![0.0; 3 * nr])?;
+        let deform_grid = if motion { vec![0.0; DEFORM_CHANNELS as usize * nd] } else { Vec::new() };
+        let deformation = motion.then_some(HostDeformation { res: deform_res, grid: &deform_grid, mlp: &mlp });
+        let model = Model::build(ctx, bounds, deformation, radiance_res, &density, HostColor::Grid(&vec![0.0; 3 * nr]))?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = ModelKernels::new(ctx)?;
         log::info!(
-            "coarse stage: box {:?}..{:?}, deformation grid {deform_res:?}, radiance grids {radiance_res:?}, {steps} samples per ray, {near_cam} density voxels nearer a camera than the near plane held empty",
+            "coarse stage: box {:?}..{:?}, deformation grid {}, radiance grids {radiance_res:?}, {steps} samples per ray, {near_cam} density voxels nearer a camera than the near plane held empty",
             bounds.min,
-            bounds.max
+            bounds.max,
+            if motion { format!("{deform_res:?}") } else { "none (motion off)".into() }
         );
         Self::assemble(ctx, scene, cfg, model, kernels, rng, level, None, None, Vec::new())
     }
@@ -357,15 +374,24 @@ impl<'a> Stage<'a> {
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
             batch: batch_for(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
-            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays)?,
+            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays, model.deformation.is_some())?,
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
             sampling: geometry.sampling,
             composite: geometry.composite,
-            weights: LossWeights { bg: w.bg, deform_tv: w.deform_tv, deform_norm: w.deform_norm, canonical: w.canonical, ptc: w.ptc, color_thres: geometry.color_thres, deform_grid: cfg.deform_grid },
+            weights: LossWeights {
+                bg: w.bg,
+                alpha: w.alpha,
+                deform_tv: w.deform_tv,
+                deform_norm: w.deform_norm,
+                canonical: w.canonical,
+                ptc: w.ptc,
+                color_thres: geometry.color_thres,
+                deform_grid: cfg.deform_grid,
+            },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
-            target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * 3)?,
+            target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * RAY_TARGET)?,
             model,
             step: 0,
             deform_mask,
@@ -385,13 +411,18 @@ impl<'a> Stage<'a> {
         let levels = grid_levels(&bounds, cfg);
         let first = levels[0];
         let mut rng = Pcg32::new(seed);
-        let deform_grid = sample_grid_at_vertices(ctx, &coarse.model.deform_grid, first.deform, &bounds)?;
-        let deform_mlp = coarse.model.deform_mlp.read_f32(ctx)?;
+        // The deformation module (where the coarse model has one) carries over.
+        let deformation = match &coarse.model.deformation {
+            Some(d) => Some((sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?, d.mlp.read_f32(ctx)?)),
+            None => None,
+        };
         let nr = first.radiance.iter().map(|&r| r as usize).product::<usize>();
         let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
         let mut density = vec![0.0; nr];
         mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
-        let mut model = Model::fine_from_host(ctx, bounds, first.deform, first.radiance, &deform_grid, &deform_mlp, &density, &vec![0.0; FEATURE_CHANNELS as usize * nr], &color_mlp)?;
+        let host = deformation.as_ref().map(|(grid, mlp)| HostDeformation { res: first.deform, grid, mlp });
+        let features = vec![0.0; FEATURE_CHANNELS as usize * nr];
+        let mut model = Model::build(ctx, bounds, host, first.radiance, &density, HostColor::FeatureMlp { features: &features, mlp: &color_mlp })?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
         let steps: Vec<u32> = levels.iter().map(|l| steps_per_ray(l.deform, cfg.stepsize)).collect();
         let show: Vec<([u32; 3], [u32; 3])> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
@@ -425,7 +456,9 @@ impl<'a> Stage<'a> {
             }
         };
         self.model.canonical = canonical;
-        self.model.deform_grid = ops.resample(ctx, &self.model.deform_grid, level.deform, "deformation grid")?;
+        if let Some(d) = &mut self.model.deformation {
+            d.grid = ops.resample(ctx, &d.grid, level.deform, "deformation grid")?;
+        }
         // Gradient buffers for the new shapes (the old ones are released first).
         self.model.grads = None;
         self.model.grads = Some(ModelGrads::for_model(ctx, &self.model)?);
@@ -477,6 +510,7 @@ impl<'a> Stage<'a> {
             step: self.step,
             photo: pass.photo,
             bg: pass.bg,
+            alpha: pass.alpha,
             deform_reg: pass.deform_reg,
             ptc: pass.ptc,
             color_fraction: pass.coloured as f64 / n.max(1) as f64,
@@ -493,13 +527,14 @@ impl<'a> Stage<'a> {
         let n_images = self.cfg.images_at(self.step, split.frames.len() as u32);
         let (w, h) = (self.scene.width, self.scene.height);
         let n = self.cfg.rays as usize;
-        let mut draw = RayDraw { requests: Vec::with_capacity(n), target: Vec::with_capacity(n * 3), times: Vec::with_capacity(n) };
+        let mut draw = RayDraw { requests: Vec::with_capacity(n), target: Vec::with_capacity(n * RAY_TARGET), times: Vec::with_capacity(n) };
         for _ in 0..n {
             let img = self.rng.below(n_images);
             let px = self.rng.below(w * h);
             let f = &split.frames[img as usize];
             draw.requests.push([img, px]);
             draw.target.extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
+            draw.target.push(f.alpha[px as usize]);
             draw.times.push(f.time);
         }
         self.sampling.jitter_seed = Some(self.rng.next_u32());
@@ -522,7 +557,7 @@ impl<'a> Stage<'a> {
                 let n = batch.n_samples;
                 ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
                 ray_time.write(ctx, &rays.times[range.clone()])?;
-                target.write(ctx, &rays.target[range.start * 3..range.end * 3])?;
+                target.write(ctx, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
                 let mut enc = ctx.encoder("training step");
                 if !cleared {
                     kernels.clear_gradients(&mut enc, model)?;
@@ -535,10 +570,14 @@ impl<'a> Stage<'a> {
                 if measure {
                     let r = range.len();
                     let losses = bufs.ray_loss.read_f32(ctx)?;
-                    pass.photo += losses[..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
-                    pass.bg += losses[1..2 * r].iter().step_by(2).map(|&v| v as f64).sum::<f64>();
+                    let column = |c: usize| losses[c..RAY_LOSS * r].iter().step_by(RAY_LOSS).map(|&v| v as f64).sum::<f64>();
+                    pass.photo += column(0);
+                    pass.bg += column(1);
+                    pass.alpha += column(2);
                     if n > 0 {
-                        pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                        if model.deformation.is_some() {
+                            pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
+                        }
                         if weights.ptc != 0.0 {
                             pass.ptc += bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
                         }
