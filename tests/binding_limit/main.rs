@@ -133,8 +133,8 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     assert_eq!(prep_big.deform_mask.occupied, prep_small.deform_mask.occupied, "deformation mask");
     let mut fcfg = TrainConfig::tiny().fine;
     fcfg.rays = 512;
-    let mut big_fine = Stage::new_fine(&big, &prep_big, &fcfg, 4).expect("fine stage");
-    let mut small_fine = Stage::new_fine(&small, &prep_small, &fcfg, 4).expect("fine stage, small bindings");
+    let mut big_fine = Stage::new_fine(&big, &prep_big, &fcfg, 4, true).expect("fine stage");
+    let mut small_fine = Stage::new_fine(&small, &prep_small, &fcfg, 4, true).expect("fine stage, small bindings");
     compare_step("fine step", big_ctx, &mut big_fine, &small_ctx, &mut small_fine);
     compare_render("fine", &mut big_fine, &mut small_fine, &scene);
 }

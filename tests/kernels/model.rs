@@ -126,7 +126,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     let w = case.weights;
     let scope = LossScope::of_times(&ray_time);
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, batch.n_samples, n_rays, case.motion).unwrap();
+    let bufs = k.buffers(ctx, batch.n_samples, n_rays, ndvg_core::model::BufferParts { motion: case.motion, color_mlp: fine }).unwrap();
     let step = |w: &LossWeights| {
         run(ctx, "model step", |e| {
             k.forward(ctx, e, &model, &s, w, &scope, &batch, &rt, &tg, &bufs)?;

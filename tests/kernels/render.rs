@@ -54,7 +54,7 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
     let mut batch = SampleBatch::new(ctx, n_rays, g.sampling.steps_per_ray).unwrap();
     sampler.sample(ctx, &mut batch, &upload_cameras(ctx, &[cam]).unwrap(), &requests, &g.sampling, None).unwrap();
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, batch.n_samples, n_rays, true).unwrap();
+    let bufs = k.buffers(ctx, batch.n_samples, n_rays, ndvg_core::model::BufferParts::ALL).unwrap();
     let times = vec![TIME; n_rays as usize];
     let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "targets", &vec![0.0; 4 * n_rays as usize]));
     let w = LossWeights { bg: 0.0, alpha: 0.0, deform_tv: 0.0, deform_norm: 0.0, canonical: 0.0, ptc: 0.0, color_thres: g.color_thres, deform_grid: true };

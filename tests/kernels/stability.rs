@@ -278,7 +278,7 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
     let specs = ["deformation grid", "deformation MLP", "density", "colour grid"].map(|name| GroupSpec { name, lr: 0.1, skip_zero_grad: false, frozen: false }).to_vec();
     let mut optim = Optimizer::new(ctx, specs, &sizes).unwrap();
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, 64 * 32, 64, true).unwrap();
+    let bufs = k.buffers(ctx, 64 * 32, 64, ndvg_core::model::BufferParts::ALL).unwrap();
     let s = CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 8.0, t_stop: 0.0 };
     let w = LossWeights { color_thres: 0.0, deform_tv: 0.0, ..all_terms(false) };
     let times: Vec<f32> = (0..64).map(|i| i as f32 / 63.0).collect();
@@ -377,7 +377,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 model.canonical_mask = Some(OccupancyMask::from_host(ctx, rres, bounds, &[true; 125]).unwrap());
             }
             let k = ModelKernels::new(ctx).unwrap();
-            let bufs = k.buffers(ctx, batch.n_samples, 64, true).unwrap();
+            let bufs = k.buffers(ctx, batch.n_samples, 64, ndvg_core::model::BufferParts::ALL).unwrap();
             let w = LossWeights { color_thres: if fine { 1e-4 } else { 0.0 }, ..all_terms(fine) };
             run(ctx, "deformed step", |e| {
                 k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;

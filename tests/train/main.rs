@@ -330,16 +330,28 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
 /// Motion off on a static scene: the model has no deformation module, so its checkpoints
 /// hold none of its tensors and its profiled steps dispatch none of its kernels; each
 /// profiled step takes less GPU time than with motion on, at a test PSNR at least motion
-/// on's (less 0.5 dB of run-to-run variation); and its rolling checkpoint resumes.
+/// on's (less 0.5 dB of run-to-run variation); and its coarse checkpoint resumes. View-
+/// dependent colour off as well (the scene is matte): the fine stage has a colour grid and
+/// no colour MLP, and its step takes less GPU time again.
 #[test]
 fn a_static_scene_trains_faster_without_the_deformation_module() {
     use ndvg_core::data::synth::SynthKind;
     use ndvg_core::train::effects::{EffectSettings, Switch};
     let _turn = one_run_at_a_time();
     let (data, scene) = synthetic_scene(SynthKind::Static, "static-scene");
-    let with = |motion| EffectSettings { motion, large_motion: Switch::Off, ..Default::default() };
-    let on = effect_run(&scene, &data, "static-motion-on", with(Switch::On));
-    let off = effect_run(&scene, &data, "static-motion-off", with(Switch::Off));
+    let with = |motion, view_dependent| EffectSettings { motion, large_motion: Switch::Off, view_dependent, ..Default::default() };
+    let on = effect_run(&scene, &data, "static-motion-on", with(Switch::On, Switch::On));
+    let off = effect_run(&scene, &data, "static-motion-off", with(Switch::Off, Switch::On));
+    let matte = effect_run(&scene, &data, "static-matte", with(Switch::Off, Switch::Off));
+    println!("motion and view-dependent colour off: {:.2} dB, GPU ms per step {:?}", matte.psnr, matte.gpu_ms);
+    assert!(matte.modules.iter().all(|m| !m.starts_with("colour MLP") && !m.starts_with("deformation")), "{:?}", matte.modules);
+    assert!(off.modules.iter().any(|m| m.starts_with("colour MLP")), "{:?}", off.modules);
+    assert!(matte.gpu_ms[1].1 < 0.8 * off.gpu_ms[1].1, "fine step without the colour MLP: {:.1} ms against {:.1} ms", matte.gpu_ms[1].1, off.gpu_ms[1].1);
+    assert!(matte.psnr >= off.psnr - 0.5, "a matte scene without view-dependent colour: {:.2} dB against {:.2} dB", matte.psnr, off.psnr);
+    let fine = Checkpoint::load(&matte.out.join("fine.safetensors")).expect("checkpoint");
+    assert!(fine.tensor_any("color_mlp").is_err() && fine.tensor_any("feature_grid").is_err() && fine.tensor_any("color_grid").is_ok(), "a fine model without view-dependent colour");
+    let model = TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
+    assert!(model.model.canonical.mlp().is_none());
     println!("static scene: motion on {:.2} dB, GPU ms per step {:?}; motion off {:.2} dB, {:?}", on.psnr, on.gpu_ms, off.psnr, off.gpu_ms);
     let deformation_modules = |r: &EffectRun| r.modules.iter().filter(|m| m.starts_with("deformation")).cloned().collect::<Vec<_>>();
     assert!(!deformation_modules(&on).is_empty(), "motion on dispatches the deformation module: {:?}", on.modules);
@@ -377,7 +389,7 @@ fn a_static_scene_trains_faster_without_the_deformation_module() {
     };
     let outcome = run_training(ctx(), &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect("the static run resumes");
     assert!(matches!(outcome, Outcome::Finished { .. }));
-    for d in [data, on.out, off.out, opts.out] {
+    for d in [data, on.out, off.out, matte.out, opts.out] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

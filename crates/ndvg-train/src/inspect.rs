@@ -58,6 +58,10 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         let evidence = ndvg_core::train::effects::measure_motion(&ctx, &model, scene.train.distinct_times().len())?;
         println!("motion       {}", evidence.describe());
         println!("{}", serde_json::to_string(&evidence)?);
+        match ndvg_core::train::effects::measure_view_dependence(&ctx, &model, &scene.train)? {
+            Some(v) => println!("view         {}", serde_json::to_string(&v)?),
+            None => println!("view         too few pairs of observations to measure view dependence"),
+        }
     }
     Ok(())
 }

@@ -70,12 +70,23 @@ pub struct TrainArgs {
     rays: Option<u32>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Silhouette loss weight of both stages (`weights.alpha`): the rendered opacity against
+    /// the images' alpha. It keeps objects the background colour hides (bouncingballs'
+    /// white plate, which empty-space filtering removes otherwise); 0.01 keeps it at the
+    /// same PSNR. Needs images with alpha. Default 0, as in the paper.
+    #[arg(long)]
+    silhouette: Option<f32>,
     /// Motion: the deformation module. `off` trains a static model (no deformation grid or
     /// MLP: nothing of them is allocated, run or saved); `auto` (the presets' setting) turns
     /// it off where the training frames have one time or every silhouette agrees with one
     /// still shape, and prints the evidence.
     #[arg(long, value_enum)]
     motion: Option<Switch>,
+    /// View-dependent colour: the fine stage's feature grid and colour MLP on the view
+    /// direction. `off` gives it a colour grid instead (no MLP is allocated, run or saved);
+    /// `auto` is on (not decided from the data yet).
+    #[arg(long, value_enum)]
+    view_dependent: Option<Switch>,
     /// Large motion: d_norm weights a tenth of the default, so points can move further.
     /// `auto` (the presets' setting) decides from the training images' silhouettes and
     /// prints the evidence.
@@ -149,6 +160,13 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
     if let Some(s) = args.motion {
         cfg.effects.motion = s;
     }
+    if let Some(s) = args.view_dependent {
+        cfg.effects.view_dependent = s;
+    }
+    if let Some(w) = args.silhouette {
+        cfg.coarse.weights.alpha = w;
+        cfg.fine.weights.alpha = w;
+    }
     if let Some(s) = args.large_motion {
         cfg.effects.large_motion = s;
     }
@@ -214,7 +232,9 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
             ("--seed", probe.seed != saved.seed),
             ("--motion", probe.effects.motion != saved.effects.motion),
+            ("--silhouette", probe.coarse.weights.alpha != saved.coarse.weights.alpha || probe.fine.weights.alpha != saved.fine.weights.alpha),
             ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
+            ("--view-dependent", probe.effects.view_dependent != saved.effects.view_dependent),
             ("--background", probe.effects.background != saved.effects.background),
         ]
         .into_iter()

@@ -201,12 +201,27 @@ impl LossScope {
 /// bounds the samples one batch may hold.
 const WIDEST_SAMPLE_ROW: u32 = COLOR_GRAD_COLS;
 
+/// Which optional parts of the model a batch's buffers serve: a part a model lacks gets
+/// none of its buffers (each holds one value).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BufferParts {
+    /// The deformation module.
+    pub motion: bool,
+    /// The fine stage's view-dependent colour (feature grid + colour MLP).
+    pub color_mlp: bool,
+}
+
+impl BufferParts {
+    /// Every part: buffers that serve any model.
+    pub const ALL: Self = Self { motion: true, color_mlp: true };
+}
+
 /// Per-batch intermediate buffers, sized for a batch's capacity.
 pub struct StepBuffers {
     capacity: u32,
     max_rays: u32,
-    /// Whether the deformation module's buffers are allocated.
-    motion: bool,
+    /// The parts of the model whose buffers are allocated.
+    parts: BufferParts,
     pub sample_time: GpuTensor,
     /// The deformation MLP's raw input rows [features, x, t].
     pub deform_raw: GpuTensor,
@@ -230,7 +245,8 @@ pub struct StepBuffers {
     grad_color_in: GpuTensor,
     /// The deformation MLP's backward workspace (none for a static model).
     mlp_ws: Option<MlpWorkspace>,
-    color_ws: MlpWorkspace,
+    /// The colour MLP's backward workspace (fine stage, view-dependent colour).
+    color_ws: Option<MlpWorkspace>,
     /// Fine stage: the samples that get colour, packed.
     color_flags: GpuTensor,
     color_prefix: GpuTensor,
@@ -304,9 +320,9 @@ impl StepBuffers {
         (self.capacity, self.max_rays)
     }
 
-    /// Whether these buffers serve a model with a deformation module.
-    pub fn motion(&self) -> bool {
-        self.motion
+    /// The parts of the model these buffers serve.
+    pub fn parts(&self) -> BufferParts {
+        self.parts
     }
 
     /// Samples that got colour in the last forward (fine stage; all samples in the coarse one).
@@ -340,18 +356,19 @@ impl ModelKernels {
     }
 
     /// Buffers for training batches of up to `max_samples` samples (at most
-    /// [`Self::max_samples`]) and `max_rays` rays, of a model with a deformation module
-    /// (`motion`) or without (its buffers then hold one value).
-    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, motion: bool) -> Result<StepBuffers> {
-        self.buffers_for(ctx, max_samples, max_rays, true, motion)
+    /// [`Self::max_samples`]) and `max_rays` rays, of a model with the optional `parts` (the
+    /// buffers of those it lacks hold one value).
+    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, parts: BufferParts) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, true, parts)
     }
 
     /// Buffers for the forward chain alone (rendering): the gradient buffers hold one value.
-    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, motion: bool) -> Result<StepBuffers> {
-        self.buffers_for(ctx, max_samples, max_rays, false, motion)
+    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, parts: BufferParts) -> Result<StepBuffers> {
+        self.buffers_for(ctx, max_samples, max_rays, false, parts)
     }
 
-    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool, motion: bool) -> Result<StepBuffers> {
+    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool, parts: BufferParts) -> Result<StepBuffers> {
+        let BufferParts { motion, color_mlp } = parts;
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
                 "ModelKernels::buffers",
@@ -369,10 +386,13 @@ impl ModelKernels {
         // The deformation module's buffers, and their gradients.
         let d = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion { len } else { 1 });
         let dg = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion && gradients { len } else { 1 });
+        // The colour MLP's buffers, and their gradients.
+        let c = |label: &str, len: usize| GpuTensor::empty(ctx, label, if color_mlp { len } else { 1 });
+        let cg = |label: &str, len: usize| GpuTensor::empty(ctx, label, if color_mlp && gradients { len } else { 1 });
         Ok(StepBuffers {
             capacity: max_samples,
             max_rays,
-            motion,
+            parts,
             sample_time: d("sample time", n)?,
             deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
             // The renderer's marcher reads the offsets (zero for a static model).
@@ -391,18 +411,18 @@ impl ModelKernels {
             grad_feat: dg("feature gradients", n * 4)?,
             reg_loss: dg("regulariser losses", n)?,
             view_dir: t("view directions", n * 3)?,
-            color_raw: t("colour MLP raw input", n * COLOR_RAW as usize)?,
-            grad_color_in: g("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
+            color_raw: c("colour MLP raw input", n * COLOR_RAW as usize)?,
+            grad_color_in: cg("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
             mlp_ws: if motion && gradients { Some(self.mlp.workspace(ctx)?) } else { None },
-            color_ws: self.color_mlp.workspace(ctx)?,
-            color_flags: t("colour flags", n)?,
-            color_prefix: t("colour flag prefix", n)?,
-            color_idx: t("coloured samples", n)?,
+            color_ws: if color_mlp && gradients { Some(self.color_mlp.workspace(ctx)?) } else { None },
+            color_flags: c("colour flags", n)?,
+            color_prefix: c("colour flag prefix", n)?,
+            color_idx: c("coloured samples", n)?,
             color_count: t("coloured sample count", 1)?,
-            warped_k: t("coloured warped points", n * 3)?,
-            raw_k: t("coloured raw colours", n * 3)?,
-            grad_raw_k: g("coloured raw colour gradients", n * 3)?,
-            grad_warped_k: dg("coloured warped point gradients", n * 3)?,
+            warped_k: c("coloured warped points", n * 3)?,
+            raw_k: c("coloured raw colours", n * 3)?,
+            grad_raw_k: cg("coloured raw colour gradients", n * 3)?,
+            grad_warped_k: GpuTensor::empty(ctx, "coloured warped point gradients", if motion && color_mlp && gradients { n * 3 } else { 1 })?,
             color_rows: std::cell::Cell::new(0),
             ptc_loss: g("point-colour losses", n)?,
         })
@@ -638,7 +658,8 @@ impl ModelKernels {
                         ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
                             self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
                             let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
-                            self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, &b.color_ws)
+                            let ws = b.color_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without a colour MLP"))?;
+                            self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, ws)
                         })?;
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
                         let grad_warped_k = grad_warped.map(|_| &b.grad_warped_k);
@@ -744,6 +765,11 @@ impl Model {
             canonical_mask: self.canonical_mask.as_ref().map(|m| m.duplicate(ctx, enc)).transpose()?,
             grads: None,
         })
+    }
+
+    /// The optional parts this model has (what its batches' buffers must serve).
+    pub fn parts(&self) -> BufferParts {
+        BufferParts { motion: self.deformation.is_some(), color_mlp: self.canonical.mlp().is_some() }
     }
 
     /// The same model for inference only: its gradient buffers are released.

@@ -27,7 +27,7 @@ use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::MARCH_STATE;
 use crate::kernels::rays::{upload_cameras, RAY_FLOATS};
 use crate::kernels::{CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
-use crate::model::{Model, ModelKernels, StepBuffers};
+use crate::model::{BufferParts, Model, ModelKernels, StepBuffers};
 use crate::Result;
 
 /// Where a model's rays are sampled and how its samples composite: what rendering needs
@@ -167,8 +167,8 @@ pub struct Renderer {
 struct Work {
     rays: u32,
     window: u32,
-    /// Whether the buffers hold a deformation module's intermediates.
-    motion: bool,
+    /// The parts of the model the buffers serve.
+    parts: BufferParts,
     batch: SampleBatch,
     bufs: StepBuffers,
     state: GpuTensor,
@@ -186,21 +186,21 @@ impl Renderer {
         self
     }
 
-    fn work(&mut self, ctx: &GpuContext, window: u32, motion: bool) -> Result<&mut Work> {
+    fn work(&mut self, ctx: &GpuContext, window: u32, parts: BufferParts) -> Result<&mut Work> {
         let max_samples = ModelKernels::max_samples(ctx);
         let rays = MAX_BATCH_RAYS.min(max_samples / window).min(SampleBatch::rays_that_fit(ctx, window));
         if rays == 0 {
             return Err(crate::NdvgError::invalid("Renderer", format!("a window of {window} steps does not fit one storage binding ({} bytes); use a smaller window", ctx.max_binding_bytes())));
         }
-        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window || w.motion != motion) {
+        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window || w.parts != parts) {
             // The old buffers go first, so both sets are never alive at once.
             self.work = None;
             self.work = Some(Work {
                 rays,
                 window,
-                motion,
+                parts,
                 batch: SampleBatch::new(ctx, rays, window)?,
-                bufs: self.kernels.inference_buffers(ctx, rays * window, rays, motion)?,
+                bufs: self.kernels.inference_buffers(ctx, rays * window, rays, parts)?,
                 state: GpuTensor::empty(ctx, "march state", (rays * MARCH_STATE) as usize)?,
                 ray_time: GpuTensor::empty(ctx, "render ray times", rays as usize)?,
             });
@@ -238,7 +238,7 @@ impl Renderer {
         sampling.jitter_seed = None;
         let composite = CompositeSettings { t_stop: opts.t_stop as f64, ..m.geometry.composite };
         let motion = m.model.deformation.is_some();
-        let rays_per_batch = self.work(ctx, window, motion)?.rays;
+        let rays_per_batch = self.work(ctx, window, m.model.parts())?.rays;
         let (kernels, sampler, marcher) = (&self.kernels, &self.sampler, &self.marcher);
         let Some(w) = self.work.as_mut() else { unreachable!("work buffers were just made") };
         for start in (0..n_px).step_by(rays_per_batch as usize) {

@@ -9,7 +9,7 @@
 use glam::Vec3;
 
 use crate::gpu::{GpuContext, GpuTensor};
-use crate::model::{ModelKernels, StepBuffers};
+use crate::model::{BufferParts, ModelKernels, StepBuffers};
 use crate::render::RenderModel;
 use crate::shared::{nearest_vertex, rows::SAMPLE_IN, softplus};
 use crate::Result;
@@ -39,8 +39,8 @@ impl<'k> PointProbe<'k> {
         let chunk = CHUNK.min(ModelKernels::max_samples(ctx) as usize).max(1);
         Ok(Self {
             kernels,
-            // Sized for a model with motion, so one probe serves both kinds.
-            bufs: kernels.inference_buffers(ctx, chunk as u32, 1, true)?,
+            // Sized for every part, so one probe serves any model.
+            bufs: kernels.inference_buffers(ctx, chunk as u32, 1, BufferParts::ALL)?,
             geom: GpuTensor::empty(ctx, "probe points", chunk * 4)?,
             dirs: GpuTensor::empty(ctx, "probe directions", chunk * 3)?,
             chunk,

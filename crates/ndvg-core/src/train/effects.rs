@@ -63,6 +63,10 @@ pub struct EffectSettings {
     /// Weaker d_norm regularisation (a tenth), so the deformation can carry points further.
     #[serde(default)]
     pub large_motion: Switch,
+    /// View-dependent colour: the fine stage's feature grid and colour MLP (on the view
+    /// direction). Off: a 3-channel colour grid, as in the coarse stage, with no MLP.
+    #[serde(default)]
+    pub view_dependent: Switch,
     #[serde(default)]
     pub background: Background,
     /// Each resolved decision with its evidence, as printed.
@@ -108,6 +112,12 @@ impl EffectSettings {
     /// as on).
     pub fn motion_on(&self) -> bool {
         self.motion != Switch::Off
+    }
+
+    /// Whether the fine stage has the colour MLP (`auto`, before it is resolved, counts as
+    /// on).
+    pub fn view_dependent_on(&self) -> bool {
+        self.view_dependent != Switch::Off
     }
 
     /// Resolves every `auto` setting from `scene` (its training frames' times and
@@ -172,6 +182,13 @@ impl EffectSettings {
             },
         };
         self.large_motion = if large_motion.on { Switch::On } else { Switch::Off };
+        let view_dependent = match self.view_dependent {
+            Switch::Off => switch_decision("view-dependent colour", false, "asked for".into()),
+            Switch::On => switch_decision("view-dependent colour", true, "asked for".into()),
+            // No measure separates matte from view-dependent scenes yet (see ViewEvidence).
+            Switch::Auto => switch_decision("view-dependent colour", true, "not decided from the data yet: the paper's colour MLP".into()),
+        };
+        self.view_dependent = if view_dependent.on { Switch::On } else { Switch::Off };
         let (background, evidence) = match self.background {
             Background::Auto => background_from(&scene.train),
             asked => (asked, "asked for".into()),
@@ -179,7 +196,7 @@ impl EffectSettings {
         self.background = background;
         let black = background == Background::Black;
         let background = Decision { effect: "background", on: black, value: if black { "black" } else { "white" }, evidence };
-        let decisions = vec![motion, large_motion, background];
+        let decisions = vec![motion, large_motion, view_dependent, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
     }
@@ -416,4 +433,136 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         motion: if local > 0.0 { 1.0 - spread / local } else { 0.0 },
         worst_frame_motion: worst,
     })
+}
+
+/// How much a point's colour changes with the direction it is seen from, measured in the
+/// training images on the coarse model's geometry: each covered pixel of a set of training
+/// frames gives an observation (its surface point, carried by the coarse deformation to the
+/// canonical time, what the view-independent coarse model leaves of its colour, and its view
+/// direction). Observations of nearly the same canonical
+/// point from different frames are paired; the mean colour difference of pairs seen from
+/// directions far apart, less that of pairs seen from nearby directions (what matching,
+/// shading across the match radius and motion contribute alike), is what the view direction
+/// explains.
+///
+/// `inspect --ckpt` prints it; no decision uses it yet, because it does not separate the
+/// scenes: on tiny coarse models the synthetic matte scene gives an excess of 0.021, the
+/// specular one 0.051, but the D-NeRF scenes 0.014 (hellwarrior) to 0.076 (standup).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ViewEvidence {
+    pub frames: usize,
+    pub observations: usize,
+    /// Pairs seen within [`NEAR_VIEW_DEG`] of each other, and their mean |colour difference|
+    /// (mean over channels).
+    pub near_pairs: usize,
+    pub near_difference: f64,
+    /// Pairs seen more than [`FAR_VIEW_DEG`] apart.
+    pub far_pairs: usize,
+    pub far_difference: f64,
+    /// far - near.
+    pub excess: f64,
+}
+
+/// View angles (degrees) within which a pair counts as seen from nearby, and beyond which
+/// from far apart.
+pub const NEAR_VIEW_DEG: f64 = 20.0;
+pub const FAR_VIEW_DEG: f64 = 45.0;
+/// Frames rendered for the measure, and their width at most (pixels).
+const VIEW_FRAMES: usize = 64;
+const VIEW_WIDTH: u32 = 40;
+/// Opacity from which a pixel counts as covered by a surface.
+const COVERED: f32 = 0.95;
+/// Pairs of each kind needed for a measure.
+const MIN_PAIRS: usize = 50;
+
+/// The view-dependence evidence of `split` under the trained coarse `model`; `None` where
+/// too few pairs of observations are found.
+pub fn measure_view_dependence(ctx: &GpuContext, model: &TrainedModel, split: &crate::data::Split) -> Result<Option<ViewEvidence>> {
+    let view = model.view();
+    let far_plane = view.geometry.composite.far as f32;
+    let kernels = ModelKernels::new(ctx)?;
+    let probe = PointProbe::new(ctx, &kernels)?;
+    let mut renderer = crate::render::Renderer::new(ctx)?;
+    let n = split.frames.len();
+    let picked: Vec<usize> = (0..VIEW_FRAMES.min(n)).map(|k| k * n / VIEW_FRAMES.min(n)).collect();
+    // Observations: canonical point, colour, unit view direction, frame.
+    let mut obs: Vec<(Vec3, Vec3, Vec3, usize)> = Vec::new();
+    for &fi in &picked {
+        let f = &split.frames[fi];
+        let k = f.camera.width.div_ceil(VIEW_WIDTH).max(1);
+        let cam = crate::data::Camera { width: f.camera.width / k, height: f.camera.height / k, focal: f.camera.focal / k as f32, ..f.camera };
+        let r = renderer.render(ctx, &view, &cam, &crate::render::RenderOptions::at(f.time))?;
+        let mut points = Vec::new();
+        let mut rest = Vec::new();
+        for j in 0..cam.height {
+            for i in 0..cam.width {
+                let p = (j * cam.width + i) as usize;
+                let op = r.opacity[p];
+                if op <= COVERED {
+                    continue;
+                }
+                let depth = (r.depth[p] - (1.0 - op) * far_plane) / op;
+                let (o, d) = cam.ray(i, j);
+                let dir = d.normalize();
+                points.push(o + dir * depth);
+                // The image's colour over the block of pixels this one covers.
+                let mut c = Vec3::ZERO;
+                for y in j * k..(j + 1) * k {
+                    for x in i * k..(i + 1) * k {
+                        let q = 3 * (y * f.camera.width + x) as usize;
+                        c += Vec3::new(f.rgb[q], f.rgb[q + 1], f.rgb[q + 2]);
+                    }
+                }
+                // What the view-independent coarse model leaves unexplained at this pixel
+                // (the same pixel's geometry on both sides, so depth errors mostly cancel).
+                let rendered = Vec3::new(r.rgb[3 * p], r.rgb[3 * p + 1], r.rgb[3 * p + 2]);
+                rest.push((c / (k * k) as f32 - rendered, dir));
+            }
+        }
+        if points.is_empty() {
+            continue;
+        }
+        let (_, dx) = probe.density_and_offset(ctx, &view, &points, f.time)?;
+        for ((x, d), (c, dir)) in points.iter().zip(&dx).zip(rest) {
+            obs.push((*x + *d, c, dir, fi));
+        }
+    }
+    // Pairs within a match radius of a third of a coarse voxel, found through a hash grid.
+    let bounds = model.model.bounds;
+    let radius = bounds.extent().max_element() / model.model.density.res.iter().copied().max().unwrap_or(2) as f32 / 3.0;
+    let cell = |p: Vec3| ((p - bounds.min) / radius).floor().as_ivec3();
+    let mut grid: std::collections::HashMap<glam::IVec3, Vec<usize>> = std::collections::HashMap::new();
+    for (i, o) in obs.iter().enumerate() {
+        grid.entry(cell(o.0)).or_default().push(i);
+    }
+    let (near_cos, far_cos) = (NEAR_VIEW_DEG.to_radians().cos() as f32, FAR_VIEW_DEG.to_radians().cos() as f32);
+    let (mut near, mut far) = ((0usize, 0.0f64), (0usize, 0.0f64));
+    for (i, a) in obs.iter().enumerate() {
+        let c = cell(a.0);
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dxc in -1..=1 {
+                    let Some(list) = grid.get(&(c + glam::IVec3::new(dxc, dy, dz))) else { continue };
+                    for &j in list {
+                        let b = &obs[j];
+                        if j <= i || b.3 == a.3 || (a.0 - b.0).length() > radius {
+                            continue;
+                        }
+                        let cos = a.2.dot(b.2);
+                        let diff = ((a.1 - b.1).abs().element_sum() / 3.0) as f64;
+                        if cos >= near_cos {
+                            near = (near.0 + 1, near.1 + diff);
+                        } else if cos <= far_cos {
+                            far = (far.0 + 1, far.1 + diff);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if near.0 < MIN_PAIRS || far.0 < MIN_PAIRS {
+        return Ok(None);
+    }
+    let (nd, fd) = (near.1 / near.0 as f64, far.1 / far.0 as f64);
+    Ok(Some(ViewEvidence { frames: picked.len(), observations: obs.len(), near_pairs: near.0, near_difference: nd, far_pairs: far.0, far_difference: fd, excess: fd - nd }))
 }

@@ -75,7 +75,7 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, def
     // Vertices per pass: at most what one batch's buffers hold on this device.
     let chunk = n.min(1 << 16).min(ModelKernels::max_samples(ctx) as usize).max(1);
     let motion = model.deformation.is_some();
-    let bufs = kernels.buffers(ctx, chunk as u32, 1, motion)?;
+    let bufs = kernels.buffers(ctx, chunk as u32, 1, model.parts())?;
     // A static model looks the same at every time.
     let times = if motion { times } else { &times[..times.len().min(1)] };
     let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;

@@ -517,7 +517,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 canonical_mask_occupied: prep.canonical_mask.fraction(),
                 seconds: t0.elapsed().as_secs_f64(),
             });
-            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1))?
+            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1), cfg.effects.view_dependent_on())?
         }
     };
     let resumed_at = fine.step;

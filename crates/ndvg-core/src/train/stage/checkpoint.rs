@@ -78,7 +78,8 @@ impl SavedModel {
         })?;
         let deform_mlp = if motion { Some(&ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data) } else { None };
         let deformation = deformation.zip(deform_mlp).map(|((res, grid), mlp)| HostDeformation { res, grid, mlp });
-        let color = if fine {
+        // The fine stage's colour MLP, where the configuration has view-dependent colour.
+        let color = if fine && config.effects.view_dependent_on() {
             let (res, features) = grid_res(keys::FEATURE_GRID, FEATURE_CHANNELS as usize)?;
             if res != radiance_res {
                 return Err(bad(keys::FEATURE_GRID, format!("resolution {res:?} differs from the density's {radiance_res:?}")).into());

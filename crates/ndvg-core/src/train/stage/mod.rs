@@ -11,8 +11,8 @@ use crate::kernels::rays::upload_cameras;
 use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
+use crate::model::{BufferParts, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
-use crate::model::{HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
@@ -138,7 +138,9 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
     let (samples, rays) = (4096u64, 64u32);
     let before = held();
     let motion = cfg.effects.motion_on();
-    let bufs = kernels.buffers(ctx, samples as u32, rays, motion)?;
+    let view_dependent = cfg.effects.view_dependent_on();
+    // The larger of the two stages' buffers: the fine stage's, with its colour MLP.
+    let bufs = kernels.buffers(ctx, samples as u32, rays, BufferParts { motion, color_mlp: view_dependent })?;
     let per_sample = held().saturating_sub(before).div_ceil(samples);
     drop(bufs);
     let before = held();
@@ -151,7 +153,7 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
         let level = level_for(&bounds, s.radiance_voxels, s.deform_voxels);
         let count = |r: [u32; 3]| r.iter().map(|&v| v as u64).product::<u64>();
         let (nd, nr) = (count(level.deform), count(level.radiance));
-        let (colour_channels, colour_mlp) = if fine { (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64) } else { (3, 0) };
+        let (colour_channels, colour_mlp) = if fine && view_dependent { (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64) } else { (3, 0) };
         let deformation = if motion { nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 } else { 0 };
         let params = nr * (1 + colour_channels) + deformation + colour_mlp;
         parameters += params * 4 * 4;
@@ -181,10 +183,10 @@ fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuff
     let (cap_samples, cap_rays) = bufs.capacity();
     if samples > cap_samples || rays > cap_rays {
         let want = (samples + samples / 4).max(cap_samples).min(ModelKernels::max_samples(ctx)).max(samples);
-        let motion = bufs.motion();
+        let parts = bufs.parts();
         // The old buffers go first, so both sets are never alive at once.
-        *bufs = kernels.buffers(ctx, 1, 1, motion)?;
-        *bufs = kernels.buffers(ctx, want, rays.max(cap_rays), motion)?;
+        *bufs = kernels.buffers(ctx, 1, 1, parts)?;
+        *bufs = kernels.buffers(ctx, want, rays.max(cap_rays), parts)?;
     }
     Ok(())
 }
@@ -374,7 +376,7 @@ impl<'a> Stage<'a> {
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
             batch: batch_for(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
-            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays, model.deformation.is_some())?,
+            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays, model.parts())?,
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
@@ -404,8 +406,10 @@ impl<'a> Stage<'a> {
         })
     }
 
-    /// The fine stage, initialised from a trained coarse stage and what was derived from it.
-    pub fn new_fine(coarse: &Stage<'a>, prep: &FinePrep, cfg: &StageConfig, seed: u64) -> Result<Self> {
+    /// The fine stage, initialised from a trained coarse stage and what was derived from it;
+    /// with `view_dependent`, colour from the feature grid and the colour MLP on the view
+    /// direction, else from a colour grid.
+    pub fn new_fine(coarse: &Stage<'a>, prep: &FinePrep, cfg: &StageConfig, seed: u64, view_dependent: bool) -> Result<Self> {
         let (ctx, scene) = (coarse.ctx, coarse.scene);
         let bounds = prep.bounds;
         let levels = grid_levels(&bounds, cfg);
@@ -421,8 +425,10 @@ impl<'a> Stage<'a> {
         let mut density = vec![0.0; nr];
         mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
         let host = deformation.as_ref().map(|(grid, mlp)| HostDeformation { res: first.deform, grid, mlp });
-        let features = vec![0.0; FEATURE_CHANNELS as usize * nr];
-        let mut model = Model::build(ctx, bounds, host, first.radiance, &density, HostColor::FeatureMlp { features: &features, mlp: &color_mlp })?;
+        let channels = if view_dependent { FEATURE_CHANNELS as usize } else { 3 };
+        let features = vec![0.0; channels * nr];
+        let color = if view_dependent { HostColor::FeatureMlp { features: &features, mlp: &color_mlp } } else { HostColor::Grid(&features) };
+        let mut model = Model::build(ctx, bounds, host, first.radiance, &density, color)?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
         let steps: Vec<u32> = levels.iter().map(|l| steps_per_ray(l.deform, cfg.stepsize)).collect();
         let show: Vec<([u32; 3], [u32; 3])> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
