@@ -46,3 +46,24 @@ fn gpu_validation_errors_become_results() {
     let err = submitted.expect_err("aliased read/write binding must be reported");
     assert!(matches!(err, NdvgError::Gpu { .. }), "{err}");
 }
+
+/// Buffers made for a model without motion or without a colour MLP hold one-value stand-ins
+/// for those parts' intermediates: a model that has them is refused, naming the kernel.
+#[test]
+fn buffers_without_a_part_refuse_a_model_that_has_it() {
+    use ndvg_core::model::{BufferParts, Model, ModelKernels};
+    let ctx = ctx();
+    let bounds = ndvg_core::data::Aabb { min: glam::Vec3::splat(-1.0), max: glam::Vec3::splat(1.0) };
+    let (dres, rres) = ([3u32; 3], [3u32; 3]);
+    let mlp = vec![0.0; MlpShape::DEFORMATION.n_params()];
+    let model = Model::from_host(ctx, bounds, dres, rres, &[0.0; 4 * 27], &mlp, &[0.0; 27], &[0.0; 81]).unwrap();
+    let k = ModelKernels::new(ctx).unwrap();
+    let geom = GpuTensor::empty(ctx, "points", 4 * 8).unwrap();
+    let static_bufs = k.buffers(ctx, 8, 1, BufferParts { motion: false, color_mlp: true }).unwrap();
+    let mut enc = ctx.encoder("t");
+    let msg = k.deform_and_density(ctx, &mut enc, &model, &geom, 8, &static_bufs).unwrap_err().to_string();
+    assert!(msg.contains("deform_and_density") && msg.contains("motion"), "{msg}");
+    // The same buffers serve a model without a deformation module.
+    let still = Model::build(ctx, bounds, None, rres, &[0.0; 27], ndvg_core::model::HostColor::Grid(&[0.0; 81])).unwrap();
+    k.deform_and_density(ctx, &mut enc, &still, &geom, 8, &static_bufs).expect("a static model in static buffers");
+}

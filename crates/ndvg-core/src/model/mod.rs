@@ -222,6 +222,8 @@ pub struct StepBuffers {
     max_rays: u32,
     /// The parts of the model whose buffers are allocated.
     parts: BufferParts,
+    /// Whether the gradient buffers are allocated (training, not rendering).
+    gradients: bool,
     pub sample_time: GpuTensor,
     /// The deformation MLP's raw input rows [features, x, t].
     pub deform_raw: GpuTensor,
@@ -325,6 +327,16 @@ impl StepBuffers {
         self.parts
     }
 
+    /// An error where `m` has a part these buffers were made without (its kernels would
+    /// write past their one-value stand-ins).
+    fn check_serves(&self, m: &Model, kernel: &str) -> Result<()> {
+        let need = m.parts();
+        if (need.motion && !self.parts.motion) || (need.color_mlp && !self.parts.color_mlp) {
+            return Err(crate::NdvgError::invalid(kernel, format!("buffers made for {:?} cannot serve a model with {:?}", self.parts, need)));
+        }
+        Ok(())
+    }
+
     /// Samples that got colour in the last forward (fine stage; all samples in the coarse one).
     pub fn color_rows(&self) -> u32 {
         self.color_rows.get()
@@ -393,6 +405,7 @@ impl ModelKernels {
             capacity: max_samples,
             max_rays,
             parts,
+            gradients,
             sample_time: d("sample time", n)?,
             deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
             // The renderer's marcher reads the offsets (zero for a static model).
@@ -470,6 +483,7 @@ impl ModelKernels {
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
     /// A model without a deformation module takes x' = x (see [`Self::canonical_and_density`]).
     pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+        b.check_serves(m, "ModelKernels::deform_and_density")?;
         let Some(d) = &m.deformation else {
             return self.canonical_and_density(ctx, enc, m, geom_t, n, b);
         };
@@ -503,6 +517,7 @@ impl ModelKernels {
     /// all): the colour columns of `b.comp`, 0 for the rest. The fine stage submits `enc`
     /// and reads back the coloured count once, to size the colour MLP's dispatch.
     pub fn color_weighted_samples(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
+        b.check_serves(m, "ModelKernels::color_weighted_samples")?;
         let module = if matches!(m.canonical, Canonical::ColorGrid { .. }) { modules::CANONICAL_GRIDS } else { modules::COLOR_MLP };
         ctx.in_module(module, || self.color_weighted_samples_inner(ctx, enc, m, color_thres, batch, b))
     }
@@ -545,6 +560,7 @@ impl ModelKernels {
     /// colour columns of `b.comp`, after the sigmoid. What a scene export colours its mesh
     /// with; no weights or threshold are involved.
     pub fn colors_at(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, dirs: &GpuTensor, b: &StepBuffers) -> Result<()> {
+        b.check_serves(m, "ModelKernels::colors_at")?;
         if n > b.capacity || dirs.len < 3 * n as usize {
             return Err(crate::NdvgError::invalid("ModelKernels::colors_at", format!("{n} points with {} direction floats exceed buffers for {}", dirs.len, b.capacity)));
         }
@@ -630,6 +646,10 @@ impl ModelKernels {
     ) -> Result<()> {
         let n = batch.n_samples;
         let g = m.gradients()?;
+        b.check_serves(m, "ModelKernels::accumulate_backward")?;
+        if !b.gradients {
+            return Err(crate::NdvgError::invalid("ModelKernels::accumulate_backward", "inference buffers hold no gradients"));
+        }
         if n > 0 {
             ctx.in_module(modules::COMPOSITING_BACKWARD, || {
                 self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)

@@ -1,0 +1,83 @@
+//! The effects from the command line, at a tiny size: `auto` turns motion off on a static
+//! procedural scene and says why, the saved configuration and checkpoints follow the
+//! choice (no deformation tensors; with `--view-dependent off`, a colour grid and no colour
+//! MLP), eval and render take such checkpoints, and `--resume` refuses a flag that would
+//! change the choice.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use ndvg_core::checkpoint::Checkpoint;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_ndvg-train"))
+}
+
+/// Runs ndvg-train; its status and its output (stdout then stderr).
+fn run(args: &[&str]) -> (bool, String) {
+    let out = Command::new(bin()).args(args).output().expect("runs ndvg-train");
+    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+}
+
+fn ok(args: &[&str]) -> String {
+    let (success, text) = run(args);
+    assert!(success, "ndvg-train {args:?} failed:\n{text}");
+    text
+}
+
+fn train_args<'a>(scene: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec!["train", "--data", scene, "--out", out, "--downscale", "1", "--coarse-iters", "40", "--fine-iters", "10", "--rays", "256", "--set", "fine.scaling_steps=[]"]
+}
+
+fn config(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).expect("config.json")).expect("config.json is JSON")
+}
+
+#[test]
+fn effects_from_the_command_line_reach_the_checkpoints_eval_and_render() {
+    let root = std::env::temp_dir().join(format!("ndvg-effects-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let scene = root.join("scene");
+    let s = scene.to_str().unwrap();
+    ok(&["synth", "--out", s, "--kind", "static", "--size", "24", "--frames", "30"]);
+
+    // auto: a static scene trains without the deformation module, and says why.
+    let auto = root.join("auto");
+    let text = ok(&train_args(s, auto.to_str().unwrap()));
+    assert!(text.contains("motion: off (") && text.contains("every silhouette agrees with one still shape"), "{text}");
+    assert!(text.contains("large motion: off (motion is off)"), "{text}");
+    let cfg = config(&auto);
+    assert_eq!(cfg["effects"]["motion"], "off", "the decision is saved: {}", cfg["effects"]);
+    for stage in ["coarse", "fine"] {
+        let c = Checkpoint::load(&auto.join(format!("{stage}.safetensors"))).expect("checkpoint");
+        assert!(c.tensor_any("deform_grid").is_err() && c.tensor_any("deform_mlp").is_err(), "{stage} holds deformation tensors");
+    }
+    let fine = auto.join("fine.safetensors");
+    let f = fine.to_str().unwrap();
+    let eval = root.join("eval");
+    ok(&["eval", "--ckpt", f, "--data", s, "--split", "test", "--out", eval.to_str().unwrap()]);
+    assert!(eval.join("metrics.json").exists());
+    let frames = root.join("frames");
+    ok(&["render", "--ckpt", f, "--out", frames.to_str().unwrap(), "--camera", "orbit", "--frames", "2"]);
+    assert!(std::fs::read_dir(&frames).unwrap().count() >= 2, "render wrote its frames");
+
+    // --resume may not change the choice.
+    let mut resume = train_args(s, auto.to_str().unwrap());
+    resume.extend(["--resume", "--motion", "on"]);
+    let (success, text) = run(&resume);
+    assert!(!success && text.contains("--motion"), "{text}");
+
+    // View-dependent colour off and the silhouette loss: a fine colour grid and no colour MLP.
+    let matte = root.join("matte");
+    let mut args = train_args(s, matte.to_str().unwrap());
+    args.extend(["--view-dependent", "off", "--silhouette", "0.01"]);
+    let text = ok(&args);
+    assert!(text.contains("view-dependent colour: off (asked for)"), "{text}");
+    let cfg = config(&matte);
+    assert_eq!(cfg["effects"]["view_dependent"], "off");
+    assert_eq!(cfg["fine"]["weights"]["alpha"], 0.01);
+    let c = Checkpoint::load(&matte.join("fine.safetensors")).expect("checkpoint");
+    assert!(c.tensor_any("color_grid").is_ok() && c.tensor_any("color_mlp").is_err() && c.tensor_any("feature_grid").is_err());
+    ok(&["eval", "--ckpt", matte.join("fine.safetensors").to_str().unwrap(), "--data", s, "--split", "test", "--out", root.join("eval-matte").to_str().unwrap()]);
+    let _ = std::fs::remove_dir_all(&root);
+}
