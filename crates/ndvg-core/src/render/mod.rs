@@ -158,7 +158,7 @@ pub struct Renderer {
     kernels: ModelKernels,
     sampler: RaySampler,
     marcher: Marcher,
-    /// Buffers sized for (rays per batch, window, motion): rebuilt when one changes.
+    /// Buffers sized for (rays per batch, window, model parts): rebuilt when one changes.
     work: Option<Work>,
     /// What [`Renderer::score_view`] renders with (its time is the frame's).
     defaults: RenderOptions,
