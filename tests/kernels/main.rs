@@ -1,6 +1,7 @@
 //! GPU kernels against their f64 references and finite differences, on one shared device.
 
 mod adam;
+mod bindings;
 mod composite;
 mod contract;
 mod encoding;

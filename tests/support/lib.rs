@@ -1,5 +1,5 @@
 //! Shared helpers for the integration tests: one GPU device per test process (two, for the
-//! atomics fallback), seeded noise, and comparisons against the f64 references.
+//! atomics fallback; three where a test counts the host's requests), seeded noise, and comparisons against the f64 references.
 
 use std::sync::OnceLock;
 
@@ -17,6 +17,13 @@ fn open(options: GpuOptions) -> GpuContext {
 
 /// The process-wide device, with native float atomics where the adapter has them.
 pub fn ctx() -> &'static GpuContext {
+    static CTX: OnceLock<GpuContext> = OnceLock::new();
+    CTX.get_or_init(|| open(GpuOptions::default()))
+}
+
+/// A device for one test that counts what the host asks of it (work of the tests beside it
+/// would show in a shared device's counts).
+pub fn ctx_counted() -> &'static GpuContext {
     static CTX: OnceLock<GpuContext> = OnceLock::new();
     CTX.get_or_init(|| open(GpuOptions::default()))
 }

@@ -201,7 +201,10 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     assert_eq!(step_counts.iter().map(|(s, ..)| *s).collect::<Vec<_>>(), [StageKind::Coarse, StageKind::Fine]);
     for (stage, iteration, c) in &step_counts {
         assert!(*iteration > 5, "{stage} counted at {iteration}, before warm-up");
-        assert!(c.dispatches > 10 && c.submits >= 1 && c.bind_groups_created == c.dispatches, "{stage}: {c:?}");
+        // Warm: nothing created; one submit, split once by each wait (this run logs every
+        // step, so the loss read-backs wait besides the sample counts).
+        assert!(c.dispatches > 10 && c.buffers_created == 0 && c.bind_groups_created == 0, "{stage}: {c:?}");
+        assert_eq!(c.submits, c.blocking_waits + 1, "{stage}: {c:?}");
     }
 
     // The live view saw the coarse model every 50 steps and the final fine model, and its

@@ -2,6 +2,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
+use super::bindings::{BindGroupCache, BlockRing, UniformSlice};
 use super::kernel::{ComputeKernel, KernelSpec};
 use super::profiler::{KernelTiming, Profiler};
 use crate::error::{NdvgError, Result};
@@ -44,6 +45,16 @@ pub struct GpuContext {
     module: Mutex<&'static str>,
     pub(crate) counters: Counters,
     pub(crate) memory: std::sync::Arc<TensorMemory>,
+    /// Every dispatch's parameter block, at a dynamic offset (written once per submit).
+    uniforms: BlockRing,
+    /// Staged uploads that encoders copy into tensors in order ([`super::GpuTensor::write_in`]).
+    uploads: BlockRing,
+    /// Bind groups kept while their tensors live.
+    pub(crate) bind_groups: Arc<BindGroupCache>,
+    /// The staging buffer small read-backs share (see `tensor::read_buffer`).
+    pub(crate) staging: Mutex<Option<wgpu::Buffer>>,
+    /// Recorded work not yet handed to the queue ([`GpuContext::submit`]).
+    queued: Mutex<Vec<wgpu::CommandBuffer>>,
     /// The device memory a run may use: the largest device-local heap where the backend
     /// reports one (Vulkan), lowered to [`GpuOptions::memory_limit_bytes`].
     memory_limit: Option<(u64, &'static str)>,
@@ -51,6 +62,9 @@ pub struct GpuContext {
     /// batches must be split finer to fit the device's memory.
     batch_sample_cap: std::sync::atomic::AtomicU32,
 }
+
+/// Read-backs up to this size share one staging buffer.
+pub(crate) const SHARED_STAGING_BYTES: u64 = 1 << 20;
 
 /// What the host has asked of the device so far: the work a training step does on the CPU
 /// besides recording (what a GPU waits on). [`GpuContext::host_counts`] reads them.
@@ -236,6 +250,8 @@ impl GpuContext {
             limits.max_compute_workgroup_storage_size >> 10,
             if options.checked_shaders { "on" } else { "off" }
         );
+        let uniform_align = limits.min_uniform_buffer_offset_alignment;
+        let max_buffer = limits.max_buffer_size;
         Self {
             device,
             queue,
@@ -250,6 +266,11 @@ impl GpuContext {
             module: Mutex::new(""),
             counters: Counters::default(),
             memory: Default::default(),
+            uniforms: BlockRing::new(uniform_align, wgpu::BufferUsages::UNIFORM, "uniform ring", max_buffer),
+            uploads: BlockRing::new(256, wgpu::BufferUsages::COPY_SRC, "upload ring", max_buffer),
+            bind_groups: Default::default(),
+            staging: Mutex::new(None),
+            queued: Mutex::new(Vec::new()),
             memory_limit: options.memory_limit_bytes.map(|b| (b, "the memory limit asked for (--gpu-memory)")),
             batch_sample_cap: std::sync::atomic::AtomicU32::new(u32::MAX),
         }
@@ -317,20 +338,54 @@ impl GpuContext {
         Ok(out)
     }
 
-    /// Finishes and submits an encoder, reporting validation errors against `label`.
+    /// Finishes an encoder (reporting validation errors against `label`) and queues it for
+    /// the device. Queued work goes to the device in one submission at [`GpuContext::flush`],
+    /// before any wait or tensor write, so a step that records in several encoders is still
+    /// one submit.
     pub fn submit(&self, label: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        let buffer = self.scoped(label, &|| String::from("recording"), || encoder.finish())?;
+        self.queued.lock().unwrap_or_else(|e| e.into_inner()).push(buffer);
+        Ok(())
+    }
+
+    /// Submits the queued work, after the parameter blocks its dispatches read.
+    pub fn flush(&self) -> Result<()> {
+        let mut queued = self.queued.lock().unwrap_or_else(|e| e.into_inner());
+        if queued.is_empty() {
+            return Ok(());
+        }
         Counters::add(&self.counters.submits);
-        self.scoped(label, &|| String::from("submission"), || {
-            self.queue.submit(Some(encoder.finish()));
+        let buffers: Vec<wgpu::CommandBuffer> = queued.drain(..).collect();
+        drop(queued);
+        let n = buffers.len();
+        self.scoped("queued work", &|| format!("{n} command buffers"), || {
+            self.uniforms.flush(&self.queue);
+            self.uploads.flush(&self.queue);
+            self.queue.submit(buffers);
         })
+    }
+
+    /// A parameter block holding `bytes` in the uniform ring, bound at a dynamic offset by the
+    /// kernels whose shaders declare it as a uniform struct.
+    pub fn uniform_block(&self, bytes: &[u8]) -> UniformSlice {
+        self.uniforms.push(&self.device, bytes, || {
+            Counters::add(&self.counters.buffers);
+            self.bind_groups.evict_ring();
+        })
+    }
+
+    /// `bytes` staged in the upload ring, for an encoder to copy from.
+    pub(crate) fn upload_block(&self, bytes: &[u8]) -> UniformSlice {
+        self.uploads.push(&self.device, bytes, || Counters::add(&self.counters.buffers))
     }
 
     pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
         self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
-    /// Blocks until all submitted work has finished.
+    /// Submits the queued work and blocks until all of it has finished.
     pub fn wait(&self) -> Result<()> {
+        self.flush()?;
         Counters::add(&self.counters.waits);
         self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
     }
@@ -356,6 +411,11 @@ impl GpuContext {
     /// memory the run's own data took at once.
     pub fn tensor_bytes(&self) -> (u64, u64) {
         (self.memory.live.load(Ordering::Relaxed), self.memory.peak.load(Ordering::Relaxed))
+    }
+
+    /// Bind groups held for reuse (each binds only live tensors).
+    pub fn cached_bind_groups(&self) -> usize {
+        self.bind_groups.len()
     }
 
     /// The host's requests to the device so far (subtract two readings for a span).

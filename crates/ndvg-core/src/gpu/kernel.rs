@@ -1,6 +1,11 @@
+use super::bindings::{Bind, BindKey};
 use super::context::GpuContext;
 use super::shader::compose_shader;
 use crate::error::{NdvgError, Result};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Kernel ids, unique in the process: part of the bind-group cache's key.
+static NEXT_KERNEL: AtomicU64 = AtomicU64::new(1);
 
 /// What to compile: a shader file of `shaders/`, an entry point, compile-time constants
 /// (emitted as WGSL `const` declarations) and `#ifdef` flags.
@@ -51,10 +56,61 @@ impl KernelSpec {
 /// be used by it.
 pub struct ComputeKernel {
     pub name: String,
+    id: u64,
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
     /// Group-0 binding number of every resource variable the composed shader declares.
     bindings: Vec<(String, u32)>,
+    /// The bindings the entry point uses, as its layout declares them.
+    used: Vec<UsedBinding>,
+}
+
+/// A group-0 binding an entry point uses.
+#[derive(Clone, Debug)]
+struct UsedBinding {
+    name: String,
+    binding: u32,
+    kind: BindingKind,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BindingKind {
+    Storage {
+        read_only: bool,
+    },
+    /// A uniform struct: a parameter block of the uniform ring, bound at a dynamic offset.
+    UniformBlock,
+    /// A uniform array: a range of a tensor (the MLP kernels' weights).
+    UniformArray,
+}
+
+/// The group-0 bindings entry point `entry` of a composed shader uses (what wgpu's automatic
+/// layout would hold), with their kinds: the explicit layout that lets parameter blocks be
+/// bound at dynamic offsets.
+fn reflect_entry(file: &str, source: &str, entry: &str) -> Result<Vec<UsedBinding>> {
+    let err = |message: String| NdvgError::Shader { file: format!("{file}.wgsl"), message };
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| err(e.emit_to_string(source)))?;
+    // Only the analysis (which globals each function uses) is needed; wgpu validates fully.
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::empty(), naga::valid::Capabilities::all()).validate(&module).map_err(|e| err(format!("{e:?}")))?;
+    let index = module.entry_points.iter().position(|e| e.name == entry).ok_or_else(|| err(format!("no entry point '{entry}'")))?;
+    let uses = info.get_entry_point(index);
+    let mut used = Vec::new();
+    for (handle, var) in module.global_variables.iter() {
+        let Some(binding) = var.binding.as_ref().filter(|b| b.group == 0) else { continue };
+        if uses[handle].is_empty() {
+            continue;
+        }
+        let name = var.name.clone().unwrap_or_default();
+        let kind = match var.space {
+            naga::AddressSpace::Storage { access } => BindingKind::Storage { read_only: !access.contains(naga::StorageAccess::STORE) },
+            naga::AddressSpace::Uniform if matches!(module.types[var.ty].inner, naga::TypeInner::Struct { .. }) => BindingKind::UniformBlock,
+            naga::AddressSpace::Uniform => BindingKind::UniformArray,
+            other => return Err(err(format!("binding '{name}' is in address space {other:?}, which the kernels do not bind"))),
+        };
+        used.push(UsedBinding { name, binding: binding.binding, kind });
+    }
+    used.sort_by_key(|u| u.binding);
+    Ok(used)
 }
 
 /// The group-0 resource variables of a composed shader with their binding numbers.
@@ -77,8 +133,27 @@ impl ComputeKernel {
     pub(crate) fn compile(ctx: &GpuContext, spec: &KernelSpec) -> Result<Self> {
         let name = spec.display_name();
         let source = compose_shader(spec.file, &spec.consts, &spec.flags)?;
+        let used = reflect_entry(spec.file, &source, spec.entry)?;
         let started = std::time::Instant::now();
         let (pipeline, layout) = ctx.scoped(&name, &|| "pipeline creation".into(), || {
+            let entries: Vec<wgpu::BindGroupLayoutEntry> = used
+                .iter()
+                .map(|u| wgpu::BindGroupLayoutEntry {
+                    binding: u.binding,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: match u.kind {
+                            BindingKind::Storage { read_only } => wgpu::BufferBindingType::Storage { read_only },
+                            BindingKind::UniformBlock | BindingKind::UniformArray => wgpu::BufferBindingType::Uniform,
+                        },
+                        has_dynamic_offset: u.kind == BindingKind::UniformBlock,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                })
+                .collect();
+            let layout = ctx.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&name), entries: &entries });
+            let pipeline_layout = ctx.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(&name), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
             let desc = wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) };
             let module = if ctx.checked_shaders() {
                 ctx.device.create_shader_module(desc)
@@ -92,7 +167,7 @@ impl ComputeKernel {
             };
             let pipeline = ctx.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&name),
-                layout: None,
+                layout: Some(&pipeline_layout),
                 module: &module,
                 entry_point: Some(spec.entry),
                 compilation_options: wgpu::PipelineCompilationOptions {
@@ -102,12 +177,11 @@ impl ComputeKernel {
                 },
                 cache: None,
             });
-            let layout = pipeline.get_bind_group_layout(0);
             (pipeline, layout)
         })?;
         log::debug!("compiled {name} in {:.2}s", started.elapsed().as_secs_f64());
         let bindings = reflect_bindings(spec.file, &source)?;
-        Ok(Self { name, pipeline, layout, bindings })
+        Ok(Self { name, id: NEXT_KERNEL.fetch_add(1, Ordering::Relaxed), pipeline, layout, bindings, used })
     }
 
     /// The binding number of the shader variable `var`.
@@ -119,24 +193,65 @@ impl ComputeKernel {
     }
 
     /// Records one dispatch in its own compute pass (so the profiler can time it), with each
-    /// buffer bound to the shader variable it is named after.
-    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, wgpu::BindingResource<'_>)], groups: [u32; 3]) -> Result<()> {
+    /// resource bound to the shader variable it is named after. The bind group is the cached
+    /// one where these resources were bound before; parameter blocks go at dynamic offsets.
+    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], groups: [u32; 3]) -> Result<()> {
         let max = ctx.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
             return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
         }
-        super::context::Counters::add(&ctx.counters.bind_groups);
         super::context::Counters::add(&ctx.counters.dispatches);
-        let entries = bindings.iter().map(|(var, r)| Ok(wgpu::BindGroupEntry { binding: self.binding(var)?, resource: r.clone() })).collect::<Result<Vec<_>>>()?;
-        let bind_group = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
-            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })
-        })?;
+        let mut numbered = Vec::with_capacity(bindings.len());
+        for (var, b) in bindings {
+            let n = self.binding(var)?;
+            let used = self.used.iter().find(|u| u.binding == n);
+            let block = matches!(b, Bind::Uniform(_));
+            if used.is_some_and(|u| (u.kind == BindingKind::UniformBlock) != block) {
+                let want = if block { "a tensor" } else { "a parameter block (GpuContext::uniform_block)" };
+                return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("binding '{var}' takes {want}") });
+            }
+            numbered.push((n, b));
+        }
+        if let Some(missing) = self.used.iter().find(|u| !numbered.iter().any(|(n, _)| *n == u.binding)) {
+            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("the dispatch binds nothing to '{}', which the entry point uses", missing.name) });
+        }
+        // Dynamic offsets are given in binding order.
+        numbered.sort_by_key(|(n, _)| *n);
+        let key = BindKey::new(self.id, &numbered);
+        let bind_group = match ctx.bind_groups.get(&key) {
+            Some(g) => g,
+            None => {
+                super::context::Counters::add(&ctx.counters.bind_groups);
+                let entries: Vec<wgpu::BindGroupEntry> = numbered.iter().map(|(n, b)| wgpu::BindGroupEntry { binding: *n, resource: resource(b) }).collect();
+                let g = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
+                    ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })
+                })?;
+                ctx.bind_groups.insert(key, g.clone());
+                g
+            }
+        };
+        let offsets: Vec<u32> = numbered
+            .iter()
+            .filter_map(|(_, b)| match b {
+                Bind::Uniform(u) => Some(u.offset),
+                _ => None,
+            })
+            .collect();
         ctx.with_timestamps(&self.name, |timestamp_writes| {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&self.name), timestamp_writes });
             pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &bind_group, &[]);
+            pass.set_bind_group(0, &bind_group, &offsets);
             pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         });
         Ok(())
+    }
+}
+
+/// The wgpu resource of a binding.
+fn resource<'a>(b: &Bind<'a>) -> wgpu::BindingResource<'a> {
+    match b {
+        Bind::Tensor(t) => t.buffer.as_entire_binding(),
+        Bind::Range { tensor, offset, size } => wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &tensor.buffer, offset: *offset, size: std::num::NonZeroU64::new(*size) }),
+        Bind::Uniform(u) => wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &u.buffer, offset: 0, size: std::num::NonZeroU64::new(u.size) }),
     }
 }

@@ -1,6 +1,7 @@
 //! The GPU runtime: adapter selection, device, buffers, kernel compilation and dispatch,
 //! error capture and timestamp profiling.
 
+mod bindings;
 mod context;
 pub mod contract;
 mod kernel;
@@ -8,6 +9,7 @@ mod profiler;
 mod shader;
 mod tensor;
 
+pub use bindings::{Bind, UniformSlice};
 pub use context::{GpuContext, GpuOptions, HostCounts};
 pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;

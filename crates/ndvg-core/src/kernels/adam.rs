@@ -97,7 +97,7 @@ impl Adam {
         self.step.dispatch(
             ctx,
             enc,
-            &[("P", u.as_entire_binding()), ("param", param.binding()), ("grad", grad.binding()), ("moment1", m.binding()), ("moment2", v.binding()), ("guard", guard.binding())],
+            &[("P", u.binding()), ("param", param.binding()), ("grad", grad.binding()), ("moment1", m.binding()), ("moment2", v.binding()), ("guard", guard.binding())],
             groups_1d(n as u64, 256),
         )
     }
@@ -108,7 +108,7 @@ impl Adam {
             return Err(NdvgError::invalid(&self.check_finite.name, format!("slot {slot} of a guard of {}", guard.len)));
         }
         let u = crate::gpu_uniform(ctx, &GuardParams { n: grad.len as u32, slot, _pad0: 0, _pad1: 0 });
-        self.check_finite.dispatch(ctx, enc, &[("G", u.as_entire_binding()), ("grad", grad.binding()), ("guard", guard.binding())], groups_1d(grad.len as u64, 256))
+        self.check_finite.dispatch(ctx, enc, &[("G", u.binding()), ("grad", grad.binding()), ("guard", guard.binding())], groups_1d(grad.len as u64, 256))
     }
 
     /// After a guarded step: adds the first `groups` slots of `guard` to `totals` (its last
@@ -118,7 +118,7 @@ impl Adam {
             return Err(NdvgError::invalid(&self.tally_guard.name, format!("{groups} groups, a guard of {} and totals of {}", guard.len, totals.len)));
         }
         let u = crate::gpu_uniform(ctx, &GuardParams { n: groups, slot: 0, _pad0: 0, _pad1: 0 });
-        self.tally_guard.dispatch(ctx, enc, &[("G", u.as_entire_binding()), ("guard", guard.binding()), ("totals", totals.binding())], [1, 1, 1])
+        self.tally_guard.dispatch(ctx, enc, &[("G", u.binding()), ("guard", guard.binding()), ("totals", totals.binding())], [1, 1, 1])
     }
 }
 

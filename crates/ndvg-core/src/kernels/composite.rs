@@ -27,6 +27,8 @@ struct Params {
 pub struct Compositor {
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
+    /// Bound where no weight gradient is asked for (made once, not per dispatch).
+    unused_grad_weights: GpuTensor,
 }
 
 fn params(s: &CompositeSettings, n_rays: u32, use_grad_weights: bool) -> Params {
@@ -42,7 +44,11 @@ fn check(kernel: &str, t: &GpuTensor, n: u32, width: u32) -> Result<()> {
 
 impl Compositor {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { forward: ctx.kernel(&KernelSpec::new("composite", "forward"))?, backward: ctx.kernel(&KernelSpec::new("composite", "backward"))? })
+        Ok(Self {
+            forward: ctx.kernel(&KernelSpec::new("composite", "forward"))?,
+            backward: ctx.kernel(&KernelSpec::new("composite", "backward"))?,
+            unused_grad_weights: GpuTensor::empty(ctx, "no weight gradient", 1)?,
+        })
     }
 
     /// Composites every ray's segment of `samples` ([n][6]) into `ray_out` ([rays][6]) and
@@ -69,7 +75,7 @@ impl Compositor {
         self.forward.dispatch(
             ctx,
             enc,
-            &[("P", u.as_entire_binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("sample_out", sample_out.binding()), ("ray_out", ray_out.binding())],
+            &[("P", u.binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("sample_out", sample_out.binding()), ("ray_out", ray_out.binding())],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -101,14 +107,13 @@ impl Compositor {
         if let Some(g) = grad_weights {
             check(name, g, n_samples, 1)?;
         }
-        let unused = GpuTensor::empty(ctx, "no weight gradient", 1)?;
-        let gw = grad_weights.unwrap_or(&unused);
+        let gw = grad_weights.unwrap_or(&self.unused_grad_weights);
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, grad_weights.is_some()));
         self.backward.dispatch(
             ctx,
             enc,
             &[
-                ("P", u.as_entire_binding()),
+                ("P", u.binding()),
                 ("samples", samples.binding()),
                 ("segments", segments.binding()),
                 ("sample_fwd", sample_out.binding()),
@@ -169,7 +174,7 @@ impl Marcher {
         self.weights.dispatch(
             ctx,
             enc,
-            &[("P", u.as_entire_binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("state", state.binding()), ("sample_out", sample_out.binding())],
+            &[("P", u.binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("state", state.binding()), ("sample_out", sample_out.binding())],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -203,7 +208,7 @@ impl Marcher {
             ctx,
             enc,
             &[
-                ("P", u.as_entire_binding()),
+                ("P", u.binding()),
                 ("samples", samples.binding()),
                 ("segments", segments.binding()),
                 ("sample_out", sample_out.binding()),
@@ -222,7 +227,7 @@ impl Marcher {
         check(name, state, n_rays, MARCH_STATE)?;
         check(name, ray_out, n_rays, RAY_OUT)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.finish.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("state", state.binding()), ("ray_out", ray_out.binding())], groups_1d(n_rays as u64, 64))
+        self.finish.dispatch(ctx, enc, &[("P", u.binding()), ("state", state.binding()), ("ray_out", ray_out.binding())], groups_1d(n_rays as u64, 64))
     }
 }
 

@@ -60,7 +60,7 @@ impl PositionalEncoding {
         input.check(&self.forward.name, "input", n_rows, dims)?;
         output.check(&self.forward.name, "output", n_rows, Self::width(dims, n_freqs))?;
         let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, &input, false));
-        self.forward.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())], groups_1d(n_rows as u64, WG))
+        self.forward.dispatch(ctx, enc, &[("P", u.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())], groups_1d(n_rows as u64, WG))
     }
 
     /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
@@ -85,7 +85,7 @@ impl PositionalEncoding {
         self.backward.dispatch(
             ctx,
             enc,
-            &[("P", u.as_entire_binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())],
+            &[("P", u.binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())],
             groups_1d(n_rows as u64, WG),
         )
     }

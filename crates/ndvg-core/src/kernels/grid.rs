@@ -152,11 +152,17 @@ const WG: u32 = 64;
 pub struct GridSample {
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
+    /// Bound where no point gradient is asked for (made once, not per dispatch).
+    unused_grad_points: GpuTensor,
 }
 
 impl GridSample {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?, backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))? })
+        Ok(Self {
+            forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?,
+            backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))?,
+            unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)?,
+        })
     }
 
     fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, point_stride: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
@@ -190,7 +196,7 @@ impl GridSample {
             self.forward.dispatch(
                 ctx,
                 enc,
-                &[("P", u.as_entire_binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())],
+                &[("P", u.binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())],
                 groups_1d(n_points as u64, WG),
             )?;
         }
@@ -219,15 +225,14 @@ impl GridSample {
         if let Some(gp) = grad_points {
             Self::check_points(name, &MatrixView::dense(gp, 3), n_points)?;
         }
-        let unused = GpuTensor::empty(ctx, "unused grad_points", 4)?;
-        let gp = grad_points.unwrap_or(&unused);
+        let gp = grad_points.unwrap_or(&self.unused_grad_points);
         for (chunk, gchunk) in grid.chunks.iter().zip(&grad_grid.chunks) {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, grad_values.stride, grad_values.offset, grad_points.is_some()));
             self.backward.dispatch(
                 ctx,
                 enc,
                 &[
-                    ("P", u.as_entire_binding()),
+                    ("P", u.binding()),
                     ("grid", chunk.data.binding()),
                     ("points", points.tensor.binding()),
                     ("grad_values", grad_values.tensor.binding()),

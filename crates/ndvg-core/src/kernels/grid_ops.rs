@@ -32,7 +32,7 @@ impl GridOps {
         for (s, d) in src.chunks.iter().zip(&dst.chunks) {
             let n_out = d.channels * dst.voxels() as u32;
             let u = crate::gpu_uniform(ctx, &Params { src_res: src.res, channels: s.channels, dst_res: dst.res, n_out });
-            kernel.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("src", s.data.binding()), ("dst", d.data.binding())], groups_1d(n_out as u64, 256))?;
+            kernel.dispatch(ctx, enc, &[("P", u.binding()), ("src", s.data.binding()), ("dst", d.data.binding())], groups_1d(n_out as u64, 256))?;
         }
         Ok(())
     }

@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::gpu::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
@@ -295,7 +295,7 @@ impl Mlp {
             _pad: [0; 2],
         };
         let u = crate::gpu_uniform(ctx, &p);
-        let mut bindings = vec![("P", u.as_entire_binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())];
+        let mut bindings = vec![("P", u.binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())];
         if let Some(uw) = &self.uniform_weights {
             bindings.extend(uw.weight_bindings(params, &["w_first", "w_hidden", "w_last"]));
         }
@@ -353,7 +353,7 @@ impl Mlp {
             transpose.dispatch(ctx, enc, &[("params", params.binding()), ("params_t", workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
         }
         let mut bindings = vec![
-            ("P", u.as_entire_binding()),
+            ("P", u.binding()),
             ("params", params.binding()),
             ("input", input.tensor.binding()),
             ("grad_output", grad_output.tensor.binding()),
@@ -372,7 +372,7 @@ impl Mlp {
             }
         }
         self.backward.dispatch(ctx, enc, &bindings, [n_slots, 1, 1])?;
-        self.reduce.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
+        self.reduce.dispatch(ctx, enc, &[("P", u.binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
     }
 }
 
@@ -443,17 +443,17 @@ impl UniformWeights {
         [("W0_V4", v4(w0)), ("WH_V4", v4(wh)), ("WL_V4", v4(wl)), ("WT0_V4", v4(t0)), ("WTH_V4", v4(th)), ("WTL_V4", v4(tl))]
     }
 
-    fn range<'a>(buffer: &'a GpuTensor, (offset, size): (u64, u64)) -> wgpu::BindingResource<'a> {
-        wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &buffer.buffer, offset, size: std::num::NonZeroU64::new(size) })
+    fn range<'a>(buffer: &'a GpuTensor, (offset, size): (u64, u64)) -> Bind<'a> {
+        buffer.range(offset, size)
     }
 
     /// The first `names.len()` of the weight groups (w_first, w_hidden, w_last), bound to
     /// their ranges of `params`.
-    fn weight_bindings<'a>(&self, params: &'a GpuTensor, names: &[&'static str]) -> Vec<(&'static str, wgpu::BindingResource<'a>)> {
+    fn weight_bindings<'a>(&self, params: &'a GpuTensor, names: &[&'static str]) -> Vec<(&'static str, Bind<'a>)> {
         names.iter().zip(self.weights).map(|(&n, r)| (n, Self::range(params, r))).collect()
     }
 
-    fn transposed_bindings<'a>(&self, params_t: &'a GpuTensor) -> Vec<(&'static str, wgpu::BindingResource<'a>)> {
+    fn transposed_bindings<'a>(&self, params_t: &'a GpuTensor) -> Vec<(&'static str, Bind<'a>)> {
         ["wt_first", "wt_hidden", "wt_last"].into_iter().zip(self.transposed).map(|(n, r)| (n, Self::range(params_t, r))).collect()
     }
 }

@@ -212,6 +212,8 @@ pub struct RaySampler {
     gather: Arc<ComputeKernel>,
     segments: Arc<ComputeKernel>,
     scan: Scan,
+    /// Bound where no occupancy mask filters (made once, not per dispatch).
+    no_mask: GpuTensor,
 }
 
 const WG: u32 = 64;
@@ -224,6 +226,7 @@ impl RaySampler {
             gather: ctx.kernel(&KernelSpec::new("rays", "gather_samples"))?,
             segments: ctx.kernel(&KernelSpec::new("rays", "ray_segments"))?,
             scan: Scan::new(ctx)?,
+            no_mask: GpuTensor::empty(ctx, "no mask", 1)?,
         })
     }
 
@@ -316,7 +319,7 @@ impl RaySampler {
         self.generate.dispatch(
             ctx,
             &mut enc,
-            &[("P", u.as_entire_binding()), ("cameras", cameras.binding()), ("requests", batch.requests.binding()), ("rays_out", batch.rays.binding())],
+            &[("P", u.binding()), ("cameras", cameras.binding()), ("requests", batch.requests.binding()), ("rays_out", batch.rays.binding())],
             groups_1d(n_rays as u64, WG),
         )?;
         ctx.submit("ray generation", enc)
@@ -358,24 +361,12 @@ impl RaySampler {
         if n_rays == 0 {
             return Ok(());
         }
-        let unused_mask;
-        let mask_buf = match mask {
-            Some(m) => &m.data,
-            None => {
-                unused_mask = GpuTensor::empty(ctx, "no mask", 1)?;
-                &unused_mask
-            }
-        };
+        let mask_buf = mask.map_or(&self.no_mask, |m| &m.data);
         let mut p = self.params(batch, s, mask, step_offset);
         let n_cand = n_rays * batch.steps_per_ray;
         let mut enc = ctx.encoder("ray sampling");
         let u = crate::gpu_uniform(ctx, &p);
-        self.flag.dispatch(
-            ctx,
-            &mut enc,
-            &[("P", u.as_entire_binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())],
-            groups_1d(n_cand as u64, WG),
-        )?;
+        self.flag.dispatch(ctx, &mut enc, &[("P", u.binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())], groups_1d(n_cand as u64, WG))?;
         self.scan.compact(ctx, &mut enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
         ctx.submit("ray sampling", enc)?;
         batch.n_samples = batch.count.read_u32(ctx)?[0];
@@ -389,7 +380,7 @@ impl RaySampler {
                 ctx,
                 &mut enc,
                 &[
-                    ("P", u.as_entire_binding()),
+                    ("P", u.binding()),
                     ("rays", batch.rays.binding()),
                     ("survivors", batch.survivors.binding()),
                     ("sample_ray", batch.sample_ray.binding()),
@@ -400,7 +391,7 @@ impl RaySampler {
             self.segments.dispatch(
                 ctx,
                 &mut enc,
-                &[("P", u.as_entire_binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())],
+                &[("P", u.binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())],
                 groups_1d(batch.n_samples as u64, WG),
             )?;
         }

@@ -1,7 +1,7 @@
 //! Exclusive prefix sum and stream compaction (`shaders/scan.wgsl`): the primitive that
 //! packs surviving ray samples so later kernels touch only those.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
 use crate::{NdvgError, Result};
@@ -26,6 +26,11 @@ pub struct Scan {
     compact: Arc<ComputeKernel>,
     /// Values one workgroup scans (WORKGROUP * ITEMS).
     block: u32,
+    /// Per level of the recursion, the block sums and block offsets: kept between calls
+    /// (grown when a longer input comes), so a scan creates no buffer once warm. Scans
+    /// recorded one after another may share them: each is done with its level's scratch
+    /// before the next one writes it.
+    scratch: Mutex<Vec<Arc<(GpuTensor, GpuTensor)>>>,
 }
 
 impl Scan {
@@ -40,7 +45,30 @@ impl Scan {
             return Err(NdvgError::invalid("scan", "a scan invocation takes at least one value"));
         }
         let spec = |entry| KernelSpec::new("scan", entry).with_const("ITEMS", items);
-        Ok(Self { scan_blocks: ctx.kernel(&spec("scan_blocks"))?, add_offsets: ctx.kernel(&spec("add_block_offsets"))?, compact: ctx.kernel(&spec("compact"))?, block: WORKGROUP * items })
+        Ok(Self {
+            scan_blocks: ctx.kernel(&spec("scan_blocks"))?,
+            add_offsets: ctx.kernel(&spec("add_block_offsets"))?,
+            compact: ctx.kernel(&spec("compact"))?,
+            block: WORKGROUP * items,
+            scratch: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Level `level`'s block sums and offsets, at least `n_blocks` long.
+    fn scratch(&self, ctx: &GpuContext, level: usize, n_blocks: u32) -> Result<Arc<(GpuTensor, GpuTensor)>> {
+        let mut levels = self.scratch.lock().map_err(|_| NdvgError::invalid(&self.scan_blocks.name, "scratch lock poisoned"))?;
+        if let Some(s) = levels.get(level).filter(|s| s.0.len >= n_blocks as usize) {
+            return Ok(s.clone());
+        }
+        let len = n_blocks.next_power_of_two() as usize;
+        let s = Arc::new((GpuTensor::empty(ctx, "scan block sums", len)?, GpuTensor::empty(ctx, "scan block offsets", len)?));
+        // Levels are asked for in order (0 first, each deeper one from the one above).
+        if level < levels.len() {
+            levels[level] = s.clone();
+        } else {
+            levels.push(s.clone());
+        }
+        Ok(s)
     }
 
     /// Values one workgroup scans: inputs longer than this take a second level.
@@ -50,9 +78,15 @@ impl Scan {
 
     /// prefix[i] = sum of values[..i] (or of `values != 0` with `binarize`), for i < n.
     pub fn exclusive_scan(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, values: &GpuTensor, prefix: &GpuTensor, n: u32, binarize: bool) -> Result<()> {
-        if let Some(offsets) = self.scan_within_blocks(ctx, enc, values, prefix, n, binarize)? {
+        self.exclusive_scan_at(ctx, enc, values, prefix, n, binarize, 0)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn exclusive_scan_at(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, values: &GpuTensor, prefix: &GpuTensor, n: u32, binarize: bool, level: usize) -> Result<()> {
+        if let Some(scratch) = self.scan_within_blocks(ctx, enc, values, prefix, n, binarize, level)? {
+            let offsets = &scratch.1;
             let u = crate::gpu_uniform(ctx, &Params { n, binarize: binarize as u32, has_offsets: 1, _pad: 0 });
-            self.add_offsets.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("prefix", prefix.binding()), ("block_offsets", offsets.binding())], groups_1d(n as u64, WORKGROUP))?;
+            self.add_offsets.dispatch(ctx, enc, &[("P", u.binding()), ("prefix", prefix.binding()), ("block_offsets", offsets.binding())], groups_1d(n as u64, WORKGROUP))?;
         }
         Ok(())
     }
@@ -60,7 +94,18 @@ impl Scan {
     /// Scans each block of `values` into `prefix` and returns, where there is more than one
     /// block, every block's offset (the exclusive scan of the block totals) for the caller
     /// to add.
-    fn scan_within_blocks(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, values: &GpuTensor, prefix: &GpuTensor, n: u32, binarize: bool) -> Result<Option<GpuTensor>> {
+    /// Returns the level's scratch, whose second tensor holds the offsets.
+    #[allow(clippy::too_many_arguments)]
+    fn scan_within_blocks(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        values: &GpuTensor,
+        prefix: &GpuTensor,
+        n: u32,
+        binarize: bool,
+        level: usize,
+    ) -> Result<Option<Arc<(GpuTensor, GpuTensor)>>> {
         if values.len < n as usize || prefix.len < n as usize {
             return Err(NdvgError::invalid(&self.scan_blocks.name, format!("scan of {n} values into buffers of {} and {}", values.len, prefix.len)));
         }
@@ -68,20 +113,15 @@ impl Scan {
             return Ok(None);
         }
         let n_blocks = n.div_ceil(self.block);
-        let block_sums = GpuTensor::empty(ctx, "scan block sums", n_blocks as usize)?;
+        let scratch = self.scratch(ctx, level, n_blocks)?;
+        let (block_sums, block_prefix) = (&scratch.0, &scratch.1);
         let u = crate::gpu_uniform(ctx, &Params { n, binarize: binarize as u32, has_offsets: 0, _pad: 0 });
-        self.scan_blocks.dispatch(
-            ctx,
-            enc,
-            &[("P", u.as_entire_binding()), ("values", values.binding()), ("prefix", prefix.binding()), ("block_sums", block_sums.binding())],
-            groups_1d(n_blocks as u64, 1),
-        )?;
+        self.scan_blocks.dispatch(ctx, enc, &[("P", u.binding()), ("values", values.binding()), ("prefix", prefix.binding()), ("block_sums", block_sums.binding())], groups_1d(n_blocks as u64, 1))?;
         if n_blocks == 1 {
             return Ok(None);
         }
-        let block_prefix = GpuTensor::empty(ctx, "scan block offsets", n_blocks as usize)?;
-        self.exclusive_scan(ctx, enc, &block_sums, &block_prefix, n_blocks, false)?;
-        Ok(Some(block_prefix))
+        self.exclusive_scan_at(ctx, enc, block_sums, block_prefix, n_blocks, false, level + 1)?;
+        Ok(Some(scratch.clone()))
     }
 
     /// Writes the indices i < n with flags[i] != 0, in order, to `indices`, and their number
@@ -95,15 +135,16 @@ impl Scan {
             return Ok(());
         }
         // The block offsets are added by the compaction itself, saving a pass over prefix.
-        let offsets = self.scan_within_blocks(ctx, enc, flags, prefix, n, true)?;
+        let scratch = self.scan_within_blocks(ctx, enc, flags, prefix, n, true, 0)?;
+        let offsets = scratch.as_ref().map(|s| &s.1);
         let u = crate::gpu_uniform(ctx, &Params { n, binarize: 1, has_offsets: offsets.is_some() as u32, _pad: 0 });
         // With one block there are no offsets to read: prefix stands in for the binding.
-        let block_offsets = offsets.as_ref().unwrap_or(prefix);
+        let block_offsets = offsets.unwrap_or(prefix);
         self.compact.dispatch(
             ctx,
             enc,
             &[
-                ("P", u.as_entire_binding()),
+                ("P", u.binding()),
                 ("flags", flags.binding()),
                 ("flag_prefix", prefix.binding()),
                 ("block_offsets", block_offsets.binding()),

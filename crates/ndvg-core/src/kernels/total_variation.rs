@@ -42,7 +42,7 @@ impl TotalVariation {
         for (c, g) in grid.chunks.iter().zip(&grad.chunks) {
             let p = Self::params(grid, c.channels, weight);
             let u = crate::gpu_uniform(ctx, &p);
-            self.add_grad.dispatch(ctx, enc, &[("P", u.as_entire_binding()), ("grid", c.data.binding()), ("grad", g.data.binding())], groups_1d(p.n as u64, WG))?;
+            self.add_grad.dispatch(ctx, enc, &[("P", u.binding()), ("grid", c.data.binding()), ("grad", g.data.binding())], groups_1d(p.n as u64, WG))?;
         }
         Ok(())
     }
@@ -56,7 +56,7 @@ impl TotalVariation {
             let groups = groups_1d(p.n as u64, WG);
             let out = GpuTensor::empty(ctx, "tv partial sums", (groups[0] * groups[1]) as usize)?;
             let u = crate::gpu_uniform(ctx, &p);
-            self.value.dispatch(ctx, &mut enc, &[("P", u.as_entire_binding()), ("grid", c.data.binding()), ("partial_sums", out.binding())], groups)?;
+            self.value.dispatch(ctx, &mut enc, &[("P", u.binding()), ("grid", c.data.binding()), ("partial_sums", out.binding())], groups)?;
             partials.push(out);
         }
         ctx.submit(&self.value.name, enc)?;

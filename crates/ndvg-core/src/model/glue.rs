@@ -55,7 +55,7 @@ struct RowParams {
     scale: f32,
 }
 
-fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> wgpu::Buffer {
+fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> crate::gpu::UniformSlice {
     crate::gpu_uniform(ctx, &RowParams { n, width, value, scale })
 }
 
@@ -74,7 +74,7 @@ struct MaskParams {
     _pad3: u32,
 }
 
-fn u(ctx: &GpuContext, n: u32) -> wgpu::Buffer {
+fn u(ctx: &GpuContext, n: u32) -> crate::gpu::UniformSlice {
     crate::gpu_uniform(ctx, &Params { n, _pad: [0; 3] })
 }
 
@@ -105,7 +105,7 @@ impl Glue {
         self.gather_time.dispatch(
             ctx,
             enc,
-            &[("P", b.as_entire_binding()), ("sample_ray", sample_ray.binding()), ("ray_time", ray_time.binding()), ("sample_time", sample_time.binding())],
+            &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("ray_time", ray_time.binding()), ("sample_time", sample_time.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -126,7 +126,7 @@ impl Glue {
         self.warp_forward.dispatch(
             ctx,
             enc,
-            &[("P", b.as_entire_binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
+            &[("P", b.binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -135,7 +135,7 @@ impl Glue {
     /// distance column of `comp`.
     pub fn identity_warp(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, geom: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.identity_warp.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+        self.identity_warp.dispatch(ctx, enc, &[("P", b.binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -155,7 +155,7 @@ impl Glue {
             ctx,
             enc,
             &[
-                ("P", b.as_entire_binding()),
+                ("P", b.binding()),
                 ("sample_time_in", sample_time.binding()),
                 ("deform", deform.binding()),
                 ("grad_warped", grad_warped.binding()),
@@ -168,7 +168,7 @@ impl Glue {
 
     pub fn color_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.color_forward.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+        self.color_forward.dispatch(ctx, enc, &[("P", b.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     pub fn color_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
@@ -176,7 +176,7 @@ impl Glue {
         self.color_backward.dispatch(
             ctx,
             enc,
-            &[("P", b.as_entire_binding()), ("comp", comp.binding()), ("comp_grad", comp_grad.binding()), ("grad_color_raw", grad_color_raw.binding())],
+            &[("P", b.binding()), ("comp", comp.binding()), ("comp_grad", comp_grad.binding()), ("grad_color_raw", grad_color_raw.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -184,7 +184,7 @@ impl Glue {
     /// Unit view direction [n][3] of each sample from its ray.
     pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
         let b = u(ctx, n);
-        self.view_dirs.dispatch(ctx, enc, &[("P", b.as_entire_binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], groups_1d(n as u64, 64))
+        self.view_dirs.dispatch(ctx, enc, &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], groups_1d(n as u64, 64))
     }
 
     /// Sets the density column of `comp` to "empty" where the warped point lies outside
@@ -204,27 +204,27 @@ impl Glue {
         let p = MaskParams { lo, n, hi, has_mask: mask.is_some() as u32, res, _pad1: 0, box_lo: bounds.min.to_array(), _pad2: 0, box_hi: bounds.max.to_array(), _pad3: 0 };
         let b = crate::gpu_uniform(ctx, &p);
         let bits = mask.map_or(&self.no_mask, |m| &m.data);
-        self.mask_canonical.dispatch(ctx, enc, &[("M", b.as_entire_binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+        self.mask_canonical.dispatch(ctx, enc, &[("M", b.binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
     }
 
     /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
     pub fn color_keep_flags(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
         let b = rows(ctx, n, 0, threshold, 0.0);
-        self.color_keep_flags.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], groups_1d(n as u64, 64))
+        self.color_keep_flags.dispatch(ctx, enc, &[("Q", b.binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], groups_1d(n as u64, 64))
     }
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
     pub fn gather_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
         let b = rows(ctx, m, width, 0.0, 0.0);
-        self.gather_rows.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
+        self.gather_rows.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
     pub fn scatter_add_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
         let b = rows(ctx, m, width, 0.0, 0.0);
-        self.scatter_add_rows.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
+        self.scatter_add_rows.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
     }
 
     /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
@@ -243,7 +243,7 @@ impl Glue {
         let u = crate::gpu_uniform(ctx, &p);
         // Without an index the kernel never reads rows_idx, but it is bound: src stands in.
         let rows_idx = idx.unwrap_or(src.tensor);
-        let bindings = [("C", u.as_entire_binding()), ("rows_idx", rows_idx.binding()), ("rows_src", src.tensor.binding()), ("rows_dst", dst.tensor.binding())];
+        let bindings = [("C", u.binding()), ("rows_idx", rows_idx.binding()), ("rows_src", src.tensor.binding()), ("rows_dst", dst.tensor.binding())];
         self.copy_columns.dispatch(ctx, enc, &bindings, groups_1d(n as u64, 64))
     }
 
@@ -252,12 +252,12 @@ impl Glue {
     #[allow(clippy::too_many_arguments)]
     pub fn scatter_color(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: u32, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
         let b = rows(ctx, n, 0, 0.0, 0.0);
-        self.clear_color.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))?;
+        self.clear_color.dispatch(ctx, enc, &[("Q", b.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))?;
         if m == 0 {
             return Ok(());
         }
         let b = rows(ctx, m, 3, 0.0, 0.0);
-        self.scatter_color.dispatch(ctx, enc, &[("Q", b.as_entire_binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())], groups_1d(m as u64, 64))
+        self.scatter_color.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())], groups_1d(m as u64, 64))
     }
 }
 

@@ -73,7 +73,7 @@ impl Losses {
         self.ray_losses.dispatch(
             ctx,
             enc,
-            &[("L", b.as_entire_binding()), ("ray_out", ray_out.binding()), ("target_rgb", target.binding()), ("ray_grad", ray_grad.binding()), ("ray_loss", ray_loss.binding())],
+            &[("L", b.binding()), ("ray_out", ray_out.binding()), ("target_rgb", target.binding()), ("ray_grad", ray_grad.binding()), ("ray_loss", ray_loss.binding())],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -102,7 +102,7 @@ impl Losses {
         self.deform_reg.dispatch(
             ctx,
             enc,
-            &[("R", b.as_entire_binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())],
+            &[("R", b.binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())],
             groups_1d(n as u64, 64),
         )
     }
@@ -131,7 +131,7 @@ impl Losses {
             ctx,
             enc,
             &[
-                ("Q", b.as_entire_binding()),
+                ("Q", b.binding()),
                 ("sample_w", sample_out.binding()),
                 ("sample_ray", sample_ray.binding()),
                 ("comp", comp.binding()),

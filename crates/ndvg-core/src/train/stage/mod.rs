@@ -505,6 +505,8 @@ impl<'a> Stage<'a> {
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
         ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor))?;
         ctx.submit("optimiser step", enc)?;
+        // The step's work goes to the device now, while the host draws the next step's rays.
+        ctx.flush()?;
         self.step += 1;
         if !measure {
             return Ok(None);
@@ -562,9 +564,9 @@ impl<'a> Stage<'a> {
             sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
                 let n = batch.n_samples;
                 ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
-                ray_time.write(ctx, &rays.times[range.clone()])?;
-                target.write(ctx, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
                 let mut enc = ctx.encoder("training step");
+                ray_time.write_in(ctx, &mut enc, &rays.times[range.clone()])?;
+                target.write_in(ctx, &mut enc, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
                 if !cleared {
                     kernels.clear_gradients(&mut enc, model)?;
                     cleared = true;
