@@ -84,22 +84,26 @@ impl BlockRing {
         let size = (bytes.len().max(4) as u64).next_multiple_of(16);
         let step = size.next_multiple_of(self.align);
         let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        if s.buffer.is_none() || s.head + step > s.capacity {
-            if s.buffer.is_some() && (s.pending_bytes + step) * 2 > s.capacity {
-                s.capacity = (s.capacity * 2).min(self.max_bytes);
+        let buffer = match s.buffer.clone() {
+            Some(b) if s.head + step <= s.capacity => b,
+            old => {
+                if old.is_some() && (s.pending_bytes + step) * 2 > s.capacity {
+                    s.capacity = (s.capacity * 2).min(self.max_bytes);
+                }
+                while step > s.capacity && s.capacity < self.max_bytes {
+                    s.capacity = (s.capacity * 2).min(self.max_bytes);
+                }
+                let b = device.create_buffer(&wgpu::BufferDescriptor { label: Some(self.label), size: s.capacity, usage: self.usage, mapped_at_creation: false });
+                s.buffer = Some(b.clone());
+                s.generation += 1;
+                s.head = 0;
+                grown();
+                b
             }
-            while step > s.capacity && s.capacity < self.max_bytes {
-                s.capacity = (s.capacity * 2).min(self.max_bytes);
-            }
-            s.buffer = Some(device.create_buffer(&wgpu::BufferDescriptor { label: Some(self.label), size: s.capacity, usage: self.usage, mapped_at_creation: false }));
-            s.generation += 1;
-            s.head = 0;
-            grown();
-        }
+        };
         let offset = s.head;
         s.head += step;
         s.pending_bytes += step;
-        let Some(buffer) = s.buffer.clone() else { unreachable!("the ring buffer was created above") };
         let mut block = bytes.to_vec();
         block.resize(step as usize, 0);
         // Extend the last run where this block follows it in the same buffer.

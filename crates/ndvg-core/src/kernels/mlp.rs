@@ -443,18 +443,14 @@ impl UniformWeights {
         [("W0_V4", v4(w0)), ("WH_V4", v4(wh)), ("WL_V4", v4(wl)), ("WT0_V4", v4(t0)), ("WTH_V4", v4(th)), ("WTL_V4", v4(tl))]
     }
 
-    fn range<'a>(buffer: &'a GpuTensor, (offset, size): (u64, u64)) -> Bind<'a> {
-        buffer.range(offset, size)
-    }
-
     /// The first `names.len()` of the weight groups (w_first, w_hidden, w_last), bound to
     /// their ranges of `params`.
     fn weight_bindings<'a>(&self, params: &'a GpuTensor, names: &[&'static str]) -> Vec<(&'static str, Bind<'a>)> {
-        names.iter().zip(self.weights).map(|(&n, r)| (n, Self::range(params, r))).collect()
+        names.iter().zip(self.weights).map(|(&n, r)| (n, params.range(r.0, r.1))).collect()
     }
 
     fn transposed_bindings<'a>(&self, params_t: &'a GpuTensor) -> Vec<(&'static str, Bind<'a>)> {
-        ["wt_first", "wt_hidden", "wt_last"].into_iter().zip(self.transposed).map(|(n, r)| (n, Self::range(params_t, r))).collect()
+        ["wt_first", "wt_hidden", "wt_last"].into_iter().zip(self.transposed).map(|(n, r)| (n, params_t.range(r.0, r.1))).collect()
     }
 }
 
