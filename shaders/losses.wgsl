@@ -121,3 +121,38 @@ fn ptc_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     comp_grad[SAMPLE_GRAD * s + 1u] += g_occ;
     ptc_loss[s] = Q.scale * w * loss;
 }
+
+// The step's loss totals for the log, summed on the device so a logging step reads back a
+// few numbers instead of every ray's and sample's share: workgroup w sums column w of an
+// [n][width] matrix of shares into totals[slot + w]. One workgroup per column, so each
+// total has one writer, and the parts of a step add to it in submission order.
+struct SumParams {
+    n: u32,
+    width: u32,
+    slot: u32,
+    _pad: u32,
+}
+const SUM_WG: u32 = 256u;
+@group(0) @binding(16) var<uniform> S: SumParams;
+@group(0) @binding(17) var<storage, read> shares: array<f32>;
+@group(0) @binding(18) var<storage, read_write> totals: array<f32>;
+var<workgroup> partial: array<f32, SUM_WG>;
+
+@compute @workgroup_size(SUM_WG)
+fn sum_columns(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    var acc = 0.0;
+    for (var i = lid; i < S.n; i += SUM_WG) {
+        acc += shares[S.width * i + wid.x];
+    }
+    partial[lid] = acc;
+    workgroupBarrier();
+    for (var half = SUM_WG / 2u; half > 0u; half >>= 1u) {
+        if lid < half {
+            partial[lid] += partial[lid + half];
+        }
+        workgroupBarrier();
+    }
+    if lid == 0u {
+        totals[S.slot + wid.x] += partial[0];
+    }
+}

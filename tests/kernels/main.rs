@@ -9,6 +9,7 @@ mod errors;
 mod export;
 mod grid_ops;
 mod grid_sample;
+mod losses;
 mod mlp;
 mod model;
 mod profiler;

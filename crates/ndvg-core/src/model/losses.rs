@@ -40,16 +40,55 @@ struct PtcParams {
     _pad: u32,
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SumParams {
+    n: u32,
+    width: u32,
+    slot: u32,
+    _pad: u32,
+}
+
+/// Where each term's total sits in a step's loss totals ([`Losses::sum_columns`]).
+pub mod totals {
+    pub const PHOTO: u32 = 0;
+    pub const BACKGROUND: u32 = 1;
+    pub const ALPHA: u32 = 2;
+    pub const DEFORM_REG: u32 = 3;
+    pub const POINT_COLOR: u32 = 4;
+    /// Floats in the totals buffer.
+    pub const LEN: usize = 5;
+}
+
 pub struct Losses {
     ray_losses: Arc<ComputeKernel>,
     deform_reg: Arc<ComputeKernel>,
     ptc_backward: Arc<ComputeKernel>,
+    sum_columns: Arc<ComputeKernel>,
 }
 
 impl Losses {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
         let k = |e| ctx.kernel(&KernelSpec::new("losses", e));
-        Ok(Self { ray_losses: k("ray_losses")?, deform_reg: k("deform_reg_backward")?, ptc_backward: k("ptc_backward")? })
+        Ok(Self { ray_losses: k("ray_losses")?, deform_reg: k("deform_reg_backward")?, ptc_backward: k("ptc_backward")?, sum_columns: k("sum_columns")? })
+    }
+
+    /// Adds the sum of each column of `shares` ([n][width] loss shares) to
+    /// `totals[slot + column]`, on the device.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sum_columns(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, width: u32, shares: &GpuTensor, totals: &GpuTensor, slot: u32) -> Result<()> {
+        let name = &self.sum_columns.name;
+        if shares.len < n as usize * width as usize || totals.len < (slot + width) as usize || width == 0 {
+            return Err(crate::NdvgError::invalid(
+                name,
+                format!("{n} x {width} shares in '{}' ({} values) into slots {slot}.. of '{}' ({} values)", shares.label, shares.len, totals.label, totals.len),
+            ));
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        let b = crate::gpu_uniform(ctx, &SumParams { n, width, slot, _pad: 0 });
+        self.sum_columns.dispatch(ctx, enc, &[("S", b.binding()), ("shares", shares.binding()), ("totals", totals.binding())], [width, 1, 1])
     }
 
     /// Per-ray photometric, background and silhouette losses and their gradients for
@@ -150,5 +189,6 @@ pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
         crate::gpu::contract::uniform_layout!("losses", "RayLossParams", RayLossParams { n_rays, loss_rays, bg_weight, alpha_weight }),
         crate::gpu::contract::uniform_layout!("losses", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
         crate::gpu::contract::uniform_layout!("losses", "PtcParams", PtcParams { n, threshold, scale }),
+        crate::gpu::contract::uniform_layout!("losses", "SumParams", SumParams { n, width, slot }),
     ]
 }

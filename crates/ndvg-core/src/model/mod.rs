@@ -24,9 +24,10 @@
 //! and [`ModelKernels::max_samples`] is the most samples one batch may have.
 
 pub(crate) mod glue;
-pub(crate) mod losses;
+pub mod losses;
 
 pub use glue::Glue;
+pub use losses::Losses;
 
 use crate::data::Aabb;
 use crate::gpu::{GpuContext, GpuTensor};
@@ -627,6 +628,26 @@ impl ModelKernels {
             enc.clear_buffer(&grad_mlp.buffer, 0, None);
         }
         Ok(())
+    }
+
+    /// Adds the batch's loss shares (its forward and backward just recorded into `b`) to
+    /// `totals`, on the device ([`losses::totals`]): what a logging step reads back, in
+    /// place of every ray's and sample's share.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sum_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights, batch: &SampleBatch, b: &StepBuffers, totals: &GpuTensor) -> Result<()> {
+        use losses::totals as slot;
+        let n = batch.n_samples;
+        ctx.in_module(modules::LOSSES, || -> Result<()> {
+            self.losses.sum_columns(ctx, enc, batch.n_rays, crate::shared::rows::RAY_LOSS, &b.ray_loss, totals, slot::PHOTO)?;
+            // The per-sample terms are written by the backward, where there are samples.
+            if n > 0 && m.deformation.is_some() {
+                self.losses.sum_columns(ctx, enc, n, 1, &b.reg_loss, totals, slot::DEFORM_REG)?;
+            }
+            if n > 0 && w.ptc != 0.0 {
+                self.losses.sum_columns(ctx, enc, n, 1, &b.ptc_loss, totals, slot::POINT_COLOR)?;
+            }
+            Ok(())
+        })
     }
 
     /// Adds the gradients of one batch's losses (its forward just recorded into `b`) to the

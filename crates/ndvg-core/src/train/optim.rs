@@ -96,13 +96,33 @@ impl Optimizer {
     /// The steps the guard did not apply since the last call, and the groups whose
     /// gradients caused it; resets the counts. Reads from the device (a blocking wait).
     pub fn take_skipped(&self, ctx: &GpuContext) -> Result<SkippedSteps> {
-        let t = self.totals.read_u32(ctx)?;
+        self.skipped_from(ctx, &self.totals.read_u32(ctx)?)
+    }
+
+    /// Words of the guard's counts ([`Self::record_counts_copy`]).
+    pub fn count_words(&self) -> usize {
+        self.groups.len() + 1
+    }
+
+    /// Records a copy of the guard's counts into `dst` from word `offset` on, to be read
+    /// with other values in one wait and passed to [`Self::skipped_from`].
+    pub fn record_counts_copy(&self, enc: &mut wgpu::CommandEncoder, dst: &GpuTensor, offset: usize) {
+        enc.copy_buffer_to_buffer(&self.totals.buffer, 0, &dst.buffer, 4 * offset as u64, Some(4 * self.count_words() as u64));
+    }
+
+    /// [`Self::take_skipped`] from counts already read back (the first
+    /// [`Self::count_words`] of `t`); resets the counts on the device.
+    pub fn skipped_from(&self, ctx: &GpuContext, t: &[u32]) -> Result<SkippedSteps> {
         let n = self.groups.len();
+        let t = &t[..(n + 1).min(t.len())];
+        if t.len() < n + 1 {
+            return Err(crate::NdvgError::invalid("Optimizer::skipped_from", format!("{} counts for {} groups", t.len(), n)));
+        }
         if t.iter().all(|&c| c == 0) {
             return Ok(SkippedSteps::default());
         }
         self.totals.write(ctx, &vec![0u32; n + 1])?;
-        Ok(SkippedSteps { steps: t[n], groups: self.groups.iter().zip(&t).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect() })
+        Ok(SkippedSteps { steps: t[n], groups: self.groups.iter().zip(t.iter()).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect() })
     }
 
     /// The moments as host tensors named `adam.{group}.{tensor}.{m|v}`, for checkpoints.

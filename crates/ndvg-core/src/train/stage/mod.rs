@@ -22,7 +22,7 @@ use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, 
 use crate::Result;
 
 const RAY_TARGET: usize = crate::shared::rows::RAY_TARGET as usize;
-const RAY_LOSS: usize = crate::shared::rows::RAY_LOSS as usize;
+use crate::model::losses::totals as loss_slots;
 
 mod checkpoint;
 
@@ -66,6 +66,11 @@ pub struct Stage<'a> {
     weights: LossWeights,
     ray_time: GpuTensor,
     target: GpuTensor,
+    /// A logging step's loss totals, summed on the device ([`crate::model::losses::totals`]).
+    loss_totals: GpuTensor,
+    /// The loss totals and the optimiser guard's counts side by side: a logging step reads
+    /// them back in one wait.
+    readout: GpuTensor,
     pub step: u32,
     /// Fine stage: world-space samples in empty voxels of this mask are dropped.
     deform_mask: Option<OccupancyMask>,
@@ -213,6 +218,15 @@ pub struct GradientPass {
     pub coloured: u64,
     /// Samples, candidates and parts of the step's rays.
     pub parts: PartsSummary,
+}
+
+impl GradientPass {
+    /// Takes the loss terms from a step's totals ([`crate::model::losses::totals`]).
+    fn set_losses(&mut self, totals: &[f32]) {
+        let t = |slot: u32| totals.get(slot as usize).map_or(0.0, |&v| v as f64);
+        (self.photo, self.bg, self.alpha) = (t(loss_slots::PHOTO), t(loss_slots::BACKGROUND), t(loss_slots::ALPHA));
+        (self.deform_reg, self.ptc) = (t(loss_slots::DEFORM_REG), t(loss_slots::POINT_COLOR));
+    }
 }
 
 fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
@@ -393,6 +407,8 @@ impl<'a> Stage<'a> {
                 deform_grid: cfg.deform_grid,
             },
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
+            loss_totals: GpuTensor::zeros(ctx, "loss totals", loss_slots::LEN)?,
+            readout: GpuTensor::zeros(ctx, "step readout", 1)?,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * RAY_TARGET)?,
             model,
             step: 0,
@@ -500,10 +516,19 @@ impl<'a> Stage<'a> {
             }
         }
         let rays = self.draw_rays();
-        let pass = self.compute_gradients(&rays, measure)?;
+        let mut pass = self.record_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
         ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor))?;
+        if measure {
+            // The loss totals and the guard's counts into one buffer, read in one wait.
+            let words = loss_slots::LEN + self.optim.count_words();
+            if self.readout.len != words {
+                self.readout = GpuTensor::zeros(ctx, "step readout", words)?;
+            }
+            enc.copy_buffer_to_buffer(&self.loss_totals.buffer, 0, &self.readout.buffer, 0, Some(4 * loss_slots::LEN as u64));
+            self.optim.record_counts_copy(&mut enc, &self.readout, loss_slots::LEN);
+        }
         ctx.submit("optimiser step", enc)?;
         // The step's work goes to the device now, while the host draws the next step's rays.
         ctx.flush()?;
@@ -511,8 +536,11 @@ impl<'a> Stage<'a> {
         if !measure {
             return Ok(None);
         }
+        let words = self.readout.read_u32(ctx)?;
+        let totals: Vec<f32> = words[..loss_slots::LEN].iter().map(|&w| f32::from_bits(w)).collect();
+        pass.set_losses(&totals);
+        let skipped = self.optim.skipped_from(ctx, &words[loss_slots::LEN..])?;
         let n = pass.parts.samples;
-        let skipped = self.optim.take_skipped(ctx)?;
         Ok(Some(StepStats {
             skipped,
             step: self.step,
@@ -552,14 +580,25 @@ impl<'a> Stage<'a> {
     /// The forward and backward of `rays` without the optimiser: leaves the step's gradients
     /// (less the step-wide terms of [`ModelKernels::add_step_terms`]) in the model's gradient
     /// buffers. Rays whose samples exceed one batch run in parts whose gradients add up to
-    /// those of the whole; with `measure`, the losses are read back.
+    /// those of the whole; with `measure`, the losses are read back (one wait).
     pub fn compute_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
+        let mut pass = self.record_gradients(rays, measure)?;
+        if measure {
+            pass.set_losses(&self.loss_totals.read_f32(self.ctx)?);
+        }
+        Ok(pass)
+    }
+
+    /// [`Self::compute_gradients`], with the loss totals left on the device (in
+    /// `loss_totals`) where `measure` is set.
+    fn record_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
         let ctx = self.ctx;
         let scope = LossScope::of_times(&rays.times);
         let mut pass = GradientPass::default();
-        // The gradients are cleared in the first part's encoder: no submit of its own.
+        // The gradients (and loss totals) are cleared in the first part's encoder: no submit
+        // of its own.
         let mut cleared = false;
-        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, .. } = self;
+        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, loss_totals, .. } = self;
         pass.parts = ctx.in_module(crate::model::modules::SAMPLING, || {
             sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
                 let n = batch.n_samples;
@@ -569,34 +608,23 @@ impl<'a> Stage<'a> {
                 target.write_in(ctx, &mut enc, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
                 if !cleared {
                     kernels.clear_gradients(&mut enc, model)?;
+                    enc.clear_buffer(&loss_totals.buffer, 0, None);
                     cleared = true;
                 }
                 kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
                 kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
+                if measure {
+                    kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
+                }
                 ctx.submit("training step", enc)?;
                 pass.coloured += bufs.color_rows() as u64;
-                if measure {
-                    let r = range.len();
-                    let losses = bufs.ray_loss.read_f32(ctx)?;
-                    let column = |c: usize| losses[c..RAY_LOSS * r].iter().step_by(RAY_LOSS).map(|&v| v as f64).sum::<f64>();
-                    pass.photo += column(0);
-                    pass.bg += column(1);
-                    pass.alpha += column(2);
-                    if n > 0 {
-                        if model.deformation.is_some() {
-                            pass.deform_reg += bufs.reg_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
-                        }
-                        if weights.ptc != 0.0 {
-                            pass.ptc += bufs.ptc_loss.read_f32(ctx)?[..n as usize].iter().map(|&v| v as f64).sum::<f64>();
-                        }
-                    }
-                }
                 Ok(())
             })
         })?;
         if !cleared {
             let mut enc = ctx.encoder("clear gradients");
             self.kernels.clear_gradients(&mut enc, &self.model)?;
+            enc.clear_buffer(&self.loss_totals.buffer, 0, None);
             ctx.submit("clear gradients", enc)?;
         }
         Ok(pass)
