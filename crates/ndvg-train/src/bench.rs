@@ -1,11 +1,15 @@
-//! `ndvg-train bench kernels`: every kernel at NDVG's real sizes (or a fraction of them),
-//! timed with GPU timestamps, reported as time, items/s and GFLOP/s or GB/s.
+//! `ndvg-train bench kernels`: every kernel a training step dispatches, at NDVG's real sizes
+//! (or a fraction of them), timed with GPU timestamps, reported as time, items/s and GFLOP/s
+//! or GB/s, as a share of the adapter's peak where the adapter is known. A case that
+//! dispatches several kernels (the MLP backward's transposes and slot reduction, the scan's
+//! passes) lists each one's time under it. The step's sampling, glue, compositing and loss
+//! kernels are in [`crate::bench_step`].
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use ndvg_core::gpu::GpuContext;
+use ndvg_core::gpu::{GpuContext, KernelTiming};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{Adam, AdamHyper, DenseGrid, GridOps, GridSample, InputEncoding, MatrixView, Mlp, MlpOptions, PositionalEncoding, Scan, TotalVariation};
 use ndvg_core::GpuTensor;
@@ -37,6 +41,19 @@ struct CaseResult {
     items_per_s: f64,
     gflops: Option<f64>,
     gbytes_per_s: Option<f64>,
+    /// The case's rate as a fraction of the adapter's peak (compute for GFLOP/s cases,
+    /// memory for GB/s ones), where the peak is known.
+    share_of_peak: Option<f64>,
+    /// Every kernel the case dispatched (entry points, without their constants), with its
+    /// GPU time in the median repetition.
+    kernels: Vec<KernelShare>,
+}
+
+#[derive(Serialize)]
+struct KernelShare {
+    kernel: String,
+    ms: f64,
+    dispatches: u32,
 }
 
 #[derive(Serialize)]
@@ -46,11 +63,52 @@ struct Report {
     device_type: String,
     timer: &'static str,
     shrink: u32,
+    peak: Option<Peak>,
     cases: Vec<CaseResult>,
 }
 
+/// An adapter's peak f32 throughput and memory bandwidth, and where the figures come from.
+#[derive(Clone, Debug, Serialize)]
+pub struct Peak {
+    pub gflops: f64,
+    pub gbytes_per_s: Option<f64>,
+    pub source: String,
+}
+
+/// Vendor figures for the GPUs this tool is measured on (f32 without tensor cores, and
+/// memory bandwidth), matched on the adapter's name; for llvmpipe an estimate from its
+/// vector width, the CPU's threads and clock (two FMA ports per core, as on every x86 core
+/// with AVX2 since 2013), with no memory figure.
+pub fn adapter_peak(name: &str) -> Option<Peak> {
+    let n = name.to_ascii_lowercase();
+    let vendor = |gflops: f64, gbs: f64, what: &str| Some(Peak { gflops, gbytes_per_s: Some(gbs), source: format!("vendor figures for the {what}") });
+    if n.contains("h100") {
+        return if n.contains("pcie") { vendor(51_200.0, 2_000.0, "H100 PCIe") } else { vendor(66_900.0, 3_350.0, "H100 SXM") };
+    }
+    if n.contains("h200") {
+        return vendor(66_900.0, 4_800.0, "H200");
+    }
+    if n.contains("a100") {
+        return vendor(19_500.0, if n.contains("80gb") { 2_039.0 } else { 1_555.0 }, "A100");
+    }
+    if n.contains("rtx 3090") {
+        return vendor(35_600.0, 936.0, "RTX 3090");
+    }
+    if n.contains("rtx 4090") {
+        return vendor(82_600.0, 1_008.0, "RTX 4090");
+    }
+    if n.contains("llvmpipe") {
+        let bits: f64 = n.split(',').nth(1)?.trim().split(' ').next()?.parse().ok()?;
+        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()) as f64;
+        let mhz: f64 = std::fs::read_to_string("/proc/cpuinfo").ok()?.lines().find(|l| l.starts_with("cpu MHz"))?.split(':').nth(1)?.trim().parse().ok()?;
+        let gflops = bits / 32.0 * 2.0 * 2.0 * threads * mhz * 1e-3;
+        return Some(Peak { gflops, gbytes_per_s: None, source: format!("estimate: {bits} bit vectors x 2 FMA ports x {threads} threads at {mhz:.0} MHz") });
+    }
+    None
+}
+
 /// Deterministic noise without pulling a RNG crate into the binary.
-fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
+pub(crate) fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
     let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
@@ -62,22 +120,32 @@ fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
         .collect()
 }
 
-struct Bench<'a> {
+pub(crate) struct Bench<'a> {
     ctx: &'a GpuContext,
     reps: u32,
     only: Option<String>,
+    peak: Option<Peak>,
     results: Vec<CaseResult>,
 }
 
 impl Bench<'_> {
     /// Runs `record` once to warm up (pipeline compilation), then `reps` times timed; the
     /// case's time is the sum of its dispatches' GPU timestamps (wall time without them).
-    fn case(&mut self, kernel: &str, size: String, items: u64, flops: Option<f64>, bytes: Option<f64>, record: &mut dyn FnMut(&mut wgpu::CommandEncoder) -> ndvg_core::Result<()>) -> Result<()> {
+    /// `record` may also submit work of its own (the ray sampler does, and waits).
+    pub(crate) fn case(
+        &mut self,
+        kernel: &str,
+        size: String,
+        items: u64,
+        flops: Option<f64>,
+        bytes: Option<f64>,
+        record: &mut dyn FnMut(&mut wgpu::CommandEncoder) -> ndvg_core::Result<()>,
+    ) -> Result<()> {
         if self.only.as_deref().is_some_and(|o| !kernel.contains(o)) {
             return Ok(());
         }
         let ctx = self.ctx;
-        let mut once = |profile: bool| -> Result<f64> {
+        let mut once = |profile: bool| -> Result<(f64, Vec<KernelTiming>)> {
             if profile {
                 ctx.begin_profiling(256);
             }
@@ -88,19 +156,33 @@ impl Bench<'_> {
             ctx.wait()?;
             let wall = start.elapsed().as_secs_f64();
             let timings = if profile { ctx.end_profiling()? } else { Vec::new() };
-            Ok(if timings.is_empty() { wall } else { timings.iter().map(|t| t.nanos).sum::<f64>() * 1e-9 })
+            let t = if timings.is_empty() { wall } else { timings.iter().map(|t| t.nanos).sum::<f64>() * 1e-9 };
+            Ok((t, timings))
         };
         once(false)?;
-        let mut times: Vec<f64> = (0..self.reps.max(1)).map(|_| once(true)).collect::<Result<_>>()?;
-        times.sort_by(f64::total_cmp);
-        let t = times[times.len() / 2];
-        let r = CaseResult { kernel: kernel.to_string(), size, items, gpu_ms: t * 1e3, items_per_s: items as f64 / t, gflops: flops.map(|f| f / t * 1e-9), gbytes_per_s: bytes.map(|b| b / t * 1e-9) };
+        let mut runs: Vec<(f64, Vec<KernelTiming>)> = (0..self.reps.max(1)).map(|_| once(true)).collect::<Result<_>>()?;
+        runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (t, timings) = runs.swap_remove(runs.len() / 2);
+        let kernels = crate::profile::kernel_breakdown(&timings).into_iter().map(|(kernel, ms, dispatches)| KernelShare { kernel, ms, dispatches }).collect::<Vec<_>>();
+        let (gflops, gbytes_per_s) = (flops.map(|f| f / t * 1e-9), bytes.map(|b| b / t * 1e-9));
+        let share_of_peak = match (&self.peak, gflops, gbytes_per_s) {
+            (Some(p), Some(g), _) => Some(g / p.gflops),
+            (Some(Peak { gbytes_per_s: Some(pb), .. }), None, Some(b)) => Some(b / pb),
+            _ => None,
+        };
+        let r = CaseResult { kernel: kernel.to_string(), size, items, gpu_ms: t * 1e3, items_per_s: items as f64 / t, gflops, gbytes_per_s, share_of_peak, kernels };
         let rate = match (r.gflops, r.gbytes_per_s) {
             (Some(g), _) => format!("{g:8.2} GFLOP/s"),
             (_, Some(b)) => format!("{b:8.2} GB/s"),
             _ => String::new(),
         };
-        println!("{:<28} {:<26} {:>10.3} ms {:>12.3e} items/s {rate}", r.kernel, r.size, r.gpu_ms, r.items_per_s);
+        let share = r.share_of_peak.map_or(String::new(), |f| format!(" {:5.1}% of peak", 100.0 * f));
+        println!("{:<28} {:<26} {:>10.3} ms {:>12.3e} items/s {rate}{share}", r.kernel, r.size, r.gpu_ms, r.items_per_s);
+        if r.kernels.len() > 1 {
+            for k in &r.kernels {
+                println!("    {:<52} {:>10.3} ms ({} dispatches)", k.kernel, k.ms, k.dispatches);
+            }
+        }
         self.results.push(r);
         Ok(())
     }
@@ -116,7 +198,12 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     let s = args.shrink.max(1);
     let timer = if ctx.has_timestamps() { "gpu-timestamps" } else { "wall-clock" };
     println!("adapter: {} ({:?}, {:?}); timer: {timer}; sizes / {s}", ctx.adapter_name(), ctx.adapter_info.device_type, ctx.adapter_info.backend);
-    let mut b = Bench { ctx: &ctx, reps: args.reps, only: args.only.clone(), results: Vec::new() };
+    let peak = adapter_peak(ctx.adapter_name());
+    match &peak {
+        Some(p) => println!("peak: {:.0} GFLOP/s, {} ({})", p.gflops, p.gbytes_per_s.map_or("memory bandwidth unknown".to_string(), |b| format!("{b:.0} GB/s")), p.source),
+        None => println!("peak: unknown for this adapter (no share of peak is given)"),
+    }
+    let mut b = Bench { ctx: &ctx, reps: args.reps, only: args.only.clone(), peak: peak.clone(), results: Vec::new() };
 
     // Sizes from the reference schedule: 8192 rays x ~128 samples = 2^20 samples per step,
     // a 190^3 x 4 deformation grid, a 160^3 x 12 feature grid.
@@ -215,6 +302,15 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         }
         Ok(())
     })?;
+    // The optimiser's guard: every gradient checked for NaN and infinities, then tallied.
+    let guard = GpuTensor::zeros(&ctx, "guard", 2)?;
+    let totals = GpuTensor::zeros(&ctx, "guard totals", 2)?;
+    b.case("adam.check_finite", size.clone(), n as u64, None, Some(n as f64 * 4.0), &mut |e| {
+        for g in &grad.chunks {
+            adam.check_finite(&ctx, e, &g.data, &guard, 0)?;
+        }
+        adam.tally(&ctx, e, &guard, &totals, 1)
+    })?;
     let tv = TotalVariation::new(&ctx)?;
     b.case("total_variation.add_grad", size.clone(), n as u64, None, Some(n as f64 * 8.0), &mut |e| tv.add_grad(&ctx, e, &grid, &grad, 1.0))?;
 
@@ -235,6 +331,11 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     let indices = GpuTensor::empty(&ctx, "indices", n_flags as usize)?;
     let count = GpuTensor::empty(&ctx, "count", 1)?;
     b.case("scan.compact", format!("{n_flags} flags, 30% kept"), n_flags as u64, None, Some(n_flags as f64 * 20.0), &mut |e| scan.compact(&ctx, e, &flags, n_flags, &prefix, &indices, &count))?;
+    drop((flags, prefix, indices, count));
+
+    // The rest of a step: ray sampling, the glue between the modules, compositing, losses
+    // and the optimiser's guard, over a step's 8192 rays of 128 samples (divided likewise).
+    crate::bench_step::run(&mut b, &ctx, (8192 / s).max(1), 128)?;
 
     if let Some(path) = &args.json {
         let report = Report {
@@ -243,6 +344,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
             device_type: format!("{:?}", ctx.adapter_info.device_type),
             timer,
             shrink: s,
+            peak,
             cases: b.results,
         };
         let text = serde_json::to_string_pretty(&report)?;

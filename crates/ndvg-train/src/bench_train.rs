@@ -3,7 +3,7 @@
 //!
 //! It trains the coarse stage of the preset (the fine stage's box and masks come from it),
 //! then a few fine steps at the preset's full grid sizes (no progressive scaling), and
-//! profiles step 10 of each.
+//! profiles step 10 of each. The JSON lists the step's time per module and per kernel.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -112,6 +112,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
             "stage": stage.name(), "iteration": iteration, "total_ms": total,
             "modules": rows.iter().map(|(m, ms, n)| serde_json::json!({"module": m, "ms": ms, "share": ms / total.max(1e-12), "dispatches": n})).collect::<Vec<_>>(),
             "per_step": step_counts,
+            "kernels": crate::profile::kernel_breakdown(timings).iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>(),
         }));
     }
     let peak_mib = ctx.tensor_bytes().1 as f64 / (1 << 20) as f64;

@@ -1,6 +1,7 @@
 //! `ndvg-train`: the command-line front end of NDVG.
 
 mod bench;
+mod bench_step;
 mod bench_train;
 mod eval;
 mod export;
