@@ -32,7 +32,7 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
         }
         want[totals::DEFORM_REG as usize] += sample_shares.iter().map(|&v| v as f64).sum::<f64>();
     }
-    // Slot 4 was never added to: it stays cleared.
+    // Slots 4 and 5 were never added to: they stay cleared.
     assert_close("loss totals", &read(ctx, &sums), &want, 1e-9, 1e-5);
 
     // Shares or totals too short are refused, naming the kernel and the buffers.
@@ -40,6 +40,6 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
     let mut enc = ctx.encoder("refused");
     let err = losses.sum_columns(ctx, &mut enc, 2, 3, &short, &sums, 0).unwrap_err().to_string();
     assert!(err.contains("losses.sum_columns") && err.contains("short shares"), "{err}");
-    let err = losses.sum_columns(ctx, &mut enc, 5, 1, &short, &sums, 4 + 1).unwrap_err().to_string();
+    let err = losses.sum_columns(ctx, &mut enc, 5, 1, &short, &sums, totals::LEN as u32).unwrap_err().to_string();
     assert!(err.contains("loss totals"), "{err}");
 }

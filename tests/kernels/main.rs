@@ -4,6 +4,7 @@ mod adam;
 mod bindings;
 mod composite;
 mod contract;
+mod counts;
 mod encoding;
 mod errors;
 mod export;

@@ -139,7 +139,8 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         gradient_groups(ctx, &model)
     });
     step(&w);
-    let n_coloured = bufs.color_rows();
+    // The colour MLP's batch size stayed on the device (no wait in the step): read it here.
+    let n_coloured = bufs.read_color_rows(ctx).unwrap();
     if fine {
         assert!(n_coloured > 20 && n_coloured < batch.n_samples * 9 / 10, "the colour threshold should drop some samples: {n_coloured} of {} coloured", batch.n_samples);
     }

@@ -205,13 +205,9 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         // step, so the loss read-backs wait besides the sample counts).
         assert!(c.dispatches > 10 && c.buffers_created == 0 && c.bind_groups_created == 0, "{stage}: {c:?}");
         assert_eq!(c.submits, c.blocking_waits + 1, "{stage}: {c:?}");
-        // Besides the sample counts (the survivors; in the fine stage the coloured samples
-        // too), a logging step reads its loss totals and the guard's counts in one wait.
-        let count_waits = match stage {
-            StageKind::Coarse => 1,
-            StageKind::Fine => 2,
-        };
-        assert_eq!(c.blocking_waits, count_waits + 1, "{stage}: {c:?}");
+        // One wait for the survivors' count (the coloured samples' count stays on the
+        // device), and a logging step reads its loss totals and the guard's counts in one.
+        assert_eq!(c.blocking_waits, 2, "{stage}: {c:?}");
     }
 
     // The live view saw the coarse model every 50 steps and the final fine model, and its

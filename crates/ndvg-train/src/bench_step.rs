@@ -1,6 +1,7 @@
 //! The `bench kernels` cases for the rest of a training step: ray sampling (generation,
 //! filtering, compaction, gather, segments), NDVG's glue between the modules
-//! (`shaders/ndvg.wgsl`), compositing forward and backward, and the loss terms.
+//! (`shaders/ndvg.wgsl`), compositing forward and backward, the loss terms, and the device
+//! row counts (`shaders/counts.wgsl`).
 //!
 //! Sizes follow one step: `n_rays` rays of `samples_per_ray` surviving samples each, a
 //! quarter of them above the colour threshold. Byte counts are what each kernel reads and
@@ -9,9 +10,9 @@
 use anyhow::Result;
 use glam::Vec3;
 use ndvg_core::data::{Aabb, Camera};
-use ndvg_core::gpu::GpuContext;
+use ndvg_core::gpu::{DeviceRows, GpuContext};
 use ndvg_core::kernels::rays::upload_cameras;
-use ndvg_core::kernels::{CompositeSettings, Compositor, MatrixView, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+use ndvg_core::kernels::{CompositeSettings, Compositor, MatrixView, OccupancyMask, RaySampler, RowCounter, SampleBatch, SampleSettings};
 use ndvg_core::model::{Glue, LossScope, Losses};
 use ndvg_core::shared::rows::{RAY_FLOATS, RAY_GRAD, RAY_LOSS, RAY_OUT, RAY_TARGET, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 use ndvg_core::GpuTensor;
@@ -110,6 +111,17 @@ pub(crate) fn run(b: &mut Bench, ctx: &GpuContext, n_rays: u32, samples_per_ray:
     b.case("losses.ptc_backward", size, n as u64, None, Some(nf * 17.0 * F), &mut |e| {
         losses.ptc_backward(ctx, e, n, &scope, 0.01, 0.5, &sample_ray, &target, &comp, &sample_out, &comp_grad, &ptc_loss)
     })?;
+    // The colour branch's count kept on the device: clamped, flagged and turned into the
+    // dispatch records of its consumers, then (a logging step) tallied.
+    let counter = RowCounter::new(ctx)?;
+    let raw_count = GpuTensor::from_slice(ctx, "raw count", &[k])?;
+    let device_rows = DeviceRows::new(ctx, "coloured samples", n, &[Glue::ROWS_PER_GROUP, 16, 256])?;
+    let tally = zeros("tally", 1)?;
+    b.case("counts.row_args", "1 count, 3 records".into(), 1, None, Some(13.0 * F), &mut |e| {
+        counter.record(ctx, e, &raw_count, &device_rows)?;
+        counter.add_count(ctx, e, &device_rows, &tally, 0)
+    })?;
+
     // A logging step's totals: every share summed on the device.
     let totals = zeros("loss totals", 5)?;
     b.case("losses.sum_columns", format!("{n_rays} rays x 3, 2 x {n} samples"), (3 * n_rays + 2 * n) as u64, None, Some((rays_f * 3.0 + nf * 2.0) * F), &mut |e| {

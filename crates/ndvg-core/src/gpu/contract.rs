@@ -34,6 +34,7 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
     let mut v = Vec::new();
     v.extend(crate::kernels::adam::uniform_layouts());
     v.extend(crate::kernels::composite::uniform_layouts());
+    v.extend(crate::kernels::counts::uniform_layouts());
     v.extend(crate::kernels::encoding::uniform_layouts());
     v.extend(crate::kernels::grid::uniform_layouts());
     v.extend(crate::kernels::grid_ops::uniform_layouts());

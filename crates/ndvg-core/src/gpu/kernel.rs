@@ -1,6 +1,7 @@
 use super::bindings::{Bind, BindKey};
 use super::context::GpuContext;
 use super::shader::compose_shader;
+use super::tensor::GpuTensor;
 use crate::error::{NdvgError, Result};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -200,6 +201,19 @@ impl ComputeKernel {
         if groups.iter().any(|&g| g > max) {
             return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
         }
+        self.launch(ctx, encoder, bindings, Launch::Direct(groups))
+    }
+
+    /// [`Self::dispatch`] with the workgroup counts read by the device from `args` (three
+    /// u32 at byte `offset`, written by earlier work): see [`super::rows`].
+    pub fn dispatch_indirect(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], args: &GpuTensor, offset: u64) -> Result<()> {
+        if offset + 12 > args.len as u64 * 4 || !offset.is_multiple_of(4) {
+            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("indirect args at byte {offset} of '{}' ({} values)", args.label, args.len), message: "out of range".into() });
+        }
+        self.launch(ctx, encoder, bindings, Launch::Indirect(args, offset))
+    }
+
+    fn launch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], launch: Launch<'_>) -> Result<()> {
         super::context::Counters::add(&ctx.counters.dispatches);
         let mut numbered = Vec::with_capacity(bindings.len());
         for (var, b) in bindings {
@@ -241,10 +255,19 @@ impl ComputeKernel {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&self.name), timestamp_writes });
             pass.set_pipeline(&self.pipeline);
             pass.set_bind_group(0, &bind_group, &offsets);
-            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+            match launch {
+                Launch::Direct(groups) => pass.dispatch_workgroups(groups[0], groups[1], groups[2]),
+                Launch::Indirect(args, offset) => pass.dispatch_workgroups_indirect(&args.buffer, offset),
+            }
         });
         Ok(())
     }
+}
+
+/// Where a dispatch's workgroup counts come from.
+enum Launch<'a> {
+    Direct([u32; 3]),
+    Indirect(&'a GpuTensor, u64),
 }
 
 /// The wgpu resource of a binding.

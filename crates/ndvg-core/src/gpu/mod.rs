@@ -6,6 +6,7 @@ mod context;
 pub mod contract;
 mod kernel;
 mod profiler;
+mod rows;
 mod shader;
 mod tensor;
 
@@ -13,6 +14,7 @@ pub use bindings::{Bind, UniformSlice};
 pub use context::{GpuContext, GpuOptions, HostCounts};
 pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};
 pub use profiler::KernelTiming;
+pub use rows::{DeviceRows, Rows};
 pub use shader::{compose_shader, shader_source};
 pub(crate) use tensor::uniform;
 pub use tensor::GpuTensor;

@@ -30,6 +30,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("mlp_subgroups", include_str!("../../../../shaders/mlp_subgroups.wgsl")),
     ("adam", include_str!("../../../../shaders/adam.wgsl")),
     ("scan", include_str!("../../../../shaders/scan.wgsl")),
+    ("counts", include_str!("../../../../shaders/counts.wgsl")),
     ("rays", include_str!("../../../../shaders/rays.wgsl")),
     ("composite", include_str!("../../../../shaders/composite.wgsl")),
     ("ndvg", include_str!("../../../../shaders/ndvg.wgsl")),

@@ -41,8 +41,10 @@ impl Drop for Held {
 }
 
 /// UNIFORM too: the MLP kernels bind ranges of their parameter buffers as uniform buffers
-/// (faster per-lane loads on llvmpipe; see kernels::mlp).
-const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::UNIFORM).union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
+/// (faster per-lane loads on llvmpipe; see kernels::mlp). INDIRECT: device row counts carry
+/// their own dispatch records (gpu::rows).
+const USAGE: wgpu::BufferUsages =
+    wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::UNIFORM).union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST).union(wgpu::BufferUsages::INDIRECT);
 
 impl GpuTensor {
     fn check_size(ctx: &GpuContext, label: &str, len: usize) -> Result<()> {

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, KernelSpec};
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, KernelSpec, Rows};
 use crate::kernels::MatrixView;
 use crate::Result;
 
@@ -22,7 +22,8 @@ struct Params {
     _pad: [u32; 2],
 }
 
-const WG: u32 = 64;
+/// Rows per workgroup.
+pub const WG: u32 = 64;
 
 pub struct PositionalEncoding {
     forward: Arc<ComputeKernel>,
@@ -65,11 +66,11 @@ impl PositionalEncoding {
 
     /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(
+    pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n_rows: u32,
+        n_rows: impl Into<Rows<'r>>,
         dims: u32,
         n_freqs: u32,
         input: MatrixView,
@@ -77,17 +78,15 @@ impl PositionalEncoding {
         grad_input: MatrixView,
         accumulate: bool,
     ) -> Result<()> {
+        let rows = n_rows.into();
+        let n_rows = rows.bound();
         let name = &self.backward.name;
         input.check(name, "input", n_rows, dims)?;
         grad_output.check(name, "grad_output", n_rows, Self::width(dims, n_freqs))?;
         grad_input.check(name, "grad_input", n_rows, dims)?;
         let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, &grad_input, accumulate));
-        self.backward.dispatch(
-            ctx,
-            enc,
-            &[("P", u.binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())],
-            groups_1d(n_rows as u64, WG),
-        )
+        let bindings = [("P", u.binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())];
+        self.backward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_rows), rows, WG)
     }
 }
 

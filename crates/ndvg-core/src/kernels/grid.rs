@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::gpu::{ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
 use crate::kernels::MatrixView;
 use crate::shared::GridShape;
 use crate::{NdvgError, Result};
@@ -146,7 +146,8 @@ struct Params {
     _pad: u32,
 }
 
-const WG: u32 = 64;
+/// Points per workgroup of the sampling kernels.
+pub const WG: u32 = 64;
 
 /// Trilinear interpolation of a [`DenseGrid`] at points, forward and backward.
 pub struct GridSample {
@@ -188,34 +189,36 @@ impl GridSample {
     }
 
     /// values[n][offset + c] = grid_c(points[n]) for all channels c; `points` rows start with xyz.
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: MatrixView, n_points: u32, values: MatrixView) -> Result<()> {
+    /// The number of points may be a device count ([`Rows::Device`]).
+    pub fn forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: MatrixView, n_points: impl Into<Rows<'r>>, values: MatrixView) -> Result<()> {
+        let rows = n_points.into();
+        let n_points = rows.bound();
         Self::check_points(&self.forward.name, &points, n_points)?;
         values.check(&self.forward.name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
-            self.forward.dispatch(
-                ctx,
-                enc,
-                &[("P", u.binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())],
-                groups_1d(n_points as u64, WG),
-            )?;
+            let bindings = [("P", u.binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())];
+            self.forward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
         }
         Ok(())
     }
 
     /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points` (dense [n][3]),
     /// also grad_points += d/dpoints of the same (needed where points depend on parameters).
-    pub fn backward(
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         grid: &DenseGrid,
         points: MatrixView,
-        n_points: u32,
+        n_points: impl Into<Rows<'r>>,
         grad_values: MatrixView,
         grad_grid: &DenseGrid,
         grad_points: Option<&GpuTensor>,
     ) -> Result<()> {
+        let rows = n_points.into();
+        let n_points = rows.bound();
         let name = &self.backward.name;
         Self::check_points(name, &points, n_points)?;
         grad_values.check(name, "grad_values", n_points, grid.channels)?;
@@ -228,19 +231,15 @@ impl GridSample {
         let gp = grad_points.unwrap_or(&self.unused_grad_points);
         for (chunk, gchunk) in grid.chunks.iter().zip(&grad_grid.chunks) {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, grad_values.stride, grad_values.offset, grad_points.is_some()));
-            self.backward.dispatch(
-                ctx,
-                enc,
-                &[
-                    ("P", u.binding()),
-                    ("grid", chunk.data.binding()),
-                    ("points", points.tensor.binding()),
-                    ("grad_values", grad_values.tensor.binding()),
-                    ("grad_grid", gchunk.data.binding()),
-                    ("grad_points", gp.binding()),
-                ],
-                groups_1d(n_points as u64, WG),
-            )?;
+            let bindings = [
+                ("P", u.binding()),
+                ("grid", chunk.data.binding()),
+                ("points", points.tensor.binding()),
+                ("grad_values", grad_values.tensor.binding()),
+                ("grad_grid", gchunk.data.binding()),
+                ("grad_points", gp.binding()),
+            ];
+            self.backward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
         }
         Ok(())
     }

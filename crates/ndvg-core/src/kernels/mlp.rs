@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::gpu::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
@@ -276,7 +276,11 @@ impl Mlp {
     }
 
     /// output[r][..out_dim] = MLP(input[r][..in_dim]).
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &GpuTensor, n_rows: u32, input: MatrixView, output: MatrixView) -> Result<()> {
+    /// The number of rows may be a device count ([`Rows::Device`], with a dispatch record
+    /// for [`Self::rows_per_group`]).
+    pub fn forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &GpuTensor, n_rows: impl Into<Rows<'r>>, input: MatrixView, output: MatrixView) -> Result<()> {
+        let rows = n_rows.into();
+        let n_rows = rows.bound();
         let name = &self.forward.name;
         self.check_params(name, params)?;
         input.check(name, "input", n_rows, self.input_width() as u32)?;
@@ -299,25 +303,32 @@ impl Mlp {
         if let Some(uw) = &self.uniform_weights {
             bindings.extend(uw.weight_bindings(params, &["w_first", "w_hidden", "w_last"]));
         }
-        self.forward.dispatch(ctx, enc, &bindings, groups_1d(n_rows as u64, self.rows_per_group))
+        self.forward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_rows), rows, self.rows_per_group)
+    }
+
+    /// Rows per workgroup of the forward (a device row count needs a dispatch record for it).
+    pub fn rows_per_group(&self) -> u32 {
+        self.rows_per_group
     }
 
     /// grad_params += d/dparams, and (if given) grad_input = d/dinput (the columns of
     /// [`Mlp::with_input_grad_columns`]), of
     /// sum(grad_output * MLP(input)). Recomputes the forward activations.
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(
+    pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         params: &GpuTensor,
-        n_rows: u32,
+        n_rows: impl Into<Rows<'r>>,
         input: MatrixView,
         grad_output: MatrixView,
         grad_input: Option<MatrixView>,
         grad_params: &GpuTensor,
         workspace: &MlpWorkspace,
     ) -> Result<()> {
+        let rows = n_rows.into();
+        let n_rows = rows.bound();
         let name = &self.backward.name;
         self.check_params(name, params)?;
         self.check_params(name, grad_params)?;
@@ -330,6 +341,8 @@ impl Mlp {
         if n_rows == 0 {
             return Ok(());
         }
+        // A device count is at most its capacity: the slots are those the capacity would
+        // take (each workgroup loops over the tiles the count has; the others add nothing).
         let n_tiles = n_rows.div_ceil(self.rows_per_tile);
         let n_slots = n_tiles.min(self.max_slots);
         let p = Params {
@@ -347,6 +360,11 @@ impl Mlp {
         };
         let gi = grad_input.map(|g| g.tensor).unwrap_or(&self.unused_grad_input);
         let u = crate::gpu_uniform(ctx, &p);
+        if let Rows::Device(d) = rows {
+            // The count into the block before any kernel reads it (the slot reduction
+            // reads the same block but not the count).
+            enc.copy_buffer_to_buffer(&d.words.buffer, 0, &u.buffer, u.offset as u64 + std::mem::offset_of!(Params, n_rows) as u64, Some(4));
+        }
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
         if let Some(transpose) = &self.transpose {

@@ -4,6 +4,7 @@
 
 pub mod adam;
 pub mod composite;
+pub mod counts;
 pub mod encoding;
 pub mod grid;
 pub mod grid_ops;
@@ -14,6 +15,7 @@ pub mod total_variation;
 
 pub use adam::{Adam, AdamHyper};
 pub use composite::{CompositeSettings, Compositor, Marcher};
+pub use counts::RowCounter;
 pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridSample};
 pub use grid_ops::GridOps;

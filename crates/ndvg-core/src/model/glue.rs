@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
 use crate::kernels::MatrixView;
 use crate::Result;
 
@@ -55,6 +55,12 @@ struct RowParams {
     scale: f32,
 }
 
+/// Rows per workgroup of every glue kernel.
+const WG: u32 = Glue::ROWS_PER_GROUP;
+
+/// Byte offset of the row count in [`RowParams`] (where a device count is copied in).
+const ROW_COUNT: usize = std::mem::offset_of!(RowParams, n);
+
 fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> crate::gpu::UniformSlice {
     crate::gpu_uniform(ctx, &RowParams { n, width, value, scale })
 }
@@ -79,6 +85,10 @@ fn u(ctx: &GpuContext, n: u32) -> crate::gpu::UniformSlice {
 }
 
 impl Glue {
+    /// Rows per workgroup of every glue kernel (a device row count needs a dispatch record
+    /// for it).
+    pub const ROWS_PER_GROUP: u32 = 64;
+
     pub fn new(ctx: &GpuContext) -> Result<Self> {
         let k = |e| ctx.kernel(&KernelSpec::new("ndvg", e));
         Ok(Self {
@@ -215,22 +225,28 @@ impl Glue {
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
-    pub fn gather_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
-        let b = rows(ctx, m, width, 0.0, 0.0);
-        self.gather_rows.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
+    pub fn gather_rows<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: impl Into<Rows<'r>>, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+        let m = m.into();
+        let b = rows(ctx, m.bound(), width, 0.0, 0.0);
+        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())];
+        self.gather_rows.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
-    pub fn scatter_add_rows(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: u32, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
-        let b = rows(ctx, m, width, 0.0, 0.0);
-        self.scatter_add_rows.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())], groups_1d(m as u64, 64))
+    pub fn scatter_add_rows<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: impl Into<Rows<'r>>, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+        let m = m.into();
+        let b = rows(ctx, m.bound(), width, 0.0, 0.0);
+        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())];
+        self.scatter_add_rows.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 
     /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
     /// from the rows `idx[r]` of `src` where an index is given.
     #[allow(clippy::too_many_arguments)]
-    pub fn copy_columns(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, width: u32, idx: Option<&GpuTensor>, src: MatrixView, dst: MatrixView) -> Result<()> {
+    pub fn copy_columns<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, width: u32, idx: Option<&GpuTensor>, src: MatrixView, dst: MatrixView) -> Result<()> {
+        let rows = n.into();
+        let n = rows.bound();
         let name = &self.copy_columns.name;
         dst.check(name, "dst", n, width)?;
         if idx.is_none() {
@@ -244,20 +260,22 @@ impl Glue {
         // Without an index the kernel never reads rows_idx, but it is bound: src stands in.
         let rows_idx = idx.unwrap_or(src.tensor);
         let bindings = [("C", u.binding()), ("rows_idx", rows_idx.binding()), ("rows_src", src.tensor.binding()), ("rows_dst", dst.tensor.binding())];
-        self.copy_columns.dispatch(ctx, enc, &bindings, groups_1d(n as u64, 64))
+        self.copy_columns.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(CopyParams, n), rows, WG)
     }
 
     /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
     /// `m` packed rows idx[j].
     #[allow(clippy::too_many_arguments)]
-    pub fn scatter_color(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: u32, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+    pub fn scatter_color<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: impl Into<Rows<'r>>, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let m = m.into();
         let b = rows(ctx, n, 0, 0.0, 0.0);
         self.clear_color.dispatch(ctx, enc, &[("Q", b.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))?;
-        if m == 0 {
+        if matches!(m, Rows::Host(0)) {
             return Ok(());
         }
-        let b = rows(ctx, m, 3, 0.0, 0.0);
-        self.scatter_color.dispatch(ctx, enc, &[("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())], groups_1d(m as u64, 64))
+        let b = rows(ctx, m.bound(), 3, 0.0, 0.0);
+        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())];
+        self.scatter_color.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 }
 

@@ -56,8 +56,10 @@ pub mod totals {
     pub const ALPHA: u32 = 2;
     pub const DEFORM_REG: u32 = 3;
     pub const POINT_COLOR: u32 = 4;
-    /// Floats in the totals buffer.
-    pub const LEN: usize = 5;
+    /// Not a loss: the samples the colour MLP ran on, a u32 counted on the device.
+    pub const COLOURED: u32 = 5;
+    /// Words in the totals buffer.
+    pub const LEN: usize = 6;
 }
 
 pub struct Losses {

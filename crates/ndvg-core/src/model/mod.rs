@@ -30,10 +30,10 @@ pub use glue::Glue;
 pub use losses::Losses;
 
 use crate::data::Aabb;
-use crate::gpu::{GpuContext, GpuTensor};
+use crate::gpu::{DeviceRows, GpuContext, GpuTensor};
 use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 use crate::kernels::mlp::{InputEncoding, MlpShape};
-use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding, SampleBatch, Scan, TotalVariation};
+use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation};
 use crate::Result;
 
 /// Positional-encoding frequencies (ALGORITHM.md section 2).
@@ -259,8 +259,12 @@ pub struct StepBuffers {
     raw_k: GpuTensor,
     grad_raw_k: GpuTensor,
     grad_warped_k: GpuTensor,
-    /// Rows of the last forward's packed colour batch.
-    color_rows: std::cell::Cell<u32>,
+    /// Fine stage: how many samples got colour, kept on the device, with the dispatch
+    /// records of the colour branch's kernels (no wait for the count).
+    color_k: DeviceRows,
+    /// Rows of the last forward's colour batch where the host knows them (every sample
+    /// with a colour grid); `None` where they are the device count `color_k`.
+    color_rows: std::cell::Cell<Option<u32>>,
     /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
     pub ptc_loss: GpuTensor,
 }
@@ -315,6 +319,7 @@ pub struct ModelKernels {
     compositor: Compositor,
     tv: TotalVariation,
     scan: Scan,
+    rows: RowCounter,
 }
 
 impl StepBuffers {
@@ -338,9 +343,20 @@ impl StepBuffers {
         Ok(())
     }
 
-    /// Samples that got colour in the last forward (fine stage; all samples in the coarse one).
-    pub fn color_rows(&self) -> u32 {
+    /// Samples that got colour in the last forward, where the host knows them (all samples
+    /// with a colour grid); `None` where the count stayed on the device (the colour MLP's
+    /// batch: [`ModelKernels::sum_losses`] adds it to the loss totals).
+    pub fn color_rows(&self) -> Option<u32> {
         self.color_rows.get()
+    }
+
+    /// Samples that got colour in the last forward, read from the device where the count
+    /// stayed there (a blocking wait: for tests and tools, not for a training step).
+    pub fn read_color_rows(&self, ctx: &GpuContext) -> Result<u32> {
+        match self.color_rows.get() {
+            Some(n) => Ok(n),
+            None => Ok(self.color_k.words.read_u32(ctx)?[0]),
+        }
     }
 }
 
@@ -359,6 +375,7 @@ impl ModelKernels {
             compositor: Compositor::new(ctx)?,
             tv: TotalVariation::new(ctx)?,
             scan: Scan::new(ctx)?,
+            rows: RowCounter::new(ctx)?,
         })
     }
 
@@ -433,11 +450,18 @@ impl ModelKernels {
             color_prefix: c("colour flag prefix", n)?,
             color_idx: c("coloured samples", n)?,
             color_count: t("coloured sample count", 1)?,
+            // Workgroup sizes of the kernels that run over the coloured samples.
+            color_k: DeviceRows::new(
+                ctx,
+                "coloured samples (device count)",
+                n as u32,
+                &[Glue::ROWS_PER_GROUP, crate::kernels::grid::WG, crate::kernels::encoding::WG, self.color_mlp.rows_per_group()],
+            )?,
             warped_k: c("coloured warped points", n * 3)?,
             raw_k: c("coloured raw colours", n * 3)?,
             grad_raw_k: cg("coloured raw colour gradients", n * 3)?,
             grad_warped_k: GpuTensor::empty(ctx, "coloured warped point gradients", if motion && color_mlp && gradients { n * 3 } else { 1 })?,
-            color_rows: std::cell::Cell::new(0),
+            color_rows: std::cell::Cell::new(None),
             ptc_loss: g("point-colour losses", n)?,
         })
     }
@@ -529,27 +553,29 @@ impl ModelKernels {
             Canonical::ColorGrid { grid, .. } => {
                 self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
                 self.glue.color_forward(ctx, enc, n, &b.comp)?;
-                b.color_rows.set(n);
+                b.color_rows.set(Some(n));
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
+                if n > b.color_k.capacity {
+                    return Err(crate::NdvgError::invalid("ModelKernels::color_weighted_samples", format!("{n} samples for buffers of {}", b.color_k.capacity)));
+                }
                 self.glue.color_keep_flags(ctx, enc, n, color_thres, &b.sample_out, &b.color_flags)?;
                 self.scan.compact(ctx, enc, &b.color_flags, n, &b.color_prefix, &b.color_idx, &b.color_count)?;
-                let recorded = std::mem::replace(enc, ctx.encoder("colour branch"));
-                ctx.submit("sample weights", recorded)?;
-                let k = b.color_count.read_u32(ctx)?[0];
-                b.color_rows.set(k);
-                if k > 0 {
-                    // x' of the coloured samples stays in a buffer of its own too: the grid
-                    // lookup writes k0 into the raw rows, so it cannot read x' there.
-                    let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
-                    let (warped, warped_k) = (MatrixView::dense(&b.warped, 3), MatrixView::dense(&b.warped_k, 3));
-                    self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), warped, warped_k)?;
-                    self.glue.copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
-                    self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
-                    self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), MatrixView::dense(&b.view_dir, 3), raw(FEATURE_CHANNELS + 3))?;
-                    ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, grid, warped_k, k, raw(0)))?;
-                    self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
-                }
+                // The count k stays on the device: the branch's kernels run over it by
+                // indirect dispatch, so the host records on without waiting for it.
+                self.rows.record(ctx, enc, &b.color_count, &b.color_k)?;
+                b.color_rows.set(None);
+                let k = &b.color_k;
+                // x' of the coloured samples stays in a buffer of its own too: the grid
+                // lookup writes k0 into the raw rows, so it cannot read x' there.
+                let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
+                let (warped, warped_k) = (MatrixView::dense(&b.warped, 3), MatrixView::dense(&b.warped_k, 3));
+                self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), warped, warped_k)?;
+                self.glue.copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
+                self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
+                self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), MatrixView::dense(&b.view_dir, 3), raw(FEATURE_CHANNELS + 3))?;
+                ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, grid, warped_k, k, raw(0)))?;
+                self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
                 self.glue.scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
             }
         }
@@ -646,6 +672,10 @@ impl ModelKernels {
             if n > 0 && w.ptc != 0.0 {
                 self.losses.sum_columns(ctx, enc, n, 1, &b.ptc_loss, totals, slot::POINT_COLOR)?;
             }
+            // The colour MLP's batch size, counted on the device.
+            if n > 0 && b.color_rows.get().is_none() {
+                self.rows.add_count(ctx, enc, &b.color_k, totals, slot::COLOURED)?;
+            }
             Ok(())
         })
     }
@@ -693,8 +723,8 @@ impl ModelKernels {
                 }
                 Canonical::FeatureMlp { grid, mlp } => {
                     let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
-                    let k = b.color_rows.get();
-                    if k > 0 {
+                    let k = &b.color_k;
+                    {
                         let grad_in = |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
                         ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
                             self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;

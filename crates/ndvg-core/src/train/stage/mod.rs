@@ -226,6 +226,7 @@ impl GradientPass {
         let t = |slot: u32| totals.get(slot as usize).map_or(0.0, |&v| v as f64);
         (self.photo, self.bg, self.alpha) = (t(loss_slots::PHOTO), t(loss_slots::BACKGROUND), t(loss_slots::ALPHA));
         (self.deform_reg, self.ptc) = (t(loss_slots::DEFORM_REG), t(loss_slots::POINT_COLOR));
+        self.coloured += totals.get(loss_slots::COLOURED as usize).map_or(0, |c| c.to_bits() as u64);
     }
 }
 
@@ -617,7 +618,8 @@ impl<'a> Stage<'a> {
                     kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
                 }
                 ctx.submit("training step", enc)?;
-                pass.coloured += bufs.color_rows() as u64;
+                // Where the count stayed on the device, the loss totals carry it.
+                pass.coloured += bufs.color_rows().unwrap_or(0) as u64;
                 Ok(())
             })
         })?;
