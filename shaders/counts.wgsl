@@ -1,5 +1,6 @@
 // Row counts kept on the device (gpu/rows.rs): from a raw count (a compaction's), the
-// count clamped to the capacity the consumers' buffers hold, an overflow flag, and one
+// count clamped to the capacity the consumers' buffers hold, an overflow flag, the raw
+// count itself, and one
 // indirect-dispatch record per workgroup size of its consumers, split into x and y as
 // groups_1d (kernel.rs) splits them, so every consumer's linear_index covers its rows.
 struct Params {
@@ -14,7 +15,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read> raw_count: array<u32>;
 @group(0) @binding(2) var<storage, read_write> rows: array<u32>;
 
-const HEADER: u32 = 2u;
+const HEADER: u32 = 3u;
 const MAX_X: u32 = 65535u;
 
 @compute @workgroup_size(1)
@@ -23,6 +24,7 @@ fn row_args() {
     let n = min(raw, P.capacity);
     rows[0] = n;
     rows[1] = select(0u, 1u, raw > P.capacity);
+    rows[2] = raw;
     for (var i = 0u; i < P.n_sizes; i++) {
         let per = P.sizes[i / 4u][i % 4u];
         // At least one workgroup, as groups_1d gives (its invocations find no row).

@@ -67,12 +67,16 @@ fn gradient_distance(a: &[(&str, Vec<f32>)], b: &[(&str, Vec<f32>)]) -> f64 {
 }
 
 /// One step's gradients on both devices: the small one must need several parts, the big one
-/// none, and both must agree.
-fn compare_step(label: &str, big_ctx: &GpuContext, big: &mut Stage, small_ctx: &GpuContext, small: &mut Stage) {
+/// none, and both must agree. A stage's first step counts its survivors on the host; the
+/// big one's next steps leave the count on the device (`on_device`), the small one's stay on
+/// the host, since they need parts.
+fn compare_step(label: &str, big_ctx: &GpuContext, big: &mut Stage, small_ctx: &GpuContext, small: &mut Stage, on_device: bool) {
     let (rays_a, rays_b) = (big.draw_rays(), small.draw_rays());
     assert_eq!(rays_a.requests, rays_b.requests, "same seed, same rays");
     let a = big.compute_gradients(&rays_a, true).expect("whole step");
     let b = small.compute_gradients(&rays_b, true).expect("step in parts");
+    assert_eq!(big.last_count_on_device(), on_device, "{label}: the whole step's count on the device");
+    assert!(!small.last_count_on_device(), "{label}: a step in parts counts on the host");
     println!(
         "{label}: {} samples; {} part(s) on the ordinary device, {} with {SMALL_BINDING}-byte bindings (at most {} samples a part)",
         a.parts.samples,
@@ -120,7 +124,8 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     for (ctx, s) in [(big_ctx, &big), (&small_ctx, &small)] {
         s.model.deformation.as_ref().expect("a model with motion").mlp.write(ctx, &deform_mlp).unwrap();
     }
-    compare_step("coarse step", big_ctx, &mut big, &small_ctx, &mut small);
+    compare_step("coarse step", big_ctx, &mut big, &small_ctx, &mut small, false);
+    compare_step("coarse step, count on the device", big_ctx, &mut big, &small_ctx, &mut small, true);
     compare_render("coarse", &mut big, &mut small, &scene);
 
     // The fine stage (colour MLP on the kept samples, masks) from the same coarse models.
@@ -135,6 +140,34 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     fcfg.rays = 512;
     let mut big_fine = Stage::new_fine(&big, &prep_big, &fcfg, 4, true).expect("fine stage");
     let mut small_fine = Stage::new_fine(&small, &prep_small, &fcfg, 4, true).expect("fine stage, small bindings");
-    compare_step("fine step", big_ctx, &mut big_fine, &small_ctx, &mut small_fine);
+    compare_step("fine step", big_ctx, &mut big_fine, &small_ctx, &mut small_fine, false);
+    compare_step("fine step, count on the device", big_ctx, &mut big_fine, &small_ctx, &mut small_fine, true);
     compare_render("fine", &mut big_fine, &mut small_fine, &scene);
+}
+
+/// A step whose surviving samples overflow the buffers that hold them (their count on the
+/// device) is flagged there and not applied; the host reads the flag a step later, grows the
+/// buffers with a notice, and the next step is applied.
+#[test]
+fn a_step_over_the_sample_buffers_is_not_applied_and_the_buffers_grow() {
+    let scene = scene();
+    let ctx = ndvg_tests::ctx();
+    let mut stage = Stage::new(ctx, &scene, &coarse_config(), 3, true).expect("coarse stage");
+    let first = stage.step(true).expect("first step").expect("measured");
+    assert!(!stage.last_count_on_device() && first.samples > 100, "the first step counts on the host: {} samples", first.samples);
+    stage.set_sample_capacity(100).unwrap();
+    let before = stage.model.density.read(ctx).unwrap();
+    let over = stage.step(true).expect("overflowing step").expect("measured");
+    assert!(stage.last_count_on_device());
+    assert_eq!((over.skipped.steps, over.skipped.overflowed), (1, 1), "the step is refused for its samples: {:?}", over.skipped);
+    assert!(over.skipped.groups.is_empty(), "and not for a non-finite gradient");
+    assert_eq!(stage.model.density.read(ctx).unwrap(), before, "a refused step changed the density grid");
+    assert!(stage.take_notices().is_empty(), "the host has not read the flag yet");
+    let next = stage.step(true).expect("next step").expect("measured");
+    let notices = stage.take_notices();
+    println!("{notices:?}; buffers now hold {} samples", stage.sample_capacity());
+    assert!(notices.len() == 1 && notices[0].contains("the buffers grew"), "{notices:?}");
+    assert!(stage.sample_capacity() > first.samples, "grown to hold the overflowing count: {} samples", stage.sample_capacity());
+    assert_eq!(next.skipped.steps, 0, "the next step is applied: {:?}", next.skipped);
+    assert_ne!(stage.model.density.read(ctx).unwrap(), before, "the next step moved the density grid");
 }

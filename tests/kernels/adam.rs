@@ -1,5 +1,6 @@
 use ndvg_core::kernels::{Adam, AdamHyper};
 use ndvg_core::reference::adam::adam_step;
+use ndvg_core::GpuTensor;
 use ndvg_tests::*;
 
 fn check(skip_zero_grad: bool) {
@@ -103,28 +104,36 @@ fn a_step_with_a_non_finite_gradient_is_not_applied_anywhere() {
     let params: Vec<_> = [300, 200, 100].iter().map(|&n| upload(ctx, "p", &noise(&mut r, n, -1.0, 1.0))).collect();
     let finite: Vec<Vec<f32>> = [300, 200, 100].iter().map(|&n| noise(&mut r, n, -1.0, 1.0)).collect();
     let before: Vec<Vec<f32>> = params.iter().map(|p| read(ctx, p)).collect();
-    let step = |opt: &mut Optimizer, grads: &[Vec<f32>]| {
+    // The step's own flag: word 1 set (its samples overflowed their buffers), word 0 clear.
+    let flag = GpuTensor::from_slice(ctx, "step flag", &[0u32, 1]).unwrap();
+    let step = |opt: &mut Optimizer, grads: &[Vec<f32>], skip_if: Option<(&GpuTensor, usize)>| {
         let g: Vec<_> = grads.iter().map(|g| upload(ctx, "g", g)).collect();
         let groups = vec![vec![(&params[0], &g[0]), (&params[1], &g[1])], vec![(&params[2], &g[2])]];
-        run(ctx, "guarded step", |e| opt.step(ctx, e, &groups, 1.0));
+        run(ctx, "guarded step", |e| opt.step(ctx, e, &groups, 1.0, skip_if));
     };
     for bad in [f32::NAN, f32::INFINITY] {
         let mut grads = finite.clone();
         grads[2][37] = bad;
-        step(&mut opt, &grads);
+        step(&mut opt, &grads, None);
         for (p, b) in params.iter().zip(&before) {
             assert_eq!(&read(ctx, p), b, "a refused step changed a parameter");
         }
-        assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![("mlp", 1)] });
+        assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![("mlp", 1)], overflowed: 0 });
     }
-    // A finite step is applied: the same as the twin's first step (the moments are still
-    // zero; the refused steps moved nothing but the step counter).
-    step(&mut opt, &finite);
+    // A finite step whose flag is set is not applied either, and counts apart.
+    step(&mut opt, &finite, Some((&flag, 1)));
+    for (p, b) in params.iter().zip(&before) {
+        assert_eq!(&read(ctx, p), b, "a flagged step changed a parameter");
+    }
+    assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![], overflowed: 1 });
+    // A finite step with its flag clear is applied: the same as the twin's first step (the
+    // moments are still zero; the refused steps moved nothing but the step counter).
+    step(&mut opt, &finite, Some((&flag, 0)));
     assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps::default());
     for (k, (lr, t)) in [(0.1, 0usize), (0.1, 1), (0.01, 2)].into_iter().enumerate() {
         let h = AdamHyper { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
         let (mut p, mut m, mut v) = (f64s(&before[t]), vec![0.0; before[t].len()], vec![0.0; before[t].len()]);
-        adam_step(&h, 3, &mut p, &f64s(&finite[t]), &mut m, &mut v);
+        adam_step(&h, 4, &mut p, &f64s(&finite[t]), &mut m, &mut v);
         assert_close(&format!("tensor {k} after the finite step"), &read(ctx, &params[t]), &p, 1e-5, 1e-5);
     }
 }

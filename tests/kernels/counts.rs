@@ -25,7 +25,7 @@ fn device_counts_are_clamped_flagged_and_split_like_groups_1d() {
         run(ctx, "row args", |e| counter.record(ctx, e, &raw_t, &rows));
         let words = rows.words.read_u32(ctx).unwrap();
         let n = raw.min(capacity);
-        assert_eq!(words[..2], [n, (raw > capacity) as u32], "count and overflow flag of {raw}");
+        assert_eq!(words[..3], [n, (raw > capacity) as u32, raw], "count, overflow flag and raw count of {raw}");
         for (i, &per) in rows.rows_per_group.iter().enumerate() {
             let at = DeviceRows::HEADER_WORDS + 3 * i;
             assert_eq!(words[at..at + 3], groups_1d(n as u64, per), "record for {per} rows per workgroup, {n} rows");

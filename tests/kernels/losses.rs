@@ -32,7 +32,7 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
         }
         want[totals::DEFORM_REG as usize] += sample_shares.iter().map(|&v| v as f64).sum::<f64>();
     }
-    // Slots 4 and 5 were never added to: they stay cleared.
+    // Slots 4 to 6 were never added to: they stay cleared.
     assert_close("loss totals", &read(ctx, &sums), &want, 1e-9, 1e-5);
 
     // Shares or totals too short are refused, naming the kernel and the buffers.

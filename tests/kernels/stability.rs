@@ -290,7 +290,7 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
         run(ctx, "missing step", |e| {
             k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
             k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)?;
-            optim.step(ctx, e, &model.param_groups()?, 1.0)
+            optim.step(ctx, e, &model.param_groups()?, 1.0, None)
         });
         let loss = read(ctx, &bufs.ray_loss);
         assert!(loss.iter().take(192).all(|v| v.is_finite()), "a non-finite loss");

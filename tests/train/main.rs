@@ -202,12 +202,12 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     for (stage, iteration, c) in &step_counts {
         assert!(*iteration > 5, "{stage} counted at {iteration}, before warm-up");
         // Warm: nothing created; one submit, split once by each wait (this run logs every
-        // step, so the loss read-backs wait besides the sample counts).
+        // step, so its read-back waits).
         assert!(c.dispatches > 10 && c.buffers_created == 0 && c.bind_groups_created == 0, "{stage}: {c:?}");
         assert_eq!(c.submits, c.blocking_waits + 1, "{stage}: {c:?}");
-        // One wait for the survivors' count (the coloured samples' count stays on the
-        // device), and a logging step reads its loss totals and the guard's counts in one.
-        assert_eq!(c.blocking_waits, 2, "{stage}: {c:?}");
+        // The sample counts stay on the device: a logging step waits once, to read its loss
+        // totals, counts and the guard's counts together.
+        assert_eq!(c.blocking_waits, 1, "{stage}: {c:?}");
     }
 
     // The live view saw the coarse model every 50 steps and the final fine model, and its
@@ -327,6 +327,11 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
             modules.extend(timings.into_iter().map(|t| t.module));
         }
         TrainEvent::Evaluated { metrics, .. } => psnr = metrics.mean_psnr,
+        // A warm step that does not log: nothing created on the device, one submit, and no
+        // wait (the sample counts stay on the device).
+        TrainEvent::StepCounts { stage, counts: c, .. } => {
+            assert_eq!((c.buffers_created, c.bind_groups_created, c.submits, c.blocking_waits), (0, 0, 1, 0), "{name}, {stage} stage: {c:?}")
+        }
         _ => {}
     })
     .expect("training run");

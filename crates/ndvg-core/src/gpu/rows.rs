@@ -44,8 +44,9 @@ impl Rows<'_> {
 }
 
 /// A row count on the device. Words of `words`: 0, the count (at most `capacity`); 1, set
-/// where the raw count exceeded the capacity; then an indirect-dispatch record (x, y, 1) per
-/// entry of `rows_per_group`, laid out as [`groups_1d`] splits workgroups.
+/// where the raw count exceeded the capacity; 2, the raw count; then an indirect-dispatch
+/// record (x, y, 1) per entry of `rows_per_group`, laid out as [`groups_1d`] splits
+/// workgroups.
 pub struct DeviceRows {
     pub words: GpuTensor,
     pub capacity: u32,
@@ -54,7 +55,9 @@ pub struct DeviceRows {
 
 impl DeviceRows {
     /// Words before the dispatch records.
-    pub const HEADER_WORDS: usize = 2;
+    pub const HEADER_WORDS: usize = 3;
+    /// The word set where the raw count exceeded the capacity.
+    pub const OVERFLOW_WORD: usize = 1;
     /// Workgroup sizes one count serves (`counts.wgsl` reads them from one uniform block).
     pub const MAX_SIZES: usize = 8;
 
@@ -80,6 +83,19 @@ impl DeviceRows {
     }
 }
 
+/// Where `rows` is a device count, records its copy into the u32 at byte `count_field` of
+/// the parameter block `block` (for a dispatch whose workgroups do not follow the count, such
+/// as one looping over tiles or one workgroup per column); nothing for a host count.
+pub fn patch_count(kernel: &str, encoder: &mut wgpu::CommandEncoder, rows: Rows<'_>, block: &UniformSlice, count_field: usize) -> Result<()> {
+    if let Rows::Device(d) = rows {
+        if count_field + 4 > block.size as usize {
+            return Err(NdvgError::invalid(kernel, format!("count field at byte {count_field} of a {}-byte parameter block", block.size)));
+        }
+        encoder.copy_buffer_to_buffer(&d.words.buffer, 0, &block.buffer, block.offset as u64 + count_field as u64, Some(4));
+    }
+    Ok(())
+}
+
 impl ComputeKernel {
     /// Dispatches over `rows` in workgroups of `rows_per_group` rows. Where the rows are a
     /// device count, the u32 at byte `count_field` of the parameter block `block` (bound
@@ -99,10 +115,7 @@ impl ComputeKernel {
             Rows::Host(n) => self.dispatch(ctx, encoder, bindings, groups_1d(n as u64, rows_per_group)),
             Rows::Device(d) => {
                 let offset = d.args_offset(&self.name, rows_per_group)?;
-                if count_field + 4 > block.size as usize {
-                    return Err(NdvgError::invalid(&self.name, format!("count field at byte {count_field} of a {}-byte parameter block", block.size)));
-                }
-                encoder.copy_buffer_to_buffer(&d.words.buffer, 0, &block.buffer, block.offset as u64 + count_field as u64, Some(4));
+                patch_count(&self.name, encoder, rows, block, count_field)?;
                 self.dispatch_indirect(ctx, encoder, bindings, &d.words, offset)
             }
         }

@@ -360,11 +360,9 @@ impl Mlp {
         };
         let gi = grad_input.map(|g| g.tensor).unwrap_or(&self.unused_grad_input);
         let u = crate::gpu_uniform(ctx, &p);
-        if let Rows::Device(d) = rows {
-            // The count into the block before any kernel reads it (the slot reduction
-            // reads the same block but not the count).
-            enc.copy_buffer_to_buffer(&d.words.buffer, 0, &u.buffer, u.offset as u64 + std::mem::offset_of!(Params, n_rows) as u64, Some(4));
-        }
+        // A device count into the block before any kernel reads it (the slot reduction reads
+        // the same block but not the count).
+        crate::gpu::patch_count(name, enc, rows, &u, std::mem::offset_of!(Params, n_rows))?;
         let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
         enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
         if let Some(transpose) = &self.transpose {

@@ -12,8 +12,8 @@
 use std::sync::Arc;
 
 use crate::data::{Aabb, Camera};
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
-use crate::kernels::Scan;
+use crate::gpu::{groups_1d, ComputeKernel, DeviceRows, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::{RowCounter, Scan};
 use crate::{NdvgError, Result};
 
 #[repr(C)]
@@ -98,7 +98,8 @@ pub struct SampleBatch {
     pub max_rays: u32,
     pub steps_per_ray: u32,
     pub n_rays: u32,
-    /// Surviving samples after filtering.
+    /// Surviving samples after filtering; where the count stayed on the device
+    /// ([`RaySampler::filter_on_device`]), the most there can be (see [`Self::rows`]).
     pub n_samples: u32,
     /// Index of the batch's first ray in the request list it is part of.
     pub first_ray: u32,
@@ -114,6 +115,11 @@ pub struct SampleBatch {
     pub sample_geom: GpuTensor,
     /// [start, end) of each ray's samples.
     pub segments: GpuTensor,
+    /// The survivors' count on the device, for [`RaySampler::filter_on_device`] (made by
+    /// [`Self::count_on_device`]).
+    pub counted: Option<DeviceRows>,
+    /// Whether the last filtering left its count on the device.
+    on_device: bool,
 }
 
 /// Bytes per candidate sample in the largest candidate-sized buffer (`sample_geom`, a vec4).
@@ -153,7 +159,34 @@ impl SampleBatch {
             sample_ray: GpuTensor::empty(ctx, "sample ray", c)?,
             sample_geom: GpuTensor::empty(ctx, "sample geometry", c * 4)?,
             segments: GpuTensor::empty(ctx, "ray segments", max_rays as usize * 2)?,
+            counted: None,
+            on_device: false,
         })
+    }
+
+    /// The rows of the last filtering: its count from the host, or the device count.
+    pub fn rows(&self) -> Rows<'_> {
+        match (&self.counted, self.on_device) {
+            (Some(d), true) => Rows::Device(d),
+            _ => Rows::Host(self.n_samples),
+        }
+    }
+
+    /// Gives the batch a device count of at most `capacity` survivors (what the buffers
+    /// after sampling hold), with dispatch records for its consumers' `rows_per_group` and
+    /// the sampler's own; kept where it already has those.
+    pub fn count_on_device(&mut self, ctx: &GpuContext, capacity: u32, rows_per_group: &[u32]) -> Result<()> {
+        let mut sizes = rows_per_group.to_vec();
+        sizes.push(WG);
+        sizes.sort_unstable();
+        sizes.dedup();
+        if self.counted.as_ref().is_some_and(|d| d.capacity == capacity && d.rows_per_group == sizes) {
+            return Ok(());
+        }
+        self.counted = None;
+        self.on_device = false;
+        self.counted = Some(DeviceRows::new(ctx, "surviving samples (device count)", capacity, &sizes)?);
+        Ok(())
     }
 
     /// Fraction of candidate samples that survived the last filtering.
@@ -308,6 +341,7 @@ impl RaySampler {
         }
         batch.n_rays = n_rays;
         batch.n_samples = 0;
+        batch.on_device = false;
         batch.first_ray = first_ray;
         if n_rays == 0 {
             return Ok(());
@@ -357,6 +391,7 @@ impl RaySampler {
     /// survivors with their segments. Waits for the GPU once to learn the number of survivors.
     pub fn filter_window(&self, ctx: &GpuContext, batch: &mut SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, step_offset: u32) -> Result<()> {
         batch.n_samples = 0;
+        batch.on_device = false;
         let n_rays = batch.n_rays;
         if n_rays == 0 {
             return Ok(());
@@ -396,6 +431,44 @@ impl RaySampler {
             )?;
         }
         ctx.submit("sample gather", enc)
+    }
+}
+
+impl RaySampler {
+    /// [`Self::filter_window`] (all steps) recorded into `enc` without waiting: the
+    /// survivors' count stays on the device, in the batch's device count
+    /// ([`SampleBatch::count_on_device`]), which `counter` fills. The count is clamped to its
+    /// capacity: a larger one raises the count's overflow flag, and only that many survivors
+    /// are packed (the rays past them get short or empty segments). The gather and segment
+    /// kernels run over the count by indirect dispatch; `batch.n_samples` becomes the
+    /// capacity, and [`SampleBatch::rows`] the device count.
+    pub fn filter_on_device(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, batch: &mut SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, counter: &RowCounter) -> Result<()> {
+        if s.steps_per_ray != batch.steps_per_ray {
+            return Err(NdvgError::invalid(&self.flag.name, format!("{} steps per ray for a batch of {} steps", s.steps_per_ray, batch.steps_per_ray)));
+        }
+        let n_rays = batch.n_rays;
+        let n_cand = n_rays * batch.steps_per_ray;
+        let rows = batch.counted.as_ref().ok_or_else(|| NdvgError::invalid(&self.gather.name, "the batch has no device count (SampleBatch::count_on_device)"))?;
+        // The packed samples' buffers hold every candidate, so the capacity bounds them too.
+        let capacity = rows.capacity.min(n_cand);
+        let mask_buf = mask.map_or(&self.no_mask, |m| &m.data);
+        let mut p = self.params(batch, s, mask, 0);
+        let u = crate::gpu_uniform(ctx, &p);
+        self.flag.dispatch(ctx, enc, &[("P", u.binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())], groups_1d(n_cand.max(1) as u64, WG))?;
+        self.scan.compact(ctx, enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
+        counter.record(ctx, enc, &batch.count, rows)?;
+        p.n_samples = capacity;
+        let u = crate::gpu_uniform(ctx, &p);
+        enc.clear_buffer(&batch.segments.buffer, 0, None);
+        let count_field = std::mem::offset_of!(Params, n_samples);
+        let gather =
+            [("P", u.binding()), ("rays", batch.rays.binding()), ("survivors", batch.survivors.binding()), ("sample_ray", batch.sample_ray.binding()), ("sample_geom", batch.sample_geom.binding())];
+        self.gather.dispatch_rows(ctx, enc, &gather, &u, count_field, Rows::Device(rows), WG)?;
+        let segments = [("P", u.binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())];
+        self.segments.dispatch_rows(ctx, enc, &segments, &u, count_field, Rows::Device(rows), WG)?;
+        batch.n_samples = capacity;
+        batch.on_device = true;
+        Ok(())
     }
 }
 

@@ -58,7 +58,9 @@ struct RowParams {
 /// Rows per workgroup of every glue kernel.
 const WG: u32 = Glue::ROWS_PER_GROUP;
 
-/// Byte offset of the row count in [`RowParams`] (where a device count is copied in).
+/// Byte offsets of the sample or row count in [`Params`] and [`RowParams`] (where a device
+/// count is copied in).
+const SAMPLE_COUNT: usize = std::mem::offset_of!(Params, n);
 const ROW_COUNT: usize = std::mem::offset_of!(RowParams, n);
 
 fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> crate::gpu::UniformSlice {
@@ -110,58 +112,68 @@ impl Glue {
         })
     }
 
-    pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n);
-        self.gather_time.dispatch(
+    pub fn gather_time<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.gather_time.dispatch_rows(
             ctx,
             enc,
             &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("ray_time", ray_time.binding()), ("sample_time", sample_time.binding())],
-            groups_1d(n as u64, 64),
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
         )
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn warp_forward(
+    pub fn warp_forward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n: u32,
+        n: impl Into<Rows<'r>>,
         geom: &GpuTensor,
         sample_time: &GpuTensor,
         deform: &GpuTensor,
         warped: &GpuTensor,
         comp: &GpuTensor,
     ) -> Result<()> {
-        let b = u(ctx, n);
-        self.warp_forward.dispatch(
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.warp_forward.dispatch_rows(
             ctx,
             enc,
             &[("P", b.binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
-            groups_1d(n as u64, 64),
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
         )
     }
 
     /// x' = x and w_occ = 1 (no deformation module, or the canonical view), and the
     /// distance column of `comp`.
-    pub fn identity_warp(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, geom: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n);
-        self.identity_warp.dispatch(ctx, enc, &[("P", b.binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+    pub fn identity_warp<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, geom: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.identity_warp.dispatch_rows(ctx, enc, &[("P", b.binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], &b, SAMPLE_COUNT, n, WG)
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn warp_backward(
+    pub fn warp_backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n: u32,
+        n: impl Into<Rows<'r>>,
         sample_time: &GpuTensor,
         deform: &GpuTensor,
         grad_warped: &GpuTensor,
         comp_grad: &GpuTensor,
         grad_deform: &GpuTensor,
     ) -> Result<()> {
-        let b = u(ctx, n);
-        self.warp_backward.dispatch(
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.warp_backward.dispatch_rows(
             ctx,
             enc,
             &[
@@ -172,55 +184,74 @@ impl Glue {
                 ("comp_grad", comp_grad.binding()),
                 ("grad_deform", grad_deform.binding()),
             ],
-            groups_1d(n as u64, 64),
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
         )
     }
 
-    pub fn color_forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n);
-        self.color_forward.dispatch(ctx, enc, &[("P", b.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+    pub fn color_forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, comp: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.color_forward.dispatch_rows(ctx, enc, &[("P", b.binding()), ("comp", comp.binding())], &b, SAMPLE_COUNT, n, WG)
     }
 
-    pub fn color_backward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n);
-        self.color_backward.dispatch(
+    pub fn color_backward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.color_backward.dispatch_rows(
             ctx,
             enc,
             &[("P", b.binding()), ("comp", comp.binding()), ("comp_grad", comp_grad.binding()), ("grad_color_raw", grad_color_raw.binding())],
-            groups_1d(n as u64, 64),
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
         )
     }
 
     /// Unit view direction [n][3] of each sample from its ray.
-    pub fn view_dirs(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
-        let b = u(ctx, n);
-        self.view_dirs.dispatch(ctx, enc, &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], groups_1d(n as u64, 64))
+    pub fn view_dirs<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = u(ctx, n.bound());
+        self.view_dirs.dispatch_rows(ctx, enc, &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], &b, SAMPLE_COUNT, n, WG)
     }
 
     /// Sets the density column of `comp` to "empty" where the warped point lies outside
     /// `bounds` (the model's box) or, with a mask, in an empty voxel of it.
     #[allow(clippy::too_many_arguments)]
-    pub fn mask_canonical(
+    pub fn mask_canonical<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n: u32,
+        n: impl Into<Rows<'r>>,
         bounds: &crate::data::Aabb,
         mask: Option<&crate::kernels::OccupancyMask>,
         warped: &GpuTensor,
         comp: &GpuTensor,
     ) -> Result<()> {
+        let n = n.into();
         let (lo, hi, res) = mask.map_or(([0.0; 3], [1.0; 3], [2; 3]), |m| (m.bounds.min.to_array(), m.bounds.max.to_array(), m.res));
-        let p = MaskParams { lo, n, hi, has_mask: mask.is_some() as u32, res, _pad1: 0, box_lo: bounds.min.to_array(), _pad2: 0, box_hi: bounds.max.to_array(), _pad3: 0 };
+        let p = MaskParams { lo, n: n.bound(), hi, has_mask: mask.is_some() as u32, res, _pad1: 0, box_lo: bounds.min.to_array(), _pad2: 0, box_hi: bounds.max.to_array(), _pad3: 0 };
         let b = crate::gpu_uniform(ctx, &p);
         let bits = mask.map_or(&self.no_mask, |m| &m.data);
-        self.mask_canonical.dispatch(ctx, enc, &[("M", b.binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))
+        self.mask_canonical.dispatch_rows(
+            ctx,
+            enc,
+            &[("M", b.binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())],
+            &b,
+            std::mem::offset_of!(MaskParams, n),
+            n,
+            WG,
+        )
     }
 
     /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
-    pub fn color_keep_flags(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
-        let b = rows(ctx, n, 0, threshold, 0.0);
-        self.color_keep_flags.dispatch(ctx, enc, &[("Q", b.binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], groups_1d(n as u64, 64))
+    pub fn color_keep_flags<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
+        let n = n.into();
+        let b = rows(ctx, n.bound(), 0, threshold, 0.0);
+        self.color_keep_flags.dispatch_rows(ctx, enc, &[("Q", b.binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], &b, ROW_COUNT, n, WG)
     }
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.

@@ -7,7 +7,10 @@
 use std::sync::Arc;
 
 use super::LossScope;
-use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
+
+/// Rays or samples per workgroup of the loss kernels.
+const WG: u32 = 64;
 use crate::Result;
 
 #[repr(C)]
@@ -56,10 +59,12 @@ pub mod totals {
     pub const ALPHA: u32 = 2;
     pub const DEFORM_REG: u32 = 3;
     pub const POINT_COLOR: u32 = 4;
-    /// Not a loss: the samples the colour MLP ran on, a u32 counted on the device.
+    /// Not losses: u32 counts added on the device, the samples that got colour and (where
+    /// the survivors' count stayed on the device) the samples.
     pub const COLOURED: u32 = 5;
+    pub const SAMPLES: u32 = 6;
     /// Words in the totals buffer.
-    pub const LEN: usize = 6;
+    pub const LEN: usize = 7;
 }
 
 pub struct Losses {
@@ -78,7 +83,9 @@ impl Losses {
     /// Adds the sum of each column of `shares` ([n][width] loss shares) to
     /// `totals[slot + column]`, on the device.
     #[allow(clippy::too_many_arguments)]
-    pub fn sum_columns(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, width: u32, shares: &GpuTensor, totals: &GpuTensor, slot: u32) -> Result<()> {
+    pub fn sum_columns<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, width: u32, shares: &GpuTensor, totals: &GpuTensor, slot: u32) -> Result<()> {
+        let rows = n.into();
+        let n = rows.bound();
         let name = &self.sum_columns.name;
         if shares.len < n as usize * width as usize || totals.len < (slot + width) as usize || width == 0 {
             return Err(crate::NdvgError::invalid(
@@ -90,6 +97,8 @@ impl Losses {
             return Ok(());
         }
         let b = crate::gpu_uniform(ctx, &SumParams { n, width, slot, _pad: 0 });
+        // One workgroup per column, whatever the count: a device count goes into the block.
+        crate::gpu::patch_count(name, enc, rows, &b, std::mem::offset_of!(SumParams, n))?;
         self.sum_columns.dispatch(ctx, enc, &[("S", b.binding()), ("shares", shares.binding()), ("totals", totals.binding())], [width, 1, 1])
     }
 
@@ -125,11 +134,11 @@ impl Losses {
     /// as the reference takes them over its dense [rays, samples, 3] tensor, the canonical
     /// one over the `scope.canonical_rays` rays at t = 0.
     #[allow(clippy::too_many_arguments)]
-    pub fn deform_regularizers(
+    pub fn deform_regularizers<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n: u32,
+        n: impl Into<Rows<'r>>,
         scope: &LossScope,
         slots_per_ray: u32,
         norm_weight: f32,
@@ -139,24 +148,21 @@ impl Losses {
         grad_deform: &GpuTensor,
         reg_loss: &GpuTensor,
     ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RegParams { n, n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
-        self.deform_reg.dispatch(
-            ctx,
-            enc,
-            &[("R", b.binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())],
-            groups_1d(n as u64, 64),
-        )
+        let n = n.into();
+        let b = crate::gpu_uniform(ctx, &RegParams { n: n.bound(), n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
+        let bindings = [("R", b.binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())];
+        self.deform_reg.dispatch_rows(ctx, enc, &bindings, &b, std::mem::offset_of!(RegParams, n), n, WG)
     }
 
     /// The point-colour loss over the samples with weight above `threshold`: adds its
     /// gradient to the occlusion and colour columns of `comp_grad` and writes each sample's
     /// share to `loss`.
     #[allow(clippy::too_many_arguments)]
-    pub fn ptc_backward(
+    pub fn ptc_backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        n: u32,
+        n: impl Into<Rows<'r>>,
         scope: &LossScope,
         weight: f32,
         threshold: f32,
@@ -167,21 +173,18 @@ impl Losses {
         comp_grad: &GpuTensor,
         loss: &GpuTensor,
     ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &PtcParams { n, threshold, scale: weight / scope.rays.max(1) as f32, _pad: 0 });
-        self.ptc_backward.dispatch(
-            ctx,
-            enc,
-            &[
-                ("Q", b.binding()),
-                ("sample_w", sample_out.binding()),
-                ("sample_ray", sample_ray.binding()),
-                ("comp", comp.binding()),
-                ("target_rgb", target.binding()),
-                ("comp_grad", comp_grad.binding()),
-                ("ptc_loss", loss.binding()),
-            ],
-            groups_1d(n as u64, 64),
-        )
+        let n = n.into();
+        let b = crate::gpu_uniform(ctx, &PtcParams { n: n.bound(), threshold, scale: weight / scope.rays.max(1) as f32, _pad: 0 });
+        let bindings = [
+            ("Q", b.binding()),
+            ("sample_w", sample_out.binding()),
+            ("sample_ray", sample_ray.binding()),
+            ("comp", comp.binding()),
+            ("target_rgb", target.binding()),
+            ("comp_grad", comp_grad.binding()),
+            ("ptc_loss", loss.binding()),
+        ];
+        self.ptc_backward.dispatch_rows(ctx, enc, &bindings, &b, std::mem::offset_of!(PtcParams, n), n, WG)
     }
 }
 

@@ -30,7 +30,7 @@ pub use glue::Glue;
 pub use losses::Losses;
 
 use crate::data::Aabb;
-use crate::gpu::{DeviceRows, GpuContext, GpuTensor};
+use crate::gpu::{DeviceRows, GpuContext, GpuTensor, Rows};
 use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 use crate::kernels::mlp::{InputEncoding, MlpShape};
 use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation};
@@ -482,7 +482,8 @@ impl ModelKernels {
         target: &GpuTensor,
         b: &StepBuffers,
     ) -> Result<()> {
-        let n = batch.n_samples;
+        let rows = batch.rows();
+        let n = rows.bound();
         if n > b.capacity || batch.n_rays > b.max_rays {
             return Err(crate::NdvgError::invalid("ModelKernels::forward", format!("{n} samples / {} rays exceed buffers for {} / {}", batch.n_rays, b.capacity, b.max_rays)));
         }
@@ -490,8 +491,8 @@ impl ModelKernels {
             if m.deformation.is_some() {
                 ctx.in_module(modules::DEFORM_GRID, || self.gather_time(ctx, enc, batch, ray_time, b))?;
             }
-            self.deform_and_density(ctx, enc, m, &batch.sample_geom, n, b)?;
-            ctx.in_module(modules::CANONICAL_GRIDS, || self.mask_canonical(ctx, enc, m, n, b))?;
+            self.deform_and_density(ctx, enc, m, &batch.sample_geom, rows, b)?;
+            ctx.in_module(modules::CANONICAL_GRIDS, || self.mask_canonical(ctx, enc, m, rows, b))?;
             // The fine stage needs the weights first (they do not depend on colour), to
             // colour only the samples whose weight exceeds the threshold.
             if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
@@ -507,7 +508,8 @@ impl ModelKernels {
     /// distance) at the times already in `b.sample_time`: fills the MLP input and output,
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
     /// A model without a deformation module takes x' = x (see [`Self::canonical_and_density`]).
-    pub fn deform_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn deform_and_density<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: impl Into<Rows<'r>>, b: &StepBuffers) -> Result<()> {
+        let n: Rows = n.into();
         b.check_serves(m, "ModelKernels::deform_and_density")?;
         let Some(d) = &m.deformation else {
             return self.canonical_and_density(ctx, enc, m, geom_t, n, b);
@@ -528,12 +530,14 @@ impl ModelKernels {
 
     /// The density at x' = x, with w_occ = 1: a model without a deformation module, or any
     /// model seen in its canonical space.
-    pub fn canonical_and_density(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn canonical_and_density<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, geom_t: &GpuTensor, n: impl Into<Rows<'r>>, b: &StepBuffers) -> Result<()> {
+        let n: Rows = n.into();
         ctx.in_module(modules::CANONICAL_GRIDS, || self.glue.identity_warp(ctx, enc, n, geom_t, &b.warped, &b.comp))?;
         self.density_at_warped(ctx, enc, m, n, b)
     }
 
-    fn density_at_warped(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
+    fn density_at_warped<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: impl Into<Rows<'r>>, b: &StepBuffers) -> Result<()> {
+        let n: Rows = n.into();
         ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, &m.density, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 0)))
     }
 
@@ -548,18 +552,27 @@ impl ModelKernels {
     }
 
     fn color_weighted_samples_inner(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, color_thres: f32, batch: &SampleBatch, b: &StepBuffers) -> Result<()> {
-        let n = batch.n_samples;
+        let rows = batch.rows();
+        let n = rows.bound();
         match &m.canonical {
             Canonical::ColorGrid { grid, .. } => {
-                self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), n, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
-                self.glue.color_forward(ctx, enc, n, &b.comp)?;
-                b.color_rows.set(Some(n));
+                self.grid.forward(ctx, enc, grid, MatrixView::dense(&b.warped, 3), rows, MatrixView::columns(&b.comp, SAMPLE_IN, 2))?;
+                self.glue.color_forward(ctx, enc, rows, &b.comp)?;
+                // Every sample is coloured: as many as there are samples, if the host knows them.
+                b.color_rows.set(match rows {
+                    Rows::Host(n) => Some(n),
+                    Rows::Device(_) => None,
+                });
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
                 if n > b.color_k.capacity {
                     return Err(crate::NdvgError::invalid("ModelKernels::color_weighted_samples", format!("{n} samples for buffers of {}", b.color_k.capacity)));
                 }
-                self.glue.color_keep_flags(ctx, enc, n, color_thres, &b.sample_out, &b.color_flags)?;
+                if let Rows::Device(_) = rows {
+                    // The compaction runs over every slot: those past the count keep no flag.
+                    enc.clear_buffer(&b.color_flags.buffer, 0, None);
+                }
+                self.glue.color_keep_flags(ctx, enc, rows, color_thres, &b.sample_out, &b.color_flags)?;
                 self.scan.compact(ctx, enc, &b.color_flags, n, &b.color_prefix, &b.color_idx, &b.color_count)?;
                 // The count k stays on the device: the branch's kernels run over it by
                 // indirect dispatch, so the host records on without waiting for it.
@@ -572,7 +585,7 @@ impl ModelKernels {
                 let (warped, warped_k) = (MatrixView::dense(&b.warped, 3), MatrixView::dense(&b.warped_k, 3));
                 self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), warped, warped_k)?;
                 self.glue.copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
-                self.glue.view_dirs(ctx, enc, n, &batch.sample_ray, &batch.rays, &b.view_dir)?;
+                self.glue.view_dirs(ctx, enc, rows, &batch.sample_ray, &batch.rays, &b.view_dir)?;
                 self.glue.copy_columns(ctx, enc, k, 3, Some(&b.color_idx), MatrixView::dense(&b.view_dir, 3), raw(FEATURE_CHANNELS + 3))?;
                 ctx.in_module(modules::CANONICAL_GRIDS, || self.grid.forward(ctx, enc, grid, warped_k, k, raw(0)))?;
                 self.color_mlp.forward(ctx, enc, mlp, k, MatrixView::dense(&b.color_raw, COLOR_RAW), MatrixView::dense(&b.raw_k, 3))?;
@@ -612,13 +625,14 @@ impl ModelKernels {
 
     /// Warped samples outside the model's box, or (fine stage) in empty voxels of the
     /// canonical mask, get alpha 0.
-    pub fn mask_canonical(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: u32, b: &StepBuffers) -> Result<()> {
+    pub fn mask_canonical<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, n: impl Into<Rows<'r>>, b: &StepBuffers) -> Result<()> {
+        let n: Rows = n.into();
         self.glue.mask_canonical(ctx, enc, n, &m.bounds, m.canonical_mask.as_ref(), &b.warped, &b.comp)
     }
 
     /// Each sample's time from its ray's (`ray_time` [rays]) into `b.sample_time`.
     pub fn gather_time(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, batch: &SampleBatch, ray_time: &GpuTensor, b: &StepBuffers) -> Result<()> {
-        self.glue.gather_time(ctx, enc, batch.n_samples, &batch.sample_ray, ray_time, &b.sample_time)
+        self.glue.gather_time(ctx, enc, batch.rows(), &batch.sample_ray, ray_time, &b.sample_time)
     }
 
     /// Records the backward chain of a step that is one batch: clears the model's gradient
@@ -656,25 +670,40 @@ impl ModelKernels {
         Ok(())
     }
 
+    /// Workgroup sizes (rows) of the kernels that run over a batch's samples: a device count
+    /// of the survivors needs a dispatch record for each.
+    pub fn sample_rows_per_group(&self) -> Vec<u32> {
+        vec![Glue::ROWS_PER_GROUP, crate::kernels::grid::WG, crate::kernels::encoding::WG, self.mlp.rows_per_group()]
+    }
+
     /// Adds the batch's loss shares (its forward and backward just recorded into `b`) to
     /// `totals`, on the device ([`losses::totals`]): what a logging step reads back, in
     /// place of every ray's and sample's share.
     #[allow(clippy::too_many_arguments)]
     pub fn sum_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights, batch: &SampleBatch, b: &StepBuffers, totals: &GpuTensor) -> Result<()> {
         use losses::totals as slot;
-        let n = batch.n_samples;
+        let rows = batch.rows();
+        let n = rows.bound();
         ctx.in_module(modules::LOSSES, || -> Result<()> {
             self.losses.sum_columns(ctx, enc, batch.n_rays, crate::shared::rows::RAY_LOSS, &b.ray_loss, totals, slot::PHOTO)?;
             // The per-sample terms are written by the backward, where there are samples.
             if n > 0 && m.deformation.is_some() {
-                self.losses.sum_columns(ctx, enc, n, 1, &b.reg_loss, totals, slot::DEFORM_REG)?;
+                self.losses.sum_columns(ctx, enc, rows, 1, &b.reg_loss, totals, slot::DEFORM_REG)?;
             }
             if n > 0 && w.ptc != 0.0 {
-                self.losses.sum_columns(ctx, enc, n, 1, &b.ptc_loss, totals, slot::POINT_COLOR)?;
+                self.losses.sum_columns(ctx, enc, rows, 1, &b.ptc_loss, totals, slot::POINT_COLOR)?;
             }
-            // The colour MLP's batch size, counted on the device.
+            // The counts that stayed on the device: the samples, and the coloured ones (the
+            // colour MLP's batch; with a colour grid, every sample).
+            if let Rows::Device(d) = rows {
+                self.rows.add_count(ctx, enc, d, totals, slot::SAMPLES)?;
+            }
             if n > 0 && b.color_rows.get().is_none() {
-                self.rows.add_count(ctx, enc, &b.color_k, totals, slot::COLOURED)?;
+                let coloured = match (&m.canonical, rows) {
+                    (Canonical::ColorGrid { .. }, Rows::Device(d)) => d,
+                    _ => &b.color_k,
+                };
+                self.rows.add_count(ctx, enc, coloured, totals, slot::COLOURED)?;
             }
             Ok(())
         })
@@ -695,7 +724,8 @@ impl ModelKernels {
         target: &GpuTensor,
         b: &StepBuffers,
     ) -> Result<()> {
-        let n = batch.n_samples;
+        let rows = batch.rows();
+        let n = rows.bound();
         let g = m.gradients()?;
         b.check_serves(m, "ModelKernels::accumulate_backward")?;
         if !b.gradients {
@@ -714,12 +744,12 @@ impl ModelKernels {
             let warped = MatrixView::dense(&b.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
             if w.ptc != 0.0 {
-                ctx.in_module(modules::LOSSES, || self.losses.ptc_backward(ctx, enc, n, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss))?;
+                ctx.in_module(modules::LOSSES, || self.losses.ptc_backward(ctx, enc, rows, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss))?;
             }
-            ctx.in_module(modules::COMPOSITING_BACKWARD, || self.glue.color_backward(ctx, enc, n, &b.comp, &b.comp_grad, &b.grad_color_raw))?;
+            ctx.in_module(modules::COMPOSITING_BACKWARD, || self.glue.color_backward(ctx, enc, rows, &b.comp, &b.comp_grad, &b.grad_color_raw))?;
             match &m.canonical {
                 Canonical::ColorGrid { grid } => {
-                    ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, n, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, grad_warped))?
+                    ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, rows, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, grad_warped))?
                 }
                 Canonical::FeatureMlp { grid, mlp } => {
                     let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
@@ -747,28 +777,28 @@ impl ModelKernels {
                     }
                 }
             }
-            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, &m.density, warped, n, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, grad_warped))?;
+            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, &m.density, warped, rows, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, grad_warped))?;
             let Some((d, gd)) = motion else {
                 return Ok(());
             };
             let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without motion"))?;
-            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, n, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
+            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, rows, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
             ctx.in_module(modules::LOSSES, || {
-                self.losses.deform_regularizers(ctx, enc, n, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
+                self.losses.deform_regularizers(ctx, enc, rows, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
             })?;
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
                 // The input gradient leads only to the deformation grid.
                 let grad_in = w.deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
-                self.mlp.backward(ctx, enc, &d.mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &gd.mlp, mlp_ws)?;
+                self.mlp.backward(ctx, enc, &d.mlp, rows, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &gd.mlp, mlp_ws)?;
                 if w.deform_grid {
                     let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
-                    self.pe.backward(ctx, enc, n, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
+                    self.pe.backward(ctx, enc, rows, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
                 }
                 Ok(())
             })?;
             if w.deform_grid {
                 ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
-                    self.grid.backward(ctx, enc, &d.grid, MatrixView::dense(&batch.sample_geom, 4), n, MatrixView::dense(&b.grad_feat, 4), &gd.grid, None)
+                    self.grid.backward(ctx, enc, &d.grid, MatrixView::dense(&batch.sample_geom, 4), rows, MatrixView::dense(&b.grad_feat, 4), &gd.grid, None)
                 })?;
             }
         }

@@ -4,7 +4,9 @@
 //! Every step is guarded on the GPU: each gradient is checked for NaN and infinities first,
 //! and where any is found no group is updated (parameters and moments keep their values).
 //! The device counts such steps per group; [`Optimizer::take_skipped`] reads and resets the
-//! counts (at a step that synchronises anyway), so the guard costs no host wait.
+//! counts (at a step that synchronises anyway), so the guard costs no host wait. One more
+//! guard slot takes a flag from the step itself: a step whose surviving samples overflowed
+//! the buffers that hold them (their count stayed on the device) is not applied either.
 
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::{Adam, AdamHyper};
@@ -33,14 +35,22 @@ pub struct SkippedSteps {
     pub steps: u32,
     /// (group, steps in which its gradient was not finite), for the groups with any.
     pub groups: Vec<(&'static str, u32)>,
+    /// Steps whose surviving samples overflowed the buffers that hold them (not a fault of
+    /// the model: the buffers grow).
+    pub overflowed: u32,
 }
+
+/// The guard slot after the groups' that a step's own flag sets (as an offset from the
+/// groups' count).
+const SAMPLE_OVERFLOW: usize = 0;
 
 pub struct Optimizer {
     adam: Adam,
     groups: Vec<Group>,
-    /// One slot per group, set where its gradient is not finite this step.
+    /// One slot per group, set where its gradient is not finite this step, then the
+    /// step's own flag ([`SAMPLE_OVERFLOW`]).
     guard: GpuTensor,
-    /// Per group, then in all, the steps not applied.
+    /// Per guard slot, then in all, the steps not applied.
     totals: GpuTensor,
     pub beta1: f64,
     pub beta2: f64,
@@ -60,14 +70,16 @@ impl Optimizer {
             let moments = sz.iter().map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?))).collect::<Result<Vec<_>>>()?;
             groups.push(Group { spec, moments });
         }
-        let guard = GpuTensor::zeros(ctx, "optimiser guard", groups.len().max(1))?;
-        let totals = GpuTensor::zeros(ctx, "optimiser skipped steps", groups.len() + 1)?;
+        let guard = GpuTensor::zeros(ctx, "optimiser guard", groups.len() + 1)?;
+        let totals = GpuTensor::zeros(ctx, "optimiser skipped steps", groups.len() + 2)?;
         Ok(Self { adam: Adam::new(ctx)?, groups, guard, totals, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })
     }
 
     /// Records one step. `params[g]` lists (parameter, gradient) for each tensor of group g;
-    /// `lr_scale` multiplies every group's base rate (the decay).
-    pub fn step(&mut self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &[Vec<(&GpuTensor, &GpuTensor)>], lr_scale: f64) -> Result<()> {
+    /// `lr_scale` multiplies every group's base rate (the decay). With `skip_if` (a tensor
+    /// and a word of it, written earlier in the submission), the step is not applied where
+    /// that word is not 0.
+    pub fn step(&mut self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &[Vec<(&GpuTensor, &GpuTensor)>], lr_scale: f64, skip_if: Option<(&GpuTensor, usize)>) -> Result<()> {
         if params.len() != self.groups.len() {
             return Err(NdvgError::invalid("Optimizer::step", format!("{} groups given, {} built", params.len(), self.groups.len())));
         }
@@ -83,14 +95,21 @@ impl Optimizer {
                 self.adam.check_finite(ctx, enc, grad, &self.guard, slot as u32)?;
             }
         }
-        let n_groups = self.groups.len() as u32;
+        let n_groups = self.groups.len();
+        if let Some((flag, word)) = skip_if {
+            if word >= flag.len {
+                return Err(NdvgError::invalid("Optimizer::step", format!("word {word} of '{}' ({} words)", flag.label, flag.len)));
+            }
+            enc.copy_buffer_to_buffer(&flag.buffer, 4 * word as u64, &self.guard.buffer, 4 * (n_groups + SAMPLE_OVERFLOW) as u64, Some(4));
+        }
+        let slots = (n_groups + 1) as u32;
         for (g, ps) in self.groups.iter().zip(params).filter(|(g, _)| !g.spec.frozen) {
             let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
             for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
-                self.adam.guarded_step(ctx, enc, &h, self.step, p, grad, m, v, &self.guard, n_groups)?;
+                self.adam.guarded_step(ctx, enc, &h, self.step, p, grad, m, v, &self.guard, slots)?;
             }
         }
-        self.adam.tally(ctx, enc, &self.guard, &self.totals, n_groups)
+        self.adam.tally(ctx, enc, &self.guard, &self.totals, slots)
     }
 
     /// The steps the guard did not apply since the last call, and the groups whose
@@ -101,7 +120,7 @@ impl Optimizer {
 
     /// Words of the guard's counts ([`Self::record_counts_copy`]).
     pub fn count_words(&self) -> usize {
-        self.groups.len() + 1
+        self.groups.len() + 2
     }
 
     /// Records a copy of the guard's counts into `dst` from word `offset` on, to be read
@@ -114,15 +133,16 @@ impl Optimizer {
     /// [`Self::count_words`] of `t`); resets the counts on the device.
     pub fn skipped_from(&self, ctx: &GpuContext, t: &[u32]) -> Result<SkippedSteps> {
         let n = self.groups.len();
-        let t = &t[..(n + 1).min(t.len())];
-        if t.len() < n + 1 {
+        let t = &t[..(n + 2).min(t.len())];
+        if t.len() < n + 2 {
             return Err(crate::NdvgError::invalid("Optimizer::skipped_from", format!("{} counts for {} groups", t.len(), n)));
         }
         if t.iter().all(|&c| c == 0) {
             return Ok(SkippedSteps::default());
         }
-        self.totals.write(ctx, &vec![0u32; n + 1])?;
-        Ok(SkippedSteps { steps: t[n], groups: self.groups.iter().zip(t.iter()).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect() })
+        self.totals.write(ctx, &vec![0u32; n + 2])?;
+        let groups = self.groups.iter().zip(t.iter()).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect();
+        Ok(SkippedSteps { steps: t[n + 1], groups, overflowed: t[n + SAMPLE_OVERFLOW] })
     }
 
     /// The moments as host tensors named `adam.{group}.{tensor}.{m|v}`, for checkpoints.

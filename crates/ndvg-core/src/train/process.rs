@@ -356,6 +356,9 @@ impl Run<'_> {
             let counting = self.opts.profile && !counted && (!measure || log_every == 1) && !profiling && it > first + 5;
             let before = self.ctx.host_counts();
             let stats = stage.step(measure)?;
+            for notice in stage.take_notices() {
+                emit(TrainEvent::Warning(format!("{kind} stage: {notice}")));
+            }
             if counting {
                 counted = true;
                 emit(TrainEvent::StepCounts { stage: kind, iteration: it, counts: self.ctx.host_counts().since(&before) });
@@ -369,7 +372,9 @@ impl Run<'_> {
                 if !total.is_finite() {
                     return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total });
                 }
-                if stats.skipped.steps > 0 {
+                // Steps refused for overflowing samples only are the stage's to report (its
+                // buffers grow); these are the non-finite gradients.
+                if !stats.skipped.groups.is_empty() {
                     let groups = stats.skipped.groups.iter().map(|(g, n)| format!("{g} ({n})")).collect::<Vec<_>>().join(", ");
                     incidents += 1;
                     if incidents > MAX_GUARD_INCIDENTS {

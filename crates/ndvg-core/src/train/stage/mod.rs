@@ -5,11 +5,11 @@
 //! over from the coarse stage, and progressive scaling of all the grids.
 
 use crate::data::{Aabb, Scene};
-use crate::gpu::{GpuContext, GpuTensor};
+use crate::gpu::{DeviceRows, GpuContext, GpuTensor, LateRead, Rows};
 use crate::kernels::mlp::MlpShape;
 use crate::kernels::rays::upload_cameras;
 use crate::kernels::rays::PartsSummary;
-use crate::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
+use crate::kernels::{CompositeSettings, RaySampler, RowCounter, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::{BufferParts, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
@@ -71,6 +71,17 @@ pub struct Stage<'a> {
     /// The loss totals and the optimiser guard's counts side by side: a logging step reads
     /// them back in one wait.
     readout: GpuTensor,
+    /// Leave the survivors' count on the device (no wait in a step), where one batch holds
+    /// the step's rays; off, every step waits for it (as the renderer does).
+    pub counts_on_device: bool,
+    /// The next step runs on the host's count, to size the buffers: at the stage's start,
+    /// after a grid scaling and after an overflow, and while the rays need several parts.
+    host_step_due: bool,
+    counter: RowCounter,
+    /// Each device step's (count, overflow flag, raw count), read a step or two later.
+    late_counts: LateRead,
+    /// Warnings for the run's log (overflows handled), taken by [`Self::take_notices`].
+    notices: Vec<String>,
     pub step: u32,
     /// Fine stage: world-space samples in empty voxels of this mask are dropped.
     deform_mask: Option<OccupancyMask>,
@@ -226,7 +237,9 @@ impl GradientPass {
         let t = |slot: u32| totals.get(slot as usize).map_or(0.0, |&v| v as f64);
         (self.photo, self.bg, self.alpha) = (t(loss_slots::PHOTO), t(loss_slots::BACKGROUND), t(loss_slots::ALPHA));
         (self.deform_reg, self.ptc) = (t(loss_slots::DEFORM_REG), t(loss_slots::POINT_COLOR));
-        self.coloured += totals.get(loss_slots::COLOURED as usize).map_or(0, |c| c.to_bits() as u64);
+        let count = |slot: u32| totals.get(slot as usize).map_or(0, |c| c.to_bits() as u64);
+        self.coloured += count(loss_slots::COLOURED);
+        self.parts.samples += count(loss_slots::SAMPLES);
     }
 }
 
@@ -410,6 +423,11 @@ impl<'a> Stage<'a> {
             ray_time: GpuTensor::empty(ctx, "ray times", cfg.rays as usize)?,
             loss_totals: GpuTensor::zeros(ctx, "loss totals", loss_slots::LEN)?,
             readout: GpuTensor::zeros(ctx, "step readout", 1)?,
+            counts_on_device: true,
+            host_step_due: true,
+            counter: RowCounter::new(ctx)?,
+            late_counts: LateRead::new(ctx, "survivor counts", DeviceRows::HEADER_WORDS, 4),
+            notices: Vec::new(),
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * RAY_TARGET)?,
             model,
             step: 0,
@@ -489,6 +507,8 @@ impl<'a> Stage<'a> {
         self.radiance_res = level.radiance;
         self.optim = optimizer_for(ctx, &self.cfg, &self.model)?;
         self.lr_origin = self.step;
+        // More samples per ray: the next step measures them on the host.
+        self.host_step_due = true;
         log::info!("step {}: grids scaled to deformation {:?}, radiance {:?}; {} samples per ray", self.step, level.deform, level.radiance, self.sampling.steps_per_ray);
         Ok(())
     }
@@ -516,11 +536,22 @@ impl<'a> Stage<'a> {
                 self.scale_grids(level)?;
             }
         }
+        self.handle_late_counts()?;
         let rays = self.draw_rays();
         let mut pass = self.record_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
         self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
-        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor))?;
+        // Where the survivors' count stayed on the device, a step whose samples overflowed
+        // their buffers is not applied; the host learns of it a step or two later.
+        let device_count = match self.batch.rows() {
+            Rows::Device(d) => Some(&d.words),
+            Rows::Host(_) => None,
+        };
+        if let Some(words) = device_count {
+            self.late_counts.record(&mut enc, words, 0)?;
+        }
+        let skip_if = device_count.map(|w| (w, DeviceRows::OVERFLOW_WORD));
+        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor, skip_if))?;
         if measure {
             // The loss totals and the guard's counts into one buffer, read in one wait.
             let words = loss_slots::LEN + self.optim.count_words();
@@ -533,6 +564,7 @@ impl<'a> Stage<'a> {
         ctx.submit("optimiser step", enc)?;
         // The step's work goes to the device now, while the host draws the next step's rays.
         ctx.flush()?;
+        self.late_counts.submitted();
         self.step += 1;
         if !measure {
             return Ok(None);
@@ -591,8 +623,105 @@ impl<'a> Stage<'a> {
     }
 
     /// [`Self::compute_gradients`], with the loss totals left on the device (in
-    /// `loss_totals`) where `measure` is set.
+    /// `loss_totals`) where `measure` is set: on the device's count of the survivors where
+    /// it may ([`Self::counts_on_device`]), else on the host's.
     fn record_gradients(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
+        let one_batch = rays.requests.len() <= self.batch.max_rays as usize;
+        if self.counts_on_device && !self.host_step_due && one_batch {
+            return self.record_gradients_on_device(rays, measure);
+        }
+        let pass = self.record_gradients_on_host(rays, measure)?;
+        // Later steps leave the count on the device once one part held a step.
+        self.host_step_due = pass.parts.parts != 1;
+        Ok(pass)
+    }
+
+    /// One batch, its survivors' count left on the device: nothing waits. The buffers hold
+    /// what the last host step measured, with headroom; a step with more survivors is flagged
+    /// on the device, not applied ([`Self::step`]), and the buffers grow when the host reads
+    /// the flag ([`Self::handle_late_counts`]).
+    fn record_gradients_on_device(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
+        let ctx = self.ctx;
+        let scope = LossScope::of_times(&rays.times);
+        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, loss_totals, counter, .. } = self;
+        let (capacity, _) = bufs.capacity();
+        batch.count_on_device(ctx, capacity, &kernels.sample_rows_per_group())?;
+        ctx.in_module(crate::model::modules::SAMPLING, || sampler.generate(ctx, batch, cameras, &rays.requests, 0, sampling))?;
+        ensure_capacity(ctx, kernels, bufs, 0, batch.n_rays)?;
+        let mut enc = ctx.encoder("training step");
+        ray_time.write_in(ctx, &mut enc, &rays.times)?;
+        target.write_in(ctx, &mut enc, &rays.target)?;
+        kernels.clear_gradients(&mut enc, model)?;
+        enc.clear_buffer(&loss_totals.buffer, 0, None);
+        ctx.in_module(crate::model::modules::SAMPLING, || sampler.filter_on_device(ctx, &mut enc, batch, sampling, deform_mask.as_ref(), counter))?;
+        kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
+        kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
+        if measure {
+            kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
+        }
+        ctx.submit("training step", enc)?;
+        // The samples and coloured samples come with the loss totals where measured.
+        let candidates = batch.n_rays as u64 * batch.steps_per_ray as u64;
+        Ok(GradientPass { coloured: bufs.color_rows().unwrap_or(0) as u64, parts: PartsSummary { samples: 0, candidates, parts: 1 }, ..Default::default() })
+    }
+
+    /// Takes the survivor counts of earlier device steps that have arrived (no wait). Where
+    /// one overflowed its buffers (that step was not applied), the buffers grow to its count
+    /// with headroom, or, past what one batch may hold, the steps go back to the host's
+    /// count and run in parts; either way with a notice.
+    fn handle_late_counts(&mut self) -> Result<()> {
+        let ctx = self.ctx;
+        for words in self.late_counts.take(ctx)? {
+            let (overflowed, raw) = (words[DeviceRows::OVERFLOW_WORD] != 0, words[DeviceRows::HEADER_WORDS - 1]);
+            let (capacity, rays) = self.bufs.capacity();
+            if !overflowed || raw <= capacity {
+                continue;
+            }
+            let most = ModelKernels::max_samples(ctx);
+            if raw > most {
+                self.host_step_due = true;
+                self.notices.push(format!("near step {}: {raw} samples survived, more than the {most} one batch holds: a step was not applied, and the steps now run in parts", self.step));
+            } else {
+                ensure_capacity(ctx, &self.kernels, &mut self.bufs, raw, rays)?;
+                self.notices.push(format!(
+                    "near step {}: {raw} samples survived, more than the {capacity} the buffers held: a step was not applied, and the buffers grew to {}",
+                    self.step,
+                    self.bufs.capacity().0
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Resizes the step buffers to hold `samples` surviving samples (within what one batch
+    /// may hold). They grow on their own as steps need; a smaller bound makes the next device
+    /// steps overflow, which they survive (the tests use it).
+    pub fn set_sample_capacity(&mut self, samples: u32) -> Result<()> {
+        let (_, rays) = self.bufs.capacity();
+        let parts = self.bufs.parts();
+        // The old buffers go first, so both sets are never alive at once.
+        self.bufs = self.kernels.buffers(self.ctx, 1, 1, parts)?;
+        self.bufs = self.kernels.buffers(self.ctx, samples.clamp(1, ModelKernels::max_samples(self.ctx)), rays, parts)?;
+        Ok(())
+    }
+
+    /// Surviving samples the step buffers hold now.
+    pub fn sample_capacity(&self) -> u32 {
+        self.bufs.capacity().0
+    }
+
+    /// Whether the last step left its survivors' count on the device.
+    pub fn last_count_on_device(&self) -> bool {
+        matches!(self.batch.rows(), Rows::Device(_))
+    }
+
+    /// Warnings since the last call (overflowing samples handled), for the run's log.
+    pub fn take_notices(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.notices)
+    }
+
+    /// [`Self::record_gradients`] on the host's count of the survivors (one wait per part).
+    fn record_gradients_on_host(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
         let ctx = self.ctx;
         let scope = LossScope::of_times(&rays.times);
         let mut pass = GradientPass::default();
