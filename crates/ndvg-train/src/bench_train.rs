@@ -104,8 +104,8 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         let step_counts = counts.iter().find(|(s, _)| s == stage).map(|(_, c)| *c);
         if let Some(c) = step_counts {
             println!(
-                "  per step on the host: {} buffers and {} bind groups created, {} submits, {} blocking waits, {} dispatches",
-                c.buffers_created, c.bind_groups_created, c.submits, c.blocking_waits, c.dispatches
+                "  per step on the host: {} buffers and {} bind groups created, {} submits, {} blocking waits ({} for steps several behind), {} dispatches",
+                c.buffers_created, c.bind_groups_created, c.submits, c.blocking_waits, c.in_flight_waits, c.dispatches
             );
         }
         report.push(serde_json::json!({

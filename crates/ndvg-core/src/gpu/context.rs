@@ -55,6 +55,8 @@ pub struct GpuContext {
     pub(crate) staging: Mutex<Option<wgpu::Buffer>>,
     /// Recorded work not yet handed to the queue ([`GpuContext::submit`]).
     queued: Mutex<Vec<wgpu::CommandBuffer>>,
+    /// The last submission's index (what a wait for work of a given age waits on).
+    last_submission: Mutex<Option<wgpu::SubmissionIndex>>,
     /// The device memory a run may use: the largest device-local heap where the backend
     /// reports one (Vulkan), lowered to [`GpuOptions::memory_limit_bytes`].
     memory_limit: Option<(u64, &'static str)>,
@@ -75,6 +77,9 @@ pub struct HostCounts {
     pub submits: u64,
     /// Host waits for the device to finish (read-backs and explicit waits).
     pub blocking_waits: u64,
+    /// Host waits for work several steps old, where the host has recorded that far ahead of
+    /// the device (flow control: the device stays busy with the steps after it).
+    pub in_flight_waits: u64,
     pub dispatches: u64,
     /// Validation and out-of-memory error scopes pushed and popped (two per scoped call).
     pub error_scopes: u64,
@@ -88,6 +93,7 @@ impl HostCounts {
             bind_groups_created: self.bind_groups_created - earlier.bind_groups_created,
             submits: self.submits - earlier.submits,
             blocking_waits: self.blocking_waits - earlier.blocking_waits,
+            in_flight_waits: self.in_flight_waits - earlier.in_flight_waits,
             dispatches: self.dispatches - earlier.dispatches,
             error_scopes: self.error_scopes - earlier.error_scopes,
         }
@@ -100,6 +106,7 @@ pub(crate) struct Counters {
     pub bind_groups: AtomicU64,
     pub submits: AtomicU64,
     pub waits: AtomicU64,
+    pub in_flight_waits: AtomicU64,
     pub dispatches: AtomicU64,
     pub scopes: AtomicU64,
 }
@@ -271,6 +278,7 @@ impl GpuContext {
             bind_groups: Default::default(),
             staging: Mutex::new(None),
             queued: Mutex::new(Vec::new()),
+            last_submission: Mutex::new(None),
             memory_limit: options.memory_limit_bytes.map(|b| (b, "the memory limit asked for (--gpu-memory)")),
             batch_sample_cap: std::sync::atomic::AtomicU32::new(u32::MAX),
         }
@@ -361,7 +369,24 @@ impl GpuContext {
         self.scoped("queued work", &|| format!("{n} command buffers"), || {
             self.uniforms.flush(&self.queue);
             self.uploads.flush(&self.queue);
-            self.queue.submit(buffers);
+            let index = self.queue.submit(buffers);
+            *self.last_submission.lock().unwrap_or_else(|e| e.into_inner()) = Some(index);
+        })
+    }
+
+    /// The index of the last submission made by [`Self::flush`].
+    pub(crate) fn last_submission(&self) -> Option<wgpu::SubmissionIndex> {
+        self.last_submission.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Blocks until submission `index` has finished and its callbacks have run: a wait for
+    /// old work, counted apart from [`Self::wait`]'s (see [`HostCounts::in_flight_waits`]).
+    pub(crate) fn wait_for_submission(&self, index: wgpu::SubmissionIndex) -> Result<()> {
+        Counters::add(&self.counters.in_flight_waits);
+        self.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None }).map(|_| ()).map_err(|e| NdvgError::Gpu {
+            kernel: "poll".into(),
+            sizes: String::new(),
+            message: e.to_string(),
         })
     }
 
@@ -427,6 +452,7 @@ impl GpuContext {
             bind_groups_created: r(&c.bind_groups),
             submits: r(&c.submits),
             blocking_waits: r(&c.waits),
+            in_flight_waits: r(&c.in_flight_waits),
             dispatches: r(&c.dispatches),
             error_scopes: r(&c.scopes),
         }

@@ -387,6 +387,12 @@ impl Run<'_> {
                         stats.skipped.steps, stage.lr_factor
                     )));
                 }
+                if stats.skipped.overflowed > 0 {
+                    emit(TrainEvent::Warning(format!(
+                        "{kind} stage: {} of the steps up to iteration {it} were not applied: their surviving samples overflowed the buffers that hold them (the buffers grow)",
+                        stats.skipped.overflowed
+                    )));
+                }
                 let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
                 emit(TrainEvent::Step {
                     stage: kind,

@@ -548,7 +548,7 @@ impl<'a> Stage<'a> {
             Rows::Host(_) => None,
         };
         if let Some(words) = device_count {
-            self.late_counts.record(&mut enc, words, 0)?;
+            self.late_counts.record(ctx, &mut enc, words, 0)?;
         }
         let skip_if = device_count.map(|w| (w, DeviceRows::OVERFLOW_WORD));
         ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor, skip_if))?;
@@ -564,7 +564,7 @@ impl<'a> Stage<'a> {
         ctx.submit("optimiser step", enc)?;
         // The step's work goes to the device now, while the host draws the next step's rays.
         ctx.flush()?;
-        self.late_counts.submitted();
+        self.late_counts.submitted(ctx);
         self.step += 1;
         if !measure {
             return Ok(None);
