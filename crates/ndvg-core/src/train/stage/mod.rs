@@ -18,11 +18,11 @@ use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::optim::SkippedSteps;
+use crate::model::losses::totals as loss_slots;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
 
 const RAY_TARGET: usize = crate::shared::rows::RAY_TARGET as usize;
-use crate::model::losses::totals as loss_slots;
 
 mod checkpoint;
 
