@@ -11,6 +11,7 @@ use crate::kernels::rays::upload_cameras;
 use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, RowCounter, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
+use crate::model::losses::totals as loss_slots;
 use crate::model::{BufferParts, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
@@ -18,7 +19,6 @@ use crate::shared::alpha_shift;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::optim::SkippedSteps;
-use crate::model::losses::totals as loss_slots;
 use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, StageConfig};
 use crate::Result;
 
