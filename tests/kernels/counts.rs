@@ -41,7 +41,7 @@ fn kernels_over_a_device_count_match_the_host_count() {
     let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };
     let glue = Glue::new(ctx).unwrap();
     let (scan, counter) = (Scan::new(ctx).unwrap(), RowCounter::new(ctx).unwrap());
-    for kernels in [MlpKernels::Subgroups, MlpKernels::Portable] {
+    for kernels in [MlpKernels::Subgroups, MlpKernels::Portable, MlpKernels::Tiled] {
         let Ok(mlp) = Mlp::with_kernels(ctx, shape, kernels) else {
             assert_eq!(kernels, MlpKernels::Subgroups, "the portable kernels run everywhere");
             continue;

@@ -127,6 +127,7 @@ fn deformation_mlp_88_64_64_64_4() {
     assert!(Mlp::with_kernels(ctx(), MlpShape::DEFORMATION, kernels).unwrap().uniform_weights(), "the deformation MLP's weights fit lavapipe's 64 KiB uniform bindings");
     check_shape(MlpShape::DEFORMATION, 9001, 20, kernels);
     check_shape(MlpShape::DEFORMATION, 9001, 23, MlpKernels::Portable);
+    check_shape(MlpShape::DEFORMATION, 9001, 32, MlpKernels::Tiled);
 }
 
 #[test]
@@ -135,6 +136,8 @@ fn color_mlp_72_128_128_3() {
     assert!(Mlp::with_kernels(ctx(), MlpShape::COLOR, kernels).unwrap().uniform_weights(), "each of the colour MLP's weight groups fits a 64 KiB uniform binding");
     check_shape(MlpShape::COLOR, 777, 21, kernels);
     check_shape(MlpShape::COLOR, 777, 24, MlpKernels::Portable);
+    // The tiled kernels of this shape are checked with encoded input (as a step runs them):
+    // on lavapipe each variant of them takes about a minute to compile.
 }
 
 #[test]
@@ -152,6 +155,7 @@ fn subgroup_kernels_with_partial_chunks() {
     // layers; 37 rows leave the last workgroup partly empty.
     let shape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
     check_shape(shape, 37, 25, subgroup_kernels());
+    check_shape(shape, 37, 34, MlpKernels::Tiled);
 }
 
 #[test]
@@ -159,27 +163,46 @@ fn subgroup_kernels_with_one_hidden_width_and_a_wide_output() {
     // Two layers (no hidden-to-hidden weights), and an output wider than every layer input.
     let shape = MlpShape { in_dim: 16, hidden: 64, n_layers: 2, out_dim: 70 };
     check_shape(shape, 45, 28, subgroup_kernels());
+    check_shape(shape, 45, 35, MlpKernels::Tiled);
 }
 
 #[test]
 fn backward_accumulates_across_calls() {
+    // The second call's rows are fewer: the tiled kernels' slots are rewritten whole, not
+    // cleared, so a slot the second call leaves without rows must still add nothing.
     let ctx = ctx();
     let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };
     let mut r = rng(22);
-    let mlp = Mlp::new(ctx, shape).unwrap();
     let n = 50;
     let params = init_params(&shape, &mut r);
     let x = noise(&mut r, n * 8, -1.0, 1.0);
     let go = noise(&mut r, n * 5, -1.0, 1.0);
-    let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
-    let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
-    let ws = mlp.workspace(ctx).unwrap();
-    for _ in 0..2 {
-        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 8), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
+    let (want_all, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
+    let (want_few, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x[..9 * 8]), &f64s(&go[..9 * 5]));
+    let sum: Vec<f64> = want_all.iter().zip(&want_few).map(|(a, b)| a + b).collect();
+    for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
+        let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap();
+        let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
+        let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
+        let ws = mlp.workspace(ctx).unwrap();
+        for rows in [n, 9] {
+            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, rows as u32, MatrixView::dense(&x_gpu, 8), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
+        }
+        assert_rel(&format!("{kernels:?}: two backward calls add up"), &f64s(&read(ctx, &gp)), &sum, 1e-5);
     }
-    let (want_p, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
-    let twice: Vec<f64> = want_p.iter().map(|v| 2.0 * v).collect();
-    assert_rel("two backward calls add up", &f64s(&read(ctx, &gp)), &twice, 1e-5);
+}
+
+#[test]
+fn tiled_kernels_are_chosen_for_gpus_only() {
+    // lavapipe (subgroups of 8, a CPU adapter) keeps the kernels written for it; the tiled
+    // ones build here for the tests, with several tiles per workgroup at these sizes.
+    let ctx = ctx();
+    assert_ne!(Mlp::preferred_kernels(ctx, &MlpShape::COLOR), MlpKernels::Tiled, "adapter '{}'", ctx.adapter_name());
+    for shape in [MlpShape::DEFORMATION, MlpShape::COLOR] {
+        let mlp = Mlp::with_kernels(ctx, shape, MlpKernels::Tiled).unwrap();
+        assert_eq!(mlp.kernels, MlpKernels::Tiled);
+        assert!(mlp.rows_per_group() >= 8 && mlp.rows_per_group().is_multiple_of(2), "{}", mlp.rows_per_group());
+    }
 }
 
 #[test]
@@ -195,7 +218,7 @@ fn input_gradient_of_the_asked_columns_only() {
     let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
     let before = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
-    for kernels in [subgroup_kernels(), MlpKernels::Portable] {
+    for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
         let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap().with_input_grad_columns(44).unwrap();
         let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
         let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
@@ -228,7 +251,17 @@ fn encoded_input_matches_the_encoding_then_the_mlp() {
     use ndvg_core::kernels::{InputEncoding, MlpOptions};
     use ndvg_core::reference::encoding::encode_rows;
     let ctx = ctx();
-    for (shape, encoding, n, seed) in [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 2001, 30), (MlpShape::COLOR, InputEncoding::COLOR, 333, 31)] {
+    // The tiled kernels on a small encoding of three segments (one of raw values only): on
+    // lavapipe their variants of NDVG's shapes each take minutes to compile with encoded
+    // input (`bench kernels` runs those).
+    use ndvg_core::kernels::mlp::EncodedSegment;
+    const SMALL: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 1 }, EncodedSegment { dims: 1, freqs: 1 }, EncodedSegment { dims: 1, freqs: 0 }] };
+    let small = MlpShape { in_dim: 16, hidden: 16, n_layers: 3, out_dim: 5 };
+    let both = vec![subgroup_kernels(), MlpKernels::Portable];
+    let all = vec![subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled];
+    for (shape, encoding, n, seed, kernel_kinds) in
+        [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 2001, 30, both.clone()), (MlpShape::COLOR, InputEncoding::COLOR, 333, 31, both), (small, SMALL, 301, 36, all)]
+    {
         let (rw, ew) = (encoding.raw_width(), encoding.encoded_width());
         let mut r = rng(seed);
         let params = init_params(&shape, &mut r);
@@ -242,7 +275,7 @@ fn encoded_input_matches_the_encoding_then_the_mlp() {
         let want_y = mlp_forward(&shape, &f64s(&params), &encoded);
         let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
         let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &encoded, &f64s(&go));
-        for kernels in [subgroup_kernels(), MlpKernels::Portable] {
+        for kernels in kernel_kinds {
             let what = format!("{kernels:?} {:?} encoded", shape);
             let mlp = Mlp::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), encoding: Some(encoding), ..Default::default() }).unwrap();
             assert_eq!(mlp.input_width(), rw);

@@ -128,6 +128,21 @@ impl InputEncoding {
     }
 }
 
+/// Which kernel pair an MLP (`kernels::Mlp`) runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MlpKernels {
+    /// Weights staged in workgroup memory; runs on every adapter.
+    Portable,
+    /// Weights shared across lanes with subgroupBroadcast. Needs subgroups of at least 8 lanes
+    /// and input and hidden widths that are multiples of 8; workgroups of one 8-lane subgroup
+    /// with two rows per lane, weights from uniform buffers where they fit. Written for llvmpipe.
+    Subgroups,
+    /// Written for GPUs: tiles of rows in workgroup memory (sized from the adapter's limit),
+    /// workgroups of up to 256 invocations with register blocks of two rows, weight gradients
+    /// kept in registers across a workgroup's tiles and written once.
+    Tiled,
+}
+
 /// Shape of a plain ReLU MLP with `n_layers` linear layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpShape {

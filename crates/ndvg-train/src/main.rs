@@ -28,6 +28,10 @@ struct Cli {
     /// a run that needs more is refused before it starts.
     #[arg(long, global = true, value_name = "MIB")]
     gpu_memory: Option<u64>,
+    /// The MLP kernels to run instead of the adapter's choice: `tiled` (written for GPUs),
+    /// `subgroups` (written for llvmpipe), `portable` (any adapter).
+    #[arg(long, global = true, value_enum)]
+    mlp_kernels: Option<ndvg_core::kernels::MlpKernels>,
 }
 
 #[derive(Subcommand)]
@@ -78,7 +82,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, memory_limit_bytes: cli.gpu_memory.map(|m| m << 20), ..Default::default() };
+    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, memory_limit_bytes: cli.gpu_memory.map(|m| m << 20), mlp_kernels: cli.mlp_kernels, ..Default::default() };
     match cli.command {
         Command::Train(args) => train::run(&args, &gpu),
         Command::Eval(args) => eval::run_eval(&args, &gpu),

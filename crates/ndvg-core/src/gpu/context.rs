@@ -25,6 +25,9 @@ pub struct GpuOptions {
     /// The most device memory a run may take (bytes), below what the device has: a shared
     /// GPU, or a test of the refusal. A run that needs more is refused before it starts.
     pub memory_limit_bytes: Option<u64>,
+    /// The MLP kernels every MLP of this device runs, where not the adapter's choice (a
+    /// comparison, or the GPU kernels tried on a software adapter).
+    pub mlp_kernels: Option<crate::shared::MlpKernels>,
 }
 
 /// One opened device with its queue, the limits it was opened with, and a cache of compiled
@@ -38,6 +41,7 @@ pub struct GpuContext {
     pub features: wgpu::Features,
     native_f32_atomics: bool,
     checked_shaders: bool,
+    mlp_kernels: Option<crate::shared::MlpKernels>,
     uncaptured: Arc<Mutex<Vec<String>>>,
     kernels: Mutex<HashMap<String, Arc<ComputeKernel>>>,
     profiler: Mutex<Option<Profiler>>,
@@ -267,6 +271,7 @@ impl GpuContext {
             features,
             native_f32_atomics,
             checked_shaders: options.checked_shaders,
+            mlp_kernels: options.mlp_kernels,
             uncaptured,
             kernels: Mutex::new(HashMap::new()),
             profiler: Mutex::new(None),
@@ -290,6 +295,11 @@ impl GpuContext {
 
     pub fn native_f32_atomics(&self) -> bool {
         self.native_f32_atomics
+    }
+
+    /// The MLP kernels asked for the whole device ([`GpuOptions::mlp_kernels`]).
+    pub fn mlp_kernels(&self) -> Option<crate::shared::MlpKernels> {
+        self.mlp_kernels
     }
 
     /// Whether shaders are built with wgpu's run-time checks ([`GpuOptions::checked_shaders`]).

@@ -28,6 +28,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("mlp_layout", include_str!("../../../../shaders/mlp_layout.wgsl")),
     ("mlp", include_str!("../../../../shaders/mlp.wgsl")),
     ("mlp_subgroups", include_str!("../../../../shaders/mlp_subgroups.wgsl")),
+    ("mlp_tiled", include_str!("../../../../shaders/mlp_tiled.wgsl")),
     ("adam", include_str!("../../../../shaders/adam.wgsl")),
     ("scan", include_str!("../../../../shaders/scan.wgsl")),
     ("counts", include_str!("../../../../shaders/counts.wgsl")),

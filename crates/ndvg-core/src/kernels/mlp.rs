@@ -1,5 +1,7 @@
-//! Fused MLP forward and backward: `shaders/mlp_subgroups.wgsl` where the adapter has
-//! subgroups of 8 or more lanes, `shaders/mlp.wgsl` everywhere else (same layout and results).
+//! Fused MLP forward and backward, three kernel pairs with one layout and the same results:
+//! `shaders/mlp_tiled.wgsl` on discrete GPUs and adapters with subgroups of 32 or more lanes,
+//! `shaders/mlp_subgroups.wgsl` (written for llvmpipe) where the adapter has subgroups of 8 or
+//! more lanes, `shaders/mlp.wgsl` everywhere else.
 //! Either can take raw input rows and positionally encode them as it loads them
 //! ([`MlpOptions::encoding`]).
 
@@ -9,7 +11,7 @@ use crate::gpu::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor, KernelSp
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
-pub use crate::shared::{EncodedSegment, InputEncoding, MlpShape};
+pub use crate::shared::{EncodedSegment, InputEncoding, MlpKernels, MlpShape};
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -32,22 +34,15 @@ const WG: u32 = 64;
 /// Most workgroups (= gradient slots) one backward dispatch uses; each loops over row tiles.
 /// Fewer where the slots would exceed the device's storage binding (`Mlp::max_slots`).
 const MAX_SLOTS: u32 = 256;
-
-/// Which kernel pair an [`Mlp`] runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MlpKernels {
-    /// Weights staged in workgroup memory; runs on every adapter.
-    Portable,
-    /// Weights shared across lanes with subgroupBroadcast. Needs subgroups of at least 8 lanes
-    /// and input and hidden widths that are multiples of 8; workgroups of one 8-lane subgroup
-    /// with two rows per lane, weights from uniform buffers where they fit. Written for llvmpipe.
-    Subgroups,
-}
+/// The same for the tiled kernels: a GPU keeps several of their workgroups per core, and
+/// each writes its slot once, so more slots cost only the reduction's reads.
+const TILED_MAX_SLOTS: u32 = 512;
 
 /// How an [`Mlp`] is built.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct MlpOptions {
-    /// `None`: the fastest kernels the adapter runs for the shape.
+    /// `None`: the device's choice ([`crate::gpu::GpuOptions::mlp_kernels`]), else the
+    /// fastest kernels the adapter runs for the shape ([`Mlp::preferred_kernels`]).
     pub kernels: Option<MlpKernels>,
     /// Subgroup kernels: read every weight from storage, as on devices whose uniform bindings
     /// are too small for them (tests run both ways).
@@ -96,8 +91,23 @@ impl Mlp {
     }
 
     pub fn with_options(ctx: &GpuContext, shape: MlpShape, opts: MlpOptions) -> Result<Self> {
-        let kernels = opts.kernels.unwrap_or(if Self::subgroups_fit(ctx, &shape) { MlpKernels::Subgroups } else { MlpKernels::Portable });
+        // Asked for here, else for the whole device (`GpuOptions::mlp_kernels`), else chosen.
+        let kernels = opts.kernels.or(ctx.mlp_kernels()).unwrap_or_else(|| Self::preferred_kernels(ctx, &shape));
         Self::build(ctx, shape, kernels, !opts.storage_weights, opts.encoding)
+    }
+
+    /// The tiled kernels on GPUs (discrete, or with subgroups of 32 or more lanes) where the
+    /// shape fits their workgroup memory, the subgroup kernels on llvmpipe-like adapters
+    /// (subgroups of 8 or 16), the portable ones elsewhere.
+    pub fn preferred_kernels(ctx: &GpuContext, shape: &MlpShape) -> MlpKernels {
+        let gpu = ctx.adapter_info.device_type == wgpu::DeviceType::DiscreteGpu || ctx.subgroup_min_size().is_some_and(|s| s >= 32);
+        if gpu && TiledPlan::fit(ctx, shape).is_some() {
+            MlpKernels::Tiled
+        } else if Self::subgroups_fit(ctx, shape) {
+            MlpKernels::Subgroups
+        } else {
+            MlpKernels::Portable
+        }
     }
 
     fn subgroups_fit(ctx: &GpuContext, shape: &MlpShape) -> bool {
@@ -211,6 +221,11 @@ impl Mlp {
                 transpose = Some(ctx.kernel(&spec("transpose_weights"))?);
                 (ctx.kernel(&spec("forward_subgroups"))?, ctx.kernel(&spec("backward_subgroups"))?, SUBGROUP_TILE_ROWS, SUBGROUP_TILE_ROWS)
             }
+            MlpKernels::Tiled => {
+                let plan = TiledPlan::fit(ctx, &shape).ok_or_else(no_fit)?;
+                let spec = |entry: &'static str| plan.consts().into_iter().fold(common("mlp_tiled", entry), |spec, (name, v)| spec.with_const(name, v));
+                (ctx.kernel(&spec("forward"))?, ctx.kernel(&spec("backward"))?, plan.tile_rows, plan.tile_rows)
+            }
         };
         // Slot reduction: the same kernel for both (and for any input encoding).
         let plain = |entry| {
@@ -224,7 +239,8 @@ impl Mlp {
         let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
         let slot_bytes = shape.n_params().div_ceil(4) as u64 * 16;
-        let max_slots = (ctx.max_binding_bytes() / slot_bytes).min(MAX_SLOTS as u64) as u32;
+        let most_slots = if kernels == MlpKernels::Tiled { TILED_MAX_SLOTS } else { MAX_SLOTS };
+        let max_slots = (ctx.max_binding_bytes() / slot_bytes).min(most_slots as u64) as u32;
         if max_slots == 0 {
             return Err(bad(format!("{shape:?}: one gradient slot ({slot_bytes} bytes) exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
         }
@@ -363,8 +379,11 @@ impl Mlp {
         // A device count into the block before any kernel reads it (the slot reduction reads
         // the same block but not the count).
         crate::gpu::patch_count(name, enc, rows, &u, std::mem::offset_of!(Params, n_rows))?;
-        let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
-        enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
+        // The tiled backward writes whole slots; the others add into them.
+        if self.kernels != MlpKernels::Tiled {
+            let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;
+            enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
+        }
         if let Some(transpose) = &self.transpose {
             transpose.dispatch(ctx, enc, &[("params", params.binding()), ("params_t", workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
         }
@@ -410,6 +429,66 @@ fn encoding_consts(e: &InputEncoding, shape: &MlpShape) -> std::result::Result<V
             names.iter().copied().zip([seg.dims, seg.freqs, src, col].map(|v| v as u32)).collect::<Vec<_>>()
         })
         .collect())
+}
+
+/// How the tiled kernels (mlp_tiled.wgsl) use one adapter's workgroup memory for one shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct TiledPlan {
+    /// Invocations per workgroup: 256, or the adapter's most (at least 64).
+    workgroup_size: u32,
+    /// Rows per tile (every layer's input for them stays in workgroup memory).
+    tile_rows: u32,
+    /// The weight chunk, in vec4s (rows padded by one vec4).
+    weight_tile_v4: u32,
+    /// Weight blocks (4 outputs x one vec4 of inputs), bias vec4s and input-gradient units
+    /// (two rows x one vec4) each invocation owns.
+    blocks_per_invocation: u32,
+    biases_per_invocation: u32,
+    input_grads_per_invocation: u32,
+}
+
+impl TiledPlan {
+    /// The largest tile (64 rows down to 8) whose activations take at most half the
+    /// adapter's workgroup memory, with the rest for the weight chunks; `None` where not even
+    /// 8 rows and four weight rows fit, or the adapter runs fewer than 64 invocations.
+    fn fit(ctx: &GpuContext, shape: &MlpShape) -> Option<Self> {
+        let l = &ctx.limits;
+        let workgroup_size = l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_x).min(256);
+        if workgroup_size < 64 || !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 {
+            return None;
+        }
+        let budget = l.max_compute_workgroup_storage_size / 16;
+        let (in4, hid4, out4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4));
+        let n_layers = shape.n_layers as u32;
+        let row_v4 = in4 + (n_layers - 1) * hid4 + out4;
+        let maxv = in4.max(hid4);
+        // A whole layer's padded rows: no chunk needs more.
+        let widest_layer = (4 * hid4 * (in4 + 1)).max(4 * hid4 * (hid4 + 1)).max(4 * out4 * (hid4 + 1));
+        let min_chunk = 4 * (maxv + 1);
+        let tile_rows = [64u32, 32, 16, 8].into_iter().find(|&t| t * row_v4 <= budget / 2 && t * row_v4 + min_chunk <= budget).or_else(|| (8 * row_v4 + min_chunk <= budget).then_some(8))?;
+        let weight_tile_v4 = (budget - tile_rows * row_v4).min(widest_layer);
+        let blocks = hid4 * in4 + (n_layers - 2) * hid4 * hid4 + out4 * hid4;
+        let biases = (n_layers - 1) * hid4 + out4;
+        Some(Self {
+            workgroup_size,
+            tile_rows,
+            weight_tile_v4,
+            blocks_per_invocation: blocks.div_ceil(workgroup_size),
+            biases_per_invocation: biases.div_ceil(workgroup_size),
+            input_grads_per_invocation: (tile_rows / 2 * maxv).div_ceil(workgroup_size),
+        })
+    }
+
+    fn consts(&self) -> [(&'static str, u32); 6] {
+        [
+            ("TILE_ROWS", self.tile_rows),
+            ("WG_SIZE", self.workgroup_size),
+            ("WTILE_V4", self.weight_tile_v4),
+            ("W_PER_INV", self.blocks_per_invocation),
+            ("B_PER_INV", self.biases_per_invocation),
+            ("G_PER_INV", self.input_grads_per_invocation),
+        ]
+    }
 }
 
 /// Rows of a tile of the subgroup kernels: two per invocation of a workgroup of 8.
