@@ -132,3 +132,77 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         grad_points[3u * n + 2u] += dp.z;
     }
 }
+
+// The cell a point falls in, as one number (its lowest corner, offset so the clamped range
+// [-2, res + 1] stays non-negative); NO_CELL for a point with no corner inside the grid.
+const NO_CELL: u32 = 0xffffffffu;
+fn cell_key(p: vec3<f32>, cell: Cell) -> u32 {
+    var any_inside = false;
+    for (var k = 0u; k < 8u; k++) { any_inside = any_inside || cell.weight[k] != 0.0; }
+    if !any_inside { return NO_CELL; }
+    let extent = vec3<f32>(P.res - vec3<u32>(1u));
+    let u = clamp((p - P.xyz_min) * cell.scale, vec3<f32>(-2.0), extent + vec3<f32>(2.0));
+    let c = vec3<u32>(vec3<i32>(floor(u)) + vec3<i32>(2));
+    let span = P.res + vec3<u32>(4u);
+    return (c.x * span.y + c.y) * span.z + c.z;
+}
+
+// Each point's cell, and its 8 corner shares of four channels' gradient, for merging.
+var<workgroup> keys: array<u32, WG>;
+var<workgroup> shares: array<vec4<f32>, 8u * WG>;
+
+// The backward for GPUs, with the same results as `backward` up to float rounding. Samples
+// along a ray come in order, so neighbouring invocations often share a cell: the first of
+// each run of equal cells in the workgroup adds the run's summed shares, one atomic per
+// corner and channel for the run, where float atomics on one voxel would serialise. (On
+// llvmpipe the barriers and the run loops cost more than the atomics saved: 1.4x slower.)
+@compute @workgroup_size(WG)
+fn backward_merged(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32,
+            @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = linear_index(gid, nwg, WG);
+    let valid = n < P.n_points;
+    var p = vec3<f32>(0.0);
+    if valid { p = load_point(n); }
+    let cell = cell_of(p);
+    let key = select(NO_CELL, cell_key(p, cell), valid);
+    keys[lid] = key;
+    let nvox = P.res.x * P.res.y * P.res.z;
+    var dp = vec3<f32>(0.0);
+    for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
+        var g = vec4<f32>(0.0);
+        if key != NO_CELL {
+            for (var j = 0u; j < min(4u, P.channels - c0); j++) { g[j] = grad_values[n * P.row_stride + P.first_channel + c0 + j]; }
+        }
+        // The previous channels' shares are added (and keys written, the first time).
+        workgroupBarrier();
+        for (var k = 0u; k < 8u; k++) { shares[lid * 8u + k] = cell.weight[k] * g; }
+        workgroupBarrier();
+        if key != NO_CELL && (lid == 0u || keys[lid - 1u] != key) {
+            var run_end = lid + 1u;
+            while run_end < WG && keys[run_end] == key { run_end++; }
+            for (var k = 0u; k < 8u; k++) {
+                var s = shares[lid * 8u + k];
+                for (var m = lid + 1u; m < run_end; m++) { s += shares[m * 8u + k]; }
+                for (var j = 0u; j < min(4u, P.channels - c0); j++) {
+                    if s[j] != 0.0 { grad_grid_add((c0 + j) * nvox + cell.index[k], s[j]); }
+                }
+            }
+        }
+        if P.point_grad != 0u && key != NO_CELL {
+            for (var j = 0u; j < min(4u, P.channels - c0); j++) {
+                if g[j] == 0.0 { continue; }
+                for (var k = 0u; k < 8u; k++) {
+                    if any(cell.dweight[k] != vec3<f32>(0.0)) {
+                        dp += cell.dweight[k] * (g[j] * grid[(c0 + j) * nvox + cell.index[k]]);
+                    }
+                }
+            }
+        }
+    }
+    if P.point_grad != 0u && valid {
+        dp *= cell.scale;
+        grad_points[3u * n] += dp.x;
+        grad_points[3u * n + 1u] += dp.y;
+        grad_points[3u * n + 2u] += dp.z;
+    }
+}

@@ -83,13 +83,16 @@ fn forward_split_into_channel_chunks() {
     forward_matches_reference(ctx(), Some(grid_bytes));
 }
 
-fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
+fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>, merged: bool) {
     let mut r = rng(2);
     let (c, res) = (3u32, [5u32, 4, 6]);
     let nvox = 120usize;
     let data = noise(&mut r, c as usize * nvox, -2.0, 2.0);
     let grid = make_grid(ctx, c, res, &data, chunk_bytes);
-    let pts = test_points(&mut r, res, 300);
+    // First 100 points along a line, about 8 per cell, as a ray's samples come: the merged
+    // backward sums their shares before its atomics. Then random and special points.
+    let mut pts: Vec<f32> = (0..100).flat_map(|i| (0..3).map(move |a| MIN[a] + (MAX[a] - MIN[a]) * (0.07 + 0.0087 * i as f32 * [1.0, 0.9, 1.05][a]))).collect();
+    pts.extend(test_points(&mut r, res, 300));
     let n = pts.len() / 3;
     let gv = noise(&mut r, n * c as usize, -1.0, 1.0);
     let points = upload(ctx, "points", &pts);
@@ -98,7 +101,7 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
     let grad_grid = make_grid(ctx, c, res, &grad_init, chunk_bytes);
     let gp_init = noise(&mut r, n * 3, -1.0, 1.0);
     let grad_points = upload(ctx, "grad points", &gp_init);
-    let k = GridSample::new(ctx).unwrap();
+    let k = GridSample::with_merged_atomics(ctx, merged).unwrap();
     run(ctx, "grid backward", |e| k.backward(ctx, e, &grid, MatrixView::dense(&points, 3), n as u32, MatrixView::dense(&grad_values, c), &grad_grid, Some(&grad_points)));
     let shape = grid.shape();
     let (want_g, want_p) = grid_sample_backward(&shape, &f64s(&data), &f64s(&pts), &f64s(&gv));
@@ -107,7 +110,7 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
     let got_p: Vec<f64> = read(ctx, &grad_points).iter().zip(&gp_init).map(|(a, b)| (*a - *b) as f64).collect();
     // Point gradients are one-sided on voxel planes and faces, where f32 and f64 rounding may
     // pick different cells; compare the random points, and require zero for the far-away ones.
-    let n_interior = 300;
+    let n_interior = 400;
     assert_rel("point gradient vs reference", &got_p[..n_interior * 3], &want_p[..n_interior * 3], 1e-4);
     let far = n - 3;
     assert!(got_p[far * 3..far * 3 + 3].iter().all(|&v| v == 0.0), "a point far outside has no gradient");
@@ -127,14 +130,21 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
 
 #[test]
 fn backward_matches_reference_and_finite_differences() {
-    backward_matches_reference(ctx(), None);
+    backward_matches_reference(ctx(), None, false);
+}
+
+#[test]
+fn backward_with_merged_atomics() {
+    // The GPU backward, forced on this adapter: the same gradients.
+    backward_matches_reference(ctx(), None, true);
+    backward_matches_reference(ctx(), Some(2 * 120 * 4), true);
 }
 
 #[test]
 fn backward_with_compare_exchange_atomics() {
     let c = ctx_fallback();
     assert!(!c.native_f32_atomics());
-    backward_matches_reference(c, Some(2 * 120 * 4));
+    backward_matches_reference(c, Some(2 * 120 * 4), false);
 }
 
 /// 190^3 x 12 channels is 316 MiB: more than one storage binding on lavapipe (128 MiB).

@@ -120,6 +120,24 @@ pub(crate) fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
         .collect()
 }
 
+/// Points as a training step samples them: `per_ray` samples half a voxel (of a grid of
+/// `res` voxels over [-1, 1]) apart along each of n / per_ray random rays through the box,
+/// in ray order (neighbouring samples often share a grid cell, which the grid backward
+/// merges before its atomics).
+pub(crate) fn ray_points(n: usize, per_ray: usize, res: u32, seed: u64) -> Vec<f32> {
+    let rays = n.div_ceil(per_ray);
+    let (origins, dirs) = (noise(rays * 3, seed, -0.8, 0.8), noise(rays * 3, seed + 1, -1.0, 1.0));
+    let step = 1.0 / (res.max(2) - 1) as f32;
+    let mut points = Vec::with_capacity(n * 3);
+    for i in 0..n {
+        let (r, k) = (i / per_ray, (i % per_ray) as f32 - per_ray as f32 / 2.0);
+        let d = &dirs[3 * r..3 * r + 3];
+        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-3);
+        points.extend((0..3).map(|a| origins[3 * r + a] + k * step * d[a] / len));
+    }
+    points
+}
+
 pub(crate) struct Bench<'a> {
     ctx: &'a GpuContext,
     reps: u32,
@@ -215,15 +233,15 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     let gs = GridSample::new(&ctx)?;
     let lo = [-1.0f32; 3];
     let hi = [1.0f32; 3];
-    let points = GpuTensor::from_slice(&ctx, "points", &noise(n_samples as usize * 3, 1, -1.0, 1.0))?;
     for (channels, res, label) in [(4u32, deform_res, "deformation"), (12, feat_res, "feature")] {
+        let points = GpuTensor::from_slice(&ctx, "points", &ray_points(n_samples as usize, 128, res, 1))?;
         let nvox = (res as usize).pow(3);
         let grid = DenseGrid::from_data(&ctx, label, channels, [res; 3], lo, hi, Some(&noise(nvox * channels as usize, 2, -1.0, 1.0)), None)?;
         let grad = grid.zeros_like(&ctx, "grad")?;
         let values = GpuTensor::empty(&ctx, "values", n_samples as usize * channels as usize)?;
         let gv = GpuTensor::from_slice(&ctx, "grad values", &noise(n_samples as usize * channels as usize, 3, -1.0, 1.0))?;
         let gp = GpuTensor::empty(&ctx, "grad points", n_samples as usize * 3)?;
-        let size = format!("{n_samples} pts, {res}^3x{channels}");
+        let size = format!("{n_samples} pts along rays, {res}^3x{channels}");
         // Per point: 3 coords, 8 corners x C gathered, C written (gathers mostly hit cache).
         let bytes = n_samples as f64 * 4.0 * (3.0 + 9.0 * channels as f64);
         b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| {
@@ -236,6 +254,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
 
     // The backward of the positional encoding of positions (33 -> 3), in row chunks that fit
     // one binding (the forward is fused into the MLPs' input loads).
+    let points = GpuTensor::from_slice(&ctx, "points", &noise(n_samples as usize * 3, 1, -1.0, 1.0))?;
     let pe = PositionalEncoding::new(&ctx)?;
     let pe_chunk = rows_per_binding(&ctx, 33, n_samples);
     let pe_chunks = n_samples.div_ceil(pe_chunk);

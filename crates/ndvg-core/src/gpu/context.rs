@@ -297,6 +297,12 @@ impl GpuContext {
         self.native_f32_atomics
     }
 
+    /// A hardware GPU rather than a CPU adapter such as llvmpipe: a discrete GPU, or one with
+    /// subgroups of 32 or more lanes. Kernels written for GPUs are chosen where this holds.
+    pub fn is_hardware_gpu(&self) -> bool {
+        self.adapter_info.device_type == wgpu::DeviceType::DiscreteGpu || self.subgroup_min_size().is_some_and(|s| s >= 32)
+    }
+
     /// The MLP kernels asked for the whole device ([`GpuOptions::mlp_kernels`]).
     pub fn mlp_kernels(&self) -> Option<crate::shared::MlpKernels> {
         self.mlp_kernels

@@ -152,6 +152,8 @@ pub const WG: u32 = 64;
 /// Trilinear interpolation of a [`DenseGrid`] at points, forward and backward.
 pub struct GridSample {
     forward: Arc<ComputeKernel>,
+    /// `backward_merged` (runs of points in one cell merged before the atomics) on hardware
+    /// GPUs, `backward` (one atomic per point, corner and channel) elsewhere.
     backward: Arc<ComputeKernel>,
     /// Bound where no point gradient is asked for (made once, not per dispatch).
     unused_grad_points: GpuTensor,
@@ -159,9 +161,15 @@ pub struct GridSample {
 
 impl GridSample {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Self::with_merged_atomics(ctx, ctx.is_hardware_gpu())
+    }
+
+    /// The backward that merges neighbouring points' shares of one cell before its atomics,
+    /// or not (tests run both on one adapter).
+    pub fn with_merged_atomics(ctx: &GpuContext, merged: bool) -> Result<Self> {
         Ok(Self {
             forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?,
-            backward: ctx.kernel(&KernelSpec::new("grid_sample", "backward"))?,
+            backward: ctx.kernel(&KernelSpec::new("grid_sample", if merged { "backward_merged" } else { "backward" }))?,
             unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)?,
         })
     }

@@ -100,8 +100,7 @@ impl Mlp {
     /// shape fits their workgroup memory, the subgroup kernels on llvmpipe-like adapters
     /// (subgroups of 8 or 16), the portable ones elsewhere.
     pub fn preferred_kernels(ctx: &GpuContext, shape: &MlpShape) -> MlpKernels {
-        let gpu = ctx.adapter_info.device_type == wgpu::DeviceType::DiscreteGpu || ctx.subgroup_min_size().is_some_and(|s| s >= 32);
-        if gpu && TiledPlan::fit(ctx, shape).is_some() {
+        if ctx.is_hardware_gpu() && TiledPlan::fit(ctx, shape).is_some() {
             MlpKernels::Tiled
         } else if Self::subgroups_fit(ctx, shape) {
             MlpKernels::Subgroups
