@@ -11,7 +11,7 @@ const WG: u32 = 64u;
 
 struct Params {
     n: u32,           // samples
-    _pad0: u32,
+    occlusion: u32,   // warp kernels: 1 where w_occ = sigmoid(logit), 0 where it is 1
     _pad1: u32,
     _pad2: u32,
 }
@@ -43,8 +43,9 @@ fn gather_time(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     sample_time[s] = ray_time[sample_ray[s]];
 }
 
-// x' = x + dx (dx forced to 0 at the canonical time t == 0); w_occ = sigmoid(logit);
-// the distance column of the compositor input.
+// x' = x + dx (dx forced to 0 at the canonical time t == 0); w_occ = sigmoid(logit), or 1
+// with the occlusion weights off (the logit is then unused); the distance column of the
+// compositor input.
 @compute @workgroup_size(WG)
 fn warp_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let s = linear_index(gid, nwg, WG);
@@ -56,7 +57,7 @@ fn warp_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     warped[3u * s] = x.x;
     warped[3u * s + 1u] = x.y;
     warped[3u * s + 2u] = x.z;
-    comp[SAMPLE_IN * s + 1u] = sigmoid(d.w);
+    comp[SAMPLE_IN * s + 1u] = select(1.0, sigmoid(d.w), P.occlusion != 0u);
     comp[SAMPLE_IN * s + 5u] = g.w;
 }
 
@@ -81,7 +82,8 @@ fn warp_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let occ = sigmoid(deform[s].w);
     let gx = vec3<f32>(grad_warped[3u * s], grad_warped[3u * s + 1u], grad_warped[3u * s + 2u]);
     let gdx = select(gx, vec3<f32>(0.0), sample_time_in[s] == 0.0);
-    grad_deform[s] = vec4<f32>(gdx, comp_grad[SAMPLE_GRAD * s + 1u] * occ * (1.0 - occ));
+    let gocc = select(0.0, comp_grad[SAMPLE_GRAD * s + 1u] * occ * (1.0 - occ), P.occlusion != 0u);
+    grad_deform[s] = vec4<f32>(gdx, gocc);
 }
 
 // Colour columns of the compositor input hold the raw colour grid values; squash them.

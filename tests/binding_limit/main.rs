@@ -116,8 +116,8 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     let small_ctx = small_device();
     assert!(small_ctx.max_binding_bytes() <= SMALL_BINDING, "the override lowers the limit");
     let cfg = coarse_config();
-    let mut big = Stage::new(big_ctx, &scene, &cfg, 3, true).expect("coarse stage");
-    let mut small = Stage::new(&small_ctx, &scene, &cfg, 3, true).expect("coarse stage, small bindings");
+    let mut big = Stage::new(big_ctx, &scene, &cfg, 3, &Default::default()).expect("coarse stage");
+    let mut small = Stage::new(&small_ctx, &scene, &cfg, 3, &Default::default()).expect("coarse stage, small bindings");
     // A deformation MLP whose last layer is not zero (as it is at initialisation), so the
     // gradient reaches the deformation grid too.
     let deform_mlp = init_mlp(&MlpShape::DEFORMATION, &mut Pcg32::new(9), false);
@@ -152,7 +152,7 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
 fn a_step_over_the_sample_buffers_is_not_applied_and_the_buffers_grow() {
     let scene = scene();
     let ctx = ndvg_tests::ctx();
-    let mut stage = Stage::new(ctx, &scene, &coarse_config(), 3, true).expect("coarse stage");
+    let mut stage = Stage::new(ctx, &scene, &coarse_config(), 3, &Default::default()).expect("coarse stage");
     let first = stage.step(true).expect("first step").expect("measured");
     assert!(!stage.last_count_on_device() && first.samples > 100, "the first step counts on the host: {} samples", first.samples);
     stage.set_sample_capacity(100).unwrap();

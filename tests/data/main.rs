@@ -233,10 +233,11 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
 
 /// `auto` effects are decided from the images, never from the folder's name: on synthetic
 /// scenes of each kind (100 frames at 48x48) the silhouettes turn motion off exactly where
-/// nothing moves or appears (static, specular) and large motion on exactly where the balls
-/// cross the scene; one distinct time means static; explicit settings pass through (large
-/// motion goes with motion), and images without alpha leave both at the default with the
-/// reason.
+/// nothing moves or appears (static, specular), large motion on exactly where the balls
+/// cross the scene, and the occlusion weights with motion (the model leans on them for any
+/// motion); one distinct time means static; explicit settings pass through (large motion
+/// and occlusion go with motion), and images without alpha leave them at the default with
+/// the reason.
 #[test]
 fn motion_and_large_motion_are_decided_from_the_data() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
@@ -250,8 +251,11 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
         let mut effects = EffectSettings::default();
         let decisions = effects.resolve(&scene);
-        let (motion, large) = (find(&decisions, "motion"), find(&decisions, "large motion"));
-        println!("{kind:?}: {}\n    {}", motion.line(), large.line());
+        let (motion, large, occlusion) = (find(&decisions, "motion"), find(&decisions, "large motion"), find(&decisions, "occlusion"));
+        println!("{kind:?}: {}\n    {}\n    {}", motion.line(), large.line(), occlusion.line());
+        assert_eq!(occlusion.on, truth.motion, "{kind:?}: {}", occlusion.line());
+        assert_eq!(effects.occlusion, if occlusion.on { Switch::On } else { Switch::Off }, "the choice is written back");
+        assert!(occlusion.evidence.contains(if truth.motion { "motion is on" } else { "motion is off" }), "{}", occlusion.line());
         assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
         assert_eq!(large.on, truth.large_motion, "{kind:?}: {}", large.line());
         assert_eq!(effects.motion, if motion.on { Switch::On } else { Switch::Off }, "the choice is written back");
@@ -259,10 +263,11 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         assert!(motion.evidence.contains("silhouette") && effects.decisions.contains(&motion.line()) && effects.decisions.contains(&large.line()));
         assert!(if truth.motion { large.evidence.contains("silhouette motion") } else { large.evidence.contains("motion is off") }, "{}", large.line());
         for asked in [Switch::On, Switch::Off] {
-            let mut e = EffectSettings { motion: asked, large_motion: asked, ..Default::default() };
+            let mut e = EffectSettings { motion: asked, large_motion: asked, occlusion: asked, ..Default::default() };
             let ds = e.resolve(&scene);
             assert_eq!(find(&ds, "motion").on, asked == Switch::On);
             assert_eq!(find(&ds, "large motion").on, asked == Switch::On, "large motion as asked (and off with motion)");
+            assert_eq!(find(&ds, "occlusion").on, asked == Switch::On, "occlusion as asked (and off with motion)");
         }
         if kind == SynthKind::Static {
             // Every pixel covered: nothing to carve with, so motion stays on (the default).
@@ -271,9 +276,10 @@ fn motion_and_large_motion_are_decided_from_the_data() {
                 f.alpha.iter_mut().for_each(|a| *a = 1.0);
             }
             let ds = EffectSettings::default().resolve(&opaque);
-            let (m, l) = (find(&ds, "motion"), find(&ds, "large motion"));
+            let (m, l, o) = (find(&ds, "motion"), find(&ds, "large motion"), find(&ds, "occlusion"));
             assert!(m.on && m.evidence.contains("no silhouettes"), "{}", m.line());
             assert!(!l.on && l.evidence.contains("no silhouettes"), "{}", l.line());
+            assert!(o.on && o.evidence.contains("motion is on"), "{}", o.line());
         }
         if kind == SynthKind::Moving {
             // One time for every frame: nothing can move, whatever the images show.

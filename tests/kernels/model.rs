@@ -29,6 +29,8 @@ pub(crate) fn he_init(shape: &MlpShape, r: &mut rand::rngs::StdRng) -> Vec<f32> 
 pub(crate) struct ChainCase {
     /// With the deformation module (false: a static model, x' = x and w_occ = 1).
     pub motion: bool,
+    /// With motion: w_occ = sigmoid(logit) (false: w_occ = 1, the logit unused).
+    pub occlusion: bool,
     pub fine: bool,
     pub seed: u64,
     pub weights: LossWeights,
@@ -53,7 +55,7 @@ pub(crate) fn all_terms(fine: bool) -> LossWeights {
 
 #[test]
 fn coarse_chain_gradients_match_finite_differences() {
-    check_chain(&ChainCase { motion: true, fine: false, seed: 90, weights: all_terms(false), minus: None, masks: false, per_element: None });
+    check_chain(&ChainCase { motion: true, occlusion: true, fine: false, seed: 90, weights: all_terms(false), minus: None, masks: false, per_element: None });
 }
 
 /// A static model (motion off): no deformation module, x' = x and w_occ = 1; the gradients
@@ -61,7 +63,7 @@ fn coarse_chain_gradients_match_finite_differences() {
 #[test]
 fn static_chain_gradients_match_finite_differences() {
     for fine in [false, true] {
-        let report = check_chain(&ChainCase { motion: false, fine, seed: 95, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
+        let report = check_chain(&ChainCase { motion: false, occlusion: true, fine, seed: 95, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
         assert!(report.iter().all(|(group, _, _)| !group.starts_with("deformation")), "a static model has no deformation gradients: {report:?}");
         for (group, abs, ratio) in report {
             println!("static {} {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound", if fine { "fine" } else { "coarse" });
@@ -69,9 +71,30 @@ fn static_chain_gradients_match_finite_differences() {
     }
 }
 
+/// The occlusion weights off (w_occ = 1): the gradients against the f64 twin, and the
+/// deformation MLP's occlusion output (the last layer's fourth row and bias) gets none, so
+/// it stays at its initial zeros; a checkpoint leaves it out and puts zeros back.
+#[test]
+fn chain_without_occlusion_weights_matches_finite_differences() {
+    use ndvg_core::model::{with_zero_occlusion_output, without_occlusion_output, DEFORMATION_WITHOUT_OCCLUSION};
+    let report = check_chain(&ChainCase { motion: true, occlusion: false, fine: false, seed: 91, weights: all_terms(false), minus: None, masks: false, per_element: None });
+    assert!(report.iter().any(|(group, _, _)| *group == "deformation MLP"), "{report:?}");
+    let shape = MlpShape::DEFORMATION;
+    let (w, b) = shape.offsets()[shape.n_layers - 1];
+    let params: Vec<f32> = (0..shape.n_params()).map(|i| i as f32 + 1.0).collect();
+    let saved = without_occlusion_output(&params);
+    assert_eq!(saved.len(), DEFORMATION_WITHOUT_OCCLUSION.n_params());
+    assert_eq!(saved.len() + shape.hidden + 1, params.len());
+    let restored = with_zero_occlusion_output(&saved);
+    for (i, (&r, &p)) in restored.iter().zip(&params).enumerate() {
+        let occlusion_param = (i >= w + 3 * shape.hidden && i < b) || i == b + 3;
+        assert_eq!(r, if occlusion_param { 0.0 } else { p }, "parameter {i}");
+    }
+}
+
 #[test]
 fn fine_chain_gradients_match_finite_differences() {
-    check_chain(&ChainCase { motion: true, fine: true, seed: 90, weights: all_terms(true), minus: None, masks: false, per_element: None });
+    check_chain(&ChainCase { motion: true, occlusion: true, fine: true, seed: 90, weights: all_terms(true), minus: None, masks: false, per_element: None });
 }
 
 pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
@@ -108,7 +131,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     let color_channels = if fine { 12 } else { 3 };
     let color = noise(&mut r, color_channels * nr, -2.0, 2.0);
     let color_mlp = he_init(&MlpShape::COLOR, &mut r);
-    let deformation = case.motion.then_some(HostDeformation { res: dres, grid: &dgrid, mlp: &mlp });
+    let deformation = case.motion.then_some(HostDeformation { res: dres, grid: &dgrid, mlp: &mlp, occlusion: case.occlusion });
     let host_color = if fine { HostColor::FeatureMlp { features: &color, mlp: &color_mlp } } else { HostColor::Grid(&color) };
     let mut model = Model::build(ctx, bounds, deformation, rres, &density, host_color).unwrap();
     model.canonical_mask = canonical_bits.as_ref().map(|b| OccupancyMask::from_host(ctx, mask_res, bounds, b).unwrap());
@@ -165,6 +188,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = ModelParams {
         motion: case.motion,
+        occlusion: case.occlusion,
         deform_shape: GridShape { channels: 4, res: [5, 6, 4], xyz_min: bmin, xyz_max: bmax },
         radiance_shape: GridShape { channels: 1, res: [6, 5, 7], xyz_min: bmin, xyz_max: bmax },
         deform_grid: f64s(&dgrid),
@@ -207,6 +231,14 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         fields.push(|p| p.color_mlp.as_mut().expect("fine"));
     }
     let mut groups: Vec<(&'static str, Vec<f32>, Field)> = gradient_groups(ctx, &model).into_iter().zip(fields).map(|((name, g), f)| (name, g, f)).collect();
+    if case.motion && !case.occlusion {
+        // The occlusion output gets no gradient: its parameters stay at their zeros.
+        let shape = MlpShape::DEFORMATION;
+        let (w, b) = shape.offsets()[shape.n_layers - 1];
+        let g = &groups.iter().find(|(name, _, _)| *name == "deformation MLP").expect("a deformation MLP gradient").1;
+        assert!(g[w + 3 * shape.hidden..b].iter().chain([&g[b + 3]]).all(|&v| v == 0.0), "the occlusion output has gradients without occlusion weights");
+        assert!(g[w..w + 3 * shape.hidden].iter().any(|&v| v != 0.0), "the offset outputs have gradients");
+    }
     if let Some(base) = &base_grads {
         for ((_, g, _), (_, b)) in groups.iter_mut().zip(base) {
             for (v, b) in g.iter_mut().zip(b) {

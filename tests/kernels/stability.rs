@@ -317,14 +317,14 @@ fn each_loss_term_on_its_own_matches_finite_differences_per_element_with_masks()
         ("d_tv", LossWeights { deform_tv: 0.5, ..none }),
     ];
     for (seed, (term, w)) in terms.into_iter().enumerate() {
-        let report = check_chain(&ChainCase { motion: true, fine: true, seed: 310 + seed as u64, weights: w, minus: Some(none), masks: true, per_element: Some((2e-5, 2e-4)) });
+        let report = check_chain(&ChainCase { motion: true, occlusion: true, fine: true, seed: 310 + seed as u64, weights: w, minus: Some(none), masks: true, per_element: Some((2e-5, 2e-4)) });
         for (group, abs, ratio) in report {
             println!("term {term:<12} {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound");
         }
     }
     // And the whole loss of each stage with the masks on.
     for fine in [false, true] {
-        let report = check_chain(&ChainCase { motion: true, fine, seed: 320, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
+        let report = check_chain(&ChainCase { motion: true, occlusion: true, fine, seed: 320, weights: all_terms(fine), minus: None, masks: true, per_element: Some((2e-5, 2e-4)) });
         for (group, abs, ratio) in report {
             println!("{} all terms {group:<17}: worst |gpu - fd| {abs:.2e}, {ratio:.1e} of the bound", if fine { "fine" } else { "coarse" });
         }

@@ -307,6 +307,8 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
     cfg.log_every = 10;
     cfg.checkpoint_every = 15;
     cfg.effects = effects;
+    // What is still `auto` is decided as `train` decides it, and large motion's d_norm applies.
+    cfg.resolve_effects(scene);
     let out = out_dir(name);
     let opts = RunOptions {
         out: out.clone(),
@@ -336,6 +338,32 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
     })
     .expect("training run");
     EffectRun { psnr, gpu_ms, modules, out }
+}
+
+/// On the large-motion scene, `auto` (from the silhouettes: large motion on, so d_norm a
+/// tenth; the occlusion weights off) trains at least as well as the fixed default (the
+/// paper's: large motion off, occlusion on), less 0.5 dB of run-to-run variation.
+#[test]
+fn on_a_large_motion_scene_auto_is_at_least_as_good_as_the_default() {
+    use ndvg_core::data::synth::SynthKind;
+    use ndvg_core::train::effects::{EffectSettings, Switch};
+    let _turn = one_run_at_a_time();
+    let (data, scene) = synthetic_scene(SynthKind::LargeMotion, "large-motion-scene");
+    let mut auto = config();
+    let decisions = auto.resolve_effects(&scene);
+    for d in &decisions {
+        println!("auto {}", d.line());
+    }
+    assert_eq!((auto.effects.motion, auto.effects.large_motion), (Switch::On, Switch::On), "{decisions:?}");
+    assert!(auto.coarse.weights.deform_norm < config().coarse.weights.deform_norm, "large motion lowers d_norm");
+    let default = EffectSettings { motion: Switch::On, large_motion: Switch::Off, occlusion: Switch::On, view_dependent: Switch::On, ..Default::default() };
+    let fixed = effect_run(&scene, &data, "large-motion-default", default);
+    let chosen = effect_run(&scene, &data, "large-motion-auto", auto.effects.clone());
+    println!("large-motion scene: auto {:.2} dB (GPU ms per step {:?}), default {:.2} dB ({:?})", chosen.psnr, chosen.gpu_ms, fixed.psnr, fixed.gpu_ms);
+    assert!(chosen.psnr >= fixed.psnr - 0.5, "auto {:.2} dB against the default's {:.2} dB", chosen.psnr, fixed.psnr);
+    for d in [data, fixed.out, chosen.out] {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }
 
 /// Motion off on a static scene: the model has no deformation module, so its checkpoints

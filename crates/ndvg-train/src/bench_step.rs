@@ -58,9 +58,9 @@ pub(crate) fn run(b: &mut Bench, ctx: &GpuContext, n_rays: u32, samples_per_ray:
     let glue = Glue::new(ctx)?;
     let size = format!("{n} samples");
     b.case("ndvg.gather_time", size.clone(), n as u64, None, Some(nf * 3.0 * F), &mut |e| glue.gather_time(ctx, e, n, &sample_ray, &ray_time, &sample_time))?;
-    b.case("ndvg.warp_forward", size.clone(), n as u64, None, Some(nf * 14.0 * F), &mut |e| glue.warp_forward(ctx, e, n, &geom, &sample_time, &deform, &warped, &comp))?;
+    b.case("ndvg.warp_forward", size.clone(), n as u64, None, Some(nf * 14.0 * F), &mut |e| glue.warp_forward(ctx, e, n, &geom, &sample_time, &deform, true, &warped, &comp))?;
     b.case("ndvg.identity_warp", size.clone(), n as u64, None, Some(nf * 9.0 * F), &mut |e| glue.identity_warp(ctx, e, n, &geom, &warped, &comp))?;
-    b.case("ndvg.warp_backward", size.clone(), n as u64, None, Some(nf * 17.0 * F), &mut |e| glue.warp_backward(ctx, e, n, &sample_time, &deform, &grad_warped, &comp_grad, &grad_deform))?;
+    b.case("ndvg.warp_backward", size.clone(), n as u64, None, Some(nf * 17.0 * F), &mut |e| glue.warp_backward(ctx, e, n, &sample_time, &deform, true, &grad_warped, &comp_grad, &grad_deform))?;
     let bounds = Aabb { min: Vec3::splat(-1.0), max: Vec3::splat(1.0) };
     let occupied: Vec<bool> = noise(32 * 32 * 32, 30, 0.0, 1.0).iter().map(|&x| x < 0.5).collect();
     let mask = OccupancyMask::from_host(ctx, [32; 3], bounds, &occupied)?;

@@ -36,6 +36,13 @@ pub struct TrainBenchArgs {
     /// shows what a static model's step costs.
     #[arg(long, value_enum)]
     motion: Option<ndvg_core::train::effects::Switch>,
+    /// The occlusion weights (default: decided from the data).
+    #[arg(long, value_enum)]
+    occlusion: Option<ndvg_core::train::effects::Switch>,
+    /// View-dependent colour (default: decided from the data): `off` shows what a fine step
+    /// without the colour MLP costs.
+    #[arg(long, value_enum)]
+    view_dependent: Option<ndvg_core::train::effects::Switch>,
 }
 
 pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
@@ -64,13 +71,16 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     if let Some(m) = args.motion {
         cfg.effects.motion = m;
     }
-    for d in cfg.effects.resolve(&scene) {
+    if let Some(s) = args.occlusion {
+        cfg.effects.occlusion = s;
+    }
+    if let Some(s) = args.view_dependent {
+        cfg.effects.view_dependent = s;
+    }
+    for d in cfg.resolve_effects(&scene) {
         eprintln!("  {}", d.line());
     }
     let scene = scene.with_background(cfg.effects.background.level());
-    if cfg.effects.large_motion == ndvg_core::train::effects::Switch::On {
-        cfg.set_large_motion();
-    }
     let ctx = Arc::new(GpuContext::new(gpu.clone())?);
     let opts =
         RunOptions { out: tmp.join("run"), data: data.clone(), eval_split: None, eval_limit: None, profile: true, resume: None, snapshot_every: 0, time_masks: None, test_every: 0, test_views: 0 };
@@ -121,7 +131,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         eprintln!("warning: adapter '{}' has no timestamp queries: no per-module times", ctx.adapter_name());
     }
     if let Some(path) = &args.json {
-        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "peak_gpu_mib": peak_mib, "stages": report});
+        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "occlusion": cfg.effects.occlusion_on(), "view_dependent": cfg.effects.view_dependent_on(), "peak_gpu_mib": peak_mib, "stages": report});
         std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
     }
     std::fs::remove_dir_all(&tmp).ok();

@@ -92,6 +92,12 @@ pub struct TrainArgs {
     /// prints the evidence.
     #[arg(long, value_enum)]
     large_motion: Option<Switch>,
+    /// Occlusion weights: the deformation module's w_occ (for things that appear and
+    /// disappear, and which the deformation leans on for any motion). `off` takes w_occ = 1
+    /// (its output is neither trained nor saved); `auto` (the presets' setting) keeps it
+    /// wherever motion is on.
+    #[arg(long, value_enum)]
+    occlusion: Option<Switch>,
     /// The colour behind the scene: `auto` takes white where the images have alpha, else
     /// the colour of their borders.
     #[arg(long, value_enum)]
@@ -170,6 +176,9 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
     if let Some(s) = args.large_motion {
         cfg.effects.large_motion = s;
     }
+    if let Some(s) = args.occlusion {
+        cfg.effects.occlusion = s;
+    }
     if let Some(b) = args.background {
         cfg.effects.background = b;
     }
@@ -189,11 +198,11 @@ fn apply_sets(args: &TrainArgs, cfg: &mut TrainConfig) -> Result<()> {
 /// Resolves the `auto` effects from the scene (printing each decision with its evidence)
 /// and applies what they change in the configuration.
 fn decide_effects(args: &TrainArgs, cfg: &mut TrainConfig, scene: &ndvg_core::data::Scene) -> Result<()> {
-    for d in cfg.effects.resolve(scene) {
+    for d in cfg.resolve_effects(scene) {
         eprintln!("{}", d.line());
     }
     if cfg.effects.large_motion == Switch::On {
-        cfg.set_large_motion();
+        // --set wins over what the decision changed.
         apply_sets(args, cfg)?;
         eprintln!("  d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
     }
@@ -234,6 +243,7 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--motion", probe.effects.motion != saved.effects.motion),
             ("--silhouette", probe.coarse.weights.alpha != saved.coarse.weights.alpha || probe.fine.weights.alpha != saved.fine.weights.alpha),
             ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
+            ("--occlusion", probe.effects.occlusion != saved.effects.occlusion),
             ("--view-dependent", probe.effects.view_dependent != saved.effects.view_dependent),
             ("--background", probe.effects.background != saved.effects.background),
         ]

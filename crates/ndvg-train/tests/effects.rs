@@ -1,7 +1,8 @@
 //! The effects from the command line, at a tiny size: `auto` turns motion off on a static
 //! procedural scene and says why, the saved configuration and checkpoints follow the
 //! choice (no deformation tensors; with `--view-dependent off`, a colour grid and no colour
-//! MLP), eval and render take such checkpoints, and `--resume` refuses a flag that would
+//! MLP; with `--occlusion off` on a moving scene, a deformation MLP without its occlusion
+//! output), eval and render take such checkpoints, and `--resume` refuses a flag that would
 //! change the choice.
 
 use std::path::{Path, PathBuf};
@@ -79,5 +80,27 @@ fn effects_from_the_command_line_reach_the_checkpoints_eval_and_render() {
     let c = Checkpoint::load(&matte.join("fine.safetensors")).expect("checkpoint");
     assert!(c.tensor_any("color_grid").is_ok() && c.tensor_any("color_mlp").is_err() && c.tensor_any("feature_grid").is_err());
     ok(&["eval", "--ckpt", matte.join("fine.safetensors").to_str().unwrap(), "--data", s, "--split", "test", "--out", root.join("eval-matte").to_str().unwrap()]);
+
+    // The occlusion weights off on a moving scene: the deformation MLP is saved without its
+    // occlusion output, and the checkpoint evaluates and resumes only with the same choice.
+    let moving = root.join("moving");
+    let m = moving.to_str().unwrap();
+    ok(&["synth", "--out", m, "--kind", "moving", "--size", "24", "--frames", "30"]);
+    let no_occlusion = root.join("no-occlusion");
+    let mut args = train_args(m, no_occlusion.to_str().unwrap());
+    args.extend(["--motion", "on", "--occlusion", "off"]);
+    let text = ok(&args);
+    assert!(text.contains("motion: on (asked for)") && text.contains("occlusion: off (asked for)"), "{text}");
+    assert_eq!(config(&no_occlusion)["effects"]["occlusion"], "off");
+    let without = ndvg_core::model::DEFORMATION_WITHOUT_OCCLUSION.n_params();
+    for stage in ["coarse", "fine"] {
+        let c = Checkpoint::load(&no_occlusion.join(format!("{stage}.safetensors"))).expect("checkpoint");
+        assert_eq!(c.tensor_any("deform_mlp").expect("a deformation MLP").shape, vec![without], "{stage}: the MLP without its occlusion output");
+    }
+    ok(&["eval", "--ckpt", no_occlusion.join("fine.safetensors").to_str().unwrap(), "--data", m, "--split", "test", "--out", root.join("eval-no-occlusion").to_str().unwrap()]);
+    let mut resume = train_args(m, no_occlusion.to_str().unwrap());
+    resume.extend(["--resume", "--occlusion", "on"]);
+    let (success, text) = run(&resume);
+    assert!(!success && text.contains("--occlusion"), "{text}");
     let _ = std::fs::remove_dir_all(&root);
 }

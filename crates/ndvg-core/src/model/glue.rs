@@ -11,7 +11,9 @@ use crate::Result;
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
     n: u32,
-    _pad: [u32; 3],
+    /// The warp kernels: 1 where w_occ = sigmoid(logit), 0 where w_occ = 1.
+    occlusion: u32,
+    _pad: [u32; 2],
 }
 
 pub struct Glue {
@@ -83,7 +85,12 @@ struct MaskParams {
 }
 
 fn u(ctx: &GpuContext, n: u32) -> crate::gpu::UniformSlice {
-    crate::gpu_uniform(ctx, &Params { n, _pad: [0; 3] })
+    crate::gpu_uniform(ctx, &Params { n, occlusion: 0, _pad: [0; 2] })
+}
+
+/// The warp kernels' parameters: with `occlusion`, w_occ = sigmoid(logit); without, 1.
+fn warp_params(ctx: &GpuContext, n: u32, occlusion: bool) -> crate::gpu::UniformSlice {
+    crate::gpu_uniform(ctx, &Params { n, occlusion: occlusion as u32, _pad: [0; 2] })
 }
 
 impl Glue {
@@ -135,11 +142,12 @@ impl Glue {
         geom: &GpuTensor,
         sample_time: &GpuTensor,
         deform: &GpuTensor,
+        occlusion: bool,
         warped: &GpuTensor,
         comp: &GpuTensor,
     ) -> Result<()> {
         let n = n.into();
-        let b = u(ctx, n.bound());
+        let b = warp_params(ctx, n.bound(), occlusion);
         self.warp_forward.dispatch_rows(
             ctx,
             enc,
@@ -167,12 +175,13 @@ impl Glue {
         n: impl Into<Rows<'r>>,
         sample_time: &GpuTensor,
         deform: &GpuTensor,
+        occlusion: bool,
         grad_warped: &GpuTensor,
         comp_grad: &GpuTensor,
         grad_deform: &GpuTensor,
     ) -> Result<()> {
         let n = n.into();
-        let b = u(ctx, n.bound());
+        let b = warp_params(ctx, n.bound(), occlusion);
         self.warp_backward.dispatch_rows(
             ctx,
             enc,

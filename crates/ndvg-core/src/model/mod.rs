@@ -94,15 +94,48 @@ impl Canonical {
 pub struct Deformation {
     pub grid: DenseGrid,
     pub mlp: GpuTensor,
+    /// Whether the occlusion weights are on: w_occ = sigmoid(logit). Off, w_occ = 1 and the
+    /// logit (the MLP's fourth output, kept so the kernels' vec4 rows stay as they are) gets
+    /// no gradient, so its parameters stay at their initial zeros and are not saved.
+    pub occlusion: bool,
 }
 
 /// A deformation module's host tensors: the grid's resolution, the grid (channel-major) and
-/// the flat MLP.
+/// the flat MLP (the full 88-64-64-64-4 shape), and whether the occlusion weights are on.
 #[derive(Clone, Copy)]
 pub struct HostDeformation<'a> {
     pub res: [u32; 3],
     pub grid: &'a [f32],
     pub mlp: &'a [f32],
+    pub occlusion: bool,
+}
+
+/// The deformation MLP without its occlusion output: 88-64-64-64-3, as a checkpoint holds it
+/// where the occlusion weights are off.
+pub const DEFORMATION_WITHOUT_OCCLUSION: MlpShape = MlpShape { out_dim: 3, ..MlpShape::DEFORMATION };
+
+/// The deformation MLP's parameters less those of its occlusion output (the last layer's
+/// fourth row and bias).
+pub fn without_occlusion_output(mlp: &[f32]) -> Vec<f32> {
+    let shape = MlpShape::DEFORMATION;
+    let (w, b) = shape.offsets()[shape.n_layers - 1];
+    let fan_in = shape.hidden;
+    let mut out = mlp[..w + 3 * fan_in].to_vec();
+    out.extend_from_slice(&mlp[b..b + 3]);
+    out
+}
+
+/// The full deformation MLP from one without its occlusion output, whose parameters are
+/// zeros (as they start and stay with the occlusion weights off).
+pub fn with_zero_occlusion_output(mlp: &[f32]) -> Vec<f32> {
+    let shape = MlpShape::DEFORMATION;
+    let (w, _) = shape.offsets()[shape.n_layers - 1];
+    let fan_in = shape.hidden;
+    let mut out = mlp[..w + 3 * fan_in].to_vec();
+    out.extend(std::iter::repeat_n(0.0, fan_in));
+    out.extend_from_slice(&mlp[w + 3 * fan_in..]);
+    out.push(0.0);
+    out
 }
 
 /// The canonical module's colour part as host tensors.
@@ -147,7 +180,9 @@ impl ModelGrads {
             deformation: m
                 .deformation
                 .as_ref()
-                .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.zeros_like(ctx, "grad deformation grid")?, mlp: GpuTensor::zeros(ctx, "grad deformation MLP", d.mlp.len)? }) })
+                .map(|d| -> Result<Deformation> {
+                    Ok(Deformation { grid: d.grid.zeros_like(ctx, "grad deformation grid")?, mlp: GpuTensor::zeros(ctx, "grad deformation MLP", d.mlp.len)?, occlusion: d.occlusion })
+                })
                 .transpose()?,
             density: m.density.zeros_like(ctx, "grad density")?,
             canonical_grid: m.canonical.grid().zeros_like(ctx, "grad canonical colour grid")?,
@@ -523,7 +558,7 @@ impl ModelKernels {
         })?;
         ctx.in_module(modules::DEFORM_MLP, || -> Result<()> {
             self.mlp.forward(ctx, enc, &d.mlp, n, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.deform_out, 4))?;
-            self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, &b.warped, &b.comp)
+            self.glue.warp_forward(ctx, enc, n, geom_t, &b.sample_time, &b.deform_out, d.occlusion, &b.warped, &b.comp)
         })?;
         self.density_at_warped(ctx, enc, m, n, b)
     }
@@ -782,7 +817,7 @@ impl ModelKernels {
                 return Ok(());
             };
             let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without motion"))?;
-            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, rows, &b.sample_time, &b.deform_out, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
+            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, rows, &b.sample_time, &b.deform_out, d.occlusion, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
             ctx.in_module(modules::LOSSES, || {
                 self.losses.deform_regularizers(ctx, enc, rows, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
             })?;
@@ -829,7 +864,11 @@ impl Model {
         let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
         let deformation = deformation
             .map(|d| -> Result<Deformation> {
-                Ok(Deformation { grid: DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, d.res, lo, hi, Some(d.grid), None)?, mlp: GpuTensor::from_slice(ctx, "deformation MLP", d.mlp)? })
+                Ok(Deformation {
+                    grid: DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, d.res, lo, hi, Some(d.grid), None)?,
+                    mlp: GpuTensor::from_slice(ctx, "deformation MLP", d.mlp)?,
+                    occlusion: d.occlusion,
+                })
             })
             .transpose()?;
         let density = DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
@@ -856,7 +895,7 @@ impl Model {
         let deformation = self
             .deformation
             .as_ref()
-            .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.duplicate(ctx, enc, "deformation grid")?, mlp: d.mlp.duplicate(ctx, enc, "deformation MLP")? }) })
+            .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.duplicate(ctx, enc, "deformation grid")?, mlp: d.mlp.duplicate(ctx, enc, "deformation MLP")?, occlusion: d.occlusion }) })
             .transpose()?;
         Ok(Self {
             bounds: self.bounds,
@@ -884,14 +923,14 @@ impl Model {
         self.grads.as_ref().ok_or_else(|| crate::NdvgError::invalid("Model", "an inference model has no gradient buffers (it was loaded for rendering)"))
     }
 
-    /// A coarse-stage model (colour grid) with a deformation module from host tensors
+    /// A coarse-stage model (colour grid) with a deformation module (occlusion weights on) from host tensors
     /// (channel-major grids, flat MLP).
     #[allow(clippy::too_many_arguments)]
     pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
-        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp }), radiance_res, density, HostColor::Grid(color))
+        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp, occlusion: true }), radiance_res, density, HostColor::Grid(color))
     }
 
-    /// A fine-stage model (feature grid + colour MLP) with a deformation module from host
+    /// A fine-stage model (feature grid + colour MLP) with a deformation module (occlusion weights on) from host
     /// tensors.
     #[allow(clippy::too_many_arguments)]
     pub fn fine_from_host(
@@ -905,7 +944,14 @@ impl Model {
         features: &[f32],
         color_mlp: &[f32],
     ) -> Result<Self> {
-        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp }), radiance_res, density, HostColor::FeatureMlp { features, mlp: color_mlp })
+        Self::build(
+            ctx,
+            bounds,
+            Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp, occlusion: true }),
+            radiance_res,
+            density,
+            HostColor::FeatureMlp { features, mlp: color_mlp },
+        )
     }
 
     /// (parameter, gradient) pairs of every optimised tensor, grouped as

@@ -13,6 +13,8 @@ pub struct ModelParams {
     /// Whether the deformation module is used; without it (a static model) x' = x, w_occ = 1,
     /// and its regularisers are zero (`deform_grid` and `deform_mlp` are ignored).
     pub motion: bool,
+    /// With motion: whether w_occ = sigmoid(logit) (else 1, and the logit is unused).
+    pub occlusion: bool,
     pub deform_shape: GridShape,
     pub radiance_shape: GridShape,
     pub deform_grid: Vec<f64>,
@@ -113,7 +115,7 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
     } else {
         vec![0.0; 4 * n]
     };
-    let occlusion = |i: usize| if p.motion { sigmoid(out[4 * i + 3]) } else { 1.0 };
+    let occlusion = |i: usize| if p.motion && p.occlusion { sigmoid(out[4 * i + 3]) } else { 1.0 };
     let warped: Vec<f64> = (0..n)
         .flat_map(|i| {
             let keep = if t[i] == 0.0 { 0.0 } else { 1.0 };

@@ -25,6 +25,16 @@ struct ChunkOutputs {
     deform: Vec<f32>,
 }
 
+/// What [`PointProbe::deformed`] reads at each point.
+pub struct Deformed {
+    /// Density sigma at the deformed point (before the occlusion weight).
+    pub sigma: Vec<f32>,
+    /// The deformation's offset dx.
+    pub offset: Vec<Vec3>,
+    /// The occlusion weight w_occ.
+    pub occlusion: Vec<f32>,
+}
+
 /// Reusable buffers for querying one model.
 pub struct PointProbe<'k> {
     kernels: &'k ModelKernels,
@@ -70,17 +80,21 @@ impl<'k> PointProbe<'k> {
         Ok(out)
     }
 
-    /// Density sigma (as [`Self::density`]) and the deformation's offset dx (x' = x + dx;
-    /// zero at t = 0, the canonical time) at `points` at time `t`.
-    pub fn density_and_offset(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<(Vec<f32>, Vec<Vec3>)> {
+    /// Density sigma (as [`Self::density`]) at the deformed points, the deformation's offset
+    /// dx (x' = x + dx; zero at t = 0, the canonical time) and the occlusion weight w_occ at
+    /// `points` at time `t` (w_occ = 1 without a deformation module, or with occlusion off).
+    pub fn deformed(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Deformed> {
         let kept = Self::kept(ctx, m, points)?;
         let shift = m.geometry.composite.shift;
-        let (mut sigma, mut offset) = (vec![0.0f32; points.len()], vec![Vec3::ZERO; points.len()]);
+        let n = points.len();
+        let mut out = Deformed { sigma: vec![0.0; n], offset: vec![Vec3::ZERO; n], occlusion: vec![1.0; n] };
         self.for_chunks(ctx, m, points, &kept, t, None, true, |k, i, c| {
-            sigma[i] = softplus(c.comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
-            offset[i] = if t == 0.0 { Vec3::ZERO } else { Vec3::from_slice(&c.deform[4 * k..4 * k + 3]) };
+            let row = SAMPLE_IN as usize * k;
+            out.sigma[i] = softplus(c.comp[row] as f64 + shift) as f32;
+            out.occlusion[i] = c.comp[row + 1];
+            out.offset[i] = if t == 0.0 { Vec3::ZERO } else { Vec3::from_slice(&c.deform[4 * k..4 * k + 3]) };
         })?;
-        Ok((sigma, offset))
+        Ok(out)
     }
 
     /// Alpha of one rendering interval at `points` at time `t`.

@@ -277,6 +277,17 @@ impl TrainConfig {
         self.coarse.weights.deform_norm = 0.01;
         self.fine.weights.deform_norm = 0.001;
     }
+
+    /// Resolves the `auto` effects from `scene` (see [`crate::train::effects`]) and applies
+    /// what the decisions change in the schedule (large motion's d_norm weights); returns
+    /// every decision with its evidence, for the caller to show.
+    pub fn resolve_effects(&mut self, scene: &crate::data::Scene) -> Vec<crate::train::effects::Decision> {
+        let decisions = self.effects.resolve(scene);
+        if self.effects.large_motion == crate::train::effects::Switch::On {
+            self.set_large_motion();
+        }
+        decisions
+    }
 }
 
 impl TrainConfig {

@@ -1,8 +1,15 @@
 //! Effects a scene may call for, decided from the data and the coarse model, never from a
 //! file or folder name.
 //!
-//! Motion is measured on the trained coarse model: world points on a grid over its box, at
-//! evenly spaced times, go through the deformation and the density grid
+//! Motion and large motion are decided from the training images alone, by carving their
+//! silhouettes ([`silhouette_motion`]) with frames near in time and spread over all times;
+//! the occlusion weights go with motion ([`OCCLUSION_EVIDENCE`]); the background comes from
+//! the images' alpha and borders.
+//!
+//! The trained coarse model can be measured too (`inspect --ckpt` prints it; no decision
+//! uses it, since `tiny`'s coarse stage sees only the first tenth of the frames' times):
+//! world points on a grid over its box, at evenly spaced times, go through the deformation
+//! and the density grid
 //! ([`crate::render::probe::PointProbe`]). A point is on the scene at time t when its alpha
 //! over the rendering interval exceeds [`SURFACE_ALPHA`]; how far the deformation carries
 //! those points (|dx|, since x' = x + dx maps them to the canonical time 0) relative to the
@@ -63,6 +70,10 @@ pub struct EffectSettings {
     /// Weaker d_norm regularisation (a tenth), so the deformation can carry points further.
     #[serde(default)]
     pub large_motion: Switch,
+    /// The occlusion weights w_occ of the deformation module (for things that appear and
+    /// disappear). Off: w_occ = 1, the MLP's occlusion output is neither trained nor saved.
+    #[serde(default)]
+    pub occlusion: Switch,
     /// View-dependent colour: the fine stage's feature grid and colour MLP (on the view
     /// direction). Off: a 3-channel colour grid, as in the coarse stage, with no MLP.
     #[serde(default)]
@@ -80,6 +91,13 @@ pub struct EffectSettings {
 /// bouncingballs 0.5% (the paper's default for those four); synthetic scenes of 100 frames
 /// at 48x48 over three camera seeds: large motion 19.5-22.6%, moving 1.2-4.3%, static 0.0%.
 pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
+
+/// Why `auto` keeps the occlusion weights wherever there is motion. Tried first: on only
+/// where the silhouettes' area changes over time (things appearing), which told the
+/// synthetic appearing scene from the moving one; but the moving scene without them
+/// trained 3.2 dB worse (`train --preset tiny`, 64x64: 23.92 against 27.10 dB), so w_occ
+/// serves the deformation's fit of any motion, not only appearing things.
+pub const OCCLUSION_EVIDENCE: &str = "off costs 3.2 dB on the synthetic moving scene, where nothing appears (23.92 against 27.10 dB, tiny schedule)";
 
 /// The worst tested frame's share of silhouette that hulls spread over all times lose (see
 /// [`SilhouetteEvidence::worst_frame_motion`]) below which a scene counts as static.
@@ -112,6 +130,12 @@ impl EffectSettings {
     /// as on).
     pub fn motion_on(&self) -> bool {
         self.motion != Switch::Off
+    }
+
+    /// Whether the deformation module has occlusion weights (`auto`, before it is resolved,
+    /// counts as on; off with motion).
+    pub fn occlusion_on(&self) -> bool {
+        self.motion_on() && self.occlusion != Switch::Off
     }
 
     /// Whether the fine stage has the colour MLP (`auto`, before it is resolved, counts as
@@ -182,6 +206,15 @@ impl EffectSettings {
             },
         };
         self.large_motion = if large_motion.on { Switch::On } else { Switch::Off };
+        let occlusion = match self.occlusion {
+            _ if !motion.on => switch_decision("occlusion", false, "motion is off".into()),
+            Switch::On => switch_decision("occlusion", true, "asked for".into()),
+            Switch::Off => switch_decision("occlusion", false, "asked for".into()),
+            // Measured: the model leans on w_occ for any motion, not only for things that
+            // appear (see OCCLUSION_EVIDENCE).
+            Switch::Auto => switch_decision("occlusion", true, format!("motion is on: {OCCLUSION_EVIDENCE}")),
+        };
+        self.occlusion = if occlusion.on { Switch::On } else { Switch::Off };
         let view_dependent = match self.view_dependent {
             Switch::Off => switch_decision("view-dependent colour", false, "asked for".into()),
             Switch::On => switch_decision("view-dependent colour", true, "asked for".into()),
@@ -196,7 +229,7 @@ impl EffectSettings {
         self.background = background;
         let black = background == Background::Black;
         let background = Decision { effect: "background", on: black, value: if black { "black" } else { "white" }, evidence };
-        let decisions = vec![motion, large_motion, view_dependent, background];
+        let decisions = vec![motion, large_motion, occlusion, view_dependent, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
     }
@@ -279,7 +312,7 @@ pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: us
     let view = model.view();
     let interval = view.geometry.composite.interval;
     let on_scene = |sigma: &[f32]| -> Vec<bool> { sigma.iter().map(|&s| 1.0 - (-(s as f64) * interval).exp() > SURFACE_ALPHA).collect() };
-    let (sigma0, _) = probe.density_and_offset(ctx, &view, &points, 0.0)?;
+    let sigma0 = probe.deformed(ctx, &view, &points, 0.0)?.sigma;
     let occupied0 = on_scene(&sigma0);
     let mut lo = Vec3::splat(f32::INFINITY);
     let mut hi = Vec3::splat(f32::NEG_INFINITY);
@@ -292,8 +325,9 @@ pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: us
     let (mut offsets, mut ious) = (Vec::new(), Vec::new());
     for k in 1..PROBE_TIMES {
         let t = k as f32 / (PROBE_TIMES - 1) as f32;
-        let (sigma, dx) = probe.density_and_offset(ctx, &view, &points, t)?;
-        let occupied = on_scene(&sigma);
+        let probed = probe.deformed(ctx, &view, &points, t)?;
+        let (sigma, dx) = (&probed.sigma, &probed.offset);
+        let occupied = on_scene(sigma);
         let (mut inter, mut union) = (0usize, 0usize);
         for i in 0..points.len() {
             inter += (occupied[i] && occupied0[i]) as usize;
@@ -522,7 +556,7 @@ pub fn measure_view_dependence(ctx: &GpuContext, model: &TrainedModel, split: &c
         if points.is_empty() {
             continue;
         }
-        let (_, dx) = probe.density_and_offset(ctx, &view, &points, f.time)?;
+        let dx = probe.deformed(ctx, &view, &points, f.time)?.offset;
         for ((x, d), (c, dir)) in points.iter().zip(&dx).zip(rest) {
             obs.push((*x + *d, c, dir, fi));
         }

@@ -501,7 +501,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         _ => {
             let mut coarse = match resume {
                 Some(c) => Stage::from_checkpoint(ctx, scene, c)?,
-                None => Stage::new(ctx, scene, &cfg.coarse, cfg.seed, cfg.effects.motion_on())?,
+                None => Stage::new(ctx, scene, &cfg.coarse, cfg.seed, &cfg.effects)?,
             };
             let resumed_at = coarse.step;
             if !run.run_stage(&mut coarse, StageKind::Coarse, &cfg.coarse, emit)? {

@@ -76,8 +76,14 @@ impl SavedModel {
             let known: Vec<_> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
             bad(keys::CONFIG, format!("grids (deformation {deform_res:?}, radiance {radiance_res:?}) match none of the schedule's levels {known:?}"))
         })?;
-        let deform_mlp = if motion { Some(&ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data) } else { None };
-        let deformation = deformation.zip(deform_mlp).map(|((res, grid), mlp)| HostDeformation { res, grid, mlp });
+        // Without occlusion weights, the MLP is saved without its occlusion output.
+        let occlusion = config.effects.occlusion_on();
+        let deform_mlp = match (motion, occlusion) {
+            (false, _) => None,
+            (true, true) => Some(ckpt.tensor(keys::DEFORM_MLP, &[MlpShape::DEFORMATION.n_params()])?.data.clone()),
+            (true, false) => Some(crate::model::with_zero_occlusion_output(&ckpt.tensor(keys::DEFORM_MLP, &[crate::model::DEFORMATION_WITHOUT_OCCLUSION.n_params()])?.data)),
+        };
+        let deformation = deformation.zip(deform_mlp.as_deref()).map(|((res, grid), mlp)| HostDeformation { res, grid, mlp, occlusion });
         // The fine stage's colour MLP, where the configuration has view-dependent colour.
         let color = if fine && config.effects.view_dependent_on() {
             let (res, features) = grid_res(keys::FEATURE_GRID, FEATURE_CHANNELS as usize)?;
@@ -178,7 +184,10 @@ impl Stage<'_> {
         let m = &self.model;
         if let Some(d) = &m.deformation {
             c.push(keys::DEFORM_GRID, shape(&d.grid), d.grid.read(ctx)?);
-            c.push(keys::DEFORM_MLP, vec![d.mlp.len], d.mlp.read_f32(ctx)?);
+            // Without occlusion weights, the MLP's occlusion output is neither used nor saved.
+            let mlp = d.mlp.read_f32(ctx)?;
+            let mlp = if d.occlusion { mlp } else { crate::model::without_occlusion_output(&mlp) };
+            c.push(keys::DEFORM_MLP, vec![mlp.len()], mlp);
         }
         c.push(keys::DENSITY, shape(&m.density), m.density.read(ctx)?);
         match &m.canonical {

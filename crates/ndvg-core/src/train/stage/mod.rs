@@ -16,6 +16,7 @@ use crate::model::{BufferParts, HostColor, HostDeformation, LossScope, LossWeigh
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
+use crate::train::effects::EffectSettings;
 use crate::train::empty_space::{mask_empty_space, mask_near_cameras};
 use crate::train::fine_prep::{FinePrep, OccupancyGrid};
 use crate::train::optim::SkippedSteps;
@@ -346,9 +347,11 @@ pub fn init_mlp(shape: &MlpShape, rng: &mut Pcg32, zero_last_weights: bool) -> V
 }
 
 impl<'a> Stage<'a> {
-    /// The coarse stage, from scratch; with `motion`, a deformation module (without, the
-    /// model is static and has none).
-    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64, motion: bool) -> Result<Self> {
+    /// The coarse stage, from scratch, simulating what `effects` turns on: with motion, a
+    /// deformation module (without, the model is static and has none), with or without its
+    /// occlusion weights.
+    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64, effects: &EffectSettings) -> Result<Self> {
+        let (motion, occlusion) = (effects.motion_on(), effects.occlusion_on());
         let bounds: Aabb = scene.frustum_box();
         // The coarse stage never scales: one level, the full budgets.
         let level = level_for(&bounds, cfg.radiance_voxels, cfg.deform_voxels);
@@ -361,7 +364,7 @@ impl<'a> Stage<'a> {
         let origins: Vec<glam::Vec3> = scene.train.frames.iter().map(|f| f.camera.origin).collect();
         let near_cam = mask_near_cameras(&mut density, &bounds, radiance_res, &origins, scene.near);
         let deform_grid = if motion { vec![0.0; DEFORM_CHANNELS as usize * nd] } else { Vec::new() };
-        let deformation = motion.then_some(HostDeformation { res: deform_res, grid: &deform_grid, mlp: &mlp });
+        let deformation = motion.then_some(HostDeformation { res: deform_res, grid: &deform_grid, mlp: &mlp, occlusion });
         let model = Model::build(ctx, bounds, deformation, radiance_res, &density, HostColor::Grid(&vec![0.0; 3 * nr]))?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = ModelKernels::new(ctx)?;
@@ -369,7 +372,11 @@ impl<'a> Stage<'a> {
             "coarse stage: box {:?}..{:?}, deformation grid {}, radiance grids {radiance_res:?}, {steps} samples per ray, {near_cam} density voxels nearer a camera than the near plane held empty",
             bounds.min,
             bounds.max,
-            if motion { format!("{deform_res:?}") } else { "none (motion off)".into() }
+            match (motion, occlusion) {
+                (false, _) => "none (motion off)".into(),
+                (true, true) => format!("{deform_res:?}"),
+                (true, false) => format!("{deform_res:?} (occlusion weights off)"),
+            }
         );
         Self::assemble(ctx, scene, cfg, model, kernels, rng, level, None, None, Vec::new())
     }
@@ -452,14 +459,14 @@ impl<'a> Stage<'a> {
         let mut rng = Pcg32::new(seed);
         // The deformation module (where the coarse model has one) carries over.
         let deformation = match &coarse.model.deformation {
-            Some(d) => Some((sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?, d.mlp.read_f32(ctx)?)),
+            Some(d) => Some((sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?, d.mlp.read_f32(ctx)?, d.occlusion)),
             None => None,
         };
         let nr = first.radiance.iter().map(|&r| r as usize).product::<usize>();
         let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
         let mut density = vec![0.0; nr];
         mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
-        let host = deformation.as_ref().map(|(grid, mlp)| HostDeformation { res: first.deform, grid, mlp });
+        let host = deformation.as_ref().map(|(grid, mlp, occlusion)| HostDeformation { res: first.deform, grid, mlp, occlusion: *occlusion });
         let channels = if view_dependent { FEATURE_CHANNELS as usize } else { 3 };
         let features = vec![0.0; channels * nr];
         let color = if view_dependent { HostColor::FeatureMlp { features: &features, mlp: &color_mlp } } else { HostColor::Grid(&features) };
