@@ -322,7 +322,7 @@ impl Glue {
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
-        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n }),
+        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n, occlusion }),
         crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
         crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, has_mask, res, box_lo, box_hi }),
         crate::gpu::contract::uniform_layout!("ndvg", "CopyParams", CopyParams { n, width, src_stride, src_offset, dst_stride, dst_offset, gather }),
