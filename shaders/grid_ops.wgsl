@@ -1,4 +1,4 @@
-// Whole-grid operations on one channel-major chunk (see grid_sample.wgsl for the layout):
+// Whole-grid operations on one chunk, its channels contiguous per voxel (see grid_sample.wgsl):
 // trilinear resampling to a new resolution with corners aligned (PyTorch's
 // interpolate(mode='trilinear', align_corners=True)), and 3x3x3 max-pooling with stride 1
 // and padding 1 (padded cells never win), as used to dilate the mask caches.
@@ -17,16 +17,18 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 
+// Channel and voxel of flat index i = ((x * ny + y) * nz + z) * channels + c.
 fn unflatten(i: u32, res: vec3<u32>) -> vec4<u32> {
-    let z = i % res.z;
-    let y = (i / res.z) % res.y;
-    let x = (i / (res.z * res.y)) % res.x;
-    let c = i / (res.z * res.y * res.x);
+    let c = i % P.channels;
+    let v = i / P.channels;
+    let z = v % res.z;
+    let y = (v / res.z) % res.y;
+    let x = (v / (res.z * res.y)) % res.x;
     return vec4<u32>(c, x, y, z);
 }
 
 fn src_at(c: u32, v: vec3<u32>) -> f32 {
-    return src[((c * P.src_res.x + v.x) * P.src_res.y + v.y) * P.src_res.z + v.z];
+    return src[((v.x * P.src_res.y + v.y) * P.src_res.z + v.z) * P.channels + c];
 }
 
 @compute @workgroup_size(WG)

@@ -2,10 +2,12 @@
 //
 // The grid covers the box [xyz_min, xyz_max] with corners aligned: xyz_min is voxel 0 and
 // xyz_max is voxel res-1 (PyTorch's grid_sample with align_corners=True, zero padding: a
-// corner outside the grid contributes nothing). Storage is channel-major, z fastest:
-// index ((c * nx + x) * ny + y) * nz + z. A grid larger than one storage binding is split
-// into chunks of whole channels; one dispatch handles one chunk, writing channels
-// [first_channel, first_channel + channels) of each output row.
+// corner outside the grid contributes nothing). A grid larger than one storage binding is
+// split into chunks of whole channels; one dispatch handles one chunk, writing channels
+// [first_channel, first_channel + channels) of each output row. Within a chunk a voxel's
+// channels are contiguous, voxels z fastest: index ((x * ny + y) * nz + z) * channels + c,
+// so one corner's channels come in one cache line (with CHANNEL_VEC4, where the chunk's
+// channels are a multiple of 4, as vec4 loads).
 #import common
 
 const WG: u32 = 64u;
@@ -24,7 +26,25 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
+#ifdef CHANNEL_VEC4
+@group(0) @binding(1) var<storage, read> grid: array<vec4<f32>>;
+// Channels c0..c0+3 of voxel v (c0 a multiple of 4).
+fn corner4(v: u32, c0: u32) -> vec4<f32> {
+    return grid[(v * P.channels + c0) >> 2u];
+}
+#else
 @group(0) @binding(1) var<storage, read> grid: array<f32>;
+// Channels c0..c0+3 of voxel v, zero past the chunk's last channel.
+fn corner4(v: u32, c0: u32) -> vec4<f32> {
+    let b = v * P.channels + c0;
+    let left = P.channels - c0;
+    var r = vec4<f32>(grid[b], 0.0, 0.0, 0.0);
+    if left > 1u { r.y = grid[b + 1u]; }
+    if left > 2u { r.z = grid[b + 2u]; }
+    if left > 3u { r.w = grid[b + 3u]; }
+    return r;
+}
+#endif
 @group(0) @binding(2) var<storage, read> points: array<f32>;     // [n][point_stride], xyz first
 @group(0) @binding(3) var<storage, read_write> values: array<f32>; // forward out: [n][row_stride]
 @group(0) @binding(4) var<storage, read> grad_values: array<f32>;  // backward in: [n][row_stride]
@@ -48,7 +68,7 @@ fn grad_grid_add(i: u32, v: f32) {
 }
 #endif
 
-// The 8 corners of the cell holding a point: flat voxel index (channel 0) and weight,
+// The 8 corners of the cell holding a point: voxel index and weight,
 // with weight 0 for corners outside the grid. Also the weight derivatives per axis.
 struct Cell {
     index: array<u32, 8>,
@@ -87,20 +107,33 @@ fn load_point(n: u32) -> vec3<f32> {
     return vec3<f32>(points[b], points[b + 1u], points[b + 2u]);
 }
 
+// Writes channels c0..c0+3 of point n's output row, skipping those past the chunk's last.
+fn store4(n: u32, c0: u32, v: vec4<f32>) {
+    let b = n * P.row_stride + P.first_channel + c0;
+    for (var j = 0u; j < min(4u, P.channels - c0); j++) { values[b + j] = v[j]; }
+}
+
+// The gradient of those channels, zero past the chunk's last.
+fn load_grad4(n: u32, c0: u32) -> vec4<f32> {
+    let b = n * P.row_stride + P.first_channel + c0;
+    var g = vec4<f32>(0.0);
+    for (var j = 0u; j < min(4u, P.channels - c0); j++) { g[j] = grad_values[b + j]; }
+    return g;
+}
+
 @compute @workgroup_size(WG)
 fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = linear_index(gid, nwg, WG);
     if n >= P.n_points { return; }
     let cell = cell_of(load_point(n));
-    let nvox = P.res.x * P.res.y * P.res.z;
-    for (var c = 0u; c < P.channels; c++) {
-        var acc = 0.0;
+    for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
+        var acc = vec4<f32>(0.0);
         for (var k = 0u; k < 8u; k++) {
             if cell.weight[k] != 0.0 {
-                acc += cell.weight[k] * grid[c * nvox + cell.index[k]];
+                acc += cell.weight[k] * corner4(cell.index[k], c0);
             }
         }
-        values[n * P.row_stride + P.first_channel + c] = acc;
+        store4(n, c0, acc);
     }
 }
 
@@ -111,17 +144,19 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let n = linear_index(gid, nwg, WG);
     if n >= P.n_points { return; }
     let cell = cell_of(load_point(n));
-    let nvox = P.res.x * P.res.y * P.res.z;
     var dp = vec3<f32>(0.0);
-    for (var c = 0u; c < P.channels; c++) {
-        let g = grad_values[n * P.row_stride + P.first_channel + c];
-        if g == 0.0 { continue; }
+    for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
+        let g = load_grad4(n, c0);
+        if all(g == vec4<f32>(0.0)) { continue; }
         for (var k = 0u; k < 8u; k++) {
             if cell.weight[k] != 0.0 {
-                grad_grid_add(c * nvox + cell.index[k], cell.weight[k] * g);
+                let base = cell.index[k] * P.channels + c0;
+                for (var j = 0u; j < min(4u, P.channels - c0); j++) {
+                    if g[j] != 0.0 { grad_grid_add(base + j, cell.weight[k] * g[j]); }
+                }
             }
             if P.point_grad != 0u && any(cell.dweight[k] != vec3<f32>(0.0)) {
-                dp += cell.dweight[k] * (g * grid[c * nvox + cell.index[k]]);
+                dp += cell.dweight[k] * dot(g, corner4(cell.index[k], c0));
             }
         }
     }
@@ -166,13 +201,10 @@ fn backward_merged(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local
     let cell = cell_of(p);
     let key = select(NO_CELL, cell_key(p, cell), valid);
     keys[lid] = key;
-    let nvox = P.res.x * P.res.y * P.res.z;
     var dp = vec3<f32>(0.0);
     for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
         var g = vec4<f32>(0.0);
-        if key != NO_CELL {
-            for (var j = 0u; j < min(4u, P.channels - c0); j++) { g[j] = grad_values[n * P.row_stride + P.first_channel + c0 + j]; }
-        }
+        if key != NO_CELL { g = load_grad4(n, c0); }
         // The previous channels' shares are added (and keys written, the first time).
         workgroupBarrier();
         for (var k = 0u; k < 8u; k++) { shares[lid * 8u + k] = cell.weight[k] * g; }
@@ -183,18 +215,16 @@ fn backward_merged(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local
             for (var k = 0u; k < 8u; k++) {
                 var s = shares[lid * 8u + k];
                 for (var m = lid + 1u; m < run_end; m++) { s += shares[m * 8u + k]; }
+                let base = cell.index[k] * P.channels + c0;
                 for (var j = 0u; j < min(4u, P.channels - c0); j++) {
-                    if s[j] != 0.0 { grad_grid_add((c0 + j) * nvox + cell.index[k], s[j]); }
+                    if s[j] != 0.0 { grad_grid_add(base + j, s[j]); }
                 }
             }
         }
-        if P.point_grad != 0u && key != NO_CELL {
-            for (var j = 0u; j < min(4u, P.channels - c0); j++) {
-                if g[j] == 0.0 { continue; }
-                for (var k = 0u; k < 8u; k++) {
-                    if any(cell.dweight[k] != vec3<f32>(0.0)) {
-                        dp += cell.dweight[k] * (g[j] * grid[(c0 + j) * nvox + cell.index[k]]);
-                    }
+        if P.point_grad != 0u && key != NO_CELL && any(g != vec4<f32>(0.0)) {
+            for (var k = 0u; k < 8u; k++) {
+                if any(cell.dweight[k] != vec3<f32>(0.0)) {
+                    dp += cell.dweight[k] * dot(g, corner4(cell.index[k], c0));
                 }
             }
         }

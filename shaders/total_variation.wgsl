@@ -13,7 +13,7 @@ struct Params {
     n: u32,            // channels * voxels in this chunk
     // 1 / (3 * number of stencils along each axis over ALL channels of the grid), times the loss weight
     coef: vec3<f32>,
-    _pad: u32,
+    channels: u32,     // channels in this chunk
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -23,19 +23,22 @@ struct Params {
 
 var<workgroup> scratch: array<f32, WG>;
 
+// A chunk keeps each voxel's channels together (see grid_sample.wgsl): flat index
+// ((x * ny + y) * nz + z) * channels + c, so a step along an axis skips whole voxels.
 fn stride_of(axis: u32) -> u32 {
     switch axis {
-        case 0u: { return P.res.y * P.res.z; }
-        case 1u: { return P.res.z; }
-        default: { return 1u; }
+        case 0u: { return P.res.y * P.res.z * P.channels; }
+        case 1u: { return P.res.z * P.channels; }
+        default: { return P.channels; }
     }
 }
 
 fn coord_of(i: u32, axis: u32) -> u32 {
+    let v = i / P.channels;
     switch axis {
-        case 0u: { return (i / (P.res.y * P.res.z)) % P.res.x; }
-        case 1u: { return (i / P.res.z) % P.res.y; }
-        default: { return i % P.res.z; }
+        case 0u: { return (v / (P.res.y * P.res.z)) % P.res.x; }
+        case 1u: { return (v / P.res.z) % P.res.y; }
+        default: { return v % P.res.z; }
     }
 }
 

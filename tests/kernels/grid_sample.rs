@@ -45,15 +45,16 @@ fn make_grid(ctx: &GpuContext, channels: u32, res: [u32; 3], data: &[f32], chunk
     DenseGrid::from_data(ctx, "grid", channels, res, MIN, MAX, Some(data), chunk_bytes).expect("grid")
 }
 
-fn forward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
+fn forward_matches_reference(ctx: &GpuContext, c: u32, chunk_bytes: Option<u64>) {
     let mut r = rng(1);
-    let (c, res) = (5u32, [7u32, 6, 5]);
+    let res = [7u32, 6, 5];
     let data = noise(&mut r, (c * 210) as usize, -2.0, 2.0);
     let grid = make_grid(ctx, c, res, &data, chunk_bytes);
     let pts = test_points(&mut r, res, 200);
     let n = (pts.len() / 3) as u32;
     let points = upload(ctx, "points", &pts);
-    // Write into columns 3..8 of rows of 11 to check strided output.
+    // Write into columns 3..3+c of rows of 11 to check strided output.
+    assert!(c <= 8);
     let out = noisy(ctx, &mut r, "values", n as usize * 11);
     let before = read(ctx, &out);
     let k = GridSample::new(ctx).unwrap();
@@ -73,19 +74,37 @@ fn forward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>) {
 
 #[test]
 fn forward_matches_reference_on_faces_and_outside() {
-    forward_matches_reference(ctx(), None);
+    forward_matches_reference(ctx(), 5, None);
 }
 
 #[test]
 fn forward_split_into_channel_chunks() {
     // 210 voxels * 4 bytes = 840 bytes per channel: 2 channels per chunk gives 3 chunks.
     let grid_bytes = 2 * 210 * 4;
-    forward_matches_reference(ctx(), Some(grid_bytes));
+    forward_matches_reference(ctx(), 5, Some(grid_bytes));
 }
 
-fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>, merged: bool) {
+/// Chunks whose channels are a multiple of 4 are read with vec4 loads, the others with
+/// scalar loads; a grid split 4 + 2 has one of each.
+#[test]
+fn vec4_and_scalar_chunks_in_one_grid() {
+    let ctx = ctx();
+    // Room for 5 channels of 210 voxels: a split chunk keeps whole vec4s, so 4 + 2.
+    let grid = DenseGrid::zeros(ctx, "g", 6, [7, 6, 5], MIN, MAX).unwrap();
+    assert_eq!(grid.chunks.len(), 1);
+    let split = DenseGrid::from_data(ctx, "g", 6, [7, 6, 5], MIN, MAX, None, Some(5 * 210 * 4)).unwrap();
+    assert_eq!(split.chunks.iter().map(|c| c.channels).collect::<Vec<_>>(), vec![4, 2]);
+    forward_matches_reference(ctx, 6, Some(5 * 210 * 4));
+    forward_matches_reference(ctx, 8, None);
+    for merged in [false, true] {
+        backward_matches_reference(ctx, 6, Some(5 * 120 * 4), merged);
+        backward_matches_reference(ctx, 4, None, merged);
+    }
+}
+
+fn backward_matches_reference(ctx: &GpuContext, c: u32, chunk_bytes: Option<u64>, merged: bool) {
     let mut r = rng(2);
-    let (c, res) = (3u32, [5u32, 4, 6]);
+    let res = [5u32, 4, 6];
     let nvox = 120usize;
     let data = noise(&mut r, c as usize * nvox, -2.0, 2.0);
     let grid = make_grid(ctx, c, res, &data, chunk_bytes);
@@ -130,21 +149,21 @@ fn backward_matches_reference(ctx: &GpuContext, chunk_bytes: Option<u64>, merged
 
 #[test]
 fn backward_matches_reference_and_finite_differences() {
-    backward_matches_reference(ctx(), None, false);
+    backward_matches_reference(ctx(), 3, None, false);
 }
 
 #[test]
 fn backward_with_merged_atomics() {
     // The GPU backward, forced on this adapter: the same gradients.
-    backward_matches_reference(ctx(), None, true);
-    backward_matches_reference(ctx(), Some(2 * 120 * 4), true);
+    backward_matches_reference(ctx(), 3, None, true);
+    backward_matches_reference(ctx(), 3, Some(2 * 120 * 4), true);
 }
 
 #[test]
 fn backward_with_compare_exchange_atomics() {
     let c = ctx_fallback();
     assert!(!c.native_f32_atomics());
-    backward_matches_reference(c, Some(2 * 120 * 4), false);
+    backward_matches_reference(c, 3, Some(2 * 120 * 4), false);
 }
 
 /// 190^3 x 12 channels is 316 MiB: more than one storage binding on lavapipe (128 MiB).

@@ -7,16 +7,20 @@ use crate::kernels::MatrixView;
 use crate::shared::GridShape;
 use crate::{NdvgError, Result};
 
-/// A run of whole channels stored in one buffer (one storage binding).
+/// A run of whole channels stored in one buffer (one storage binding), each voxel's
+/// channels contiguous: index `voxel * channels + (c - first_channel)`, voxels z fastest.
 pub struct GridChunk {
     pub first_channel: u32,
     pub channels: u32,
     pub data: GpuTensor,
 }
 
-/// A dense channel-major grid over an axis-aligned box, split into chunks of whole channels
-/// so that no buffer exceeds the device's storage-binding limit (190^3 x 12 floats is
-/// 316 MiB; lavapipe binds at most 128 MiB).
+/// A dense grid over an axis-aligned box, split into chunks of whole channels so that no
+/// buffer exceeds the device's storage-binding limit (190^3 x 12 floats is 316 MiB; lavapipe
+/// binds at most 128 MiB). On the device a chunk keeps each voxel's channels together, so a
+/// sample reads one corner's channels from one cache line (vec4 loads where the chunk's
+/// channels are a multiple of 4); on the host, grids are channel-major (`from_data`,
+/// `read`, `write`, checkpoints and the f64 reference), and the conversion happens here.
 pub struct DenseGrid {
     pub channels: u32,
     pub res: [u32; 3],
@@ -29,7 +33,11 @@ impl DenseGrid {
     /// Channels per chunk for a grid of `res` under a binding limit of `max_bytes`.
     pub fn channels_per_chunk(res: [u32; 3], channels: u32, max_bytes: u64) -> Result<u32> {
         let channel_bytes = res.iter().map(|&r| r as u64).product::<u64>() * 4;
-        let per = (max_bytes / channel_bytes.max(1)).min(channels as u64) as u32;
+        let mut per = (max_bytes / channel_bytes.max(1)).min(channels as u64) as u32;
+        // Split chunks keep whole vec4s of channels where they can.
+        if per < channels && per >= 4 {
+            per -= per % 4;
+        }
         if per == 0 {
             return Err(NdvgError::invalid("DenseGrid", format!("one channel of a {res:?} grid is {channel_bytes} bytes, over the {max_bytes}-byte binding limit")));
         }
@@ -60,7 +68,7 @@ impl DenseGrid {
             let n = per.min(channels - c0);
             let name = format!("{label}[{c0}..{}]", c0 + n);
             let data = match data {
-                Some(d) => GpuTensor::from_slice(ctx, &name, &d[c0 as usize * nvox..(c0 + n) as usize * nvox])?,
+                Some(d) => GpuTensor::from_slice(ctx, &name, &interleave(&d[c0 as usize * nvox..(c0 + n) as usize * nvox], n as usize))?,
                 None => GpuTensor::zeros(ctx, &name, n as usize * nvox)?,
             };
             chunks.push(GridChunk { first_channel: c0, channels: n, data });
@@ -106,7 +114,7 @@ impl DenseGrid {
     pub fn read(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
         let mut out = Vec::with_capacity(self.len());
         for c in &self.chunks {
-            out.extend(c.data.read_f32(ctx)?);
+            out.extend(deinterleave(&c.data.read_f32(ctx)?, c.channels as usize));
         }
         Ok(out)
     }
@@ -118,7 +126,7 @@ impl DenseGrid {
         let nvox = self.voxels();
         for c in &self.chunks {
             let a = c.first_channel as usize * nvox;
-            c.data.write(ctx, &data[a..a + c.channels as usize * nvox])?;
+            c.data.write(ctx, &interleave(&data[a..a + c.channels as usize * nvox], c.channels as usize))?;
         }
         Ok(())
     }
@@ -129,6 +137,32 @@ impl DenseGrid {
             encoder.clear_buffer(&c.data.buffer, 0, None);
         }
     }
+}
+
+/// Channel-major values (`channels` runs of voxels) in the device order, each voxel's
+/// channels together.
+fn interleave(channel_major: &[f32], channels: usize) -> Vec<f32> {
+    transpose(channel_major, channels)
+}
+
+/// The inverse of [`interleave`].
+fn deinterleave(interleaved: &[f32], channels: usize) -> Vec<f32> {
+    transpose(interleaved, interleaved.len() / channels.max(1))
+}
+
+/// A row-major matrix of `rows` rows, transposed.
+fn transpose(m: &[f32], rows: usize) -> Vec<f32> {
+    if rows <= 1 || rows == m.len() {
+        return m.to_vec();
+    }
+    let cols = m.len() / rows;
+    let mut out = vec![0.0; m.len()];
+    for (r, row) in m.chunks_exact(cols).enumerate() {
+        for (c, &x) in row.iter().enumerate() {
+            out[c * rows + r] = x;
+        }
+    }
+    out
 }
 
 #[repr(C)]
@@ -151,10 +185,12 @@ pub const WG: u32 = 64;
 
 /// Trilinear interpolation of a [`DenseGrid`] at points, forward and backward.
 pub struct GridSample {
-    forward: Arc<ComputeKernel>,
+    /// Each kernel in two builds: scalar loads, and (index 1) vec4 loads for chunks whose
+    /// channels are a multiple of 4.
+    forward: [Arc<ComputeKernel>; 2],
     /// `backward_merged` (runs of points in one cell merged before the atomics) on hardware
     /// GPUs, `backward` (one atomic per point, corner and channel) elsewhere.
-    backward: Arc<ComputeKernel>,
+    backward: [Arc<ComputeKernel>; 2],
     /// Bound where no point gradient is asked for (made once, not per dispatch).
     unused_grad_points: GpuTensor,
 }
@@ -167,11 +203,16 @@ impl GridSample {
     /// The backward that merges neighbouring points' shares of one cell before its atomics,
     /// or not (tests run both on one adapter).
     pub fn with_merged_atomics(ctx: &GpuContext, merged: bool) -> Result<Self> {
-        Ok(Self {
-            forward: ctx.kernel(&KernelSpec::new("grid_sample", "forward"))?,
-            backward: ctx.kernel(&KernelSpec::new("grid_sample", if merged { "backward_merged" } else { "backward" }))?,
-            unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)?,
-        })
+        let builds = |entry: &'static str| -> Result<[Arc<ComputeKernel>; 2]> {
+            let spec = KernelSpec::new("grid_sample", entry);
+            Ok([ctx.kernel(&spec)?, ctx.kernel(&spec.with_flag("CHANNEL_VEC4"))?])
+        };
+        Ok(Self { forward: builds("forward")?, backward: builds(if merged { "backward_merged" } else { "backward" })?, unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)? })
+    }
+
+    /// Which build of a kernel reads `chunk`.
+    fn build(chunk: &GridChunk) -> usize {
+        chunk.channels.is_multiple_of(4) as usize
     }
 
     fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, point_stride: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
@@ -201,12 +242,13 @@ impl GridSample {
     pub fn forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: MatrixView, n_points: impl Into<Rows<'r>>, values: MatrixView) -> Result<()> {
         let rows = n_points.into();
         let n_points = rows.bound();
-        Self::check_points(&self.forward.name, &points, n_points)?;
-        values.check(&self.forward.name, "values", n_points, grid.channels)?;
+        let name = &self.forward[0].name;
+        Self::check_points(name, &points, n_points)?;
+        values.check(name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
             let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
             let bindings = [("P", u.binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())];
-            self.forward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
+            self.forward[Self::build(chunk)].dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
         }
         Ok(())
     }
@@ -227,7 +269,7 @@ impl GridSample {
     ) -> Result<()> {
         let rows = n_points.into();
         let n_points = rows.bound();
-        let name = &self.backward.name;
+        let name = &self.backward[0].name;
         Self::check_points(name, &points, n_points)?;
         grad_values.check(name, "grad_values", n_points, grid.channels)?;
         if grad_grid.res != grid.res || grad_grid.chunks.len() != grid.chunks.len() {
@@ -247,7 +289,7 @@ impl GridSample {
                 ("grad_grid", gchunk.data.binding()),
                 ("grad_points", gp.binding()),
             ];
-            self.backward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
+            self.backward[Self::build(chunk)].dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
         }
         Ok(())
     }

@@ -13,7 +13,7 @@ struct Params {
     res: [u32; 3],
     n: u32,
     coef: [f32; 3],
-    _pad: u32,
+    channels: u32,
 }
 
 const WG: u32 = 256;
@@ -31,7 +31,7 @@ impl TotalVariation {
     fn params(grid: &DenseGrid, chunk_channels: u32, weight: f32) -> Params {
         let counts = stencil_counts(grid.channels as usize, grid.res.map(|r| r as usize));
         let coef = counts.map(|c| if c == 0 { 0.0 } else { (weight as f64 / (3.0 * c as f64)) as f32 });
-        Params { res: grid.res, n: chunk_channels * grid.voxels() as u32, coef, _pad: 0 }
+        Params { res: grid.res, n: chunk_channels * grid.voxels() as u32, coef, channels: chunk_channels }
     }
 
     /// grad += weight * dL_tv/dgrid.
@@ -70,5 +70,5 @@ impl TotalVariation {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("total_variation", "Params", Params { res, n, coef })]
+    vec![crate::gpu::contract::uniform_layout!("total_variation", "Params", Params { res, n, coef, channels })]
 }
