@@ -107,13 +107,7 @@ fn load_point(n: u32) -> vec3<f32> {
     return vec3<f32>(points[b], points[b + 1u], points[b + 2u]);
 }
 
-// Writes channels c0..c0+3 of point n's output row, skipping those past the chunk's last.
-fn store4(n: u32, c0: u32, v: vec4<f32>) {
-    let b = n * P.row_stride + P.first_channel + c0;
-    for (var j = 0u; j < min(4u, P.channels - c0); j++) { values[b + j] = v[j]; }
-}
-
-// The gradient of those channels, zero past the chunk's last.
+// The gradient of channels c0..c0+3 of point n's row, zero past the chunk's last.
 fn load_grad4(n: u32, c0: u32) -> vec4<f32> {
     let b = n * P.row_stride + P.first_channel + c0;
     var g = vec4<f32>(0.0);
@@ -121,11 +115,16 @@ fn load_grad4(n: u32, c0: u32) -> vec4<f32> {
     return g;
 }
 
+// forward and backward come in two builds: with CHANNEL_VEC4, four channels per load;
+// without, one channel at a time, as before the channels were contiguous (on llvmpipe a
+// guarded vec4 costs a 1-channel density grid 2.5x).
 @compute @workgroup_size(WG)
 fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = linear_index(gid, nwg, WG);
     if n >= P.n_points { return; }
     let cell = cell_of(load_point(n));
+    let row = n * P.row_stride + P.first_channel;
+#ifdef CHANNEL_VEC4
     for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
         var acc = vec4<f32>(0.0);
         for (var k = 0u; k < 8u; k++) {
@@ -133,8 +132,22 @@ fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
                 acc += cell.weight[k] * corner4(cell.index[k], c0);
             }
         }
-        store4(n, c0, acc);
+        values[row + c0] = acc.x;
+        values[row + c0 + 1u] = acc.y;
+        values[row + c0 + 2u] = acc.z;
+        values[row + c0 + 3u] = acc.w;
     }
+#else
+    for (var c = 0u; c < P.channels; c++) {
+        var acc = 0.0;
+        for (var k = 0u; k < 8u; k++) {
+            if cell.weight[k] != 0.0 {
+                acc += cell.weight[k] * grid[cell.index[k] * P.channels + c];
+            }
+        }
+        values[row + c] = acc;
+    }
+#endif
 }
 
 // Scatter-adds w * grad into the grid gradient; with point_grad, also adds
@@ -144,14 +157,16 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let n = linear_index(gid, nwg, WG);
     if n >= P.n_points { return; }
     let cell = cell_of(load_point(n));
+    let row = n * P.row_stride + P.first_channel;
     var dp = vec3<f32>(0.0);
+#ifdef CHANNEL_VEC4
     for (var c0 = 0u; c0 < P.channels; c0 += 4u) {
-        let g = load_grad4(n, c0);
+        let g = vec4<f32>(grad_values[row + c0], grad_values[row + c0 + 1u], grad_values[row + c0 + 2u], grad_values[row + c0 + 3u]);
         if all(g == vec4<f32>(0.0)) { continue; }
         for (var k = 0u; k < 8u; k++) {
             if cell.weight[k] != 0.0 {
                 let base = cell.index[k] * P.channels + c0;
-                for (var j = 0u; j < min(4u, P.channels - c0); j++) {
+                for (var j = 0u; j < 4u; j++) {
                     if g[j] != 0.0 { grad_grid_add(base + j, cell.weight[k] * g[j]); }
                 }
             }
@@ -160,6 +175,21 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
             }
         }
     }
+#else
+    for (var c = 0u; c < P.channels; c++) {
+        let g = grad_values[row + c];
+        if g == 0.0 { continue; }
+        for (var k = 0u; k < 8u; k++) {
+            let i = cell.index[k] * P.channels + c;
+            if cell.weight[k] != 0.0 {
+                grad_grid_add(i, cell.weight[k] * g);
+            }
+            if P.point_grad != 0u && any(cell.dweight[k] != vec3<f32>(0.0)) {
+                dp += cell.dweight[k] * (g * grid[i]);
+            }
+        }
+    }
+#endif
     if P.point_grad != 0u {
         dp *= cell.scale;
         grad_points[3u * n] += dp.x;

@@ -233,7 +233,9 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     let gs = GridSample::new(&ctx)?;
     let lo = [-1.0f32; 3];
     let hi = [1.0f32; 3];
-    for (channels, res, label) in [(4u32, deform_res, "deformation"), (12, feat_res, "feature")] {
+    // The deformation and feature grids, and the density and (coarse, or view-independent)
+    // colour grids, whose chunks are read with scalar loads.
+    for (channels, res, label) in [(4u32, deform_res, "deformation"), (12, feat_res, "feature"), (1, feat_res, "density"), (3, feat_res, "colour")] {
         let points = GpuTensor::from_slice(&ctx, "points", &ray_points(n_samples as usize, 128, res, 1))?;
         let nvox = (res as usize).pow(3);
         let grid = DenseGrid::from_data(&ctx, label, channels, [res; 3], lo, hi, Some(&noise(nvox * channels as usize, 2, -1.0, 1.0)), None)?;
