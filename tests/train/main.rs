@@ -287,6 +287,8 @@ struct EffectRun {
     gpu_ms: Vec<(StageKind, f64)>,
     modules: std::collections::BTreeSet<String>,
     out: PathBuf,
+    /// The effects decided during the run (after the coarse stage), as their lines.
+    decided: Vec<String>,
 }
 
 fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
@@ -322,13 +324,14 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
         test_every: 0,
         test_views: 0,
     };
-    let (mut gpu_ms, mut modules, mut psnr) = (Vec::new(), std::collections::BTreeSet::new(), f64::NAN);
+    let (mut gpu_ms, mut modules, mut psnr, mut decided) = (Vec::new(), std::collections::BTreeSet::new(), f64::NAN, Vec::new());
     run_training(ctx(), scene, &cfg, &opts, &Control::default(), &mut |e| match e {
         TrainEvent::Profiled { stage, timings, .. } => {
             gpu_ms.push((stage, timings.iter().map(|t| t.nanos).sum::<f64>() / 1e6));
             modules.extend(timings.into_iter().map(|t| t.module));
         }
         TrainEvent::Evaluated { metrics, .. } => psnr = metrics.mean_psnr,
+        TrainEvent::EffectDecided { line, .. } => decided.push(line),
         // A warm step that does not log: nothing created on the device, one submit, and no
         // wait (the sample counts stay on the device).
         TrainEvent::StepCounts { stage, counts: c, .. } => {
@@ -337,7 +340,7 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
         _ => {}
     })
     .expect("training run");
-    EffectRun { psnr, gpu_ms, modules, out }
+    EffectRun { psnr, gpu_ms, modules, out, decided }
 }
 
 /// On the large-motion scene, `auto` (from the silhouettes: large motion on, so d_norm a
@@ -363,6 +366,36 @@ fn on_a_large_motion_scene_auto_is_at_least_as_good_as_the_default() {
     assert!(chosen.psnr >= fixed.psnr - 0.5, "auto {:.2} dB against the default's {:.2} dB", chosen.psnr, fixed.psnr);
     for d in [data, fixed.out, chosen.out] {
         let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+/// View-dependent colour on `auto` is decided on the coarse model's surfaces, before the
+/// fine stage: off on the matte static scene, on on the specular one (the same balls, shiny).
+/// The fine checkpoint has the colour MLP or not, and its configuration records the choice.
+#[test]
+fn view_dependent_colour_is_decided_on_the_coarse_model() {
+    use ndvg_core::data::synth::SynthKind;
+    use ndvg_core::train::effects::{EffectSettings, Switch};
+    let _turn = one_run_at_a_time();
+    // Neutral folder names: nothing is decided from a name.
+    for (kind, name, expect_on) in [(SynthKind::Static, "scene-a", false), (SynthKind::Specular, "scene-b", true)] {
+        let (data, scene) = synthetic_scene(kind, name);
+        let run = effect_run(&scene, &data, &format!("{name}-auto"), EffectSettings { motion: Switch::Off, ..Default::default() });
+        println!("{kind:?}: {:.2} dB; {:?}", run.psnr, run.decided);
+        assert_eq!(run.decided.len(), 1, "{kind:?}: one decision after the coarse stage: {:?}", run.decided);
+        let want = if expect_on { "view-dependent colour: on (" } else { "view-dependent colour: off (" };
+        assert!(run.decided[0].starts_with(want), "{kind:?}: {}", run.decided[0]);
+        let fine = Checkpoint::load(&run.out.join("fine.safetensors")).expect("checkpoint");
+        let cfg: ndvg_core::train::TrainConfig = fine.meta_json("config").expect("config");
+        assert_eq!(cfg.effects.view_dependent, if expect_on { Switch::On } else { Switch::Off });
+        assert!(cfg.effects.decisions.iter().any(|l| l == &run.decided[0]), "{:?}", cfg.effects.decisions);
+        assert_eq!(fine.tensor_any("color_mlp").is_ok(), expect_on, "{kind:?}: the colour MLP follows the decision");
+        let model = TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
+        assert_eq!(model.model.canonical.mlp().is_some(), expect_on);
+        assert!(run.psnr > 18.0, "{kind:?}: {:.2} dB", run.psnr);
+        for d in [data, run.out] {
+            let _ = std::fs::remove_dir_all(d);
+        }
     }
 }
 

@@ -96,7 +96,13 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     let mut profiles: Vec<(StageKind, u32, Vec<KernelTiming>)> = Vec::new();
     let mut counts = Vec::new();
     let control = Control::default();
+    // View-dependent colour on `auto` is decided after the coarse stage.
+    let mut view_dependent = cfg.effects.view_dependent_on();
     run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| match e {
+        TrainEvent::EffectDecided { line, effects, .. } => {
+            eprintln!("  {line}");
+            view_dependent = effects.view_dependent_on();
+        }
         TrainEvent::Profiled { stage, iteration, timings } => profiles.push((stage, iteration, timings)),
         TrainEvent::StepCounts { stage, counts: c, .. } => counts.push((stage, c)),
         TrainEvent::StageStarted { stage, .. } => eprintln!("  {stage} stage..."),
@@ -131,7 +137,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         eprintln!("warning: adapter '{}' has no timestamp queries: no per-module times", ctx.adapter_name());
     }
     if let Some(path) = &args.json {
-        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "occlusion": cfg.effects.occlusion_on(), "view_dependent": cfg.effects.view_dependent_on(), "peak_gpu_mib": peak_mib, "stages": report});
+        let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "occlusion": cfg.effects.occlusion_on(), "view_dependent": view_dependent, "peak_gpu_mib": peak_mib, "stages": report});
         std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
     }
     std::fs::remove_dir_all(&tmp).ok();

@@ -58,9 +58,20 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         let evidence = ndvg_core::train::effects::measure_motion(&ctx, &model, scene.train.distinct_times().len())?;
         println!("motion       {}", evidence.describe());
         println!("{}", serde_json::to_string(&evidence)?);
-        match ndvg_core::train::effects::measure_view_dependence(&ctx, &model, &scene.train)? {
-            Some(v) => println!("view         {}", serde_json::to_string(&v)?),
+        // The frames a coarse stage had trained on by the checkpoint's iteration.
+        let config = ckpt.meta_json::<ndvg_core::train::TrainConfig>("config").ok();
+        let seen = match (&config, model.stage.as_str()) {
+            (Some(c), "coarse") => ndvg_core::train::effects::seen_by_coarse_stage(&c.coarse, model.step, model.model.deformation.is_some()),
+            _ => None,
+        };
+        let view = ndvg_core::train::effects::measure_view_dependence(&ctx, &model.view(), &scene.train, seen)?;
+        match &view {
+            Some(v) => println!("view         {}", serde_json::to_string(v)?),
             None => println!("view         too few pairs of observations to measure view dependence"),
+        }
+        // What `train` decides from it after a coarse stage like this checkpoint's.
+        if let Some(d) = ndvg_core::train::effects::EffectSettings::default().decide_view_dependence(view.as_ref()) {
+            println!("effect       {}", d.line());
         }
     }
     Ok(())

@@ -270,6 +270,9 @@ struct Reporter {
     error: Option<anyhow::Error>,
     /// The device memory the run was estimated to need before it started.
     estimate: Option<ndvg_core::train::stage::DeviceNeeds>,
+    /// OUT/config.json, where effects decided during the run are written back (so that
+    /// `--resume` continues with them).
+    config_path: PathBuf,
 }
 
 impl Reporter {
@@ -333,6 +336,13 @@ impl Reporter {
                 self.profile.push(serde_json::json!({"stage": stage, "iteration": iteration, "adapter": self.adapter, "total_ms": total,
                     "kernels": rows.iter().map(|(k, ms, n)| serde_json::json!({"kernel": k, "ms": ms, "dispatches": n})).collect::<Vec<_>>(),
                     "modules": by_module.iter().map(|(m, ms, n)| serde_json::json!({"module": m, "ms": ms, "dispatches": n})).collect::<Vec<_>>()}));
+            }
+            TrainEvent::EffectDecided { line, effects, seconds } => {
+                self.line(&format!("{line} [measured in {seconds:.1}s]"));
+                let text = std::fs::read_to_string(&self.config_path).with_context(|| format!("reading {}", self.config_path.display()))?;
+                let mut cfg: TrainConfig = serde_json::from_str(&text).with_context(|| format!("{} is not a valid training configuration", self.config_path.display()))?;
+                cfg.effects = effects;
+                std::fs::write(&self.config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", self.config_path.display()))?;
             }
             TrainEvent::FinePrepared { bounds, coarse_bounds, deform_mask_occupied, canonical_mask_occupied, seconds } => self.line(&format!(
                 "fine box {:?}..{:?} ({:.0}% of the coarse box), deformation mask {:.1}% / canonical mask {:.1}% occupied ({seconds:.1}s)",
@@ -478,7 +488,8 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         test_every: args.test_every,
         test_views: args.test_views,
     };
-    let mut reporter = Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None, estimate: None };
+    let mut reporter =
+        Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None, estimate: None, config_path: config_path.clone() };
     let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
     if let Some(bar) = reporter.bar.take() {
         bar.abandon();

@@ -49,6 +49,14 @@ fn effects_from_the_command_line_reach_the_checkpoints_eval_and_render() {
     assert!(text.contains("large motion: off (motion is off)"), "{text}");
     let cfg = config(&auto);
     assert_eq!(cfg["effects"]["motion"], "off", "the decision is saved: {}", cfg["effects"]);
+    // View-dependent colour waits for the coarse model, then its decision is printed and
+    // written back to config.json, which the fine checkpoint's model follows.
+    assert!(text.contains("view-dependent colour: after the coarse stage ("), "{text}");
+    let vd = cfg["effects"]["view_dependent"].as_str().unwrap_or_default().to_string();
+    assert!(vd == "on" || vd == "off", "config.json records the decision: {}", cfg["effects"]);
+    assert!(text.contains(&format!("view-dependent colour: {vd} (")) && text.contains("[measured in"), "{text}");
+    let c = Checkpoint::load(&auto.join("fine.safetensors")).expect("checkpoint");
+    assert_eq!(c.tensor_any("color_mlp").is_ok(), vd == "on", "the fine model follows the decision");
     for stage in ["coarse", "fine"] {
         let c = Checkpoint::load(&auto.join(format!("{stage}.safetensors"))).expect("checkpoint");
         assert!(c.tensor_any("deform_grid").is_err() && c.tensor_any("deform_mlp").is_err(), "{stage} holds deformation tensors");

@@ -4,10 +4,12 @@
 //! Motion and large motion are decided from the training images alone, by carving their
 //! silhouettes ([`silhouette_motion`]) with frames near in time and spread over all times;
 //! the occlusion weights go with motion ([`OCCLUSION_EVIDENCE`]); the background comes from
-//! the images' alpha and borders.
+//! the images' alpha and borders. View-dependent colour, which only the fine stage has, is
+//! decided after the coarse stage on the coarse model's surfaces
+//! ([`measure_view_dependence`], [`EffectSettings::decide_view_dependence`]).
 //!
-//! The trained coarse model can be measured too (`inspect --ckpt` prints it; no decision
-//! uses it, since `tiny`'s coarse stage sees only the first tenth of the frames' times):
+//! The trained coarse model's motion can be measured too (`inspect --ckpt` prints it; no
+//! decision uses it: the silhouettes decide motion before any training):
 //! world points on a grid over its box, at evenly spaced times, go through the deformation
 //! and the density grid
 //! ([`crate::render::probe::PointProbe`]). A point is on the scene at time t when its alpha
@@ -21,7 +23,7 @@ use glam::Vec3;
 use crate::gpu::GpuContext;
 use crate::model::ModelKernels;
 use crate::render::probe::PointProbe;
-use crate::render::TrainedModel;
+use crate::render::{RenderModel, TrainedModel};
 use crate::shared::grid_vertex;
 use crate::Result;
 
@@ -218,10 +220,10 @@ impl EffectSettings {
         let view_dependent = match self.view_dependent {
             Switch::Off => switch_decision("view-dependent colour", false, "asked for".into()),
             Switch::On => switch_decision("view-dependent colour", true, "asked for".into()),
-            // No measure separates matte from view-dependent scenes yet (see ViewEvidence).
-            Switch::Auto => switch_decision("view-dependent colour", true, "not decided from the data yet: the paper's colour MLP".into()),
+            // Only the fine stage has the colour MLP: measured on the coarse model's geometry
+            // (see decide_view_dependence), so it stays `auto` until then.
+            Switch::Auto => Decision { effect: VIEW_DEPENDENT, on: true, value: "after the coarse stage", evidence: "measured on the coarse model's surfaces, before the fine stage".into() },
         };
-        self.view_dependent = if view_dependent.on { Switch::On } else { Switch::Off };
         let (background, evidence) = match self.background {
             Background::Auto => background_from(&scene.train),
             asked => (asked, "asked for".into()),
@@ -233,7 +235,48 @@ impl EffectSettings {
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
     }
+
+    /// Resolves an `auto` view-dependent colour from the coarse model's evidence
+    /// ([`measure_view_dependence`]; `None`, too few observations, keeps the paper's colour
+    /// MLP), writes the choice back with its decision line, and returns the decision; `None`
+    /// where the setting was not `auto`.
+    pub fn decide_view_dependence(&mut self, evidence: Option<&ViewEvidence>) -> Option<Decision> {
+        if self.view_dependent != Switch::Auto {
+            return None;
+        }
+        let decision = match evidence {
+            Some(e) => {
+                let on = e.excess >= VIEW_DEPENDENT_EXCESS;
+                switch_decision(
+                    VIEW_DEPENDENT,
+                    on,
+                    format!(
+                        "a coarse surface point's colour residual differs by {:.4} between views over {FAR_VIEW_DEG:.0} degrees apart and by {:.4} within {NEAR_VIEW_DEG:.0} degrees ({} and {} pairs from {} frames): an excess of {:.4} {} {VIEW_DEPENDENT_EXCESS}",
+                        e.far_difference,
+                        e.near_difference,
+                        e.far_pairs,
+                        e.near_pairs,
+                        e.frames,
+                        e.excess,
+                        if on { ">=" } else { "<" },
+                    ),
+                )
+            }
+            None => switch_decision(VIEW_DEPENDENT, true, format!("under {MIN_PAIRS} pairs of views of one coarse surface point, near and far apart, to measure with: the paper's colour MLP")),
+        };
+        self.view_dependent = if decision.on { Switch::On } else { Switch::Off };
+        let line = decision.line();
+        let prefix = format!("{VIEW_DEPENDENT}:");
+        match self.decisions.iter_mut().find(|l| l.starts_with(&prefix)) {
+            Some(l) => *l = line,
+            None => self.decisions.push(line),
+        }
+        Some(decision)
+    }
 }
+
+/// The view-dependent colour effect's name in decision lines.
+const VIEW_DEPENDENT: &str = "view-dependent colour";
 
 /// The background the frames call for, with the evidence: white where any pixel is
 /// transparent (the images carry their own alpha, composited on white as D-NeRF does), else
@@ -479,9 +522,8 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
 /// shading across the match radius and motion contribute alike), is what the view direction
 /// explains.
 ///
-/// `inspect --ckpt` prints it; no decision uses it yet, because it does not separate the
-/// scenes: on tiny coarse models the synthetic matte scene gives an excess of 0.021, the
-/// specular one 0.051, but the D-NeRF scenes 0.014 (hellwarrior) to 0.076 (standup).
+/// `auto` decides view-dependent colour from it after the coarse stage
+/// ([`VIEW_DEPENDENT_EXCESS`]); `inspect --ckpt` prints it for any checkpoint.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ViewEvidence {
     pub frames: usize,
@@ -497,6 +539,33 @@ pub struct ViewEvidence {
     pub excess: f64,
 }
 
+/// The training frames (the first ones, in file order) a coarse stage of `cfg` had seen by
+/// iteration `step`, where the deformation must be right for [`measure_view_dependence`]:
+/// `None` (all of them) for a static model, whose one shape holds at every time, or where
+/// the stage samples every image from the start.
+pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: bool) -> Option<usize> {
+    if !motion || cfg.images_min == 0 || cfg.images_every == 0 {
+        return None;
+    }
+    Some(cfg.images_min.max(step / cfg.images_every) as usize)
+}
+
+/// The excess of [`ViewEvidence`] from which `auto` keeps the view-dependent colour MLP.
+/// Measured on `tiny` coarse models: the synthetic scenes at 64x64 (seed 7), matte (static)
+/// 0.023, moving (matte) 0.007, appearing (matte) 0.030 and specular 0.046; the D-NeRF scenes at 100x100, hellwarrior 0.015, bouncingballs
+/// 0.033, hook 0.039, lego 0.046, standup 0.076.
+///
+/// Off is not free in quality: a colour grid is a weaker model than features and an MLP, so
+/// off costs PSNR even where nothing depends on the view (`train --preset tiny`): 0.6 dB on
+/// the matte scene (34.54 against 35.14 dB, in 27 against 121 s), 0.3 dB on hellwarrior
+/// (18.13 against 18.38-18.45 dB, 266 s against 293 s and more), and 1.5 dB on
+/// bouncingballs (24.35 against 25.86-25.89 dB, 290 against 528-606 s). So the threshold
+/// sits just above the matte scene's excess (within 20% of it), not halfway to the specular
+/// one's: `auto` turns the MLP off only where the evidence is as matte as a scene known to
+/// be matte, which keeps it on bouncingballs. It errs the safe way on the appearing scene,
+/// matte but over the threshold (what appears between frames differs between views too).
+pub const VIEW_DEPENDENT_EXCESS: f64 = 0.028;
+
 /// View angles (degrees) within which a pair counts as seen from nearby, and beyond which
 /// from far apart.
 pub const NEAR_VIEW_DEG: f64 = 20.0;
@@ -511,13 +580,18 @@ const MIN_PAIRS: usize = 50;
 
 /// The view-dependence evidence of `split` under the trained coarse `model`; `None` where
 /// too few pairs of observations are found.
-pub fn measure_view_dependence(ctx: &GpuContext, model: &TrainedModel, split: &crate::data::Split) -> Result<Option<ViewEvidence>> {
-    let view = model.view();
+///
+/// `seen` limits the frames to the first `seen` of the split, those the coarse stage trained
+/// on (its progressive image sampling, [`seen_by_coarse_stage`]): at later times a moving
+/// scene's coarse model does not know where things are, and its residuals there would
+/// measure that instead.
+pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: &crate::data::Split, seen: Option<usize>) -> Result<Option<ViewEvidence>> {
+    let view = *view;
     let far_plane = view.geometry.composite.far as f32;
     let kernels = ModelKernels::new(ctx)?;
     let probe = PointProbe::new(ctx, &kernels)?;
     let mut renderer = crate::render::Renderer::new(ctx)?;
-    let n = split.frames.len();
+    let n = seen.unwrap_or(usize::MAX).clamp(1, split.frames.len().max(1)).min(split.frames.len());
     let picked: Vec<usize> = (0..VIEW_FRAMES.min(n)).map(|k| k * n / VIEW_FRAMES.min(n)).collect();
     // Observations: canonical point, colour, unit view direction, frame.
     let mut obs: Vec<(Vec3, Vec3, Vec3, usize)> = Vec::new();
@@ -562,8 +636,8 @@ pub fn measure_view_dependence(ctx: &GpuContext, model: &TrainedModel, split: &c
         }
     }
     // Pairs within a match radius of a third of a coarse voxel, found through a hash grid.
-    let bounds = model.model.bounds;
-    let radius = bounds.extent().max_element() / model.model.density.res.iter().copied().max().unwrap_or(2) as f32 / 3.0;
+    let bounds = view.model.bounds;
+    let radius = bounds.extent().max_element() / view.model.density.res.iter().copied().max().unwrap_or(2) as f32 / 3.0;
     let cell = |p: Vec3| ((p - bounds.min) / radius).floor().as_ivec3();
     let mut grid: std::collections::HashMap<glam::IVec3, Vec<usize>> = std::collections::HashMap::new();
     for (i, o) in obs.iter().enumerate() {

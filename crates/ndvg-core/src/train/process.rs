@@ -18,6 +18,7 @@ use crate::gpu::{GpuContext, HostCounts, KernelTiming};
 use crate::model::ModelKernels;
 use crate::render::{RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel};
 use crate::shared::alpha_shift;
+use crate::train::effects::{measure_view_dependence, seen_by_coarse_stage, EffectSettings, Switch};
 use crate::train::fine_prep::{prepare_fine, FinePrep};
 use crate::train::stage::SplitMetrics;
 use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
@@ -119,6 +120,15 @@ pub enum TrainEvent {
         stage: StageKind,
         iteration: u32,
         timings: Vec<KernelTiming>,
+    },
+    /// An effect left on `auto` until the coarse model could measure it (view-dependent
+    /// colour), now decided: its decision line, the resolved effects (what the fine stage's
+    /// checkpoints record, and what a consumer writes back to the run's configuration), and
+    /// the seconds the measure took.
+    EffectDecided {
+        line: String,
+        effects: EffectSettings,
+        seconds: f64,
     },
     /// The fine stage's box and masks, derived from the coarse model.
     FinePrepared {
@@ -485,7 +495,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         None => None,
     };
     let wall_offset = resume.and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
-    let run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0) };
+    let mut run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0) };
     emit(TrainEvent::Started {
         scene: scene.name.clone(),
         width: scene.width,
@@ -511,6 +521,21 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
             if coarse.step > resumed_at || !coarse_file.exists() {
                 run.save(&coarse, StageKind::Coarse, &coarse_file, emit)?;
             }
+            // View-dependent colour on `auto` is decided on the coarse model's surfaces,
+            // before the fine stage that would have the colour MLP.
+            let mut effects = cfg.effects.clone();
+            if effects.view_dependent == Switch::Auto {
+                let t0 = Instant::now();
+                let mut view = coarse.render_model();
+                view.geometry.sampling.jitter_seed = None;
+                let seen = seen_by_coarse_stage(&cfg.coarse, coarse.step, coarse.model.deformation.is_some());
+                let evidence = measure_view_dependence(ctx, &view, &scene.train, seen)?;
+                if let Some(decision) = effects.decide_view_dependence(evidence.as_ref()) {
+                    run.config_json =
+                        serde_json::to_string_pretty(&TrainConfig { effects: effects.clone(), ..cfg.clone() }).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))?;
+                    emit(TrainEvent::EffectDecided { line: decision.line(), effects: effects.clone(), seconds: t0.elapsed().as_secs_f64() });
+                }
+            }
             let t0 = Instant::now();
             let kernels = ModelKernels::new(ctx)?;
             let times = scene.train.distinct_times();
@@ -528,7 +553,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 canonical_mask_occupied: prep.canonical_mask.fraction(),
                 seconds: t0.elapsed().as_secs_f64(),
             });
-            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1), cfg.effects.view_dependent_on())?
+            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1), effects.view_dependent_on())?
         }
     };
     let resumed_at = fine.step;
