@@ -51,7 +51,7 @@ fn effects_from_the_command_line_reach_the_checkpoints_eval_and_render() {
     assert_eq!(cfg["effects"]["motion"], "off", "the decision is saved: {}", cfg["effects"]);
     // View-dependent colour waits for the coarse model, then its decision is printed and
     // written back to config.json, which the fine checkpoint's model follows.
-    assert!(text.contains("view-dependent colour: after the coarse stage ("), "{text}");
+    assert!(text.contains("view-dependent colour: decided on the coarse model ("), "{text}");
     let vd = cfg["effects"]["view_dependent"].as_str().unwrap_or_default().to_string();
     assert!(vd == "on" || vd == "off", "config.json records the decision: {}", cfg["effects"]);
     assert!(text.contains(&format!("view-dependent colour: {vd} (")) && text.contains("[measured in"), "{text}");

@@ -222,7 +222,8 @@ impl EffectSettings {
             Switch::On => switch_decision("view-dependent colour", true, "asked for".into()),
             // Only the fine stage has the colour MLP: measured on the coarse model's geometry
             // (see decide_view_dependence), so it stays `auto` until then.
-            Switch::Auto => Decision { effect: VIEW_DEPENDENT, on: true, value: "after the coarse stage", evidence: "measured on the coarse model's surfaces, before the fine stage".into() },
+            // (The line avoids "coarse stage": scripts read that as training having started.)
+            Switch::Auto => Decision { effect: VIEW_DEPENDENT, on: true, value: "decided on the coarse model", evidence: "measured on its surfaces once it is trained, before the fine stage".into() },
         };
         let (background, evidence) = match self.background {
             Background::Auto => background_from(&scene.train),
@@ -552,7 +553,8 @@ pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: 
 
 /// The excess of [`ViewEvidence`] from which `auto` keeps the view-dependent colour MLP.
 /// Measured on `tiny` coarse models: the synthetic scenes at 64x64 (seed 7), matte (static)
-/// 0.023, moving (matte) 0.007, appearing (matte) 0.030 and specular 0.046; the D-NeRF scenes at 100x100, hellwarrior 0.015, bouncingballs
+/// 0.023, moving (matte) 0.007, appearing (matte) 0.030, large motion (matte) 0.064 and
+/// specular 0.046; the D-NeRF scenes at 100x100, hellwarrior 0.015, bouncingballs
 /// 0.033, hook 0.039, lego 0.046, standup 0.076.
 ///
 /// Off is not free in quality: a colour grid is a weaker model than features and an MLP, so
@@ -562,8 +564,9 @@ pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: 
 /// bouncingballs (24.35 against 25.86-25.89 dB, 290 against 528-606 s). So the threshold
 /// sits just above the matte scene's excess (within 20% of it), not halfway to the specular
 /// one's: `auto` turns the MLP off only where the evidence is as matte as a scene known to
-/// be matte, which keeps it on bouncingballs. It errs the safe way on the appearing scene,
-/// matte but over the threshold (what appears between frames differs between views too).
+/// be matte, which keeps it on bouncingballs. It errs the safe way on the appearing and
+/// large-motion scenes, matte but over the threshold: what the coarse model gets wrong of
+/// their motion differs between views too.
 pub const VIEW_DEPENDENT_EXCESS: f64 = 0.028;
 
 /// View angles (degrees) within which a pair counts as seen from nearby, and beyond which
