@@ -61,7 +61,7 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         // The frames a coarse stage had trained on by the checkpoint's iteration.
         let config = ckpt.meta_json::<ndvg_core::train::TrainConfig>("config").ok();
         let seen = match (&config, model.stage.as_str()) {
-            (Some(c), "coarse") => ndvg_core::train::effects::seen_by_coarse_stage(&c.coarse, model.step, model.model.deformation.is_some()),
+            (Some(c), "coarse") => ndvg_core::train::effects::seen_by_coarse_stage(&c.coarse, model.step, model.model.deformation.is_some(), scene.train.frames.len()),
             _ => None,
         };
         let view = ndvg_core::train::effects::measure_view_dependence(&ctx, &model.view(), &scene.train, seen)?;

@@ -218,8 +218,8 @@ impl EffectSettings {
         };
         self.occlusion = if occlusion.on { Switch::On } else { Switch::Off };
         let view_dependent = match self.view_dependent {
-            Switch::Off => switch_decision("view-dependent colour", false, "asked for".into()),
-            Switch::On => switch_decision("view-dependent colour", true, "asked for".into()),
+            Switch::Off => switch_decision(VIEW_DEPENDENT, false, "asked for".into()),
+            Switch::On => switch_decision(VIEW_DEPENDENT, true, "asked for".into()),
             // Only the fine stage has the colour MLP: measured on the coarse model's geometry
             // (see decide_view_dependence), so it stays `auto` until then.
             // (The line avoids "coarse stage": scripts read that as training having started.)
@@ -542,13 +542,9 @@ pub struct ViewEvidence {
 
 /// The training frames (the first ones, in file order) a coarse stage of `cfg` had seen by
 /// iteration `step`, where the deformation must be right for [`measure_view_dependence`]:
-/// `None` (all of them) for a static model, whose one shape holds at every time, or where
-/// the stage samples every image from the start.
-pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: bool) -> Option<usize> {
-    if !motion || cfg.images_min == 0 || cfg.images_every == 0 {
-        return None;
-    }
-    Some(cfg.images_min.max(step / cfg.images_every) as usize)
+/// `None` (all of them) for a static model, whose one shape holds at every time.
+pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: bool, n_frames: usize) -> Option<usize> {
+    motion.then(|| cfg.images_at(step, n_frames as u32) as usize)
 }
 
 /// The excess of [`ViewEvidence`] from which `auto` keeps the view-dependent colour MLP.
@@ -594,7 +590,7 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
     let kernels = ModelKernels::new(ctx)?;
     let probe = PointProbe::new(ctx, &kernels)?;
     let mut renderer = crate::render::Renderer::new(ctx)?;
-    let n = seen.unwrap_or(usize::MAX).clamp(1, split.frames.len().max(1)).min(split.frames.len());
+    let n = seen.map_or(split.frames.len(), |s| s.min(split.frames.len()));
     let picked: Vec<usize> = (0..VIEW_FRAMES.min(n)).map(|k| k * n / VIEW_FRAMES.min(n)).collect();
     // Observations: canonical point, colour, unit view direction, frame.
     let mut obs: Vec<(Vec3, Vec3, Vec3, usize)> = Vec::new();

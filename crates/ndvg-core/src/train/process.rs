@@ -446,6 +446,11 @@ fn check_alpha_supervision(scene: &Scene, cfg: &TrainConfig) -> Result<()> {
     Ok(())
 }
 
+/// The configuration as checkpoints record it.
+fn config_document(cfg: &TrainConfig) -> Result<String> {
+    serde_json::to_string_pretty(cfg).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))
+}
+
 /// Trains `scene` with `cfg` (coarse stage, fine preparation, fine stage), then renders and
 /// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
 pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
@@ -481,7 +486,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         }
     }
     std::fs::create_dir_all(&opts.out).map_err(|e| NdvgError::Io { path: opts.out.clone(), message: format!("creating the run folder: {e}") })?;
-    let config_json = serde_json::to_string_pretty(cfg).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))?;
+    let config_json = config_document(cfg)?;
     let resume = opts.resume.as_ref();
     let resumed = match resume {
         Some(c) => {
@@ -528,11 +533,10 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 let t0 = Instant::now();
                 let mut view = coarse.render_model();
                 view.geometry.sampling.jitter_seed = None;
-                let seen = seen_by_coarse_stage(&cfg.coarse, coarse.step, coarse.model.deformation.is_some());
+                let seen = seen_by_coarse_stage(&cfg.coarse, coarse.step, coarse.model.deformation.is_some(), scene.train.frames.len());
                 let evidence = measure_view_dependence(ctx, &view, &scene.train, seen)?;
                 if let Some(decision) = effects.decide_view_dependence(evidence.as_ref()) {
-                    run.config_json =
-                        serde_json::to_string_pretty(&TrainConfig { effects: effects.clone(), ..cfg.clone() }).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))?;
+                    run.config_json = config_document(&TrainConfig { effects: effects.clone(), ..cfg.clone() })?;
                     emit(TrainEvent::EffectDecided { line: decision.line(), effects: effects.clone(), seconds: t0.elapsed().as_secs_f64() });
                 }
             }
