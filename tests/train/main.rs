@@ -362,7 +362,7 @@ fn on_a_large_motion_scene_auto_is_at_least_as_good_as_the_default() {
     let default = EffectSettings { motion: Switch::On, large_motion: Switch::Off, occlusion: Switch::On, view_dependent: Switch::On, ..Default::default() };
     let fixed = effect_run(&scene, &data, "large-motion-default", default);
     let chosen = effect_run(&scene, &data, "large-motion-auto", auto.effects.clone());
-    println!("large-motion scene: auto {:.2} dB (GPU ms per step {:?}), default {:.2} dB ({:?})", chosen.psnr, chosen.gpu_ms, fixed.psnr, fixed.gpu_ms);
+    println!("large-motion scene: auto {:.2} dB (GPU ms per step {:?}; {:?}), default {:.2} dB ({:?})", chosen.psnr, chosen.gpu_ms, chosen.decided, fixed.psnr, fixed.gpu_ms);
     assert!(chosen.psnr >= fixed.psnr - 0.5, "auto {:.2} dB against the default's {:.2} dB", chosen.psnr, fixed.psnr);
     for d in [data, fixed.out, chosen.out] {
         let _ = std::fs::remove_dir_all(d);
@@ -370,17 +370,26 @@ fn on_a_large_motion_scene_auto_is_at_least_as_good_as_the_default() {
 }
 
 /// View-dependent colour on `auto` is decided on the coarse model's surfaces, before the
-/// fine stage: off on the matte static scene, on on the specular one (the same balls, shiny).
-/// The fine checkpoint has the colour MLP or not, and its configuration records the choice.
+/// fine stage: off on the matte scenes (static, moving, appearing), on on the specular one
+/// (the static scene's balls, shiny). The fine checkpoint has the colour MLP or not, and its
+/// configuration records the choice.
 #[test]
 fn view_dependent_colour_is_decided_on_the_coarse_model() {
     use ndvg_core::data::synth::SynthKind;
     use ndvg_core::train::effects::{EffectSettings, Switch};
     let _turn = one_run_at_a_time();
-    // Neutral folder names: nothing is decided from a name.
-    for (kind, name, expect_on) in [(SynthKind::Static, "scene-a", false), (SynthKind::Specular, "scene-b", true)] {
+    // Neutral folder names: nothing is decided from a name. Motion off where the scene is
+    // still (as `auto` decides it there), to keep the runs short.
+    let cases = [
+        (SynthKind::Static, "scene-a", Switch::Off, false),
+        (SynthKind::Specular, "scene-b", Switch::Off, true),
+        (SynthKind::Moving, "scene-c", Switch::Auto, false),
+        (SynthKind::Appearing, "scene-d", Switch::Auto, false),
+    ];
+    for (kind, name, motion, expect_on) in cases {
         let (data, scene) = synthetic_scene(kind, name);
-        let run = effect_run(&scene, &data, &format!("{name}-auto"), EffectSettings { motion: Switch::Off, ..Default::default() });
+        assert_eq!(kind.truth().view_dependent, expect_on);
+        let run = effect_run(&scene, &data, &format!("{name}-auto"), EffectSettings { motion, ..Default::default() });
         println!("{kind:?}: {:.2} dB; {:?}", run.psnr, run.decided);
         assert_eq!(run.decided.len(), 1, "{kind:?}: one decision after the coarse stage: {:?}", run.decided);
         let want = if expect_on { "view-dependent colour: on (" } else { "view-dependent colour: off (" };
@@ -392,7 +401,9 @@ fn view_dependent_colour_is_decided_on_the_coarse_model() {
         assert_eq!(fine.tensor_any("color_mlp").is_ok(), expect_on, "{kind:?}: the colour MLP follows the decision");
         let model = TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
         assert_eq!(model.model.canonical.mlp().is_some(), expect_on);
-        assert!(run.psnr > 18.0, "{kind:?}: {:.2} dB", run.psnr);
+        // It trained: the moving scenes score lower on this short schedule (18-19 dB here).
+        let floor = if motion == Switch::Off { 18.0 } else { 15.0 };
+        assert!(run.psnr > floor, "{kind:?}: {:.2} dB", run.psnr);
         for d in [data, run.out] {
             let _ = std::fs::remove_dir_all(d);
         }

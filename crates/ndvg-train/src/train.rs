@@ -84,7 +84,9 @@ pub struct TrainArgs {
     motion: Option<Switch>,
     /// View-dependent colour: the fine stage's feature grid and colour MLP on the view
     /// direction. `off` gives it a colour grid instead (no MLP is allocated, run or saved);
-    /// `auto` is on (not decided from the data yet).
+    /// `auto` (the presets' setting) is decided after the coarse stage, from how much what
+    /// the coarse (view-independent) model leaves of each surface point's colour differs
+    /// between views far apart, and prints the evidence.
     #[arg(long, value_enum)]
     view_dependent: Option<Switch>,
     /// Large motion: d_norm weights a tenth of the default, so points can move further.

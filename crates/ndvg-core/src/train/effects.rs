@@ -238,23 +238,33 @@ impl EffectSettings {
     }
 
     /// Resolves an `auto` view-dependent colour from the coarse model's evidence
-    /// ([`measure_view_dependence`]; `None`, too few observations, keeps the paper's colour
-    /// MLP), writes the choice back with its decision line, and returns the decision; `None`
-    /// where the setting was not `auto`.
+    /// ([`measure_view_dependence`]): on from [`VIEW_DEPENDENT_EXCESS`]; the colour grid
+    /// where the coarse model does not follow the motion ([`MOTION_ERROR_LIMIT`]); `None`, too
+    /// few pairs to measure with, keeps the paper's colour MLP. Writes the choice back with
+    /// its decision line, and returns the decision; `None` where the setting was not `auto`.
     pub fn decide_view_dependence(&mut self, evidence: Option<&ViewEvidence>) -> Option<Decision> {
         if self.view_dependent != Switch::Auto {
             return None;
         }
         let decision = match evidence {
+            Some(e) if e.motion_error.is_some_and(|m| m >= MOTION_ERROR_LIMIT) => switch_decision(
+                VIEW_DEPENDENT,
+                MOTION_FALLBACK,
+                format!(
+                    "the coarse model does not follow the motion: pairs of views of one surface point within {NEAR_VIEW_DEG:.0} degrees differ by {:.3} more between times over {APART_TIME} apart than within {NEAR_TIME}, >= {MOTION_ERROR_LIMIT}, so their differences say nothing of the material: {}",
+                    e.motion_error.unwrap_or_default(),
+                    MOTION_FALLBACK_WHY,
+                ),
+            ),
             Some(e) => {
                 let on = e.excess >= VIEW_DEPENDENT_EXCESS;
                 switch_decision(
                     VIEW_DEPENDENT,
                     on,
                     format!(
-                        "a coarse surface point's colour residual differs by {:.4} between views over {FAR_VIEW_DEG:.0} degrees apart and by {:.4} within {NEAR_VIEW_DEG:.0} degrees ({} and {} pairs from {} frames): an excess of {:.4} {} {VIEW_DEPENDENT_EXCESS}",
-                        e.far_difference,
-                        e.near_difference,
+                        "of pairs of views of one coarse surface point, {:.1}% differ by over {LARGE_DIFFERENCE} in colour from views over {FAR_VIEW_DEG:.0} degrees apart and {:.1}% within {NEAR_VIEW_DEG:.0} degrees ({} and {} pairs from {} frames): an excess of {:.3} {} {VIEW_DEPENDENT_EXCESS}",
+                        100.0 * e.far_large,
+                        100.0 * e.near_large,
                         e.far_pairs,
                         e.near_pairs,
                         e.frames,
@@ -517,27 +527,65 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
 /// training images on the coarse model's geometry: each covered pixel of a set of training
 /// frames gives an observation (its surface point, carried by the coarse deformation to the
 /// canonical time, what the view-independent coarse model leaves of its colour, and its view
-/// direction). Observations of nearly the same canonical
-/// point from different frames are paired; the mean colour difference of pairs seen from
-/// directions far apart, less that of pairs seen from nearby directions (what matching,
-/// shading across the match radius and motion contribute alike), is what the view direction
-/// explains.
+/// direction). Observations of nearly the same canonical point from different frames are
+/// paired.
+///
+/// What matching, the coarse model's blur and its geometry leave differs a little more
+/// between views far apart than between nearby ones in every scene, matte or not: the mean
+/// difference grows with the angle everywhere. A view-dependent material (a highlight) makes
+/// some pairs differ by much: so the measure is the share of pairs that differ by more than
+/// [`LARGE_DIFFERENCE`] among views far apart, less that share among nearby views.
+///
+/// A coarse model that does not follow the scene's motion pairs observations of different
+/// points, and those differ by much from any view: `motion_error` (nearby views, distant
+/// times against nearby times) shows it.
 ///
 /// `auto` decides view-dependent colour from it after the coarse stage
-/// ([`VIEW_DEPENDENT_EXCESS`]); `inspect --ckpt` prints it for any checkpoint.
+/// ([`VIEW_DEPENDENT_EXCESS`], [`MOTION_ERROR_LIMIT`]); `inspect --ckpt` prints it for any
+/// checkpoint.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ViewEvidence {
     pub frames: usize,
     pub observations: usize,
-    /// Pairs seen within [`NEAR_VIEW_DEG`] of each other, and their mean |colour difference|
-    /// (mean over channels).
+    /// Pairs seen within [`NEAR_VIEW_DEG`] of each other, their mean |colour difference|
+    /// (mean over channels), and the share of them that differ by over [`LARGE_DIFFERENCE`].
     pub near_pairs: usize,
     pub near_difference: f64,
+    pub near_large: f64,
     /// Pairs seen more than [`FAR_VIEW_DEG`] apart.
     pub far_pairs: usize,
     pub far_difference: f64,
-    /// far - near.
+    pub far_large: f64,
+    /// far_large - near_large.
     pub excess: f64,
+    /// Among pairs seen from nearby directions: the mean difference of those over
+    /// [`APART_TIME`] apart in time less that of those within [`NEAR_TIME`]; `None` where
+    /// either has too few pairs.
+    pub motion_error: Option<f64>,
+}
+
+/// Pairs counted into one of [`ViewEvidence`]'s classes.
+#[derive(Default)]
+struct PairTally {
+    pairs: usize,
+    sum: f64,
+    large: usize,
+}
+
+impl PairTally {
+    fn add(&mut self, diff: f64) {
+        self.pairs += 1;
+        self.sum += diff;
+        self.large += usize::from(diff > LARGE_DIFFERENCE);
+    }
+
+    fn mean(&self) -> f64 {
+        self.sum / self.pairs.max(1) as f64
+    }
+
+    fn large_share(&self) -> f64 {
+        self.large as f64 / self.pairs.max(1) as f64
+    }
 }
 
 /// The training frames (the first ones, in file order) a coarse stage of `cfg` had seen by
@@ -547,28 +595,46 @@ pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: 
     motion.then(|| cfg.images_at(step, n_frames as u32) as usize)
 }
 
-/// The excess of [`ViewEvidence`] from which `auto` keeps the view-dependent colour MLP.
-/// Measured on `tiny` coarse models: the synthetic scenes at 64x64 (seed 7), matte (static)
-/// 0.023, moving (matte) 0.007, appearing (matte) 0.030, large motion (matte) 0.064 and
-/// specular 0.046; the D-NeRF scenes at 100x100, hellwarrior 0.015, bouncingballs
-/// 0.033, hook 0.039, lego 0.046, standup 0.076.
-///
-/// Off is not free in quality: a colour grid is a weaker model than features and an MLP, so
-/// off costs PSNR even where nothing depends on the view (`train --preset tiny`): 0.6 dB on
-/// the matte scene (34.54 against 35.14 dB, in 27 against 121 s), 0.3 dB on hellwarrior
-/// (18.13 against 18.38-18.45 dB, 266 s against 293 s and more), and 1.5 dB on
-/// bouncingballs (24.35 against 25.86-25.89 dB, 290 against 528-606 s). So the threshold
-/// sits just above the matte scene's excess (within 20% of it), not halfway to the specular
-/// one's: `auto` turns the MLP off only where the evidence is as matte as a scene known to
-/// be matte, which keeps it on bouncingballs. It errs the safe way on the appearing and
-/// large-motion scenes, matte but over the threshold: what the coarse model gets wrong of
-/// their motion differs between views too.
-pub const VIEW_DEPENDENT_EXCESS: f64 = 0.028;
+/// A pair's mean |colour difference| from which it counts as differing by much: a fifth of
+/// the colour range, over what blur and matching leave (a matte scene's pairs seen far apart
+/// stay under it: 0.1-1.5% of them do more than nearby ones, at `tiny` and at the tests'
+/// size), under a highlight's change.
+pub const LARGE_DIFFERENCE: f64 = 0.2;
+
+/// The excess of [`ViewEvidence`] (share of far pairs differing by much, less the share of
+/// near pairs) from which `auto` keeps the view-dependent colour MLP. Measured on `tiny`
+/// coarse models, the synthetic scenes at 64x64 (`synth --size 64 --seed 7`) and at the
+/// tests' 32x32 (40 frames): matte static 0.000 and 0.011, moving -0.022 and 0.015,
+/// appearing 0.000 and 0.009; specular 0.084 and 0.073. The D-NeRF scenes at 100x100:
+/// hellwarrior 0.029, bouncingballs 0.056, hook 0.091, lego 0.129, standup 0.179. The
+/// threshold sits between the matte scenes' highest and the specular scene's lowest (their
+/// geometric mean, 0.033, rounded up). The mean difference, the first cut's measure, grew
+/// with the angle in the matte scenes nearly as in the specular one (excesses 0.023-0.029
+/// against 0.038-0.046).
+pub const VIEW_DEPENDENT_EXCESS: f64 = 0.035;
+
+/// The [`ViewEvidence::motion_error`] from which the coarse model counts as not following the
+/// motion: its pairs are not of one point, so their differences say nothing of the material.
+/// Measured (as above): the synthetic large-motion scene 0.332 (at 32x32 too few pairs
+/// are found at all); moving 0.055, appearing 0.006, the still scenes under 0.002; the
+/// D-NeRF scenes 0.029 (lego) to 0.113 (standup).
+pub const MOTION_ERROR_LIMIT: f64 = 0.15;
+/// What `auto` decides there, and why: the colour grid. The fine stage starts from the coarse
+/// motion, and where that is wrong the colour MLP has little to learn from the view but the
+/// motion's errors. On the synthetic large-motion scene (`train --preset tiny`, 64x64) the
+/// fine model scored the same with either, 16.23 dB with the colour grid in 296 s against
+/// 16.20 dB with the MLP in 409 s.
+const MOTION_FALLBACK: bool = false;
+const MOTION_FALLBACK_WHY: &str = "the colour grid, which scored as the colour MLP did where the coarse model did not follow the motion";
 
 /// View angles (degrees) within which a pair counts as seen from nearby, and beyond which
 /// from far apart.
 pub const NEAR_VIEW_DEG: f64 = 20.0;
 pub const FAR_VIEW_DEG: f64 = 45.0;
+/// Time gaps (the data's time, 0 to 1) within which two frames count as near in time, and
+/// from which as apart.
+pub const NEAR_TIME: f32 = 0.1;
+pub const APART_TIME: f32 = 0.3;
 /// Frames rendered for the measure, and their width at most (pixels).
 const VIEW_FRAMES: usize = 64;
 const VIEW_WIDTH: u32 = 40;
@@ -643,7 +709,9 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
         grid.entry(cell(o.0)).or_default().push(i);
     }
     let (near_cos, far_cos) = (NEAR_VIEW_DEG.to_radians().cos() as f32, FAR_VIEW_DEG.to_radians().cos() as f32);
-    let (mut near, mut far) = ((0usize, 0.0f64), (0usize, 0.0f64));
+    let (mut near, mut far) = (PairTally::default(), PairTally::default());
+    // Pairs seen from nearby directions, at nearby and at distant times.
+    let (mut near_in_time, mut apart_in_time) = (PairTally::default(), PairTally::default());
     for (i, a) in obs.iter().enumerate() {
         let c = cell(a.0);
         for dz in -1..=1 {
@@ -658,18 +726,35 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
                         let cos = a.2.dot(b.2);
                         let diff = ((a.1 - b.1).abs().element_sum() / 3.0) as f64;
                         if cos >= near_cos {
-                            near = (near.0 + 1, near.1 + diff);
+                            near.add(diff);
+                            let dt = (split.frames[a.3].time - split.frames[b.3].time).abs();
+                            if dt <= NEAR_TIME {
+                                near_in_time.add(diff);
+                            } else if dt >= APART_TIME {
+                                apart_in_time.add(diff);
+                            }
                         } else if cos <= far_cos {
-                            far = (far.0 + 1, far.1 + diff);
+                            far.add(diff);
                         }
                     }
                 }
             }
         }
     }
-    if near.0 < MIN_PAIRS || far.0 < MIN_PAIRS {
+    if near.pairs < MIN_PAIRS || far.pairs < MIN_PAIRS {
         return Ok(None);
     }
-    let (nd, fd) = (near.1 / near.0 as f64, far.1 / far.0 as f64);
-    Ok(Some(ViewEvidence { frames: picked.len(), observations: obs.len(), near_pairs: near.0, near_difference: nd, far_pairs: far.0, far_difference: fd, excess: fd - nd }))
+    let motion_error = (near_in_time.pairs >= MIN_PAIRS && apart_in_time.pairs >= MIN_PAIRS).then(|| apart_in_time.mean() - near_in_time.mean());
+    Ok(Some(ViewEvidence {
+        frames: picked.len(),
+        observations: obs.len(),
+        near_pairs: near.pairs,
+        near_difference: near.mean(),
+        near_large: near.large_share(),
+        far_pairs: far.pairs,
+        far_difference: far.mean(),
+        far_large: far.large_share(),
+        excess: far.large_share() - near.large_share(),
+        motion_error,
+    }))
 }
