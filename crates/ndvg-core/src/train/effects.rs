@@ -268,7 +268,8 @@ impl EffectSettings {
                         e.far_pairs,
                         e.near_pairs,
                         e.frames,
-                        e.excess,
+                        // (+ 0.0: a share a hair under zero prints as 0.000, not -0.000.)
+                        (e.excess * 1e3).round() / 1e3 + 0.0,
                         if on { ">=" } else { "<" },
                     ),
                 )
