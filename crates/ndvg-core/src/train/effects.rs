@@ -759,3 +759,41 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
         motion_error,
     }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn evidence(excess: f64, motion_error: Option<f64>) -> ViewEvidence {
+        let far_large = 0.05 + excess;
+        ViewEvidence { frames: 64, observations: 5000, near_pairs: 10_000, near_difference: 0.03, near_large: 0.05, far_pairs: 40_000, far_difference: 0.05, far_large, excess, motion_error }
+    }
+
+    /// The rule `auto` applies to the coarse model's evidence: the colour MLP from the
+    /// threshold on, the colour grid under it and wherever the coarse model does not follow
+    /// the motion (whatever the excess), the MLP where nothing could be measured; a setting
+    /// that is not `auto` is left alone. Each choice is written back with its line.
+    #[test]
+    fn view_dependence_is_decided_from_the_share_of_large_differences_and_the_motion_error() {
+        let decide = |e: Option<ViewEvidence>| {
+            let mut s = EffectSettings::default();
+            let d = s.decide_view_dependence(e.as_ref()).expect("auto is decided");
+            assert_eq!(s.view_dependent, if d.on { Switch::On } else { Switch::Off });
+            assert_eq!(s.decisions, vec![d.line()], "the line is recorded once");
+            d
+        };
+        let d = decide(Some(evidence(VIEW_DEPENDENT_EXCESS + 0.01, Some(0.03))));
+        assert!(d.on && d.evidence.contains(">= 0.035"), "{}", d.line());
+        let d = decide(Some(evidence(VIEW_DEPENDENT_EXCESS - 0.01, Some(0.03))));
+        assert!(!d.on && d.evidence.contains("< 0.035"), "{}", d.line());
+        let d = decide(Some(evidence(-1e-6, None)));
+        assert!(!d.on && d.evidence.contains("an excess of 0.000 <"), "no negative zero: {}", d.line());
+        let d = decide(Some(evidence(0.125, Some(MOTION_ERROR_LIMIT + 0.1))));
+        assert!(!d.on && d.evidence.contains("does not follow the motion"), "{}", d.line());
+        let d = decide(None);
+        assert!(d.on && d.evidence.contains("under 50 pairs"), "{}", d.line());
+        let mut fixed = EffectSettings { view_dependent: Switch::Off, ..Default::default() };
+        assert!(fixed.decide_view_dependence(Some(&evidence(0.5, None))).is_none());
+        assert_eq!(fixed.view_dependent, Switch::Off);
+    }
+}
