@@ -38,7 +38,8 @@ fn device_counts_are_clamped_flagged_and_split_like_groups_1d() {
 fn kernels_over_a_device_count_match_the_host_count() {
     let ctx = ctx();
     let mut r = rng(131);
-    let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };
+    // The small shape of the MLP tests, so its kernels compile once for both.
+    let shape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
     let glue = Glue::new(ctx).unwrap();
     let (scan, counter) = (Scan::new(ctx).unwrap(), RowCounter::new(ctx).unwrap());
     for kernels in [MlpKernels::Subgroups, MlpKernels::Portable, MlpKernels::Tiled] {
@@ -62,7 +63,7 @@ fn kernels_over_a_device_count_match_the_host_count() {
         // The same kernels over the device count and over k from the host: equal where k
         // rows are written, and the rows past k left as they were.
         let params = upload(ctx, "params", &noise(&mut r, shape.n_params(), -0.5, 0.5));
-        let x = upload(ctx, "x", &noise(&mut r, n as usize * 8, -1.0, 1.0));
+        let x = upload(ctx, "x", &noise(&mut r, n as usize * 16, -1.0, 1.0));
         let go = upload(ctx, "grad out", &noise(&mut r, n as usize * 5, -1.0, 1.0));
         let ws = mlp.workspace(ctx).unwrap();
         let src = upload(ctx, "src", &noise(&mut r, n as usize * 3, -1.0, 1.0));
@@ -72,8 +73,8 @@ fn kernels_over_a_device_count_match_the_host_count() {
             let (out, gathered) = (upload(ctx, "out", &sentinel), upload(ctx, "gathered", &sentinel[..n as usize * 3]));
             let grad = upload(ctx, "grad params", &vec![0.0; shape.n_params()]);
             run(ctx, "over the count", |e| {
-                mlp.forward(ctx, e, &params, count, MatrixView::dense(&x, 8), MatrixView::dense(&out, 5))?;
-                mlp.backward(ctx, e, &params, count, MatrixView::dense(&x, 8), MatrixView::dense(&go, 5), None, &grad, &ws)?;
+                mlp.forward(ctx, e, &params, count, MatrixView::dense(&x, 16), MatrixView::dense(&out, 5))?;
+                mlp.backward(ctx, e, &params, count, MatrixView::dense(&x, 16), MatrixView::dense(&go, 5), None, &grad, &ws)?;
                 glue.gather_rows(ctx, e, count, 3, &idx, &src, &gathered)
             });
             got.push((read(ctx, &out), read(ctx, &gathered), read(ctx, &grad)));

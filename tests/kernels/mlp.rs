@@ -120,50 +120,112 @@ fn subgroup_kernels() -> MlpKernels {
     MlpKernels::Subgroups
 }
 
+/// The shape the small-shape tests share, so each kernel family compiles it once: widths of
+/// 4 and 10 vec4s (no full chunk of 8 at the input, a partial one in the hidden layers).
+const SMALL: MlpShape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
+
+/// Raw rows (in a wider matrix, at an offset) that the kernels encode as they load them:
+/// the same outputs and gradients as the f64 MLP on the encoded rows, the input gradient in
+/// encoded columns. With `asked` columns, only those get an input gradient and the others
+/// keep what the buffer held.
+fn check_encoded(shape: MlpShape, encoding: ndvg_core::kernels::InputEncoding, n: usize, seed: u64, kernels: MlpKernels, asked: Option<usize>) {
+    use ndvg_core::kernels::MlpOptions;
+    use ndvg_core::reference::encoding::encode_rows;
+    let ctx = ctx();
+    let (rw, ew) = (encoding.raw_width(), encoding.encoded_width());
+    let mut r = rng(seed);
+    let params = init_params(&shape, &mut r);
+    let raw = noise(&mut r, n * rw, -1.5, 1.5);
+    let (stride, offset) = (rw + 3, 2);
+    let mut wide = noise(&mut r, n * stride + offset, 50.0, 60.0);
+    for row in 0..n {
+        wide[offset + row * stride..offset + row * stride + rw].copy_from_slice(&raw[row * rw..(row + 1) * rw]);
+    }
+    let encoded = encode_rows(&encoding, &f64s(&raw));
+    let want_y = mlp_forward(&shape, &f64s(&params), &encoded);
+    let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
+    let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &encoded, &f64s(&go));
+    let what = format!("{kernels:?} {shape:?} encoded");
+    let mut mlp = Mlp::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), encoding: Some(encoding), ..Default::default() }).unwrap();
+    if let Some(columns) = asked {
+        mlp = mlp.with_input_grad_columns(columns).unwrap();
+    }
+    assert_eq!(mlp.input_width(), rw);
+    let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "raw", &wide), upload(ctx, "g", &go));
+    let input = MatrixView { tensor: &x_gpu, stride: stride as u32, offset: offset as u32 };
+    let y = noisy(ctx, &mut r, "y", n * shape.out_dim);
+    run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&y, shape.out_dim as u32)));
+    assert_close(&format!("{what}: forward"), &read(ctx, &y), &want_y, 1e-4, 1e-4);
+    let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
+    let before = noise(&mut r, n * ew, -10.0, 10.0);
+    let gx = upload(ctx, "gx", &before);
+    let ws = mlp.workspace(ctx).unwrap();
+    run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&go_gpu, shape.out_dim as u32), Some(MatrixView::dense(&gx, ew as u32)), &gp, &ws));
+    assert_rel(&format!("{what}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
+    let columns = asked.map_or(ew, |c| c.div_ceil(4) * 4);
+    let (mut got_asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
+    for (i, (g, w)) in read(ctx, &gx).iter().zip(&want_x).enumerate() {
+        if i % ew < columns {
+            got_asked.push(*g as f64);
+            want_asked.push(*w);
+        } else {
+            rest.push(*g);
+            want_rest.push(before[i]);
+        }
+    }
+    assert_rel(&format!("{what}: encoded input gradient"), &got_asked, &want_asked, 1e-4);
+    assert_eq!(rest, want_rest, "{what}: the columns not asked for are left as they were");
+}
+
+// NDVG's two shapes run with the kernels and the encoded input a training step uses on this
+// adapter, so the variants compiled here are the ones every training test compiles too (the
+// driver's shader cache shares them between test processes). The other kernel families and
+// the plain input are checked on small shapes, which take the same code paths (partial and
+// full chunks, several tiles per workgroup) at a fraction of the compile time.
+
 #[test]
 fn deformation_mlp_88_64_64_64_4() {
-    // More rows than 256 workgroups x 16 rows, so workgroups loop over several tiles.
+    // More rows than 256 workgroups x 16 rows, so workgroups loop over several tiles; only the
+    // first 44 input columns lead to a parameter, as in a step.
     let kernels = subgroup_kernels();
     assert!(Mlp::with_kernels(ctx(), MlpShape::DEFORMATION, kernels).unwrap().uniform_weights(), "the deformation MLP's weights fit lavapipe's 64 KiB uniform bindings");
-    check_shape(MlpShape::DEFORMATION, 9001, 20, kernels);
-    check_shape(MlpShape::DEFORMATION, 9001, 23, MlpKernels::Portable);
-    check_shape(MlpShape::DEFORMATION, 9001, 32, MlpKernels::Tiled);
+    check_encoded(MlpShape::DEFORMATION, ndvg_core::kernels::InputEncoding::DEFORMATION, 9001, 20, kernels, Some(44));
 }
 
 #[test]
 fn color_mlp_72_128_128_3() {
     let kernels = subgroup_kernels();
     assert!(Mlp::with_kernels(ctx(), MlpShape::COLOR, kernels).unwrap().uniform_weights(), "each of the colour MLP's weight groups fits a 64 KiB uniform binding");
-    check_shape(MlpShape::COLOR, 777, 21, kernels);
-    check_shape(MlpShape::COLOR, 777, 24, MlpKernels::Portable);
-    // The tiled kernels of this shape are checked with encoded input (as a step runs them):
-    // on lavapipe each variant of them takes about a minute to compile.
+    check_encoded(MlpShape::COLOR, ndvg_core::kernels::InputEncoding::COLOR, 777, 21, kernels, None);
 }
 
 #[test]
 fn subgroup_kernels_with_storage_weights() {
     // The same kernels where the weights do not fit uniform bindings: read from storage.
     let _ = subgroup_kernels();
-    let mlp = Mlp::with_storage_weights(ctx(), MlpShape::DEFORMATION).unwrap();
+    let mlp = Mlp::with_storage_weights(ctx(), SMALL).unwrap();
     assert!(!mlp.uniform_weights());
-    check_mlp(mlp, 3001, 26);
+    check_mlp(mlp, 301, 26);
 }
 
 #[test]
-fn subgroup_kernels_with_partial_chunks() {
-    // Widths of 4 and 10 vec4s: no full chunk of 8 at the input, a partial one in the hidden
-    // layers; 37 rows leave the last workgroup partly empty.
-    let shape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
-    check_shape(shape, 37, 25, subgroup_kernels());
-    check_shape(shape, 37, 34, MlpKernels::Tiled);
+fn every_kernel_family_with_partial_chunks() {
+    // 37 rows leave the last workgroup partly empty; 9001 rows make workgroups loop over
+    // several tiles.
+    for (kernels, seed) in [(subgroup_kernels(), 25), (MlpKernels::Portable, 33), (MlpKernels::Tiled, 34)] {
+        check_shape(SMALL, 37, seed, kernels);
+        check_shape(SMALL, 9001, seed + 100, kernels);
+    }
 }
 
 #[test]
-fn subgroup_kernels_with_one_hidden_width_and_a_wide_output() {
-    // Two layers (no hidden-to-hidden weights), and an output wider than every layer input.
+fn one_hidden_width_and_a_wide_output() {
+    // Two layers (no hidden-to-hidden weights), and an output wider than every layer input
+    // (the portable kernels take no output wider than their layer inputs).
     let shape = MlpShape { in_dim: 16, hidden: 64, n_layers: 2, out_dim: 70 };
-    check_shape(shape, 45, 28, subgroup_kernels());
-    check_shape(shape, 45, 35, MlpKernels::Tiled);
+    for (kernels, seed) in [(subgroup_kernels(), 28), (MlpKernels::Tiled, 35)] {
+        check_shape(shape, 45, seed, kernels);
+    }
 }
 
 #[test]
@@ -171,14 +233,14 @@ fn backward_accumulates_across_calls() {
     // The second call's rows are fewer: the tiled kernels' slots are rewritten whole, not
     // cleared, so a slot the second call leaves without rows must still add nothing.
     let ctx = ctx();
-    let shape = MlpShape { in_dim: 8, hidden: 16, n_layers: 3, out_dim: 5 };
+    let shape = SMALL;
     let mut r = rng(22);
     let n = 50;
     let params = init_params(&shape, &mut r);
-    let x = noise(&mut r, n * 8, -1.0, 1.0);
+    let x = noise(&mut r, n * 16, -1.0, 1.0);
     let go = noise(&mut r, n * 5, -1.0, 1.0);
     let (want_all, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
-    let (want_few, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x[..9 * 8]), &f64s(&go[..9 * 5]));
+    let (want_few, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x[..9 * 16]), &f64s(&go[..9 * 5]));
     let sum: Vec<f64> = want_all.iter().zip(&want_few).map(|(a, b)| a + b).collect();
     for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
         let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap();
@@ -186,7 +248,7 @@ fn backward_accumulates_across_calls() {
         let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
         let ws = mlp.workspace(ctx).unwrap();
         for rows in [n, 9] {
-            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, rows as u32, MatrixView::dense(&x_gpu, 8), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
+            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, rows as u32, MatrixView::dense(&x_gpu, 16), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
         }
         assert_rel(&format!("{kernels:?}: two backward calls add up"), &f64s(&read(ctx, &gp)), &sum, 1e-5);
     }
@@ -207,10 +269,11 @@ fn tiled_kernels_are_chosen_for_gpus_only() {
 
 #[test]
 fn input_gradient_of_the_asked_columns_only() {
-    // The deformation MLP's use: only the first 44 input columns lead to a parameter. Those
-    // match the reference; the others keep what the buffer held.
+    // Only the asked input columns (rounded up to whole vec4s) get a gradient; the others
+    // keep what the buffer held (the deformation MLP's use, checked on its own shape with the
+    // subgroup kernels above).
     let ctx = ctx();
-    let shape = MlpShape::DEFORMATION;
+    let shape = SMALL;
     let n = 300;
     let mut r = rng(27);
     let params = init_params(&shape, &mut r);
@@ -219,16 +282,16 @@ fn input_gradient_of_the_asked_columns_only() {
     let before = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
     for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
-        let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap().with_input_grad_columns(44).unwrap();
+        let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap().with_input_grad_columns(6).unwrap();
         let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
         let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
         let gx = upload(ctx, "gx", &before);
         let ws = mlp.workspace(ctx).unwrap();
-        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 88), MatrixView::dense(&go_gpu, 4), Some(MatrixView::dense(&gx, 88)), &gp, &ws));
+        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 16), MatrixView::dense(&go_gpu, 5), Some(MatrixView::dense(&gx, 16)), &gp, &ws));
         let got = read(ctx, &gx);
         let (mut asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
         for (i, (g, w)) in got.iter().zip(&want_x).enumerate() {
-            if i % 88 < 44 {
+            if i % 16 < 8 {
                 asked.push(*g as f64);
                 want_asked.push(*w);
             } else {
@@ -240,60 +303,22 @@ fn input_gradient_of_the_asked_columns_only() {
         assert_eq!(rest, want_rest, "{kernels:?}: the columns not asked for are left as they were");
         assert_rel(&format!("{kernels:?}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
     }
-    assert!(Mlp::new(ctx, shape).unwrap().with_input_grad_columns(89).is_err());
+    assert!(Mlp::new(ctx, MlpShape::DEFORMATION).unwrap().with_input_grad_columns(89).is_err());
 }
 
 #[test]
 fn encoded_input_matches_the_encoding_then_the_mlp() {
-    // Raw rows (in a wider matrix, at an offset) that the kernels encode as they load them:
-    // the same outputs and gradients as the f64 MLP on the encoded rows, the input gradient
-    // in encoded columns.
-    use ndvg_core::kernels::{InputEncoding, MlpOptions};
-    use ndvg_core::reference::encoding::encode_rows;
-    let ctx = ctx();
-    // The tiled kernels on a small encoding of three segments (one of raw values only): on
-    // lavapipe their variants of NDVG's shapes each take minutes to compile with encoded
-    // input (`bench kernels` runs those).
+    // Every kernel family on a small encoding of three segments (one of raw values only);
+    // NDVG's own encodings run with the subgroup kernels in the shape tests above.
     use ndvg_core::kernels::mlp::EncodedSegment;
-    const SMALL: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 1 }, EncodedSegment { dims: 1, freqs: 1 }, EncodedSegment { dims: 1, freqs: 0 }] };
+    use ndvg_core::kernels::{InputEncoding, MlpOptions};
+    const SMALL_ENCODING: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 1 }, EncodedSegment { dims: 1, freqs: 1 }, EncodedSegment { dims: 1, freqs: 0 }] };
     let small = MlpShape { in_dim: 16, hidden: 16, n_layers: 3, out_dim: 5 };
-    let both = vec![subgroup_kernels(), MlpKernels::Portable];
-    let all = vec![subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled];
-    for (shape, encoding, n, seed, kernel_kinds) in
-        [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 2001, 30, both.clone()), (MlpShape::COLOR, InputEncoding::COLOR, 333, 31, both), (small, SMALL, 301, 36, all)]
-    {
-        let (rw, ew) = (encoding.raw_width(), encoding.encoded_width());
-        let mut r = rng(seed);
-        let params = init_params(&shape, &mut r);
-        let raw = noise(&mut r, n * rw, -1.5, 1.5);
-        let (stride, offset) = (rw + 3, 2);
-        let mut wide = noise(&mut r, n * stride + offset, 50.0, 60.0);
-        for row in 0..n {
-            wide[offset + row * stride..offset + row * stride + rw].copy_from_slice(&raw[row * rw..(row + 1) * rw]);
-        }
-        let encoded = encode_rows(&encoding, &f64s(&raw));
-        let want_y = mlp_forward(&shape, &f64s(&params), &encoded);
-        let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
-        let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &encoded, &f64s(&go));
-        for kernels in kernel_kinds {
-            let what = format!("{kernels:?} {:?} encoded", shape);
-            let mlp = Mlp::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), encoding: Some(encoding), ..Default::default() }).unwrap();
-            assert_eq!(mlp.input_width(), rw);
-            let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "raw", &wide), upload(ctx, "g", &go));
-            let input = MatrixView { tensor: &x_gpu, stride: stride as u32, offset: offset as u32 };
-            let y = noisy(ctx, &mut r, "y", n * shape.out_dim);
-            run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&y, shape.out_dim as u32)));
-            assert_close(&format!("{what}: forward"), &read(ctx, &y), &want_y, 1e-4, 1e-4);
-            let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
-            let gx = noisy(ctx, &mut r, "gx", n * ew);
-            let ws = mlp.workspace(ctx).unwrap();
-            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&go_gpu, shape.out_dim as u32), Some(MatrixView::dense(&gx, ew as u32)), &gp, &ws));
-            assert_rel(&format!("{what}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
-            assert_rel(&format!("{what}: encoded input gradient"), &f64s(&read(ctx, &gx)), &want_x, 1e-4);
-        }
+    for (kernels, seed) in [(subgroup_kernels(), 36), (MlpKernels::Portable, 37), (MlpKernels::Tiled, 38)] {
+        check_encoded(small, SMALL_ENCODING, 301, seed, kernels, None);
     }
     // An encoding must produce the shape's input width.
     let wrong = MlpOptions { encoding: Some(InputEncoding::COLOR), ..Default::default() };
-    let e = Mlp::with_options(ctx, MlpShape::DEFORMATION, wrong).err().expect("a 72-wide encoding for an 88-wide input").to_string();
+    let e = Mlp::with_options(ctx(), MlpShape::DEFORMATION, wrong).err().expect("a 72-wide encoding for an 88-wide input").to_string();
     assert!(e.contains("88") && e.contains("72"), "{e}");
 }
