@@ -1,10 +1,9 @@
 //! Work that outgrows one storage binding runs in parts with the same result: a device
 //! opened with a 512 KiB binding limit (`GpuOptions::max_binding_bytes`) renders a view and
 //! computes a training step's gradients in many parts, and both equal those of the ordinary
-//! device, which does each in one piece. (This process opens two devices on purpose.) The
-//! small device also builds its shaders with wgpu's run-time checks on (`checked_shaders`)
-//! and the ordinary one without them, so every kernel of both stages' steps and of a render
-//! runs both ways here and must agree.
+//! device, which does each in one piece. (This process opens two devices on purpose.) Both
+//! build their shaders as training does, without wgpu's run-time checks, so the kernels they
+//! compile are those the other tests compile and lavapipe's shader cache serves them.
 
 use std::path::Path;
 
@@ -21,7 +20,7 @@ use ndvg_core::GpuContext;
 const SMALL_BINDING: u64 = 512 << 10;
 
 fn small_device() -> GpuContext {
-    GpuContext::new(GpuOptions { max_binding_bytes: Some(SMALL_BINDING), checked_shaders: true, ..Default::default() }).expect("a device with small bindings")
+    GpuContext::new(GpuOptions { max_binding_bytes: Some(SMALL_BINDING), ..Default::default() }).expect("a device with small bindings")
 }
 
 fn scene() -> Scene {
@@ -33,6 +32,9 @@ fn coarse_config() -> StageConfig {
     // Density that matters from the first step, so every gradient group is reached.
     cfg.alpha_init = 1e-2;
     cfg.rays = 512;
+    // Small grids: the parts come from the samples of 512 rays, not from the grids' size.
+    cfg.deform_voxels = 20 * 20 * 20;
+    cfg.radiance_voxels = 16 * 16 * 16;
     cfg
 }
 
@@ -138,6 +140,8 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
     assert_eq!(prep_big.deform_mask.occupied, prep_small.deform_mask.occupied, "deformation mask");
     let mut fcfg = TrainConfig::tiny().fine;
     fcfg.rays = 512;
+    fcfg.deform_voxels = 24 * 24 * 24;
+    fcfg.radiance_voxels = 20 * 20 * 20;
     let mut big_fine = Stage::new_fine(&big, &prep_big, &fcfg, 4, true).expect("fine stage");
     let mut small_fine = Stage::new_fine(&small, &prep_small, &fcfg, 4, true).expect("fine stage, small bindings");
     compare_step("fine step", big_ctx, &mut big_fine, &small_ctx, &mut small_fine, false);

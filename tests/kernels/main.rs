@@ -2,6 +2,7 @@
 
 mod adam;
 mod bindings;
+mod checked;
 mod composite;
 mod contract;
 mod counts;
