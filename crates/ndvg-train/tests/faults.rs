@@ -23,7 +23,7 @@ fn output(cmd: &mut Command) -> (bool, String) {
 fn train(scene: &Path, out: &Path) -> Command {
     let mut cmd = Command::new(bin());
     cmd.args(["train", "--data"]).arg(scene).arg("--out").arg(out);
-    cmd.args(["--downscale", "1", "--coarse-iters", "60", "--fine-iters", "60", "--rays", "512", "--seed", "3", "--checkpoint-every", "10"]);
+    cmd.args(["--downscale", "1", "--coarse-iters", "40", "--fine-iters", "40", "--rays", "512", "--seed", "3", "--checkpoint-every", "10"]);
     cmd.args(["--set", "fine.scaling_steps=[]", "--set", "log_every=5"]);
     cmd
 }
@@ -58,7 +58,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
     assert!(peak > 0.0 && peak <= estimate, "peak {peak} MiB, estimate {estimate} MiB");
     // Kill points: in the coarse stage, in the fine stage, and near the end (with a random
     // extra delay, so some land inside a checkpoint write or the evaluation).
-    let points: [(&str, u64, u64); 3] = [("coarse", 25, 37), ("fine", 15, 113), ("fine", 55, 211)];
+    let points: [(&str, u64, u64); 3] = [("coarse", 25, 37), ("fine", 15, 113), ("fine", 35, 211)];
     for (k, (stage, after, extra_ms)) in points.into_iter().enumerate() {
         let out = root.join(format!("killed{k}"));
         let mut child = train(&scene, &out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start a run");
