@@ -163,9 +163,15 @@ fn check_encoded(shape: MlpShape, encoding: ndvg_core::kernels::InputEncoding, n
     run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&go_gpu, shape.out_dim as u32), Some(MatrixView::dense(&gx, ew as u32)), &gp, &ws));
     assert_rel(&format!("{what}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
     let columns = asked.map_or(ew, |c| c.div_ceil(4) * 4);
+    check_input_gradient(&what, &read(ctx, &gx), &want_x, &before, ew, columns);
+}
+
+/// An input gradient of `width` columns whose first `columns` were asked for: those match
+/// the reference, the others keep what the buffer held `before`.
+fn check_input_gradient(what: &str, got: &[f32], want: &[f64], before: &[f32], width: usize, columns: usize) {
     let (mut got_asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
-    for (i, (g, w)) in read(ctx, &gx).iter().zip(&want_x).enumerate() {
-        if i % ew < columns {
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        if i % width < columns {
             got_asked.push(*g as f64);
             want_asked.push(*w);
         } else {
@@ -173,7 +179,7 @@ fn check_encoded(shape: MlpShape, encoding: ndvg_core::kernels::InputEncoding, n
             want_rest.push(before[i]);
         }
     }
-    assert_rel(&format!("{what}: encoded input gradient"), &got_asked, &want_asked, 1e-4);
+    assert_rel(&format!("{what}: asked input-gradient columns"), &got_asked, &want_asked, 1e-4);
     assert_eq!(rest, want_rest, "{what}: the columns not asked for are left as they were");
 }
 
@@ -288,19 +294,7 @@ fn input_gradient_of_the_asked_columns_only() {
         let gx = upload(ctx, "gx", &before);
         let ws = mlp.workspace(ctx).unwrap();
         run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 16), MatrixView::dense(&go_gpu, 5), Some(MatrixView::dense(&gx, 16)), &gp, &ws));
-        let got = read(ctx, &gx);
-        let (mut asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
-        for (i, (g, w)) in got.iter().zip(&want_x).enumerate() {
-            if i % 16 < 8 {
-                asked.push(*g as f64);
-                want_asked.push(*w);
-            } else {
-                rest.push(*g);
-                want_rest.push(before[i]);
-            }
-        }
-        assert_rel(&format!("{kernels:?}: asked input-gradient columns"), &asked, &want_asked, 1e-4);
-        assert_eq!(rest, want_rest, "{kernels:?}: the columns not asked for are left as they were");
+        check_input_gradient(&format!("{kernels:?}"), &read(ctx, &gx), &want_x, &before, 16, 8);
         assert_rel(&format!("{kernels:?}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
     }
     assert!(Mlp::new(ctx, MlpShape::DEFORMATION).unwrap().with_input_grad_columns(89).is_err());
