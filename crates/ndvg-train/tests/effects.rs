@@ -26,8 +26,14 @@ fn ok(args: &[&str]) -> String {
     text
 }
 
+/// A short run on grids of a few thousand voxels: the effects' switches, not the model's
+/// quality, are under test.
 fn train_args<'a>(scene: &'a str, out: &'a str) -> Vec<&'a str> {
-    vec!["train", "--data", scene, "--out", out, "--downscale", "1", "--coarse-iters", "40", "--fine-iters", "10", "--rays", "256", "--set", "fine.scaling_steps=[]"]
+    let mut args = vec!["train", "--data", scene, "--out", out, "--downscale", "1", "--coarse-iters", "40", "--fine-iters", "10", "--rays", "256", "--set", "fine.scaling_steps=[]"];
+    for grid in ["coarse.deform_voxels=8000", "coarse.radiance_voxels=4096", "fine.deform_voxels=13824", "fine.radiance_voxels=8000"] {
+        args.extend(["--set", grid]);
+    }
+    args
 }
 
 fn config(out: &Path) -> serde_json::Value {

@@ -18,13 +18,18 @@ fn output(cmd: &mut Command) -> (bool, String) {
     (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
 }
 
-/// A short run of both stages on `scene` into `out`, logging every 5 iterations and
-/// checkpointing every 10.
-fn train(scene: &Path, out: &Path) -> Command {
+/// A short run of both stages on `scene` into `out` (`iters` steps each), logging every 5
+/// iterations and checkpointing every 10, on grids of a few thousand voxels: what these
+/// tests check does not depend on the model's size, and a step costs about its samples.
+fn train(scene: &Path, out: &Path, iters: u32) -> Command {
     let mut cmd = Command::new(bin());
     cmd.args(["train", "--data"]).arg(scene).arg("--out").arg(out);
-    cmd.args(["--downscale", "1", "--coarse-iters", "40", "--fine-iters", "40", "--rays", "512", "--seed", "3", "--checkpoint-every", "10"]);
+    let iters = iters.to_string();
+    cmd.args(["--downscale", "1", "--coarse-iters", &iters, "--fine-iters", &iters, "--rays", "256", "--seed", "3", "--checkpoint-every", "10"]);
     cmd.args(["--set", "fine.scaling_steps=[]", "--set", "log_every=5"]);
+    for grid in ["coarse.deform_voxels=8000", "coarse.radiance_voxels=4096", "fine.deform_voxels=13824", "fine.radiance_voxels=8000"] {
+        cmd.args(["--set", grid]);
+    }
     cmd
 }
 
@@ -48,7 +53,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
     let (ok, text) = output(Command::new(bin()).args(["synth", "--out"]).arg(&scene).args(["--kind", "moving", "--size", "24", "--frames", "30"]));
     assert!(ok, "{text}");
     let full = root.join("full");
-    let (ok, text) = output(&mut train(&scene, &full));
+    let (ok, text) = output(&mut train(&scene, &full, 40));
     assert!(ok, "{text}");
     let want = test_psnr(&full);
     // The device memory estimated before training bounds what the run's tensors took.
@@ -61,7 +66,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_quality_of_an_uninterrupted_run() {
     let points: [(&str, u64, u64); 3] = [("coarse", 25, 37), ("fine", 15, 113), ("fine", 35, 211)];
     for (k, (stage, after, extra_ms)) in points.into_iter().enumerate() {
         let out = root.join(format!("killed{k}"));
-        let mut child = train(&scene, &out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start a run");
+        let mut child = train(&scene, &out, 40).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start a run");
         let t0 = Instant::now();
         loop {
             if let Some((s, it)) = progress(&out) {
@@ -101,24 +106,25 @@ fn a_folder_disk_or_device_that_cannot_take_the_run_is_refused_before_training()
     // A folder that cannot be made (a file is in the way; root ignores permission bits).
     let file = root.join("a-file");
     std::fs::write(&file, b"x").unwrap();
-    let (ok, text) = output(&mut train(&scene, &file.join("run")));
+    let (ok, text) = output(&mut train(&scene, &file.join("run"), 10));
     assert!(!ok && text.contains("a-file") && !text.contains("coarse stage"), "{text}");
     // A disk too small for the checkpoints: a model whose checkpoints need petabytes.
     let out = root.join("huge");
-    let (ok, text) = output(train(&scene, &out).args(["--set", "fine.radiance_voxels=100000000000000"]));
+    let (ok, text) = output(train(&scene, &out, 10).args(["--set", "fine.radiance_voxels=100000000000000"]));
     assert!(!ok && text.contains("MiB free") && text.contains("need about"), "{text}");
     assert!(!out.join("log.jsonl").exists(), "training started");
     // A run larger than the device memory it may use: refused with both figures, untrained.
     let out = root.join("small-device");
-    let (ok, text) = output(train(&scene, &out).args(["--gpu-memory", "8"]));
+    let (ok, text) = output(train(&scene, &out, 10).args(["--gpu-memory", "8"]));
     assert!(!ok && text.contains("MiB of device memory") && text.contains("(--gpu-memory) is 8 MiB"), "{text}");
     assert!(std::fs::read_to_string(out.join("log.jsonl")).map_or(true, |l| l.trim().is_empty()), "training started");
     // Room for the parameters but not for every candidate sample: the batches are split
     // finer, with a warning, and the run's tensors stay within the limit.
     let out = root.join("tight-device");
-    let (ok, text) = output(train(&scene, &out).args(["--gpu-memory", "600"]));
+    // (This run needs 345 MiB with its smallest batches, 422 MiB with every candidate sample.)
+    let (ok, text) = output(train(&scene, &out, 10).args(["--gpu-memory", "400"]));
     assert!(ok && text.contains("a batch holds at most"), "{text}");
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
-    assert!(m["peak_gpu_mib"].as_f64().unwrap() <= 600.0, "{m}");
+    assert!(m["peak_gpu_mib"].as_f64().unwrap() <= 400.0, "{m}");
     std::fs::remove_dir_all(&root).ok();
 }

@@ -38,9 +38,16 @@ fn a_sweep_with_ablations_writes_its_rows_front_choice_and_charts_and_resumes() 
         "--train-arg=--fine-iters",
         "--train-arg=20",
         "--train-arg=--rays",
-        "--train-arg=512",
+        "--train-arg=256",
         "--train-arg=--set",
         "--train-arg=fine.scaling_steps=[]",
+        // Grids of a few thousand voxels: the sweep's bookkeeping is under test.
+        "--train-arg=--set",
+        "--train-arg=coarse.deform_voxels=8000",
+        "--train-arg=--set",
+        "--train-arg=coarse.radiance_voxels=4096",
+        "--train-arg=--set",
+        "--train-arg=fine.deform_voxels=13824",
     ];
     let first = run(&sweep);
     // The CSV: a header and one row per run, every number finite.
