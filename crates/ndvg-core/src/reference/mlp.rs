@@ -2,10 +2,25 @@
 
 pub use crate::shared::MlpShape;
 
+/// The dot product of `a` and `b` in four running sums: the finite-difference tests spend
+/// most of their time here, and one running sum waits on each addition before the next.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let ((a4, a_tail), (b4, b_tail)) = (a.as_chunks::<4>(), b.as_chunks::<4>());
+    let mut s = [0.0f64; 4];
+    for (p, v) in a4.iter().zip(b4) {
+        s = [s[0] + p[0] * v[0], s[1] + p[1] * v[1], s[2] + p[2] * v[2], s[3] + p[3] * v[3]];
+    }
+    let tail: f64 = a_tail.iter().zip(b_tail).map(|(p, v)| p * v).sum();
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
 fn layer(params: &[f64], w: usize, b: usize, nin: usize, nout: usize, x: &[f64], relu: bool) -> Vec<f64> {
-    (0..nout)
-        .map(|o| {
-            let s = params[b + o] + (0..nin).map(|i| params[w + o * nin + i] * x[i]).sum::<f64>();
+    params[w..w + nout * nin]
+        .chunks_exact(nin)
+        .zip(&params[b..b + nout])
+        .map(|(weights, bias)| {
+            let s = bias + dot(weights, &x[..nin]);
             if relu {
                 s.max(0.0)
             } else {
