@@ -17,9 +17,10 @@
 // (mlp.wgsl) then sums the slots into the parameter gradient.
 #import common
 
-const MAXW: u32 = max(IN_DIM, HIDDEN);
-const MAXV: u32 = MAXW / 4u;
+// The widest vector a row holds: a layer's input or output (the last layer's may be the widest).
 const OUT_V4: u32 = (OUT_DIM + 3u) / 4u;
+const MAXW: u32 = max(max(IN_DIM, HIDDEN), 4u * OUT_V4);
+const MAXV: u32 = MAXW / 4u;
 const GMAXV: u32 = max(HIDDEN / 4u, OUT_V4);
 const ACT_V4: u32 = IN_DIM / 4u + (N_LAYERS - 1u) * (HIDDEN / 4u);
 

@@ -226,10 +226,9 @@ fn every_kernel_family_with_partial_chunks() {
 
 #[test]
 fn one_hidden_width_and_a_wide_output() {
-    // Two layers (no hidden-to-hidden weights), and an output wider than every layer input
-    // (the portable kernels take no output wider than their layer inputs).
+    // Two layers (no hidden-to-hidden weights), and an output wider than every layer input.
     let shape = MlpShape { in_dim: 16, hidden: 64, n_layers: 2, out_dim: 70 };
-    for (kernels, seed) in [(subgroup_kernels(), 28), (MlpKernels::Tiled, 35)] {
+    for (kernels, seed) in [(subgroup_kernels(), 28), (MlpKernels::Tiled, 35), (MlpKernels::Portable, 42)] {
         check_shape(shape, 45, seed, kernels);
     }
 }
