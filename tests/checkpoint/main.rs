@@ -36,7 +36,8 @@ fn round_trip_keeps_tensors_and_metadata() {
     assert_eq!(back.tensor("coarse.density", &[1, 2, 3, 4]).unwrap().data, c.tensors[0].data);
     assert_eq!(back.tensor("coarse.mlp", &[5]).unwrap().data, c.tensors[1].data);
     assert_eq!(back.get_meta("iteration").unwrap(), "42");
-    assert_eq!(back.get_meta("version").unwrap(), "2");
+    assert_eq!(back.get_meta("version").unwrap(), "3");
+    assert!(back.checksummed, "a new file carries checksums");
     // No temporary file is left beside it, and saving again replaces it.
     c.save(&p).unwrap();
     let names: Vec<_> = std::fs::read_dir(p.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
@@ -65,7 +66,7 @@ fn wrong_format_or_version_is_rejected() {
     let mut c = sample();
     c.save(&p).unwrap();
     // Rewrite the version inside the header (same length, so the file stays well-formed).
-    patch(&p, b"\"version\":\"2\"", b"\"version\":\"9\"");
+    patch(&p, b"\"version\":\"3\"", b"\"version\":\"9\"");
     let e = Checkpoint::load(&p).unwrap_err();
     assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
     assert!(e.to_string().contains("version 9"), "{e}");
@@ -108,7 +109,7 @@ fn metadata_alone_is_read_without_the_tensors_and_checked_the_same_way() {
     patch(&p, b"ndvg-checkpoint", b"some-other-tool");
     assert!(matches!(Checkpoint::load_meta(&p), Err(CheckpointError::NotACheckpoint { .. })));
     std::fs::write(&p, &bytes).unwrap();
-    patch(&p, b"\"version\":\"2\"", b"\"version\":\"7\"");
+    patch(&p, b"\"version\":\"3\"", b"\"version\":\"7\"");
     let e = Checkpoint::load_meta(&p).unwrap_err();
     assert!(matches!(e, CheckpointError::UnsupportedVersion { .. }), "{e}");
     assert!(e.to_string().contains("model.safetensors"), "the error names the file: {e}");
@@ -126,6 +127,41 @@ fn bad_metadata_is_named() {
     assert!(matches!(back.meta_json::<u32>("absent"), Err(CheckpointError::Missing { .. })));
 }
 
+/// A flipped bit anywhere in a tensor's bytes, or a metadata value edited inside the JSON
+/// header (the file stays well-formed), is refused naming the file and the tensor or the
+/// entry; so is an entry added or removed. load_meta checks the metadata the same way.
+#[test]
+fn damage_to_a_tensor_or_a_metadata_value_is_refused_by_name() {
+    let p = temp("damaged");
+    let c = sample();
+    c.save(&p).unwrap();
+    let clean = std::fs::read(&p).unwrap();
+    let header = 8 + u64::from_le_bytes(clean[..8].try_into().unwrap()) as usize;
+    // Tensor bytes follow the header in name order: coarse.density (96 bytes), coarse.mlp.
+    for (at, tensor) in [(header, "coarse.density"), (header + 95, "coarse.density"), (header + 96 + 7, "coarse.mlp")] {
+        let mut bytes = clean.clone();
+        bytes[at] ^= 0x10;
+        std::fs::write(&p, &bytes).unwrap();
+        let e = Checkpoint::load(&p).unwrap_err();
+        assert!(matches!(&e, CheckpointError::Damaged { name, what: "tensor", .. } if name == tensor), "byte {at}: {e}");
+        assert!(e.to_string().contains("model.safetensors") && e.to_string().contains(tensor), "{e}");
+    }
+    // A value edited in place: same length, still valid JSON.
+    std::fs::write(&p, &clean).unwrap();
+    patch(&p, b"\"iteration\":\"42\"", b"\"iteration\":\"47\"");
+    for e in [Checkpoint::load(&p).unwrap_err(), Checkpoint::load_meta(&p).unwrap_err()] {
+        assert!(matches!(&e, CheckpointError::Damaged { name, what: "metadata", .. } if name == "iteration"), "{e}");
+    }
+    // An entry renamed (so one is missing and another added).
+    std::fs::write(&p, &clean).unwrap();
+    patch(&p, b"\"stage\":", b"\"stagE\":");
+    let e = Checkpoint::load(&p).unwrap_err();
+    assert!(matches!(&e, CheckpointError::Damaged { what: "metadata", .. }) && e.to_string().contains("stagE"), "{e}");
+    // The clean file still loads, checked.
+    std::fs::write(&p, &clean).unwrap();
+    assert!(Checkpoint::load(&p).unwrap().checksummed);
+}
+
 /// A checkpoint written by the release before the library redesign (commit 5dc993c, format
 /// version 1: a shortened coarse stage on bouncingballs at 50x50) loads through the
 /// migration and renders the image that release rendered of it (`ndvg-train render
@@ -137,6 +173,7 @@ fn a_version_1_checkpoint_loads_and_renders_as_it_did() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/checkpoint/fixtures");
     let ckpt = Checkpoint::load(&dir.join("coarse-v1.safetensors")).expect("version-1 checkpoint");
     assert_eq!(ckpt.written_version(), 1);
+    assert!(!ckpt.checksummed, "a version-1 file has no checksums, and loads unchecked");
     assert_eq!(ckpt.get_meta("version").unwrap(), ndvg_core::checkpoint::VERSION.to_string());
     let scene = load_dnerf(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/bouncingballs"), &LoadOptions { downscale: 16 }).expect("bouncingballs");
     let ctx = ndvg_tests::ctx();
@@ -154,7 +191,7 @@ fn a_version_1_checkpoint_loads_and_renders_as_it_did() {
     assert_eq!(stage.render(&frame.camera, frame.time).expect("stage render").rgb, view.rgb);
     let old = image::open(dir.join("coarse-v1-test3.png")).expect("the old release's render").to_rgb8();
     assert_eq!((old.width(), old.height()), (view.width, view.height));
-    let worst = old.as_raw().iter().zip(&view.rgb).map(|(&o, &n)| (o as f32 - (n.clamp(0.0, 1.0) * 255.0).round()).abs()).fold(0.0, f32::max);
+    let worst = old.as_raw().iter().zip(&view.rgb).map(|(&o, &n)| (o as f64 - (n.clamp(0.0, 1.0) as f64 * 255.0).round()).abs()).fold(0.0, ndvg_tests::nan_max);
     let darkest = *old.as_raw().iter().min().unwrap();
     println!("version-1 checkpoint: worst pixel difference {worst} levels of 255 (darkest old pixel {darkest})");
     assert!(darkest < 250, "the fixture shows something besides the background");

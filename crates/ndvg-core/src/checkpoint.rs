@@ -5,9 +5,14 @@
 //! version this build understands, and bring older versions up to the current one
 //! ([`Checkpoint::migrate`]).
 //!
-//! Versions: 1 (until the library redesign) and 2, which records the scene's near and far
-//! planes (`near`, `far`), so a model renders without its scene folder. A version-1 file
-//! loads as version 2 without them (readers then take them from the scene).
+//! Damage is noticed: the metadata entry [`CHECKSUMS`] holds a CRC-32 of every other
+//! metadata entry and of every tensor (its dtype, shape and bytes), checked on every load,
+//! so a flipped bit or an edited value is refused naming the file and the entry or tensor.
+//!
+//! Versions: 1 (until the library redesign); 2, which records the scene's near and far
+//! planes (`near`, `far`), so a model renders without its scene folder; 3, which adds the
+//! checksums. Older files load as version 3: without the planes (readers then take them
+//! from the scene) and, with a warning, unchecked.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -17,7 +22,10 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use thiserror::Error;
 
 pub const FORMAT: &str = "ndvg-checkpoint";
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
+/// The metadata entry holding the checksums (JSON: `{"metadata": {key: crc}, "tensors":
+/// {name: crc}}`, CRC-32 in hex).
+pub const CHECKSUMS: &str = "checksums";
 /// The oldest version this build reads (and migrates).
 pub const OLDEST_VERSION: u32 = 1;
 
@@ -37,6 +45,8 @@ pub enum CheckpointError {
     BadMeta { path: PathBuf, key: String, message: String },
     #[error("{path}: tensor '{name}' {message}")]
     BadTensor { path: PathBuf, name: String, message: String },
+    #[error("{path}: {what} '{name}' {message}; the file was changed or damaged after it was written")]
+    Damaged { path: PathBuf, what: &'static str, name: String, message: String },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -54,6 +64,75 @@ pub struct Checkpoint {
     pub tensors: Vec<NamedTensor>,
     /// Where it was loaded from (for error messages).
     pub path: PathBuf,
+    /// Whether the file carried checksums (and so was checked); files of versions before 3
+    /// did not.
+    pub checksummed: bool,
+}
+
+/// The CRC-32 of one metadata entry.
+fn meta_checksum(key: &str, value: &str) -> String {
+    let mut h = crc32fast::Hasher::new();
+    h.update(key.as_bytes());
+    h.update(&[0]);
+    h.update(value.as_bytes());
+    format!("{:08x}", h.finalize())
+}
+
+/// The CRC-32 of one tensor: its dtype, shape and little-endian bytes.
+fn tensor_checksum(dtype: &str, shape: &[usize], bytes: &[u8]) -> String {
+    let mut h = crc32fast::Hasher::new();
+    h.update(dtype.as_bytes());
+    for &d in shape {
+        h.update(&(d as u64).to_le_bytes());
+    }
+    h.update(bytes);
+    format!("{:08x}", h.finalize())
+}
+
+/// The checksums a file carries, as [`CHECKSUMS`] holds them.
+#[derive(Default, serde::Serialize, serde::Deserialize)]
+struct Checksums {
+    metadata: BTreeMap<String, String>,
+    tensors: BTreeMap<String, String>,
+}
+
+impl Checksums {
+    /// The file's checksums; `None` for a file written before they were.
+    fn read(path: &Path, meta: &BTreeMap<String, String>) -> Result<Option<Self>, CheckpointError> {
+        let Some(text) = meta.get(CHECKSUMS) else { return Ok(None) };
+        serde_json::from_str(text).map(Some).map_err(|e| CheckpointError::Damaged {
+            path: path.to_path_buf(),
+            what: "metadata",
+            name: CHECKSUMS.into(),
+            message: format!("is not a valid checksum list ({e})"),
+        })
+    }
+
+    /// Every metadata entry but the checksums themselves matches its checksum, and none is
+    /// missing or added.
+    fn check_metadata(&self, path: &Path, meta: &BTreeMap<String, String>) -> Result<(), CheckpointError> {
+        let damaged = |name: &str, message: &str| CheckpointError::Damaged { path: path.to_path_buf(), what: "metadata", name: name.into(), message: message.into() };
+        for (key, value) in meta.iter().filter(|(k, _)| *k != CHECKSUMS) {
+            match self.metadata.get(key) {
+                Some(sum) if *sum == meta_checksum(key, value) => {}
+                Some(_) => return Err(damaged(key, "does not match its checksum")),
+                None => return Err(damaged(key, "has no checksum (it was added)")),
+            }
+        }
+        if let Some(key) = self.metadata.keys().find(|k| !meta.contains_key(*k)) {
+            return Err(damaged(key, "is missing"));
+        }
+        Ok(())
+    }
+
+    fn check_tensor(&self, path: &Path, name: &str, dtype: &str, shape: &[usize], bytes: &[u8]) -> Result<(), CheckpointError> {
+        let damaged = |message: &str| CheckpointError::Damaged { path: path.to_path_buf(), what: "tensor", name: name.into(), message: message.into() };
+        match self.tensors.get(name) {
+            Some(sum) if *sum == tensor_checksum(dtype, shape, bytes) => Ok(()),
+            Some(_) => Err(damaged("does not match its checksum")),
+            None => Err(damaged("has no checksum (it was added)")),
+        }
+    }
 }
 
 impl Checkpoint {
@@ -80,9 +159,17 @@ impl Checkpoint {
             .map(|(t, b)| TensorView::new(Dtype::F32, t.shape.clone(), b).map(|v| (t.name.clone(), v)))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let mut meta: HashMap<String, String> = self.meta.clone().into_iter().collect();
+        let mut meta: BTreeMap<String, String> = self.meta.clone();
+        meta.remove(CHECKSUMS);
         meta.insert("format".into(), FORMAT.into());
         meta.insert("version".into(), VERSION.to_string());
+        let sums = Checksums {
+            metadata: meta.iter().map(|(k, v)| (k.clone(), meta_checksum(k, v))).collect(),
+            tensors: self.tensors.iter().zip(&bytes).map(|(t, b)| (t.name.clone(), tensor_checksum(F32, &t.shape, b))).collect(),
+        };
+        let sums = serde_json::to_string(&sums).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let mut meta: HashMap<String, String> = meta.into_iter().collect();
+        meta.insert(CHECKSUMS.into(), sums);
         let data = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
         let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).map_err(io)?;
@@ -119,6 +206,9 @@ impl Checkpoint {
         let meta: BTreeMap<String, String> =
             v.get("__metadata__").and_then(|m| m.as_object()).map(|m| m.iter().filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string()))).collect()).unwrap_or_default();
         Self::check_format(path, &meta)?;
+        if let Some(sums) = Checksums::read(path, &meta)? {
+            sums.check_metadata(path, &meta)?;
+        }
         Ok(meta)
     }
 
@@ -140,6 +230,11 @@ impl Checkpoint {
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
         let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
         Self::check_format(path, &meta)?;
+        let sums = Checksums::read(path, &meta)?;
+        match &sums {
+            Some(sums) => sums.check_metadata(path, &meta)?,
+            None => log::warn!("{}: written before checkpoints carried checksums (version {}): damage to it cannot be noticed", path.display(), meta.get("version").map_or("?", String::as_str)),
+        }
         let st = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
         let mut tensors = Vec::new();
         let mut named = st.tensors();
@@ -152,9 +247,16 @@ impl Checkpoint {
             if let Some(message) = non_finite(&data) {
                 return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message });
             }
+            // Checked on the file's own bytes (no copy of them).
+            if let Some(sums) = &sums {
+                sums.check_tensor(path, &name, F32, view.shape(), view.data())?;
+            }
             tensors.push(NamedTensor { name, shape: view.shape().to_vec(), data });
         }
-        let mut c = Self { meta, tensors, path: path.to_path_buf() };
+        if let Some(name) = sums.as_ref().and_then(|s| s.tensors.keys().find(|n| !tensors.iter().any(|t| &t.name == *n))) {
+            return Err(CheckpointError::Damaged { path: path.to_path_buf(), what: "tensor", name: name.clone(), message: "is missing".into() });
+        }
+        let mut c = Self { meta, tensors, path: path.to_path_buf(), checksummed: sums.is_some() };
         c.migrate();
         Ok(c)
     }
@@ -165,7 +267,8 @@ impl Checkpoint {
         let found: u32 = self.meta.get("version").and_then(|v| v.parse().ok()).unwrap_or(VERSION);
         if found < VERSION {
             // 1 -> 2: nothing moves; the near and far planes that version 2 records are
-            // unknown and stay absent (readers fall back to the scene's).
+            // unknown and stay absent (readers fall back to the scene's). 2 -> 3: the
+            // checksums were not there to check ([`Self::checksummed`] is false).
             self.meta.insert("migrated_from".into(), found.to_string());
             self.meta.insert("version".into(), VERSION.to_string());
         }
@@ -199,6 +302,9 @@ impl Checkpoint {
         self.meta.get(key).map(|s| s.as_str()).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "metadata", name: key.into() })
     }
 }
+
+/// The dtype every tensor is stored in, as the checksums name it.
+const F32: &str = "F32";
 
 /// Where `data` holds NaN or an infinity, a message saying how many and the first index.
 fn non_finite(data: &[f32]) -> Option<String> {
