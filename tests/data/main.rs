@@ -206,7 +206,7 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     for kind in SynthKind::ALL {
         let dir = temp_dir(kind.name());
-        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3 };
+        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3, motion_scale: 1.0 };
         let summary = synth(&dir, &opts).expect("writes");
         assert_eq!(summary.images, 9);
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("loads");
@@ -247,7 +247,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         let truth = kind.truth();
         // A name that says the opposite of what the scene is.
         let dir = temp_dir(if truth.motion { "static" } else { "hellwarrior" });
-        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7 }).unwrap();
+        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7, motion_scale: 1.0 }).unwrap();
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
         let mut effects = EffectSettings::default();
         let decisions = effects.resolve(&scene);
@@ -255,7 +255,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         println!("{kind:?}: {}\n    {}\n    {}", motion.line(), large.line(), occlusion.line());
         assert_eq!(occlusion.on, truth.motion, "{kind:?}: {}", occlusion.line());
         assert_eq!(effects.occlusion, if occlusion.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert!(occlusion.evidence.contains(if truth.motion { "motion is on" } else { "motion is off" }), "{}", occlusion.line());
+        assert!(occlusion.evidence.contains(if truth.motion { "rule:" } else { "motion is off" }), "a rule says so: {}", occlusion.line());
         assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
         assert_eq!(large.on, truth.large_motion, "{kind:?}: {}", large.line());
         assert_eq!(effects.motion, if motion.on { Switch::On } else { Switch::Off }, "the choice is written back");
@@ -279,7 +279,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
             let (m, l, o) = (find(&ds, "motion"), find(&ds, "large motion"), find(&ds, "occlusion"));
             assert!(m.on && m.evidence.contains("no silhouettes"), "{}", m.line());
             assert!(!l.on && l.evidence.contains("no silhouettes"), "{}", l.line());
-            assert!(o.on && o.evidence.contains("motion is on"), "{}", o.line());
+            assert!(o.on && o.evidence.contains("rule:"), "{}", o.line());
         }
         if kind == SynthKind::Moving {
             // One time for every frame: nothing can move, whatever the images show.

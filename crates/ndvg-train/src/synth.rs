@@ -21,11 +21,14 @@ pub struct SynthArgs {
     pub frames: usize,
     #[arg(long, default_value_t = SynthOptions::new(SynthKind::Moving).seed)]
     pub seed: u64,
+    /// How far the moving kinds move, against their own motion (0.5: half as far).
+    #[arg(long, default_value_t = 1.0)]
+    pub motion_scale: f32,
 }
 
 impl SynthArgs {
     pub fn options(&self) -> SynthOptions {
-        SynthOptions { kind: self.kind, size: self.size, train: self.frames, val: (self.frames / 10).max(2), test: (self.frames / 5).max(2), seed: self.seed }
+        SynthOptions { kind: self.kind, size: self.size, train: self.frames, val: (self.frames / 10).max(2), test: (self.frames / 5).max(2), seed: self.seed, motion_scale: self.motion_scale }
     }
 }
 

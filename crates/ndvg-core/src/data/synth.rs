@@ -67,11 +67,14 @@ pub struct SynthOptions {
     pub val: usize,
     pub test: usize,
     pub seed: u64,
+    /// How far the moving kinds move: their paths are scaled about where they start (1 is
+    /// the kind's own motion, 0.5 half of it; the still kinds ignore it).
+    pub motion_scale: f32,
 }
 
 impl SynthOptions {
     pub fn new(kind: SynthKind) -> Self {
-        Self { kind, size: 100, train: 100, val: 10, test: 20, seed: 7 }
+        Self { kind, size: 100, train: 100, val: 10, test: 20, seed: 7, motion_scale: 1.0 }
     }
 }
 
@@ -88,8 +91,18 @@ struct Ball {
     shininess: f32,
 }
 
-/// The balls of `kind` at time `t`.
-fn balls(kind: SynthKind, t: f32) -> Vec<Ball> {
+/// The balls of `kind` at time `t`, each moved `scale` times as far from where it is at
+/// time 0 as the kind moves it.
+fn balls(kind: SynthKind, t: f32, scale: f32) -> Vec<Ball> {
+    let start = balls_unscaled(kind, 0.0);
+    let mut now = balls_unscaled(kind, t);
+    for (b, b0) in now.iter_mut().zip(&start) {
+        b.centre = b0.centre + scale * (b.centre - b0.centre);
+    }
+    now
+}
+
+fn balls_unscaled(kind: SynthKind, t: f32) -> Vec<Ball> {
     let tau = std::f32::consts::TAU;
     let matte = |centre: Vec3, radius: f32, albedo: Vec3| Ball { centre, radius, albedo, specular: 0.0, shininess: 1.0 };
     let (red, green, blue) = (Vec3::new(0.85, 0.15, 0.12), Vec3::new(0.15, 0.75, 0.2), Vec3::new(0.15, 0.3, 0.85));
@@ -223,8 +236,11 @@ pub fn ensure_demo_scene(dir: &Path) -> crate::Result<Option<SynthSummary>> {
 /// `{train,val,test}/r_NNN.png` and `synth.json`. Train times run evenly over [0, 1]; val and
 /// test times fall between them.
 pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary> {
-    if opts.size < 8 || opts.size > 4096 || opts.train < 2 || opts.val == 0 || opts.test == 0 {
-        return Err(crate::NdvgError::invalid("synth", format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each)", opts.size, opts.train, opts.val, opts.test)));
+    if opts.size < 8 || opts.size > 4096 || opts.train < 2 || opts.val == 0 || opts.test == 0 || !(0.0..=4.0).contains(&opts.motion_scale) {
+        return Err(crate::NdvgError::invalid(
+            "synth",
+            format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each), motion scale {} (0 to 4)", opts.size, opts.train, opts.val, opts.test, opts.motion_scale),
+        ));
     }
     let mut draws = Draws(opts.seed ^ ((opts.kind as u64) << 32));
     let mut images = 0;
@@ -236,7 +252,7 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
             // Train: 0 and 1 included; val and test: between the training times.
             let time = if split == "train" { k as f32 / (n - 1) as f32 } else { ((k as f32 + offset) / n as f32).clamp(0.0, 1.0) };
             let cam = camera(&mut draws, opts.size);
-            let rgba = render(&balls(opts.kind, time), &cam);
+            let rgba = render(&balls(opts.kind, time, opts.motion_scale), &cam);
             let path = dir.join(format!("r_{k:03}.png"));
             image::RgbaImage::from_raw(opts.size, opts.size, rgba).ok_or_else(|| io_error(&path, "image size"))?.save(&path).map_err(|e| io_error(&path, e))?;
             images += 1;
@@ -248,7 +264,7 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
     }
     let truth = opts.kind.truth();
     let path = root.join("synth.json");
-    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "effects": truth});
+    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "effects": truth});
     std::fs::write(&path, serde_json::to_string_pretty(&record).map_err(|e| io_error(&path, e))?).map_err(|e| io_error(&path, e))?;
     Ok(SynthSummary { root: root.to_path_buf(), images, truth })
 }
@@ -270,9 +286,20 @@ mod tests {
     #[test]
     fn kinds_move_only_as_their_truth_says() {
         for kind in SynthKind::ALL {
-            let (a, b) = (balls(kind, 0.0), balls(kind, 0.5));
+            let (a, b) = (balls(kind, 0.0, 1.0), balls(kind, 0.5, 1.0));
             let moved = a.len() != b.len() || a.iter().zip(&b).any(|(x, y)| x.centre.distance(y.centre) > 1e-6);
             assert_eq!(moved, kind.truth().motion, "{kind:?}");
+        }
+    }
+
+    #[test]
+    fn a_motion_scale_moves_each_ball_that_much_further_from_its_start() {
+        for kind in SynthKind::ALL {
+            let (start, full, half) = (balls(kind, 0.0, 1.0), balls(kind, 0.7, 1.0), balls(kind, 0.7, 0.5));
+            assert_eq!(full.len(), half.len());
+            for ((s, f), h) in start.iter().zip(&full).zip(&half) {
+                assert!((h.centre - (s.centre + 0.5 * (f.centre - s.centre))).length() < 1e-6, "{kind:?}");
+            }
         }
     }
 }
