@@ -125,19 +125,16 @@ fn settings(axes: &[String], preset: &TrainConfig) -> Result<Vec<Setting>> {
 }
 
 /// The `train` flags that set (key, value), through the aliases.
-fn train_flags(key: &str, value: &str, preset: &TrainConfig) -> Result<Vec<String>> {
+fn train_flags(key: &str, value: &str) -> Result<Vec<String>> {
     let set = |k: &str, v: &str| vec!["--set".to_string(), format!("{k}={v}")];
     Ok(match key {
         "deform_voxels" => set("fine.deform_voxels", value),
         "radiance_voxels" => set("fine.radiance_voxels", value),
         "rays" => vec!["--rays".into(), value.into()],
+        // `train --fine-iters` scales the stage's schedule along.
         "fine_iters" => {
-            let n: u32 = value.parse().with_context(|| format!("fine_iters={value}: not a whole number"))?;
-            let scale = n as f64 / preset.fine.iters.max(1) as f64;
-            let steps: Vec<u32> = preset.fine.scaling_steps.iter().map(|&s| ((s as f64 * scale).round() as u32).max(1)).collect();
-            let mut f = vec!["--fine-iters".into(), value.into()];
-            f.extend(set("fine.scaling_steps", &serde_json::to_string(&steps)?));
-            f
+            let _: u32 = value.parse().with_context(|| format!("fine_iters={value}: not a whole number"))?;
+            vec!["--fine-iters".into(), value.into()]
         }
         other => set(other, value),
     })
@@ -252,7 +249,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
             cmd.arg("--downscale").arg(d.to_string());
         }
         for (key, value) in pairs {
-            cmd.args(train_flags(key, value, &preset)?);
+            cmd.args(train_flags(key, value)?);
         }
         cmd.args(["--profile", "--test-views", "4", "--test-every"]).arg(test_every.to_string());
         cmd.args(&args.train_args);
@@ -376,7 +373,7 @@ mod tests {
         let runs = settings(&["rays=256,512".into(), "fine.stepsize=0.5".into()], &preset).unwrap();
         assert_eq!(runs.iter().map(|r| r.0.as_str()).collect::<Vec<_>>(), ["rays=256,fine.stepsize=0.5", "rays=512,fine.stepsize=0.5"]);
         assert_eq!(settings(&[], &preset).unwrap().len(), 5, "the default sweep");
-        let f = train_flags("fine_iters", "300", &preset).unwrap();
+        let f = train_flags("fine_iters", "300").unwrap();
         assert_eq!(f[..2], ["--fine-iters".to_string(), "300".to_string()]);
         assert!(settings(&["rays".into()], &preset).is_err());
     }

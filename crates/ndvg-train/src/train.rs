@@ -61,8 +61,12 @@ pub struct TrainArgs {
     set: Vec<String>,
     #[arg(long)]
     downscale: Option<u32>,
+    /// Steps of the coarse stage. The stage's schedule scales with it: its learning-rate
+    /// decay and its progressive image sampling (a `--set` of those fields wins).
     #[arg(long)]
     coarse_iters: Option<u32>,
+    /// Steps of the fine stage. The stage's schedule scales with it: its progressive scaling
+    /// steps and its learning-rate decay (a `--set` of those fields wins).
     #[arg(long)]
     fine_iters: Option<u32>,
     /// Rays per batch in both stages.
@@ -153,10 +157,10 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
         cfg.downscale = d;
     }
     if let Some(n) = args.coarse_iters {
-        cfg.coarse.iters = n;
+        cfg.coarse.scale_schedule_to(n);
     }
     if let Some(n) = args.fine_iters {
-        cfg.fine.iters = n;
+        cfg.fine.scale_schedule_to(n);
     }
     if let Some(r) = args.rays {
         cfg.coarse.rays = r;
@@ -459,6 +463,9 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     };
     cfg.validate(None)?;
     let mut scene = load_dnerf(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    if let Some(warning) = cfg.check_training_size(scene.width, scene.height, scene.source_size).with_context(|| format!("training on {}", data_dir.display()))? {
+        eprintln!("warning: {warning}");
+    }
     if !args.resume {
         decide_effects(args, &mut cfg, &scene)?;
     }

@@ -1,7 +1,8 @@
 //! Faults never lose work: a run killed with SIGKILL at several moments leaves checkpoints
 //! that load, and `--resume` finishes it with the quality of an uninterrupted run; an output
-//! folder that cannot be written, a disk too small for the checkpoints, or a device with
-//! less memory than the run needs is refused before training starts.
+//! folder that cannot be written, a disk too small for the checkpoints, a device with less
+//! memory than the run needs, or images downscaled to a few pixels is refused before
+//! training starts.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -126,5 +127,22 @@ fn a_folder_disk_or_device_that_cannot_take_the_run_is_refused_before_training()
     assert!(ok && text.contains("a batch holds at most"), "{text}");
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
     assert!(m["peak_gpu_mib"].as_f64().unwrap() <= 400.0, "{m}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// A preset's downscale that would leave a few pixels of a small scene is refused before
+/// anything runs, naming the downscale, the preset and the flag that fits; a small size that
+/// can still train is warned of.
+#[test]
+fn a_training_size_that_makes_no_sense_is_refused_naming_the_downscale_and_the_flag() {
+    let root = std::env::temp_dir().join(format!("ndvg-faults-size-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let scene = root.join("scene");
+    let (ok, text) = output(Command::new(bin()).args(["synth", "--out"]).arg(&scene).args(["--kind", "static", "--size", "32", "--frames", "10"]));
+    assert!(ok, "{text}");
+    let out = root.join("run");
+    let (ok, text) = output(Command::new(bin()).args(["train", "--preset", "tiny", "--data"]).arg(&scene).arg("--out").arg(&out));
+    assert!(!ok && text.contains("downscale 8") && text.contains("'tiny'") && text.contains("4x4") && text.contains("--downscale 1 trains at 32x32"), "{text}");
+    assert!(!out.join("config.json").exists() && !text.contains("motion:"), "refused before the effects or the run: {text}");
     std::fs::remove_dir_all(&root).ok();
 }

@@ -10,13 +10,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// 100x100, 300 + 600 steps: the schedule the issues compare against on a CPU.
+    /// Downscale 8 (D-NeRF's 800x800 images train at 100x100), 300 + 600 steps: a CPU in
+    /// minutes.
     Tiny,
-    /// 100x100, 1000 + 2000 steps.
+    /// Downscale 8 (100x100 from 800x800), 1000 + 2000 steps.
     Small,
-    /// 400x400, half the paper's steps on smaller grids: a real GPU in a few minutes.
+    /// Downscale 2 (400x400 from 800x800), half the paper's steps on smaller grids: a real
+    /// GPU in a few minutes.
     Fast,
-    /// 400x400, the reference schedule.
+    /// Downscale 2 (400x400 from 800x800), the reference schedule.
     Paper,
 }
 
@@ -327,6 +329,45 @@ impl TrainConfig {
     }
 }
 
+/// Image sides (pixels, after downscaling) under which training is refused: too few pixels
+/// for a grid or a silhouette to mean anything.
+pub const MIN_TRAINING_SIDE: u32 = 16;
+/// Image sides under which training is warned of: the run works, but the images hold little
+/// of the scene.
+pub const SMALL_TRAINING_SIDE: u32 = 32;
+
+impl TrainConfig {
+    /// Checks the size the images train at, `width` x `height` after this configuration's
+    /// downscale of images of `source` size: an error under [`MIN_TRAINING_SIDE`] pixels a
+    /// side, a warning (returned) under [`SMALL_TRAINING_SIDE`]; both name the downscale,
+    /// the preset it came from, the flag that changes it and a downscale that fits.
+    pub fn check_training_size(&self, width: u32, height: u32, source: (u32, u32)) -> Result<Option<String>, ConfigError> {
+        let side = width.min(height);
+        if side >= SMALL_TRAINING_SIDE {
+            return Ok(None);
+        }
+        let source_side = source.0.min(source.1);
+        let fitting = (source_side / SMALL_TRAINING_SIDE).max(1);
+        let advice = if fitting < self.downscale {
+            format!("--downscale {fitting} trains at {}x{}", source.0 / fitting, source.1 / fitting)
+        } else {
+            format!("the images themselves are {}x{}", source.0, source.1)
+        };
+        let what = format!(
+            "downscale {} (the '{}' configuration's; --downscale sets it) turns the {}x{} images into {width}x{height}, under {} pixels a side; {advice}",
+            self.downscale,
+            self.preset,
+            source.0,
+            source.1,
+            if side < MIN_TRAINING_SIDE { MIN_TRAINING_SIDE } else { SMALL_TRAINING_SIDE },
+        );
+        if side < MIN_TRAINING_SIDE {
+            return Err(invalid("downscale", format!("{what}: too few pixels to train on")));
+        }
+        Ok(Some(format!("{what}: the run will see little of the scene")))
+    }
+}
+
 impl TrainConfig {
     /// An upper bound on the disk space the run's checkpoints take at once (bytes): the
     /// coarse file, and twice the fine one (the rolling checkpoint and the new copy that
@@ -403,6 +444,23 @@ impl StageConfig {
         Ok(())
     }
 
+    /// Sets the stage's length to `iters` and scales what is counted in steps along with it:
+    /// the progressive scaling steps, the learning-rate decay and the progressive image
+    /// sampling's pace, so a shorter run passes through the same schedule. Scaling steps
+    /// that round onto each other or onto either end are dropped; the image pace stays at
+    /// least one step per image.
+    pub fn scale_schedule_to(&mut self, iters: u32) {
+        let factor = iters as f64 / self.iters.max(1) as f64;
+        let mut steps: Vec<u32> = self.scaling_steps.iter().map(|&s| (s as f64 * factor).round() as u32).filter(|&s| s > 0 && s < iters).collect();
+        steps.dedup();
+        self.scaling_steps = steps;
+        self.lr_decay_steps *= factor;
+        if self.images_every > 0 {
+            self.images_every = ((self.images_every as f64 * factor).round() as u32).max(1);
+        }
+        self.iters = iters;
+    }
+
     /// Learning-rate factor at `step`.
     pub fn lr_scale(&self, step: u32) -> f64 {
         0.1f64.powf(step as f64 / self.lr_decay_steps)
@@ -436,6 +494,42 @@ mod tests {
         assert!(e.contains("fine.deform_voxel") && e.contains("deform_voxels"), "{e}");
         let e = c.set("fine.rays", "-3").unwrap_err().to_string();
         assert!(e.contains("fine.rays") && e.contains("-3"), "{e}");
+    }
+
+    #[test]
+    fn a_training_size_too_small_is_refused_or_warned_with_the_downscale_that_fits() {
+        let tiny = TrainConfig::tiny();
+        let e = tiny.check_training_size(4, 4, (32, 32)).unwrap_err().to_string();
+        assert!(e.contains("downscale 8") && e.contains("'tiny'") && e.contains("--downscale 1 trains at 32x32") && e.contains("4x4"), "{e}");
+        let w = tiny.check_training_size(25, 25, (200, 200)).unwrap().expect("a warning");
+        assert!(w.contains("--downscale 6 trains at 33x33"), "{w}");
+        let mut one = TrainConfig::tiny();
+        one.downscale = 1;
+        let w = one.check_training_size(24, 24, (24, 24)).unwrap().expect("a warning");
+        assert!(w.contains("the images themselves are 24x24"), "{w}");
+        assert_eq!(tiny.check_training_size(100, 100, (800, 800)).unwrap(), None);
+    }
+
+    #[test]
+    fn a_shorter_stage_passes_through_the_same_schedule() {
+        let mut fine = TrainConfig::tiny().fine;
+        fine.scale_schedule_to(20);
+        assert_eq!(fine.iters, 20);
+        assert_eq!(fine.scaling_steps, vec![2, 4, 6], "60, 120, 180 of 600");
+        assert!((fine.lr_decay_steps - 40.0).abs() < 1e-9);
+        let mut c = TrainConfig::tiny();
+        c.fine = fine;
+        c.validate(None).expect("a scaled schedule is valid");
+        let mut coarse = TrainConfig::tiny().coarse;
+        coarse.scale_schedule_to(30);
+        assert_eq!(coarse.images_every, 1, "at least a step per image");
+        assert_eq!(coarse.images_at(15, 100), coarse.images_min.max(15));
+        let mut fine = TrainConfig::tiny().fine;
+        fine.scale_schedule_to(3);
+        assert!(fine.scaling_steps.iter().all(|&s| s > 0 && s < 3), "{:?}", fine.scaling_steps);
+        let mut longer = TrainConfig::tiny().fine;
+        longer.scale_schedule_to(1200);
+        assert_eq!(longer.scaling_steps, vec![120, 240, 360]);
     }
 
     #[test]
