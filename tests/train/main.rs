@@ -11,6 +11,7 @@ use ndvg_core::data::{load_dnerf, LoadOptions, Scene, SplitKind};
 use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
 use ndvg_core::train::process::{run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::TrainConfig;
+use ndvg_core::NdvgError;
 use ndvg_tests::ctx;
 
 /// Test PSNR the shortened run must clear on the first four test views of bouncingballs
@@ -113,6 +114,7 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     let mut test_points = Vec::new();
     let mut prepared = None;
     let mut step_counts = Vec::new();
+    let mut warnings = Vec::new();
     let mut metrics = None;
     let kept = |stage: &str| out.join(format!("kept-{stage}.safetensors"));
     let outcome = run_training(ctx, &scene, &cfg, &opts, &control, &mut |e| {
@@ -155,12 +157,16 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
             TrainEvent::Snapshot { model, .. } => to_viewer.send(model.clone()).expect("the viewer thread is listening"),
             TrainEvent::StepCounts { stage, iteration, counts } => step_counts.push((*stage, *iteration, *counts)),
             TrainEvent::TestViews { stage, iteration, wall_s, psnr, views } => test_points.push((stage.name(), *iteration, *wall_s, *psnr, *views)),
+            TrainEvent::Warning(w) => warnings.push(w.clone()),
             _ => {}
         }
         events.push(format!("{e:?}").chars().take(40).collect::<String>());
     })
     .expect("training run");
     assert!(matches!(outcome, Outcome::Finished { .. }), "{outcome:?}");
+    // The step buffers are sized with headroom from the first counts: no step is lost to
+    // their growth (nor to anything else).
+    assert!(warnings.is_empty(), "the run warned: {warnings:#?}");
     // The PSNR-against-time curve: every 50 steps of each stage and at its end, 2 views,
     // on a clock that leaves the scoring out.
     println!("test-view curve: {test_points:?}");
@@ -280,6 +286,60 @@ fn the_silhouette_loss_is_refused_on_images_without_alpha() {
     assert!(!opts.out.join("config.json").exists(), "refused before anything was written");
 }
 
+/// A run made to diverge (learning rates far too high) goes back to its last good state with
+/// the learning rates halved, with a warning each time; after three times it stops with the
+/// error naming the checkpoint that holds that state, and that checkpoint loads, finite.
+#[test]
+fn a_diverging_run_halves_its_rates_three_times_then_stops_naming_its_last_good_state() {
+    let _turn = one_run_at_a_time();
+    let ctx = ctx();
+    let scene = scene();
+    let mut cfg = config();
+    cfg.coarse.iters = 60;
+    cfg.coarse.lr_grid = 1e38;
+    cfg.coarse.lr_mlp = 1e38;
+    cfg.checkpoint_every = 0;
+    let opts = RunOptions {
+        out: out_dir("diverging"),
+        data: PathBuf::from("bouncingballs"),
+        eval_split: None,
+        eval_limit: None,
+        profile: false,
+        resume: None,
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    };
+    let mut warnings = Vec::new();
+    let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |e| {
+        if let TrainEvent::Warning(w) = e {
+            warnings.push(w);
+        }
+    })
+    .expect_err("a run with a learning rate of 1e38 diverges");
+    let msg = err.to_string();
+    let (checkpoint, incidents) = match &err {
+        NdvgError::Diverged { checkpoint, incidents, .. } | NdvgError::NonFinite { checkpoint, incidents, .. } => (checkpoint.clone(), *incidents),
+        other => panic!("not the divergence error: {other}"),
+    };
+    println!("{msg}\n{warnings:#?}");
+    assert_eq!(incidents, ndvg_core::train::process::MAX_GUARD_INCIDENTS);
+    let halvings: Vec<&String> = warnings.iter().filter(|w| w.contains("such reductions")).collect();
+    assert_eq!(halvings.len(), 3, "one warning per halving: {warnings:#?}");
+    for (w, factor) in halvings.iter().zip(["0.5", "0.25", "0.125"]) {
+        assert!(w.contains(&format!("at {factor} of the schedule's")), "{w}");
+    }
+    assert!(msg.contains(&checkpoint.display().to_string()) && msg.contains("coarse stage"), "{msg}");
+    let saved = Checkpoint::load(&checkpoint).expect("the last good state loads");
+    for name in ["density", "deform_mlp"] {
+        let t = saved.tensor_any(name).expect("a tensor of the model");
+        assert!(t.data.iter().all(|v| v.is_finite()), "{name} holds a non-finite value");
+    }
+    ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &saved).expect("training can go on from it");
+    let _ = std::fs::remove_dir_all(&opts.out);
+}
+
 /// What one short run on a synthetic scene gave: test PSNR, GPU milliseconds of the
 /// profiled step per stage, and the modules those steps dispatched to.
 struct EffectRun {
@@ -294,7 +354,7 @@ struct EffectRun {
 fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
     use ndvg_core::data::synth::{write_scene, SynthOptions};
     let dir = out_dir(name);
-    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3 }).expect("synthetic scene");
+    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3, motion_scale: 1.0 }).expect("synthetic scene");
     let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("synthetic scene loads");
     (dir, scene)
 }

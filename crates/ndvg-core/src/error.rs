@@ -36,13 +36,14 @@ pub enum NdvgError {
     #[error("{}: {message}", path.display())]
     Io { path: std::path::PathBuf, message: String },
 
-    /// A logged loss was not finite: the run stops rather than save a broken model.
-    #[error("the {stage} stage diverged at iteration {iteration}: loss {loss}")]
-    Diverged { stage: String, iteration: u32, loss: f64 },
+    /// A logged loss stayed non-finite after the stage went back to its last good state with
+    /// lower learning rates, as many times as it may.
+    #[error("the {stage} stage diverged at iteration {iteration}: loss {loss} again after going back to the last good state with the learning rates halved {incidents} times; that state is in {}", checkpoint.display())]
+    Diverged { stage: String, iteration: u32, loss: f64, incidents: u32, checkpoint: std::path::PathBuf },
 
     /// Steps kept producing non-finite gradients after the learning rates were lowered.
-    #[error("the {stage} stage stopped at iteration {iteration}: its gradients held NaN or infinite values in {groups} again after the learning rates were halved {incidents} times; the checkpoints written so far hold the last good state")]
-    NonFinite { stage: String, iteration: u32, groups: String, incidents: u32 },
+    #[error("the {stage} stage stopped at iteration {iteration}: its gradients held NaN or infinite values in {groups} again after the learning rates were halved {incidents} times; the last good state is in {}", checkpoint.display())]
+    NonFinite { stage: String, iteration: u32, groups: String, incidents: u32, checkpoint: std::path::PathBuf },
 
     /// The run would need more device memory than the device has (or than was allowed).
     #[error("this run needs about {needed_mib} MiB of device memory ({parameters_mib} MiB of parameters with their gradients and Adam moments, {batches_mib} MiB of batch buffers), and {limit_source} is {limit_mib} MiB; lower the voxel budgets or --rays")]

@@ -63,8 +63,8 @@ impl std::fmt::Display for StageKind {
     }
 }
 
-/// Times a stage lowers its learning rates after steps the optimiser's guard refused, before
-/// it stops.
+/// Times a stage lowers its learning rates, after steps the optimiser's guard refused or
+/// after going back to its last good state on a non-finite loss, before it stops.
 pub const MAX_GUARD_INCIDENTS: u32 = 3;
 
 /// The rolling checkpoint of a run folder: its newest state, for resuming.
@@ -300,9 +300,11 @@ struct Run<'r> {
     wall_offset: f64,
     /// Seconds spent scoring test views during training (left out of the wall time).
     scoring_s: std::cell::Cell<f64>,
+    /// The stage and iteration a resumed run continues from.
+    resumed: Option<(StageKind, u32)>,
 }
 
-impl Run<'_> {
+impl<'r> Run<'r> {
     fn wall(&self) -> f64 {
         self.wall_offset + self.started.elapsed().as_secs_f64() - self.scoring_s.get()
     }
@@ -335,7 +337,10 @@ impl Run<'_> {
 
     /// Runs `stage` to the end of its schedule; `false` where it stopped on request (its
     /// state then saved in the rolling checkpoint).
-    fn run_stage(&self, stage: &mut Stage, kind: StageKind, cfg: &StageConfig, emit: &mut dyn FnMut(TrainEvent)) -> Result<bool> {
+    fn run_stage<'s>(&self, stage: &mut Stage<'s>, kind: StageKind, cfg: &StageConfig, emit: &mut dyn FnMut(TrainEvent)) -> Result<bool>
+    where
+        'r: 's,
+    {
         let started = Instant::now();
         let first = stage.step;
         emit(TrainEvent::StageStarted { stage: kind, first, iters: cfg.iters });
@@ -343,6 +348,12 @@ impl Run<'_> {
         let log_every = self.cfg.log_every.max(1);
         let mut counted = false;
         let mut incidents = 0u32;
+        // The last good state, which a non-finite loss goes back to: the rolling checkpoint,
+        // saved here at the stage's start unless a resumed run's is this very state.
+        let last_good = self.opts.out.join(LATEST_CHECKPOINT);
+        if self.resumed != Some((kind, first)) {
+            self.save(stage, kind, &last_good, emit)?;
+        }
         while stage.step < cfg.iters {
             if self.control.paused() {
                 emit(TrainEvent::Paused { stage: kind, iteration: stage.step });
@@ -356,7 +367,10 @@ impl Run<'_> {
                 return Ok(false);
             }
             let it = stage.step + 1;
-            let measure = it.is_multiple_of(log_every) || it == cfg.iters;
+            let every = self.cfg.checkpoint_every;
+            // A step that saves is measured first, so a broken state is never saved as good.
+            let saves = every > 0 && it.is_multiple_of(every) && it < cfg.iters;
+            let measure = it.is_multiple_of(log_every) || it == cfg.iters || saves;
             let profiling = self.opts.profile && it == profile_at;
             if profiling {
                 self.ctx.begin_profiling(1 << 14);
@@ -380,7 +394,22 @@ impl Run<'_> {
             if let Some(stats) = stats {
                 let total = stats.photo + stats.bg + stats.alpha + stats.deform_reg + stats.ptc;
                 if !total.is_finite() {
-                    return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total });
+                    // The parameters may be broken: back to the last good state, slower.
+                    incidents += 1;
+                    if incidents > MAX_GUARD_INCIDENTS {
+                        return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total, incidents: incidents - 1, checkpoint: last_good });
+                    }
+                    let factor = stage.lr_factor * 0.5;
+                    let saved = Checkpoint::load(&last_good)?;
+                    let scene = stage.scene();
+                    *stage = Stage::from_checkpoint(self.ctx, scene, &saved)?;
+                    stage.lr_factor = factor;
+                    emit(TrainEvent::Warning(format!(
+                        "{kind} stage: the loss at iteration {it} is {total}; going back to the state of iteration {} ({}) with the learning rates at {factor} of the schedule's ({incidents} of {MAX_GUARD_INCIDENTS} such reductions)",
+                        stage.step,
+                        last_good.display()
+                    )));
+                    continue;
                 }
                 // Steps refused for overflowing samples only are the stage's to report (its
                 // buffers grow); these are the non-finite gradients.
@@ -388,7 +417,9 @@ impl Run<'_> {
                     let groups = stats.skipped.groups.iter().map(|(g, n)| format!("{g} ({n})")).collect::<Vec<_>>().join(", ");
                     incidents += 1;
                     if incidents > MAX_GUARD_INCIDENTS {
-                        return Err(NdvgError::NonFinite { stage: kind.name().into(), iteration: it, groups, incidents: incidents - 1 });
+                        // The refused steps changed nothing: what the stage holds is good.
+                        self.save(stage, kind, &last_good, emit)?;
+                        return Err(NdvgError::NonFinite { stage: kind.name().into(), iteration: it, groups, incidents: incidents - 1, checkpoint: last_good });
                     }
                     // The refused steps changed nothing: the state is the last good one.
                     stage.lr_factor *= 0.5;
@@ -422,9 +453,8 @@ impl Run<'_> {
             if snap > 0 && (stage.step.is_multiple_of(snap) || stage.step == cfg.iters) {
                 emit(TrainEvent::Snapshot { stage: kind, iteration: stage.step, model: Arc::new(stage.snapshot(kind.name())?) });
             }
-            let every = self.cfg.checkpoint_every;
-            if every > 0 && stage.step.is_multiple_of(every) && stage.step < cfg.iters {
-                self.save(stage, kind, &self.opts.out.join(LATEST_CHECKPOINT), emit)?;
+            if saves {
+                self.save(stage, kind, &last_good, emit)?;
             }
         }
         Ok(true)
@@ -500,7 +530,7 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         None => None,
     };
     let wall_offset = resume.and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
-    let mut run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0) };
+    let mut run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0), resumed };
     emit(TrainEvent::Started {
         scene: scene.name.clone(),
         width: scene.width,

@@ -194,12 +194,15 @@ fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<SampleBatch> {
     SampleBatch::new(ctx, rays.min(fit), steps)
 }
 
-/// Grows `bufs` to hold `samples` samples (with a quarter of headroom, within what one batch
-/// may hold) and `rays` rays.
-fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuffers, samples: u32, rays: u32) -> Result<()> {
+/// Grows `bufs` to hold `samples` samples and `rays` rays. A step's survivors vary with its
+/// rays and grow as the model fills in, so the buffers take twice the count at once (never
+/// more than the batch's `candidates`, every sample surviving, which the device estimate
+/// allows for, nor than one batch may hold): the device steps that follow rarely overflow.
+fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuffers, samples: u32, rays: u32, candidates: u64) -> Result<()> {
     let (cap_samples, cap_rays) = bufs.capacity();
     if samples > cap_samples || rays > cap_rays {
-        let want = (samples + samples / 4).max(cap_samples).min(ModelKernels::max_samples(ctx)).max(samples);
+        let ceiling = candidates.min(ModelKernels::max_samples(ctx) as u64) as u32;
+        let want = samples.saturating_mul(SAMPLE_HEADROOM).min(ceiling).max(cap_samples).max(samples);
         let parts = bufs.parts();
         // The old buffers go first, so both sets are never alive at once.
         *bufs = kernels.buffers(ctx, 1, 1, parts)?;
@@ -207,6 +210,9 @@ fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuff
     }
     Ok(())
 }
+
+/// The step buffers hold this many times the survivors they are sized from.
+const SAMPLE_HEADROOM: u32 = 2;
 
 /// The rays of one training step: (camera, pixel) requests, their pixels' colours and alpha
 /// [rays][4] and their frames' times.
@@ -347,6 +353,11 @@ pub fn init_mlp(shape: &MlpShape, rng: &mut Pcg32, zero_last_weights: bool) -> V
 }
 
 impl<'a> Stage<'a> {
+    /// The scene the stage trains on.
+    pub fn scene(&self) -> &'a Scene {
+        self.scene
+    }
+
     /// The coarse stage, from scratch, simulating what `effects` turns on: with motion, a
     /// deformation module (without, the model is static and has none), with or without its
     /// occlusion weights.
@@ -654,7 +665,7 @@ impl<'a> Stage<'a> {
         let (capacity, _) = bufs.capacity();
         batch.count_on_device(ctx, capacity, &kernels.sample_rows_per_group())?;
         ctx.in_module(crate::model::modules::SAMPLING, || sampler.generate(ctx, batch, cameras, &rays.requests, 0, sampling))?;
-        ensure_capacity(ctx, kernels, bufs, 0, batch.n_rays)?;
+        ensure_capacity(ctx, kernels, bufs, 0, batch.n_rays, 0)?;
         let mut enc = ctx.encoder("training step");
         ray_time.write_in(ctx, &mut enc, &rays.times)?;
         target.write_in(ctx, &mut enc, &rays.target)?;
@@ -689,7 +700,8 @@ impl<'a> Stage<'a> {
                 self.host_step_due = true;
                 self.notices.push(format!("near step {}: {raw} samples survived, more than the {most} one batch holds: a step was not applied, and the steps now run in parts", self.step));
             } else {
-                ensure_capacity(ctx, &self.kernels, &mut self.bufs, raw, rays)?;
+                let candidates = self.batch.n_rays as u64 * self.batch.steps_per_ray as u64;
+                ensure_capacity(ctx, &self.kernels, &mut self.bufs, raw, rays, candidates)?;
                 self.notices.push(format!(
                     "near step {}: {raw} samples survived, more than the {capacity} the buffers held: a step was not applied, and the buffers grew to {}",
                     self.step,
@@ -739,7 +751,7 @@ impl<'a> Stage<'a> {
         pass.parts = ctx.in_module(crate::model::modules::SAMPLING, || {
             sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
                 let n = batch.n_samples;
-                ensure_capacity(ctx, kernels, bufs, n, batch.n_rays)?;
+                ensure_capacity(ctx, kernels, bufs, n, batch.n_rays, batch.n_rays as u64 * batch.steps_per_ray as u64)?;
                 let mut enc = ctx.encoder("training step");
                 ray_time.write_in(ctx, &mut enc, &rays.times[range.clone()])?;
                 target.write_in(ctx, &mut enc, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
@@ -788,11 +800,6 @@ impl Stage<'_> {
     /// What the renderer needs of the current model: its parameters, mask and geometry.
     pub fn render_model(&self) -> RenderModel<'_> {
         RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() }
-    }
-
-    /// The scene the stage trains on.
-    pub fn scene(&self) -> &Scene {
-        self.scene
     }
 
     /// Where the current model's rays are sampled and how they composite.
