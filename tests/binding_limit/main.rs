@@ -104,8 +104,8 @@ fn compare_render(label: &str, big: &mut Stage, small: &mut Stage, scene: &Scene
     println!("{label} render: {} samples; {} part(s) whole, {} in parts", a.samples, a.parts, b.parts);
     assert!(b.parts > a.parts && b.parts >= 3, "the small device must split the view: {} vs {} parts", b.parts, a.parts);
     for (what, x, y) in [("rgb", &a.rgb, &b.rgb), ("depth", &a.depth, &b.depth), ("opacity", &a.opacity, &b.opacity)] {
-        assert_eq!(x.len(), y.len());
-        let worst = x.iter().zip(y.iter()).map(|(p, q)| (p - q).abs() / p.abs().max(1.0)).fold(0f32, f32::max);
+        // Relative to the whole render's value; NaN anywhere fails the check.
+        let worst = ndvg_tests::worst_difference(y, x);
         println!("  {what}: worst difference {worst:.2e}");
         assert!(worst < 1e-5, "{label} {what}: parts differ from the whole by {worst:.2e}");
     }

@@ -76,7 +76,7 @@ fn adam_survives_nan_huge_and_long_zero_gradients() {
         for (got, want) in [(&gp, &p), (&gm, &m), (&gv, &v)] {
             assert!(got.iter().all(|x| x.is_finite()), "step {t}: a non-finite value on the GPU: {got:?}");
             for (a, b) in got.iter().zip(want.iter()) {
-                worst = worst.max((*a as f64 - b).abs() / b.abs().max(1.0));
+                worst = nan_max(worst, (*a as f64 - b).abs() / b.abs().max(1.0));
             }
         }
     }

@@ -124,7 +124,7 @@ fn fine_vertex_colours_match_the_reference_colour_mlp() {
         raw.extend((-n.as_dvec3()).normalize().to_array());
         let out = mlp_forward(&MlpShape::COLOR, &params, &encode_rows(&InputEncoding::COLOR, &raw));
         for (got, raw) in s.colors[k].iter().zip(&out) {
-            worst = worst.max((*got as f64 - sigmoid(*raw)).abs());
+            worst = nan_max(worst, (*got as f64 - sigmoid(*raw)).abs());
         }
     }
     println!("fine vertex colours: worst difference {worst:.2e}");

@@ -282,9 +282,9 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         // grid). Its GPU difference is then zero, up to the order of the float atomics in the
         // two runs' gradient scatters: at most 1e-5 of the group's gradient without the term.
         // (The differences of the two f64 losses carry rounding of about 1e-10 themselves.)
-        let base_scale = base_grads.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(0.0, |(_, g)| g.iter().fold(0.0f64, |m, v| m.max(v.abs() as f64)));
+        let base_scale = base_grads.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(0.0, |(_, g)| g.iter().fold(0.0f64, |m, v| nan_max(m, v.abs() as f64)));
         if case.minus.is_some() && fd.iter().all(|&f| f.abs() <= 1e-6 * base_scale + 1e-9) {
-            let worst = got.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            let worst = got.iter().fold(0.0f64, |m, g| nan_max(m, g.abs()));
             assert!(worst <= 1e-5 * base_scale + 1e-12, "{name}: the term does not reach it, yet its GPU gradient is {worst:.2e} (group's scale {base_scale:.2e})");
             report.push((name, worst, 0.0));
             continue;
@@ -293,13 +293,13 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         assert_rel(&format!("{name} gradient vs finite differences"), &got, &fd, 1e-3);
         let (mut worst_abs, mut worst_ratio) = (0.0f64, 0.0f64);
         // The absolute part is relative to the group's largest checked gradient.
-        let scale = fd.iter().fold(0.0f64, |m, f| m.max(f.abs()));
+        let scale = fd.iter().fold(0.0f64, |m, f| nan_max(m, f.abs()));
         for (g, f) in got.iter().zip(&fd) {
-            worst_abs = worst_abs.max((g - f).abs());
+            worst_abs = nan_max(worst_abs, (g - f).abs());
             if let Some((abs, rel)) = case.per_element {
                 let ratio = (g - f).abs() / (abs * scale + rel * f.abs());
                 assert!(ratio <= 1.0, "{name}: element gradient {g:.6e} against {f:.6e} (|diff| {:.2e} over {abs:.0e} x {scale:.2e} + {rel:.0e} |fd|)", (g - f).abs());
-                worst_ratio = worst_ratio.max(ratio);
+                worst_ratio = nan_max(worst_ratio, ratio);
             }
         }
         report.push((name, worst_abs, worst_ratio));

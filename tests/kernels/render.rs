@@ -64,9 +64,9 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
     (rays.clone().flat_map(|r| r[..3].to_vec()).collect(), rays.clone().map(|r| r[3]).collect(), rays.map(|r| 1.0 - r[4]).collect())
 }
 
-fn worst(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs() / y.abs().max(1.0)).fold(0.0, f32::max)
+/// The worst relative difference (NaN where a NaN appears, so every check on it fails).
+fn worst(a: &[f32], b: &[f32]) -> f64 {
+    worst_difference(a, b)
 }
 
 fn render(m: &Model, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
@@ -163,7 +163,7 @@ fn time_masks_skip_empty_space_and_keep_the_image() {
         let opts = RenderOptions { t_stop: 0.0, ..RenderOptions::at(time) };
         let plain = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: None, geometry: g }, &camera(), &opts).unwrap();
         let masked = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: Some(&masks), geometry: g }, &camera(), &opts).unwrap();
-        let e = worst(&masked.rgb, &plain.rgb).max(worst(&masked.depth, &plain.depth)).max(worst(&masked.opacity, &plain.opacity));
+        let e = [worst(&masked.rgb, &plain.rgb), worst(&masked.depth, &plain.depth), worst(&masked.opacity, &plain.opacity)].into_iter().fold(0.0, nan_max);
         println!("t = {time}: {} of {} samples with the masks, worst difference {e:.1e}", masked.samples, plain.samples);
         assert!(masked.samples < plain.samples * 3 / 4, "the masks skip the empty half: {} of {} samples", masked.samples, plain.samples);
         assert!(e < 1e-5, "the masks changed the image by {e} at t = {time}");

@@ -87,14 +87,14 @@ fn saturated_densities_give_finite_colour_depth_and_gradients() {
         for (k, r) in rays.iter().enumerate() {
             let want = composite(r, &s);
             for c in 0..3 {
-                worst_rgb = worst_rgb.max((ray_out[k * 6 + c] as f64 - want.rgb[c]).abs());
+                worst_rgb = nan_max(worst_rgb, (ray_out[k * 6 + c] as f64 - want.rgb[c]).abs());
             }
-            worst_depth = worst_depth.max((ray_out[k * 6 + 3] as f64 - want.depth).abs() / want.depth.abs().max(1.0));
+            worst_depth = nan_max(worst_depth, (ray_out[k * 6 + 3] as f64 - want.depth).abs() / want.depth.abs().max(1.0));
             let idx: Vec<usize> = (0..r.len()).collect();
             let fd = composite_fd(r, &s, &rg.map(|v| v as f64), &vec![0.2; r.len()], &idx, 1e-4);
             for (i, f) in fd.iter().enumerate() {
                 for q in 0..5 {
-                    worst_grad = worst_grad.max((grad[(base + i) * 5 + q] as f64 - f[q]).abs());
+                    worst_grad = nan_max(worst_grad, (grad[(base + i) * 5 + q] as f64 - f[q]).abs());
                 }
             }
             base += r.len();
@@ -134,19 +134,19 @@ fn the_longest_rays_keep_weights_and_gradients_to_the_reference() {
             let got = sample_out[(k * n_max + i) * 3 + 2] as f64;
             let err = (got - p[2]).abs() / (1e-12 + 2e-4 * p[2].abs());
             assert!(err <= 1.0, "ray {k} sample {i}: weight {got:e} against {:e}", p[2]);
-            worst_w = worst_w.max((got - p[2]).abs() / p[2].abs().max(1e-30));
+            worst_w = nan_max(worst_w, (got - p[2]).abs() / p[2].abs().max(1e-30));
         }
         // Every 37th sample, and the last ones where transmittance is smallest.
         let picks: Vec<usize> = (0..n_max).step_by(37).chain(n_max - 3..n_max).collect();
         let gw: Vec<f64> = grad_w[k * n_max..(k + 1) * n_max].iter().map(|&v| v as f64).collect();
         let fd = composite_fd(ray, &s, &rg.map(|v| v as f64), &gw, &picks, 1e-6);
-        let scale = fd.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        let scale = fd.iter().flatten().fold(0.0f64, |m, v| nan_max(m, v.abs()));
         for (j, &i) in picks.iter().enumerate() {
             for q in 0..5 {
                 let g = grad[(k * n_max + i) * 5 + q] as f64;
                 let err = (g - fd[j][q]).abs();
                 assert!(err <= 1e-3 * fd[j][q].abs() + 1e-6 * scale, "ray {k} sample {i} input {q}: {g:e} against {:e}", fd[j][q]);
-                worst_g = worst_g.max(err / scale);
+                worst_g = nan_max(worst_g, err / scale);
             }
         }
         assert!(ray_out[k * 6..k * 6 + 6].iter().all(|v| v.is_finite()));
@@ -202,7 +202,7 @@ fn degenerate_rays_match_the_slab_reference() {
             hits[q[0] as usize] += 1;
             let err = (g[3] as f64 - t0).abs().max((g[7] as f64 - t1).abs());
             assert!(err < 1e-4, "camera {} ray {n}: t {} {} against {t0} {t1}", q[0], g[3], g[7]);
-            worst_t = worst_t.max(err);
+            worst_t = nan_max(worst_t, err);
             assert!(g[3] as f64 >= near as f64 - 1e-6, "a ray starts before the near plane");
         }
     }
@@ -246,7 +246,7 @@ fn every_sample_in_one_voxel_accumulates_to_the_f64_sum() {
         let bound = n as f64 * 2f64.powi(-24) * abs_want[i];
         assert!(err <= bound + 1e-30, "entry {i}: {} against {} (bound {bound:.2e})", got[i], want[i]);
         if abs_want[i] > 0.0 {
-            worst = worst.max(err / abs_want[i]);
+            worst = nan_max(worst, err / abs_want[i]);
         }
     }
     println!("contention ({n} samples in one voxel): worst |error| / sum |contribution| {worst:.2e} (bound {:.2e})", n as f64 * 2f64.powi(-24));
@@ -391,7 +391,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
             if offset == 0.0 {
                 assert!(alpha.iter().any(|&a| a > 1e-3), "{stage}: the control has no occupied sample");
             } else {
-                let worst = alpha.iter().fold(0.0f32, |m, &a| m.max(a));
+                let worst = alpha.iter().fold(0.0f64, |m, &a| nan_max(m, a as f64));
                 assert_eq!(worst, 0.0, "{stage}: a sample deformed out of the box has alpha {worst}");
                 assert!(rays.chunks(RAY_OUT as usize).take(64).all(|c| c[..3] == [1.0, 1.0, 1.0]), "{stage}: a ray does not show the background");
                 println!("{stage}: {n} samples deformed out of the box, largest alpha {worst}, every ray the background");

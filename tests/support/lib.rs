@@ -68,6 +68,23 @@ pub fn f64s(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }
 
+/// The larger of `worst` and `v`, NaN where either is: a worst error folded with it fails any
+/// `<` check once a NaN appears, which `f64::max` (it drops NaN) would hide.
+pub fn nan_max(worst: f64, v: f64) -> f64 {
+    if worst.is_nan() || v.is_nan() {
+        f64::NAN
+    } else {
+        worst.max(v)
+    }
+}
+
+/// The worst of `|a - b| / max(|b|, 1)` over two equally long slices; NaN where either holds
+/// a NaN (and infinite where one holds an infinity the other does not).
+pub fn worst_difference(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len(), "compared slices differ in length");
+    a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs() / (y as f64).abs().max(1.0)).fold(0.0, nan_max)
+}
+
 /// Every element within `abs + rel * |want|`.
 pub fn assert_close(what: &str, got: &[f32], want: &[f64], abs: f64, rel: f64) {
     assert_eq!(got.len(), want.len(), "{what}: length");
@@ -87,4 +104,19 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], abs: f64, rel: f64) {
 pub fn assert_rel(what: &str, got: &[f64], want: &[f64], tol: f64) {
     let e = ndvg_core::reference::relative_error(got, want);
     assert!(e < tol, "{what}: relative error {e:.3e} >= {tol:.0e}");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A NaN or an infinity anywhere makes the worst error fail a tolerance check.
+    #[test]
+    fn a_nan_or_an_infinity_is_the_worst_difference() {
+        assert!(worst_difference(&[1.0, 2.0], &[1.0, 2.5]) < 0.3);
+        assert!(worst_difference(&[1.0, f32::NAN], &[1.0, 2.0]).is_nan());
+        assert!(worst_difference(&[1.0, 2.0], &[f32::NAN, 2.0]).is_nan());
+        assert_eq!(worst_difference(&[f32::INFINITY], &[1.0]), f64::INFINITY);
+        assert!([0.1, f64::NAN, 0.2].into_iter().fold(0.0, nan_max).is_nan(), "a NaN in the middle is not dropped");
+    }
 }
