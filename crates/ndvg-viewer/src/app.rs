@@ -63,6 +63,8 @@ pub struct ViewerApp {
     mesh_resolution: u32,
     /// The in-window file browser, while open.
     browser: Option<FileBrowser>,
+    /// Where the last pass drew the views (the render and the dataset image).
+    views_rect: Option<egui::Rect>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -117,6 +119,7 @@ impl ViewerApp {
             mesh_path: "scene.ply".into(),
             mesh_resolution: ndvg_core::export::ExportSettings::default().resolution,
             browser: None,
+            views_rect: None,
         }
     }
 
@@ -295,7 +298,8 @@ impl ViewerApp {
         }
         let mut dismiss = false;
         for e in &self.errors {
-            ui.colored_label(egui::Color32::from_rgb(220, 80, 60), e);
+            // Errors wrap: every word of them matters.
+            ui.add(egui::Label::new(egui::RichText::new(e).color(egui::Color32::from_rgb(220, 80, 60))).wrap());
         }
         if !self.errors.is_empty() && ui.small_button("dismiss").clicked() {
             dismiss = true;
@@ -461,8 +465,8 @@ impl ViewerApp {
             row("time masks", format!("built in {:.1} s", info.time_masks_s));
             for e in &info.effects {
                 let (name, rest) = e.split_once(": ").unwrap_or(("effect", e.as_str()));
-                // The decision and its headline number; the full evidence is in config.json.
-                row(name, rest.split_once(':').map_or(rest.to_string(), |(head, _)| format!("{head})")));
+                // The decision and its evidence, elided to the panel (in full on hover).
+                row(name, rest.to_string());
             }
             if let Some(f) = &self.frame {
                 row("frame", format!("{}x{}{}", f.view.width, f.view.height, if f.preview { " (preview)" } else { "" }));
@@ -493,9 +497,11 @@ impl ViewerApp {
         let size = egui::vec2(camera.width as f32, camera.height as f32) * fit;
         ui.horizontal(|ui| {
             let response = ui.add(egui::Image::new((tex.id(), size)).sense(egui::Sense::click_and_drag()));
+            let mut drawn = response.rect;
             if let Some(t) = &self.truth {
-                ui.add(egui::Image::new((t.id(), size))).on_hover_text("the dataset's image of this camera and time");
+                drawn = drawn.union(ui.add(egui::Image::new((t.id(), size))).on_hover_text("the dataset's image of this camera and time").rect);
             }
+            self.views_rect = Some(drawn);
             let d = response.drag_delta();
             if d != egui::Vec2::ZERO {
                 state.unsnap();
@@ -624,12 +630,22 @@ impl ViewerApp {
                 self.browser = None;
             }
         }
-        egui::Panel::left("controls").resizable(true).default_size(320.0).show(ui, |ui| {
-            egui::ScrollArea::vertical().show(ui, |ui| self.controls(ui));
+        // The panel keeps its width (the user drags its edge, within a share of the window)
+        // and elides long lines to it, in full on hover: the views take the rest.
+        let widest = (ui.available_width() * SIDE_PANEL_MAX_SHARE).max(SIDE_PANEL_MIN);
+        egui::Panel::left("controls").resizable(true).default_size(SIDE_PANEL_WIDTH.min(widest)).size_range(SIDE_PANEL_MIN..=widest).show(ui, |ui| {
+            ui.style_mut().wrap_mode = Some(egui::TextWrapMode::Truncate);
+            egui::ScrollArea::vertical().auto_shrink([false, true]).show(ui, |ui| self.controls(ui));
         });
         egui::CentralPanel::default().show(ui, |ui| self.viewport(ui));
         // After the input of this pass has moved the state.
         self.request_render();
+    }
+
+    /// Where the last pass drew the views (the render, and the dataset's image beside it),
+    /// in points; `None` before a frame was shown.
+    pub fn views_rect(&self) -> Option<egui::Rect> {
+        self.views_rect
     }
 
     /// Errors shown in the interface.
@@ -647,6 +663,12 @@ impl eframe::App for ViewerApp {
         self.draw(ui);
     }
 }
+
+/// The side panel's width when the viewer opens, the least it may be dragged to, and the
+/// largest share of the window it may take (pixels, pixels, fraction).
+pub const SIDE_PANEL_WIDTH: f32 = 340.0;
+pub const SIDE_PANEL_MIN: f32 = 220.0;
+pub const SIDE_PANEL_MAX_SHARE: f32 = 0.45;
 
 /// A labelled one-line text field (the label is also its accessible name).
 fn path_field(ui: &mut egui::Ui, label: &str, value: &mut String) -> egui::Response {

@@ -70,9 +70,10 @@ fn state_at_test_camera(info: &SessionInfo, k: usize) -> ViewerState {
     s
 }
 
+/// The largest |a - b|; NaN where either holds a NaN, so a check on it fails.
 fn max_difference(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, |m: f32, d| if m.is_nan() || d.is_nan() { f32::NAN } else { m.max(d) })
 }
 
 /// The fixture with a deformation that moves everything along x in proportion to time
@@ -330,5 +331,73 @@ fn the_interface_shows_a_bad_or_newer_checkpoint_as_an_error_and_opens_the_next(
     assert!(harness.query_by_label_contains("Open a checkpoint or run folder").is_none(), "the browser closes on a choice");
     wait_for_label(&mut harness, "coarse @ iteration");
     assert!(harness.state().errors().is_empty(), "{:?}", harness.state().errors());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The fixture with every effect decided as a real run decides them (the silhouettes of
+/// bouncingballs, and a view-dependence measure), so the side panel holds the longest lines
+/// a run gives it.
+fn fixture_with_effect_lines(dir: &std::path::Path) -> PathBuf {
+    use ndvg_core::train::effects::{EffectSettings, ViewEvidence};
+    let scene = ndvg_core::data::load_dnerf(&scene_dir(), &ndvg_core::data::LoadOptions { downscale: 16 }).expect("bouncingballs");
+    let mut effects = EffectSettings::default();
+    effects.resolve(&scene);
+    let evidence = ViewEvidence {
+        frames: 64,
+        observations: 9000,
+        near_pairs: 3818,
+        near_difference: 0.05,
+        near_large: 0.196,
+        far_pairs: 9971,
+        far_difference: 0.09,
+        far_large: 0.291,
+        excess: 0.095,
+        excess_halves: [0.09, 0.1],
+        motion_error: Some(0.04),
+    };
+    effects.decide_view_dependence(Some(&evidence));
+    let mut ckpt = Checkpoint::load(&fixture()).unwrap();
+    let mut cfg: ndvg_core::train::TrainConfig = ckpt.meta_json("config").unwrap();
+    cfg.effects = effects;
+    ckpt.meta.insert("config".into(), serde_json::to_string(&cfg).unwrap());
+    let path = dir.join("with-effects.safetensors");
+    ckpt.save(&path).unwrap();
+    path
+}
+
+/// At 1280x800, with every effect's decision line in the side panel, the panel keeps its
+/// width (long lines are elided, in full on hover) and the views get at least half of the
+/// window.
+#[test]
+fn the_views_get_at_least_half_the_window_beside_the_effects_rows() {
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-layout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = fixture_with_effect_lines(&dir);
+    let lines: Vec<String> = ndvg_core::checkpoint::Checkpoint::load(&path).unwrap().meta_json::<ndvg_core::train::TrainConfig>("config").unwrap().effects.decisions;
+    let longest = lines.iter().map(String::len).max().unwrap_or(0);
+    assert!(longest > 150, "the lines are as long as a run's: {lines:#?}");
+    let app = ndvg_viewer::ViewerApp::new(RenderWorker::spawn(ctx(), || {}), OpenRequest { path, data: Some(scene_dir()) }, Default::default());
+    let (width, height) = (1280.0, 800.0);
+    let mut harness = egui_kittest::Harness::builder().with_size([width, height]).build_ui_state(
+        |ui, app: &mut ndvg_viewer::ViewerApp| {
+            app.logic_pass(ui.ctx());
+            app.draw(ui);
+        },
+        app,
+    );
+    wait_for_label(&mut harness, "coarse @ iteration");
+    let deadline = std::time::Instant::now() + WAIT;
+    while harness.state().views_rect().is_none() {
+        assert!(std::time::Instant::now() < deadline, "no view drawn; errors: {:?}", harness.state().errors());
+        harness.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    harness.run_steps(3);
+    let views = harness.state().views_rect().expect("views");
+    println!("views at {views:?} in a {width}x{height} window; longest decision line {longest} characters");
+    assert!(views.width() >= 0.5 * width, "the views are {} of {width} points wide", views.width());
+    // The panel stays at its opening width: the long lines did not widen it.
+    let panel_end = ndvg_viewer::app::SIDE_PANEL_WIDTH + 24.0;
+    assert!(views.left() <= panel_end, "the side panel ends at {}, past {panel_end}", views.left());
     std::fs::remove_dir_all(&dir).ok();
 }
