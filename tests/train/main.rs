@@ -59,6 +59,22 @@ fn out_dir(name: &str) -> PathBuf {
     d
 }
 
+/// A run into a fresh folder `name` that evaluates, profiles, snapshots and scores nothing.
+fn bare_options(name: &str) -> RunOptions {
+    RunOptions {
+        out: out_dir(name),
+        data: PathBuf::from("bouncingballs"),
+        eval_split: None,
+        eval_limit: None,
+        profile: false,
+        resume: None,
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    }
+}
+
 /// Relative L2 distance between the deformation MLPs and densities of two checkpoints.
 fn distance(a: &Path, b: &Path) -> f64 {
     let read = |p: &Path| {
@@ -268,18 +284,7 @@ fn the_silhouette_loss_is_refused_on_images_without_alpha() {
     }
     let mut cfg = config();
     cfg.fine.weights.alpha = 0.1;
-    let opts = RunOptions {
-        out: out_dir("opaque"),
-        data: PathBuf::from("bouncingballs"),
-        eval_split: None,
-        eval_limit: None,
-        profile: false,
-        resume: None,
-        snapshot_every: 0,
-        time_masks: None,
-        test_every: 0,
-        test_views: 0,
-    };
+    let opts = bare_options("opaque");
     let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect_err("refused");
     let msg = err.to_string();
     assert!(msg.contains("fine.weights.alpha") && msg.contains("no alpha channel") && msg.contains("bouncingballs"), "{msg}");
@@ -299,18 +304,7 @@ fn a_diverging_run_halves_its_rates_three_times_then_stops_naming_its_last_good_
     cfg.coarse.lr_grid = 1e38;
     cfg.coarse.lr_mlp = 1e38;
     cfg.checkpoint_every = 0;
-    let opts = RunOptions {
-        out: out_dir("diverging"),
-        data: PathBuf::from("bouncingballs"),
-        eval_split: None,
-        eval_limit: None,
-        profile: false,
-        resume: None,
-        snapshot_every: 0,
-        time_masks: None,
-        test_every: 0,
-        test_views: 0,
-    };
+    let opts = bare_options("diverging");
     let mut warnings = Vec::new();
     let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |e| {
         if let TrainEvent::Warning(w) = e {
@@ -452,8 +446,13 @@ fn view_dependent_colour_is_decided_on_the_coarse_model() {
         let run = effect_run(&scene, &data, &format!("{name}-auto"), EffectSettings { motion, ..Default::default() });
         println!("{kind:?}: {:.2} dB; {:?}", run.psnr, run.decided);
         assert_eq!(run.decided.len(), 1, "{kind:?}: one decision after the coarse stage: {:?}", run.decided);
+        // The scene's truth; or, where this short run's measure lies within its noise of the
+        // threshold (the moving scenes' coarse models are rough here), the paper's MLP,
+        // marked uncertain.
         let want = if expect_on { "view-dependent colour: on (" } else { "view-dependent colour: off (" };
-        assert!(run.decided[0].starts_with(want), "{kind:?}: {}", run.decided[0]);
+        let uncertain = run.decided[0].starts_with("view-dependent colour: on (uncertain, the paper's colour MLP");
+        assert!(run.decided[0].starts_with(want) || (uncertain && motion == Switch::Auto), "{kind:?}: {}", run.decided[0]);
+        let expect_on = expect_on || uncertain;
         let fine = Checkpoint::load(&run.out.join("fine.safetensors")).expect("checkpoint");
         let cfg: ndvg_core::train::TrainConfig = fine.meta_json("config").expect("config");
         assert_eq!(cfg.effects.view_dependent, if expect_on { Switch::On } else { Switch::Off });

@@ -3,7 +3,7 @@
 //!
 //! Motion and large motion are decided from the training images alone, by carving their
 //! silhouettes ([`silhouette_motion`]) with frames near in time and spread over all times;
-//! the occlusion weights go with motion ([`OCCLUSION_EVIDENCE`]); the background comes from
+//! the occlusion weights go with motion, a rule ([`OCCLUSION_RULE`]); the background comes from
 //! the images' alpha and borders. View-dependent colour, which only the fine stage has, is
 //! decided after the coarse stage on the coarse model's surfaces
 //! ([`measure_view_dependence`], [`EffectSettings::decide_view_dependence`]).
@@ -94,12 +94,11 @@ pub struct EffectSettings {
 /// at 48x48 over three camera seeds: large motion 19.5-22.6%, moving 1.2-4.3%, static 0.0%.
 pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
 
-/// Why `auto` keeps the occlusion weights wherever there is motion. Tried first: on only
-/// where the silhouettes' area changes over time (things appearing), which told the
-/// synthetic appearing scene from the moving one; but the moving scene without them
-/// trained 3.2 dB worse (`train --preset tiny`, 64x64: 23.92 against 27.10 dB), so w_occ
-/// serves the deformation's fit of any motion, not only appearing things.
-pub const OCCLUSION_EVIDENCE: &str = "off costs 3.2 dB on the synthetic moving scene, where nothing appears (23.92 against 27.10 dB, tiny schedule)";
+/// What the occlusion decision line says: `auto` keeps the occlusion weights wherever there
+/// is motion, a rule rather than a measure of the scene. The deformation leans on w_occ for
+/// any motion, not only for things that appear: without it the synthetic moving scene,
+/// where nothing appears, trained 3.2 dB worse (`docs/effects.md`).
+pub const OCCLUSION_RULE: &str = "rule: the occlusion weights go with motion; nothing of this scene is measured for it";
 
 /// The worst tested frame's share of silhouette that hulls spread over all times lose (see
 /// [`SilhouetteEvidence::worst_frame_motion`]) below which a scene counts as static.
@@ -186,19 +185,7 @@ impl EffectSettings {
             Switch::On => Decision { effect: "large motion", on: true, value: "on", evidence: "asked for".into() },
             Switch::Off => Decision { effect: "large motion", on: false, value: "off", evidence: "asked for".into() },
             Switch::Auto => match &silhouettes {
-                Some(e) => Decision {
-                    effect: "large motion",
-                    on: e.motion >= LARGE_MOTION_SILHOUETTE,
-                    value: if e.motion >= LARGE_MOTION_SILHOUETTE { "on" } else { "off" },
-                    evidence: format!(
-                        "silhouette motion {:.1}% {} {:.0}%: hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
-                        100.0 * e.motion,
-                        if e.motion >= LARGE_MOTION_SILHOUETTE { ">=" } else { "<" },
-                        100.0 * LARGE_MOTION_SILHOUETTE,
-                        100.0 * e.local_explained,
-                        100.0 * e.spread_explained
-                    ),
-                },
+                Some(e) => decide_large_motion(e),
                 None => Decision {
                     effect: "large motion",
                     on: false,
@@ -212,9 +199,7 @@ impl EffectSettings {
             _ if !motion.on => switch_decision("occlusion", false, "motion is off".into()),
             Switch::On => switch_decision("occlusion", true, "asked for".into()),
             Switch::Off => switch_decision("occlusion", false, "asked for".into()),
-            // Measured: the model leans on w_occ for any motion, not only for things that
-            // appear (see OCCLUSION_EVIDENCE).
-            Switch::Auto => switch_decision("occlusion", true, format!("motion is on: {OCCLUSION_EVIDENCE}")),
+            Switch::Auto => switch_decision("occlusion", true, OCCLUSION_RULE.into()),
         };
         self.occlusion = if occlusion.on { Switch::On } else { Switch::Off };
         let view_dependent = match self.view_dependent {
@@ -257,22 +242,24 @@ impl EffectSettings {
                 ),
             ),
             Some(e) => {
-                let on = e.excess >= VIEW_DEPENDENT_EXCESS;
-                switch_decision(
-                    VIEW_DEPENDENT,
-                    on,
-                    format!(
-                        "of pairs of views of one coarse surface point, {:.1}% differ by over {LARGE_DIFFERENCE} in colour from views over {FAR_VIEW_DEG:.0} degrees apart and {:.1}% within {NEAR_VIEW_DEG:.0} degrees ({} and {} pairs from {} frames): an excess of {:.3} {} {VIEW_DEPENDENT_EXCESS}",
-                        100.0 * e.far_large,
-                        100.0 * e.near_large,
-                        e.far_pairs,
-                        e.near_pairs,
-                        e.frames,
-                        // (+ 0.0: a share a hair under zero prints as 0.000, not -0.000.)
-                        (e.excess * 1e3).round() / 1e3 + 0.0,
-                        if on { ">=" } else { "<" },
-                    ),
-                )
+                // (+ 0.0: a share a hair under zero prints as 0.000, not -0.000.)
+                let show = |v: f64| (v * 1e3).round() / 1e3 + 0.0;
+                let uncertain = (e.excess - VIEW_DEPENDENT_EXCESS).abs() <= e.noise();
+                let on = uncertain || e.excess >= VIEW_DEPENDENT_EXCESS;
+                let numbers = format!(
+                    "of pairs of views of one coarse surface point, {:.1}% differ by over {LARGE_DIFFERENCE} in colour from views over {FAR_VIEW_DEG:.0} degrees apart and {:.1}% within {NEAR_VIEW_DEG:.0} degrees ({} and {} pairs from {} frames): an excess of {:.3} (halves of the frames {:.3} and {:.3}) {} {VIEW_DEPENDENT_EXCESS}",
+                    100.0 * e.far_large,
+                    100.0 * e.near_large,
+                    e.far_pairs,
+                    e.near_pairs,
+                    e.frames,
+                    show(e.excess),
+                    show(e.excess_halves[0]),
+                    show(e.excess_halves[1]),
+                    if e.excess >= VIEW_DEPENDENT_EXCESS { ">=" } else { "<" },
+                );
+                let evidence = if uncertain { format!("uncertain, the paper's colour MLP: {numbers}, within the measure's noise of the threshold") } else { numbers };
+                switch_decision(VIEW_DEPENDENT, on, evidence)
             }
             None => switch_decision(VIEW_DEPENDENT, true, format!("under {MIN_PAIRS} pairs of views of one coarse surface point, near and far apart, to measure with: the paper's colour MLP")),
         };
@@ -285,6 +272,27 @@ impl EffectSettings {
         }
         Some(decision)
     }
+}
+
+/// Large motion from the silhouettes: on from [`LARGE_MOTION_SILHOUETTE`]; where the measure
+/// lies within its noise ([`SilhouetteEvidence::noise`]) of the threshold, the paper's
+/// default, off, marked uncertain.
+pub fn decide_large_motion(e: &SilhouetteEvidence) -> Decision {
+    let (motion, noise) = (e.motion, e.noise());
+    let uncertain = (motion - LARGE_MOTION_SILHOUETTE).abs() <= noise;
+    let on = !uncertain && motion >= LARGE_MOTION_SILHOUETTE;
+    let numbers = format!(
+        "silhouette motion {:.1}% (halves of the tested frames {:.1}% and {:.1}%) {} {:.1}%: hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
+        100.0 * motion,
+        100.0 * e.motion_halves[0],
+        100.0 * e.motion_halves[1],
+        if motion >= LARGE_MOTION_SILHOUETTE { ">=" } else { "<" },
+        100.0 * LARGE_MOTION_SILHOUETTE,
+        100.0 * e.local_explained,
+        100.0 * e.spread_explained
+    );
+    let evidence = if uncertain { format!("uncertain, the paper's default: {numbers}, within the measure's noise of the threshold") } else { numbers };
+    switch_decision("large motion", on, evidence)
 }
 
 /// The view-dependent colour effect's name in decision lines.
@@ -434,6 +442,18 @@ pub struct SilhouetteEvidence {
     /// what the mean hides (an object present in a few frames, a small part that moves).
     #[serde(default)]
     pub worst_frame_motion: f64,
+    /// `motion` measured on the even and on the odd tested frames alone: how far apart the
+    /// two lie is the measure's noise.
+    #[serde(default)]
+    pub motion_halves: [f64; 2],
+}
+
+impl SilhouetteEvidence {
+    /// The measure's noise: half the spread of `motion` between the two halves of the tested
+    /// frames (about one standard error of the whole measure).
+    pub fn noise(&self) -> f64 {
+        0.5 * (self.motion_halves[0] - self.motion_halves[1]).abs()
+    }
 }
 
 /// Vertices along each axis of the carving grid.
@@ -452,6 +472,15 @@ fn project(c: &crate::data::Camera, p: Vec3, voxel: f32) -> Option<(f32, f32, f3
     let i = q.x / -q.z * c.focal + c.width as f32 * 0.5;
     let j = -q.y / -q.z * c.focal + c.height as f32 * 0.5;
     Some((i, j, 0.5 * voxel * c.focal / -q.z))
+}
+
+/// 1 - spread / local, the share of the explained silhouette that spread hulls lose.
+fn motion_of(local: f64, spread: f64) -> f64 {
+    if local > 0.0 {
+        1.0 - spread / local
+    } else {
+        0.0
+    }
 }
 
 /// Carving evidence of `split` over `bounds`; `None` when the frames have no alpha (every
@@ -498,6 +527,8 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         cov.iter().filter(|&&k| seen[k]).count() as f64 / cov.len() as f64
     };
     let (mut local, mut spread, mut worst) = (0.0, 0.0, 0.0f64);
+    // The same sums over the even and the odd tested frames.
+    let mut halves = [(0.0, 0.0); 2];
     for t in 0..TESTED_FRAMES {
         // Tested frames spread over the time order; hulls from the nearest times, or from
         // frames evenly spread over all times, the tested one left out either way.
@@ -509,6 +540,8 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         let (l, s) = (explained(f, &near), explained(f, &far));
         local += l;
         spread += s;
+        halves[t % 2].0 += l;
+        halves[t % 2].1 += s;
         if l > 0.0 {
             worst = worst.max(1.0 - s / l);
         }
@@ -519,8 +552,9 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         frames_per_hull: CARVE_FRAMES,
         local_explained: local,
         spread_explained: spread,
-        motion: if local > 0.0 { 1.0 - spread / local } else { 0.0 },
+        motion: motion_of(local, spread),
         worst_frame_motion: worst,
+        motion_halves: halves.map(|(l, s)| motion_of(l, s)),
     })
 }
 
@@ -559,6 +593,10 @@ pub struct ViewEvidence {
     pub far_large: f64,
     /// far_large - near_large.
     pub excess: f64,
+    /// The excess over pairs of even-numbered frames and over pairs of odd-numbered ones:
+    /// how far apart the two lie is the measure's noise.
+    #[serde(default)]
+    pub excess_halves: [f64; 2],
     /// Among pairs seen from nearby directions: the mean difference of those over
     /// [`APART_TIME`] apart in time less that of those within [`NEAR_TIME`]; `None` where
     /// either has too few pairs.
@@ -571,6 +609,14 @@ struct PairTally {
     pairs: usize,
     sum: f64,
     large: usize,
+}
+
+impl ViewEvidence {
+    /// The measure's noise: half the spread of the excess between the two halves of the
+    /// frames (about one standard error of the whole measure).
+    pub fn noise(&self) -> f64 {
+        0.5 * (self.excess_halves[0] - self.excess_halves[1]).abs()
+    }
 }
 
 impl PairTally {
@@ -711,6 +757,8 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
     }
     let (near_cos, far_cos) = (NEAR_VIEW_DEG.to_radians().cos() as f32, FAR_VIEW_DEG.to_radians().cos() as f32);
     let (mut near, mut far) = (PairTally::default(), PairTally::default());
+    // The same over pairs of even-numbered frames, and of odd-numbered ones.
+    let mut halves: [(PairTally, PairTally); 2] = Default::default();
     // Pairs seen from nearby directions, at nearby and at distant times.
     let (mut near_in_time, mut apart_in_time) = (PairTally::default(), PairTally::default());
     for (i, a) in obs.iter().enumerate() {
@@ -726,8 +774,12 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
                         }
                         let cos = a.2.dot(b.2);
                         let diff = ((a.1 - b.1).abs().element_sum() / 3.0) as f64;
+                        let half = (a.3 % 2 == b.3 % 2).then_some(&mut halves[a.3 % 2]);
                         if cos >= near_cos {
                             near.add(diff);
+                            if let Some(h) = half {
+                                h.0.add(diff);
+                            }
                             let dt = (split.frames[a.3].time - split.frames[b.3].time).abs();
                             if dt <= NEAR_TIME {
                                 near_in_time.add(diff);
@@ -736,6 +788,9 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
                             }
                         } else if cos <= far_cos {
                             far.add(diff);
+                            if let Some(h) = half {
+                                h.1.add(diff);
+                            }
                         }
                     }
                 }
@@ -756,6 +811,7 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
         far_difference: far.mean(),
         far_large: far.large_share(),
         excess: far.large_share() - near.large_share(),
+        excess_halves: halves.map(|(n, f)| f.large_share() - n.large_share()),
         motion_error,
     }))
 }
@@ -766,7 +822,38 @@ mod tests {
 
     fn evidence(excess: f64, motion_error: Option<f64>) -> ViewEvidence {
         let far_large = 0.05 + excess;
-        ViewEvidence { frames: 64, observations: 5000, near_pairs: 10_000, near_difference: 0.03, near_large: 0.05, far_pairs: 40_000, far_difference: 0.05, far_large, excess, motion_error }
+        let excess_halves = [excess - 0.001, excess + 0.001];
+        ViewEvidence {
+            frames: 64,
+            observations: 5000,
+            near_pairs: 10_000,
+            near_difference: 0.03,
+            near_large: 0.05,
+            far_pairs: 40_000,
+            far_difference: 0.05,
+            far_large,
+            excess,
+            excess_halves,
+            motion_error,
+        }
+    }
+
+    fn silhouettes(motion: f64, halves: [f64; 2]) -> SilhouetteEvidence {
+        SilhouetteEvidence { tested_frames: 48, frames_per_hull: 12, local_explained: 0.9, spread_explained: 0.9 * (1.0 - motion), motion, worst_frame_motion: motion, motion_halves: halves }
+    }
+
+    /// Large motion is on from the threshold and off under it, each line with the scene's
+    /// numbers; within the measure's noise of the threshold it is the paper's default, off,
+    /// and the line says "uncertain".
+    #[test]
+    fn large_motion_is_decided_from_the_silhouettes_and_left_off_within_their_noise() {
+        let t = LARGE_MOTION_SILHOUETTE;
+        let d = decide_large_motion(&silhouettes(t + 0.03, [t + 0.025, t + 0.035]));
+        assert!(d.on && !d.evidence.contains("uncertain") && d.evidence.contains(&format!("{:.1}%", 100.0 * (t + 0.03))), "{}", d.line());
+        let d = decide_large_motion(&silhouettes(t - 0.03, [t - 0.035, t - 0.025]));
+        assert!(!d.on && !d.evidence.contains("uncertain"), "{}", d.line());
+        let d = decide_large_motion(&silhouettes(t + 0.005, [t - 0.01, t + 0.02]));
+        assert!(!d.on && d.evidence.starts_with("uncertain, the paper's default"), "{}", d.line());
     }
 
     /// The rule `auto` applies to the coarse model's evidence: the colour MLP from the
@@ -787,11 +874,14 @@ mod tests {
         let d = decide(Some(evidence(VIEW_DEPENDENT_EXCESS - 0.01, Some(0.03))));
         assert!(!d.on && d.evidence.contains("< 0.035"), "{}", d.line());
         let d = decide(Some(evidence(-1e-6, None)));
-        assert!(!d.on && d.evidence.contains("an excess of 0.000 <"), "no negative zero: {}", d.line());
+        assert!(!d.on && d.evidence.contains("an excess of 0.000 ("), "no negative zero: {}", d.line());
         let d = decide(Some(evidence(0.125, Some(MOTION_ERROR_LIMIT + 0.1))));
         assert!(!d.on && d.evidence.contains("does not follow the motion"), "{}", d.line());
         let d = decide(None);
         assert!(d.on && d.evidence.contains("under 50 pairs"), "{}", d.line());
+        let noisy = ViewEvidence { excess_halves: [VIEW_DEPENDENT_EXCESS - 0.02, VIEW_DEPENDENT_EXCESS + 0.01], ..evidence(VIEW_DEPENDENT_EXCESS - 0.005, Some(0.03)) };
+        let d = decide(Some(noisy));
+        assert!(d.on && d.evidence.starts_with("uncertain, the paper's colour MLP"), "within its noise: {}", d.line());
         let mut fixed = EffectSettings { view_dependent: Switch::Off, ..Default::default() };
         assert!(fixed.decide_view_dependence(Some(&evidence(0.5, None))).is_none());
         assert_eq!(fixed.view_dependent, Switch::Off);
