@@ -446,8 +446,9 @@ impl ViewerApp {
     fn info_panel(&self, ui: &mut egui::Ui) {
         let Some(info) = &self.info else { return };
         egui::Grid::new("info").num_columns(2).striped(true).show(ui, |ui| {
+            // Names in full; values elided to what the panel leaves them.
             let mut row = |k: &str, v: String| {
-                ui.label(k);
+                ui.add(egui::Label::new(k).extend());
                 ui.label(v);
                 ui.end_row();
             };
