@@ -194,15 +194,17 @@ fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<SampleBatch> {
     SampleBatch::new(ctx, rays.min(fit), steps)
 }
 
-/// Grows `bufs` to hold `samples` samples and `rays` rays. A step's survivors vary with its
-/// rays and grow as the model fills in, so the buffers take twice the count at once (never
-/// more than the batch's `candidates`, every sample surviving, which the device estimate
-/// allows for, nor than one batch may hold): the device steps that follow rarely overflow.
+/// Grows `bufs` to hold `rays` rays and twice the `samples` a step was counted with. A
+/// step's survivors vary with its rays and grow as the model fills in, so every count the
+/// host takes leaves that headroom (never more than the batch's `candidates`, every sample
+/// surviving, which the device estimate allows for, nor than one batch may hold): the device
+/// steps that follow rarely overflow.
 fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuffers, samples: u32, rays: u32, candidates: u64) -> Result<()> {
     let (cap_samples, cap_rays) = bufs.capacity();
-    if samples > cap_samples || rays > cap_rays {
-        let ceiling = candidates.min(ModelKernels::max_samples(ctx) as u64) as u32;
-        let want = samples.saturating_mul(SAMPLE_HEADROOM).min(ceiling).max(cap_samples).max(samples);
+    let ceiling = candidates.min(ModelKernels::max_samples(ctx) as u64) as u32;
+    let wanted = samples.saturating_mul(SAMPLE_HEADROOM).min(ceiling).max(samples);
+    if wanted > cap_samples || rays > cap_rays {
+        let want = wanted.max(cap_samples);
         let parts = bufs.parts();
         // The old buffers go first, so both sets are never alive at once.
         *bufs = kernels.buffers(ctx, 1, 1, parts)?;
