@@ -243,6 +243,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     use ndvg_core::train::effects::{EffectSettings, Switch};
     let find = |ds: &[ndvg_core::train::effects::Decision], effect: &str| ds.iter().find(|d| d.effect == effect).cloned().unwrap_or_else(|| panic!("no {effect} decision"));
+    let mut silhouette = Vec::new();
     for kind in SynthKind::ALL {
         let truth = kind.truth();
         // A name that says the opposite of what the scene is.
@@ -257,11 +258,16 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         assert_eq!(effects.occlusion, if occlusion.on { Switch::On } else { Switch::Off }, "the choice is written back");
         assert!(occlusion.evidence.contains(if truth.motion { "rule:" } else { "motion is off" }), "a rule says so: {}", occlusion.line());
         assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
-        assert_eq!(large.on, truth.large_motion, "{kind:?}: {}", large.line());
+        // Large motion is off by rule (no scene of the evidence trained better with it),
+        // its line carrying the scene's silhouette motion, which orders the kinds.
+        assert!(!large.on, "{kind:?}: {}", large.line());
+        if let Some(e) = ndvg_core::train::effects::silhouette_motion(&scene.train, &scene.frustum_box()) {
+            silhouette.push((kind, e.motion));
+        }
         assert_eq!(effects.motion, if motion.on { Switch::On } else { Switch::Off }, "the choice is written back");
         assert_eq!(effects.large_motion, if large.on { Switch::On } else { Switch::Off }, "the choice is written back");
         assert!(motion.evidence.contains("silhouette") && effects.decisions.contains(&motion.line()) && effects.decisions.contains(&large.line()));
-        assert!(if truth.motion { large.evidence.contains("silhouette motion") } else { large.evidence.contains("motion is off") }, "{}", large.line());
+        assert!(if truth.motion { large.evidence.contains("rule: ") && large.evidence.contains("silhouette motion") } else { large.evidence.contains("motion is off") }, "{}", large.line());
         for asked in [Switch::On, Switch::Off] {
             let mut e = EffectSettings { motion: asked, large_motion: asked, occlusion: asked, ..Default::default() };
             let ds = e.resolve(&scene);
@@ -292,6 +298,11 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         }
         std::fs::remove_dir_all(&dir).ok();
     }
+    // The measure orders the kinds by how far they move: still ones, then the moving one,
+    // then the one crossing the scene.
+    println!("silhouette motion: {silhouette:?}");
+    let of = |k: SynthKind| silhouette.iter().find(|(kind, _)| *kind == k).map(|(_, m)| *m).expect("measured");
+    assert!(of(SynthKind::Static) < of(SynthKind::Moving) && of(SynthKind::Moving) < of(SynthKind::LargeMotion), "{silhouette:?}");
 }
 
 /// Damaged scene files: the training JSON truncated anywhere or with bytes flipped, and an

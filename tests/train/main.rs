@@ -397,32 +397,6 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
     EffectRun { psnr, gpu_ms, modules, out, decided }
 }
 
-/// On the large-motion scene, `auto` (from the silhouettes: large motion on, so d_norm a
-/// tenth; the occlusion weights off) trains at least as well as the fixed default (the
-/// paper's: large motion off, occlusion on), less 0.5 dB of run-to-run variation.
-#[test]
-fn on_a_large_motion_scene_auto_is_at_least_as_good_as_the_default() {
-    use ndvg_core::data::synth::SynthKind;
-    use ndvg_core::train::effects::{EffectSettings, Switch};
-    let _turn = one_run_at_a_time();
-    let (data, scene) = synthetic_scene(SynthKind::LargeMotion, "large-motion-scene");
-    let mut auto = config();
-    let decisions = auto.resolve_effects(&scene);
-    for d in &decisions {
-        println!("auto {}", d.line());
-    }
-    assert_eq!((auto.effects.motion, auto.effects.large_motion), (Switch::On, Switch::On), "{decisions:?}");
-    assert!(auto.coarse.weights.deform_norm < config().coarse.weights.deform_norm, "large motion lowers d_norm");
-    let default = EffectSettings { motion: Switch::On, large_motion: Switch::Off, occlusion: Switch::On, view_dependent: Switch::On, ..Default::default() };
-    let fixed = effect_run(&scene, &data, "large-motion-default", default);
-    let chosen = effect_run(&scene, &data, "large-motion-auto", auto.effects.clone());
-    println!("large-motion scene: auto {:.2} dB (GPU ms per step {:?}; {:?}), default {:.2} dB ({:?})", chosen.psnr, chosen.gpu_ms, chosen.decided, fixed.psnr, fixed.gpu_ms);
-    assert!(chosen.psnr >= fixed.psnr - 0.5, "auto {:.2} dB against the default's {:.2} dB", chosen.psnr, fixed.psnr);
-    for d in [data, fixed.out, chosen.out] {
-        let _ = std::fs::remove_dir_all(d);
-    }
-}
-
 /// View-dependent colour on `auto` is decided on the coarse model's surfaces, before the
 /// fine stage: off on the matte scenes (static, moving, appearing), on on the specular one
 /// (the static scene's balls, shiny). The fine checkpoint has the colour MLP or not, and its

@@ -87,12 +87,12 @@ pub struct EffectSettings {
     pub decisions: Vec<String>,
 }
 
-/// Carving motion (see [`SilhouetteEvidence`]) from which a scene counts as large-motion.
-/// Measured at 100x100 (`tiny`'s downscale 8): hellwarrior 12.1% (12.9% at 200x200; the
-/// paper trains it as large-motion), hook 7.1% (7.6%), standup 5.9%, lego 1.3%,
-/// bouncingballs 0.5% (the paper's default for those four); synthetic scenes of 100 frames
-/// at 48x48 over three camera seeds: large motion 19.5-22.6%, moving 1.2-4.3%, static 0.0%.
-pub const LARGE_MOTION_SILHOUETTE: f64 = 0.10;
+/// Silhouette motion (see [`SilhouetteEvidence`]) from which `auto` turns large motion on;
+/// `None`: it stays off (the paper's default) whatever the measure, a rule, and the line
+/// says so with the scene's numbers. The threshold fitted on the evidence (`docs/effects.md`)
+/// lies above every scene measured: at `tiny` no scene trained better with it on, and the
+/// scene that moves most trained worse.
+pub const LARGE_MOTION_SILHOUETTE: Option<f64> = None;
 
 /// What the occlusion decision line says: `auto` keeps the occlusion weights wherever there
 /// is motion, a rule rather than a measure of the scene. The deformation leans on w_occ for
@@ -274,24 +274,31 @@ impl EffectSettings {
     }
 }
 
-/// Large motion from the silhouettes: on from [`LARGE_MOTION_SILHOUETTE`]; where the measure
-/// lies within its noise ([`SilhouetteEvidence::noise`]) of the threshold, the paper's
-/// default, off, marked uncertain.
+/// Large motion from the silhouettes and [`LARGE_MOTION_SILHOUETTE`].
 pub fn decide_large_motion(e: &SilhouetteEvidence) -> Decision {
+    decide_large_motion_at(e, LARGE_MOTION_SILHOUETTE)
+}
+
+/// Large motion from the silhouettes: on from `threshold`; where the measure lies within its
+/// noise ([`SilhouetteEvidence::noise`]) of it, the paper's default, off, marked uncertain;
+/// without a threshold, off by rule. Every line carries the scene's numbers.
+fn decide_large_motion_at(e: &SilhouetteEvidence, threshold: Option<f64>) -> Decision {
     let (motion, noise) = (e.motion, e.noise());
-    let uncertain = (motion - LARGE_MOTION_SILHOUETTE).abs() <= noise;
-    let on = !uncertain && motion >= LARGE_MOTION_SILHOUETTE;
     let numbers = format!(
-        "silhouette motion {:.1}% (halves of the tested frames {:.1}% and {:.1}%) {} {:.1}%: hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
+        "silhouette motion {:.1}% (halves of the tested frames {:.1}% and {:.1}%): hulls carved by the nearest times explain {:.1}% of a frame's silhouette, hulls spread over all times {:.1}%",
         100.0 * motion,
         100.0 * e.motion_halves[0],
         100.0 * e.motion_halves[1],
-        if motion >= LARGE_MOTION_SILHOUETTE { ">=" } else { "<" },
-        100.0 * LARGE_MOTION_SILHOUETTE,
         100.0 * e.local_explained,
         100.0 * e.spread_explained
     );
-    let evidence = if uncertain { format!("uncertain, the paper's default: {numbers}, within the measure's noise of the threshold") } else { numbers };
+    let Some(t) = threshold else {
+        return switch_decision("large motion", false, format!("rule: the paper's default, as no scene of the evidence trained better with it at tiny (docs/effects.md); {numbers}"));
+    };
+    let uncertain = (motion - t).abs() <= noise;
+    let on = !uncertain && motion >= t;
+    let compared = format!("{numbers}; {} {:.1}%", if motion >= t { ">=" } else { "<" }, 100.0 * t);
+    let evidence = if uncertain { format!("uncertain, the paper's default: {compared}, within the measure's noise of the threshold") } else { compared };
     switch_decision("large motion", on, evidence)
 }
 
@@ -842,18 +849,21 @@ mod tests {
         SilhouetteEvidence { tested_frames: 48, frames_per_hull: 12, local_explained: 0.9, spread_explained: 0.9 * (1.0 - motion), motion, worst_frame_motion: motion, motion_halves: halves }
     }
 
-    /// Large motion is on from the threshold and off under it, each line with the scene's
+    /// Large motion is on from a threshold and off under it, each line with the scene's
     /// numbers; within the measure's noise of the threshold it is the paper's default, off,
-    /// and the line says "uncertain".
+    /// and the line says "uncertain"; without a threshold (the evidence's), off by rule.
     #[test]
     fn large_motion_is_decided_from_the_silhouettes_and_left_off_within_their_noise() {
-        let t = LARGE_MOTION_SILHOUETTE;
-        let d = decide_large_motion(&silhouettes(t + 0.03, [t + 0.025, t + 0.035]));
+        let t = 0.1;
+        let d = decide_large_motion_at(&silhouettes(t + 0.03, [t + 0.025, t + 0.035]), Some(t));
         assert!(d.on && !d.evidence.contains("uncertain") && d.evidence.contains(&format!("{:.1}%", 100.0 * (t + 0.03))), "{}", d.line());
-        let d = decide_large_motion(&silhouettes(t - 0.03, [t - 0.035, t - 0.025]));
-        assert!(!d.on && !d.evidence.contains("uncertain"), "{}", d.line());
-        let d = decide_large_motion(&silhouettes(t + 0.005, [t - 0.01, t + 0.02]));
+        let d = decide_large_motion_at(&silhouettes(t - 0.03, [t - 0.035, t - 0.025]), Some(t));
+        assert!(!d.on && !d.evidence.contains("uncertain") && d.evidence.contains("< 10.0%"), "{}", d.line());
+        let d = decide_large_motion_at(&silhouettes(t + 0.005, [t - 0.01, t + 0.02]), Some(t));
         assert!(!d.on && d.evidence.starts_with("uncertain, the paper's default"), "{}", d.line());
+        let d = decide_large_motion_at(&silhouettes(0.4, [0.39, 0.41]), None);
+        assert!(!d.on && d.evidence.starts_with("rule: ") && d.evidence.contains("silhouette motion 40.0%"), "{}", d.line());
+        assert_eq!(decide_large_motion(&silhouettes(0.4, [0.39, 0.41])).on, LARGE_MOTION_SILHOUETTE.is_some_and(|t| t <= 0.4));
     }
 
     /// The rule `auto` applies to the coarse model's evidence: the colour MLP from the
