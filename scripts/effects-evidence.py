@@ -35,7 +35,20 @@ def sweep_rows(folder: Path) -> dict:
         return {}
     doc = json.loads(path.read_text())
     rows = doc.get("rows", doc if isinstance(doc, list) else [])
-    return {r["setting"]: r for r in rows}
+    # One row per run: per setting, its runs by seed.
+    runs = {}
+    for r in rows:
+        runs.setdefault(r["setting"], {})[r.get("seed", 0)] = r
+    return runs
+
+
+def paired(on: dict, off: dict):
+    """The two settings' means over the seeds both were trained with, and how many."""
+    seeds = sorted(set(on) & set(off))
+    if not seeds:
+        return None
+    mean = lambda runs, k: sum(runs[s][k] for s in seeds) / len(seeds)
+    return {"on_psnr": mean(on, "test_psnr"), "off_psnr": mean(off, "test_psnr"), "on_s": mean(on, "total_s"), "off_s": mean(off, "total_s"), "seeds": len(seeds)}
 
 
 def run_dir(folder: Path, setting: str) -> Path:
@@ -61,10 +74,10 @@ def measures(binary: str, run: Path) -> dict:
     r = subprocess.run([binary, "inspect", "--data", meta["data"], "--downscale", str(downscale), "--ckpt", str(ckpt)], capture_output=True, text=True)
     out = {}
     for line in r.stdout.splitlines():
-        m = re.search(r"silhouette motion ([\d.]+)% \(halves of the tested frames ([\d.]+)% and ([\d.]+)%\)", line)
-        if m:
-            out["silhouette"] = float(m.group(1)) / 100
-            out["silhouette_noise"] = abs(float(m.group(2)) - float(m.group(3))) / 200
+        if line.startswith("silhouettes ") and "{" in line:
+            e = json.loads(line[line.index("{"):])
+            out["silhouette"] = e["motion"]
+            out["silhouette_noise"] = abs(e["motion_halves"][0] - e["motion_halves"][1]) / 2
         m = re.match(r"image size\s+(\d+)x(\d+)", line)
         if m:
             out["size"] = f"{m.group(1)}x{m.group(2)}"
@@ -80,8 +93,8 @@ def measures(binary: str, run: Path) -> dict:
     return out
 
 
-def label(on: dict, off: dict, tie: str) -> str:
-    d = on["test_psnr"] - off["test_psnr"]
+def label(pair: dict, tie: str) -> str:
+    d = pair["on_psnr"] - pair["off_psnr"]
     if d > TIE_DB:
         return "on"
     if d < -TIE_DB:
@@ -137,11 +150,12 @@ def main(root: Path, binary: str) -> int:
     for folder in sorted(root.glob("lm-*")):
         rows = sweep_rows(folder)
         off, on = rows.get("effects.large_motion=off"), rows.get("effects.large_motion=on")
-        if not (off and on):
+        pair = paired(on or {}, off or {})
+        if pair is None:
             continue
         run = run_dir(folder, "effects.large_motion=off")
-        r = {"scene": folder.name[3:], **measures(binary, run)}
-        r.update(off_psnr=off["test_psnr"], on_psnr=on["test_psnr"], off_s=off["total_s"], on_s=on["total_s"], label=label(on, off, "either"))
+        r = {"scene": folder.name[3:], **measures(binary, run), **pair}
+        r["label"] = label(r, "either")
         lm_rows.append(r)
     for folder in sorted(root.glob("vd-*")):
         scene = folder.name[3:]
@@ -152,22 +166,23 @@ def main(root: Path, binary: str) -> int:
         if on is None:
             on = sweep_rows(root / f"lm-{scene}").get("effects.large_motion=off")
             on_run = run_dir(root / f"lm-{scene}", "effects.large_motion=off")
-        if not (off and on):
+        pair = paired(on or {}, off or {})
+        if pair is None:
             continue
-        r = {"scene": scene, **measures(binary, on_run)}
-        r.update(on_psnr=on["test_psnr"], off_psnr=off["test_psnr"], on_s=on["total_s"], off_s=off["total_s"], label=label(on, off, "off"))
+        r = {"scene": scene, **measures(binary, on_run), **pair}
+        r["label"] = label(r, "off")
         vd_rows.append(r)
 
     print(f"## Large motion (tie within {TIE_DB} dB: either)\n")
-    print("| scene | size | silhouette motion (noise) | coarse offset mean / p90 | PSNR off | PSNR on | on - off | s off | s on | better |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("| scene | size | seeds | silhouette motion (noise) | coarse offset mean / p90 | PSNR off | PSNR on | on - off | s off | s on | better |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in lm_rows:
-        print(f"| {r['scene']} | {r.get('size', '-')} | {fmt(r.get('silhouette'), True)} ({fmt(r.get('silhouette_noise'), True)}) | {fmt(r.get('coarse_mean'), True)} / {fmt(r.get('coarse_p90'), True)} | {r['off_psnr']:.2f} | {r['on_psnr']:.2f} | {r['on_psnr'] - r['off_psnr']:+.2f} | {r['off_s']:.0f} | {r['on_s']:.0f} | {r['label']} |")
+        print(f"| {r['scene']} | {r.get('size', '-')} | {r['seeds']} | {fmt(r.get('silhouette'), True)} ({fmt(r.get('silhouette_noise'), True)}) | {fmt(r.get('coarse_mean'), True)} / {fmt(r.get('coarse_p90'), True)} | {r['off_psnr']:.2f} | {r['on_psnr']:.2f} | {r['on_psnr'] - r['off_psnr']:+.2f} | {r['off_s']:.0f} | {r['on_s']:.0f} | {r['label']} |")
     print(f"\n## View-dependent colour (tie within {TIE_DB} dB: off, the colour grid, is faster)\n")
-    print("| scene | size | excess (noise) | motion error | PSNR on | PSNR off | on - off | s on | s off | better |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("| scene | size | seeds | excess (noise) | motion error | PSNR on | PSNR off | on - off | s on | s off | better |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in vd_rows:
-        print(f"| {r['scene']} | {r.get('size', '-')} | {fmt(r.get('excess'))} ({fmt(r.get('excess_noise'))}) | {fmt(r.get('motion_error'))} | {r['on_psnr']:.2f} | {r['off_psnr']:.2f} | {r['on_psnr'] - r['off_psnr']:+.2f} | {r['on_s']:.0f} | {r['off_s']:.0f} | {r['label']} |")
+        print(f"| {r['scene']} | {r.get('size', '-')} | {r['seeds']} | {fmt(r.get('excess'))} ({fmt(r.get('excess_noise'))}) | {fmt(r.get('motion_error'))} | {r['on_psnr']:.2f} | {r['off_psnr']:.2f} | {r['on_psnr'] - r['off_psnr']:+.2f} | {r['on_s']:.0f} | {r['off_s']:.0f} | {r['label']} |")
     for title, rows, names, default in [("Large motion", lm_rows, ["silhouette"], "off"), ("View-dependent colour", vd_rows, ["excess"], "on")]:
         for measure in names:
             loo = leave_one_out(rows, measure, default)

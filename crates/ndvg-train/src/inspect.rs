@@ -48,6 +48,10 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     for d in ndvg_core::train::effects::EffectSettings::default().resolve(&scene) {
         println!("effect       {}", d.line());
     }
+    // The silhouette measures behind the motion decisions, for scripts (docs/effects.md).
+    if let Some(e) = ndvg_core::train::effects::silhouette_motion(&scene.train, &b) {
+        println!("silhouettes  {}", serde_json::to_string(&e)?);
+    }
     if let Some(n_rays) = args.sample_stats {
         sample_stats(&scene, n_rays, args.mask_coverage, gpu)?;
     }

@@ -118,3 +118,22 @@ fn effects_from_the_command_line_reach_the_checkpoints_eval_and_render() {
     assert!(!success && text.contains("--occlusion"), "{text}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn inspect_prints_the_silhouette_measures_behind_the_large_motion_line() {
+    let root = std::env::temp_dir().join(format!("ndvg-inspect-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let scene = root.join("scene");
+    let s = scene.to_str().unwrap();
+    ok(&["synth", "--out", s, "--kind", "large-motion", "--size", "24", "--frames", "30"]);
+    let text = ok(&["inspect", "--data", s, "--downscale", "1"]);
+    let line = text.lines().find(|l| l.starts_with("silhouettes ")).unwrap_or_else(|| panic!("no silhouettes line:\n{text}"));
+    let e: serde_json::Value = serde_json::from_str(&line[line.find('{').expect("a JSON object")..]).expect("the silhouettes line is JSON");
+    let motion = e["motion"].as_f64().expect("motion");
+    let halves: Vec<f64> = e["motion_halves"].as_array().expect("motion_halves").iter().filter_map(|v| v.as_f64()).collect();
+    assert!(motion > 0.0 && motion <= 1.0 && halves.len() == 2, "{e}");
+    // The decision line shows the same measure.
+    let shown = format!("silhouette motion {:.1}% (halves of the tested frames {:.1}% and {:.1}%)", 100.0 * motion, 100.0 * halves[0], 100.0 * halves[1]);
+    assert!(text.lines().any(|l| l.contains("large motion:") && l.contains(&shown)), "'{shown}' not in:\n{text}");
+    let _ = std::fs::remove_dir_all(&root);
+}
