@@ -7,40 +7,10 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use thiserror::Error;
 
 use super::camera::{frustum_bounds, Aabb, Camera};
+pub use super::error::DataError;
 use super::image_io;
-
-#[derive(Debug, Error)]
-pub enum DataError {
-    #[error("scene folder {0} does not exist or is not a folder")]
-    MissingFolder(PathBuf),
-    #[error("{path}: missing (every D-NeRF scene has transforms_train/val/test.json)")]
-    MissingJson { path: PathBuf },
-    #[error("{path}: cannot be read: {message}")]
-    UnreadableJson { path: PathBuf, message: String },
-    #[error("{path}: malformed: {message}")]
-    MalformedJson { path: PathBuf, message: String },
-    #[error("{path}: the split has no frames")]
-    EmptySplit { path: PathBuf },
-    #[error("{json}: frame {frame}: image {image} does not exist")]
-    MissingImage { json: PathBuf, frame: usize, image: PathBuf },
-    #[error("{path}: cannot decode image: {message}")]
-    ImageUnreadable { path: PathBuf, message: String },
-    #[error("{path}: unsupported channel layout {layout} (need RGB or RGBA)")]
-    UnsupportedChannels { path: PathBuf, layout: String },
-    #[error("{path}: image is {got_w}x{got_h} but {first} is {want_w}x{want_h}; all images of a scene must have one size")]
-    SizeMismatch { path: PathBuf, got_w: u32, got_h: u32, first: PathBuf, want_w: u32, want_h: u32 },
-    #[error("{json}: frame {frame}: transform_matrix {message}")]
-    BadCamera { json: PathBuf, frame: usize, message: String },
-    #[error("{json}: frame {frame}: time {time} is outside [0, 1]")]
-    TimeOutOfRange { json: PathBuf, frame: usize, time: f64 },
-    #[error("{json}: camera_angle_x {value} is not a field of view in (0, pi)")]
-    BadFieldOfView { json: PathBuf, value: f64 },
-    #[error("downscale factor {factor} is invalid for {width}x{height} images (need 1 <= factor <= the image size)")]
-    BadDownscale { factor: u32, width: u32, height: u32 },
-}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum SplitKind {

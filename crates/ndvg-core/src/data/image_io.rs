@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use super::dnerf::DataError;
+use super::error::DataError;
 
 /// A decoded image as straight (non-premultiplied) RGBA in [0, 1].
 pub(crate) struct Rgba {

@@ -1,0 +1,380 @@
+//! The Nerfies / HyperNeRF capture layout (DyCheck's iPhone captures use it too), read into
+//! cameras, times and splits:
+//! - `dataset.json`: `ids`, `train_ids`, `val_ids`; with no `val_ids`, every 4th image
+//!   trains and the one two after it tests (the NDVG authors' split);
+//! - `metadata.json`: per id, `time_id` (else `warp_id`), `camera_id`, `appearance_id`;
+//!   times are `time_id` over the largest one, in [0, 1];
+//! - `scene.json`: `center` and `scale` (world = (position - center) * scale), `near`, `far`
+//!   (already in the scaled units);
+//! - `camera/<id>.json`: `orientation` (world-to-camera rows), `position`, `focal_length`,
+//!   `principal_point`, `skew`, `pixel_aspect_ratio`, `radial_distortion` (k1..k3),
+//!   `tangential_distortion` (p1, p2), `image_size` (width, height), in OpenCV's camera
+//!   convention (x right, y down, looking along +z);
+//! - `rgb/<N>x/<id>.png` at the downscale N, and `points.npy` (background points) where
+//!   present.
+//!
+//! A folder is this layout when it holds `dataset.json`, `metadata.json` and `scene.json`.
+//! Every defect is an error naming the file and the field.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::error::DataError;
+use super::lens::Distortion;
+
+/// Whether `dir` holds a capture in this layout (by its files, never its name).
+pub fn is_nerfies_capture(dir: &Path) -> bool {
+    ["dataset.json", "metadata.json", "scene.json"].iter().all(|f| dir.join(f).is_file())
+}
+
+/// One camera of the capture at the loaded downscale, in world units (the scene's centre and
+/// scale applied).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CaptureCamera {
+    /// World-to-camera rotation, rows (OpenCV convention).
+    pub orientation: [[f64; 3]; 3],
+    pub position: [f64; 3],
+    pub focal_length: f64,
+    pub principal_point: [f64; 2],
+    pub skew: f64,
+    pub pixel_aspect_ratio: f64,
+    pub distortion: Distortion,
+    /// Width and height in pixels.
+    pub image_size: [u32; 2],
+}
+
+impl CaptureCamera {
+    /// The unit world direction of the ray through pixel (u, v) (pixel centres at + 0.5),
+    /// through the lens exactly (undistorted by Newton's method); `None` where the lens model
+    /// has no ray for it.
+    pub fn pixel_direction(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+        let y = (v - self.principal_point[1]) / (self.focal_length * self.pixel_aspect_ratio);
+        let x = (u - self.principal_point[0] - self.skew * y) / self.focal_length;
+        let (x, y) = self.distortion.undistort(x, y)?;
+        // Camera to world: the transpose of the world-to-camera rotation.
+        let r = &self.orientation;
+        let d = [r[0][0] * x + r[1][0] * y + r[2][0], r[0][1] * x + r[1][1] * y + r[2][1], r[0][2] * x + r[1][2] * y + r[2][2]];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        Some([d[0] / n, d[1] / n, d[2] / n])
+    }
+}
+
+/// One image of the capture.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CaptureFrame {
+    pub id: String,
+    /// In [0, 1].
+    pub time: f64,
+    pub camera_id: u32,
+    pub appearance_id: u32,
+    pub camera: CaptureCamera,
+    pub image: PathBuf,
+}
+
+/// A capture's cameras, times and splits (indices into `frames`).
+#[derive(Clone, Debug)]
+pub struct NerfiesCapture {
+    pub root: PathBuf,
+    pub frames: Vec<CaptureFrame>,
+    pub train: Vec<usize>,
+    pub test: Vec<usize>,
+    pub near: f64,
+    pub far: f64,
+    /// `points.npy`, where the capture has it.
+    pub points: Option<PathBuf>,
+    /// The split came from `val_ids` (several cameras: the authors' `add_cam`), not from
+    /// every 4th image.
+    pub split_from_val_ids: bool,
+}
+
+#[derive(Deserialize)]
+struct DatasetJson {
+    ids: Vec<String>,
+    #[serde(default)]
+    train_ids: Vec<String>,
+    #[serde(default)]
+    val_ids: Vec<String>,
+}
+
+#[derive(Deserialize)]
+struct MetadataEntry {
+    time_id: Option<u32>,
+    warp_id: Option<u32>,
+    #[serde(default)]
+    camera_id: u32,
+    #[serde(default)]
+    appearance_id: u32,
+}
+
+#[derive(Deserialize)]
+struct SceneJson {
+    center: [f64; 3],
+    scale: f64,
+    near: f64,
+    far: f64,
+}
+
+#[derive(Deserialize)]
+struct CameraJson {
+    orientation: [[f64; 3]; 3],
+    position: [f64; 3],
+    focal_length: f64,
+    principal_point: [f64; 2],
+    #[serde(default)]
+    skew: f64,
+    #[serde(default = "one")]
+    pixel_aspect_ratio: f64,
+    #[serde(default)]
+    radial_distortion: Option<[f64; 3]>,
+    #[serde(default)]
+    tangential_distortion: Option<[f64; 2]>,
+    image_size: [u32; 2],
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> {
+    if !path.is_file() {
+        return Err(DataError::MissingJson { path: path.to_path_buf() });
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::UnreadableJson { path: path.to_path_buf(), message: e.to_string() })?;
+    serde_json::from_str(&text).map_err(|e| DataError::MalformedJson { path: path.to_path_buf(), message: e.to_string() })
+}
+
+fn bad(path: &Path, field: &str, message: impl Into<String>) -> DataError {
+    DataError::BadValue { path: path.to_path_buf(), field: field.to_string(), message: message.into() }
+}
+
+/// Reads the capture in `root` at the image downscale `downscale` (the `rgb/<N>x` folder).
+pub fn read_nerfies(root: &Path, downscale: u32) -> Result<NerfiesCapture, DataError> {
+    if !root.is_dir() {
+        return Err(DataError::MissingFolder(root.to_path_buf()));
+    }
+    let dataset_path = root.join("dataset.json");
+    let metadata_path = root.join("metadata.json");
+    let scene_path = root.join("scene.json");
+    let dataset: DatasetJson = read_json(&dataset_path)?;
+    let metadata: HashMap<String, MetadataEntry> = read_json(&metadata_path)?;
+    let scene: SceneJson = read_json(&scene_path)?;
+    if dataset.ids.is_empty() {
+        return Err(bad(&dataset_path, "ids", "lists no image"));
+    }
+    if !(scene.scale.is_finite() && scene.scale > 0.0) {
+        return Err(bad(&scene_path, "scale", format!("{} is not a positive scale", scene.scale)));
+    }
+    if !(scene.near.is_finite() && scene.far.is_finite() && 0.0 <= scene.near && scene.near < scene.far) {
+        return Err(bad(&scene_path, "near/far", format!("{} .. {} is not a depth range (need 0 <= near < far)", scene.near, scene.far)));
+    }
+    if downscale == 0 {
+        return Err(DataError::BadDownscale { factor: downscale, width: 0, height: 0 });
+    }
+    let mut frames = Vec::with_capacity(dataset.ids.len());
+    let mut time_ids = Vec::with_capacity(dataset.ids.len());
+    for id in &dataset.ids {
+        let m = metadata.get(id).ok_or_else(|| bad(&metadata_path, id, "no entry for this id of dataset.json"))?;
+        let time_id = m.time_id.or(m.warp_id).ok_or_else(|| bad(&metadata_path, &format!("{id}.time_id"), "missing (and no warp_id)"))?;
+        time_ids.push(time_id);
+        let camera_path = root.join("camera").join(format!("{id}.json"));
+        let camera = read_camera(&camera_path, &scene, downscale)?;
+        let image = root.join("rgb").join(format!("{downscale}x")).join(format!("{id}.png"));
+        if !image.is_file() {
+            return Err(DataError::MissingCaptureImage { json: dataset_path.clone(), id: id.clone(), image });
+        }
+        let (w, h) = image::image_dimensions(&image).map_err(|e| DataError::ImageUnreadable { path: image.clone(), message: e.to_string() })?;
+        if [w, h] != camera.image_size {
+            return Err(DataError::SizeMismatch { path: image, got_w: w, got_h: h, first: camera_path, want_w: camera.image_size[0], want_h: camera.image_size[1] });
+        }
+        frames.push(CaptureFrame { id: id.clone(), time: 0.0, camera_id: m.camera_id, appearance_id: m.appearance_id, camera, image });
+    }
+    let max_time = time_ids.iter().copied().max().unwrap_or(0);
+    for (f, &t) in frames.iter_mut().zip(&time_ids) {
+        f.time = if max_time == 0 { 0.0 } else { t as f64 / max_time as f64 };
+    }
+    let split_from_val_ids = !dataset.val_ids.is_empty();
+    let (train, test) = if split_from_val_ids {
+        let index: HashMap<&str, usize> = dataset.ids.iter().enumerate().map(|(i, id)| (id.as_str(), i)).collect();
+        let pick = |ids: &[String], field: &str| -> Result<Vec<usize>, DataError> {
+            ids.iter().map(|id| index.get(id.as_str()).copied().ok_or_else(|| bad(&dataset_path, field, format!("{id} is not one of ids")))).collect()
+        };
+        (pick(&dataset.train_ids, "train_ids")?, pick(&dataset.val_ids, "val_ids")?)
+    } else {
+        // Every 4th image trains; the one two after each but the last tests.
+        let train: Vec<usize> = (0..frames.len()).step_by(4).collect();
+        let test: Vec<usize> = train.iter().map(|i| i + 2).filter(|&i| i < frames.len()).take(train.len().saturating_sub(1)).collect();
+        (train, test)
+    };
+    if train.is_empty() {
+        return Err(bad(&dataset_path, "train_ids", "no training image"));
+    }
+    let points = Some(root.join("points.npy")).filter(|p| p.is_file());
+    Ok(NerfiesCapture { root: root.to_path_buf(), frames, train, test, near: scene.near, far: scene.far, points, split_from_val_ids })
+}
+
+/// One camera file, at the downscale and in world units.
+fn read_camera(path: &Path, scene: &SceneJson, downscale: u32) -> Result<CaptureCamera, DataError> {
+    let c: CameraJson = read_json(path)?;
+    let r = c.orientation;
+    // A rotation: orthonormal rows, determinant +1.
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let orthonormal = (0..3).all(|i| (0..3).all(|j| (dot(r[i], r[j]) - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4));
+    let det = dot(r[0], [r[1][1] * r[2][2] - r[1][2] * r[2][1], r[1][2] * r[2][0] - r[1][0] * r[2][2], r[1][0] * r[2][1] - r[1][1] * r[2][0]]);
+    if !orthonormal || det < 0.0 {
+        return Err(bad(path, "orientation", format!("{r:?} is not a rotation (orthonormal rows, determinant +1)")));
+    }
+    if !(c.focal_length.is_finite() && c.focal_length > 0.0) {
+        return Err(bad(path, "focal_length", format!("{} is not a positive length", c.focal_length)));
+    }
+    if !(c.pixel_aspect_ratio.is_finite() && c.pixel_aspect_ratio > 0.0) {
+        return Err(bad(path, "pixel_aspect_ratio", format!("{} is not positive", c.pixel_aspect_ratio)));
+    }
+    if c.image_size.contains(&0) {
+        return Err(bad(path, "image_size", format!("{:?} has no pixels", c.image_size)));
+    }
+    if !c.position.iter().chain(&c.principal_point).chain(std::iter::once(&c.skew)).all(|v| v.is_finite()) {
+        return Err(bad(path, "position/principal_point/skew", "not finite"));
+    }
+    let [k1, k2, k3] = c.radial_distortion.unwrap_or([0.0; 3]);
+    let [p1, p2] = c.tangential_distortion.unwrap_or([0.0; 2]);
+    let distortion = if [k1, k2, k3, p1, p2] == [0.0; 5] { Distortion::None } else { Distortion::RadialTangential { k1, k2, k3, k4: 0.0, p1, p2 } };
+    // The Nerfies camera's scale(1 / N): lengths in pixels divide, the size rounds.
+    let s = 1.0 / downscale as f64;
+    let image_size = c.image_size.map(|v| (v as f64 * s).round() as u32);
+    if image_size.contains(&0) {
+        return Err(DataError::BadDownscale { factor: downscale, width: c.image_size[0], height: c.image_size[1] });
+    }
+    let position = [0, 1, 2].map(|k| (c.position[k] - scene.center[k]) * scene.scale);
+    Ok(CaptureCamera {
+        orientation: r,
+        position,
+        focal_length: c.focal_length * s,
+        principal_point: c.principal_point.map(|v| v * s),
+        skew: c.skew * s,
+        pixel_aspect_ratio: c.pixel_aspect_ratio,
+        distortion,
+        image_size,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A capture of `n` images 8x6 at 1x (and 4x3 at 2x) in a fresh folder, with the
+    /// camera JSON of image i from `camera(i)`.
+    fn write_capture(name: &str, n: usize, val_ids: &[&str], camera: impl Fn(usize) -> serde_json::Value) -> PathBuf {
+        let root = std::env::temp_dir().join(format!("ndvg-nerfies-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        for d in ["camera", "rgb/1x", "rgb/2x"] {
+            std::fs::create_dir_all(root.join(d)).expect("folders");
+        }
+        let ids: Vec<String> = (0..n).map(|i| format!("frame_{i:03}")).collect();
+        let train: Vec<&String> = ids.iter().filter(|id| !val_ids.contains(&id.as_str())).collect();
+        let write = |path: PathBuf, v: serde_json::Value| std::fs::write(path, serde_json::to_string_pretty(&v).expect("json")).expect("writes");
+        write(root.join("dataset.json"), serde_json::json!({ "count": n, "num_exemplars": n, "ids": ids, "train_ids": train, "val_ids": val_ids }));
+        let meta: serde_json::Map<String, serde_json::Value> =
+            ids.iter().enumerate().map(|(i, id)| (id.clone(), serde_json::json!({ "time_id": i, "camera_id": i % 2, "appearance_id": i }))).collect();
+        write(root.join("metadata.json"), serde_json::Value::Object(meta));
+        write(root.join("scene.json"), serde_json::json!({ "center": [1.0, 0.0, -1.0], "scale": 0.5, "near": 0.1, "far": 2.0 }));
+        for (i, id) in ids.iter().enumerate() {
+            write(root.join("camera").join(format!("{id}.json")), camera(i));
+            image::RgbImage::new(8, 6).save(root.join("rgb/1x").join(format!("{id}.png"))).expect("png");
+            image::RgbImage::new(4, 3).save(root.join("rgb/2x").join(format!("{id}.png"))).expect("png");
+        }
+        root
+    }
+
+    fn camera_json(i: usize) -> serde_json::Value {
+        serde_json::json!({
+            "orientation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            "position": [1.0 + i as f64, 2.0, -1.0],
+            "focal_length": 10.0,
+            "principal_point": [4.2, 2.9],
+            "skew": 0.0,
+            "pixel_aspect_ratio": 1.0,
+            "radial_distortion": [0.05, -0.01, 0.0],
+            "tangential_distortion": [0.001, 0.0],
+            "image_size": [8, 6]
+        })
+    }
+
+    #[test]
+    fn a_capture_reads_into_cameras_times_and_the_authors_split() {
+        let root = write_capture("read", 9, &[], camera_json);
+        assert!(is_nerfies_capture(&root));
+        let c = read_nerfies(&root, 2).expect("reads");
+        assert_eq!(c.frames.len(), 9);
+        // No val_ids: every 4th image trains, two after each but the last tests.
+        assert_eq!((c.train.clone(), c.test.clone(), c.split_from_val_ids), (vec![0, 4, 8], vec![2, 6], false));
+        assert_eq!(c.frames[4].time, 0.5);
+        assert_eq!(c.frames[3].camera_id, 1);
+        let cam = &c.frames[2].camera;
+        // (position - center) * scale; pixel lengths halve at 2x.
+        assert_eq!(cam.position, [1.0, 1.0, 0.0]);
+        assert_eq!((cam.focal_length, cam.principal_point, cam.image_size), (5.0, [2.1, 1.45], [4, 3]));
+        // The ray through the principal point is the optical axis, distortion or not.
+        let d = cam.pixel_direction(2.1, 1.45).expect("a ray");
+        assert!((d[2] - 1.0).abs() < 1e-12, "{d:?}");
+        // Off axis, the lens bends the ray: not the pinhole's direction.
+        let d = cam.pixel_direction(4.0, 3.0).expect("a ray");
+        let pinhole = [(4.0 - 2.1) / 5.0, (3.0 - 1.45) / 5.0, 1.0];
+        let n = (pinhole[0] * pinhole[0] + pinhole[1] * pinhole[1] + 1.0f64).sqrt();
+        assert!((d[0] - pinhole[0] / n).abs() > 1e-4, "{d:?}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn val_ids_give_the_split() {
+        let root = write_capture("val", 5, &["frame_001", "frame_003"], camera_json);
+        let c = read_nerfies(&root, 1).expect("reads");
+        assert_eq!((c.train, c.test, c.split_from_val_ids), (vec![0, 2, 4], vec![1, 3], true));
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn each_defect_is_refused_naming_its_file_and_field() {
+        type Damage = Box<dyn Fn(&Path)>;
+        let cases: Vec<(&str, Damage, &str)> = vec![
+            (
+                "field",
+                Box::new(|r: &Path| {
+                    let mut c = camera_json(1);
+                    c.as_object_mut().expect("object").remove("focal_length");
+                    std::fs::write(r.join("camera/frame_001.json"), c.to_string()).expect("writes");
+                }),
+                "frame_001.json: malformed: missing field `focal_length`",
+            ),
+            ("image", Box::new(|r: &Path| std::fs::remove_file(r.join("rgb/1x/frame_002.png")).expect("removes")), "image frame_002 is listed but"),
+            ("size", Box::new(|r: &Path| image::RgbImage::new(7, 6).save(r.join("rgb/1x/frame_000.png")).expect("png")), "image is 7x6 but"),
+            (
+                "nan",
+                Box::new(|r: &Path| {
+                    let text = camera_json(0).to_string().replace("[1.0,0.0,0.0]", "[NaN,0.0,0.0]");
+                    std::fs::write(r.join("camera/frame_000.json"), text).expect("writes");
+                }),
+                "frame_000.json: malformed",
+            ),
+            (
+                "rotation",
+                Box::new(|r: &Path| {
+                    let mut c = camera_json(0);
+                    c["orientation"] = serde_json::json!([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+                    std::fs::write(r.join("camera/frame_000.json"), c.to_string()).expect("writes");
+                }),
+                "frame_000.json: orientation: ",
+            ),
+            ("metadata", Box::new(|r: &Path| std::fs::write(r.join("metadata.json"), "{}").expect("writes")), "metadata.json: frame_000: no entry"),
+            ("near", Box::new(|r: &Path| std::fs::write(r.join("scene.json"), r#"{"center":[0,0,0],"scale":1,"near":2,"far":1}"#).expect("writes")), "scene.json: near/far: "),
+        ];
+        for (name, damage, expected) in cases {
+            let root = write_capture(name, 3, &[], camera_json);
+            damage(&root);
+            let message = read_nerfies(&root, 1).expect_err(name).to_string();
+            assert!(message.contains(expected), "{name}: '{message}' does not say '{expected}'");
+            let _ = std::fs::remove_dir_all(&root);
+        }
+    }
+}
