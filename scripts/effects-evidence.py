@@ -102,10 +102,11 @@ def label(pair: dict, tie: str) -> str:
     return tie
 
 
-def fit(points):
+def fit(points, default: str):
     """The threshold (decide on from it) with the fewest wrong decisions over `points`
-    ((measure, label) with label on/off; ties are left out), in the middle of the widest gap
-    among those; None with no labelled point."""
+    ((measure, label) with label on/off; ties are left out): of those, the paper's `default`
+    (past either end) where it is one, else the middle of the widest gap; None with no
+    labelled point."""
     labelled = sorted((m, l) for m, l in points if l in ("on", "off"))
     if not labelled:
         return None
@@ -117,7 +118,8 @@ def fit(points):
     for t in candidates:
         errors = sum((m >= t) != (l == "on") for m, l in labelled)
         gap = min((abs(m - t) for m in values), default=0.0) if math.isfinite(t) else 0.0
-        key = (errors, -gap)
+        is_default = t == (math.inf if default == "off" else -math.inf)
+        key = (errors, not is_default, -gap)
         if best is None or key < best[0]:
             best = (key, t)
     return best[1]
@@ -132,7 +134,7 @@ def leave_one_out(rows, measure: str, default: str):
         if r.get(measure) is None:
             continue
         others = [(o[measure], o["label"]) for j, o in enumerate(rows) if j != i and o.get(measure) is not None]
-        t = fit(others)
+        t = fit(others, default)
         decided = default if t is None else ("on" if r[measure] >= t else "off")
         agrees = r["label"] in (decided, "either")
         out.append((r["scene"], r[measure], t, decided, r["label"], agrees, None if t is None or math.isinf(t) else r[measure] - t))
@@ -197,7 +199,7 @@ def main(root: Path, binary: str) -> int:
                 gap = "-" if margin is None else f"{margin:+.3f}"
                 print(f"| {scene} | {m:.3f} | {shown} | {decided} | {lab} | {'yes' if agrees else 'no'} | {gap} |")
             points = [(r[measure], r["label"]) for r in rows if r.get(measure) is not None]
-            t_all = fit(points)
+            t_all = fit(points, default)
             if t_all is None:
                 print("\nfitted on every scene: no outcome to fit on (every pair within the tie)")
             elif t_all == math.inf:
@@ -206,6 +208,8 @@ def main(root: Path, binary: str) -> int:
                 print("\nfitted on every scene: below every scene measured (every scene trained better with it on)")
             else:
                 print(f"\nfitted on every scene: {measure} >= {t_all:.3f}")
+            rule = sum(r["label"] in (default, "either") for r in rows)
+            print(f"\nthe paper's setting ({default}) everywhere agrees with {rule} of {len(rows)}")
     return 0
 
 

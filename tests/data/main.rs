@@ -258,7 +258,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         assert_eq!(effects.occlusion, if occlusion.on { Switch::On } else { Switch::Off }, "the choice is written back");
         assert!(occlusion.evidence.contains(if truth.motion { "rule:" } else { "motion is off" }), "a rule says so: {}", occlusion.line());
         assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
-        // Large motion is off by rule (no scene of the evidence trained better with it),
+        // Large motion is off by rule (silhouette motion did not predict the better setting),
         // its line carrying the scene's silhouette motion, which orders the kinds.
         assert!(!large.on, "{kind:?}: {}", large.line());
         if let Some(e) = ndvg_core::train::effects::silhouette_motion(&scene.train, &scene.frustum_box()) {

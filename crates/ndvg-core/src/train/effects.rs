@@ -89,9 +89,9 @@ pub struct EffectSettings {
 
 /// Silhouette motion (see [`SilhouetteEvidence`]) from which `auto` turns large motion on;
 /// `None`: it stays off (the paper's default) whatever the measure, a rule, and the line
-/// says so with the scene's numbers. The threshold fitted on the evidence (`docs/effects.md`)
-/// lies above every scene measured: at `tiny` no scene trained better with it on, and the
-/// scene that moves most trained worse.
+/// says so with the scene's numbers. Silhouette motion does not order the scenes of the
+/// evidence (`docs/effects.md`) by which setting trains better, so no threshold on it
+/// decides better than the paper's default.
 pub const LARGE_MOTION_SILHOUETTE: Option<f64> = None;
 
 /// What the occlusion decision line says: `auto` keeps the occlusion weights wherever there
@@ -293,7 +293,7 @@ fn decide_large_motion_at(e: &SilhouetteEvidence, threshold: Option<f64>) -> Dec
         100.0 * e.spread_explained
     );
     let Some(t) = threshold else {
-        return switch_decision("large motion", false, format!("rule: the paper's default, as no scene of the evidence trained better with it at tiny (docs/effects.md); {numbers}"));
+        return switch_decision("large motion", false, format!("rule: the paper's default, as silhouette motion did not predict which setting trains better (docs/effects.md); {numbers}"));
     };
     let uncertain = (motion - t).abs() <= noise;
     let on = !uncertain && motion >= t;
