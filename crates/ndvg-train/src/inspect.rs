@@ -7,10 +7,12 @@ use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
 
 #[derive(clap::Args)]
 pub struct InspectArgs {
-    /// Scene folder in the D-NeRF format (transforms_{train,val,test}.json + images).
+    /// Scene folder: the D-NeRF format (transforms_{train,val,test}.json + images), or a
+    /// Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json, camera/, rgb/),
+    /// told apart by their files.
     #[arg(long)]
     data: PathBuf,
-    /// Integer area-downscale factor applied at load time.
+    /// Integer area-downscale factor applied at load time (a capture's rgb/<N>x folder).
     #[arg(long, default_value_t = 2)]
     downscale: u32,
     /// Also measure on the GPU how many ray samples (at the coarse stage's spacing) the box
@@ -27,6 +29,9 @@ pub struct InspectArgs {
 }
 
 pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
+    if ndvg_core::data::nerfies::is_nerfies_capture(&args.data) {
+        return inspect_capture(args);
+    }
     let scene = load_dnerf(&args.data, &LoadOptions { downscale: args.downscale })?;
     let (sw, sh) = scene.source_size;
     println!("scene        {} ({})", scene.name, scene.root.display());
@@ -117,5 +122,38 @@ fn sample_stats(scene: &ndvg_core::data::Scene, n_rays: u32, coverage: f32, gpu:
     println!("  box test keeps          {:6.2}% of candidates", 100.0 * box_kept);
     println!("  + silhouette mask keeps {:6.2}% (mask {res:?}: {:.1}% of voxels covered in >= {:.0}% of views)", 100.0 * mask_kept, 100.0 * occupied, 100.0 * coverage);
     println!("  the filter removes      {:6.2}% of candidates before any MLP runs", 100.0 * (1.0 - mask_kept));
+    Ok(())
+}
+
+/// A Nerfies/HyperNeRF capture: what the reader finds (training on it is not supported yet).
+fn inspect_capture(args: &InspectArgs) -> Result<()> {
+    let c = ndvg_core::data::nerfies::read_nerfies(&args.data, args.downscale)?;
+    println!("format       Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json): train does not take it yet");
+    println!("capture      {}", c.root.display());
+    let split = if c.split_from_val_ids { "dataset.json's train_ids / val_ids" } else { "every 4th image trains, the one two after it tests (no val_ids)" };
+    println!("images       {} ({} train, {} test: {split})", c.frames.len(), c.train.len(), c.test.len());
+    let mut times: Vec<f64> = c.frames.iter().map(|f| f.time).collect();
+    times.sort_by(f64::total_cmp);
+    times.dedup();
+    let cameras: std::collections::BTreeSet<u32> = c.frames.iter().map(|f| f.camera_id).collect();
+    println!("times        {} distinct, 0 .. 1 (time_id over the largest); {} camera id(s) {:?}", times.len(), cameras.len(), cameras);
+    println!("near / far   {} / {} (scene.json, in its scaled units)", c.near, c.far);
+    for (cam, n) in c.intrinsics() {
+        let [w, h] = cam.image_size;
+        println!(
+            "intrinsics   {n} image(s): {w}x{h} at rgb/{}x, focal {:.2} px (aspect {}), principal point ({:.2}, {:.2}), skew {}, lens {}",
+            args.downscale,
+            cam.focal_length,
+            cam.pixel_aspect_ratio,
+            cam.principal_point[0],
+            cam.principal_point[1],
+            cam.skew,
+            serde_json::to_string(&cam.distortion)?
+        );
+    }
+    let b = c.frustum_box();
+    let e = b.extent();
+    println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
+    println!("points.npy   {}", c.points.as_ref().map_or("absent".to_string(), |p| format!("present ({})", p.display())));
     Ok(())
 }

@@ -266,6 +266,13 @@ pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
     if !root.is_dir() {
         return Err(DataError::MissingFolder(root.to_path_buf()));
     }
+    if !root.join("transforms_train.json").exists() && super::nerfies::is_nerfies_capture(root) {
+        return Err(DataError::UnsupportedFormat {
+            path: root.to_path_buf(),
+            format: "a Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json)",
+            message: "`ndvg-train inspect --data` reads its cameras, times and box; training on it is not supported yet".into(),
+        });
+    }
     let mut size = None;
     let train = load_split(root, SplitKind::Train, opts, &mut size)?;
     let val = load_split(root, SplitKind::Val, opts, &mut size)?;

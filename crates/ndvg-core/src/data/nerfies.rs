@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use super::camera::Aabb;
 use super::error::DataError;
 use super::lens::Distortion;
 
@@ -147,6 +148,46 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> 
 
 fn bad(path: &Path, field: &str, message: impl Into<String>) -> DataError {
     DataError::BadValue { path: path.to_path_buf(), field: field.to_string(), message: message.into() }
+}
+
+impl NerfiesCapture {
+    /// The box the cameras see between near and far (the authors' box for real scenes:
+    /// no alpha bounds the object), over a grid of pixels of every camera that includes the
+    /// image borders and the principal point, through the lens.
+    pub fn frustum_box(&self) -> Aabb {
+        let mut b = Aabb::empty();
+        for f in &self.frames {
+            let c = &f.camera;
+            let [w, h] = c.image_size;
+            // The principal point too: the axis reaches furthest along the view.
+            let ticks = |n: u32, centre: f64| -> Vec<f64> { (0..=16).map(|k| n as f64 * k as f64 / 16.0).chain(std::iter::once(centre)).collect() };
+            for &v in &ticks(h, c.principal_point[1]) {
+                for &u in &ticks(w, c.principal_point[0]) {
+                    let Some(d) = c.pixel_direction(u, v) else { continue };
+                    for t in [self.near, self.far] {
+                        b.grow(glam::Vec3::from_array([0, 1, 2].map(|k| (c.position[k] + d[k] * t) as f32)));
+                    }
+                }
+            }
+        }
+        b
+    }
+
+    /// The distinct lenses and intrinsics of the capture's cameras, with how many images
+    /// each takes.
+    pub fn intrinsics(&self) -> Vec<(&CaptureCamera, usize)> {
+        let mut out: Vec<(&CaptureCamera, usize)> = Vec::new();
+        for f in &self.frames {
+            let same = |c: &CaptureCamera| {
+                c.focal_length == f.camera.focal_length && c.principal_point == f.camera.principal_point && c.distortion == f.camera.distortion && c.image_size == f.camera.image_size
+            };
+            match out.iter_mut().find(|(c, _)| same(c)) {
+                Some(entry) => entry.1 += 1,
+                None => out.push((&f.camera, 1)),
+            }
+        }
+        out
+    }
 }
 
 /// Reads the capture in `root` at the image downscale `downscale` (the `rgb/<N>x` folder).
@@ -323,6 +364,26 @@ mod tests {
         let pinhole = [(4.0 - 2.1) / 5.0, (3.0 - 1.45) / 5.0, 1.0];
         let n = (pinhole[0] * pinhole[0] + pinhole[1] * pinhole[1] + 1.0f64).sqrt();
         assert!((d[0] - pinhole[0] / n).abs() > 1e-4, "{d:?}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn the_box_holds_every_camera_between_near_and_far_and_training_says_what_is_missing() {
+        let root = write_capture("box", 3, &[], camera_json);
+        let c = read_nerfies(&root, 1).expect("reads");
+        let b = c.frustum_box();
+        for f in &c.frames {
+            let centre = f.camera.pixel_direction(4.2, 2.9).expect("a ray");
+            for t in [c.near, c.far] {
+                let p = glam::Vec3::from_array([0, 1, 2].map(|k| (f.camera.position[k] + centre[k] * t) as f32));
+                assert!(p.cmpge(b.min - 1e-5).all() && p.cmple(b.max + 1e-5).all(), "{p} outside {b:?}");
+            }
+        }
+        // One set of intrinsics for the three images.
+        assert_eq!(c.intrinsics().len(), 1);
+        assert_eq!(c.intrinsics()[0].1, 3);
+        let message = crate::data::load_dnerf(&root, &crate::data::LoadOptions { downscale: 1 }).expect_err("not D-NeRF").to_string();
+        assert!(message.contains("Nerfies/HyperNeRF capture") && message.contains("not supported yet"), "{message}");
         let _ = std::fs::remove_dir_all(&root);
     }
 
