@@ -35,9 +35,12 @@ pub struct SweepArgs {
     /// deformation MLP alone, on the encoded point and time).
     #[arg(long)]
     ablations: bool,
-    /// Runs per setting, with seeds 0..K (their mean is reported).
+    /// Runs per setting, with seeds F..F+K for `--first-seed F` (their mean is reported).
     #[arg(long, default_value_t = 1)]
     seeds: u32,
+    /// The first seed of each setting's runs (a later sweep adds seeds to an earlier one's).
+    #[arg(long, default_value_t = 0)]
+    first_seed: u32,
     /// Extra `train` flags for every run, e.g. `--coarse-iters 100` (repeatable, one token each).
     #[arg(long = "train-arg", allow_hyphen_values = true)]
     train_args: Vec<String>,
@@ -234,7 +237,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     let total = runs.len() * args.seeds as usize;
     let mut rows: Vec<Row> = Vec::new();
     let t0 = Instant::now();
-    for (k, ((setting, pairs), seed)) in runs.iter().flat_map(|r| (0..args.seeds).map(move |s| (r, s))).enumerate() {
+    for (k, ((setting, pairs), seed)) in runs.iter().flat_map(|r| (args.first_seed..args.first_seed + args.seeds).map(move |s| (r, s))).enumerate() {
         let dir = args.out.join("runs").join(slug(setting, seed));
         let row_path = dir.join("row.json");
         if let Some(row) = std::fs::read(&row_path).ok().and_then(|b| serde_json::from_slice::<Row>(&b).ok()) {
