@@ -41,7 +41,12 @@ struct Params {
     _pad0: u32,
 }
 
-// Camera k: rows 0..2 of camera-to-world as vec4 (rotation | origin), then (focal, width, height, 0).
+// Camera k: rows 0..2 of camera-to-world as vec4 (rotation | origin), then (focal, width,
+// height, table). table = 0: an ideal pinhole at the image centre; else 1 + the index of the
+// camera's lens direction table in this buffer: per pixel, two to a vec4, the camera-space
+// x, y (z = -1) of its ray, undistorted on the host (kernels/rays.rs `camera_records`), or
+// NO_RAY where the lens has none.
+const NO_RAY_ABOVE: f32 = 1e37;
 struct Ray {
     origin: vec3<f32>,
     t_min: f32,
@@ -85,7 +90,15 @@ fn generate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let width = u32(intr.y);
     let i = f32(req.y % width);
     let j = f32(req.y / width);
-    let d_cam = vec3<f32>((i + 0.5 - 0.5 * intr.y) / intr.x, -(j + 0.5 - 0.5 * intr.z) / intr.x, -1.0);
+    var d_cam = vec3<f32>((i + 0.5 - 0.5 * intr.y) / intr.x, -(j + 0.5 - 0.5 * intr.z) / intr.x, -1.0);
+    var has_ray = true;
+    let table = u32(intr.w);
+    if table != 0u {
+        let pair = cameras[table - 1u + req.y / 2u];
+        let xy = select(pair.xy, pair.zw, (req.y & 1u) == 1u);
+        has_ray = abs(xy.x) < NO_RAY_ABOVE;
+        d_cam = select(vec3<f32>(0.0, 0.0, -1.0), vec3<f32>(xy, -1.0), has_ray);
+    }
     let dir = vec3<f32>(dot(c0.xyz, d_cam), dot(c1.xyz, d_cam), dot(c2.xyz, d_cam));
     let origin = vec3<f32>(c0.w, c1.w, c2.w);
     let v = select(dir, vec3<f32>(1e-6), dir == vec3<f32>(0.0));
@@ -97,7 +110,7 @@ fn generate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     ray.origin = origin;
     ray.dir = dir;
     ray.t_min = clamp(max(max(lo.x, lo.y), lo.z), P.near, P.far);
-    ray.t_max = clamp(min(min(hi.x, hi.y), hi.z), P.near, P.far);
+    ray.t_max = select(ray.t_min, clamp(min(min(hi.x, hi.y), hi.z), P.near, P.far), has_ray);
     ray.jitter = 0.0;
     if P.jitter != 0u {
         ray.jitter = f32(hash(hash(P.seed) ^ (P.ray_offset + r)) >> 8u) * (1.0 / 16777216.0);

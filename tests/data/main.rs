@@ -206,7 +206,7 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     for kind in SynthKind::ALL {
         let dir = temp_dir(kind.name());
-        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3, motion_scale: 1.0 };
+        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3, motion_scale: 1.0, ..SynthOptions::new(kind) };
         let summary = synth(&dir, &opts).expect("writes");
         assert_eq!(summary.images, 9);
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("loads");
@@ -248,7 +248,7 @@ fn motion_and_large_motion_are_decided_from_the_data() {
         let truth = kind.truth();
         // A name that says the opposite of what the scene is.
         let dir = temp_dir(if truth.motion { "static" } else { "hellwarrior" });
-        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7, motion_scale: 1.0 }).unwrap();
+        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7, motion_scale: 1.0, ..SynthOptions::new(kind) }).unwrap();
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
         let mut effects = EffectSettings::default();
         let decisions = effects.resolve(&scene);

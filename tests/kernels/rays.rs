@@ -1,5 +1,6 @@
-use glam::{Mat3, Vec3};
-use ndvg_core::data::{Aabb, Camera};
+use glam::{Mat3, Vec2, Vec3};
+use ndvg_core::data::lens::Distortion;
+use ndvg_core::data::{Aabb, Camera, Lens};
 use ndvg_core::kernels::rays::{upload_cameras, RAY_FLOATS};
 use ndvg_core::kernels::{OccupancyMask, RaySampler, SampleBatch, SampleSettings};
 use ndvg_core::reference::render::{camera_ray, slab};
@@ -11,7 +12,7 @@ fn look_at_origin(eye: Vec3, w: u32, h: u32, focal: f32) -> Camera {
     let back = eye.normalize(); // camera +z points away from the target
     let right = Vec3::Y.cross(back).normalize();
     let up = back.cross(right);
-    Camera { rotation: Mat3::from_cols(right, up, back), origin: eye, width: w, height: h, focal }
+    Camera { rotation: Mat3::from_cols(right, up, back), origin: eye, width: w, height: h, focal, lens: None }
 }
 
 pub fn test_cameras() -> Vec<Camera> {
@@ -19,7 +20,7 @@ pub fn test_cameras() -> Vec<Camera> {
         look_at_origin(Vec3::new(0.0, 0.5, 4.0), 20, 16, 25.0),
         look_at_origin(Vec3::new(3.0, -1.0, 2.5), 20, 16, 25.0),
         // Axis-aligned view: direction components exactly zero at the centre pixel column.
-        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 0.0, 4.0), width: 21, height: 21, focal: 30.0 },
+        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 0.0, 4.0), width: 21, height: 21, focal: 30.0, lens: None },
     ]
 }
 
@@ -61,6 +62,57 @@ fn rays_and_slab_match_reference() {
         assert!((g[3] as f64 - t0).abs() < 1e-4 && (g[7] as f64 - t1).abs() < 1e-4, "ray {n} t: {} {} vs {t0} {t1}", g[3], g[7]);
         assert_eq!(g[8], 0.0, "no jitter at render time");
     }
+}
+
+/// Cameras with lenses: a phone-like radial-tangential lens off centre (two cameras share
+/// it, so one table serves both), a fisheye strong enough that its corners have no ray.
+fn lens_cameras() -> Vec<Camera> {
+    let phone = Lens { principal_point: Vec2::new(11.3, 7.1), aspect: 1.02, skew: 0.1, distortion: Distortion::RadialTangential { k1: -0.12, k2: 0.05, k3: -0.01, k4: 0.0, p1: 0.002, p2: -0.001 } };
+    let fisheye = Lens { principal_point: Vec2::new(10.0, 8.0), aspect: 1.0, skew: 0.0, distortion: Distortion::Fisheye { k1: -0.3, k2: 0.0, k3: 0.0, k4: 0.0 } };
+    let mut cams = vec![look_at_origin(Vec3::new(0.0, 0.5, 4.0), 20, 16, 25.0), look_at_origin(Vec3::new(3.0, -1.0, 2.5), 20, 16, 25.0), look_at_origin(Vec3::new(-2.0, 1.0, 3.0), 20, 16, 6.0)];
+    cams[0].lens = Some(phone);
+    cams[1].lens = Some(phone);
+    cams[2].lens = Some(fisheye);
+    cams
+}
+
+#[test]
+fn lens_rays_match_the_host_undistortion() {
+    let ctx = ctx();
+    let cams = lens_cameras();
+    let records = ndvg_core::kernels::rays::camera_records(&cams).unwrap();
+    // Three records, then one table per distinct lens: 20x16 pixels, two to a vec4.
+    assert_eq!(records.len(), 3 * 16 + 2 * 20 * 16 * 2, "the two cameras of one lens share a table");
+    let cam_buf = upload_cameras(ctx, &cams).unwrap();
+    let req = all_pixels(&cams);
+    let sampler = RaySampler::new(ctx).unwrap();
+    let mut batch = SampleBatch::new(ctx, req.len() as u32, 8).unwrap();
+    sampler.sample(ctx, &mut batch, &cam_buf, &req, &settings(8, None), None).unwrap();
+    let rays = read(ctx, &batch.rays);
+    let (mut with_ray, mut without) = (0, 0);
+    for (n, r) in req.iter().enumerate() {
+        let c = &cams[r[0] as usize];
+        let g = &rays[n * RAY_FLOATS..(n + 1) * RAY_FLOATS];
+        assert!(g.iter().all(|v| v.is_finite()), "ray {n}: {g:?}");
+        match c.camera_direction(r[1] % c.width, r[1] / c.width) {
+            Some(d_cam) => {
+                with_ray += 1;
+                let (rot, o) = cam64(c);
+                let d = [0, 1, 2].map(|a| (0..3).map(|b| rot[a][b] * d_cam[b] as f64).sum::<f64>());
+                let (t0, t1) = slab(o, d, BOX.min.to_array().map(|v| v as f64), BOX.max.to_array().map(|v| v as f64), 2.0, 6.0);
+                for a in 0..3 {
+                    assert!((g[4 + a] as f64 - d[a]).abs() < 1e-5, "ray {n}: {g:?} vs {d:?}");
+                }
+                assert!((g[3] as f64 - t0).abs() < 1e-4 && (g[7] as f64 - t1).abs() < 1e-4, "ray {n} t: {} {} vs {t0} {t1}", g[3], g[7]);
+            }
+            None => {
+                without += 1;
+                assert_eq!(g[3], g[7], "ray {n}: a pixel the lens has no ray for gets an empty ray");
+            }
+        }
+    }
+    assert!(with_ray > 0 && without > 0, "{with_ray} pixels with a ray, {without} without: the fisheye's corners should have none");
+    assert!(batch.n_samples > 0);
 }
 
 /// Host model of the filter: which candidates survive, in order.

@@ -158,7 +158,7 @@ fn look_from(eye: Vec3, target: Vec3, w: u32, h: u32, focal: f32) -> Camera {
     let back = (eye - target).normalize();
     let up_hint = if back.y.abs() > 0.99 { Vec3::Z } else { Vec3::Y };
     let right = up_hint.cross(back).normalize();
-    Camera { rotation: Mat3::from_cols(right, back.cross(right), back), origin: eye, width: w, height: h, focal }
+    Camera { rotation: Mat3::from_cols(right, back.cross(right), back), origin: eye, width: w, height: h, focal, lens: None }
 }
 
 /// Property: degenerate rays (direction components exactly zero, rays along a box face and
@@ -170,10 +170,10 @@ fn degenerate_rays_match_the_slab_reference() {
     let b = Aabb { min: Vec3::new(-1.0, -1.0, -1.0), max: Vec3::new(1.0, 1.0, 1.0) };
     let cams = vec![
         // Axis-aligned: the centre pixel's direction is (0, 0, -1) exactly.
-        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 0.0, 4.0), width: 21, height: 21, focal: 30.0 },
+        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 0.0, 4.0), width: 21, height: 21, focal: 30.0, lens: None },
         // On the plane of the top face, looking along it; and along the edge y = 1, x = 1.
-        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 1.0, 4.0), width: 21, height: 21, focal: 30.0 },
-        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(1.0, 1.0, 4.0), width: 21, height: 21, focal: 30.0 },
+        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(0.0, 1.0, 4.0), width: 21, height: 21, focal: 30.0, lens: None },
+        Camera { rotation: Mat3::IDENTITY, origin: Vec3::new(1.0, 1.0, 4.0), width: 21, height: 21, focal: 30.0, lens: None },
         // Inside the box.
         look_from(Vec3::new(0.2, -0.1, 0.3), Vec3::new(1.0, 0.5, -2.0), 16, 12, 10.0),
         // Nearer the box than the near plane (0.5): its rays start at t = near, inside the box.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ndvg_core::checkpoint::Checkpoint;
-use ndvg_core::data::{load_dnerf, LoadOptions, Scene, SplitKind};
+use ndvg_core::data::{load_dnerf, load_scene, LoadOptions, Scene, SceneFormat, SplitKind};
 use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
 use ndvg_core::train::process::{run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::TrainConfig;
@@ -348,7 +348,7 @@ struct EffectRun {
 fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
     use ndvg_core::data::synth::{write_scene, SynthOptions};
     let dir = out_dir(name);
-    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3, motion_scale: 1.0 }).expect("synthetic scene");
+    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3, motion_scale: 1.0, ..SynthOptions::new(kind) }).expect("synthetic scene");
     let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("synthetic scene loads");
     (dir, scene)
 }
@@ -363,8 +363,10 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
     cfg.log_every = 10;
     cfg.checkpoint_every = 15;
     cfg.effects = effects;
-    // What is still `auto` is decided as `train` decides it, and large motion's d_norm applies.
+    // What is still `auto` is decided as `train` decides it, and large motion's d_norm applies;
+    // the images go on the background decided, as `train` puts them.
     cfg.resolve_effects(scene);
+    let scene = &scene.clone().with_background(cfg.effects.background.level());
     let out = out_dir(name);
     let opts = RunOptions {
         out: out.clone(),
@@ -512,4 +514,36 @@ fn a_static_scene_trains_faster_without_the_deformation_module() {
     for d in [data, on.out, off.out, matte.out, opts.out] {
         let _ = std::fs::remove_dir_all(d);
     }
+}
+
+/// A synthetic capture in the Nerfies/HyperNeRF layout (two cameras with their own distorted
+/// lenses, opaque images over a textured floor, times from frame order) trains to within
+/// 1 dB of the same scene written as D-NeRF: the lens, the box from the camera frustums and
+/// the scene without alpha are proven by the result.
+#[test]
+fn a_capture_trains_as_well_as_the_same_scene_written_as_dnerf() {
+    use ndvg_core::data::synth::{write_scene, SynthFormat, SynthKind, SynthOptions};
+    let _turn = one_run_at_a_time();
+    let opts = SynthOptions { size: 32, train: 40, val: 2, test: 4, seed: 3, floor: true, ..SynthOptions::new(SynthKind::Moving) };
+    let mut psnr = Vec::new();
+    for (format, name) in [(SynthFormat::Hypernerf, "capture-a"), (SynthFormat::Dnerf, "capture-b")] {
+        let dir = out_dir(name);
+        write_scene(&dir, &SynthOptions { format, ..opts }).expect("synthetic scene");
+        let scene = load_scene(&dir, &LoadOptions { downscale: 1 }).expect("loads");
+        let want = if format == SynthFormat::Hypernerf { SceneFormat::Nerfies } else { SceneFormat::DNerf };
+        assert_eq!((scene.format, scene.test.frames.len()), (want, 4), "{name}");
+        if format == SynthFormat::Hypernerf {
+            assert!(scene.train.frames.iter().all(|f| f.camera.lens.is_some() && f.alpha.iter().all(|&a| a == 1.0)), "lenses kept, no alpha");
+        }
+        // Motion on for both: at this size the floor fills the silhouettes, and `auto` would
+        // train the D-NeRF one as a still scene.
+        let effects = ndvg_core::train::effects::EffectSettings { motion: ndvg_core::train::effects::Switch::On, ..Default::default() };
+        let run = effect_run(&scene, &dir, &format!("{name}-run"), effects);
+        assert!(run.psnr.is_finite(), "{name}: test PSNR {}", run.psnr);
+        psnr.push(run.psnr);
+        let _ = std::fs::remove_dir_all(&dir);
+        let _ = std::fs::remove_dir_all(&run.out);
+    }
+    eprintln!("test PSNR: the capture {:.2} dB, the same scene as D-NeRF {:.2} dB", psnr[0], psnr[1]);
+    assert!(psnr[0] > psnr[1] - 1.0, "the capture scored {:.2} dB, the same scene as D-NeRF {:.2} dB", psnr[0], psnr[1]);
 }

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use ndvg_core::data::synth::ensure_demo_scene;
-use ndvg_core::data::{load_dnerf, LoadOptions};
+use ndvg_core::data::{load_scene, LoadOptions};
 use ndvg_core::gpu::KernelTiming;
 use ndvg_core::train::process::{run_training, Control, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::Preset;
@@ -67,7 +67,7 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     cfg.fine.iters = 12;
     cfg.checkpoint_every = 0;
     cfg.validate(None)?;
-    let scene = load_dnerf(&data, &LoadOptions { downscale: cfg.downscale })?;
+    let scene = load_scene(&data, &LoadOptions { downscale: cfg.downscale })?;
     if let Some(m) = args.motion {
         cfg.effects.motion = m;
     }

@@ -7,7 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use ndvg_core::checkpoint::Checkpoint;
-use ndvg_core::data::{load_dnerf, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::data::camera_path;
+use ndvg_core::data::{load_scene, Camera, LoadOptions, Scene, SplitKind};
 use ndvg_core::render::images::unit_to_u8;
 use ndvg_core::render::{Channel, ChannelScale, RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
@@ -94,8 +95,11 @@ pub struct RenderArgs {
     /// Scene folder (for its cameras; default: the folder recorded in the checkpoint).
     #[arg(long)]
     data: Option<PathBuf>,
-    /// `train:K`, `val:K` or `test:K` (camera K of that split), or `orbit` (once around the
-    /// scene at the training cameras' mean distance and height over the frames).
+    /// `train:K`, `val:K` or `test:K` (camera K of that split), `orbit` (once around the
+    /// scene at the training cameras' mean distance and height over the frames), `training`
+    /// (along the training cameras in time order, each at its own time and through its own
+    /// lens: a capture's own path) or `spiral` (a circle about the training cameras' mean
+    /// view, looking where their axes meet: for a real capture).
     #[arg(long, default_value = "test:0")]
     camera: CameraSpec,
     /// Number of images to render.
@@ -127,15 +131,22 @@ pub enum CameraSpec {
     Split(SplitKind, usize),
     /// Once around the scene.
     Orbit,
+    /// Along the training cameras in time order, each at its own time.
+    Training,
+    /// A circle about the training cameras' mean view, looking where their axes meet.
+    Spiral,
 }
 
 impl std::str::FromStr for CameraSpec {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        if s == "orbit" {
-            return Ok(CameraSpec::Orbit);
+        match s {
+            "orbit" => return Ok(CameraSpec::Orbit),
+            "training" => return Ok(CameraSpec::Training),
+            "spiral" => return Ok(CameraSpec::Spiral),
+            _ => {}
         }
-        let (split, index) = s.split_once(':').ok_or_else(|| format!("'{s}': expected train:K, val:K, test:K or orbit"))?;
+        let (split, index) = s.split_once(':').ok_or_else(|| format!("'{s}': expected train:K, val:K, test:K, orbit, training or spiral"))?;
         let kind: SplitKind = split.parse()?;
         let k = index.parse().map_err(|_| format!("'{s}': '{index}' is not a camera index"))?;
         Ok(CameraSpec::Split(kind, k))
@@ -147,6 +158,8 @@ impl std::fmt::Display for CameraSpec {
         match self {
             CameraSpec::Split(kind, k) => write!(f, "{}:{k}", kind.name()),
             CameraSpec::Orbit => f.write_str("orbit"),
+            CameraSpec::Training => f.write_str("training"),
+            CameraSpec::Spiral => f.write_str("spiral"),
         }
     }
 }
@@ -160,7 +173,7 @@ fn load(ckpt_path: &Path, data: Option<&Path>, downscale: Option<u32>) -> Result
         None => PathBuf::from(ckpt.get_meta("data").context("the checkpoint records no scene folder: pass --data")?),
     };
     // The images composited on the background the model was trained with.
-    let scene = load_dnerf(&data, &LoadOptions { downscale: downscale.unwrap_or(cfg.downscale) })?.with_background(cfg.effects.background.level());
+    let scene = load_scene(&data, &LoadOptions { downscale: downscale.unwrap_or(cfg.downscale) })?.with_background(cfg.effects.background.level());
     if let Ok(name) = ckpt.get_meta("scene") {
         if name != scene.name {
             log::warn!("{} was trained on '{name}', rendering it over '{}'", ckpt_path.display(), scene.name);
@@ -299,6 +312,11 @@ fn camera_path(args: &RenderArgs, scene: &Scene) -> Result<Vec<(Camera, f32)>> {
     let (kind, k) = match args.camera {
         CameraSpec::Split(kind, k) => (kind, k),
         CameraSpec::Orbit => return orbit(args, scene, n),
+        CameraSpec::Training => {
+            let cams: Vec<(Camera, f32)> = scene.train.frames.iter().map(|f| (f.camera, f.time)).collect();
+            return Ok(camera_path::training_path(&cams, n).into_iter().map(|(c, t)| (c, args.time.unwrap_or(t))).collect());
+        }
+        CameraSpec::Spiral => return Ok(camera_path::spiral_path(&scene.train.cameras(), n).into_iter().map(|(c, t)| (c, args.time.unwrap_or(t))).collect()),
     };
     let frames = &scene.split(kind).frames;
     let f = frames.get(k).with_context(|| format!("--camera {}: the {} split has {} cameras", args.camera, kind.name(), frames.len()))?;

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use ndvg_core::checkpoint::Checkpoint;
-use ndvg_core::data::{load_dnerf, LoadOptions};
+use ndvg_core::data::{load_scene, LoadOptions};
 use ndvg_core::export::{scene_at_time, sidecar, ExportSettings};
 use ndvg_core::render::TrainedModel;
 use ndvg_core::GpuContext;
@@ -53,7 +53,7 @@ pub fn run(args: &ExportArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let planes = match &args.data {
         Some(dir) => {
             let cfg: ndvg_core::train::TrainConfig = ckpt.meta_json("config")?;
-            let scene = load_dnerf(dir, &LoadOptions { downscale: cfg.downscale })?;
+            let scene = load_scene(dir, &LoadOptions { downscale: cfg.downscale })?;
             Some((scene.near, scene.far))
         }
         None => None,

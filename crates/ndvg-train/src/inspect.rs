@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
+use ndvg_core::data::{load_scene, LoadOptions, SplitKind};
 
 #[derive(clap::Args)]
 pub struct InspectArgs {
@@ -32,10 +32,15 @@ pub fn run(args: &InspectArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     if ndvg_core::data::nerfies::is_nerfies_capture(&args.data) {
         return inspect_capture(args);
     }
-    let scene = load_dnerf(&args.data, &LoadOptions { downscale: args.downscale })?;
+    let scene = load_scene(&args.data, &LoadOptions { downscale: args.downscale })?;
     let (sw, sh) = scene.source_size;
+    println!("format       {}", scene.format.describe());
     println!("scene        {} ({})", scene.name, scene.root.display());
     println!("image size   {}x{} (files {sw}x{sh}, downscale {})", scene.width, scene.height, scene.downscale);
+    for note in &scene.notes {
+        println!("note         {note}");
+    }
+    print_lenses(&scene)?;
     let fov = scene.train.camera_angle_x;
     println!("field of view {:.2} deg horizontal (camera_angle_x {fov:.4}), focal {:.2} px", fov.to_degrees(), scene.train.frames[0].camera.focal);
     println!("near / far   {} / {}", scene.near, scene.far);
@@ -125,10 +130,10 @@ fn sample_stats(scene: &ndvg_core::data::Scene, n_rays: u32, coverage: f32, gpu:
     Ok(())
 }
 
-/// A Nerfies/HyperNeRF capture: what the reader finds (training on it is not supported yet).
+/// A Nerfies/HyperNeRF capture: what the reader finds.
 fn inspect_capture(args: &InspectArgs) -> Result<()> {
     let c = ndvg_core::data::nerfies::read_nerfies(&args.data, args.downscale)?;
-    println!("format       Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json): train does not take it yet");
+    println!("format       {}", ndvg_core::data::SceneFormat::Nerfies.describe());
     println!("capture      {}", c.root.display());
     let split = if c.split_from_val_ids { "dataset.json's train_ids / val_ids" } else { "every 4th image trains, the one two after it tests (no val_ids)" };
     println!("images       {} ({} train, {} test: {split})", c.frames.len(), c.train.len(), c.test.len());
@@ -155,5 +160,33 @@ fn inspect_capture(args: &InspectArgs) -> Result<()> {
     let e = b.extent();
     println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
     println!("points.npy   {}", c.points.as_ref().map_or("absent".to_string(), |p| format!("present ({})", p.display())));
+    Ok(())
+}
+
+/// The distinct lenses of the training cameras (none for ideal pinholes), with how many
+/// images each takes.
+fn print_lenses(scene: &ndvg_core::data::Scene) -> Result<()> {
+    let mut lenses: Vec<(ndvg_core::data::Camera, usize)> = Vec::new();
+    for f in &scene.train.frames {
+        let c = f.camera;
+        match lenses.iter_mut().find(|(l, _)| l.lens == c.lens && l.focal == c.focal) {
+            Some(entry) => entry.1 += 1,
+            None => lenses.push((c, 1)),
+        }
+    }
+    for (c, n) in lenses.iter().filter(|(c, _)| c.lens.is_some()) {
+        let Some(l) = c.lens else { continue };
+        println!(
+            "intrinsics   {n} training image(s): {}x{}, focal {:.2} px (aspect {}), principal point ({:.2}, {:.2}), skew {}, lens {}",
+            c.width,
+            c.height,
+            c.focal,
+            l.aspect,
+            l.principal_point.x,
+            l.principal_point.y,
+            l.skew,
+            serde_json::to_string(&l.distortion)?
+        );
+    }
     Ok(())
 }

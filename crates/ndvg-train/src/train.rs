@@ -10,7 +10,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use ndvg_core::data::synth::{ensure_demo_scene, SynthKind, SynthOptions};
-use ndvg_core::data::{load_dnerf, LoadOptions, SplitKind};
+use ndvg_core::data::{load_scene, LoadOptions, SplitKind};
 use ndvg_core::train::effects::Switch;
 use ndvg_core::train::process::{newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
 use ndvg_core::train::{DeviceBudget, Preset, TrainConfig};
@@ -462,7 +462,13 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         }
     };
     cfg.validate(None)?;
-    let mut scene = load_dnerf(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    let mut scene = load_scene(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    if scene.format != ndvg_core::data::SceneFormat::DNerf {
+        println!("data: {}", scene.format.describe());
+    }
+    for note in &scene.notes {
+        println!("data: {note}");
+    }
     if let Some(warning) = cfg.check_training_size(scene.width, scene.height, scene.source_size).with_context(|| format!("training on {}", data_dir.display()))? {
         eprintln!("warning: {warning}");
     }

@@ -2,8 +2,8 @@
 //! that load, and `--resume` finishes it with the quality of an uninterrupted run; an output
 //! folder that cannot be written, a disk too small for the checkpoints, a device with less
 //! memory than the run needs, or images downscaled to a few pixels is refused before
-//! training starts; a Nerfies/HyperNeRF capture is recognised by its files, inspected, and
-//! refused for training with the reason.
+//! training starts; a Nerfies/HyperNeRF capture is recognised by its files, inspected,
+//! trained and rendered along its own cameras, and a defect in it is named.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -148,40 +148,43 @@ fn a_training_size_that_makes_no_sense_is_refused_naming_the_downscale_and_the_f
     std::fs::remove_dir_all(&root).ok();
 }
 
-/// A Nerfies/HyperNeRF capture of four 16x12 images with a distorted lens.
+/// A Nerfies/HyperNeRF capture of four 32x32 images with a distorted lens.
 fn write_capture(root: &Path) {
     for d in ["camera", "rgb/1x"] {
         std::fs::create_dir_all(root.join(d)).expect("folders");
     }
     let ids: Vec<String> = (0..4).map(|i| format!("{i:06}")).collect();
     let write = |name: &str, v: serde_json::Value| std::fs::write(root.join(name), v.to_string()).expect("writes");
-    write("dataset.json", serde_json::json!({ "ids": ids, "train_ids": ids, "val_ids": [] }));
+    write("dataset.json", serde_json::json!({ "ids": ids, "train_ids": ids[..3], "val_ids": [&ids[3]] }));
     write("metadata.json", serde_json::Value::Object(ids.iter().enumerate().map(|(k, id)| (id.clone(), serde_json::json!({ "time_id": k, "camera_id": 0, "appearance_id": k }))).collect()));
     write("scene.json", serde_json::json!({ "center": [0.0, 0.0, 0.0], "scale": 0.5, "near": 0.1, "far": 2.0 }));
     for (k, id) in ids.iter().enumerate() {
         let camera = serde_json::json!({
             "orientation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "position": [0.1 * k as f64, 0.0, -2.0],
-            "focal_length": 20.0, "principal_point": [8.1, 5.9], "skew": 0.0, "pixel_aspect_ratio": 1.0,
-            "radial_distortion": [0.05, -0.02, 0.0], "tangential_distortion": [0.001, 0.0], "image_size": [16, 12]
+            "focal_length": 40.0, "principal_point": [16.3, 15.8], "skew": 0.0, "pixel_aspect_ratio": 1.0,
+            "radial_distortion": [0.05, -0.02, 0.0], "tangential_distortion": [0.001, 0.0], "image_size": [32, 32]
         });
         write(&format!("camera/{id}.json"), camera);
-        image::RgbImage::new(16, 12).save(root.join(format!("rgb/1x/{id}.png"))).expect("png");
+        image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([(8 * x) as u8, (8 * y) as u8, 128])).save(root.join(format!("rgb/1x/{id}.png"))).expect("png");
     }
 }
 
 #[test]
-fn a_capture_is_told_by_its_files_inspected_and_refused_for_training_with_the_reason() {
+fn a_capture_is_told_by_its_files_inspected_trained_and_rendered() {
     let root = std::env::temp_dir().join(format!("ndvg-capture-test-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let capture = root.join("capture");
     write_capture(&capture);
     let (ok, text) = output(Command::new(bin()).args(["inspect", "--downscale", "1", "--data"]).arg(&capture));
     assert!(ok, "{text}");
-    for expected in ["format       Nerfies/HyperNeRF capture", "4 (1 train, 0 test", "lens {\"model\":\"radial_tangential\"", "camera-frustum box"] {
+    for expected in ["format       Nerfies/HyperNeRF capture", "4 (3 train, 1 test", "lens {\"model\":\"radial_tangential\"", "camera-frustum box"] {
         assert!(text.contains(expected), "'{expected}' not in:\n{text}");
     }
-    let (ok, text) = output(train(&capture, &root.join("run"), 10).stdin(Stdio::null()));
-    assert!(!ok && text.contains("Nerfies/HyperNeRF capture") && text.contains("not supported yet") && !text.contains("panicked"), "{text}");
+    let run = root.join("run");
+    let (ok, text) = output(train(&capture, &run, 10).stdin(Stdio::null()));
+    assert!(ok && text.contains("no silhouettes to measure motion with (images without alpha"), "{text}");
+    let (ok, text) = output(Command::new(bin()).args(["render", "--camera", "training", "--frames", "2", "--ckpt"]).arg(run.join("fine.safetensors")).arg("--out").arg(root.join("path")));
+    assert!(ok && root.join("path/rgb_001.png").is_file(), "{text}");
     // A defect names the file and the field.
     let camera = capture.join("camera/000002.json");
     let mut c: serde_json::Value = serde_json::from_slice(&std::fs::read(&camera).expect("reads")).expect("json");

@@ -69,7 +69,7 @@ impl OrbitCamera {
 pub fn scaled(camera: &Camera, s: f32) -> Camera {
     let width = ((camera.width as f32 * s).round() as u32).max(1);
     let height = ((camera.height as f32 * s).round() as u32).max(1);
-    Camera { width, height, focal: camera.focal * height as f32 / camera.height as f32, ..*camera }
+    camera.with_size(width, height, height as f32 / camera.height as f32)
 }
 
 #[cfg(test)]

@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use ndvg_core::checkpoint::Checkpoint;
-use ndvg_core::data::{load_dnerf, Aabb, Camera, LoadOptions, Scene, SplitKind};
+use ndvg_core::data::{load_scene, Aabb, Camera, LoadOptions, Scene, SplitKind};
 use ndvg_core::export::{scene_at_time, ExportSettings};
 use ndvg_core::render::{RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel};
 use ndvg_core::train::TrainConfig;
@@ -309,7 +309,7 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
         None => Vec::new(),
     };
     let scene = match &data {
-        Some(d) => match load_dnerf(d, &LoadOptions { downscale }) {
+        Some(d) => match load_scene(d, &LoadOptions { downscale }) {
             // On the background the model was trained with, so the ground truth compares.
             Ok(s) => Some(s.with_background(config.as_ref().map_or(1.0, |c| c.effects.background.level()))),
             Err(e) => {

@@ -82,12 +82,8 @@ impl Split {
                     let p = bounds.min + e * glam::Vec3::new(f(x, res[0]), f(y, res[1]), f(z, res[2]));
                     let hits = self.frames.iter().filter(|fr| {
                         let c = &fr.camera;
-                        let q = c.rotation.transpose() * (p - c.origin);
-                        if q.z >= 0.0 {
-                            return false;
-                        }
-                        let i = (q.x / -q.z * c.focal + c.width as f32 * 0.5).floor();
-                        let j = (-q.y / -q.z * c.focal + c.height as f32 * 0.5).floor();
+                        let Some((i, j, _)) = c.project(p) else { return false };
+                        let (i, j) = (i.floor(), j.floor());
                         i >= 0.0 && j >= 0.0 && i < c.width as f32 && j < c.height as f32 && fr.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
                     });
                     out.push(hits.take(need).count() == need);
@@ -106,11 +102,40 @@ impl Split {
     }
 }
 
+/// The layouts a scene folder can have, told apart by their files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SceneFormat {
+    /// D-NeRF's synthetic scenes: `transforms_{train,val,test}.json`, images with alpha.
+    DNerf,
+    /// A Nerfies/HyperNeRF capture: `dataset.json`, `metadata.json`, `scene.json`,
+    /// `camera/`, `rgb/<N>x/`; opaque images from real lenses.
+    Nerfies,
+    /// A nerfstudio folder: `transforms.json` with intrinsics and lens, `images/`,
+    /// `images_N/`; opaque images from real lenses.
+    Nerfstudio,
+}
+
+impl SceneFormat {
+    pub fn describe(self) -> &'static str {
+        match self {
+            SceneFormat::DNerf => "D-NeRF synthetic (transforms_train/val/test.json)",
+            SceneFormat::Nerfies => "Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json, camera/, rgb/)",
+            SceneFormat::Nerfstudio => "nerfstudio folder (transforms.json, images/)",
+        }
+    }
+}
+
+/// The background level of a scene whose images are opaque (a real capture): no pixel was
+/// composited, so any level is true to the files; white, as `Background::Auto` is before it
+/// is decided.
+pub const OPAQUE_BACKGROUND: f32 = 1.0;
+
 /// A loaded scene: all three splits at one resolution.
 #[derive(Clone, Debug)]
 pub struct Scene {
     pub name: String,
     pub root: PathBuf,
+    pub format: SceneFormat,
     pub width: u32,
     pub height: u32,
     /// Size of the image files before downscaling.
@@ -123,6 +148,8 @@ pub struct Scene {
     pub test: Split,
     /// Grey level the images are composited on (1: white, as loaded; 0: black).
     pub background: f32,
+    /// What the loader decided where the files left it open (times, split, near and far).
+    pub notes: Vec<String>,
 }
 
 impl Scene {
@@ -261,17 +288,29 @@ fn load_split(root: &Path, kind: SplitKind, opts: &LoadOptions, size: &mut SizeR
     Ok(Split { kind, json_path, camera_angle_x: fov as f32, frames })
 }
 
+/// Loads a scene folder in whichever layout its files show ([`SceneFormat`]).
+pub fn load_scene(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
+    if !root.is_dir() {
+        return Err(DataError::MissingFolder(root.to_path_buf()));
+    }
+    if !root.join("transforms_train.json").exists() {
+        if super::nerfies::is_nerfies_capture(root) {
+            return super::nerfies::load_nerfies(root, opts.downscale);
+        }
+        if super::nerfstudio::is_nerfstudio_folder(root) {
+            return super::nerfstudio::load_nerfstudio(root, opts.downscale);
+        }
+        if !root.join("transforms_val.json").exists() && !root.join("transforms_test.json").exists() {
+            return Err(DataError::UnknownLayout(root.to_path_buf()));
+        }
+    }
+    load_dnerf(root, opts)
+}
+
 /// Loads a D-NeRF scene folder.
 pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
     if !root.is_dir() {
         return Err(DataError::MissingFolder(root.to_path_buf()));
-    }
-    if !root.join("transforms_train.json").exists() && super::nerfies::is_nerfies_capture(root) {
-        return Err(DataError::UnsupportedFormat {
-            path: root.to_path_buf(),
-            format: "a Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json)",
-            message: "`ndvg-train inspect --data` reads its cameras, times and box; training on it is not supported yet".into(),
-        });
     }
     let mut size = None;
     let train = load_split(root, SplitKind::Train, opts, &mut size)?;
@@ -280,5 +319,20 @@ pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
     let cam = train.frames[0].camera;
     let source_size = size.map(|(_, w, h)| (w, h)).unwrap_or((cam.width, cam.height));
     let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "scene".into());
-    Ok(Scene { name, root: root.to_path_buf(), width: cam.width, height: cam.height, source_size, downscale: opts.downscale, near: 2.0, far: 6.0, train, val, test, background: 1.0 })
+    Ok(Scene {
+        name,
+        root: root.to_path_buf(),
+        format: SceneFormat::DNerf,
+        width: cam.width,
+        height: cam.height,
+        source_size,
+        downscale: opts.downscale,
+        near: 2.0,
+        far: 6.0,
+        train,
+        val,
+        test,
+        background: 1.0,
+        notes: Vec::new(),
+    })
 }

@@ -35,6 +35,8 @@ pub enum DataError {
     BadValue { path: PathBuf, field: String, message: String },
     #[error("{json}: image {id} is listed but {image} does not exist")]
     MissingCaptureImage { json: PathBuf, id: String, image: PathBuf },
+    #[error("{}: no scene layout found: a D-NeRF scene has transforms_train.json, a nerfstudio folder transforms.json, a Nerfies/HyperNeRF capture dataset.json, metadata.json and scene.json", .0.display())]
+    UnknownLayout(PathBuf),
     #[error("{path}: {format}: {message}")]
     UnsupportedFormat { path: PathBuf, format: &'static str, message: String },
     #[error("downscale factor {factor} is invalid for {width}x{height} images (need 1 <= factor <= the image size)")]

@@ -1,14 +1,17 @@
-//! Scenes: the D-NeRF synthetic format, Nerfies/HyperNeRF captures, cameras, lens
+//! Scenes: the D-NeRF synthetic format, Nerfies/HyperNeRF captures, nerfstudio folders
+//! (told apart by their files in [`load_scene`]), cameras, lens
 //! distortion and the ray geometry shared by the CPU references and the GPU ray kernels.
 
 pub mod camera;
+pub mod camera_path;
 pub mod dnerf;
 mod error;
 mod image_io;
 pub mod lens;
 pub mod nerfies;
+pub mod nerfstudio;
 pub mod synth;
 
-pub use camera::{Aabb, Camera};
-pub use dnerf::{load_dnerf, DataError, Frame, LoadOptions, Scene, Split, SplitKind};
+pub use camera::{Aabb, Camera, Lens};
+pub use dnerf::{load_dnerf, load_scene, DataError, Frame, LoadOptions, Scene, SceneFormat, Split, SplitKind};
 pub use lens::Distortion;

@@ -21,8 +21,12 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use super::camera::Aabb;
+use glam::{Mat3, Vec2, Vec3};
+
+use super::camera::{Aabb, Camera, Lens};
+use super::dnerf::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
 use super::error::DataError;
+use super::image_io;
 use super::lens::Distortion;
 
 /// Whether `dir` holds a capture in this layout (by its files, never its name).
@@ -188,6 +192,71 @@ impl NerfiesCapture {
         }
         out
     }
+}
+
+impl CaptureCamera {
+    /// The camera in this library's convention (OpenGL axes: the capture's y and z axes
+    /// flip), its lens kept; an ideal pinhole at the image centre needs none.
+    pub fn to_camera(&self) -> Camera {
+        let r = &self.orientation;
+        let row = |k: usize| Vec3::new(r[k][0] as f32, r[k][1] as f32, r[k][2] as f32);
+        let [w, h] = self.image_size;
+        let centred = self.principal_point == [w as f64 * 0.5, h as f64 * 0.5];
+        let ideal = centred && self.pixel_aspect_ratio == 1.0 && self.skew == 0.0 && self.distortion.is_none();
+        let lens = (!ideal).then(|| Lens {
+            principal_point: Vec2::new(self.principal_point[0] as f32, self.principal_point[1] as f32),
+            aspect: self.pixel_aspect_ratio as f32,
+            skew: self.skew as f32,
+            distortion: self.distortion,
+        });
+        Camera { rotation: Mat3::from_cols(row(0), -row(1), -row(2)), origin: Vec3::from_array(self.position.map(|v| v as f32)), width: w, height: h, focal: self.focal_length as f32, lens }
+    }
+}
+
+impl NerfiesCapture {
+    /// The capture as a scene to train on: its images (opaque: alpha 1 everywhere), cameras,
+    /// times, near and far; the test images are the validation split too.
+    pub fn into_scene(self, downscale: u32) -> Result<Scene, DataError> {
+        let load = |indices: &[usize], kind: SplitKind| -> Result<Split, DataError> {
+            let mut frames = Vec::with_capacity(indices.len());
+            for &i in indices {
+                let f = &self.frames[i];
+                let img = image_io::decode(&f.image)?;
+                let rgb: Vec<f32> = img.data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+                let alpha = vec![1.0; (img.width * img.height) as usize];
+                frames.push(Frame { image_path: f.image.clone(), time: f.time as f32, camera: f.camera.to_camera(), rgb, alpha });
+            }
+            let camera_angle_x = frames.first().map_or(0.0, |f: &Frame| 2.0 * (0.5 * f.camera.width as f32 / f.camera.focal).atan());
+            Ok(Split { kind, json_path: self.root.join("dataset.json"), camera_angle_x, frames })
+        };
+        let train = load(&self.train, SplitKind::Train)?;
+        let test = load(&self.test, SplitKind::Test)?;
+        let val = Split { kind: SplitKind::Val, ..test.clone() };
+        let [width, height] = self.frames[self.train[0]].camera.image_size;
+        let name = self.root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "capture".into());
+        let source_size = (width * downscale, height * downscale);
+        Ok(Scene {
+            name,
+            root: self.root,
+            format: SceneFormat::Nerfies,
+            width,
+            height,
+            source_size,
+            downscale,
+            near: self.near as f32,
+            far: self.far as f32,
+            train,
+            val,
+            test,
+            background: OPAQUE_BACKGROUND,
+            notes: Vec::new(),
+        })
+    }
+}
+
+/// Reads the capture in `root` as a scene at the image downscale `downscale`.
+pub fn load_nerfies(root: &Path, downscale: u32) -> Result<Scene, DataError> {
+    read_nerfies(root, downscale)?.into_scene(downscale)
 }
 
 /// Reads the capture in `root` at the image downscale `downscale` (the `rgb/<N>x` folder).
@@ -368,7 +437,7 @@ mod tests {
     }
 
     #[test]
-    fn the_box_holds_every_camera_between_near_and_far_and_training_says_what_is_missing() {
+    fn the_box_holds_every_camera_between_near_and_far_and_the_capture_loads_as_a_scene() {
         let root = write_capture("box", 3, &[], camera_json);
         let c = read_nerfies(&root, 1).expect("reads");
         let b = c.frustum_box();
@@ -382,8 +451,17 @@ mod tests {
         // One set of intrinsics for the three images.
         assert_eq!(c.intrinsics().len(), 1);
         assert_eq!(c.intrinsics()[0].1, 3);
-        let message = crate::data::load_dnerf(&root, &crate::data::LoadOptions { downscale: 1 }).expect_err("not D-NeRF").to_string();
-        assert!(message.contains("Nerfies/HyperNeRF capture") && message.contains("not supported yet"), "{message}");
+        // As a scene: told by its files, opaque images, OpenGL cameras with the lens kept.
+        let scene = crate::data::load_scene(&root, &crate::data::LoadOptions { downscale: 1 }).expect("a scene");
+        assert_eq!((scene.format, scene.train.frames.len(), scene.test.frames.len(), scene.near, scene.far), (crate::data::SceneFormat::Nerfies, 1, 0, 0.1, 2.0));
+        let f = &scene.train.frames[0];
+        assert!(f.alpha.iter().all(|&a| a == 1.0) && f.rgb.len() == 3 * 8 * 6);
+        let cam = f.camera;
+        let lens_dir = c.frames[0].camera.pixel_direction(6.5, 1.5).expect("a ray");
+        let (_, d) = cam.ray(6, 1);
+        let d = d.normalize();
+        assert!((0..3).all(|k| (d[k] as f64 - lens_dir[k]).abs() < 1e-5), "{d} vs {lens_dir:?}");
+        assert!(cam.project(cam.origin + d * 1.5).is_some_and(|(u, v, _)| (u - 6.5).abs() < 1e-3 && (v - 1.5).abs() < 1e-3), "project inverts the ray");
         let _ = std::fs::remove_dir_all(&root);
     }
 

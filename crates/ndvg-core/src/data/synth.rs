@@ -1,15 +1,17 @@
-//! Procedural scenes in the D-NeRF format with known ground truth, one kind per effect the
-//! model may simulate: spheres ray-traced on the CPU (Lambert plus Blinn-Phong highlights,
-//! 2x2 samples per pixel, transparent background), seen by cameras on a sphere of radius 4
-//! around the origin like the D-NeRF captures (one camera per frame, times spread over
-//! [0, 1]). `synth.json` beside the splits records the kind and the effects it calls for;
+//! Procedural scenes with known ground truth, one kind per effect the model may simulate:
+//! spheres ray-traced on the CPU (Lambert plus Blinn-Phong highlights, 2x2 samples per
+//! pixel, transparent background or a textured floor), seen by cameras on a sphere of radius
+//! 4 around the origin like the D-NeRF captures (one camera per frame, times spread over
+//! [0, 1]), written in the D-NeRF format or as a Nerfies/HyperNeRF capture whose two cameras
+//! have real lenses. `synth.json` beside the splits records the kind and the effects it calls for;
 //! the loader never reads it (nothing is decided from it), the tests compare against it.
 
 use std::path::{Path, PathBuf};
 
-use glam::Vec3;
+use glam::{Vec2, Vec3};
 
-use super::camera::Camera;
+use super::camera::{Camera, Lens};
+use super::lens::Distortion;
 
 /// What a synthetic scene shows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
@@ -70,11 +72,34 @@ pub struct SynthOptions {
     /// How far the moving kinds move: their paths are scaled about where they start (1 is
     /// the kind's own motion, 0.5 half of it; the still kinds ignore it).
     pub motion_scale: f32,
+    pub format: SynthFormat,
+    /// A textured floor under the objects, seen by every camera (opaque where it is): the
+    /// non-uniform background of a real capture. The capture format always has it.
+    pub floor: bool,
+}
+
+/// The layout [`write_scene`] writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SynthFormat {
+    /// D-NeRF's: ideal pinholes, images with alpha over a transparent background.
+    #[default]
+    Dnerf,
+    /// A Nerfies/HyperNeRF capture: two cameras with different intrinsics and distorted
+    /// lenses, opaque images (the floor, on white elsewhere), times from frame order.
+    Hypernerf,
+    /// A nerfstudio folder: the same, one camera radial-tangential (`OPENCV`) and one
+    /// fisheye (`OPENCV_FISHEYE`), per-frame intrinsics, no times (frame order gives them).
+    Nerfstudio,
 }
 
 impl SynthOptions {
     pub fn new(kind: SynthKind) -> Self {
-        Self { kind, size: 100, train: 100, val: 10, test: 20, seed: 7, motion_scale: 1.0 }
+        Self { kind, size: 100, train: 100, val: 10, test: 20, seed: 7, motion_scale: 1.0, format: SynthFormat::Dnerf, floor: false }
+    }
+
+    fn has_floor(&self) -> bool {
+        self.floor || self.format != SynthFormat::Dnerf
     }
 }
 
@@ -132,8 +157,18 @@ fn balls_unscaled(kind: SynthKind, t: f32) -> Vec<Ball> {
     }
 }
 
-/// Colour and coverage of one ray.
-fn trace(balls: &[Ball], origin: Vec3, dir: Vec3) -> Option<Vec3> {
+/// Height of the floor plane and its radius about the z axis.
+const FLOOR_Z: f32 = -0.8;
+const FLOOR_RADIUS: f32 = 1.8;
+
+/// The floor's matte colour at (x, y): two soft waves of a warm grey.
+fn floor_colour(x: f32, y: f32) -> Vec3 {
+    let wave = 0.5 + 0.5 * (2.5 * x).sin() * (2.5 * y).cos();
+    Vec3::new(0.40, 0.36, 0.30) + wave * Vec3::new(0.30, 0.28, 0.22)
+}
+
+/// Colour of one ray, where it hits something.
+fn trace(balls: &[Ball], floor: bool, origin: Vec3, dir: Vec3) -> Option<Vec3> {
     let d = dir.normalize();
     let mut best: Option<(f32, &Ball)> = None;
     for b in balls {
@@ -148,6 +183,13 @@ fn trace(balls: &[Ball], origin: Vec3, dir: Vec3) -> Option<Vec3> {
             best = Some((t, b));
         }
     }
+    if floor && d.z < 0.0 {
+        let t = (FLOOR_Z - origin.z) / d.z;
+        let p = origin + t * d;
+        if t > 0.0 && best.is_none_or(|(bt, _)| t < bt) && p.truncate().length() <= FLOOR_RADIUS {
+            return Some(floor_colour(p.x, p.y));
+        }
+    }
     let (t, b) = best?;
     let p = origin + t * d;
     let n = (p - b.centre) / b.radius;
@@ -158,8 +200,8 @@ fn trace(balls: &[Ball], origin: Vec3, dir: Vec3) -> Option<Vec3> {
     Some((b.albedo * (0.3 + 0.7 * diffuse) + Vec3::splat(highlight)).clamp(Vec3::ZERO, Vec3::ONE))
 }
 
-/// RGBA bytes of `camera`'s view of `balls` (2x2 samples per pixel).
-fn render(balls: &[Ball], camera: &Camera) -> Vec<u8> {
+/// RGBA bytes of `camera`'s view of `balls` (2x2 samples per pixel), through its lens.
+fn render(balls: &[Ball], floor: bool, camera: &Camera) -> Vec<u8> {
     let (w, h) = (camera.width, camera.height);
     let mut out = Vec::with_capacity((4 * w * h) as usize);
     for j in 0..h {
@@ -167,8 +209,11 @@ fn render(balls: &[Ball], camera: &Camera) -> Vec<u8> {
             let (mut colour, mut cover) = (Vec3::ZERO, 0.0f32);
             for s in 0..4 {
                 let (u, v) = (i as f32 + 0.25 + 0.5 * (s & 1) as f32, j as f32 + 0.25 + 0.5 * (s >> 1) as f32);
-                let d_cam = Vec3::new((u - w as f32 * 0.5) / camera.focal, -(v - h as f32 * 0.5) / camera.focal, -1.0);
-                if let Some(c) = trace(balls, camera.origin, camera.rotation * d_cam) {
+                let d_cam = match camera.lens {
+                    None => Some(Vec3::new((u - w as f32 * 0.5) / camera.focal, -(v - h as f32 * 0.5) / camera.focal, -1.0)),
+                    Some(_) => camera.direction_at(u as f64, v as f64),
+                };
+                if let Some(c) = d_cam.and_then(|d| trace(balls, floor, camera.origin, camera.rotation * d)) {
                     colour += c;
                     cover += 1.0;
                 }
@@ -242,6 +287,11 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
             format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each), motion scale {} (0 to 4)", opts.size, opts.train, opts.val, opts.test, opts.motion_scale),
         ));
     }
+    match opts.format {
+        SynthFormat::Dnerf => {}
+        SynthFormat::Hypernerf => return write_capture(root, opts),
+        SynthFormat::Nerfstudio => return write_nerfstudio(root, opts),
+    }
     let mut draws = Draws(opts.seed ^ ((opts.kind as u64) << 32));
     let mut images = 0;
     for (split, n, offset) in [("train", opts.train, 0.0f32), ("val", opts.val, 0.5), ("test", opts.test, 0.25)] {
@@ -252,21 +302,157 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
             // Train: 0 and 1 included; val and test: between the training times.
             let time = if split == "train" { k as f32 / (n - 1) as f32 } else { ((k as f32 + offset) / n as f32).clamp(0.0, 1.0) };
             let cam = camera(&mut draws, opts.size);
-            let rgba = render(&balls(opts.kind, time, opts.motion_scale), &cam);
+            let rgba = render(&balls(opts.kind, time, opts.motion_scale), opts.has_floor(), &cam);
             let path = dir.join(format!("r_{k:03}.png"));
             image::RgbaImage::from_raw(opts.size, opts.size, rgba).ok_or_else(|| io_error(&path, "image size"))?.save(&path).map_err(|e| io_error(&path, e))?;
             images += 1;
             frames.push(serde_json::json!({"file_path": format!("./{split}/r_{k:03}"), "time": time, "transform_matrix": c2w(&cam)}));
         }
-        let json = serde_json::json!({"camera_angle_x": CAMERA_ANGLE_X, "frames": frames});
-        let path = root.join(format!("transforms_{split}.json"));
-        std::fs::write(&path, serde_json::to_string_pretty(&json).map_err(|e| io_error(&path, e))?).map_err(|e| io_error(&path, e))?;
+        write_json(&root.join(format!("transforms_{split}.json")), &serde_json::json!({"camera_angle_x": CAMERA_ANGLE_X, "frames": frames}))?;
     }
+    write_record(root, opts, images)
+}
+
+/// `synth.json`: what was written and the effects it calls for.
+fn write_record(root: &Path, opts: &SynthOptions, images: usize) -> crate::Result<SynthSummary> {
     let truth = opts.kind.truth();
     let path = root.join("synth.json");
-    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "effects": truth});
-    std::fs::write(&path, serde_json::to_string_pretty(&record).map_err(|e| io_error(&path, e))?).map_err(|e| io_error(&path, e))?;
+    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "format": opts.format, "floor": opts.has_floor(), "effects": truth});
+    write_json(&path, &record)?;
     Ok(SynthSummary { root: root.to_path_buf(), images, truth })
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> crate::Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value).map_err(|e| io_error(path, e))?).map_err(|e| io_error(path, e))
+}
+
+/// The lens of capture camera `id` (0 or 1) for images of `size` pixels: each its own focal
+/// length (as a factor of the D-NeRF cameras'), principal point off the centre and lens, of
+/// the size phone lenses have; camera 1 is a fisheye where `fisheye`.
+fn capture_lens(id: usize, size: u32, fisheye: bool) -> (f32, Lens) {
+    let s = size as f32;
+    let (focal_scale, offset) = if id == 0 { (1.0, Vec2::new(0.02, -0.015)) } else { (1.12, Vec2::new(-0.018, 0.02)) };
+    let distortion = match (id, fisheye) {
+        (0, _) => Distortion::RadialTangential { k1: -0.10, k2: 0.03, k3: 0.0, k4: 0.0, p1: 0.001, p2: -0.0005 },
+        (_, false) => Distortion::RadialTangential { k1: 0.06, k2: -0.015, k3: 0.0, k4: 0.0, p1: -0.0008, p2: 0.0006 },
+        (_, true) => Distortion::Fisheye { k1: 0.04, k2: -0.01, k3: 0.0, k4: 0.0 },
+    };
+    (focal_scale, Lens { principal_point: Vec2::splat(0.5 * s) + offset * s, aspect: 1.0, skew: 0.0, distortion })
+}
+
+/// One image of a synthetic capture: its time as D-NeRF's writer drew it, the camera (an
+/// ideal pinhole; the capture gives it a lens) and whether it is a test image.
+struct Shot {
+    time: f32,
+    camera: Camera,
+    test: bool,
+}
+
+/// The images [`write_scene`] writes as D-NeRF, its validation images left out, in time order.
+fn capture_shots(opts: &SynthOptions) -> Vec<Shot> {
+    let mut draws = Draws(opts.seed ^ ((opts.kind as u64) << 32));
+    let mut shots = Vec::new();
+    for (split, n, offset) in [("train", opts.train, 0.0f32), ("val", opts.val, 0.5), ("test", opts.test, 0.25)] {
+        for k in 0..n {
+            let time = if split == "train" { k as f32 / (n - 1) as f32 } else { ((k as f32 + offset) / n as f32).clamp(0.0, 1.0) };
+            let camera = camera(&mut draws, opts.size);
+            if split != "val" {
+                shots.push(Shot { time, camera, test: split == "test" });
+            }
+        }
+    }
+    shots.sort_by(|a, b| a.time.total_cmp(&b.time));
+    shots
+}
+
+/// The capture's image of `cam` at `time`: opaque, what the lens saw, white where nothing was.
+fn capture_image(opts: &SynthOptions, cam: &Camera, time: f32, path: &Path) -> crate::Result<()> {
+    let rgba = render(&balls(opts.kind, time, opts.motion_scale), true, cam);
+    let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [0, 1, 2].map(|c| (p[c] as f32 * p[3] as f32 / 255.0 + 255.0 - p[3] as f32).round() as u8)).collect();
+    image::RgbImage::from_raw(cam.width, cam.height, rgb).ok_or_else(|| io_error(path, "image size"))?.save(path).map_err(|e| io_error(path, e))
+}
+
+fn create_dirs(root: &Path, dirs: &[&str]) -> crate::Result<()> {
+    for d in dirs {
+        let dir = root.join(d);
+        std::fs::create_dir_all(&dir).map_err(|e| io_error(&dir, e))?;
+    }
+    Ok(())
+}
+
+/// The Nerfies/HyperNeRF layout of the same scene [`write_scene`] writes as D-NeRF (the
+/// same cameras' positions and times; the validation frames left out, the test frames as
+/// `val_ids`): cameras 0 and 1 alternate with their own lenses ([`capture_lens`]), images are
+/// opaque (the floor, white elsewhere), and times are frame numbers (`time_id`), a
+/// D-NeRF time t becoming the nearest of 4 (train - 1) + 1 evenly spaced ones.
+fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary> {
+    let steps = 4 * (opts.train - 1);
+    let shots = capture_shots(opts);
+    create_dirs(root, &["camera", "rgb/1x"])?;
+    let (mut ids, mut train_ids, mut val_ids) = (Vec::new(), Vec::new(), Vec::new());
+    let mut metadata = serde_json::Map::new();
+    for (k, shot) in shots.iter().enumerate() {
+        let id = format!("{k:06}");
+        let time_id = (shot.time * steps as f32).round() as usize;
+        let camera_id = k % 2;
+        let (focal_scale, lens) = capture_lens(camera_id, opts.size, false);
+        let cam = Camera { focal: shot.camera.focal * focal_scale, lens: Some(lens), ..shot.camera };
+        capture_image(opts, &cam, time_id as f32 / steps as f32, &root.join("rgb/1x").join(format!("{id}.png")))?;
+        // World-to-camera rows in OpenCV's axes (y down, looking along +z).
+        let r = cam.rotation;
+        let orientation = [r.x_axis, -r.y_axis, -r.z_axis].map(|a| a.to_array());
+        let Distortion::RadialTangential { k1, k2, k3, p1, p2, .. } = lens.distortion else { unreachable!("capture_lens without fisheye is radial-tangential") };
+        let camera = serde_json::json!({
+            "orientation": orientation, "position": cam.origin.to_array(), "focal_length": cam.focal,
+            "principal_point": lens.principal_point.to_array(), "skew": 0.0, "pixel_aspect_ratio": 1.0,
+            "radial_distortion": [k1, k2, k3], "tangential_distortion": [p1, p2], "image_size": [opts.size, opts.size]
+        });
+        write_json(&root.join("camera").join(format!("{id}.json")), &camera)?;
+        metadata.insert(id.clone(), serde_json::json!({"time_id": time_id, "warp_id": time_id, "camera_id": camera_id, "appearance_id": time_id}));
+        if shot.test {
+            val_ids.push(id.clone())
+        } else {
+            train_ids.push(id.clone())
+        }
+        ids.push(id);
+    }
+    write_json(&root.join("dataset.json"), &serde_json::json!({"count": ids.len(), "num_exemplars": train_ids.len(), "ids": ids, "train_ids": train_ids, "val_ids": val_ids}))?;
+    write_json(&root.join("metadata.json"), &serde_json::Value::Object(metadata))?;
+    write_json(&root.join("scene.json"), &serde_json::json!({"center": [0.0, 0.0, 0.0], "scale": 1.0, "near": 2.0, "far": 6.0}))?;
+    write_record(root, opts, shots.len())
+}
+
+/// The nerfstudio layout of the same scene (as [`write_capture`]): `transforms.json` with
+/// per-frame intrinsics, camera 0 `OPENCV` and camera 1 `OPENCV_FISHEYE`, no `time` (frame k
+/// of n shows time k / (n - 1)), the test frames as `test_filenames`, near 2 and far 6.
+fn write_nerfstudio(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary> {
+    let shots = capture_shots(opts);
+    create_dirs(root, &["images"])?;
+    let (mut frames, mut train, mut test) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, shot) in shots.iter().enumerate() {
+        let file = format!("images/frame_{:05}.png", k + 1);
+        let (focal_scale, lens) = capture_lens(k % 2, opts.size, true);
+        let cam = Camera { focal: shot.camera.focal * focal_scale, lens: Some(lens), ..shot.camera };
+        capture_image(opts, &cam, k as f32 / (shots.len() - 1) as f32, &root.join(&file))?;
+        let mut frame = serde_json::json!({
+            "file_path": file, "transform_matrix": c2w(&cam), "fl_x": cam.focal, "fl_y": cam.focal,
+            "cx": lens.principal_point.x, "cy": lens.principal_point.y, "w": opts.size, "h": opts.size,
+        });
+        let extra = match lens.distortion {
+            Distortion::RadialTangential { k1, k2, p1, p2, .. } => serde_json::json!({"camera_model": "OPENCV", "k1": k1, "k2": k2, "p1": p1, "p2": p2}),
+            Distortion::Fisheye { k1, k2, k3, k4 } => serde_json::json!({"camera_model": "OPENCV_FISHEYE", "k1": k1, "k2": k2, "k3": k3, "k4": k4}),
+            Distortion::None => serde_json::json!({}),
+        };
+        frame.as_object_mut().expect("an object").extend(extra.as_object().cloned().unwrap_or_default());
+        frames.push(frame);
+        if shot.test {
+            test.push(file)
+        } else {
+            train.push(file)
+        }
+    }
+    write_json(&root.join("transforms.json"), &serde_json::json!({"camera_model": "OPENCV", "near": 2.0, "far": 6.0, "frames": frames, "train_filenames": train, "test_filenames": test}))?;
+    write_record(root, opts, shots.len())
 }
 
 #[cfg(test)]
@@ -276,11 +462,14 @@ mod tests {
     #[test]
     fn a_ray_through_a_ball_sees_it_lit_and_a_miss_sees_nothing() {
         let b = [Ball { centre: Vec3::ZERO, radius: 0.5, albedo: Vec3::ONE, specular: 0.0, shininess: 1.0 }];
-        let lit = trace(&b, Vec3::new(0.0, 0.0, 4.0), Vec3::new(0.0, 0.0, -1.0)).expect("a hit");
+        let lit = trace(&b, false, Vec3::new(0.0, 0.0, 4.0), Vec3::new(0.0, 0.0, -1.0)).expect("a hit");
         // Lambert at the top of the ball: 0.3 + 0.7 * n.l with n = +z.
         let l = Vec3::new(0.35, -0.45, 0.82).normalize();
         assert!((lit.x - (0.3 + 0.7 * l.z)).abs() < 1e-5);
-        assert!(trace(&b, Vec3::new(0.0, 0.6, 4.0), Vec3::new(0.0, 0.0, -1.0)).is_none());
+        assert!(trace(&b, false, Vec3::new(0.0, 0.6, 4.0), Vec3::new(0.0, 0.0, -1.0)).is_none());
+        // With the floor, the miss lands on it.
+        let on_floor = trace(&b, true, Vec3::new(0.0, 0.6, 4.0), Vec3::new(0.0, 0.0, -1.0)).expect("the floor");
+        assert!((on_floor - floor_colour(0.0, 0.6)).length() < 1e-6);
     }
 
     #[test]

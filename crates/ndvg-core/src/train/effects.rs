@@ -472,13 +472,8 @@ const TESTED_FRAMES: usize = 48;
 
 /// (pixel index, footprint radius in pixels) of `p` in `c`, where it is in front of it.
 fn project(c: &crate::data::Camera, p: Vec3, voxel: f32) -> Option<(f32, f32, f32)> {
-    let q = c.rotation.transpose() * (p - c.origin);
-    if q.z >= 0.0 {
-        return None;
-    }
-    let i = q.x / -q.z * c.focal + c.width as f32 * 0.5;
-    let j = -q.y / -q.z * c.focal + c.height as f32 * 0.5;
-    Some((i, j, 0.5 * voxel * c.focal / -q.z))
+    let (i, j, depth) = c.project(p)?;
+    Some((i, j, 0.5 * voxel * c.focal / depth))
 }
 
 /// 1 - spread / local, the share of the explained silhouette that spread hulls lose.
@@ -717,7 +712,7 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
     for &fi in &picked {
         let f = &split.frames[fi];
         let k = f.camera.width.div_ceil(VIEW_WIDTH).max(1);
-        let cam = crate::data::Camera { width: f.camera.width / k, height: f.camera.height / k, focal: f.camera.focal / k as f32, ..f.camera };
+        let cam = f.camera.with_size(f.camera.width / k, f.camera.height / k, 1.0 / k as f32);
         let r = renderer.render(ctx, &view, &cam, &crate::render::RenderOptions::at(f.time))?;
         let mut points = Vec::new();
         let mut rest = Vec::new();
