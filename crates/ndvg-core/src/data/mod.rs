@@ -10,8 +10,11 @@ mod image_io;
 pub mod lens;
 pub mod nerfies;
 pub mod nerfstudio;
+mod scene;
 pub mod synth;
 
 pub use camera::{Aabb, Camera, Lens};
-pub use dnerf::{load_dnerf, load_scene, DataError, Frame, LoadOptions, Scene, SceneFormat, Split, SplitKind};
+pub use dnerf::load_dnerf;
+pub use error::DataError;
 pub use lens::Distortion;
+pub use scene::{load_scene, Frame, LoadOptions, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};

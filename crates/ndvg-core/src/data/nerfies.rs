@@ -24,10 +24,10 @@ use serde::Deserialize;
 use glam::{Mat3, Vec2, Vec3};
 
 use super::camera::{Aabb, Camera, Lens};
-use super::dnerf::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
 use super::error::DataError;
 use super::image_io;
 use super::lens::Distortion;
+use super::scene::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
 
 /// Whether `dir` holds a capture in this layout (by its files, never its name).
 pub fn is_nerfies_capture(dir: &Path) -> bool {

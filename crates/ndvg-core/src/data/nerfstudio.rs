@@ -24,10 +24,10 @@ use serde_json::Value;
 
 use super::camera::{Camera, Lens};
 use super::camera_path::axes_focus;
-use super::dnerf::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
 use super::error::DataError;
 use super::image_io;
 use super::lens::Distortion;
+use super::scene::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
 
 /// Whether `dir` holds a nerfstudio folder (by its files, never its name).
 pub fn is_nerfstudio_folder(dir: &Path) -> bool {
