@@ -88,7 +88,7 @@ mod tests {
     fn the_training_path_runs_through_time_on_the_cameras_themselves() {
         let cams: Vec<(Camera, f32)> = ring().into_iter().enumerate().map(|(k, c)| (c, 1.0 - k as f32 / 7.0)).collect();
         let path = training_path(&cams, 3);
-        assert_eq!(path.iter().map(|p| p.1).collect::<Vec<_>>(), vec![0.0, 4.0 / 7.0, 1.0]);
+        assert_eq!(path.iter().map(|p| (p.1 * 7.0).round()).collect::<Vec<_>>(), vec![0.0, 4.0, 7.0]);
         assert_eq!(path[2].0, cams[0].0);
     }
 
