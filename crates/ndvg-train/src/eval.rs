@@ -237,12 +237,12 @@ impl EvalReport {
             }
             TrainEvent::Evaluated { split, metrics } => {
                 let (w, h) = self.size;
+                let iou = metrics.mean_silhouette_iou.map_or("no silhouettes (opaque images)".to_string(), |v| format!("silhouette IoU {v:.3}"));
                 println!(
-                    "{} split: PSNR {:.2} dB, SSIM {:.4}, silhouette IoU {:.3} over {} views at {w}x{h} ({:.2}s per view)",
+                    "{} split: PSNR {:.2} dB, SSIM {:.4}, {iou} over {} views at {w}x{h} ({:.2}s per view)",
                     split.name(),
                     metrics.mean_psnr,
                     metrics.mean_ssim,
-                    metrics.mean_silhouette_iou,
                     metrics.psnr.len(),
                     metrics.seconds_per_view
                 );

@@ -144,8 +144,10 @@ pub struct ScoredView {
     pub psnr: f64,
     /// NaN below SSIM's 11-pixel window.
     pub ssim: f64,
-    /// The rendered opacity's silhouette against the frame's alpha ([`crate::metrics::silhouette_iou`]).
-    pub silhouette_iou: f64,
+    /// The rendered opacity's silhouette against the frame's alpha
+    /// ([`crate::metrics::silhouette_iou`]); `None` for an opaque frame (a real capture's),
+    /// which has no silhouette to score.
+    pub silhouette_iou: Option<f64>,
     /// Seconds spent rendering it.
     pub render_s: f64,
 }
@@ -215,7 +217,7 @@ impl Renderer {
         let render_s = t0.elapsed().as_secs_f64();
         let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
         let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
-        let silhouette_iou = crate::metrics::silhouette_iou(&view.opacity, &frame.alpha);
+        let silhouette_iou = frame.alpha.iter().any(|&a| a < 1.0).then(|| crate::metrics::silhouette_iou(&view.opacity, &frame.alpha));
         Ok(ScoredView { view, psnr, ssim, silhouette_iou, render_s })
     }
 

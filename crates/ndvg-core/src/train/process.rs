@@ -189,7 +189,7 @@ pub enum TrainEvent {
         truth: PathBuf,
         psnr: f64,
         ssim: f64,
-        silhouette_iou: f64,
+        silhouette_iou: Option<f64>,
         render_s: f64,
     },
     Evaluated {
@@ -668,7 +668,9 @@ pub fn evaluate_split(
     }
     let n = psnr.len().max(1) as f64;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
-    let metrics = SplitMetrics { mean_psnr: mean(&psnr), mean_ssim: mean(&ssim), mean_silhouette_iou: mean(&iou), seconds_per_view: seconds / n, psnr, ssim, silhouette_iou: iou };
+    let scored_iou: Vec<f64> = iou.iter().flatten().copied().collect();
+    let mean_silhouette_iou = (!scored_iou.is_empty()).then(|| scored_iou.iter().sum::<f64>() / scored_iou.len() as f64);
+    let metrics = SplitMetrics { mean_psnr: mean(&psnr), mean_ssim: mean(&ssim), mean_silhouette_iou, seconds_per_view: seconds / n, psnr, ssim, silhouette_iou: iou };
     emit(TrainEvent::Evaluated { split: kind, metrics: metrics.clone() });
     Ok(metrics)
 }

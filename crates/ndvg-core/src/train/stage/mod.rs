@@ -790,11 +790,13 @@ pub use crate::render::RenderedView;
 pub struct SplitMetrics {
     pub psnr: Vec<f64>,
     pub ssim: Vec<f64>,
-    /// Per view, the silhouette IoU of the rendered opacity against the frame's alpha.
-    pub silhouette_iou: Vec<f64>,
+    /// Per view, the silhouette IoU of the rendered opacity against the frame's alpha (`None`
+    /// for an opaque frame).
+    pub silhouette_iou: Vec<Option<f64>>,
     pub mean_psnr: f64,
     pub mean_ssim: f64,
-    pub mean_silhouette_iou: f64,
+    /// Over the views that have a silhouette; `None` where none has.
+    pub mean_silhouette_iou: Option<f64>,
     pub seconds_per_view: f64,
 }
 
