@@ -20,6 +20,11 @@ pub enum Preset {
     Fast,
     /// Downscale 2 (400x400 from 800x800), the reference schedule.
     Paper,
+    /// A real capture at the authors' real-scene settings: the reference fine stage (which
+    /// their HyperNeRF configs share) on the capture's half-resolution images (`rgb/2x`,
+    /// `images_2`), on a black background; the reference coarse stage before it gives the
+    /// fine box, where the authors start from the camera frustums.
+    Real,
 }
 
 impl Preset {
@@ -29,6 +34,7 @@ impl Preset {
             Preset::Small => TrainConfig::small(),
             Preset::Fast => TrainConfig::fast(),
             Preset::Paper => TrainConfig::paper(),
+            Preset::Real => TrainConfig::real(),
         }
     }
 }
@@ -251,6 +257,15 @@ impl TrainConfig {
             s.scaling_steps = scaling;
         }
         c.coarse.images_every = 2;
+        c
+    }
+
+    /// [`Preset::Real`]: the paper's stages, downscale 2 and a black background (the authors'
+    /// `white_bkgd = False` for real scenes).
+    pub fn real() -> Self {
+        let mut c = Self::paper();
+        c.preset = "real".into();
+        c.effects.background = crate::train::effects::Background::Black;
         c
     }
 
@@ -535,9 +550,12 @@ mod tests {
     #[test]
     fn nonsense_is_refused_with_the_field_and_its_range() {
         assert!(TrainConfig::tiny().validate(None).is_ok());
-        for p in [Preset::Tiny, Preset::Small, Preset::Fast, Preset::Paper] {
+        for p in [Preset::Tiny, Preset::Small, Preset::Fast, Preset::Paper, Preset::Real] {
             p.config().validate(None).unwrap();
         }
+        // The real-scene preset differs from the paper's only in its name and background.
+        let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
+        assert_eq!((real.fine.iters, real.fine.radiance_voxels, real.downscale, real.effects.background), (paper.fine.iters, paper.fine.radiance_voxels, 2, crate::train::effects::Background::Black));
         let cases: [(&str, &str, &str); 8] = [
             ("coarse.iters", "0", "at least one step"),
             ("fine.rays", "0", "at least one ray"),
