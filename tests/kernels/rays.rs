@@ -39,16 +39,23 @@ fn cam64(c: &Camera) -> ([[f64; 3]; 3], [f64; 3]) {
     (rot, c.origin.to_array().map(|v| v as f64))
 }
 
-#[test]
-fn rays_and_slab_match_reference() {
-    let ctx = ctx();
-    let cams = test_cameras();
-    let cam_buf = upload_cameras(ctx, &cams).unwrap();
-    let req = all_pixels(&cams);
+/// Every pixel of `cams` sampled at 8 steps without jitter: the requests, the batch and its
+/// ray records.
+fn every_pixel_ray(ctx: &ndvg_core::gpu::GpuContext, cams: &[Camera]) -> (Vec<[u32; 2]>, SampleBatch, Vec<f32>) {
+    let cam_buf = upload_cameras(ctx, cams).unwrap();
+    let req = all_pixels(cams);
     let sampler = RaySampler::new(ctx).unwrap();
     let mut batch = SampleBatch::new(ctx, req.len() as u32, 8).unwrap();
     sampler.sample(ctx, &mut batch, &cam_buf, &req, &settings(8, None), None).unwrap();
     let rays = read(ctx, &batch.rays);
+    (req, batch, rays)
+}
+
+#[test]
+fn rays_and_slab_match_reference() {
+    let ctx = ctx();
+    let cams = test_cameras();
+    let (req, _batch, rays) = every_pixel_ray(ctx, &cams);
     let (bmin, bmax) = (BOX.min.to_array().map(|v| v as f64), BOX.max.to_array().map(|v| v as f64));
     for (n, r) in req.iter().enumerate() {
         let c = &cams[r[0] as usize];
@@ -83,12 +90,7 @@ fn lens_rays_match_the_host_undistortion() {
     let records = ndvg_core::kernels::rays::camera_records(&cams).unwrap();
     // Three records, then one table per distinct lens: 20x16 pixels, two to a vec4.
     assert_eq!(records.len(), 3 * 16 + 2 * 20 * 16 * 2, "the two cameras of one lens share a table");
-    let cam_buf = upload_cameras(ctx, &cams).unwrap();
-    let req = all_pixels(&cams);
-    let sampler = RaySampler::new(ctx).unwrap();
-    let mut batch = SampleBatch::new(ctx, req.len() as u32, 8).unwrap();
-    sampler.sample(ctx, &mut batch, &cam_buf, &req, &settings(8, None), None).unwrap();
-    let rays = read(ctx, &batch.rays);
+    let (req, batch, rays) = every_pixel_ray(ctx, &cams);
     let (mut with_ray, mut without) = (0, 0);
     for (n, r) in req.iter().enumerate() {
         let c = &cams[r[0] as usize];
