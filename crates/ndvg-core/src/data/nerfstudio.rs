@@ -7,7 +7,8 @@
 //!   and `time` in [0, 1] where every frame has one (else times run evenly in frame order);
 //! - `train_filenames`, `val_filenames`, `test_filenames` where the file has them (else
 //!   every 8th frame, from the first, tests);
-//! - `near` and `far` where the file has them, else from the cameras ([`depth_range`]).
+//! - `near` and `far` where the file has them, else from the sparse points of
+//!   `ply_file_path` ([`depth_range_from_points`]), else from the cameras ([`depth_range`]).
 //!
 //! `--downscale N` reads `images_N/` beside `images/` (as `ns-process-data` writes it), or
 //! area-downscales the full images where that folder is missing; intrinsics scale with the
@@ -103,6 +104,112 @@ pub fn depth_range(cameras: &[Camera]) -> (f32, f32) {
     ((lo / 4.0).max(1e-3), (hi * 2.0).max(lo / 4.0 + 1e-2))
 }
 
+/// Near and far from sparse points: over every training camera, the depths along its view of
+/// the points in front of it; near = half the 1st percentile, far = 1.5 times the 99th.
+/// `None` where no point is in front of a camera.
+pub fn depth_range_from_points(cameras: &[Camera], points: &[Vec3]) -> Option<(f32, f32)> {
+    let mut depths: Vec<f32> = cameras.iter().flat_map(|c| points.iter().map(move |&p| -(c.rotation.transpose() * (p - c.origin)).z)).filter(|&d| d > 0.0).collect();
+    if depths.is_empty() {
+        return None;
+    }
+    depths.sort_by(f32::total_cmp);
+    let at = |q: f32| depths[((depths.len() - 1) as f32 * q).round() as usize];
+    let near = (0.5 * at(0.01)).max(1e-3);
+    Some((near, (1.5 * at(0.99)).max(near + 1e-2)))
+}
+
+/// The vertex positions of a PLY file (ASCII or binary little-endian, any numeric type for
+/// x, y and z; other properties and elements are skipped), as COLMAP and nerfstudio write
+/// sparse points.
+pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::UnreadableJson { path: path.to_path_buf(), message: e.to_string() })?;
+    let end = b"end_header\n";
+    let split = bytes.windows(end.len()).position(|w| w == end).ok_or_else(|| bad(path, "header", "no end_header line"))?;
+    let header = String::from_utf8_lossy(&bytes[..split]);
+    let body = &bytes[split + end.len()..];
+    let (mut binary, mut vertices, mut in_vertex) = (None, None, false);
+    let mut props: Vec<(String, usize)> = Vec::new();
+    for line in header.lines() {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        match words.as_slice() {
+            ["format", "ascii", ..] => binary = Some(false),
+            ["format", "binary_little_endian", ..] => binary = Some(true),
+            ["format", other, ..] => return Err(bad(path, "format", format!("'{other}' is not read here (ascii or binary_little_endian)"))),
+            ["element", name, n] => {
+                in_vertex = *name == "vertex";
+                if in_vertex {
+                    vertices = Some(n.parse::<usize>().map_err(|_| bad(path, "element vertex", format!("'{n}' is not a count")))?);
+                } else if vertices.is_none() {
+                    return Err(bad(path, "element", format!("'{name}' comes before the vertices")));
+                }
+            }
+            ["property", "list", ..] if in_vertex => return Err(bad(path, "property", "a list property in the vertices")),
+            ["property", kind, name] if in_vertex => {
+                let size = match *kind {
+                    "char" | "uchar" | "int8" | "uint8" => 1,
+                    "short" | "ushort" | "int16" | "uint16" => 2,
+                    "int" | "uint" | "float" | "int32" | "uint32" | "float32" => 4,
+                    "double" | "float64" => 8,
+                    other => return Err(bad(path, &format!("property {name}"), format!("type '{other}' is not read here"))),
+                };
+                props.push((format!("{kind} {name}"), size));
+            }
+            _ => {}
+        }
+    }
+    let binary = binary.ok_or_else(|| bad(path, "format", "missing"))?;
+    let n = vertices.ok_or_else(|| bad(path, "element vertex", "missing"))?;
+    let index = |axis: &str| props.iter().position(|(p, _)| p.ends_with(&format!(" {axis}"))).ok_or_else(|| bad(path, &format!("property {axis}"), "missing"));
+    let axes = [index("x")?, index("y")?, index("z")?];
+    let mut points = Vec::with_capacity(n);
+    if binary {
+        let stride: usize = props.iter().map(|p| p.1).sum();
+        if body.len() < n * stride {
+            return Err(bad(path, "vertex", format!("{n} vertices of {stride} bytes need {} bytes, the file has {}", n * stride, body.len())));
+        }
+        let offsets: Vec<usize> = props
+            .iter()
+            .scan(0, |o, p| {
+                let at = *o;
+                *o += p.1;
+                Some(at)
+            })
+            .collect();
+        for v in 0..n {
+            let value = |k: usize| -> f32 {
+                let b = &body[v * stride + offsets[k]..v * stride + offsets[k] + props[k].1];
+                match props[k].0.split(' ').next().unwrap_or("") {
+                    "float" | "float32" => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+                    "double" | "float64" => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32,
+                    "int" | "int32" => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
+                    "uint" | "uint32" => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
+                    "short" | "int16" => i16::from_le_bytes([b[0], b[1]]) as f32,
+                    "ushort" | "uint16" => u16::from_le_bytes([b[0], b[1]]) as f32,
+                    "char" | "int8" => b[0] as i8 as f32,
+                    _ => b[0] as f32,
+                }
+            };
+            points.push(Vec3::new(value(axes[0]), value(axes[1]), value(axes[2])));
+        }
+    } else {
+        let text = String::from_utf8_lossy(body);
+        for (v, line) in text.lines().take(n).enumerate() {
+            let values: Vec<f32> = line.split_whitespace().filter_map(|w| w.parse().ok()).collect();
+            if values.len() < props.len() {
+                return Err(bad(path, &format!("vertex {v}"), format!("'{line}' has {} numbers, the header {} properties", values.len(), props.len())));
+            }
+            points.push(Vec3::new(values[axes[0]], values[axes[1]], values[axes[2]]));
+        }
+        if points.len() < n {
+            return Err(bad(path, "vertex", format!("{} of {n} vertices", points.len())));
+        }
+    }
+    if points.iter().any(|p| !p.is_finite()) {
+        return Err(bad(path, "vertex", "a position is not finite"));
+    }
+    Ok(points)
+}
+
 /// Loads the folder at `root` with images downscaled `downscale` times. What the reader
 /// decided for lack of a field (times from frame order, the split, near and far from the
 /// cameras) is in the scene's notes.
@@ -163,11 +270,20 @@ pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> 
     let (near, far) = match (number(&json, &top, &Value::Null, "near", "")?, number(&json, &top, &Value::Null, "far", "")?) {
         (Some(n), Some(f)) if 0.0 <= n && n < f => (n as f32, f as f32),
         (Some(n), Some(f)) => return Err(bad(&json, "near/far", format!("{n} .. {f} is not a depth range (need 0 <= near < far)"))),
-        _ => {
-            let (n, f) = depth_range(&cameras);
-            notes.push(format!("near / far: not in the file; {n:.3} / {f:.3} from where the cameras look and how far they are from it"));
-            (n, f)
-        }
+        _ => match top.get("ply_file_path").and_then(Value::as_str) {
+            Some(ply) => {
+                let path = root.join(ply);
+                let points = read_ply_points(&path)?;
+                let (n, f) = depth_range_from_points(&cameras, &points).ok_or_else(|| bad(&path, "vertex", "no point lies in front of a training camera"))?;
+                notes.push(format!("near / far: not in the file; {n:.3} / {f:.3} from the depths of the {} sparse points of {ply} in front of the training cameras", points.len()));
+                (n, f)
+            }
+            None => {
+                let (n, f) = depth_range(&cameras);
+                notes.push(format!("near / far: not in the file; {n:.3} / {f:.3} from where the cameras look and how far they are from it"));
+                (n, f)
+            }
+        },
     };
     let split = |indices: &[usize], kind: SplitKind| {
         let frames: Vec<Frame> = indices.iter().map(|&k| loaded[k].1.clone()).collect();
@@ -279,6 +395,40 @@ mod tests {
         std::fs::remove_dir_all(root.join("images_2")).expect("removes");
         let s = load_nerfstudio(&root, 2).expect("reads");
         assert_eq!((s.width, s.train.frames[0].rgb[0]), (4, 0.0), "the full images, downscaled");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn sparse_points_give_near_and_far_in_ascii_and_binary_ply() {
+        // Points about the origin (where the cameras, 4.47 away, look), a spread of 0.5.
+        let points: Vec<Vec3> = (0..50).map(|k| 0.5 * Vec3::new((k as f32 * 0.7).sin(), (k as f32 * 1.3).cos(), (k as f32 * 0.3).sin())).collect();
+        let header =
+            |format: &str, props: &str| format!("ply\nformat {format} 1.0\ncomment test\nelement vertex {}\n{props}element face 0\nproperty list uchar int vertex_indices\nend_header\n", points.len());
+        let root = write_folder("ply", 4, |j| j["ply_file_path"] = serde_json::json!("sparse_pc.ply"));
+        let mut ascii = header("ascii", "property float x\nproperty float y\nproperty float z\nproperty uchar red\n");
+        for p in &points {
+            ascii.push_str(&format!("{} {} {} 200\n", p.x, p.y, p.z));
+        }
+        std::fs::write(root.join("sparse_pc.ply"), ascii).expect("writes");
+        let from_ascii = load_nerfstudio(&root, 1).expect("reads");
+        let mut binary = header("binary_little_endian", "property double x\nproperty uchar red\nproperty double y\nproperty double z\n").into_bytes();
+        for p in &points {
+            binary.extend((p.x as f64).to_le_bytes());
+            binary.push(7);
+            binary.extend((p.y as f64).to_le_bytes());
+            binary.extend((p.z as f64).to_le_bytes());
+        }
+        std::fs::write(root.join("sparse_pc.ply"), binary).expect("writes");
+        let from_binary = load_nerfstudio(&root, 1).expect("reads");
+        assert!((from_ascii.near - from_binary.near).abs() < 1e-4 && (from_ascii.far - from_binary.far).abs() < 1e-4);
+        let d = 4.0 * 1.25f32.sqrt();
+        // Half the nearest depth, 1.5 times the furthest: the points lie within 0.87 of the focus.
+        assert!(from_binary.near > 0.5 * (d - 0.9) && from_binary.near < 0.5 * d, "{}", from_binary.near);
+        assert!(from_binary.far > 1.5 * d && from_binary.far < 1.5 * (d + 0.9), "{}", from_binary.far);
+        assert!(from_binary.notes.iter().any(|n| n.contains("50 sparse points of sparse_pc.ply")), "{:?}", from_binary.notes);
+        std::fs::write(root.join("sparse_pc.ply"), header("binary_big_endian", "property float x\n")).expect("writes");
+        let message = load_nerfstudio(&root, 1).expect_err("big-endian").to_string();
+        assert!(message.contains("sparse_pc.ply: format: 'binary_big_endian'"), "{message}");
         let _ = std::fs::remove_dir_all(&root);
     }
 
