@@ -24,6 +24,7 @@ setting agrees, the two cost the same time); view-dependent colour's colour grid
 left out is decided by it: the agreement of those decisions, and how far each scene lies
 from its threshold, are what the tables report (view dependence per image size).
 """
+import datetime
 import json
 import math
 import re
@@ -92,7 +93,7 @@ def measures(binary: str, run: Path) -> dict:
 def collect(root: Path, binary: str):
     """The runs and measures of the sweeps under `root`, as record entries."""
     runs, found = [], {}
-    source = f"sweeps in {root}"
+    source = f"sweep in {root} saved {datetime.date.today().isoformat()}"
     for folder in sorted(root.glob("lm-*")) + sorted(root.glob("vd*-*")):
         effect = "large_motion" if folder.name.startswith("lm-") else "view_dependent"
         scene = folder.name.split("-", 1)[1]
