@@ -313,7 +313,7 @@ impl Reporter {
                     self.bar = Some(bar);
                 }
             }
-            TrainEvent::Step { stage, stats: s, iters, rays_per_step: _, wall_s, rays_per_s, eta_s } => {
+            TrainEvent::Step { stage, stats: s, iters, wall_s, rays_per_s, eta_s } => {
                 let row = serde_json::json!({
                     "stage": stage, "iteration": s.step, "wall_s": wall_s,
                     "loss": {"photo": s.photo, "bg": s.bg, "alpha": s.alpha, "deform_reg": s.deform_reg, "ptc": s.ptc},

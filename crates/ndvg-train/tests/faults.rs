@@ -185,6 +185,8 @@ fn a_capture_is_told_by_its_files_inspected_trained_and_rendered() {
     assert!(ok && text.contains("no silhouettes to measure motion with (images without alpha"), "{text}");
     let (ok, text) = output(Command::new(bin()).args(["render", "--camera", "training", "--frames", "2", "--ckpt"]).arg(run.join("fine.safetensors")).arg("--out").arg(root.join("path")));
     assert!(ok && root.join("path/rgb_001.png").is_file(), "{text}");
+    let (ok, text) = output(Command::new(bin()).args(["eval", "--ckpt"]).arg(run.join("fine.safetensors")).arg("--data").arg(&capture).arg("--out").arg(root.join("eval")));
+    assert!(ok && text.contains("test split: PSNR") && text.contains("no silhouettes (opaque images)"), "{text}");
     // A defect names the file and the field.
     let camera = capture.join("camera/000002.json");
     let mut c: serde_json::Value = serde_json::from_slice(&std::fs::read(&camera).expect("reads")).expect("json");

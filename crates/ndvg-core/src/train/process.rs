@@ -92,7 +92,6 @@ pub enum TrainEvent {
         stage: StageKind,
         stats: StepStats,
         iters: u32,
-        rays_per_step: u32,
         wall_s: f64,
         rays_per_s: f64,
         eta_s: f64,
@@ -435,15 +434,7 @@ impl<'r> Run<'r> {
                     )));
                 }
                 let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                emit(TrainEvent::Step {
-                    stage: kind,
-                    iters: cfg.iters,
-                    rays_per_step: cfg.rays,
-                    wall_s: self.wall(),
-                    rays_per_s: rate * cfg.rays as f64,
-                    eta_s: (cfg.iters - stats.step) as f64 / rate.max(1e-9),
-                    stats,
-                });
+                emit(TrainEvent::Step { stage: kind, iters: cfg.iters, wall_s: self.wall(), rays_per_s: rate * cfg.rays as f64, eta_s: (cfg.iters - stats.step) as f64 / rate.max(1e-9), stats });
             }
             let test_every = self.opts.test_every;
             if test_every > 0 && (stage.step.is_multiple_of(test_every) || stage.step == cfg.iters) {
