@@ -1,7 +1,6 @@
 //! The Rust<->WGSL contract: every uniform struct a kernel wrapper uploads has the size and
 //! field offsets of the WGSL struct it fills (reflected with naga), and every uniform a shader
 //! declares has a Rust side listed in `ndvg_core::gpu::contract`.
-use ndvg_core::gpu::contract::uniform_layouts;
 use ndvg_core::gpu::shader_source;
 
 /// The text of `struct NAME { ... }` in `source`.
@@ -24,7 +23,7 @@ fn reflect(source: &str, name: &str) -> (u32, Vec<(String, u32)>) {
 
 #[test]
 fn every_uniform_struct_matches_its_shader() {
-    let layouts = uniform_layouts();
+    let layouts = [ndvg_core::kernels::uniform_layouts(), ndvg_core::model::uniform_layouts()].concat();
     for l in &layouts {
         let source = shader_source(l.shader).expect("shader source");
         let (size, members) = reflect(source, l.wgsl_struct);

@@ -41,9 +41,39 @@ pub mod rows {
     ];
 }
 
+/// An axis-aligned box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: glam::Vec3,
+    pub max: glam::Vec3,
+}
+
+impl Aabb {
+    pub fn empty() -> Self {
+        Self { min: glam::Vec3::splat(f32::INFINITY), max: glam::Vec3::splat(f32::NEG_INFINITY) }
+    }
+    pub fn grow(&mut self, p: glam::Vec3) {
+        self.min = self.min.min(p);
+        self.max = self.max.max(p);
+    }
+    pub fn extent(&self) -> glam::Vec3 {
+        self.max - self.min
+    }
+    pub fn volume(&self) -> f32 {
+        let e = self.extent();
+        e.x * e.y * e.z
+    }
+    /// Scaled about its centre.
+    pub fn scaled(&self, factor: f32) -> Self {
+        let c = (self.min + self.max) * 0.5;
+        let h = self.extent() * 0.5 * factor;
+        Self { min: c - h, max: c + h }
+    }
+}
+
 /// Vertex `i` (z fastest) of a grid of `res` over `bounds`, corners aligned: where grids,
 /// masks and the fine-stage preparation place their values.
-pub fn grid_vertex(bounds: &crate::data::Aabb, res: [u32; 3], i: usize) -> glam::Vec3 {
+pub fn grid_vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> glam::Vec3 {
     let z = i % res[2] as usize;
     let y = (i / res[2] as usize) % res[1] as usize;
     let x = i / (res[1] as usize * res[2] as usize);
@@ -53,7 +83,7 @@ pub fn grid_vertex(bounds: &crate::data::Aabb, res: [u32; 3], i: usize) -> glam:
 
 /// The index of the vertex nearest `p` in a grid of `res` over `bounds`, exactly as the
 /// shaders' `occupancy_at` finds it (rounding half to even); `None` outside the grid.
-pub fn nearest_vertex(bounds: &crate::data::Aabb, res: [u32; 3], p: glam::Vec3) -> Option<usize> {
+pub fn nearest_vertex(bounds: &Aabb, res: [u32; 3], p: glam::Vec3) -> Option<usize> {
     let r = glam::Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32);
     let u = (p - bounds.min) / (bounds.max - bounds.min) * (r - 1.0);
     let v = u.clamp(glam::Vec3::splat(-1.0), r).to_array().map(|c| c.round_ties_even() as i64);

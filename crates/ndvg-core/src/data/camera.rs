@@ -5,6 +5,7 @@
 use glam::{Mat3, Vec2, Vec3};
 
 use super::lens::Distortion;
+pub use crate::shared::Aabb;
 
 /// A camera of one image: camera-to-world rotation and centre, intrinsics at the loaded
 /// (downscaled) resolution.
@@ -31,36 +32,6 @@ pub struct Lens {
     pub aspect: f32,
     pub skew: f32,
     pub distortion: Distortion,
-}
-
-/// An axis-aligned box.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Aabb {
-    pub min: Vec3,
-    pub max: Vec3,
-}
-
-impl Aabb {
-    pub fn empty() -> Self {
-        Self { min: Vec3::splat(f32::INFINITY), max: Vec3::splat(f32::NEG_INFINITY) }
-    }
-    pub fn grow(&mut self, p: Vec3) {
-        self.min = self.min.min(p);
-        self.max = self.max.max(p);
-    }
-    pub fn extent(&self) -> Vec3 {
-        self.max - self.min
-    }
-    pub fn volume(&self) -> f32 {
-        let e = self.extent();
-        e.x * e.y * e.z
-    }
-    /// Scaled about its centre.
-    pub fn scaled(&self, factor: f32) -> Self {
-        let c = (self.min + self.max) * 0.5;
-        let h = self.extent() * 0.5 * factor;
-        Self { min: c - h, max: c + h }
-    }
 }
 
 impl Lens {

@@ -28,21 +28,3 @@ macro_rules! uniform_layout {
     };
 }
 pub(crate) use uniform_layout;
-
-/// Every uniform struct of every kernel wrapper.
-pub fn uniform_layouts() -> Vec<UniformLayout> {
-    let mut v = Vec::new();
-    v.extend(crate::kernels::adam::uniform_layouts());
-    v.extend(crate::kernels::composite::uniform_layouts());
-    v.extend(crate::kernels::counts::uniform_layouts());
-    v.extend(crate::kernels::encoding::uniform_layouts());
-    v.extend(crate::kernels::grid::uniform_layouts());
-    v.extend(crate::kernels::grid_ops::uniform_layouts());
-    v.extend(crate::kernels::mlp::uniform_layouts());
-    v.extend(crate::kernels::rays::uniform_layouts());
-    v.extend(crate::kernels::scan::uniform_layouts());
-    v.extend(crate::kernels::total_variation::uniform_layouts());
-    v.extend(crate::model::glue::uniform_layouts());
-    v.extend(crate::model::losses::uniform_layouts());
-    v
-}

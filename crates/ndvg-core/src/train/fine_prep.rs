@@ -55,7 +55,7 @@ fn alpha(raw: f64, shift: f64, interval: f64) -> f64 {
 }
 
 fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
-    crate::train::empty_space::grid_vertex(bounds, res, i).to_array()
+    crate::shared::grid_vertex(bounds, res, i).to_array()
 }
 
 /// Pools (3x3x3, stride 1, the grid_ops kernel) and thresholds an alpha grid.
