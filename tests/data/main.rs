@@ -7,13 +7,19 @@ use ndvg_core::data::{load_dnerf, DataError, LoadOptions};
 use serde_json::{json, Value};
 
 fn shared_scene(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/dnerf")
+        .join(name)
 }
 
 /// A fresh folder under the system temp dir.
 fn temp_dir(tag: &str) -> PathBuf {
     static N: AtomicU32 = AtomicU32::new(0);
-    let d = std::env::temp_dir().join(format!("ndvg-test-{}-{tag}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let d = std::env::temp_dir().join(format!(
+        "ndvg-test-{}-{tag}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("temp dir");
     d
@@ -22,7 +28,12 @@ fn temp_dir(tag: &str) -> PathBuf {
 fn c2w(angle: f64) -> Value {
     // Looking at the origin from radius 4 on a circle in the x-z plane.
     let (s, c) = angle.sin_cos();
-    json!([[c, 0.0, s, 4.0 * s], [0.0, 1.0, 0.0, 0.0], [-s, 0.0, c, 4.0 * c], [0.0, 0.0, 0.0, 1.0]])
+    json!([
+        [c, 0.0, s, 4.0 * s],
+        [0.0, 1.0, 0.0, 0.0],
+        [-s, 0.0, c, 4.0 * c],
+        [0.0, 0.0, 0.0, 1.0]
+    ])
 }
 
 /// Writes a small valid scene: 3 frames per split of 16x16 RGBA images.
@@ -31,12 +42,23 @@ fn write_scene(dir: &Path) {
         std::fs::create_dir_all(dir.join(split)).unwrap();
         let mut frames = Vec::new();
         for k in 0..3 {
-            let img = image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, if (x + y) % 2 == 0 { 255 } else { 0 }]));
+            let img = image::RgbaImage::from_fn(16, 16, |x, y| {
+                image::Rgba([
+                    (x * 16) as u8,
+                    (y * 16) as u8,
+                    128,
+                    if (x + y) % 2 == 0 { 255 } else { 0 },
+                ])
+            });
             img.save(dir.join(format!("{split}/r_{k:03}.png"))).unwrap();
             frames.push(json!({"file_path": format!("./{split}/r_{k:03}"), "time": k as f64 / 2.0, "rotation": 0.1, "transform_matrix": c2w(k as f64)}));
         }
         let doc = json!({"camera_angle_x": 0.69, "frames": frames});
-        std::fs::write(dir.join(format!("transforms_{split}.json")), serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+        std::fs::write(
+            dir.join(format!("transforms_{split}.json")),
+            serde_json::to_string_pretty(&doc).unwrap(),
+        )
+        .unwrap();
     }
 }
 
@@ -62,14 +84,26 @@ fn expect_err(dir: &Path, needles: &[&str]) -> DataError {
 
 #[test]
 fn real_scene_loads_with_splits_times_and_downscale() {
-    let scene = load_dnerf(&shared_scene("lego"), &LoadOptions { downscale: 16 }).expect("lego loads");
+    let scene =
+        load_dnerf(&shared_scene("lego"), &LoadOptions { downscale: 16 }).expect("lego loads");
     // lego: unpadded names, 50 train and 11 val frames.
-    assert_eq!((scene.train.frames.len(), scene.val.frames.len(), scene.test.frames.len()), (50, 11, 20));
+    assert_eq!(
+        (
+            scene.train.frames.len(),
+            scene.val.frames.len(),
+            scene.test.frames.len()
+        ),
+        (50, 11, 20)
+    );
     assert_eq!((scene.width, scene.height), (50, 50));
     assert_eq!(scene.train.frames[0].time, 0.0);
     let cam = scene.train.frames[0].camera;
     let want_focal = 0.5 * 800.0 / (0.5 * scene.train.camera_angle_x).tan() / 16.0;
-    assert!((cam.focal - want_focal).abs() < 1e-3, "focal {} vs {want_focal}", cam.focal);
+    assert!(
+        (cam.focal - want_focal).abs() < 1e-3,
+        "focal {} vs {want_focal}",
+        cam.focal
+    );
     let rgb = &scene.train.frames[0].rgb;
     assert_eq!(rgb.len(), 50 * 50 * 3);
     assert!(rgb.iter().all(|&v| (0.0..=1.0).contains(&v)));
@@ -89,7 +123,11 @@ fn area_filter_and_white_compositing() {
     // then composites on white: rgb_avg * 0.5 + 0.5.
     let r_avg = (0.0 + 16.0 + 0.0 + 16.0) / 4.0 / 255.0;
     let want = r_avg * 0.5 + 0.5;
-    assert!((s.train.frames[0].rgb[0] - want as f32).abs() < 1e-6, "{} vs {want}", s.train.frames[0].rgb[0]);
+    assert!(
+        (s.train.frames[0].rgb[0] - want as f32).abs() < 1e-6,
+        "{} vs {want}",
+        s.train.frames[0].rgb[0]
+    );
     // A downscale that does not divide the size keeps whole blocks only.
     let s3 = load_dnerf(&dir, &LoadOptions { downscale: 3 }).unwrap();
     assert_eq!((s3.width, s3.height), (5, 5));
@@ -117,7 +155,11 @@ fn missing_folder_or_json() {
 fn malformed_json_names_file_and_field() {
     let dir = temp_dir("malformed");
     write_scene(&dir);
-    std::fs::write(dir.join("transforms_test.json"), "{\"camera_angle_x\": 0.7, \"frames\": [").unwrap();
+    std::fs::write(
+        dir.join("transforms_test.json"),
+        "{\"camera_angle_x\": 0.7, \"frames\": [",
+    )
+    .unwrap();
     expect_err(&dir, &["transforms_test.json", "malformed"]);
     write_scene(&dir);
     edit_json(&dir, "train", |v| {
@@ -131,7 +173,15 @@ fn missing_or_unreadable_image() {
     let dir = temp_dir("image");
     write_scene(&dir);
     std::fs::remove_file(dir.join("val/r_001.png")).unwrap();
-    expect_err(&dir, &["transforms_val.json", "frame 1", "r_001.png", "does not exist"]);
+    expect_err(
+        &dir,
+        &[
+            "transforms_val.json",
+            "frame 1",
+            "r_001.png",
+            "does not exist",
+        ],
+    );
     write_scene(&dir);
     std::fs::write(dir.join("test/r_002.png"), b"not a png at all").unwrap();
     expect_err(&dir, &["r_002.png", "cannot decode"]);
@@ -141,7 +191,9 @@ fn missing_or_unreadable_image() {
 fn images_of_different_sizes() {
     let dir = temp_dir("sizes");
     write_scene(&dir);
-    image::RgbaImage::new(16, 12).save(dir.join("val/r_000.png")).unwrap();
+    image::RgbaImage::new(16, 12)
+        .save(dir.join("val/r_000.png"))
+        .unwrap();
     expect_err(&dir, &["val/r_000.png", "16x12", "one size"]);
 }
 
@@ -150,17 +202,34 @@ fn non_finite_or_singular_camera() {
     let dir = temp_dir("camera");
     write_scene(&dir);
     // JSON has no NaN or infinity; an overflowing literal is how a non-finite value arrives.
-    edit_json(&dir, "train", |v| v["frames"][2]["transform_matrix"][0][0] = json!(12345.5));
+    edit_json(&dir, "train", |v| {
+        v["frames"][2]["transform_matrix"][0][0] = json!(12345.5)
+    });
     let p = dir.join("transforms_train.json");
-    std::fs::write(&p, std::fs::read_to_string(&p).unwrap().replace("12345.5", "1e999")).unwrap();
+    std::fs::write(
+        &p,
+        std::fs::read_to_string(&p)
+            .unwrap()
+            .replace("12345.5", "1e999"),
+    )
+    .unwrap();
     let err = load(&dir).expect_err("non-finite camera");
     let msg = err.to_string();
-    assert!(msg.contains("transforms_train.json") && (msg.contains("non-finite") || msg.contains("out of range")), "{msg}");
+    assert!(
+        msg.contains("transforms_train.json")
+            && (msg.contains("non-finite") || msg.contains("out of range")),
+        "{msg}"
+    );
     write_scene(&dir);
-    edit_json(&dir, "train", |v| v["frames"][2]["transform_matrix"] = json!([[0, 0, 0, 1], [0, 0, 0, 0], [0, 0, 0, 4], [0, 0, 0, 1]]));
+    edit_json(&dir, "train", |v| {
+        v["frames"][2]["transform_matrix"] =
+            json!([[0, 0, 0, 1], [0, 0, 0, 0], [0, 0, 0, 4], [0, 0, 0, 1]])
+    });
     expect_err(&dir, &["transforms_train.json", "frame 2", "singular"]);
     write_scene(&dir);
-    edit_json(&dir, "test", |v| v["frames"][0]["transform_matrix"] = json!([[1, 0, 0], [0, 1, 0], [0, 0, 1]]));
+    edit_json(&dir, "test", |v| {
+        v["frames"][0]["transform_matrix"] = json!([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    });
     expect_err(&dir, &["transforms_test.json", "frame 0", "4x4"]);
 }
 
@@ -169,14 +238,19 @@ fn time_outside_unit_interval() {
     let dir = temp_dir("time");
     write_scene(&dir);
     edit_json(&dir, "val", |v| v["frames"][1]["time"] = json!(1.5));
-    expect_err(&dir, &["transforms_val.json", "frame 1", "1.5", "outside [0, 1]"]);
+    expect_err(
+        &dir,
+        &["transforms_val.json", "frame 1", "1.5", "outside [0, 1]"],
+    );
 }
 
 #[test]
 fn unsupported_channel_layout() {
     let dir = temp_dir("channels");
     write_scene(&dir);
-    image::GrayImage::new(16, 16).save(dir.join("train/r_000.png")).unwrap();
+    image::GrayImage::new(16, 16)
+        .save(dir.join("train/r_000.png"))
+        .unwrap();
     expect_err(&dir, &["r_000.png", "channel layout"]);
 }
 
@@ -206,28 +280,55 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     for kind in SynthKind::ALL {
         let dir = temp_dir(kind.name());
-        let opts = SynthOptions { kind, size: 32, train: 5, val: 2, test: 2, seed: 3, motion_scale: 1.0, ..SynthOptions::new(kind) };
+        let opts = SynthOptions {
+            kind,
+            size: 32,
+            train: 5,
+            val: 2,
+            test: 2,
+            seed: 3,
+            motion_scale: 1.0,
+            ..SynthOptions::new(kind)
+        };
         let summary = synth(&dir, &opts).expect("writes");
         assert_eq!(summary.images, 9);
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("loads");
         assert_eq!((scene.width, scene.height), (32, 32));
         let times: Vec<f32> = scene.train.frames.iter().map(|f| f.time).collect();
         assert_eq!(times, vec![0.0, 0.25, 0.5, 0.75, 1.0], "{kind:?}");
-        assert!(scene.test.frames.iter().chain(&scene.val.frames).all(|f| f.time > 0.0 && f.time < 1.0));
+        assert!(scene
+            .test
+            .frames
+            .iter()
+            .chain(&scene.val.frames)
+            .all(|f| f.time > 0.0 && f.time < 1.0));
         for f in scene.train.frames.iter().chain(&scene.test.frames) {
             let at = |i: usize, j: usize| f.alpha[j * 32 + i];
-            assert!(at(0, 0) == 0.0 && at(31, 31) == 0.0, "{kind:?}: corners are background");
+            assert!(
+                at(0, 0) == 0.0 && at(31, 31) == 0.0,
+                "{kind:?}: corners are background"
+            );
             let covered = f.alpha.iter().filter(|&&a| a > 0.5).count();
-            assert!(covered > 32 * 32 / 20, "{kind:?}: only {covered} pixels show a ball");
+            assert!(
+                covered > 32 * 32 / 20,
+                "{kind:?}: only {covered} pixels show a ball"
+            );
         }
-        let record: Value = serde_json::from_slice(&std::fs::read(dir.join("synth.json")).unwrap()).unwrap();
+        let record: Value =
+            serde_json::from_slice(&std::fs::read(dir.join("synth.json")).unwrap()).unwrap();
         assert_eq!(record["effects"]["motion"], json!(kind.truth().motion));
         std::fs::remove_dir_all(&dir).ok();
     }
     // Sizes that make no scene are refused with the reason.
-    let e = ndvg_core::data::synth::write_scene(&temp_dir("bad"), &SynthOptions { size: 2, ..ndvg_core::data::synth::SynthOptions::new(ndvg_core::data::synth::SynthKind::Static) })
-        .unwrap_err()
-        .to_string();
+    let e = ndvg_core::data::synth::write_scene(
+        &temp_dir("bad"),
+        &SynthOptions {
+            size: 2,
+            ..ndvg_core::data::synth::SynthOptions::new(ndvg_core::data::synth::SynthKind::Static)
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("synth") && e.contains("size 2"), "{e}");
 }
 
@@ -242,38 +343,120 @@ fn synthetic_scenes_load_with_their_balls_in_view() {
 fn motion_and_large_motion_are_decided_from_the_data() {
     use ndvg_core::data::synth::{write_scene as synth, SynthKind, SynthOptions};
     use ndvg_core::train::effects::{EffectSettings, Switch};
-    let find = |ds: &[ndvg_core::train::effects::Decision], effect: &str| ds.iter().find(|d| d.effect == effect).cloned().unwrap_or_else(|| panic!("no {effect} decision"));
+    let find = |ds: &[ndvg_core::train::effects::Decision], effect: &str| {
+        ds.iter()
+            .find(|d| d.effect == effect)
+            .cloned()
+            .unwrap_or_else(|| panic!("no {effect} decision"))
+    };
     let mut silhouette = Vec::new();
     for kind in SynthKind::ALL {
         let truth = kind.truth();
         // A name that says the opposite of what the scene is.
-        let dir = temp_dir(if truth.motion { "static" } else { "hellwarrior" });
-        synth(&dir, &SynthOptions { kind, size: 48, train: 100, val: 2, test: 2, seed: 7, motion_scale: 1.0, ..SynthOptions::new(kind) }).unwrap();
+        let dir = temp_dir(if truth.motion {
+            "static"
+        } else {
+            "hellwarrior"
+        });
+        synth(
+            &dir,
+            &SynthOptions {
+                kind,
+                size: 48,
+                train: 100,
+                val: 2,
+                test: 2,
+                seed: 7,
+                motion_scale: 1.0,
+                ..SynthOptions::new(kind)
+            },
+        )
+        .unwrap();
         let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).unwrap();
         let mut effects = EffectSettings::default();
         let decisions = effects.resolve(&scene);
-        let (motion, large, occlusion) = (find(&decisions, "motion"), find(&decisions, "large motion"), find(&decisions, "occlusion"));
-        println!("{kind:?}: {}\n    {}\n    {}", motion.line(), large.line(), occlusion.line());
+        let (motion, large, occlusion) = (
+            find(&decisions, "motion"),
+            find(&decisions, "large motion"),
+            find(&decisions, "occlusion"),
+        );
+        println!(
+            "{kind:?}: {}\n    {}\n    {}",
+            motion.line(),
+            large.line(),
+            occlusion.line()
+        );
         assert_eq!(occlusion.on, truth.motion, "{kind:?}: {}", occlusion.line());
-        assert_eq!(effects.occlusion, if occlusion.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert!(occlusion.evidence.contains(if truth.motion { "rule:" } else { "motion is off" }), "a rule says so: {}", occlusion.line());
+        assert_eq!(
+            effects.occlusion,
+            if occlusion.on {
+                Switch::On
+            } else {
+                Switch::Off
+            },
+            "the choice is written back"
+        );
+        assert!(
+            occlusion.evidence.contains(if truth.motion {
+                "rule:"
+            } else {
+                "motion is off"
+            }),
+            "a rule says so: {}",
+            occlusion.line()
+        );
         assert_eq!(motion.on, truth.motion, "{kind:?}: {}", motion.line());
         // Large motion is off by rule (silhouette motion did not predict the better setting),
         // its line carrying the scene's silhouette motion, which orders the kinds.
         assert!(!large.on, "{kind:?}: {}", large.line());
-        if let Some(e) = ndvg_core::train::effects::silhouette_motion(&scene.train, &scene.frustum_box()) {
+        if let Some(e) =
+            ndvg_core::train::effects::silhouette_motion(&scene.train, &scene.frustum_box())
+        {
             silhouette.push((kind, e.motion));
         }
-        assert_eq!(effects.motion, if motion.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert_eq!(effects.large_motion, if large.on { Switch::On } else { Switch::Off }, "the choice is written back");
-        assert!(motion.evidence.contains("silhouette") && effects.decisions.contains(&motion.line()) && effects.decisions.contains(&large.line()));
-        assert!(if truth.motion { large.evidence.contains("rule: ") && large.evidence.contains("silhouette motion") } else { large.evidence.contains("motion is off") }, "{}", large.line());
+        assert_eq!(
+            effects.motion,
+            if motion.on { Switch::On } else { Switch::Off },
+            "the choice is written back"
+        );
+        assert_eq!(
+            effects.large_motion,
+            if large.on { Switch::On } else { Switch::Off },
+            "the choice is written back"
+        );
+        assert!(
+            motion.evidence.contains("silhouette")
+                && effects.decisions.contains(&motion.line())
+                && effects.decisions.contains(&large.line())
+        );
+        assert!(
+            if truth.motion {
+                large.evidence.contains("rule: ") && large.evidence.contains("silhouette motion")
+            } else {
+                large.evidence.contains("motion is off")
+            },
+            "{}",
+            large.line()
+        );
         for asked in [Switch::On, Switch::Off] {
-            let mut e = EffectSettings { motion: asked, large_motion: asked, occlusion: asked, ..Default::default() };
+            let mut e = EffectSettings {
+                motion: asked,
+                large_motion: asked,
+                occlusion: asked,
+                ..Default::default()
+            };
             let ds = e.resolve(&scene);
             assert_eq!(find(&ds, "motion").on, asked == Switch::On);
-            assert_eq!(find(&ds, "large motion").on, asked == Switch::On, "large motion as asked (and off with motion)");
-            assert_eq!(find(&ds, "occlusion").on, asked == Switch::On, "occlusion as asked (and off with motion)");
+            assert_eq!(
+                find(&ds, "large motion").on,
+                asked == Switch::On,
+                "large motion as asked (and off with motion)"
+            );
+            assert_eq!(
+                find(&ds, "occlusion").on,
+                asked == Switch::On,
+                "occlusion as asked (and off with motion)"
+            );
         }
         if kind == SynthKind::Static {
             // Every pixel covered: nothing to carve with, so motion stays on (the default).
@@ -282,9 +465,21 @@ fn motion_and_large_motion_are_decided_from_the_data() {
                 f.alpha.iter_mut().for_each(|a| *a = 1.0);
             }
             let ds = EffectSettings::default().resolve(&opaque);
-            let (m, l, o) = (find(&ds, "motion"), find(&ds, "large motion"), find(&ds, "occlusion"));
-            assert!(m.on && m.evidence.contains("no silhouettes"), "{}", m.line());
-            assert!(!l.on && l.evidence.contains("no silhouettes"), "{}", l.line());
+            let (m, l, o) = (
+                find(&ds, "motion"),
+                find(&ds, "large motion"),
+                find(&ds, "occlusion"),
+            );
+            assert!(
+                m.on && m.evidence.contains("no silhouettes"),
+                "{}",
+                m.line()
+            );
+            assert!(
+                !l.on && l.evidence.contains("no silhouettes"),
+                "{}",
+                l.line()
+            );
             assert!(o.on && o.evidence.contains("rule:"), "{}", o.line());
         }
         if kind == SynthKind::Moving {
@@ -294,15 +489,29 @@ fn motion_and_large_motion_are_decided_from_the_data() {
                 f.time = 0.5;
             }
             let m = find(&EffectSettings::default().resolve(&still), "motion");
-            assert!(!m.on && m.evidence.contains("1 distinct time"), "{}", m.line());
+            assert!(
+                !m.on && m.evidence.contains("1 distinct time"),
+                "{}",
+                m.line()
+            );
         }
         std::fs::remove_dir_all(&dir).ok();
     }
     // The measure orders the kinds by how far they move: still ones, then the moving one,
     // then the one crossing the scene.
     println!("silhouette motion: {silhouette:?}");
-    let of = |k: SynthKind| silhouette.iter().find(|(kind, _)| *kind == k).map(|(_, m)| *m).expect("measured");
-    assert!(of(SynthKind::Static) < of(SynthKind::Moving) && of(SynthKind::Moving) < of(SynthKind::LargeMotion), "{silhouette:?}");
+    let of = |k: SynthKind| {
+        silhouette
+            .iter()
+            .find(|(kind, _)| *kind == k)
+            .map(|(_, m)| *m)
+            .expect("measured")
+    };
+    assert!(
+        of(SynthKind::Static) < of(SynthKind::Moving)
+            && of(SynthKind::Moving) < of(SynthKind::LargeMotion),
+        "{silhouette:?}"
+    );
 }
 
 /// Damaged scene files: the training JSON truncated anywhere or with bytes flipped, and an
@@ -326,7 +535,10 @@ mod damaged {
     fn loads_or_names_a_file(dir: &Path) -> Result<(), TestCaseError> {
         if let Err(e) = load(dir) {
             let msg = e.to_string();
-            prop_assert!(msg.contains(&dir.display().to_string()), "the error names no file of the scene: {msg}");
+            prop_assert!(
+                msg.contains(&dir.display().to_string()),
+                "the error names no file of the scene: {msg}"
+            );
         }
         Ok(())
     }
@@ -377,7 +589,11 @@ mod damaged {
         for &b in bytes {
             c ^= b as u32;
             for _ in 0..8 {
-                c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0xedb8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
             }
         }
         !c
@@ -399,14 +615,28 @@ fn background_is_recomposited_and_decided_from_the_images() {
     for (k, &a) in fw.alpha.iter().enumerate() {
         for c in 0..3 {
             let (w, b) = (fw.rgb[3 * k + c], fb.rgb[3 * k + c]);
-            assert!((b - (w - (1.0 - a))).abs() < 1e-6, "pixel {k}: {w} on white, {b} on black, alpha {a}");
+            assert!(
+                (b - (w - (1.0 - a))).abs() < 1e-6,
+                "pixel {k}: {w} on white, {b} on black, alpha {a}"
+            );
         }
     }
     let back = black.with_background(1.0);
-    assert!(back.train.frames[1].rgb.iter().zip(&fw.rgb).all(|(a, b)| (a - b).abs() < 1e-6), "black and back to white");
+    assert!(
+        back.train.frames[1]
+            .rgb
+            .iter()
+            .zip(&fw.rgb)
+            .all(|(a, b)| (a - b).abs() < 1e-6),
+        "black and back to white"
+    );
     let decide = |scene: &ndvg_core::data::Scene| {
         let mut e = EffectSettings::default();
-        let d = e.resolve(scene).into_iter().find(|d| d.effect == "background").unwrap();
+        let d = e
+            .resolve(scene)
+            .into_iter()
+            .find(|d| d.effect == "background")
+            .unwrap();
         (e.background, d.line())
     };
     let (b, line) = decide(&white);
@@ -416,7 +646,13 @@ fn background_is_recomposited_and_decided_from_the_images() {
     for (edge, want) in [(0u8, Background::Black), (255u8, Background::White)] {
         for split in ["train", "val", "test"] {
             for k in 0..3 {
-                let img = image::RgbImage::from_fn(16, 16, |x, y| if x == 0 || y == 0 || x == 15 || y == 15 { image::Rgb([edge; 3]) } else { image::Rgb([200, 40, 40]) });
+                let img = image::RgbImage::from_fn(16, 16, |x, y| {
+                    if x == 0 || y == 0 || x == 15 || y == 15 {
+                        image::Rgb([edge; 3])
+                    } else {
+                        image::Rgb([200, 40, 40])
+                    }
+                });
                 img.save(dir.join(format!("{split}/r_{k:03}.png"))).unwrap();
             }
         }
@@ -424,8 +660,15 @@ fn background_is_recomposited_and_decided_from_the_images() {
         assert_eq!(b, want, "{line}");
         assert!(line.contains("no alpha"), "{line}");
     }
-    let mut asked = EffectSettings { background: Background::Black, ..Default::default() };
+    let mut asked = EffectSettings {
+        background: Background::Black,
+        ..Default::default()
+    };
     asked.resolve(&white);
-    assert_eq!(asked.background, Background::Black, "an explicit choice stays");
+    assert_eq!(
+        asked.background,
+        Background::Black,
+        "an explicit choice stays"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

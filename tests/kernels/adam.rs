@@ -7,12 +7,22 @@ fn check(skip_zero_grad: bool) {
     let ctx = ctx();
     let mut r = rng(30);
     let n = 5000;
-    let h = AdamHyper { lr: 0.1, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad };
+    let h = AdamHyper {
+        lr: 0.1,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        skip_zero_grad,
+    };
     let mut p = f64s(&noise(&mut r, n, -1.0, 1.0));
     let mut m = f64s(&noise(&mut r, n, -0.1, 0.1));
     let mut v = f64s(&noise(&mut r, n, 0.0, 0.1));
     let to32 = |x: &[f64]| x.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-    let (pg, mg, vg) = (upload(ctx, "p", &to32(&p)), upload(ctx, "m", &to32(&m)), upload(ctx, "v", &to32(&v)));
+    let (pg, mg, vg) = (
+        upload(ctx, "p", &to32(&p)),
+        upload(ctx, "m", &to32(&m)),
+        upload(ctx, "v", &to32(&v)),
+    );
     let adam = Adam::new(ctx).unwrap();
     for t in 1..=3u32 {
         // A third of the gradients are exactly zero (voxels no ray touched).
@@ -23,8 +33,13 @@ fn check(skip_zero_grad: bool) {
             }
         }
         let gg = upload(ctx, "g", &g);
-        let hl = AdamHyper { lr: h.lr * 0.1f64.powf(t as f64 / 20.0), ..h };
-        run(ctx, "adam", |e| adam.step(ctx, e, &hl, t, &pg, &gg, &mg, &vg));
+        let hl = AdamHyper {
+            lr: h.lr * 0.1f64.powf(t as f64 / 20.0),
+            ..h
+        };
+        run(ctx, "adam", |e| {
+            adam.step(ctx, e, &hl, t, &pg, &gg, &mg, &vg)
+        });
         adam_step(&hl, t, &mut p, &f64s(&g), &mut m, &mut v);
     }
     assert_close("adam params", &read(ctx, &pg), &p, 1e-5, 1e-5);
@@ -49,11 +64,21 @@ fn masked_adam_leaves_zero_gradient_elements_untouched() {
 #[test]
 fn adam_survives_nan_huge_and_long_zero_gradients() {
     let ctx = ctx();
-    let h = AdamHyper { lr: 0.01, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
+    let h = AdamHyper {
+        lr: 0.01,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        skip_zero_grad: false,
+    };
     let n = 6;
     let (mut p, mut m, mut v) = (vec![0.5f64; n], vec![0.0f64; n], vec![0.0f64; n]);
     let to32 = |x: &[f64]| x.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-    let (pg, mg, vg) = (upload(ctx, "p", &to32(&p)), upload(ctx, "m", &to32(&m)), upload(ctx, "v", &to32(&v)));
+    let (pg, mg, vg) = (
+        upload(ctx, "p", &to32(&p)),
+        upload(ctx, "m", &to32(&m)),
+        upload(ctx, "v", &to32(&v)),
+    );
     let adam = Adam::new(ctx).unwrap();
     let mut worst = 0.0f64;
     for t in 1..=300u32 {
@@ -70,11 +95,16 @@ fn adam_survives_nan_huge_and_long_zero_gradients() {
             })
             .collect();
         let gg = upload(ctx, "g", &g);
-        run(ctx, "adam", |e| adam.step(ctx, e, &h, t, &pg, &gg, &mg, &vg));
+        run(ctx, "adam", |e| {
+            adam.step(ctx, e, &h, t, &pg, &gg, &mg, &vg)
+        });
         adam_step(&h, t, &mut p, &f64s(&g), &mut m, &mut v);
         let (gp, gm, gv) = (read(ctx, &pg), read(ctx, &mg), read(ctx, &vg));
         for (got, want) in [(&gp, &p), (&gm, &m), (&gv, &v)] {
-            assert!(got.iter().all(|x| x.is_finite()), "step {t}: a non-finite value on the GPU: {got:?}");
+            assert!(
+                got.iter().all(|x| x.is_finite()),
+                "step {t}: a non-finite value on the GPU: {got:?}"
+            );
             for (a, b) in got.iter().zip(want.iter()) {
                 worst = nan_max(worst, (*a as f64 - b).abs() / b.abs().max(1.0));
             }
@@ -86,7 +116,10 @@ fn adam_survives_nan_huge_and_long_zero_gradients() {
     // moving the right way, with steps shrunk by the spike's second moment until it decays
     // (0.99 per step), as in PyTorch's Adam.
     let gp = read(ctx, &pg);
-    assert!(gp[1] < 0.5 - 2.0 && gp[2] < 0.5 - 2.0, "NaN/inf elements kept training: {gp:?}");
+    assert!(
+        gp[1] < 0.5 - 2.0 && gp[2] < 0.5 - 2.0,
+        "NaN/inf elements kept training: {gp:?}"
+    );
     assert!(gp[3] < 0.5 - 0.05, "the spiked element trains on: {gp:?}");
 }
 
@@ -98,18 +131,42 @@ fn a_step_with_a_non_finite_gradient_is_not_applied_anywhere() {
     use ndvg_core::train::optim::SkippedSteps;
     use ndvg_core::train::{GroupSpec, Optimizer};
     let ctx = ctx();
-    let specs = vec![GroupSpec { name: "grid", lr: 0.1, skip_zero_grad: false, frozen: false }, GroupSpec { name: "mlp", lr: 0.01, skip_zero_grad: false, frozen: false }];
+    let specs = vec![
+        GroupSpec {
+            name: "grid",
+            lr: 0.1,
+            skip_zero_grad: false,
+            frozen: false,
+        },
+        GroupSpec {
+            name: "mlp",
+            lr: 0.01,
+            skip_zero_grad: false,
+            frozen: false,
+        },
+    ];
     let mut opt = Optimizer::new(ctx, specs, &[vec![300, 200], vec![100]]).unwrap();
     let mut r = rng(4);
-    let params: Vec<_> = [300, 200, 100].iter().map(|&n| upload(ctx, "p", &noise(&mut r, n, -1.0, 1.0))).collect();
-    let finite: Vec<Vec<f32>> = [300, 200, 100].iter().map(|&n| noise(&mut r, n, -1.0, 1.0)).collect();
+    let params: Vec<_> = [300, 200, 100]
+        .iter()
+        .map(|&n| upload(ctx, "p", &noise(&mut r, n, -1.0, 1.0)))
+        .collect();
+    let finite: Vec<Vec<f32>> = [300, 200, 100]
+        .iter()
+        .map(|&n| noise(&mut r, n, -1.0, 1.0))
+        .collect();
     let before: Vec<Vec<f32>> = params.iter().map(|p| read(ctx, p)).collect();
     // The step's own flag: word 1 set (its samples overflowed their buffers), word 0 clear.
     let flag = GpuTensor::from_slice(ctx, "step flag", &[0u32, 1]).unwrap();
     let step = |opt: &mut Optimizer, grads: &[Vec<f32>], skip_if: Option<(&GpuTensor, usize)>| {
         let g: Vec<_> = grads.iter().map(|g| upload(ctx, "g", g)).collect();
-        let groups = vec![vec![(&params[0], &g[0]), (&params[1], &g[1])], vec![(&params[2], &g[2])]];
-        run(ctx, "guarded step", |e| opt.step(ctx, e, &groups, 1.0, skip_if));
+        let groups = vec![
+            vec![(&params[0], &g[0]), (&params[1], &g[1])],
+            vec![(&params[2], &g[2])],
+        ];
+        run(ctx, "guarded step", |e| {
+            opt.step(ctx, e, &groups, 1.0, skip_if)
+        });
     };
     for bad in [f32::NAN, f32::INFINITY] {
         let mut grads = finite.clone();
@@ -118,22 +175,52 @@ fn a_step_with_a_non_finite_gradient_is_not_applied_anywhere() {
         for (p, b) in params.iter().zip(&before) {
             assert_eq!(&read(ctx, p), b, "a refused step changed a parameter");
         }
-        assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![("mlp", 1)], overflowed: 0 });
+        assert_eq!(
+            opt.take_skipped(ctx).unwrap(),
+            SkippedSteps {
+                steps: 1,
+                groups: vec![("mlp", 1)],
+                overflowed: 0
+            }
+        );
     }
     // A finite step whose flag is set is not applied either, and counts apart.
     step(&mut opt, &finite, Some((&flag, 1)));
     for (p, b) in params.iter().zip(&before) {
         assert_eq!(&read(ctx, p), b, "a flagged step changed a parameter");
     }
-    assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps { steps: 1, groups: vec![], overflowed: 1 });
+    assert_eq!(
+        opt.take_skipped(ctx).unwrap(),
+        SkippedSteps {
+            steps: 1,
+            groups: vec![],
+            overflowed: 1
+        }
+    );
     // A finite step with its flag clear is applied: the same as the twin's first step (the
     // moments are still zero; the refused steps moved nothing but the step counter).
     step(&mut opt, &finite, Some((&flag, 0)));
     assert_eq!(opt.take_skipped(ctx).unwrap(), SkippedSteps::default());
     for (k, (lr, t)) in [(0.1, 0usize), (0.1, 1), (0.01, 2)].into_iter().enumerate() {
-        let h = AdamHyper { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
-        let (mut p, mut m, mut v) = (f64s(&before[t]), vec![0.0; before[t].len()], vec![0.0; before[t].len()]);
+        let h = AdamHyper {
+            lr,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 1e-8,
+            skip_zero_grad: false,
+        };
+        let (mut p, mut m, mut v) = (
+            f64s(&before[t]),
+            vec![0.0; before[t].len()],
+            vec![0.0; before[t].len()],
+        );
         adam_step(&h, 4, &mut p, &f64s(&finite[t]), &mut m, &mut v);
-        assert_close(&format!("tensor {k} after the finite step"), &read(ctx, &params[t]), &p, 1e-5, 1e-5);
+        assert_close(
+            &format!("tensor {k} after the finite step"),
+            &read(ctx, &params[t]),
+            &p,
+            1e-5,
+            1e-5,
+        );
     }
 }

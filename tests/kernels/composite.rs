@@ -5,7 +5,13 @@ use ndvg_core::GpuTensor;
 use ndvg_tests::*;
 use rand::Rng;
 
-const SETTINGS: CompositeSettings = CompositeSettings { shift: 0.0, interval: 0.5, bg: 1.0, far: 6.0, t_stop: 0.0 };
+const SETTINGS: CompositeSettings = CompositeSettings {
+    shift: 0.0,
+    interval: 0.5,
+    bg: 1.0,
+    far: 6.0,
+    t_stop: 0.0,
+};
 
 struct Out {
     ray: Vec<f32>,
@@ -14,7 +20,12 @@ struct Out {
 }
 
 /// Runs forward and backward on rays given as lists of samples.
-fn run_gpu(rays: &[Vec<Sample>], s: &CompositeSettings, ray_grad: &[f32], grad_w: Option<&[f32]>) -> Out {
+fn run_gpu(
+    rays: &[Vec<Sample>],
+    s: &CompositeSettings,
+    ray_grad: &[f32],
+    grad_w: Option<&[f32]>,
+) -> Out {
     let ctx = ctx();
     let mut r = rng(80);
     let mut flat = Vec::new();
@@ -34,16 +45,43 @@ fn run_gpu(rays: &[Vec<Sample>], s: &CompositeSettings, ray_grad: &[f32], grad_w
     let ray_out = noisy(ctx, &mut r, "ray out", (nr * RAY_OUT) as usize);
     let rg = upload(ctx, "ray grad", ray_grad);
     let gw = grad_w.map(|g| upload(ctx, "grad w", g));
-    let sample_grad = noisy(ctx, &mut r, "sample grad", (n * SAMPLE_GRAD).max(1) as usize);
+    let sample_grad = noisy(
+        ctx,
+        &mut r,
+        "sample grad",
+        (n * SAMPLE_GRAD).max(1) as usize,
+    );
     let k = Compositor::new(ctx).unwrap();
     run(ctx, "composite", |e| {
         k.forward(ctx, e, s, nr, n, &samples, &segments, &sample_out, &ray_out)?;
-        k.backward(ctx, e, s, nr, n, &samples, &segments, &sample_out, &ray_out, &rg, gw.as_ref(), &sample_grad)
+        k.backward(
+            ctx,
+            e,
+            s,
+            nr,
+            n,
+            &samples,
+            &segments,
+            &sample_out,
+            &ray_out,
+            &rg,
+            gw.as_ref(),
+            &sample_grad,
+        )
     });
-    Out { ray: read(ctx, &ray_out), sample: read(ctx, &sample_out), grad: read(ctx, &sample_grad) }
+    Out {
+        ray: read(ctx, &ray_out),
+        sample: read(ctx, &sample_out),
+        grad: read(ctx, &sample_grad),
+    }
 }
 
-fn random_rays(r: &mut rand::rngs::StdRng, n: usize, max_len: usize, density_range: (f64, f64)) -> Vec<Vec<Sample>> {
+fn random_rays(
+    r: &mut rand::rngs::StdRng,
+    n: usize,
+    max_len: usize,
+    density_range: (f64, f64),
+) -> Vec<Vec<Sample>> {
     (0..n)
         .map(|_| {
             let len = r.random_range(0..=max_len);
@@ -51,7 +89,14 @@ fn random_rays(r: &mut rand::rngs::StdRng, n: usize, max_len: usize, density_ran
             (0..len)
                 .map(|_| {
                     d += r.random_range(0.01..0.1);
-                    [r.random_range(density_range.0..density_range.1), r.random_range(0.2..1.0), r.random_range(0.0..1.0), r.random_range(0.0..1.0), r.random_range(0.0..1.0), d]
+                    [
+                        r.random_range(density_range.0..density_range.1),
+                        r.random_range(0.2..1.0),
+                        r.random_range(0.0..1.0),
+                        r.random_range(0.0..1.0),
+                        r.random_range(0.0..1.0),
+                        d,
+                    ]
                 })
                 .collect()
         })
@@ -61,7 +106,9 @@ fn random_rays(r: &mut rand::rngs::StdRng, n: usize, max_len: usize, density_ran
 fn check(s: CompositeSettings, seed: u64) {
     let mut r = rng(seed);
     let rays = random_rays(&mut r, 60, 40, (-4.0, 3.0));
-    let ray_grad: Vec<f32> = (0..rays.len() * RAY_GRAD as usize).map(|_| r.random_range(-1.0..1.0)).collect();
+    let ray_grad: Vec<f32> = (0..rays.len() * RAY_GRAD as usize)
+        .map(|_| r.random_range(-1.0..1.0))
+        .collect();
     let n: usize = rays.iter().map(|x| x.len()).sum();
     let grad_w: Vec<f32> = (0..n).map(|_| r.random_range(-1.0..1.0)).collect();
     let out = run_gpu(&rays, &s, &ray_grad, Some(&grad_w));
@@ -71,14 +118,30 @@ fn check(s: CompositeSettings, seed: u64) {
     for (k, ray) in rays.iter().enumerate() {
         let want = composite(ray, &s);
         let g = &out.ray[k * 6..k * 6 + 6];
-        let expect = [want.rgb[0], want.rgb[1], want.rgb[2], want.depth, want.t_end, want.used as f64];
+        let expect = [
+            want.rgb[0],
+            want.rgb[1],
+            want.rgb[2],
+            want.depth,
+            want.t_end,
+            want.used as f64,
+        ];
         assert_close(&format!("ray {k} outputs"), g, &expect, 2e-5, 1e-5);
         for (i, p) in want.per_sample.iter().enumerate() {
-            assert_close(&format!("ray {k} sample {i}"), &out.sample[(base + i) * 3..(base + i) * 3 + 3], p, 2e-5, 1e-5);
+            assert_close(
+                &format!("ray {k} sample {i}"),
+                &out.sample[(base + i) * 3..(base + i) * 3 + 3],
+                p,
+                2e-5,
+                1e-5,
+            );
         }
         // Central differences of the f64 forward, per input of every sample.
         let rg: [f64; 5] = std::array::from_fn(|q| ray_grad[k * 5 + q] as f64);
-        let gw: Vec<f64> = grad_w[base..base + ray.len()].iter().map(|&v| v as f64).collect();
+        let gw: Vec<f64> = grad_w[base..base + ray.len()]
+            .iter()
+            .map(|&v| v as f64)
+            .collect();
         for i in 0..ray.len() {
             for (q, input) in [0usize, 1, 2, 3, 4].iter().enumerate() {
                 let h = 1e-6;
@@ -86,14 +149,21 @@ fn check(s: CompositeSettings, seed: u64) {
                 plus[i][*input] += h;
                 let mut minus = ray.clone();
                 minus[i][*input] -= h;
-                let fd = (ray_loss(&composite(&plus, &s), &rg, &gw) - ray_loss(&composite(&minus, &s), &rg, &gw)) / (2.0 * h);
+                let fd = (ray_loss(&composite(&plus, &s), &rg, &gw)
+                    - ray_loss(&composite(&minus, &s), &rg, &gw))
+                    / (2.0 * h);
                 fd_grad.push(fd);
                 got_grad.push(out.grad[(base + i) * 5 + q] as f64);
             }
         }
         base += ray.len();
     }
-    assert_rel("compositing gradient vs finite differences", &got_grad, &fd_grad, 1e-3);
+    assert_rel(
+        "compositing gradient vs finite differences",
+        &got_grad,
+        &fd_grad,
+        1e-3,
+    );
 }
 
 #[test]
@@ -103,7 +173,11 @@ fn forward_and_backward_match_reference_and_finite_differences() {
 
 #[test]
 fn early_termination_has_an_exact_backward() {
-    let s = CompositeSettings { t_stop: 1e-3, shift: alpha_shift(1e-2), ..SETTINGS };
+    let s = CompositeSettings {
+        t_stop: 1e-3,
+        shift: alpha_shift(1e-2),
+        ..SETTINGS
+    };
     check(s, 82);
 }
 
@@ -125,23 +199,58 @@ fn a_sample_dropped_as_empty_leaves_the_pixel_unchanged() {
     with_empty.insert(7.min(full.len()), [-1e4, 0.9, 0.3, 0.2, 0.1, 2.5]);
     let a = run_gpu(&[full], &SETTINGS, &[0.5; 5], None);
     let b = run_gpu(&[with_empty], &SETTINGS, &[0.5; 5], None);
-    assert_eq!(&a.ray[..5], &b.ray[..5], "dropping an empty sample changes nothing");
+    assert_eq!(
+        &a.ray[..5],
+        &b.ray[..5],
+        "dropping an empty sample changes nothing"
+    );
 }
 
 #[test]
 fn saturated_densities_stay_finite() {
     let mut rays = Vec::new();
     for &d in &[1e4, -1e4] {
-        rays.push((0..10).map(|i| [d, 0.7, 0.4, 0.5, 0.6, 2.0 + 0.1 * i as f64]).collect::<Vec<_>>());
+        rays.push(
+            (0..10)
+                .map(|i| [d, 0.7, 0.4, 0.5, 0.6, 2.0 + 0.1 * i as f64])
+                .collect::<Vec<_>>(),
+        );
     }
-    rays.push((0..10).map(|i| [if i % 2 == 0 { 1e4 } else { -1e4 }, 1.0, 0.4, 0.5, 0.6, 2.0 + 0.1 * i as f64]).collect());
+    rays.push(
+        (0..10)
+            .map(|i| {
+                [
+                    if i % 2 == 0 { 1e4 } else { -1e4 },
+                    1.0,
+                    0.4,
+                    0.5,
+                    0.6,
+                    2.0 + 0.1 * i as f64,
+                ]
+            })
+            .collect(),
+    );
     for t_stop in [0.0, 1e-3] {
         let s = CompositeSettings { t_stop, ..SETTINGS };
         let out = run_gpu(&rays, &s, &[0.3; 15], Some(&[0.2; 30]));
-        assert!(out.ray.iter().chain(&out.sample).chain(&out.grad).all(|v| v.is_finite()), "non-finite output: {:?}", out.grad);
+        assert!(
+            out.ray
+                .iter()
+                .chain(&out.sample)
+                .chain(&out.grad)
+                .all(|v| v.is_finite()),
+            "non-finite output: {:?}",
+            out.grad
+        );
         for (k, ray) in rays.iter().enumerate() {
             let want = composite(ray, &s);
-            assert_close("saturated ray colour", &out.ray[k * 6..k * 6 + 3], &want.rgb, 1e-6, 1e-6);
+            assert_close(
+                "saturated ray colour",
+                &out.ray[k * 6..k * 6 + 3],
+                &want.rgb,
+                1e-6,
+                1e-6,
+            );
         }
         // An all-empty ray shows the background.
         assert_eq!(&out.ray[6..9], &[1.0, 1.0, 1.0]);

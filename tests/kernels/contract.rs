@@ -13,34 +13,90 @@ fn struct_text<'a>(source: &'a str, name: &str) -> Option<&'a str> {
 /// (size, [(member, offset)]) of WGSL struct `name`, as naga lays it out for a uniform.
 fn reflect(source: &str, name: &str) -> (u32, Vec<(String, u32)>) {
     let text = struct_text(source, name).unwrap_or_else(|| panic!("no struct {name}"));
-    let module = naga::front::wgsl::parse_str(&format!("{text}\n@group(0) @binding(0) var<uniform> u: {name};\n")).unwrap_or_else(|e| panic!("struct {name}: {e}"));
-    let ty = module.types.iter().find(|(_, t)| t.name.as_deref() == Some(name)).map(|(_, t)| t).expect("the struct's type");
+    let module = naga::front::wgsl::parse_str(&format!(
+        "{text}\n@group(0) @binding(0) var<uniform> u: {name};\n"
+    ))
+    .unwrap_or_else(|e| panic!("struct {name}: {e}"));
+    let ty = module
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .map(|(_, t)| t)
+        .expect("the struct's type");
     match &ty.inner {
-        naga::TypeInner::Struct { members, span } => (*span, members.iter().map(|m| (m.name.clone().unwrap_or_default(), m.offset)).collect()),
+        naga::TypeInner::Struct { members, span } => (
+            *span,
+            members
+                .iter()
+                .map(|m| (m.name.clone().unwrap_or_default(), m.offset))
+                .collect(),
+        ),
         other => panic!("{name} is {other:?}"),
     }
 }
 
 #[test]
 fn every_uniform_struct_matches_its_shader() {
-    let layouts = [ndvg_core::kernels::uniform_layouts(), ndvg_core::model::uniform_layouts()].concat();
+    let layouts = [
+        ndvg_core::kernels::uniform_layouts(),
+        ndvg_core::model::uniform_layouts(),
+    ]
+    .concat();
     for l in &layouts {
         let source = shader_source(l.shader).expect("shader source");
         let (size, members) = reflect(source, l.wgsl_struct);
         let what = format!("{}.wgsl struct {}", l.shader, l.wgsl_struct);
-        assert_eq!(l.size as u32, size, "{what}: Rust writes {} bytes, WGSL reads {size}", l.size);
+        assert_eq!(
+            l.size as u32, size,
+            "{what}: Rust writes {} bytes, WGSL reads {size}",
+            l.size
+        );
         for (field, offset) in &l.fields {
-            let m = members.iter().find(|(n, _)| n == field).unwrap_or_else(|| panic!("{what}: no member '{field}' (members: {members:?})"));
-            assert_eq!(*offset as u32, m.1, "{what}: '{field}' at byte {offset} in Rust, {} in WGSL", m.1);
+            let m = members
+                .iter()
+                .find(|(n, _)| n == field)
+                .unwrap_or_else(|| panic!("{what}: no member '{field}' (members: {members:?})"));
+            assert_eq!(
+                *offset as u32, m.1,
+                "{what}: '{field}' at byte {offset} in Rust, {} in WGSL",
+                m.1
+            );
         }
-        let named: Vec<&String> = members.iter().map(|(n, _)| n).filter(|n| !n.starts_with('_')).collect();
-        assert_eq!(named.len(), l.fields.len(), "{what}: WGSL members {named:?}, Rust fields {:?}", l.fields);
+        let named: Vec<&String> = members
+            .iter()
+            .map(|(n, _)| n)
+            .filter(|n| !n.starts_with('_'))
+            .collect();
+        assert_eq!(
+            named.len(),
+            l.fields.len(),
+            "{what}: WGSL members {named:?}, Rust fields {:?}",
+            l.fields
+        );
     }
     // Every `var<uniform> X: T;` of every shader is covered.
-    for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "losses", "mlp_layout", "ndvg", "rays", "scan", "total_variation"] {
+    for shader in [
+        "adam",
+        "composite",
+        "encoding",
+        "grid_ops",
+        "grid_sample",
+        "losses",
+        "mlp_layout",
+        "ndvg",
+        "rays",
+        "scan",
+        "total_variation",
+    ] {
         let source = shader_source(shader).unwrap();
         for line in source.lines().filter(|l| l.contains("var<uniform>")) {
-            let ty = line.rsplit(':').next().unwrap().trim().trim_end_matches(';').trim();
+            let ty = line
+                .rsplit(':')
+                .next()
+                .unwrap()
+                .trim()
+                .trim_end_matches(';')
+                .trim();
             assert!(layouts.iter().any(|l| l.shader == shader && l.wgsl_struct == ty), "{shader}.wgsl: uniform of type {ty} has no Rust layout in ndvg_core::gpu::contract");
         }
     }
@@ -54,22 +110,46 @@ fn every_uniform_struct_matches_its_shader() {
 #[test]
 fn buffers_bind_by_the_names_their_shaders_declare() {
     use ndvg_core::gpu::{compose_shader, reflect_bindings, KernelSpec};
-    for shader in ["adam", "composite", "encoding", "grid_ops", "grid_sample", "losses", "ndvg", "rays", "scan", "total_variation"] {
+    for shader in [
+        "adam",
+        "composite",
+        "encoding",
+        "grid_ops",
+        "grid_sample",
+        "losses",
+        "ndvg",
+        "rays",
+        "scan",
+        "total_variation",
+    ] {
         // The scan's one host constant: values per invocation.
-        let consts: &[(&str, u32)] = if shader == "scan" { &[("ITEMS", 16)] } else { &[] };
+        let consts: &[(&str, u32)] = if shader == "scan" {
+            &[("ITEMS", 16)]
+        } else {
+            &[]
+        };
         let source = compose_shader(shader, consts, &[]).expect("compose");
         let b = reflect_bindings(shader, &source).expect("reflect");
         assert!(!b.is_empty(), "{shader}.wgsl declares no bindings");
         let mut numbers: Vec<u32> = b.iter().map(|(_, n)| *n).collect();
         numbers.sort_unstable();
         numbers.dedup();
-        assert_eq!(numbers.len(), b.len(), "{shader}.wgsl: two variables share a binding number: {b:?}");
+        assert_eq!(
+            numbers.len(),
+            b.len(),
+            "{shader}.wgsl: two variables share a binding number: {b:?}"
+        );
     }
     let ctx = ndvg_tests::ctx();
-    let adam = ctx.kernel(&KernelSpec::new("adam", "step")).expect("adam kernel");
+    let adam = ctx
+        .kernel(&KernelSpec::new("adam", "step"))
+        .expect("adam kernel");
     assert_eq!(adam.binding("grad").unwrap(), 2);
     let e = adam.binding("gradient").unwrap_err().to_string();
-    assert!(e.contains("adam.step") && e.contains("'gradient'") && e.contains("\"grad\""), "{e}");
+    assert!(
+        e.contains("adam.step") && e.contains("'gradient'") && e.contains("\"grad\""),
+        "{e}"
+    );
 }
 
 /// Row widths reach the shaders from `ndvg_core::shared::rows`: no shader indexes a shared
@@ -77,7 +157,22 @@ fn buffers_bind_by_the_names_their_shaders_declare() {
 #[test]
 fn row_widths_come_from_one_table() {
     use ndvg_core::shared::rows;
-    let shared = ["samples", "comp", "ray_out", "ray_fwd", "sample_out", "sample_fwd", "sample_w", "ray_grad", "sample_grad", "comp_grad", "rays_rw", "rays", "ray_loss", "state"];
+    let shared = [
+        "samples",
+        "comp",
+        "ray_out",
+        "ray_fwd",
+        "sample_out",
+        "sample_fwd",
+        "sample_w",
+        "ray_grad",
+        "sample_grad",
+        "comp_grad",
+        "rays_rw",
+        "rays",
+        "ray_loss",
+        "state",
+    ];
     for shader in ["composite", "losses", "ndvg", "rays"] {
         let source = shader_source(shader).unwrap();
         for (i, line) in source.lines().enumerate() {
@@ -85,16 +180,32 @@ fn row_widths_come_from_one_table() {
                 let at = format!("{buf}[");
                 if let Some(p) = line.find(&at) {
                     let index = &line[p + at.len()..];
-                    let literal_width = index.split(" * ").next().is_some_and(|w| w.ends_with('u') && w[..w.len() - 1].chars().all(|c| c.is_ascii_digit()) && !w[..w.len() - 1].is_empty());
-                    assert!(!literal_width, "{shader}.wgsl line {}: `{}` indexes {buf} with a literal row width", i + 1, line.trim());
+                    let literal_width = index.split(" * ").next().is_some_and(|w| {
+                        w.ends_with('u')
+                            && w[..w.len() - 1].chars().all(|c| c.is_ascii_digit())
+                            && !w[..w.len() - 1].is_empty()
+                    });
+                    assert!(
+                        !literal_width,
+                        "{shader}.wgsl line {}: `{}` indexes {buf} with a literal row width",
+                        i + 1,
+                        line.trim()
+                    );
                 }
             }
         }
     }
     let (size, _) = reflect(shader_source("rays").unwrap(), "Ray");
-    assert_eq!(size, 4 * rows::RAY_FLOATS, "rays.wgsl struct Ray is {size} bytes");
+    assert_eq!(
+        size,
+        4 * rows::RAY_FLOATS,
+        "rays.wgsl struct Ray is {size} bytes"
+    );
     let composed = ndvg_core::gpu::compose_shader("composite", &[], &[]).unwrap();
     for (name, value) in rows::ALL {
-        assert!(composed.contains(&format!("const {name}: u32 = {value}u;")), "composite.wgsl does not receive {name}");
+        assert!(
+            composed.contains(&format!("const {name}: u32 = {value}u;")),
+            "composite.wgsl does not receive {name}"
+        );
     }
 }

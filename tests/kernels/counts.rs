@@ -25,13 +25,24 @@ fn device_counts_are_clamped_flagged_and_split_like_groups_1d() {
         run(ctx, "row args", |e| counter.record(ctx, e, &raw_t, &rows));
         let words = rows.words.read_u32(ctx).unwrap();
         let n = raw.min(capacity);
-        assert_eq!(words[..3], [n, (raw > capacity) as u32, raw], "count, overflow flag and raw count of {raw}");
+        assert_eq!(
+            words[..3],
+            [n, (raw > capacity) as u32, raw],
+            "count, overflow flag and raw count of {raw}"
+        );
         for (i, &per) in rows.rows_per_group.iter().enumerate() {
             let at = DeviceRows::HEADER_WORDS + 3 * i;
-            assert_eq!(words[at..at + 3], groups_1d(n as u64, per), "record for {per} rows per workgroup, {n} rows");
+            assert_eq!(
+                words[at..at + 3],
+                groups_1d(n as u64, per),
+                "record for {per} rows per workgroup, {n} rows"
+            );
         }
     }
-    assert!(DeviceRows::new(ctx, "none", 8, &[]).is_err() && DeviceRows::new(ctx, "zero", 8, &[0]).is_err());
+    assert!(
+        DeviceRows::new(ctx, "none", 8, &[]).is_err()
+            && DeviceRows::new(ctx, "zero", 8, &[0]).is_err()
+    );
 }
 
 #[test]
@@ -39,20 +50,43 @@ fn kernels_over_a_device_count_match_the_host_count() {
     let ctx = ctx();
     let mut r = rng(131);
     // The small shape of the MLP tests, so its kernels compile once for both.
-    let shape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
+    let shape = MlpShape {
+        in_dim: 16,
+        hidden: 40,
+        n_layers: 3,
+        out_dim: 5,
+    };
     let glue = Glue::new(ctx).unwrap();
     let (scan, counter) = (Scan::new(ctx).unwrap(), RowCounter::new(ctx).unwrap());
-    for kernels in [MlpKernels::Subgroups, MlpKernels::Portable, MlpKernels::Tiled] {
+    for kernels in [
+        MlpKernels::Subgroups,
+        MlpKernels::Portable,
+        MlpKernels::Tiled,
+    ] {
         let Ok(mlp) = Mlp::with_kernels(ctx, shape, kernels) else {
-            assert_eq!(kernels, MlpKernels::Subgroups, "the portable kernels run everywhere");
+            assert_eq!(
+                kernels,
+                MlpKernels::Subgroups,
+                "the portable kernels run everywhere"
+            );
             continue;
         };
         // A compaction's count, left on the device and never read by the step.
         let n = 3000u32;
         let flags: Vec<u32> = (0..n).map(|_| r.random_bool(0.4) as u32).collect();
         let flags_t = GpuTensor::from_slice(ctx, "flags", &flags).unwrap();
-        let (prefix, idx, count) = (noisy(ctx, &mut r, "prefix", n as usize), noisy(ctx, &mut r, "indices", n as usize), noisy(ctx, &mut r, "count", 1));
-        let rows = DeviceRows::new(ctx, "kept rows", n, &[Glue::ROWS_PER_GROUP, mlp.rows_per_group()]).unwrap();
+        let (prefix, idx, count) = (
+            noisy(ctx, &mut r, "prefix", n as usize),
+            noisy(ctx, &mut r, "indices", n as usize),
+            noisy(ctx, &mut r, "count", 1),
+        );
+        let rows = DeviceRows::new(
+            ctx,
+            "kept rows",
+            n,
+            &[Glue::ROWS_PER_GROUP, mlp.rows_per_group()],
+        )
+        .unwrap();
         run(ctx, "compact and count", |e| {
             scan.compact(ctx, e, &flags_t, n, &prefix, &idx, &count)?;
             counter.record(ctx, e, &count, &rows)
@@ -70,30 +104,74 @@ fn kernels_over_a_device_count_match_the_host_count() {
         let sentinel = noise(&mut r, n as usize * 5, 5.0, 6.0);
         let mut got = Vec::new();
         for count in [Rows::Device(&rows), Rows::Host(k)] {
-            let (out, gathered) = (upload(ctx, "out", &sentinel), upload(ctx, "gathered", &sentinel[..n as usize * 3]));
+            let (out, gathered) = (
+                upload(ctx, "out", &sentinel),
+                upload(ctx, "gathered", &sentinel[..n as usize * 3]),
+            );
             let grad = upload(ctx, "grad params", &vec![0.0; shape.n_params()]);
             run(ctx, "over the count", |e| {
-                mlp.forward(ctx, e, &params, count, MatrixView::dense(&x, 16), MatrixView::dense(&out, 5))?;
-                mlp.backward(ctx, e, &params, count, MatrixView::dense(&x, 16), MatrixView::dense(&go, 5), None, &grad, &ws)?;
+                mlp.forward(
+                    ctx,
+                    e,
+                    &params,
+                    count,
+                    MatrixView::dense(&x, 16),
+                    MatrixView::dense(&out, 5),
+                )?;
+                mlp.backward(
+                    ctx,
+                    e,
+                    &params,
+                    count,
+                    MatrixView::dense(&x, 16),
+                    MatrixView::dense(&go, 5),
+                    None,
+                    &grad,
+                    &ws,
+                )?;
                 glue.gather_rows(ctx, e, count, 3, &idx, &src, &gathered)
             });
             got.push((read(ctx, &out), read(ctx, &gathered), read(ctx, &grad)));
         }
         let ((out_d, gathered_d, grad_d), (out_h, gathered_h, grad_h)) = (&got[0], &got[1]);
         let k5 = 5 * k as usize;
-        assert_eq!(out_d[..k5], out_h[..k5], "{kernels:?} forward over {k} rows");
-        assert_eq!(out_d[k5..], sentinel[k5..], "{kernels:?} forward wrote past the count");
+        assert_eq!(
+            out_d[..k5],
+            out_h[..k5],
+            "{kernels:?} forward over {k} rows"
+        );
+        assert_eq!(
+            out_d[k5..],
+            sentinel[k5..],
+            "{kernels:?} forward wrote past the count"
+        );
         assert_eq!(gathered_d, gathered_h, "gathered rows");
-        assert_eq!(gathered_d[3 * k as usize..], sentinel[3 * k as usize..n as usize * 3], "gather wrote past the count");
+        assert_eq!(
+            gathered_d[3 * k as usize..],
+            sentinel[3 * k as usize..n as usize * 3],
+            "gather wrote past the count"
+        );
         // The device count's slots are those of the capacity: the same sums in another order.
-        assert_rel(&format!("{kernels:?} weight gradients"), &f64s(grad_d), &f64s(grad_h), 1e-5);
+        assert_rel(
+            &format!("{kernels:?} weight gradients"),
+            &f64s(grad_d),
+            &f64s(grad_h),
+            1e-5,
+        );
         assert!(grad_h.iter().any(|&g| g != 0.0));
     }
 
     // A dispatch whose workgroup size has no record in the count is refused, naming both.
     let rows = DeviceRows::new(ctx, "sixteens", 8, &[16]).unwrap();
-    let (idx, src, dst) = (upload(ctx, "i", &[0.0; 8]), upload(ctx, "s", &[0.0; 24]), upload(ctx, "d", &[0.0; 24]));
+    let (idx, src, dst) = (
+        upload(ctx, "i", &[0.0; 8]),
+        upload(ctx, "s", &[0.0; 24]),
+        upload(ctx, "d", &[0.0; 24]),
+    );
     let mut enc = ctx.encoder("refused");
-    let err = glue.gather_rows(ctx, &mut enc, &rows, 3, &idx, &src, &dst).unwrap_err().to_string();
+    let err = glue
+        .gather_rows(ctx, &mut enc, &rows, 3, &idx, &src, &dst)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("sixteens") && err.contains("64"), "{err}");
 }

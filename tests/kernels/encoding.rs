@@ -1,5 +1,7 @@
 use ndvg_core::kernels::{MatrixView, PositionalEncoding};
-use ndvg_core::reference::encoding::{encoded_width, positional_encoding, positional_encoding_backward};
+use ndvg_core::reference::encoding::{
+    encoded_width, positional_encoding, positional_encoding_backward,
+};
 use ndvg_core::reference::finite_difference;
 use ndvg_tests::*;
 
@@ -15,8 +17,21 @@ fn forward_matches_reference_in_strided_columns() {
     let out = noisy(ctx, &mut r, "pe", n * 50);
     let before = read(ctx, &out);
     let k = PositionalEncoding::new(ctx).unwrap();
-    run(ctx, "pe", |e| k.forward(ctx, e, n as u32, dims as u32, freqs as u32, MatrixView::columns(&input, 5, 1), MatrixView::columns(&out, 50, 7)));
-    let xs: Vec<f64> = (0..n).flat_map(|i| (0..dims).map(move |d| (i, d))).map(|(i, d)| x[i * 5 + 1 + d] as f64).collect();
+    run(ctx, "pe", |e| {
+        k.forward(
+            ctx,
+            e,
+            n as u32,
+            dims as u32,
+            freqs as u32,
+            MatrixView::columns(&input, 5, 1),
+            MatrixView::columns(&out, 50, 7),
+        )
+    });
+    let xs: Vec<f64> = (0..n)
+        .flat_map(|i| (0..dims).map(move |d| (i, d)))
+        .map(|(i, d)| x[i * 5 + 1 + d] as f64)
+        .collect();
     let want = positional_encoding(&xs, dims, freqs);
     let mut expect = f64s(&before);
     for i in 0..n {
@@ -41,16 +56,51 @@ fn backward_matches_finite_differences_and_accumulates() {
     let grad_in = upload(ctx, "gx", &init);
     let k = PositionalEncoding::new(ctx).unwrap();
     run(ctx, "pe backward", |e| {
-        k.backward(ctx, e, n as u32, dims as u32, freqs as u32, MatrixView::dense(&input, dims as u32), MatrixView::dense(&grad_out, width as u32), MatrixView::dense(&grad_in, dims as u32), true)
+        k.backward(
+            ctx,
+            e,
+            n as u32,
+            dims as u32,
+            freqs as u32,
+            MatrixView::dense(&input, dims as u32),
+            MatrixView::dense(&grad_out, width as u32),
+            MatrixView::dense(&grad_in, dims as u32),
+            true,
+        )
     });
-    let got: Vec<f64> = read(ctx, &grad_in).iter().zip(&init).map(|(a, b)| (*a - *b) as f64).collect();
+    let got: Vec<f64> = read(ctx, &grad_in)
+        .iter()
+        .zip(&init)
+        .map(|(a, b)| (*a - *b) as f64)
+        .collect();
     let want = positional_encoding_backward(&f64s(&x), dims, freqs, &f64s(&go));
     assert_rel("pe backward vs reference", &got, &want, 1e-5);
-    let fd = finite_difference(&f64s(&x), 1e-5, |v| positional_encoding(v, dims, freqs).iter().zip(&go).map(|(a, b)| a * *b as f64).sum());
+    let fd = finite_difference(&f64s(&x), 1e-5, |v| {
+        positional_encoding(v, dims, freqs)
+            .iter()
+            .zip(&go)
+            .map(|(a, b)| a * *b as f64)
+            .sum()
+    });
     assert_rel("pe backward vs finite differences", &got, &fd, 1e-3);
     // Overwrite mode replaces the noise.
     run(ctx, "pe backward overwrite", |e| {
-        k.backward(ctx, e, n as u32, dims as u32, freqs as u32, MatrixView::dense(&input, dims as u32), MatrixView::dense(&grad_out, width as u32), MatrixView::dense(&grad_in, dims as u32), false)
+        k.backward(
+            ctx,
+            e,
+            n as u32,
+            dims as u32,
+            freqs as u32,
+            MatrixView::dense(&input, dims as u32),
+            MatrixView::dense(&grad_out, width as u32),
+            MatrixView::dense(&grad_in, dims as u32),
+            false,
+        )
     });
-    assert_rel("pe backward overwrite", &f64s(&read(ctx, &grad_in)), &want, 1e-5);
+    assert_rel(
+        "pe backward overwrite",
+        &f64s(&read(ctx, &grad_in)),
+        &want,
+        1e-5,
+    );
 }

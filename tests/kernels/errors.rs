@@ -12,15 +12,36 @@ fn undersized_buffers_are_rejected_with_the_kernel_name() {
     let small = GpuTensor::empty(ctx, "values", 10).unwrap();
     let k = GridSample::new(ctx).unwrap();
     let mut enc = ctx.encoder("t");
-    let err = k.forward(ctx, &mut enc, &grid, MatrixView::dense(&points, 3), 10, MatrixView::dense(&small, 4)).unwrap_err();
+    let err = k
+        .forward(
+            ctx,
+            &mut enc,
+            &grid,
+            MatrixView::dense(&points, 3),
+            10,
+            MatrixView::dense(&small, 4),
+        )
+        .unwrap_err();
     let msg = err.to_string();
-    assert!(msg.contains("grid_sample.forward") && msg.contains("values"), "{msg}");
+    assert!(
+        msg.contains("grid_sample.forward") && msg.contains("values"),
+        "{msg}"
+    );
 
     let mlp = Mlp::new(ctx, MlpShape::DEFORMATION).unwrap();
     let wrong = GpuTensor::empty(ctx, "params", 10).unwrap();
     let x = GpuTensor::empty(ctx, "x", 88).unwrap();
     let y = GpuTensor::empty(ctx, "y", 4).unwrap();
-    let err = mlp.forward(ctx, &mut enc, &wrong, 1, MatrixView::dense(&x, 88), MatrixView::dense(&y, 4)).unwrap_err();
+    let err = mlp
+        .forward(
+            ctx,
+            &mut enc,
+            &wrong,
+            1,
+            MatrixView::dense(&x, 88),
+            MatrixView::dense(&y, 4),
+        )
+        .unwrap_err();
     assert!(matches!(err, NdvgError::InvalidArgument { .. }), "{err}");
 }
 
@@ -29,7 +50,16 @@ fn invalid_grids_and_shapes_are_errors() {
     let ctx = ctx();
     assert!(DenseGrid::zeros(ctx, "g", 1, [1, 3, 3], [0.0; 3], [1.0; 3]).is_err());
     assert!(DenseGrid::zeros(ctx, "g", 1, [3, 3, 3], [0.0; 3], [0.0, 1.0, 1.0]).is_err());
-    assert!(Mlp::new(ctx, MlpShape { in_dim: 7, hidden: 16, n_layers: 3, out_dim: 2 }).is_err());
+    assert!(Mlp::new(
+        ctx,
+        MlpShape {
+            in_dim: 7,
+            hidden: 16,
+            n_layers: 3,
+            out_dim: 2
+        }
+    )
+    .is_err());
     assert!(GpuTensor::empty(ctx, "huge", (ctx.max_binding_bytes() / 4 + 1) as usize).is_err());
 }
 
@@ -41,7 +71,14 @@ fn gpu_validation_errors_become_results() {
     let t = GpuTensor::empty(ctx, "aliased", 64).unwrap();
     let k = GridSample::new(ctx).unwrap();
     let mut enc = ctx.encoder("aliasing");
-    let recorded = k.forward(ctx, &mut enc, &grid, MatrixView::dense(&t, 3), 4, MatrixView::dense(&t, 1));
+    let recorded = k.forward(
+        ctx,
+        &mut enc,
+        &grid,
+        MatrixView::dense(&t, 3),
+        4,
+        MatrixView::dense(&t, 1),
+    );
     let submitted = recorded.and_then(|_| ctx.submit("aliasing", enc));
     let err = submitted.expect_err("aliased read/write binding must be reported");
     assert!(matches!(err, NdvgError::Gpu { .. }), "{err}");
@@ -53,17 +90,55 @@ fn gpu_validation_errors_become_results() {
 fn buffers_without_a_part_refuse_a_model_that_has_it() {
     use ndvg_core::model::{BufferParts, Model, ModelKernels};
     let ctx = ctx();
-    let bounds = ndvg_core::data::Aabb { min: glam::Vec3::splat(-1.0), max: glam::Vec3::splat(1.0) };
+    let bounds = ndvg_core::data::Aabb {
+        min: glam::Vec3::splat(-1.0),
+        max: glam::Vec3::splat(1.0),
+    };
     let (dres, rres) = ([3u32; 3], [3u32; 3]);
     let mlp = vec![0.0; MlpShape::DEFORMATION.n_params()];
-    let model = Model::from_host(ctx, bounds, dres, rres, &[0.0; 4 * 27], &mlp, &[0.0; 27], &[0.0; 81]).unwrap();
+    let model = Model::from_host(
+        ctx,
+        bounds,
+        dres,
+        rres,
+        &[0.0; 4 * 27],
+        &mlp,
+        &[0.0; 27],
+        &[0.0; 81],
+    )
+    .unwrap();
     let k = ModelKernels::new(ctx).unwrap();
     let geom = GpuTensor::empty(ctx, "points", 4 * 8).unwrap();
-    let static_bufs = k.buffers(ctx, 8, 1, BufferParts { motion: false, color_mlp: true }).unwrap();
+    let static_bufs = k
+        .buffers(
+            ctx,
+            8,
+            1,
+            BufferParts {
+                motion: false,
+                color_mlp: true,
+            },
+        )
+        .unwrap();
     let mut enc = ctx.encoder("t");
-    let msg = k.deform_and_density(ctx, &mut enc, &model, &geom, 8, &static_bufs).unwrap_err().to_string();
-    assert!(msg.contains("deform_and_density") && msg.contains("motion"), "{msg}");
+    let msg = k
+        .deform_and_density(ctx, &mut enc, &model, &geom, 8, &static_bufs)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("deform_and_density") && msg.contains("motion"),
+        "{msg}"
+    );
     // The same buffers serve a model without a deformation module.
-    let still = Model::build(ctx, bounds, None, rres, &[0.0; 27], ndvg_core::model::HostColor::Grid(&[0.0; 81])).unwrap();
-    k.deform_and_density(ctx, &mut enc, &still, &geom, 8, &static_bufs).expect("a static model in static buffers");
+    let still = Model::build(
+        ctx,
+        bounds,
+        None,
+        rres,
+        &[0.0; 27],
+        ndvg_core::model::HostColor::Grid(&[0.0; 81]),
+    )
+    .unwrap();
+    k.deform_and_density(ctx, &mut enc, &still, &geom, 8, &static_bufs)
+        .expect("a static model in static buffers");
 }

@@ -22,7 +22,10 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
     for (rays, n) in [(1u32, 257u32), (300, 65_537)] {
         let ray_shares = noise(&mut r, rays as usize * 3, 0.0, 1e-3);
         let sample_shares = noise(&mut r, n as usize, -1e-4, 1e-3);
-        let (ray_t, sample_t) = (upload(ctx, "ray shares", &ray_shares), upload(ctx, "sample shares", &sample_shares));
+        let (ray_t, sample_t) = (
+            upload(ctx, "ray shares", &ray_shares),
+            upload(ctx, "sample shares", &sample_shares),
+        );
         run(ctx, "sum", |e| {
             losses.sum_columns(ctx, e, rays, 3, &ray_t, &sums, totals::PHOTO)?;
             losses.sum_columns(ctx, e, n, 1, &sample_t, &sums, totals::DEFORM_REG)
@@ -38,8 +41,17 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
     // Shares or totals too short are refused, naming the kernel and the buffers.
     let short = upload(ctx, "short shares", &[0.0; 5]);
     let mut enc = ctx.encoder("refused");
-    let err = losses.sum_columns(ctx, &mut enc, 2, 3, &short, &sums, 0).unwrap_err().to_string();
-    assert!(err.contains("losses.sum_columns") && err.contains("short shares"), "{err}");
-    let err = losses.sum_columns(ctx, &mut enc, 5, 1, &short, &sums, totals::LEN as u32).unwrap_err().to_string();
+    let err = losses
+        .sum_columns(ctx, &mut enc, 2, 3, &short, &sums, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("losses.sum_columns") && err.contains("short shares"),
+        "{err}"
+    );
+    let err = losses
+        .sum_columns(ctx, &mut enc, 5, 1, &short, &sums, totals::LEN as u32)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("loss totals"), "{err}");
 }

@@ -33,7 +33,16 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
     let p_gpu = upload(ctx, "params", &params);
     let x_gpu = upload(ctx, "x", &x);
     let out = noisy(ctx, &mut r, "y", n * shape.out_dim);
-    run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, shape.in_dim as u32), MatrixView::dense(&out, shape.out_dim as u32)));
+    run(ctx, "mlp forward", |e| {
+        mlp.forward(
+            ctx,
+            e,
+            &p_gpu,
+            n as u32,
+            MatrixView::dense(&x_gpu, shape.in_dim as u32),
+            MatrixView::dense(&out, shape.out_dim as u32),
+        )
+    });
     let want = mlp_forward(&shape, &f64s(&params), &f64s(&x));
     assert_close("mlp forward", &read(ctx, &out), &want, 1e-4, 1e-4);
 
@@ -57,7 +66,11 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
         )
     });
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
-    let got_p: Vec<f64> = read(ctx, &gp).iter().zip(&gp_init).map(|(a, b)| *a as f64 - *b as f64).collect();
+    let got_p: Vec<f64> = read(ctx, &gp)
+        .iter()
+        .zip(&gp_init)
+        .map(|(a, b)| *a as f64 - *b as f64)
+        .collect();
     let got_x = f64s(&read(ctx, &gx));
     assert_rel("weight gradient vs reference", &got_p, &want_p, 1e-4);
     assert_rel("input gradient vs reference", &got_x, &want_x, 1e-4);
@@ -65,13 +78,27 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
     // Central differences of the f64 forward on a few rows: every input, and a sample of
     // parameters from every layer.
     let rows = 4;
-    let loss = |p: &[f64], xs: &[f64]| -> f64 { mlp_forward(&shape, p, xs).iter().zip(&go).map(|(a, b)| a * *b as f64).sum() };
+    let loss = |p: &[f64], xs: &[f64]| -> f64 {
+        mlp_forward(&shape, p, xs)
+            .iter()
+            .zip(&go)
+            .map(|(a, b)| a * *b as f64)
+            .sum()
+    };
     let xs = f64s(&x[..rows * shape.in_dim]);
     let p64 = f64s(&params);
     let fd_x = finite_difference(&xs, 1e-6, |v| loss(&p64, v));
-    let (ref_p_rows, ref_x_rows) = mlp_backward(&shape, &p64, &xs, &f64s(&go[..rows * shape.out_dim]));
-    assert_rel("reference input gradient vs finite differences", &ref_x_rows, &fd_x, 1e-6);
-    let picks: Vec<usize> = (0..60).map(|_| r.random_range(0..shape.n_params())).collect();
+    let (ref_p_rows, ref_x_rows) =
+        mlp_backward(&shape, &p64, &xs, &f64s(&go[..rows * shape.out_dim]));
+    assert_rel(
+        "reference input gradient vs finite differences",
+        &ref_x_rows,
+        &fd_x,
+        1e-6,
+    );
+    let picks: Vec<usize> = (0..60)
+        .map(|_| r.random_range(0..shape.n_params()))
+        .collect();
     let fd_p: Vec<f64> = picks
         .iter()
         .map(|&i| {
@@ -83,7 +110,12 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
         })
         .collect();
     let picked: Vec<f64> = picks.iter().map(|&i| ref_p_rows[i]).collect();
-    assert_rel("reference weight gradient vs finite differences", &picked, &fd_p, 1e-6);
+    assert_rel(
+        "reference weight gradient vs finite differences",
+        &picked,
+        &fd_p,
+        1e-6,
+    );
 
     // And the GPU backward of the same rows directly against the finite differences.
     let gp_rows = upload(ctx, "gparams rows", &gp_init);
@@ -101,10 +133,24 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
         )
     });
     let gpu_x = f64s(&read(ctx, &gx)[..rows * shape.in_dim]);
-    assert_rel("GPU input gradient vs finite differences", &gpu_x, &fd_x, 1e-3);
-    let gpu_p: Vec<f64> = read(ctx, &gp_rows).iter().zip(&gp_init).map(|(a, b)| *a as f64 - *b as f64).collect();
+    assert_rel(
+        "GPU input gradient vs finite differences",
+        &gpu_x,
+        &fd_x,
+        1e-3,
+    );
+    let gpu_p: Vec<f64> = read(ctx, &gp_rows)
+        .iter()
+        .zip(&gp_init)
+        .map(|(a, b)| *a as f64 - *b as f64)
+        .collect();
     let gpu_picked: Vec<f64> = picks.iter().map(|&i| gpu_p[i]).collect();
-    assert_rel("GPU weight gradient vs finite differences", &gpu_picked, &fd_p, 1e-3);
+    assert_rel(
+        "GPU weight gradient vs finite differences",
+        &gpu_picked,
+        &fd_p,
+        1e-3,
+    );
     let _ = ref_p_rows;
 }
 
@@ -122,13 +168,25 @@ fn subgroup_kernels() -> MlpKernels {
 
 /// The shape the small-shape tests share, so each kernel family compiles it once: widths of
 /// 4 and 10 vec4s (no full chunk of 8 at the input, a partial one in the hidden layers).
-const SMALL: MlpShape = MlpShape { in_dim: 16, hidden: 40, n_layers: 3, out_dim: 5 };
+const SMALL: MlpShape = MlpShape {
+    in_dim: 16,
+    hidden: 40,
+    n_layers: 3,
+    out_dim: 5,
+};
 
 /// Raw rows (in a wider matrix, at an offset) that the kernels encode as they load them:
 /// the same outputs and gradients as the f64 MLP on the encoded rows, the input gradient in
 /// encoded columns. With `asked` columns, only those get an input gradient and the others
 /// keep what the buffer held.
-fn check_encoded(shape: MlpShape, encoding: ndvg_core::kernels::InputEncoding, n: usize, seed: u64, kernels: MlpKernels, asked: Option<usize>) {
+fn check_encoded(
+    shape: MlpShape,
+    encoding: ndvg_core::kernels::InputEncoding,
+    n: usize,
+    seed: u64,
+    kernels: MlpKernels,
+    asked: Option<usize>,
+) {
     use ndvg_core::kernels::MlpOptions;
     use ndvg_core::reference::encoding::encode_rows;
     let ctx = ctx();
@@ -139,36 +197,93 @@ fn check_encoded(shape: MlpShape, encoding: ndvg_core::kernels::InputEncoding, n
     let (stride, offset) = (rw + 3, 2);
     let mut wide = noise(&mut r, n * stride + offset, 50.0, 60.0);
     for row in 0..n {
-        wide[offset + row * stride..offset + row * stride + rw].copy_from_slice(&raw[row * rw..(row + 1) * rw]);
+        wide[offset + row * stride..offset + row * stride + rw]
+            .copy_from_slice(&raw[row * rw..(row + 1) * rw]);
     }
     let encoded = encode_rows(&encoding, &f64s(&raw));
     let want_y = mlp_forward(&shape, &f64s(&params), &encoded);
     let go = noise(&mut r, n * shape.out_dim, -1.0, 1.0);
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &encoded, &f64s(&go));
     let what = format!("{kernels:?} {shape:?} encoded");
-    let mut mlp = Mlp::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), encoding: Some(encoding), ..Default::default() }).unwrap();
+    let mut mlp = Mlp::with_options(
+        ctx,
+        shape,
+        MlpOptions {
+            kernels: Some(kernels),
+            encoding: Some(encoding),
+            ..Default::default()
+        },
+    )
+    .unwrap();
     if let Some(columns) = asked {
         mlp = mlp.with_input_grad_columns(columns).unwrap();
     }
     assert_eq!(mlp.input_width(), rw);
-    let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "raw", &wide), upload(ctx, "g", &go));
-    let input = MatrixView { tensor: &x_gpu, stride: stride as u32, offset: offset as u32 };
+    let (p_gpu, x_gpu, go_gpu) = (
+        upload(ctx, "p", &params),
+        upload(ctx, "raw", &wide),
+        upload(ctx, "g", &go),
+    );
+    let input = MatrixView {
+        tensor: &x_gpu,
+        stride: stride as u32,
+        offset: offset as u32,
+    };
     let y = noisy(ctx, &mut r, "y", n * shape.out_dim);
-    run(ctx, "mlp forward", |e| mlp.forward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&y, shape.out_dim as u32)));
-    assert_close(&format!("{what}: forward"), &read(ctx, &y), &want_y, 1e-4, 1e-4);
+    run(ctx, "mlp forward", |e| {
+        mlp.forward(
+            ctx,
+            e,
+            &p_gpu,
+            n as u32,
+            input,
+            MatrixView::dense(&y, shape.out_dim as u32),
+        )
+    });
+    assert_close(
+        &format!("{what}: forward"),
+        &read(ctx, &y),
+        &want_y,
+        1e-4,
+        1e-4,
+    );
     let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
     let before = noise(&mut r, n * ew, -10.0, 10.0);
     let gx = upload(ctx, "gx", &before);
     let ws = mlp.workspace(ctx).unwrap();
-    run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, input, MatrixView::dense(&go_gpu, shape.out_dim as u32), Some(MatrixView::dense(&gx, ew as u32)), &gp, &ws));
-    assert_rel(&format!("{what}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
+    run(ctx, "mlp backward", |e| {
+        mlp.backward(
+            ctx,
+            e,
+            &p_gpu,
+            n as u32,
+            input,
+            MatrixView::dense(&go_gpu, shape.out_dim as u32),
+            Some(MatrixView::dense(&gx, ew as u32)),
+            &gp,
+            &ws,
+        )
+    });
+    assert_rel(
+        &format!("{what}: weight gradient"),
+        &f64s(&read(ctx, &gp)),
+        &want_p,
+        1e-4,
+    );
     let columns = asked.map_or(ew, |c| c.div_ceil(4) * 4);
     check_input_gradient(&what, &read(ctx, &gx), &want_x, &before, ew, columns);
 }
 
 /// An input gradient of `width` columns whose first `columns` were asked for: those match
 /// the reference, the others keep what the buffer held `before`.
-fn check_input_gradient(what: &str, got: &[f32], want: &[f64], before: &[f32], width: usize, columns: usize) {
+fn check_input_gradient(
+    what: &str,
+    got: &[f32],
+    want: &[f64],
+    before: &[f32],
+    width: usize,
+    columns: usize,
+) {
     let (mut got_asked, mut want_asked, mut rest, mut want_rest) = (vec![], vec![], vec![], vec![]);
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         if i % width < columns {
@@ -179,8 +294,16 @@ fn check_input_gradient(what: &str, got: &[f32], want: &[f64], before: &[f32], w
             want_rest.push(before[i]);
         }
     }
-    assert_rel(&format!("{what}: asked input-gradient columns"), &got_asked, &want_asked, 1e-4);
-    assert_eq!(rest, want_rest, "{what}: the columns not asked for are left as they were");
+    assert_rel(
+        &format!("{what}: asked input-gradient columns"),
+        &got_asked,
+        &want_asked,
+        1e-4,
+    );
+    assert_eq!(
+        rest, want_rest,
+        "{what}: the columns not asked for are left as they were"
+    );
 }
 
 // NDVG's two shapes run with the kernels and the encoded input a training step uses on this
@@ -194,15 +317,39 @@ fn deformation_mlp_88_64_64_64_4() {
     // More rows than 256 workgroups x 16 rows, so workgroups loop over several tiles; only the
     // first 44 input columns lead to a parameter, as in a step.
     let kernels = subgroup_kernels();
-    assert!(Mlp::with_kernels(ctx(), MlpShape::DEFORMATION, kernels).unwrap().uniform_weights(), "the deformation MLP's weights fit lavapipe's 64 KiB uniform bindings");
-    check_encoded(MlpShape::DEFORMATION, ndvg_core::kernels::InputEncoding::DEFORMATION, 9001, 20, kernels, Some(44));
+    assert!(
+        Mlp::with_kernels(ctx(), MlpShape::DEFORMATION, kernels)
+            .unwrap()
+            .uniform_weights(),
+        "the deformation MLP's weights fit lavapipe's 64 KiB uniform bindings"
+    );
+    check_encoded(
+        MlpShape::DEFORMATION,
+        ndvg_core::kernels::InputEncoding::DEFORMATION,
+        9001,
+        20,
+        kernels,
+        Some(44),
+    );
 }
 
 #[test]
 fn color_mlp_72_128_128_3() {
     let kernels = subgroup_kernels();
-    assert!(Mlp::with_kernels(ctx(), MlpShape::COLOR, kernels).unwrap().uniform_weights(), "each of the colour MLP's weight groups fits a 64 KiB uniform binding");
-    check_encoded(MlpShape::COLOR, ndvg_core::kernels::InputEncoding::COLOR, 777, 21, kernels, None);
+    assert!(
+        Mlp::with_kernels(ctx(), MlpShape::COLOR, kernels)
+            .unwrap()
+            .uniform_weights(),
+        "each of the colour MLP's weight groups fits a 64 KiB uniform binding"
+    );
+    check_encoded(
+        MlpShape::COLOR,
+        ndvg_core::kernels::InputEncoding::COLOR,
+        777,
+        21,
+        kernels,
+        None,
+    );
 }
 
 #[test]
@@ -218,7 +365,11 @@ fn subgroup_kernels_with_storage_weights() {
 fn every_kernel_family_with_partial_chunks() {
     // 37 rows leave the last workgroup partly empty; 9001 rows make workgroups loop over
     // several tiles.
-    for (kernels, seed) in [(subgroup_kernels(), 25), (MlpKernels::Portable, 33), (MlpKernels::Tiled, 34)] {
+    for (kernels, seed) in [
+        (subgroup_kernels(), 25),
+        (MlpKernels::Portable, 33),
+        (MlpKernels::Tiled, 34),
+    ] {
         check_shape(SMALL, 37, seed, kernels);
         check_shape(SMALL, 9001, seed + 100, kernels);
     }
@@ -227,8 +378,17 @@ fn every_kernel_family_with_partial_chunks() {
 #[test]
 fn one_hidden_width_and_a_wide_output() {
     // Two layers (no hidden-to-hidden weights), and an output wider than every layer input.
-    let shape = MlpShape { in_dim: 16, hidden: 64, n_layers: 2, out_dim: 70 };
-    for (kernels, seed) in [(subgroup_kernels(), 28), (MlpKernels::Tiled, 35), (MlpKernels::Portable, 42)] {
+    let shape = MlpShape {
+        in_dim: 16,
+        hidden: 64,
+        n_layers: 2,
+        out_dim: 70,
+    };
+    for (kernels, seed) in [
+        (subgroup_kernels(), 28),
+        (MlpKernels::Tiled, 35),
+        (MlpKernels::Portable, 42),
+    ] {
         check_shape(shape, 45, seed, kernels);
     }
 }
@@ -245,17 +405,43 @@ fn backward_accumulates_across_calls() {
     let x = noise(&mut r, n * 16, -1.0, 1.0);
     let go = noise(&mut r, n * 5, -1.0, 1.0);
     let (want_all, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
-    let (want_few, _) = mlp_backward(&shape, &f64s(&params), &f64s(&x[..9 * 16]), &f64s(&go[..9 * 5]));
+    let (want_few, _) = mlp_backward(
+        &shape,
+        &f64s(&params),
+        &f64s(&x[..9 * 16]),
+        &f64s(&go[..9 * 5]),
+    );
     let sum: Vec<f64> = want_all.iter().zip(&want_few).map(|(a, b)| a + b).collect();
     for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
         let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap();
-        let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
+        let (p_gpu, x_gpu, go_gpu) = (
+            upload(ctx, "p", &params),
+            upload(ctx, "x", &x),
+            upload(ctx, "g", &go),
+        );
         let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
         let ws = mlp.workspace(ctx).unwrap();
         for rows in [n, 9] {
-            run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, rows as u32, MatrixView::dense(&x_gpu, 16), MatrixView::dense(&go_gpu, 5), None, &gp, &ws));
+            run(ctx, "mlp backward", |e| {
+                mlp.backward(
+                    ctx,
+                    e,
+                    &p_gpu,
+                    rows as u32,
+                    MatrixView::dense(&x_gpu, 16),
+                    MatrixView::dense(&go_gpu, 5),
+                    None,
+                    &gp,
+                    &ws,
+                )
+            });
         }
-        assert_rel(&format!("{kernels:?}: two backward calls add up"), &f64s(&read(ctx, &gp)), &sum, 1e-5);
+        assert_rel(
+            &format!("{kernels:?}: two backward calls add up"),
+            &f64s(&read(ctx, &gp)),
+            &sum,
+            1e-5,
+        );
     }
 }
 
@@ -264,11 +450,20 @@ fn tiled_kernels_are_chosen_for_gpus_only() {
     // lavapipe (subgroups of 8, a CPU adapter) keeps the kernels written for it; the tiled
     // ones build here for the tests, with several tiles per workgroup at these sizes.
     let ctx = ctx();
-    assert_ne!(Mlp::preferred_kernels(ctx, &MlpShape::COLOR), MlpKernels::Tiled, "adapter '{}'", ctx.adapter_name());
+    assert_ne!(
+        Mlp::preferred_kernels(ctx, &MlpShape::COLOR),
+        MlpKernels::Tiled,
+        "adapter '{}'",
+        ctx.adapter_name()
+    );
     for shape in [MlpShape::DEFORMATION, MlpShape::COLOR] {
         let mlp = Mlp::with_kernels(ctx, shape, MlpKernels::Tiled).unwrap();
         assert_eq!(mlp.kernels, MlpKernels::Tiled);
-        assert!(mlp.rows_per_group() >= 8 && mlp.rows_per_group().is_multiple_of(2), "{}", mlp.rows_per_group());
+        assert!(
+            mlp.rows_per_group() >= 8 && mlp.rows_per_group().is_multiple_of(2),
+            "{}",
+            mlp.rows_per_group()
+        );
     }
 }
 
@@ -287,16 +482,50 @@ fn input_gradient_of_the_asked_columns_only() {
     let before = noise(&mut r, n * shape.in_dim, -1.0, 1.0);
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
     for kernels in [subgroup_kernels(), MlpKernels::Portable, MlpKernels::Tiled] {
-        let mlp = Mlp::with_kernels(ctx, shape, kernels).unwrap().with_input_grad_columns(6).unwrap();
-        let (p_gpu, x_gpu, go_gpu) = (upload(ctx, "p", &params), upload(ctx, "x", &x), upload(ctx, "g", &go));
+        let mlp = Mlp::with_kernels(ctx, shape, kernels)
+            .unwrap()
+            .with_input_grad_columns(6)
+            .unwrap();
+        let (p_gpu, x_gpu, go_gpu) = (
+            upload(ctx, "p", &params),
+            upload(ctx, "x", &x),
+            upload(ctx, "g", &go),
+        );
         let gp = upload(ctx, "gp", &vec![0.0; shape.n_params()]);
         let gx = upload(ctx, "gx", &before);
         let ws = mlp.workspace(ctx).unwrap();
-        run(ctx, "mlp backward", |e| mlp.backward(ctx, e, &p_gpu, n as u32, MatrixView::dense(&x_gpu, 16), MatrixView::dense(&go_gpu, 5), Some(MatrixView::dense(&gx, 16)), &gp, &ws));
-        check_input_gradient(&format!("{kernels:?}"), &read(ctx, &gx), &want_x, &before, 16, 8);
-        assert_rel(&format!("{kernels:?}: weight gradient"), &f64s(&read(ctx, &gp)), &want_p, 1e-4);
+        run(ctx, "mlp backward", |e| {
+            mlp.backward(
+                ctx,
+                e,
+                &p_gpu,
+                n as u32,
+                MatrixView::dense(&x_gpu, 16),
+                MatrixView::dense(&go_gpu, 5),
+                Some(MatrixView::dense(&gx, 16)),
+                &gp,
+                &ws,
+            )
+        });
+        check_input_gradient(
+            &format!("{kernels:?}"),
+            &read(ctx, &gx),
+            &want_x,
+            &before,
+            16,
+            8,
+        );
+        assert_rel(
+            &format!("{kernels:?}: weight gradient"),
+            &f64s(&read(ctx, &gp)),
+            &want_p,
+            1e-4,
+        );
     }
-    assert!(Mlp::new(ctx, MlpShape::DEFORMATION).unwrap().with_input_grad_columns(89).is_err());
+    assert!(Mlp::new(ctx, MlpShape::DEFORMATION)
+        .unwrap()
+        .with_input_grad_columns(89)
+        .is_err());
 }
 
 #[test]
@@ -305,13 +534,34 @@ fn encoded_input_matches_the_encoding_then_the_mlp() {
     // NDVG's own encodings run with the subgroup kernels in the shape tests above.
     use ndvg_core::kernels::mlp::EncodedSegment;
     use ndvg_core::kernels::{InputEncoding, MlpOptions};
-    const SMALL_ENCODING: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 1 }, EncodedSegment { dims: 1, freqs: 1 }, EncodedSegment { dims: 1, freqs: 0 }] };
-    let small = MlpShape { in_dim: 16, hidden: 16, n_layers: 3, out_dim: 5 };
-    for (kernels, seed) in [(subgroup_kernels(), 36), (MlpKernels::Portable, 37), (MlpKernels::Tiled, 38)] {
+    const SMALL_ENCODING: InputEncoding = InputEncoding {
+        segments: &[
+            EncodedSegment { dims: 4, freqs: 1 },
+            EncodedSegment { dims: 1, freqs: 1 },
+            EncodedSegment { dims: 1, freqs: 0 },
+        ],
+    };
+    let small = MlpShape {
+        in_dim: 16,
+        hidden: 16,
+        n_layers: 3,
+        out_dim: 5,
+    };
+    for (kernels, seed) in [
+        (subgroup_kernels(), 36),
+        (MlpKernels::Portable, 37),
+        (MlpKernels::Tiled, 38),
+    ] {
         check_encoded(small, SMALL_ENCODING, 301, seed, kernels, None);
     }
     // An encoding must produce the shape's input width.
-    let wrong = MlpOptions { encoding: Some(InputEncoding::COLOR), ..Default::default() };
-    let e = Mlp::with_options(ctx(), MlpShape::DEFORMATION, wrong).err().expect("a 72-wide encoding for an 88-wide input").to_string();
+    let wrong = MlpOptions {
+        encoding: Some(InputEncoding::COLOR),
+        ..Default::default()
+    };
+    let e = Mlp::with_options(ctx(), MlpShape::DEFORMATION, wrong)
+        .err()
+        .expect("a 72-wide encoding for an 88-wide input")
+        .to_string();
     assert!(e.contains("88") && e.contains("72"), "{e}");
 }

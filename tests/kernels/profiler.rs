@@ -10,7 +10,13 @@ fn profiler_times_every_dispatch_by_kernel_name() {
     let t = |label: &str| upload(ctx, label, &vec![0.5f32; n]);
     let (p, g, m, v) = (t("p"), t("g"), t("m"), t("v"));
     let adam = Adam::new(ctx).unwrap();
-    let h = AdamHyper { lr: 0.1, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: false };
+    let h = AdamHyper {
+        lr: 0.1,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        skip_zero_grad: false,
+    };
     ctx.begin_profiling(16);
     run(ctx, "profiled", |e| {
         adam.step(ctx, e, &h, 1, &p, &g, &m, &v)?;
@@ -27,8 +33,19 @@ fn profiler_times_every_dispatch_by_kernel_name() {
         return;
     }
     assert_eq!(timings.len(), 3, "{timings:?}");
-    assert!(timings.iter().all(|t| t.kernel == "adam.step" && t.nanos > 0.0 && t.nanos.is_finite()), "{timings:?}");
-    assert_eq!(timings.iter().map(|t| t.module.as_str()).collect::<Vec<_>>(), ["", "inner", "outer"]);
+    assert!(
+        timings
+            .iter()
+            .all(|t| t.kernel == "adam.step" && t.nanos > 0.0 && t.nanos.is_finite()),
+        "{timings:?}"
+    );
+    assert_eq!(
+        timings
+            .iter()
+            .map(|t| t.module.as_str())
+            .collect::<Vec<_>>(),
+        ["", "inner", "outer"]
+    );
     // Profiling is off again: nothing more is recorded.
     assert!(ctx.end_profiling().unwrap().is_empty());
 }

@@ -10,7 +10,10 @@ use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use ndvg_tests::*;
 
-const BOUNDS: Aabb = Aabb { min: Vec3::new(-1.0, -0.8, -1.2), max: Vec3::new(1.1, 0.9, 1.0) };
+const BOUNDS: Aabb = Aabb {
+    min: Vec3::new(-1.0, -0.8, -1.2),
+    max: Vec3::new(1.1, 0.9, 1.0),
+};
 const TIME: f32 = 0.4;
 
 fn model(fine: bool, deform_mlp: &[f32]) -> Model {
@@ -25,17 +28,36 @@ fn model(fine: bool, deform_mlp: &[f32]) -> Model {
     if fine {
         let features = noise(&mut r, 12 * nr, -2.0, 2.0);
         let color_mlp = crate::model::he_init(&MlpShape::COLOR, &mut r);
-        Model::fine_from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp).unwrap()
+        Model::fine_from_host(
+            ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp,
+        )
+        .unwrap()
     } else {
         let color = noise(&mut r, 3 * nr, -2.0, 2.0);
-        Model::from_host(ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color).unwrap()
+        Model::from_host(
+            ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color,
+        )
+        .unwrap()
     }
 }
 
 fn geometry(t_stop: f64, color_thres: f32) -> RenderGeometry {
     RenderGeometry {
-        sampling: SampleSettings { bounds: BOUNDS, near: 2.0, far: 6.0, step_dist: 0.04, steps_per_ray: 150, jitter_seed: None },
-        composite: CompositeSettings { shift: alpha_shift(1e-2), interval: 0.5, bg: 1.0, far: 6.0, t_stop },
+        sampling: SampleSettings {
+            bounds: BOUNDS,
+            near: 2.0,
+            far: 6.0,
+            step_dist: 0.04,
+            steps_per_ray: 150,
+            jitter_seed: None,
+        },
+        composite: CompositeSettings {
+            shift: alpha_shift(1e-2),
+            interval: 0.5,
+            bg: 1.0,
+            far: 6.0,
+            t_stop,
+        },
         color_thres,
     }
 }
@@ -52,16 +74,61 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
     let requests: Vec<[u32; 2]> = (0..n_rays).map(|p| [0, p]).collect();
     let sampler = RaySampler::new(ctx).unwrap();
     let mut batch = SampleBatch::new(ctx, n_rays, g.sampling.steps_per_ray).unwrap();
-    sampler.sample(ctx, &mut batch, &upload_cameras(ctx, &[cam]).unwrap(), &requests, &g.sampling, None).unwrap();
+    sampler
+        .sample(
+            ctx,
+            &mut batch,
+            &upload_cameras(ctx, &[cam]).unwrap(),
+            &requests,
+            &g.sampling,
+            None,
+        )
+        .unwrap();
     let k = ModelKernels::new(ctx).unwrap();
-    let bufs = k.buffers(ctx, batch.n_samples, n_rays, ndvg_core::model::BufferParts::ALL).unwrap();
+    let bufs = k
+        .buffers(
+            ctx,
+            batch.n_samples,
+            n_rays,
+            ndvg_core::model::BufferParts::ALL,
+        )
+        .unwrap();
     let times = vec![TIME; n_rays as usize];
-    let (rt, tg) = (upload(ctx, "times", &times), upload(ctx, "targets", &vec![0.0; 4 * n_rays as usize]));
-    let w = LossWeights { bg: 0.0, alpha: 0.0, deform_tv: 0.0, deform_norm: 0.0, canonical: 0.0, ptc: 0.0, color_thres: g.color_thres, deform_grid: true };
-    run(ctx, "training forward", |e| k.forward(ctx, e, m, &g.composite, &w, &LossScope::of_times(&times), &batch, &rt, &tg, &bufs));
+    let (rt, tg) = (
+        upload(ctx, "times", &times),
+        upload(ctx, "targets", &vec![0.0; 4 * n_rays as usize]),
+    );
+    let w = LossWeights {
+        bg: 0.0,
+        alpha: 0.0,
+        deform_tv: 0.0,
+        deform_norm: 0.0,
+        canonical: 0.0,
+        ptc: 0.0,
+        color_thres: g.color_thres,
+        deform_grid: true,
+    };
+    run(ctx, "training forward", |e| {
+        k.forward(
+            ctx,
+            e,
+            m,
+            &g.composite,
+            &w,
+            &LossScope::of_times(&times),
+            &batch,
+            &rt,
+            &tg,
+            &bufs,
+        )
+    });
     let out = read(ctx, &bufs.ray_out);
     let rays = out[..6 * n_rays as usize].chunks(6);
-    (rays.clone().flat_map(|r| r[..3].to_vec()).collect(), rays.clone().map(|r| r[3]).collect(), rays.map(|r| 1.0 - r[4]).collect())
+    (
+        rays.clone().flat_map(|r| r[..3].to_vec()).collect(),
+        rays.clone().map(|r| r[3]).collect(),
+        rays.map(|r| 1.0 - r[4]).collect(),
+    )
 }
 
 /// The worst relative difference (NaN where a NaN appears, so every check on it fails).
@@ -71,7 +138,19 @@ fn worst(a: &[f32], b: &[f32]) -> f64 {
 
 fn render(m: &Model, g: RenderGeometry, opts: RenderOptions) -> ndvg_core::render::RenderedView {
     let mut renderer = Renderer::new(ctx()).unwrap();
-    renderer.render(ctx(), &RenderModel { model: m, deform_mask: None, time_masks: None, geometry: g }, &camera(), &opts).unwrap()
+    renderer
+        .render(
+            ctx(),
+            &RenderModel {
+                model: m,
+                deform_mask: None,
+                time_masks: None,
+                geometry: g,
+            },
+            &camera(),
+            &opts,
+        )
+        .unwrap()
 }
 
 fn check(fine: bool) {
@@ -87,17 +166,42 @@ fn check(fine: bool) {
         opts.t_stop = t_stop as f32;
         opts.window = 7;
         let v = render(&m, g, opts);
-        let (e_rgb, e_depth, e_opacity) = (worst(&v.rgb, &rgb), worst(&v.depth, &depth), worst(&v.opacity, &opacity));
+        let (e_rgb, e_depth, e_opacity) = (
+            worst(&v.rgb, &rgb),
+            worst(&v.depth, &depth),
+            worst(&v.opacity, &opacity),
+        );
         println!("fine {fine}, t_stop {t_stop}: {} samples in {} windows; worst differences rgb {e_rgb:.1e} depth {e_depth:.1e} opacity {e_opacity:.1e}", v.samples, v.parts);
-        assert!(e_rgb < 1e-5 && e_depth < 1e-5 && e_opacity < 1e-5, "renderer vs training forward (t_stop {t_stop})");
+        assert!(
+            e_rgb < 1e-5 && e_depth < 1e-5 && e_opacity < 1e-5,
+            "renderer vs training forward (t_stop {t_stop})"
+        );
         assert!(v.motion.iter().all(|d| d.is_finite() && *d >= 0.0));
-        assert!(v.motion.iter().any(|&d| d > 0.0), "the random deformation moves points");
+        assert!(
+            v.motion.iter().any(|&d| d > 0.0),
+            "the random deformation moves points"
+        );
     }
     // Stopping at T < 1e-3 skips samples and changes no pixel by more than about 1e-3.
-    let full = render(&m, geometry(0.0, thres), RenderOptions { t_stop: 0.0, ..RenderOptions::at(TIME) });
+    let full = render(
+        &m,
+        geometry(0.0, thres),
+        RenderOptions {
+            t_stop: 0.0,
+            ..RenderOptions::at(TIME)
+        },
+    );
     let stopped = render(&m, geometry(0.0, thres), RenderOptions::at(TIME));
-    println!("early stop: {} of {} samples", stopped.samples, full.samples);
-    assert!(stopped.samples < full.samples * 9 / 10, "opaque rays stop early: {} of {} samples", stopped.samples, full.samples);
+    println!(
+        "early stop: {} of {} samples",
+        stopped.samples, full.samples
+    );
+    assert!(
+        stopped.samples < full.samples * 9 / 10,
+        "opaque rays stop early: {} of {} samples",
+        stopped.samples,
+        full.samples
+    );
     let e = worst(&stopped.rgb, &full.rgb);
     assert!(e < 2e-3, "early stop changed a pixel by {e}");
 
@@ -108,12 +212,32 @@ fn check(fine: bool) {
     let (w_last, b_last) = *shape.offsets().last().unwrap();
     identity[w_last..].iter_mut().for_each(|v| *v = 0.0);
     identity[b_last + 3] = 30.0;
-    let canonical = render(&m, geometry(1e-3, thres), RenderOptions { deformation: false, ..RenderOptions::at(TIME) });
-    let still = render(&model(fine, &identity), geometry(1e-3, thres), RenderOptions::at(TIME));
+    let canonical = render(
+        &m,
+        geometry(1e-3, thres),
+        RenderOptions {
+            deformation: false,
+            ..RenderOptions::at(TIME)
+        },
+    );
+    let still = render(
+        &model(fine, &identity),
+        geometry(1e-3, thres),
+        RenderOptions::at(TIME),
+    );
     let deformed = render(&m, geometry(1e-3, thres), RenderOptions::at(TIME));
-    assert!(worst(&canonical.rgb, &still.rgb) < 1e-5, "deformation off vs identity deformation");
-    assert!(canonical.motion.iter().all(|&d| d == 0.0), "no motion with deformation off");
-    assert!(worst(&canonical.rgb, &deformed.rgb) > 1e-2, "the deformation changes the image");
+    assert!(
+        worst(&canonical.rgb, &still.rgb) < 1e-5,
+        "deformation off vs identity deformation"
+    );
+    assert!(
+        canonical.motion.iter().all(|&d| d == 0.0),
+        "no motion with deformation off"
+    );
+    assert!(
+        worst(&canonical.rgb, &deformed.rgb) > 1e-2,
+        "the deformation changes the image"
+    );
 }
 
 #[test]
@@ -153,19 +277,79 @@ fn time_masks_skip_empty_space_and_keep_the_image() {
     mlp[w_last..].iter_mut().for_each(|v| *v *= 0.05);
     let m = Model::from_host(ctx, BOUNDS, dres, rres, &dgrid, &mlp, &density, &color).unwrap();
     let g = geometry(0.0, 0.0);
-    let settings = TimeMaskSettings { buckets: 4, times_per_bucket: 2, alpha_thres: 1e-6 };
-    let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx).unwrap(), &RenderModel { model: &m, deform_mask: None, time_masks: None, geometry: g }, &settings).unwrap();
+    let settings = TimeMaskSettings {
+        buckets: 4,
+        times_per_bucket: 2,
+        alpha_thres: 1e-6,
+    };
+    let masks = TimeMasks::build(
+        ctx,
+        &ModelKernels::new(ctx).unwrap(),
+        &RenderModel {
+            model: &m,
+            deform_mask: None,
+            time_masks: None,
+            geometry: g,
+        },
+        &settings,
+    )
+    .unwrap();
     println!("time masks occupied: {:?}", masks.occupied);
     assert_eq!(masks.buckets.len(), 4);
-    assert!(masks.occupied.iter().all(|&o| o > 0.2 && o < 0.9), "about half the box is empty: {:?}", masks.occupied);
+    assert!(
+        masks.occupied.iter().all(|&o| o > 0.2 && o < 0.9),
+        "about half the box is empty: {:?}",
+        masks.occupied
+    );
     let mut renderer = Renderer::new(ctx).unwrap();
     for time in [0.0, 0.4, 1.0] {
-        let opts = RenderOptions { t_stop: 0.0, ..RenderOptions::at(time) };
-        let plain = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: None, geometry: g }, &camera(), &opts).unwrap();
-        let masked = renderer.render(ctx, &RenderModel { model: &m, deform_mask: None, time_masks: Some(&masks), geometry: g }, &camera(), &opts).unwrap();
-        let e = [worst(&masked.rgb, &plain.rgb), worst(&masked.depth, &plain.depth), worst(&masked.opacity, &plain.opacity)].into_iter().fold(0.0, nan_max);
-        println!("t = {time}: {} of {} samples with the masks, worst difference {e:.1e}", masked.samples, plain.samples);
-        assert!(masked.samples < plain.samples * 3 / 4, "the masks skip the empty half: {} of {} samples", masked.samples, plain.samples);
+        let opts = RenderOptions {
+            t_stop: 0.0,
+            ..RenderOptions::at(time)
+        };
+        let plain = renderer
+            .render(
+                ctx,
+                &RenderModel {
+                    model: &m,
+                    deform_mask: None,
+                    time_masks: None,
+                    geometry: g,
+                },
+                &camera(),
+                &opts,
+            )
+            .unwrap();
+        let masked = renderer
+            .render(
+                ctx,
+                &RenderModel {
+                    model: &m,
+                    deform_mask: None,
+                    time_masks: Some(&masks),
+                    geometry: g,
+                },
+                &camera(),
+                &opts,
+            )
+            .unwrap();
+        let e = [
+            worst(&masked.rgb, &plain.rgb),
+            worst(&masked.depth, &plain.depth),
+            worst(&masked.opacity, &plain.opacity),
+        ]
+        .into_iter()
+        .fold(0.0, nan_max);
+        println!(
+            "t = {time}: {} of {} samples with the masks, worst difference {e:.1e}",
+            masked.samples, plain.samples
+        );
+        assert!(
+            masked.samples < plain.samples * 3 / 4,
+            "the masks skip the empty half: {} of {} samples",
+            masked.samples,
+            plain.samples
+        );
         assert!(e < 1e-5, "the masks changed the image by {e} at t = {time}");
     }
 }

@@ -31,7 +31,12 @@ pub fn ctx_counted() -> &'static GpuContext {
 /// A second device that always uses the compare-exchange emulation of float atomics.
 pub fn ctx_fallback() -> &'static GpuContext {
     static CTX: OnceLock<GpuContext> = OnceLock::new();
-    CTX.get_or_init(|| open(GpuOptions { force_atomic_fallback: true, ..Default::default() }))
+    CTX.get_or_init(|| {
+        open(GpuOptions {
+            force_atomic_fallback: true,
+            ..Default::default()
+        })
+    })
 }
 
 pub fn rng(seed: u64) -> StdRng {
@@ -53,10 +58,15 @@ pub fn upload(ctx: &GpuContext, label: &str, data: &[f32]) -> GpuTensor {
 }
 
 /// Records with `f`, submits, and waits.
-pub fn run(ctx: &GpuContext, label: &str, f: impl FnOnce(&mut wgpu::CommandEncoder) -> ndvg_core::Result<()>) {
+pub fn run(
+    ctx: &GpuContext,
+    label: &str,
+    f: impl FnOnce(&mut wgpu::CommandEncoder) -> ndvg_core::Result<()>,
+) {
     let mut enc = ctx.encoder(label);
     f(&mut enc).unwrap_or_else(|e| panic!("{label}: {e}"));
-    ctx.submit(label, enc).unwrap_or_else(|e| panic!("{label}: {e}"));
+    ctx.submit(label, enc)
+        .unwrap_or_else(|e| panic!("{label}: {e}"));
     ctx.wait().expect("wait");
 }
 
@@ -82,7 +92,10 @@ pub fn nan_max(worst: f64, v: f64) -> f64 {
 /// a NaN (and infinite where one holds an infinity the other does not).
 pub fn worst_difference(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "compared slices differ in length");
-    a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs() / (y as f64).abs().max(1.0)).fold(0.0, nan_max)
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs() / (y as f64).abs().max(1.0))
+        .fold(0.0, nan_max)
 }
 
 /// Every element within `abs + rel * |want|`.
@@ -93,11 +106,23 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], abs: f64, rel: f64) {
         let err = (g as f64 - w).abs();
         let excess = err - (abs + rel * w.abs());
         if !(g as f64).is_finite() || excess > worst.1 {
-            worst = (i, if (g as f64).is_finite() { excess } else { f64::INFINITY });
+            worst = (
+                i,
+                if (g as f64).is_finite() {
+                    excess
+                } else {
+                    f64::INFINITY
+                },
+            );
         }
     }
     let (i, e) = worst;
-    assert!(e <= 0.0, "{what}: element {i} is {} but should be {} (tolerance {abs} + {rel}*|x|)", got[i], want[i]);
+    assert!(
+        e <= 0.0,
+        "{what}: element {i} is {} but should be {} (tolerance {abs} + {rel}*|x|)",
+        got[i],
+        want[i]
+    );
 }
 
 /// Norm-wise relative error below `tol`.
@@ -117,6 +142,9 @@ mod tests {
         assert!(worst_difference(&[1.0, f32::NAN], &[1.0, 2.0]).is_nan());
         assert!(worst_difference(&[1.0, 2.0], &[f32::NAN, 2.0]).is_nan());
         assert_eq!(worst_difference(&[f32::INFINITY], &[1.0]), f64::INFINITY);
-        assert!([0.1, f64::NAN, 0.2].into_iter().fold(0.0, nan_max).is_nan(), "a NaN in the middle is not dropped");
+        assert!(
+            [0.1, f64::NAN, 0.2].into_iter().fold(0.0, nan_max).is_nan(),
+            "a NaN in the middle is not dropped"
+        );
     }
 }

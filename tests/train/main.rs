@@ -9,7 +9,9 @@ use std::sync::Arc;
 use ndvg_core::checkpoint::Checkpoint;
 use ndvg_core::data::{load_dnerf, load_scene, LoadOptions, Scene, SceneFormat, SplitKind};
 use ndvg_core::render::{RenderOptions, Renderer, TrainedModel};
-use ndvg_core::train::process::{run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
+use ndvg_core::train::process::{
+    run_training, Control, Outcome, RunOptions, StageKind, TrainEvent,
+};
 use ndvg_core::train::TrainConfig;
 use ndvg_core::NdvgError;
 use ndvg_tests::ctx;
@@ -20,7 +22,11 @@ use ndvg_tests::ctx;
 const TEST_PSNR_FLOOR: f64 = 16.0;
 
 fn scene() -> Scene {
-    load_dnerf(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/bouncingballs"), &LoadOptions { downscale: 16 }).expect("bouncingballs")
+    load_dnerf(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dnerf/bouncingballs"),
+        &LoadOptions { downscale: 16 },
+    )
+    .expect("bouncingballs")
 }
 
 /// The tiny schedule at CI size: fewer steps, rays and voxels, a larger initial alpha so
@@ -28,7 +34,12 @@ fn scene() -> Scene {
 /// and takes ~100 steps), and two progressive-scaling steps in the fine stage.
 fn config() -> TrainConfig {
     let mut cfg = TrainConfig::tiny();
-    let env = |k: &str, d: u32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let env = |k: &str, d: u32| {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(d)
+    };
     cfg.coarse.iters = env("NDVG_TEST_ITERS", 150);
     cfg.coarse.rays = 256;
     cfg.coarse.deform_voxels = 20 * 20 * 20;
@@ -85,8 +96,18 @@ fn distance(a: &Path, b: &Path) -> f64 {
     };
     let (x, y) = (read(a), read(b));
     assert_eq!(x.len(), y.len(), "model sizes");
-    let d: f64 = x.iter().zip(&y).map(|(p, q)| (*p as f64 - *q as f64).powi(2)).sum::<f64>().sqrt();
-    d / x.iter().map(|p| (*p as f64).powi(2)).sum::<f64>().sqrt().max(1e-12)
+    let d: f64 = x
+        .iter()
+        .zip(&y)
+        .map(|(p, q)| (*p as f64 - *q as f64).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    d / x
+        .iter()
+        .map(|p| (*p as f64).powi(2))
+        .sum::<f64>()
+        .sqrt()
+        .max(1e-12)
 }
 
 #[test]
@@ -121,8 +142,19 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
         let mut renderer = Renderer::new(ctx).expect("viewer renderer");
         let mut seen = Vec::new();
         for model in snapshots {
-            let view = renderer.render(ctx, &model.view(), &frame.camera, &RenderOptions::at(frame.time)).expect("render a snapshot");
-            seen.push((model.stage.clone(), model.step, ndvg_core::metrics::psnr(&view.rgb, &frame.rgb)));
+            let view = renderer
+                .render(
+                    ctx,
+                    &model.view(),
+                    &frame.camera,
+                    &RenderOptions::at(frame.time),
+                )
+                .expect("render a snapshot");
+            seen.push((
+                model.stage.clone(),
+                model.step,
+                ndvg_core::metrics::psnr(&view.rgb, &frame.rgb),
+            ));
         }
         seen
     });
@@ -187,45 +219,114 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     // on a clock that leaves the scoring out.
     println!("test-view curve: {test_points:?}");
     let at: Vec<(&str, u32)> = test_points.iter().map(|p| (p.0, p.1)).collect();
-    assert_eq!(at, [("coarse", 50), ("coarse", 100), ("coarse", 150), ("fine", 50), ("fine", 60)]);
-    assert!(test_points.iter().all(|p| p.3.is_finite() && p.3 > 5.0 && p.4 == 2), "{test_points:?}");
-    assert!(test_points.windows(2).all(|w| w[1].2 >= w[0].2), "the wall clock runs forward: {test_points:?}");
-    let paused = events.iter().position(|e| e.starts_with("Paused")).expect("a Paused event");
-    assert!(events[paused + 1].starts_with("Resumed"), "Paused is followed by Resumed");
+    assert_eq!(
+        at,
+        [
+            ("coarse", 50),
+            ("coarse", 100),
+            ("coarse", 150),
+            ("fine", 50),
+            ("fine", 60)
+        ]
+    );
+    assert!(
+        test_points
+            .iter()
+            .all(|p| p.3.is_finite() && p.3 > 5.0 && p.4 == 2),
+        "{test_points:?}"
+    );
+    assert!(
+        test_points.windows(2).all(|w| w[1].2 >= w[0].2),
+        "the wall clock runs forward: {test_points:?}"
+    );
+    let paused = events
+        .iter()
+        .position(|e| e.starts_with("Paused"))
+        .expect("a Paused event");
+    assert!(
+        events[paused + 1].starts_with("Resumed"),
+        "Paused is followed by Resumed"
+    );
 
     // The coarse stage learns.
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&model_loss[..5]), mean(&model_loss[model_loss.len() - 5..]));
-    println!("coarse photometric loss {first:.5} -> {last:.5} (batch PSNR {:.2} dB)", -10.0 * last.log10());
+    let (first, last) = (
+        mean(&model_loss[..5]),
+        mean(&model_loss[model_loss.len() - 5..]),
+    );
+    println!(
+        "coarse photometric loss {first:.5} -> {last:.5} (batch PSNR {:.2} dB)",
+        -10.0 * last.log10()
+    );
     // Measured: 0.044 -> 0.0095 (20.2 dB) in 150 steps on lavapipe; thresholds leave margin.
-    assert!(last < 0.4 * first, "photometric loss {first:.5} -> {last:.5} should fall below 40%");
-    assert!(-10.0 * last.log10() > 16.0, "coarse batch PSNR {:.2} dB", -10.0 * last.log10());
+    assert!(
+        last < 0.4 * first,
+        "photometric loss {first:.5} -> {last:.5} should fall below 40%"
+    );
+    assert!(
+        -10.0 * last.log10() > 16.0,
+        "coarse batch PSNR {:.2} dB",
+        -10.0 * last.log10()
+    );
     // What the fine stage takes from it: a tighter box and two non-trivial masks.
     let (fine_box, coarse_box, deform_occ, canonical_occ) = prepared.expect("FinePrepared");
-    println!("fine box {:.1}% of the coarse box; masks {:.1}% / {:.1}% occupied", 100.0 * fine_box.volume() / coarse_box.volume(), 100.0 * deform_occ, 100.0 * canonical_occ);
-    assert!(fine_box.volume() < coarse_box.volume(), "the fine box is tighter");
+    println!(
+        "fine box {:.1}% of the coarse box; masks {:.1}% / {:.1}% occupied",
+        100.0 * fine_box.volume() / coarse_box.volume(),
+        100.0 * deform_occ,
+        100.0 * canonical_occ
+    );
+    assert!(
+        fine_box.volume() < coarse_box.volume(),
+        "the fine box is tighter"
+    );
     for occ in [deform_occ, canonical_occ] {
         assert!(occ > 0.0 && occ < 0.9, "mask occupancy {occ}");
     }
     // Means over ten steps: the fine batches' losses are noisy (bouncingballs is mostly
     // white background, so the fine stage starts low).
-    let (fine_first, fine_last) = (mean(&fine_loss[..10]), mean(&fine_loss[fine_loss.len() - 10..]));
-    println!("fine stage: photometric loss {fine_first:.5} -> {fine_last:.5} ({:.2} dB)", -10.0 * fine_last.log10());
-    assert!(fine_last < 0.85 * fine_first, "fine-stage loss {fine_first:.5} -> {fine_last:.5}");
+    let (fine_first, fine_last) = (
+        mean(&fine_loss[..10]),
+        mean(&fine_loss[fine_loss.len() - 10..]),
+    );
+    println!(
+        "fine stage: photometric loss {fine_first:.5} -> {fine_last:.5} ({:.2} dB)",
+        -10.0 * fine_last.log10()
+    );
+    assert!(
+        fine_last < 0.85 * fine_first,
+        "fine-stage loss {fine_first:.5} -> {fine_last:.5}"
+    );
     let m = metrics.expect("Evaluated");
-    println!("test views: PSNR {:.2} dB, SSIM {:.3} ({:?}), {:.2} s per view", m.mean_psnr, m.mean_ssim, m.psnr, m.seconds_per_view);
+    println!(
+        "test views: PSNR {:.2} dB, SSIM {:.3} ({:?}), {:.2} s per view",
+        m.mean_psnr, m.mean_ssim, m.psnr, m.seconds_per_view
+    );
     assert_eq!(m.psnr.len(), 4, "eval_limit");
     assert!(m.psnr.iter().chain(&m.ssim).all(|v| v.is_finite()));
-    assert!(m.mean_psnr > TEST_PSNR_FLOOR, "test PSNR {:.2} dB", m.mean_psnr);
+    assert!(
+        m.mean_psnr > TEST_PSNR_FLOOR,
+        "test PSNR {:.2} dB",
+        m.mean_psnr
+    );
 
     // --profile counted what the host asked of the device in one non-logging step per stage.
     println!("per-step host counts: {step_counts:?}");
-    assert_eq!(step_counts.iter().map(|(s, ..)| *s).collect::<Vec<_>>(), [StageKind::Coarse, StageKind::Fine]);
+    assert_eq!(
+        step_counts.iter().map(|(s, ..)| *s).collect::<Vec<_>>(),
+        [StageKind::Coarse, StageKind::Fine]
+    );
     for (stage, iteration, c) in &step_counts {
-        assert!(*iteration > 5, "{stage} counted at {iteration}, before warm-up");
+        assert!(
+            *iteration > 5,
+            "{stage} counted at {iteration}, before warm-up"
+        );
         // Warm: nothing created; one submit, split once by each wait (this run logs every
         // step, so its read-back waits).
-        assert!(c.dispatches > 10 && c.buffers_created == 0 && c.bind_groups_created == 0, "{stage}: {c:?}");
+        assert!(
+            c.dispatches > 10 && c.buffers_created == 0 && c.bind_groups_created == 0,
+            "{stage}: {c:?}"
+        );
         assert_eq!(c.submits, c.blocking_waits + 1, "{stage}: {c:?}");
         // The sample counts stay on the device: a logging step waits once, to read its loss
         // totals, counts and the guard's counts together.
@@ -238,16 +339,40 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     let seen = viewer.join().expect("viewer thread");
     println!("live view: {seen:?}");
     let steps: Vec<(&str, u32)> = seen.iter().map(|(s, i, _)| (s.as_str(), *i)).collect();
-    assert_eq!(steps, [("coarse", 50), ("coarse", 100), ("coarse", 150), ("fine", 50), ("fine", 60)], "snapshots");
+    assert_eq!(
+        steps,
+        [
+            ("coarse", 50),
+            ("coarse", 100),
+            ("coarse", 150),
+            ("fine", 50),
+            ("fine", 60)
+        ],
+        "snapshots"
+    );
     let (.., last_psnr) = seen[seen.len() - 1];
-    assert!((last_psnr - m.psnr[0]).abs() < 1e-3, "final snapshot renders at {last_psnr:.4} dB, the evaluation at {:.4} dB", m.psnr[0]);
+    assert!(
+        (last_psnr - m.psnr[0]).abs() < 1e-3,
+        "final snapshot renders at {last_psnr:.4} dB, the evaluation at {:.4} dB",
+        m.psnr[0]
+    );
 
     // Resumed mid-fine from the kept checkpoint: the same final model (only the order of
     // float atomics differs between the two runs).
     let resume_out = out_dir("resumed-fine");
-    let opts_b = RunOptions { out: resume_out.clone(), eval_split: None, snapshot_every: 0, resume: Some(Checkpoint::load(&kept("fine")).expect("kept fine checkpoint")), ..opts.clone() };
-    run_training(ctx, &scene, &cfg, &opts_b, &Control::default(), &mut |_| {}).expect("resumed fine run");
-    let drift = distance(&out.join("fine.safetensors"), &resume_out.join("fine.safetensors"));
+    let opts_b = RunOptions {
+        out: resume_out.clone(),
+        eval_split: None,
+        snapshot_every: 0,
+        resume: Some(Checkpoint::load(&kept("fine")).expect("kept fine checkpoint")),
+        ..opts.clone()
+    };
+    run_training(ctx, &scene, &cfg, &opts_b, &Control::default(), &mut |_| {})
+        .expect("resumed fine run");
+    let drift = distance(
+        &out.join("fine.safetensors"),
+        &resume_out.join("fine.safetensors"),
+    );
     println!("fine: resumed vs uninterrupted model differ by {drift:.2e} (relative L2)");
     assert!(drift < 1e-4, "the resumed fine run drifted by {drift:.2e}");
 
@@ -255,18 +380,39 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
     // model, and a rolling checkpoint to continue from.
     let resume_out = out_dir("resumed-coarse");
     let control = Control::default();
-    let opts_c = RunOptions { out: resume_out.clone(), eval_split: None, snapshot_every: 0, resume: Some(Checkpoint::load(&kept("coarse")).expect("kept coarse checkpoint")), ..opts.clone() };
+    let opts_c = RunOptions {
+        out: resume_out.clone(),
+        eval_split: None,
+        snapshot_every: 0,
+        resume: Some(Checkpoint::load(&kept("coarse")).expect("kept coarse checkpoint")),
+        ..opts.clone()
+    };
     let outcome = run_training(ctx, &scene, &cfg, &opts_c, &control, &mut |e| {
-        if let TrainEvent::StageStarted { stage: StageKind::Fine, .. } = e {
+        if let TrainEvent::StageStarted {
+            stage: StageKind::Fine,
+            ..
+        } = e
+        {
             control.stop();
         }
     })
     .expect("resumed coarse run");
-    let Outcome::Stopped { checkpoint } = outcome else { panic!("the run should stop on request: {outcome:?}") };
-    assert!(checkpoint.exists(), "a stopped run leaves its rolling checkpoint");
-    let drift = distance(&out.join("coarse.safetensors"), &resume_out.join("coarse.safetensors"));
+    let Outcome::Stopped { checkpoint } = outcome else {
+        panic!("the run should stop on request: {outcome:?}")
+    };
+    assert!(
+        checkpoint.exists(),
+        "a stopped run leaves its rolling checkpoint"
+    );
+    let drift = distance(
+        &out.join("coarse.safetensors"),
+        &resume_out.join("coarse.safetensors"),
+    );
     println!("coarse: resumed vs uninterrupted model differ by {drift:.2e} (relative L2)");
-    assert!(drift < 1e-4, "the resumed coarse run drifted by {drift:.2e}");
+    assert!(
+        drift < 1e-4,
+        "the resumed coarse run drifted by {drift:.2e}"
+    );
     for d in [out, resume_out] {
         let _ = std::fs::remove_dir_all(d);
     }
@@ -285,10 +431,19 @@ fn the_silhouette_loss_is_refused_on_images_without_alpha() {
     let mut cfg = config();
     cfg.fine.weights.alpha = 0.1;
     let opts = bare_options("opaque");
-    let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect_err("refused");
+    let err = run_training(ctx, &scene, &cfg, &opts, &Control::default(), &mut |_| {})
+        .expect_err("refused");
     let msg = err.to_string();
-    assert!(msg.contains("fine.weights.alpha") && msg.contains("no alpha channel") && msg.contains("bouncingballs"), "{msg}");
-    assert!(!opts.out.join("config.json").exists(), "refused before anything was written");
+    assert!(
+        msg.contains("fine.weights.alpha")
+            && msg.contains("no alpha channel")
+            && msg.contains("bouncingballs"),
+        "{msg}"
+    );
+    assert!(
+        !opts.out.join("config.json").exists(),
+        "refused before anything was written"
+    );
 }
 
 /// A run made to diverge (learning rates far too high) goes back to its last good state with
@@ -314,23 +469,42 @@ fn a_diverging_run_halves_its_rates_three_times_then_stops_naming_its_last_good_
     .expect_err("a run with a learning rate of 1e38 diverges");
     let msg = err.to_string();
     let (checkpoint, incidents) = match &err {
-        NdvgError::Diverged { checkpoint, incidents, .. } | NdvgError::NonFinite { checkpoint, incidents, .. } => (checkpoint.clone(), *incidents),
+        NdvgError::Diverged {
+            checkpoint,
+            incidents,
+            ..
+        }
+        | NdvgError::NonFinite {
+            checkpoint,
+            incidents,
+            ..
+        } => (checkpoint.clone(), *incidents),
         other => panic!("not the divergence error: {other}"),
     };
     println!("{msg}\n{warnings:#?}");
     assert_eq!(incidents, ndvg_core::train::process::MAX_GUARD_INCIDENTS);
-    let halvings: Vec<&String> = warnings.iter().filter(|w| w.contains("such reductions")).collect();
+    let halvings: Vec<&String> = warnings
+        .iter()
+        .filter(|w| w.contains("such reductions"))
+        .collect();
     assert_eq!(halvings.len(), 3, "one warning per halving: {warnings:#?}");
     for (w, factor) in halvings.iter().zip(["0.5", "0.25", "0.125"]) {
         assert!(w.contains(&format!("at {factor} of the schedule's")), "{w}");
     }
-    assert!(msg.contains(&checkpoint.display().to_string()) && msg.contains("coarse stage"), "{msg}");
+    assert!(
+        msg.contains(&checkpoint.display().to_string()) && msg.contains("coarse stage"),
+        "{msg}"
+    );
     let saved = Checkpoint::load(&checkpoint).expect("the last good state loads");
     for name in ["density", "deform_mlp"] {
         let t = saved.tensor_any(name).expect("a tensor of the model");
-        assert!(t.data.iter().all(|v| v.is_finite()), "{name} holds a non-finite value");
+        assert!(
+            t.data.iter().all(|v| v.is_finite()),
+            "{name} holds a non-finite value"
+        );
     }
-    ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &saved).expect("training can go on from it");
+    ndvg_core::train::Stage::from_checkpoint(ctx, &scene, &saved)
+        .expect("training can go on from it");
     let _ = std::fs::remove_dir_all(&opts.out);
 }
 
@@ -348,13 +522,31 @@ struct EffectRun {
 fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
     use ndvg_core::data::synth::{write_scene, SynthOptions};
     let dir = out_dir(name);
-    write_scene(&dir, &SynthOptions { kind, size: 32, train: 40, val: 2, test: 4, seed: 3, motion_scale: 1.0, ..SynthOptions::new(kind) }).expect("synthetic scene");
+    write_scene(
+        &dir,
+        &SynthOptions {
+            kind,
+            size: 32,
+            train: 40,
+            val: 2,
+            test: 4,
+            seed: 3,
+            motion_scale: 1.0,
+            ..SynthOptions::new(kind)
+        },
+    )
+    .expect("synthetic scene");
     let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("synthetic scene loads");
     (dir, scene)
 }
 
 /// A short schedule on `scene` with `effects`, scored on its four test views.
-fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train::effects::EffectSettings) -> EffectRun {
+fn effect_run(
+    scene: &Scene,
+    data: &Path,
+    name: &str,
+    effects: ndvg_core::train::effects::EffectSettings,
+) -> EffectRun {
     let mut cfg = config();
     // Long enough for the coarse stage to pass 20 dB on these scenes.
     cfg.coarse.iters = 250;
@@ -366,7 +558,9 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
     // What is still `auto` is decided as `train` decides it, and large motion's d_norm applies;
     // the images go on the background decided, as `train` puts them.
     cfg.resolve_effects(scene);
-    let scene = &scene.clone().with_background(cfg.effects.background.level());
+    let scene = &scene
+        .clone()
+        .with_background(cfg.effects.background.level());
     let out = out_dir(name);
     let opts = RunOptions {
         out: out.clone(),
@@ -380,23 +574,52 @@ fn effect_run(scene: &Scene, data: &Path, name: &str, effects: ndvg_core::train:
         test_every: 0,
         test_views: 0,
     };
-    let (mut gpu_ms, mut modules, mut psnr, mut decided) = (Vec::new(), std::collections::BTreeSet::new(), f64::NAN, Vec::new());
-    run_training(ctx(), scene, &cfg, &opts, &Control::default(), &mut |e| match e {
-        TrainEvent::Profiled { stage, timings, .. } => {
-            gpu_ms.push((stage, timings.iter().map(|t| t.nanos).sum::<f64>() / 1e6));
-            modules.extend(timings.into_iter().map(|t| t.module));
-        }
-        TrainEvent::Evaluated { metrics, .. } => psnr = metrics.mean_psnr,
-        TrainEvent::EffectDecided { line, .. } => decided.push(line),
-        // A warm step that does not log: nothing created on the device, one submit, and no
-        // wait (the sample counts stay on the device).
-        TrainEvent::StepCounts { stage, counts: c, .. } => {
-            assert_eq!((c.buffers_created, c.bind_groups_created, c.submits, c.blocking_waits), (0, 0, 1, 0), "{name}, {stage} stage: {c:?}")
-        }
-        _ => {}
-    })
+    let (mut gpu_ms, mut modules, mut psnr, mut decided) = (
+        Vec::new(),
+        std::collections::BTreeSet::new(),
+        f64::NAN,
+        Vec::new(),
+    );
+    run_training(
+        ctx(),
+        scene,
+        &cfg,
+        &opts,
+        &Control::default(),
+        &mut |e| match e {
+            TrainEvent::Profiled { stage, timings, .. } => {
+                gpu_ms.push((stage, timings.iter().map(|t| t.nanos).sum::<f64>() / 1e6));
+                modules.extend(timings.into_iter().map(|t| t.module));
+            }
+            TrainEvent::Evaluated { metrics, .. } => psnr = metrics.mean_psnr,
+            TrainEvent::EffectDecided { line, .. } => decided.push(line),
+            // A warm step that does not log: nothing created on the device, one submit, and no
+            // wait (the sample counts stay on the device).
+            TrainEvent::StepCounts {
+                stage, counts: c, ..
+            } => {
+                assert_eq!(
+                    (
+                        c.buffers_created,
+                        c.bind_groups_created,
+                        c.submits,
+                        c.blocking_waits
+                    ),
+                    (0, 0, 1, 0),
+                    "{name}, {stage} stage: {c:?}"
+                )
+            }
+            _ => {}
+        },
+    )
     .expect("training run");
-    EffectRun { psnr, gpu_ms, modules, out, decided }
+    EffectRun {
+        psnr,
+        gpu_ms,
+        modules,
+        out,
+        decided,
+    }
 }
 
 /// View-dependent colour on `auto` is decided on the coarse model's surfaces, before the
@@ -419,22 +642,56 @@ fn view_dependent_colour_is_decided_on_the_coarse_model() {
     for (kind, name, motion, expect_on) in cases {
         let (data, scene) = synthetic_scene(kind, name);
         assert_eq!(kind.truth().view_dependent, expect_on);
-        let run = effect_run(&scene, &data, &format!("{name}-auto"), EffectSettings { motion, ..Default::default() });
+        let run = effect_run(
+            &scene,
+            &data,
+            &format!("{name}-auto"),
+            EffectSettings {
+                motion,
+                ..Default::default()
+            },
+        );
         println!("{kind:?}: {:.2} dB; {:?}", run.psnr, run.decided);
-        assert_eq!(run.decided.len(), 1, "{kind:?}: one decision after the coarse stage: {:?}", run.decided);
+        assert_eq!(
+            run.decided.len(),
+            1,
+            "{kind:?}: one decision after the coarse stage: {:?}",
+            run.decided
+        );
         // The scene's truth; or, where this short run's measure lies within its noise of the
         // threshold (the moving scenes' coarse models are rough here), the paper's MLP,
         // marked uncertain.
-        let want = if expect_on { "view-dependent colour: on (" } else { "view-dependent colour: off (" };
-        let uncertain = run.decided[0].starts_with("view-dependent colour: on (uncertain, the paper's colour MLP");
-        assert!(run.decided[0].starts_with(want) || (uncertain && motion == Switch::Auto), "{kind:?}: {}", run.decided[0]);
+        let want = if expect_on {
+            "view-dependent colour: on ("
+        } else {
+            "view-dependent colour: off ("
+        };
+        let uncertain = run.decided[0]
+            .starts_with("view-dependent colour: on (uncertain, the paper's colour MLP");
+        assert!(
+            run.decided[0].starts_with(want) || (uncertain && motion == Switch::Auto),
+            "{kind:?}: {}",
+            run.decided[0]
+        );
         let expect_on = expect_on || uncertain;
         let fine = Checkpoint::load(&run.out.join("fine.safetensors")).expect("checkpoint");
         let cfg: ndvg_core::train::TrainConfig = fine.meta_json("config").expect("config");
-        assert_eq!(cfg.effects.view_dependent, if expect_on { Switch::On } else { Switch::Off });
-        assert!(cfg.effects.decisions.iter().any(|l| l == &run.decided[0]), "{:?}", cfg.effects.decisions);
-        assert_eq!(fine.tensor_any("color_mlp").is_ok(), expect_on, "{kind:?}: the colour MLP follows the decision");
-        let model = TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
+        assert_eq!(
+            cfg.effects.view_dependent,
+            if expect_on { Switch::On } else { Switch::Off }
+        );
+        assert!(
+            cfg.effects.decisions.iter().any(|l| l == &run.decided[0]),
+            "{:?}",
+            cfg.effects.decisions
+        );
+        assert_eq!(
+            fine.tensor_any("color_mlp").is_ok(),
+            expect_on,
+            "{kind:?}: the colour MLP follows the decision"
+        );
+        let model =
+            TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
         assert_eq!(model.model.canonical.mlp().is_some(), expect_on);
         // It trained: the moving scenes score lower on this short schedule (18-19 dB here).
         let floor = if motion == Switch::Off { 18.0 } else { 15.0 };
@@ -457,44 +714,138 @@ fn a_static_scene_trains_faster_without_the_deformation_module() {
     use ndvg_core::train::effects::{EffectSettings, Switch};
     let _turn = one_run_at_a_time();
     let (data, scene) = synthetic_scene(SynthKind::Static, "static-scene");
-    let with = |motion, view_dependent| EffectSettings { motion, large_motion: Switch::Off, view_dependent, ..Default::default() };
-    let on = effect_run(&scene, &data, "static-motion-on", with(Switch::On, Switch::On));
-    let off = effect_run(&scene, &data, "static-motion-off", with(Switch::Off, Switch::On));
-    let matte = effect_run(&scene, &data, "static-matte", with(Switch::Off, Switch::Off));
-    println!("motion and view-dependent colour off: {:.2} dB, GPU ms per step {:?}", matte.psnr, matte.gpu_ms);
-    assert!(matte.modules.iter().all(|m| !m.starts_with("colour MLP") && !m.starts_with("deformation")), "{:?}", matte.modules);
-    assert!(off.modules.iter().any(|m| m.starts_with("colour MLP")), "{:?}", off.modules);
-    assert!(matte.gpu_ms[1].1 < 0.8 * off.gpu_ms[1].1, "fine step without the colour MLP: {:.1} ms against {:.1} ms", matte.gpu_ms[1].1, off.gpu_ms[1].1);
-    assert!(matte.psnr >= off.psnr - 0.5, "a matte scene without view-dependent colour: {:.2} dB against {:.2} dB", matte.psnr, off.psnr);
+    let with = |motion, view_dependent| EffectSettings {
+        motion,
+        large_motion: Switch::Off,
+        view_dependent,
+        ..Default::default()
+    };
+    let on = effect_run(
+        &scene,
+        &data,
+        "static-motion-on",
+        with(Switch::On, Switch::On),
+    );
+    let off = effect_run(
+        &scene,
+        &data,
+        "static-motion-off",
+        with(Switch::Off, Switch::On),
+    );
+    let matte = effect_run(
+        &scene,
+        &data,
+        "static-matte",
+        with(Switch::Off, Switch::Off),
+    );
+    println!(
+        "motion and view-dependent colour off: {:.2} dB, GPU ms per step {:?}",
+        matte.psnr, matte.gpu_ms
+    );
+    assert!(
+        matte
+            .modules
+            .iter()
+            .all(|m| !m.starts_with("colour MLP") && !m.starts_with("deformation")),
+        "{:?}",
+        matte.modules
+    );
+    assert!(
+        off.modules.iter().any(|m| m.starts_with("colour MLP")),
+        "{:?}",
+        off.modules
+    );
+    assert!(
+        matte.gpu_ms[1].1 < 0.8 * off.gpu_ms[1].1,
+        "fine step without the colour MLP: {:.1} ms against {:.1} ms",
+        matte.gpu_ms[1].1,
+        off.gpu_ms[1].1
+    );
+    assert!(
+        matte.psnr >= off.psnr - 0.5,
+        "a matte scene without view-dependent colour: {:.2} dB against {:.2} dB",
+        matte.psnr,
+        off.psnr
+    );
     let fine = Checkpoint::load(&matte.out.join("fine.safetensors")).expect("checkpoint");
-    assert!(fine.tensor_any("color_mlp").is_err() && fine.tensor_any("feature_grid").is_err() && fine.tensor_any("color_grid").is_ok(), "a fine model without view-dependent colour");
+    assert!(
+        fine.tensor_any("color_mlp").is_err()
+            && fine.tensor_any("feature_grid").is_err()
+            && fine.tensor_any("color_grid").is_ok(),
+        "a fine model without view-dependent colour"
+    );
     let model = TrainedModel::from_checkpoint(ctx(), &fine, None).expect("it loads for rendering");
     assert!(model.model.canonical.mlp().is_none());
-    println!("static scene: motion on {:.2} dB, GPU ms per step {:?}; motion off {:.2} dB, {:?}", on.psnr, on.gpu_ms, off.psnr, off.gpu_ms);
-    let deformation_modules = |r: &EffectRun| r.modules.iter().filter(|m| m.starts_with("deformation")).cloned().collect::<Vec<_>>();
-    assert!(!deformation_modules(&on).is_empty(), "motion on dispatches the deformation module: {:?}", on.modules);
-    assert!(deformation_modules(&off).is_empty(), "motion off dispatched {:?}", deformation_modules(&off));
+    println!(
+        "static scene: motion on {:.2} dB, GPU ms per step {:?}; motion off {:.2} dB, {:?}",
+        on.psnr, on.gpu_ms, off.psnr, off.gpu_ms
+    );
+    let deformation_modules = |r: &EffectRun| {
+        r.modules
+            .iter()
+            .filter(|m| m.starts_with("deformation"))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        !deformation_modules(&on).is_empty(),
+        "motion on dispatches the deformation module: {:?}",
+        on.modules
+    );
+    assert!(
+        deformation_modules(&off).is_empty(),
+        "motion off dispatched {:?}",
+        deformation_modules(&off)
+    );
     assert_eq!(on.gpu_ms.len(), 2, "a profiled step per stage");
     // The coarse step is mostly the deformation module; the fine step's colour MLP, whose
     // backward reduces its weight-gradient slots over the step buffers' capacity whatever
     // the motion, leaves less to save on this small scene.
     for ((stage, a), (_, b)) in on.gpu_ms.iter().zip(&off.gpu_ms) {
-        let most = if *stage == StageKind::Coarse { 0.8 } else { 0.95 };
-        assert!(b < &(most * a), "{stage}: motion off takes {b:.1} ms of GPU time per step, motion on {a:.1} ms");
+        let most = if *stage == StageKind::Coarse {
+            0.8
+        } else {
+            0.95
+        };
+        assert!(
+            b < &(most * a),
+            "{stage}: motion off takes {b:.1} ms of GPU time per step, motion on {a:.1} ms"
+        );
     }
-    assert!(on.psnr > 18.0 && off.psnr >= on.psnr - 0.5, "test PSNR: motion off {:.2} dB against on {:.2} dB", off.psnr, on.psnr);
+    assert!(
+        on.psnr > 18.0 && off.psnr >= on.psnr - 0.5,
+        "test PSNR: motion off {:.2} dB against on {:.2} dB",
+        off.psnr,
+        on.psnr
+    );
     for stage in ["coarse", "fine"] {
-        let c = Checkpoint::load(&off.out.join(format!("{stage}.safetensors"))).expect("checkpoint");
-        assert!(c.tensor_any("deform_grid").is_err() && c.tensor_any("deform_mlp").is_err(), "{stage}: a static checkpoint holds deformation tensors");
+        let c =
+            Checkpoint::load(&off.out.join(format!("{stage}.safetensors"))).expect("checkpoint");
+        assert!(
+            c.tensor_any("deform_grid").is_err() && c.tensor_any("deform_mlp").is_err(),
+            "{stage}: a static checkpoint holds deformation tensors"
+        );
         let c = Checkpoint::load(&on.out.join(format!("{stage}.safetensors"))).expect("checkpoint");
-        assert!(c.tensor_any("deform_grid").is_ok(), "{stage}: motion on saves its deformation grid");
+        assert!(
+            c.tensor_any("deform_grid").is_ok(),
+            "{stage}: motion on saves its deformation grid"
+        );
     }
     // The static model renders, and a run resumes from its coarse checkpoint into the fine stage.
     let latest = Checkpoint::load(&off.out.join("coarse.safetensors")).expect("coarse checkpoint");
-    let model = TrainedModel::from_checkpoint(ctx(), &latest, None).expect("a static checkpoint loads for rendering");
+    let model = TrainedModel::from_checkpoint(ctx(), &latest, None)
+        .expect("a static checkpoint loads for rendering");
     assert!(model.model.deformation.is_none());
     let frame = &scene.test.frames[0];
-    let view = Renderer::new(ctx()).unwrap().render(ctx(), &model.view(), &frame.camera, &RenderOptions::at(frame.time)).expect("render");
+    let view = Renderer::new(ctx())
+        .unwrap()
+        .render(
+            ctx(),
+            &model.view(),
+            &frame.camera,
+            &RenderOptions::at(frame.time),
+        )
+        .expect("render");
     assert!(view.rgb.iter().all(|v| v.is_finite()));
     let cfg: ndvg_core::train::TrainConfig = latest.meta_json("config").expect("config");
     let opts = RunOptions {
@@ -509,7 +860,8 @@ fn a_static_scene_trains_faster_without_the_deformation_module() {
         test_every: 0,
         test_views: 0,
     };
-    let outcome = run_training(ctx(), &scene, &cfg, &opts, &Control::default(), &mut |_| {}).expect("the static run resumes");
+    let outcome = run_training(ctx(), &scene, &cfg, &opts, &Control::default(), &mut |_| {})
+        .expect("the static run resumes");
     assert!(matches!(outcome, Outcome::Finished { .. }));
     for d in [data, on.out, off.out, matte.out, opts.out] {
         let _ = std::fs::remove_dir_all(d);
@@ -524,26 +876,59 @@ fn a_static_scene_trains_faster_without_the_deformation_module() {
 fn a_capture_trains_as_well_as_the_same_scene_written_as_dnerf() {
     use ndvg_core::data::synth::{write_scene, SynthFormat, SynthKind, SynthOptions};
     let _turn = one_run_at_a_time();
-    let opts = SynthOptions { size: 32, train: 40, val: 2, test: 4, seed: 3, floor: true, ..SynthOptions::new(SynthKind::Moving) };
+    let opts = SynthOptions {
+        size: 32,
+        train: 40,
+        val: 2,
+        test: 4,
+        seed: 3,
+        floor: true,
+        ..SynthOptions::new(SynthKind::Moving)
+    };
     let mut psnr = Vec::new();
-    for (format, name) in [(SynthFormat::Hypernerf, "capture-a"), (SynthFormat::Dnerf, "capture-b")] {
+    for (format, name) in [
+        (SynthFormat::Hypernerf, "capture-a"),
+        (SynthFormat::Dnerf, "capture-b"),
+    ] {
         let dir = out_dir(name);
         write_scene(&dir, &SynthOptions { format, ..opts }).expect("synthetic scene");
         let scene = load_scene(&dir, &LoadOptions { downscale: 1 }).expect("loads");
-        let want = if format == SynthFormat::Hypernerf { SceneFormat::Nerfies } else { SceneFormat::DNerf };
+        let want = if format == SynthFormat::Hypernerf {
+            SceneFormat::Nerfies
+        } else {
+            SceneFormat::DNerf
+        };
         assert_eq!((scene.format, scene.test.frames.len()), (want, 4), "{name}");
         if format == SynthFormat::Hypernerf {
-            assert!(scene.train.frames.iter().all(|f| f.camera.lens.is_some() && f.alpha.iter().all(|&a| a == 1.0)), "lenses kept, no alpha");
+            assert!(
+                scene
+                    .train
+                    .frames
+                    .iter()
+                    .all(|f| f.camera.lens.is_some() && f.alpha.iter().all(|&a| a == 1.0)),
+                "lenses kept, no alpha"
+            );
         }
         // Motion on for both: at this size the floor fills the silhouettes, and `auto` would
         // train the D-NeRF one as a still scene.
-        let effects = ndvg_core::train::effects::EffectSettings { motion: ndvg_core::train::effects::Switch::On, ..Default::default() };
+        let effects = ndvg_core::train::effects::EffectSettings {
+            motion: ndvg_core::train::effects::Switch::On,
+            ..Default::default()
+        };
         let run = effect_run(&scene, &dir, &format!("{name}-run"), effects);
         assert!(run.psnr.is_finite(), "{name}: test PSNR {}", run.psnr);
         psnr.push(run.psnr);
         let _ = std::fs::remove_dir_all(&dir);
         let _ = std::fs::remove_dir_all(&run.out);
     }
-    eprintln!("test PSNR: the capture {:.2} dB, the same scene as D-NeRF {:.2} dB", psnr[0], psnr[1]);
-    assert!(psnr[0] > psnr[1] - 1.0, "the capture scored {:.2} dB, the same scene as D-NeRF {:.2} dB", psnr[0], psnr[1]);
+    eprintln!(
+        "test PSNR: the capture {:.2} dB, the same scene as D-NeRF {:.2} dB",
+        psnr[0], psnr[1]
+    );
+    assert!(
+        psnr[0] > psnr[1] - 1.0,
+        "the capture scored {:.2} dB, the same scene as D-NeRF {:.2} dB",
+        psnr[0],
+        psnr[1]
+    );
 }

@@ -36,17 +36,39 @@ pub enum CheckpointError {
     #[error("{path}: not a readable safetensors file (truncated or corrupt?): {message}")]
     Corrupt { path: PathBuf, message: String },
     #[error("{path}: not an NDVG checkpoint (metadata 'format' is {found:?})")]
-    NotACheckpoint { path: PathBuf, found: Option<String> },
+    NotACheckpoint {
+        path: PathBuf,
+        found: Option<String>,
+    },
     #[error("{path}: checkpoint version {found} is not supported (this build reads versions {OLDEST_VERSION} to {VERSION})")]
     UnsupportedVersion { path: PathBuf, found: String },
     #[error("{path}: missing {what} '{name}'")]
-    Missing { path: PathBuf, what: &'static str, name: String },
+    Missing {
+        path: PathBuf,
+        what: &'static str,
+        name: String,
+    },
     #[error("{path}: metadata '{key}' is invalid: {message}")]
-    BadMeta { path: PathBuf, key: String, message: String },
+    BadMeta {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
     #[error("{path}: tensor '{name}' {message}")]
-    BadTensor { path: PathBuf, name: String, message: String },
-    #[error("{path}: {what} '{name}' {message}; the file was changed or damaged after it was written")]
-    Damaged { path: PathBuf, what: &'static str, name: String, message: String },
+    BadTensor {
+        path: PathBuf,
+        name: String,
+        message: String,
+    },
+    #[error(
+        "{path}: {what} '{name}' {message}; the file was changed or damaged after it was written"
+    )]
+    Damaged {
+        path: PathBuf,
+        what: &'static str,
+        name: String,
+        message: String,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -99,19 +121,32 @@ struct Checksums {
 impl Checksums {
     /// The file's checksums; `None` for a file written before they were.
     fn read(path: &Path, meta: &BTreeMap<String, String>) -> Result<Option<Self>, CheckpointError> {
-        let Some(text) = meta.get(CHECKSUMS) else { return Ok(None) };
-        serde_json::from_str(text).map(Some).map_err(|e| CheckpointError::Damaged {
-            path: path.to_path_buf(),
-            what: "metadata",
-            name: CHECKSUMS.into(),
-            message: format!("is not a valid checksum list ({e})"),
-        })
+        let Some(text) = meta.get(CHECKSUMS) else {
+            return Ok(None);
+        };
+        serde_json::from_str(text)
+            .map(Some)
+            .map_err(|e| CheckpointError::Damaged {
+                path: path.to_path_buf(),
+                what: "metadata",
+                name: CHECKSUMS.into(),
+                message: format!("is not a valid checksum list ({e})"),
+            })
     }
 
     /// Every metadata entry but the checksums themselves matches its checksum, and none is
     /// missing or added.
-    fn check_metadata(&self, path: &Path, meta: &BTreeMap<String, String>) -> Result<(), CheckpointError> {
-        let damaged = |name: &str, message: &str| CheckpointError::Damaged { path: path.to_path_buf(), what: "metadata", name: name.into(), message: message.into() };
+    fn check_metadata(
+        &self,
+        path: &Path,
+        meta: &BTreeMap<String, String>,
+    ) -> Result<(), CheckpointError> {
+        let damaged = |name: &str, message: &str| CheckpointError::Damaged {
+            path: path.to_path_buf(),
+            what: "metadata",
+            name: name.into(),
+            message: message.into(),
+        };
         for (key, value) in meta.iter().filter(|(k, _)| *k != CHECKSUMS) {
             match self.metadata.get(key) {
                 Some(sum) if *sum == meta_checksum(key, value) => {}
@@ -125,8 +160,20 @@ impl Checksums {
         Ok(())
     }
 
-    fn check_tensor(&self, path: &Path, name: &str, dtype: &str, shape: &[usize], bytes: &[u8]) -> Result<(), CheckpointError> {
-        let damaged = |message: &str| CheckpointError::Damaged { path: path.to_path_buf(), what: "tensor", name: name.into(), message: message.into() };
+    fn check_tensor(
+        &self,
+        path: &Path,
+        name: &str,
+        dtype: &str,
+        shape: &[usize],
+        bytes: &[u8],
+    ) -> Result<(), CheckpointError> {
+        let damaged = |message: &str| CheckpointError::Damaged {
+            path: path.to_path_buf(),
+            what: "tensor",
+            name: name.into(),
+            message: message.into(),
+        };
         match self.tensors.get(name) {
             Some(sum) if *sum == tensor_checksum(dtype, shape, bytes) => Ok(()),
             Some(_) => Err(damaged("does not match its checksum")),
@@ -137,43 +184,87 @@ impl Checksums {
 
 impl Checkpoint {
     pub fn push(&mut self, name: impl Into<String>, shape: Vec<usize>, data: Vec<f32>) {
-        self.tensors.push(NamedTensor { name: name.into(), shape, data });
+        self.tensors.push(NamedTensor {
+            name: name.into(),
+            shape,
+            data,
+        });
     }
 
     pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
-        let io = |e: std::io::Error| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() };
+        let io = |e: std::io::Error| CheckpointError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
         for t in &self.tensors {
             if t.shape.iter().product::<usize>() != t.data.len() {
-                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name: t.name.clone(), message: format!("has {} values for shape {:?}", t.data.len(), t.shape) });
+                return Err(CheckpointError::BadTensor {
+                    path: path.to_path_buf(),
+                    name: t.name.clone(),
+                    message: format!("has {} values for shape {:?}", t.data.len(), t.shape),
+                });
             }
             // A diverged model is never saved (the last good file stays).
             if let Some(message) = non_finite(&t.data) {
-                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name: t.name.clone(), message: format!("{message}; not saved") });
+                return Err(CheckpointError::BadTensor {
+                    path: path.to_path_buf(),
+                    name: t.name.clone(),
+                    message: format!("{message}; not saved"),
+                });
             }
         }
-        let bytes: Vec<Vec<u8>> = self.tensors.iter().map(|t| bytemuck::cast_slice::<f32, u8>(&t.data).to_vec()).collect();
+        let bytes: Vec<Vec<u8>> = self
+            .tensors
+            .iter()
+            .map(|t| bytemuck::cast_slice::<f32, u8>(&t.data).to_vec())
+            .collect();
         let views = self
             .tensors
             .iter()
             .zip(&bytes)
-            .map(|(t, b)| TensorView::new(Dtype::F32, t.shape.clone(), b).map(|v| (t.name.clone(), v)))
+            .map(|(t, b)| {
+                TensorView::new(Dtype::F32, t.shape.clone(), b).map(|v| (t.name.clone(), v))
+            })
             .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+            .map_err(|e| CheckpointError::Io {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
         let mut meta: BTreeMap<String, String> = self.meta.clone();
         meta.remove(CHECKSUMS);
         meta.insert("format".into(), FORMAT.into());
         meta.insert("version".into(), VERSION.to_string());
         let sums = Checksums {
-            metadata: meta.iter().map(|(k, v)| (k.clone(), meta_checksum(k, v))).collect(),
-            tensors: self.tensors.iter().zip(&bytes).map(|(t, b)| (t.name.clone(), tensor_checksum(F32, &t.shape, b))).collect(),
+            metadata: meta
+                .iter()
+                .map(|(k, v)| (k.clone(), meta_checksum(k, v)))
+                .collect(),
+            tensors: self
+                .tensors
+                .iter()
+                .zip(&bytes)
+                .map(|(t, b)| (t.name.clone(), tensor_checksum(F32, &t.shape, b)))
+                .collect(),
         };
-        let sums = serde_json::to_string(&sums).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let sums = serde_json::to_string(&sums).map_err(|e| CheckpointError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         let mut meta: HashMap<String, String> = meta.into_iter().collect();
         meta.insert(CHECKSUMS.into(), sums);
-        let data = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let data = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let dir = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).map_err(io)?;
-        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+        let file_name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "checkpoint".into());
         let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
         let result = (|| {
             let mut f = std::fs::File::create(&tmp)?;
@@ -190,21 +281,38 @@ impl Checkpoint {
     /// Only the metadata of the checkpoint at `path` (reads the header, not the tensors).
     pub fn load_meta(path: &Path) -> Result<BTreeMap<String, String>, CheckpointError> {
         use std::io::Read;
-        let io = |e: std::io::Error| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() };
-        let corrupt = |m: String| CheckpointError::Corrupt { path: path.to_path_buf(), message: m };
+        let io = |e: std::io::Error| CheckpointError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        let corrupt = |m: String| CheckpointError::Corrupt {
+            path: path.to_path_buf(),
+            message: m,
+        };
         let mut f = std::fs::File::open(path).map_err(io)?;
         let mut len = [0u8; 8];
         f.read_exact(&mut len).map_err(|e| corrupt(e.to_string()))?;
         let n = u64::from_le_bytes(len);
         let file_len = f.metadata().map_err(io)?.len();
         if n > 100 << 20 || n + 8 > file_len {
-            return Err(corrupt(format!("header of {n} bytes in a file of {file_len}")));
+            return Err(corrupt(format!(
+                "header of {n} bytes in a file of {file_len}"
+            )));
         }
         let mut header = vec![0u8; n as usize];
-        f.read_exact(&mut header).map_err(|e| corrupt(e.to_string()))?;
-        let v: serde_json::Value = serde_json::from_slice(&header).map_err(|e| corrupt(e.to_string()))?;
-        let meta: BTreeMap<String, String> =
-            v.get("__metadata__").and_then(|m| m.as_object()).map(|m| m.iter().filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string()))).collect()).unwrap_or_default();
+        f.read_exact(&mut header)
+            .map_err(|e| corrupt(e.to_string()))?;
+        let v: serde_json::Value =
+            serde_json::from_slice(&header).map_err(|e| corrupt(e.to_string()))?;
+        let meta: BTreeMap<String, String> = v
+            .get("__metadata__")
+            .and_then(|m| m.as_object())
+            .map(|m| {
+                m.iter()
+                    .filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string())))
+                    .collect()
+            })
+            .unwrap_or_default();
         Self::check_format(path, &meta)?;
         if let Some(sums) = Checksums::read(path, &meta)? {
             sums.check_metadata(path, &meta)?;
@@ -215,20 +323,46 @@ impl Checkpoint {
     fn check_format(path: &Path, meta: &BTreeMap<String, String>) -> Result<(), CheckpointError> {
         let format = meta.get("format").cloned();
         if format.as_deref() != Some(FORMAT) {
-            return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), found: format });
+            return Err(CheckpointError::NotACheckpoint {
+                path: path.to_path_buf(),
+                found: format,
+            });
         }
         match meta.get("version") {
-            Some(v) if v.parse::<u32>().is_ok_and(|v| (OLDEST_VERSION..=VERSION).contains(&v)) => Ok(()),
-            Some(v) => Err(CheckpointError::UnsupportedVersion { path: path.to_path_buf(), found: v.clone() }),
-            None => Err(CheckpointError::Missing { path: path.to_path_buf(), what: "metadata", name: "version".into() }),
+            Some(v)
+                if v.parse::<u32>()
+                    .is_ok_and(|v| (OLDEST_VERSION..=VERSION).contains(&v)) =>
+            {
+                Ok(())
+            }
+            Some(v) => Err(CheckpointError::UnsupportedVersion {
+                path: path.to_path_buf(),
+                found: v.clone(),
+            }),
+            None => Err(CheckpointError::Missing {
+                path: path.to_path_buf(),
+                what: "metadata",
+                name: "version".into(),
+            }),
         }
     }
 
     pub fn load(path: &Path) -> Result<Self, CheckpointError> {
-        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), message: e.to_string() })?;
-        let corrupt = |e: safetensors::SafeTensorError| CheckpointError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let corrupt = |e: safetensors::SafeTensorError| CheckpointError::Corrupt {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
-        let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
+        let meta: BTreeMap<String, String> = header
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
         Self::check_format(path, &meta)?;
         let sums = Checksums::read(path, &meta)?;
         match &sums {
@@ -241,22 +375,52 @@ impl Checkpoint {
         named.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, view) in named {
             if view.dtype() != Dtype::F32 {
-                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message: format!("has dtype {:?}, expected F32", view.dtype()) });
+                return Err(CheckpointError::BadTensor {
+                    path: path.to_path_buf(),
+                    name,
+                    message: format!("has dtype {:?}, expected F32", view.dtype()),
+                });
             }
-            let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let data: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
             if let Some(message) = non_finite(&data) {
-                return Err(CheckpointError::BadTensor { path: path.to_path_buf(), name, message });
+                return Err(CheckpointError::BadTensor {
+                    path: path.to_path_buf(),
+                    name,
+                    message,
+                });
             }
             // Checked on the file's own bytes (no copy of them).
             if let Some(sums) = &sums {
                 sums.check_tensor(path, &name, F32, view.shape(), view.data())?;
             }
-            tensors.push(NamedTensor { name, shape: view.shape().to_vec(), data });
+            tensors.push(NamedTensor {
+                name,
+                shape: view.shape().to_vec(),
+                data,
+            });
         }
-        if let Some(name) = sums.as_ref().and_then(|s| s.tensors.keys().find(|n| !tensors.iter().any(|t| &t.name == *n))) {
-            return Err(CheckpointError::Damaged { path: path.to_path_buf(), what: "tensor", name: name.clone(), message: "is missing".into() });
+        if let Some(name) = sums.as_ref().and_then(|s| {
+            s.tensors
+                .keys()
+                .find(|n| !tensors.iter().any(|t| &t.name == *n))
+        }) {
+            return Err(CheckpointError::Damaged {
+                path: path.to_path_buf(),
+                what: "tensor",
+                name: name.clone(),
+                message: "is missing".into(),
+            });
         }
-        let mut c = Self { meta, tensors, path: path.to_path_buf(), checksummed: sums.is_some() };
+        let mut c = Self {
+            meta,
+            tensors,
+            path: path.to_path_buf(),
+            checksummed: sums.is_some(),
+        };
         c.migrate();
         Ok(c)
     }
@@ -264,7 +428,11 @@ impl Checkpoint {
     /// Brings a checkpoint of an older version up to [`VERSION`] in memory, recording the
     /// version it came from under `migrated_from`.
     pub fn migrate(&mut self) {
-        let found: u32 = self.meta.get("version").and_then(|v| v.parse().ok()).unwrap_or(VERSION);
+        let found: u32 = self
+            .meta
+            .get("version")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(VERSION);
         if found < VERSION {
             // 1 -> 2: nothing moves; the near and far planes that version 2 records are
             // unknown and stay absent (readers fall back to the scene's). 2 -> 3: the
@@ -276,30 +444,67 @@ impl Checkpoint {
 
     /// The version the file was written in (before any migration).
     pub fn written_version(&self) -> u32 {
-        self.meta.get("migrated_from").or(self.meta.get("version")).and_then(|v| v.parse().ok()).unwrap_or(VERSION)
+        self.meta
+            .get("migrated_from")
+            .or(self.meta.get("version"))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(VERSION)
     }
 
     /// The tensor `name`, which must have `shape`.
     pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<&NamedTensor, CheckpointError> {
-        let t = self.tensors.iter().find(|t| t.name == name).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "tensor", name: name.into() })?;
+        let t = self
+            .tensors
+            .iter()
+            .find(|t| t.name == name)
+            .ok_or_else(|| CheckpointError::Missing {
+                path: self.path.clone(),
+                what: "tensor",
+                name: name.into(),
+            })?;
         if t.shape != shape {
-            return Err(CheckpointError::BadTensor { path: self.path.clone(), name: name.into(), message: format!("has shape {:?}, expected {shape:?}", t.shape) });
+            return Err(CheckpointError::BadTensor {
+                path: self.path.clone(),
+                name: name.into(),
+                message: format!("has shape {:?}, expected {shape:?}", t.shape),
+            });
         }
         Ok(t)
     }
 
     /// The tensor `name` with whatever shape it has.
     pub fn tensor_any(&self, name: &str) -> Result<&NamedTensor, CheckpointError> {
-        self.tensors.iter().find(|t| t.name == name).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "tensor", name: name.into() })
+        self.tensors
+            .iter()
+            .find(|t| t.name == name)
+            .ok_or_else(|| CheckpointError::Missing {
+                path: self.path.clone(),
+                what: "tensor",
+                name: name.into(),
+            })
     }
 
     /// Metadata `key` parsed as JSON into `T`.
-    pub fn meta_json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, CheckpointError> {
-        serde_json::from_str(self.get_meta(key)?).map_err(|e| CheckpointError::BadMeta { path: self.path.clone(), key: key.into(), message: e.to_string() })
+    pub fn meta_json<T: serde::de::DeserializeOwned>(
+        &self,
+        key: &str,
+    ) -> Result<T, CheckpointError> {
+        serde_json::from_str(self.get_meta(key)?).map_err(|e| CheckpointError::BadMeta {
+            path: self.path.clone(),
+            key: key.into(),
+            message: e.to_string(),
+        })
     }
 
     pub fn get_meta(&self, key: &str) -> Result<&str, CheckpointError> {
-        self.meta.get(key).map(|s| s.as_str()).ok_or_else(|| CheckpointError::Missing { path: self.path.clone(), what: "metadata", name: key.into() })
+        self.meta
+            .get(key)
+            .map(|s| s.as_str())
+            .ok_or_else(|| CheckpointError::Missing {
+                path: self.path.clone(),
+                what: "metadata",
+                name: key.into(),
+            })
     }
 }
 
@@ -310,5 +515,8 @@ const F32: &str = "F32";
 fn non_finite(data: &[f32]) -> Option<String> {
     let first = data.iter().position(|v| !v.is_finite())?;
     let count = data.iter().filter(|v| !v.is_finite()).count();
-    Some(format!("holds {count} non-finite values (the first, {}, at index {first})", data[first]))
+    Some(format!(
+        "holds {count} non-finite values (the first, {}, at index {first})",
+        data[first]
+    ))
 }

@@ -5,7 +5,12 @@
 /// PSNR in dB of two images of equal length with values in [0, 1] (infinite when equal).
 pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "psnr: images differ in size");
-    let mse = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64;
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64;
     -10.0 * mse.log10()
 }
 
@@ -14,7 +19,11 @@ pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
 /// white background cannot: a white object that vanished (bouncingballs' plate) leaves the
 /// colour right and the silhouette wrong.
 pub fn silhouette_iou(opacity: &[f32], alpha: &[f32]) -> f64 {
-    assert_eq!(opacity.len(), alpha.len(), "silhouette_iou: images differ in size");
+    assert_eq!(
+        opacity.len(),
+        alpha.len(),
+        "silhouette_iou: images differ in size"
+    );
     let (mut both, mut either) = (0usize, 0usize);
     for (&o, &a) in opacity.iter().zip(alpha) {
         let (p, q) = (o > 0.5, a > 0.5);
@@ -81,7 +90,8 @@ pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize) -> f64 {
             let vx = (sxx[i] - ux * ux).max(0.0);
             let vy = (syy[i] - uy * uy).max(0.0);
             let cov = sxy[i] - ux * uy;
-            sum += ((2.0 * ux * uy + c1) * (2.0 * cov + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
+            sum += ((2.0 * ux * uy + c1) * (2.0 * cov + c2))
+                / ((ux * ux + uy * uy + c1) * (vx + vy + c2));
         }
         total += sum / n as f64;
     }

@@ -50,7 +50,10 @@ pub struct Aabb {
 
 impl Aabb {
     pub fn empty() -> Self {
-        Self { min: glam::Vec3::splat(f32::INFINITY), max: glam::Vec3::splat(f32::NEG_INFINITY) }
+        Self {
+            min: glam::Vec3::splat(f32::INFINITY),
+            max: glam::Vec3::splat(f32::NEG_INFINITY),
+        }
     }
     pub fn grow(&mut self, p: glam::Vec3) {
         self.min = self.min.min(p);
@@ -67,7 +70,10 @@ impl Aabb {
     pub fn scaled(&self, factor: f32) -> Self {
         let c = (self.min + self.max) * 0.5;
         let h = self.extent() * 0.5 * factor;
-        Self { min: c - h, max: c + h }
+        Self {
+            min: c - h,
+            max: c + h,
+        }
     }
 }
 
@@ -77,7 +83,8 @@ pub fn grid_vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> glam::Vec3 {
     let z = i % res[2] as usize;
     let y = (i / res[2] as usize) % res[1] as usize;
     let x = i / (res[1] as usize * res[2] as usize);
-    let f = |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
+    let f =
+        |k: usize, a: usize| bounds.min[a] + bounds.extent()[a] * k as f32 / (res[a] - 1) as f32;
     glam::Vec3::new(f(x, 0), f(y, 1), f(z, 2))
 }
 
@@ -86,7 +93,10 @@ pub fn grid_vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> glam::Vec3 {
 pub fn nearest_vertex(bounds: &Aabb, res: [u32; 3], p: glam::Vec3) -> Option<usize> {
     let r = glam::Vec3::new(res[0] as f32, res[1] as f32, res[2] as f32);
     let u = (p - bounds.min) / (bounds.max - bounds.min) * (r - 1.0);
-    let v = u.clamp(glam::Vec3::splat(-1.0), r).to_array().map(|c| c.round_ties_even() as i64);
+    let v = u
+        .clamp(glam::Vec3::splat(-1.0), r)
+        .to_array()
+        .map(|c| c.round_ties_even() as i64);
     if v.iter().zip(res).any(|(&c, n)| c < 0 || c >= n as i64) {
         return None;
     }
@@ -121,9 +131,21 @@ pub struct InputEncoding {
 impl InputEncoding {
     /// NDVG's deformation input: [PE_5(features) 44, PE_5(x) 33, PE_5(t) 11] from
     /// [features 4, x 3, t 1].
-    pub const DEFORMATION: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 4, freqs: 5 }, EncodedSegment { dims: 3, freqs: 5 }, EncodedSegment { dims: 1, freqs: 5 }] };
+    pub const DEFORMATION: InputEncoding = InputEncoding {
+        segments: &[
+            EncodedSegment { dims: 4, freqs: 5 },
+            EncodedSegment { dims: 3, freqs: 5 },
+            EncodedSegment { dims: 1, freqs: 5 },
+        ],
+    };
     /// NDVG's colour input: [k0 12, PE_5(x') 33, PE_4(view dir) 27] from [k0 12, x' 3, dir 3].
-    pub const COLOR: InputEncoding = InputEncoding { segments: &[EncodedSegment { dims: 12, freqs: 0 }, EncodedSegment { dims: 3, freqs: 5 }, EncodedSegment { dims: 3, freqs: 4 }] };
+    pub const COLOR: InputEncoding = InputEncoding {
+        segments: &[
+            EncodedSegment { dims: 12, freqs: 0 },
+            EncodedSegment { dims: 3, freqs: 5 },
+            EncodedSegment { dims: 3, freqs: 4 },
+        ],
+    };
 
     pub const fn raw_width(&self) -> usize {
         let (mut w, mut k) = (0, 0);
@@ -184,16 +206,30 @@ pub struct MlpShape {
 
 impl MlpShape {
     /// NDVG's deformation network: 88 -> 64 -> 64 -> 64 -> 4.
-    pub const DEFORMATION: MlpShape = MlpShape { in_dim: 88, hidden: 64, n_layers: 4, out_dim: 4 };
+    pub const DEFORMATION: MlpShape = MlpShape {
+        in_dim: 88,
+        hidden: 64,
+        n_layers: 4,
+        out_dim: 4,
+    };
     /// NDVG's fine-stage colour network: 72 -> 128 -> 128 -> 3.
-    pub const COLOR: MlpShape = MlpShape { in_dim: 72, hidden: 128, n_layers: 3, out_dim: 3 };
+    pub const COLOR: MlpShape = MlpShape {
+        in_dim: 72,
+        hidden: 128,
+        n_layers: 3,
+        out_dim: 3,
+    };
 
     /// (in, out) of each linear layer.
     pub fn layers(&self) -> Vec<(usize, usize)> {
         (0..self.n_layers)
             .map(|l| {
                 let i = if l == 0 { self.in_dim } else { self.hidden };
-                let o = if l + 1 == self.n_layers { self.out_dim } else { self.hidden };
+                let o = if l + 1 == self.n_layers {
+                    self.out_dim
+                } else {
+                    self.hidden
+                };
                 (i, o)
             })
             .collect()
@@ -287,7 +323,11 @@ pub fn stencil_counts(channels: usize, res: [usize; 3]) -> [usize; 3] {
     let vox: usize = res.iter().product();
     let mut n = [0; 3];
     for a in 0..3 {
-        n[a] = if res[a] >= 3 { channels * vox / res[a] * (res[a] - 2) } else { 0 };
+        n[a] = if res[a] >= 3 {
+            channels * vox / res[a] * (res[a] - 2)
+        } else {
+            0
+        };
     }
     n
 }

@@ -11,7 +11,10 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use ndvg_core::gpu::{GpuContext, KernelTiming};
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{Adam, AdamHyper, DenseGrid, GridOps, GridSample, InputEncoding, MatrixView, Mlp, MlpOptions, PositionalEncoding, Scan, TotalVariation};
+use ndvg_core::kernels::{
+    Adam, AdamHyper, DenseGrid, GridOps, GridSample, InputEncoding, MatrixView, Mlp, MlpOptions,
+    PositionalEncoding, Scan, TotalVariation,
+};
 use ndvg_core::GpuTensor;
 use serde::Serialize;
 
@@ -81,15 +84,29 @@ pub struct Peak {
 /// with AVX2 since 2013), with no memory figure.
 pub fn adapter_peak(name: &str) -> Option<Peak> {
     let n = name.to_ascii_lowercase();
-    let vendor = |gflops: f64, gbs: f64, what: &str| Some(Peak { gflops, gbytes_per_s: Some(gbs), source: format!("vendor figures for the {what}") });
+    let vendor = |gflops: f64, gbs: f64, what: &str| {
+        Some(Peak {
+            gflops,
+            gbytes_per_s: Some(gbs),
+            source: format!("vendor figures for the {what}"),
+        })
+    };
     if n.contains("h100") {
-        return if n.contains("pcie") { vendor(51_200.0, 2_000.0, "H100 PCIe") } else { vendor(66_900.0, 3_350.0, "H100 SXM") };
+        return if n.contains("pcie") {
+            vendor(51_200.0, 2_000.0, "H100 PCIe")
+        } else {
+            vendor(66_900.0, 3_350.0, "H100 SXM")
+        };
     }
     if n.contains("h200") {
         return vendor(66_900.0, 4_800.0, "H200");
     }
     if n.contains("a100") {
-        return vendor(19_500.0, if n.contains("80gb") { 2_039.0 } else { 1_555.0 }, "A100");
+        return vendor(
+            19_500.0,
+            if n.contains("80gb") { 2_039.0 } else { 1_555.0 },
+            "A100",
+        );
     }
     if n.contains("rtx 3090") {
         return vendor(35_600.0, 936.0, "RTX 3090");
@@ -98,18 +115,41 @@ pub fn adapter_peak(name: &str) -> Option<Peak> {
         return vendor(82_600.0, 1_008.0, "RTX 4090");
     }
     if n.contains("llvmpipe") {
-        let bits: f64 = n.split(',').nth(1)?.trim().split(' ').next()?.parse().ok()?;
+        let bits: f64 = n
+            .split(',')
+            .nth(1)?
+            .trim()
+            .split(' ')
+            .next()?
+            .parse()
+            .ok()?;
         let threads = std::thread::available_parallelism().map_or(1, |t| t.get()) as f64;
-        let mhz: f64 = std::fs::read_to_string("/proc/cpuinfo").ok()?.lines().find(|l| l.starts_with("cpu MHz"))?.split(':').nth(1)?.trim().parse().ok()?;
+        let mhz: f64 = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()?
+            .lines()
+            .find(|l| l.starts_with("cpu MHz"))?
+            .split(':')
+            .nth(1)?
+            .trim()
+            .parse()
+            .ok()?;
         let gflops = bits / 32.0 * 2.0 * 2.0 * threads * mhz * 1e-3;
-        return Some(Peak { gflops, gbytes_per_s: None, source: format!("estimate: {bits} bit vectors x 2 FMA ports x {threads} threads at {mhz:.0} MHz") });
+        return Some(Peak {
+            gflops,
+            gbytes_per_s: None,
+            source: format!(
+                "estimate: {bits} bit vectors x 2 FMA ports x {threads} threads at {mhz:.0} MHz"
+            ),
+        });
     }
     None
 }
 
 /// Deterministic noise without pulling a RNG crate into the binary.
 pub(crate) fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
             s ^= s << 13;
@@ -126,7 +166,10 @@ pub(crate) fn noise(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
 /// merges before its atomics).
 pub(crate) fn ray_points(n: usize, per_ray: usize, res: u32, seed: u64) -> Vec<f32> {
     let rays = n.div_ceil(per_ray);
-    let (origins, dirs) = (noise(rays * 3, seed, -0.8, 0.8), noise(rays * 3, seed + 1, -1.0, 1.0));
+    let (origins, dirs) = (
+        noise(rays * 3, seed, -0.8, 0.8),
+        noise(rays * 3, seed + 1, -1.0, 1.0),
+    );
     let step = 1.0 / (res.max(2) - 1) as f32;
     let mut points = Vec::with_capacity(n * 3);
     for i in 0..n {
@@ -173,32 +216,74 @@ impl Bench<'_> {
             ctx.submit(kernel, enc)?;
             ctx.wait()?;
             let wall = start.elapsed().as_secs_f64();
-            let timings = if profile { ctx.end_profiling()? } else { Vec::new() };
-            let t = if timings.is_empty() { wall } else { timings.iter().map(|t| t.nanos).sum::<f64>() * 1e-9 };
+            let timings = if profile {
+                ctx.end_profiling()?
+            } else {
+                Vec::new()
+            };
+            let t = if timings.is_empty() {
+                wall
+            } else {
+                timings.iter().map(|t| t.nanos).sum::<f64>() * 1e-9
+            };
             Ok((t, timings))
         };
         once(false)?;
-        let mut runs: Vec<(f64, Vec<KernelTiming>)> = (0..self.reps.max(1)).map(|_| once(true)).collect::<Result<_>>()?;
+        let mut runs: Vec<(f64, Vec<KernelTiming>)> = (0..self.reps.max(1))
+            .map(|_| once(true))
+            .collect::<Result<_>>()?;
         runs.sort_by(|a, b| a.0.total_cmp(&b.0));
         let (t, timings) = runs.swap_remove(runs.len() / 2);
-        let kernels = crate::profile::kernel_breakdown(&timings).into_iter().map(|(kernel, ms, dispatches)| KernelShare { kernel, ms, dispatches }).collect::<Vec<_>>();
+        let kernels = crate::profile::kernel_breakdown(&timings)
+            .into_iter()
+            .map(|(kernel, ms, dispatches)| KernelShare {
+                kernel,
+                ms,
+                dispatches,
+            })
+            .collect::<Vec<_>>();
         let (gflops, gbytes_per_s) = (flops.map(|f| f / t * 1e-9), bytes.map(|b| b / t * 1e-9));
         let share_of_peak = match (&self.peak, gflops, gbytes_per_s) {
             (Some(p), Some(g), _) => Some(g / p.gflops),
-            (Some(Peak { gbytes_per_s: Some(pb), .. }), None, Some(b)) => Some(b / pb),
+            (
+                Some(Peak {
+                    gbytes_per_s: Some(pb),
+                    ..
+                }),
+                None,
+                Some(b),
+            ) => Some(b / pb),
             _ => None,
         };
-        let r = CaseResult { kernel: kernel.to_string(), size, items, gpu_ms: t * 1e3, items_per_s: items as f64 / t, gflops, gbytes_per_s, share_of_peak, kernels };
+        let r = CaseResult {
+            kernel: kernel.to_string(),
+            size,
+            items,
+            gpu_ms: t * 1e3,
+            items_per_s: items as f64 / t,
+            gflops,
+            gbytes_per_s,
+            share_of_peak,
+            kernels,
+        };
         let rate = match (r.gflops, r.gbytes_per_s) {
             (Some(g), _) => format!("{g:8.2} GFLOP/s"),
             (_, Some(b)) => format!("{b:8.2} GB/s"),
             _ => String::new(),
         };
-        let share = r.share_of_peak.map_or(String::new(), |f| format!(" {:5.1}% of peak", 100.0 * f));
-        println!("{:<28} {:<26} {:>10.3} ms {:>12.3e} items/s {rate}{share}", r.kernel, r.size, r.gpu_ms, r.items_per_s);
+        let share = r
+            .share_of_peak
+            .map_or(String::new(), |f| format!(" {:5.1}% of peak", 100.0 * f));
+        println!(
+            "{:<28} {:<26} {:>10.3} ms {:>12.3e} items/s {rate}{share}",
+            r.kernel, r.size, r.gpu_ms, r.items_per_s
+        );
         if r.kernels.len() > 1 {
             for k in &r.kernels {
-                println!("    {:<52} {:>10.3} ms ({} dispatches)", k.kernel, k.ms, k.dispatches);
+                println!(
+                    "    {:<52} {:>10.3} ms ({} dispatches)",
+                    k.kernel, k.ms, k.dispatches
+                );
             }
         }
         self.results.push(r);
@@ -208,20 +293,46 @@ impl Bench<'_> {
 
 /// Rows of `width` floats per dispatch so one buffer fits a storage binding (at most 2^18).
 fn rows_per_binding(ctx: &GpuContext, width: u32, rows: u32) -> u32 {
-    ((ctx.max_binding_bytes() / (width as u64 * 4)) as u32).min(1 << 18).min(rows).max(1)
+    ((ctx.max_binding_bytes() / (width as u64 * 4)) as u32)
+        .min(1 << 18)
+        .min(rows)
+        .max(1)
 }
 
 pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let ctx = GpuContext::new(gpu.clone())?;
     let s = args.shrink.max(1);
-    let timer = if ctx.has_timestamps() { "gpu-timestamps" } else { "wall-clock" };
-    println!("adapter: {} ({:?}, {:?}); timer: {timer}; sizes / {s}", ctx.adapter_name(), ctx.adapter_info.device_type, ctx.adapter_info.backend);
+    let timer = if ctx.has_timestamps() {
+        "gpu-timestamps"
+    } else {
+        "wall-clock"
+    };
+    println!(
+        "adapter: {} ({:?}, {:?}); timer: {timer}; sizes / {s}",
+        ctx.adapter_name(),
+        ctx.adapter_info.device_type,
+        ctx.adapter_info.backend
+    );
     let peak = adapter_peak(ctx.adapter_name());
     match &peak {
-        Some(p) => println!("peak: {:.0} GFLOP/s, {} ({})", p.gflops, p.gbytes_per_s.map_or("memory bandwidth unknown".to_string(), |b| format!("{b:.0} GB/s")), p.source),
+        Some(p) => println!(
+            "peak: {:.0} GFLOP/s, {} ({})",
+            p.gflops,
+            p.gbytes_per_s
+                .map_or("memory bandwidth unknown".to_string(), |b| format!(
+                    "{b:.0} GB/s"
+                )),
+            p.source
+        ),
         None => println!("peak: unknown for this adapter (no share of peak is given)"),
     }
-    let mut b = Bench { ctx: &ctx, reps: args.reps, only: args.only.clone(), peak: peak.clone(), results: Vec::new() };
+    let mut b = Bench {
+        ctx: &ctx,
+        reps: args.reps,
+        only: args.only.clone(),
+        peak: peak.clone(),
+        results: Vec::new(),
+    };
 
     // Sizes from the reference schedule: 8192 rays x ~128 samples = 2^20 samples per step,
     // a 190^3 x 4 deformation grid, a 160^3 x 12 feature grid.
@@ -235,123 +346,342 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
     let hi = [1.0f32; 3];
     // The deformation and feature grids, and the density and (coarse, or view-independent)
     // colour grids, whose chunks are read with scalar loads.
-    for (channels, res, label) in [(4u32, deform_res, "deformation"), (12, feat_res, "feature"), (1, feat_res, "density"), (3, feat_res, "colour")] {
-        let points = GpuTensor::from_slice(&ctx, "points", &ray_points(n_samples as usize, 128, res, 1))?;
+    for (channels, res, label) in [
+        (4u32, deform_res, "deformation"),
+        (12, feat_res, "feature"),
+        (1, feat_res, "density"),
+        (3, feat_res, "colour"),
+    ] {
+        let points =
+            GpuTensor::from_slice(&ctx, "points", &ray_points(n_samples as usize, 128, res, 1))?;
         let nvox = (res as usize).pow(3);
-        let grid = DenseGrid::from_data(&ctx, label, channels, [res; 3], lo, hi, Some(&noise(nvox * channels as usize, 2, -1.0, 1.0)), None)?;
+        let grid = DenseGrid::from_data(
+            &ctx,
+            label,
+            channels,
+            [res; 3],
+            lo,
+            hi,
+            Some(&noise(nvox * channels as usize, 2, -1.0, 1.0)),
+            None,
+        )?;
         let grad = grid.zeros_like(&ctx, "grad")?;
         let values = GpuTensor::empty(&ctx, "values", n_samples as usize * channels as usize)?;
-        let gv = GpuTensor::from_slice(&ctx, "grad values", &noise(n_samples as usize * channels as usize, 3, -1.0, 1.0))?;
+        let gv = GpuTensor::from_slice(
+            &ctx,
+            "grad values",
+            &noise(n_samples as usize * channels as usize, 3, -1.0, 1.0),
+        )?;
         let gp = GpuTensor::empty(&ctx, "grad points", n_samples as usize * 3)?;
         let size = format!("{n_samples} pts along rays, {res}^3x{channels}");
         // Per point: 3 coords, 8 corners x C gathered, C written (gathers mostly hit cache).
         let bytes = n_samples as f64 * 4.0 * (3.0 + 9.0 * channels as f64);
-        b.case("grid_sample.forward", size.clone(), n_samples as u64, None, Some(bytes), &mut |e| {
-            gs.forward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&values, channels))
-        })?;
-        b.case("grid_sample.backward", size, n_samples as u64, None, Some(bytes * 2.0), &mut |e| {
-            gs.backward(&ctx, e, &grid, MatrixView::dense(&points, 3), n_samples, MatrixView::dense(&gv, channels), &grad, Some(&gp))
-        })?;
+        b.case(
+            "grid_sample.forward",
+            size.clone(),
+            n_samples as u64,
+            None,
+            Some(bytes),
+            &mut |e| {
+                gs.forward(
+                    &ctx,
+                    e,
+                    &grid,
+                    MatrixView::dense(&points, 3),
+                    n_samples,
+                    MatrixView::dense(&values, channels),
+                )
+            },
+        )?;
+        b.case(
+            "grid_sample.backward",
+            size,
+            n_samples as u64,
+            None,
+            Some(bytes * 2.0),
+            &mut |e| {
+                gs.backward(
+                    &ctx,
+                    e,
+                    &grid,
+                    MatrixView::dense(&points, 3),
+                    n_samples,
+                    MatrixView::dense(&gv, channels),
+                    &grad,
+                    Some(&gp),
+                )
+            },
+        )?;
     }
 
     // The backward of the positional encoding of positions (33 -> 3), in row chunks that fit
     // one binding (the forward is fused into the MLPs' input loads).
-    let points = GpuTensor::from_slice(&ctx, "points", &noise(n_samples as usize * 3, 1, -1.0, 1.0))?;
+    let points =
+        GpuTensor::from_slice(&ctx, "points", &noise(n_samples as usize * 3, 1, -1.0, 1.0))?;
     let pe = PositionalEncoding::new(&ctx)?;
     let pe_chunk = rows_per_binding(&ctx, 33, n_samples);
     let pe_chunks = n_samples.div_ceil(pe_chunk);
-    let enc_out = GpuTensor::from_slice(&ctx, "pe grad out", &noise(pe_chunk as usize * 33, 3, -1.0, 1.0))?;
+    let enc_out = GpuTensor::from_slice(
+        &ctx,
+        "pe grad out",
+        &noise(pe_chunk as usize * 33, 3, -1.0, 1.0),
+    )?;
     let pe_bytes = n_samples as f64 * 4.0 * 36.0;
     let gpe = GpuTensor::empty(&ctx, "pe grad", n_samples as usize * 3)?;
-    b.case("encoding.backward", format!("{n_samples} x 33 -> 3"), n_samples as u64, None, Some(pe_bytes), &mut |e| {
-        for c in 0..pe_chunks {
-            let n = pe_chunk.min(n_samples - c * pe_chunk);
-            pe.backward(&ctx, e, n, 3, 5, MatrixView::dense(&points, 3), MatrixView::dense(&enc_out, 33), MatrixView::dense(&gpe, 3), false)?;
-        }
-        Ok(())
-    })?;
+    b.case(
+        "encoding.backward",
+        format!("{n_samples} x 33 -> 3"),
+        n_samples as u64,
+        None,
+        Some(pe_bytes),
+        &mut |e| {
+            for c in 0..pe_chunks {
+                let n = pe_chunk.min(n_samples - c * pe_chunk);
+                pe.backward(
+                    &ctx,
+                    e,
+                    n,
+                    3,
+                    5,
+                    MatrixView::dense(&points, 3),
+                    MatrixView::dense(&enc_out, 33),
+                    MatrixView::dense(&gpe, 3),
+                    false,
+                )?;
+            }
+            Ok(())
+        },
+    )?;
     drop((enc_out, gpe));
 
     // MLPs as a step runs them: raw rows encoded as they load, the input gradient of the
     // columns that lead to a parameter. All samples go through the deformation net; a
     // quarter reach the colour net.
-    let nets = [(MlpShape::DEFORMATION, InputEncoding::DEFORMATION, 44, n_samples, "88-64-64-64-4"), (MlpShape::COLOR, InputEncoding::COLOR, 45, n_samples / 4, "72-128-128-3")];
+    let nets = [
+        (
+            MlpShape::DEFORMATION,
+            InputEncoding::DEFORMATION,
+            44,
+            n_samples,
+            "88-64-64-64-4",
+        ),
+        (
+            MlpShape::COLOR,
+            InputEncoding::COLOR,
+            45,
+            n_samples / 4,
+            "72-128-128-3",
+        ),
+    ];
     for (shape, encoding, grad_cols, rows, label) in nets {
-        let mlp = Mlp::with_options(&ctx, shape, MlpOptions { encoding: Some(encoding), ..Default::default() })?.with_input_grad_columns(grad_cols)?;
-        let (raw_w, grad_w) = (encoding.raw_width() as u32, grad_cols.div_ceil(4) as u32 * 4);
+        let mlp = Mlp::with_options(
+            &ctx,
+            shape,
+            MlpOptions {
+                encoding: Some(encoding),
+                ..Default::default()
+            },
+        )?
+        .with_input_grad_columns(grad_cols)?;
+        let (raw_w, grad_w) = (
+            encoding.raw_width() as u32,
+            grad_cols.div_ceil(4) as u32 * 4,
+        );
         // Rows per dispatch so every buffer fits one storage binding.
         let chunk = rows_per_binding(&ctx, grad_w, rows);
         let params = GpuTensor::from_slice(&ctx, "params", &noise(shape.n_params(), 4, -0.1, 0.1))?;
         let gparams = GpuTensor::zeros(&ctx, "grad params", shape.n_params())?;
-        let input = GpuTensor::from_slice(&ctx, "input", &noise(chunk as usize * raw_w as usize, 5, -1.0, 1.0))?;
+        let input = GpuTensor::from_slice(
+            &ctx,
+            "input",
+            &noise(chunk as usize * raw_w as usize, 5, -1.0, 1.0),
+        )?;
         let output = GpuTensor::empty(&ctx, "output", chunk as usize * shape.out_dim)?;
         let ginput = GpuTensor::empty(&ctx, "grad input", chunk as usize * grad_w as usize)?;
         let ws = mlp.workspace(&ctx)?;
         let n_chunks = rows.div_ceil(chunk);
         let flops = rows as f64 * shape.flops_forward() as f64;
-        let size = format!("{rows} rows, {label} from {raw_w} raw columns, {:?} kernels", mlp.kernels);
-        b.case(&format!("mlp.forward {label}"), size.clone(), rows as u64, Some(flops), None, &mut |e| {
-            for c in 0..n_chunks {
-                let n = chunk.min(rows - c * chunk);
-                mlp.forward(&ctx, e, &params, n, MatrixView::dense(&input, raw_w), MatrixView::dense(&output, shape.out_dim as u32))?;
-            }
-            Ok(())
-        })?;
+        let size = format!(
+            "{rows} rows, {label} from {raw_w} raw columns, {:?} kernels",
+            mlp.kernels
+        );
+        b.case(
+            &format!("mlp.forward {label}"),
+            size.clone(),
+            rows as u64,
+            Some(flops),
+            None,
+            &mut |e| {
+                for c in 0..n_chunks {
+                    let n = chunk.min(rows - c * chunk);
+                    mlp.forward(
+                        &ctx,
+                        e,
+                        &params,
+                        n,
+                        MatrixView::dense(&input, raw_w),
+                        MatrixView::dense(&output, shape.out_dim as u32),
+                    )?;
+                }
+                Ok(())
+            },
+        )?;
         // Backward: recomputed forward + input gradient + weight gradient = 3x the forward FLOPs.
-        b.case(&format!("mlp.backward {label}"), size, rows as u64, Some(3.0 * flops), None, &mut |e| {
-            for c in 0..n_chunks {
-                let n = chunk.min(rows - c * chunk);
-                mlp.backward(&ctx, e, &params, n, MatrixView::dense(&input, raw_w), MatrixView::dense(&output, shape.out_dim as u32), Some(MatrixView::dense(&ginput, grad_w)), &gparams, &ws)?;
-            }
-            Ok(())
-        })?;
+        b.case(
+            &format!("mlp.backward {label}"),
+            size,
+            rows as u64,
+            Some(3.0 * flops),
+            None,
+            &mut |e| {
+                for c in 0..n_chunks {
+                    let n = chunk.min(rows - c * chunk);
+                    mlp.backward(
+                        &ctx,
+                        e,
+                        &params,
+                        n,
+                        MatrixView::dense(&input, raw_w),
+                        MatrixView::dense(&output, shape.out_dim as u32),
+                        Some(MatrixView::dense(&ginput, grad_w)),
+                        &gparams,
+                        &ws,
+                    )?;
+                }
+                Ok(())
+            },
+        )?;
     }
 
     // Grid-sized kernels on the deformation grid.
     let nvox = (deform_res as usize).pow(3);
-    let grid = DenseGrid::from_data(&ctx, "deformation grid", 4, [deform_res; 3], lo, hi, Some(&noise(nvox * 4, 6, -1.0, 1.0)), None)?;
-    let grad = DenseGrid::from_data(&ctx, "grad", 4, [deform_res; 3], lo, hi, Some(&noise(nvox * 4, 7, -1.0, 1.0)), None)?;
+    let grid = DenseGrid::from_data(
+        &ctx,
+        "deformation grid",
+        4,
+        [deform_res; 3],
+        lo,
+        hi,
+        Some(&noise(nvox * 4, 6, -1.0, 1.0)),
+        None,
+    )?;
+    let grad = DenseGrid::from_data(
+        &ctx,
+        "grad",
+        4,
+        [deform_res; 3],
+        lo,
+        hi,
+        Some(&noise(nvox * 4, 7, -1.0, 1.0)),
+        None,
+    )?;
     let m = grid.zeros_like(&ctx, "m")?;
     let v = grid.zeros_like(&ctx, "v")?;
     let adam = Adam::new(&ctx)?;
     let n = grid.len();
     let size = format!("{deform_res}^3x4 = {n}");
-    let h = AdamHyper { lr: 0.1, beta1: 0.9, beta2: 0.99, eps: 1e-8, skip_zero_grad: true };
-    b.case("adam.step", size.clone(), n as u64, None, Some(n as f64 * 28.0), &mut |e| {
-        for (((p, g), m), v) in grid.chunks.iter().zip(&grad.chunks).zip(&m.chunks).zip(&v.chunks) {
-            adam.step(&ctx, e, &h, 1, &p.data, &g.data, &m.data, &v.data)?;
-        }
-        Ok(())
-    })?;
+    let h = AdamHyper {
+        lr: 0.1,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        skip_zero_grad: true,
+    };
+    b.case(
+        "adam.step",
+        size.clone(),
+        n as u64,
+        None,
+        Some(n as f64 * 28.0),
+        &mut |e| {
+            for (((p, g), m), v) in grid
+                .chunks
+                .iter()
+                .zip(&grad.chunks)
+                .zip(&m.chunks)
+                .zip(&v.chunks)
+            {
+                adam.step(&ctx, e, &h, 1, &p.data, &g.data, &m.data, &v.data)?;
+            }
+            Ok(())
+        },
+    )?;
     // The optimiser's guard: every gradient checked for NaN and infinities, then tallied.
     let guard = GpuTensor::zeros(&ctx, "guard", 2)?;
     let totals = GpuTensor::zeros(&ctx, "guard totals", 2)?;
-    b.case("adam.check_finite", size.clone(), n as u64, None, Some(n as f64 * 4.0), &mut |e| {
-        for g in &grad.chunks {
-            adam.check_finite(&ctx, e, &g.data, &guard, 0)?;
-        }
-        adam.tally(&ctx, e, &guard, &totals, 1)
-    })?;
+    b.case(
+        "adam.check_finite",
+        size.clone(),
+        n as u64,
+        None,
+        Some(n as f64 * 4.0),
+        &mut |e| {
+            for g in &grad.chunks {
+                adam.check_finite(&ctx, e, &g.data, &guard, 0)?;
+            }
+            adam.tally(&ctx, e, &guard, &totals, 1)
+        },
+    )?;
     let tv = TotalVariation::new(&ctx)?;
-    b.case("total_variation.add_grad", size.clone(), n as u64, None, Some(n as f64 * 8.0), &mut |e| tv.add_grad(&ctx, e, &grid, &grad, 1.0))?;
+    b.case(
+        "total_variation.add_grad",
+        size.clone(),
+        n as u64,
+        None,
+        Some(n as f64 * 8.0),
+        &mut |e| tv.add_grad(&ctx, e, &grid, &grad, 1.0),
+    )?;
 
     let ops = GridOps::new(&ctx)?;
-    let half = DenseGrid::from_data(&ctx, "half", 4, [deform_res / 2; 3], lo, hi, Some(&noise((deform_res as usize / 2).pow(3) * 4, 8, -1.0, 1.0)), None)?;
+    let half = DenseGrid::from_data(
+        &ctx,
+        "half",
+        4,
+        [deform_res / 2; 3],
+        lo,
+        hi,
+        Some(&noise((deform_res as usize / 2).pow(3) * 4, 8, -1.0, 1.0)),
+        None,
+    )?;
     let upsampled = DenseGrid::zeros(&ctx, "upsampled", 4, [deform_res; 3], lo, hi)?;
-    b.case("grid_ops.resample", format!("{}^3 -> {deform_res}^3 x4", deform_res / 2), n as u64, None, Some(n as f64 * 4.0 * 9.0), &mut |e| ops.resample_into(&ctx, e, &half, &upsampled))?;
-    b.case("grid_ops.max_pool3", size.clone(), n as u64, None, Some(n as f64 * 4.0 * 28.0), &mut |e| ops.max_pool3_into(&ctx, e, &grid, &upsampled))?;
+    b.case(
+        "grid_ops.resample",
+        format!("{}^3 -> {deform_res}^3 x4", deform_res / 2),
+        n as u64,
+        None,
+        Some(n as f64 * 4.0 * 9.0),
+        &mut |e| ops.resample_into(&ctx, e, &half, &upsampled),
+    )?;
+    b.case(
+        "grid_ops.max_pool3",
+        size.clone(),
+        n as u64,
+        None,
+        Some(n as f64 * 4.0 * 28.0),
+        &mut |e| ops.max_pool3_into(&ctx, e, &grid, &upsampled),
+    )?;
     drop(upsampled);
     drop((grid, grad, m, v, half));
 
     // Compaction of 4x the per-step samples (the candidate samples before filtering).
     let scan = Scan::new(&ctx)?;
     let n_flags = 4 * n_samples;
-    let flags: Vec<u32> = noise(n_flags as usize, 9, 0.0, 1.0).iter().map(|&x| (x < 0.3) as u32).collect();
+    let flags: Vec<u32> = noise(n_flags as usize, 9, 0.0, 1.0)
+        .iter()
+        .map(|&x| (x < 0.3) as u32)
+        .collect();
     let flags = GpuTensor::from_slice(&ctx, "flags", &flags)?;
     let prefix = GpuTensor::empty(&ctx, "prefix", n_flags as usize)?;
     let indices = GpuTensor::empty(&ctx, "indices", n_flags as usize)?;
     let count = GpuTensor::empty(&ctx, "count", 1)?;
-    b.case("scan.compact", format!("{n_flags} flags, 30% kept"), n_flags as u64, None, Some(n_flags as f64 * 20.0), &mut |e| scan.compact(&ctx, e, &flags, n_flags, &prefix, &indices, &count))?;
+    b.case(
+        "scan.compact",
+        format!("{n_flags} flags, 30% kept"),
+        n_flags as u64,
+        None,
+        Some(n_flags as f64 * 20.0),
+        &mut |e| scan.compact(&ctx, e, &flags, n_flags, &prefix, &indices, &count),
+    )?;
     drop((flags, prefix, indices, count));
 
     // The rest of a step: ray sampling, the glue between the modules, compositing, losses

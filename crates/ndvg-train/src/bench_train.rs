@@ -67,7 +67,12 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     cfg.fine.iters = 12;
     cfg.checkpoint_every = 0;
     cfg.validate(None)?;
-    let scene = load_scene(&data, &LoadOptions { downscale: cfg.downscale })?;
+    let scene = load_scene(
+        &data,
+        &LoadOptions {
+            downscale: cfg.downscale,
+        },
+    )?;
     if let Some(m) = args.motion {
         cfg.effects.motion = m;
     }
@@ -82,8 +87,18 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     }
     let scene = scene.with_background(cfg.effects.background.level());
     let ctx = Arc::new(GpuContext::new(gpu.clone())?);
-    let opts =
-        RunOptions { out: tmp.join("run"), data: data.clone(), eval_split: None, eval_limit: None, profile: true, resume: None, snapshot_every: 0, time_masks: None, test_every: 0, test_views: 0 };
+    let opts = RunOptions {
+        out: tmp.join("run"),
+        data: data.clone(),
+        eval_split: None,
+        eval_limit: None,
+        profile: true,
+        resume: None,
+        snapshot_every: 0,
+        time_masks: None,
+        test_every: 0,
+        test_views: 0,
+    };
     eprintln!(
         "bench train: {} at {}x{} with the {} schedule's grids on {} (coarse {} iterations, then fine steps at full size)",
         scene.name,
@@ -103,8 +118,14 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
             eprintln!("  {line}");
             view_dependent = effects.view_dependent_on();
         }
-        TrainEvent::Profiled { stage, iteration, timings } => profiles.push((stage, iteration, timings)),
-        TrainEvent::StepCounts { stage, counts: c, .. } => counts.push((stage, c)),
+        TrainEvent::Profiled {
+            stage,
+            iteration,
+            timings,
+        } => profiles.push((stage, iteration, timings)),
+        TrainEvent::StepCounts {
+            stage, counts: c, ..
+        } => counts.push((stage, c)),
         TrainEvent::StageStarted { stage, .. } => eprintln!("  {stage} stage..."),
         _ => {}
     })?;
@@ -113,9 +134,15 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
         let rows = crate::profile::module_breakdown(timings);
         let total: f64 = rows.iter().map(|r| r.1).sum();
         println!("{stage} stage, step {iteration}: {total:.1} ms of GPU time");
-        println!("  {:<28} {:>10} {:>7} {:>11}", "module", "ms", "share", "dispatches");
+        println!(
+            "  {:<28} {:>10} {:>7} {:>11}",
+            "module", "ms", "share", "dispatches"
+        );
         for (m, ms, n) in &rows {
-            println!("  {m:<28} {ms:>10.2} {:>6.1}% {n:>11}", 100.0 * ms / total.max(1e-12));
+            println!(
+                "  {m:<28} {ms:>10.2} {:>6.1}% {n:>11}",
+                100.0 * ms / total.max(1e-12)
+            );
         }
         let step_counts = counts.iter().find(|(s, _)| s == stage).map(|(_, c)| *c);
         if let Some(c) = step_counts {
@@ -134,11 +161,15 @@ pub fn run(args: &TrainBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()
     let peak_mib = ctx.tensor_bytes().1 as f64 / (1 << 20) as f64;
     println!("peak device memory in tensors: {peak_mib:.1} MiB");
     if profiles.is_empty() {
-        eprintln!("warning: adapter '{}' has no timestamp queries: no per-module times", ctx.adapter_name());
+        eprintln!(
+            "warning: adapter '{}' has no timestamp queries: no per-module times",
+            ctx.adapter_name()
+        );
     }
     if let Some(path) = &args.json {
         let doc = serde_json::json!({"adapter": ctx.adapter_name(), "scene": scene.name, "size": [scene.width, scene.height], "preset": cfg.preset, "motion": cfg.effects.motion_on(), "occlusion": cfg.effects.occlusion_on(), "view_dependent": view_dependent, "peak_gpu_mib": peak_mib, "stages": report});
-        std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(path, serde_json::to_string_pretty(&doc)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     std::fs::remove_dir_all(&tmp).ok();
     Ok(())

@@ -42,9 +42,15 @@ pub struct ExportArgs {
 
 pub fn run(args: &ExportArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     if args.out.extension().and_then(|e| e.to_str()) != Some("ply") {
-        bail!("--out {}: the mesh is written as PLY; give a path ending in .ply", args.out.display());
+        bail!(
+            "--out {}: the mesh is written as PLY; give a path ending in .ply",
+            args.out.display()
+        );
     }
-    let volume = args.volume.clone().unwrap_or_else(|| args.out.with_extension("density.npy"));
+    let volume = args
+        .volume
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("density.npy"));
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -53,13 +59,28 @@ pub fn run(args: &ExportArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let planes = match &args.data {
         Some(dir) => {
             let cfg: ndvg_core::train::TrainConfig = ckpt.meta_json("config")?;
-            let scene = load_scene(dir, &LoadOptions { downscale: cfg.downscale })?;
+            let scene = load_scene(
+                dir,
+                &LoadOptions {
+                    downscale: cfg.downscale,
+                },
+            )?;
             Some((scene.near, scene.far))
         }
         None => None,
     };
-    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, planes).with_context(|| if args.data.is_none() { "pass the scene folder with --data" } else { "loading the model" })?;
-    let settings = ExportSettings { time: args.time, resolution: args.resolution, level: args.level };
+    let model = TrainedModel::from_checkpoint(&ctx, &ckpt, planes).with_context(|| {
+        if args.data.is_none() {
+            "pass the scene folder with --data"
+        } else {
+            "loading the model"
+        }
+    })?;
+    let settings = ExportSettings {
+        time: args.time,
+        resolution: args.resolution,
+        level: args.level,
+    };
     let t0 = Instant::now();
     eprintln!("sampling {} ({} stage, iteration {}) at t = {} on a grid of {} vertices along its longest side", args.ckpt.display(), model.stage, model.step, args.time, args.resolution);
     let scene = scene_at_time(&ctx, &model, &settings)?;
@@ -75,17 +96,31 @@ pub fn run(args: &ExportArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         sidecar(&volume).display(),
         t0.elapsed().as_secs_f64()
     );
-    let preview = args.preview.clone().unwrap_or_else(|| args.out.with_extension("png"));
+    let preview = args
+        .preview
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("png"));
     if preview.as_os_str() != "none" {
         let size = (640, 480);
         let from = glam::Vec3::new(1.0, -1.2, 0.8);
-        let rgb = ndvg_core::export::preview::draw_mesh(&scene.mesh, &scene.colors, &scene.bounds, from, size, [1.0; 3]);
+        let rgb = ndvg_core::export::preview::draw_mesh(
+            &scene.mesh,
+            &scene.colors,
+            &scene.bounds,
+            from,
+            size,
+            [1.0; 3],
+        );
         let img = image::RgbImage::from_raw(size.0, size.1, rgb).context("preview image size")?;
-        img.save(&preview).with_context(|| format!("writing {}", preview.display()))?;
+        img.save(&preview)
+            .with_context(|| format!("writing {}", preview.display()))?;
         eprintln!("preview -> {}", preview.display());
     }
     if scene.mesh.triangles.is_empty() {
-        eprintln!("warning: no surface at alpha {}: try a lower --level", args.level);
+        eprintln!(
+            "warning: no surface at alpha {}: try a lower --level",
+            args.level
+        );
     }
     Ok(())
 }

@@ -16,7 +16,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "ndvg-train", version, about = "Neural Deformable Voxel Grids on any Vulkan, Metal or DX12 GPU")]
+#[command(
+    name = "ndvg-train",
+    version,
+    about = "Neural Deformable Voxel Grids on any Vulkan, Metal or DX12 GPU"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -82,7 +86,12 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let gpu = ndvg_core::gpu::GpuOptions { checked_shaders: cli.checked_shaders, memory_limit_bytes: cli.gpu_memory.map(|m| m << 20), mlp_kernels: cli.mlp_kernels, ..Default::default() };
+    let gpu = ndvg_core::gpu::GpuOptions {
+        checked_shaders: cli.checked_shaders,
+        memory_limit_bytes: cli.gpu_memory.map(|m| m << 20),
+        mlp_kernels: cli.mlp_kernels,
+        ..Default::default()
+    };
     match cli.command {
         Command::Train(args) => train::run(&args, &gpu),
         Command::Eval(args) => eval::run_eval(&args, &gpu),
@@ -91,7 +100,11 @@ fn run(cli: Cli) -> Result<()> {
         Command::Synth(args) => synth::run(&args),
         Command::Sweep(args) => sweep::run(&args),
         Command::Inspect(args) => inspect::run(&args, &gpu),
-        Command::Bench { what: BenchWhat::Kernels(args) } => bench::run_kernels(&args, &gpu),
-        Command::Bench { what: BenchWhat::Train(args) } => bench_train::run(&args, &gpu),
+        Command::Bench {
+            what: BenchWhat::Kernels(args),
+        } => bench::run_kernels(&args, &gpu),
+        Command::Bench {
+            what: BenchWhat::Train(args),
+        } => bench_train::run(&args, &gpu),
     }
 }

@@ -61,6 +61,15 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         SynthFormat::Hypernerf => "Nerfies/HyperNeRF capture",
         SynthFormat::Nerfstudio => "nerfstudio folder",
     };
-    println!("{} scene ({format}): {} images of {}x{} -> {} in {:.1}s; it calls for {:?}", args.kind.name(), s.images, args.size, args.size, s.root.display(), t0.elapsed().as_secs_f64(), s.truth);
+    println!(
+        "{} scene ({format}): {} images of {}x{} -> {} in {:.1}s; it calls for {:?}",
+        args.kind.name(),
+        s.images,
+        args.size,
+        args.size,
+        s.root.display(),
+        t0.elapsed().as_secs_f64(),
+        s.truth
+    );
     Ok(())
 }

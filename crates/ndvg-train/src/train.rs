@@ -12,7 +12,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ndvg_core::data::synth::{ensure_demo_scene, SynthKind, SynthOptions};
 use ndvg_core::data::{load_scene, LoadOptions, SplitKind};
 use ndvg_core::train::effects::Switch;
-use ndvg_core::train::process::{newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent};
+use ndvg_core::train::process::{
+    newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent,
+};
 use ndvg_core::train::{DeviceBudget, Preset, TrainConfig};
 use ndvg_core::{GpuContext, NdvgError};
 
@@ -145,9 +147,15 @@ fn start_viewer(out: &std::path::Path) -> Result<std::process::Child> {
     let exe = std::env::current_exe().context("finding this binary's folder")?;
     let viewer = exe.with_file_name(format!("ndvg-viewer{}", std::env::consts::EXE_SUFFIX));
     if !viewer.exists() {
-        anyhow::bail!("--view: {} does not exist; build it with `cargo build --release -p ndvg-viewer`", viewer.display());
+        anyhow::bail!(
+            "--view: {} does not exist; build it with `cargo build --release -p ndvg-viewer`",
+            viewer.display()
+        );
     }
-    std::process::Command::new(&viewer).arg(out).spawn().with_context(|| format!("--view: starting {}", viewer.display()))
+    std::process::Command::new(&viewer)
+        .arg(out)
+        .spawn()
+        .with_context(|| format!("--view: starting {}", viewer.display()))
 }
 
 /// The configuration the flags ask for, on top of `base` (a preset, a file, or the saved
@@ -195,7 +203,9 @@ fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig
 /// The `--set KEY=VALUE` overrides, last (so they win over presets and effects).
 fn apply_sets(args: &TrainArgs, cfg: &mut TrainConfig) -> Result<()> {
     for kv in &args.set {
-        let (key, value) = kv.split_once('=').with_context(|| format!("--set '{kv}': expected KEY=VALUE, e.g. fine.deform_voxels=157464"))?;
+        let (key, value) = kv.split_once('=').with_context(|| {
+            format!("--set '{kv}': expected KEY=VALUE, e.g. fine.deform_voxels=157464")
+        })?;
         cfg.set(key.trim(), value.trim())?;
     }
     Ok(())
@@ -203,14 +213,21 @@ fn apply_sets(args: &TrainArgs, cfg: &mut TrainConfig) -> Result<()> {
 
 /// Resolves the `auto` effects from the scene (printing each decision with its evidence)
 /// and applies what they change in the configuration.
-fn decide_effects(args: &TrainArgs, cfg: &mut TrainConfig, scene: &ndvg_core::data::Scene) -> Result<()> {
+fn decide_effects(
+    args: &TrainArgs,
+    cfg: &mut TrainConfig,
+    scene: &ndvg_core::data::Scene,
+) -> Result<()> {
     for d in cfg.resolve_effects(scene) {
         eprintln!("{}", d.line());
     }
     if cfg.effects.large_motion == Switch::On {
         // --set wins over what the decision changed.
         apply_sets(args, cfg)?;
-        eprintln!("  d_norm weights {} (coarse) / {} (fine)", cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm);
+        eprintln!(
+            "  d_norm weights {} (coarse) / {} (fine)",
+            cfg.coarse.weights.deform_norm, cfg.fine.weights.deform_norm
+        );
     }
     Ok(())
 }
@@ -218,8 +235,14 @@ fn decide_effects(args: &TrainArgs, cfg: &mut TrainConfig, scene: &ndvg_core::da
 fn resolve_config(args: &TrainArgs) -> Result<TrainConfig> {
     let base = match &args.config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("config {} is not a valid training configuration", path.display()))?
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading config {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| {
+                format!(
+                    "config {} is not a valid training configuration",
+                    path.display()
+                )
+            })?
         }
         None => args.preset.unwrap_or(Preset::Tiny).config(),
     };
@@ -234,7 +257,10 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
     }
     if let Some(p) = args.preset {
         if p.config().preset != saved.preset {
-            bail!("--resume: --preset {p:?} contradicts the saved run (preset '{}')", saved.preset);
+            bail!(
+                "--resume: --preset {p:?} contradicts the saved run (preset '{}')",
+                saved.preset
+            );
         }
     }
     let mut probe = apply_overrides(args, saved.clone())?;
@@ -244,14 +270,33 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
             ("--downscale", probe.downscale != saved.downscale),
             ("--coarse-iters", probe.coarse.iters != saved.coarse.iters),
             ("--fine-iters", probe.fine.iters != saved.fine.iters),
-            ("--rays", probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays),
+            (
+                "--rays",
+                probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays,
+            ),
             ("--seed", probe.seed != saved.seed),
             ("--motion", probe.effects.motion != saved.effects.motion),
-            ("--silhouette", probe.coarse.weights.alpha != saved.coarse.weights.alpha || probe.fine.weights.alpha != saved.fine.weights.alpha),
-            ("--large-motion", probe.effects.large_motion != saved.effects.large_motion),
-            ("--occlusion", probe.effects.occlusion != saved.effects.occlusion),
-            ("--view-dependent", probe.effects.view_dependent != saved.effects.view_dependent),
-            ("--background", probe.effects.background != saved.effects.background),
+            (
+                "--silhouette",
+                probe.coarse.weights.alpha != saved.coarse.weights.alpha
+                    || probe.fine.weights.alpha != saved.fine.weights.alpha,
+            ),
+            (
+                "--large-motion",
+                probe.effects.large_motion != saved.effects.large_motion,
+            ),
+            (
+                "--occlusion",
+                probe.effects.occlusion != saved.effects.occlusion,
+            ),
+            (
+                "--view-dependent",
+                probe.effects.view_dependent != saved.effects.view_dependent,
+            ),
+            (
+                "--background",
+                probe.effects.background != saved.effects.background,
+            ),
         ]
         .into_iter()
         .find(|(_, differs)| *differs)
@@ -396,7 +441,11 @@ pub struct Interrupted {
 
 impl std::fmt::Display for Interrupted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "interrupted; the run's state is saved in {} (continue with --resume)", self.checkpoint.display())
+        write!(
+            f,
+            "interrupted; the run's state is saved in {} (continue with --resume)",
+            self.checkpoint.display()
+        )
     }
 }
 
@@ -410,7 +459,9 @@ fn install_interrupt_handler(control: Arc<Control>) {
             std::process::exit(130);
         }
         control.stop();
-        eprintln!("\nCtrl-C: saving a checkpoint after this iteration (press again to quit at once)");
+        eprintln!(
+            "\nCtrl-C: saving a checkpoint after this iteration (press again to quit at once)"
+        );
     });
     if let Err(e) = result {
         log::warn!("Ctrl-C will not save a checkpoint: {e}");
@@ -422,7 +473,12 @@ fn install_interrupt_handler(control: Arc<Control>) {
 /// space than the run's checkpoints need.
 pub fn check_output_folder(out: &Path, needed: u64) -> Result<()> {
     let probe = out.join(".ndvg-write-test");
-    std::fs::write(&probe, b"ndvg").with_context(|| format!("{} cannot be written, so the run could not save its checkpoints", out.display()))?;
+    std::fs::write(&probe, b"ndvg").with_context(|| {
+        format!(
+            "{} cannot be written, so the run could not save its checkpoints",
+            out.display()
+        )
+    })?;
     std::fs::remove_file(&probe).with_context(|| format!("removing {}", probe.display()))?;
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     // A disk that cannot say how much is free is not refused.
@@ -438,8 +494,19 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
     let eval_split = args.eval_split.kind();
     let config_path = args.out.join("config.json");
     let mut cfg = if args.resume {
-        let text = std::fs::read_to_string(&config_path).with_context(|| format!("--resume: reading {} (is {} the output folder of a run?)", config_path.display(), args.out.display()))?;
-        let saved = serde_json::from_str::<TrainConfig>(&text).with_context(|| format!("--resume: {} is not a valid training configuration", config_path.display()))?;
+        let text = std::fs::read_to_string(&config_path).with_context(|| {
+            format!(
+                "--resume: reading {} (is {} the output folder of a run?)",
+                config_path.display(),
+                args.out.display()
+            )
+        })?;
+        let saved = serde_json::from_str::<TrainConfig>(&text).with_context(|| {
+            format!(
+                "--resume: {} is not a valid training configuration",
+                config_path.display()
+            )
+        })?;
         resumed_config(args, saved)?
     } else {
         resolve_config(args)?
@@ -453,7 +520,11 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
             let dir = args.out.join("scene");
             if let Some(s) = ensure_demo_scene(&dir)? {
                 let size = SynthOptions::new(SynthKind::Moving).size;
-                eprintln!("demo: a procedural scene of moving balls ({} images of {size}x{size}) in {}", s.images, dir.display());
+                eprintln!(
+                    "demo: a procedural scene of moving balls ({} images of {size}x{size}) in {}",
+                    s.images,
+                    dir.display()
+                );
             }
             if args.downscale.is_none() && !args.resume {
                 cfg.downscale = 1;
@@ -462,34 +533,63 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         }
     };
     cfg.validate(None)?;
-    let mut scene = load_scene(&data_dir, &LoadOptions { downscale: cfg.downscale })?;
+    let mut scene = load_scene(
+        &data_dir,
+        &LoadOptions {
+            downscale: cfg.downscale,
+        },
+    )?;
     if scene.format != ndvg_core::data::SceneFormat::DNerf {
         println!("data: {}", scene.format.describe());
     }
     for note in &scene.notes {
         println!("data: {note}");
     }
-    if let Some(warning) = cfg.check_training_size(scene.width, scene.height, scene.source_size).with_context(|| format!("training on {}", data_dir.display()))? {
+    if let Some(warning) = cfg
+        .check_training_size(scene.width, scene.height, scene.source_size)
+        .with_context(|| format!("training on {}", data_dir.display()))?
+    {
         eprintln!("warning: {warning}");
     }
     if !args.resume {
         decide_effects(args, &mut cfg, &scene)?;
     }
     scene = scene.with_background(cfg.effects.background.level());
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     check_output_folder(&args.out, cfg.checkpoint_disk_bytes())?;
-    std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("writing {}", config_path.display()))?;
-    let _viewer = if args.view { Some(start_viewer(&args.out)?) } else { None };
+    std::fs::write(&config_path, serde_json::to_string_pretty(&cfg)?)
+        .with_context(|| format!("writing {}", config_path.display()))?;
+    let _viewer = if args.view {
+        Some(start_viewer(&args.out)?)
+    } else {
+        None
+    };
     let control = Arc::new(Control::default());
     install_interrupt_handler(control.clone());
     let ctx = GpuContext::new(gpu.clone())?;
-    cfg.validate(Some(DeviceBudget { max_buffer_bytes: ctx.max_binding_bytes() }))?;
-    let resume = if args.resume { newest_checkpoint(&args.out)? } else { None };
+    cfg.validate(Some(DeviceBudget {
+        max_buffer_bytes: ctx.max_binding_bytes(),
+    }))?;
+    let resume = if args.resume {
+        newest_checkpoint(&args.out)?
+    } else {
+        None
+    };
     if args.resume && resume.is_none() {
-        eprintln!("nothing to resume in {}: starting from scratch", args.out.display());
+        eprintln!(
+            "nothing to resume in {}: starting from scratch",
+            args.out.display()
+        );
     }
     let log_path = args.out.join("log.jsonl");
-    let log = std::fs::OpenOptions::new().create(true).write(true).append(args.resume).truncate(!args.resume).open(&log_path).with_context(|| format!("opening {}", log_path.display()))?;
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(args.resume)
+        .truncate(!args.resume)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
     let data = data_dir.canonicalize().unwrap_or_else(|_| data_dir.clone());
     let opts = RunOptions {
         out: args.out.clone(),
@@ -503,20 +603,37 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
         test_every: args.test_every,
         test_views: args.test_views,
     };
-    let mut reporter =
-        Reporter { log, tty: std::io::stderr().is_terminal(), bar: None, profile: Vec::new(), eval: None, adapter: String::new(), error: None, estimate: None, config_path: config_path.clone() };
-    let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| reporter.on_event(e));
+    let mut reporter = Reporter {
+        log,
+        tty: std::io::stderr().is_terminal(),
+        bar: None,
+        profile: Vec::new(),
+        eval: None,
+        adapter: String::new(),
+        error: None,
+        estimate: None,
+        config_path: config_path.clone(),
+    };
+    let outcome = run_training(&ctx, &scene, &cfg, &opts, &control, &mut |e| {
+        reporter.on_event(e)
+    });
     if let Some(bar) = reporter.bar.take() {
         bar.abandon();
     }
     if !reporter.profile.is_empty() {
         let path = args.out.join("profile.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&reporter.profile)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&reporter.profile)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     let outcome = match outcome {
         Ok(o) => o,
         Err(NdvgError::EvaluationFailed { checkpoint, source }) => {
-            return Err(anyhow::Error::new(*source).context(retry_eval_hint(&checkpoint, &data, eval_split.unwrap_or(SplitKind::Test), &args.out)));
+            return Err(anyhow::Error::new(*source).context(retry_eval_hint(
+                &checkpoint,
+                &data,
+                eval_split.unwrap_or(SplitKind::Test),
+                &args.out,
+            )));
         }
         Err(e) => return Err(e.into()),
     };
@@ -531,10 +648,12 @@ pub fn run(args: &TrainArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()> {
                 metrics["stage"] = serde_json::json!(StageKind::Fine.name());
                 metrics["stage_iteration"] = serde_json::json!(cfg.fine.iters);
                 // The most device memory the run's tensors held at once (both stages and the evaluation).
-                metrics["peak_gpu_mib"] = serde_json::json!(ctx.tensor_bytes().1 as f64 / (1 << 20) as f64);
+                metrics["peak_gpu_mib"] =
+                    serde_json::json!(ctx.tensor_bytes().1 as f64 / (1 << 20) as f64);
                 // What was estimated before training, against which the device was checked.
                 if let Some(needs) = reporter.estimate {
-                    metrics["estimated_gpu_mib"] = serde_json::json!(needs.total as f64 / (1 << 20) as f64);
+                    metrics["estimated_gpu_mib"] =
+                        serde_json::json!(needs.total as f64 / (1 << 20) as f64);
                 }
                 crate::eval::write_metrics(&args.out.join("metrics.json"), &metrics)?;
             }

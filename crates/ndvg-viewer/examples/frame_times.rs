@@ -13,25 +13,37 @@ use ndvg_viewer::{OpenRequest, RenderWorker, ViewerState, WorkerEvent};
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
-    let path = args.next().ok_or_else(|| anyhow::anyhow!("usage: frame_times CKPT [CHANGES] [WxH]"))?;
+    let path = args
+        .next()
+        .ok_or_else(|| anyhow::anyhow!("usage: frame_times CKPT [CHANGES] [WxH]"))?;
     let changes: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(8);
     let size: Option<(u32, u32)> = args
         .next()
         .map(|s| -> anyhow::Result<(u32, u32)> {
-            let (w, h) = s.split_once('x').ok_or_else(|| anyhow::anyhow!("size is WxH"))?;
+            let (w, h) = s
+                .split_once('x')
+                .ok_or_else(|| anyhow::anyhow!("size is WxH"))?;
             Ok((w.parse()?, h.parse()?))
         })
         .transpose()?;
     let ctx = Arc::new(GpuContext::new(GpuOptions::default())?);
     let worker = RenderWorker::spawn(ctx.clone(), || {});
     let t0 = Instant::now();
-    worker.open(OpenRequest { path: path.into(), data: None });
+    worker.open(OpenRequest {
+        path: path.into(),
+        data: None,
+    });
     let info = match worker.next_event(Duration::from_secs(600)) {
         Some(WorkerEvent::Opened(info)) => *info,
         Some(WorkerEvent::Error(e)) => anyhow::bail!(e),
         _ => anyhow::bail!("the render thread did not answer"),
     };
-    println!("opened in {:.1} s (time masks {:.1} s) on {}", t0.elapsed().as_secs_f64(), info.time_masks_s, ctx.adapter_name());
+    println!(
+        "opened in {:.1} s (time masks {:.1} s) on {}",
+        t0.elapsed().as_secs_f64(),
+        info.time_masks_s,
+        ctx.adapter_name()
+    );
     let (camera, _) = info.initial_camera();
     let mut state = ViewerState::new(&camera, info.training_times());
     if let Some(s) = size {
@@ -47,10 +59,23 @@ fn main() -> anyhow::Result<()> {
                 Some(WorkerEvent::Frame(f)) => {
                     let since = asked.elapsed().as_secs_f64();
                     if f.preview {
-                        println!("t = {:.3}: preview {}x{} after {:.0} ms", state.time, f.view.width, f.view.height, 1e3 * since);
+                        println!(
+                            "t = {:.3}: preview {}x{} after {:.0} ms",
+                            state.time,
+                            f.view.width,
+                            f.view.height,
+                            1e3 * since
+                        );
                         previews.push(since);
                     } else {
-                        println!("t = {:.3}: refined {}x{} after {:.0} ms ({:.1} samples per ray)", state.time, f.view.width, f.view.height, 1e3 * since, f.view.samples_per_ray());
+                        println!(
+                            "t = {:.3}: refined {}x{} after {:.0} ms ({:.1} samples per ray)",
+                            state.time,
+                            f.view.width,
+                            f.view.height,
+                            1e3 * since,
+                            f.view.samples_per_ray()
+                        );
                         refined.push(since);
                         break;
                     }

@@ -12,7 +12,9 @@ use ndvg_core::render::{Channel, ChannelScale};
 use crate::browser::FileBrowser;
 use crate::run::RunFollower;
 use crate::state::{RenderRequest, Snapped, SweepKind, ViewerState};
-use crate::worker::{Frame, MeshRequest, OpenRequest, RenderWorker, SessionInfo, SweepRequest, WorkerEvent};
+use crate::worker::{
+    Frame, MeshRequest, OpenRequest, RenderWorker, SessionInfo, SweepRequest, WorkerEvent,
+};
 
 /// Choices from the command line, applied once the checkpoint is open.
 #[derive(Clone, Debug, Default)]
@@ -88,7 +90,11 @@ impl ViewerApp {
         } else {
             None
         };
-        let screenshot_state = if startup.screenshot.is_some() { ScreenshotState::Waiting } else { ScreenshotState::None };
+        let screenshot_state = if startup.screenshot.is_some() {
+            ScreenshotState::Waiting
+        } else {
+            ScreenshotState::None
+        };
         Self {
             worker,
             startup,
@@ -125,7 +131,10 @@ impl ViewerApp {
 
     /// Where the `--screenshot` callback leaves its outcome (for the caller to read after
     /// the window closes).
-    pub fn with_outcome(mut self, outcome: Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>>) -> Self {
+    pub fn with_outcome(
+        mut self,
+        outcome: Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>>,
+    ) -> Self {
         self.screenshot_outcome = outcome;
         self
     }
@@ -154,7 +163,10 @@ impl ViewerApp {
             // The first checkpoint sets the view up; later ones keep it.
             self.keep_view = self.state.is_some();
             self.opening = Some(path.clone());
-            self.worker.open(OpenRequest { path, data: self.data.clone() });
+            self.worker.open(OpenRequest {
+                path,
+                data: self.data.clone(),
+            });
         }
         ctx.request_repaint_after(std::time::Duration::from_secs(2));
     }
@@ -162,7 +174,8 @@ impl ViewerApp {
     fn on_opened(&mut self, info: SessionInfo) {
         if self.keep_view {
             if let Some(state) = &mut self.state {
-                state.training_times = ViewerState::new(&state.camera(), info.training_times()).training_times;
+                state.training_times =
+                    ViewerState::new(&state.camera(), info.training_times()).training_times;
                 self.info = Some(info);
                 self.opening = None;
                 // The same view of the newer model.
@@ -173,13 +186,30 @@ impl ViewerApp {
         let (camera, dataset) = info.initial_camera();
         let mut state = ViewerState::new(&camera, info.training_times());
         if let Some(c) = dataset {
-            state.snap(Snapped { split: c.split, index: c.index, camera: c.camera, time: c.time });
+            state.snap(Snapped {
+                split: c.split,
+                index: c.index,
+                camera: c.camera,
+                time: c.time,
+            });
         }
         let startup = self.startup.clone();
         if let Some((split, index)) = startup.camera {
-            match info.cameras.iter().find(|c| c.split == split && c.index == index) {
-                Some(c) => state.snap(Snapped { split, index, camera: c.camera, time: c.time }),
-                None => self.errors.push(format!("--camera {}:{index}: the scene has no such camera", split.name())),
+            match info
+                .cameras
+                .iter()
+                .find(|c| c.split == split && c.index == index)
+            {
+                Some(c) => state.snap(Snapped {
+                    split,
+                    index,
+                    camera: c.camera,
+                    time: c.time,
+                }),
+                None => self.errors.push(format!(
+                    "--camera {}:{index}: the scene has no such camera",
+                    split.name()
+                )),
             }
         }
         if let Some(size) = startup.size {
@@ -217,12 +247,23 @@ impl ViewerApp {
                     }
                     self.frame = Some(*f);
                 }
-                WorkerEvent::MeshExported { ply, volume, vertices, triangles } => {
-                    self.status = format!("{vertices} vertices, {triangles} triangles in {}; density volume in {}", ply.display(), volume.display());
+                WorkerEvent::MeshExported {
+                    ply,
+                    volume,
+                    vertices,
+                    triangles,
+                } => {
+                    self.status = format!(
+                        "{vertices} vertices, {triangles} triangles in {}; density volume in {}",
+                        ply.display(),
+                        volume.display()
+                    );
                 }
                 WorkerEvent::Exported { dir, frames, video } => {
                     self.status = match video {
-                        Ok(v) => format!("{frames} frames in {} and {}", dir.display(), v.display()),
+                        Ok(v) => {
+                            format!("{frames} frames in {} and {}", dir.display(), v.display())
+                        }
                         Err(why) => format!("{frames} frames in {} ({why})", dir.display()),
                     };
                 }
@@ -236,22 +277,43 @@ impl ViewerApp {
 
     /// Uploads the frame as a texture where it or the channel changed.
     fn update_textures(&mut self, ctx: &egui::Context) {
-        let (Some(f), Some(state), Some(info)) = (&self.frame, &self.state, &self.info) else { return };
+        let (Some(f), Some(state), Some(info)) = (&self.frame, &self.state, &self.info) else {
+            return;
+        };
         let key = (state.channel, f.request, f.preview);
         if self.shown == Some(key) {
             return;
         }
-        let scale = ChannelScale { near: info.near, far: info.far, motion_peak: None };
+        let scale = ChannelScale {
+            near: info.near,
+            far: info.far,
+            motion_peak: None,
+        };
         let size = [f.view.width as usize, f.view.height as usize];
-        let image = egui::ColorImage::from_rgba_unmultiplied(size, &f.view.channel_rgba(state.channel, &scale));
+        let image = egui::ColorImage::from_rgba_unmultiplied(
+            size,
+            &f.view.channel_rgba(state.channel, &scale),
+        );
         let options = egui::TextureOptions::LINEAR;
         match &mut self.texture {
             Some(t) => t.set(image, options),
             None => self.texture = Some(ctx.load_texture("render", image, options)),
         }
         self.truth = f.ground_truth.as_ref().map(|(rgb, _)| {
-            let bytes: Vec<u8> = rgb.chunks_exact(3).flat_map(|c| [c[0], c[1], c[2]].map(ndvg_core::render::images::unit_to_u8).into_iter().chain([255])).collect();
-            ctx.load_texture("ground truth", egui::ColorImage::from_rgba_unmultiplied(size, &bytes), options)
+            let bytes: Vec<u8> = rgb
+                .chunks_exact(3)
+                .flat_map(|c| {
+                    [c[0], c[1], c[2]]
+                        .map(ndvg_core::render::images::unit_to_u8)
+                        .into_iter()
+                        .chain([255])
+                })
+                .collect();
+            ctx.load_texture(
+                "ground truth",
+                egui::ColorImage::from_rgba_unmultiplied(size, &bytes),
+                options,
+            )
         });
         self.shown = Some(key);
     }
@@ -259,7 +321,10 @@ impl ViewerApp {
     fn request_render(&mut self) {
         let Some(state) = &self.state else { return };
         let req = state.request(false);
-        if self.last_sent.is_none_or(|last| !last.same_image(&req) || last.compare != req.compare) {
+        if self
+            .last_sent
+            .is_none_or(|last| !last.same_image(&req) || last.compare != req.compare)
+        {
             self.worker.render(req);
             self.last_sent = Some(req);
         }
@@ -267,12 +332,25 @@ impl ViewerApp {
 
     fn save_view(&mut self) {
         let Some(f) = &self.frame else { return };
-        let (Some(state), Some(info)) = (&self.state, &self.info) else { return };
-        let scale = ChannelScale { near: info.near, far: info.far, motion_peak: None };
+        let (Some(state), Some(info)) = (&self.state, &self.info) else {
+            return;
+        };
+        let scale = ChannelScale {
+            near: info.near,
+            far: info.far,
+            motion_peak: None,
+        };
         let rgba = f.view.channel_rgba(state.channel, &scale);
         let path = PathBuf::from(&self.save_path);
-        self.status = match image::RgbaImage::from_raw(f.view.width, f.view.height, rgba).map(|img| img.save(&path)) {
-            Some(Ok(())) => format!("saved {} ({}x{})", path.display(), f.view.width, f.view.height),
+        self.status = match image::RgbaImage::from_raw(f.view.width, f.view.height, rgba)
+            .map(|img| img.save(&path))
+        {
+            Some(Ok(())) => format!(
+                "saved {} ({}x{})",
+                path.display(),
+                f.view.width,
+                f.view.height
+            ),
             Some(Err(e)) => format!("could not write {}: {e}", path.display()),
             None => "the frame's size does not match its pixels".into(),
         };
@@ -286,7 +364,9 @@ impl ViewerApp {
                 self.open(PathBuf::from(self.open_path.trim()));
             }
             if ui.button("Browse...").clicked() {
-                self.browser = Some(FileBrowser::new(std::path::Path::new(self.open_path.trim())));
+                self.browser = Some(FileBrowser::new(std::path::Path::new(
+                    self.open_path.trim(),
+                )));
             }
         });
         ui.small("or drop a checkpoint or run folder on the window");
@@ -299,7 +379,12 @@ impl ViewerApp {
         let mut dismiss = false;
         for e in &self.errors {
             // Errors wrap: every word of them matters.
-            ui.add(egui::Label::new(egui::RichText::new(e).color(egui::Color32::from_rgb(220, 80, 60))).wrap());
+            ui.add(
+                egui::Label::new(
+                    egui::RichText::new(e).color(egui::Color32::from_rgb(220, 80, 60)),
+                )
+                .wrap(),
+            );
         }
         if !self.errors.is_empty() && ui.small_button("dismiss").clicked() {
             dismiss = true;
@@ -312,62 +397,118 @@ impl ViewerApp {
         ui.separator();
         ui.label("Time");
         let mut t = state.time;
-        if ui.add(egui::Slider::new(&mut t, 0.0..=1.0).text("t")).changed() {
+        if ui
+            .add(egui::Slider::new(&mut t, 0.0..=1.0).text("t"))
+            .changed()
+        {
             state.set_time(t);
         }
         ui.horizontal(|ui| {
-            if ui.button("|<").on_hover_text("previous training time (,)").clicked() {
+            if ui
+                .button("|<")
+                .on_hover_text("previous training time (,)")
+                .clicked()
+            {
                 state.step_training_time(false);
             }
-            if ui.button(if state.playing { "pause" } else { "play" }).on_hover_text("space").clicked() {
+            if ui
+                .button(if state.playing { "pause" } else { "play" })
+                .on_hover_text("space")
+                .clicked()
+            {
                 state.playing = !state.playing;
             }
-            if ui.button(">|").on_hover_text("next training time (.)").clicked() {
+            if ui
+                .button(">|")
+                .on_hover_text("next training time (.)")
+                .clicked()
+            {
                 state.step_training_time(true);
             }
             ui.checkbox(&mut state.looping, "loop");
         });
-        ui.add(egui::Slider::new(&mut state.speed, 0.01..=2.0).logarithmic(true).text("speed (t/s)"));
+        ui.add(
+            egui::Slider::new(&mut state.speed, 0.01..=2.0)
+                .logarithmic(true)
+                .text("speed (t/s)"),
+        );
         match state.nearest_training_time() {
-            Some((k, tk)) => ui.label(format!("t = {:.4}; nearest training frame #{k} (t = {tk:.4})", state.time)),
+            Some((k, tk)) => ui.label(format!(
+                "t = {:.4}; nearest training frame #{k} (t = {tk:.4})",
+                state.time
+            )),
             None => ui.label(format!("t = {:.4}", state.time)),
         };
         ui.separator();
         ui.label("Show");
-        egui::ComboBox::from_id_salt("channel").selected_text(state.channel.name()).show_ui(ui, |ui| {
-            for c in Channel::ALL {
-                ui.selectable_value(&mut state.channel, c, c.name());
-            }
-        });
+        egui::ComboBox::from_id_salt("channel")
+            .selected_text(state.channel.name())
+            .show_ui(ui, |ui| {
+                for c in Channel::ALL {
+                    ui.selectable_value(&mut state.channel, c, c.name());
+                }
+            });
         ui.checkbox(&mut state.canonical, "canonical space (deformation off)");
         ui.separator();
         ui.label("Camera");
         let mut fov = state.orbit.fov_y.to_degrees();
-        if ui.add(egui::Slider::new(&mut fov, 10.0..=120.0).text("field of view")).changed() {
+        if ui
+            .add(egui::Slider::new(&mut fov, 10.0..=120.0).text("field of view"))
+            .changed()
+        {
             state.unsnap();
             state.orbit.fov_y = fov.to_radians();
         }
         if let Some(info) = &self.info {
             if !info.cameras.is_empty() {
                 ui.horizontal(|ui| {
-                    egui::ComboBox::from_id_salt("split").selected_text(self.snap_split.name()).show_ui(ui, |ui| {
-                        for k in [SplitKind::Train, SplitKind::Val, SplitKind::Test] {
-                            ui.selectable_value(&mut self.snap_split, k, k.name());
-                        }
-                    });
-                    let n = info.cameras.iter().filter(|c| c.split == self.snap_split).count();
-                    ui.add(egui::DragValue::new(&mut self.snap_index).range(0..=n.saturating_sub(1)));
-                    if ui.button("snap").on_hover_text("view from this dataset camera at its frame's time").clicked() {
-                        if let Some(c) = info.cameras.iter().find(|c| c.split == self.snap_split && c.index == self.snap_index) {
-                            state.snap(Snapped { split: c.split, index: c.index, camera: c.camera, time: c.time });
+                    egui::ComboBox::from_id_salt("split")
+                        .selected_text(self.snap_split.name())
+                        .show_ui(ui, |ui| {
+                            for k in [SplitKind::Train, SplitKind::Val, SplitKind::Test] {
+                                ui.selectable_value(&mut self.snap_split, k, k.name());
+                            }
+                        });
+                    let n = info
+                        .cameras
+                        .iter()
+                        .filter(|c| c.split == self.snap_split)
+                        .count();
+                    ui.add(
+                        egui::DragValue::new(&mut self.snap_index).range(0..=n.saturating_sub(1)),
+                    );
+                    if ui
+                        .button("snap")
+                        .on_hover_text("view from this dataset camera at its frame's time")
+                        .clicked()
+                    {
+                        if let Some(c) = info
+                            .cameras
+                            .iter()
+                            .find(|c| c.split == self.snap_split && c.index == self.snap_index)
+                        {
+                            state.snap(Snapped {
+                                split: c.split,
+                                index: c.index,
+                                camera: c.camera,
+                                time: c.time,
+                            });
                         }
                     }
                 });
             }
         }
         match &state.snapped {
-            Some(s) => ui.label(format!("at {} camera {} (t = {:.4})", s.split.name(), s.index, s.time)),
-            None => ui.label(format!("orbit: distance {:.2}, {}x{}", state.orbit.distance, state.size.0, state.size.1)),
+            Some(s) => ui.label(format!(
+                "at {} camera {} (t = {:.4})",
+                s.split.name(),
+                s.index,
+                s.time
+            )),
+            None => ui.label(format!(
+                "orbit: distance {:.2}, {}x{}",
+                state.orbit.distance, state.size.0, state.size.1
+            )),
         };
         ui.small("drag: orbit; right or middle drag (or shift): pan; wheel: zoom; arrows, +/-");
         ui.separator();
@@ -379,7 +520,11 @@ impl ViewerApp {
         });
         ui.horizontal(|ui| {
             path_field(ui, "folder", &mut self.sweep_dir);
-            ui.add(egui::DragValue::new(&mut self.sweep_frames).range(2..=1000).suffix(" frames"));
+            ui.add(
+                egui::DragValue::new(&mut self.sweep_frames)
+                    .range(2..=1000)
+                    .suffix(" frames"),
+            );
         });
         ui.horizontal(|ui| {
             egui::ComboBox::from_id_salt("sweep kind").selected_text(self.sweep_kind.name()).show_ui(ui, |ui| {
@@ -393,7 +538,11 @@ impl ViewerApp {
         });
         ui.horizontal(|ui| {
             path_field(ui, "mesh", &mut self.mesh_path);
-            ui.add(egui::DragValue::new(&mut self.mesh_resolution).range(8..=512).suffix(" vertices"));
+            ui.add(
+                egui::DragValue::new(&mut self.mesh_resolution)
+                    .range(8..=512)
+                    .suffix(" vertices"),
+            );
         });
         if ui.button("Export mesh at this time").on_hover_text("marching cubes on the density at t: a coloured PLY, and the density volume as .npy beside it").clicked() {
             self.export_mesh();
@@ -408,17 +557,33 @@ impl ViewerApp {
     /// Queues a sweep from the current view.
     fn export_sweep(&mut self) {
         let Some(state) = &self.state else { return };
-        let req = SweepRequest { path: state.sweep_path(self.sweep_kind, self.sweep_frames), canonical: state.canonical, out: PathBuf::from(self.sweep_dir.trim()) };
-        self.status = format!("rendering {} frames to {}...", req.path.len(), req.out.display());
+        let req = SweepRequest {
+            path: state.sweep_path(self.sweep_kind, self.sweep_frames),
+            canonical: state.canonical,
+            out: PathBuf::from(self.sweep_dir.trim()),
+        };
+        self.status = format!(
+            "rendering {} frames to {}...",
+            req.path.len(),
+            req.out.display()
+        );
         self.worker.sweep(req);
     }
 
     /// Queues the mesh export of the scene at the current time.
     fn export_mesh(&mut self) {
         let Some(state) = &self.state else { return };
-        let settings = ndvg_core::export::ExportSettings { time: state.time, resolution: self.mesh_resolution, ..Default::default() };
+        let settings = ndvg_core::export::ExportSettings {
+            time: state.time,
+            resolution: self.mesh_resolution,
+            ..Default::default()
+        };
         let out = PathBuf::from(self.mesh_path.trim());
-        self.status = format!("sampling the scene at t = {:.3} for {}...", state.time, out.display());
+        self.status = format!(
+            "sampling the scene at t = {:.3} for {}...",
+            state.time,
+            out.display()
+        );
         self.worker.export_mesh(MeshRequest { settings, out });
     }
 
@@ -429,12 +594,23 @@ impl ViewerApp {
         ui.label(format!("Following {}", f.dir.display()));
         match (&self.info, f.points.last()) {
             (None, _) => ui.small("waiting for the run's first checkpoint"),
-            (Some(info), Some(p)) => ui.small(format!("showing {} @ {}; the log is at {} {} ({:.0} s)", info.stage, info.step, p.stage, p.iteration, p.wall_s)),
+            (Some(info), Some(p)) => ui.small(format!(
+                "showing {} @ {}; the log is at {} {} ({:.0} s)",
+                info.stage, info.step, p.stage, p.iteration, p.wall_s
+            )),
             (Some(info), None) => ui.small(format!("showing {} @ {}", info.stage, info.step)),
         };
-        plot(ui, "photometric loss (log10)", &f.series(|p| p.photo.log10()));
+        plot(
+            ui,
+            "photometric loss (log10)",
+            &f.series(|p| p.photo.log10()),
+        );
         plot(ui, "batch PSNR (dB)", &f.series(|p| p.psnr));
-        let test: Vec<(f64, f64)> = f.series(|p| p.test_psnr.unwrap_or(f64::NAN)).into_iter().filter(|(_, y)| y.is_finite()).collect();
+        let test: Vec<(f64, f64)> = f
+            .series(|p| p.test_psnr.unwrap_or(f64::NAN))
+            .into_iter()
+            .filter(|(_, y)| y.is_finite())
+            .collect();
         if !test.is_empty() {
             plot(ui, "test-view PSNR (dB)", &test);
         }
@@ -445,68 +621,109 @@ impl ViewerApp {
 
     fn info_panel(&self, ui: &mut egui::Ui) {
         let Some(info) = &self.info else { return };
-        egui::Grid::new("info").num_columns(2).striped(true).show(ui, |ui| {
-            // Names in full; values elided to what the panel leaves them.
-            let mut row = |k: &str, v: String| {
-                ui.add(egui::Label::new(k).extend());
-                ui.label(v);
-                ui.end_row();
-            };
-            row("checkpoint", info.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
-            row("stage", format!("{} @ iteration {}", info.stage, info.step));
-            if let Some(s) = &info.scene_name {
-                row("scene", s.clone());
-            }
-            for (name, res, ch) in &info.grids {
-                row(name, format!("{}x{}x{} x {ch}", res[0], res[1], res[2]));
-            }
-            let (lo, hi) = (info.bounds.min, info.bounds.max);
-            row("box", format!("[{:.2} {:.2} {:.2}] .. [{:.2} {:.2} {:.2}]", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z));
-            row("near / far", format!("{:.2} / {:.2}", info.near, info.far));
-            row("time masks", format!("built in {:.1} s", info.time_masks_s));
-            for e in &info.effects {
-                let (name, rest) = e.split_once(": ").unwrap_or(("effect", e.as_str()));
-                // The decision and its evidence, elided to the panel (in full on hover).
-                row(name, rest.to_string());
-            }
-            if let Some(f) = &self.frame {
-                row("frame", format!("{}x{}{}", f.view.width, f.view.height, if f.preview { " (preview)" } else { "" }));
-                row("samples per ray", format!("{:.1}", f.view.samples_per_ray()));
-                if let Some((_, psnr)) = &f.ground_truth {
-                    row("PSNR vs dataset", format!("{psnr:.2} dB"));
+        egui::Grid::new("info")
+            .num_columns(2)
+            .striped(true)
+            .show(ui, |ui| {
+                // Names in full; values elided to what the panel leaves them.
+                let mut row = |k: &str, v: String| {
+                    ui.add(egui::Label::new(k).extend());
+                    ui.label(v);
+                    ui.end_row();
+                };
+                row(
+                    "checkpoint",
+                    info.checkpoint
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                );
+                row("stage", format!("{} @ iteration {}", info.stage, info.step));
+                if let Some(s) = &info.scene_name {
+                    row("scene", s.clone());
                 }
-            }
-            if let Some(s) = self.preview_s {
-                row("preview", format!("{:.0} ms", 1e3 * s));
-            }
-            if let Some(s) = self.refined_s {
-                row("refined", format!("{:.0} ms", 1e3 * s));
-            }
-        });
+                for (name, res, ch) in &info.grids {
+                    row(name, format!("{}x{}x{} x {ch}", res[0], res[1], res[2]));
+                }
+                let (lo, hi) = (info.bounds.min, info.bounds.max);
+                row(
+                    "box",
+                    format!(
+                        "[{:.2} {:.2} {:.2}] .. [{:.2} {:.2} {:.2}]",
+                        lo.x, lo.y, lo.z, hi.x, hi.y, hi.z
+                    ),
+                );
+                row("near / far", format!("{:.2} / {:.2}", info.near, info.far));
+                row("time masks", format!("built in {:.1} s", info.time_masks_s));
+                for e in &info.effects {
+                    let (name, rest) = e.split_once(": ").unwrap_or(("effect", e.as_str()));
+                    // The decision and its evidence, elided to the panel (in full on hover).
+                    row(name, rest.to_string());
+                }
+                if let Some(f) = &self.frame {
+                    row(
+                        "frame",
+                        format!(
+                            "{}x{}{}",
+                            f.view.width,
+                            f.view.height,
+                            if f.preview { " (preview)" } else { "" }
+                        ),
+                    );
+                    row(
+                        "samples per ray",
+                        format!("{:.1}", f.view.samples_per_ray()),
+                    );
+                    if let Some((_, psnr)) = &f.ground_truth {
+                        row("PSNR vs dataset", format!("{psnr:.2} dB"));
+                    }
+                }
+                if let Some(s) = self.preview_s {
+                    row("preview", format!("{:.0} ms", 1e3 * s));
+                }
+                if let Some(s) = self.refined_s {
+                    row("refined", format!("{:.0} ms", 1e3 * s));
+                }
+            });
     }
 
     fn viewport(&mut self, ui: &mut egui::Ui) {
         let (Some(tex), Some(state)) = (&self.texture, &mut self.state) else {
-            ui.centered_and_justified(|ui| ui.label(if self.opening.is_some() { "opening..." } else { "no checkpoint open" }));
+            ui.centered_and_justified(|ui| {
+                ui.label(if self.opening.is_some() {
+                    "opening..."
+                } else {
+                    "no checkpoint open"
+                })
+            });
             return;
         };
         let camera = state.camera();
         let avail = ui.available_size();
         let n_images = if self.truth.is_some() { 2.0 } else { 1.0 };
         let spacing = ui.spacing().item_spacing.x * (n_images - 1.0);
-        let fit = ((avail.x - spacing) / n_images / camera.width as f32).min(avail.y / camera.height as f32).max(0.1);
+        let fit = ((avail.x - spacing) / n_images / camera.width as f32)
+            .min(avail.y / camera.height as f32)
+            .max(0.1);
         let size = egui::vec2(camera.width as f32, camera.height as f32) * fit;
         ui.horizontal(|ui| {
-            let response = ui.add(egui::Image::new((tex.id(), size)).sense(egui::Sense::click_and_drag()));
+            let response =
+                ui.add(egui::Image::new((tex.id(), size)).sense(egui::Sense::click_and_drag()));
             let mut drawn = response.rect;
             if let Some(t) = &self.truth {
-                drawn = drawn.union(ui.add(egui::Image::new((t.id(), size))).on_hover_text("the dataset's image of this camera and time").rect);
+                drawn = drawn.union(
+                    ui.add(egui::Image::new((t.id(), size)))
+                        .on_hover_text("the dataset's image of this camera and time")
+                        .rect,
+                );
             }
             self.views_rect = Some(drawn);
             let d = response.drag_delta();
             if d != egui::Vec2::ZERO {
                 state.unsnap();
-                let pan = response.dragged_by(egui::PointerButton::Secondary) || response.dragged_by(egui::PointerButton::Middle) || ui.input(|i| i.modifiers.shift);
+                let pan = response.dragged_by(egui::PointerButton::Secondary)
+                    || response.dragged_by(egui::PointerButton::Middle)
+                    || ui.input(|i| i.modifiers.shift);
                 if pan {
                     state.orbit.pan(-d.x / size.y, d.y / size.y);
                 } else {
@@ -531,7 +748,12 @@ impl ViewerApp {
         ctx.input(|i| {
             use egui::Key;
             let step = 0.05;
-            let moves = [(Key::ArrowLeft, step, 0.0), (Key::ArrowRight, -step, 0.0), (Key::ArrowUp, 0.0, step), (Key::ArrowDown, 0.0, -step)];
+            let moves = [
+                (Key::ArrowLeft, step, 0.0),
+                (Key::ArrowRight, -step, 0.0),
+                (Key::ArrowUp, 0.0, step),
+                (Key::ArrowDown, 0.0, -step),
+            ];
             for (key, dy, dp) in moves {
                 if i.key_down(key) {
                     state.unsnap();
@@ -559,14 +781,18 @@ impl ViewerApp {
     /// `--screenshot`: once a refined frame is on screen, captures the window, saves it and
     /// closes.
     fn screenshot(&mut self, ctx: &egui::Context) {
-        let Some(path) = self.startup.screenshot.clone() else { return };
+        let Some(path) = self.startup.screenshot.clone() else {
+            return;
+        };
         match &self.screenshot_state {
             ScreenshotState::Waiting if self.shown.is_some_and(|(_, _, preview)| !preview) => {
                 let (outcome, ctx2) = (self.screenshot_outcome.clone(), ctx.clone());
                 ctx.request_screenshot(move |image: Arc<egui::ColorImage>| {
                     let [w, h] = image.size;
                     let bytes: Vec<u8> = image.pixels.iter().flat_map(|c| c.to_array()).collect();
-                    let result = match image::RgbaImage::from_raw(w as u32, h as u32, bytes).map(|img| img.save(&path)) {
+                    let result = match image::RgbaImage::from_raw(w as u32, h as u32, bytes)
+                        .map(|img| img.save(&path))
+                    {
                         Some(Ok(())) => Ok(path),
                         Some(Err(e)) => Err(format!("writing {}: {e}", path.display())),
                         None => Err("the screenshot's size does not match its pixels".into()),
@@ -600,7 +826,13 @@ impl ViewerApp {
     /// the followed run, keys, playback, textures.
     pub fn logic_pass(&mut self, ctx: &egui::Context) {
         self.handle_events();
-        let dropped: Option<PathBuf> = ctx.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).find(|p| !p.as_os_str().is_empty()));
+        let dropped: Option<PathBuf> = ctx.input(|i| {
+            i.raw
+                .dropped_files
+                .iter()
+                .map(|f| f.path().to_path_buf())
+                .find(|p| !p.as_os_str().is_empty())
+        });
         if let Some(p) = dropped {
             self.open_path = p.display().to_string();
             self.open(p);
@@ -634,10 +866,16 @@ impl ViewerApp {
         // The panel keeps its width (the user drags its edge, within a share of the window)
         // and elides long lines to it, in full on hover: the views take the rest.
         let widest = (ui.available_width() * SIDE_PANEL_MAX_SHARE).max(SIDE_PANEL_MIN);
-        egui::Panel::left("controls").resizable(true).default_size(SIDE_PANEL_WIDTH.min(widest)).size_range(SIDE_PANEL_MIN..=widest).show(ui, |ui| {
-            ui.style_mut().wrap_mode = Some(egui::TextWrapMode::Truncate);
-            egui::ScrollArea::vertical().auto_shrink([false, true]).show(ui, |ui| self.controls(ui));
-        });
+        egui::Panel::left("controls")
+            .resizable(true)
+            .default_size(SIDE_PANEL_WIDTH.min(widest))
+            .size_range(SIDE_PANEL_MIN..=widest)
+            .show(ui, |ui| {
+                ui.style_mut().wrap_mode = Some(egui::TextWrapMode::Truncate);
+                egui::ScrollArea::vertical()
+                    .auto_shrink([false, true])
+                    .show(ui, |ui| self.controls(ui));
+            });
         egui::CentralPanel::default().show(ui, |ui| self.viewport(ui));
         // After the input of this pass has moved the state.
         self.request_render();
@@ -674,28 +912,60 @@ pub const SIDE_PANEL_MAX_SHARE: f32 = 0.45;
 /// A labelled one-line text field (the label is also its accessible name).
 fn path_field(ui: &mut egui::Ui, label: &str, value: &mut String) -> egui::Response {
     let l = ui.label(label);
-    ui.add(egui::TextEdit::singleline(value).desired_width(170.0)).labelled_by(l.id)
+    ui.add(egui::TextEdit::singleline(value).desired_width(170.0))
+        .labelled_by(l.id)
 }
 
 /// A small line plot of `points` (x, y), with its title and last value.
 fn plot(ui: &mut egui::Ui, title: &str, points: &[(f64, f64)]) {
-    let (rect, _) = ui.allocate_exact_size(egui::vec2(ui.available_width().max(100.0), 70.0), egui::Sense::hover());
+    let (rect, _) = ui.allocate_exact_size(
+        egui::vec2(ui.available_width().max(100.0), 70.0),
+        egui::Sense::hover(),
+    );
     let painter = ui.painter_at(rect);
     painter.rect_filled(rect, 2.0, ui.visuals().extreme_bg_color);
-    let pts: Vec<(f64, f64)> = points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let pts: Vec<(f64, f64)> = points
+        .iter()
+        .copied()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
     let colour = ui.visuals().text_color();
-    let last = pts.last().map_or(String::new(), |(_, y)| format!(": {y:.3}"));
-    painter.text(rect.left_top() + egui::vec2(4.0, 2.0), egui::Align2::LEFT_TOP, format!("{title}{last}"), egui::FontId::proportional(11.0), colour);
+    let last = pts
+        .last()
+        .map_or(String::new(), |(_, y)| format!(": {y:.3}"));
+    painter.text(
+        rect.left_top() + egui::vec2(4.0, 2.0),
+        egui::Align2::LEFT_TOP,
+        format!("{title}{last}"),
+        egui::FontId::proportional(11.0),
+        colour,
+    );
     if pts.len() < 2 {
         return;
     }
-    let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(*x), b.max(*x)));
-    let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| (a.min(*y), b.max(*y)));
-    let inner = rect.shrink2(egui::vec2(4.0, 6.0)).with_min_y(rect.top() + 16.0);
+    let (x0, x1) = pts
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| {
+            (a.min(*x), b.max(*x))
+        });
+    let (y0, y1) = pts
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| {
+            (a.min(*y), b.max(*y))
+        });
+    let inner = rect
+        .shrink2(egui::vec2(4.0, 6.0))
+        .with_min_y(rect.top() + 16.0);
     let at = |(x, y): (f64, f64)| {
         let u = ((x - x0) / (x1 - x0).max(1e-12)) as f32;
         let v = ((y - y0) / (y1 - y0).max(1e-12)) as f32;
-        egui::pos2(inner.left() + u * inner.width(), inner.bottom() - v * inner.height())
+        egui::pos2(
+            inner.left() + u * inner.width(),
+            inner.bottom() - v * inner.height(),
+        )
     };
-    painter.add(egui::Shape::line(pts.iter().map(|&p| at(p)).collect(), egui::Stroke::new(1.5, egui::Color32::from_rgb(90, 170, 240))));
+    painter.add(egui::Shape::line(
+        pts.iter().map(|&p| at(p)).collect(),
+        egui::Stroke::new(1.5, egui::Color32::from_rgb(90, 170, 240)),
+    ));
 }

@@ -39,7 +39,9 @@ pub fn list(dir: &Path) -> std::io::Result<Vec<Entry>> {
         let path = item.path();
         let kind = if path.is_dir() {
             // An unreadable folder is still listed; entering it reports why it cannot be read.
-            let run = std::fs::read_dir(&path).map(|r| r.flatten().any(|e| is_checkpoint(&e.path()))).unwrap_or(false);
+            let run = std::fs::read_dir(&path)
+                .map(|r| r.flatten().any(|e| is_checkpoint(&e.path())))
+                .unwrap_or(false);
             EntryKind::Folder { run }
         } else if is_checkpoint(&path) {
             EntryKind::Checkpoint
@@ -48,7 +50,11 @@ pub fn list(dir: &Path) -> std::io::Result<Vec<Entry>> {
         };
         entries.push(Entry { path, name, kind });
     }
-    entries.sort_by(|a, b| matches!(b.kind, EntryKind::Folder { .. }).cmp(&matches!(a.kind, EntryKind::Folder { .. })).then_with(|| a.name.cmp(&b.name)));
+    entries.sort_by(|a, b| {
+        matches!(b.kind, EntryKind::Folder { .. })
+            .cmp(&matches!(a.kind, EntryKind::Folder { .. }))
+            .then_with(|| a.name.cmp(&b.name))
+    });
     Ok(entries)
 }
 
@@ -61,9 +67,21 @@ pub struct FileBrowser {
 impl FileBrowser {
     /// Starts in `start`'s folder (its parent when it is a file), else the working folder.
     pub fn new(start: &Path) -> Self {
-        let dir = if start.is_dir() { start.to_path_buf() } else { start.parent().filter(|p| p.is_dir()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(".")) };
+        let dir = if start.is_dir() {
+            start.to_path_buf()
+        } else {
+            start
+                .parent()
+                .filter(|p| p.is_dir())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| PathBuf::from("."))
+        };
         let dir = dir.canonicalize().unwrap_or(dir);
-        let mut b = Self { dir: dir.clone(), entries: Vec::new(), error: None };
+        let mut b = Self {
+            dir: dir.clone(),
+            entries: Vec::new(),
+            error: None,
+        };
         b.enter(dir);
         b
     }
@@ -88,40 +106,53 @@ impl FileBrowser {
     pub fn show(&mut self, ctx: &egui::Context, open: &mut bool) -> Option<PathBuf> {
         let mut chosen = None;
         let mut enter = None;
-        egui::Window::new("Open a checkpoint or run folder").open(open).default_size([420.0, 360.0]).show(ctx, |ui| {
-            ui.horizontal(|ui| {
-                if ui.button("up").clicked() {
-                    enter = self.dir.parent().map(Path::to_path_buf);
+        egui::Window::new("Open a checkpoint or run folder")
+            .open(open)
+            .default_size([420.0, 360.0])
+            .show(ctx, |ui| {
+                ui.horizontal(|ui| {
+                    if ui.button("up").clicked() {
+                        enter = self.dir.parent().map(Path::to_path_buf);
+                    }
+                    ui.label(self.dir.display().to_string());
+                });
+                if let Some(e) = &self.error {
+                    ui.colored_label(egui::Color32::from_rgb(220, 80, 60), e);
                 }
-                ui.label(self.dir.display().to_string());
+                ui.separator();
+                egui::ScrollArea::vertical().show(ui, |ui| {
+                    if self.entries.is_empty() {
+                        ui.weak("no folders or checkpoints here");
+                    }
+                    for e in &self.entries {
+                        ui.horizontal(|ui| match e.kind {
+                            EntryKind::Folder { run } => {
+                                if ui
+                                    .selectable_label(false, format!("[{}]", e.name))
+                                    .clicked()
+                                {
+                                    enter = Some(e.path.clone());
+                                }
+                                if run
+                                    && ui
+                                        .small_button("open run")
+                                        .on_hover_text(
+                                            "open its newest checkpoint and follow the run",
+                                        )
+                                        .clicked()
+                                {
+                                    chosen = Some(e.path.clone());
+                                }
+                            }
+                            EntryKind::Checkpoint => {
+                                if ui.selectable_label(false, &e.name).clicked() {
+                                    chosen = Some(e.path.clone());
+                                }
+                            }
+                        });
+                    }
+                });
             });
-            if let Some(e) = &self.error {
-                ui.colored_label(egui::Color32::from_rgb(220, 80, 60), e);
-            }
-            ui.separator();
-            egui::ScrollArea::vertical().show(ui, |ui| {
-                if self.entries.is_empty() {
-                    ui.weak("no folders or checkpoints here");
-                }
-                for e in &self.entries {
-                    ui.horizontal(|ui| match e.kind {
-                        EntryKind::Folder { run } => {
-                            if ui.selectable_label(false, format!("[{}]", e.name)).clicked() {
-                                enter = Some(e.path.clone());
-                            }
-                            if run && ui.small_button("open run").on_hover_text("open its newest checkpoint and follow the run").clicked() {
-                                chosen = Some(e.path.clone());
-                            }
-                        }
-                        EntryKind::Checkpoint => {
-                            if ui.selectable_label(false, &e.name).clicked() {
-                                chosen = Some(e.path.clone());
-                            }
-                        }
-                    });
-                }
-            });
-        });
         if let Some(dir) = enter {
             self.enter(dir);
         }
@@ -140,10 +171,19 @@ mod tests {
         for d in ["b_run", "a_plain", ".hidden"] {
             std::fs::create_dir_all(root.join(d)).unwrap();
         }
-        for f in ["b_run/fine.safetensors", "z.safetensors", "notes.txt", "c.safetensors"] {
+        for f in [
+            "b_run/fine.safetensors",
+            "z.safetensors",
+            "notes.txt",
+            "c.safetensors",
+        ] {
             std::fs::write(root.join(f), b"x").unwrap();
         }
-        let names: Vec<(String, EntryKind)> = list(&root).unwrap().into_iter().map(|e| (e.name, e.kind)).collect();
+        let names: Vec<(String, EntryKind)> = list(&root)
+            .unwrap()
+            .into_iter()
+            .map(|e| (e.name, e.kind))
+            .collect();
         assert_eq!(
             names,
             vec![

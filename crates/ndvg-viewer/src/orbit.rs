@@ -28,7 +28,10 @@ impl OrbitCamera {
             target,
             distance,
             yaw: offset.y.atan2(offset.x),
-            pitch: (offset.z / distance).clamp(-1.0, 1.0).asin().clamp(-MAX_PITCH, MAX_PITCH),
+            pitch: (offset.z / distance)
+                .clamp(-1.0, 1.0)
+                .asin()
+                .clamp(-MAX_PITCH, MAX_PITCH),
             fov_y: 2.0 * (0.5 * camera.height as f32 / camera.focal).atan(),
         }
     }
@@ -81,14 +84,25 @@ mod tests {
         let c = Camera::look_at(Vec3::new(2.0, -3.0, 1.5), Vec3::ZERO, Vec3::Z, 80, 60, 70.0);
         let o = OrbitCamera::from_camera(&c, Vec3::ZERO);
         let back = o.camera(80, 60);
-        assert!((back.origin - c.origin).length() < 1e-5, "{:?} vs {:?}", back.origin, c.origin);
+        assert!(
+            (back.origin - c.origin).length() < 1e-5,
+            "{:?} vs {:?}",
+            back.origin,
+            c.origin
+        );
         assert!((back.focal - c.focal).abs() < 1e-3);
         assert!(back.rotation.abs_diff_eq(c.rotation, 1e-5));
     }
 
     #[test]
     fn orbiting_keeps_the_distance_and_stops_short_of_the_poles() {
-        let mut o = OrbitCamera { target: Vec3::new(0.1, 0.2, 0.3), distance: 4.0, yaw: 0.0, pitch: 0.0, fov_y: 0.7 };
+        let mut o = OrbitCamera {
+            target: Vec3::new(0.1, 0.2, 0.3),
+            distance: 4.0,
+            yaw: 0.0,
+            pitch: 0.0,
+            fov_y: 0.7,
+        };
         o.orbit(1.0, 10.0);
         assert!(((o.eye() - o.target).length() - 4.0).abs() < 1e-5);
         assert!(o.pitch <= MAX_PITCH);
@@ -96,14 +110,24 @@ mod tests {
         assert!(cam.rotation.x_axis.is_finite() && cam.rotation.y_axis.is_finite());
         let before = o.target;
         o.pan(0.5, 0.0);
-        assert!((o.target - before).length() > 0.0 && ((o.eye() - o.target).length() - 4.0).abs() < 1e-4);
+        assert!(
+            (o.target - before).length() > 0.0
+                && ((o.eye() - o.target).length() - 4.0).abs() < 1e-4
+        );
         o.zoom(0.5);
         assert!((o.distance - 2.0).abs() < 1e-6);
     }
 
     #[test]
     fn scaling_keeps_the_field_of_view() {
-        let c = Camera::look_at(Vec3::new(0.0, -4.0, 0.0), Vec3::ZERO, Vec3::Z, 100, 80, 120.0);
+        let c = Camera::look_at(
+            Vec3::new(0.0, -4.0, 0.0),
+            Vec3::ZERO,
+            Vec3::Z,
+            100,
+            80,
+            120.0,
+        );
         let s = scaled(&c, 0.25);
         assert_eq!((s.width, s.height), (25, 20));
         assert!((s.height as f32 / s.focal - c.height as f32 / c.focal).abs() < 1e-6);

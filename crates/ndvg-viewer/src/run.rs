@@ -6,7 +6,11 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
 /// The files a run writes its state to (`ndvg-train train`).
-const CHECKPOINT_FILES: [&str; 3] = ["checkpoint.safetensors", "coarse.safetensors", "fine.safetensors"];
+const CHECKPOINT_FILES: [&str; 3] = [
+    "checkpoint.safetensors",
+    "coarse.safetensors",
+    "fine.safetensors",
+];
 /// How often the folder is looked at.
 const POLL_EVERY: Duration = Duration::from_secs(2);
 
@@ -38,7 +42,14 @@ pub struct RunFollower {
 
 impl RunFollower {
     pub fn new(dir: &Path) -> Self {
-        Self { dir: dir.to_path_buf(), last: None, last_poll: None, points: Vec::new(), log_read: 0, test_psnr: None }
+        Self {
+            dir: dir.to_path_buf(),
+            last: None,
+            last_poll: None,
+            points: Vec::new(),
+            log_read: 0,
+            test_psnr: None,
+        }
     }
 
     /// The most recently written checkpoint of the folder, where it is newer than the last
@@ -51,10 +62,26 @@ impl RunFollower {
         self.last_poll = Some(Instant::now());
         self.read_log();
         if self.test_psnr.is_none() {
-            self.test_psnr = std::fs::read(self.dir.join("metrics.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok()).and_then(|m| m["mean_psnr"].as_f64());
+            self.test_psnr = std::fs::read(self.dir.join("metrics.json"))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .and_then(|m| m["mean_psnr"].as_f64());
         }
-        let newest = CHECKPOINT_FILES.iter().map(|f| self.dir.join(f)).filter_map(|p| std::fs::metadata(&p).and_then(|m| m.modified()).ok().map(|t| (p, t))).max_by_key(|(_, t)| *t)?;
-        if self.last.as_ref().is_some_and(|(p, t)| *p == newest.0 && *t >= newest.1) {
+        let newest = CHECKPOINT_FILES
+            .iter()
+            .map(|f| self.dir.join(f))
+            .filter_map(|p| {
+                std::fs::metadata(&p)
+                    .and_then(|m| m.modified())
+                    .ok()
+                    .map(|t| (p, t))
+            })
+            .max_by_key(|(_, t)| *t)?;
+        if self
+            .last
+            .as_ref()
+            .is_some_and(|(p, t)| *p == newest.0 && *t >= newest.1)
+        {
             return None;
         }
         self.last = Some(newest.clone());
@@ -63,7 +90,9 @@ impl RunFollower {
 
     fn read_log(&mut self) {
         use std::io::{Read, Seek, SeekFrom};
-        let Ok(mut f) = std::fs::File::open(self.dir.join("log.jsonl")) else { return };
+        let Ok(mut f) = std::fs::File::open(self.dir.join("log.jsonl")) else {
+            return;
+        };
         if f.seek(SeekFrom::Start(self.log_read)).is_err() {
             return;
         }
@@ -84,8 +113,26 @@ impl RunFollower {
     /// (x, y) series over one axis for both stages: x counts coarse iterations first, then
     /// the fine ones after them.
     pub fn series(&self, value: impl Fn(&LogPoint) -> f64) -> Vec<(f64, f64)> {
-        let coarse_end = self.points.iter().filter(|p| p.stage == "coarse").map(|p| p.iteration).max().unwrap_or(0);
-        self.points.iter().map(|p| (if p.stage == "fine" { coarse_end + p.iteration } else { p.iteration } as f64, value(p))).collect()
+        let coarse_end = self
+            .points
+            .iter()
+            .filter(|p| p.stage == "coarse")
+            .map(|p| p.iteration)
+            .max()
+            .unwrap_or(0);
+        self.points
+            .iter()
+            .map(|p| {
+                (
+                    if p.stage == "fine" {
+                        coarse_end + p.iteration
+                    } else {
+                        p.iteration
+                    } as f64,
+                    value(p),
+                )
+            })
+            .collect()
     }
 }
 
@@ -111,8 +158,14 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let mut f = RunFollower::new(&dir);
         assert_eq!(f.poll(true), None, "nothing written yet");
-        let row = |stage: &str, it: u32, psnr: f64| format!("{{\"stage\":\"{stage}\",\"iteration\":{it},\"wall_s\":1.5,\"loss\":{{\"photo\":0.02}},\"psnr\":{psnr}}}\n");
-        std::fs::write(dir.join("log.jsonl"), row("coarse", 20, 14.0) + &row("coarse", 40, 15.0) + "{\"stage\":\"fi").unwrap();
+        let row = |stage: &str, it: u32, psnr: f64| {
+            format!("{{\"stage\":\"{stage}\",\"iteration\":{it},\"wall_s\":1.5,\"loss\":{{\"photo\":0.02}},\"psnr\":{psnr}}}\n")
+        };
+        std::fs::write(
+            dir.join("log.jsonl"),
+            row("coarse", 20, 14.0) + &row("coarse", 40, 15.0) + "{\"stage\":\"fi",
+        )
+        .unwrap();
         std::fs::write(dir.join("checkpoint.safetensors"), b"a").unwrap();
         assert_eq!(f.poll(true), Some(dir.join("checkpoint.safetensors")));
         assert_eq!(f.poll(true), None, "the same file is not handed out twice");
@@ -124,7 +177,11 @@ mod tests {
         std::thread::sleep(Duration::from_millis(20));
         std::fs::write(dir.join("coarse.safetensors"), b"b").unwrap();
         assert_eq!(f.poll(true), Some(dir.join("coarse.safetensors")));
-        assert_eq!(f.series(|p| p.psnr), vec![(20.0, 14.0), (40.0, 15.0), (60.0, 20.0)], "fine iterations follow the coarse ones");
+        assert_eq!(
+            f.series(|p| p.psnr),
+            vec![(20.0, 14.0), (40.0, 15.0), (60.0, 20.0)],
+            "fine iterations follow the coarse ones"
+        );
         std::fs::write(dir.join("metrics.json"), b"{\"mean_psnr\": 25.5}").unwrap();
         f.poll(true);
         assert_eq!(f.test_psnr, Some(25.5));

@@ -98,7 +98,14 @@ impl ViewerState {
     /// Jumps to the next (`forward`) or previous training time.
     pub fn step_training_time(&mut self, forward: bool) {
         let eps = 1e-6;
-        let next = if forward { self.training_times.iter().find(|&&t| t > self.time + eps) } else { self.training_times.iter().rev().find(|&&t| t < self.time - eps) };
+        let next = if forward {
+            self.training_times.iter().find(|&&t| t > self.time + eps)
+        } else {
+            self.training_times
+                .iter()
+                .rev()
+                .find(|&&t| t < self.time - eps)
+        };
         if let Some(&t) = next {
             self.time = t;
         }
@@ -106,7 +113,11 @@ impl ViewerState {
 
     /// The training frame whose time is nearest: (its rank among the sorted times, its time).
     pub fn nearest_training_time(&self) -> Option<(usize, f32)> {
-        self.training_times.iter().copied().enumerate().min_by(|a, b| (a.1 - self.time).abs().total_cmp(&(b.1 - self.time).abs()))
+        self.training_times
+            .iter()
+            .copied()
+            .enumerate()
+            .min_by(|a, b| (a.1 - self.time).abs().total_cmp(&(b.1 - self.time).abs()))
     }
 
     pub fn snap(&mut self, snapped: Snapped) {
@@ -132,8 +143,17 @@ impl ViewerState {
 
     /// The image the view shows now; a preview first unless `refine_only`.
     pub fn request(&self, refine_only: bool) -> RenderRequest {
-        let compare = self.snapped.filter(|s| (s.time - self.time).abs() < 1e-6 && !self.canonical).map(|s| (s.split, s.index));
-        RenderRequest { camera: self.camera(), time: self.time, canonical: self.canonical, preview_scale: if refine_only { 1.0 } else { self.preview_scale }, compare }
+        let compare = self
+            .snapped
+            .filter(|s| (s.time - self.time).abs() < 1e-6 && !self.canonical)
+            .map(|s| (s.split, s.index));
+        RenderRequest {
+            camera: self.camera(),
+            time: self.time,
+            canonical: self.canonical,
+            preview_scale: if refine_only { 1.0 } else { self.preview_scale },
+            compare,
+        }
     }
 }
 
@@ -149,7 +169,11 @@ pub enum SweepKind {
 }
 
 impl SweepKind {
-    pub const ALL: [SweepKind; 3] = [SweepKind::Time, SweepKind::Orbit, SweepKind::OrbitThroughTime];
+    pub const ALL: [SweepKind; 3] = [
+        SweepKind::Time,
+        SweepKind::Orbit,
+        SweepKind::OrbitThroughTime,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -166,10 +190,19 @@ impl ViewerState {
     /// short of the first (so the video loops).
     pub fn sweep_path(&self, kind: SweepKind, frames: u32) -> Vec<(Camera, f32)> {
         let n = frames.max(1);
-        let time_at = |i: u32| if n > 1 { i as f32 / (n - 1) as f32 } else { 0.0 };
+        let time_at = |i: u32| {
+            if n > 1 {
+                i as f32 / (n - 1) as f32
+            } else {
+                0.0
+            }
+        };
         // The orbit through the shown camera, at its resolution.
         let (mut orbit, size) = match &self.snapped {
-            Some(s) => (OrbitCamera::from_camera(&s.camera, self.orbit.target), (s.camera.width, s.camera.height)),
+            Some(s) => (
+                OrbitCamera::from_camera(&s.camera, self.orbit.target),
+                (s.camera.width, s.camera.height),
+            ),
             None => (self.orbit, self.size),
         };
         let yaw0 = orbit.yaw;
@@ -180,7 +213,14 @@ impl ViewerState {
                     SweepKind::Time => (self.camera(), time_at(i)),
                     SweepKind::Orbit | SweepKind::OrbitThroughTime => {
                         orbit.yaw = (yaw0 + turn).rem_euclid(std::f32::consts::TAU);
-                        (orbit.camera(size.0, size.1), if kind == SweepKind::Orbit { self.time } else { time_at(i) })
+                        (
+                            orbit.camera(size.0, size.1),
+                            if kind == SweepKind::Orbit {
+                                self.time
+                            } else {
+                                time_at(i)
+                            },
+                        )
                     }
                 }
             })
@@ -210,16 +250,28 @@ mod tests {
         s.set_time(0.3);
         let time = s.sweep_path(SweepKind::Time, 5);
         assert!(time.iter().all(|(c, _)| *c == s.camera()));
-        assert_eq!(time.iter().map(|(_, t)| *t).collect::<Vec<_>>(), vec![0.0, 0.25, 0.5, 0.75, 1.0]);
+        assert_eq!(
+            time.iter().map(|(_, t)| *t).collect::<Vec<_>>(),
+            vec![0.0, 0.25, 0.5, 0.75, 1.0]
+        );
         let orbit = s.sweep_path(SweepKind::Orbit, 8);
-        assert!(orbit[0].0.origin.distance(s.camera().origin) < 1e-5, "the turn starts at the shown camera");
+        assert!(
+            orbit[0].0.origin.distance(s.camera().origin) < 1e-5,
+            "the turn starts at the shown camera"
+        );
         assert!(orbit.iter().all(|(_, t)| *t == 0.3));
         let d0 = (orbit[0].0.origin - s.orbit.target).length();
         for (c, _) in &orbit {
-            assert!(((c.origin - s.orbit.target).length() - d0).abs() < 1e-4, "the distance stays");
+            assert!(
+                ((c.origin - s.orbit.target).length() - d0).abs() < 1e-4,
+                "the distance stays"
+            );
         }
         // Frame 4 of 8 is half a turn: opposite the first across the target's vertical axis.
-        let (a, b) = (orbit[0].0.origin - s.orbit.target, orbit[4].0.origin - s.orbit.target);
+        let (a, b) = (
+            orbit[0].0.origin - s.orbit.target,
+            orbit[4].0.origin - s.orbit.target,
+        );
         assert!((a.x + b.x).abs() < 1e-4 && (a.y + b.y).abs() < 1e-4 && (a.z - b.z).abs() < 1e-4);
         let both = s.sweep_path(SweepKind::OrbitThroughTime, 5);
         assert_eq!((both[0].1, both[4].1), (0.0, 1.0));
@@ -265,12 +317,21 @@ mod tests {
     fn a_snapped_camera_compares_with_its_frame_until_moved() {
         let mut s = state();
         let cam = Camera::look_at(Vec3::new(3.0, 3.0, 2.0), Vec3::ZERO, Vec3::Z, 20, 20, 30.0);
-        s.snap(Snapped { split: SplitKind::Test, index: 2, camera: cam, time: 0.25 });
+        s.snap(Snapped {
+            split: SplitKind::Test,
+            index: 2,
+            camera: cam,
+            time: 0.25,
+        });
         let r = s.request(false);
         assert_eq!(r.camera, cam);
         assert_eq!(r.compare, Some((SplitKind::Test, 2)));
         s.set_time(0.5);
-        assert_eq!(s.request(false).compare, None, "another time has no ground truth");
+        assert_eq!(
+            s.request(false).compare,
+            None,
+            "another time has no ground truth"
+        );
         s.unsnap();
         s.orbit.orbit(0.1, 0.0);
         let moved = s.request(false);

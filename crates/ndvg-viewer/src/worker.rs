@@ -62,19 +62,33 @@ pub struct SessionInfo {
 
 impl SessionInfo {
     pub fn training_times(&self) -> Vec<f32> {
-        self.cameras.iter().filter(|c| c.split == SplitKind::Train).map(|c| c.time).collect()
+        self.cameras
+            .iter()
+            .filter(|c| c.split == SplitKind::Train)
+            .map(|c| c.time)
+            .collect()
     }
 
     /// Where the view starts: the first test camera, else the first camera, else a view of
     /// the box from outside.
     pub fn initial_camera(&self) -> (Camera, Option<&DatasetCamera>) {
-        let first = self.cameras.iter().find(|c| c.split == SplitKind::Test).or(self.cameras.first());
+        let first = self
+            .cameras
+            .iter()
+            .find(|c| c.split == SplitKind::Test)
+            .or(self.cameras.first());
         match first {
             Some(c) => (c.camera, Some(c)),
             None => {
                 let centre = 0.5 * (self.bounds.min + self.bounds.max);
-                let eye = centre + 1.5 * (self.bounds.max - self.bounds.min).length() * glam::Vec3::new(0.0, -0.9, 0.45).normalize();
-                (Camera::look_at(eye, centre, glam::Vec3::Z, 200, 200, 240.0), None)
+                let eye = centre
+                    + 1.5
+                        * (self.bounds.max - self.bounds.min).length()
+                        * glam::Vec3::new(0.0, -0.9, 0.45).normalize();
+                (
+                    Camera::look_at(eye, centre, glam::Vec3::Z, 200, 200, 240.0),
+                    None,
+                )
             }
         }
     }
@@ -165,7 +179,11 @@ impl RenderWorker {
                 run(&ctx, &job_rx, &send);
             })
             .expect("spawning the render thread");
-        Self { jobs: Some(job_tx), events: event_rx, thread: Some(thread) }
+        Self {
+            jobs: Some(job_tx),
+            events: event_rx,
+            thread: Some(thread),
+        }
     }
 
     pub fn open(&self, req: OpenRequest) {
@@ -209,7 +227,11 @@ impl Drop for RenderWorker {
 fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
     let mut renderer = match Renderer::new(ctx) {
         Ok(r) => r,
-        Err(e) => return send(WorkerEvent::Error(format!("the renderer did not start: {e}"))),
+        Err(e) => {
+            return send(WorkerEvent::Error(format!(
+                "the renderer did not start: {e}"
+            )))
+        }
     };
     let mut session: Option<Session> = None;
     let mut pending: Option<Job> = None;
@@ -230,7 +252,9 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
                         pending = Some(other);
                         break Job::Render(req);
                     }
-                    Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break Job::Render(req),
+                    Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => {
+                        break Job::Render(req)
+                    }
                 }
             },
             open => open,
@@ -246,21 +270,34 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
             Job::Sweep(req) => {
                 let Some(s) = &session else { continue };
                 match sweep(ctx, &mut renderer, s, &req) {
-                    Ok(video) => send(WorkerEvent::Exported { dir: req.out.clone(), frames: req.path.len() as u32, video }),
-                    Err(e) => send(WorkerEvent::Error(format!("sweep to {}: {e:#}", req.out.display()))),
+                    Ok(video) => send(WorkerEvent::Exported {
+                        dir: req.out.clone(),
+                        frames: req.path.len() as u32,
+                        video,
+                    }),
+                    Err(e) => send(WorkerEvent::Error(format!(
+                        "sweep to {}: {e:#}",
+                        req.out.display()
+                    ))),
                 }
             }
             Job::Mesh(req) => {
                 let Some(s) = &session else { continue };
                 match export_mesh(ctx, s, &req) {
                     Ok(event) => send(event),
-                    Err(e) => send(WorkerEvent::Error(format!("mesh export to {}: {e:#}", req.out.display()))),
+                    Err(e) => send(WorkerEvent::Error(format!(
+                        "mesh export to {}: {e:#}",
+                        req.out.display()
+                    ))),
                 }
             }
             Job::Render(req) => {
                 let Some(s) = &session else { continue };
                 if req.preview_scale < 1.0 {
-                    let preview = RenderRequest { camera: req.preview_camera(), ..req };
+                    let preview = RenderRequest {
+                        camera: req.preview_camera(),
+                        ..req
+                    };
                     match render(ctx, &mut renderer, s, &preview, true) {
                         Ok(f) => send(WorkerEvent::Frame(Box::new(Frame { request: req, ..f }))),
                         Err(e) => {
@@ -278,7 +315,10 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
                         Err(TryRecvError::Empty) => {}
                     }
                 }
-                let full = RenderRequest { preview_scale: 1.0, ..req };
+                let full = RenderRequest {
+                    preview_scale: 1.0,
+                    ..req
+                };
                 match render(ctx, &mut renderer, s, &full, false) {
                     Ok(f) => send(WorkerEvent::Frame(Box::new(Frame { request: req, ..f }))),
                     Err(e) => send(WorkerEvent::Error(format!("rendering: {e:#}"))),
@@ -291,7 +331,12 @@ fn run(ctx: &GpuContext, jobs: &Receiver<Job>, send: &dyn Fn(WorkerEvent)) {
 /// The checkpoint file of `path`: itself, or a run folder's newest.
 pub fn checkpoint_of(path: &Path) -> Result<Checkpoint> {
     if path.is_dir() {
-        return ndvg_core::train::process::newest_checkpoint(path)?.with_context(|| format!("{} holds no checkpoint (coarse.safetensors, fine.safetensors)", path.display()));
+        return ndvg_core::train::process::newest_checkpoint(path)?.with_context(|| {
+            format!(
+                "{} holds no checkpoint (coarse.safetensors, fine.safetensors)",
+                path.display()
+            )
+        });
     }
     Ok(Checkpoint::load(path)?)
 }
@@ -300,42 +345,86 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
     let ckpt = checkpoint_of(&req.path)?;
     let mut warnings = Vec::new();
     // The scene, for its cameras and images: the folder given, else the one recorded.
-    let data = req.data.clone().or_else(|| ckpt.get_meta("data").ok().map(PathBuf::from));
+    let data = req
+        .data
+        .clone()
+        .or_else(|| ckpt.get_meta("data").ok().map(PathBuf::from));
     let config = ckpt.meta_json::<TrainConfig>("config").ok();
     let downscale = config.as_ref().map_or(8, |c| c.downscale);
     let effects = match &config {
         Some(c) if !c.effects.decisions.is_empty() => c.effects.decisions.clone(),
-        Some(c) => vec![format!("large motion: {:?} (d_norm {} / {})", c.effects.large_motion, c.coarse.weights.deform_norm, c.fine.weights.deform_norm).to_lowercase()],
+        Some(c) => vec![format!(
+            "large motion: {:?} (d_norm {} / {})",
+            c.effects.large_motion, c.coarse.weights.deform_norm, c.fine.weights.deform_norm
+        )
+        .to_lowercase()],
         None => Vec::new(),
     };
     let scene = match &data {
         Some(d) => match load_scene(d, &LoadOptions { downscale }) {
             // On the background the model was trained with, so the ground truth compares.
-            Ok(s) => Some(s.with_background(config.as_ref().map_or(1.0, |c| c.effects.background.level()))),
+            Ok(s) => Some(
+                s.with_background(
+                    config
+                        .as_ref()
+                        .map_or(1.0, |c| c.effects.background.level()),
+                ),
+            ),
             Err(e) => {
-                warnings.push(format!("scene folder {}: {e} (no dataset cameras or ground truth)", d.display()));
+                warnings.push(format!(
+                    "scene folder {}: {e} (no dataset cameras or ground truth)",
+                    d.display()
+                ));
                 None
             }
         },
         None => {
-            warnings.push("the checkpoint records no scene folder (no dataset cameras or ground truth)".into());
+            warnings.push(
+                "the checkpoint records no scene folder (no dataset cameras or ground truth)"
+                    .into(),
+            );
             None
         }
     };
-    let mut model = TrainedModel::from_checkpoint(ctx, &ckpt, scene.as_ref().map(|s| (s.near, s.far)))?;
+    let mut model =
+        TrainedModel::from_checkpoint(ctx, &ckpt, scene.as_ref().map(|s| (s.near, s.far)))?;
     // As `ndvg-train render` does by default, so the two show the same image.
     let time_masks_s = model.build_time_masks(ctx, &TimeMaskSettings::default())?;
     let m = &model.model;
-    let mut grids: Vec<_> = m.deformation.iter().map(|d| ("deformation".to_string(), d.grid.res, d.grid.channels)).collect();
+    let mut grids: Vec<_> = m
+        .deformation
+        .iter()
+        .map(|d| ("deformation".to_string(), d.grid.res, d.grid.channels))
+        .collect();
     grids.push(("density".to_string(), m.density.res, m.density.channels));
     let canonical = m.canonical.grid();
-    grids.push((if m.canonical.mlp().is_some() { "features k0" } else { "colour" }.to_string(), canonical.res, canonical.channels));
+    grids.push((
+        if m.canonical.mlp().is_some() {
+            "features k0"
+        } else {
+            "colour"
+        }
+        .to_string(),
+        canonical.res,
+        canonical.channels,
+    ));
     let cameras = scene
         .iter()
         .flat_map(|s| {
             [SplitKind::Train, SplitKind::Val, SplitKind::Test]
                 .into_iter()
-                .flat_map(move |k| s.split(k).frames.iter().enumerate().map(move |(i, f)| DatasetCamera { split: k, index: i, camera: f.camera, time: f.time }))
+                .flat_map(move |k| {
+                    s.split(k)
+                        .frames
+                        .iter()
+                        .enumerate()
+                        .map(move |(i, f)| DatasetCamera {
+                            split: k,
+                            index: i,
+                            camera: f.camera,
+                            time: f.time,
+                        })
+                })
         })
         .collect();
     let sampling = model.geometry.sampling;
@@ -356,18 +445,36 @@ fn open(ctx: &GpuContext, req: &OpenRequest) -> Result<(Session, SessionInfo)> {
     Ok((Session { model, scene }, info))
 }
 
-fn render(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &RenderRequest, preview: bool) -> Result<Frame> {
+fn render(
+    ctx: &GpuContext,
+    renderer: &mut Renderer,
+    s: &Session,
+    req: &RenderRequest,
+    preview: bool,
+) -> Result<Frame> {
     let t0 = Instant::now();
-    let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(req.time) };
+    let opts = RenderOptions {
+        deformation: !req.canonical,
+        ..RenderOptions::at(req.time)
+    };
     let view = renderer.render(ctx, &s.model.view(), &req.camera, &opts)?;
     let render_s = t0.elapsed().as_secs_f64();
     let ground_truth = match (req.compare, &s.scene) {
-        (Some((split, index)), Some(scene)) if !preview => {
-            scene.split(split).frames.get(index).filter(|f| f.rgb.len() == view.rgb.len()).map(|f| (f.rgb.clone(), ndvg_core::metrics::psnr(&view.rgb, &f.rgb)))
-        }
+        (Some((split, index)), Some(scene)) if !preview => scene
+            .split(split)
+            .frames
+            .get(index)
+            .filter(|f| f.rgb.len() == view.rgb.len())
+            .map(|f| (f.rgb.clone(), ndvg_core::metrics::psnr(&view.rgb, &f.rgb))),
         _ => None,
     };
-    Ok(Frame { request: *req, view, preview, render_s, ground_truth })
+    Ok(Frame {
+        request: *req,
+        view,
+        preview,
+        render_s,
+        ground_truth,
+    })
 }
 
 /// The mesh and density volume of the open model at the request's time.
@@ -382,22 +489,45 @@ fn export_mesh(ctx: &GpuContext, s: &Session, req: &MeshRequest) -> Result<Worke
     let volume = req.out.with_extension("density.npy");
     scene.write_ply(&req.out)?;
     scene.write_volume(&volume)?;
-    Ok(WorkerEvent::MeshExported { ply: req.out.clone(), volume, vertices: scene.mesh.positions.len(), triangles: scene.mesh.triangles.len() })
+    Ok(WorkerEvent::MeshExported {
+        ply: req.out.clone(),
+        volume,
+        vertices: scene.mesh.positions.len(),
+        triangles: scene.mesh.triangles.len(),
+    })
 }
 
 /// Renders the sweep's frames to OUT/rgb_NNN.png, then OUT/sweep.mp4 where `ffmpeg` runs
 /// (the video's error is a message, not a failed sweep: the frames are written).
-fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequest) -> Result<Result<PathBuf, String>> {
+fn sweep(
+    ctx: &GpuContext,
+    renderer: &mut Renderer,
+    s: &Session,
+    req: &SweepRequest,
+) -> Result<Result<PathBuf, String>> {
     if req.path.len() < 2 {
         anyhow::bail!("a sweep needs at least 2 frames, not {}", req.path.len());
     }
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
     for (i, (camera, time)) in req.path.iter().enumerate() {
-        let opts = RenderOptions { deformation: !req.canonical, ..RenderOptions::at(*time) };
+        let opts = RenderOptions {
+            deformation: !req.canonical,
+            ..RenderOptions::at(*time)
+        };
         let view = renderer.render(ctx, &s.model.view(), camera, &opts)?;
-        let rgb = view.channel_u8(ndvg_core::render::Channel::Rgb, &ndvg_core::render::ChannelScale { near: 0.0, far: 1.0, motion_peak: None });
+        let rgb = view.channel_u8(
+            ndvg_core::render::Channel::Rgb,
+            &ndvg_core::render::ChannelScale {
+                near: 0.0,
+                far: 1.0,
+                motion_peak: None,
+            },
+        );
         let path = req.out.join(format!("rgb_{i:03}.png"));
-        image::RgbImage::from_raw(view.width, view.height, rgb).context("frame size")?.save(&path).with_context(|| format!("writing {}", path.display()))?;
+        image::RgbImage::from_raw(view.width, view.height, rgb)
+            .context("frame size")?
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(encode_video(&req.out, req.path.len()))
 }
@@ -406,11 +536,36 @@ fn sweep(ctx: &GpuContext, renderer: &mut Renderer, s: &Session, req: &SweepRequ
 /// longer sweep into the same folder, are left out), H.264 in yuv420p, padded to even sizes.
 fn encode_video(dir: &Path, frames: usize) -> Result<PathBuf, String> {
     let frames = frames.to_string();
-    let args = ["-y", "-loglevel", "error", "-framerate", "24", "-i", "rgb_%03d.png", "-frames:v", &frames, "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "sweep.mp4"];
-    match std::process::Command::new("ffmpeg").args(args).current_dir(dir).output() {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err("no ffmpeg on the PATH for an MP4".into()),
+    let args = [
+        "-y",
+        "-loglevel",
+        "error",
+        "-framerate",
+        "24",
+        "-i",
+        "rgb_%03d.png",
+        "-frames:v",
+        &frames,
+        "-vf",
+        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        "-pix_fmt",
+        "yuv420p",
+        "sweep.mp4",
+    ];
+    match std::process::Command::new("ffmpeg")
+        .args(args)
+        .current_dir(dir)
+        .output()
+    {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err("no ffmpeg on the PATH for an MP4".into())
+        }
         Err(e) => Err(format!("ffmpeg did not start: {e}")),
-        Ok(out) if !out.status.success() => Err(format!("ffmpeg failed ({}): {}", out.status, String::from_utf8_lossy(&out.stderr).trim())),
+        Ok(out) if !out.status.success() => Err(format!(
+            "ffmpeg failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        )),
         Ok(_) => Ok(dir.join("sweep.mp4")),
     }
 }

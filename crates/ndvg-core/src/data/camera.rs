@@ -37,7 +37,11 @@ pub struct Lens {
 impl Lens {
     /// The lens of the same camera with every pixel length scaled by `s`.
     pub fn scaled(&self, s: f32) -> Self {
-        Self { principal_point: self.principal_point * s, skew: self.skew * s, ..*self }
+        Self {
+            principal_point: self.principal_point * s,
+            skew: self.skew * s,
+            ..*self
+        }
     }
 }
 
@@ -45,8 +49,19 @@ impl Camera {
     /// Builds a camera from a 4x4 camera-to-world matrix (rows).
     pub fn from_c2w(m: &[[f32; 4]; 4], width: u32, height: u32, focal: f32) -> Self {
         // glam is column-major: column k holds m[0..3][k].
-        let rotation = Mat3::from_cols(Vec3::new(m[0][0], m[1][0], m[2][0]), Vec3::new(m[0][1], m[1][1], m[2][1]), Vec3::new(m[0][2], m[1][2], m[2][2]));
-        Self { rotation, origin: Vec3::new(m[0][3], m[1][3], m[2][3]), width, height, focal, lens: None }
+        let rotation = Mat3::from_cols(
+            Vec3::new(m[0][0], m[1][0], m[2][0]),
+            Vec3::new(m[0][1], m[1][1], m[2][1]),
+            Vec3::new(m[0][2], m[1][2], m[2][2]),
+        );
+        Self {
+            rotation,
+            origin: Vec3::new(m[0][3], m[1][3], m[2][3]),
+            width,
+            height,
+            focal,
+            lens: None,
+        }
     }
 
     /// A camera at `eye` looking at `target`, with `up` pointing up in the image.
@@ -54,7 +69,14 @@ impl Camera {
         let back = (eye - target).normalize();
         let right = up.cross(back).normalize();
         let true_up = back.cross(right);
-        Self { rotation: Mat3::from_cols(right, true_up, back), origin: eye, width, height, focal, lens: None }
+        Self {
+            rotation: Mat3::from_cols(right, true_up, back),
+            origin: eye,
+            width,
+            height,
+            focal,
+            lens: None,
+        }
     }
 
     /// An ideal pinhole: no lens beyond the focal length.
@@ -65,7 +87,13 @@ impl Camera {
     /// The same camera with `width` x `height` pixels and every length in pixels (focal
     /// length, principal point, skew) scaled by `scale`.
     pub fn with_size(&self, width: u32, height: u32, scale: f32) -> Self {
-        Self { width, height, focal: self.focal * scale, lens: self.lens.map(|l| l.scaled(scale)), ..*self }
+        Self {
+            width,
+            height,
+            focal: self.focal * scale,
+            lens: self.lens.map(|l| l.scaled(scale)),
+            ..*self
+        }
     }
 
     /// The camera-space direction (z = -1) of the ray through the centre of pixel (i, j)
@@ -80,7 +108,11 @@ impl Camera {
     pub fn direction_at(&self, u: f64, v: f64) -> Option<Vec3> {
         let Some(lens) = &self.lens else {
             let f = self.focal as f64;
-            return Some(Vec3::new(((u - self.width as f64 * 0.5) / f) as f32, (-(v - self.height as f64 * 0.5) / f) as f32, -1.0));
+            return Some(Vec3::new(
+                ((u - self.width as f64 * 0.5) / f) as f32,
+                (-(v - self.height as f64 * 0.5) / f) as f32,
+                -1.0,
+            ));
         };
         let f = self.focal as f64;
         let y = (v - lens.principal_point.y as f64) / (f * lens.aspect as f64);
@@ -93,10 +125,18 @@ impl Camera {
     /// direction with camera-space z = -1; a zero direction where the lens has no ray.
     pub fn ray(&self, i: u32, j: u32) -> (Vec3, Vec3) {
         if self.lens.is_none() {
-            let d_cam = Vec3::new((i as f32 + 0.5 - self.width as f32 * 0.5) / self.focal, -(j as f32 + 0.5 - self.height as f32 * 0.5) / self.focal, -1.0);
+            let d_cam = Vec3::new(
+                (i as f32 + 0.5 - self.width as f32 * 0.5) / self.focal,
+                -(j as f32 + 0.5 - self.height as f32 * 0.5) / self.focal,
+                -1.0,
+            );
             return (self.origin, self.rotation * d_cam);
         }
-        (self.origin, self.camera_direction(i, j).map_or(Vec3::ZERO, |d| self.rotation * d))
+        (
+            self.origin,
+            self.camera_direction(i, j)
+                .map_or(Vec3::ZERO, |d| self.rotation * d),
+        )
     }
 
     /// Where world point `p` lands in the image, in pixel coordinates (pixel (i, j) covers
@@ -109,9 +149,15 @@ impl Camera {
         }
         let depth = -q.z;
         let Some(lens) = &self.lens else {
-            return Some((q.x / depth * self.focal + self.width as f32 * 0.5, -q.y / depth * self.focal + self.height as f32 * 0.5, depth));
+            return Some((
+                q.x / depth * self.focal + self.width as f32 * 0.5,
+                -q.y / depth * self.focal + self.height as f32 * 0.5,
+                depth,
+            ));
         };
-        let (x, y) = lens.distortion.distort((q.x / depth) as f64, (-q.y / depth) as f64);
+        let (x, y) = lens
+            .distortion
+            .distort((q.x / depth) as f64, (-q.y / depth) as f64);
         let f = self.focal as f64;
         let u = f * x + lens.skew as f64 * y + lens.principal_point.x as f64;
         let v = f * lens.aspect as f64 * y + lens.principal_point.y as f64;
@@ -127,9 +173,14 @@ pub fn frustum_bounds(cameras: &[Camera], near: f32, far: f32) -> Aabb {
     for cam in cameras {
         let step_i = (cam.width / 128).max(1);
         let step_j = (cam.height / 128).max(1);
-        let cols = (0..cam.width).step_by(step_i as usize).chain(std::iter::once(cam.width - 1));
+        let cols = (0..cam.width)
+            .step_by(step_i as usize)
+            .chain(std::iter::once(cam.width - 1));
         let cols: Vec<u32> = cols.collect();
-        let rows: Vec<u32> = (0..cam.height).step_by(step_j as usize).chain(std::iter::once(cam.height - 1)).collect();
+        let rows: Vec<u32> = (0..cam.height)
+            .step_by(step_j as usize)
+            .chain(std::iter::once(cam.height - 1))
+            .collect();
         for &j in &rows {
             for &i in &cols {
                 let (o, d) = cam.ray(i, j);

@@ -34,7 +34,15 @@ pub fn training_path(cameras: &[(Camera, f32)], n: u32) -> Vec<(Camera, f32)> {
         return Vec::new();
     }
     let last = sorted.len() - 1;
-    (0..n.max(1)).map(|i| sorted[if n <= 1 { 0 } else { (i as usize * last + (n as usize - 1) / 2) / (n as usize - 1) }]).collect()
+    (0..n.max(1))
+        .map(|i| {
+            sorted[if n <= 1 {
+                0
+            } else {
+                (i as usize * last + (n as usize - 1) / 2) / (n as usize - 1)
+            }]
+        })
+        .collect()
 }
 
 /// `n` views on a circle about the cameras' mean position, in the plane across their mean
@@ -42,26 +50,45 @@ pub fn training_path(cameras: &[(Camera, f32)], n: u32) -> Vec<(Camera, f32)> {
 /// of the first camera's size and focal length. The circle's radius is the cameras' spread
 /// across the view (at least a twentieth of the distance to the focus).
 pub fn spiral_path(cameras: &[Camera], n: u32) -> Vec<(Camera, f32)> {
-    let Some(first) = cameras.first() else { return Vec::new() };
+    let Some(first) = cameras.first() else {
+        return Vec::new();
+    };
     let count = cameras.len() as f32;
     let centre = cameras.iter().map(|c| c.origin).sum::<Vec3>() / count;
     let focus = axes_focus(cameras);
-    let forward = (focus - centre).try_normalize().unwrap_or(-first.rotation.z_axis);
+    let forward = (focus - centre)
+        .try_normalize()
+        .unwrap_or(-first.rotation.z_axis);
     let up_mean = cameras.iter().map(|c| c.rotation.y_axis).sum::<Vec3>() / count;
-    let right = forward.cross(up_mean).try_normalize().unwrap_or(first.rotation.x_axis);
+    let right = forward
+        .cross(up_mean)
+        .try_normalize()
+        .unwrap_or(first.rotation.x_axis);
     let up = right.cross(forward);
     let across = |p: Vec3| {
         let d = p - centre;
         (d - forward * d.dot(forward)).length()
     };
-    let spread = (cameras.iter().map(|c| across(c.origin).powi(2)).sum::<f32>() / count).sqrt();
+    let spread = (cameras
+        .iter()
+        .map(|c| across(c.origin).powi(2))
+        .sum::<f32>()
+        / count)
+        .sqrt();
     let radius = spread.max(0.05 * centre.distance(focus));
     (0..n.max(1))
         .map(|i| {
             let a = std::f32::consts::TAU * i as f32 / n.max(1) as f32;
             let eye = centre + radius * (a.cos() * right + a.sin() * up);
-            let time = if n <= 1 { 0.0 } else { i as f32 / (n - 1) as f32 };
-            (Camera::look_at(eye, focus, up, first.width, first.height, first.focal), time)
+            let time = if n <= 1 {
+                0.0
+            } else {
+                i as f32 / (n - 1) as f32
+            };
+            (
+                Camera::look_at(eye, focus, up, first.width, first.height, first.focal),
+                time,
+            )
         })
         .collect()
 }
@@ -74,7 +101,14 @@ mod tests {
         (0..8)
             .map(|k| {
                 let a = k as f32 * 0.4;
-                Camera::look_at(Vec3::new(3.0 * a.cos(), 3.0 * a.sin(), 1.0) + Vec3::new(1.0, 2.0, 0.0), Vec3::new(1.0, 2.0, 0.0), Vec3::Z, 16, 12, 20.0)
+                Camera::look_at(
+                    Vec3::new(3.0 * a.cos(), 3.0 * a.sin(), 1.0) + Vec3::new(1.0, 2.0, 0.0),
+                    Vec3::new(1.0, 2.0, 0.0),
+                    Vec3::Z,
+                    16,
+                    12,
+                    20.0,
+                )
             })
             .collect()
     }
@@ -86,9 +120,16 @@ mod tests {
 
     #[test]
     fn the_training_path_runs_through_time_on_the_cameras_themselves() {
-        let cams: Vec<(Camera, f32)> = ring().into_iter().enumerate().map(|(k, c)| (c, 1.0 - k as f32 / 7.0)).collect();
+        let cams: Vec<(Camera, f32)> = ring()
+            .into_iter()
+            .enumerate()
+            .map(|(k, c)| (c, 1.0 - k as f32 / 7.0))
+            .collect();
         let path = training_path(&cams, 3);
-        assert_eq!(path.iter().map(|p| (p.1 * 7.0).round()).collect::<Vec<_>>(), vec![0.0, 4.0, 7.0]);
+        assert_eq!(
+            path.iter().map(|p| (p.1 * 7.0).round()).collect::<Vec<_>>(),
+            vec![0.0, 4.0, 7.0]
+        );
         assert_eq!(path[2].0, cams[0].0);
     }
 

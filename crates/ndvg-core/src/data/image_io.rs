@@ -13,28 +13,58 @@ pub(crate) struct Rgba {
 
 pub(crate) fn decode(path: &Path) -> Result<Rgba, DataError> {
     let img = image::ImageReader::open(path)
-        .map_err(|e| DataError::ImageUnreadable { path: path.to_path_buf(), message: e.to_string() })?
+        .map_err(|e| DataError::ImageUnreadable {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?
         .with_guessed_format()
-        .map_err(|e| DataError::ImageUnreadable { path: path.to_path_buf(), message: e.to_string() })?
+        .map_err(|e| DataError::ImageUnreadable {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?
         .decode()
-        .map_err(|e| DataError::ImageUnreadable { path: path.to_path_buf(), message: e.to_string() })?;
+        .map_err(|e| DataError::ImageUnreadable {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     use image::DynamicImage as D;
     let data: Vec<f32> = match &img {
-        D::ImageRgba8(_) | D::ImageRgb8(_) => img.to_rgba8().into_raw().into_iter().map(|v| v as f32 / 255.0).collect(),
-        D::ImageRgba16(_) | D::ImageRgb16(_) => img.to_rgba16().into_raw().into_iter().map(|v| v as f32 / 65535.0).collect(),
+        D::ImageRgba8(_) | D::ImageRgb8(_) => img
+            .to_rgba8()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 255.0)
+            .collect(),
+        D::ImageRgba16(_) | D::ImageRgb16(_) => img
+            .to_rgba16()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 65535.0)
+            .collect(),
         D::ImageRgba32F(_) | D::ImageRgb32F(_) => img.to_rgba32f().into_raw(),
         other => {
-            return Err(DataError::UnsupportedChannels { path: path.to_path_buf(), layout: format!("{:?}", other.color()) });
+            return Err(DataError::UnsupportedChannels {
+                path: path.to_path_buf(),
+                layout: format!("{:?}", other.color()),
+            });
         }
     };
-    Ok(Rgba { width: img.width(), height: img.height(), data })
+    Ok(Rgba {
+        width: img.width(),
+        height: img.height(),
+        data,
+    })
 }
 
 /// Area (box) filter by an integer factor: each output pixel averages a factor x factor
 /// block of RGBA; trailing rows/columns that do not fill a block are dropped.
 pub(crate) fn downscale(img: &Rgba, factor: u32) -> Rgba {
     if factor == 1 {
-        return Rgba { width: img.width, height: img.height, data: img.data.clone() };
+        return Rgba {
+            width: img.width,
+            height: img.height,
+            data: img.data.clone(),
+        };
     }
     let (w, h) = (img.width / factor, img.height / factor);
     let mut out = vec![0.0f32; (w * h * 4) as usize];
@@ -55,7 +85,11 @@ pub(crate) fn downscale(img: &Rgba, factor: u32) -> Rgba {
             }
         }
     }
-    Rgba { width: w, height: h, data: out }
+    Rgba {
+        width: w,
+        height: h,
+        data: out,
+    }
 }
 
 /// rgb * a + (1 - a): RGB on a white background.

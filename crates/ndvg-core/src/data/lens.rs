@@ -57,7 +57,14 @@ impl Distortion {
     pub fn distort_with_jacobian(&self, x: f64, y: f64) -> ((f64, f64), [[f64; 2]; 2]) {
         match *self {
             Distortion::None => ((x, y), [[1.0, 0.0], [0.0, 1.0]]),
-            Distortion::RadialTangential { k1, k2, k3, k4, p1, p2 } => {
+            Distortion::RadialTangential {
+                k1,
+                k2,
+                k3,
+                k4,
+                p1,
+                p2,
+            } => {
                 let r2 = x * x + y * y;
                 let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)));
                 // d radial / d r2
@@ -65,8 +72,14 @@ impl Distortion {
                 let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
                 let yd = y * radial + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y);
                 let j = [
-                    [radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x, 2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y],
-                    [2.0 * x * y * dr + 2.0 * p2 * y + 2.0 * p1 * x, radial + 2.0 * y * y * dr + 2.0 * p2 * x + 6.0 * p1 * y],
+                    [
+                        radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x,
+                        2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y,
+                    ],
+                    [
+                        2.0 * x * y * dr + 2.0 * p2 * y + 2.0 * p1 * x,
+                        radial + 2.0 * y * y * dr + 2.0 * p2 * x + 6.0 * p1 * y,
+                    ],
                 ];
                 ((xd, yd), j)
             }
@@ -80,7 +93,10 @@ impl Distortion {
                 // xd = x s(r) with s = theta_d(atan r) / r.
                 let s = theta_d / r;
                 let ds_dr = (dtheta_d / (1.0 + r * r) - s) / r;
-                let j = [[s + x * ds_dr * x / r, x * ds_dr * y / r], [y * ds_dr * x / r, s + y * ds_dr * y / r]];
+                let j = [
+                    [s + x * ds_dr * x / r, x * ds_dr * y / r],
+                    [y * ds_dr * x / r, s + y * ds_dr * y / r],
+                ];
                 ((x * s, y * s), j)
             }
         }
@@ -132,7 +148,9 @@ impl Distortion {
                     theta -= e / dtd;
                 }
                 let (td, _) = fisheye_angle(theta, [k1, k2, k3, k4]);
-                if (td - rd).abs() > TOLERANCE || !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta) {
+                if (td - rd).abs() > TOLERANCE
+                    || !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta)
+                {
                     return None;
                 }
                 let s = theta.tan() / rd;
@@ -159,13 +177,44 @@ mod tests {
         vec![
             Distortion::None,
             // A phone's main camera: mild barrel.
-            Distortion::RadialTangential { k1: 0.12, k2: -0.28, k3: 0.1, k4: 0.0, p1: 0.0012, p2: -0.0009 },
+            Distortion::RadialTangential {
+                k1: 0.12,
+                k2: -0.28,
+                k3: 0.1,
+                k4: 0.0,
+                p1: 0.0012,
+                p2: -0.0009,
+            },
             // Strong barrel, as a wide-angle phone camera.
-            Distortion::RadialTangential { k1: -0.3, k2: 0.12, k3: -0.02, k4: 0.0, p1: -0.002, p2: 0.0015 },
+            Distortion::RadialTangential {
+                k1: -0.3,
+                k2: 0.12,
+                k3: -0.02,
+                k4: 0.0,
+                p1: -0.002,
+                p2: 0.0015,
+            },
             // Pincushion with a fourth radial term.
-            Distortion::RadialTangential { k1: 0.2, k2: 0.05, k3: 0.01, k4: 0.002, p1: 0.001, p2: 0.001 },
-            Distortion::Fisheye { k1: -0.02, k2: 0.01, k3: -0.004, k4: 0.0005 },
-            Distortion::Fisheye { k1: 0.05, k2: -0.01, k3: 0.002, k4: 0.0 },
+            Distortion::RadialTangential {
+                k1: 0.2,
+                k2: 0.05,
+                k3: 0.01,
+                k4: 0.002,
+                p1: 0.001,
+                p2: 0.001,
+            },
+            Distortion::Fisheye {
+                k1: -0.02,
+                k2: 0.01,
+                k3: -0.004,
+                k4: 0.0005,
+            },
+            Distortion::Fisheye {
+                k1: 0.05,
+                k2: -0.01,
+                k3: 0.002,
+                k4: 0.0,
+            },
         ]
     }
 
@@ -184,27 +233,41 @@ mod tests {
             ((u - self.cx - self.skew * y) / self.f, y)
         }
         fn to_pixel(&self, x: f64, y: f64) -> (f64, f64) {
-            (x * self.f + self.skew * y + self.cx, y * self.f * self.aspect + self.cy)
+            (
+                x * self.f + self.skew * y + self.cx,
+                y * self.f * self.aspect + self.cy,
+            )
         }
     }
 
     #[test]
     fn undistorting_then_distorting_every_pixel_returns_it() {
         let (w, h) = (1920.0, 1080.0);
-        let k = Intrinsics { f: 1500.0, aspect: 1.002, cx: 968.5, cy: 536.0, skew: 0.3 };
+        let k = Intrinsics {
+            f: 1500.0,
+            aspect: 1.002,
+            cx: 968.5,
+            cy: 536.0,
+            skew: 0.3,
+        };
         for lens in lenses() {
             let mut worst = 0.0f64;
             for j in 0..=36 {
                 for i in 0..=64 {
                     let (u, v) = (w * i as f64 / 64.0, h * j as f64 / 36.0);
                     let (xd, yd) = k.to_normalised(u, v);
-                    let (x, y) = lens.undistort(xd, yd).unwrap_or_else(|| panic!("{lens:?} does not undistort pixel ({u}, {v})"));
+                    let (x, y) = lens
+                        .undistort(xd, yd)
+                        .unwrap_or_else(|| panic!("{lens:?} does not undistort pixel ({u}, {v})"));
                     let (x2, y2) = lens.distort(x, y);
                     let (u2, v2) = k.to_pixel(x2, y2);
                     worst = worst.max((u2 - u).abs()).max((v2 - v).abs());
                 }
             }
-            assert!(worst <= 1e-4, "{lens:?}: a pixel moved {worst} px through undistort and distort");
+            assert!(
+                worst <= 1e-4,
+                "{lens:?}: a pixel moved {worst} px through undistort and distort"
+            );
         }
     }
 
@@ -212,13 +275,24 @@ mod tests {
     fn the_jacobian_matches_central_differences() {
         let h = 1e-6;
         for lens in lenses() {
-            for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.55, 0.4), (0.7, 0.05), (1e-8, -2e-8)] {
+            for &(x, y) in &[
+                (0.0, 0.0),
+                (0.3, -0.2),
+                (-0.55, 0.4),
+                (0.7, 0.05),
+                (1e-8, -2e-8),
+            ] {
                 let (_, j) = lens.distort_with_jacobian(x, y);
-                let dx = |a: (f64, f64), b: (f64, f64)| [(a.0 - b.0) / (2.0 * h), (a.1 - b.1) / (2.0 * h)];
+                let dx = |a: (f64, f64), b: (f64, f64)| {
+                    [(a.0 - b.0) / (2.0 * h), (a.1 - b.1) / (2.0 * h)]
+                };
                 let col_x = dx(lens.distort(x + h, y), lens.distort(x - h, y));
                 let col_y = dx(lens.distort(x, y + h), lens.distort(x, y - h));
                 for r in 0..2 {
-                    assert!((j[r][0] - col_x[r]).abs() < 1e-6 && (j[r][1] - col_y[r]).abs() < 1e-6, "{lens:?} at ({x}, {y}): {j:?} against [{col_x:?}, {col_y:?}] by columns");
+                    assert!(
+                        (j[r][0] - col_x[r]).abs() < 1e-6 && (j[r][1] - col_y[r]).abs() < 1e-6,
+                        "{lens:?} at ({x}, {y}): {j:?} against [{col_x:?}, {col_y:?}] by columns"
+                    );
                 }
             }
         }
@@ -227,20 +301,45 @@ mod tests {
     #[test]
     fn a_point_outside_the_invertible_region_is_refused_not_guessed() {
         // Strong barrel folds back on itself past r of about 1.1: nothing maps that far out.
-        let lens = Distortion::RadialTangential { k1: -0.3, k2: 0.0, k3: 0.0, k4: 0.0, p1: 0.0, p2: 0.0 };
+        let lens = Distortion::RadialTangential {
+            k1: -0.3,
+            k2: 0.0,
+            k3: 0.0,
+            k4: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+        };
         assert_eq!(lens.undistort(2.0, 0.0), None);
         assert_eq!(lens.undistort(f64::NAN, 0.0), None);
-        let fisheye = Distortion::Fisheye { k1: 0.0, k2: 0.0, k3: 0.0, k4: 0.0 };
+        let fisheye = Distortion::Fisheye {
+            k1: 0.0,
+            k2: 0.0,
+            k3: 0.0,
+            k4: 0.0,
+        };
         // An angle of pi/2 or more from the axis has no pinhole point.
         assert_eq!(fisheye.undistort(1.6, 0.0), None);
     }
 
     #[test]
     fn the_models_round_trip_through_json_with_their_names() {
-        let lens = Distortion::RadialTangential { k1: 0.1, k2: -0.2, k3: 0.0, k4: 0.0, p1: 0.001, p2: 0.0 };
+        let lens = Distortion::RadialTangential {
+            k1: 0.1,
+            k2: -0.2,
+            k3: 0.0,
+            k4: 0.0,
+            p1: 0.001,
+            p2: 0.0,
+        };
         let text = serde_json::to_string(&lens).expect("serialises");
         assert!(text.contains("\"model\":\"radial_tangential\""), "{text}");
-        assert_eq!(serde_json::from_str::<Distortion>(&text).expect("parses"), lens);
-        assert_eq!(serde_json::from_str::<Distortion>(r#"{"model":"none"}"#).expect("parses"), Distortion::None);
+        assert_eq!(
+            serde_json::from_str::<Distortion>(&text).expect("parses"),
+            lens
+        );
+        assert_eq!(
+            serde_json::from_str::<Distortion>(r#"{"model":"none"}"#).expect("parses"),
+            Distortion::None
+        );
     }
 }

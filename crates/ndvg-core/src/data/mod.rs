@@ -17,4 +17,6 @@ pub use camera::{Aabb, Camera, Lens};
 pub use dnerf::load_dnerf;
 pub use error::DataError;
 pub use lens::Distortion;
-pub use scene::{load_scene, Frame, LoadOptions, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
+pub use scene::{
+    load_scene, Frame, LoadOptions, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND,
+};

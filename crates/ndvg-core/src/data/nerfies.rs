@@ -31,7 +31,9 @@ use super::scene::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUN
 
 /// Whether `dir` holds a capture in this layout (by its files, never its name).
 pub fn is_nerfies_capture(dir: &Path) -> bool {
-    ["dataset.json", "metadata.json", "scene.json"].iter().all(|f| dir.join(f).is_file())
+    ["dataset.json", "metadata.json", "scene.json"]
+        .iter()
+        .all(|f| dir.join(f).is_file())
 }
 
 /// One camera of the capture at the loaded downscale, in world units (the scene's centre and
@@ -60,7 +62,11 @@ impl CaptureCamera {
         let (x, y) = self.distortion.undistort(x, y)?;
         // Camera to world: the transpose of the world-to-camera rotation.
         let r = &self.orientation;
-        let d = [r[0][0] * x + r[1][0] * y + r[2][0], r[0][1] * x + r[1][1] * y + r[2][1], r[0][2] * x + r[1][2] * y + r[2][2]];
+        let d = [
+            r[0][0] * x + r[1][0] * y + r[2][0],
+            r[0][1] * x + r[1][1] * y + r[2][1],
+            r[0][2] * x + r[1][2] * y + r[2][2],
+        ];
         let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         Some([d[0] / n, d[1] / n, d[2] / n])
     }
@@ -144,14 +150,26 @@ fn one() -> f64 {
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> {
     if !path.is_file() {
-        return Err(DataError::MissingJson { path: path.to_path_buf() });
+        return Err(DataError::MissingJson {
+            path: path.to_path_buf(),
+        });
     }
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::UnreadableJson { path: path.to_path_buf(), message: e.to_string() })?;
-    serde_json::from_str(&text).map_err(|e| DataError::MalformedJson { path: path.to_path_buf(), message: e.to_string() })
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::UnreadableJson {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    serde_json::from_str(&text).map_err(|e| DataError::MalformedJson {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn bad(path: &Path, field: &str, message: impl Into<String>) -> DataError {
-    DataError::BadValue { path: path.to_path_buf(), field: field.to_string(), message: message.into() }
+    DataError::BadValue {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        message: message.into(),
+    }
 }
 
 impl NerfiesCapture {
@@ -164,12 +182,21 @@ impl NerfiesCapture {
             let c = &f.camera;
             let [w, h] = c.image_size;
             // The principal point too: the axis reaches furthest along the view.
-            let ticks = |n: u32, centre: f64| -> Vec<f64> { (0..=16).map(|k| n as f64 * k as f64 / 16.0).chain(std::iter::once(centre)).collect() };
+            let ticks = |n: u32, centre: f64| -> Vec<f64> {
+                (0..=16)
+                    .map(|k| n as f64 * k as f64 / 16.0)
+                    .chain(std::iter::once(centre))
+                    .collect()
+            };
             for &v in &ticks(h, c.principal_point[1]) {
                 for &u in &ticks(w, c.principal_point[0]) {
-                    let Some(d) = c.pixel_direction(u, v) else { continue };
+                    let Some(d) = c.pixel_direction(u, v) else {
+                        continue;
+                    };
                     for t in [self.near, self.far] {
-                        b.grow(glam::Vec3::from_array([0, 1, 2].map(|k| (c.position[k] + d[k] * t) as f32)));
+                        b.grow(glam::Vec3::from_array(
+                            [0, 1, 2].map(|k| (c.position[k] + d[k] * t) as f32),
+                        ));
                     }
                 }
             }
@@ -183,7 +210,10 @@ impl NerfiesCapture {
         let mut out: Vec<(&CaptureCamera, usize)> = Vec::new();
         for f in &self.frames {
             let same = |c: &CaptureCamera| {
-                c.focal_length == f.camera.focal_length && c.principal_point == f.camera.principal_point && c.distortion == f.camera.distortion && c.image_size == f.camera.image_size
+                c.focal_length == f.camera.focal_length
+                    && c.principal_point == f.camera.principal_point
+                    && c.distortion == f.camera.distortion
+                    && c.image_size == f.camera.image_size
             };
             match out.iter_mut().find(|(c, _)| same(c)) {
                 Some(entry) => entry.1 += 1,
@@ -202,14 +232,27 @@ impl CaptureCamera {
         let row = |k: usize| Vec3::new(r[k][0] as f32, r[k][1] as f32, r[k][2] as f32);
         let [w, h] = self.image_size;
         let centred = self.principal_point == [w as f64 * 0.5, h as f64 * 0.5];
-        let ideal = centred && self.pixel_aspect_ratio == 1.0 && self.skew == 0.0 && self.distortion.is_none();
+        let ideal = centred
+            && self.pixel_aspect_ratio == 1.0
+            && self.skew == 0.0
+            && self.distortion.is_none();
         let lens = (!ideal).then(|| Lens {
-            principal_point: Vec2::new(self.principal_point[0] as f32, self.principal_point[1] as f32),
+            principal_point: Vec2::new(
+                self.principal_point[0] as f32,
+                self.principal_point[1] as f32,
+            ),
             aspect: self.pixel_aspect_ratio as f32,
             skew: self.skew as f32,
             distortion: self.distortion,
         });
-        Camera { rotation: Mat3::from_cols(row(0), -row(1), -row(2)), origin: Vec3::from_array(self.position.map(|v| v as f32)), width: w, height: h, focal: self.focal_length as f32, lens }
+        Camera {
+            rotation: Mat3::from_cols(row(0), -row(1), -row(2)),
+            origin: Vec3::from_array(self.position.map(|v| v as f32)),
+            width: w,
+            height: h,
+            focal: self.focal_length as f32,
+            lens,
+        }
     }
 }
 
@@ -222,18 +265,42 @@ impl NerfiesCapture {
             for &i in indices {
                 let f = &self.frames[i];
                 let img = image_io::decode(&f.image)?;
-                let rgb: Vec<f32> = img.data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+                let rgb: Vec<f32> = img
+                    .data
+                    .chunks_exact(4)
+                    .flat_map(|p| [p[0], p[1], p[2]])
+                    .collect();
                 let alpha = vec![1.0; (img.width * img.height) as usize];
-                frames.push(Frame { image_path: f.image.clone(), time: f.time as f32, camera: f.camera.to_camera(), rgb, alpha });
+                frames.push(Frame {
+                    image_path: f.image.clone(),
+                    time: f.time as f32,
+                    camera: f.camera.to_camera(),
+                    rgb,
+                    alpha,
+                });
             }
-            let camera_angle_x = frames.first().map_or(0.0, |f: &Frame| 2.0 * (0.5 * f.camera.width as f32 / f.camera.focal).atan());
-            Ok(Split { kind, json_path: self.root.join("dataset.json"), camera_angle_x, frames })
+            let camera_angle_x = frames.first().map_or(0.0, |f: &Frame| {
+                2.0 * (0.5 * f.camera.width as f32 / f.camera.focal).atan()
+            });
+            Ok(Split {
+                kind,
+                json_path: self.root.join("dataset.json"),
+                camera_angle_x,
+                frames,
+            })
         };
         let train = load(&self.train, SplitKind::Train)?;
         let test = load(&self.test, SplitKind::Test)?;
-        let val = Split { kind: SplitKind::Val, ..test.clone() };
+        let val = Split {
+            kind: SplitKind::Val,
+            ..test.clone()
+        };
         let [width, height] = self.frames[self.train[0]].camera.image_size;
-        let name = self.root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "capture".into());
+        let name = self
+            .root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "capture".into());
         let source_size = (width * downscale, height * downscale);
         Ok(Scene {
             name,
@@ -274,54 +341,138 @@ pub fn read_nerfies(root: &Path, downscale: u32) -> Result<NerfiesCapture, DataE
         return Err(bad(&dataset_path, "ids", "lists no image"));
     }
     if !(scene.scale.is_finite() && scene.scale > 0.0) {
-        return Err(bad(&scene_path, "scale", format!("{} is not a positive scale", scene.scale)));
+        return Err(bad(
+            &scene_path,
+            "scale",
+            format!("{} is not a positive scale", scene.scale),
+        ));
     }
-    if !(scene.near.is_finite() && scene.far.is_finite() && 0.0 <= scene.near && scene.near < scene.far) {
-        return Err(bad(&scene_path, "near/far", format!("{} .. {} is not a depth range (need 0 <= near < far)", scene.near, scene.far)));
+    if !(scene.near.is_finite()
+        && scene.far.is_finite()
+        && 0.0 <= scene.near
+        && scene.near < scene.far)
+    {
+        return Err(bad(
+            &scene_path,
+            "near/far",
+            format!(
+                "{} .. {} is not a depth range (need 0 <= near < far)",
+                scene.near, scene.far
+            ),
+        ));
     }
     if downscale == 0 {
-        return Err(DataError::BadDownscale { factor: downscale, width: 0, height: 0 });
+        return Err(DataError::BadDownscale {
+            factor: downscale,
+            width: 0,
+            height: 0,
+        });
     }
     let mut frames = Vec::with_capacity(dataset.ids.len());
     let mut time_ids = Vec::with_capacity(dataset.ids.len());
     for id in &dataset.ids {
-        let m = metadata.get(id).ok_or_else(|| bad(&metadata_path, id, "no entry for this id of dataset.json"))?;
-        let time_id = m.time_id.or(m.warp_id).ok_or_else(|| bad(&metadata_path, &format!("{id}.time_id"), "missing (and no warp_id)"))?;
+        let m = metadata
+            .get(id)
+            .ok_or_else(|| bad(&metadata_path, id, "no entry for this id of dataset.json"))?;
+        let time_id = m.time_id.or(m.warp_id).ok_or_else(|| {
+            bad(
+                &metadata_path,
+                &format!("{id}.time_id"),
+                "missing (and no warp_id)",
+            )
+        })?;
         time_ids.push(time_id);
         let camera_path = root.join("camera").join(format!("{id}.json"));
         let camera = read_camera(&camera_path, &scene, downscale)?;
-        let image = root.join("rgb").join(format!("{downscale}x")).join(format!("{id}.png"));
+        let image = root
+            .join("rgb")
+            .join(format!("{downscale}x"))
+            .join(format!("{id}.png"));
         if !image.is_file() {
-            return Err(DataError::MissingCaptureImage { json: dataset_path.clone(), id: id.clone(), image });
+            return Err(DataError::MissingCaptureImage {
+                json: dataset_path.clone(),
+                id: id.clone(),
+                image,
+            });
         }
-        let (w, h) = image::image_dimensions(&image).map_err(|e| DataError::ImageUnreadable { path: image.clone(), message: e.to_string() })?;
+        let (w, h) = image::image_dimensions(&image).map_err(|e| DataError::ImageUnreadable {
+            path: image.clone(),
+            message: e.to_string(),
+        })?;
         if [w, h] != camera.image_size {
-            return Err(DataError::SizeMismatch { path: image, got_w: w, got_h: h, first: camera_path, want_w: camera.image_size[0], want_h: camera.image_size[1] });
+            return Err(DataError::SizeMismatch {
+                path: image,
+                got_w: w,
+                got_h: h,
+                first: camera_path,
+                want_w: camera.image_size[0],
+                want_h: camera.image_size[1],
+            });
         }
-        frames.push(CaptureFrame { id: id.clone(), time: 0.0, camera_id: m.camera_id, appearance_id: m.appearance_id, camera, image });
+        frames.push(CaptureFrame {
+            id: id.clone(),
+            time: 0.0,
+            camera_id: m.camera_id,
+            appearance_id: m.appearance_id,
+            camera,
+            image,
+        });
     }
     let max_time = time_ids.iter().copied().max().unwrap_or(0);
     for (f, &t) in frames.iter_mut().zip(&time_ids) {
-        f.time = if max_time == 0 { 0.0 } else { t as f64 / max_time as f64 };
+        f.time = if max_time == 0 {
+            0.0
+        } else {
+            t as f64 / max_time as f64
+        };
     }
     let split_from_val_ids = !dataset.val_ids.is_empty();
     let (train, test) = if split_from_val_ids {
-        let index: HashMap<&str, usize> = dataset.ids.iter().enumerate().map(|(i, id)| (id.as_str(), i)).collect();
+        let index: HashMap<&str, usize> = dataset
+            .ids
+            .iter()
+            .enumerate()
+            .map(|(i, id)| (id.as_str(), i))
+            .collect();
         let pick = |ids: &[String], field: &str| -> Result<Vec<usize>, DataError> {
-            ids.iter().map(|id| index.get(id.as_str()).copied().ok_or_else(|| bad(&dataset_path, field, format!("{id} is not one of ids")))).collect()
+            ids.iter()
+                .map(|id| {
+                    index
+                        .get(id.as_str())
+                        .copied()
+                        .ok_or_else(|| bad(&dataset_path, field, format!("{id} is not one of ids")))
+                })
+                .collect()
         };
-        (pick(&dataset.train_ids, "train_ids")?, pick(&dataset.val_ids, "val_ids")?)
+        (
+            pick(&dataset.train_ids, "train_ids")?,
+            pick(&dataset.val_ids, "val_ids")?,
+        )
     } else {
         // Every 4th image trains; the one two after each but the last tests.
         let train: Vec<usize> = (0..frames.len()).step_by(4).collect();
-        let test: Vec<usize> = train.iter().map(|i| i + 2).filter(|&i| i < frames.len()).take(train.len().saturating_sub(1)).collect();
+        let test: Vec<usize> = train
+            .iter()
+            .map(|i| i + 2)
+            .filter(|&i| i < frames.len())
+            .take(train.len().saturating_sub(1))
+            .collect();
         (train, test)
     };
     if train.is_empty() {
         return Err(bad(&dataset_path, "train_ids", "no training image"));
     }
     let points = Some(root.join("points.npy")).filter(|p| p.is_file());
-    Ok(NerfiesCapture { root: root.to_path_buf(), frames, train, test, near: scene.near, far: scene.far, points, split_from_val_ids })
+    Ok(NerfiesCapture {
+        root: root.to_path_buf(),
+        frames,
+        train,
+        test,
+        near: scene.near,
+        far: scene.far,
+        points,
+        split_from_val_ids,
+    })
 }
 
 /// One camera file, at the downscale and in world units.
@@ -330,31 +481,76 @@ fn read_camera(path: &Path, scene: &SceneJson, downscale: u32) -> Result<Capture
     let r = c.orientation;
     // A rotation: orthonormal rows, determinant +1.
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let orthonormal = (0..3).all(|i| (0..3).all(|j| (dot(r[i], r[j]) - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4));
-    let det = dot(r[0], [r[1][1] * r[2][2] - r[1][2] * r[2][1], r[1][2] * r[2][0] - r[1][0] * r[2][2], r[1][0] * r[2][1] - r[1][1] * r[2][0]]);
+    let orthonormal = (0..3)
+        .all(|i| (0..3).all(|j| (dot(r[i], r[j]) - if i == j { 1.0 } else { 0.0 }).abs() < 1e-4));
+    let det = dot(
+        r[0],
+        [
+            r[1][1] * r[2][2] - r[1][2] * r[2][1],
+            r[1][2] * r[2][0] - r[1][0] * r[2][2],
+            r[1][0] * r[2][1] - r[1][1] * r[2][0],
+        ],
+    );
     if !orthonormal || det < 0.0 {
-        return Err(bad(path, "orientation", format!("{r:?} is not a rotation (orthonormal rows, determinant +1)")));
+        return Err(bad(
+            path,
+            "orientation",
+            format!("{r:?} is not a rotation (orthonormal rows, determinant +1)"),
+        ));
     }
     if !(c.focal_length.is_finite() && c.focal_length > 0.0) {
-        return Err(bad(path, "focal_length", format!("{} is not a positive length", c.focal_length)));
+        return Err(bad(
+            path,
+            "focal_length",
+            format!("{} is not a positive length", c.focal_length),
+        ));
     }
     if !(c.pixel_aspect_ratio.is_finite() && c.pixel_aspect_ratio > 0.0) {
-        return Err(bad(path, "pixel_aspect_ratio", format!("{} is not positive", c.pixel_aspect_ratio)));
+        return Err(bad(
+            path,
+            "pixel_aspect_ratio",
+            format!("{} is not positive", c.pixel_aspect_ratio),
+        ));
     }
     if c.image_size.contains(&0) {
-        return Err(bad(path, "image_size", format!("{:?} has no pixels", c.image_size)));
+        return Err(bad(
+            path,
+            "image_size",
+            format!("{:?} has no pixels", c.image_size),
+        ));
     }
-    if !c.position.iter().chain(&c.principal_point).chain(std::iter::once(&c.skew)).all(|v| v.is_finite()) {
+    if !c
+        .position
+        .iter()
+        .chain(&c.principal_point)
+        .chain(std::iter::once(&c.skew))
+        .all(|v| v.is_finite())
+    {
         return Err(bad(path, "position/principal_point/skew", "not finite"));
     }
     let [k1, k2, k3] = c.radial_distortion.unwrap_or([0.0; 3]);
     let [p1, p2] = c.tangential_distortion.unwrap_or([0.0; 2]);
-    let distortion = if [k1, k2, k3, p1, p2] == [0.0; 5] { Distortion::None } else { Distortion::RadialTangential { k1, k2, k3, k4: 0.0, p1, p2 } };
+    let distortion = if [k1, k2, k3, p1, p2] == [0.0; 5] {
+        Distortion::None
+    } else {
+        Distortion::RadialTangential {
+            k1,
+            k2,
+            k3,
+            k4: 0.0,
+            p1,
+            p2,
+        }
+    };
     // The Nerfies camera's scale(1 / N): lengths in pixels divide, the size rounds.
     let s = 1.0 / downscale as f64;
     let image_size = c.image_size.map(|v| (v as f64 * s).round() as u32);
     if image_size.contains(&0) {
-        return Err(DataError::BadDownscale { factor: downscale, width: c.image_size[0], height: c.image_size[1] });
+        return Err(DataError::BadDownscale {
+            factor: downscale,
+            width: c.image_size[0],
+            height: c.image_size[1],
+        });
     }
     let position = [0, 1, 2].map(|k| (c.position[k] - scene.center[k]) * scene.scale);
     Ok(CaptureCamera {
@@ -375,24 +571,52 @@ mod tests {
 
     /// A capture of `n` images 8x6 at 1x (and 4x3 at 2x) in a fresh folder, with the
     /// camera JSON of image i from `camera(i)`.
-    fn write_capture(name: &str, n: usize, val_ids: &[&str], camera: impl Fn(usize) -> serde_json::Value) -> PathBuf {
+    fn write_capture(
+        name: &str,
+        n: usize,
+        val_ids: &[&str],
+        camera: impl Fn(usize) -> serde_json::Value,
+    ) -> PathBuf {
         let root = std::env::temp_dir().join(format!("ndvg-nerfies-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         for d in ["camera", "rgb/1x", "rgb/2x"] {
             std::fs::create_dir_all(root.join(d)).expect("folders");
         }
         let ids: Vec<String> = (0..n).map(|i| format!("frame_{i:03}")).collect();
-        let train: Vec<&String> = ids.iter().filter(|id| !val_ids.contains(&id.as_str())).collect();
-        let write = |path: PathBuf, v: serde_json::Value| std::fs::write(path, serde_json::to_string_pretty(&v).expect("json")).expect("writes");
-        write(root.join("dataset.json"), serde_json::json!({ "count": n, "num_exemplars": n, "ids": ids, "train_ids": train, "val_ids": val_ids }));
-        let meta: serde_json::Map<String, serde_json::Value> =
-            ids.iter().enumerate().map(|(i, id)| (id.clone(), serde_json::json!({ "time_id": i, "camera_id": i % 2, "appearance_id": i }))).collect();
+        let train: Vec<&String> = ids
+            .iter()
+            .filter(|id| !val_ids.contains(&id.as_str()))
+            .collect();
+        let write = |path: PathBuf, v: serde_json::Value| {
+            std::fs::write(path, serde_json::to_string_pretty(&v).expect("json")).expect("writes")
+        };
+        write(
+            root.join("dataset.json"),
+            serde_json::json!({ "count": n, "num_exemplars": n, "ids": ids, "train_ids": train, "val_ids": val_ids }),
+        );
+        let meta: serde_json::Map<String, serde_json::Value> = ids
+            .iter()
+            .enumerate()
+            .map(|(i, id)| {
+                (
+                    id.clone(),
+                    serde_json::json!({ "time_id": i, "camera_id": i % 2, "appearance_id": i }),
+                )
+            })
+            .collect();
         write(root.join("metadata.json"), serde_json::Value::Object(meta));
-        write(root.join("scene.json"), serde_json::json!({ "center": [1.0, 0.0, -1.0], "scale": 0.5, "near": 0.1, "far": 2.0 }));
+        write(
+            root.join("scene.json"),
+            serde_json::json!({ "center": [1.0, 0.0, -1.0], "scale": 0.5, "near": 0.1, "far": 2.0 }),
+        );
         for (i, id) in ids.iter().enumerate() {
             write(root.join("camera").join(format!("{id}.json")), camera(i));
-            image::RgbImage::new(8, 6).save(root.join("rgb/1x").join(format!("{id}.png"))).expect("png");
-            image::RgbImage::new(4, 3).save(root.join("rgb/2x").join(format!("{id}.png"))).expect("png");
+            image::RgbImage::new(8, 6)
+                .save(root.join("rgb/1x").join(format!("{id}.png")))
+                .expect("png");
+            image::RgbImage::new(4, 3)
+                .save(root.join("rgb/2x").join(format!("{id}.png")))
+                .expect("png");
         }
         root
     }
@@ -418,13 +642,19 @@ mod tests {
         let c = read_nerfies(&root, 2).expect("reads");
         assert_eq!(c.frames.len(), 9);
         // No val_ids: every 4th image trains, two after each but the last tests.
-        assert_eq!((c.train.clone(), c.test.clone(), c.split_from_val_ids), (vec![0, 4, 8], vec![2, 6], false));
+        assert_eq!(
+            (c.train.clone(), c.test.clone(), c.split_from_val_ids),
+            (vec![0, 4, 8], vec![2, 6], false)
+        );
         assert_eq!(c.frames[4].time, 0.5);
         assert_eq!(c.frames[3].camera_id, 1);
         let cam = &c.frames[2].camera;
         // (position - center) * scale; pixel lengths halve at 2x.
         assert_eq!(cam.position, [1.0, 1.0, 0.0]);
-        assert_eq!((cam.focal_length, cam.principal_point, cam.image_size), (5.0, [2.1, 1.45], [4, 3]));
+        assert_eq!(
+            (cam.focal_length, cam.principal_point, cam.image_size),
+            (5.0, [2.1, 1.45], [4, 3])
+        );
         // The ray through the principal point is the optical axis, distortion or not.
         let d = cam.pixel_direction(2.1, 1.45).expect("a ray");
         assert!((d[2] - 1.0).abs() < 1e-12, "{d:?}");
@@ -444,24 +674,46 @@ mod tests {
         for f in &c.frames {
             let centre = f.camera.pixel_direction(4.2, 2.9).expect("a ray");
             for t in [c.near, c.far] {
-                let p = glam::Vec3::from_array([0, 1, 2].map(|k| (f.camera.position[k] + centre[k] * t) as f32));
-                assert!(p.cmpge(b.min - 1e-5).all() && p.cmple(b.max + 1e-5).all(), "{p} outside {b:?}");
+                let p = glam::Vec3::from_array(
+                    [0, 1, 2].map(|k| (f.camera.position[k] + centre[k] * t) as f32),
+                );
+                assert!(
+                    p.cmpge(b.min - 1e-5).all() && p.cmple(b.max + 1e-5).all(),
+                    "{p} outside {b:?}"
+                );
             }
         }
         // One set of intrinsics for the three images.
         assert_eq!(c.intrinsics().len(), 1);
         assert_eq!(c.intrinsics()[0].1, 3);
         // As a scene: told by its files, opaque images, OpenGL cameras with the lens kept.
-        let scene = crate::data::load_scene(&root, &crate::data::LoadOptions { downscale: 1 }).expect("a scene");
-        assert_eq!((scene.format, scene.train.frames.len(), scene.test.frames.len(), scene.near, scene.far), (crate::data::SceneFormat::Nerfies, 1, 0, 0.1, 2.0));
+        let scene = crate::data::load_scene(&root, &crate::data::LoadOptions { downscale: 1 })
+            .expect("a scene");
+        assert_eq!(
+            (
+                scene.format,
+                scene.train.frames.len(),
+                scene.test.frames.len(),
+                scene.near,
+                scene.far
+            ),
+            (crate::data::SceneFormat::Nerfies, 1, 0, 0.1, 2.0)
+        );
         let f = &scene.train.frames[0];
         assert!(f.alpha.iter().all(|&a| a == 1.0) && f.rgb.len() == 3 * 8 * 6);
         let cam = f.camera;
         let lens_dir = c.frames[0].camera.pixel_direction(6.5, 1.5).expect("a ray");
         let (_, d) = cam.ray(6, 1);
         let d = d.normalize();
-        assert!((0..3).all(|k| (d[k] as f64 - lens_dir[k]).abs() < 1e-5), "{d} vs {lens_dir:?}");
-        assert!(cam.project(cam.origin + d * 1.5).is_some_and(|(u, v, _)| (u - 6.5).abs() < 1e-3 && (v - 1.5).abs() < 1e-3), "project inverts the ray");
+        assert!(
+            (0..3).all(|k| (d[k] as f64 - lens_dir[k]).abs() < 1e-5),
+            "{d} vs {lens_dir:?}"
+        );
+        assert!(
+            cam.project(cam.origin + d * 1.5)
+                .is_some_and(|(u, v, _)| (u - 6.5).abs() < 1e-3 && (v - 1.5).abs() < 1e-3),
+            "project inverts the ray"
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
@@ -469,7 +721,10 @@ mod tests {
     fn val_ids_give_the_split() {
         let root = write_capture("val", 5, &["frame_001", "frame_003"], camera_json);
         let c = read_nerfies(&root, 1).expect("reads");
-        assert_eq!((c.train, c.test, c.split_from_val_ids), (vec![0, 2, 4], vec![1, 3], true));
+        assert_eq!(
+            (c.train, c.test, c.split_from_val_ids),
+            (vec![0, 2, 4], vec![1, 3], true)
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
@@ -486,12 +741,28 @@ mod tests {
                 }),
                 "frame_001.json: malformed: missing field `focal_length`",
             ),
-            ("image", Box::new(|r: &Path| std::fs::remove_file(r.join("rgb/1x/frame_002.png")).expect("removes")), "image frame_002 is listed but"),
-            ("size", Box::new(|r: &Path| image::RgbImage::new(7, 6).save(r.join("rgb/1x/frame_000.png")).expect("png")), "image is 7x6 but"),
+            (
+                "image",
+                Box::new(|r: &Path| {
+                    std::fs::remove_file(r.join("rgb/1x/frame_002.png")).expect("removes")
+                }),
+                "image frame_002 is listed but",
+            ),
+            (
+                "size",
+                Box::new(|r: &Path| {
+                    image::RgbImage::new(7, 6)
+                        .save(r.join("rgb/1x/frame_000.png"))
+                        .expect("png")
+                }),
+                "image is 7x6 but",
+            ),
             (
                 "nan",
                 Box::new(|r: &Path| {
-                    let text = camera_json(0).to_string().replace("[1.0,0.0,0.0]", "[NaN,0.0,0.0]");
+                    let text = camera_json(0)
+                        .to_string()
+                        .replace("[1.0,0.0,0.0]", "[NaN,0.0,0.0]");
                     std::fs::write(r.join("camera/frame_000.json"), text).expect("writes");
                 }),
                 "frame_000.json: malformed",
@@ -500,19 +771,37 @@ mod tests {
                 "rotation",
                 Box::new(|r: &Path| {
                     let mut c = camera_json(0);
-                    c["orientation"] = serde_json::json!([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+                    c["orientation"] =
+                        serde_json::json!([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
                     std::fs::write(r.join("camera/frame_000.json"), c.to_string()).expect("writes");
                 }),
                 "frame_000.json: orientation: ",
             ),
-            ("metadata", Box::new(|r: &Path| std::fs::write(r.join("metadata.json"), "{}").expect("writes")), "metadata.json: frame_000: no entry"),
-            ("near", Box::new(|r: &Path| std::fs::write(r.join("scene.json"), r#"{"center":[0,0,0],"scale":1,"near":2,"far":1}"#).expect("writes")), "scene.json: near/far: "),
+            (
+                "metadata",
+                Box::new(|r: &Path| std::fs::write(r.join("metadata.json"), "{}").expect("writes")),
+                "metadata.json: frame_000: no entry",
+            ),
+            (
+                "near",
+                Box::new(|r: &Path| {
+                    std::fs::write(
+                        r.join("scene.json"),
+                        r#"{"center":[0,0,0],"scale":1,"near":2,"far":1}"#,
+                    )
+                    .expect("writes")
+                }),
+                "scene.json: near/far: ",
+            ),
         ];
         for (name, damage, expected) in cases {
             let root = write_capture(name, 3, &[], camera_json);
             damage(&root);
             let message = read_nerfies(&root, 1).expect_err(name).to_string();
-            assert!(message.contains(expected), "{name}: '{message}' does not say '{expected}'");
+            assert!(
+                message.contains(expected),
+                "{name}: '{message}' does not say '{expected}'"
+            );
             let _ = std::fs::remove_dir_all(&root);
         }
     }

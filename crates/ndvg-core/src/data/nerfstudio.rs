@@ -36,16 +36,30 @@ pub fn is_nerfstudio_folder(dir: &Path) -> bool {
 }
 
 fn bad(path: &Path, field: &str, message: impl Into<String>) -> DataError {
-    DataError::BadValue { path: path.to_path_buf(), field: field.to_string(), message: message.into() }
+    DataError::BadValue {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        message: message.into(),
+    }
 }
 
 /// A number from the frame, else from the top of the file; `None` where neither has it.
-fn number(json: &Path, frame: &Value, top: &Value, field: &str, at: &str) -> Result<Option<f64>, DataError> {
+fn number(
+    json: &Path,
+    frame: &Value,
+    top: &Value,
+    field: &str,
+    at: &str,
+) -> Result<Option<f64>, DataError> {
     match frame.get(field).or_else(|| top.get(field)) {
         None | Some(Value::Null) => Ok(None),
         Some(v) => match v.as_f64() {
             Some(x) if x.is_finite() => Ok(Some(x)),
-            _ => Err(bad(json, &format!("{at}{field}"), format!("{v} is not a finite number"))),
+            _ => Err(bad(
+                json,
+                &format!("{at}{field}"),
+                format!("{v} is not a finite number"),
+            )),
         },
     }
 }
@@ -53,19 +67,39 @@ fn number(json: &Path, frame: &Value, top: &Value, field: &str, at: &str) -> Res
 /// The frame's camera at the file's resolution: OpenGL camera-to-world and its lens.
 fn frame_camera(json: &Path, frame: &Value, top: &Value, k: usize) -> Result<Camera, DataError> {
     let at = format!("frames[{k}].");
-    let need = |field: &str| number(json, frame, top, field, &at)?.ok_or_else(|| bad(json, &format!("{at}{field}"), "missing (in the frame and at the top of the file)"));
+    let need = |field: &str| {
+        number(json, frame, top, field, &at)?.ok_or_else(|| {
+            bad(
+                json,
+                &format!("{at}{field}"),
+                "missing (in the frame and at the top of the file)",
+            )
+        })
+    };
     let (fx, w, h) = (need("fl_x")?, need("w")?, need("h")?);
     let fy = number(json, frame, top, "fl_y", &at)?.unwrap_or(fx);
     let cx = number(json, frame, top, "cx", &at)?.unwrap_or(w * 0.5);
     let cy = number(json, frame, top, "cy", &at)?.unwrap_or(h * 0.5);
     if !(fx > 0.0 && fy > 0.0) {
-        return Err(bad(json, &format!("{at}fl_x/fl_y"), format!("{fx} / {fy} are not positive focal lengths")));
+        return Err(bad(
+            json,
+            &format!("{at}fl_x/fl_y"),
+            format!("{fx} / {fy} are not positive focal lengths"),
+        ));
     }
     if !(w >= 1.0 && h >= 1.0 && w.fract() == 0.0 && h.fract() == 0.0) {
-        return Err(bad(json, &format!("{at}w/h"), format!("{w} x {h} is not an image size")));
+        return Err(bad(
+            json,
+            &format!("{at}w/h"),
+            format!("{w} x {h} is not an image size"),
+        ));
     }
     let coefficient = |field: &str| number(json, frame, top, field, &at).map(|v| v.unwrap_or(0.0));
-    let model = frame.get("camera_model").or_else(|| top.get("camera_model")).and_then(Value::as_str).unwrap_or("OPENCV");
+    let model = frame
+        .get("camera_model")
+        .or_else(|| top.get("camera_model"))
+        .and_then(Value::as_str)
+        .unwrap_or("OPENCV");
     let distortion = match model {
         "OPENCV" | "PINHOLE" | "SIMPLE_PINHOLE" => {
             let (k1, k2, k3, k4, p1, p2) = (coefficient("k1")?, coefficient("k2")?, coefficient("k3")?, coefficient("k4")?, coefficient("p1")?, coefficient("p2")?);
@@ -78,21 +112,62 @@ fn frame_camera(json: &Path, frame: &Value, top: &Value, k: usize) -> Result<Cam
         "OPENCV_FISHEYE" => Distortion::Fisheye { k1: coefficient("k1")?, k2: coefficient("k2")?, k3: coefficient("k3")?, k4: coefficient("k4")? },
         other => return Err(bad(json, &format!("{at}camera_model"), format!("'{other}' is not a camera model this reader takes (OPENCV, OPENCV_FISHEYE, PINHOLE, SIMPLE_PINHOLE)"))),
     };
-    let m = frame.get("transform_matrix").ok_or_else(|| bad(json, &format!("{at}transform_matrix"), "missing"))?;
-    let rows: Option<Vec<Vec<f64>>> = m.as_array().map(|r| r.iter().map(|row| row.as_array().map(|v| v.iter().filter_map(Value::as_f64).collect()).unwrap_or_default()).collect());
-    let rows = rows.filter(|r| r.len() >= 3 && r.iter().take(3).all(|row| row.len() == 4)).ok_or_else(|| bad(json, &format!("{at}transform_matrix"), "is not a 4x4 (or 3x4) matrix of numbers"))?;
+    let m = frame
+        .get("transform_matrix")
+        .ok_or_else(|| bad(json, &format!("{at}transform_matrix"), "missing"))?;
+    let rows: Option<Vec<Vec<f64>>> = m.as_array().map(|r| {
+        r.iter()
+            .map(|row| {
+                row.as_array()
+                    .map(|v| v.iter().filter_map(Value::as_f64).collect())
+                    .unwrap_or_default()
+            })
+            .collect()
+    });
+    let rows = rows
+        .filter(|r| r.len() >= 3 && r.iter().take(3).all(|row| row.len() == 4))
+        .ok_or_else(|| {
+            bad(
+                json,
+                &format!("{at}transform_matrix"),
+                "is not a 4x4 (or 3x4) matrix of numbers",
+            )
+        })?;
     if rows.iter().take(3).flatten().any(|v| !v.is_finite()) {
-        return Err(bad(json, &format!("{at}transform_matrix"), "has a non-finite entry"));
+        return Err(bad(
+            json,
+            &format!("{at}transform_matrix"),
+            "has a non-finite entry",
+        ));
     }
     let col = |c: usize| Vec3::new(rows[0][c] as f32, rows[1][c] as f32, rows[2][c] as f32);
     let rotation = Mat3::from_cols(col(0), col(1), col(2));
     if (rotation.determinant() - 1.0).abs() > 1e-2 {
-        return Err(bad(json, &format!("{at}transform_matrix"), format!("its rotation has determinant {:.4}, not 1", rotation.determinant())));
+        return Err(bad(
+            json,
+            &format!("{at}transform_matrix"),
+            format!(
+                "its rotation has determinant {:.4}, not 1",
+                rotation.determinant()
+            ),
+        ));
     }
     let (w, h) = (w as u32, h as u32);
     let ideal = fx == fy && cx == w as f64 * 0.5 && cy == h as f64 * 0.5 && distortion.is_none();
-    let lens = (!ideal).then_some(Lens { principal_point: Vec2::new(cx as f32, cy as f32), aspect: (fy / fx) as f32, skew: 0.0, distortion });
-    Ok(Camera { rotation, origin: col(3), width: w, height: h, focal: fx as f32, lens })
+    let lens = (!ideal).then_some(Lens {
+        principal_point: Vec2::new(cx as f32, cy as f32),
+        aspect: (fy / fx) as f32,
+        skew: 0.0,
+        distortion,
+    });
+    Ok(Camera {
+        rotation,
+        origin: col(3),
+        width: w,
+        height: h,
+        focal: fx as f32,
+        lens,
+    })
 }
 
 /// Near and far from the cameras alone: each camera's distance d to the point their optical
@@ -100,7 +175,10 @@ fn frame_camera(json: &Path, frame: &Value, top: &Value, k: usize) -> Result<Cam
 pub fn depth_range(cameras: &[Camera]) -> (f32, f32) {
     let centre = axes_focus(cameras);
     let d: Vec<f32> = cameras.iter().map(|c| c.origin.distance(centre)).collect();
-    let (lo, hi) = (d.iter().copied().fold(f32::INFINITY, f32::min), d.iter().copied().fold(0.0, f32::max));
+    let (lo, hi) = (
+        d.iter().copied().fold(f32::INFINITY, f32::min),
+        d.iter().copied().fold(0.0, f32::max),
+    );
     ((lo / 4.0).max(1e-3), (hi * 2.0).max(lo / 4.0 + 1e-2))
 }
 
@@ -108,7 +186,15 @@ pub fn depth_range(cameras: &[Camera]) -> (f32, f32) {
 /// the points in front of it; near = half the 1st percentile, far = 1.5 times the 99th.
 /// `None` where no point is in front of a camera.
 pub fn depth_range_from_points(cameras: &[Camera], points: &[Vec3]) -> Option<(f32, f32)> {
-    let mut depths: Vec<f32> = cameras.iter().flat_map(|c| points.iter().map(move |&p| -(c.rotation.transpose() * (p - c.origin)).z)).filter(|&d| d > 0.0).collect();
+    let mut depths: Vec<f32> = cameras
+        .iter()
+        .flat_map(|c| {
+            points
+                .iter()
+                .map(move |&p| -(c.rotation.transpose() * (p - c.origin)).z)
+        })
+        .filter(|&d| d > 0.0)
+        .collect();
     if depths.is_empty() {
         return None;
     }
@@ -122,9 +208,15 @@ pub fn depth_range_from_points(cameras: &[Camera], points: &[Vec3]) -> Option<(f
 /// x, y and z; other properties and elements are skipped), as COLMAP and nerfstudio write
 /// sparse points.
 pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::UnreadableJson { path: path.to_path_buf(), message: e.to_string() })?;
+    let bytes = std::fs::read(path).map_err(|e| DataError::UnreadableJson {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let end = b"end_header\n";
-    let split = bytes.windows(end.len()).position(|w| w == end).ok_or_else(|| bad(path, "header", "no end_header line"))?;
+    let split = bytes
+        .windows(end.len())
+        .position(|w| w == end)
+        .ok_or_else(|| bad(path, "header", "no end_header line"))?;
     let header = String::from_utf8_lossy(&bytes[..split]);
     let body = &bytes[split + end.len()..];
     let (mut binary, mut vertices, mut in_vertex) = (None, None, false);
@@ -134,23 +226,43 @@ pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
         match words.as_slice() {
             ["format", "ascii", ..] => binary = Some(false),
             ["format", "binary_little_endian", ..] => binary = Some(true),
-            ["format", other, ..] => return Err(bad(path, "format", format!("'{other}' is not read here (ascii or binary_little_endian)"))),
+            ["format", other, ..] => {
+                return Err(bad(
+                    path,
+                    "format",
+                    format!("'{other}' is not read here (ascii or binary_little_endian)"),
+                ))
+            }
             ["element", name, n] => {
                 in_vertex = *name == "vertex";
                 if in_vertex {
-                    vertices = Some(n.parse::<usize>().map_err(|_| bad(path, "element vertex", format!("'{n}' is not a count")))?);
+                    vertices = Some(n.parse::<usize>().map_err(|_| {
+                        bad(path, "element vertex", format!("'{n}' is not a count"))
+                    })?);
                 } else if vertices.is_none() {
-                    return Err(bad(path, "element", format!("'{name}' comes before the vertices")));
+                    return Err(bad(
+                        path,
+                        "element",
+                        format!("'{name}' comes before the vertices"),
+                    ));
                 }
             }
-            ["property", "list", ..] if in_vertex => return Err(bad(path, "property", "a list property in the vertices")),
+            ["property", "list", ..] if in_vertex => {
+                return Err(bad(path, "property", "a list property in the vertices"))
+            }
             ["property", kind, name] if in_vertex => {
                 let size = match *kind {
                     "char" | "uchar" | "int8" | "uint8" => 1,
                     "short" | "ushort" | "int16" | "uint16" => 2,
                     "int" | "uint" | "float" | "int32" | "uint32" | "float32" => 4,
                     "double" | "float64" => 8,
-                    other => return Err(bad(path, &format!("property {name}"), format!("type '{other}' is not read here"))),
+                    other => {
+                        return Err(bad(
+                            path,
+                            &format!("property {name}"),
+                            format!("type '{other}' is not read here"),
+                        ))
+                    }
                 };
                 props.push((format!("{kind} {name}"), size));
             }
@@ -159,13 +271,26 @@ pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
     }
     let binary = binary.ok_or_else(|| bad(path, "format", "missing"))?;
     let n = vertices.ok_or_else(|| bad(path, "element vertex", "missing"))?;
-    let index = |axis: &str| props.iter().position(|(p, _)| p.ends_with(&format!(" {axis}"))).ok_or_else(|| bad(path, &format!("property {axis}"), "missing"));
+    let index = |axis: &str| {
+        props
+            .iter()
+            .position(|(p, _)| p.ends_with(&format!(" {axis}")))
+            .ok_or_else(|| bad(path, &format!("property {axis}"), "missing"))
+    };
     let axes = [index("x")?, index("y")?, index("z")?];
     let mut points = Vec::with_capacity(n);
     if binary {
         let stride: usize = props.iter().map(|p| p.1).sum();
         if body.len() < n * stride {
-            return Err(bad(path, "vertex", format!("{n} vertices of {stride} bytes need {} bytes, the file has {}", n * stride, body.len())));
+            return Err(bad(
+                path,
+                "vertex",
+                format!(
+                    "{n} vertices of {stride} bytes need {} bytes, the file has {}",
+                    n * stride,
+                    body.len()
+                ),
+            ));
         }
         let offsets: Vec<usize> = props
             .iter()
@@ -180,7 +305,9 @@ pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
                 let b = &body[v * stride + offsets[k]..v * stride + offsets[k] + props[k].1];
                 match props[k].0.split(' ').next().unwrap_or("") {
                     "float" | "float32" => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
-                    "double" | "float64" => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32,
+                    "double" | "float64" => {
+                        f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32
+                    }
                     "int" | "int32" => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
                     "uint" | "uint32" => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
                     "short" | "int16" => i16::from_le_bytes([b[0], b[1]]) as f32,
@@ -194,14 +321,29 @@ pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
     } else {
         let text = String::from_utf8_lossy(body);
         for (v, line) in text.lines().take(n).enumerate() {
-            let values: Vec<f32> = line.split_whitespace().filter_map(|w| w.parse().ok()).collect();
+            let values: Vec<f32> = line
+                .split_whitespace()
+                .filter_map(|w| w.parse().ok())
+                .collect();
             if values.len() < props.len() {
-                return Err(bad(path, &format!("vertex {v}"), format!("'{line}' has {} numbers, the header {} properties", values.len(), props.len())));
+                return Err(bad(
+                    path,
+                    &format!("vertex {v}"),
+                    format!(
+                        "'{line}' has {} numbers, the header {} properties",
+                        values.len(),
+                        props.len()
+                    ),
+                ));
             }
             points.push(Vec3::new(values[axes[0]], values[axes[1]], values[axes[2]]));
         }
         if points.len() < n {
-            return Err(bad(path, "vertex", format!("{} of {n} vertices", points.len())));
+            return Err(bad(
+                path,
+                "vertex",
+                format!("{} of {n} vertices", points.len()),
+            ));
         }
     }
     if points.iter().any(|p| !p.is_finite()) {
@@ -215,66 +357,159 @@ pub fn read_ply_points(path: &Path) -> Result<Vec<Vec3>, DataError> {
 /// cameras) is in the scene's notes.
 pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> {
     let json = root.join("transforms.json");
-    let text = std::fs::read_to_string(&json).map_err(|e| DataError::UnreadableJson { path: json.clone(), message: e.to_string() })?;
-    let top: Value = serde_json::from_str(&text).map_err(|e| DataError::MalformedJson { path: json.clone(), message: e.to_string() })?;
-    let frames = top.get("frames").and_then(Value::as_array).ok_or_else(|| bad(&json, "frames", "missing or not a list"))?;
+    let text = std::fs::read_to_string(&json).map_err(|e| DataError::UnreadableJson {
+        path: json.clone(),
+        message: e.to_string(),
+    })?;
+    let top: Value = serde_json::from_str(&text).map_err(|e| DataError::MalformedJson {
+        path: json.clone(),
+        message: e.to_string(),
+    })?;
+    let frames = top
+        .get("frames")
+        .and_then(Value::as_array)
+        .ok_or_else(|| bad(&json, "frames", "missing or not a list"))?;
     if frames.is_empty() {
         return Err(DataError::EmptySplit { path: json });
     }
     if downscale == 0 {
-        return Err(DataError::BadDownscale { factor: 0, width: 0, height: 0 });
+        return Err(DataError::BadDownscale {
+            factor: 0,
+            width: 0,
+            height: 0,
+        });
     }
     let mut notes = Vec::new();
-    let times: Vec<Option<f64>> = frames.iter().enumerate().map(|(k, f)| number(&json, f, &Value::Null, "time", &format!("frames[{k}]."))).collect::<Result<_, _>>()?;
+    let times: Vec<Option<f64>> = frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| number(&json, f, &Value::Null, "time", &format!("frames[{k}].")))
+        .collect::<Result<_, _>>()?;
     let from_file = times.iter().all(Option::is_some);
     if !from_file {
         notes.push(format!("times: not every frame has one; {} frames get times evenly over [0, 1] in the file's order", frames.len()));
     }
     let mut loaded = Vec::with_capacity(frames.len());
     for (k, f) in frames.iter().enumerate() {
-        let file = f.get("file_path").and_then(Value::as_str).ok_or_else(|| bad(&json, &format!("frames[{k}].file_path"), "missing"))?;
-        let time = if from_file { times[k].unwrap_or(0.0) } else { k as f64 / (frames.len() - 1).max(1) as f64 };
+        let file = f
+            .get("file_path")
+            .and_then(Value::as_str)
+            .ok_or_else(|| bad(&json, &format!("frames[{k}].file_path"), "missing"))?;
+        let time = if from_file {
+            times[k].unwrap_or(0.0)
+        } else {
+            k as f64 / (frames.len() - 1).max(1) as f64
+        };
         if !(0.0..=1.0).contains(&time) {
-            return Err(DataError::TimeOutOfRange { json: json.clone(), frame: k, time });
+            return Err(DataError::TimeOutOfRange {
+                json: json.clone(),
+                frame: k,
+                time,
+            });
         }
         let camera = frame_camera(&json, f, &top, k)?;
         let (path, img) = image_at(root, file, downscale, &json, k)?;
         // images_N/ holds it downscaled already; a full-size file is downscaled here.
-        let img = if downscale > 1 && (img.width, img.height) == (camera.width, camera.height) { image_io::downscale(&img, downscale) } else { img };
+        let img = if downscale > 1 && (img.width, img.height) == (camera.width, camera.height) {
+            image_io::downscale(&img, downscale)
+        } else {
+            img
+        };
         let (want_w, want_h) = (camera.width / downscale, camera.height / downscale);
         if (img.width, img.height) != (want_w, want_h) {
-            return Err(DataError::SizeMismatch { path, got_w: img.width, got_h: img.height, first: json.clone(), want_w, want_h });
+            return Err(DataError::SizeMismatch {
+                path,
+                got_w: img.width,
+                got_h: img.height,
+                first: json.clone(),
+                want_w,
+                want_h,
+            });
         }
         let camera = camera.with_size(want_w, want_h, 1.0 / downscale as f32);
-        let rgb: Vec<f32> = img.data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+        let rgb: Vec<f32> = img
+            .data
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect();
         let alpha = vec![1.0; (img.width * img.height) as usize];
-        loaded.push((file.to_string(), Frame { image_path: path, time: time as f32, camera, rgb, alpha }));
+        loaded.push((
+            file.to_string(),
+            Frame {
+                image_path: path,
+                time: time as f32,
+                camera,
+                rgb,
+                alpha,
+            },
+        ));
     }
-    let list = |field: &str| top.get(field).and_then(Value::as_array).map(|v| v.iter().filter_map(Value::as_str).map(str::to_string).collect::<Vec<_>>());
-    let (train, test): (Vec<usize>, Vec<usize>) = match (list("train_filenames"), list("test_filenames").or_else(|| list("val_filenames"))) {
+    let list = |field: &str| {
+        top.get(field).and_then(Value::as_array).map(|v| {
+            v.iter()
+                .filter_map(Value::as_str)
+                .map(str::to_string)
+                .collect::<Vec<_>>()
+        })
+    };
+    let (train, test): (Vec<usize>, Vec<usize>) = match (
+        list("train_filenames"),
+        list("test_filenames").or_else(|| list("val_filenames")),
+    ) {
         (Some(train), Some(test)) => {
             let find = |name: &str, field: &str| {
-                loaded.iter().position(|(f, _)| f == name || f.trim_start_matches("./") == name.trim_start_matches("./")).ok_or_else(|| bad(&json, field, format!("{name} is not a frame's file_path")))
+                loaded
+                    .iter()
+                    .position(|(f, _)| {
+                        f == name || f.trim_start_matches("./") == name.trim_start_matches("./")
+                    })
+                    .ok_or_else(|| bad(&json, field, format!("{name} is not a frame's file_path")))
             };
-            (train.iter().map(|n| find(n, "train_filenames")).collect::<Result<_, _>>()?, test.iter().map(|n| find(n, "test_filenames")).collect::<Result<_, _>>()?)
+            (
+                train
+                    .iter()
+                    .map(|n| find(n, "train_filenames"))
+                    .collect::<Result<_, _>>()?,
+                test.iter()
+                    .map(|n| find(n, "test_filenames"))
+                    .collect::<Result<_, _>>()?,
+            )
         }
         _ => {
             notes.push("split: no train_filenames / test_filenames; every 8th frame, from the first, tests".into());
-            ((0..loaded.len()).filter(|k| k % 8 != 0).collect(), (0..loaded.len()).filter(|k| k % 8 == 0).collect())
+            (
+                (0..loaded.len()).filter(|k| k % 8 != 0).collect(),
+                (0..loaded.len()).filter(|k| k % 8 == 0).collect(),
+            )
         }
     };
     if train.is_empty() {
         return Err(bad(&json, "train_filenames", "no training frame"));
     }
     let cameras: Vec<Camera> = train.iter().map(|&k| loaded[k].1.camera).collect();
-    let (near, far) = match (number(&json, &top, &Value::Null, "near", "")?, number(&json, &top, &Value::Null, "far", "")?) {
+    let (near, far) = match (
+        number(&json, &top, &Value::Null, "near", "")?,
+        number(&json, &top, &Value::Null, "far", "")?,
+    ) {
         (Some(n), Some(f)) if 0.0 <= n && n < f => (n as f32, f as f32),
-        (Some(n), Some(f)) => return Err(bad(&json, "near/far", format!("{n} .. {f} is not a depth range (need 0 <= near < far)"))),
+        (Some(n), Some(f)) => {
+            return Err(bad(
+                &json,
+                "near/far",
+                format!("{n} .. {f} is not a depth range (need 0 <= near < far)"),
+            ))
+        }
         _ => match top.get("ply_file_path").and_then(Value::as_str) {
             Some(ply) => {
                 let path = root.join(ply);
                 let points = read_ply_points(&path)?;
-                let (n, f) = depth_range_from_points(&cameras, &points).ok_or_else(|| bad(&path, "vertex", "no point lies in front of a training camera"))?;
+                let (n, f) = depth_range_from_points(&cameras, &points).ok_or_else(|| {
+                    bad(
+                        &path,
+                        "vertex",
+                        "no point lies in front of a training camera",
+                    )
+                })?;
                 notes.push(format!("near / far: not in the file; {n:.3} / {f:.3} from the depths of the {} sparse points of {ply} in front of the training cameras", points.len()));
                 (n, f)
             }
@@ -287,30 +522,75 @@ pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> 
     };
     let split = |indices: &[usize], kind: SplitKind| {
         let frames: Vec<Frame> = indices.iter().map(|&k| loaded[k].1.clone()).collect();
-        let camera_angle_x = frames.first().map_or(0.0, |f| 2.0 * (0.5 * f.camera.width as f32 / f.camera.focal).atan());
-        Split { kind, json_path: json.clone(), camera_angle_x, frames }
+        let camera_angle_x = frames.first().map_or(0.0, |f| {
+            2.0 * (0.5 * f.camera.width as f32 / f.camera.focal).atan()
+        });
+        Split {
+            kind,
+            json_path: json.clone(),
+            camera_angle_x,
+            frames,
+        }
     };
-    let (train, test) = (split(&train, SplitKind::Train), split(&test, SplitKind::Test));
-    let val = Split { kind: SplitKind::Val, ..test.clone() };
+    let (train, test) = (
+        split(&train, SplitKind::Train),
+        split(&test, SplitKind::Test),
+    );
+    let val = Split {
+        kind: SplitKind::Val,
+        ..test.clone()
+    };
     let (width, height) = (train.frames[0].camera.width, train.frames[0].camera.height);
-    let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "capture".into());
+    let name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "capture".into());
     let source_size = (width * downscale, height * downscale);
-    Ok(Scene { name, root: root.to_path_buf(), format: SceneFormat::Nerfstudio, width, height, source_size, downscale, near, far, train, val, test, background: OPAQUE_BACKGROUND, notes })
+    Ok(Scene {
+        name,
+        root: root.to_path_buf(),
+        format: SceneFormat::Nerfstudio,
+        width,
+        height,
+        source_size,
+        downscale,
+        near,
+        far,
+        train,
+        val,
+        test,
+        background: OPAQUE_BACKGROUND,
+        notes,
+    })
 }
 
 /// The image of `file_path` at `downscale`: from `images_N/` where it exists, else the
 /// full-size file (to be downscaled).
-fn image_at(root: &Path, file_path: &str, downscale: u32, json: &Path, k: usize) -> Result<(PathBuf, image_io::Rgba), DataError> {
+fn image_at(
+    root: &Path,
+    file_path: &str,
+    downscale: u32,
+    json: &Path,
+    k: usize,
+) -> Result<(PathBuf, image_io::Rgba), DataError> {
     let full = root.join(file_path);
     let small = (downscale > 1).then(|| {
         let rel = Path::new(file_path.trim_start_matches("./"));
         let mut parts = rel.components();
-        let first = parts.next().map(|c| c.as_os_str().to_string_lossy().into_owned()).unwrap_or_default();
-        root.join(format!("{first}_{downscale}")).join(parts.as_path())
+        let first = parts
+            .next()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .unwrap_or_default();
+        root.join(format!("{first}_{downscale}"))
+            .join(parts.as_path())
     });
     let path = small.filter(|p| p.is_file()).unwrap_or(full);
     if !path.is_file() {
-        return Err(DataError::MissingImage { json: json.to_path_buf(), frame: k, image: path });
+        return Err(DataError::MissingImage {
+            json: json.to_path_buf(),
+            frame: k,
+            image: path,
+        });
     }
     let img = image_io::decode(&path)?;
     Ok((path, img))
@@ -324,14 +604,20 @@ mod tests {
     fn look_at(eye: Vec3) -> Value {
         let c = Camera::look_at(eye, Vec3::ZERO, Vec3::Z, 8, 6, 10.0);
         let (r, o) = (c.rotation, c.origin);
-        serde_json::json!([[r.x_axis.x, r.y_axis.x, r.z_axis.x, o.x], [r.x_axis.y, r.y_axis.y, r.z_axis.y, o.y], [r.x_axis.z, r.y_axis.z, r.z_axis.z, o.z], [0.0, 0.0, 0.0, 1.0]])
+        serde_json::json!([
+            [r.x_axis.x, r.y_axis.x, r.z_axis.x, o.x],
+            [r.x_axis.y, r.y_axis.y, r.z_axis.y, o.y],
+            [r.x_axis.z, r.y_axis.z, r.z_axis.z, o.z],
+            [0.0, 0.0, 0.0, 1.0]
+        ])
     }
 
     /// A folder of `n` frames, 8x6 images (and 4x3 ones in images_2/), shared OPENCV
     /// intrinsics at the top, frame 3 a fisheye with its own focal length; `edit` changes
     /// the JSON before it is written.
     fn write_folder(name: &str, n: usize, edit: impl Fn(&mut Value)) -> PathBuf {
-        let root = std::env::temp_dir().join(format!("ndvg-nerfstudio-{name}-{}", std::process::id()));
+        let root =
+            std::env::temp_dir().join(format!("ndvg-nerfstudio-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         for d in ["images", "images_2"] {
             std::fs::create_dir_all(root.join(d)).expect("folders");
@@ -350,8 +636,7 @@ mod tests {
                 f
             })
             .collect();
-        let mut json =
-            serde_json::json!({ "camera_model": "OPENCV", "fl_x": 10.0, "fl_y": 10.5, "cx": 4.2, "cy": 2.9, "w": 8, "h": 6, "k1": -0.05, "k2": 0.01, "p1": 0.001, "p2": 0.0, "frames": frames });
+        let mut json = serde_json::json!({ "camera_model": "OPENCV", "fl_x": 10.0, "fl_y": 10.5, "cx": 4.2, "cy": 2.9, "w": 8, "h": 6, "k1": -0.05, "k2": 0.01, "p1": 0.001, "p2": 0.0, "frames": frames });
         edit(&mut json);
         std::fs::write(root.join("transforms.json"), json.to_string()).expect("writes");
         root
@@ -361,57 +646,124 @@ mod tests {
     fn a_folder_reads_with_its_lenses_and_says_what_it_filled_in() {
         let root = write_folder("read", 10, |_| {});
         assert!(is_nerfstudio_folder(&root));
-        let s = crate::data::load_scene(&root, &crate::data::LoadOptions { downscale: 1 }).expect("reads");
-        assert_eq!((s.format, s.width, s.height), (SceneFormat::Nerfstudio, 8, 6));
+        let s = crate::data::load_scene(&root, &crate::data::LoadOptions { downscale: 1 })
+            .expect("reads");
+        assert_eq!(
+            (s.format, s.width, s.height),
+            (SceneFormat::Nerfstudio, 8, 6)
+        );
         // Every 8th frame from the first tests; times in frame order.
         assert_eq!((s.train.frames.len(), s.test.frames.len()), (8, 2));
         assert_eq!(s.test.frames[1].time, 8.0 / 9.0);
         assert_eq!(s.notes.len(), 3, "{:?}", s.notes);
         let lens = s.train.frames[0].camera.lens.expect("a lens");
-        assert_eq!((lens.principal_point, lens.aspect), (Vec2::new(4.2, 2.9), 1.05));
+        assert_eq!(
+            (lens.principal_point, lens.aspect),
+            (Vec2::new(4.2, 2.9), 1.05)
+        );
         assert!(matches!(lens.distortion, Distortion::RadialTangential { k1, .. } if k1 == -0.05));
         let fisheye = s.train.frames[2].camera;
         assert_eq!(fisheye.focal, 9.0);
-        assert!(matches!(fisheye.lens.expect("a lens").distortion, Distortion::Fisheye { .. }));
+        assert!(matches!(
+            fisheye.lens.expect("a lens").distortion,
+            Distortion::Fisheye { .. }
+        ));
         // Near and far from the cameras: all as far from the point their axes meet.
         let d = 4.0 * 1.25f32.sqrt();
-        assert!((s.near - d / 4.0).abs() < 1e-3 && (s.far - 2.0 * d).abs() < 1e-3, "{} {}", s.near, s.far);
+        assert!(
+            (s.near - d / 4.0).abs() < 1e-3 && (s.far - 2.0 * d).abs() < 1e-3,
+            "{} {}",
+            s.near,
+            s.far
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]
     fn a_downscale_reads_images_n_or_downscales_the_full_images() {
         let root = write_folder("down", 4, |j| {
-            j["train_filenames"] = serde_json::json!(["images/frame_00001.png", "images/frame_00002.png", "images/frame_00003.png"]);
+            j["train_filenames"] = serde_json::json!([
+                "images/frame_00001.png",
+                "images/frame_00002.png",
+                "images/frame_00003.png"
+            ]);
             j["test_filenames"] = serde_json::json!(["./images/frame_00004.png"]);
             j["near"] = serde_json::json!(0.5);
             j["far"] = serde_json::json!(9.0);
         });
         let s = load_nerfstudio(&root, 2).expect("reads");
-        assert_eq!((s.width, s.height, s.train.frames.len(), s.test.frames.len(), s.near, s.far), (4, 3, 3, 1, 0.5, 9.0));
-        assert!(s.notes.len() == 1 && s.notes[0].starts_with("times"), "{:?}", s.notes);
-        assert_eq!(s.train.frames[0].rgb[..3], [1.0, 0.0, 0.0], "images_2/ is read");
-        assert_eq!(s.train.frames[0].camera.lens.expect("a lens").principal_point, Vec2::new(2.1, 1.45), "intrinsics halve");
+        assert_eq!(
+            (
+                s.width,
+                s.height,
+                s.train.frames.len(),
+                s.test.frames.len(),
+                s.near,
+                s.far
+            ),
+            (4, 3, 3, 1, 0.5, 9.0)
+        );
+        assert!(
+            s.notes.len() == 1 && s.notes[0].starts_with("times"),
+            "{:?}",
+            s.notes
+        );
+        assert_eq!(
+            s.train.frames[0].rgb[..3],
+            [1.0, 0.0, 0.0],
+            "images_2/ is read"
+        );
+        assert_eq!(
+            s.train.frames[0]
+                .camera
+                .lens
+                .expect("a lens")
+                .principal_point,
+            Vec2::new(2.1, 1.45),
+            "intrinsics halve"
+        );
         std::fs::remove_dir_all(root.join("images_2")).expect("removes");
         let s = load_nerfstudio(&root, 2).expect("reads");
-        assert_eq!((s.width, s.train.frames[0].rgb[0]), (4, 0.0), "the full images, downscaled");
+        assert_eq!(
+            (s.width, s.train.frames[0].rgb[0]),
+            (4, 0.0),
+            "the full images, downscaled"
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]
     fn sparse_points_give_near_and_far_in_ascii_and_binary_ply() {
         // Points about the origin (where the cameras, 4.47 away, look), a spread of 0.5.
-        let points: Vec<Vec3> = (0..50).map(|k| 0.5 * Vec3::new((k as f32 * 0.7).sin(), (k as f32 * 1.3).cos(), (k as f32 * 0.3).sin())).collect();
-        let header =
-            |format: &str, props: &str| format!("ply\nformat {format} 1.0\ncomment test\nelement vertex {}\n{props}element face 0\nproperty list uchar int vertex_indices\nend_header\n", points.len());
-        let root = write_folder("ply", 4, |j| j["ply_file_path"] = serde_json::json!("sparse_pc.ply"));
-        let mut ascii = header("ascii", "property float x\nproperty float y\nproperty float z\nproperty uchar red\n");
+        let points: Vec<Vec3> = (0..50)
+            .map(|k| {
+                0.5 * Vec3::new(
+                    (k as f32 * 0.7).sin(),
+                    (k as f32 * 1.3).cos(),
+                    (k as f32 * 0.3).sin(),
+                )
+            })
+            .collect();
+        let header = |format: &str, props: &str| {
+            format!("ply\nformat {format} 1.0\ncomment test\nelement vertex {}\n{props}element face 0\nproperty list uchar int vertex_indices\nend_header\n", points.len())
+        };
+        let root = write_folder("ply", 4, |j| {
+            j["ply_file_path"] = serde_json::json!("sparse_pc.ply")
+        });
+        let mut ascii = header(
+            "ascii",
+            "property float x\nproperty float y\nproperty float z\nproperty uchar red\n",
+        );
         for p in &points {
             ascii.push_str(&format!("{} {} {} 200\n", p.x, p.y, p.z));
         }
         std::fs::write(root.join("sparse_pc.ply"), ascii).expect("writes");
         let from_ascii = load_nerfstudio(&root, 1).expect("reads");
-        let mut binary = header("binary_little_endian", "property double x\nproperty uchar red\nproperty double y\nproperty double z\n").into_bytes();
+        let mut binary = header(
+            "binary_little_endian",
+            "property double x\nproperty uchar red\nproperty double y\nproperty double z\n",
+        )
+        .into_bytes();
         for p in &points {
             binary.extend((p.x as f64).to_le_bytes());
             binary.push(7);
@@ -420,15 +772,42 @@ mod tests {
         }
         std::fs::write(root.join("sparse_pc.ply"), binary).expect("writes");
         let from_binary = load_nerfstudio(&root, 1).expect("reads");
-        assert!((from_ascii.near - from_binary.near).abs() < 1e-4 && (from_ascii.far - from_binary.far).abs() < 1e-4);
+        assert!(
+            (from_ascii.near - from_binary.near).abs() < 1e-4
+                && (from_ascii.far - from_binary.far).abs() < 1e-4
+        );
         let d = 4.0 * 1.25f32.sqrt();
         // Half the nearest depth, 1.5 times the furthest: the points lie within 0.87 of the focus.
-        assert!(from_binary.near > 0.5 * (d - 0.9) && from_binary.near < 0.5 * d, "{}", from_binary.near);
-        assert!(from_binary.far > 1.5 * d && from_binary.far < 1.5 * (d + 0.9), "{}", from_binary.far);
-        assert!(from_binary.notes.iter().any(|n| n.contains("50 sparse points of sparse_pc.ply")), "{:?}", from_binary.notes);
-        std::fs::write(root.join("sparse_pc.ply"), header("binary_big_endian", "property float x\n")).expect("writes");
-        let message = load_nerfstudio(&root, 1).expect_err("big-endian").to_string();
-        assert!(message.contains("sparse_pc.ply: format: 'binary_big_endian'"), "{message}");
+        assert!(
+            from_binary.near > 0.5 * (d - 0.9) && from_binary.near < 0.5 * d,
+            "{}",
+            from_binary.near
+        );
+        assert!(
+            from_binary.far > 1.5 * d && from_binary.far < 1.5 * (d + 0.9),
+            "{}",
+            from_binary.far
+        );
+        assert!(
+            from_binary
+                .notes
+                .iter()
+                .any(|n| n.contains("50 sparse points of sparse_pc.ply")),
+            "{:?}",
+            from_binary.notes
+        );
+        std::fs::write(
+            root.join("sparse_pc.ply"),
+            header("binary_big_endian", "property float x\n"),
+        )
+        .expect("writes");
+        let message = load_nerfstudio(&root, 1)
+            .expect_err("big-endian")
+            .to_string();
+        assert!(
+            message.contains("sparse_pc.ply: format: 'binary_big_endian'"),
+            "{message}"
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
@@ -436,13 +815,51 @@ mod tests {
     fn each_defect_is_refused_naming_its_file_and_field() {
         type Edit = Box<dyn Fn(&mut Value)>;
         let cases: Vec<(&str, Edit, &str)> = vec![
-            ("focal", Box::new(|j: &mut Value| drop(j.as_object_mut().expect("object").remove("fl_x"))), "frames[0].fl_x: missing"),
-            ("model", Box::new(|j: &mut Value| j["frames"][1]["camera_model"] = serde_json::json!("EQUIRECTANGULAR")), "frames[1].camera_model: 'EQUIRECTANGULAR'"),
-            ("matrix", Box::new(|j: &mut Value| j["frames"][2]["transform_matrix"][0][0] = serde_json::json!("x")), "frames[2].transform_matrix: is not a 4x4"),
-            ("scaled", Box::new(|j: &mut Value| j["frames"][2]["transform_matrix"][0][0] = serde_json::json!(3.0)), "frames[2].transform_matrix: its rotation has determinant"),
-            ("time", Box::new(|j: &mut Value| (0..4).for_each(|k| j["frames"][k]["time"] = serde_json::json!(k as f64))), "frame 2: time 2 is outside [0, 1]"),
-            ("image", Box::new(|j: &mut Value| j["frames"][1]["file_path"] = serde_json::json!("images/missing.png")), "frame 1: image"),
-            ("size", Box::new(|j: &mut Value| j["w"] = serde_json::json!(10)), "image is 8x6 but"),
+            (
+                "focal",
+                Box::new(|j: &mut Value| drop(j.as_object_mut().expect("object").remove("fl_x"))),
+                "frames[0].fl_x: missing",
+            ),
+            (
+                "model",
+                Box::new(|j: &mut Value| {
+                    j["frames"][1]["camera_model"] = serde_json::json!("EQUIRECTANGULAR")
+                }),
+                "frames[1].camera_model: 'EQUIRECTANGULAR'",
+            ),
+            (
+                "matrix",
+                Box::new(|j: &mut Value| {
+                    j["frames"][2]["transform_matrix"][0][0] = serde_json::json!("x")
+                }),
+                "frames[2].transform_matrix: is not a 4x4",
+            ),
+            (
+                "scaled",
+                Box::new(|j: &mut Value| {
+                    j["frames"][2]["transform_matrix"][0][0] = serde_json::json!(3.0)
+                }),
+                "frames[2].transform_matrix: its rotation has determinant",
+            ),
+            (
+                "time",
+                Box::new(|j: &mut Value| {
+                    (0..4).for_each(|k| j["frames"][k]["time"] = serde_json::json!(k as f64))
+                }),
+                "frame 2: time 2 is outside [0, 1]",
+            ),
+            (
+                "image",
+                Box::new(|j: &mut Value| {
+                    j["frames"][1]["file_path"] = serde_json::json!("images/missing.png")
+                }),
+                "frame 1: image",
+            ),
+            (
+                "size",
+                Box::new(|j: &mut Value| j["w"] = serde_json::json!(10)),
+                "image is 8x6 but",
+            ),
             (
                 "split",
                 Box::new(|j: &mut Value| {
@@ -463,8 +880,14 @@ mod tests {
         for (name, edit, expected) in cases {
             let root = write_folder(name, 4, edit);
             let message = load_nerfstudio(&root, 1).expect_err(name).to_string();
-            assert!(message.contains("transforms.json") || message.contains(".png"), "{name}: '{message}' names no file");
-            assert!(message.contains(expected), "{name}: '{message}' does not say '{expected}'");
+            assert!(
+                message.contains("transforms.json") || message.contains(".png"),
+                "{name}: '{message}' names no file"
+            );
+            assert!(
+                message.contains(expected),
+                "{name}: '{message}' does not say '{expected}'"
+            );
             let _ = std::fs::remove_dir_all(&root);
         }
     }

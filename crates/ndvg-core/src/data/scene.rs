@@ -68,7 +68,12 @@ impl Split {
     /// `bounds` is occupied when its centre projects onto a covered pixel (alpha > 0.5) in at
     /// least `min_fraction` of the frames. Moving objects are covered at different places
     /// in different frames, so this over-approximates the union of the scene over time.
-    pub fn silhouette_occupancy(&self, bounds: &Aabb, res: [u32; 3], min_fraction: f32) -> Vec<bool> {
+    pub fn silhouette_occupancy(
+        &self,
+        bounds: &Aabb,
+        res: [u32; 3],
+        min_fraction: f32,
+    ) -> Vec<bool> {
         let need = ((self.frames.len() as f32 * min_fraction).ceil() as usize).max(1);
         let mut out = Vec::with_capacity(res.iter().map(|&r| r as usize).product());
         let e = bounds.extent();
@@ -76,12 +81,19 @@ impl Split {
             for y in 0..res[1] {
                 for z in 0..res[2] {
                     let f = |i: u32, n: u32| i as f32 / (n - 1).max(1) as f32;
-                    let p = bounds.min + e * glam::Vec3::new(f(x, res[0]), f(y, res[1]), f(z, res[2]));
+                    let p =
+                        bounds.min + e * glam::Vec3::new(f(x, res[0]), f(y, res[1]), f(z, res[2]));
                     let hits = self.frames.iter().filter(|fr| {
                         let c = &fr.camera;
-                        let Some((i, j, _)) = c.project(p) else { return false };
+                        let Some((i, j, _)) = c.project(p) else {
+                            return false;
+                        };
                         let (i, j) = (i.floor(), j.floor());
-                        i >= 0.0 && j >= 0.0 && i < c.width as f32 && j < c.height as f32 && fr.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
+                        i >= 0.0
+                            && j >= 0.0
+                            && i < c.width as f32
+                            && j < c.height as f32
+                            && fr.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
                     });
                     out.push(hits.take(need).count() == need);
                 }
@@ -116,7 +128,9 @@ impl SceneFormat {
     pub fn describe(self) -> &'static str {
         match self {
             SceneFormat::DNerf => "D-NeRF synthetic (transforms_train/val/test.json)",
-            SceneFormat::Nerfies => "Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json, camera/, rgb/)",
+            SceneFormat::Nerfies => {
+                "Nerfies/HyperNeRF capture (dataset.json, metadata.json, scene.json, camera/, rgb/)"
+            }
             SceneFormat::Nerfstudio => "nerfstudio folder (transforms.json, images/)",
         }
     }
@@ -203,7 +217,8 @@ pub fn load_scene(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
         if nerfstudio::is_nerfstudio_folder(root) {
             return nerfstudio::load_nerfstudio(root, opts.downscale);
         }
-        if !root.join("transforms_val.json").exists() && !root.join("transforms_test.json").exists() {
+        if !root.join("transforms_val.json").exists() && !root.join("transforms_test.json").exists()
+        {
             return Err(DataError::UnknownLayout(root.to_path_buf()));
         }
     }

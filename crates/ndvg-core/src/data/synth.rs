@@ -14,7 +14,9 @@ use super::camera::{Camera, Lens};
 use super::lens::Distortion;
 
 /// What a synthetic scene shows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum SynthKind {
     /// Nothing moves (a camera circling still objects over time).
@@ -30,7 +32,13 @@ pub enum SynthKind {
 }
 
 impl SynthKind {
-    pub const ALL: [SynthKind; 5] = [SynthKind::Static, SynthKind::Moving, SynthKind::LargeMotion, SynthKind::Specular, SynthKind::Appearing];
+    pub const ALL: [SynthKind; 5] = [
+        SynthKind::Static,
+        SynthKind::Moving,
+        SynthKind::LargeMotion,
+        SynthKind::Specular,
+        SynthKind::Appearing,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -46,7 +54,12 @@ impl SynthKind {
     /// objects appearing or disappearing).
     pub fn truth(self) -> SynthTruth {
         let motion = !matches!(self, SynthKind::Static | SynthKind::Specular);
-        SynthTruth { motion, large_motion: self == SynthKind::LargeMotion, view_dependent: self == SynthKind::Specular, appearing: self == SynthKind::Appearing }
+        SynthTruth {
+            motion,
+            large_motion: self == SynthKind::LargeMotion,
+            view_dependent: self == SynthKind::Specular,
+            appearing: self == SynthKind::Appearing,
+        }
     }
 }
 
@@ -95,7 +108,17 @@ pub enum SynthFormat {
 
 impl SynthOptions {
     pub fn new(kind: SynthKind) -> Self {
-        Self { kind, size: 100, train: 100, val: 10, test: 20, seed: 7, motion_scale: 1.0, format: SynthFormat::Dnerf, floor: false }
+        Self {
+            kind,
+            size: 100,
+            train: 100,
+            val: 10,
+            test: 20,
+            seed: 7,
+            motion_scale: 1.0,
+            format: SynthFormat::Dnerf,
+            floor: false,
+        }
     }
 
     fn has_floor(&self) -> bool {
@@ -129,9 +152,25 @@ fn balls(kind: SynthKind, t: f32, scale: f32) -> Vec<Ball> {
 
 fn balls_unscaled(kind: SynthKind, t: f32) -> Vec<Ball> {
     let tau = std::f32::consts::TAU;
-    let matte = |centre: Vec3, radius: f32, albedo: Vec3| Ball { centre, radius, albedo, specular: 0.0, shininess: 1.0 };
-    let (red, green, blue) = (Vec3::new(0.85, 0.15, 0.12), Vec3::new(0.15, 0.75, 0.2), Vec3::new(0.15, 0.3, 0.85));
-    let still = || vec![matte(Vec3::new(-0.45, 0.0, 0.0), 0.35, red), matte(Vec3::new(0.45, 0.3, 0.1), 0.3, green), matte(Vec3::new(0.1, -0.45, -0.15), 0.25, blue)];
+    let matte = |centre: Vec3, radius: f32, albedo: Vec3| Ball {
+        centre,
+        radius,
+        albedo,
+        specular: 0.0,
+        shininess: 1.0,
+    };
+    let (red, green, blue) = (
+        Vec3::new(0.85, 0.15, 0.12),
+        Vec3::new(0.15, 0.75, 0.2),
+        Vec3::new(0.15, 0.3, 0.85),
+    );
+    let still = || {
+        vec![
+            matte(Vec3::new(-0.45, 0.0, 0.0), 0.35, red),
+            matte(Vec3::new(0.45, 0.3, 0.1), 0.3, green),
+            matte(Vec3::new(0.1, -0.45, -0.15), 0.25, blue),
+        ]
+    };
     match kind {
         SynthKind::Static => still(),
         SynthKind::Moving => vec![
@@ -143,14 +182,33 @@ fn balls_unscaled(kind: SynthKind, t: f32) -> Vec<Ball> {
         SynthKind::LargeMotion => vec![
             // Across the scene, and half a turn around it.
             matte(Vec3::new(-0.8 + 1.6 * t, 0.0, 0.0), 0.3, red),
-            matte(0.65 * Vec3::new((std::f32::consts::PI * t).cos(), (std::f32::consts::PI * t).sin(), 0.0) + Vec3::new(0.0, 0.0, 0.3), 0.25, green),
+            matte(
+                0.65 * Vec3::new(
+                    (std::f32::consts::PI * t).cos(),
+                    (std::f32::consts::PI * t).sin(),
+                    0.0,
+                ) + Vec3::new(0.0, 0.0, 0.3),
+                0.25,
+                green,
+            ),
             matte(Vec3::new(0.0, -0.3, -0.5 + 0.8 * t), 0.2, blue),
         ],
-        SynthKind::Specular => still().into_iter().map(|b| Ball { specular: 0.7, shininess: 40.0, ..b }).collect(),
+        SynthKind::Specular => still()
+            .into_iter()
+            .map(|b| Ball {
+                specular: 0.7,
+                shininess: 40.0,
+                ..b
+            })
+            .collect(),
         SynthKind::Appearing => {
             let mut b = still();
             if (1.0 / 3.0..=2.0 / 3.0).contains(&t) {
-                b.push(matte(Vec3::new(0.0, 0.45, -0.35), 0.28, Vec3::new(0.9, 0.8, 0.15)));
+                b.push(matte(
+                    Vec3::new(0.0, 0.45, -0.35),
+                    0.28,
+                    Vec3::new(0.9, 0.8, 0.15),
+                ));
             }
             b
         }
@@ -208,18 +266,31 @@ fn render(balls: &[Ball], floor: bool, camera: &Camera) -> Vec<u8> {
         for i in 0..w {
             let (mut colour, mut cover) = (Vec3::ZERO, 0.0f32);
             for s in 0..4 {
-                let (u, v) = (i as f32 + 0.25 + 0.5 * (s & 1) as f32, j as f32 + 0.25 + 0.5 * (s >> 1) as f32);
+                let (u, v) = (
+                    i as f32 + 0.25 + 0.5 * (s & 1) as f32,
+                    j as f32 + 0.25 + 0.5 * (s >> 1) as f32,
+                );
                 let d_cam = match camera.lens {
-                    None => Some(Vec3::new((u - w as f32 * 0.5) / camera.focal, -(v - h as f32 * 0.5) / camera.focal, -1.0)),
+                    None => Some(Vec3::new(
+                        (u - w as f32 * 0.5) / camera.focal,
+                        -(v - h as f32 * 0.5) / camera.focal,
+                        -1.0,
+                    )),
                     Some(_) => camera.direction_at(u as f64, v as f64),
                 };
-                if let Some(c) = d_cam.and_then(|d| trace(balls, floor, camera.origin, camera.rotation * d)) {
+                if let Some(c) =
+                    d_cam.and_then(|d| trace(balls, floor, camera.origin, camera.rotation * d))
+                {
                     colour += c;
                     cover += 1.0;
                 }
             }
             // Straight (not premultiplied) colour, as PNG stores it.
-            let rgb = if cover > 0.0 { colour / cover } else { Vec3::ZERO };
+            let rgb = if cover > 0.0 {
+                colour / cover
+            } else {
+                Vec3::ZERO
+            };
             out.extend(rgb.to_array().map(|c| (c * 255.0).round() as u8));
             out.push((cover / 4.0 * 255.0).round() as u8);
         }
@@ -244,7 +315,12 @@ impl Draws {
 fn camera(draws: &mut Draws, size: u32) -> Camera {
     let azimuth = std::f32::consts::TAU * draws.next();
     let elevation = (10.0 + 50.0 * draws.next()).to_radians();
-    let eye = CAMERA_RADIUS * Vec3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin());
+    let eye = CAMERA_RADIUS
+        * Vec3::new(
+            elevation.cos() * azimuth.cos(),
+            elevation.cos() * azimuth.sin(),
+            elevation.sin(),
+        );
     let focal = 0.5 * size as f32 / (0.5 * CAMERA_ANGLE_X).tan();
     Camera::look_at(eye, Vec3::ZERO, Vec3::Z, size, size, focal)
 }
@@ -252,7 +328,12 @@ fn camera(draws: &mut Draws, size: u32) -> Camera {
 /// The camera-to-world matrix (rows) of `c`, as `transform_matrix` stores it.
 fn c2w(c: &Camera) -> [[f32; 4]; 4] {
     let (r, o) = (c.rotation, c.origin);
-    [[r.x_axis.x, r.y_axis.x, r.z_axis.x, o.x], [r.x_axis.y, r.y_axis.y, r.z_axis.y, o.y], [r.x_axis.z, r.y_axis.z, r.z_axis.z, o.z], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [r.x_axis.x, r.y_axis.x, r.z_axis.x, o.x],
+        [r.x_axis.y, r.y_axis.y, r.z_axis.y, o.y],
+        [r.x_axis.z, r.y_axis.z, r.z_axis.z, o.z],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 /// What [`write_scene`] wrote.
@@ -264,7 +345,10 @@ pub struct SynthSummary {
 }
 
 fn io_error(path: &Path, e: impl std::fmt::Display) -> crate::NdvgError {
-    crate::NdvgError::Io { path: path.to_path_buf(), message: e.to_string() }
+    crate::NdvgError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 /// The procedural demo scene (moving balls, [`SynthKind::Moving`]) in `dir`, written unless
@@ -281,7 +365,13 @@ pub fn ensure_demo_scene(dir: &Path) -> crate::Result<Option<SynthSummary>> {
 /// `{train,val,test}/r_NNN.png` and `synth.json`. Train times run evenly over [0, 1]; val and
 /// test times fall between them.
 pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary> {
-    if opts.size < 8 || opts.size > 4096 || opts.train < 2 || opts.val == 0 || opts.test == 0 || !(0.0..=4.0).contains(&opts.motion_scale) {
+    if opts.size < 8
+        || opts.size > 4096
+        || opts.train < 2
+        || opts.val == 0
+        || opts.test == 0
+        || !(0.0..=4.0).contains(&opts.motion_scale)
+    {
         return Err(crate::NdvgError::invalid(
             "synth",
             format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each), motion scale {} (0 to 4)", opts.size, opts.train, opts.val, opts.test, opts.motion_scale),
@@ -294,21 +384,39 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
     }
     let mut draws = Draws(opts.seed ^ ((opts.kind as u64) << 32));
     let mut images = 0;
-    for (split, n, offset) in [("train", opts.train, 0.0f32), ("val", opts.val, 0.5), ("test", opts.test, 0.25)] {
+    for (split, n, offset) in [
+        ("train", opts.train, 0.0f32),
+        ("val", opts.val, 0.5),
+        ("test", opts.test, 0.25),
+    ] {
         let dir = root.join(split);
         std::fs::create_dir_all(&dir).map_err(|e| io_error(&dir, e))?;
         let mut frames = Vec::with_capacity(n);
         for k in 0..n {
             // Train: 0 and 1 included; val and test: between the training times.
-            let time = if split == "train" { k as f32 / (n - 1) as f32 } else { ((k as f32 + offset) / n as f32).clamp(0.0, 1.0) };
+            let time = if split == "train" {
+                k as f32 / (n - 1) as f32
+            } else {
+                ((k as f32 + offset) / n as f32).clamp(0.0, 1.0)
+            };
             let cam = camera(&mut draws, opts.size);
-            let rgba = render(&balls(opts.kind, time, opts.motion_scale), opts.has_floor(), &cam);
+            let rgba = render(
+                &balls(opts.kind, time, opts.motion_scale),
+                opts.has_floor(),
+                &cam,
+            );
             let path = dir.join(format!("r_{k:03}.png"));
-            image::RgbaImage::from_raw(opts.size, opts.size, rgba).ok_or_else(|| io_error(&path, "image size"))?.save(&path).map_err(|e| io_error(&path, e))?;
+            image::RgbaImage::from_raw(opts.size, opts.size, rgba)
+                .ok_or_else(|| io_error(&path, "image size"))?
+                .save(&path)
+                .map_err(|e| io_error(&path, e))?;
             images += 1;
             frames.push(serde_json::json!({"file_path": format!("./{split}/r_{k:03}"), "time": time, "transform_matrix": c2w(&cam)}));
         }
-        write_json(&root.join(format!("transforms_{split}.json")), &serde_json::json!({"camera_angle_x": CAMERA_ANGLE_X, "frames": frames}))?;
+        write_json(
+            &root.join(format!("transforms_{split}.json")),
+            &serde_json::json!({"camera_angle_x": CAMERA_ANGLE_X, "frames": frames}),
+        )?;
     }
     write_record(root, opts, images)
 }
@@ -319,11 +427,19 @@ fn write_record(root: &Path, opts: &SynthOptions, images: usize) -> crate::Resul
     let path = root.join("synth.json");
     let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "format": opts.format, "floor": opts.has_floor(), "effects": truth});
     write_json(&path, &record)?;
-    Ok(SynthSummary { root: root.to_path_buf(), images, truth })
+    Ok(SynthSummary {
+        root: root.to_path_buf(),
+        images,
+        truth,
+    })
 }
 
 fn write_json(path: &Path, value: &serde_json::Value) -> crate::Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(value).map_err(|e| io_error(path, e))?).map_err(|e| io_error(path, e))
+    std::fs::write(
+        path,
+        serde_json::to_string_pretty(value).map_err(|e| io_error(path, e))?,
+    )
+    .map_err(|e| io_error(path, e))
 }
 
 /// The lens of capture camera `id` (0 or 1) for images of `size` pixels: each its own focal
@@ -331,13 +447,44 @@ fn write_json(path: &Path, value: &serde_json::Value) -> crate::Result<()> {
 /// the size phone lenses have; camera 1 is a fisheye where `fisheye`.
 fn capture_lens(id: usize, size: u32, fisheye: bool) -> (f32, Lens) {
     let s = size as f32;
-    let (focal_scale, offset) = if id == 0 { (1.0, Vec2::new(0.02, -0.015)) } else { (1.12, Vec2::new(-0.018, 0.02)) };
-    let distortion = match (id, fisheye) {
-        (0, _) => Distortion::RadialTangential { k1: -0.10, k2: 0.03, k3: 0.0, k4: 0.0, p1: 0.001, p2: -0.0005 },
-        (_, false) => Distortion::RadialTangential { k1: 0.06, k2: -0.015, k3: 0.0, k4: 0.0, p1: -0.0008, p2: 0.0006 },
-        (_, true) => Distortion::Fisheye { k1: 0.04, k2: -0.01, k3: 0.0, k4: 0.0 },
+    let (focal_scale, offset) = if id == 0 {
+        (1.0, Vec2::new(0.02, -0.015))
+    } else {
+        (1.12, Vec2::new(-0.018, 0.02))
     };
-    (focal_scale, Lens { principal_point: Vec2::splat(0.5 * s) + offset * s, aspect: 1.0, skew: 0.0, distortion })
+    let distortion = match (id, fisheye) {
+        (0, _) => Distortion::RadialTangential {
+            k1: -0.10,
+            k2: 0.03,
+            k3: 0.0,
+            k4: 0.0,
+            p1: 0.001,
+            p2: -0.0005,
+        },
+        (_, false) => Distortion::RadialTangential {
+            k1: 0.06,
+            k2: -0.015,
+            k3: 0.0,
+            k4: 0.0,
+            p1: -0.0008,
+            p2: 0.0006,
+        },
+        (_, true) => Distortion::Fisheye {
+            k1: 0.04,
+            k2: -0.01,
+            k3: 0.0,
+            k4: 0.0,
+        },
+    };
+    (
+        focal_scale,
+        Lens {
+            principal_point: Vec2::splat(0.5 * s) + offset * s,
+            aspect: 1.0,
+            skew: 0.0,
+            distortion,
+        },
+    )
 }
 
 /// One image of a synthetic capture: its time as D-NeRF's writer drew it, the camera (an
@@ -352,12 +499,24 @@ struct Shot {
 fn capture_shots(opts: &SynthOptions) -> Vec<Shot> {
     let mut draws = Draws(opts.seed ^ ((opts.kind as u64) << 32));
     let mut shots = Vec::new();
-    for (split, n, offset) in [("train", opts.train, 0.0f32), ("val", opts.val, 0.5), ("test", opts.test, 0.25)] {
+    for (split, n, offset) in [
+        ("train", opts.train, 0.0f32),
+        ("val", opts.val, 0.5),
+        ("test", opts.test, 0.25),
+    ] {
         for k in 0..n {
-            let time = if split == "train" { k as f32 / (n - 1) as f32 } else { ((k as f32 + offset) / n as f32).clamp(0.0, 1.0) };
+            let time = if split == "train" {
+                k as f32 / (n - 1) as f32
+            } else {
+                ((k as f32 + offset) / n as f32).clamp(0.0, 1.0)
+            };
             let camera = camera(&mut draws, opts.size);
             if split != "val" {
-                shots.push(Shot { time, camera, test: split == "test" });
+                shots.push(Shot {
+                    time,
+                    camera,
+                    test: split == "test",
+                });
             }
         }
     }
@@ -368,8 +527,17 @@ fn capture_shots(opts: &SynthOptions) -> Vec<Shot> {
 /// The capture's image of `cam` at `time`: opaque, what the lens saw, white where nothing was.
 fn capture_image(opts: &SynthOptions, cam: &Camera, time: f32, path: &Path) -> crate::Result<()> {
     let rgba = render(&balls(opts.kind, time, opts.motion_scale), true, cam);
-    let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [0, 1, 2].map(|c| (p[c] as f32 * p[3] as f32 / 255.0 + 255.0 - p[3] as f32).round() as u8)).collect();
-    image::RgbImage::from_raw(cam.width, cam.height, rgb).ok_or_else(|| io_error(path, "image size"))?.save(path).map_err(|e| io_error(path, e))
+    let rgb: Vec<u8> = rgba
+        .chunks_exact(4)
+        .flat_map(|p| {
+            [0, 1, 2]
+                .map(|c| (p[c] as f32 * p[3] as f32 / 255.0 + 255.0 - p[3] as f32).round() as u8)
+        })
+        .collect();
+    image::RgbImage::from_raw(cam.width, cam.height, rgb)
+        .ok_or_else(|| io_error(path, "image size"))?
+        .save(path)
+        .map_err(|e| io_error(path, e))
 }
 
 fn create_dirs(root: &Path, dirs: &[&str]) -> crate::Result<()> {
@@ -396,12 +564,26 @@ fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary
         let time_id = (shot.time * steps as f32).round() as usize;
         let camera_id = k % 2;
         let (focal_scale, lens) = capture_lens(camera_id, opts.size, false);
-        let cam = Camera { focal: shot.camera.focal * focal_scale, lens: Some(lens), ..shot.camera };
-        capture_image(opts, &cam, time_id as f32 / steps as f32, &root.join("rgb/1x").join(format!("{id}.png")))?;
+        let cam = Camera {
+            focal: shot.camera.focal * focal_scale,
+            lens: Some(lens),
+            ..shot.camera
+        };
+        capture_image(
+            opts,
+            &cam,
+            time_id as f32 / steps as f32,
+            &root.join("rgb/1x").join(format!("{id}.png")),
+        )?;
         // World-to-camera rows in OpenCV's axes (y down, looking along +z).
         let r = cam.rotation;
         let orientation = [r.x_axis, -r.y_axis, -r.z_axis].map(|a| a.to_array());
-        let Distortion::RadialTangential { k1, k2, k3, p1, p2, .. } = lens.distortion else { unreachable!("capture_lens without fisheye is radial-tangential") };
+        let Distortion::RadialTangential {
+            k1, k2, k3, p1, p2, ..
+        } = lens.distortion
+        else {
+            unreachable!("capture_lens without fisheye is radial-tangential")
+        };
         let camera = serde_json::json!({
             "orientation": orientation, "position": cam.origin.to_array(), "focal_length": cam.focal,
             "principal_point": lens.principal_point.to_array(), "skew": 0.0, "pixel_aspect_ratio": 1.0,
@@ -416,9 +598,18 @@ fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary
         }
         ids.push(id);
     }
-    write_json(&root.join("dataset.json"), &serde_json::json!({"count": ids.len(), "num_exemplars": train_ids.len(), "ids": ids, "train_ids": train_ids, "val_ids": val_ids}))?;
-    write_json(&root.join("metadata.json"), &serde_json::Value::Object(metadata))?;
-    write_json(&root.join("scene.json"), &serde_json::json!({"center": [0.0, 0.0, 0.0], "scale": 1.0, "near": 2.0, "far": 6.0}))?;
+    write_json(
+        &root.join("dataset.json"),
+        &serde_json::json!({"count": ids.len(), "num_exemplars": train_ids.len(), "ids": ids, "train_ids": train_ids, "val_ids": val_ids}),
+    )?;
+    write_json(
+        &root.join("metadata.json"),
+        &serde_json::Value::Object(metadata),
+    )?;
+    write_json(
+        &root.join("scene.json"),
+        &serde_json::json!({"center": [0.0, 0.0, 0.0], "scale": 1.0, "near": 2.0, "far": 6.0}),
+    )?;
     write_record(root, opts, shots.len())
 }
 
@@ -432,18 +623,34 @@ fn write_nerfstudio(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumm
     for (k, shot) in shots.iter().enumerate() {
         let file = format!("images/frame_{:05}.png", k + 1);
         let (focal_scale, lens) = capture_lens(k % 2, opts.size, true);
-        let cam = Camera { focal: shot.camera.focal * focal_scale, lens: Some(lens), ..shot.camera };
-        capture_image(opts, &cam, k as f32 / (shots.len() - 1) as f32, &root.join(&file))?;
+        let cam = Camera {
+            focal: shot.camera.focal * focal_scale,
+            lens: Some(lens),
+            ..shot.camera
+        };
+        capture_image(
+            opts,
+            &cam,
+            k as f32 / (shots.len() - 1) as f32,
+            &root.join(&file),
+        )?;
         let mut frame = serde_json::json!({
             "file_path": file, "transform_matrix": c2w(&cam), "fl_x": cam.focal, "fl_y": cam.focal,
             "cx": lens.principal_point.x, "cy": lens.principal_point.y, "w": opts.size, "h": opts.size,
         });
         let extra = match lens.distortion {
-            Distortion::RadialTangential { k1, k2, p1, p2, .. } => serde_json::json!({"camera_model": "OPENCV", "k1": k1, "k2": k2, "p1": p1, "p2": p2}),
-            Distortion::Fisheye { k1, k2, k3, k4 } => serde_json::json!({"camera_model": "OPENCV_FISHEYE", "k1": k1, "k2": k2, "k3": k3, "k4": k4}),
+            Distortion::RadialTangential { k1, k2, p1, p2, .. } => {
+                serde_json::json!({"camera_model": "OPENCV", "k1": k1, "k2": k2, "p1": p1, "p2": p2})
+            }
+            Distortion::Fisheye { k1, k2, k3, k4 } => {
+                serde_json::json!({"camera_model": "OPENCV_FISHEYE", "k1": k1, "k2": k2, "k3": k3, "k4": k4})
+            }
             Distortion::None => serde_json::json!({}),
         };
-        frame.as_object_mut().expect("an object").extend(extra.as_object().cloned().unwrap_or_default());
+        frame
+            .as_object_mut()
+            .expect("an object")
+            .extend(extra.as_object().cloned().unwrap_or_default());
         frames.push(frame);
         if shot.test {
             test.push(file)
@@ -451,7 +658,10 @@ fn write_nerfstudio(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumm
             train.push(file)
         }
     }
-    write_json(&root.join("transforms.json"), &serde_json::json!({"camera_model": "OPENCV", "near": 2.0, "far": 6.0, "frames": frames, "train_filenames": train, "test_filenames": test}))?;
+    write_json(
+        &root.join("transforms.json"),
+        &serde_json::json!({"camera_model": "OPENCV", "near": 2.0, "far": 6.0, "frames": frames, "train_filenames": train, "test_filenames": test}),
+    )?;
     write_record(root, opts, shots.len())
 }
 
@@ -461,14 +671,38 @@ mod tests {
 
     #[test]
     fn a_ray_through_a_ball_sees_it_lit_and_a_miss_sees_nothing() {
-        let b = [Ball { centre: Vec3::ZERO, radius: 0.5, albedo: Vec3::ONE, specular: 0.0, shininess: 1.0 }];
-        let lit = trace(&b, false, Vec3::new(0.0, 0.0, 4.0), Vec3::new(0.0, 0.0, -1.0)).expect("a hit");
+        let b = [Ball {
+            centre: Vec3::ZERO,
+            radius: 0.5,
+            albedo: Vec3::ONE,
+            specular: 0.0,
+            shininess: 1.0,
+        }];
+        let lit = trace(
+            &b,
+            false,
+            Vec3::new(0.0, 0.0, 4.0),
+            Vec3::new(0.0, 0.0, -1.0),
+        )
+        .expect("a hit");
         // Lambert at the top of the ball: 0.3 + 0.7 * n.l with n = +z.
         let l = Vec3::new(0.35, -0.45, 0.82).normalize();
         assert!((lit.x - (0.3 + 0.7 * l.z)).abs() < 1e-5);
-        assert!(trace(&b, false, Vec3::new(0.0, 0.6, 4.0), Vec3::new(0.0, 0.0, -1.0)).is_none());
+        assert!(trace(
+            &b,
+            false,
+            Vec3::new(0.0, 0.6, 4.0),
+            Vec3::new(0.0, 0.0, -1.0)
+        )
+        .is_none());
         // With the floor, the miss lands on it.
-        let on_floor = trace(&b, true, Vec3::new(0.0, 0.6, 4.0), Vec3::new(0.0, 0.0, -1.0)).expect("the floor");
+        let on_floor = trace(
+            &b,
+            true,
+            Vec3::new(0.0, 0.6, 4.0),
+            Vec3::new(0.0, 0.0, -1.0),
+        )
+        .expect("the floor");
         assert!((on_floor - floor_colour(0.0, 0.6)).length() < 1e-6);
     }
 
@@ -476,7 +710,10 @@ mod tests {
     fn kinds_move_only_as_their_truth_says() {
         for kind in SynthKind::ALL {
             let (a, b) = (balls(kind, 0.0, 1.0), balls(kind, 0.5, 1.0));
-            let moved = a.len() != b.len() || a.iter().zip(&b).any(|(x, y)| x.centre.distance(y.centre) > 1e-6);
+            let moved = a.len() != b.len()
+                || a.iter()
+                    .zip(&b)
+                    .any(|(x, y)| x.centre.distance(y.centre) > 1e-6);
             assert_eq!(moved, kind.truth().motion, "{kind:?}");
         }
     }
@@ -484,10 +721,17 @@ mod tests {
     #[test]
     fn a_motion_scale_moves_each_ball_that_much_further_from_its_start() {
         for kind in SynthKind::ALL {
-            let (start, full, half) = (balls(kind, 0.0, 1.0), balls(kind, 0.7, 1.0), balls(kind, 0.7, 0.5));
+            let (start, full, half) = (
+                balls(kind, 0.0, 1.0),
+                balls(kind, 0.7, 1.0),
+                balls(kind, 0.7, 0.5),
+            );
             assert_eq!(full.len(), half.len());
             for ((s, f), h) in start.iter().zip(&full).zip(&half) {
-                assert!((h.centre - (s.centre + 0.5 * (f.centre - s.centre))).length() < 1e-6, "{kind:?}");
+                assert!(
+                    (h.centre - (s.centre + 0.5 * (f.centre - s.centre))).length() < 1e-6,
+                    "{kind:?}"
+                );
             }
         }
     }

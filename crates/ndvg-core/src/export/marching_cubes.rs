@@ -28,7 +28,10 @@ pub struct Mesh {
 impl Mesh {
     /// Surface area (sum of the triangles').
     pub fn area(&self) -> f64 {
-        self.triangles.iter().map(|t| self.corner_cross(t).length() as f64 / 2.0).sum()
+        self.triangles
+            .iter()
+            .map(|t| self.corner_cross(t).length() as f64 / 2.0)
+            .sum()
     }
 
     /// Enclosed volume by the divergence theorem: positive for a closed mesh oriented outward.
@@ -52,13 +55,22 @@ impl Mesh {
 /// fastest) on the grid whose corner vertices are `lo` and `hi`. Samples above the level are
 /// inside. Grids under two vertices on an axis have no cubes and give an empty mesh.
 pub fn marching_cubes(values: &[f32], res: [usize; 3], lo: Vec3, hi: Vec3, level: f32) -> Mesh {
-    assert_eq!(values.len(), res.iter().product::<usize>(), "marching_cubes: values do not match the resolution");
+    assert_eq!(
+        values.len(),
+        res.iter().product::<usize>(),
+        "marching_cubes: values do not match the resolution"
+    );
     let mut mesh = Mesh::default();
     if res.iter().any(|&r| r < 2) {
         return mesh;
     }
     let index = |x: usize, y: usize, z: usize| (x * res[1] + y) * res[2] + z;
-    let step = (hi - lo) / Vec3::new((res[0] - 1) as f32, (res[1] - 1) as f32, (res[2] - 1) as f32);
+    let step = (hi - lo)
+        / Vec3::new(
+            (res[0] - 1) as f32,
+            (res[1] - 1) as f32,
+            (res[2] - 1) as f32,
+        );
     let at = |x: usize, y: usize, z: usize| lo + step * Vec3::new(x as f32, y as f32, z as f32);
     let table = case_table();
     // Vertex of each crossed grid edge: key (lower vertex index) * 3 + axis.
@@ -112,10 +124,26 @@ fn vertex_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
 }
 
 /// A cube's corner `c` sits at (c & 1, c >> 1 & 1, c >> 2 & 1); its 12 edges as corner pairs.
-const EDGES: [(usize, usize); 12] = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)];
+const EDGES: [(usize, usize); 12] = [
+    (0, 1),
+    (2, 3),
+    (4, 5),
+    (6, 7),
+    (0, 2),
+    (1, 3),
+    (4, 6),
+    (5, 7),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+];
 
 fn edge_of(a: usize, b: usize) -> usize {
-    EDGES.iter().position(|&(p, q)| (p, q) == (a, b) || (p, q) == (b, a)).expect("corners differ in one bit")
+    EDGES
+        .iter()
+        .position(|&(p, q)| (p, q) == (a, b) || (p, q) == (b, a))
+        .expect("corners differ in one bit")
 }
 
 fn corner_position(c: usize) -> Vec3 {
@@ -136,10 +164,18 @@ fn case_triangles(case: usize) -> Vec<[u8; 3]> {
         let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
         for side in 0..2 {
             // The face's corners in cyclic order.
-            let ring: Vec<usize> = [(0, 0), (1, 0), (1, 1), (0, 1)].iter().map(|&(a, b)| (side << axis) | (a << u) | (b << v)).collect();
-            let crossed: Vec<usize> = (0..4).filter(|&i| inside(ring[i]) != inside(ring[(i + 1) % 4])).collect();
+            let ring: Vec<usize> = [(0, 0), (1, 0), (1, 1), (0, 1)]
+                .iter()
+                .map(|&(a, b)| (side << axis) | (a << u) | (b << v))
+                .collect();
+            let crossed: Vec<usize> = (0..4)
+                .filter(|&i| inside(ring[i]) != inside(ring[(i + 1) % 4]))
+                .collect();
             let mut link = |i: usize, j: usize| {
-                let (ei, ej) = (edge_of(ring[i], ring[(i + 1) % 4]), edge_of(ring[j], ring[(j + 1) % 4]));
+                let (ei, ej) = (
+                    edge_of(ring[i], ring[(i + 1) % 4]),
+                    edge_of(ring[j], ring[(j + 1) % 4]),
+                );
                 links[ei].push(ej);
                 links[ej].push(ei);
             };
@@ -236,7 +272,10 @@ mod tests {
         // Each pattern's loops use every crossed edge exactly once.
         for case in 0..256usize {
             let tris = case_triangles(case);
-            let crossed = EDGES.iter().filter(|&&(a, b)| (case >> a & 1) != (case >> b & 1)).count();
+            let crossed = EDGES
+                .iter()
+                .filter(|&&(a, b)| (case >> a & 1) != (case >> b & 1))
+                .count();
             let mut seen = [false; 12];
             for t in &tris {
                 for &e in t {
@@ -253,11 +292,23 @@ mod tests {
         let v = field(res, |p| r - p.length());
         let mesh = marching_cubes(&v, [res; 3], Vec3::splat(-1.0), Vec3::splat(1.0), 0.0);
         assert_closed_and_oriented(&mesh);
-        let euler = mesh.positions.len() as i64 - (mesh.triangles.len() * 3 / 2) as i64 + mesh.triangles.len() as i64;
+        let euler = mesh.positions.len() as i64 - (mesh.triangles.len() * 3 / 2) as i64
+            + mesh.triangles.len() as i64;
         assert_eq!(euler, 2, "a sphere's Euler characteristic");
-        let (area, volume) = (4.0 * std::f64::consts::PI * (r as f64).powi(2), 4.0 / 3.0 * std::f64::consts::PI * (r as f64).powi(3));
-        assert!((mesh.area() / area - 1.0).abs() < 0.01, "area {} against {area}", mesh.area());
-        assert!((mesh.volume() / volume - 1.0).abs() < 0.01, "volume {} against {volume}", mesh.volume());
+        let (area, volume) = (
+            4.0 * std::f64::consts::PI * (r as f64).powi(2),
+            4.0 / 3.0 * std::f64::consts::PI * (r as f64).powi(3),
+        );
+        assert!(
+            (mesh.area() / area - 1.0).abs() < 0.01,
+            "area {} against {area}",
+            mesh.area()
+        );
+        assert!(
+            (mesh.volume() / volume - 1.0).abs() < 0.01,
+            "volume {} against {volume}",
+            mesh.volume()
+        );
         // Normals point away from the centre.
         for (p, n) in mesh.positions.iter().zip(&mesh.normals) {
             assert!(p.normalize().dot(*n) > 0.95, "normal {n} at {p}");
@@ -279,7 +330,11 @@ mod tests {
                         s ^= s >> 7;
                         s ^= s << 17;
                         let border = [x, y, z].iter().any(|&c| c == 0 || c == res - 1);
-                        v.push(if border { -1.0 } else { (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0 });
+                        v.push(if border {
+                            -1.0
+                        } else {
+                            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+                        });
                     }
                 }
             }
@@ -292,8 +347,20 @@ mod tests {
 
     #[test]
     fn flat_fields_and_thin_grids_give_no_triangles() {
-        assert!(marching_cubes(&[1.0; 27], [3; 3], Vec3::ZERO, Vec3::ONE, 0.0).triangles.is_empty());
-        assert!(marching_cubes(&[-1.0; 27], [3; 3], Vec3::ZERO, Vec3::ONE, 0.0).triangles.is_empty());
-        assert!(marching_cubes(&[1.0, -1.0, 1.0], [3, 1, 1], Vec3::ZERO, Vec3::ONE, 0.0).triangles.is_empty());
+        assert!(
+            marching_cubes(&[1.0; 27], [3; 3], Vec3::ZERO, Vec3::ONE, 0.0)
+                .triangles
+                .is_empty()
+        );
+        assert!(
+            marching_cubes(&[-1.0; 27], [3; 3], Vec3::ZERO, Vec3::ONE, 0.0)
+                .triangles
+                .is_empty()
+        );
+        assert!(
+            marching_cubes(&[1.0, -1.0, 1.0], [3, 1, 1], Vec3::ZERO, Vec3::ONE, 0.0)
+                .triangles
+                .is_empty()
+        );
     }
 }

@@ -40,7 +40,11 @@ impl Default for ExportSettings {
     fn default() -> Self {
         // On the tiny bouncingballs model, 0.05 closes the balls' surfaces; 0.5 keeps only
         // their densest cores.
-        Self { time: 0.0, resolution: 128, level: 0.05 }
+        Self {
+            time: 0.0,
+            resolution: 128,
+            level: 0.05,
+        }
     }
 }
 
@@ -64,13 +68,20 @@ pub struct SceneAtTime {
 }
 
 /// Samples `model` at `settings.time` and extracts its surface.
-pub fn scene_at_time(ctx: &GpuContext, model: &TrainedModel, settings: &ExportSettings) -> Result<SceneAtTime> {
+pub fn scene_at_time(
+    ctx: &GpuContext,
+    model: &TrainedModel,
+    settings: &ExportSettings,
+) -> Result<SceneAtTime> {
     let bad = |message: String| NdvgError::invalid("export", message);
     if !(0.0..=1.0).contains(&settings.time) {
         return Err(bad(format!("time {} is outside [0, 1]", settings.time)));
     }
     if !(settings.level > 0.0 && settings.level < 1.0) {
-        return Err(bad(format!("level {} must be an alpha strictly between 0 and 1", settings.level)));
+        return Err(bad(format!(
+            "level {} must be an alpha strictly between 0 and 1",
+            settings.level
+        )));
     }
     let bounds = model.model.bounds;
     let res = export_resolution(&bounds, settings.resolution);
@@ -79,17 +90,34 @@ pub fn scene_at_time(ctx: &GpuContext, model: &TrainedModel, settings: &ExportSe
         return Err(bad(format!("resolution {} gives {res:?} = {total} vertices; it must be at least 2 and give at most {MAX_EXPORT_VERTICES}", settings.resolution)));
     }
     let res32 = res.map(|r| r as u32);
-    let points: Vec<Vec3> = (0..total as usize).map(|i| grid_vertex(&bounds, res32, i)).collect();
+    let points: Vec<Vec3> = (0..total as usize)
+        .map(|i| grid_vertex(&bounds, res32, i))
+        .collect();
     let kernels = ModelKernels::new(ctx)?;
     let probe = PointProbe::new(ctx, &kernels)?;
     let view = model.view();
     let density = probe.density(ctx, &view, &points, settings.time)?;
     let interval = view.geometry.composite.interval;
-    let alpha: Vec<f32> = density.iter().map(|&s| (1.0 - (-(s as f64) * interval).exp()) as f32).collect();
+    let alpha: Vec<f32> = density
+        .iter()
+        .map(|&s| (1.0 - (-(s as f64) * interval).exp()) as f32)
+        .collect();
     let mesh = marching_cubes(&alpha, res, bounds.min, bounds.max, settings.level);
     let dirs: Vec<Vec3> = mesh.normals.iter().map(|n| -*n).collect();
-    let colors = if mesh.positions.is_empty() { Vec::new() } else { probe.colors(ctx, &view, &mesh.positions, &dirs, settings.time)? };
-    Ok(SceneAtTime { settings: *settings, bounds, res, density, interval, mesh, colors })
+    let colors = if mesh.positions.is_empty() {
+        Vec::new()
+    } else {
+        probe.colors(ctx, &view, &mesh.positions, &dirs, settings.time)?
+    };
+    Ok(SceneAtTime {
+        settings: *settings,
+        bounds,
+        res,
+        density,
+        interval,
+        mesh,
+        colors,
+    })
 }
 
 /// Vertices per axis for `longest` along the longest side, the same spacing on the others.
@@ -100,14 +128,19 @@ pub fn export_resolution(bounds: &Aabb, longest: u32) -> [usize; 3] {
 }
 
 fn io_error(path: &Path, e: impl std::fmt::Display) -> NdvgError {
-    NdvgError::Io { path: path.to_path_buf(), message: e.to_string() }
+    NdvgError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 impl SceneAtTime {
     /// Writes the mesh as binary little-endian PLY: float x y z, nx ny nz, uchar red green
     /// blue per vertex, and int vertex_indices per face.
     pub fn write_ply(&self, path: &Path) -> Result<()> {
-        let mut out = Vec::with_capacity(64 + self.mesh.positions.len() * 27 + self.mesh.triangles.len() * 13);
+        let mut out = Vec::with_capacity(
+            64 + self.mesh.positions.len() * 27 + self.mesh.triangles.len() * 13,
+        );
         let header = format!(
             "ply\nformat binary_little_endian 1.0\ncomment NDVG scene at time {}, alpha level {}\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
             self.settings.time,
@@ -116,7 +149,13 @@ impl SceneAtTime {
             self.mesh.triangles.len()
         );
         out.extend_from_slice(header.as_bytes());
-        for ((p, n), c) in self.mesh.positions.iter().zip(&self.mesh.normals).zip(&self.colors) {
+        for ((p, n), c) in self
+            .mesh
+            .positions
+            .iter()
+            .zip(&self.mesh.normals)
+            .zip(&self.colors)
+        {
             for v in p.to_array().into_iter().chain(n.to_array()) {
                 out.extend_from_slice(&v.to_le_bytes());
             }
@@ -194,7 +233,10 @@ mod tests {
 
     #[test]
     fn resolution_keeps_the_spacing_on_every_axis() {
-        let b = Aabb { min: Vec3::new(-1.0, -0.5, 0.0), max: Vec3::new(1.0, 0.5, 0.5) };
+        let b = Aabb {
+            min: Vec3::new(-1.0, -0.5, 0.0),
+            max: Vec3::new(1.0, 0.5, 0.5),
+        };
         assert_eq!(export_resolution(&b, 41), [41, 21, 11]);
         assert_eq!(export_resolution(&b, 2), [2, 2, 2]);
     }

@@ -17,7 +17,11 @@ use super::tensor::GpuTensor;
 /// by the MLP kernels), or a uniform parameter block from the ring.
 pub enum Bind<'a> {
     Tensor(&'a GpuTensor),
-    Range { tensor: &'a GpuTensor, offset: u64, size: u64 },
+    Range {
+        tensor: &'a GpuTensor,
+        offset: u64,
+        size: u64,
+    },
     Uniform(&'a UniformSlice),
 }
 
@@ -74,8 +78,21 @@ impl BlockRing {
     pub fn new(align: u32, usage: wgpu::BufferUsages, label: &'static str, max_bytes: u64) -> Self {
         let align = align.max(16) as u64;
         let max_bytes = (max_bytes / align * align).max(align);
-        let state = RingState { buffer: None, generation: 0, capacity: RING_START_BYTES.min(max_bytes), head: 0, pending: Vec::new(), pending_bytes: 0 };
-        Self { state: Mutex::new(state), align, usage: usage | wgpu::BufferUsages::COPY_DST, label, max_bytes }
+        let state = RingState {
+            buffer: None,
+            generation: 0,
+            capacity: RING_START_BYTES.min(max_bytes),
+            head: 0,
+            pending: Vec::new(),
+            pending_bytes: 0,
+        };
+        Self {
+            state: Mutex::new(state),
+            align,
+            usage: usage | wgpu::BufferUsages::COPY_DST,
+            label,
+            max_bytes,
+        }
     }
 
     /// Writes `bytes` into the next free block; `grown` is called when a new ring buffer was
@@ -93,7 +110,12 @@ impl BlockRing {
                 while step > s.capacity && s.capacity < self.max_bytes {
                     s.capacity = (s.capacity * 2).min(self.max_bytes);
                 }
-                let b = device.create_buffer(&wgpu::BufferDescriptor { label: Some(self.label), size: s.capacity, usage: self.usage, mapped_at_creation: false });
+                let b = device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(self.label),
+                    size: s.capacity,
+                    usage: self.usage,
+                    mapped_at_creation: false,
+                });
                 s.buffer = Some(b.clone());
                 s.generation += 1;
                 s.head = 0;
@@ -108,10 +130,17 @@ impl BlockRing {
         block.resize(step as usize, 0);
         // Extend the last run where this block follows it in the same buffer.
         match s.pending.last_mut() {
-            Some((b, start, run)) if *b == buffer && *start + run.len() as u64 == offset => run.extend_from_slice(&block),
+            Some((b, start, run)) if *b == buffer && *start + run.len() as u64 == offset => {
+                run.extend_from_slice(&block)
+            }
             _ => s.pending.push((buffer.clone(), offset, block)),
         }
-        UniformSlice { buffer, generation: s.generation, offset: offset as u32, size }
+        UniformSlice {
+            buffer,
+            generation: s.generation,
+            offset: offset as u32,
+            size,
+        }
     }
 
     /// Queues the blocks handed out since the last flush for the next submit.
@@ -144,7 +173,11 @@ impl BindKey {
             .iter()
             .map(|(binding, b)| match b {
                 Bind::Tensor(t) => (*binding, Resource::Tensor(t.id), 0, t.buffer.size()),
-                Bind::Range { tensor, offset, size } => (*binding, Resource::Tensor(tensor.id), *offset, *size),
+                Bind::Range {
+                    tensor,
+                    offset,
+                    size,
+                } => (*binding, Resource::Tensor(tensor.id), *offset, *size),
                 Bind::Uniform(u) => (*binding, Resource::Ring(u.generation), 0, u.size),
             })
             .collect();
@@ -195,7 +228,9 @@ impl BindGroupCache {
     /// Drops every bind group that binds tensor `id` (called as the tensor is dropped).
     pub fn evict_tensor(&self, id: u64) {
         let Ok(mut s) = self.inner.lock() else { return };
-        let Some(keys) = s.by_tensor.remove(&id) else { return };
+        let Some(keys) = s.by_tensor.remove(&id) else {
+            return;
+        };
         for k in keys {
             // The key is listed under its other tensors too.
             for other in k.tensors().filter(|&o| o != id) {
@@ -210,7 +245,11 @@ impl BindGroupCache {
     /// Drops the bind groups of an old uniform ring.
     pub fn evict_ring(&self) {
         let Ok(mut s) = self.inner.lock() else { return };
-        s.groups.retain(|k, _| !k.entries.iter().any(|(_, r, _, _)| matches!(r, Resource::Ring(_))));
+        s.groups.retain(|k, _| {
+            !k.entries
+                .iter()
+                .any(|(_, r, _, _)| matches!(r, Resource::Ring(_)))
+        });
     }
 
     pub fn len(&self) -> usize {

@@ -148,9 +148,17 @@ fn device_local_heap_bytes(adapter: &wgpu::Adapter) -> Option<u64> {
     // SAFETY: only reads the physical device's memory properties; no object is created or
     // destroyed, and the guard is dropped before the function returns.
     let hal = unsafe { adapter.as_hal::<wgpu::hal::api::Vulkan>() }?;
-    let props = unsafe { hal.shared_instance().raw_instance().get_physical_device_memory_properties(hal.raw_physical_device()) };
+    let props = unsafe {
+        hal.shared_instance()
+            .raw_instance()
+            .get_physical_device_memory_properties(hal.raw_physical_device())
+    };
     let heaps = props.memory_heaps.get(..props.memory_heap_count as usize)?;
-    heaps.iter().filter(|h| h.flags.contains(ash::vk::MemoryHeapFlags::DEVICE_LOCAL)).map(|h| h.size).max()
+    heaps
+        .iter()
+        .filter(|h| h.flags.contains(ash::vk::MemoryHeapFlags::DEVICE_LOCAL))
+        .map(|h| h.size)
+        .max()
 }
 
 #[cfg(not(any(target_os = "linux", target_os = "windows", target_os = "android")))]
@@ -171,7 +179,9 @@ fn device_type_rank(t: wgpu::DeviceType) -> u32 {
 impl GpuContext {
     /// The optional features the kernels use where an adapter has them (a device opened
     /// elsewhere for [`GpuContext::adopt`] should ask for these).
-    pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_FLOAT32_ATOMIC.union(wgpu::Features::TIMESTAMP_QUERY).union(wgpu::Features::SUBGROUP);
+    pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_FLOAT32_ATOMIC
+        .union(wgpu::Features::TIMESTAMP_QUERY)
+        .union(wgpu::Features::SUBGROUP);
 
     /// Opens the best adapter: honours `WGPU_BACKEND` and `WGPU_ADAPTER_NAME` (a
     /// case-insensitive substring), otherwise prefers a discrete GPU, then an integrated
@@ -181,16 +191,23 @@ impl GpuContext {
     }
 
     async fn new_async(options: GpuOptions) -> Result<Self> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
         let mut adapters = instance.enumerate_adapters(backends).await;
-        let wanted_name = std::env::var("WGPU_ADAPTER_NAME").ok().map(|s| s.to_lowercase());
+        let wanted_name = std::env::var("WGPU_ADAPTER_NAME")
+            .ok()
+            .map(|s| s.to_lowercase());
         let all_names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
         if let Some(name) = &wanted_name {
             adapters.retain(|a| a.get_info().name.to_lowercase().contains(name.as_str()));
         }
         // Only adapters that can run compute shaders.
-        adapters.retain(|a| a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS));
+        adapters.retain(|a| {
+            a.get_downlevel_capabilities()
+                .flags
+                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+        });
         adapters.sort_by_key(|a| device_type_rank(a.get_info().device_type));
         let Some(adapter) = adapters.into_iter().next() else {
             let hint = match wanted_name {
@@ -207,13 +224,22 @@ impl GpuContext {
             // Rounded to the storage-offset alignment; wgpu then enforces the lowered limit too.
             let align = limits.min_storage_buffer_offset_alignment.max(4) as u64;
             let cap = (cap / align).max(1) * align;
-            limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(cap);
+            limits.max_storage_buffer_binding_size =
+                limits.max_storage_buffer_binding_size.min(cap);
             limits.max_buffer_size = limits.max_buffer_size.min(cap);
         }
         let (device, queue) = adapter
-            .request_device(&wgpu::DeviceDescriptor { label: Some("ndvg"), required_features: features, required_limits: limits.clone(), ..Default::default() })
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("ndvg"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
             .await
-            .map_err(|source| NdvgError::RequestDevice { adapter: adapter_info.name.clone(), source })?;
+            .map_err(|source| NdvgError::RequestDevice {
+                adapter: adapter_info.name.clone(),
+                source,
+            })?;
 
         let mut ctx = Self::adopt(device, queue, adapter_info, &options);
         if let Some(heap) = device_local_heap_bytes(&adapter) {
@@ -223,7 +249,10 @@ impl GpuContext {
             };
         }
         if let Some((bytes, source)) = ctx.memory_limit {
-            log::info!("device memory a run may use: {} MiB ({source})", bytes >> 20);
+            log::info!(
+                "device memory a run may use: {} MiB ({source})",
+                bytes >> 20
+            );
         }
         Ok(ctx)
     }
@@ -231,11 +260,17 @@ impl GpuContext {
     /// A context over a device and queue someone else opened (a viewer's eframe device),
     /// with the features and limits that device has: kernels that need a missing feature
     /// fall back as they do on such an adapter.
-    pub fn adopt(device: wgpu::Device, queue: wgpu::Queue, adapter_info: wgpu::AdapterInfo, options: &GpuOptions) -> Self {
+    pub fn adopt(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        adapter_info: wgpu::AdapterInfo,
+        options: &GpuOptions,
+    ) -> Self {
         let features = device.features();
         let mut limits = device.limits();
         if let Some(cap) = options.max_binding_bytes {
-            limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(cap);
+            limits.max_storage_buffer_binding_size =
+                limits.max_storage_buffer_binding_size.min(cap);
             limits.max_buffer_size = limits.max_buffer_size.min(cap);
         }
         // wgpu panics on uncaptured errors by default; keep them as messages instead. Every
@@ -248,7 +283,8 @@ impl GpuContext {
                 v.push(e.to_string());
             }
         }));
-        let native_f32_atomics = features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC) && !options.force_atomic_fallback;
+        let native_f32_atomics = features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
+            && !options.force_atomic_fallback;
         log::info!(
             "GPU adapter: {} ({:?}, {:?}); native f32 atomics: {}; timestamps: {}; max storage binding {} MiB; max uniform binding {} KiB; workgroup memory {} KiB; shader run-time checks: {}",
             adapter_info.name,
@@ -278,13 +314,20 @@ impl GpuContext {
             module: Mutex::new(""),
             counters: Counters::default(),
             memory: Default::default(),
-            uniforms: BlockRing::new(uniform_align, wgpu::BufferUsages::UNIFORM, "uniform ring", max_buffer),
+            uniforms: BlockRing::new(
+                uniform_align,
+                wgpu::BufferUsages::UNIFORM,
+                "uniform ring",
+                max_buffer,
+            ),
             uploads: BlockRing::new(256, wgpu::BufferUsages::COPY_SRC, "upload ring", max_buffer),
             bind_groups: Default::default(),
             staging: Mutex::new(None),
             queued: Mutex::new(Vec::new()),
             last_submission: Mutex::new(None),
-            memory_limit: options.memory_limit_bytes.map(|b| (b, "the memory limit asked for (--gpu-memory)")),
+            memory_limit: options
+                .memory_limit_bytes
+                .map(|b| (b, "the memory limit asked for (--gpu-memory)")),
             batch_sample_cap: std::sync::atomic::AtomicU32::new(u32::MAX),
         }
     }
@@ -300,7 +343,8 @@ impl GpuContext {
     /// A hardware GPU rather than a CPU adapter such as llvmpipe: a discrete GPU, or one with
     /// subgroups of 32 or more lanes. Kernels written for GPUs are chosen where this holds.
     pub fn is_hardware_gpu(&self) -> bool {
-        self.adapter_info.device_type == wgpu::DeviceType::DiscreteGpu || self.subgroup_min_size().is_some_and(|s| s >= 32)
+        self.adapter_info.device_type == wgpu::DeviceType::DiscreteGpu
+            || self.subgroup_min_size().is_some_and(|s| s >= 32)
     }
 
     /// The MLP kernels asked for the whole device ([`GpuOptions::mlp_kernels`]).
@@ -315,7 +359,9 @@ impl GpuContext {
 
     /// The smallest subgroup the adapter may run, where WGSL subgroup operations are enabled.
     pub fn subgroup_min_size(&self) -> Option<u32> {
-        self.features.contains(wgpu::Features::SUBGROUP).then_some(self.adapter_info.subgroup_min_size)
+        self.features
+            .contains(wgpu::Features::SUBGROUP)
+            .then_some(self.adapter_info.subgroup_min_size)
     }
 
     pub fn has_timestamps(&self) -> bool {
@@ -324,7 +370,9 @@ impl GpuContext {
 
     /// Largest byte size one storage binding may have on this device.
     pub fn max_binding_bytes(&self) -> u64 {
-        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// Compiles (once per context) and returns the kernel described by `spec`.
@@ -346,7 +394,12 @@ impl GpuContext {
 
     /// Runs `f` inside validation and out-of-memory error scopes and turns a captured error
     /// into [`NdvgError::Gpu`] naming `kernel` and `sizes`.
-    pub fn scoped<T>(&self, kernel: &str, sizes: &dyn Fn() -> String, f: impl FnOnce() -> T) -> Result<T> {
+    pub fn scoped<T>(
+        &self,
+        kernel: &str,
+        sizes: &dyn Fn() -> String,
+        f: impl FnOnce() -> T,
+    ) -> Result<T> {
         self.counters.scopes.fetch_add(2, Ordering::Relaxed);
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -354,10 +407,18 @@ impl GpuContext {
         let v = pollster::block_on(validation.pop());
         let o = pollster::block_on(oom.pop());
         if let Some(e) = v.or(o) {
-            return Err(NdvgError::Gpu { kernel: kernel.to_string(), sizes: sizes(), message: e.to_string() });
+            return Err(NdvgError::Gpu {
+                kernel: kernel.to_string(),
+                sizes: sizes(),
+                message: e.to_string(),
+            });
         }
         if let Some(msg) = self.uncaptured.lock().ok().and_then(|mut v| v.pop()) {
-            return Err(NdvgError::Gpu { kernel: kernel.to_string(), sizes: sizes(), message: msg });
+            return Err(NdvgError::Gpu {
+                kernel: kernel.to_string(),
+                sizes: sizes(),
+                message: msg,
+            });
         }
         Ok(out)
     }
@@ -368,7 +429,10 @@ impl GpuContext {
     /// one submit.
     pub fn submit(&self, label: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
         let buffer = self.scoped(label, &|| String::from("recording"), || encoder.finish())?;
-        self.queued.lock().unwrap_or_else(|e| e.into_inner()).push(buffer);
+        self.queued
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(buffer);
         Ok(())
     }
 
@@ -386,24 +450,36 @@ impl GpuContext {
             self.uniforms.flush(&self.queue);
             self.uploads.flush(&self.queue);
             let index = self.queue.submit(buffers);
-            *self.last_submission.lock().unwrap_or_else(|e| e.into_inner()) = Some(index);
+            *self
+                .last_submission
+                .lock()
+                .unwrap_or_else(|e| e.into_inner()) = Some(index);
         })
     }
 
     /// The index of the last submission made by [`Self::flush`].
     pub(crate) fn last_submission(&self) -> Option<wgpu::SubmissionIndex> {
-        self.last_submission.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        self.last_submission
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// Blocks until submission `index` has finished and its callbacks have run: a wait for
     /// old work, counted apart from [`Self::wait`]'s (see [`HostCounts::in_flight_waits`]).
     pub(crate) fn wait_for_submission(&self, index: wgpu::SubmissionIndex) -> Result<()> {
         Counters::add(&self.counters.in_flight_waits);
-        self.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None }).map(|_| ()).map_err(|e| NdvgError::Gpu {
-            kernel: "poll".into(),
-            sizes: String::new(),
-            message: e.to_string(),
-        })
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            })
+            .map(|_| ())
+            .map_err(|e| NdvgError::Gpu {
+                kernel: "poll".into(),
+                sizes: String::new(),
+                message: e.to_string(),
+            })
     }
 
     /// A parameter block holding `bytes` in the uniform ring, bound at a dynamic offset by the
@@ -417,18 +493,28 @@ impl GpuContext {
 
     /// `bytes` staged in the upload ring, for an encoder to copy from.
     pub(crate) fn upload_block(&self, bytes: &[u8]) -> UniformSlice {
-        self.uploads.push(&self.device, bytes, || Counters::add(&self.counters.buffers))
+        self.uploads.push(&self.device, bytes, || {
+            Counters::add(&self.counters.buffers)
+        })
     }
 
     pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
-        self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
     /// Submits the queued work and blocks until all of it has finished.
     pub fn wait(&self) -> Result<()> {
         self.flush()?;
         Counters::add(&self.counters.waits);
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| NdvgError::Gpu { kernel: "poll".into(), sizes: String::new(), message: e.to_string() })
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| NdvgError::Gpu {
+                kernel: "poll".into(),
+                sizes: String::new(),
+                message: e.to_string(),
+            })
     }
 
     /// The most device memory a run may use, and where that figure comes from; `None` where
@@ -445,13 +531,17 @@ impl GpuContext {
     /// Caps the samples of one batch (work beyond it is split into more parts), so that a
     /// run's batch buffers fit the device's memory.
     pub fn cap_batch_samples(&self, samples: u32) {
-        self.batch_sample_cap.store(samples.max(1), Ordering::Relaxed);
+        self.batch_sample_cap
+            .store(samples.max(1), Ordering::Relaxed);
     }
 
     /// (live, peak) bytes of the tensors this context created: the peak is the most device
     /// memory the run's own data took at once.
     pub fn tensor_bytes(&self) -> (u64, u64) {
-        (self.memory.live.load(Ordering::Relaxed), self.memory.peak.load(Ordering::Relaxed))
+        (
+            self.memory.live.load(Ordering::Relaxed),
+            self.memory.peak.load(Ordering::Relaxed),
+        )
     }
 
     /// Bind groups held for reuse (each binds only live tensors).
@@ -478,7 +568,10 @@ impl GpuContext {
     /// timestamp queries; otherwise this is a no-op and [`Self::end_profiling`] returns nothing).
     pub fn begin_profiling(&self, max_dispatches: u32) {
         if !self.has_timestamps() {
-            log::warn!("adapter '{}' has no timestamp queries: per-kernel times unavailable", self.adapter_info.name);
+            log::warn!(
+                "adapter '{}' has no timestamp queries: per-kernel times unavailable",
+                self.adapter_info.name
+            );
             return;
         }
         if let Ok(mut p) = self.profiler.lock() {
@@ -496,7 +589,11 @@ impl GpuContext {
     }
 
     /// Timestamp writes for the next dispatch named `name`, if profiling.
-    pub(crate) fn with_timestamps<T>(&self, name: &str, f: impl FnOnce(Option<wgpu::ComputePassTimestampWrites<'_>>) -> T) -> T {
+    pub(crate) fn with_timestamps<T>(
+        &self,
+        name: &str,
+        f: impl FnOnce(Option<wgpu::ComputePassTimestampWrites<'_>>) -> T,
+    ) -> T {
         let module = self.module.lock().map(|m| *m).unwrap_or("");
         let guard = self.profiler.lock().ok();
         match guard.as_ref().and_then(|g| g.as_ref()) {
@@ -508,7 +605,11 @@ impl GpuContext {
     /// Runs `f` with its dispatches attributed to `module` (a part of the model, such as
     /// "deformation MLP"), in the profiler's timings; the previous module is restored after.
     pub fn in_module<T>(&self, module: &'static str, f: impl FnOnce() -> T) -> T {
-        let previous = self.module.lock().map(|mut m| std::mem::replace(&mut *m, module)).unwrap_or("");
+        let previous = self
+            .module
+            .lock()
+            .map(|mut m| std::mem::replace(&mut *m, module))
+            .unwrap_or("");
         let out = f();
         if let Ok(mut m) = self.module.lock() {
             *m = previous;

@@ -20,7 +20,12 @@ pub struct KernelSpec {
 
 impl KernelSpec {
     pub fn new(file: &'static str, entry: &'static str) -> Self {
-        Self { file, entry, consts: Vec::new(), flags: Vec::new() }
+        Self {
+            file,
+            entry,
+            consts: Vec::new(),
+            flags: Vec::new(),
+        }
     }
 
     pub fn with_const(mut self, name: &'static str, value: u32) -> Self {
@@ -44,7 +49,11 @@ impl KernelSpec {
         if self.consts.is_empty() {
             format!("{}.{}", self.file, self.entry)
         } else {
-            let c: Vec<String> = self.consts.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            let c: Vec<String> = self
+                .consts
+                .iter()
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect();
             format!("{}.{}[{}]", self.file, self.entry, c.join(","))
         }
     }
@@ -89,26 +98,54 @@ enum BindingKind {
 /// layout would hold), with their kinds: the explicit layout that lets parameter blocks be
 /// bound at dynamic offsets.
 fn reflect_entry(file: &str, source: &str, entry: &str) -> Result<Vec<UsedBinding>> {
-    let err = |message: String| NdvgError::Shader { file: format!("{file}.wgsl"), message };
+    let err = |message: String| NdvgError::Shader {
+        file: format!("{file}.wgsl"),
+        message,
+    };
     let module = naga::front::wgsl::parse_str(source).map_err(|e| err(e.emit_to_string(source)))?;
     // Only the analysis (which globals each function uses) is needed; wgpu validates fully.
-    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::empty(), naga::valid::Capabilities::all()).validate(&module).map_err(|e| err(format!("{e:?}")))?;
-    let index = module.entry_points.iter().position(|e| e.name == entry).ok_or_else(|| err(format!("no entry point '{entry}'")))?;
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::empty(),
+        naga::valid::Capabilities::all(),
+    )
+    .validate(&module)
+    .map_err(|e| err(format!("{e:?}")))?;
+    let index = module
+        .entry_points
+        .iter()
+        .position(|e| e.name == entry)
+        .ok_or_else(|| err(format!("no entry point '{entry}'")))?;
     let uses = info.get_entry_point(index);
     let mut used = Vec::new();
     for (handle, var) in module.global_variables.iter() {
-        let Some(binding) = var.binding.as_ref().filter(|b| b.group == 0) else { continue };
+        let Some(binding) = var.binding.as_ref().filter(|b| b.group == 0) else {
+            continue;
+        };
         if uses[handle].is_empty() {
             continue;
         }
         let name = var.name.clone().unwrap_or_default();
         let kind = match var.space {
-            naga::AddressSpace::Storage { access } => BindingKind::Storage { read_only: !access.contains(naga::StorageAccess::STORE) },
-            naga::AddressSpace::Uniform if matches!(module.types[var.ty].inner, naga::TypeInner::Struct { .. }) => BindingKind::UniformBlock,
+            naga::AddressSpace::Storage { access } => BindingKind::Storage {
+                read_only: !access.contains(naga::StorageAccess::STORE),
+            },
+            naga::AddressSpace::Uniform
+                if matches!(module.types[var.ty].inner, naga::TypeInner::Struct { .. }) =>
+            {
+                BindingKind::UniformBlock
+            }
             naga::AddressSpace::Uniform => BindingKind::UniformArray,
-            other => return Err(err(format!("binding '{name}' is in address space {other:?}, which the kernels do not bind"))),
+            other => {
+                return Err(err(format!(
+                    "binding '{name}' is in address space {other:?}, which the kernels do not bind"
+                )))
+            }
         };
-        used.push(UsedBinding { name, binding: binding.binding, kind });
+        used.push(UsedBinding {
+            name,
+            binding: binding.binding,
+            kind,
+        });
     }
     used.sort_by_key(|u| u.binding);
     Ok(used)
@@ -116,8 +153,20 @@ fn reflect_entry(file: &str, source: &str, entry: &str) -> Result<Vec<UsedBindin
 
 /// The group-0 resource variables of a composed shader with their binding numbers.
 pub fn reflect_bindings(file: &str, source: &str) -> Result<Vec<(String, u32)>> {
-    let module = naga::front::wgsl::parse_str(source).map_err(|e| NdvgError::Shader { file: format!("{file}.wgsl"), message: e.emit_to_string(source) })?;
-    Ok(module.global_variables.iter().filter_map(|(_, v)| Some((v.name.clone()?, v.binding.as_ref().filter(|b| b.group == 0)?.binding))).collect())
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| NdvgError::Shader {
+        file: format!("{file}.wgsl"),
+        message: e.emit_to_string(source),
+    })?;
+    Ok(module
+        .global_variables
+        .iter()
+        .filter_map(|(_, v)| {
+            Some((
+                v.name.clone()?,
+                v.binding.as_ref().filter(|b| b.group == 0)?.binding,
+            ))
+        })
+        .collect())
 }
 
 /// Workgroup counts for `n_items` one-per-invocation items in workgroups of `wg_size`,
@@ -144,8 +193,12 @@ impl ComputeKernel {
                     visibility: wgpu::ShaderStages::COMPUTE,
                     ty: wgpu::BindingType::Buffer {
                         ty: match u.kind {
-                            BindingKind::Storage { read_only } => wgpu::BufferBindingType::Storage { read_only },
-                            BindingKind::UniformBlock | BindingKind::UniformArray => wgpu::BufferBindingType::Uniform,
+                            BindingKind::Storage { read_only } => {
+                                wgpu::BufferBindingType::Storage { read_only }
+                            }
+                            BindingKind::UniformBlock | BindingKind::UniformArray => {
+                                wgpu::BufferBindingType::Uniform
+                            }
                         },
                         has_dynamic_offset: u.kind == BindingKind::UniformBlock,
                         min_binding_size: None,
@@ -153,9 +206,23 @@ impl ComputeKernel {
                     count: None,
                 })
                 .collect();
-            let layout = ctx.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&name), entries: &entries });
-            let pipeline_layout = ctx.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(&name), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
-            let desc = wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) };
+            let layout = ctx
+                .device
+                .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                    label: Some(&name),
+                    entries: &entries,
+                });
+            let pipeline_layout =
+                ctx.device
+                    .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                        label: Some(&name),
+                        bind_group_layouts: &[Some(&layout)],
+                        immediate_size: 0,
+                    });
+            let desc = wgpu::ShaderModuleDescriptor {
+                label: Some(&name),
+                source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
+            };
             let module = if ctx.checked_shaders() {
                 ctx.device.create_shader_module(desc)
             } else {
@@ -164,56 +231,106 @@ impl ComputeKernel {
                 // a bounded trip count, and no divisor can be zero; on Vulkan the driver's
                 // robust buffer access (which wgpu always enables) still confines accesses to
                 // their bindings.
-                unsafe { ctx.device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+                unsafe {
+                    ctx.device
+                        .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+                }
             };
-            let pipeline = ctx.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(&name),
-                layout: Some(&pipeline_layout),
-                module: &module,
-                entry_point: Some(spec.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &[],
-                    // Our kernels initialise the workgroup memory they read.
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            });
+            let pipeline = ctx
+                .device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(&name),
+                    layout: Some(&pipeline_layout),
+                    module: &module,
+                    entry_point: Some(spec.entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &[],
+                        // Our kernels initialise the workgroup memory they read.
+                        zero_initialize_workgroup_memory: false,
+                    },
+                    cache: None,
+                });
             (pipeline, layout)
         })?;
         log::debug!("compiled {name} in {:.2}s", started.elapsed().as_secs_f64());
         let bindings = reflect_bindings(spec.file, &source)?;
-        Ok(Self { name, id: NEXT_KERNEL.fetch_add(1, Ordering::Relaxed), pipeline, layout, bindings, used })
+        Ok(Self {
+            name,
+            id: NEXT_KERNEL.fetch_add(1, Ordering::Relaxed),
+            pipeline,
+            layout,
+            bindings,
+            used,
+        })
     }
 
     /// The binding number of the shader variable `var`.
     pub fn binding(&self, var: &str) -> Result<u32> {
-        self.bindings.iter().find(|(n, _)| n == var).map(|(_, b)| *b).ok_or_else(|| {
-            let known: Vec<&str> = self.bindings.iter().map(|(n, _)| n.as_str()).collect();
-            NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("the shader declares no binding '{var}' (it has {known:?})") }
-        })
+        self.bindings
+            .iter()
+            .find(|(n, _)| n == var)
+            .map(|(_, b)| *b)
+            .ok_or_else(|| {
+                let known: Vec<&str> = self.bindings.iter().map(|(n, _)| n.as_str()).collect();
+                NdvgError::Gpu {
+                    kernel: self.name.clone(),
+                    sizes: String::new(),
+                    message: format!("the shader declares no binding '{var}' (it has {known:?})"),
+                }
+            })
     }
 
     /// Records one dispatch in its own compute pass (so the profiler can time it), with each
     /// resource bound to the shader variable it is named after. The bind group is the cached
     /// one where these resources were bound before; parameter blocks go at dynamic offsets.
-    pub fn dispatch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], groups: [u32; 3]) -> Result<()> {
+    pub fn dispatch(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        bindings: &[(&str, Bind<'_>)],
+        groups: [u32; 3],
+    ) -> Result<()> {
         let max = ctx.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
-            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("workgroups {groups:?}"), message: format!("more than {max} workgroups in one dimension") });
+            return Err(NdvgError::Gpu {
+                kernel: self.name.clone(),
+                sizes: format!("workgroups {groups:?}"),
+                message: format!("more than {max} workgroups in one dimension"),
+            });
         }
         self.launch(ctx, encoder, bindings, Launch::Direct(groups))
     }
 
     /// [`Self::dispatch`] with the workgroup counts read by the device from `args` (three
     /// u32 at byte `offset`, written by earlier work): see [`super::rows`].
-    pub fn dispatch_indirect(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], args: &GpuTensor, offset: u64) -> Result<()> {
+    pub fn dispatch_indirect(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        bindings: &[(&str, Bind<'_>)],
+        args: &GpuTensor,
+        offset: u64,
+    ) -> Result<()> {
         if offset + 12 > args.len as u64 * 4 || !offset.is_multiple_of(4) {
-            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: format!("indirect args at byte {offset} of '{}' ({} values)", args.label, args.len), message: "out of range".into() });
+            return Err(NdvgError::Gpu {
+                kernel: self.name.clone(),
+                sizes: format!(
+                    "indirect args at byte {offset} of '{}' ({} values)",
+                    args.label, args.len
+                ),
+                message: "out of range".into(),
+            });
         }
         self.launch(ctx, encoder, bindings, Launch::Indirect(args, offset))
     }
 
-    fn launch(&self, ctx: &GpuContext, encoder: &mut wgpu::CommandEncoder, bindings: &[(&str, Bind<'_>)], launch: Launch<'_>) -> Result<()> {
+    fn launch(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        bindings: &[(&str, Bind<'_>)],
+        launch: Launch<'_>,
+    ) -> Result<()> {
         super::context::Counters::add(&ctx.counters.dispatches);
         let mut numbered = Vec::with_capacity(bindings.len());
         for (var, b) in bindings {
@@ -221,13 +338,32 @@ impl ComputeKernel {
             let used = self.used.iter().find(|u| u.binding == n);
             let block = matches!(b, Bind::Uniform(_));
             if used.is_some_and(|u| (u.kind == BindingKind::UniformBlock) != block) {
-                let want = if block { "a tensor" } else { "a parameter block (GpuContext::uniform_block)" };
-                return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("binding '{var}' takes {want}") });
+                let want = if block {
+                    "a tensor"
+                } else {
+                    "a parameter block (GpuContext::uniform_block)"
+                };
+                return Err(NdvgError::Gpu {
+                    kernel: self.name.clone(),
+                    sizes: String::new(),
+                    message: format!("binding '{var}' takes {want}"),
+                });
             }
             numbered.push((n, b));
         }
-        if let Some(missing) = self.used.iter().find(|u| !numbered.iter().any(|(n, _)| *n == u.binding)) {
-            return Err(NdvgError::Gpu { kernel: self.name.clone(), sizes: String::new(), message: format!("the dispatch binds nothing to '{}', which the entry point uses", missing.name) });
+        if let Some(missing) = self
+            .used
+            .iter()
+            .find(|u| !numbered.iter().any(|(n, _)| *n == u.binding))
+        {
+            return Err(NdvgError::Gpu {
+                kernel: self.name.clone(),
+                sizes: String::new(),
+                message: format!(
+                    "the dispatch binds nothing to '{}', which the entry point uses",
+                    missing.name
+                ),
+            });
         }
         // Dynamic offsets are given in binding order.
         numbered.sort_by_key(|(n, _)| *n);
@@ -236,10 +372,24 @@ impl ComputeKernel {
             Some(g) => g,
             None => {
                 super::context::Counters::add(&ctx.counters.bind_groups);
-                let entries: Vec<wgpu::BindGroupEntry> = numbered.iter().map(|(n, b)| wgpu::BindGroupEntry { binding: *n, resource: resource(b) }).collect();
-                let g = ctx.scoped(&self.name, &|| format!("bind group with {} bindings", entries.len()), || {
-                    ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&self.name), layout: &self.layout, entries: &entries })
-                })?;
+                let entries: Vec<wgpu::BindGroupEntry> = numbered
+                    .iter()
+                    .map(|(n, b)| wgpu::BindGroupEntry {
+                        binding: *n,
+                        resource: resource(b),
+                    })
+                    .collect();
+                let g = ctx.scoped(
+                    &self.name,
+                    &|| format!("bind group with {} bindings", entries.len()),
+                    || {
+                        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                            label: Some(&self.name),
+                            layout: &self.layout,
+                            entries: &entries,
+                        })
+                    },
+                )?;
                 ctx.bind_groups.insert(key, g.clone());
                 g
             }
@@ -252,12 +402,17 @@ impl ComputeKernel {
             })
             .collect();
         ctx.with_timestamps(&self.name, |timestamp_writes| {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&self.name), timestamp_writes });
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(&self.name),
+                timestamp_writes,
+            });
             pass.set_pipeline(&self.pipeline);
             pass.set_bind_group(0, &bind_group, &offsets);
             match launch {
                 Launch::Direct(groups) => pass.dispatch_workgroups(groups[0], groups[1], groups[2]),
-                Launch::Indirect(args, offset) => pass.dispatch_workgroups_indirect(&args.buffer, offset),
+                Launch::Indirect(args, offset) => {
+                    pass.dispatch_workgroups_indirect(&args.buffer, offset)
+                }
             }
         });
         Ok(())
@@ -274,7 +429,19 @@ enum Launch<'a> {
 fn resource<'a>(b: &Bind<'a>) -> wgpu::BindingResource<'a> {
     match b {
         Bind::Tensor(t) => t.buffer.as_entire_binding(),
-        Bind::Range { tensor, offset, size } => wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &tensor.buffer, offset: *offset, size: std::num::NonZeroU64::new(*size) }),
-        Bind::Uniform(u) => wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &u.buffer, offset: 0, size: std::num::NonZeroU64::new(u.size) }),
+        Bind::Range {
+            tensor,
+            offset,
+            size,
+        } => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: &tensor.buffer,
+            offset: *offset,
+            size: std::num::NonZeroU64::new(*size),
+        }),
+        Bind::Uniform(u) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: &u.buffer,
+            offset: 0,
+            size: std::num::NonZeroU64::new(u.size),
+        }),
     }
 }

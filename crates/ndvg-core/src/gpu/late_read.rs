@@ -53,30 +53,77 @@ impl LateRead {
         let slots = (0..depth.max(1))
             .map(|_| {
                 super::context::Counters::add(&ctx.counters.buffers);
-                let buffer =
-                    ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
-                Slot { buffer, state: Arc::new(Mutex::new(State::Free)), ticket: 0, submission: None }
+                let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                Slot {
+                    buffer,
+                    state: Arc::new(Mutex::new(State::Free)),
+                    ticket: 0,
+                    submission: None,
+                }
             })
             .collect();
-        Self { label: label.to_string(), words, slots, tickets: 0, arrived: Vec::new() }
+        Self {
+            label: label.to_string(),
+            words,
+            slots,
+            tickets: 0,
+            arrived: Vec::new(),
+        }
     }
 
     /// Records a copy of `words` u32 of `src` from word `first`. Where every staging buffer
     /// is still in flight, first waits for the oldest copy's submission.
-    pub fn record(&mut self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, src: &GpuTensor, first: usize) -> Result<()> {
+    pub fn record(
+        &mut self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        src: &GpuTensor,
+        first: usize,
+    ) -> Result<()> {
         if first + self.words > src.len {
-            return Err(NdvgError::invalid(&self.label, format!("words {first}..{} of '{}' ({} words)", first + self.words, src.label, src.len)));
+            return Err(NdvgError::invalid(
+                &self.label,
+                format!(
+                    "words {first}..{} of '{}' ({} words)",
+                    first + self.words,
+                    src.label,
+                    src.len
+                ),
+            ));
         }
         if !self.slots.iter().any(|s| *state(&s.state) == State::Free) {
-            let oldest = self.slots.iter().filter(|s| *state(&s.state) == State::Mapping).min_by_key(|s| s.ticket).and_then(|s| s.submission.clone());
+            let oldest = self
+                .slots
+                .iter()
+                .filter(|s| *state(&s.state) == State::Mapping)
+                .min_by_key(|s| s.ticket)
+                .and_then(|s| s.submission.clone());
             let index = oldest.ok_or_else(|| NdvgError::invalid(&self.label, "every staging buffer is recorded but none submitted (LateRead::submitted after each flush)"))?;
             ctx.wait_for_submission(index)?;
             self.collect()?;
         }
-        let Some(slot) = self.slots.iter_mut().find(|s| *state(&s.state) == State::Free) else {
-            return Err(NdvgError::invalid(&self.label, "no staging buffer came free after its submission finished"));
+        let Some(slot) = self
+            .slots
+            .iter_mut()
+            .find(|s| *state(&s.state) == State::Free)
+        else {
+            return Err(NdvgError::invalid(
+                &self.label,
+                "no staging buffer came free after its submission finished",
+            ));
         };
-        enc.copy_buffer_to_buffer(&src.buffer, first as u64 * 4, &slot.buffer, 0, Some(self.words as u64 * 4));
+        enc.copy_buffer_to_buffer(
+            &src.buffer,
+            first as u64 * 4,
+            &slot.buffer,
+            0,
+            Some(self.words as u64 * 4),
+        );
         *state(&slot.state) = State::Recorded;
         self.tickets += 1;
         slot.ticket = self.tickets;
@@ -94,16 +141,27 @@ impl LateRead {
             slot.submission = index.clone();
             *state(&slot.state) = State::Mapping;
             let flag = slot.state.clone();
-            slot.buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-                *state(&flag) = if r.is_ok() { State::Ready } else { State::Failed };
-            });
+            slot.buffer
+                .slice(..)
+                .map_async(wgpu::MapMode::Read, move |r| {
+                    *state(&flag) = if r.is_ok() {
+                        State::Ready
+                    } else {
+                        State::Failed
+                    };
+                });
         }
     }
 
     /// Polls the device without blocking and returns the copies that have arrived, oldest
     /// first; their staging buffers are free again.
     pub fn take(&mut self, ctx: &GpuContext) -> Result<Vec<Vec<u32>>> {
-        ctx.device.poll(wgpu::PollType::Poll).map_err(|e| NdvgError::Readback { label: self.label.clone(), message: e.to_string() })?;
+        ctx.device
+            .poll(wgpu::PollType::Poll)
+            .map_err(|e| NdvgError::Readback {
+                label: self.label.clone(),
+                message: e.to_string(),
+            })?;
         self.collect()?;
         let mut arrived = std::mem::take(&mut self.arrived);
         arrived.sort_by_key(|(ticket, _)| *ticket);
@@ -112,14 +170,31 @@ impl LateRead {
 
     /// Moves the mapped copies into `arrived` and frees their staging buffers.
     fn collect(&mut self) -> Result<()> {
-        for slot in self.slots.iter_mut().filter(|s| matches!(*state(&s.state), State::Ready | State::Failed)) {
+        for slot in self
+            .slots
+            .iter_mut()
+            .filter(|s| matches!(*state(&s.state), State::Ready | State::Failed))
+        {
             let failed = *state(&slot.state) == State::Failed;
             *state(&slot.state) = State::Free;
             if failed {
-                return Err(NdvgError::Readback { label: self.label.clone(), message: "mapping a staging buffer failed".into() });
+                return Err(NdvgError::Readback {
+                    label: self.label.clone(),
+                    message: "mapping a staging buffer failed".into(),
+                });
             }
-            let view = slot.buffer.slice(..).get_mapped_range().map_err(|e| NdvgError::Readback { label: self.label.clone(), message: e.to_string() })?;
-            self.arrived.push((slot.ticket, bytemuck::cast_slice::<u8, u32>(&view[..self.words * 4]).to_vec()));
+            let view =
+                slot.buffer
+                    .slice(..)
+                    .get_mapped_range()
+                    .map_err(|e| NdvgError::Readback {
+                        label: self.label.clone(),
+                        message: e.to_string(),
+                    })?;
+            self.arrived.push((
+                slot.ticket,
+                bytemuck::cast_slice::<u8, u32>(&view[..self.words * 4]).to_vec(),
+            ));
             drop(view);
             slot.buffer.unmap();
         }

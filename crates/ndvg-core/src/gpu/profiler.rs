@@ -23,22 +23,41 @@ pub(crate) struct Profiler {
 impl Profiler {
     pub(crate) fn new(ctx: &GpuContext, max_dispatches: u32) -> Self {
         let capacity = max_dispatches.clamp(1, 2048);
-        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("kernel timestamps"), ty: wgpu::QueryType::Timestamp, count: capacity * 2 });
-        Self { queries, capacity, labels: Mutex::new(Vec::new()) }
+        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("kernel timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count: capacity * 2,
+        });
+        Self {
+            queries,
+            capacity,
+            labels: Mutex::new(Vec::new()),
+        }
     }
 
-    pub(crate) fn next_writes(&self, name: &str, module: &'static str) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
+    pub(crate) fn next_writes(
+        &self,
+        name: &str,
+        module: &'static str,
+    ) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
         let mut labels = self.labels.lock().ok()?;
         let i = labels.len() as u32;
         if i >= self.capacity {
             if i == self.capacity {
-                log::warn!("profiler full after {} dispatches; later ones are untimed", self.capacity);
+                log::warn!(
+                    "profiler full after {} dispatches; later ones are untimed",
+                    self.capacity
+                );
                 labels.push((String::new(), ""));
             }
             return None;
         }
         labels.push((name.to_string(), module));
-        Some(wgpu::ComputePassTimestampWrites { query_set: &self.queries, beginning_of_pass_write_index: Some(2 * i), end_of_pass_write_index: Some(2 * i + 1) })
+        Some(wgpu::ComputePassTimestampWrites {
+            query_set: &self.queries,
+            beginning_of_pass_write_index: Some(2 * i),
+            end_of_pass_write_index: Some(2 * i + 1),
+        })
     }
 
     pub(crate) fn finish(self, ctx: &GpuContext) -> Result<Vec<KernelTiming>> {
@@ -65,11 +84,18 @@ impl Profiler {
             .enumerate()
             .map(|(i, (kernel, module))| {
                 let (a, b) = (raw[2 * i], raw[2 * i + 1]);
-                KernelTiming { kernel, module: module.to_string(), nanos: b.saturating_sub(a) as f64 * period }
+                KernelTiming {
+                    kernel,
+                    module: module.to_string(),
+                    nanos: b.saturating_sub(a) as f64 * period,
+                }
             })
             .collect();
         if raw.is_empty() {
-            return Err(NdvgError::Readback { label: "timestamps".into(), message: "empty".into() });
+            return Err(NdvgError::Readback {
+                label: "timestamps".into(),
+                message: "empty".into(),
+            });
         }
         Ok(timings)
     }

@@ -63,15 +63,30 @@ impl DeviceRows {
 
     /// A count of at most `capacity` rows, for consumers whose workgroups cover each of
     /// `rows_per_group` rows.
-    pub fn new(ctx: &GpuContext, label: &str, capacity: u32, rows_per_group: &[u32]) -> Result<Self> {
+    pub fn new(
+        ctx: &GpuContext,
+        label: &str,
+        capacity: u32,
+        rows_per_group: &[u32],
+    ) -> Result<Self> {
         let mut sizes: Vec<u32> = rows_per_group.to_vec();
         sizes.sort_unstable();
         sizes.dedup();
         if sizes.is_empty() || sizes.len() > Self::MAX_SIZES || sizes[0] == 0 {
-            return Err(NdvgError::invalid(label, format!("1 to {} non-zero workgroup sizes, not {rows_per_group:?}", Self::MAX_SIZES)));
+            return Err(NdvgError::invalid(
+                label,
+                format!(
+                    "1 to {} non-zero workgroup sizes, not {rows_per_group:?}",
+                    Self::MAX_SIZES
+                ),
+            ));
         }
         let words = GpuTensor::zeros(ctx, label, Self::HEADER_WORDS + 3 * sizes.len())?;
-        Ok(Self { words, capacity, rows_per_group: sizes })
+        Ok(Self {
+            words,
+            capacity,
+            rows_per_group: sizes,
+        })
     }
 
     /// Byte offset of the dispatch record for workgroups of `rows_per_group` rows.
@@ -86,12 +101,30 @@ impl DeviceRows {
 /// Where `rows` is a device count, records its copy into the u32 at byte `count_field` of
 /// the parameter block `block` (for a dispatch whose workgroups do not follow the count, such
 /// as one looping over tiles or one workgroup per column); nothing for a host count.
-pub fn patch_count(kernel: &str, encoder: &mut wgpu::CommandEncoder, rows: Rows<'_>, block: &UniformSlice, count_field: usize) -> Result<()> {
+pub fn patch_count(
+    kernel: &str,
+    encoder: &mut wgpu::CommandEncoder,
+    rows: Rows<'_>,
+    block: &UniformSlice,
+    count_field: usize,
+) -> Result<()> {
     if let Rows::Device(d) = rows {
         if count_field + 4 > block.size as usize {
-            return Err(NdvgError::invalid(kernel, format!("count field at byte {count_field} of a {}-byte parameter block", block.size)));
+            return Err(NdvgError::invalid(
+                kernel,
+                format!(
+                    "count field at byte {count_field} of a {}-byte parameter block",
+                    block.size
+                ),
+            ));
         }
-        encoder.copy_buffer_to_buffer(&d.words.buffer, 0, &block.buffer, block.offset as u64 + count_field as u64, Some(4));
+        encoder.copy_buffer_to_buffer(
+            &d.words.buffer,
+            0,
+            &block.buffer,
+            block.offset as u64 + count_field as u64,
+            Some(4),
+        );
     }
     Ok(())
 }
@@ -112,7 +145,9 @@ impl ComputeKernel {
         rows_per_group: u32,
     ) -> Result<()> {
         match rows {
-            Rows::Host(n) => self.dispatch(ctx, encoder, bindings, groups_1d(n as u64, rows_per_group)),
+            Rows::Host(n) => {
+                self.dispatch(ctx, encoder, bindings, groups_1d(n as u64, rows_per_group))
+            }
             Rows::Device(d) => {
                 let offset = d.args_offset(&self.name, rows_per_group)?;
                 patch_count(&self.name, encoder, rows, block, count_field)?;

@@ -52,7 +52,17 @@ impl Adam {
     }
 
     /// One step (1-based `t`) over one parameter group; all four buffers hold `param.len` values.
-    pub fn step(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, h: &AdamHyper, t: u32, param: &GpuTensor, grad: &GpuTensor, m: &GpuTensor, v: &GpuTensor) -> Result<()> {
+    pub fn step(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        h: &AdamHyper,
+        t: u32,
+        param: &GpuTensor,
+        grad: &GpuTensor,
+        m: &GpuTensor,
+        v: &GpuTensor,
+    ) -> Result<()> {
         self.guarded_step(ctx, enc, h, t, param, grad, m, v, &self.no_guard, 0)
     }
 
@@ -74,7 +84,10 @@ impl Adam {
     ) -> Result<()> {
         let n = param.len;
         if [grad.len, m.len, v.len].iter().any(|&l| l != n) || t == 0 {
-            return Err(NdvgError::invalid(&self.step.name, format!("lengths {n}/{}/{}/{} or step {t}", grad.len, m.len, v.len)));
+            return Err(NdvgError::invalid(
+                &self.step.name,
+                format!("lengths {n}/{}/{}/{} or step {t}", grad.len, m.len, v.len),
+            ));
         }
         let p = Params {
             n: n as u32,
@@ -91,41 +104,122 @@ impl Adam {
             _pad2: 0,
         };
         if guard_len as usize > guard.len {
-            return Err(NdvgError::invalid(&self.step.name, format!("guard of {} slots, {guard_len} consulted", guard.len)));
+            return Err(NdvgError::invalid(
+                &self.step.name,
+                format!("guard of {} slots, {guard_len} consulted", guard.len),
+            ));
         }
         let u = crate::gpu_uniform(ctx, &p);
         self.step.dispatch(
             ctx,
             enc,
-            &[("P", u.binding()), ("param", param.binding()), ("grad", grad.binding()), ("moment1", m.binding()), ("moment2", v.binding()), ("guard", guard.binding())],
+            &[
+                ("P", u.binding()),
+                ("param", param.binding()),
+                ("grad", grad.binding()),
+                ("moment1", m.binding()),
+                ("moment2", v.binding()),
+                ("guard", guard.binding()),
+            ],
             groups_1d(n as u64, 256),
         )
     }
 
     /// Sets `guard[slot]` where any value of `grad` is NaN or infinite.
-    pub fn check_finite(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grad: &GpuTensor, guard: &GpuTensor, slot: u32) -> Result<()> {
+    pub fn check_finite(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        grad: &GpuTensor,
+        guard: &GpuTensor,
+        slot: u32,
+    ) -> Result<()> {
         if slot as usize >= guard.len {
-            return Err(NdvgError::invalid(&self.check_finite.name, format!("slot {slot} of a guard of {}", guard.len)));
+            return Err(NdvgError::invalid(
+                &self.check_finite.name,
+                format!("slot {slot} of a guard of {}", guard.len),
+            ));
         }
-        let u = crate::gpu_uniform(ctx, &GuardParams { n: grad.len as u32, slot, _pad0: 0, _pad1: 0 });
-        self.check_finite.dispatch(ctx, enc, &[("G", u.binding()), ("grad", grad.binding()), ("guard", guard.binding())], groups_1d(grad.len as u64, 256))
+        let u = crate::gpu_uniform(
+            ctx,
+            &GuardParams {
+                n: grad.len as u32,
+                slot,
+                _pad0: 0,
+                _pad1: 0,
+            },
+        );
+        self.check_finite.dispatch(
+            ctx,
+            enc,
+            &[
+                ("G", u.binding()),
+                ("grad", grad.binding()),
+                ("guard", guard.binding()),
+            ],
+            groups_1d(grad.len as u64, 256),
+        )
     }
 
     /// After a guarded step: adds the first `groups` slots of `guard` to `totals` (its last
     /// entry, index `groups`, counts the steps not applied) and clears the guard.
-    pub fn tally(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, guard: &GpuTensor, totals: &GpuTensor, groups: u32) -> Result<()> {
+    pub fn tally(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        guard: &GpuTensor,
+        totals: &GpuTensor,
+        groups: u32,
+    ) -> Result<()> {
         if groups as usize > guard.len || totals.len <= groups as usize {
-            return Err(NdvgError::invalid(&self.tally_guard.name, format!("{groups} groups, a guard of {} and totals of {}", guard.len, totals.len)));
+            return Err(NdvgError::invalid(
+                &self.tally_guard.name,
+                format!(
+                    "{groups} groups, a guard of {} and totals of {}",
+                    guard.len, totals.len
+                ),
+            ));
         }
-        let u = crate::gpu_uniform(ctx, &GuardParams { n: groups, slot: 0, _pad0: 0, _pad1: 0 });
-        self.tally_guard.dispatch(ctx, enc, &[("G", u.binding()), ("guard", guard.binding()), ("totals", totals.binding())], [1, 1, 1])
+        let u = crate::gpu_uniform(
+            ctx,
+            &GuardParams {
+                n: groups,
+                slot: 0,
+                _pad0: 0,
+                _pad1: 0,
+            },
+        );
+        self.tally_guard.dispatch(
+            ctx,
+            enc,
+            &[
+                ("G", u.binding()),
+                ("guard", guard.binding()),
+                ("totals", totals.binding()),
+            ],
+            [1, 1, 1],
+        )
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
-        crate::gpu::contract::uniform_layout!("adam", "Params", Params { n, skip_zero_grad, lr, beta1, beta2, eps, bias_correction1, bias_correction2, guard_len }),
+        crate::gpu::contract::uniform_layout!(
+            "adam",
+            "Params",
+            Params {
+                n,
+                skip_zero_grad,
+                lr,
+                beta1,
+                beta2,
+                eps,
+                bias_correction1,
+                bias_correction2,
+                guard_len
+            }
+        ),
         crate::gpu::contract::uniform_layout!("adam", "GuardParams", GuardParams { n, slot }),
     ]
 }

@@ -32,12 +32,24 @@ pub struct Compositor {
 }
 
 fn params(s: &CompositeSettings, n_rays: u32, use_grad_weights: bool) -> Params {
-    Params { n_rays, use_grad_weights: use_grad_weights as u32, shift: s.shift as f32, interval: s.interval as f32, bg: s.bg as f32, far: s.far as f32, t_stop: s.t_stop as f32, _pad: 0 }
+    Params {
+        n_rays,
+        use_grad_weights: use_grad_weights as u32,
+        shift: s.shift as f32,
+        interval: s.interval as f32,
+        bg: s.bg as f32,
+        far: s.far as f32,
+        t_stop: s.t_stop as f32,
+        _pad: 0,
+    }
 }
 
 fn check(kernel: &str, t: &GpuTensor, n: u32, width: u32) -> Result<()> {
     if t.len < n as usize * width as usize {
-        return Err(NdvgError::invalid(kernel, format!("'{}' holds {} values, needs {n} x {width}", t.label, t.len)));
+        return Err(NdvgError::invalid(
+            kernel,
+            format!("'{}' holds {} values, needs {n} x {width}", t.label, t.len),
+        ));
     }
     Ok(())
 }
@@ -75,7 +87,13 @@ impl Compositor {
         self.forward.dispatch(
             ctx,
             enc,
-            &[("P", u.binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("sample_out", sample_out.binding()), ("ray_out", ray_out.binding())],
+            &[
+                ("P", u.binding()),
+                ("samples", samples.binding()),
+                ("segments", segments.binding()),
+                ("sample_out", sample_out.binding()),
+                ("ray_out", ray_out.binding()),
+            ],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -139,7 +157,11 @@ pub struct Marcher {
 impl Marcher {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
         let k = |e| ctx.kernel(&KernelSpec::new("composite", e));
-        Ok(Self { weights: k("march_weights")?, accumulate: k("march_accumulate")?, finish: k("march_finish")? })
+        Ok(Self {
+            weights: k("march_weights")?,
+            accumulate: k("march_accumulate")?,
+            finish: k("march_finish")?,
+        })
     }
 
     /// The initial state of `n_rays` rays: nothing seen, T = 1.
@@ -174,7 +196,13 @@ impl Marcher {
         self.weights.dispatch(
             ctx,
             enc,
-            &[("P", u.binding()), ("samples", samples.binding()), ("segments", segments.binding()), ("state", state.binding()), ("sample_out", sample_out.binding())],
+            &[
+                ("P", u.binding()),
+                ("samples", samples.binding()),
+                ("segments", segments.binding()),
+                ("state", state.binding()),
+                ("sample_out", sample_out.binding()),
+            ],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -222,16 +250,45 @@ impl Marcher {
 
     /// Each ray's final colour (over the background), depth, T and samples used into
     /// `ray_out` ([rays][6], as [`Compositor::forward`] writes it).
-    pub fn finish(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, s: &CompositeSettings, n_rays: u32, state: &GpuTensor, ray_out: &GpuTensor) -> Result<()> {
+    pub fn finish(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        s: &CompositeSettings,
+        n_rays: u32,
+        state: &GpuTensor,
+        ray_out: &GpuTensor,
+    ) -> Result<()> {
         let name = &self.finish.name;
         check(name, state, n_rays, MARCH_STATE)?;
         check(name, ray_out, n_rays, RAY_OUT)?;
         let u = crate::gpu_uniform(ctx, &params(s, n_rays, false));
-        self.finish.dispatch(ctx, enc, &[("P", u.binding()), ("state", state.binding()), ("ray_out", ray_out.binding())], groups_1d(n_rays as u64, 64))
+        self.finish.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("state", state.binding()),
+                ("ray_out", ray_out.binding()),
+            ],
+            groups_1d(n_rays as u64, 64),
+        )
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("composite", "Params", Params { n_rays, use_grad_weights, shift, interval, bg, far, t_stop })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "composite",
+        "Params",
+        Params {
+            n_rays,
+            use_grad_weights,
+            shift,
+            interval,
+            bg,
+            far,
+            t_stop
+        }
+    )]
 }

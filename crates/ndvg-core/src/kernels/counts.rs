@@ -30,33 +30,97 @@ pub struct RowCounter {
 
 impl RowCounter {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { row_args: ctx.kernel(&KernelSpec::new("counts", "row_args"))?, add_count: ctx.kernel(&KernelSpec::new("counts", "add_count"))? })
+        Ok(Self {
+            row_args: ctx.kernel(&KernelSpec::new("counts", "row_args"))?,
+            add_count: ctx.kernel(&KernelSpec::new("counts", "add_count"))?,
+        })
     }
 
     /// Records: word `slot` of `tally` (u32) += the count of `rows`.
-    pub fn add_count(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, rows: &DeviceRows, tally: &GpuTensor, slot: u32) -> Result<()> {
+    pub fn add_count(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        rows: &DeviceRows,
+        tally: &GpuTensor,
+        slot: u32,
+    ) -> Result<()> {
         if slot as usize >= tally.len {
-            return Err(NdvgError::invalid(&self.add_count.name, format!("slot {slot} of '{}' ({} words)", tally.label, tally.len)));
+            return Err(NdvgError::invalid(
+                &self.add_count.name,
+                format!("slot {slot} of '{}' ({} words)", tally.label, tally.len),
+            ));
         }
         let u = crate::gpu_uniform(ctx, &TallyParams { slot, _pad: [0; 3] });
-        self.add_count.dispatch(ctx, enc, &[("T", u.binding()), ("counted", rows.words.binding()), ("tally", tally.binding())], [1, 1, 1])
+        self.add_count.dispatch(
+            ctx,
+            enc,
+            &[
+                ("T", u.binding()),
+                ("counted", rows.words.binding()),
+                ("tally", tally.binding()),
+            ],
+            [1, 1, 1],
+        )
     }
 
     /// Records: `rows` takes the count in word 0 of `raw` (written earlier in the same
     /// submission), clamped to its capacity.
-    pub fn record(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, raw: &GpuTensor, rows: &DeviceRows) -> Result<()> {
+    pub fn record(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        raw: &GpuTensor,
+        rows: &DeviceRows,
+    ) -> Result<()> {
         let n_sizes = rows.rows_per_group.len();
-        if n_sizes > DeviceRows::MAX_SIZES || rows.words.len < DeviceRows::HEADER_WORDS + 3 * n_sizes {
-            return Err(NdvgError::invalid(&self.row_args.name, format!("'{}' holds {} words for {n_sizes} dispatch records", rows.words.label, rows.words.len)));
+        if n_sizes > DeviceRows::MAX_SIZES
+            || rows.words.len < DeviceRows::HEADER_WORDS + 3 * n_sizes
+        {
+            return Err(NdvgError::invalid(
+                &self.row_args.name,
+                format!(
+                    "'{}' holds {} words for {n_sizes} dispatch records",
+                    rows.words.label, rows.words.len
+                ),
+            ));
         }
         let mut sizes = [0u32; DeviceRows::MAX_SIZES];
         sizes[..n_sizes].copy_from_slice(&rows.rows_per_group);
-        let u = crate::gpu_uniform(ctx, &Params { capacity: rows.capacity, n_sizes: n_sizes as u32, _pad: [0; 2], sizes });
-        self.row_args.dispatch(ctx, enc, &[("P", u.binding()), ("raw_count", raw.binding()), ("rows", rows.words.binding())], [1, 1, 1])
+        let u = crate::gpu_uniform(
+            ctx,
+            &Params {
+                capacity: rows.capacity,
+                n_sizes: n_sizes as u32,
+                _pad: [0; 2],
+                sizes,
+            },
+        );
+        self.row_args.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("raw_count", raw.binding()),
+                ("rows", rows.words.binding()),
+            ],
+            [1, 1, 1],
+        )
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("counts", "Params", Params { capacity, n_sizes, sizes }), crate::gpu::contract::uniform_layout!("counts", "TallyParams", TallyParams { slot })]
+    vec![
+        crate::gpu::contract::uniform_layout!(
+            "counts",
+            "Params",
+            Params {
+                capacity,
+                n_sizes,
+                sizes
+            }
+        ),
+        crate::gpu::contract::uniform_layout!("counts", "TallyParams", TallyParams { slot }),
+    ]
 }

@@ -32,7 +32,10 @@ pub struct PositionalEncoding {
 
 impl PositionalEncoding {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { forward: ctx.kernel(&KernelSpec::new("encoding", "forward"))?, backward: ctx.kernel(&KernelSpec::new("encoding", "backward"))? })
+        Ok(Self {
+            forward: ctx.kernel(&KernelSpec::new("encoding", "forward"))?,
+            backward: ctx.kernel(&KernelSpec::new("encoding", "backward"))?,
+        })
     }
 
     /// Width of PE_L of a D-dimensional input: D * (1 + 2L).
@@ -40,7 +43,15 @@ impl PositionalEncoding {
         dims * (1 + 2 * n_freqs)
     }
 
-    fn params(n_rows: u32, dims: u32, n_freqs: u32, input: &MatrixView, output: &MatrixView, grad_input: &MatrixView, accumulate: bool) -> Params {
+    fn params(
+        n_rows: u32,
+        dims: u32,
+        n_freqs: u32,
+        input: &MatrixView,
+        output: &MatrixView,
+        grad_input: &MatrixView,
+        accumulate: bool,
+    ) -> Params {
         Params {
             n_rows,
             dims,
@@ -57,11 +68,37 @@ impl PositionalEncoding {
     }
 
     /// output[r][..width] = PE_L(input[r][..dims]).
-    pub fn forward(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n_rows: u32, dims: u32, n_freqs: u32, input: MatrixView, output: MatrixView) -> Result<()> {
+    pub fn forward(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n_rows: u32,
+        dims: u32,
+        n_freqs: u32,
+        input: MatrixView,
+        output: MatrixView,
+    ) -> Result<()> {
         input.check(&self.forward.name, "input", n_rows, dims)?;
-        output.check(&self.forward.name, "output", n_rows, Self::width(dims, n_freqs))?;
-        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &output, &input, false));
-        self.forward.dispatch(ctx, enc, &[("P", u.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())], groups_1d(n_rows as u64, WG))
+        output.check(
+            &self.forward.name,
+            "output",
+            n_rows,
+            Self::width(dims, n_freqs),
+        )?;
+        let u = crate::gpu_uniform(
+            ctx,
+            &Self::params(n_rows, dims, n_freqs, &input, &output, &input, false),
+        );
+        self.forward.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("input", input.tensor.binding()),
+                ("output", output.tensor.binding()),
+            ],
+            groups_1d(n_rows as u64, WG),
+        )
     }
 
     /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
@@ -84,13 +121,52 @@ impl PositionalEncoding {
         input.check(name, "input", n_rows, dims)?;
         grad_output.check(name, "grad_output", n_rows, Self::width(dims, n_freqs))?;
         grad_input.check(name, "grad_input", n_rows, dims)?;
-        let u = crate::gpu_uniform(ctx, &Self::params(n_rows, dims, n_freqs, &input, &grad_output, &grad_input, accumulate));
-        let bindings = [("P", u.binding()), ("input", input.tensor.binding()), ("grad_output", grad_output.tensor.binding()), ("grad_input", grad_input.tensor.binding())];
-        self.backward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_rows), rows, WG)
+        let u = crate::gpu_uniform(
+            ctx,
+            &Self::params(
+                n_rows,
+                dims,
+                n_freqs,
+                &input,
+                &grad_output,
+                &grad_input,
+                accumulate,
+            ),
+        );
+        let bindings = [
+            ("P", u.binding()),
+            ("input", input.tensor.binding()),
+            ("grad_output", grad_output.tensor.binding()),
+            ("grad_input", grad_input.tensor.binding()),
+        ];
+        self.backward.dispatch_rows(
+            ctx,
+            enc,
+            &bindings,
+            &u,
+            std::mem::offset_of!(Params, n_rows),
+            rows,
+            WG,
+        )
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("encoding", "Params", Params { n_rows, dims, n_freqs, in_stride, in_offset, out_stride, out_offset, accumulate, gin_stride, gin_offset })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "encoding",
+        "Params",
+        Params {
+            n_rows,
+            dims,
+            n_freqs,
+            in_stride,
+            in_offset,
+            out_stride,
+            out_offset,
+            accumulate,
+            gin_stride,
+            gin_offset
+        }
+    )]
 }

@@ -46,21 +46,46 @@ impl DenseGrid {
 
     /// A grid filled from `data` (channel-major, length channels * voxels). `max_chunk_bytes`
     /// lowers the chunk size below the device limit (tests use it to exercise splitting).
-    pub fn from_data(ctx: &GpuContext, label: &str, channels: u32, res: [u32; 3], xyz_min: [f32; 3], xyz_max: [f32; 3], data: Option<&[f32]>, max_chunk_bytes: Option<u64>) -> Result<Self> {
+    pub fn from_data(
+        ctx: &GpuContext,
+        label: &str,
+        channels: u32,
+        res: [u32; 3],
+        xyz_min: [f32; 3],
+        xyz_max: [f32; 3],
+        data: Option<&[f32]>,
+        max_chunk_bytes: Option<u64>,
+    ) -> Result<Self> {
         if res.iter().any(|&r| r < 2) {
-            return Err(NdvgError::invalid("DenseGrid", format!("resolution {res:?}: every axis needs at least 2 voxels")));
+            return Err(NdvgError::invalid(
+                "DenseGrid",
+                format!("resolution {res:?}: every axis needs at least 2 voxels"),
+            ));
         }
         // Written so that NaN bounds fail too.
-        if (0..3).any(|a| xyz_max[a].partial_cmp(&xyz_min[a]) != Some(std::cmp::Ordering::Greater)) {
-            return Err(NdvgError::invalid("DenseGrid", format!("box {xyz_min:?}..{xyz_max:?} is empty")));
+        if (0..3).any(|a| xyz_max[a].partial_cmp(&xyz_min[a]) != Some(std::cmp::Ordering::Greater))
+        {
+            return Err(NdvgError::invalid(
+                "DenseGrid",
+                format!("box {xyz_min:?}..{xyz_max:?} is empty"),
+            ));
         }
         let nvox = res.iter().map(|&r| r as usize).product::<usize>();
         if let Some(d) = data {
             if d.len() != nvox * channels as usize {
-                return Err(NdvgError::invalid("DenseGrid", format!("data has {} values, grid needs {}", d.len(), nvox * channels as usize)));
+                return Err(NdvgError::invalid(
+                    "DenseGrid",
+                    format!(
+                        "data has {} values, grid needs {}",
+                        d.len(),
+                        nvox * channels as usize
+                    ),
+                ));
             }
         }
-        let limit = max_chunk_bytes.unwrap_or(u64::MAX).min(ctx.max_binding_bytes());
+        let limit = max_chunk_bytes
+            .unwrap_or(u64::MAX)
+            .min(ctx.max_binding_bytes());
         let per = Self::channels_per_chunk(res, channels, limit)?;
         let mut chunks = Vec::new();
         let mut c0 = 0;
@@ -68,16 +93,37 @@ impl DenseGrid {
             let n = per.min(channels - c0);
             let name = format!("{label}[{c0}..{}]", c0 + n);
             let data = match data {
-                Some(d) => GpuTensor::from_slice(ctx, &name, &interleave(&d[c0 as usize * nvox..(c0 + n) as usize * nvox], n as usize))?,
+                Some(d) => GpuTensor::from_slice(
+                    ctx,
+                    &name,
+                    &interleave(&d[c0 as usize * nvox..(c0 + n) as usize * nvox], n as usize),
+                )?,
                 None => GpuTensor::zeros(ctx, &name, n as usize * nvox)?,
             };
-            chunks.push(GridChunk { first_channel: c0, channels: n, data });
+            chunks.push(GridChunk {
+                first_channel: c0,
+                channels: n,
+                data,
+            });
             c0 += n;
         }
-        Ok(Self { channels, res, xyz_min, xyz_max, chunks })
+        Ok(Self {
+            channels,
+            res,
+            xyz_min,
+            xyz_max,
+            chunks,
+        })
     }
 
-    pub fn zeros(ctx: &GpuContext, label: &str, channels: u32, res: [u32; 3], xyz_min: [f32; 3], xyz_max: [f32; 3]) -> Result<Self> {
+    pub fn zeros(
+        ctx: &GpuContext,
+        label: &str,
+        channels: u32,
+        res: [u32; 3],
+        xyz_min: [f32; 3],
+        xyz_max: [f32; 3],
+    ) -> Result<Self> {
         Self::from_data(ctx, label, channels, res, xyz_min, xyz_max, None, None)
     }
 
@@ -85,13 +131,43 @@ impl DenseGrid {
     pub fn zeros_like(&self, ctx: &GpuContext, label: &str) -> Result<Self> {
         let per = self.chunks.first().map(|c| c.channels).unwrap_or(1);
         let bytes = per as u64 * self.voxels() as u64 * 4;
-        Self::from_data(ctx, label, self.channels, self.res, self.xyz_min, self.xyz_max, None, Some(bytes))
+        Self::from_data(
+            ctx,
+            label,
+            self.channels,
+            self.res,
+            self.xyz_min,
+            self.xyz_max,
+            None,
+            Some(bytes),
+        )
     }
 
     /// A copy of this grid with the same chunking, recorded into `enc` (GPU to GPU).
-    pub fn duplicate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, label: &str) -> Result<Self> {
-        let chunks = self.chunks.iter().map(|c| Ok(GridChunk { first_channel: c.first_channel, channels: c.channels, data: c.data.duplicate(ctx, enc, label)? })).collect::<Result<Vec<_>>>()?;
-        Ok(Self { channels: self.channels, res: self.res, xyz_min: self.xyz_min, xyz_max: self.xyz_max, chunks })
+    pub fn duplicate(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        label: &str,
+    ) -> Result<Self> {
+        let chunks = self
+            .chunks
+            .iter()
+            .map(|c| {
+                Ok(GridChunk {
+                    first_channel: c.first_channel,
+                    channels: c.channels,
+                    data: c.data.duplicate(ctx, enc, label)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            channels: self.channels,
+            res: self.res,
+            xyz_min: self.xyz_min,
+            xyz_max: self.xyz_max,
+            chunks,
+        })
     }
 
     pub fn voxels(&self) -> usize {
@@ -107,7 +183,12 @@ impl DenseGrid {
     }
 
     pub fn shape(&self) -> GridShape {
-        GridShape { channels: self.channels as usize, res: self.res.map(|r| r as usize), xyz_min: self.xyz_min.map(|v| v as f64), xyz_max: self.xyz_max.map(|v| v as f64) }
+        GridShape {
+            channels: self.channels as usize,
+            res: self.res.map(|r| r as usize),
+            xyz_min: self.xyz_min.map(|v| v as f64),
+            xyz_max: self.xyz_max.map(|v| v as f64),
+        }
     }
 
     /// All values, channel-major.
@@ -121,12 +202,21 @@ impl DenseGrid {
 
     pub fn write(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
         if data.len() != self.len() {
-            return Err(NdvgError::invalid("DenseGrid::write", format!("{} values for a grid of {}", data.len(), self.len())));
+            return Err(NdvgError::invalid(
+                "DenseGrid::write",
+                format!("{} values for a grid of {}", data.len(), self.len()),
+            ));
         }
         let nvox = self.voxels();
         for c in &self.chunks {
             let a = c.first_channel as usize * nvox;
-            c.data.write(ctx, &interleave(&data[a..a + c.channels as usize * nvox], c.channels as usize))?;
+            c.data.write(
+                ctx,
+                &interleave(
+                    &data[a..a + c.channels as usize * nvox],
+                    c.channels as usize,
+                ),
+            )?;
         }
         Ok(())
     }
@@ -205,9 +295,20 @@ impl GridSample {
     pub fn with_merged_atomics(ctx: &GpuContext, merged: bool) -> Result<Self> {
         let builds = |entry: &'static str| -> Result<[Arc<ComputeKernel>; 2]> {
             let spec = KernelSpec::new("grid_sample", entry);
-            Ok([ctx.kernel(&spec)?, ctx.kernel(&spec.with_flag("CHANNEL_VEC4"))?])
+            Ok([
+                ctx.kernel(&spec)?,
+                ctx.kernel(&spec.with_flag("CHANNEL_VEC4"))?,
+            ])
         };
-        Ok(Self { forward: builds("forward")?, backward: builds(if merged { "backward_merged" } else { "backward" })?, unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)? })
+        Ok(Self {
+            forward: builds("forward")?,
+            backward: builds(if merged {
+                "backward_merged"
+            } else {
+                "backward"
+            })?,
+            unused_grad_points: GpuTensor::empty(ctx, "unused grad_points", 4)?,
+        })
     }
 
     /// Which build of a kernel reads `chunk`.
@@ -215,7 +316,15 @@ impl GridSample {
         chunk.channels.is_multiple_of(4) as usize
     }
 
-    fn params(grid: &DenseGrid, chunk: &GridChunk, n_points: u32, point_stride: u32, row_stride: u32, col: u32, point_grad: bool) -> Params {
+    fn params(
+        grid: &DenseGrid,
+        chunk: &GridChunk,
+        n_points: u32,
+        point_stride: u32,
+        row_stride: u32,
+        col: u32,
+        point_grad: bool,
+    ) -> Params {
         Params {
             res: grid.res,
             n_points,
@@ -232,23 +341,58 @@ impl GridSample {
 
     fn check_points(kernel: &str, points: &MatrixView, n: u32) -> Result<()> {
         if points.offset != 0 || points.stride < 3 {
-            return Err(NdvgError::invalid(kernel, "points must be rows whose first three columns are xyz"));
+            return Err(NdvgError::invalid(
+                kernel,
+                "points must be rows whose first three columns are xyz",
+            ));
         }
         points.check(kernel, "points", n, 3)
     }
 
     /// values[n][offset + c] = grid_c(points[n]) for all channels c; `points` rows start with xyz.
     /// The number of points may be a device count ([`Rows::Device`]).
-    pub fn forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, points: MatrixView, n_points: impl Into<Rows<'r>>, values: MatrixView) -> Result<()> {
+    pub fn forward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        grid: &DenseGrid,
+        points: MatrixView,
+        n_points: impl Into<Rows<'r>>,
+        values: MatrixView,
+    ) -> Result<()> {
         let rows = n_points.into();
         let n_points = rows.bound();
         let name = &self.forward[0].name;
         Self::check_points(name, &points, n_points)?;
         values.check(name, "values", n_points, grid.channels)?;
         for chunk in &grid.chunks {
-            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, values.stride, values.offset, false));
-            let bindings = [("P", u.binding()), ("grid", chunk.data.binding()), ("points", points.tensor.binding()), ("values", values.tensor.binding())];
-            self.forward[Self::build(chunk)].dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
+            let u = crate::gpu_uniform(
+                ctx,
+                &Self::params(
+                    grid,
+                    chunk,
+                    n_points,
+                    points.stride,
+                    values.stride,
+                    values.offset,
+                    false,
+                ),
+            );
+            let bindings = [
+                ("P", u.binding()),
+                ("grid", chunk.data.binding()),
+                ("points", points.tensor.binding()),
+                ("values", values.tensor.binding()),
+            ];
+            self.forward[Self::build(chunk)].dispatch_rows(
+                ctx,
+                enc,
+                &bindings,
+                &u,
+                std::mem::offset_of!(Params, n_points),
+                rows,
+                WG,
+            )?;
         }
         Ok(())
     }
@@ -273,14 +417,28 @@ impl GridSample {
         Self::check_points(name, &points, n_points)?;
         grad_values.check(name, "grad_values", n_points, grid.channels)?;
         if grad_grid.res != grid.res || grad_grid.chunks.len() != grid.chunks.len() {
-            return Err(NdvgError::invalid(name, "gradient grid differs in shape or chunking from the grid"));
+            return Err(NdvgError::invalid(
+                name,
+                "gradient grid differs in shape or chunking from the grid",
+            ));
         }
         if let Some(gp) = grad_points {
             Self::check_points(name, &MatrixView::dense(gp, 3), n_points)?;
         }
         let gp = grad_points.unwrap_or(&self.unused_grad_points);
         for (chunk, gchunk) in grid.chunks.iter().zip(&grad_grid.chunks) {
-            let u = crate::gpu_uniform(ctx, &Self::params(grid, chunk, n_points, points.stride, grad_values.stride, grad_values.offset, grad_points.is_some()));
+            let u = crate::gpu_uniform(
+                ctx,
+                &Self::params(
+                    grid,
+                    chunk,
+                    n_points,
+                    points.stride,
+                    grad_values.stride,
+                    grad_values.offset,
+                    grad_points.is_some(),
+                ),
+            );
             let bindings = [
                 ("P", u.binding()),
                 ("grid", chunk.data.binding()),
@@ -289,7 +447,15 @@ impl GridSample {
                 ("grad_grid", gchunk.data.binding()),
                 ("grad_points", gp.binding()),
             ];
-            self.backward[Self::build(chunk)].dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_points), rows, WG)?;
+            self.backward[Self::build(chunk)].dispatch_rows(
+                ctx,
+                enc,
+                &bindings,
+                &u,
+                std::mem::offset_of!(Params, n_points),
+                rows,
+                WG,
+            )?;
         }
         Ok(())
     }
@@ -297,5 +463,19 @@ impl GridSample {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("grid_sample", "Params", Params { res, n_points, xyz_min, channels, xyz_max, row_stride, first_channel, point_grad, point_stride })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "grid_sample",
+        "Params",
+        Params {
+            res,
+            n_points,
+            xyz_min,
+            channels,
+            xyz_max,
+            row_stride,
+            first_channel,
+            point_grad,
+            point_stride
+        }
+    )]
 }

@@ -92,7 +92,10 @@ impl Mlp {
 
     pub fn with_options(ctx: &GpuContext, shape: MlpShape, opts: MlpOptions) -> Result<Self> {
         // Asked for here, else for the whole device (`GpuOptions::mlp_kernels`), else chosen.
-        let kernels = opts.kernels.or(ctx.mlp_kernels()).unwrap_or_else(|| Self::preferred_kernels(ctx, &shape));
+        let kernels = opts
+            .kernels
+            .or(ctx.mlp_kernels())
+            .unwrap_or_else(|| Self::preferred_kernels(ctx, &shape));
         Self::build(ctx, shape, kernels, !opts.storage_weights, opts.encoding)
     }
 
@@ -110,19 +113,36 @@ impl Mlp {
     }
 
     fn subgroups_fit(ctx: &GpuContext, shape: &MlpShape) -> bool {
-        ctx.subgroup_min_size().is_some_and(|s| s >= 8) && shape.in_dim.is_multiple_of(8) && shape.hidden.is_multiple_of(8)
+        ctx.subgroup_min_size().is_some_and(|s| s >= 8)
+            && shape.in_dim.is_multiple_of(8)
+            && shape.hidden.is_multiple_of(8)
     }
 
     /// Chosen kernels (tests run both on one adapter); the subgroup kernels read their
     /// weights from uniform buffers where they fit.
     pub fn with_kernels(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels) -> Result<Self> {
-        Self::with_options(ctx, shape, MlpOptions { kernels: Some(kernels), ..Default::default() })
+        Self::with_options(
+            ctx,
+            shape,
+            MlpOptions {
+                kernels: Some(kernels),
+                ..Default::default()
+            },
+        )
     }
 
     /// The subgroup kernels with every weight read from storage, as on devices whose uniform
     /// bindings are too small for them (tests run both ways).
     pub fn with_storage_weights(ctx: &GpuContext, shape: MlpShape) -> Result<Self> {
-        Self::with_options(ctx, shape, MlpOptions { kernels: Some(MlpKernels::Subgroups), storage_weights: true, ..Default::default() })
+        Self::with_options(
+            ctx,
+            shape,
+            MlpOptions {
+                kernels: Some(MlpKernels::Subgroups),
+                storage_weights: true,
+                ..Default::default()
+            },
+        )
     }
 
     /// Only the first `columns` columns of the backward's input gradient are wanted: it
@@ -131,7 +151,10 @@ impl Mlp {
     /// sample positions, times and view directions).
     pub fn with_input_grad_columns(mut self, columns: usize) -> Result<Self> {
         if columns == 0 || columns > self.shape.in_dim {
-            return Err(NdvgError::invalid("Mlp::with_input_grad_columns", format!("{columns} columns of an input {} wide", self.shape.in_dim)));
+            return Err(NdvgError::invalid(
+                "Mlp::with_input_grad_columns",
+                format!("{columns} columns of an input {} wide", self.shape.in_dim),
+            ));
         }
         self.input_grad_columns = columns;
         Ok(self)
@@ -147,17 +170,33 @@ impl Mlp {
         self.encoding.map_or(self.shape.in_dim, |e| e.raw_width())
     }
 
-    fn build(ctx: &GpuContext, shape: MlpShape, kernels: MlpKernels, allow_uniform_weights: bool, encoding: Option<InputEncoding>) -> Result<Self> {
+    fn build(
+        ctx: &GpuContext,
+        shape: MlpShape,
+        kernels: MlpKernels,
+        allow_uniform_weights: bool,
+        encoding: Option<InputEncoding>,
+    ) -> Result<Self> {
         let bad = |m: String| NdvgError::invalid("Mlp", m);
-        if !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 || shape.out_dim == 0 {
-            return Err(bad(format!("{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers")));
+        if !shape.in_dim.is_multiple_of(4)
+            || !shape.hidden.is_multiple_of(4)
+            || shape.n_layers < 2
+            || shape.out_dim == 0
+        {
+            return Err(bad(format!(
+                "{shape:?}: input and hidden widths must be multiples of 4, with at least 2 layers"
+            )));
         }
         let encoding_consts = match &encoding {
             Some(e) => Some(encoding_consts(e, &shape).map_err(bad)?),
             None => None,
         };
         let budget = ctx.limits.max_compute_workgroup_storage_size.min(32 * 1024);
-        let no_fit = || bad(format!("{shape:?} does not fit {budget} bytes of workgroup memory"));
+        let no_fit = || {
+            bad(format!(
+                "{shape:?} does not fit {budget} bytes of workgroup memory"
+            ))
+        };
         let common = |file: &'static str, entry: &'static str| {
             let spec = KernelSpec::new(file, entry)
                 .with_const("IN_DIM", shape.in_dim as u32)
@@ -165,7 +204,11 @@ impl Mlp {
                 .with_const("OUT_DIM", shape.out_dim as u32)
                 .with_const("N_LAYERS", shape.n_layers as u32);
             match &encoding_consts {
-                Some(consts) => consts.iter().fold(spec.with_flag("ENCODED_INPUT"), |spec, &(name, v)| spec.with_const(name, v)),
+                Some(consts) => consts
+                    .iter()
+                    .fold(spec.with_flag("ENCODED_INPUT"), |spec, &(name, v)| {
+                        spec.with_const(name, v)
+                    }),
                 None => spec,
             }
         };
@@ -180,13 +223,26 @@ impl Mlp {
                 let min_tile = 4 * maxv * 16;
                 let tile_fwd = budget / 16;
                 let per_row = (maxv + gmaxv) * 16;
-                let wgb = [32u32, 16, 8, 4].into_iter().find(|&w| w * per_row + min_tile <= budget && w * per_row <= budget * 3 / 4).ok_or_else(no_fit)?;
+                let wgb = [32u32, 16, 8, 4]
+                    .into_iter()
+                    .find(|&w| w * per_row + min_tile <= budget && w * per_row <= budget * 3 / 4)
+                    .ok_or_else(no_fit)?;
                 let tile_bwd = (budget - wgb * per_row) / 16;
                 if tile_fwd * 16 < min_tile {
                     return Err(no_fit());
                 }
-                let spec = |entry: &'static str, tile: u32| common("mlp", entry).with_const("WG", WG).with_const("WGB", wgb).with_const("TILE_V4", tile);
-                (ctx.kernel(&spec("forward", tile_fwd))?, ctx.kernel(&spec("backward", tile_bwd))?, WG, wgb)
+                let spec = |entry: &'static str, tile: u32| {
+                    common("mlp", entry)
+                        .with_const("WG", WG)
+                        .with_const("WGB", wgb)
+                        .with_const("TILE_V4", tile)
+                };
+                (
+                    ctx.kernel(&spec("forward", tile_fwd))?,
+                    ctx.kernel(&spec("backward", tile_bwd))?,
+                    WG,
+                    wgb,
+                )
             }
             MlpKernels::Subgroups => {
                 if !Self::subgroups_fit(ctx, &shape) {
@@ -195,13 +251,22 @@ impl Mlp {
                 // Workgroup memory: every layer's input and one layer's output gradient, for
                 // the tile's rows.
                 let act_bytes = (shape.in_dim + (shape.n_layers - 1) * shape.hidden) as u32 * 4;
-                let grad_bytes = shape.in_dim.max(shape.hidden).max(4 * shape.out_dim.div_ceil(4)) as u32 * 4;
+                let grad_bytes = shape
+                    .in_dim
+                    .max(shape.hidden)
+                    .max(4 * shape.out_dim.div_ceil(4)) as u32
+                    * 4;
                 if SUBGROUP_TILE_ROWS * (act_bytes + grad_bytes) > budget {
                     return Err(no_fit());
                 }
-                uniform_weights = UniformWeights::fit(ctx, &shape).filter(|_| allow_uniform_weights);
+                uniform_weights =
+                    UniformWeights::fit(ctx, &shape).filter(|_| allow_uniform_weights);
                 let spec = |entry: &'static str| {
-                    let (i4, h4, o4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4));
+                    let (i4, h4, o4) = (
+                        shape.in_dim as u32 / 4,
+                        shape.hidden as u32 / 4,
+                        (shape.out_dim as u32).div_ceil(4),
+                    );
                     let spec = common("mlp_subgroups", entry)
                         .with_const("ROWS", SUBGROUP_TILE_ROWS)
                         .with_const("IN_V4", i4)
@@ -213,17 +278,38 @@ impl Mlp {
                         .with_const("OUT_F8", o4 / 8)
                         .with_const("OUT_T", o4 % 8);
                     match &uniform_weights {
-                        Some(u) => u.consts().into_iter().fold(spec.with_flag("UNIFORM_WEIGHTS"), |spec, (name, v)| spec.with_const(name, v)),
+                        Some(u) => u
+                            .consts()
+                            .into_iter()
+                            .fold(spec.with_flag("UNIFORM_WEIGHTS"), |spec, (name, v)| {
+                                spec.with_const(name, v)
+                            }),
                         None => spec,
                     }
                 };
                 transpose = Some(ctx.kernel(&spec("transpose_weights"))?);
-                (ctx.kernel(&spec("forward_subgroups"))?, ctx.kernel(&spec("backward_subgroups"))?, SUBGROUP_TILE_ROWS, SUBGROUP_TILE_ROWS)
+                (
+                    ctx.kernel(&spec("forward_subgroups"))?,
+                    ctx.kernel(&spec("backward_subgroups"))?,
+                    SUBGROUP_TILE_ROWS,
+                    SUBGROUP_TILE_ROWS,
+                )
             }
             MlpKernels::Tiled => {
                 let plan = TiledPlan::fit(ctx, &shape).ok_or_else(no_fit)?;
-                let spec = |entry: &'static str| plan.consts().into_iter().fold(common("mlp_tiled", entry), |spec, (name, v)| spec.with_const(name, v));
-                (ctx.kernel(&spec("forward"))?, ctx.kernel(&spec("backward"))?, plan.tile_rows, plan.tile_rows)
+                let spec = |entry: &'static str| {
+                    plan.consts()
+                        .into_iter()
+                        .fold(common("mlp_tiled", entry), |spec, (name, v)| {
+                            spec.with_const(name, v)
+                        })
+                };
+                (
+                    ctx.kernel(&spec("forward"))?,
+                    ctx.kernel(&spec("backward"))?,
+                    plan.tile_rows,
+                    plan.tile_rows,
+                )
             }
         };
         // Slot reduction: the same kernel for both (and for any input encoding).
@@ -234,11 +320,20 @@ impl Mlp {
                 .with_const("OUT_DIM", shape.out_dim as u32)
                 .with_const("N_LAYERS", shape.n_layers as u32)
         };
-        let reduce = ctx.kernel(&plain("reduce_slots").with_const("WG", WG).with_const("WGB", 8).with_const("TILE_V4", 4))?;
+        let reduce = ctx.kernel(
+            &plain("reduce_slots")
+                .with_const("WG", WG)
+                .with_const("WGB", 8)
+                .with_const("TILE_V4", 4),
+        )?;
         let unused_grad_input = GpuTensor::empty(ctx, "unused grad_input", 4)?;
         let unused_output = GpuTensor::empty(ctx, "unused output", 4)?;
         let slot_bytes = shape.n_params().div_ceil(4) as u64 * 16;
-        let most_slots = if kernels == MlpKernels::Tiled { TILED_MAX_SLOTS } else { MAX_SLOTS };
+        let most_slots = if kernels == MlpKernels::Tiled {
+            TILED_MAX_SLOTS
+        } else {
+            MAX_SLOTS
+        };
         let max_slots = (ctx.max_binding_bytes() / slot_bytes).min(most_slots as u64) as u32;
         if max_slots == 0 {
             return Err(bad(format!("{shape:?}: one gradient slot ({slot_bytes} bytes) exceeds the device's largest storage binding ({} bytes)", ctx.max_binding_bytes())));
@@ -271,21 +366,44 @@ impl Mlp {
 
     pub fn workspace(&self, ctx: &GpuContext) -> Result<MlpWorkspace> {
         Ok(MlpWorkspace {
-            slots: GpuTensor::empty(ctx, "mlp gradient slots", (self.max_slots * self.n_params_v4() * 4) as usize)?,
-            params_t: GpuTensor::empty(ctx, "mlp transposed weights", self.transposed_v4() as usize * 4)?,
+            slots: GpuTensor::empty(
+                ctx,
+                "mlp gradient slots",
+                (self.max_slots * self.n_params_v4() * 4) as usize,
+            )?,
+            params_t: GpuTensor::empty(
+                ctx,
+                "mlp transposed weights",
+                self.transposed_v4() as usize * 4,
+            )?,
         })
     }
 
     /// vec4s of W^T for every layer, each output width padded to vec4s (`wt_offset` in
     /// mlp_subgroups.wgsl).
     fn transposed_v4(&self) -> u32 {
-        let MlpShape { in_dim, hidden, n_layers, out_dim } = self.shape;
-        (in_dim * hidden / 4 + (n_layers - 2) * hidden * hidden / 4 + hidden * out_dim.div_ceil(4)) as u32
+        let MlpShape {
+            in_dim,
+            hidden,
+            n_layers,
+            out_dim,
+        } = self.shape;
+        (in_dim * hidden / 4 + (n_layers - 2) * hidden * hidden / 4 + hidden * out_dim.div_ceil(4))
+            as u32
     }
 
     fn check_params(&self, name: &str, params: &GpuTensor) -> Result<()> {
         if params.len != self.n_params() {
-            return Err(NdvgError::invalid(name, format!("'{}' has {} values, {:?} has {} parameters", params.label, params.len, self.shape, self.n_params())));
+            return Err(NdvgError::invalid(
+                name,
+                format!(
+                    "'{}' has {} values, {:?} has {} parameters",
+                    params.label,
+                    params.len,
+                    self.shape,
+                    self.n_params()
+                ),
+            ));
         }
         Ok(())
     }
@@ -293,7 +411,15 @@ impl Mlp {
     /// output[r][..out_dim] = MLP(input[r][..in_dim]).
     /// The number of rows may be a device count ([`Rows::Device`], with a dispatch record
     /// for [`Self::rows_per_group`]).
-    pub fn forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &GpuTensor, n_rows: impl Into<Rows<'r>>, input: MatrixView, output: MatrixView) -> Result<()> {
+    pub fn forward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        params: &GpuTensor,
+        n_rows: impl Into<Rows<'r>>,
+        input: MatrixView,
+        output: MatrixView,
+    ) -> Result<()> {
         let rows = n_rows.into();
         let n_rows = rows.bound();
         let name = &self.forward.name;
@@ -314,11 +440,24 @@ impl Mlp {
             _pad: [0; 2],
         };
         let u = crate::gpu_uniform(ctx, &p);
-        let mut bindings = vec![("P", u.binding()), ("params", params.binding()), ("input", input.tensor.binding()), ("output", output.tensor.binding())];
+        let mut bindings = vec![
+            ("P", u.binding()),
+            ("params", params.binding()),
+            ("input", input.tensor.binding()),
+            ("output", output.tensor.binding()),
+        ];
         if let Some(uw) = &self.uniform_weights {
             bindings.extend(uw.weight_bindings(params, &["w_first", "w_hidden", "w_last"]));
         }
-        self.forward.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(Params, n_rows), rows, self.rows_per_group)
+        self.forward.dispatch_rows(
+            ctx,
+            enc,
+            &bindings,
+            &u,
+            std::mem::offset_of!(Params, n_rows),
+            rows,
+            self.rows_per_group,
+        )
     }
 
     /// Rows per workgroup of the forward (a device row count needs a dispatch record for it).
@@ -351,7 +490,12 @@ impl Mlp {
         grad_output.check(name, "grad_output", n_rows, self.shape.out_dim as u32)?;
         if let Some(gi) = &grad_input {
             // Only the asked columns are written, so the matrix may be that narrow.
-            gi.check(name, "grad_input", n_rows, (self.input_grad_columns.div_ceil(4) * 4).min(self.shape.in_dim) as u32)?;
+            gi.check(
+                name,
+                "grad_input",
+                n_rows,
+                (self.input_grad_columns.div_ceil(4) * 4).min(self.shape.in_dim) as u32,
+            )?;
         }
         if n_rows == 0 {
             return Ok(());
@@ -366,14 +510,20 @@ impl Mlp {
             in_offset: input.offset,
             out_stride: grad_output.stride,
             out_offset: grad_output.offset,
-            input_grad_v4: if grad_input.is_some() { self.input_grad_columns.div_ceil(4) as u32 } else { 0 },
+            input_grad_v4: if grad_input.is_some() {
+                self.input_grad_columns.div_ceil(4) as u32
+            } else {
+                0
+            },
             n_slots,
             n_params_v4: self.n_params_v4(),
             gin_stride: grad_input.as_ref().map_or(input.stride, |g| g.stride),
             gin_offset: grad_input.as_ref().map_or(input.offset, |g| g.offset),
             _pad: [0; 2],
         };
-        let gi = grad_input.map(|g| g.tensor).unwrap_or(&self.unused_grad_input);
+        let gi = grad_input
+            .map(|g| g.tensor)
+            .unwrap_or(&self.unused_grad_input);
         let u = crate::gpu_uniform(ctx, &p);
         // A device count into the block before any kernel reads it (the slot reduction reads
         // the same block but not the count).
@@ -384,7 +534,15 @@ impl Mlp {
             enc.clear_buffer(&workspace.slots.buffer, 0, Some(slot_bytes));
         }
         if let Some(transpose) = &self.transpose {
-            transpose.dispatch(ctx, enc, &[("params", params.binding()), ("params_t", workspace.params_t.binding())], groups_1d(self.transposed_v4() as u64, 64))?;
+            transpose.dispatch(
+                ctx,
+                enc,
+                &[
+                    ("params", params.binding()),
+                    ("params_t", workspace.params_t.binding()),
+                ],
+                groups_1d(self.transposed_v4() as u64, 64),
+            )?;
         }
         let mut bindings = vec![
             ("P", u.binding()),
@@ -405,27 +563,61 @@ impl Mlp {
                 None => bindings.push(("params_t", workspace.params_t.binding())),
             }
         }
-        self.backward.dispatch(ctx, enc, &bindings, [n_slots, 1, 1])?;
-        self.reduce.dispatch(ctx, enc, &[("P", u.binding()), ("slots", workspace.slots.binding()), ("grad_params", grad_params.binding())], groups_1d(self.n_params_v4() as u64, 64))
+        self.backward
+            .dispatch(ctx, enc, &bindings, [n_slots, 1, 1])?;
+        self.reduce.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("slots", workspace.slots.binding()),
+                ("grad_params", grad_params.binding()),
+            ],
+            groups_1d(self.n_params_v4() as u64, 64),
+        )
     }
 }
 
 /// The host constants of `encode_input` (mlp_layout.wgsl) for `e`, or why `e` does not
 /// fit `shape`.
-fn encoding_consts(e: &InputEncoding, shape: &MlpShape) -> std::result::Result<Vec<(&'static str, u32)>, String> {
-    if e.segments.is_empty() || e.segments.len() > crate::shared::MAX_ENCODED_SEGMENTS || e.encoded_width() != shape.in_dim {
-        return Err(format!("{e:?}: 1 to {} segments whose encoded width is the input width {}, not {}", crate::shared::MAX_ENCODED_SEGMENTS, shape.in_dim, e.encoded_width()));
+fn encoding_consts(
+    e: &InputEncoding,
+    shape: &MlpShape,
+) -> std::result::Result<Vec<(&'static str, u32)>, String> {
+    if e.segments.is_empty()
+        || e.segments.len() > crate::shared::MAX_ENCODED_SEGMENTS
+        || e.encoded_width() != shape.in_dim
+    {
+        return Err(format!(
+            "{e:?}: 1 to {} segments whose encoded width is the input width {}, not {}",
+            crate::shared::MAX_ENCODED_SEGMENTS,
+            shape.in_dim,
+            e.encoded_width()
+        ));
     }
-    const NAMES: [[&str; 4]; 4] =
-        [["ENC_D0", "ENC_L0", "ENC_SRC0", "ENC_COL0"], ["ENC_D1", "ENC_L1", "ENC_SRC1", "ENC_COL1"], ["ENC_D2", "ENC_L2", "ENC_SRC2", "ENC_COL2"], ["ENC_D3", "ENC_L3", "ENC_SRC3", "ENC_COL3"]];
+    const NAMES: [[&str; 4]; 4] = [
+        ["ENC_D0", "ENC_L0", "ENC_SRC0", "ENC_COL0"],
+        ["ENC_D1", "ENC_L1", "ENC_SRC1", "ENC_COL1"],
+        ["ENC_D2", "ENC_L2", "ENC_SRC2", "ENC_COL2"],
+        ["ENC_D3", "ENC_L3", "ENC_SRC3", "ENC_COL3"],
+    ];
     let starts = e.starts();
     Ok(NAMES
         .iter()
         .enumerate()
         .flat_map(|(k, names)| {
             // Unused segments encode nothing.
-            let (seg, (src, col)) = e.segments.get(k).map_or((EncodedSegment { dims: 0, freqs: 0 }, (0, 0)), |s| (*s, starts[k]));
-            names.iter().copied().zip([seg.dims, seg.freqs, src, col].map(|v| v as u32)).collect::<Vec<_>>()
+            let (seg, (src, col)) = e
+                .segments
+                .get(k)
+                .map_or((EncodedSegment { dims: 0, freqs: 0 }, (0, 0)), |s| {
+                    (*s, starts[k])
+                });
+            names
+                .iter()
+                .copied()
+                .zip([seg.dims, seg.freqs, src, col].map(|v| v as u32))
+                .collect::<Vec<_>>()
         })
         .collect())
 }
@@ -452,19 +644,35 @@ impl TiledPlan {
     /// 8 rows and four weight rows fit, or the adapter runs fewer than 64 invocations.
     fn fit(ctx: &GpuContext, shape: &MlpShape) -> Option<Self> {
         let l = &ctx.limits;
-        let workgroup_size = l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_x).min(256);
-        if workgroup_size < 64 || !shape.in_dim.is_multiple_of(4) || !shape.hidden.is_multiple_of(4) || shape.n_layers < 2 {
+        let workgroup_size = l
+            .max_compute_invocations_per_workgroup
+            .min(l.max_compute_workgroup_size_x)
+            .min(256);
+        if workgroup_size < 64
+            || !shape.in_dim.is_multiple_of(4)
+            || !shape.hidden.is_multiple_of(4)
+            || shape.n_layers < 2
+        {
             return None;
         }
         let budget = l.max_compute_workgroup_storage_size / 16;
-        let (in4, hid4, out4) = (shape.in_dim as u32 / 4, shape.hidden as u32 / 4, (shape.out_dim as u32).div_ceil(4));
+        let (in4, hid4, out4) = (
+            shape.in_dim as u32 / 4,
+            shape.hidden as u32 / 4,
+            (shape.out_dim as u32).div_ceil(4),
+        );
         let n_layers = shape.n_layers as u32;
         let row_v4 = in4 + (n_layers - 1) * hid4 + out4;
         let maxv = in4.max(hid4);
         // A whole layer's padded rows: no chunk needs more.
-        let widest_layer = (4 * hid4 * (in4 + 1)).max(4 * hid4 * (hid4 + 1)).max(4 * out4 * (hid4 + 1));
+        let widest_layer = (4 * hid4 * (in4 + 1))
+            .max(4 * hid4 * (hid4 + 1))
+            .max(4 * out4 * (hid4 + 1));
         let min_chunk = 4 * (maxv + 1);
-        let tile_rows = [64u32, 32, 16, 8].into_iter().find(|&t| t * row_v4 <= budget / 2 && t * row_v4 + min_chunk <= budget).or_else(|| (8 * row_v4 + min_chunk <= budget).then_some(8))?;
+        let tile_rows = [64u32, 32, 16, 8]
+            .into_iter()
+            .find(|&t| t * row_v4 <= budget / 2 && t * row_v4 + min_chunk <= budget)
+            .or_else(|| (8 * row_v4 + min_chunk <= budget).then_some(8))?;
         let weight_tile_v4 = (budget - tile_rows * row_v4).min(widest_layer);
         let blocks = hid4 * in4 + (n_layers - 2) * hid4 * hid4 + out4 * hid4;
         let biases = (n_layers - 1) * hid4 + out4;
@@ -507,26 +715,55 @@ struct UniformWeights {
 
 impl UniformWeights {
     fn fit(ctx: &GpuContext, shape: &MlpShape) -> Option<Self> {
-        let MlpShape { in_dim, hidden, n_layers, out_dim } = *shape;
+        let MlpShape {
+            in_dim,
+            hidden,
+            n_layers,
+            out_dim,
+        } = *shape;
         let offsets = shape.offsets();
         let floats = |start: usize, len: usize| (start as u64 * 4, len as u64 * 4);
         let last = n_layers - 1;
         // The hidden group runs from the first hidden layer's W to the end of the last one's
         // (the biases between included); with no hidden layer, any valid 16 bytes.
-        let hidden_w = if n_layers >= 3 { floats(offsets[1].0, offsets[n_layers - 2].0 + hidden * hidden - offsets[1].0) } else { (0, 16) };
-        let weights = [floats(0, in_dim * hidden), hidden_w, floats(offsets[last].0, hidden * out_dim)];
+        let hidden_w = if n_layers >= 3 {
+            floats(
+                offsets[1].0,
+                offsets[n_layers - 2].0 + hidden * hidden - offsets[1].0,
+            )
+        } else {
+            (0, 16)
+        };
+        let weights = [
+            floats(0, in_dim * hidden),
+            hidden_w,
+            floats(offsets[last].0, hidden * out_dim),
+        ];
         // W^T (mlp_subgroups.wgsl, wt_offset): layer_in rows of padded vec4s per layer.
         let vec4s = |start: usize, len: usize| (start as u64 * 16, len as u64 * 16);
         let wt_hidden_start = in_dim * hidden / 4;
         let wt_last_start = wt_hidden_start + (n_layers - 2) * hidden * hidden / 4;
-        let hidden_t = if n_layers >= 3 { vec4s(wt_hidden_start, wt_last_start - wt_hidden_start) } else { (0, 16) };
-        let transposed = [vec4s(0, in_dim * hidden / 4), hidden_t, vec4s(wt_last_start, hidden * out_dim.div_ceil(4))];
+        let hidden_t = if n_layers >= 3 {
+            vec4s(wt_hidden_start, wt_last_start - wt_hidden_start)
+        } else {
+            (0, 16)
+        };
+        let transposed = [
+            vec4s(0, in_dim * hidden / 4),
+            hidden_t,
+            vec4s(wt_last_start, hidden * out_dim.div_ceil(4)),
+        ];
         let max = ctx.limits.max_uniform_buffer_binding_size;
         let align = ctx.limits.min_uniform_buffer_offset_alignment.max(1) as u64;
         // The backward binds six uniform buffers (its parameters and five weight groups).
         let ok = ctx.limits.max_uniform_buffers_per_shader_stage >= 6
-            && weights.iter().chain(&transposed).all(|&(offset, size)| size > 0 && size <= max && size.is_multiple_of(16) && offset.is_multiple_of(align));
-        ok.then_some(Self { weights, transposed })
+            && weights.iter().chain(&transposed).all(|&(offset, size)| {
+                size > 0 && size <= max && size.is_multiple_of(16) && offset.is_multiple_of(align)
+            });
+        ok.then_some(Self {
+            weights,
+            transposed,
+        })
     }
 
     /// Each group's length in vec4s, as the shader's array sizes.
@@ -534,21 +771,55 @@ impl UniformWeights {
         let v4 = |r: (u64, u64)| (r.1 / 16) as u32;
         let [w0, wh, wl] = self.weights;
         let [t0, th, tl] = self.transposed;
-        [("W0_V4", v4(w0)), ("WH_V4", v4(wh)), ("WL_V4", v4(wl)), ("WT0_V4", v4(t0)), ("WTH_V4", v4(th)), ("WTL_V4", v4(tl))]
+        [
+            ("W0_V4", v4(w0)),
+            ("WH_V4", v4(wh)),
+            ("WL_V4", v4(wl)),
+            ("WT0_V4", v4(t0)),
+            ("WTH_V4", v4(th)),
+            ("WTL_V4", v4(tl)),
+        ]
     }
 
     /// The first `names.len()` of the weight groups (w_first, w_hidden, w_last), bound to
     /// their ranges of `params`.
-    fn weight_bindings<'a>(&self, params: &'a GpuTensor, names: &[&'static str]) -> Vec<(&'static str, Bind<'a>)> {
-        names.iter().zip(self.weights).map(|(&n, r)| (n, params.range(r.0, r.1))).collect()
+    fn weight_bindings<'a>(
+        &self,
+        params: &'a GpuTensor,
+        names: &[&'static str],
+    ) -> Vec<(&'static str, Bind<'a>)> {
+        names
+            .iter()
+            .zip(self.weights)
+            .map(|(&n, r)| (n, params.range(r.0, r.1)))
+            .collect()
     }
 
     fn transposed_bindings<'a>(&self, params_t: &'a GpuTensor) -> Vec<(&'static str, Bind<'a>)> {
-        ["wt_first", "wt_hidden", "wt_last"].into_iter().zip(self.transposed).map(|(n, r)| (n, params_t.range(r.0, r.1))).collect()
+        ["wt_first", "wt_hidden", "wt_last"]
+            .into_iter()
+            .zip(self.transposed)
+            .map(|(n, r)| (n, params_t.range(r.0, r.1)))
+            .collect()
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("mlp_layout", "Params", Params { n_rows, in_stride, in_offset, out_stride, out_offset, input_grad_v4, n_slots, n_params_v4, gin_stride, gin_offset })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "mlp_layout",
+        "Params",
+        Params {
+            n_rows,
+            in_stride,
+            in_offset,
+            out_stride,
+            out_offset,
+            input_grad_v4,
+            n_slots,
+            n_params_v4,
+            gin_stride,
+            gin_offset
+        }
+    )]
 }

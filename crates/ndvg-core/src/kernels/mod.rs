@@ -36,21 +36,53 @@ pub struct MatrixView<'a> {
 impl<'a> MatrixView<'a> {
     /// A dense matrix whose rows are `width` wide.
     pub fn dense(tensor: &'a crate::GpuTensor, width: u32) -> Self {
-        Self { tensor, stride: width, offset: 0 }
+        Self {
+            tensor,
+            stride: width,
+            offset: 0,
+        }
     }
 
     pub fn columns(tensor: &'a crate::GpuTensor, stride: u32, offset: u32) -> Self {
-        Self { tensor, stride, offset }
+        Self {
+            tensor,
+            stride,
+            offset,
+        }
     }
 
     /// Checks that `rows` rows of `width` columns fit in the buffer.
-    pub(crate) fn check(&self, kernel: &str, what: &str, rows: u32, width: u32) -> crate::Result<()> {
+    pub(crate) fn check(
+        &self,
+        kernel: &str,
+        what: &str,
+        rows: u32,
+        width: u32,
+    ) -> crate::Result<()> {
         if self.offset + width > self.stride {
-            return Err(crate::NdvgError::invalid(kernel, format!("{what}: columns {}..{} exceed row stride {}", self.offset, self.offset + width, self.stride)));
+            return Err(crate::NdvgError::invalid(
+                kernel,
+                format!(
+                    "{what}: columns {}..{} exceed row stride {}",
+                    self.offset,
+                    self.offset + width,
+                    self.stride
+                ),
+            ));
         }
-        let need = if rows == 0 { 0 } else { (rows as u64 - 1) * self.stride as u64 + self.offset as u64 + width as u64 };
+        let need = if rows == 0 {
+            0
+        } else {
+            (rows as u64 - 1) * self.stride as u64 + self.offset as u64 + width as u64
+        };
         if need > self.tensor.len as u64 {
-            return Err(crate::NdvgError::invalid(kernel, format!("{what}: {rows} rows of stride {} need {need} elements, buffer '{}' has {}", self.stride, self.tensor.label, self.tensor.len)));
+            return Err(crate::NdvgError::invalid(
+                kernel,
+                format!(
+                    "{what}: {rows} rows of stride {} need {need} elements, buffer '{}' has {}",
+                    self.stride, self.tensor.label, self.tensor.len
+                ),
+            ));
         }
         Ok(())
     }

@@ -69,14 +69,20 @@ pub fn camera_records(cameras: &[Camera]) -> Result<Vec<f32>> {
         let table = match c.lens {
             None => 0.0,
             Some(lens) => {
-                let same = |m: &Camera| m.lens == Some(lens) && m.focal == c.focal && (m.width, m.height) == (c.width, c.height);
+                let same = |m: &Camera| {
+                    m.lens == Some(lens)
+                        && m.focal == c.focal
+                        && (m.width, m.height) == (c.width, c.height)
+                };
                 let start = match made.iter().find(|(m, _)| same(m)) {
                     Some(&(_, start)) => start,
                     None => {
                         let start = tables.len() / 4;
                         for j in 0..c.height {
                             for i in 0..c.width {
-                                let d = c.camera_direction(i, j).unwrap_or(glam::Vec3::new(NO_RAY, NO_RAY, -1.0));
+                                let d = c
+                                    .camera_direction(i, j)
+                                    .unwrap_or(glam::Vec3::new(NO_RAY, NO_RAY, -1.0));
                                 tables.extend([d.x, d.y]);
                             }
                         }
@@ -113,16 +119,32 @@ pub struct OccupancyMask {
 impl OccupancyMask {
     /// A copy of this mask, recorded into `enc` (GPU to GPU).
     pub fn duplicate(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder) -> Result<Self> {
-        Ok(Self { res: self.res, bounds: self.bounds, data: self.data.duplicate(ctx, enc, &self.data.label)? })
+        Ok(Self {
+            res: self.res,
+            bounds: self.bounds,
+            data: self.data.duplicate(ctx, enc, &self.data.label)?,
+        })
     }
 
-    pub fn from_host(ctx: &GpuContext, res: [u32; 3], bounds: Aabb, occupied: &[bool]) -> Result<Self> {
+    pub fn from_host(
+        ctx: &GpuContext,
+        res: [u32; 3],
+        bounds: Aabb,
+        occupied: &[bool],
+    ) -> Result<Self> {
         let n = res.iter().map(|&r| r as usize).product::<usize>();
         if occupied.len() != n || res.iter().any(|&r| r < 2) {
-            return Err(NdvgError::invalid("OccupancyMask", format!("{} values for a {res:?} grid", occupied.len())));
+            return Err(NdvgError::invalid(
+                "OccupancyMask",
+                format!("{} values for a {res:?} grid", occupied.len()),
+            ));
         }
         let v: Vec<u32> = occupied.iter().map(|&o| o as u32).collect();
-        Ok(Self { res, bounds, data: GpuTensor::from_slice(ctx, "occupancy mask", &v)? })
+        Ok(Self {
+            res,
+            bounds,
+            data: GpuTensor::from_slice(ctx, "occupancy mask", &v)?,
+        })
     }
 }
 
@@ -221,17 +243,31 @@ impl SampleBatch {
     /// Gives the batch a device count of at most `capacity` survivors (what the buffers
     /// after sampling hold), with dispatch records for its consumers' `rows_per_group` and
     /// the sampler's own; kept where it already has those.
-    pub fn count_on_device(&mut self, ctx: &GpuContext, capacity: u32, rows_per_group: &[u32]) -> Result<()> {
+    pub fn count_on_device(
+        &mut self,
+        ctx: &GpuContext,
+        capacity: u32,
+        rows_per_group: &[u32],
+    ) -> Result<()> {
         let mut sizes = rows_per_group.to_vec();
         sizes.push(WG);
         sizes.sort_unstable();
         sizes.dedup();
-        if self.counted.as_ref().is_some_and(|d| d.capacity == capacity && d.rows_per_group == sizes) {
+        if self
+            .counted
+            .as_ref()
+            .is_some_and(|d| d.capacity == capacity && d.rows_per_group == sizes)
+        {
             return Ok(());
         }
         self.counted = None;
         self.on_device = false;
-        self.counted = Some(DeviceRows::new(ctx, "surviving samples (device count)", capacity, &sizes)?);
+        self.counted = Some(DeviceRows::new(
+            ctx,
+            "surviving samples (device count)",
+            capacity,
+            &sizes,
+        )?);
         Ok(())
     }
 
@@ -243,7 +279,10 @@ impl SampleBatch {
     /// Surviving samples of each ray of the last sampling (from the segments, read back).
     pub fn samples_per_ray(&self, ctx: &GpuContext) -> Result<Vec<u32>> {
         let seg = self.segments.read_u32(ctx)?;
-        Ok(seg[..2 * self.n_rays as usize].chunks(2).map(|s| s[1].saturating_sub(s[0])).collect())
+        Ok(seg[..2 * self.n_rays as usize]
+            .chunks(2)
+            .map(|s| s[1].saturating_sub(s[0]))
+            .collect())
     }
 }
 
@@ -312,7 +351,15 @@ impl RaySampler {
     /// Generates the rays of `requests` ((camera, pixel j * W + i) pairs), filters their
     /// candidate samples by the box and `mask`, and packs the survivors into `batch`.
     /// Waits for the GPU once to learn the number of survivors.
-    pub fn sample(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], s: &SampleSettings, mask: Option<&OccupancyMask>) -> Result<()> {
+    pub fn sample(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut SampleBatch,
+        cameras: &GpuTensor,
+        requests: &[[u32; 2]],
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+    ) -> Result<()> {
         self.sample_range(ctx, batch, cameras, requests, 0, s, mask)
     }
 
@@ -337,7 +384,15 @@ impl RaySampler {
         let step = (batch.max_rays as usize).max(1);
         for start in (0..requests.len()).step_by(step) {
             let end = (start + step).min(requests.len());
-            self.sample_range(ctx, batch, cameras, &requests[start..end], start as u32, s, mask)?;
+            self.sample_range(
+                ctx,
+                batch,
+                cameras,
+                &requests[start..end],
+                start as u32,
+                s,
+                mask,
+            )?;
             summary.samples += batch.n_samples as u64;
             summary.candidates += (end - start) as u64 * s.steps_per_ray as u64;
             if batch.n_samples <= max_samples {
@@ -351,7 +406,15 @@ impl RaySampler {
             })?;
             for part in parts {
                 let range = start + part.start..start + part.end;
-                self.sample_range(ctx, batch, cameras, &requests[range.clone()], range.start as u32, s, mask)?;
+                self.sample_range(
+                    ctx,
+                    batch,
+                    cameras,
+                    &requests[range.clone()],
+                    range.start as u32,
+                    s,
+                    mask,
+                )?;
                 summary.parts += 1;
                 each(batch, range)?;
             }
@@ -362,9 +425,24 @@ impl RaySampler {
     /// [`Self::sample`] for requests that start at index `first_ray` of a longer list (the
     /// jitter hash counts rays from the list's start).
     #[allow(clippy::too_many_arguments)]
-    pub fn sample_range(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], first_ray: u32, s: &SampleSettings, mask: Option<&OccupancyMask>) -> Result<()> {
+    pub fn sample_range(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut SampleBatch,
+        cameras: &GpuTensor,
+        requests: &[[u32; 2]],
+        first_ray: u32,
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+    ) -> Result<()> {
         if s.steps_per_ray != batch.steps_per_ray {
-            return Err(NdvgError::invalid(&self.generate.name, format!("{} steps per ray for a batch of {} steps", s.steps_per_ray, batch.steps_per_ray)));
+            return Err(NdvgError::invalid(
+                &self.generate.name,
+                format!(
+                    "{} steps per ray for a batch of {} steps",
+                    s.steps_per_ray, batch.steps_per_ray
+                ),
+            ));
         }
         self.generate(ctx, batch, cameras, requests, first_ray, s)?;
         self.filter_window(ctx, batch, s, mask, 0)
@@ -372,18 +450,35 @@ impl RaySampler {
 
     /// Generates the rays of `requests` into `batch.rays` (and clears its samples): the first
     /// half of [`Self::sample_range`], for callers that then filter the rays window by window.
-    pub fn generate(&self, ctx: &GpuContext, batch: &mut SampleBatch, cameras: &GpuTensor, requests: &[[u32; 2]], first_ray: u32, s: &SampleSettings) -> Result<()> {
+    pub fn generate(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut SampleBatch,
+        cameras: &GpuTensor,
+        requests: &[[u32; 2]],
+        first_ray: u32,
+        s: &SampleSettings,
+    ) -> Result<()> {
         let n_rays = requests.len() as u32;
         if n_rays > batch.max_rays {
-            return Err(NdvgError::invalid(&self.generate.name, format!("{n_rays} rays for a batch of {}", batch.max_rays)));
+            return Err(NdvgError::invalid(
+                &self.generate.name,
+                format!("{n_rays} rays for a batch of {}", batch.max_rays),
+            ));
         }
         // Written so that a NaN distance fails too.
         if s.step_dist.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-            return Err(NdvgError::invalid(&self.generate.name, format!("step distance {} must be positive", s.step_dist)));
+            return Err(NdvgError::invalid(
+                &self.generate.name,
+                format!("step distance {} must be positive", s.step_dist),
+            ));
         }
         let n_cams = (cameras.len / 16) as u32;
         if let Some(bad) = requests.iter().find(|r| r[0] >= n_cams) {
-            return Err(NdvgError::invalid(&self.generate.name, format!("request for camera {} of {n_cams}", bad[0])));
+            return Err(NdvgError::invalid(
+                &self.generate.name,
+                format!("request for camera {} of {n_cams}", bad[0]),
+            ));
         }
         batch.n_rays = n_rays;
         batch.n_samples = 0;
@@ -399,13 +494,24 @@ impl RaySampler {
         self.generate.dispatch(
             ctx,
             &mut enc,
-            &[("P", u.binding()), ("cameras", cameras.binding()), ("requests", batch.requests.binding()), ("rays_out", batch.rays.binding())],
+            &[
+                ("P", u.binding()),
+                ("cameras", cameras.binding()),
+                ("requests", batch.requests.binding()),
+                ("rays_out", batch.rays.binding()),
+            ],
             groups_1d(n_rays as u64, WG),
         )?;
         ctx.submit("ray generation", enc)
     }
 
-    fn params(&self, batch: &SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, step_offset: u32) -> Params {
+    fn params(
+        &self,
+        batch: &SampleBatch,
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+        step_offset: u32,
+    ) -> Params {
         let (mask_res, mask_bounds) = match mask {
             Some(m) => (m.res, m.bounds),
             None => ([2, 2, 2], s.bounds),
@@ -435,7 +541,14 @@ impl RaySampler {
     /// Filters the candidates of steps `step_offset .. step_offset + batch.steps_per_ray` (below
     /// `s.steps_per_ray`) of the rays already in `batch` by the box and `mask`, and packs the
     /// survivors with their segments. Waits for the GPU once to learn the number of survivors.
-    pub fn filter_window(&self, ctx: &GpuContext, batch: &mut SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, step_offset: u32) -> Result<()> {
+    pub fn filter_window(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut SampleBatch,
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+        step_offset: u32,
+    ) -> Result<()> {
         batch.n_samples = 0;
         batch.on_device = false;
         let n_rays = batch.n_rays;
@@ -447,8 +560,26 @@ impl RaySampler {
         let n_cand = n_rays * batch.steps_per_ray;
         let mut enc = ctx.encoder("ray sampling");
         let u = crate::gpu_uniform(ctx, &p);
-        self.flag.dispatch(ctx, &mut enc, &[("P", u.binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())], groups_1d(n_cand as u64, WG))?;
-        self.scan.compact(ctx, &mut enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
+        self.flag.dispatch(
+            ctx,
+            &mut enc,
+            &[
+                ("P", u.binding()),
+                ("rays", batch.rays.binding()),
+                ("mask", mask_buf.binding()),
+                ("flags", batch.flags.binding()),
+            ],
+            groups_1d(n_cand as u64, WG),
+        )?;
+        self.scan.compact(
+            ctx,
+            &mut enc,
+            &batch.flags,
+            n_cand,
+            &batch.prefix,
+            &batch.survivors,
+            &batch.count,
+        )?;
         ctx.submit("ray sampling", enc)?;
         batch.n_samples = batch.count.read_u32(ctx)?[0];
 
@@ -472,7 +603,11 @@ impl RaySampler {
             self.segments.dispatch(
                 ctx,
                 &mut enc,
-                &[("P", u.binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())],
+                &[
+                    ("P", u.binding()),
+                    ("sample_ray_in", batch.sample_ray.binding()),
+                    ("segments", batch.segments.binding()),
+                ],
                 groups_1d(batch.n_samples as u64, WG),
             )?;
         }
@@ -488,30 +623,85 @@ impl RaySampler {
     /// are packed (the rays past them get short or empty segments). The gather and segment
     /// kernels run over the count by indirect dispatch; `batch.n_samples` becomes the
     /// capacity, and [`SampleBatch::rows`] the device count.
-    pub fn filter_on_device(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, batch: &mut SampleBatch, s: &SampleSettings, mask: Option<&OccupancyMask>, counter: &RowCounter) -> Result<()> {
+    pub fn filter_on_device(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        batch: &mut SampleBatch,
+        s: &SampleSettings,
+        mask: Option<&OccupancyMask>,
+        counter: &RowCounter,
+    ) -> Result<()> {
         if s.steps_per_ray != batch.steps_per_ray {
-            return Err(NdvgError::invalid(&self.flag.name, format!("{} steps per ray for a batch of {} steps", s.steps_per_ray, batch.steps_per_ray)));
+            return Err(NdvgError::invalid(
+                &self.flag.name,
+                format!(
+                    "{} steps per ray for a batch of {} steps",
+                    s.steps_per_ray, batch.steps_per_ray
+                ),
+            ));
         }
         let n_rays = batch.n_rays;
         let n_cand = n_rays * batch.steps_per_ray;
-        let rows = batch.counted.as_ref().ok_or_else(|| NdvgError::invalid(&self.gather.name, "the batch has no device count (SampleBatch::count_on_device)"))?;
+        let rows = batch.counted.as_ref().ok_or_else(|| {
+            NdvgError::invalid(
+                &self.gather.name,
+                "the batch has no device count (SampleBatch::count_on_device)",
+            )
+        })?;
         // The packed samples' buffers hold every candidate, so the capacity bounds them too.
         let capacity = rows.capacity.min(n_cand);
         let mask_buf = mask.map_or(&self.no_mask, |m| &m.data);
         let mut p = self.params(batch, s, mask, 0);
         let u = crate::gpu_uniform(ctx, &p);
-        self.flag.dispatch(ctx, enc, &[("P", u.binding()), ("rays", batch.rays.binding()), ("mask", mask_buf.binding()), ("flags", batch.flags.binding())], groups_1d(n_cand.max(1) as u64, WG))?;
-        self.scan.compact(ctx, enc, &batch.flags, n_cand, &batch.prefix, &batch.survivors, &batch.count)?;
+        self.flag.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("rays", batch.rays.binding()),
+                ("mask", mask_buf.binding()),
+                ("flags", batch.flags.binding()),
+            ],
+            groups_1d(n_cand.max(1) as u64, WG),
+        )?;
+        self.scan.compact(
+            ctx,
+            enc,
+            &batch.flags,
+            n_cand,
+            &batch.prefix,
+            &batch.survivors,
+            &batch.count,
+        )?;
         counter.record(ctx, enc, &batch.count, rows)?;
         p.n_samples = capacity;
         let u = crate::gpu_uniform(ctx, &p);
         enc.clear_buffer(&batch.segments.buffer, 0, None);
         let count_field = std::mem::offset_of!(Params, n_samples);
-        let gather =
-            [("P", u.binding()), ("rays", batch.rays.binding()), ("survivors", batch.survivors.binding()), ("sample_ray", batch.sample_ray.binding()), ("sample_geom", batch.sample_geom.binding())];
-        self.gather.dispatch_rows(ctx, enc, &gather, &u, count_field, Rows::Device(rows), WG)?;
-        let segments = [("P", u.binding()), ("sample_ray_in", batch.sample_ray.binding()), ("segments", batch.segments.binding())];
-        self.segments.dispatch_rows(ctx, enc, &segments, &u, count_field, Rows::Device(rows), WG)?;
+        let gather = [
+            ("P", u.binding()),
+            ("rays", batch.rays.binding()),
+            ("survivors", batch.survivors.binding()),
+            ("sample_ray", batch.sample_ray.binding()),
+            ("sample_geom", batch.sample_geom.binding()),
+        ];
+        self.gather
+            .dispatch_rows(ctx, enc, &gather, &u, count_field, Rows::Device(rows), WG)?;
+        let segments = [
+            ("P", u.binding()),
+            ("sample_ray_in", batch.sample_ray.binding()),
+            ("segments", batch.segments.binding()),
+        ];
+        self.segments.dispatch_rows(
+            ctx,
+            enc,
+            &segments,
+            &u,
+            count_field,
+            Rows::Device(rows),
+            WG,
+        )?;
         batch.n_samples = capacity;
         batch.on_device = true;
         Ok(())
@@ -523,7 +713,25 @@ pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![crate::gpu::contract::uniform_layout!(
         "rays",
         "Params",
-        Params { box_min, n_rays, box_max, steps_per_ray, mask_min, use_mask, mask_max, seed, mask_res, jitter, near, far, step_dist, n_samples, ray_offset, step_offset, step_limit }
+        Params {
+            box_min,
+            n_rays,
+            box_max,
+            steps_per_ray,
+            mask_min,
+            use_mask,
+            mask_max,
+            seed,
+            mask_res,
+            jitter,
+            near,
+            far,
+            step_dist,
+            n_samples,
+            ray_offset,
+            step_offset,
+            step_limit
+        }
     )]
 }
 
@@ -540,7 +748,10 @@ mod tests {
             assert!(counts[p.clone()].iter().sum::<u32>() <= 7);
         }
         // One part where everything fits; nothing where a single ray is too long.
-        assert_eq!(split_by_samples(&counts, 100), Some(std::iter::once(0..9).collect()));
+        assert_eq!(
+            split_by_samples(&counts, 100),
+            Some(std::iter::once(0..9).collect())
+        );
         assert_eq!(split_by_samples(&counts, 5), None);
         assert_eq!(split_by_samples(&[], 5), Some(vec![]));
     }

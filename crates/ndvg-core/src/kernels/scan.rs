@@ -42,7 +42,10 @@ impl Scan {
     /// recursion's deeper levels with small inputs).
     pub fn with_block_items(ctx: &GpuContext, items: u32) -> Result<Self> {
         if items == 0 {
-            return Err(NdvgError::invalid("scan", "a scan invocation takes at least one value"));
+            return Err(NdvgError::invalid(
+                "scan",
+                "a scan invocation takes at least one value",
+            ));
         }
         let spec = |entry| KernelSpec::new("scan", entry).with_const("ITEMS", items);
         Ok(Self {
@@ -55,13 +58,24 @@ impl Scan {
     }
 
     /// Level `level`'s block sums and offsets, at least `n_blocks` long.
-    fn scratch(&self, ctx: &GpuContext, level: usize, n_blocks: u32) -> Result<Arc<(GpuTensor, GpuTensor)>> {
-        let mut levels = self.scratch.lock().map_err(|_| NdvgError::invalid(&self.scan_blocks.name, "scratch lock poisoned"))?;
+    fn scratch(
+        &self,
+        ctx: &GpuContext,
+        level: usize,
+        n_blocks: u32,
+    ) -> Result<Arc<(GpuTensor, GpuTensor)>> {
+        let mut levels = self
+            .scratch
+            .lock()
+            .map_err(|_| NdvgError::invalid(&self.scan_blocks.name, "scratch lock poisoned"))?;
         if let Some(s) = levels.get(level).filter(|s| s.0.len >= n_blocks as usize) {
             return Ok(s.clone());
         }
         let len = n_blocks.next_power_of_two() as usize;
-        let s = Arc::new((GpuTensor::empty(ctx, "scan block sums", len)?, GpuTensor::empty(ctx, "scan block offsets", len)?));
+        let s = Arc::new((
+            GpuTensor::empty(ctx, "scan block sums", len)?,
+            GpuTensor::empty(ctx, "scan block offsets", len)?,
+        ));
         // Levels are asked for in order (0 first, each deeper one from the one above).
         if level < levels.len() {
             levels[level] = s.clone();
@@ -77,16 +91,52 @@ impl Scan {
     }
 
     /// prefix[i] = sum of values[..i] (or of `values != 0` with `binarize`), for i < n.
-    pub fn exclusive_scan(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, values: &GpuTensor, prefix: &GpuTensor, n: u32, binarize: bool) -> Result<()> {
+    pub fn exclusive_scan(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        values: &GpuTensor,
+        prefix: &GpuTensor,
+        n: u32,
+        binarize: bool,
+    ) -> Result<()> {
         self.exclusive_scan_at(ctx, enc, values, prefix, n, binarize, 0)
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn exclusive_scan_at(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, values: &GpuTensor, prefix: &GpuTensor, n: u32, binarize: bool, level: usize) -> Result<()> {
-        if let Some(scratch) = self.scan_within_blocks(ctx, enc, values, prefix, n, binarize, level)? {
+    fn exclusive_scan_at(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        values: &GpuTensor,
+        prefix: &GpuTensor,
+        n: u32,
+        binarize: bool,
+        level: usize,
+    ) -> Result<()> {
+        if let Some(scratch) =
+            self.scan_within_blocks(ctx, enc, values, prefix, n, binarize, level)?
+        {
             let offsets = &scratch.1;
-            let u = crate::gpu_uniform(ctx, &Params { n, binarize: binarize as u32, has_offsets: 1, _pad: 0 });
-            self.add_offsets.dispatch(ctx, enc, &[("P", u.binding()), ("prefix", prefix.binding()), ("block_offsets", offsets.binding())], groups_1d(n as u64, WORKGROUP))?;
+            let u = crate::gpu_uniform(
+                ctx,
+                &Params {
+                    n,
+                    binarize: binarize as u32,
+                    has_offsets: 1,
+                    _pad: 0,
+                },
+            );
+            self.add_offsets.dispatch(
+                ctx,
+                enc,
+                &[
+                    ("P", u.binding()),
+                    ("prefix", prefix.binding()),
+                    ("block_offsets", offsets.binding()),
+                ],
+                groups_1d(n as u64, WORKGROUP),
+            )?;
         }
         Ok(())
     }
@@ -107,7 +157,13 @@ impl Scan {
         level: usize,
     ) -> Result<Option<Arc<(GpuTensor, GpuTensor)>>> {
         if values.len < n as usize || prefix.len < n as usize {
-            return Err(NdvgError::invalid(&self.scan_blocks.name, format!("scan of {n} values into buffers of {} and {}", values.len, prefix.len)));
+            return Err(NdvgError::invalid(
+                &self.scan_blocks.name,
+                format!(
+                    "scan of {n} values into buffers of {} and {}",
+                    values.len, prefix.len
+                ),
+            ));
         }
         if n == 0 {
             return Ok(None);
@@ -115,20 +171,58 @@ impl Scan {
         let n_blocks = n.div_ceil(self.block);
         let scratch = self.scratch(ctx, level, n_blocks)?;
         let (block_sums, block_prefix) = (&scratch.0, &scratch.1);
-        let u = crate::gpu_uniform(ctx, &Params { n, binarize: binarize as u32, has_offsets: 0, _pad: 0 });
-        self.scan_blocks.dispatch(ctx, enc, &[("P", u.binding()), ("values", values.binding()), ("prefix", prefix.binding()), ("block_sums", block_sums.binding())], groups_1d(n_blocks as u64, 1))?;
+        let u = crate::gpu_uniform(
+            ctx,
+            &Params {
+                n,
+                binarize: binarize as u32,
+                has_offsets: 0,
+                _pad: 0,
+            },
+        );
+        self.scan_blocks.dispatch(
+            ctx,
+            enc,
+            &[
+                ("P", u.binding()),
+                ("values", values.binding()),
+                ("prefix", prefix.binding()),
+                ("block_sums", block_sums.binding()),
+            ],
+            groups_1d(n_blocks as u64, 1),
+        )?;
         if n_blocks == 1 {
             return Ok(None);
         }
-        self.exclusive_scan_at(ctx, enc, block_sums, block_prefix, n_blocks, false, level + 1)?;
+        self.exclusive_scan_at(
+            ctx,
+            enc,
+            block_sums,
+            block_prefix,
+            n_blocks,
+            false,
+            level + 1,
+        )?;
         Ok(Some(scratch.clone()))
     }
 
     /// Writes the indices i < n with flags[i] != 0, in order, to `indices`, and their number
     /// to count[0]. `prefix` is scratch of at least n values.
-    pub fn compact(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, flags: &GpuTensor, n: u32, prefix: &GpuTensor, indices: &GpuTensor, count: &GpuTensor) -> Result<()> {
+    pub fn compact(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        flags: &GpuTensor,
+        n: u32,
+        prefix: &GpuTensor,
+        indices: &GpuTensor,
+        count: &GpuTensor,
+    ) -> Result<()> {
         if indices.len < n as usize || count.len < 1 {
-            return Err(NdvgError::invalid(&self.compact.name, format!("compaction of {n} flags needs {n} index slots and a count")));
+            return Err(NdvgError::invalid(
+                &self.compact.name,
+                format!("compaction of {n} flags needs {n} index slots and a count"),
+            ));
         }
         if n == 0 {
             enc.clear_buffer(&count.buffer, 0, Some(4));
@@ -137,7 +231,15 @@ impl Scan {
         // The block offsets are added by the compaction itself, saving a pass over prefix.
         let scratch = self.scan_within_blocks(ctx, enc, flags, prefix, n, true, 0)?;
         let offsets = scratch.as_ref().map(|s| &s.1);
-        let u = crate::gpu_uniform(ctx, &Params { n, binarize: 1, has_offsets: offsets.is_some() as u32, _pad: 0 });
+        let u = crate::gpu_uniform(
+            ctx,
+            &Params {
+                n,
+                binarize: 1,
+                has_offsets: offsets.is_some() as u32,
+                _pad: 0,
+            },
+        );
         // With one block there are no offsets to read: prefix stands in for the binding.
         let block_offsets = offsets.unwrap_or(prefix);
         self.compact.dispatch(
@@ -158,5 +260,13 @@ impl Scan {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("scan", "Params", Params { n, binarize, has_offsets })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "scan",
+        "Params",
+        Params {
+            n,
+            binarize,
+            has_offsets
+        }
+    )]
 }

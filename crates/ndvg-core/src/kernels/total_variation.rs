@@ -25,24 +25,57 @@ pub struct TotalVariation {
 
 impl TotalVariation {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { add_grad: ctx.kernel(&KernelSpec::new("total_variation", "add_grad"))?, value: ctx.kernel(&KernelSpec::new("total_variation", "value"))? })
+        Ok(Self {
+            add_grad: ctx.kernel(&KernelSpec::new("total_variation", "add_grad"))?,
+            value: ctx.kernel(&KernelSpec::new("total_variation", "value"))?,
+        })
     }
 
     fn params(grid: &DenseGrid, chunk_channels: u32, weight: f32) -> Params {
         let counts = stencil_counts(grid.channels as usize, grid.res.map(|r| r as usize));
-        let coef = counts.map(|c| if c == 0 { 0.0 } else { (weight as f64 / (3.0 * c as f64)) as f32 });
-        Params { res: grid.res, n: chunk_channels * grid.voxels() as u32, coef, channels: chunk_channels }
+        let coef = counts.map(|c| {
+            if c == 0 {
+                0.0
+            } else {
+                (weight as f64 / (3.0 * c as f64)) as f32
+            }
+        });
+        Params {
+            res: grid.res,
+            n: chunk_channels * grid.voxels() as u32,
+            coef,
+            channels: chunk_channels,
+        }
     }
 
     /// grad += weight * dL_tv/dgrid.
-    pub fn add_grad(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, grid: &DenseGrid, grad: &DenseGrid, weight: f32) -> Result<()> {
+    pub fn add_grad(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        grid: &DenseGrid,
+        grad: &DenseGrid,
+        weight: f32,
+    ) -> Result<()> {
         if grad.res != grid.res || grad.chunks.len() != grid.chunks.len() {
-            return Err(NdvgError::invalid(&self.add_grad.name, "gradient grid differs in shape or chunking"));
+            return Err(NdvgError::invalid(
+                &self.add_grad.name,
+                "gradient grid differs in shape or chunking",
+            ));
         }
         for (c, g) in grid.chunks.iter().zip(&grad.chunks) {
             let p = Self::params(grid, c.channels, weight);
             let u = crate::gpu_uniform(ctx, &p);
-            self.add_grad.dispatch(ctx, enc, &[("P", u.binding()), ("grid", c.data.binding()), ("grad", g.data.binding())], groups_1d(p.n as u64, WG))?;
+            self.add_grad.dispatch(
+                ctx,
+                enc,
+                &[
+                    ("P", u.binding()),
+                    ("grid", c.data.binding()),
+                    ("grad", g.data.binding()),
+                ],
+                groups_1d(p.n as u64, WG),
+            )?;
         }
         Ok(())
     }
@@ -56,7 +89,16 @@ impl TotalVariation {
             let groups = groups_1d(p.n as u64, WG);
             let out = GpuTensor::empty(ctx, "tv partial sums", (groups[0] * groups[1]) as usize)?;
             let u = crate::gpu_uniform(ctx, &p);
-            self.value.dispatch(ctx, &mut enc, &[("P", u.binding()), ("grid", c.data.binding()), ("partial_sums", out.binding())], groups)?;
+            self.value.dispatch(
+                ctx,
+                &mut enc,
+                &[
+                    ("P", u.binding()),
+                    ("grid", c.data.binding()),
+                    ("partial_sums", out.binding()),
+                ],
+                groups,
+            )?;
             partials.push(out);
         }
         ctx.submit(&self.value.name, enc)?;
@@ -70,5 +112,14 @@ impl TotalVariation {
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!("total_variation", "Params", Params { res, n, coef, channels })]
+    vec![crate::gpu::contract::uniform_layout!(
+        "total_variation",
+        "Params",
+        Params {
+            res,
+            n,
+            coef,
+            channels
+        }
+    )]
 }

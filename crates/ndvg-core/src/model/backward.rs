@@ -42,25 +42,63 @@ impl ModelKernels {
     /// Workgroup sizes (rows) of the kernels that run over a batch's samples: a device count
     /// of the survivors needs a dispatch record for each.
     pub fn sample_rows_per_group(&self) -> Vec<u32> {
-        vec![Glue::ROWS_PER_GROUP, crate::kernels::grid::WG, crate::kernels::encoding::WG, self.mlp.rows_per_group()]
+        vec![
+            Glue::ROWS_PER_GROUP,
+            crate::kernels::grid::WG,
+            crate::kernels::encoding::WG,
+            self.mlp.rows_per_group(),
+        ]
     }
 
     /// Adds the batch's loss shares (its forward and backward just recorded into `b`) to
     /// `totals`, on the device ([`losses::totals`]): what a logging step reads back, in
     /// place of every ray's and sample's share.
     #[allow(clippy::too_many_arguments)]
-    pub fn sum_losses(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights, batch: &SampleBatch, b: &StepBuffers, totals: &GpuTensor) -> Result<()> {
+    pub fn sum_losses(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &Model,
+        w: &LossWeights,
+        batch: &SampleBatch,
+        b: &StepBuffers,
+        totals: &GpuTensor,
+    ) -> Result<()> {
         use losses::totals as slot;
         let rows = batch.rows();
         let n = rows.bound();
         ctx.in_module(modules::LOSSES, || -> Result<()> {
-            self.losses.sum_columns(ctx, enc, batch.n_rays, crate::shared::rows::RAY_LOSS, &b.ray_loss, totals, slot::PHOTO)?;
+            self.losses.sum_columns(
+                ctx,
+                enc,
+                batch.n_rays,
+                crate::shared::rows::RAY_LOSS,
+                &b.ray_loss,
+                totals,
+                slot::PHOTO,
+            )?;
             // The per-sample terms are written by the backward, where there are samples.
             if n > 0 && m.deformation.is_some() {
-                self.losses.sum_columns(ctx, enc, rows, 1, &b.reg_loss, totals, slot::DEFORM_REG)?;
+                self.losses.sum_columns(
+                    ctx,
+                    enc,
+                    rows,
+                    1,
+                    &b.reg_loss,
+                    totals,
+                    slot::DEFORM_REG,
+                )?;
             }
             if n > 0 && w.ptc != 0.0 {
-                self.losses.sum_columns(ctx, enc, rows, 1, &b.ptc_loss, totals, slot::POINT_COLOR)?;
+                self.losses.sum_columns(
+                    ctx,
+                    enc,
+                    rows,
+                    1,
+                    &b.ptc_loss,
+                    totals,
+                    slot::POINT_COLOR,
+                )?;
             }
             // The counts that stayed on the device: the samples, and the coloured ones (the
             // colour MLP's batch; with a colour grid, every sample).
@@ -72,7 +110,8 @@ impl ModelKernels {
                     (Canonical::ColorGrid { .. }, Rows::Device(d)) => d,
                     _ => &b.color_k,
                 };
-                self.rows.add_count(ctx, enc, coloured, totals, slot::COLOURED)?;
+                self.rows
+                    .add_count(ctx, enc, coloured, totals, slot::COLOURED)?;
             }
             Ok(())
         })
@@ -98,11 +137,27 @@ impl ModelKernels {
         let g = m.gradients()?;
         b.check_serves(m, "ModelKernels::accumulate_backward")?;
         if !b.gradients {
-            return Err(crate::NdvgError::invalid("ModelKernels::accumulate_backward", "inference buffers hold no gradients"));
+            return Err(crate::NdvgError::invalid(
+                "ModelKernels::accumulate_backward",
+                "inference buffers hold no gradients",
+            ));
         }
         if n > 0 {
             ctx.in_module(modules::COMPOSITING_BACKWARD, || {
-                self.compositor.backward(ctx, enc, s, batch.n_rays, n, &b.comp, &batch.segments, &b.sample_out, &b.ray_out, &b.ray_grad, None, &b.comp_grad)
+                self.compositor.backward(
+                    ctx,
+                    enc,
+                    s,
+                    batch.n_rays,
+                    n,
+                    &b.comp,
+                    &batch.segments,
+                    &b.sample_out,
+                    &b.ray_out,
+                    &b.ray_grad,
+                    None,
+                    &b.comp_grad,
+                )
             })?;
             // The gradient to x' leads to a parameter only through the deformation module.
             let motion = m.deformation.as_ref().zip(g.deformation.as_ref());
@@ -111,63 +166,218 @@ impl ModelKernels {
                 enc.clear_buffer(&gw.buffer, 0, None);
             }
             let warped = MatrixView::dense(&b.warped, 3);
-            let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) { w.color_thres } else { 0.0 };
+            let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
+                w.color_thres
+            } else {
+                0.0
+            };
             if w.ptc != 0.0 {
-                ctx.in_module(modules::LOSSES, || self.losses.ptc_backward(ctx, enc, rows, scope, w.ptc, thres, &batch.sample_ray, target, &b.comp, &b.sample_out, &b.comp_grad, &b.ptc_loss))?;
+                ctx.in_module(modules::LOSSES, || {
+                    self.losses.ptc_backward(
+                        ctx,
+                        enc,
+                        rows,
+                        scope,
+                        w.ptc,
+                        thres,
+                        &batch.sample_ray,
+                        target,
+                        &b.comp,
+                        &b.sample_out,
+                        &b.comp_grad,
+                        &b.ptc_loss,
+                    )
+                })?;
             }
-            ctx.in_module(modules::COMPOSITING_BACKWARD, || self.glue.color_backward(ctx, enc, rows, &b.comp, &b.comp_grad, &b.grad_color_raw))?;
+            ctx.in_module(modules::COMPOSITING_BACKWARD, || {
+                self.glue
+                    .color_backward(ctx, enc, rows, &b.comp, &b.comp_grad, &b.grad_color_raw)
+            })?;
             match &m.canonical {
                 Canonical::ColorGrid { grid } => {
-                    ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped, rows, MatrixView::dense(&b.grad_color_raw, 3), &g.canonical_grid, grad_warped))?
+                    ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || {
+                        self.grid.backward(
+                            ctx,
+                            enc,
+                            grid,
+                            warped,
+                            rows,
+                            MatrixView::dense(&b.grad_color_raw, 3),
+                            &g.canonical_grid,
+                            grad_warped,
+                        )
+                    })?
                 }
                 Canonical::FeatureMlp { grid, mlp } => {
-                    let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "a fine model without a colour-MLP gradient buffer"))?;
+                    let grad_mlp = g.color_mlp.as_ref().ok_or_else(|| {
+                        crate::NdvgError::invalid(
+                            "ModelKernels::accumulate_backward",
+                            "a fine model without a colour-MLP gradient buffer",
+                        )
+                    })?;
                     let k = &b.color_k;
                     {
-                        let grad_in = |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
+                        let grad_in =
+                            |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
                         ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
-                            self.glue.gather_rows(ctx, enc, k, 3, &b.color_idx, &b.grad_color_raw, &b.grad_raw_k)?;
+                            self.glue.gather_rows(
+                                ctx,
+                                enc,
+                                k,
+                                3,
+                                &b.color_idx,
+                                &b.grad_color_raw,
+                                &b.grad_raw_k,
+                            )?;
                             let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
-                            let ws = b.color_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without a colour MLP"))?;
-                            self.color_mlp.backward(ctx, enc, mlp, k, color_raw, MatrixView::dense(&b.grad_raw_k, 3), Some(grad_in(0)), grad_mlp, ws)
+                            let ws = b.color_ws.as_ref().ok_or_else(|| {
+                                crate::NdvgError::invalid(
+                                    "ModelKernels::accumulate_backward",
+                                    "buffers made for a model without a colour MLP",
+                                )
+                            })?;
+                            self.color_mlp.backward(
+                                ctx,
+                                enc,
+                                mlp,
+                                k,
+                                color_raw,
+                                MatrixView::dense(&b.grad_raw_k, 3),
+                                Some(grad_in(0)),
+                                grad_mlp,
+                                ws,
+                            )
                         })?;
                         let warped_k = MatrixView::dense(&b.warped_k, 3);
                         let grad_warped_k = grad_warped.map(|_| &b.grad_warped_k);
                         if let Some(gk) = grad_warped_k {
                             enc.clear_buffer(&gk.buffer, 0, None);
                         }
-                        ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, grid, warped_k, k, grad_in(0), &g.canonical_grid, grad_warped_k))?;
+                        ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || {
+                            self.grid.backward(
+                                ctx,
+                                enc,
+                                grid,
+                                warped_k,
+                                k,
+                                grad_in(0),
+                                &g.canonical_grid,
+                                grad_warped_k,
+                            )
+                        })?;
                         if let (Some(gk), Some(gw)) = (grad_warped_k, grad_warped) {
                             ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
-                                self.pe.backward(ctx, enc, k, 3, POS_FREQS, warped_k, grad_in(FEATURE_CHANNELS), MatrixView::dense(gk, 3), true)?;
-                                self.glue.scatter_add_rows(ctx, enc, k, 3, &b.color_idx, gk, gw)
+                                self.pe.backward(
+                                    ctx,
+                                    enc,
+                                    k,
+                                    3,
+                                    POS_FREQS,
+                                    warped_k,
+                                    grad_in(FEATURE_CHANNELS),
+                                    MatrixView::dense(gk, 3),
+                                    true,
+                                )?;
+                                self.glue
+                                    .scatter_add_rows(ctx, enc, k, 3, &b.color_idx, gk, gw)
                             })?;
                         }
                     }
                 }
             }
-            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || self.grid.backward(ctx, enc, &m.density, warped, rows, MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0), &g.density, grad_warped))?;
+            ctx.in_module(modules::CANONICAL_GRIDS_BACKWARD, || {
+                self.grid.backward(
+                    ctx,
+                    enc,
+                    &m.density,
+                    warped,
+                    rows,
+                    MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0),
+                    &g.density,
+                    grad_warped,
+                )
+            })?;
             let Some((d, gd)) = motion else {
                 return Ok(());
             };
-            let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| crate::NdvgError::invalid("ModelKernels::accumulate_backward", "buffers made for a model without motion"))?;
-            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || self.glue.warp_backward(ctx, enc, rows, &b.sample_time, &b.deform_out, d.occlusion, &b.grad_warped, &b.comp_grad, &b.grad_deform))?;
+            let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| {
+                crate::NdvgError::invalid(
+                    "ModelKernels::accumulate_backward",
+                    "buffers made for a model without motion",
+                )
+            })?;
+            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || {
+                self.glue.warp_backward(
+                    ctx,
+                    enc,
+                    rows,
+                    &b.sample_time,
+                    &b.deform_out,
+                    d.occlusion,
+                    &b.grad_warped,
+                    &b.comp_grad,
+                    &b.grad_deform,
+                )
+            })?;
             ctx.in_module(modules::LOSSES, || {
-                self.losses.deform_regularizers(ctx, enc, rows, scope, batch.steps_per_ray, w.deform_norm, w.canonical, &b.sample_time, &b.deform_out, &b.grad_deform, &b.reg_loss)
+                self.losses.deform_regularizers(
+                    ctx,
+                    enc,
+                    rows,
+                    scope,
+                    batch.steps_per_ray,
+                    w.deform_norm,
+                    w.canonical,
+                    &b.sample_time,
+                    &b.deform_out,
+                    &b.grad_deform,
+                    &b.reg_loss,
+                )
             })?;
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
                 // The input gradient leads only to the deformation grid.
-                let grad_in = w.deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
-                self.mlp.backward(ctx, enc, &d.mlp, rows, MatrixView::dense(&b.deform_raw, DEFORM_RAW), MatrixView::dense(&b.grad_deform, 4), grad_in, &gd.mlp, mlp_ws)?;
+                let grad_in = w
+                    .deform_grid
+                    .then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
+                self.mlp.backward(
+                    ctx,
+                    enc,
+                    &d.mlp,
+                    rows,
+                    MatrixView::dense(&b.deform_raw, DEFORM_RAW),
+                    MatrixView::dense(&b.grad_deform, 4),
+                    grad_in,
+                    &gd.mlp,
+                    mlp_ws,
+                )?;
                 if w.deform_grid {
                     let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
-                    self.pe.backward(ctx, enc, rows, 4, TIME_FREQS, feat, MatrixView::dense(&b.grad_mlp_in, FEAT_COLS), MatrixView::dense(&b.grad_feat, 4), false)?;
+                    self.pe.backward(
+                        ctx,
+                        enc,
+                        rows,
+                        4,
+                        TIME_FREQS,
+                        feat,
+                        MatrixView::dense(&b.grad_mlp_in, FEAT_COLS),
+                        MatrixView::dense(&b.grad_feat, 4),
+                        false,
+                    )?;
                 }
                 Ok(())
             })?;
             if w.deform_grid {
                 ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
-                    self.grid.backward(ctx, enc, &d.grid, MatrixView::dense(&batch.sample_geom, 4), rows, MatrixView::dense(&b.grad_feat, 4), &gd.grid, None)
+                    self.grid.backward(
+                        ctx,
+                        enc,
+                        &d.grid,
+                        MatrixView::dense(&batch.sample_geom, 4),
+                        rows,
+                        MatrixView::dense(&b.grad_feat, 4),
+                        &gd.grid,
+                        None,
+                    )
                 })?;
             }
         }
@@ -176,10 +386,18 @@ impl ModelKernels {
 
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's
     /// total variation), added once per step.
-    pub fn add_step_terms(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: &Model, w: &LossWeights) -> Result<()> {
+    pub fn add_step_terms(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &Model,
+        w: &LossWeights,
+    ) -> Result<()> {
         if let (Some(d), Some(gd)) = (&m.deformation, &m.gradients()?.deformation) {
             if w.deform_tv != 0.0 && w.deform_grid {
-                ctx.in_module(modules::DEFORM_GRID_BACKWARD, || self.tv.add_grad(ctx, enc, &d.grid, &gd.grid, w.deform_tv))?;
+                ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
+                    self.tv.add_grad(ctx, enc, &d.grid, &gd.grid, w.deform_tv)
+                })?;
             }
         }
         Ok(())

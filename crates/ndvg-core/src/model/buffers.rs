@@ -19,7 +19,13 @@ impl StepBuffers {
     pub(super) fn check_serves(&self, m: &Model, kernel: &str) -> Result<()> {
         let need = m.parts();
         if (need.motion && !self.parts.motion) || (need.color_mlp && !self.parts.color_mlp) {
-            return Err(crate::NdvgError::invalid(kernel, format!("buffers made for {:?} cannot serve a model with {:?}", self.parts, need)));
+            return Err(crate::NdvgError::invalid(
+                kernel,
+                format!(
+                    "buffers made for {:?} cannot serve a model with {:?}",
+                    self.parts, need
+                ),
+            ));
         }
         Ok(())
     }
@@ -47,10 +53,16 @@ impl ModelKernels {
             grid: GridSample::new(ctx)?,
             pe: PositionalEncoding::new(ctx)?,
             // Only the grid features' encodings (columns 0..FEAT_COLS) lead to a parameter.
-            mlp: Mlp::with_options(ctx, MlpShape::DEFORMATION, encoded(InputEncoding::DEFORMATION))?.with_input_grad_columns(FEAT_COLS as usize)?,
+            mlp: Mlp::with_options(
+                ctx,
+                MlpShape::DEFORMATION,
+                encoded(InputEncoding::DEFORMATION),
+            )?
+            .with_input_grad_columns(FEAT_COLS as usize)?,
             // The features and the warped position's encoding lead to parameters, the view
             // direction's encoding does not.
-            color_mlp: Mlp::with_options(ctx, MlpShape::COLOR, encoded(InputEncoding::COLOR))?.with_input_grad_columns((FEATURE_CHANNELS + POS_COLS) as usize)?,
+            color_mlp: Mlp::with_options(ctx, MlpShape::COLOR, encoded(InputEncoding::COLOR))?
+                .with_input_grad_columns((FEATURE_CHANNELS + POS_COLS) as usize)?,
             glue: Glue::new(ctx)?,
             losses: losses::Losses::new(ctx)?,
             compositor: Compositor::new(ctx)?,
@@ -63,22 +75,43 @@ impl ModelKernels {
     /// The most samples one batch's buffers may hold on this device (every per-sample buffer
     /// stays within one storage binding, and the batch within the context's memory cap).
     pub fn max_samples(ctx: &GpuContext) -> u32 {
-        (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64)).min(u32::MAX as u64 / 2).min(ctx.batch_sample_cap() as u64) as u32
+        (ctx.max_binding_bytes() / (4 * WIDEST_SAMPLE_ROW as u64))
+            .min(u32::MAX as u64 / 2)
+            .min(ctx.batch_sample_cap() as u64) as u32
     }
 
     /// Buffers for training batches of up to `max_samples` samples (at most
     /// [`Self::max_samples`]) and `max_rays` rays, of a model with the optional `parts` (the
     /// buffers of those it lacks hold one value).
-    pub fn buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, parts: BufferParts) -> Result<StepBuffers> {
+    pub fn buffers(
+        &self,
+        ctx: &GpuContext,
+        max_samples: u32,
+        max_rays: u32,
+        parts: BufferParts,
+    ) -> Result<StepBuffers> {
         self.buffers_for(ctx, max_samples, max_rays, true, parts)
     }
 
     /// Buffers for the forward chain alone (rendering): the gradient buffers hold one value.
-    pub fn inference_buffers(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, parts: BufferParts) -> Result<StepBuffers> {
+    pub fn inference_buffers(
+        &self,
+        ctx: &GpuContext,
+        max_samples: u32,
+        max_rays: u32,
+        parts: BufferParts,
+    ) -> Result<StepBuffers> {
         self.buffers_for(ctx, max_samples, max_rays, false, parts)
     }
 
-    fn buffers_for(&self, ctx: &GpuContext, max_samples: u32, max_rays: u32, gradients: bool, parts: BufferParts) -> Result<StepBuffers> {
+    fn buffers_for(
+        &self,
+        ctx: &GpuContext,
+        max_samples: u32,
+        max_rays: u32,
+        gradients: bool,
+        parts: BufferParts,
+    ) -> Result<StepBuffers> {
         let BufferParts { motion, color_mlp } = parts;
         if max_samples > Self::max_samples(ctx) {
             return Err(crate::NdvgError::invalid(
@@ -93,13 +126,20 @@ impl ModelKernels {
         let n = max_samples.max(1) as usize;
         let r = max_rays.max(1) as usize;
         let t = |label: &str, len: usize| GpuTensor::empty(ctx, label, len);
-        let g = |label: &str, len: usize| GpuTensor::empty(ctx, label, if gradients { len } else { 1 });
+        let g =
+            |label: &str, len: usize| GpuTensor::empty(ctx, label, if gradients { len } else { 1 });
         // The deformation module's buffers, and their gradients.
-        let d = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion { len } else { 1 });
-        let dg = |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion && gradients { len } else { 1 });
+        let d =
+            |label: &str, len: usize| GpuTensor::empty(ctx, label, if motion { len } else { 1 });
+        let dg = |label: &str, len: usize| {
+            GpuTensor::empty(ctx, label, if motion && gradients { len } else { 1 })
+        };
         // The colour MLP's buffers, and their gradients.
-        let c = |label: &str, len: usize| GpuTensor::empty(ctx, label, if color_mlp { len } else { 1 });
-        let cg = |label: &str, len: usize| GpuTensor::empty(ctx, label, if color_mlp && gradients { len } else { 1 });
+        let c =
+            |label: &str, len: usize| GpuTensor::empty(ctx, label, if color_mlp { len } else { 1 });
+        let cg = |label: &str, len: usize| {
+            GpuTensor::empty(ctx, label, if color_mlp && gradients { len } else { 1 })
+        };
         Ok(StepBuffers {
             capacity: max_samples,
             max_rays,
@@ -108,7 +148,11 @@ impl ModelKernels {
             sample_time: d("sample time", n)?,
             deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
             // The renderer's marcher reads the offsets (zero for a static model).
-            deform_out: if gradients { d("deformation MLP output", n * 4)? } else { t("deformation MLP output", n * 4)? },
+            deform_out: if gradients {
+                d("deformation MLP output", n * 4)?
+            } else {
+                t("deformation MLP output", n * 4)?
+            },
             warped: t("warped points", n * 3)?,
             comp: t("compositor input", n * SAMPLE_IN as usize)?,
             sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
@@ -125,8 +169,16 @@ impl ModelKernels {
             view_dir: t("view directions", n * 3)?,
             color_raw: c("colour MLP raw input", n * COLOR_RAW as usize)?,
             grad_color_in: cg("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
-            mlp_ws: if motion && gradients { Some(self.mlp.workspace(ctx)?) } else { None },
-            color_ws: if color_mlp && gradients { Some(self.color_mlp.workspace(ctx)?) } else { None },
+            mlp_ws: if motion && gradients {
+                Some(self.mlp.workspace(ctx)?)
+            } else {
+                None
+            },
+            color_ws: if color_mlp && gradients {
+                Some(self.color_mlp.workspace(ctx)?)
+            } else {
+                None
+            },
             color_flags: c("colour flags", n)?,
             color_prefix: c("colour flag prefix", n)?,
             color_idx: c("coloured samples", n)?,
@@ -136,12 +188,25 @@ impl ModelKernels {
                 ctx,
                 "coloured samples (device count)",
                 n as u32,
-                &[Glue::ROWS_PER_GROUP, crate::kernels::grid::WG, crate::kernels::encoding::WG, self.color_mlp.rows_per_group()],
+                &[
+                    Glue::ROWS_PER_GROUP,
+                    crate::kernels::grid::WG,
+                    crate::kernels::encoding::WG,
+                    self.color_mlp.rows_per_group(),
+                ],
             )?,
             warped_k: c("coloured warped points", n * 3)?,
             raw_k: c("coloured raw colours", n * 3)?,
             grad_raw_k: cg("coloured raw colour gradients", n * 3)?,
-            grad_warped_k: GpuTensor::empty(ctx, "coloured warped point gradients", if motion && color_mlp && gradients { n * 3 } else { 1 })?,
+            grad_warped_k: GpuTensor::empty(
+                ctx,
+                "coloured warped point gradients",
+                if motion && color_mlp && gradients {
+                    n * 3
+                } else {
+                    1
+                },
+            )?,
             color_rows: std::cell::Cell::new(None),
             ptc_loss: g("point-colour losses", n)?,
         })

@@ -66,7 +66,15 @@ const SAMPLE_COUNT: usize = std::mem::offset_of!(Params, n);
 const ROW_COUNT: usize = std::mem::offset_of!(RowParams, n);
 
 fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> crate::gpu::UniformSlice {
-    crate::gpu_uniform(ctx, &RowParams { n, width, value, scale })
+    crate::gpu_uniform(
+        ctx,
+        &RowParams {
+            n,
+            width,
+            value,
+            scale,
+        },
+    )
 }
 
 #[repr(C)]
@@ -85,12 +93,26 @@ struct MaskParams {
 }
 
 fn u(ctx: &GpuContext, n: u32) -> crate::gpu::UniformSlice {
-    crate::gpu_uniform(ctx, &Params { n, occlusion: 0, _pad: [0; 2] })
+    crate::gpu_uniform(
+        ctx,
+        &Params {
+            n,
+            occlusion: 0,
+            _pad: [0; 2],
+        },
+    )
 }
 
 /// The warp kernels' parameters: with `occlusion`, w_occ = sigmoid(logit); without, 1.
 fn warp_params(ctx: &GpuContext, n: u32, occlusion: bool) -> crate::gpu::UniformSlice {
-    crate::gpu_uniform(ctx, &Params { n, occlusion: occlusion as u32, _pad: [0; 2] })
+    crate::gpu_uniform(
+        ctx,
+        &Params {
+            n,
+            occlusion: occlusion as u32,
+            _pad: [0; 2],
+        },
+    )
 }
 
 impl Glue {
@@ -119,13 +141,26 @@ impl Glue {
         })
     }
 
-    pub fn gather_time<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, sample_ray: &GpuTensor, ray_time: &GpuTensor, sample_time: &GpuTensor) -> Result<()> {
+    pub fn gather_time<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        sample_ray: &GpuTensor,
+        ray_time: &GpuTensor,
+        sample_time: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = u(ctx, n.bound());
         self.gather_time.dispatch_rows(
             ctx,
             enc,
-            &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("ray_time", ray_time.binding()), ("sample_time", sample_time.binding())],
+            &[
+                ("P", b.binding()),
+                ("sample_ray", sample_ray.binding()),
+                ("ray_time", ray_time.binding()),
+                ("sample_time", sample_time.binding()),
+            ],
             &b,
             SAMPLE_COUNT,
             n,
@@ -151,7 +186,14 @@ impl Glue {
         self.warp_forward.dispatch_rows(
             ctx,
             enc,
-            &[("P", b.binding()), ("geom", geom.binding()), ("sample_time_in", sample_time.binding()), ("deform", deform.binding()), ("warped", warped.binding()), ("comp", comp.binding())],
+            &[
+                ("P", b.binding()),
+                ("geom", geom.binding()),
+                ("sample_time_in", sample_time.binding()),
+                ("deform", deform.binding()),
+                ("warped", warped.binding()),
+                ("comp", comp.binding()),
+            ],
             &b,
             SAMPLE_COUNT,
             n,
@@ -161,10 +203,31 @@ impl Glue {
 
     /// x' = x and w_occ = 1 (no deformation module, or the canonical view), and the
     /// distance column of `comp`.
-    pub fn identity_warp<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, geom: &GpuTensor, warped: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+    pub fn identity_warp<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        geom: &GpuTensor,
+        warped: &GpuTensor,
+        comp: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = u(ctx, n.bound());
-        self.identity_warp.dispatch_rows(ctx, enc, &[("P", b.binding()), ("geom", geom.binding()), ("warped", warped.binding()), ("comp", comp.binding())], &b, SAMPLE_COUNT, n, WG)
+        self.identity_warp.dispatch_rows(
+            ctx,
+            enc,
+            &[
+                ("P", b.binding()),
+                ("geom", geom.binding()),
+                ("warped", warped.binding()),
+                ("comp", comp.binding()),
+            ],
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -200,19 +263,46 @@ impl Glue {
         )
     }
 
-    pub fn color_forward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, comp: &GpuTensor) -> Result<()> {
+    pub fn color_forward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        comp: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = u(ctx, n.bound());
-        self.color_forward.dispatch_rows(ctx, enc, &[("P", b.binding()), ("comp", comp.binding())], &b, SAMPLE_COUNT, n, WG)
+        self.color_forward.dispatch_rows(
+            ctx,
+            enc,
+            &[("P", b.binding()), ("comp", comp.binding())],
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
+        )
     }
 
-    pub fn color_backward<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, comp: &GpuTensor, comp_grad: &GpuTensor, grad_color_raw: &GpuTensor) -> Result<()> {
+    pub fn color_backward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        comp: &GpuTensor,
+        comp_grad: &GpuTensor,
+        grad_color_raw: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = u(ctx, n.bound());
         self.color_backward.dispatch_rows(
             ctx,
             enc,
-            &[("P", b.binding()), ("comp", comp.binding()), ("comp_grad", comp_grad.binding()), ("grad_color_raw", grad_color_raw.binding())],
+            &[
+                ("P", b.binding()),
+                ("comp", comp.binding()),
+                ("comp_grad", comp_grad.binding()),
+                ("grad_color_raw", grad_color_raw.binding()),
+            ],
             &b,
             SAMPLE_COUNT,
             n,
@@ -221,10 +311,31 @@ impl Glue {
     }
 
     /// Unit view direction [n][3] of each sample from its ray.
-    pub fn view_dirs<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, sample_ray: &GpuTensor, rays: &GpuTensor, view_dir: &GpuTensor) -> Result<()> {
+    pub fn view_dirs<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        sample_ray: &GpuTensor,
+        rays: &GpuTensor,
+        view_dir: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = u(ctx, n.bound());
-        self.view_dirs.dispatch_rows(ctx, enc, &[("P", b.binding()), ("sample_ray", sample_ray.binding()), ("rays", rays.binding()), ("view_dir", view_dir.binding())], &b, SAMPLE_COUNT, n, WG)
+        self.view_dirs.dispatch_rows(
+            ctx,
+            enc,
+            &[
+                ("P", b.binding()),
+                ("sample_ray", sample_ray.binding()),
+                ("rays", rays.binding()),
+                ("view_dir", view_dir.binding()),
+            ],
+            &b,
+            SAMPLE_COUNT,
+            n,
+            WG,
+        )
     }
 
     /// Sets the density column of `comp` to "empty" where the warped point lies outside
@@ -241,14 +352,32 @@ impl Glue {
         comp: &GpuTensor,
     ) -> Result<()> {
         let n = n.into();
-        let (lo, hi, res) = mask.map_or(([0.0; 3], [1.0; 3], [2; 3]), |m| (m.bounds.min.to_array(), m.bounds.max.to_array(), m.res));
-        let p = MaskParams { lo, n: n.bound(), hi, has_mask: mask.is_some() as u32, res, _pad1: 0, box_lo: bounds.min.to_array(), _pad2: 0, box_hi: bounds.max.to_array(), _pad3: 0 };
+        let (lo, hi, res) = mask.map_or(([0.0; 3], [1.0; 3], [2; 3]), |m| {
+            (m.bounds.min.to_array(), m.bounds.max.to_array(), m.res)
+        });
+        let p = MaskParams {
+            lo,
+            n: n.bound(),
+            hi,
+            has_mask: mask.is_some() as u32,
+            res,
+            _pad1: 0,
+            box_lo: bounds.min.to_array(),
+            _pad2: 0,
+            box_hi: bounds.max.to_array(),
+            _pad3: 0,
+        };
         let b = crate::gpu_uniform(ctx, &p);
         let bits = mask.map_or(&self.no_mask, |m| &m.data);
         self.mask_canonical.dispatch_rows(
             ctx,
             enc,
-            &[("M", b.binding()), ("mask", bits.binding()), ("warped_in", warped.binding()), ("comp", comp.binding())],
+            &[
+                ("M", b.binding()),
+                ("mask", bits.binding()),
+                ("warped_in", warped.binding()),
+                ("comp", comp.binding()),
+            ],
             &b,
             std::mem::offset_of!(MaskParams, n),
             n,
@@ -257,34 +386,93 @@ impl Glue {
     }
 
     /// flags[s] = (weight of sample s > threshold), from the compositor's per-sample output.
-    pub fn color_keep_flags<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, threshold: f32, sample_out: &GpuTensor, flags: &GpuTensor) -> Result<()> {
+    pub fn color_keep_flags<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        threshold: f32,
+        sample_out: &GpuTensor,
+        flags: &GpuTensor,
+    ) -> Result<()> {
         let n = n.into();
         let b = rows(ctx, n.bound(), 0, threshold, 0.0);
-        self.color_keep_flags.dispatch_rows(ctx, enc, &[("Q", b.binding()), ("sample_w", sample_out.binding()), ("flags", flags.binding())], &b, ROW_COUNT, n, WG)
+        self.color_keep_flags.dispatch_rows(
+            ctx,
+            enc,
+            &[
+                ("Q", b.binding()),
+                ("sample_w", sample_out.binding()),
+                ("flags", flags.binding()),
+            ],
+            &b,
+            ROW_COUNT,
+            n,
+            WG,
+        )
     }
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
-    pub fn gather_rows<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: impl Into<Rows<'r>>, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+    pub fn gather_rows<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: impl Into<Rows<'r>>,
+        width: u32,
+        idx: &GpuTensor,
+        src: &GpuTensor,
+        dst: &GpuTensor,
+    ) -> Result<()> {
         let m = m.into();
         let b = rows(ctx, m.bound(), width, 0.0, 0.0);
-        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())];
-        self.gather_rows.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        let bindings = [
+            ("Q", b.binding()),
+            ("rows_idx", idx.binding()),
+            ("rows_src", src.binding()),
+            ("rows_dst", dst.binding()),
+        ];
+        self.gather_rows
+            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
     #[allow(clippy::too_many_arguments)]
-    pub fn scatter_add_rows<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, m: impl Into<Rows<'r>>, width: u32, idx: &GpuTensor, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+    pub fn scatter_add_rows<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: impl Into<Rows<'r>>,
+        width: u32,
+        idx: &GpuTensor,
+        src: &GpuTensor,
+        dst: &GpuTensor,
+    ) -> Result<()> {
         let m = m.into();
         let b = rows(ctx, m.bound(), width, 0.0, 0.0);
-        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", src.binding()), ("rows_dst", dst.binding())];
-        self.scatter_add_rows.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        let bindings = [
+            ("Q", b.binding()),
+            ("rows_idx", idx.binding()),
+            ("rows_src", src.binding()),
+            ("rows_dst", dst.binding()),
+        ];
+        self.scatter_add_rows
+            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 
     /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
     /// from the rows `idx[r]` of `src` where an index is given.
     #[allow(clippy::too_many_arguments)]
-    pub fn copy_columns<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, width: u32, idx: Option<&GpuTensor>, src: MatrixView, dst: MatrixView) -> Result<()> {
+    pub fn copy_columns<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        width: u32,
+        idx: Option<&GpuTensor>,
+        src: MatrixView,
+        dst: MatrixView,
+    ) -> Result<()> {
         let rows = n.into();
         let n = rows.bound();
         let name = &self.copy_columns.name;
@@ -295,27 +483,69 @@ impl Glue {
         if n == 0 {
             return Ok(());
         }
-        let p = CopyParams { n, width, src_stride: src.stride, src_offset: src.offset, dst_stride: dst.stride, dst_offset: dst.offset, gather: idx.is_some() as u32, _pad: 0 };
+        let p = CopyParams {
+            n,
+            width,
+            src_stride: src.stride,
+            src_offset: src.offset,
+            dst_stride: dst.stride,
+            dst_offset: dst.offset,
+            gather: idx.is_some() as u32,
+            _pad: 0,
+        };
         let u = crate::gpu_uniform(ctx, &p);
         // Without an index the kernel never reads rows_idx, but it is bound: src stands in.
         let rows_idx = idx.unwrap_or(src.tensor);
-        let bindings = [("C", u.binding()), ("rows_idx", rows_idx.binding()), ("rows_src", src.tensor.binding()), ("rows_dst", dst.tensor.binding())];
-        self.copy_columns.dispatch_rows(ctx, enc, &bindings, &u, std::mem::offset_of!(CopyParams, n), rows, WG)
+        let bindings = [
+            ("C", u.binding()),
+            ("rows_idx", rows_idx.binding()),
+            ("rows_src", src.tensor.binding()),
+            ("rows_dst", dst.tensor.binding()),
+        ];
+        self.copy_columns.dispatch_rows(
+            ctx,
+            enc,
+            &bindings,
+            &u,
+            std::mem::offset_of!(CopyParams, n),
+            rows,
+            WG,
+        )
     }
 
     /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
     /// `m` packed rows idx[j].
     #[allow(clippy::too_many_arguments)]
-    pub fn scatter_color<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: u32, m: impl Into<Rows<'r>>, idx: &GpuTensor, raw: &GpuTensor, comp: &GpuTensor) -> Result<()> {
+    pub fn scatter_color<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: u32,
+        m: impl Into<Rows<'r>>,
+        idx: &GpuTensor,
+        raw: &GpuTensor,
+        comp: &GpuTensor,
+    ) -> Result<()> {
         let m = m.into();
         let b = rows(ctx, n, 0, 0.0, 0.0);
-        self.clear_color.dispatch(ctx, enc, &[("Q", b.binding()), ("comp", comp.binding())], groups_1d(n as u64, 64))?;
+        self.clear_color.dispatch(
+            ctx,
+            enc,
+            &[("Q", b.binding()), ("comp", comp.binding())],
+            groups_1d(n as u64, 64),
+        )?;
         if matches!(m, Rows::Host(0)) {
             return Ok(());
         }
         let b = rows(ctx, m.bound(), 3, 0.0, 0.0);
-        let bindings = [("Q", b.binding()), ("rows_idx", idx.binding()), ("rows_src", raw.binding()), ("comp", comp.binding())];
-        self.scatter_color.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        let bindings = [
+            ("Q", b.binding()),
+            ("rows_idx", idx.binding()),
+            ("rows_src", raw.binding()),
+            ("comp", comp.binding()),
+        ];
+        self.scatter_color
+            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 }
 
@@ -323,8 +553,41 @@ impl Glue {
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
         crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n, occlusion }),
-        crate::gpu::contract::uniform_layout!("ndvg", "RowParams", RowParams { n, width, value, scale }),
-        crate::gpu::contract::uniform_layout!("ndvg", "MaskParams", MaskParams { lo, n, hi, has_mask, res, box_lo, box_hi }),
-        crate::gpu::contract::uniform_layout!("ndvg", "CopyParams", CopyParams { n, width, src_stride, src_offset, dst_stride, dst_offset, gather }),
+        crate::gpu::contract::uniform_layout!(
+            "ndvg",
+            "RowParams",
+            RowParams {
+                n,
+                width,
+                value,
+                scale
+            }
+        ),
+        crate::gpu::contract::uniform_layout!(
+            "ndvg",
+            "MaskParams",
+            MaskParams {
+                lo,
+                n,
+                hi,
+                has_mask,
+                res,
+                box_lo,
+                box_hi
+            }
+        ),
+        crate::gpu::contract::uniform_layout!(
+            "ndvg",
+            "CopyParams",
+            CopyParams {
+                n,
+                width,
+                src_stride,
+                src_offset,
+                dst_stride,
+                dst_offset,
+                gather
+            }
+        ),
     ]
 }

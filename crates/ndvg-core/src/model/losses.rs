@@ -77,17 +77,34 @@ pub struct Losses {
 impl Losses {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
         let k = |e| ctx.kernel(&KernelSpec::new("losses", e));
-        Ok(Self { ray_losses: k("ray_losses")?, deform_reg: k("deform_reg_backward")?, ptc_backward: k("ptc_backward")?, sum_columns: k("sum_columns")? })
+        Ok(Self {
+            ray_losses: k("ray_losses")?,
+            deform_reg: k("deform_reg_backward")?,
+            ptc_backward: k("ptc_backward")?,
+            sum_columns: k("sum_columns")?,
+        })
     }
 
     /// Adds the sum of each column of `shares` ([n][width] loss shares) to
     /// `totals[slot + column]`, on the device.
     #[allow(clippy::too_many_arguments)]
-    pub fn sum_columns<'r>(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, n: impl Into<Rows<'r>>, width: u32, shares: &GpuTensor, totals: &GpuTensor, slot: u32) -> Result<()> {
+    pub fn sum_columns<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        n: impl Into<Rows<'r>>,
+        width: u32,
+        shares: &GpuTensor,
+        totals: &GpuTensor,
+        slot: u32,
+    ) -> Result<()> {
         let rows = n.into();
         let n = rows.bound();
         let name = &self.sum_columns.name;
-        if shares.len < n as usize * width as usize || totals.len < (slot + width) as usize || width == 0 {
+        if shares.len < n as usize * width as usize
+            || totals.len < (slot + width) as usize
+            || width == 0
+        {
             return Err(crate::NdvgError::invalid(
                 name,
                 format!("{n} x {width} shares in '{}' ({} values) into slots {slot}.. of '{}' ({} values)", shares.label, shares.len, totals.label, totals.len),
@@ -96,10 +113,27 @@ impl Losses {
         if n == 0 {
             return Ok(());
         }
-        let b = crate::gpu_uniform(ctx, &SumParams { n, width, slot, _pad: 0 });
+        let b = crate::gpu_uniform(
+            ctx,
+            &SumParams {
+                n,
+                width,
+                slot,
+                _pad: 0,
+            },
+        );
         // One workgroup per column, whatever the count: a device count goes into the block.
         crate::gpu::patch_count(name, enc, rows, &b, std::mem::offset_of!(SumParams, n))?;
-        self.sum_columns.dispatch(ctx, enc, &[("S", b.binding()), ("shares", shares.binding()), ("totals", totals.binding())], [width, 1, 1])
+        self.sum_columns.dispatch(
+            ctx,
+            enc,
+            &[
+                ("S", b.binding()),
+                ("shares", shares.binding()),
+                ("totals", totals.binding()),
+            ],
+            [width, 1, 1],
+        )
     }
 
     /// Per-ray photometric, background and silhouette losses and their gradients for
@@ -119,11 +153,25 @@ impl Losses {
         ray_grad: &GpuTensor,
         ray_loss: &GpuTensor,
     ) -> Result<()> {
-        let b = crate::gpu_uniform(ctx, &RayLossParams { n_rays, loss_rays: scope.rays.max(1), bg_weight, alpha_weight });
+        let b = crate::gpu_uniform(
+            ctx,
+            &RayLossParams {
+                n_rays,
+                loss_rays: scope.rays.max(1),
+                bg_weight,
+                alpha_weight,
+            },
+        );
         self.ray_losses.dispatch(
             ctx,
             enc,
-            &[("L", b.binding()), ("ray_out", ray_out.binding()), ("target_rgb", target.binding()), ("ray_grad", ray_grad.binding()), ("ray_loss", ray_loss.binding())],
+            &[
+                ("L", b.binding()),
+                ("ray_out", ray_out.binding()),
+                ("target_rgb", target.binding()),
+                ("ray_grad", ray_grad.binding()),
+                ("ray_loss", ray_loss.binding()),
+            ],
             groups_1d(n_rays as u64, 64),
         )
     }
@@ -149,9 +197,34 @@ impl Losses {
         reg_loss: &GpuTensor,
     ) -> Result<()> {
         let n = n.into();
-        let b = crate::gpu_uniform(ctx, &RegParams { n: n.bound(), n_rays: scope.rays, slots_per_ray, canonical_rays: scope.canonical_rays, norm_weight, can_weight, _pad1: [0; 2] });
-        let bindings = [("R", b.binding()), ("sample_time", sample_time.binding()), ("deform", deform.binding()), ("grad_deform", grad_deform.binding()), ("reg_loss", reg_loss.binding())];
-        self.deform_reg.dispatch_rows(ctx, enc, &bindings, &b, std::mem::offset_of!(RegParams, n), n, WG)
+        let b = crate::gpu_uniform(
+            ctx,
+            &RegParams {
+                n: n.bound(),
+                n_rays: scope.rays,
+                slots_per_ray,
+                canonical_rays: scope.canonical_rays,
+                norm_weight,
+                can_weight,
+                _pad1: [0; 2],
+            },
+        );
+        let bindings = [
+            ("R", b.binding()),
+            ("sample_time", sample_time.binding()),
+            ("deform", deform.binding()),
+            ("grad_deform", grad_deform.binding()),
+            ("reg_loss", reg_loss.binding()),
+        ];
+        self.deform_reg.dispatch_rows(
+            ctx,
+            enc,
+            &bindings,
+            &b,
+            std::mem::offset_of!(RegParams, n),
+            n,
+            WG,
+        )
     }
 
     /// The point-colour loss over the samples with weight above `threshold`: adds its
@@ -174,7 +247,15 @@ impl Losses {
         loss: &GpuTensor,
     ) -> Result<()> {
         let n = n.into();
-        let b = crate::gpu_uniform(ctx, &PtcParams { n: n.bound(), threshold, scale: weight / scope.rays.max(1) as f32, _pad: 0 });
+        let b = crate::gpu_uniform(
+            ctx,
+            &PtcParams {
+                n: n.bound(),
+                threshold,
+                scale: weight / scope.rays.max(1) as f32,
+                _pad: 0,
+            },
+        );
         let bindings = [
             ("Q", b.binding()),
             ("sample_w", sample_out.binding()),
@@ -184,16 +265,52 @@ impl Losses {
             ("comp_grad", comp_grad.binding()),
             ("ptc_loss", loss.binding()),
         ];
-        self.ptc_backward.dispatch_rows(ctx, enc, &bindings, &b, std::mem::offset_of!(PtcParams, n), n, WG)
+        self.ptc_backward.dispatch_rows(
+            ctx,
+            enc,
+            &bindings,
+            &b,
+            std::mem::offset_of!(PtcParams, n),
+            n,
+            WG,
+        )
     }
 }
 
 /// The uniform structs this module uploads (checked against the shaders by a test).
 pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
     vec![
-        crate::gpu::contract::uniform_layout!("losses", "RayLossParams", RayLossParams { n_rays, loss_rays, bg_weight, alpha_weight }),
-        crate::gpu::contract::uniform_layout!("losses", "RegParams", RegParams { n, n_rays, slots_per_ray, canonical_rays, norm_weight, can_weight }),
-        crate::gpu::contract::uniform_layout!("losses", "PtcParams", PtcParams { n, threshold, scale }),
+        crate::gpu::contract::uniform_layout!(
+            "losses",
+            "RayLossParams",
+            RayLossParams {
+                n_rays,
+                loss_rays,
+                bg_weight,
+                alpha_weight
+            }
+        ),
+        crate::gpu::contract::uniform_layout!(
+            "losses",
+            "RegParams",
+            RegParams {
+                n,
+                n_rays,
+                slots_per_ray,
+                canonical_rays,
+                norm_weight,
+                can_weight
+            }
+        ),
+        crate::gpu::contract::uniform_layout!(
+            "losses",
+            "PtcParams",
+            PtcParams {
+                n,
+                threshold,
+                scale
+            }
+        ),
         crate::gpu::contract::uniform_layout!("losses", "SumParams", SumParams { n, width, slot }),
     ]
 }

@@ -34,9 +34,14 @@ pub use losses::Losses;
 
 use crate::data::Aabb;
 use crate::gpu::{DeviceRows, GpuContext, GpuTensor, Rows};
-use crate::kernels::composite::{CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
+use crate::kernels::composite::{
+    CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
+};
 use crate::kernels::mlp::{InputEncoding, MlpShape};
-use crate::kernels::{DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation};
+use crate::kernels::{
+    DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding,
+    RowCounter, SampleBatch, Scan, TotalVariation,
+};
 use crate::Result;
 
 /// Positional-encoding frequencies (ALGORITHM.md section 2).
@@ -58,12 +63,28 @@ const COLOR_RAW: u32 = 18;
 /// The colour MLP's input-gradient columns: k0 and PE(x'), 45, padded to vec4s.
 const COLOR_GRAD_COLS: u32 = 48;
 const _: () = {
-    assert!(InputEncoding::DEFORMATION.raw_width() == DEFORM_RAW as usize && InputEncoding::COLOR.raw_width() == COLOR_RAW as usize);
+    assert!(
+        InputEncoding::DEFORMATION.raw_width() == DEFORM_RAW as usize
+            && InputEncoding::COLOR.raw_width() == COLOR_RAW as usize
+    );
     assert!(COLOR_GRAD_COLS == (FEATURE_CHANNELS + POS_COLS).div_ceil(4) * 4);
-    let (d, c) = (InputEncoding::DEFORMATION.segments, InputEncoding::COLOR.segments);
-    assert!(d[0].freqs == TIME_FREQS as usize && d[1].freqs == POS_FREQS as usize && d[2].freqs == TIME_FREQS as usize);
-    assert!(c[0].dims == FEATURE_CHANNELS as usize && c[1].freqs == POS_FREQS as usize && c[2].freqs == VIEW_FREQS as usize);
-    assert!(d[0].encoded_width() == FEAT_COLS as usize && c[1].encoded_width() == POS_COLS as usize);
+    let (d, c) = (
+        InputEncoding::DEFORMATION.segments,
+        InputEncoding::COLOR.segments,
+    );
+    assert!(
+        d[0].freqs == TIME_FREQS as usize
+            && d[1].freqs == POS_FREQS as usize
+            && d[2].freqs == TIME_FREQS as usize
+    );
+    assert!(
+        c[0].dims == FEATURE_CHANNELS as usize
+            && c[1].freqs == POS_FREQS as usize
+            && c[2].freqs == VIEW_FREQS as usize
+    );
+    assert!(
+        d[0].encoded_width() == FEAT_COLS as usize && c[1].encoded_width() == POS_COLS as usize
+    );
 };
 
 /// The canonical module's colour part.
@@ -115,7 +136,10 @@ pub struct HostDeformation<'a> {
 
 /// The deformation MLP without its occlusion output: 88-64-64-64-3, as a checkpoint holds it
 /// where the occlusion weights are off.
-pub const DEFORMATION_WITHOUT_OCCLUSION: MlpShape = MlpShape { out_dim: 3, ..MlpShape::DEFORMATION };
+pub const DEFORMATION_WITHOUT_OCCLUSION: MlpShape = MlpShape {
+    out_dim: 3,
+    ..MlpShape::DEFORMATION
+};
 
 /// The deformation MLP's parameters less those of its occlusion output (the last layer's
 /// fourth row and bias).
@@ -184,12 +208,23 @@ impl ModelGrads {
                 .deformation
                 .as_ref()
                 .map(|d| -> Result<Deformation> {
-                    Ok(Deformation { grid: d.grid.zeros_like(ctx, "grad deformation grid")?, mlp: GpuTensor::zeros(ctx, "grad deformation MLP", d.mlp.len)?, occlusion: d.occlusion })
+                    Ok(Deformation {
+                        grid: d.grid.zeros_like(ctx, "grad deformation grid")?,
+                        mlp: GpuTensor::zeros(ctx, "grad deformation MLP", d.mlp.len)?,
+                        occlusion: d.occlusion,
+                    })
                 })
                 .transpose()?,
             density: m.density.zeros_like(ctx, "grad density")?,
-            canonical_grid: m.canonical.grid().zeros_like(ctx, "grad canonical colour grid")?,
-            color_mlp: m.canonical.mlp().map(|mlp| GpuTensor::zeros(ctx, "grad colour MLP", mlp.len)).transpose()?,
+            canonical_grid: m
+                .canonical
+                .grid()
+                .zeros_like(ctx, "grad canonical colour grid")?,
+            color_mlp: m
+                .canonical
+                .mlp()
+                .map(|mlp| GpuTensor::zeros(ctx, "grad colour MLP", mlp.len))
+                .transpose()?,
         })
     }
 }
@@ -232,7 +267,10 @@ pub struct LossScope {
 impl LossScope {
     /// The scope of a step whose rays have these times.
     pub fn of_times(times: &[f32]) -> Self {
-        Self { rays: times.len() as u32, canonical_rays: times.iter().filter(|&&t| t == 0.0).count() as u32 }
+        Self {
+            rays: times.len() as u32,
+            canonical_rays: times.iter().filter(|&&t| t == 0.0).count() as u32,
+        }
     }
 }
 
@@ -252,7 +290,10 @@ pub struct BufferParts {
 
 impl BufferParts {
     /// Every part: buffers that serve any model.
-    pub const ALL: Self = Self { motion: true, color_mlp: true };
+    pub const ALL: Self = Self {
+        motion: true,
+        color_mlp: true,
+    };
 }
 
 /// Per-batch intermediate buffers, sized for a batch's capacity.
@@ -343,7 +384,10 @@ pub mod modules {
 
 /// Options of an MLP that encodes its raw input rows with `e`.
 fn encoded(e: InputEncoding) -> MlpOptions {
-    MlpOptions { encoding: Some(e), ..Default::default() }
+    MlpOptions {
+        encoding: Some(e),
+        ..Default::default()
+    }
 }
 
 /// The compiled kernels the chain uses.
@@ -361,7 +405,11 @@ pub struct ModelKernels {
 }
 
 fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'a GpuTensor)> {
-    p.chunks.iter().zip(&g.chunks).map(|(a, b)| (&a.data, &b.data)).collect()
+    p.chunks
+        .iter()
+        .zip(&g.chunks)
+        .map(|(a, b)| (&a.data, &b.data))
+        .collect()
 }
 
 /// Every uniform struct of the model's own kernels (its glue and losses).
@@ -373,26 +421,70 @@ impl Model {
     /// A model from host tensors (channel-major grids, flat MLPs), with gradient buffers:
     /// the deformation module where there is one, the density and the colour part over the
     /// radiance grid's `radiance_res`.
-    pub fn build(ctx: &GpuContext, bounds: Aabb, deformation: Option<HostDeformation>, radiance_res: [u32; 3], density: &[f32], color: HostColor) -> Result<Self> {
+    pub fn build(
+        ctx: &GpuContext,
+        bounds: Aabb,
+        deformation: Option<HostDeformation>,
+        radiance_res: [u32; 3],
+        density: &[f32],
+        color: HostColor,
+    ) -> Result<Self> {
         let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
         let deformation = deformation
             .map(|d| -> Result<Deformation> {
                 Ok(Deformation {
-                    grid: DenseGrid::from_data(ctx, "deformation grid", DEFORM_CHANNELS, d.res, lo, hi, Some(d.grid), None)?,
+                    grid: DenseGrid::from_data(
+                        ctx,
+                        "deformation grid",
+                        DEFORM_CHANNELS,
+                        d.res,
+                        lo,
+                        hi,
+                        Some(d.grid),
+                        None,
+                    )?,
                     mlp: GpuTensor::from_slice(ctx, "deformation MLP", d.mlp)?,
                     occlusion: d.occlusion,
                 })
             })
             .transpose()?;
-        let density = DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
+        let density =
+            DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
         let canonical = match color {
-            HostColor::Grid(c) => Canonical::ColorGrid { grid: DenseGrid::from_data(ctx, "colour grid", 3, radiance_res, lo, hi, Some(c), None)? },
+            HostColor::Grid(c) => Canonical::ColorGrid {
+                grid: DenseGrid::from_data(
+                    ctx,
+                    "colour grid",
+                    3,
+                    radiance_res,
+                    lo,
+                    hi,
+                    Some(c),
+                    None,
+                )?,
+            },
             HostColor::FeatureMlp { features, mlp } => Canonical::FeatureMlp {
-                grid: DenseGrid::from_data(ctx, "feature grid", FEATURE_CHANNELS, radiance_res, lo, hi, Some(features), None)?,
+                grid: DenseGrid::from_data(
+                    ctx,
+                    "feature grid",
+                    FEATURE_CHANNELS,
+                    radiance_res,
+                    lo,
+                    hi,
+                    Some(features),
+                    None,
+                )?,
                 mlp: GpuTensor::from_slice(ctx, "colour MLP", mlp)?,
             },
         };
-        let mut m = Self { bounds, deformation, density, canonical, canonical_mask: None, grads: None };
+        let mut m = Self {
+            bounds,
+            deformation,
+            density,
+            canonical,
+            canonical_mask: None,
+            grads: None,
+        };
         m.grads = Some(ModelGrads::for_model(ctx, &m)?);
         Ok(m)
     }
@@ -400,29 +492,51 @@ impl Model {
     /// A copy of the parameters and canonical mask for inference (no gradient buffers),
     /// recorded into `enc`: GPU to GPU, so a training run can hand its current model to a
     /// renderer on another thread without a trip through the host.
-    pub fn duplicate_for_inference(&self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder) -> Result<Self> {
+    pub fn duplicate_for_inference(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+    ) -> Result<Self> {
         let canonical = match &self.canonical {
-            Canonical::ColorGrid { grid } => Canonical::ColorGrid { grid: grid.duplicate(ctx, enc, "colour grid")? },
-            Canonical::FeatureMlp { grid, mlp } => Canonical::FeatureMlp { grid: grid.duplicate(ctx, enc, "feature grid")?, mlp: mlp.duplicate(ctx, enc, "colour MLP")? },
+            Canonical::ColorGrid { grid } => Canonical::ColorGrid {
+                grid: grid.duplicate(ctx, enc, "colour grid")?,
+            },
+            Canonical::FeatureMlp { grid, mlp } => Canonical::FeatureMlp {
+                grid: grid.duplicate(ctx, enc, "feature grid")?,
+                mlp: mlp.duplicate(ctx, enc, "colour MLP")?,
+            },
         };
         let deformation = self
             .deformation
             .as_ref()
-            .map(|d| -> Result<Deformation> { Ok(Deformation { grid: d.grid.duplicate(ctx, enc, "deformation grid")?, mlp: d.mlp.duplicate(ctx, enc, "deformation MLP")?, occlusion: d.occlusion }) })
+            .map(|d| -> Result<Deformation> {
+                Ok(Deformation {
+                    grid: d.grid.duplicate(ctx, enc, "deformation grid")?,
+                    mlp: d.mlp.duplicate(ctx, enc, "deformation MLP")?,
+                    occlusion: d.occlusion,
+                })
+            })
             .transpose()?;
         Ok(Self {
             bounds: self.bounds,
             deformation,
             density: self.density.duplicate(ctx, enc, "density")?,
             canonical,
-            canonical_mask: self.canonical_mask.as_ref().map(|m| m.duplicate(ctx, enc)).transpose()?,
+            canonical_mask: self
+                .canonical_mask
+                .as_ref()
+                .map(|m| m.duplicate(ctx, enc))
+                .transpose()?,
             grads: None,
         })
     }
 
     /// The optional parts this model has (what its batches' buffers must serve).
     pub fn parts(&self) -> BufferParts {
-        BufferParts { motion: self.deformation.is_some(), color_mlp: self.canonical.mlp().is_some() }
+        BufferParts {
+            motion: self.deformation.is_some(),
+            color_mlp: self.canonical.mlp().is_some(),
+        }
     }
 
     /// The same model for inference only: its gradient buffers are released.
@@ -433,14 +547,40 @@ impl Model {
 
     /// The gradient buffers, or an error for an inference model.
     pub fn gradients(&self) -> Result<&ModelGrads> {
-        self.grads.as_ref().ok_or_else(|| crate::NdvgError::invalid("Model", "an inference model has no gradient buffers (it was loaded for rendering)"))
+        self.grads.as_ref().ok_or_else(|| {
+            crate::NdvgError::invalid(
+                "Model",
+                "an inference model has no gradient buffers (it was loaded for rendering)",
+            )
+        })
     }
 
     /// A coarse-stage model (colour grid) with a deformation module (occlusion weights on) from host tensors
     /// (channel-major grids, flat MLP).
     #[allow(clippy::too_many_arguments)]
-    pub fn from_host(ctx: &GpuContext, bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3], deform_grid: &[f32], deform_mlp: &[f32], density: &[f32], color: &[f32]) -> Result<Self> {
-        Self::build(ctx, bounds, Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp, occlusion: true }), radiance_res, density, HostColor::Grid(color))
+    pub fn from_host(
+        ctx: &GpuContext,
+        bounds: Aabb,
+        deform_res: [u32; 3],
+        radiance_res: [u32; 3],
+        deform_grid: &[f32],
+        deform_mlp: &[f32],
+        density: &[f32],
+        color: &[f32],
+    ) -> Result<Self> {
+        Self::build(
+            ctx,
+            bounds,
+            Some(HostDeformation {
+                res: deform_res,
+                grid: deform_grid,
+                mlp: deform_mlp,
+                occlusion: true,
+            }),
+            radiance_res,
+            density,
+            HostColor::Grid(color),
+        )
     }
 
     /// A fine-stage model (feature grid + colour MLP) with a deformation module (occlusion weights on) from host
@@ -460,10 +600,18 @@ impl Model {
         Self::build(
             ctx,
             bounds,
-            Some(HostDeformation { res: deform_res, grid: deform_grid, mlp: deform_mlp, occlusion: true }),
+            Some(HostDeformation {
+                res: deform_res,
+                grid: deform_grid,
+                mlp: deform_mlp,
+                occlusion: true,
+            }),
             radiance_res,
             density,
-            HostColor::FeatureMlp { features, mlp: color_mlp },
+            HostColor::FeatureMlp {
+                features,
+                mlp: color_mlp,
+            },
         )
     }
 

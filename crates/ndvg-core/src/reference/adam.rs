@@ -4,7 +4,14 @@ pub use crate::shared::AdamHyper;
 use crate::shared::ADAM_GRAD_LIMIT;
 
 /// One Adam step at step number `t` (1-based).
-pub fn adam_step(h: &AdamHyper, t: u32, param: &mut [f64], grad: &[f64], m: &mut [f64], v: &mut [f64]) {
+pub fn adam_step(
+    h: &AdamHyper,
+    t: u32,
+    param: &mut [f64],
+    grad: &[f64],
+    m: &mut [f64],
+    v: &mut [f64],
+) {
     let bc1 = 1.0 - h.beta1.powi(t as i32);
     let bc2 = 1.0 - h.beta2.powi(t as i32);
     for i in 0..param.len() {

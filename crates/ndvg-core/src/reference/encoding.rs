@@ -21,7 +21,12 @@ pub fn positional_encoding(input: &[f64], dims: usize, n_freqs: usize) -> Vec<f6
     out
 }
 
-pub fn positional_encoding_backward(input: &[f64], dims: usize, n_freqs: usize, grad_out: &[f64]) -> Vec<f64> {
+pub fn positional_encoding_backward(
+    input: &[f64],
+    dims: usize,
+    n_freqs: usize,
+    grad_out: &[f64],
+) -> Vec<f64> {
     let w = encoded_width(dims, n_freqs);
     let mut g = vec![0.0; input.len()];
     for (row, v) in input.chunks_exact(dims).enumerate() {
@@ -31,7 +36,9 @@ pub fn positional_encoding_backward(input: &[f64], dims: usize, n_freqs: usize, 
             for l in 0..n_freqs {
                 let f = (1u64 << l) as f64;
                 let a = v[d] * f;
-                acc += f * (a.cos() * go[dims + d * n_freqs + l] - a.sin() * go[dims + dims * n_freqs + d * n_freqs + l]);
+                acc += f
+                    * (a.cos() * go[dims + d * n_freqs + l]
+                        - a.sin() * go[dims + dims * n_freqs + d * n_freqs + l]);
             }
             g[row * dims + d] = acc;
         }
@@ -46,7 +53,11 @@ pub fn encode_rows(enc: &crate::shared::InputEncoding, raw: &[f64]) -> Vec<f64> 
     let mut out = Vec::with_capacity(raw.len() / rw * ew);
     for row in raw.chunks_exact(rw) {
         for (seg, (r0, _)) in enc.segments.iter().zip(enc.starts()) {
-            out.extend(positional_encoding(&row[r0..r0 + seg.dims], seg.dims, seg.freqs));
+            out.extend(positional_encoding(
+                &row[r0..r0 + seg.dims],
+                seg.dims,
+                seg.freqs,
+            ));
         }
     }
     out

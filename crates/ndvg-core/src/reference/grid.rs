@@ -28,10 +28,16 @@ pub fn cell(shape: &GridShape, p: [f64; 3]) -> (Vec<Corner>, [f64; 3]) {
         if (0..3).any(|a| c[a] < 0 || c[a] >= shape.res[a] as i64) {
             continue;
         }
-        let w: Vec<f64> = (0..3).map(|a| if o[a] == 1 { t[a] } else { 1.0 - t[a] }).collect();
+        let w: Vec<f64> = (0..3)
+            .map(|a| if o[a] == 1 { t[a] } else { 1.0 - t[a] })
+            .collect();
         let s: Vec<f64> = (0..3).map(|a| if o[a] == 1 { 1.0 } else { -1.0 }).collect();
         let idx = shape.index(0, c[0] as usize, c[1] as usize, c[2] as usize);
-        corners.push((idx, w[0] * w[1] * w[2], [s[0] * w[1] * w[2], s[1] * w[0] * w[2], s[2] * w[0] * w[1]]));
+        corners.push((
+            idx,
+            w[0] * w[1] * w[2],
+            [s[0] * w[1] * w[2], s[1] * w[0] * w[2], s[2] * w[0] * w[1]],
+        ));
     }
     (corners, scale)
 }
@@ -50,7 +56,12 @@ pub fn grid_sample(shape: &GridShape, grid: &[f64], points: &[f64]) -> Vec<f64> 
 }
 
 /// Gradients of sum(grad_values * values) with respect to the grid and the points.
-pub fn grid_sample_backward(shape: &GridShape, grid: &[f64], points: &[f64], grad_values: &[f64]) -> (Vec<f64>, Vec<f64>) {
+pub fn grid_sample_backward(
+    shape: &GridShape,
+    grid: &[f64],
+    points: &[f64],
+    grad_values: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
     let nvox = shape.voxels();
     let mut grad_grid = vec![0.0; shape.len()];
     let mut grad_points = vec![0.0; points.len()];
@@ -70,8 +81,18 @@ pub fn grid_sample_backward(shape: &GridShape, grid: &[f64], points: &[f64], gra
 }
 
 /// Trilinear resampling with corners aligned to `dst_res`.
-pub fn resample(channels: usize, src_res: [usize; 3], src: &[f64], dst_res: [usize; 3]) -> Vec<f64> {
-    let s = GridShape { channels, res: src_res, xyz_min: [0.0; 3], xyz_max: [1.0; 3] };
+pub fn resample(
+    channels: usize,
+    src_res: [usize; 3],
+    src: &[f64],
+    dst_res: [usize; 3],
+) -> Vec<f64> {
+    let s = GridShape {
+        channels,
+        res: src_res,
+        xyz_min: [0.0; 3],
+        xyz_max: [1.0; 3],
+    };
     let mut out = Vec::with_capacity(channels * dst_res.iter().product::<usize>());
     for c in 0..channels {
         for x in 0..dst_res[0] {
@@ -91,7 +112,11 @@ pub fn resample(channels: usize, src_res: [usize; 3], src: &[f64], dst_res: [usi
                         for a in 0..3 {
                             let i0 = (u[a].floor() as usize).min(src_res[a] - 1);
                             let t = u[a] - i0 as f64;
-                            v[a] = if o[a] == 1 { (i0 + 1).min(src_res[a] - 1) } else { i0 };
+                            v[a] = if o[a] == 1 {
+                                (i0 + 1).min(src_res[a] - 1)
+                            } else {
+                                i0
+                            };
                             w *= if o[a] == 1 { t } else { 1.0 - t };
                         }
                         acc += w * src[s.index(c, v[0], v[1], v[2])];
@@ -106,7 +131,12 @@ pub fn resample(channels: usize, src_res: [usize; 3], src: &[f64], dst_res: [usi
 
 /// 3x3x3 max-pooling, stride 1, padding 1.
 pub fn max_pool3(channels: usize, res: [usize; 3], src: &[f64]) -> Vec<f64> {
-    let s = GridShape { channels, res, xyz_min: [0.0; 3], xyz_max: [1.0; 3] };
+    let s = GridShape {
+        channels,
+        res,
+        xyz_min: [0.0; 3],
+        xyz_max: [1.0; 3],
+    };
     let mut out = vec![0.0; src.len()];
     for c in 0..channels {
         for x in 0..res[0] {
@@ -118,7 +148,14 @@ pub fn max_pool3(channels: usize, res: [usize; 3], src: &[f64]) -> Vec<f64> {
                             for dz in -1i64..=1 {
                                 let n = [x as i64 + dx, y as i64 + dy, z as i64 + dz];
                                 if (0..3).all(|a| n[a] >= 0 && n[a] < res[a] as i64) {
-                                    best = best.max(src[s.index(c, n[0] as usize, n[1] as usize, n[2] as usize)]);
+                                    best = best.max(
+                                        src[s.index(
+                                            c,
+                                            n[0] as usize,
+                                            n[1] as usize,
+                                            n[2] as usize,
+                                        )],
+                                    );
                                 }
                             }
                         }

@@ -9,13 +9,26 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     let ((a4, a_tail), (b4, b_tail)) = (a.as_chunks::<4>(), b.as_chunks::<4>());
     let mut s = [0.0f64; 4];
     for (p, v) in a4.iter().zip(b4) {
-        s = [s[0] + p[0] * v[0], s[1] + p[1] * v[1], s[2] + p[2] * v[2], s[3] + p[3] * v[3]];
+        s = [
+            s[0] + p[0] * v[0],
+            s[1] + p[1] * v[1],
+            s[2] + p[2] * v[2],
+            s[3] + p[3] * v[3],
+        ];
     }
     let tail: f64 = a_tail.iter().zip(b_tail).map(|(p, v)| p * v).sum();
     (s[0] + s[1]) + (s[2] + s[3]) + tail
 }
 
-fn layer(params: &[f64], w: usize, b: usize, nin: usize, nout: usize, x: &[f64], relu: bool) -> Vec<f64> {
+fn layer(
+    params: &[f64],
+    w: usize,
+    b: usize,
+    nin: usize,
+    nout: usize,
+    x: &[f64],
+    relu: bool,
+) -> Vec<f64> {
     params[w..w + nout * nin]
         .chunks_exact(nin)
         .zip(&params[b..b + nout])
@@ -46,7 +59,12 @@ pub fn mlp_forward(shape: &MlpShape, params: &[f64], input: &[f64]) -> Vec<f64> 
 }
 
 /// Gradients of sum(grad_out * outputs) with respect to the parameters and the inputs.
-pub fn mlp_backward(shape: &MlpShape, params: &[f64], input: &[f64], grad_out: &[f64]) -> (Vec<f64>, Vec<f64>) {
+pub fn mlp_backward(
+    shape: &MlpShape,
+    params: &[f64],
+    input: &[f64],
+    grad_out: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
     let dims = shape.layers();
     let offs = shape.offsets();
     let mut gp = vec![0.0; shape.n_params()];
@@ -70,7 +88,9 @@ pub fn mlp_backward(shape: &MlpShape, params: &[f64], input: &[f64], grad_out: &
                     gp[w + o * nin + i] += g[o] * x[i];
                 }
             }
-            let mut gin: Vec<f64> = (0..nin).map(|i| (0..nout).map(|o| params[w + o * nin + i] * g[o]).sum()).collect();
+            let mut gin: Vec<f64> = (0..nin)
+                .map(|i| (0..nout).map(|o| params[w + o * nin + i] * g[o]).sum())
+                .collect();
             if l > 0 {
                 for i in 0..nin {
                     if x[i] <= 0.0 {

@@ -30,7 +30,12 @@ pub fn finite_difference(x: &[f64], h: f64, mut f: impl FnMut(&[f64]) -> f64) ->
 /// Norm-wise relative error ||a - b|| / ||b|| (0 when both are zero).
 pub fn relative_error(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "relative_error: length mismatch");
-    let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+    let diff: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f64>()
+        .sqrt();
     let norm: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
     if norm == 0.0 {
         diff

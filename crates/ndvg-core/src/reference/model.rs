@@ -85,19 +85,44 @@ pub struct Weights {
 /// choice of coloured samples (w_i > color_thres) is not differentiable either: both use
 /// `frozen_weights` when given (the per-sample weights at the point of linearisation, from
 /// [`sample_weights`]), so central differences of this function match the GPU gradient.
-pub fn model_loss(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> f64 {
+pub fn model_loss(
+    p: &ModelParams,
+    b: &ModelBatch,
+    s: &CompositeSettings,
+    w: &Weights,
+    frozen_weights: Option<&[f64]>,
+) -> f64 {
     evaluate(p, b, s, w, frozen_weights).0
 }
 
 /// Each sample's compositing weight w_i = alpha_i T_i under `p`.
-pub fn sample_weights(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights) -> Vec<f64> {
+pub fn sample_weights(
+    p: &ModelParams,
+    b: &ModelBatch,
+    s: &CompositeSettings,
+    w: &Weights,
+) -> Vec<f64> {
     evaluate(p, b, s, w, None).1
 }
 
-fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights, frozen_weights: Option<&[f64]>) -> (f64, Vec<f64>) {
+fn evaluate(
+    p: &ModelParams,
+    b: &ModelBatch,
+    s: &CompositeSettings,
+    w: &Weights,
+    frozen_weights: Option<&[f64]>,
+) -> (f64, Vec<f64>) {
     let n = b.sample_ray.len();
-    let xyz: Vec<f64> = b.geom.chunks_exact(4).flat_map(|g| [g[0], g[1], g[2]]).collect();
-    let t: Vec<f64> = b.sample_ray.iter().map(|&r| b.ray_time[r as usize]).collect();
+    let xyz: Vec<f64> = b
+        .geom
+        .chunks_exact(4)
+        .flat_map(|g| [g[0], g[1], g[2]])
+        .collect();
+    let t: Vec<f64> = b
+        .sample_ray
+        .iter()
+        .map(|&r| b.ray_time[r as usize])
+        .collect();
     // The deformation output per sample (dx, occlusion logit); a static model's is dx = 0
     // with w_occ = 1.
     let out = if p.motion {
@@ -115,7 +140,13 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
     } else {
         vec![0.0; 4 * n]
     };
-    let occlusion = |i: usize| if p.motion && p.occlusion { sigmoid(out[4 * i + 3]) } else { 1.0 };
+    let occlusion = |i: usize| {
+        if p.motion && p.occlusion {
+            sigmoid(out[4 * i + 3])
+        } else {
+            1.0
+        }
+    };
     let warped: Vec<f64> = (0..n)
         .flat_map(|i| {
             let keep = if t[i] == 0.0 { 0.0 } else { 1.0 };
@@ -129,7 +160,11 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
     let mut reg = 0.0;
     for i in 0..n {
         let l1: f64 = (0..3).map(|a| out[4 * i + a].abs()).sum();
-        reg += if t[i] == 0.0 { w.can * l1 / (3.0 * n0) } else { w.norm * l1 / (3.0 * n_all) };
+        reg += if t[i] == 0.0 {
+            w.can * l1 / (3.0 * n0)
+        } else {
+            w.norm * l1 / (3.0 * n_all)
+        };
     }
     // Warped points outside the box, or in empty voxels of the canonical mask, are empty.
     let mut density = grid_sample(&p.radiance_shape, &p.density, &warped);
@@ -142,9 +177,23 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         }
     }
     let rgb = match &p.color_mlp {
-        None => grid_sample(&GridShape { channels: 3, ..p.radiance_shape }, &p.color, &warped),
+        None => grid_sample(
+            &GridShape {
+                channels: 3,
+                ..p.radiance_shape
+            },
+            &p.color,
+            &warped,
+        ),
         Some(mlp) => {
-            let k0 = grid_sample(&GridShape { channels: 12, ..p.radiance_shape }, &p.color, &warped);
+            let k0 = grid_sample(
+                &GridShape {
+                    channels: 12,
+                    ..p.radiance_shape
+                },
+                &p.color,
+                &warped,
+            );
             let pe_w = positional_encoding(&warped, 3, 5);
             let pe_v = positional_encoding(b.view_dir, 3, 4);
             let mut input = Vec::with_capacity(n * 72);
@@ -156,7 +205,18 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
             mlp_forward(&MlpShape::COLOR, mlp, &input)
         }
     };
-    let mut samples: Vec<Sample> = (0..n).map(|i| [density[i], occlusion(i), sigmoid(rgb[3 * i]), sigmoid(rgb[3 * i + 1]), sigmoid(rgb[3 * i + 2]), b.geom[4 * i + 3]]).collect();
+    let mut samples: Vec<Sample> = (0..n)
+        .map(|i| {
+            [
+                density[i],
+                occlusion(i),
+                sigmoid(rgb[3 * i]),
+                sigmoid(rgb[3 * i + 1]),
+                sigmoid(rgb[3 * i + 2]),
+                b.geom[4 * i + 3],
+            ]
+        })
+        .collect();
     let n_rays = b.ray_time.len();
     let mut weights = vec![0.0; n];
     for r in 0..n_rays {
@@ -166,13 +226,20 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         }
     }
     let frozen = frozen_weights.unwrap_or(&weights);
-    let thres = if p.color_mlp.is_some() { w.color_thres } else { 0.0 };
+    let thres = if p.color_mlp.is_some() {
+        w.color_thres
+    } else {
+        0.0
+    };
     let mut ptc = 0.0;
     for (i, x) in samples.iter_mut().enumerate() {
         if frozen[i] > thres {
             let r = b.sample_ray[i] as usize;
             // The colour after occlusion, as the compositor uses it.
-            ptc += frozen[i] * (0..3).map(|c| (x[1] * x[2 + c] - b.target[4 * r + c]).powi(2)).sum::<f64>();
+            ptc += frozen[i]
+                * (0..3)
+                    .map(|c| (x[1] * x[2 + c] - b.target[4 * r + c]).powi(2))
+                    .sum::<f64>();
         } else if p.color_mlp.is_some() {
             x[2..5].fill(0.0);
         }
@@ -188,6 +255,10 @@ fn evaluate(p: &ModelParams, b: &ModelBatch, s: &CompositeSettings, w: &Weights,
         let tt = res.t_end.clamp(1e-6, 1.0 - 1e-6);
         loss += w.bg * -(tt * tt.ln() + (1.0 - tt) * (1.0 - tt).ln()) / n_rays as f64;
     }
-    let tv = if p.motion { w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid) } else { 0.0 };
+    let tv = if p.motion {
+        w.tv * total_variation(4, p.deform_shape.res, &p.deform_grid)
+    } else {
+        0.0
+    };
     (loss + reg + tv, weights)
 }

@@ -3,14 +3,33 @@
 pub use crate::shared::{alpha_shift, sigmoid, softplus, CompositeSettings};
 
 /// Ray through pixel (i, j) of a camera given by its rotation rows, origin and intrinsics.
-pub fn camera_ray(rot: [[f64; 3]; 3], origin: [f64; 3], focal: f64, width: u32, height: u32, i: u32, j: u32) -> ([f64; 3], [f64; 3]) {
-    let d_cam = [(i as f64 + 0.5 - width as f64 * 0.5) / focal, -(j as f64 + 0.5 - height as f64 * 0.5) / focal, -1.0];
+pub fn camera_ray(
+    rot: [[f64; 3]; 3],
+    origin: [f64; 3],
+    focal: f64,
+    width: u32,
+    height: u32,
+    i: u32,
+    j: u32,
+) -> ([f64; 3], [f64; 3]) {
+    let d_cam = [
+        (i as f64 + 0.5 - width as f64 * 0.5) / focal,
+        -(j as f64 + 0.5 - height as f64 * 0.5) / focal,
+        -1.0,
+    ];
     let d = [0, 1, 2].map(|r| rot[r][0] * d_cam[0] + rot[r][1] * d_cam[1] + rot[r][2] * d_cam[2]);
     (origin, d)
 }
 
 /// Slab test: (t_min, t_max) clamped to [near, far]; the ray hits the box iff t_max > t_min.
-pub fn slab(o: [f64; 3], d: [f64; 3], min: [f64; 3], max: [f64; 3], near: f64, far: f64) -> (f64, f64) {
+pub fn slab(
+    o: [f64; 3],
+    d: [f64; 3],
+    min: [f64; 3],
+    max: [f64; 3],
+    near: f64,
+    far: f64,
+) -> (f64, f64) {
     let mut lo = f64::NEG_INFINITY;
     let mut hi = f64::INFINITY;
     for a in 0..3 {
@@ -61,12 +80,19 @@ pub fn composite(samples: &[Sample], s: &CompositeSettings) -> RayResult {
         t *= (1.0 - a).max(1e-10);
         used += 1;
     }
-    RayResult { rgb: rgb.map(|c| (c + t * s.bg).clamp(0.0, 1.0)), depth: depth + t * s.far, t_end: t, used, per_sample }
+    RayResult {
+        rgb: rgb.map(|c| (c + t * s.bg).clamp(0.0, 1.0)),
+        depth: depth + t * s.far,
+        t_end: t,
+        used,
+        per_sample,
+    }
 }
 
 /// A scalar loss of one ray's outputs: g_rgb . C + g_depth D + g_t T_end + sum g_w_i w_i.
 pub fn ray_loss(r: &RayResult, g: &[f64; 5], grad_weights: &[f64]) -> f64 {
-    let mut l = g[0] * r.rgb[0] + g[1] * r.rgb[1] + g[2] * r.rgb[2] + g[3] * r.depth + g[4] * r.t_end;
+    let mut l =
+        g[0] * r.rgb[0] + g[1] * r.rgb[1] + g[2] * r.rgb[2] + g[3] * r.depth + g[4] * r.t_end;
     for (p, gw) in r.per_sample.iter().zip(grad_weights) {
         l += p[2] * gw;
     }

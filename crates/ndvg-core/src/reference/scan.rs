@@ -14,5 +14,10 @@ pub fn exclusive_scan(values: &[u32]) -> Vec<u32> {
 
 /// Indices of the non-zero flags, in order.
 pub fn compact(flags: &[u32]) -> Vec<u32> {
-    flags.iter().enumerate().filter(|(_, &f)| f != 0).map(|(i, _)| i as u32).collect()
+    flags
+        .iter()
+        .enumerate()
+        .filter(|(_, &f)| f != 0)
+        .map(|(i, _)| i as u32)
+        .collect()
 }

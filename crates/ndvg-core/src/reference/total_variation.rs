@@ -7,7 +7,11 @@ fn strides(res: [usize; 3]) -> [usize; 3] {
 }
 
 fn coords(i: usize, res: [usize; 3]) -> [usize; 3] {
-    [(i / (res[1] * res[2])) % res[0], (i / res[2]) % res[1], i % res[2]]
+    [
+        (i / (res[1] * res[2])) % res[0],
+        (i / res[2]) % res[1],
+        i % res[2],
+    ]
 }
 
 pub fn total_variation(channels: usize, res: [usize; 3], grid: &[f64]) -> f64 {
@@ -22,7 +26,11 @@ pub fn total_variation(channels: usize, res: [usize; 3], grid: &[f64]) -> f64 {
             }
         }
     }
-    (0..3).filter(|&a| counts[a] > 0).map(|a| sums[a] / counts[a] as f64).sum::<f64>() / 3.0
+    (0..3)
+        .filter(|&a| counts[a] > 0)
+        .map(|a| sums[a] / counts[a] as f64)
+        .sum::<f64>()
+        / 3.0
 }
 
 /// d L / d grid (sign(0) = 0).

@@ -23,7 +23,13 @@ pub enum Channel {
 }
 
 impl Channel {
-    pub const ALL: [Channel; 5] = [Channel::Rgb, Channel::Depth, Channel::Disparity, Channel::Opacity, Channel::Motion];
+    pub const ALL: [Channel; 5] = [
+        Channel::Rgb,
+        Channel::Depth,
+        Channel::Disparity,
+        Channel::Opacity,
+        Channel::Motion,
+    ];
 
     pub fn name(&self) -> &'static str {
         match self {
@@ -56,11 +62,22 @@ impl RenderedView {
     pub fn channel_u8(&self, channel: Channel, scale: &ChannelScale) -> Vec<u8> {
         match channel {
             Channel::Rgb => self.rgb.iter().map(|&v| unit_to_u8(v)).collect(),
-            Channel::Depth => self.depth.iter().map(|&d| unit_to_u8((d - scale.near) / (scale.far - scale.near))).collect(),
-            Channel::Disparity => self.depth.iter().map(|&d| unit_to_u8(disparity_unit(d, scale.near, scale.far))).collect(),
+            Channel::Depth => self
+                .depth
+                .iter()
+                .map(|&d| unit_to_u8((d - scale.near) / (scale.far - scale.near)))
+                .collect(),
+            Channel::Disparity => self
+                .depth
+                .iter()
+                .map(|&d| unit_to_u8(disparity_unit(d, scale.near, scale.far)))
+                .collect(),
             Channel::Opacity => self.opacity.iter().map(|&a| unit_to_u8(a)).collect(),
             Channel::Motion => {
-                let peak = scale.motion_peak.unwrap_or_else(|| self.motion.iter().copied().fold(0.0, f32::max)).max(1e-12);
+                let peak = scale
+                    .motion_peak
+                    .unwrap_or_else(|| self.motion.iter().copied().fold(0.0, f32::max))
+                    .max(1e-12);
                 self.motion.iter().map(|&m| unit_to_u8(m / peak)).collect()
             }
         }
@@ -70,7 +87,10 @@ impl RenderedView {
     pub fn channel_rgba(&self, channel: Channel, scale: &ChannelScale) -> Vec<u8> {
         let values = self.channel_u8(channel, scale);
         match channel {
-            Channel::Rgb => values.chunks_exact(3).flat_map(|c| [c[0], c[1], c[2], 255]).collect(),
+            Channel::Rgb => values
+                .chunks_exact(3)
+                .flat_map(|c| [c[0], c[1], c[2], 255])
+                .collect(),
             _ => values.iter().flat_map(|&g| [g, g, g, 255]).collect(),
         }
     }

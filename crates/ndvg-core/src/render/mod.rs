@@ -26,7 +26,9 @@ use crate::data::Camera;
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::composite::MARCH_STATE;
 use crate::kernels::rays::{upload_cameras, RAY_FLOATS};
-use crate::kernels::{CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings};
+use crate::kernels::{
+    CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings,
+};
 use crate::model::{BufferParts, Model, ModelKernels, StepBuffers};
 use crate::Result;
 
@@ -74,19 +76,33 @@ const _: () = {
 
 impl std::fmt::Debug for TrainedModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TrainedModel").field("stage", &self.stage).field("step", &self.step).field("bounds", &self.model.bounds).field("geometry", &self.geometry).finish_non_exhaustive()
+        f.debug_struct("TrainedModel")
+            .field("stage", &self.stage)
+            .field("step", &self.step)
+            .field("bounds", &self.model.bounds)
+            .field("geometry", &self.geometry)
+            .finish_non_exhaustive()
     }
 }
 
 impl TrainedModel {
     /// The model as [`Renderer::render`] reads it.
     pub fn view(&self) -> RenderModel<'_> {
-        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: self.time_masks.as_ref(), geometry: self.geometry }
+        RenderModel {
+            model: &self.model,
+            deform_mask: self.deform_mask.as_ref(),
+            time_masks: self.time_masks.as_ref(),
+            geometry: self.geometry,
+        }
     }
 
     /// Builds the render-time occupancy masks ([`TimeMasks`]) of this model; returns the
     /// seconds it took.
-    pub fn build_time_masks(&mut self, ctx: &GpuContext, settings: &TimeMaskSettings) -> Result<f64> {
+    pub fn build_time_masks(
+        &mut self,
+        ctx: &GpuContext,
+        settings: &TimeMaskSettings,
+    ) -> Result<f64> {
         let t0 = std::time::Instant::now();
         let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx)?, &self.view(), settings)?;
         self.time_masks = Some(masks);
@@ -110,7 +126,12 @@ pub struct RenderOptions {
 
 impl RenderOptions {
     pub fn at(time: f32) -> Self {
-        Self { time, deformation: true, t_stop: 1e-3, window: 32 }
+        Self {
+            time,
+            deformation: true,
+            t_stop: 1e-3,
+            window: 32,
+        }
     }
 }
 
@@ -179,7 +200,13 @@ struct Work {
 
 impl Renderer {
     pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(Self { kernels: ModelKernels::new(ctx)?, sampler: RaySampler::new(ctx)?, marcher: Marcher::new(ctx)?, work: None, defaults: RenderOptions::at(0.0) })
+        Ok(Self {
+            kernels: ModelKernels::new(ctx)?,
+            sampler: RaySampler::new(ctx)?,
+            marcher: Marcher::new(ctx)?,
+            work: None,
+            defaults: RenderOptions::at(0.0),
+        })
     }
 
     /// The options [`Renderer::score_view`] uses (all but the time).
@@ -190,11 +217,17 @@ impl Renderer {
 
     fn work(&mut self, ctx: &GpuContext, window: u32, parts: BufferParts) -> Result<&mut Work> {
         let max_samples = ModelKernels::max_samples(ctx);
-        let rays = MAX_BATCH_RAYS.min(max_samples / window).min(SampleBatch::rays_that_fit(ctx, window));
+        let rays = MAX_BATCH_RAYS
+            .min(max_samples / window)
+            .min(SampleBatch::rays_that_fit(ctx, window));
         if rays == 0 {
             return Err(crate::NdvgError::invalid("Renderer", format!("a window of {window} steps does not fit one storage binding ({} bytes); use a smaller window", ctx.max_binding_bytes())));
         }
-        if self.work.as_ref().is_none_or(|w| w.rays != rays || w.window != window || w.parts != parts) {
+        if self
+            .work
+            .as_ref()
+            .is_none_or(|w| w.rays != rays || w.window != window || w.parts != parts)
+        {
             // The old buffers go first, so both sets are never alive at once.
             self.work = None;
             self.work = Some(Work {
@@ -202,28 +235,72 @@ impl Renderer {
                 window,
                 parts,
                 batch: SampleBatch::new(ctx, rays, window)?,
-                bufs: self.kernels.inference_buffers(ctx, rays * window, rays, parts)?,
+                bufs: self
+                    .kernels
+                    .inference_buffers(ctx, rays * window, rays, parts)?,
                 state: GpuTensor::empty(ctx, "march state", (rays * MARCH_STATE) as usize)?,
                 ray_time: GpuTensor::empty(ctx, "render ray times", rays as usize)?,
             });
         }
-        self.work.as_mut().ok_or_else(|| crate::NdvgError::invalid("Renderer", "no work buffers"))
+        self.work
+            .as_mut()
+            .ok_or_else(|| crate::NdvgError::invalid("Renderer", "no work buffers"))
     }
 
     /// Renders a dataset frame's camera at its time and scores it against its image.
-    pub fn score_view(&mut self, ctx: &GpuContext, m: &RenderModel, frame: &crate::data::Frame) -> Result<ScoredView> {
+    pub fn score_view(
+        &mut self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        frame: &crate::data::Frame,
+    ) -> Result<ScoredView> {
         let t0 = std::time::Instant::now();
-        let view = self.render(ctx, m, &frame.camera, &RenderOptions { time: frame.time, ..self.defaults })?;
+        let view = self.render(
+            ctx,
+            m,
+            &frame.camera,
+            &RenderOptions {
+                time: frame.time,
+                ..self.defaults
+            },
+        )?;
         let render_s = t0.elapsed().as_secs_f64();
         let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
-        let ssim = if view.width >= 11 && view.height >= 11 { crate::metrics::ssim(&view.rgb, &frame.rgb, view.width as usize, view.height as usize) } else { f64::NAN };
-        let silhouette_iou = frame.alpha.iter().any(|&a| a < 1.0).then(|| crate::metrics::silhouette_iou(&view.opacity, &frame.alpha));
-        Ok(ScoredView { view, psnr, ssim, silhouette_iou, render_s })
+        let ssim = if view.width >= 11 && view.height >= 11 {
+            crate::metrics::ssim(
+                &view.rgb,
+                &frame.rgb,
+                view.width as usize,
+                view.height as usize,
+            )
+        } else {
+            f64::NAN
+        };
+        let silhouette_iou = frame
+            .alpha
+            .iter()
+            .any(|&a| a < 1.0)
+            .then(|| crate::metrics::silhouette_iou(&view.opacity, &frame.alpha));
+        Ok(ScoredView {
+            view,
+            psnr,
+            ssim,
+            silhouette_iou,
+            render_s,
+        })
     }
 
     /// Renders `camera` (any resolution) at `opts.time`.
-    pub fn render(&mut self, ctx: &GpuContext, m: &RenderModel, camera: &Camera, opts: &RenderOptions) -> Result<RenderedView> {
-        let window = opts.window.clamp(1, m.geometry.sampling.steps_per_ray.max(1));
+    pub fn render(
+        &mut self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        camera: &Camera,
+        opts: &RenderOptions,
+    ) -> Result<RenderedView> {
+        let window = opts
+            .window
+            .clamp(1, m.geometry.sampling.steps_per_ray.max(1));
         let cameras = upload_cameras(ctx, std::slice::from_ref(camera))?;
         let n_px = camera.width * camera.height;
         let mut view = RenderedView {
@@ -238,11 +315,16 @@ impl Renderer {
         };
         let mut sampling = m.geometry.sampling;
         sampling.jitter_seed = None;
-        let composite = CompositeSettings { t_stop: opts.t_stop as f64, ..m.geometry.composite };
+        let composite = CompositeSettings {
+            t_stop: opts.t_stop as f64,
+            ..m.geometry.composite
+        };
         let motion = m.model.deformation.is_some();
         let rays_per_batch = self.work(ctx, window, m.model.parts())?.rays;
         let (kernels, sampler, marcher) = (&self.kernels, &self.sampler, &self.marcher);
-        let Some(w) = self.work.as_mut() else { unreachable!("work buffers were just made") };
+        let Some(w) = self.work.as_mut() else {
+            unreachable!("work buffers were just made")
+        };
         for start in (0..n_px).step_by(rays_per_batch as usize) {
             let rays = rays_per_batch.min(n_px - start);
             let requests: Vec<[u32; 2]> = (start..start + rays).map(|p| [0, p]).collect();
@@ -269,12 +351,48 @@ impl Renderer {
                 } else {
                     // The canonical space (or a static model): no offsets to accumulate.
                     enc.clear_buffer(&b.deform_out.buffer, 0, None);
-                    kernels.canonical_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
+                    kernels.canonical_and_density(
+                        ctx,
+                        &mut enc,
+                        m.model,
+                        &batch.sample_geom,
+                        n,
+                        b,
+                    )?;
                 }
                 kernels.mask_canonical(ctx, &mut enc, m.model, n, b)?;
-                marcher.weights(ctx, &mut enc, &composite, rays, n, &b.comp, &batch.segments, &w.state, &b.sample_out)?;
-                kernels.color_weighted_samples(ctx, &mut enc, m.model, m.geometry.color_thres, batch, b)?;
-                marcher.accumulate(ctx, &mut enc, &composite, rays, n, &b.comp, &batch.segments, &b.sample_out, &b.deform_out, &w.state, &batch.rays)?;
+                marcher.weights(
+                    ctx,
+                    &mut enc,
+                    &composite,
+                    rays,
+                    n,
+                    &b.comp,
+                    &batch.segments,
+                    &w.state,
+                    &b.sample_out,
+                )?;
+                kernels.color_weighted_samples(
+                    ctx,
+                    &mut enc,
+                    m.model,
+                    m.geometry.color_thres,
+                    batch,
+                    b,
+                )?;
+                marcher.accumulate(
+                    ctx,
+                    &mut enc,
+                    &composite,
+                    rays,
+                    n,
+                    &b.comp,
+                    &batch.segments,
+                    &b.sample_out,
+                    &b.deform_out,
+                    &w.state,
+                    &batch.rays,
+                )?;
                 ctx.submit("render window", enc)?;
             }
             let mut enc = ctx.encoder("render finish");
@@ -289,7 +407,10 @@ impl Renderer {
                 view.motion.push(state[MARCH_STATE as usize * r + 6]);
             }
         }
-        debug_assert_eq!(RAY_FLOATS, 12, "march_accumulate closes rays in 12-float records");
+        debug_assert_eq!(
+            RAY_FLOATS, 12,
+            "march_accumulate closes rays in 12-float records"
+        );
         Ok(view)
     }
 }

@@ -35,7 +35,11 @@ impl Default for TimeMaskSettings {
     fn default() -> Self {
         // Measured on the tiny bouncingballs model at 80x80: 30% of vertices occupied, a
         // third of the samples, every test view within 45 dB of the unmasked render.
-        Self { buckets: 8, times_per_bucket: 2, alpha_thres: 5e-3 }
+        Self {
+            buckets: 8,
+            times_per_bucket: 2,
+            alpha_thres: 5e-3,
+        }
     }
 }
 
@@ -56,13 +60,27 @@ impl TimeMasks {
     }
 
     /// Builds the masks of `m` (its deformation grid's vertices over its box).
-    pub fn build(ctx: &GpuContext, kernels: &ModelKernels, m: &RenderModel, settings: &TimeMaskSettings) -> Result<Self> {
-        if settings.buckets == 0 || settings.times_per_bucket == 0 || settings.alpha_thres.is_nan() || settings.alpha_thres < 0.0 {
+    pub fn build(
+        ctx: &GpuContext,
+        kernels: &ModelKernels,
+        m: &RenderModel,
+        settings: &TimeMaskSettings,
+    ) -> Result<Self> {
+        if settings.buckets == 0
+            || settings.times_per_bucket == 0
+            || settings.alpha_thres.is_nan()
+            || settings.alpha_thres < 0.0
+        {
             return Err(crate::NdvgError::invalid("TimeMasks", format!("{settings:?}: buckets and times per bucket must be at least 1 and the threshold at least 0")));
         }
         let bounds = m.model.bounds;
         // The deformation grid's resolution (the sampling's), or the density's for a static model.
-        let res = mask_resolution(m.model.deformation.as_ref().map_or(m.model.density.res, |d| d.grid.res));
+        let res = mask_resolution(
+            m.model
+                .deformation
+                .as_ref()
+                .map_or(m.model.density.res, |d| d.grid.res),
+        );
         let n = res.iter().map(|&r| r as usize).product::<usize>();
         let vertices: Vec<glam::Vec3> = (0..n).map(|i| vertex(&bounds, res, i)).collect();
         // Vertices the deformation mask drops are never sampled: they stay empty.
@@ -71,14 +89,33 @@ impl TimeMasks {
         let steps = settings.buckets * settings.times_per_bucket;
         let probe = PointProbe::new(ctx, kernels)?;
         // Alpha per time step and vertex.
-        let alpha = (0..=steps).map(|i| probe.alpha(ctx, m, &vertices, i as f32 / steps as f32)).collect::<Result<Vec<_>>>()?;
+        let alpha = (0..=steps)
+            .map(|i| probe.alpha(ctx, m, &vertices, i as f32 / steps as f32))
+            .collect::<Result<Vec<_>>>()?;
         let ops = GridOps::new(ctx)?;
         let (mut buckets, mut occupied) = (Vec::new(), Vec::new());
         for b in 0..settings.buckets as usize {
             let per = settings.times_per_bucket as usize;
-            let max: Vec<f32> = (0..n).map(|i| (b * per..=(b + 1) * per).map(|ti| alpha[ti][i]).fold(0.0, f32::max)).collect();
-            let grid = DenseGrid::from_data(ctx, "bucket alpha", 1, res, bounds.min.to_array(), bounds.max.to_array(), Some(&max), None)?;
-            let pooled = ops.max_pool3(ctx, &grid, "pooled bucket alpha")?.read(ctx)?;
+            let max: Vec<f32> = (0..n)
+                .map(|i| {
+                    (b * per..=(b + 1) * per)
+                        .map(|ti| alpha[ti][i])
+                        .fold(0.0, f32::max)
+                })
+                .collect();
+            let grid = DenseGrid::from_data(
+                ctx,
+                "bucket alpha",
+                1,
+                res,
+                bounds.min.to_array(),
+                bounds.max.to_array(),
+                Some(&max),
+                None,
+            )?;
+            let pooled = ops
+                .max_pool3(ctx, &grid, "pooled bucket alpha")?
+                .read(ctx)?;
             // Occupied after dilation, and never where the deformation mask drops samples.
             let mut bits = vec![false; n];
             for &i in &keep {
@@ -87,7 +124,11 @@ impl TimeMasks {
             occupied.push(bits.iter().filter(|&&o| o).count() as f64 / n.max(1) as f64);
             buckets.push(OccupancyMask::from_host(ctx, res, bounds, &bits)?);
         }
-        Ok(Self { settings: *settings, buckets, occupied })
+        Ok(Self {
+            settings: *settings,
+            buckets,
+            occupied,
+        })
     }
 }
 

@@ -62,7 +62,12 @@ impl<'k> PointProbe<'k> {
         Ok(match m.deform_mask {
             Some(mask) => {
                 let bits = mask.data.read_u32(ctx)?;
-                points.iter().map(|&p| nearest_vertex(&mask.bounds, mask.res, p).is_some_and(|i| bits[i] != 0)).collect()
+                points
+                    .iter()
+                    .map(|&p| {
+                        nearest_vertex(&mask.bounds, mask.res, p).is_some_and(|i| bits[i] != 0)
+                    })
+                    .collect()
             }
             None => vec![true; points.len()],
         })
@@ -70,7 +75,13 @@ impl<'k> PointProbe<'k> {
 
     /// Activated density sigma = softplus(raw + shift) at `points` at time `t`: a sample of
     /// the renderer's interval has alpha 1 - exp(-sigma * interval) there.
-    pub fn density(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Vec<f32>> {
+    pub fn density(
+        &self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        points: &[Vec3],
+        t: f32,
+    ) -> Result<Vec<f32>> {
         let kept = Self::kept(ctx, m, points)?;
         let shift = m.geometry.composite.shift;
         let mut out = vec![0.0f32; points.len()];
@@ -83,37 +94,80 @@ impl<'k> PointProbe<'k> {
     /// Density sigma (as [`Self::density`]) at the deformed points, the deformation's offset
     /// dx (x' = x + dx; zero at t = 0, the canonical time) and the occlusion weight w_occ at
     /// `points` at time `t` (w_occ = 1 without a deformation module, or with occlusion off).
-    pub fn deformed(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Deformed> {
+    pub fn deformed(
+        &self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        points: &[Vec3],
+        t: f32,
+    ) -> Result<Deformed> {
         let kept = Self::kept(ctx, m, points)?;
         let shift = m.geometry.composite.shift;
         let n = points.len();
-        let mut out = Deformed { sigma: vec![0.0; n], offset: vec![Vec3::ZERO; n], occlusion: vec![1.0; n] };
+        let mut out = Deformed {
+            sigma: vec![0.0; n],
+            offset: vec![Vec3::ZERO; n],
+            occlusion: vec![1.0; n],
+        };
         self.for_chunks(ctx, m, points, &kept, t, None, true, |k, i, c| {
             let row = SAMPLE_IN as usize * k;
             out.sigma[i] = softplus(c.comp[row] as f64 + shift) as f32;
             out.occlusion[i] = c.comp[row + 1];
-            out.offset[i] = if t == 0.0 { Vec3::ZERO } else { Vec3::from_slice(&c.deform[4 * k..4 * k + 3]) };
+            out.offset[i] = if t == 0.0 {
+                Vec3::ZERO
+            } else {
+                Vec3::from_slice(&c.deform[4 * k..4 * k + 3])
+            };
         })?;
         Ok(out)
     }
 
     /// Alpha of one rendering interval at `points` at time `t`.
-    pub fn alpha(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], t: f32) -> Result<Vec<f32>> {
+    pub fn alpha(
+        &self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        points: &[Vec3],
+        t: f32,
+    ) -> Result<Vec<f32>> {
         let interval = m.geometry.composite.interval;
-        Ok(self.density(ctx, m, points, t)?.into_iter().map(|s| (1.0 - (-(s as f64) * interval).exp()) as f32).collect())
+        Ok(self
+            .density(ctx, m, points, t)?
+            .into_iter()
+            .map(|s| (1.0 - (-(s as f64) * interval).exp()) as f32)
+            .collect())
     }
 
     /// RGB in [0, 1] at `points` at time `t`, seen along the unit directions `dirs` (from
     /// the eye towards the point, as a ray travels).
-    pub fn colors(&self, ctx: &GpuContext, m: &RenderModel, points: &[Vec3], dirs: &[Vec3], t: f32) -> Result<Vec<[f32; 3]>> {
+    pub fn colors(
+        &self,
+        ctx: &GpuContext,
+        m: &RenderModel,
+        points: &[Vec3],
+        dirs: &[Vec3],
+        t: f32,
+    ) -> Result<Vec<[f32; 3]>> {
         if dirs.len() != points.len() {
-            return Err(crate::NdvgError::invalid("PointProbe::colors", format!("{} points but {} directions", points.len(), dirs.len())));
+            return Err(crate::NdvgError::invalid(
+                "PointProbe::colors",
+                format!("{} points but {} directions", points.len(), dirs.len()),
+            ));
         }
         let mut out = vec![[0.0f32; 3]; points.len()];
-        self.for_chunks(ctx, m, points, &vec![true; points.len()], t, Some(dirs), false, |k, i, c| {
-            let row = SAMPLE_IN as usize * k;
-            out[i] = [c.comp[row + 2], c.comp[row + 3], c.comp[row + 4]];
-        })?;
+        self.for_chunks(
+            ctx,
+            m,
+            points,
+            &vec![true; points.len()],
+            t,
+            Some(dirs),
+            false,
+            |k, i, c| {
+                let row = SAMPLE_IN as usize * k;
+                out[i] = [c.comp[row + 2], c.comp[row + 3], c.comp[row + 4]];
+            },
+        )?;
         Ok(out)
     }
 
@@ -134,16 +188,25 @@ impl<'k> PointProbe<'k> {
         let todo: Vec<usize> = (0..points.len()).filter(|&i| kept[i]).collect();
         for part in todo.chunks(self.chunk) {
             let n = part.len() as u32;
-            let g: Vec<f32> = part.iter().flat_map(|&i| points[i].extend(0.0).to_array()).collect();
+            let g: Vec<f32> = part
+                .iter()
+                .flat_map(|&i| points[i].extend(0.0).to_array())
+                .collect();
             self.geom.write(ctx, &g)?;
             self.bufs.sample_time.write(ctx, &vec![t; part.len()])?;
             let mut enc = ctx.encoder("point probe");
-            self.kernels.deform_and_density(ctx, &mut enc, m.model, &self.geom, n, &self.bufs)?;
-            self.kernels.mask_canonical(ctx, &mut enc, m.model, n, &self.bufs)?;
+            self.kernels
+                .deform_and_density(ctx, &mut enc, m.model, &self.geom, n, &self.bufs)?;
+            self.kernels
+                .mask_canonical(ctx, &mut enc, m.model, n, &self.bufs)?;
             if let Some(dirs) = dirs {
-                let d: Vec<f32> = part.iter().flat_map(|&i| dirs[i].normalize_or_zero().to_array()).collect();
+                let d: Vec<f32> = part
+                    .iter()
+                    .flat_map(|&i| dirs[i].normalize_or_zero().to_array())
+                    .collect();
                 self.dirs.write(ctx, &d)?;
-                self.kernels.colors_at(ctx, &mut enc, m.model, n, &self.dirs, &self.bufs)?;
+                self.kernels
+                    .colors_at(ctx, &mut enc, m.model, n, &self.dirs, &self.bufs)?;
             }
             ctx.submit("point probe", enc)?;
             let out = ChunkOutputs {

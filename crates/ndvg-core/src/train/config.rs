@@ -47,11 +47,18 @@ pub enum ConfigError {
     #[error("config: no field '{key}' (fields here: {known})")]
     UnknownKey { key: String, known: String },
     #[error("config: '{key}' cannot be {value:?}: {message}")]
-    BadValue { key: String, value: String, message: String },
+    BadValue {
+        key: String,
+        value: String,
+        message: String,
+    },
 }
 
 fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid { key: key.into(), message: message.into() }
+    ConfigError::Invalid {
+        key: key.into(),
+        message: message.into(),
+    }
 }
 
 /// What [`TrainConfig::validate`] checks sizes against.
@@ -167,8 +174,22 @@ fn cube(n: u64) -> u64 {
 impl TrainConfig {
     /// The reference schedule at 400x400 (ALGORITHM.md section 3).
     pub fn paper() -> Self {
-        let weights_coarse = LossConfig { bg: 0.01, alpha: 0.0, deform_norm: 0.1, deform_tv: 1.0, canonical: 1000.0, ptc: 0.1 };
-        let weights_fine = LossConfig { bg: 0.001, alpha: 0.0, deform_norm: 0.01, deform_tv: 1.0, canonical: 1000.0, ptc: 0.01 };
+        let weights_coarse = LossConfig {
+            bg: 0.01,
+            alpha: 0.0,
+            deform_norm: 0.1,
+            deform_tv: 1.0,
+            canonical: 1000.0,
+            ptc: 0.1,
+        };
+        let weights_fine = LossConfig {
+            bg: 0.001,
+            alpha: 0.0,
+            deform_norm: 0.01,
+            deform_tv: 1.0,
+            canonical: 1000.0,
+            ptc: 0.01,
+        };
         Self {
             preset: "paper".into(),
             downscale: 2,
@@ -230,7 +251,10 @@ impl TrainConfig {
         c.downscale = 8;
         c.log_every = 50;
         c.checkpoint_every = 250;
-        for (s, iters, rad, def, scaling) in [(&mut c.coarse, 1000, 32, 40, vec![]), (&mut c.fine, 2000, 64, 72, vec![200, 400, 600])] {
+        for (s, iters, rad, def, scaling) in [
+            (&mut c.coarse, 1000, 32, 40, vec![]),
+            (&mut c.fine, 2000, 64, 72, vec![200, 400, 600]),
+        ] {
             s.iters = iters;
             s.rays = 2048;
             s.radiance_voxels = cube(rad);
@@ -248,7 +272,10 @@ impl TrainConfig {
         c.downscale = 8;
         c.log_every = 20;
         c.checkpoint_every = 100;
-        for (s, iters, rad, def, scaling) in [(&mut c.coarse, 300, 24, 30, vec![]), (&mut c.fine, 600, 48, 54, vec![60, 120, 180])] {
+        for (s, iters, rad, def, scaling) in [
+            (&mut c.coarse, 300, 24, 30, vec![]),
+            (&mut c.fine, 600, 48, 54, vec![60, 120, 180]),
+        ] {
             s.iters = iters;
             s.rays = 512;
             s.radiance_voxels = cube(rad);
@@ -298,7 +325,10 @@ impl TrainConfig {
     /// Resolves the `auto` effects from `scene` (see [`crate::train::effects`]) and applies
     /// what the decisions change in the schedule (large motion's d_norm weights); returns
     /// every decision with its evidence, for the caller to show.
-    pub fn resolve_effects(&mut self, scene: &crate::data::Scene) -> Vec<crate::train::effects::Decision> {
+    pub fn resolve_effects(
+        &mut self,
+        scene: &crate::data::Scene,
+    ) -> Vec<crate::train::effects::Decision> {
         let decisions = self.effects.resolve(scene);
         if self.effects.large_motion == crate::train::effects::Switch::On {
             self.set_large_motion();
@@ -317,13 +347,23 @@ impl TrainConfig {
         for part in key.split('.') {
             path.push(part);
             let here = path.join(".");
-            let obj = node.as_object_mut().ok_or_else(|| invalid(&here, "is not a group of fields"))?;
+            let obj = node
+                .as_object_mut()
+                .ok_or_else(|| invalid(&here, "is not a group of fields"))?;
             let known = obj.keys().cloned().collect::<Vec<_>>().join(", ");
-            node = obj.get_mut(part).ok_or_else(|| ConfigError::UnknownKey { key: here.clone(), known })?;
+            node = obj.get_mut(part).ok_or_else(|| ConfigError::UnknownKey {
+                key: here.clone(),
+                known,
+            })?;
         }
-        let parsed = serde_json::from_str::<serde_json::Value>(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        let parsed = serde_json::from_str::<serde_json::Value>(value)
+            .unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
         *node = parsed;
-        *self = serde_json::from_value(doc).map_err(|e| ConfigError::BadValue { key: key.into(), value: value.into(), message: e.to_string() })?;
+        *self = serde_json::from_value(doc).map_err(|e| ConfigError::BadValue {
+            key: key.into(),
+            value: value.into(),
+            message: e.to_string(),
+        })?;
         Ok(())
     }
 
@@ -356,7 +396,12 @@ impl TrainConfig {
     /// downscale of images of `source` size: an error under [`MIN_TRAINING_SIDE`] pixels a
     /// side, a warning (returned) under [`SMALL_TRAINING_SIDE`]; both name the downscale,
     /// the preset it came from, the flag that changes it and a downscale that fits.
-    pub fn check_training_size(&self, width: u32, height: u32, source: (u32, u32)) -> Result<Option<String>, ConfigError> {
+    pub fn check_training_size(
+        &self,
+        width: u32,
+        height: u32,
+        source: (u32, u32),
+    ) -> Result<Option<String>, ConfigError> {
         let side = width.min(height);
         if side >= SMALL_TRAINING_SIDE {
             return Ok(None);
@@ -364,7 +409,11 @@ impl TrainConfig {
         let source_side = source.0.min(source.1);
         let fitting = (source_side / SMALL_TRAINING_SIDE).max(1);
         let advice = if fitting < self.downscale {
-            format!("--downscale {fitting} trains at {}x{}", source.0 / fitting, source.1 / fitting)
+            format!(
+                "--downscale {fitting} trains at {}x{}",
+                source.0 / fitting,
+                source.1 / fitting
+            )
         } else {
             format!("the images themselves are {}x{}", source.0, source.1)
         };
@@ -377,9 +426,14 @@ impl TrainConfig {
             if side < MIN_TRAINING_SIDE { MIN_TRAINING_SIDE } else { SMALL_TRAINING_SIDE },
         );
         if side < MIN_TRAINING_SIDE {
-            return Err(invalid("downscale", format!("{what}: too few pixels to train on")));
+            return Err(invalid(
+                "downscale",
+                format!("{what}: too few pixels to train on"),
+            ));
         }
-        Ok(Some(format!("{what}: the run will see little of the scene")))
+        Ok(Some(format!(
+            "{what}: the run will see little of the scene"
+        )))
     }
 }
 
@@ -391,19 +445,39 @@ impl TrainConfig {
     pub fn checkpoint_disk_bytes(&self) -> u64 {
         use crate::shared::MlpShape;
         let stage = |s: &StageConfig, colour_channels: u64, colour_mlp: u64| {
-            let params = s.radiance_voxels * (1 + colour_channels) + s.deform_voxels * crate::model::DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 + colour_mlp;
+            let params = s.radiance_voxels * (1 + colour_channels)
+                + s.deform_voxels * crate::model::DEFORM_CHANNELS as u64
+                + MlpShape::DEFORMATION.n_params() as u64
+                + colour_mlp;
             params * 3 * 4 * 11 / 10 + (1 << 20)
         };
-        stage(&self.coarse, 3, 0) + 2 * stage(&self.fine, crate::model::FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64)
+        stage(&self.coarse, 3, 0)
+            + 2 * stage(
+                &self.fine,
+                crate::model::FEATURE_CHANNELS as u64,
+                MlpShape::COLOR.n_params() as u64,
+            )
     }
 }
 
 impl StageConfig {
     fn validate(&self, stage: &str, budget: Option<DeviceBudget>) -> Result<(), ConfigError> {
         let key = |f: &str| format!("{stage}.{f}");
-        let positive = |f: &str, v: f64| if v > 0.0 && v.is_finite() { Ok(()) } else { Err(invalid(key(f), format!("is {v}; it must be a positive number"))) };
+        let positive = |f: &str, v: f64| {
+            if v > 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err(invalid(
+                    key(f),
+                    format!("is {v}; it must be a positive number"),
+                ))
+            }
+        };
         if self.iters == 0 {
-            return Err(invalid(key("iters"), "is 0; a stage needs at least one step"));
+            return Err(invalid(
+                key("iters"),
+                "is 0; a stage needs at least one step",
+            ));
         }
         if self.rays == 0 {
             return Err(invalid(key("rays"), "is 0; a batch needs at least one ray"));
@@ -413,10 +487,16 @@ impl StageConfig {
         positive("lr_decay_steps", self.lr_decay_steps)?;
         positive("stepsize", self.stepsize as f64)?;
         if !(self.alpha_init > 0.0 && self.alpha_init < 1.0) {
-            return Err(invalid(key("alpha_init"), format!("is {}; it must lie in (0, 1)", self.alpha_init)));
+            return Err(invalid(
+                key("alpha_init"),
+                format!("is {}; it must lie in (0, 1)", self.alpha_init),
+            ));
         }
         if !(0.0..1.0).contains(&self.fast_color_thres) {
-            return Err(invalid(key("fast_color_thres"), format!("is {}; it must lie in [0, 1)", self.fast_color_thres)));
+            return Err(invalid(
+                key("fast_color_thres"),
+                format!("is {}; it must lie in [0, 1)", self.fast_color_thres),
+            ));
         }
         for (f, v) in [
             ("radiance_voxels", Some(self.radiance_voxels)),
@@ -426,30 +506,52 @@ impl StageConfig {
         ] {
             if let Some(v) = v {
                 if v < 8 {
-                    return Err(invalid(key(f), format!("is {v}; a grid needs at least 8 voxels (2 per axis)")));
+                    return Err(invalid(
+                        key(f),
+                        format!("is {v}; a grid needs at least 8 voxels (2 per axis)"),
+                    ));
                 }
             }
         }
         let w = &self.weights;
-        for (f, v) in [("bg", w.bg), ("alpha", w.alpha), ("deform_norm", w.deform_norm), ("deform_tv", w.deform_tv), ("canonical", w.canonical), ("ptc", w.ptc)] {
+        for (f, v) in [
+            ("bg", w.bg),
+            ("alpha", w.alpha),
+            ("deform_norm", w.deform_norm),
+            ("deform_tv", w.deform_tv),
+            ("canonical", w.canonical),
+            ("ptc", w.ptc),
+        ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(invalid(key(&format!("weights.{f}")), format!("is {v}; a loss weight must be finite and at least 0")));
+                return Err(invalid(
+                    key(&format!("weights.{f}")),
+                    format!("is {v}; a loss weight must be finite and at least 0"),
+                ));
             }
         }
         let mut last = 0;
         for &s in &self.scaling_steps {
             if s <= last {
-                return Err(invalid(key("scaling_steps"), format!("{:?} must be increasing and above 0", self.scaling_steps)));
+                return Err(invalid(
+                    key("scaling_steps"),
+                    format!("{:?} must be increasing and above 0", self.scaling_steps),
+                ));
             }
             if s >= self.iters {
-                return Err(invalid(key("scaling_steps"), format!("step {s} is past the stage's end (iters = {})", self.iters)));
+                return Err(invalid(
+                    key("scaling_steps"),
+                    format!("step {s} is past the stage's end (iters = {})", self.iters),
+                ));
             }
             last = s;
         }
         if let Some(b) = budget {
             // One channel of a grid is one buffer; the largest is a radiance or deformation
             // channel at the full budget (about budget voxels, up to a few percent more).
-            for (f, v) in [("radiance_voxels", self.radiance_voxels), ("deform_voxels", self.deform_voxels)] {
+            for (f, v) in [
+                ("radiance_voxels", self.radiance_voxels),
+                ("deform_voxels", self.deform_voxels),
+            ] {
                 let bytes = v.saturating_mul(4) + v / 8;
                 if bytes > b.max_buffer_bytes {
                     return Err(invalid(key(f), format!("is {v}: one grid channel would take about {} MiB, over the device's largest buffer of {} MiB", bytes >> 20, b.max_buffer_bytes >> 20)));
@@ -466,7 +568,12 @@ impl StageConfig {
     /// least one step per image.
     pub fn scale_schedule_to(&mut self, iters: u32) {
         let factor = iters as f64 / self.iters.max(1) as f64;
-        let mut steps: Vec<u32> = self.scaling_steps.iter().map(|&s| (s as f64 * factor).round() as u32).filter(|&s| s > 0 && s < iters).collect();
+        let mut steps: Vec<u32> = self
+            .scaling_steps
+            .iter()
+            .map(|&s| (s as f64 * factor).round() as u32)
+            .filter(|&s| s > 0 && s < iters)
+            .collect();
         steps.dedup();
         self.scaling_steps = steps;
         self.lr_decay_steps *= factor;
@@ -486,7 +593,9 @@ impl StageConfig {
         if self.images_every == 0 {
             return n_images;
         }
-        self.images_min.max(step / self.images_every).clamp(1, n_images)
+        self.images_min
+            .max(step / self.images_every)
+            .clamp(1, n_images)
     }
 }
 
@@ -506,7 +615,10 @@ mod tests {
         c.set("preset", "mine").unwrap();
         assert_eq!(c.preset, "mine");
         let e = c.set("fine.deform_voxel", "3").unwrap_err().to_string();
-        assert!(e.contains("fine.deform_voxel") && e.contains("deform_voxels"), "{e}");
+        assert!(
+            e.contains("fine.deform_voxel") && e.contains("deform_voxels"),
+            "{e}"
+        );
         let e = c.set("fine.rays", "-3").unwrap_err().to_string();
         assert!(e.contains("fine.rays") && e.contains("-3"), "{e}");
     }
@@ -514,15 +626,33 @@ mod tests {
     #[test]
     fn a_training_size_too_small_is_refused_or_warned_with_the_downscale_that_fits() {
         let tiny = TrainConfig::tiny();
-        let e = tiny.check_training_size(4, 4, (32, 32)).unwrap_err().to_string();
-        assert!(e.contains("downscale 8") && e.contains("'tiny'") && e.contains("--downscale 1 trains at 32x32") && e.contains("4x4"), "{e}");
-        let w = tiny.check_training_size(25, 25, (200, 200)).unwrap().expect("a warning");
+        let e = tiny
+            .check_training_size(4, 4, (32, 32))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("downscale 8")
+                && e.contains("'tiny'")
+                && e.contains("--downscale 1 trains at 32x32")
+                && e.contains("4x4"),
+            "{e}"
+        );
+        let w = tiny
+            .check_training_size(25, 25, (200, 200))
+            .unwrap()
+            .expect("a warning");
         assert!(w.contains("--downscale 6 trains at 33x33"), "{w}");
         let mut one = TrainConfig::tiny();
         one.downscale = 1;
-        let w = one.check_training_size(24, 24, (24, 24)).unwrap().expect("a warning");
+        let w = one
+            .check_training_size(24, 24, (24, 24))
+            .unwrap()
+            .expect("a warning");
         assert!(w.contains("the images themselves are 24x24"), "{w}");
-        assert_eq!(tiny.check_training_size(100, 100, (800, 800)).unwrap(), None);
+        assert_eq!(
+            tiny.check_training_size(100, 100, (800, 800)).unwrap(),
+            None
+        );
     }
 
     #[test]
@@ -541,7 +671,11 @@ mod tests {
         assert_eq!(coarse.images_at(15, 100), coarse.images_min.max(15));
         let mut fine = TrainConfig::tiny().fine;
         fine.scale_schedule_to(3);
-        assert!(fine.scaling_steps.iter().all(|&s| s > 0 && s < 3), "{:?}", fine.scaling_steps);
+        assert!(
+            fine.scaling_steps.iter().all(|&s| s > 0 && s < 3),
+            "{:?}",
+            fine.scaling_steps
+        );
         let mut longer = TrainConfig::tiny().fine;
         longer.scale_schedule_to(1200);
         assert_eq!(longer.scaling_steps, vec![120, 240, 360]);
@@ -550,12 +684,31 @@ mod tests {
     #[test]
     fn nonsense_is_refused_with_the_field_and_its_range() {
         assert!(TrainConfig::tiny().validate(None).is_ok());
-        for p in [Preset::Tiny, Preset::Small, Preset::Fast, Preset::Paper, Preset::Real] {
+        for p in [
+            Preset::Tiny,
+            Preset::Small,
+            Preset::Fast,
+            Preset::Paper,
+            Preset::Real,
+        ] {
             p.config().validate(None).unwrap();
         }
         // The real-scene preset differs from the paper's only in its name and background.
         let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
-        assert_eq!((real.fine.iters, real.fine.radiance_voxels, real.downscale, real.effects.background), (paper.fine.iters, paper.fine.radiance_voxels, 2, crate::train::effects::Background::Black));
+        assert_eq!(
+            (
+                real.fine.iters,
+                real.fine.radiance_voxels,
+                real.downscale,
+                real.effects.background
+            ),
+            (
+                paper.fine.iters,
+                paper.fine.radiance_voxels,
+                2,
+                crate::train::effects::Background::Black
+            )
+        );
         let cases: [(&str, &str, &str); 8] = [
             ("coarse.iters", "0", "at least one step"),
             ("fine.rays", "0", "at least one ray"),
@@ -570,10 +723,24 @@ mod tests {
             let mut c = TrainConfig::tiny();
             c.set(key, value).unwrap();
             let e = c.validate(None).unwrap_err().to_string();
-            assert!(e.contains(key.split('.').take(2).collect::<Vec<_>>().join(".").as_str()) && e.contains(says), "{key}={value}: {e}");
+            assert!(
+                e.contains(
+                    key.split('.')
+                        .take(2)
+                        .collect::<Vec<_>>()
+                        .join(".")
+                        .as_str()
+                ) && e.contains(says),
+                "{key}={value}: {e}"
+            );
         }
-        let small_device = DeviceBudget { max_buffer_bytes: 1 << 20 };
-        let e = TrainConfig::paper().validate(Some(small_device)).unwrap_err().to_string();
+        let small_device = DeviceBudget {
+            max_buffer_bytes: 1 << 20,
+        };
+        let e = TrainConfig::paper()
+            .validate(Some(small_device))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("voxels") && e.contains("largest buffer"), "{e}");
     }
 }

@@ -18,7 +18,13 @@ pub use crate::shared::grid_vertex;
 
 /// Sets to [`EMPTY_DENSITY`] every vertex of `density` (a grid of `res` over `bounds`) within
 /// `near` of one of `origins` (the reference's maskout_near_cam_vox). Returns how many.
-pub fn mask_near_cameras(density: &mut [f32], bounds: &Aabb, res: [u32; 3], origins: &[Vec3], near: f32) -> usize {
+pub fn mask_near_cameras(
+    density: &mut [f32],
+    bounds: &Aabb,
+    res: [u32; 3],
+    origins: &[Vec3],
+    near: f32,
+) -> usize {
     let mut n = 0;
     for (i, d) in density.iter_mut().enumerate() {
         let p = grid_vertex(bounds, res, i);
@@ -32,7 +38,12 @@ pub fn mask_near_cameras(density: &mut [f32], bounds: &Aabb, res: [u32; 3], orig
 
 /// Sets to [`EMPTY_DENSITY`] every vertex of `density` (a grid of `res` over `bounds`) that
 /// lies in empty space of `mask`, looked up as the shaders do. Returns how many.
-pub fn mask_empty_space(density: &mut [f32], bounds: &Aabb, res: [u32; 3], mask: &OccupancyGrid) -> usize {
+pub fn mask_empty_space(
+    density: &mut [f32],
+    bounds: &Aabb,
+    res: [u32; 3],
+    mask: &OccupancyGrid,
+) -> usize {
     let mut n = 0;
     for (i, d) in density.iter_mut().enumerate() {
         if !mask.occupied_at(grid_vertex(bounds, res, i)) {
@@ -48,7 +59,10 @@ mod tests {
     use super::*;
 
     fn unit_box() -> Aabb {
-        Aabb { min: Vec3::splat(-1.0), max: Vec3::splat(1.0) }
+        Aabb {
+            min: Vec3::splat(-1.0),
+            max: Vec3::splat(1.0),
+        }
     }
 
     #[test]
@@ -82,14 +96,22 @@ mod tests {
         // each axis. A 7^3 density grid has three such vertices per axis (no ties at 0.5).
         let mut occupied = vec![false; 27];
         occupied[13] = true;
-        let mask = OccupancyGrid { res: [3, 3, 3], bounds: b, occupied };
+        let mask = OccupancyGrid {
+            res: [3, 3, 3],
+            bounds: b,
+            occupied,
+        };
         let res = [7, 7, 7];
         let mut d = vec![0.0f32; 343];
         let n = mask_empty_space(&mut d, &b, res, &mask);
         for (i, &v) in d.iter().enumerate() {
             let p = grid_vertex(&b, res, i);
             let inside = p.abs().max_element() < 0.5;
-            assert_eq!(v, if inside { 0.0 } else { EMPTY_DENSITY }, "vertex {i} at {p}");
+            assert_eq!(
+                v,
+                if inside { 0.0 } else { EMPTY_DENSITY },
+                "vertex {i} at {p}"
+            );
         }
         assert_eq!(n, 343 - 27);
     }

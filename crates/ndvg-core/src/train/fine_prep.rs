@@ -42,8 +42,16 @@ impl FinePrep {
     /// No filtering: the coarse box, and masks that keep everything (the fine stage's
     /// "without the filters" ablation, and the fallback for an empty coarse model).
     pub fn unfiltered(bounds: Aabb, deform_res: [u32; 3], radiance_res: [u32; 3]) -> Self {
-        let full = |res: [u32; 3]| OccupancyGrid { res, bounds, occupied: vec![true; res.iter().map(|&r| r as usize).product()] };
-        Self { bounds, deform_mask: full(deform_res), canonical_mask: full(radiance_res) }
+        let full = |res: [u32; 3]| OccupancyGrid {
+            res,
+            bounds,
+            occupied: vec![true; res.iter().map(|&r| r as usize).product()],
+        };
+        Self {
+            bounds,
+            deform_mask: full(deform_res),
+            canonical_mask: full(radiance_res),
+        }
     }
 }
 
@@ -59,25 +67,62 @@ fn vertex(bounds: &Aabb, res: [u32; 3], i: usize) -> [f32; 3] {
 }
 
 /// Pools (3x3x3, stride 1, the grid_ops kernel) and thresholds an alpha grid.
-fn mask(ctx: &GpuContext, res: [u32; 3], bounds: Aabb, alpha: &[f64], thres: f64) -> Result<OccupancyGrid> {
+fn mask(
+    ctx: &GpuContext,
+    res: [u32; 3],
+    bounds: Aabb,
+    alpha: &[f64],
+    thres: f64,
+) -> Result<OccupancyGrid> {
     let values: Vec<f32> = alpha.iter().map(|&a| a as f32).collect();
-    let grid = DenseGrid::from_data(ctx, "alpha", 1, res, bounds.min.to_array(), bounds.max.to_array(), Some(&values), None)?;
-    let pooled = GridOps::new(ctx)?.max_pool3(ctx, &grid, "pooled alpha")?.read(ctx)?;
-    Ok(OccupancyGrid { res, bounds, occupied: pooled.iter().map(|&a| a as f64 >= thres).collect() })
+    let grid = DenseGrid::from_data(
+        ctx,
+        "alpha",
+        1,
+        res,
+        bounds.min.to_array(),
+        bounds.max.to_array(),
+        Some(&values),
+        None,
+    )?;
+    let pooled = GridOps::new(ctx)?
+        .max_pool3(ctx, &grid, "pooled alpha")?
+        .read(ctx)?;
+    Ok(OccupancyGrid {
+        res,
+        bounds,
+        occupied: pooled.iter().map(|&a| a as f64 >= thres).collect(),
+    })
 }
 
 /// Deforms every vertex of the coarse deformation grid at every training time and
 /// evaluates the coarse alpha there (density activated with `shift` over `interval`).
 #[allow(clippy::too_many_arguments)]
-pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, deform_res: [u32; 3], times: &[f32], shift: f64, interval: f64, thres: f64) -> Result<FinePrep> {
+pub fn prepare_fine(
+    ctx: &GpuContext,
+    kernels: &ModelKernels,
+    model: &Model,
+    deform_res: [u32; 3],
+    times: &[f32],
+    shift: f64,
+    interval: f64,
+    thres: f64,
+) -> Result<FinePrep> {
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     // Vertices per pass: at most what one batch's buffers hold on this device.
-    let chunk = n.min(1 << 16).min(ModelKernels::max_samples(ctx) as usize).max(1);
+    let chunk = n
+        .min(1 << 16)
+        .min(ModelKernels::max_samples(ctx) as usize)
+        .max(1);
     let motion = model.deformation.is_some();
     let bufs = kernels.buffers(ctx, chunk as u32, 1, model.parts())?;
     // A static model looks the same at every time.
-    let times = if motion { times } else { &times[..times.len().min(1)] };
+    let times = if motion {
+        times
+    } else {
+        &times[..times.len().min(1)]
+    };
     let geom = GpuTensor::empty(ctx, "grid vertices", chunk * 4)?;
     let mut max_alpha = vec![0.0f64; n];
     for start in (0..n).step_by(chunk) {
@@ -117,6 +162,13 @@ pub fn prepare_fine(ctx: &GpuContext, kernels: &ModelKernels, model: &Model, def
         return Ok(FinePrep::unfiltered(bounds, deform_res, model.density.res));
     }
     let density = model.density.read(ctx)?;
-    let canonical_alpha: Vec<f64> = density.iter().map(|&d| alpha(d as f64, shift, interval)).collect();
-    Ok(FinePrep { bounds: fine.scaled(1.05), deform_mask: mask(ctx, deform_res, bounds, &max_alpha, thres)?, canonical_mask: mask(ctx, model.density.res, bounds, &canonical_alpha, thres)? })
+    let canonical_alpha: Vec<f64> = density
+        .iter()
+        .map(|&d| alpha(d as f64, shift, interval))
+        .collect();
+    Ok(FinePrep {
+        bounds: fine.scaled(1.05),
+        deform_mask: mask(ctx, deform_res, bounds, &max_alpha, thres)?,
+        canonical_mask: mask(ctx, model.density.res, bounds, &canonical_alpha, thres)?,
+    })
 }

@@ -67,46 +67,113 @@ impl Optimizer {
         }
         let mut groups = Vec::new();
         for (spec, sz) in specs.into_iter().zip(sizes) {
-            let moments = sz.iter().map(|&n| Ok((GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?, GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?))).collect::<Result<Vec<_>>>()?;
+            let moments = sz
+                .iter()
+                .map(|&n| {
+                    Ok((
+                        GpuTensor::zeros(ctx, &format!("{} m", spec.name), n)?,
+                        GpuTensor::zeros(ctx, &format!("{} v", spec.name), n)?,
+                    ))
+                })
+                .collect::<Result<Vec<_>>>()?;
             groups.push(Group { spec, moments });
         }
         let guard = GpuTensor::zeros(ctx, "optimiser guard", groups.len() + 1)?;
         let totals = GpuTensor::zeros(ctx, "optimiser skipped steps", groups.len() + 2)?;
-        Ok(Self { adam: Adam::new(ctx)?, groups, guard, totals, beta1: 0.9, beta2: 0.99, eps: 1e-8, step: 0 })
+        Ok(Self {
+            adam: Adam::new(ctx)?,
+            groups,
+            guard,
+            totals,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 1e-8,
+            step: 0,
+        })
     }
 
     /// Records one step. `params[g]` lists (parameter, gradient) for each tensor of group g;
     /// `lr_scale` multiplies every group's base rate (the decay). With `skip_if` (a tensor
     /// and a word of it, written earlier in the submission), the step is not applied where
     /// that word is not 0.
-    pub fn step(&mut self, ctx: &GpuContext, enc: &mut wgpu::CommandEncoder, params: &[Vec<(&GpuTensor, &GpuTensor)>], lr_scale: f64, skip_if: Option<(&GpuTensor, usize)>) -> Result<()> {
+    pub fn step(
+        &mut self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        params: &[Vec<(&GpuTensor, &GpuTensor)>],
+        lr_scale: f64,
+        skip_if: Option<(&GpuTensor, usize)>,
+    ) -> Result<()> {
         if params.len() != self.groups.len() {
-            return Err(NdvgError::invalid("Optimizer::step", format!("{} groups given, {} built", params.len(), self.groups.len())));
+            return Err(NdvgError::invalid(
+                "Optimizer::step",
+                format!("{} groups given, {} built", params.len(), self.groups.len()),
+            ));
         }
         self.step += 1;
         for (slot, (g, ps)) in self.groups.iter().zip(params).enumerate() {
             if ps.len() != g.moments.len() {
-                return Err(NdvgError::invalid("Optimizer::step", format!("group '{}': {} tensors given, {} built", g.spec.name, ps.len(), g.moments.len())));
+                return Err(NdvgError::invalid(
+                    "Optimizer::step",
+                    format!(
+                        "group '{}': {} tensors given, {} built",
+                        g.spec.name,
+                        ps.len(),
+                        g.moments.len()
+                    ),
+                ));
             }
             if g.spec.frozen {
                 continue;
             }
             for (_, grad) in ps {
-                self.adam.check_finite(ctx, enc, grad, &self.guard, slot as u32)?;
+                self.adam
+                    .check_finite(ctx, enc, grad, &self.guard, slot as u32)?;
             }
         }
         let n_groups = self.groups.len();
         if let Some((flag, word)) = skip_if {
             if word >= flag.len {
-                return Err(NdvgError::invalid("Optimizer::step", format!("word {word} of '{}' ({} words)", flag.label, flag.len)));
+                return Err(NdvgError::invalid(
+                    "Optimizer::step",
+                    format!("word {word} of '{}' ({} words)", flag.label, flag.len),
+                ));
             }
-            enc.copy_buffer_to_buffer(&flag.buffer, 4 * word as u64, &self.guard.buffer, 4 * (n_groups + SAMPLE_OVERFLOW) as u64, Some(4));
+            enc.copy_buffer_to_buffer(
+                &flag.buffer,
+                4 * word as u64,
+                &self.guard.buffer,
+                4 * (n_groups + SAMPLE_OVERFLOW) as u64,
+                Some(4),
+            );
         }
         let slots = (n_groups + 1) as u32;
-        for (g, ps) in self.groups.iter().zip(params).filter(|(g, _)| !g.spec.frozen) {
-            let h = AdamHyper { lr: g.spec.lr * lr_scale, beta1: self.beta1, beta2: self.beta2, eps: self.eps, skip_zero_grad: g.spec.skip_zero_grad };
+        for (g, ps) in self
+            .groups
+            .iter()
+            .zip(params)
+            .filter(|(g, _)| !g.spec.frozen)
+        {
+            let h = AdamHyper {
+                lr: g.spec.lr * lr_scale,
+                beta1: self.beta1,
+                beta2: self.beta2,
+                eps: self.eps,
+                skip_zero_grad: g.spec.skip_zero_grad,
+            };
             for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
-                self.adam.guarded_step(ctx, enc, &h, self.step, p, grad, m, v, &self.guard, slots)?;
+                self.adam.guarded_step(
+                    ctx,
+                    enc,
+                    &h,
+                    self.step,
+                    p,
+                    grad,
+                    m,
+                    v,
+                    &self.guard,
+                    slots,
+                )?;
             }
         }
         self.adam.tally(ctx, enc, &self.guard, &self.totals, slots)
@@ -125,8 +192,19 @@ impl Optimizer {
 
     /// Records a copy of the guard's counts into `dst` from word `offset` on, to be read
     /// with other values in one wait and passed to [`Self::skipped_from`].
-    pub fn record_counts_copy(&self, enc: &mut wgpu::CommandEncoder, dst: &GpuTensor, offset: usize) {
-        enc.copy_buffer_to_buffer(&self.totals.buffer, 0, &dst.buffer, 4 * offset as u64, Some(4 * self.count_words() as u64));
+    pub fn record_counts_copy(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        dst: &GpuTensor,
+        offset: usize,
+    ) {
+        enc.copy_buffer_to_buffer(
+            &self.totals.buffer,
+            0,
+            &dst.buffer,
+            4 * offset as u64,
+            Some(4 * self.count_words() as u64),
+        );
     }
 
     /// [`Self::take_skipped`] from counts already read back (the first
@@ -135,14 +213,27 @@ impl Optimizer {
         let n = self.groups.len();
         let t = &t[..(n + 2).min(t.len())];
         if t.len() < n + 2 {
-            return Err(crate::NdvgError::invalid("Optimizer::skipped_from", format!("{} counts for {} groups", t.len(), n)));
+            return Err(crate::NdvgError::invalid(
+                "Optimizer::skipped_from",
+                format!("{} counts for {} groups", t.len(), n),
+            ));
         }
         if t.iter().all(|&c| c == 0) {
             return Ok(SkippedSteps::default());
         }
         self.totals.write(ctx, &vec![0u32; n + 2])?;
-        let groups = self.groups.iter().zip(t.iter()).filter(|(_, &c)| c > 0).map(|(g, &c)| (g.spec.name, c)).collect();
-        Ok(SkippedSteps { steps: t[n + 1], groups, overflowed: t[n + SAMPLE_OVERFLOW] })
+        let groups = self
+            .groups
+            .iter()
+            .zip(t.iter())
+            .filter(|(_, &c)| c > 0)
+            .map(|(g, &c)| (g.spec.name, c))
+            .collect();
+        Ok(SkippedSteps {
+            steps: t[n + 1],
+            groups,
+            overflowed: t[n + SAMPLE_OVERFLOW],
+        })
     }
 
     /// The moments as host tensors named `adam.{group}.{tensor}.{m|v}`, for checkpoints.
@@ -158,7 +249,12 @@ impl Optimizer {
     }
 
     /// Restores moments saved by [`Optimizer::state`]; `get` returns the tensor of a name.
-    pub fn restore(&mut self, ctx: &GpuContext, step: u32, mut get: impl FnMut(&str, usize) -> Result<Vec<f32>>) -> Result<()> {
+    pub fn restore(
+        &mut self,
+        ctx: &GpuContext,
+        step: u32,
+        mut get: impl FnMut(&str, usize) -> Result<Vec<f32>>,
+    ) -> Result<()> {
         for (g, group) in self.groups.iter().enumerate() {
             for (k, (m, v)) in group.moments.iter().enumerate() {
                 m.write(ctx, &get(&format!("adam.{g}.{k}.m"), m.len)?)?;

@@ -16,9 +16,13 @@ use crate::checkpoint::Checkpoint;
 use crate::data::{Aabb, Scene, SplitKind};
 use crate::gpu::{GpuContext, HostCounts, KernelTiming};
 use crate::model::ModelKernels;
-use crate::render::{RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel};
+use crate::render::{
+    RenderModel, RenderedView, Renderer, TimeMaskSettings, TimeMasks, TrainedModel,
+};
 use crate::shared::alpha_shift;
-use crate::train::effects::{measure_view_dependence, seen_by_coarse_stage, EffectSettings, Switch};
+use crate::train::effects::{
+    measure_view_dependence, seen_by_coarse_stage, EffectSettings, Switch,
+};
 use crate::train::fine_prep::{prepare_fine, FinePrep};
 use crate::train::stage::SplitMetrics;
 use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
@@ -259,24 +263,36 @@ pub enum Outcome {
         metrics: Option<SplitMetrics>,
     },
     /// Stopped on request; the state is in `checkpoint` (resume from it).
-    Stopped {
-        checkpoint: PathBuf,
-    },
+    Stopped { checkpoint: PathBuf },
 }
 
 /// The newest checkpoint in a run folder (fine before coarse, then the higher iteration),
 /// read in full; `None` where the folder has none.
 pub fn newest_checkpoint(out: &Path) -> Result<Option<Checkpoint>> {
     let mut best: Option<((StageKind, u32), PathBuf)> = None;
-    for file in [LATEST_CHECKPOINT, StageKind::Coarse.file(), StageKind::Fine.file()] {
+    for file in [
+        LATEST_CHECKPOINT,
+        StageKind::Coarse.file(),
+        StageKind::Fine.file(),
+    ] {
         let path = out.join(file);
         if !path.exists() {
             continue;
         }
         let meta = Checkpoint::load_meta(&path)?;
-        let bad = |key: &str, message: String| crate::checkpoint::CheckpointError::BadMeta { path: path.clone(), key: key.into(), message };
-        let stage = meta.get("stage").and_then(|s| StageKind::parse(s)).ok_or_else(|| bad("stage", "missing, or neither 'coarse' nor 'fine'".into()))?;
-        let iteration: u32 = meta.get("iteration").and_then(|s| s.parse().ok()).ok_or_else(|| bad("iteration", "missing or not a number".into()))?;
+        let bad = |key: &str, message: String| crate::checkpoint::CheckpointError::BadMeta {
+            path: path.clone(),
+            key: key.into(),
+            message,
+        };
+        let stage = meta
+            .get("stage")
+            .and_then(|s| StageKind::parse(s))
+            .ok_or_else(|| bad("stage", "missing, or neither 'coarse' nor 'fine'".into()))?;
+        let iteration: u32 = meta
+            .get("iteration")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("iteration", "missing or not a number".into()))?;
         if best.as_ref().is_none_or(|(k, _)| (stage, iteration) > *k) {
             best = Some(((stage, iteration), path));
         }
@@ -310,39 +326,76 @@ impl<'r> Run<'r> {
 
     /// The mean PSNR of the fixed test subset under the stage's current model; its time is
     /// kept out of [`Self::wall`].
-    fn score_test_views(&self, stage: &mut Stage, kind: StageKind, emit: &mut dyn FnMut(TrainEvent)) -> Result<()> {
+    fn score_test_views(
+        &self,
+        stage: &mut Stage,
+        kind: StageKind,
+        emit: &mut dyn FnMut(TrainEvent),
+    ) -> Result<()> {
         let t0 = Instant::now();
         let frames = &stage.scene().test.frames;
         let k = self.opts.test_views.clamp(1, frames.len().max(1));
-        let picked: Vec<(crate::data::Camera, f32, Vec<f32>)> = (0..k).filter_map(|i| frames.get(i * frames.len() / k)).map(|f| (f.camera, f.time, f.rgb.clone())).collect();
+        let picked: Vec<(crate::data::Camera, f32, Vec<f32>)> = (0..k)
+            .filter_map(|i| frames.get(i * frames.len() / k))
+            .map(|f| (f.camera, f.time, f.rgb.clone()))
+            .collect();
         let mut sum = 0.0;
         for (camera, time, rgb) in &picked {
             let view = stage.render(camera, *time)?;
             sum += crate::metrics::psnr(&view.rgb, rgb);
         }
-        self.scoring_s.set(self.scoring_s.get() + t0.elapsed().as_secs_f64());
-        emit(TrainEvent::TestViews { stage: kind, iteration: stage.step, wall_s: self.wall(), psnr: sum / picked.len().max(1) as f64, views: picked.len() });
+        self.scoring_s
+            .set(self.scoring_s.get() + t0.elapsed().as_secs_f64());
+        emit(TrainEvent::TestViews {
+            stage: kind,
+            iteration: stage.step,
+            wall_s: self.wall(),
+            psnr: sum / picked.len().max(1) as f64,
+            views: picked.len(),
+        });
         Ok(())
     }
 
-    fn save(&self, stage: &Stage, kind: StageKind, path: &Path, emit: &mut dyn FnMut(TrainEvent)) -> Result<()> {
+    fn save(
+        &self,
+        stage: &Stage,
+        kind: StageKind,
+        path: &Path,
+        emit: &mut dyn FnMut(TrainEvent),
+    ) -> Result<()> {
         let mut c = stage.checkpoint(kind.name(), &self.config_json)?;
-        c.meta.insert("wall_s".into(), format!("{:.3}", self.wall()));
-        c.meta.insert("data".into(), self.opts.data.display().to_string());
+        c.meta
+            .insert("wall_s".into(), format!("{:.3}", self.wall()));
+        c.meta
+            .insert("data".into(), self.opts.data.display().to_string());
         c.save(path)?;
-        emit(TrainEvent::CheckpointWritten { path: path.to_path_buf(), stage: kind, iteration: stage.step });
+        emit(TrainEvent::CheckpointWritten {
+            path: path.to_path_buf(),
+            stage: kind,
+            iteration: stage.step,
+        });
         Ok(())
     }
 
     /// Runs `stage` to the end of its schedule; `false` where it stopped on request (its
     /// state then saved in the rolling checkpoint).
-    fn run_stage<'s>(&self, stage: &mut Stage<'s>, kind: StageKind, cfg: &StageConfig, emit: &mut dyn FnMut(TrainEvent)) -> Result<bool>
+    fn run_stage<'s>(
+        &self,
+        stage: &mut Stage<'s>,
+        kind: StageKind,
+        cfg: &StageConfig,
+        emit: &mut dyn FnMut(TrainEvent),
+    ) -> Result<bool>
     where
         'r: 's,
     {
         let started = Instant::now();
         let first = stage.step;
-        emit(TrainEvent::StageStarted { stage: kind, first, iters: cfg.iters });
+        emit(TrainEvent::StageStarted {
+            stage: kind,
+            first,
+            iters: cfg.iters,
+        });
         let profile_at = cfg.iters.min(first + 10);
         let log_every = self.cfg.log_every.max(1);
         let mut counted = false;
@@ -355,11 +408,17 @@ impl<'r> Run<'r> {
         }
         while stage.step < cfg.iters {
             if self.control.paused() {
-                emit(TrainEvent::Paused { stage: kind, iteration: stage.step });
+                emit(TrainEvent::Paused {
+                    stage: kind,
+                    iteration: stage.step,
+                });
                 while self.control.paused() && !self.control.stop_requested() {
                     std::thread::sleep(Duration::from_millis(50));
                 }
-                emit(TrainEvent::Resumed { stage: kind, iteration: stage.step });
+                emit(TrainEvent::Resumed {
+                    stage: kind,
+                    iteration: stage.step,
+                });
             }
             if self.control.stop_requested() {
                 self.save(stage, kind, &self.opts.out.join(LATEST_CHECKPOINT), emit)?;
@@ -376,7 +435,11 @@ impl<'r> Run<'r> {
             }
             // The counts of the first step past five that does not log (warm-up done:
             // buffers grown, pipelines built), or that logs where every step does.
-            let counting = self.opts.profile && !counted && (!measure || log_every == 1) && !profiling && it > first + 5;
+            let counting = self.opts.profile
+                && !counted
+                && (!measure || log_every == 1)
+                && !profiling
+                && it > first + 5;
             let before = self.ctx.host_counts();
             let stats = stage.step(measure)?;
             for notice in stage.take_notices() {
@@ -384,11 +447,19 @@ impl<'r> Run<'r> {
             }
             if counting {
                 counted = true;
-                emit(TrainEvent::StepCounts { stage: kind, iteration: it, counts: self.ctx.host_counts().since(&before) });
+                emit(TrainEvent::StepCounts {
+                    stage: kind,
+                    iteration: it,
+                    counts: self.ctx.host_counts().since(&before),
+                });
             }
             if profiling {
                 self.ctx.wait()?;
-                emit(TrainEvent::Profiled { stage: kind, iteration: it, timings: self.ctx.end_profiling()? });
+                emit(TrainEvent::Profiled {
+                    stage: kind,
+                    iteration: it,
+                    timings: self.ctx.end_profiling()?,
+                });
             }
             if let Some(stats) = stats {
                 let total = stats.photo + stats.bg + stats.alpha + stats.deform_reg + stats.ptc;
@@ -396,7 +467,13 @@ impl<'r> Run<'r> {
                     // The parameters may be broken: back to the last good state, slower.
                     incidents += 1;
                     if incidents > MAX_GUARD_INCIDENTS {
-                        return Err(NdvgError::Diverged { stage: kind.name().into(), iteration: it, loss: total, incidents: incidents - 1, checkpoint: last_good });
+                        return Err(NdvgError::Diverged {
+                            stage: kind.name().into(),
+                            iteration: it,
+                            loss: total,
+                            incidents: incidents - 1,
+                            checkpoint: last_good,
+                        });
                     }
                     let factor = stage.lr_factor * 0.5;
                     let saved = Checkpoint::load(&last_good)?;
@@ -413,12 +490,24 @@ impl<'r> Run<'r> {
                 // Steps refused for overflowing samples only are the stage's to report (its
                 // buffers grow); these are the non-finite gradients.
                 if !stats.skipped.groups.is_empty() {
-                    let groups = stats.skipped.groups.iter().map(|(g, n)| format!("{g} ({n})")).collect::<Vec<_>>().join(", ");
+                    let groups = stats
+                        .skipped
+                        .groups
+                        .iter()
+                        .map(|(g, n)| format!("{g} ({n})"))
+                        .collect::<Vec<_>>()
+                        .join(", ");
                     incidents += 1;
                     if incidents > MAX_GUARD_INCIDENTS {
                         // The refused steps changed nothing: what the stage holds is good.
                         self.save(stage, kind, &last_good, emit)?;
-                        return Err(NdvgError::NonFinite { stage: kind.name().into(), iteration: it, groups, incidents: incidents - 1, checkpoint: last_good });
+                        return Err(NdvgError::NonFinite {
+                            stage: kind.name().into(),
+                            iteration: it,
+                            groups,
+                            incidents: incidents - 1,
+                            checkpoint: last_good,
+                        });
                     }
                     // The refused steps changed nothing: the state is the last good one.
                     stage.lr_factor *= 0.5;
@@ -434,15 +523,27 @@ impl<'r> Run<'r> {
                     )));
                 }
                 let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                emit(TrainEvent::Step { stage: kind, iters: cfg.iters, wall_s: self.wall(), rays_per_s: rate * cfg.rays as f64, eta_s: (cfg.iters - stats.step) as f64 / rate.max(1e-9), stats });
+                emit(TrainEvent::Step {
+                    stage: kind,
+                    iters: cfg.iters,
+                    wall_s: self.wall(),
+                    rays_per_s: rate * cfg.rays as f64,
+                    eta_s: (cfg.iters - stats.step) as f64 / rate.max(1e-9),
+                    stats,
+                });
             }
             let test_every = self.opts.test_every;
-            if test_every > 0 && (stage.step.is_multiple_of(test_every) || stage.step == cfg.iters) {
+            if test_every > 0 && (stage.step.is_multiple_of(test_every) || stage.step == cfg.iters)
+            {
                 self.score_test_views(stage, kind, emit)?;
             }
             let snap = self.opts.snapshot_every;
             if snap > 0 && (stage.step.is_multiple_of(snap) || stage.step == cfg.iters) {
-                emit(TrainEvent::Snapshot { stage: kind, iteration: stage.step, model: Arc::new(stage.snapshot(kind.name())?) });
+                emit(TrainEvent::Snapshot {
+                    stage: kind,
+                    iteration: stage.step,
+                    model: Arc::new(stage.snapshot(kind.name())?),
+                });
             }
             if saves {
                 self.save(stage, kind, &last_good, emit)?;
@@ -455,8 +556,15 @@ impl<'r> Run<'r> {
 /// The silhouette loss needs images with alpha: on fully opaque images it would make
 /// every ray opaque, background included.
 fn check_alpha_supervision(scene: &Scene, cfg: &TrainConfig) -> Result<()> {
-    let has_alpha = scene.train.frames.iter().any(|f| f.alpha.iter().any(|&a| a < 1.0));
-    for (stage, w) in [("coarse", cfg.coarse.weights.alpha), ("fine", cfg.fine.weights.alpha)] {
+    let has_alpha = scene
+        .train
+        .frames
+        .iter()
+        .any(|f| f.alpha.iter().any(|&a| a < 1.0));
+    for (stage, w) in [
+        ("coarse", cfg.coarse.weights.alpha),
+        ("fine", cfg.fine.weights.alpha),
+    ] {
         if w > 0.0 && !has_alpha {
             return Err(NdvgError::invalid(
                 "configuration",
@@ -469,12 +577,20 @@ fn check_alpha_supervision(scene: &Scene, cfg: &TrainConfig) -> Result<()> {
 
 /// The configuration as checkpoints record it.
 fn config_document(cfg: &TrainConfig) -> Result<String> {
-    serde_json::to_string_pretty(cfg).map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))
+    serde_json::to_string_pretty(cfg)
+        .map_err(|e| NdvgError::invalid("run_training", format!("configuration: {e}")))
 }
 
 /// Trains `scene` with `cfg` (coarse stage, fine preparation, fine stage), then renders and
 /// scores `opts.eval_split`. Stops early, with its state saved, when `control` asks.
-pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &RunOptions, control: &Control, emit: &mut dyn FnMut(TrainEvent)) -> Result<Outcome> {
+pub fn run_training(
+    ctx: &GpuContext,
+    scene: &Scene,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    control: &Control,
+    emit: &mut dyn FnMut(TrainEvent),
+) -> Result<Outcome> {
     // A run too large for the device is refused here, not by an out-of-memory error midway;
     // one whose batches alone are too large has them split into more parts. A cap left by an
     // earlier run on this context does not carry over.
@@ -486,7 +602,9 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
         if needs.total > limit {
             let mib = |b: u64| b.div_ceil(1 << 20);
             // Two stages' batches may be alive at once (while the fine stage is built).
-            let smallest = needs.parameters + needs.fixed + 2 * crate::train::stage::MIN_BATCH_SAMPLES * needs.per_sample;
+            let smallest = needs.parameters
+                + needs.fixed
+                + 2 * crate::train::stage::MIN_BATCH_SAMPLES * needs.per_sample;
             if smallest > limit {
                 return Err(NdvgError::TooLargeForDevice {
                     needed_mib: mib(smallest),
@@ -506,22 +624,40 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
             )));
         }
     }
-    std::fs::create_dir_all(&opts.out).map_err(|e| NdvgError::Io { path: opts.out.clone(), message: format!("creating the run folder: {e}") })?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| NdvgError::Io {
+        path: opts.out.clone(),
+        message: format!("creating the run folder: {e}"),
+    })?;
     let config_json = config_document(cfg)?;
     let resume = opts.resume.as_ref();
     let resumed = match resume {
         Some(c) => {
-            let stage = StageKind::parse(c.get_meta("stage")?).ok_or_else(|| crate::checkpoint::CheckpointError::BadMeta {
-                path: c.path.clone(),
-                key: "stage".into(),
-                message: "neither 'coarse' nor 'fine'".into(),
+            let stage = StageKind::parse(c.get_meta("stage")?).ok_or_else(|| {
+                crate::checkpoint::CheckpointError::BadMeta {
+                    path: c.path.clone(),
+                    key: "stage".into(),
+                    message: "neither 'coarse' nor 'fine'".into(),
+                }
             })?;
             Some((stage, c.get_meta("iteration")?.parse().unwrap_or(0)))
         }
         None => None,
     };
-    let wall_offset = resume.and_then(|c| c.meta.get("wall_s")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
-    let mut run = Run { ctx, cfg, opts, control, config_json, started: Instant::now(), wall_offset, scoring_s: std::cell::Cell::new(0.0), resumed };
+    let wall_offset = resume
+        .and_then(|c| c.meta.get("wall_s"))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0.0);
+    let mut run = Run {
+        ctx,
+        cfg,
+        opts,
+        control,
+        config_json,
+        started: Instant::now(),
+        wall_offset,
+        scoring_s: std::cell::Cell::new(0.0),
+        resumed,
+    };
     emit(TrainEvent::Started {
         scene: scene.name.clone(),
         width: scene.width,
@@ -541,7 +677,9 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
             };
             let resumed_at = coarse.step;
             if !run.run_stage(&mut coarse, StageKind::Coarse, &cfg.coarse, emit)? {
-                return Ok(Outcome::Stopped { checkpoint: opts.out.join(LATEST_CHECKPOINT) });
+                return Ok(Outcome::Stopped {
+                    checkpoint: opts.out.join(LATEST_CHECKPOINT),
+                });
             }
             let coarse_file = opts.out.join(StageKind::Coarse.file());
             if coarse.step > resumed_at || !coarse_file.exists() {
@@ -554,11 +692,23 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 let t0 = Instant::now();
                 let mut view = coarse.render_model();
                 view.geometry.sampling.jitter_seed = None;
-                let seen = seen_by_coarse_stage(&cfg.coarse, coarse.step, coarse.model.deformation.is_some(), scene.train.frames.len());
+                let seen = seen_by_coarse_stage(
+                    &cfg.coarse,
+                    coarse.step,
+                    coarse.model.deformation.is_some(),
+                    scene.train.frames.len(),
+                );
                 let evidence = measure_view_dependence(ctx, &view, &scene.train, seen)?;
                 if let Some(decision) = effects.decide_view_dependence(evidence.as_ref()) {
-                    run.config_json = config_document(&TrainConfig { effects: effects.clone(), ..cfg.clone() })?;
-                    emit(TrainEvent::EffectDecided { line: decision.line(), effects: effects.clone(), seconds: t0.elapsed().as_secs_f64() });
+                    run.config_json = config_document(&TrainConfig {
+                        effects: effects.clone(),
+                        ..cfg.clone()
+                    })?;
+                    emit(TrainEvent::EffectDecided {
+                        line: decision.line(),
+                        effects: effects.clone(),
+                        seconds: t0.elapsed().as_secs_f64(),
+                    });
                 }
             }
             let t0 = Instant::now();
@@ -566,10 +716,23 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
             let times = scene.train.distinct_times();
             let mask_interval = radiance_voxel_ratio(&coarse.model.bounds, &cfg.coarse);
             let prep = if cfg.fine.empty_space_filter {
-                prepare_fine(ctx, &kernels, &coarse.model, coarse.deform_res, &times, alpha_shift(cfg.coarse.alpha_init), mask_interval, 1e-3)?
+                prepare_fine(
+                    ctx,
+                    &kernels,
+                    &coarse.model,
+                    coarse.deform_res,
+                    &times,
+                    alpha_shift(cfg.coarse.alpha_init),
+                    mask_interval,
+                    1e-3,
+                )?
             } else {
                 log::info!("empty-space filtering is off: the fine stage keeps the coarse box and masks nothing");
-                FinePrep::unfiltered(coarse.model.bounds, coarse.deform_res, coarse.model.density.res)
+                FinePrep::unfiltered(
+                    coarse.model.bounds,
+                    coarse.deform_res,
+                    coarse.model.density.res,
+                )
             };
             emit(TrainEvent::FinePrepared {
                 bounds: prep.bounds,
@@ -578,12 +741,20 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 canonical_mask_occupied: prep.canonical_mask.fraction(),
                 seconds: t0.elapsed().as_secs_f64(),
             });
-            Stage::new_fine(&coarse, &prep, &cfg.fine, cfg.seed.wrapping_add(1), effects.view_dependent_on())?
+            Stage::new_fine(
+                &coarse,
+                &prep,
+                &cfg.fine,
+                cfg.seed.wrapping_add(1),
+                effects.view_dependent_on(),
+            )?
         }
     };
     let resumed_at = fine.step;
     if !run.run_stage(&mut fine, StageKind::Fine, &cfg.fine, emit)? {
-        return Ok(Outcome::Stopped { checkpoint: opts.out.join(LATEST_CHECKPOINT) });
+        return Ok(Outcome::Stopped {
+            checkpoint: opts.out.join(LATEST_CHECKPOINT),
+        });
     }
     let fine_file = opts.out.join(StageKind::Fine.file());
     if fine.step > resumed_at || !fine_file.exists() {
@@ -591,7 +762,10 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
     }
     // The rolling checkpoint is older than the final one now.
     let _ = std::fs::remove_file(opts.out.join(LATEST_CHECKPOINT));
-    emit(TrainEvent::Trained { wall_s: run.wall(), checkpoint: fine_file.clone() });
+    emit(TrainEvent::Trained {
+        wall_s: run.wall(),
+        checkpoint: fine_file.clone(),
+    });
     let metrics = match opts.eval_split {
         Some(kind) => {
             let evaluate = |emit: &mut dyn FnMut(TrainEvent)| -> Result<SplitMetrics> {
@@ -599,20 +773,48 @@ pub fn run_training(ctx: &GpuContext, scene: &Scene, cfg: &TrainConfig, opts: &R
                 let masks = match &opts.time_masks {
                     Some(settings) => {
                         let t0 = Instant::now();
-                        let masks = TimeMasks::build(ctx, &ModelKernels::new(ctx)?, &fine.render_model(), settings)?;
-                        emit(TrainEvent::TimeMasksBuilt { buckets: settings.buckets, occupied: masks.occupied.clone(), seconds: t0.elapsed().as_secs_f64() });
+                        let masks = TimeMasks::build(
+                            ctx,
+                            &ModelKernels::new(ctx)?,
+                            &fine.render_model(),
+                            settings,
+                        )?;
+                        emit(TrainEvent::TimeMasksBuilt {
+                            buckets: settings.buckets,
+                            occupied: masks.occupied.clone(),
+                            seconds: t0.elapsed().as_secs_f64(),
+                        });
                         Some(masks)
                     }
                     None => None,
                 };
-                let model = RenderModel { time_masks: masks.as_ref(), ..fine.render_model() };
-                evaluate_split(ctx, &mut renderer, &model, scene, kind, opts.eval_limit, &opts.out, control, emit)
+                let model = RenderModel {
+                    time_masks: masks.as_ref(),
+                    ..fine.render_model()
+                };
+                evaluate_split(
+                    ctx,
+                    &mut renderer,
+                    &model,
+                    scene,
+                    kind,
+                    opts.eval_limit,
+                    &opts.out,
+                    control,
+                    emit,
+                )
             };
-            Some(evaluate(emit).map_err(|e| NdvgError::EvaluationFailed { checkpoint: fine_file.clone(), source: Box::new(e) })?)
+            Some(evaluate(emit).map_err(|e| NdvgError::EvaluationFailed {
+                checkpoint: fine_file.clone(),
+                source: Box::new(e),
+            })?)
         }
         None => None,
     };
-    Ok(Outcome::Finished { checkpoint: fine_file, metrics })
+    Ok(Outcome::Finished {
+        checkpoint: fine_file,
+        metrics,
+    })
 }
 
 /// Renders and scores the views of `kind` (the first `limit` of them), emitting one
@@ -636,7 +838,10 @@ pub fn evaluate_split(
     let (mut psnr, mut ssim, mut iou, mut seconds) = (Vec::new(), Vec::new(), Vec::new(), 0.0);
     for (i, f) in split.frames.iter().take(total).enumerate() {
         if control.stop_requested() {
-            return Err(NdvgError::invalid("evaluation", format!("stopped after {i} of {total} views")));
+            return Err(NdvgError::invalid(
+                "evaluation",
+                format!("stopped after {i} of {total} views"),
+            ));
         }
         let scored = renderer.score_view(ctx, model, f)?;
         seconds += scored.render_s;
@@ -660,8 +865,20 @@ pub fn evaluate_split(
     let n = psnr.len().max(1) as f64;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
     let scored_iou: Vec<f64> = iou.iter().flatten().copied().collect();
-    let mean_silhouette_iou = (!scored_iou.is_empty()).then(|| scored_iou.iter().sum::<f64>() / scored_iou.len() as f64);
-    let metrics = SplitMetrics { mean_psnr: mean(&psnr), mean_ssim: mean(&ssim), mean_silhouette_iou, seconds_per_view: seconds / n, psnr, ssim, silhouette_iou: iou };
-    emit(TrainEvent::Evaluated { split: kind, metrics: metrics.clone() });
+    let mean_silhouette_iou =
+        (!scored_iou.is_empty()).then(|| scored_iou.iter().sum::<f64>() / scored_iou.len() as f64);
+    let metrics = SplitMetrics {
+        mean_psnr: mean(&psnr),
+        mean_ssim: mean(&ssim),
+        mean_silhouette_iou,
+        seconds_per_view: seconds / n,
+        psnr,
+        ssim,
+        silhouette_iou: iou,
+    };
+    emit(TrainEvent::Evaluated {
+        split: kind,
+        metrics: metrics.clone(),
+    });
     Ok(metrics)
 }

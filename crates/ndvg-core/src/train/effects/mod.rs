@@ -36,7 +36,17 @@ pub use silhouettes::*;
 pub use view::*;
 
 /// An effect's setting on the command line and in the configuration.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Switch {
     /// Decided from the data and the coarse model.
@@ -47,7 +57,17 @@ pub enum Switch {
 }
 
 /// The colour behind the scene, which empty rays composite to.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Background {
     /// From the data: white where the images have alpha (D-NeRF's convention), else the
@@ -106,7 +126,8 @@ pub const LARGE_MOTION_SILHOUETTE: Option<f64> = None;
 /// is motion, a rule rather than a measure of the scene. The deformation leans on w_occ for
 /// any motion, not only for things that appear: without it the synthetic moving scene,
 /// where nothing appears, trained 3.2 dB worse (`docs/effects.md`).
-pub const OCCLUSION_RULE: &str = "rule: the occlusion weights go with motion; nothing of this scene is measured for it";
+pub const OCCLUSION_RULE: &str =
+    "rule: the occlusion weights go with motion; nothing of this scene is measured for it";
 
 /// The worst tested frame's share of silhouette that hulls spread over all times lose (see
 /// [`SilhouetteEvidence::worst_frame_motion`]) below which a scene counts as static.
@@ -131,7 +152,12 @@ impl Decision {
 }
 
 fn switch_decision(effect: &'static str, on: bool, evidence: String) -> Decision {
-    Decision { effect, on, value: if on { "on" } else { "off" }, evidence }
+    Decision {
+        effect,
+        on,
+        value: if on { "on" } else { "off" },
+        evidence,
+    }
 }
 
 impl EffectSettings {
@@ -158,7 +184,11 @@ impl EffectSettings {
     /// every effect's decision.
     pub fn resolve(&mut self, scene: &crate::data::Scene) -> Vec<Decision> {
         let needs_silhouettes = self.motion == Switch::Auto || self.large_motion == Switch::Auto;
-        let silhouettes = if needs_silhouettes { silhouette_motion(&scene.train, &scene.frustum_box()) } else { None };
+        let silhouettes = if needs_silhouettes {
+            silhouette_motion(&scene.train, &scene.frustum_box())
+        } else {
+            None
+        };
         let times = scene.train.distinct_times().len();
         let motion = match self.motion {
             Switch::On => switch_decision("motion", true, "asked for".into()),
@@ -202,21 +232,35 @@ impl EffectSettings {
                 },
             },
         };
-        self.large_motion = if large_motion.on { Switch::On } else { Switch::Off };
+        self.large_motion = if large_motion.on {
+            Switch::On
+        } else {
+            Switch::Off
+        };
         let occlusion = match self.occlusion {
             _ if !motion.on => switch_decision("occlusion", false, "motion is off".into()),
             Switch::On => switch_decision("occlusion", true, "asked for".into()),
             Switch::Off => switch_decision("occlusion", false, "asked for".into()),
             Switch::Auto => switch_decision("occlusion", true, OCCLUSION_RULE.into()),
         };
-        self.occlusion = if occlusion.on { Switch::On } else { Switch::Off };
+        self.occlusion = if occlusion.on {
+            Switch::On
+        } else {
+            Switch::Off
+        };
         let view_dependent = match self.view_dependent {
             Switch::Off => switch_decision(VIEW_DEPENDENT, false, "asked for".into()),
             Switch::On => switch_decision(VIEW_DEPENDENT, true, "asked for".into()),
             // Only the fine stage has the colour MLP: measured on the coarse model's geometry
             // (see decide_view_dependence), so it stays `auto` until then.
             // (The line avoids "coarse stage": scripts read that as training having started.)
-            Switch::Auto => Decision { effect: VIEW_DEPENDENT, on: true, value: "decided on the coarse model", evidence: "measured on its surfaces once it is trained, before the fine stage".into() },
+            Switch::Auto => Decision {
+                effect: VIEW_DEPENDENT,
+                on: true,
+                value: "decided on the coarse model",
+                evidence: "measured on its surfaces once it is trained, before the fine stage"
+                    .into(),
+            },
         };
         let (background, evidence) = match self.background {
             Background::Auto => background_from(&scene.train),
@@ -224,7 +268,12 @@ impl EffectSettings {
         };
         self.background = background;
         let black = background == Background::Black;
-        let background = Decision { effect: "background", on: black, value: if black { "black" } else { "white" }, evidence };
+        let background = Decision {
+            effect: "background",
+            on: black,
+            value: if black { "black" } else { "white" },
+            evidence,
+        };
         let decisions = vec![motion, large_motion, occlusion, view_dependent, background];
         self.decisions = decisions.iter().map(Decision::line).collect();
         decisions
@@ -305,8 +354,16 @@ fn decide_large_motion_at(e: &SilhouetteEvidence, threshold: Option<f64>) -> Dec
     };
     let uncertain = (motion - t).abs() <= noise;
     let on = !uncertain && motion >= t;
-    let compared = format!("{numbers}; {} {:.1}%", if motion >= t { ">=" } else { "<" }, 100.0 * t);
-    let evidence = if uncertain { format!("uncertain, the paper's default: {compared}, within the measure's noise of the threshold") } else { compared };
+    let compared = format!(
+        "{numbers}; {} {:.1}%",
+        if motion >= t { ">=" } else { "<" },
+        100.0 * t
+    );
+    let evidence = if uncertain {
+        format!("uncertain, the paper's default: {compared}, within the measure's noise of the threshold")
+    } else {
+        compared
+    };
     switch_decision("large motion", on, evidence)
 }
 
@@ -334,11 +391,24 @@ fn background_from(split: &crate::data::Split) -> (Background, String) {
         }
     }
     if transparent > 0 {
-        return (Background::White, format!("the images have alpha ({:.1}% of the pixels are not opaque): composited on white", 100.0 * transparent as f64 / pixels.max(1) as f64));
+        return (
+            Background::White,
+            format!(
+                "the images have alpha ({:.1}% of the pixels are not opaque): composited on white",
+                100.0 * transparent as f64 / pixels.max(1) as f64
+            ),
+        );
     }
     let grey = border / border_n.max(1) as f64;
-    let b = if grey < 0.5 { Background::Black } else { Background::White };
-    (b, format!("the images have no alpha; their border pixels average a grey of {grey:.2}"))
+    let b = if grey < 0.5 {
+        Background::Black
+    } else {
+        Background::White
+    };
+    (
+        b,
+        format!("the images have no alpha; their border pixels average a grey of {grey:.2}"),
+    )
 }
 
 #[cfg(test)]
@@ -364,7 +434,15 @@ mod tests {
     }
 
     fn silhouettes(motion: f64, halves: [f64; 2]) -> SilhouetteEvidence {
-        SilhouetteEvidence { tested_frames: 48, frames_per_hull: 12, local_explained: 0.9, spread_explained: 0.9 * (1.0 - motion), motion, worst_frame_motion: motion, motion_halves: halves }
+        SilhouetteEvidence {
+            tested_frames: 48,
+            frames_per_hull: 12,
+            local_explained: 0.9,
+            spread_explained: 0.9 * (1.0 - motion),
+            motion,
+            worst_frame_motion: motion,
+            motion_halves: halves,
+        }
     }
 
     /// Large motion is on from a threshold and off under it, each line with the scene's
@@ -374,14 +452,36 @@ mod tests {
     fn large_motion_is_decided_from_the_silhouettes_and_left_off_within_their_noise() {
         let t = 0.1;
         let d = decide_large_motion_at(&silhouettes(t + 0.03, [t + 0.025, t + 0.035]), Some(t));
-        assert!(d.on && !d.evidence.contains("uncertain") && d.evidence.contains(&format!("{:.1}%", 100.0 * (t + 0.03))), "{}", d.line());
+        assert!(
+            d.on && !d.evidence.contains("uncertain")
+                && d.evidence.contains(&format!("{:.1}%", 100.0 * (t + 0.03))),
+            "{}",
+            d.line()
+        );
         let d = decide_large_motion_at(&silhouettes(t - 0.03, [t - 0.035, t - 0.025]), Some(t));
-        assert!(!d.on && !d.evidence.contains("uncertain") && d.evidence.contains("< 10.0%"), "{}", d.line());
+        assert!(
+            !d.on && !d.evidence.contains("uncertain") && d.evidence.contains("< 10.0%"),
+            "{}",
+            d.line()
+        );
         let d = decide_large_motion_at(&silhouettes(t + 0.005, [t - 0.01, t + 0.02]), Some(t));
-        assert!(!d.on && d.evidence.starts_with("uncertain, the paper's default"), "{}", d.line());
+        assert!(
+            !d.on && d.evidence.starts_with("uncertain, the paper's default"),
+            "{}",
+            d.line()
+        );
         let d = decide_large_motion_at(&silhouettes(0.4, [0.39, 0.41]), None);
-        assert!(!d.on && d.evidence.starts_with("rule: ") && d.evidence.contains("silhouette motion 40.0%"), "{}", d.line());
-        assert_eq!(decide_large_motion(&silhouettes(0.4, [0.39, 0.41])).on, LARGE_MOTION_SILHOUETTE.is_some_and(|t| t <= 0.4));
+        assert!(
+            !d.on
+                && d.evidence.starts_with("rule: ")
+                && d.evidence.contains("silhouette motion 40.0%"),
+            "{}",
+            d.line()
+        );
+        assert_eq!(
+            decide_large_motion(&silhouettes(0.4, [0.39, 0.41])).on,
+            LARGE_MOTION_SILHOUETTE.is_some_and(|t| t <= 0.4)
+        );
     }
 
     /// The rule `auto` applies to the coarse model's evidence: the colour MLP from the
@@ -392,8 +492,13 @@ mod tests {
     fn view_dependence_is_decided_from_the_share_of_large_differences_and_the_motion_error() {
         let decide = |e: Option<ViewEvidence>| {
             let mut s = EffectSettings::default();
-            let d = s.decide_view_dependence(e.as_ref()).expect("auto is decided");
-            assert_eq!(s.view_dependent, if d.on { Switch::On } else { Switch::Off });
+            let d = s
+                .decide_view_dependence(e.as_ref())
+                .expect("auto is decided");
+            assert_eq!(
+                s.view_dependent,
+                if d.on { Switch::On } else { Switch::Off }
+            );
             assert_eq!(s.decisions, vec![d.line()], "the line is recorded once");
             d
         };
@@ -402,16 +507,40 @@ mod tests {
         let d = decide(Some(evidence(VIEW_DEPENDENT_EXCESS - 0.01, Some(0.03))));
         assert!(!d.on && d.evidence.contains("< 0.035"), "{}", d.line());
         let d = decide(Some(evidence(-1e-6, None)));
-        assert!(!d.on && d.evidence.contains("an excess of 0.000 ("), "no negative zero: {}", d.line());
+        assert!(
+            !d.on && d.evidence.contains("an excess of 0.000 ("),
+            "no negative zero: {}",
+            d.line()
+        );
         let d = decide(Some(evidence(0.125, Some(MOTION_ERROR_LIMIT + 0.1))));
-        assert!(!d.on && d.evidence.contains("does not follow the motion"), "{}", d.line());
+        assert!(
+            !d.on && d.evidence.contains("does not follow the motion"),
+            "{}",
+            d.line()
+        );
         let d = decide(None);
-        assert!(d.on && d.evidence.contains("under 50 pairs"), "{}", d.line());
-        let noisy = ViewEvidence { excess_halves: [VIEW_DEPENDENT_EXCESS - 0.02, VIEW_DEPENDENT_EXCESS + 0.01], ..evidence(VIEW_DEPENDENT_EXCESS - 0.005, Some(0.03)) };
+        assert!(
+            d.on && d.evidence.contains("under 50 pairs"),
+            "{}",
+            d.line()
+        );
+        let noisy = ViewEvidence {
+            excess_halves: [VIEW_DEPENDENT_EXCESS - 0.02, VIEW_DEPENDENT_EXCESS + 0.01],
+            ..evidence(VIEW_DEPENDENT_EXCESS - 0.005, Some(0.03))
+        };
         let d = decide(Some(noisy));
-        assert!(d.on && d.evidence.starts_with("uncertain, the paper's colour MLP"), "within its noise: {}", d.line());
-        let mut fixed = EffectSettings { view_dependent: Switch::Off, ..Default::default() };
-        assert!(fixed.decide_view_dependence(Some(&evidence(0.5, None))).is_none());
+        assert!(
+            d.on && d.evidence.starts_with("uncertain, the paper's colour MLP"),
+            "within its noise: {}",
+            d.line()
+        );
+        let mut fixed = EffectSettings {
+            view_dependent: Switch::Off,
+            ..Default::default()
+        };
+        assert!(fixed
+            .decide_view_dependence(Some(&evidence(0.5, None)))
+            .is_none());
         assert_eq!(fixed.view_dependent, Switch::Off);
     }
 }

@@ -43,15 +43,26 @@ impl MotionEvidence {
 }
 
 /// Measures the motion of `model` (a trained coarse model) over [0, 1].
-pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: usize) -> Result<MotionEvidence> {
+pub fn measure_motion(
+    ctx: &GpuContext,
+    model: &TrainedModel,
+    distinct_times: usize,
+) -> Result<MotionEvidence> {
     let bounds = model.model.bounds;
     let res = [PROBE_RES; 3];
-    let points: Vec<Vec3> = (0..(PROBE_RES as usize).pow(3)).map(|i| grid_vertex(&bounds, res, i)).collect();
+    let points: Vec<Vec3> = (0..(PROBE_RES as usize).pow(3))
+        .map(|i| grid_vertex(&bounds, res, i))
+        .collect();
     let kernels = ModelKernels::new(ctx)?;
     let probe = PointProbe::new(ctx, &kernels)?;
     let view = model.view();
     let interval = view.geometry.composite.interval;
-    let on_scene = |sigma: &[f32]| -> Vec<bool> { sigma.iter().map(|&s| 1.0 - (-(s as f64) * interval).exp() > SURFACE_ALPHA).collect() };
+    let on_scene = |sigma: &[f32]| -> Vec<bool> {
+        sigma
+            .iter()
+            .map(|&s| 1.0 - (-(s as f64) * interval).exp() > SURFACE_ALPHA)
+            .collect()
+    };
     let sigma0 = probe.deformed(ctx, &view, &points, 0.0)?.sigma;
     let occupied0 = on_scene(&sigma0);
     let mut lo = Vec3::splat(f32::INFINITY);
@@ -60,7 +71,11 @@ pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: us
         lo = lo.min(*p);
         hi = hi.max(*p);
     }
-    let extent = if lo.x <= hi.x { (hi - lo).length() as f64 } else { 0.0 };
+    let extent = if lo.x <= hi.x {
+        (hi - lo).length() as f64
+    } else {
+        0.0
+    };
     let mut any = occupied0.clone();
     let (mut offsets, mut ious) = (Vec::new(), Vec::new());
     for k in 1..PROBE_TIMES {
@@ -77,12 +92,23 @@ pub fn measure_motion(ctx: &GpuContext, model: &TrainedModel, distinct_times: us
                 offsets.push(dx[i].length() as f64);
             }
         }
-        ious.push(if union == 0 { 1.0 } else { inter as f64 / union as f64 });
+        ious.push(if union == 0 {
+            1.0
+        } else {
+            inter as f64 / union as f64
+        });
     }
     offsets.sort_by(f64::total_cmp);
     let scale = extent.max(1e-9);
-    let mean = if offsets.is_empty() { 0.0 } else { offsets.iter().sum::<f64>() / offsets.len() as f64 };
-    let p90 = offsets.get((offsets.len() as f64 * 0.9) as usize).copied().unwrap_or(0.0);
+    let mean = if offsets.is_empty() {
+        0.0
+    } else {
+        offsets.iter().sum::<f64>() / offsets.len() as f64
+    };
+    let p90 = offsets
+        .get((offsets.len() as f64 * 0.9) as usize)
+        .copied()
+        .unwrap_or(0.0);
     Ok(MotionEvidence {
         distinct_times,
         surface_points: any.iter().filter(|&&o| o).count(),

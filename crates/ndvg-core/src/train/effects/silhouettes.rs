@@ -67,21 +67,49 @@ fn motion_of(local: f64, spread: f64) -> f64 {
 
 /// Carving evidence of `split` over `bounds`; `None` when the frames have no alpha (every
 /// pixel covered) or are too few.
-pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb) -> Option<SilhouetteEvidence> {
+pub fn silhouette_motion(
+    split: &crate::data::Split,
+    bounds: &crate::data::Aabb,
+) -> Option<SilhouetteEvidence> {
     let n = split.frames.len();
-    if n < 2 * CARVE_FRAMES + 1 || split.frames.iter().all(|f| f.alpha.iter().all(|&a| a > 0.5)) {
+    if n < 2 * CARVE_FRAMES + 1
+        || split
+            .frames
+            .iter()
+            .all(|f| f.alpha.iter().all(|&a| a > 0.5))
+    {
         return None;
     }
     let res = [CARVE_RES; 3];
-    let voxels: Vec<Vec3> = (0..(CARVE_RES as usize).pow(3)).map(|i| grid_vertex(bounds, res, i)).collect();
+    let voxels: Vec<Vec3> = (0..(CARVE_RES as usize).pow(3))
+        .map(|i| grid_vertex(bounds, res, i))
+        .collect();
     let voxel = bounds.extent().max_element() / (CARVE_RES - 1) as f32;
     let covered = |f: &crate::data::Frame, i: f32, j: f32| {
         let c = &f.camera;
-        i >= 0.0 && j >= 0.0 && i < c.width as f32 && j < c.height as f32 && f.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
+        i >= 0.0
+            && j >= 0.0
+            && i < c.width as f32
+            && j < c.height as f32
+            && f.alpha[(j as u32 * c.width + i as u32) as usize] > 0.5
     };
-    let inside = |f: &crate::data::Frame, i: f32, j: f32| i >= 0.0 && j >= 0.0 && i < f.camera.width as f32 && j < f.camera.height as f32;
+    let inside = |f: &crate::data::Frame, i: f32, j: f32| {
+        i >= 0.0 && j >= 0.0 && i < f.camera.width as f32 && j < f.camera.height as f32
+    };
     // Per frame: the voxels it carves (seen on an uncovered pixel).
-    let carves: Vec<Vec<bool>> = split.frames.iter().map(|f| voxels.iter().map(|&p| project(&f.camera, p, voxel).is_some_and(|(i, j, _)| inside(f, i, j) && !covered(f, i, j))).collect()).collect();
+    let carves: Vec<Vec<bool>> = split
+        .frames
+        .iter()
+        .map(|f| {
+            voxels
+                .iter()
+                .map(|&p| {
+                    project(&f.camera, p, voxel)
+                        .is_some_and(|(i, j, _)| inside(f, i, j) && !covered(f, i, j))
+                })
+                .collect()
+        })
+        .collect();
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| split.frames[a].time.total_cmp(&split.frames[b].time));
     // Share of frame f's covered pixels that see a voxel none of `members` carves.
@@ -93,9 +121,17 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
             if members.iter().any(|&m| carves[m][v]) {
                 continue;
             }
-            let Some((i, j, r)) = project(&fr.camera, p, voxel) else { continue };
-            let (i0, i1) = ((i - r).floor().max(0.0) as usize, ((i + r).ceil().max(0.0) as usize).min(w));
-            let (j0, j1) = ((j - r).floor().max(0.0) as usize, ((j + r).ceil().max(0.0) as usize).min(h));
+            let Some((i, j, r)) = project(&fr.camera, p, voxel) else {
+                continue;
+            };
+            let (i0, i1) = (
+                (i - r).floor().max(0.0) as usize,
+                ((i + r).ceil().max(0.0) as usize).min(w),
+            );
+            let (j0, j1) = (
+                (j - r).floor().max(0.0) as usize,
+                ((j + r).ceil().max(0.0) as usize).min(h),
+            );
             for y in j0..j1 {
                 for x in i0..i1 {
                     seen[y * w + x] = true;
@@ -116,9 +152,18 @@ pub fn silhouette_motion(split: &crate::data::Split, bounds: &crate::data::Aabb)
         // frames evenly spread over all times, the tested one left out either way.
         let pos = (t * (n - 1)) / (TESTED_FRAMES - 1).max(1);
         let f = order[pos];
-        let start = pos.saturating_sub(CARVE_FRAMES / 2).min(n - CARVE_FRAMES - 1);
-        let near: Vec<usize> = (start..start + CARVE_FRAMES + 1).map(|k| order[k]).filter(|&m| m != f).take(CARVE_FRAMES).collect();
-        let far: Vec<usize> = (0..CARVE_FRAMES).map(|k| order[(k * n / CARVE_FRAMES + pos / CARVE_FRAMES + 1) % n]).filter(|&m| m != f).collect();
+        let start = pos
+            .saturating_sub(CARVE_FRAMES / 2)
+            .min(n - CARVE_FRAMES - 1);
+        let near: Vec<usize> = (start..start + CARVE_FRAMES + 1)
+            .map(|k| order[k])
+            .filter(|&m| m != f)
+            .take(CARVE_FRAMES)
+            .collect();
+        let far: Vec<usize> = (0..CARVE_FRAMES)
+            .map(|k| order[(k * n / CARVE_FRAMES + pos / CARVE_FRAMES + 1) % n])
+            .filter(|&m| m != f)
+            .collect();
         let (l, s) = (explained(f, &near), explained(f, &far));
         local += l;
         spread += s;

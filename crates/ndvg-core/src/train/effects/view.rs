@@ -83,7 +83,12 @@ impl PairTally {
 /// The training frames (the first ones, in file order) a coarse stage of `cfg` had seen by
 /// iteration `step`, where the deformation must be right for [`measure_view_dependence`]:
 /// `None` (all of them) for a static model, whose one shape holds at every time.
-pub fn seen_by_coarse_stage(cfg: &crate::train::StageConfig, step: u32, motion: bool, n_frames: usize) -> Option<usize> {
+pub fn seen_by_coarse_stage(
+    cfg: &crate::train::StageConfig,
+    step: u32,
+    motion: bool,
+    n_frames: usize,
+) -> Option<usize> {
     motion.then(|| cfg.images_at(step, n_frames as u32) as usize)
 }
 
@@ -142,20 +147,29 @@ pub(super) const MIN_PAIRS: usize = 50;
 /// on (its progressive image sampling, [`seen_by_coarse_stage`]): at later times a moving
 /// scene's coarse model does not know where things are, and its residuals there would
 /// measure that instead.
-pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: &crate::data::Split, seen: Option<usize>) -> Result<Option<ViewEvidence>> {
+pub fn measure_view_dependence(
+    ctx: &GpuContext,
+    view: &RenderModel<'_>,
+    split: &crate::data::Split,
+    seen: Option<usize>,
+) -> Result<Option<ViewEvidence>> {
     let view = *view;
     let far_plane = view.geometry.composite.far as f32;
     let kernels = ModelKernels::new(ctx)?;
     let probe = PointProbe::new(ctx, &kernels)?;
     let mut renderer = crate::render::Renderer::new(ctx)?;
     let n = seen.map_or(split.frames.len(), |s| s.min(split.frames.len()));
-    let picked: Vec<usize> = (0..VIEW_FRAMES.min(n)).map(|k| k * n / VIEW_FRAMES.min(n)).collect();
+    let picked: Vec<usize> = (0..VIEW_FRAMES.min(n))
+        .map(|k| k * n / VIEW_FRAMES.min(n))
+        .collect();
     // Observations: canonical point, colour, unit view direction, frame.
     let mut obs: Vec<(Vec3, Vec3, Vec3, usize)> = Vec::new();
     for &fi in &picked {
         let f = &split.frames[fi];
         let k = f.camera.width.div_ceil(VIEW_WIDTH).max(1);
-        let cam = f.camera.with_size(f.camera.width / k, f.camera.height / k, 1.0 / k as f32);
+        let cam = f
+            .camera
+            .with_size(f.camera.width / k, f.camera.height / k, 1.0 / k as f32);
         let r = renderer.render(ctx, &view, &cam, &crate::render::RenderOptions::at(f.time))?;
         let mut points = Vec::new();
         let mut rest = Vec::new();
@@ -194,13 +208,19 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
     }
     // Pairs within a match radius of a third of a coarse voxel, found through a hash grid.
     let bounds = view.model.bounds;
-    let radius = bounds.extent().max_element() / view.model.density.res.iter().copied().max().unwrap_or(2) as f32 / 3.0;
+    let radius = bounds.extent().max_element()
+        / view.model.density.res.iter().copied().max().unwrap_or(2) as f32
+        / 3.0;
     let cell = |p: Vec3| ((p - bounds.min) / radius).floor().as_ivec3();
-    let mut grid: std::collections::HashMap<glam::IVec3, Vec<usize>> = std::collections::HashMap::new();
+    let mut grid: std::collections::HashMap<glam::IVec3, Vec<usize>> =
+        std::collections::HashMap::new();
     for (i, o) in obs.iter().enumerate() {
         grid.entry(cell(o.0)).or_default().push(i);
     }
-    let (near_cos, far_cos) = (NEAR_VIEW_DEG.to_radians().cos() as f32, FAR_VIEW_DEG.to_radians().cos() as f32);
+    let (near_cos, far_cos) = (
+        NEAR_VIEW_DEG.to_radians().cos() as f32,
+        FAR_VIEW_DEG.to_radians().cos() as f32,
+    );
     let (mut near, mut far) = (PairTally::default(), PairTally::default());
     // The same over pairs of even-numbered frames, and of odd-numbered ones.
     let mut halves: [(PairTally, PairTally); 2] = Default::default();
@@ -211,7 +231,9 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
         for dz in -1..=1 {
             for dy in -1..=1 {
                 for dxc in -1..=1 {
-                    let Some(list) = grid.get(&(c + glam::IVec3::new(dxc, dy, dz))) else { continue };
+                    let Some(list) = grid.get(&(c + glam::IVec3::new(dxc, dy, dz))) else {
+                        continue;
+                    };
                     for &j in list {
                         let b = &obs[j];
                         if j <= i || b.3 == a.3 || (a.0 - b.0).length() > radius {
@@ -245,7 +267,8 @@ pub fn measure_view_dependence(ctx: &GpuContext, view: &RenderModel<'_>, split: 
     if near.pairs < MIN_PAIRS || far.pairs < MIN_PAIRS {
         return Ok(None);
     }
-    let motion_error = (near_in_time.pairs >= MIN_PAIRS && apart_in_time.pairs >= MIN_PAIRS).then(|| apart_in_time.mean() - near_in_time.mean());
+    let motion_error = (near_in_time.pairs >= MIN_PAIRS && apart_in_time.pairs >= MIN_PAIRS)
+        .then(|| apart_in_time.mean() - near_in_time.mean());
     Ok(Some(ViewEvidence {
         frames: picked.len(),
         observations: obs.len(),

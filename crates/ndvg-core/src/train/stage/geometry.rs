@@ -18,14 +18,26 @@ pub struct GridLevel {
 /// also take fewer, longer samples per ray.
 pub fn grid_levels(bounds: &Aabb, cfg: &StageConfig) -> Vec<GridLevel> {
     let k = cfg.scaling_steps.len() as u32;
-    (0..=k).map(|i| level_for(bounds, (cfg.radiance_voxels >> (k - i)).max(8), (cfg.deform_voxels >> (k - i)).max(8))).collect()
+    (0..=k)
+        .map(|i| {
+            level_for(
+                bounds,
+                (cfg.radiance_voxels >> (k - i)).max(8),
+                (cfg.deform_voxels >> (k - i)).max(8),
+            )
+        })
+        .collect()
 }
 
 /// Both grids' sizes for their voxel budgets over `bounds`.
 pub(super) fn level_for(bounds: &Aabb, radiance_voxels: u64, deform_voxels: u64) -> GridLevel {
     let (radiance, _) = grid_for_budget(bounds, radiance_voxels);
     let (deform, deform_voxel) = grid_for_budget(bounds, deform_voxels);
-    GridLevel { radiance, deform, deform_voxel }
+    GridLevel {
+        radiance,
+        deform,
+        deform_voxel,
+    }
 }
 
 /// What a run needs of the device at most (bytes), before it starts.
@@ -50,7 +62,11 @@ pub const MIN_BATCH_SAMPLES: u64 = 1 << 14;
 /// Estimates [`DeviceNeeds`] for `cfg` on `scene`: the parameter counts from the voxel
 /// budgets over the scene's box, and the bytes per sample and per candidate measured by
 /// allocating small step buffers and batches on `ctx` (so the estimate follows the code).
-pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainConfig) -> Result<DeviceNeeds> {
+pub fn device_needs(
+    ctx: &GpuContext,
+    scene: &Scene,
+    cfg: &crate::train::TrainConfig,
+) -> Result<DeviceNeeds> {
     let held = || ctx.tensor_bytes().0;
     let kernels = ModelKernels::new(ctx)?;
     let (samples, rays) = (4096u64, 64u32);
@@ -58,7 +74,15 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
     let motion = cfg.effects.motion_on();
     let view_dependent = cfg.effects.view_dependent_on();
     // The larger of the two stages' buffers: the fine stage's, with its colour MLP.
-    let bufs = kernels.buffers(ctx, samples as u32, rays, BufferParts { motion, color_mlp: view_dependent })?;
+    let bufs = kernels.buffers(
+        ctx,
+        samples as u32,
+        rays,
+        BufferParts {
+            motion,
+            color_mlp: view_dependent,
+        },
+    )?;
     let per_sample = held().saturating_sub(before).div_ceil(samples);
     drop(bufs);
     let before = held();
@@ -71,8 +95,16 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
         let level = level_for(&bounds, s.radiance_voxels, s.deform_voxels);
         let count = |r: [u32; 3]| r.iter().map(|&v| v as u64).product::<u64>();
         let (nd, nr) = (count(level.deform), count(level.radiance));
-        let (colour_channels, colour_mlp) = if fine && view_dependent { (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64) } else { (3, 0) };
-        let deformation = if motion { nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64 } else { 0 };
+        let (colour_channels, colour_mlp) = if fine && view_dependent {
+            (FEATURE_CHANNELS as u64, MlpShape::COLOR.n_params() as u64)
+        } else {
+            (3, 0)
+        };
+        let deformation = if motion {
+            nd * DEFORM_CHANNELS as u64 + MlpShape::DEFORMATION.n_params() as u64
+        } else {
+            0
+        };
         let params = nr * (1 + colour_channels) + deformation + colour_mlp;
         parameters += params * 4 * 4;
         let steps = steps_per_ray(level.deform, s.stepsize);
@@ -82,14 +114,34 @@ pub fn device_needs(ctx: &GpuContext, scene: &Scene, cfg: &crate::train::TrainCo
         fixed += candidates * per_candidate + (nd + nr) * 4;
         batches += survivors * per_sample;
     }
-    Ok(DeviceNeeds { parameters, fixed, batches, per_sample, total: parameters + fixed + batches })
+    Ok(DeviceNeeds {
+        parameters,
+        fixed,
+        batches,
+        per_sample,
+        total: parameters + fixed + batches,
+    })
 }
 
 /// How a stage's model at grid `level` samples and composites its rays over `bounds`
 /// between the scene's `near` and `far` planes (no jitter: rendering).
-pub(crate) fn geometry_at(cfg: &StageConfig, bounds: &Aabb, level: GridLevel, near: f32, far: f32, background: f32) -> RenderGeometry {
+pub(crate) fn geometry_at(
+    cfg: &StageConfig,
+    bounds: &Aabb,
+    level: GridLevel,
+    near: f32,
+    far: f32,
+    background: f32,
+) -> RenderGeometry {
     RenderGeometry {
-        sampling: SampleSettings { bounds: *bounds, near, far, step_dist: cfg.stepsize * level.deform_voxel, steps_per_ray: steps_per_ray(level.deform, cfg.stepsize), jitter_seed: None },
+        sampling: SampleSettings {
+            bounds: *bounds,
+            near,
+            far,
+            step_dist: cfg.stepsize * level.deform_voxel,
+            steps_per_ray: steps_per_ray(level.deform, cfg.stepsize),
+            jitter_seed: None,
+        },
         composite: CompositeSettings {
             shift: alpha_shift(cfg.alpha_init),
             interval: interval(cfg.stepsize, level.deform_voxel, voxel_base(bounds, cfg)),

@@ -12,7 +12,10 @@ use crate::kernels::rays::PartsSummary;
 use crate::kernels::{CompositeSettings, RaySampler, RowCounter, SampleBatch, SampleSettings};
 use crate::kernels::{DenseGrid, GridOps, GridSample, MatrixView, OccupancyMask};
 use crate::model::losses::totals as loss_slots;
-use crate::model::{BufferParts, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads, ModelKernels, StepBuffers};
+use crate::model::{
+    BufferParts, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelGrads,
+    ModelKernels, StepBuffers,
+};
 use crate::model::{Canonical, DEFORM_CHANNELS, FEATURE_CHANNELS};
 use crate::render::{RenderGeometry, RenderModel, RenderOptions, Renderer, TrainedModel};
 use crate::shared::alpha_shift;
@@ -112,36 +115,82 @@ fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
 }
 
 fn optimizer_for(ctx: &GpuContext, cfg: &StageConfig, model: &Model) -> Result<Optimizer> {
-    let sizes: Vec<Vec<usize>> = model.param_groups()?.iter().map(|g| g.iter().map(|(p, _)| p.len).collect()).collect();
+    let sizes: Vec<Vec<usize>> = model
+        .param_groups()?
+        .iter()
+        .map(|g| g.iter().map(|(p, _)| p.len).collect())
+        .collect();
     let mut specs = Vec::new();
     if model.deformation.is_some() {
-        specs.push(GroupSpec { name: "deformation grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: !cfg.deform_grid });
-        specs.push(GroupSpec { name: "deformation MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false });
+        specs.push(GroupSpec {
+            name: "deformation grid",
+            lr: cfg.lr_grid,
+            skip_zero_grad: cfg.skip_zero_grad,
+            frozen: !cfg.deform_grid,
+        });
+        specs.push(GroupSpec {
+            name: "deformation MLP",
+            lr: cfg.lr_mlp,
+            skip_zero_grad: false,
+            frozen: false,
+        });
     }
-    specs.push(GroupSpec { name: "density", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false });
-    specs.push(GroupSpec { name: "colour or feature grid", lr: cfg.lr_grid, skip_zero_grad: cfg.skip_zero_grad, frozen: false });
+    specs.push(GroupSpec {
+        name: "density",
+        lr: cfg.lr_grid,
+        skip_zero_grad: cfg.skip_zero_grad,
+        frozen: false,
+    });
+    specs.push(GroupSpec {
+        name: "colour or feature grid",
+        lr: cfg.lr_grid,
+        skip_zero_grad: cfg.skip_zero_grad,
+        frozen: false,
+    });
     if model.canonical.mlp().is_some() {
-        specs.push(GroupSpec { name: "colour MLP", lr: cfg.lr_mlp, skip_zero_grad: false, frozen: false });
+        specs.push(GroupSpec {
+            name: "colour MLP",
+            lr: cfg.lr_mlp,
+            skip_zero_grad: false,
+            frozen: false,
+        });
     }
     Optimizer::new(ctx, specs, &sizes)
 }
 
 /// Values of `src` at the vertices of a grid of `res` over `bounds`, channel-major: how the
 /// fine stage inherits the coarse deformation grid over a different box.
-fn sample_grid_at_vertices(ctx: &GpuContext, src: &DenseGrid, res: [u32; 3], bounds: &Aabb) -> Result<Vec<f32>> {
+fn sample_grid_at_vertices(
+    ctx: &GpuContext,
+    src: &DenseGrid,
+    res: [u32; 3],
+    bounds: &Aabb,
+) -> Result<Vec<f32>> {
     let n = res.iter().map(|&r| r as usize).product::<usize>();
     let c = src.channels as usize;
     let mut out = vec![0.0f32; n * c];
     let gs = GridSample::new(ctx)?;
     // Points per pass: the points [m][3] and values [m][c] each within one storage binding.
-    let chunk = n.min(1 << 18).min((ctx.max_binding_bytes() / (4 * c.max(3) as u64)) as usize).max(1);
+    let chunk = n
+        .min(1 << 18)
+        .min((ctx.max_binding_bytes() / (4 * c.max(3) as u64)) as usize)
+        .max(1);
     for start in (0..n).step_by(chunk) {
         let m = chunk.min(n - start);
-        let pts: Vec<f32> = (start..start + m).flat_map(|i| crate::train::empty_space::grid_vertex(bounds, res, i).to_array()).collect();
+        let pts: Vec<f32> = (start..start + m)
+            .flat_map(|i| crate::train::empty_space::grid_vertex(bounds, res, i).to_array())
+            .collect();
         let points = GpuTensor::from_slice(ctx, "vertices", &pts)?;
         let values = GpuTensor::empty(ctx, "vertex values", m * c)?;
         let mut enc = ctx.encoder("resample onto fine box");
-        gs.forward(ctx, &mut enc, src, MatrixView::dense(&points, 3), m as u32, MatrixView::dense(&values, c as u32))?;
+        gs.forward(
+            ctx,
+            &mut enc,
+            src,
+            MatrixView::dense(&points, 3),
+            m as u32,
+            MatrixView::dense(&values, c as u32),
+        )?;
         ctx.submit("resample onto fine box", enc)?;
         let v = values.read_f32(ctx)?;
         for k in 0..m {
@@ -165,7 +214,11 @@ pub fn init_mlp(shape: &MlpShape, rng: &mut Pcg32, zero_last_weights: bool) -> V
             continue;
         }
         let bound = 1.0 / (*nin as f32).sqrt();
-        let end = if last { w + nin * nout } else { w + nin * nout + nout };
+        let end = if last {
+            w + nin * nout
+        } else {
+            w + nin * nout + nout
+        };
         for v in &mut p[w..end] {
             *v = rng.uniform(-bound, bound);
         }
@@ -182,7 +235,13 @@ impl<'a> Stage<'a> {
     /// The coarse stage, from scratch, simulating what `effects` turns on: with motion, a
     /// deformation module (without, the model is static and has none), with or without its
     /// occlusion weights.
-    pub fn new(ctx: &'a GpuContext, scene: &'a Scene, cfg: &StageConfig, seed: u64, effects: &EffectSettings) -> Result<Self> {
+    pub fn new(
+        ctx: &'a GpuContext,
+        scene: &'a Scene,
+        cfg: &StageConfig,
+        seed: u64,
+        effects: &EffectSettings,
+    ) -> Result<Self> {
         let (motion, occlusion) = (effects.motion_on(), effects.occlusion_on());
         let bounds: Aabb = scene.frustum_box();
         // The coarse stage never scales: one level, the full budgets.
@@ -195,9 +254,25 @@ impl<'a> Stage<'a> {
         let mut density = vec![0.0; nr];
         let origins: Vec<glam::Vec3> = scene.train.frames.iter().map(|f| f.camera.origin).collect();
         let near_cam = mask_near_cameras(&mut density, &bounds, radiance_res, &origins, scene.near);
-        let deform_grid = if motion { vec![0.0; DEFORM_CHANNELS as usize * nd] } else { Vec::new() };
-        let deformation = motion.then_some(HostDeformation { res: deform_res, grid: &deform_grid, mlp: &mlp, occlusion });
-        let model = Model::build(ctx, bounds, deformation, radiance_res, &density, HostColor::Grid(&vec![0.0; 3 * nr]))?;
+        let deform_grid = if motion {
+            vec![0.0; DEFORM_CHANNELS as usize * nd]
+        } else {
+            Vec::new()
+        };
+        let deformation = motion.then_some(HostDeformation {
+            res: deform_res,
+            grid: &deform_grid,
+            mlp: &mlp,
+            occlusion,
+        });
+        let model = Model::build(
+            ctx,
+            bounds,
+            deformation,
+            radiance_res,
+            &density,
+            HostColor::Grid(&vec![0.0; 3 * nr]),
+        )?;
         let steps = steps_per_ray(deform_res, cfg.stepsize);
         let kernels = ModelKernels::new(ctx)?;
         log::info!(
@@ -210,7 +285,18 @@ impl<'a> Stage<'a> {
                 (true, false) => format!("{deform_res:?} (occlusion weights off)"),
             }
         );
-        Self::assemble(ctx, scene, cfg, model, kernels, rng, level, None, None, Vec::new())
+        Self::assemble(
+            ctx,
+            scene,
+            cfg,
+            model,
+            kernels,
+            rng,
+            level,
+            None,
+            None,
+            Vec::new(),
+        )
     }
 
     /// The parts both stages build the same way around their model.
@@ -230,7 +316,14 @@ impl<'a> Stage<'a> {
         let steps = steps_per_ray(level.deform, cfg.stepsize);
         let w = &cfg.weights;
         let model_bounds = model.bounds;
-        let mut geometry = geometry_at(cfg, &model.bounds, level, scene.near, scene.far, scene.background);
+        let mut geometry = geometry_at(
+            cfg,
+            &model.bounds,
+            level,
+            scene.near,
+            scene.far,
+            scene.background,
+        );
         // Training jitters every ray's first sample (a new seed per step).
         geometry.sampling.jitter_seed = Some(0);
         Ok(Self {
@@ -243,7 +336,12 @@ impl<'a> Stage<'a> {
             cameras: upload_cameras(ctx, &scene.train.cameras())?,
             batch: batch_for(ctx, cfg.rays, steps)?,
             // Grown on demand to the batch's surviving samples.
-            bufs: kernels.buffers(ctx, (cfg.rays * 16).min(ModelKernels::max_samples(ctx)), cfg.rays, model.parts())?,
+            bufs: kernels.buffers(
+                ctx,
+                (cfg.rays * 16).min(ModelKernels::max_samples(ctx)),
+                cfg.rays,
+                model.parts(),
+            )?,
             optim: optimizer_for(ctx, cfg, &model)?,
             kernels,
             rng,
@@ -283,7 +381,13 @@ impl<'a> Stage<'a> {
     /// The fine stage, initialised from a trained coarse stage and what was derived from it;
     /// with `view_dependent`, colour from the feature grid and the colour MLP on the view
     /// direction, else from a colour grid.
-    pub fn new_fine(coarse: &Stage<'a>, prep: &FinePrep, cfg: &StageConfig, seed: u64, view_dependent: bool) -> Result<Self> {
+    pub fn new_fine(
+        coarse: &Stage<'a>,
+        prep: &FinePrep,
+        cfg: &StageConfig,
+        seed: u64,
+        view_dependent: bool,
+    ) -> Result<Self> {
         let (ctx, scene) = (coarse.ctx, coarse.scene);
         let bounds = prep.bounds;
         let levels = grid_levels(&bounds, cfg);
@@ -291,25 +395,71 @@ impl<'a> Stage<'a> {
         let mut rng = Pcg32::new(seed);
         // The deformation module (where the coarse model has one) carries over.
         let deformation = match &coarse.model.deformation {
-            Some(d) => Some((sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?, d.mlp.read_f32(ctx)?, d.occlusion)),
+            Some(d) => Some((
+                sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?,
+                d.mlp.read_f32(ctx)?,
+                d.occlusion,
+            )),
             None => None,
         };
-        let nr = first.radiance.iter().map(|&r| r as usize).product::<usize>();
+        let nr = first
+            .radiance
+            .iter()
+            .map(|&r| r as usize)
+            .product::<usize>();
         let color_mlp = init_mlp(&MlpShape::COLOR, &mut rng, false);
         let mut density = vec![0.0; nr];
         mask_empty_space(&mut density, &bounds, first.radiance, &prep.canonical_mask);
-        let host = deformation.as_ref().map(|(grid, mlp, occlusion)| HostDeformation { res: first.deform, grid, mlp, occlusion: *occlusion });
-        let channels = if view_dependent { FEATURE_CHANNELS as usize } else { 3 };
+        let host = deformation
+            .as_ref()
+            .map(|(grid, mlp, occlusion)| HostDeformation {
+                res: first.deform,
+                grid,
+                mlp,
+                occlusion: *occlusion,
+            });
+        let channels = if view_dependent {
+            FEATURE_CHANNELS as usize
+        } else {
+            3
+        };
         let features = vec![0.0; channels * nr];
-        let color = if view_dependent { HostColor::FeatureMlp { features: &features, mlp: &color_mlp } } else { HostColor::Grid(&features) };
+        let color = if view_dependent {
+            HostColor::FeatureMlp {
+                features: &features,
+                mlp: &color_mlp,
+            }
+        } else {
+            HostColor::Grid(&features)
+        };
         let mut model = Model::build(ctx, bounds, host, first.radiance, &density, color)?;
         model.canonical_mask = Some(mask_on_gpu(ctx, &prep.canonical_mask)?);
-        let steps: Vec<u32> = levels.iter().map(|l| steps_per_ray(l.deform, cfg.stepsize)).collect();
-        let show: Vec<([u32; 3], [u32; 3])> = levels.iter().map(|l| (l.deform, l.radiance)).collect();
+        let steps: Vec<u32> = levels
+            .iter()
+            .map(|l| steps_per_ray(l.deform, cfg.stepsize))
+            .collect();
+        let show: Vec<([u32; 3], [u32; 3])> =
+            levels.iter().map(|l| (l.deform, l.radiance)).collect();
         log::info!("fine stage: box {:?}..{:?}, (deformation, radiance) grids by level {show:?}, samples per ray {steps:?}", bounds.min, bounds.max);
-        let pending = cfg.scaling_steps.iter().copied().zip(levels.into_iter().skip(1)).collect();
+        let pending = cfg
+            .scaling_steps
+            .iter()
+            .copied()
+            .zip(levels.into_iter().skip(1))
+            .collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(ctx, scene, cfg, model, ModelKernels::new(ctx)?, rng, first, deform_mask, Some(prep.canonical_mask.clone()), pending)
+        Self::assemble(
+            ctx,
+            scene,
+            cfg,
+            model,
+            ModelKernels::new(ctx)?,
+            rng,
+            first,
+            deform_mask,
+            Some(prep.canonical_mask.clone()),
+            pending,
+        )
     }
 
     /// At a progressive-scaling step: resample every grid (trilinear, corners aligned),
@@ -329,10 +479,15 @@ impl<'a> Stage<'a> {
         density.write(ctx, &d)?;
         self.model.density = density;
         let canonical = match &self.model.canonical {
-            Canonical::ColorGrid { grid } => Canonical::ColorGrid { grid: ops.resample(ctx, grid, level.radiance, "colour grid")? },
+            Canonical::ColorGrid { grid } => Canonical::ColorGrid {
+                grid: ops.resample(ctx, grid, level.radiance, "colour grid")?,
+            },
             Canonical::FeatureMlp { grid, mlp } => {
                 let mlp_host = mlp.read_f32(ctx)?;
-                Canonical::FeatureMlp { grid: ops.resample(ctx, grid, level.radiance, "feature grid")?, mlp: GpuTensor::from_slice(ctx, "colour MLP", &mlp_host)? }
+                Canonical::FeatureMlp {
+                    grid: ops.resample(ctx, grid, level.radiance, "feature grid")?,
+                    mlp: GpuTensor::from_slice(ctx, "colour MLP", &mlp_host)?,
+                }
             }
         };
         self.model.canonical = canonical;
@@ -348,7 +503,13 @@ impl<'a> Stage<'a> {
         self.lr_origin = self.step;
         // More samples per ray: the next step measures them on the host.
         self.host_step_due = true;
-        log::info!("step {}: grids scaled to deformation {:?}, radiance {:?}; {} samples per ray", self.step, level.deform, level.radiance, self.sampling.steps_per_ray);
+        log::info!(
+            "step {}: grids scaled to deformation {:?}, radiance {:?}; {} samples per ray",
+            self.step,
+            level.deform,
+            level.radiance,
+            self.sampling.steps_per_ray
+        );
         Ok(())
     }
 
@@ -358,7 +519,11 @@ impl<'a> Stage<'a> {
         let steps = steps_per_ray(level.deform, self.cfg.stepsize);
         self.sampling.step_dist = self.cfg.stepsize * level.deform_voxel;
         self.sampling.steps_per_ray = steps;
-        self.composite.interval = interval(self.cfg.stepsize, level.deform_voxel, self.deform_voxel_base);
+        self.composite.interval = interval(
+            self.cfg.stepsize,
+            level.deform_voxel,
+            self.deform_voxel_base,
+        );
         if steps != self.batch.steps_per_ray {
             self.batch = batch_for(self.ctx, self.cfg.rays, steps)?;
         }
@@ -387,12 +552,21 @@ pub struct SplitMetrics {
 impl Stage<'_> {
     /// What the renderer needs of the current model: its parameters, mask and geometry.
     pub fn render_model(&self) -> RenderModel<'_> {
-        RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() }
+        RenderModel {
+            model: &self.model,
+            deform_mask: self.deform_mask.as_ref(),
+            time_masks: None,
+            geometry: self.render_geometry(),
+        }
     }
 
     /// Where the current model's rays are sampled and how they composite.
     pub fn render_geometry(&self) -> RenderGeometry {
-        RenderGeometry { sampling: self.sampling, composite: self.composite, color_thres: self.weights.color_thres }
+        RenderGeometry {
+            sampling: self.sampling,
+            composite: self.composite,
+            color_thres: self.weights.color_thres,
+        }
     }
 
     /// Renders `camera` at `time` with the current model through the stage's own
@@ -401,7 +575,12 @@ impl Stage<'_> {
         if self.renderer.is_none() {
             self.renderer = Some(Renderer::new(self.ctx)?);
         }
-        let model = RenderModel { model: &self.model, deform_mask: self.deform_mask.as_ref(), time_masks: None, geometry: self.render_geometry() };
+        let model = RenderModel {
+            model: &self.model,
+            deform_mask: self.deform_mask.as_ref(),
+            time_masks: None,
+            geometry: self.render_geometry(),
+        };
         match self.renderer.as_mut() {
             Some(r) => r.render(self.ctx, &model, camera, &RenderOptions::at(time)),
             None => Err(crate::NdvgError::invalid("Stage::render", "no renderer")),
@@ -414,11 +593,22 @@ impl Stage<'_> {
         let ctx = self.ctx;
         let mut enc = ctx.encoder("model snapshot");
         let model = self.model.duplicate_for_inference(ctx, &mut enc)?;
-        let deform_mask = self.deform_mask.as_ref().map(|m| m.duplicate(ctx, &mut enc)).transpose()?;
+        let deform_mask = self
+            .deform_mask
+            .as_ref()
+            .map(|m| m.duplicate(ctx, &mut enc))
+            .transpose()?;
         ctx.submit("model snapshot", enc)?;
         let mut geometry = self.render_geometry();
         geometry.sampling.jitter_seed = None;
-        Ok(TrainedModel { model, deform_mask, time_masks: None, geometry, stage: stage_name.into(), step: self.step })
+        Ok(TrainedModel {
+            model,
+            deform_mask,
+            time_masks: None,
+            geometry,
+            stage: stage_name.into(),
+            step: self.step,
+        })
     }
 }
 
@@ -429,17 +619,29 @@ mod tests {
 
     #[test]
     fn every_grid_scales_from_an_eighth_to_the_full_budget() {
-        let bounds = Aabb { min: Vec3::new(-1.0, -1.0, -0.5), max: Vec3::new(1.0, 1.5, 1.0) };
+        let bounds = Aabb {
+            min: Vec3::new(-1.0, -1.0, -0.5),
+            max: Vec3::new(1.0, 1.5, 1.0),
+        };
         let cfg = crate::train::TrainConfig::tiny().fine;
         let levels = grid_levels(&bounds, &cfg);
         assert_eq!(levels.len(), cfg.scaling_steps.len() + 1);
         let full = levels[levels.len() - 1];
-        assert_eq!(full.radiance, grid_for_budget(&bounds, cfg.radiance_voxels).0);
-        assert_eq!((full.deform, full.deform_voxel), grid_for_budget(&bounds, cfg.deform_voxels));
+        assert_eq!(
+            full.radiance,
+            grid_for_budget(&bounds, cfg.radiance_voxels).0
+        );
+        assert_eq!(
+            (full.deform, full.deform_voxel),
+            grid_for_budget(&bounds, cfg.deform_voxels)
+        );
         let voxels = |r: [u32; 3]| r.iter().map(|&v| v as f64).product::<f64>();
         for pair in levels.windows(2) {
             // Doubling the budget: voxel counts about double (floor per axis), edges shrink by 2^(1/3).
-            for (a, b) in [(pair[0].radiance, pair[1].radiance), (pair[0].deform, pair[1].deform)] {
+            for (a, b) in [
+                (pair[0].radiance, pair[1].radiance),
+                (pair[0].deform, pair[1].deform),
+            ] {
                 let ratio = voxels(b) / voxels(a);
                 assert!((1.6..2.5).contains(&ratio), "{a:?} -> {b:?}: x{ratio}");
             }
@@ -448,21 +650,42 @@ mod tests {
         // The first level has 1/8 of the deformation budget: voxels twice the full edge, so
         // samples twice as far apart and an interval of twice the stepsize.
         assert!((levels[0].deform_voxel / full.deform_voxel - 2.0).abs() < 1e-3);
-        assert!((interval(cfg.stepsize, levels[0].deform_voxel, full.deform_voxel) - 2.0 * cfg.stepsize as f64).abs() < 1e-3);
-        assert_eq!(interval(cfg.stepsize, full.deform_voxel, full.deform_voxel), cfg.stepsize as f64);
+        assert!(
+            (interval(cfg.stepsize, levels[0].deform_voxel, full.deform_voxel)
+                - 2.0 * cfg.stepsize as f64)
+                .abs()
+                < 1e-3
+        );
+        assert_eq!(
+            interval(cfg.stepsize, full.deform_voxel, full.deform_voxel),
+            cfg.stepsize as f64
+        );
     }
 
     #[test]
     fn a_stage_without_scaling_has_one_level() {
-        let bounds = Aabb { min: Vec3::splat(-2.0), max: Vec3::splat(2.0) };
+        let bounds = Aabb {
+            min: Vec3::splat(-2.0),
+            max: Vec3::splat(2.0),
+        };
         let cfg = crate::train::TrainConfig::tiny().coarse;
         let (deform, deform_voxel) = grid_for_budget(&bounds, cfg.deform_voxels);
-        assert_eq!(grid_levels(&bounds, &cfg), vec![GridLevel { radiance: grid_for_budget(&bounds, cfg.radiance_voxels).0, deform, deform_voxel }]);
+        assert_eq!(
+            grid_levels(&bounds, &cfg),
+            vec![GridLevel {
+                radiance: grid_for_budget(&bounds, cfg.radiance_voxels).0,
+                deform,
+                deform_voxel
+            }]
+        );
     }
 
     #[test]
     fn the_interval_is_measured_in_the_base_budgets_voxel() {
-        let bounds = Aabb { min: Vec3::splat(-2.0), max: Vec3::new(2.0, 2.0, 1.0) };
+        let bounds = Aabb {
+            min: Vec3::splat(-2.0),
+            max: Vec3::new(2.0, 2.0, 1.0),
+        };
         let mut cfg = crate::train::TrainConfig::tiny().coarse;
         cfg.deform_voxels_base = None;
         let own = grid_for_budget(&bounds, cfg.deform_voxels).1;

@@ -19,10 +19,20 @@ pub(super) fn batch_for(ctx: &GpuContext, rays: u32, steps: u32) -> Result<Sampl
 /// host takes leaves that headroom (never more than the batch's `candidates`, every sample
 /// surviving, which the device estimate allows for, nor than one batch may hold): the device
 /// steps that follow rarely overflow.
-pub(super) fn ensure_capacity(ctx: &GpuContext, kernels: &ModelKernels, bufs: &mut StepBuffers, samples: u32, rays: u32, candidates: u64) -> Result<()> {
+pub(super) fn ensure_capacity(
+    ctx: &GpuContext,
+    kernels: &ModelKernels,
+    bufs: &mut StepBuffers,
+    samples: u32,
+    rays: u32,
+    candidates: u64,
+) -> Result<()> {
     let (cap_samples, cap_rays) = bufs.capacity();
     let ceiling = candidates.min(ModelKernels::max_samples(ctx) as u64) as u32;
-    let wanted = samples.saturating_mul(SAMPLE_HEADROOM).min(ceiling).max(samples);
+    let wanted = samples
+        .saturating_mul(SAMPLE_HEADROOM)
+        .min(ceiling)
+        .max(samples);
     if wanted > cap_samples || rays > cap_rays {
         let want = wanted.max(cap_samples);
         let parts = bufs.parts();
@@ -64,7 +74,11 @@ impl GradientPass {
     /// Takes the loss terms from a step's totals ([`crate::model::losses::totals`]).
     fn set_losses(&mut self, totals: &[f32]) {
         let t = |slot: u32| totals.get(slot as usize).map_or(0.0, |&v| v as f64);
-        (self.photo, self.bg, self.alpha) = (t(loss_slots::PHOTO), t(loss_slots::BACKGROUND), t(loss_slots::ALPHA));
+        (self.photo, self.bg, self.alpha) = (
+            t(loss_slots::PHOTO),
+            t(loss_slots::BACKGROUND),
+            t(loss_slots::ALPHA),
+        );
         (self.deform_reg, self.ptc) = (t(loss_slots::DEFORM_REG), t(loss_slots::POINT_COLOR));
         let count = |slot: u32| totals.get(slot as usize).map_or(0, |c| c.to_bits() as u64);
         self.coloured += count(loss_slots::COLOURED);
@@ -86,7 +100,8 @@ impl<'a> Stage<'a> {
         let rays = self.draw_rays();
         let mut pass = self.record_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
-        self.kernels.add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
+        self.kernels
+            .add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
         // Where the survivors' count stayed on the device, a step whose samples overflowed
         // their buffers is not applied; the host learns of it a step or two later.
         let device_count = match self.batch.rows() {
@@ -97,15 +112,30 @@ impl<'a> Stage<'a> {
             self.late_counts.record(ctx, &mut enc, words, 0)?;
         }
         let skip_if = device_count.map(|w| (w, DeviceRows::OVERFLOW_WORD));
-        ctx.in_module(crate::model::modules::OPTIMISER, || self.optim.step(ctx, &mut enc, &self.model.param_groups()?, self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor, skip_if))?;
+        ctx.in_module(crate::model::modules::OPTIMISER, || {
+            self.optim.step(
+                ctx,
+                &mut enc,
+                &self.model.param_groups()?,
+                self.cfg.lr_scale(self.step - self.lr_origin) * self.lr_factor,
+                skip_if,
+            )
+        })?;
         if measure {
             // The loss totals and the guard's counts into one buffer, read in one wait.
             let words = loss_slots::LEN + self.optim.count_words();
             if self.readout.len != words {
                 self.readout = GpuTensor::zeros(ctx, "step readout", words)?;
             }
-            enc.copy_buffer_to_buffer(&self.loss_totals.buffer, 0, &self.readout.buffer, 0, Some(4 * loss_slots::LEN as u64));
-            self.optim.record_counts_copy(&mut enc, &self.readout, loss_slots::LEN);
+            enc.copy_buffer_to_buffer(
+                &self.loss_totals.buffer,
+                0,
+                &self.readout.buffer,
+                0,
+                Some(4 * loss_slots::LEN as u64),
+            );
+            self.optim
+                .record_counts_copy(&mut enc, &self.readout, loss_slots::LEN);
         }
         ctx.submit("optimiser step", enc)?;
         // The step's work goes to the device now, while the host draws the next step's rays.
@@ -116,7 +146,10 @@ impl<'a> Stage<'a> {
             return Ok(None);
         }
         let words = self.readout.read_u32(ctx)?;
-        let totals: Vec<f32> = words[..loss_slots::LEN].iter().map(|&w| f32::from_bits(w)).collect();
+        let totals: Vec<f32> = words[..loss_slots::LEN]
+            .iter()
+            .map(|&w| f32::from_bits(w))
+            .collect();
         pass.set_losses(&totals);
         let skipped = self.optim.skipped_from(ctx, &words[loss_slots::LEN..])?;
         let n = pass.parts.samples;
@@ -142,13 +175,18 @@ impl<'a> Stage<'a> {
         let n_images = self.cfg.images_at(self.step, split.frames.len() as u32);
         let (w, h) = (self.scene.width, self.scene.height);
         let n = self.cfg.rays as usize;
-        let mut draw = RayDraw { requests: Vec::with_capacity(n), target: Vec::with_capacity(n * RAY_TARGET), times: Vec::with_capacity(n) };
+        let mut draw = RayDraw {
+            requests: Vec::with_capacity(n),
+            target: Vec::with_capacity(n * RAY_TARGET),
+            times: Vec::with_capacity(n),
+        };
         for _ in 0..n {
             let img = self.rng.below(n_images);
             let px = self.rng.below(w * h);
             let f = &split.frames[img as usize];
             draw.requests.push([img, px]);
-            draw.target.extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
+            draw.target
+                .extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
             draw.target.push(f.alpha[px as usize]);
             draw.times.push(f.time);
         }
@@ -186,29 +224,72 @@ impl<'a> Stage<'a> {
     /// what the last host step measured, with headroom; a step with more survivors is flagged
     /// on the device, not applied ([`Self::step`]), and the buffers grow when the host reads
     /// the flag ([`Self::handle_late_counts`]).
-    fn record_gradients_on_device(&mut self, rays: &RayDraw, measure: bool) -> Result<GradientPass> {
+    fn record_gradients_on_device(
+        &mut self,
+        rays: &RayDraw,
+        measure: bool,
+    ) -> Result<GradientPass> {
         let ctx = self.ctx;
         let scope = LossScope::of_times(&rays.times);
-        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, loss_totals, counter, .. } = self;
+        let Self {
+            kernels,
+            bufs,
+            model,
+            composite,
+            weights,
+            ray_time,
+            target,
+            sampler,
+            batch,
+            cameras,
+            sampling,
+            deform_mask,
+            loss_totals,
+            counter,
+            ..
+        } = self;
         let (capacity, _) = bufs.capacity();
         batch.count_on_device(ctx, capacity, &kernels.sample_rows_per_group())?;
-        ctx.in_module(crate::model::modules::SAMPLING, || sampler.generate(ctx, batch, cameras, &rays.requests, 0, sampling))?;
+        ctx.in_module(crate::model::modules::SAMPLING, || {
+            sampler.generate(ctx, batch, cameras, &rays.requests, 0, sampling)
+        })?;
         ensure_capacity(ctx, kernels, bufs, 0, batch.n_rays, 0)?;
         let mut enc = ctx.encoder("training step");
         ray_time.write_in(ctx, &mut enc, &rays.times)?;
         target.write_in(ctx, &mut enc, &rays.target)?;
         kernels.clear_gradients(&mut enc, model)?;
         enc.clear_buffer(&loss_totals.buffer, 0, None);
-        ctx.in_module(crate::model::modules::SAMPLING, || sampler.filter_on_device(ctx, &mut enc, batch, sampling, deform_mask.as_ref(), counter))?;
-        kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
-        kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
+        ctx.in_module(crate::model::modules::SAMPLING, || {
+            sampler.filter_on_device(
+                ctx,
+                &mut enc,
+                batch,
+                sampling,
+                deform_mask.as_ref(),
+                counter,
+            )
+        })?;
+        kernels.forward(
+            ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs,
+        )?;
+        kernels.accumulate_backward(
+            ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs,
+        )?;
         if measure {
             kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
         }
         ctx.submit("training step", enc)?;
         // The samples and coloured samples come with the loss totals where measured.
         let candidates = batch.n_rays as u64 * batch.steps_per_ray as u64;
-        Ok(GradientPass { coloured: bufs.color_rows().unwrap_or(0) as u64, parts: PartsSummary { samples: 0, candidates, parts: 1 }, ..Default::default() })
+        Ok(GradientPass {
+            coloured: bufs.color_rows().unwrap_or(0) as u64,
+            parts: PartsSummary {
+                samples: 0,
+                candidates,
+                parts: 1,
+            },
+            ..Default::default()
+        })
     }
 
     /// Takes the survivor counts of earlier device steps that have arrived (no wait). Where
@@ -218,7 +299,10 @@ impl<'a> Stage<'a> {
     fn handle_late_counts(&mut self) -> Result<()> {
         let ctx = self.ctx;
         for words in self.late_counts.take(ctx)? {
-            let (overflowed, raw) = (words[DeviceRows::OVERFLOW_WORD] != 0, words[DeviceRows::HEADER_WORDS - 1]);
+            let (overflowed, raw) = (
+                words[DeviceRows::OVERFLOW_WORD] != 0,
+                words[DeviceRows::HEADER_WORDS - 1],
+            );
             let (capacity, rays) = self.bufs.capacity();
             if !overflowed || raw <= capacity {
                 continue;
@@ -248,7 +332,12 @@ impl<'a> Stage<'a> {
         let parts = self.bufs.parts();
         // The old buffers go first, so both sets are never alive at once.
         self.bufs = self.kernels.buffers(self.ctx, 1, 1, parts)?;
-        self.bufs = self.kernels.buffers(self.ctx, samples.clamp(1, ModelKernels::max_samples(self.ctx)), rays, parts)?;
+        self.bufs = self.kernels.buffers(
+            self.ctx,
+            samples.clamp(1, ModelKernels::max_samples(self.ctx)),
+            rays,
+            parts,
+        )?;
         Ok(())
     }
 
@@ -275,29 +364,77 @@ impl<'a> Stage<'a> {
         // The gradients (and loss totals) are cleared in the first part's encoder: no submit
         // of its own.
         let mut cleared = false;
-        let Self { kernels, bufs, model, composite, weights, ray_time, target, sampler, batch, cameras, sampling, deform_mask, loss_totals, .. } = self;
+        let Self {
+            kernels,
+            bufs,
+            model,
+            composite,
+            weights,
+            ray_time,
+            target,
+            sampler,
+            batch,
+            cameras,
+            sampling,
+            deform_mask,
+            loss_totals,
+            ..
+        } = self;
         pass.parts = ctx.in_module(crate::model::modules::SAMPLING, || {
-            sampler.sample_in_parts(ctx, batch, cameras, &rays.requests, sampling, deform_mask.as_ref(), ModelKernels::max_samples(ctx), |batch, range| {
-                let n = batch.n_samples;
-                ensure_capacity(ctx, kernels, bufs, n, batch.n_rays, batch.n_rays as u64 * batch.steps_per_ray as u64)?;
-                let mut enc = ctx.encoder("training step");
-                ray_time.write_in(ctx, &mut enc, &rays.times[range.clone()])?;
-                target.write_in(ctx, &mut enc, &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET])?;
-                if !cleared {
-                    kernels.clear_gradients(&mut enc, model)?;
-                    enc.clear_buffer(&loss_totals.buffer, 0, None);
-                    cleared = true;
-                }
-                kernels.forward(ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs)?;
-                kernels.accumulate_backward(ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs)?;
-                if measure {
-                    kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
-                }
-                ctx.submit("training step", enc)?;
-                // Where the count stayed on the device, the loss totals carry it.
-                pass.coloured += bufs.color_rows().unwrap_or(0) as u64;
-                Ok(())
-            })
+            sampler.sample_in_parts(
+                ctx,
+                batch,
+                cameras,
+                &rays.requests,
+                sampling,
+                deform_mask.as_ref(),
+                ModelKernels::max_samples(ctx),
+                |batch, range| {
+                    let n = batch.n_samples;
+                    ensure_capacity(
+                        ctx,
+                        kernels,
+                        bufs,
+                        n,
+                        batch.n_rays,
+                        batch.n_rays as u64 * batch.steps_per_ray as u64,
+                    )?;
+                    let mut enc = ctx.encoder("training step");
+                    ray_time.write_in(ctx, &mut enc, &rays.times[range.clone()])?;
+                    target.write_in(
+                        ctx,
+                        &mut enc,
+                        &rays.target[range.start * RAY_TARGET..range.end * RAY_TARGET],
+                    )?;
+                    if !cleared {
+                        kernels.clear_gradients(&mut enc, model)?;
+                        enc.clear_buffer(&loss_totals.buffer, 0, None);
+                        cleared = true;
+                    }
+                    kernels.forward(
+                        ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target,
+                        bufs,
+                    )?;
+                    kernels.accumulate_backward(
+                        ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs,
+                    )?;
+                    if measure {
+                        kernels.sum_losses(
+                            ctx,
+                            &mut enc,
+                            model,
+                            weights,
+                            batch,
+                            bufs,
+                            loss_totals,
+                        )?;
+                    }
+                    ctx.submit("training step", enc)?;
+                    // Where the count stayed on the device, the loss totals carry it.
+                    pass.coloured += bufs.color_rows().unwrap_or(0) as u64;
+                    Ok(())
+                },
+            )
         })?;
         if !cleared {
             let mut enc = ctx.encoder("clear gradients");
