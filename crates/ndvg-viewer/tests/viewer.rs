@@ -633,3 +633,92 @@ fn the_views_get_at_least_half_the_window_beside_the_effects_rows() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A real capture's cameras carry lenses: the viewer opens a checkpoint over a synthetic
+/// HyperNeRF capture (two distorted cameras, opaque images), snaps to a test camera with its
+/// lens, and shows what the library renders through that lens beside the capture's image.
+#[test]
+fn a_capture_s_lens_cameras_render_in_the_viewer_as_in_the_library() {
+    use ndvg_core::data::synth::{write_scene, SynthFormat, SynthKind, SynthOptions};
+    let dir = std::env::temp_dir().join(format!("ndvg-viewer-capture-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let opts = SynthOptions {
+        size: 24,
+        train: 8,
+        val: 1,
+        test: 2,
+        format: SynthFormat::Hypernerf,
+        ..SynthOptions::new(SynthKind::Moving)
+    };
+    write_scene(&dir, &opts).expect("a synthetic capture");
+    // The fixture's model, recorded as trained at the capture's own image size.
+    let mut ckpt = Checkpoint::load(&fixture()).unwrap();
+    let mut config: serde_json::Value = serde_json::from_str(&ckpt.meta["config"]).unwrap();
+    config["downscale"] = serde_json::json!(1);
+    ckpt.meta.insert("config".into(), config.to_string());
+    let model_path = dir.join("model.safetensors");
+    ckpt.save(&model_path).unwrap();
+    let worker = RenderWorker::spawn(ctx(), || {});
+    worker.open(OpenRequest {
+        path: model_path.clone(),
+        data: Some(dir.clone()),
+    });
+    let info = match worker.next_event(WAIT) {
+        Some(WorkerEvent::Opened(info)) => *info,
+        Some(WorkerEvent::Error(e)) => panic!("the capture does not open: {e}"),
+        _ => panic!("no answer to the open request"),
+    };
+    let c = info
+        .cameras
+        .iter()
+        .find(|c| c.split == ndvg_core::data::SplitKind::Test)
+        .expect("a test camera");
+    assert!(
+        c.camera.lens.is_some(),
+        "the capture's camera keeps its lens"
+    );
+    let (camera, _) = info.initial_camera();
+    let mut s = ViewerState::new(&camera, info.training_times());
+    s.snap(Snapped {
+        split: c.split,
+        index: c.index,
+        camera: c.camera,
+        time: c.time,
+    });
+    let req = s.request(false);
+    assert_eq!(
+        req.camera.lens, c.camera.lens,
+        "the request renders through the lens"
+    );
+    let refined = frames(&worker, req).pop().expect("a frame");
+    assert!(
+        refined.ground_truth.is_some(),
+        "compared with the capture's image"
+    );
+    let ctx = ctx();
+    let scene = ndvg_core::data::load_scene(&dir, &ndvg_core::data::LoadOptions { downscale: 1 })
+        .expect("loads");
+    let mut model = TrainedModel::from_checkpoint(
+        &ctx,
+        &Checkpoint::load(&model_path).unwrap(),
+        Some((scene.near, scene.far)),
+    )
+    .unwrap();
+    model
+        .build_time_masks(&ctx, &TimeMaskSettings::default())
+        .unwrap();
+    let direct = Renderer::new(&ctx)
+        .unwrap()
+        .render(
+            &ctx,
+            &model.view(),
+            &req.camera,
+            &RenderOptions::at(req.time),
+        )
+        .unwrap();
+    assert_eq!(
+        direct.rgb, refined.view.rgb,
+        "the viewer's frame is the library's render through the lens"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
