@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use ndvg_core::train::{Preset, TrainConfig};
+use ndvg_core::train::{FlagAlias, Preset, TrainConfig};
 use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args)]
@@ -24,9 +24,11 @@ pub struct SweepArgs {
     #[arg(long)]
     downscale: Option<u32>,
     /// A swept setting: NAME=V1,V2,... (repeatable; the runs are every combination). NAME is
-    /// a configuration field by its dotted path (`fine.deform_voxels`) or one of
-    /// `deform_voxels`, `radiance_voxels` (the fine stage's budgets), `fine_iters` (the fine
-    /// stage's length, its scaling steps scaled along) and `rays` (both stages).
+    /// a configuration field by its dotted path (`fine.deform_voxels`) or a name of the flag
+    /// table: `deform_voxels`, `radiance_voxels` (the fine stage's budgets), `coarse_iters`,
+    /// `fine_iters` (a stage's length, its schedule scaled along), `rays` (both stages),
+    /// `silhouette`, and the effects (`motion`, `large_motion`, `occlusion`, `view_dependent`,
+    /// `background`).
     /// Without any: the preset, and its fine voxel budgets halved and doubled.
     #[arg(long = "axis", value_name = "NAME=V1,V2,...")]
     axes: Vec<String>,
@@ -170,21 +172,20 @@ fn settings(axes: &[String], preset: &TrainConfig) -> Result<Vec<Setting>> {
         .collect())
 }
 
-/// The `train` flags that set (key, value), through the aliases.
+/// The `train` flags that set (key, value): a name of the flag table
+/// ([`ndvg_core::train::FLAG_ALIASES`]) sets its paths, a stage length through its flag (so
+/// the schedule scales along); any other key is a configuration path.
 fn train_flags(key: &str, value: &str) -> Result<Vec<String>> {
-    let set = |k: &str, v: &str| vec!["--set".to_string(), format!("{k}={v}")];
-    Ok(match key {
-        "deform_voxels" => set("fine.deform_voxels", value),
-        "radiance_voxels" => set("fine.radiance_voxels", value),
-        "rays" => vec!["--rays".into(), value.into()],
-        // `train --fine-iters` scales the stage's schedule along.
-        "fine_iters" => {
+    let set = |k: &str| vec!["--set".to_string(), format!("{k}={value}")];
+    Ok(match FlagAlias::find(key).filter(|a| a.name == key) {
+        Some(a) if a.stage_length => {
             let _: u32 = value
                 .parse()
-                .with_context(|| format!("fine_iters={value}: not a whole number"))?;
-            vec!["--fine-iters".into(), value.into()]
+                .with_context(|| format!("{key}={value}: not a whole number"))?;
+            vec![a.flag.unwrap_or_default().to_string(), value.into()]
         }
-        other => set(other, value),
+        Some(a) => a.paths.iter().flat_map(|p| set(p)).collect(),
+        None => set(key),
     })
 }
 
@@ -590,6 +591,19 @@ mod tests {
         );
         let f = train_flags("fine_iters", "300").unwrap();
         assert_eq!(f[..2], ["--fine-iters".to_string(), "300".to_string()]);
+        // Through the flag table: both stages' rays; an effect by its name; else a path.
+        assert_eq!(
+            train_flags("rays", "64").unwrap(),
+            ["--set", "coarse.rays=64", "--set", "fine.rays=64"]
+        );
+        assert_eq!(
+            train_flags("large_motion", "on").unwrap(),
+            ["--set", "effects.large_motion=on"]
+        );
+        assert_eq!(
+            train_flags("fine.stepsize", "0.5").unwrap(),
+            ["--set", "fine.stepsize=0.5"]
+        );
         assert!(settings(&["rays".into()], &preset).is_err());
     }
 }

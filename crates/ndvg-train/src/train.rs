@@ -15,7 +15,7 @@ use ndvg_core::train::effects::Switch;
 use ndvg_core::train::process::{
     newest_checkpoint, run_training, Control, Outcome, RunOptions, StageKind, TrainEvent,
 };
-use ndvg_core::train::{DeviceBudget, Preset, TrainConfig};
+use ndvg_core::train::{DeviceBudget, FlagAlias, Preset, TrainConfig, FLAG_ALIASES};
 use ndvg_core::{GpuContext, NdvgError};
 
 /// The split scored after training.
@@ -158,43 +158,32 @@ fn start_viewer(out: &std::path::Path) -> Result<std::process::Child> {
         .with_context(|| format!("--view: starting {}", viewer.display()))
 }
 
+/// A flag's value as JSON, as `TrainConfig::set` takes it (enums serialise to their names).
+fn json<T: serde::Serialize>(value: &T) -> String {
+    serde_json::to_string(value).unwrap_or_default()
+}
+
 /// The configuration the flags ask for, on top of `base` (a preset, a file, or the saved
 /// configuration of a run being resumed).
 fn apply_overrides(args: &TrainArgs, mut cfg: TrainConfig) -> Result<TrainConfig> {
-    if let Some(d) = args.downscale {
-        cfg.downscale = d;
-    }
-    if let Some(n) = args.coarse_iters {
-        cfg.coarse.scale_schedule_to(n);
-    }
-    if let Some(n) = args.fine_iters {
-        cfg.fine.scale_schedule_to(n);
-    }
-    if let Some(r) = args.rays {
-        cfg.coarse.rays = r;
-        cfg.fine.rays = r;
-    }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    if let Some(s) = args.motion {
-        cfg.effects.motion = s;
-    }
-    if let Some(s) = args.view_dependent {
-        cfg.effects.view_dependent = s;
-    }
-    if let Some(w) = args.silhouette {
-        cfg.coarse.weights.alpha = w;
-        cfg.fine.weights.alpha = w;
-    }
-    if let Some(s) = args.large_motion {
-        cfg.effects.large_motion = s;
-    }
-    if let Some(s) = args.occlusion {
-        cfg.effects.occlusion = s;
-    }
-    if let Some(b) = args.background {
-        cfg.effects.background = b;
+    let values: [(&str, Option<String>); 11] = [
+        ("--downscale", args.downscale.map(|v| v.to_string())),
+        ("--coarse-iters", args.coarse_iters.map(|v| v.to_string())),
+        ("--fine-iters", args.fine_iters.map(|v| v.to_string())),
+        ("--rays", args.rays.map(|v| v.to_string())),
+        ("--seed", args.seed.map(|v| v.to_string())),
+        ("--motion", args.motion.as_ref().map(json)),
+        ("--view-dependent", args.view_dependent.as_ref().map(json)),
+        ("--silhouette", args.silhouette.map(|v| v.to_string())),
+        ("--large-motion", args.large_motion.as_ref().map(json)),
+        ("--occlusion", args.occlusion.as_ref().map(json)),
+        ("--background", args.background.as_ref().map(json)),
+    ];
+    for (flag, value) in values {
+        let Some(value) = value else { continue };
+        let alias =
+            FlagAlias::find(flag).with_context(|| format!("{flag} is not in the flag table"))?;
+        cfg.set_alias(alias, &value)?;
     }
     apply_sets(args, &mut cfg)?;
     Ok(cfg)
@@ -266,42 +255,11 @@ fn resumed_config(args: &TrainArgs, saved: TrainConfig) -> Result<TrainConfig> {
     let mut probe = apply_overrides(args, saved.clone())?;
     probe.checkpoint_every = saved.checkpoint_every;
     if probe != saved {
-        let flag = [
-            ("--downscale", probe.downscale != saved.downscale),
-            ("--coarse-iters", probe.coarse.iters != saved.coarse.iters),
-            ("--fine-iters", probe.fine.iters != saved.fine.iters),
-            (
-                "--rays",
-                probe.coarse.rays != saved.coarse.rays || probe.fine.rays != saved.fine.rays,
-            ),
-            ("--seed", probe.seed != saved.seed),
-            ("--motion", probe.effects.motion != saved.effects.motion),
-            (
-                "--silhouette",
-                probe.coarse.weights.alpha != saved.coarse.weights.alpha
-                    || probe.fine.weights.alpha != saved.fine.weights.alpha,
-            ),
-            (
-                "--large-motion",
-                probe.effects.large_motion != saved.effects.large_motion,
-            ),
-            (
-                "--occlusion",
-                probe.effects.occlusion != saved.effects.occlusion,
-            ),
-            (
-                "--view-dependent",
-                probe.effects.view_dependent != saved.effects.view_dependent,
-            ),
-            (
-                "--background",
-                probe.effects.background != saved.effects.background,
-            ),
-        ]
-        .into_iter()
-        .find(|(_, differs)| *differs)
-        .map(|(f, _)| f)
-        .unwrap_or("--set");
+        let flag = FLAG_ALIASES
+            .iter()
+            .filter(|a| a.differs(&probe, &saved))
+            .find_map(|a| a.flag)
+            .unwrap_or("--set");
         bail!("--resume: {flag} contradicts the saved configuration of {}; resume without it, or start a new run in another folder", args.out.display());
     }
     Ok(saved)

@@ -337,7 +337,128 @@ impl TrainConfig {
     }
 }
 
+/// A short name for configuration paths: a `train` flag (and `bench train`'s), a `sweep`
+/// axis, and what `--resume` compares. The one table of them is [`FLAG_ALIASES`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FlagAlias {
+    /// The `train` flag, where there is one.
+    pub flag: Option<&'static str>,
+    /// The name a sweep axis takes.
+    pub name: &'static str,
+    /// The paths it sets, all to the same value.
+    pub paths: &'static [&'static str],
+    /// A stage length: setting it scales the stage's schedule along
+    /// ([`StageConfig::scale_schedule_to`]).
+    pub stage_length: bool,
+}
+
+const fn alias(
+    flag: Option<&'static str>,
+    name: &'static str,
+    paths: &'static [&'static str],
+    stage_length: bool,
+) -> FlagAlias {
+    FlagAlias {
+        flag,
+        name,
+        paths,
+        stage_length,
+    }
+}
+
+/// Every flag and sweep axis that stands for configuration paths.
+pub const FLAG_ALIASES: &[FlagAlias] = &[
+    alias(Some("--downscale"), "downscale", &["downscale"], false),
+    alias(
+        Some("--coarse-iters"),
+        "coarse_iters",
+        &["coarse.iters"],
+        true,
+    ),
+    alias(Some("--fine-iters"), "fine_iters", &["fine.iters"], true),
+    alias(Some("--rays"), "rays", &["coarse.rays", "fine.rays"], false),
+    alias(Some("--seed"), "seed", &["seed"], false),
+    alias(Some("--motion"), "motion", &["effects.motion"], false),
+    alias(
+        Some("--silhouette"),
+        "silhouette",
+        &["coarse.weights.alpha", "fine.weights.alpha"],
+        false,
+    ),
+    alias(
+        Some("--large-motion"),
+        "large_motion",
+        &["effects.large_motion"],
+        false,
+    ),
+    alias(
+        Some("--occlusion"),
+        "occlusion",
+        &["effects.occlusion"],
+        false,
+    ),
+    alias(
+        Some("--view-dependent"),
+        "view_dependent",
+        &["effects.view_dependent"],
+        false,
+    ),
+    alias(
+        Some("--background"),
+        "background",
+        &["effects.background"],
+        false,
+    ),
+    alias(None, "deform_voxels", &["fine.deform_voxels"], false),
+    alias(None, "radiance_voxels", &["fine.radiance_voxels"], false),
+];
+
+impl FlagAlias {
+    /// The alias of `flag` (`--rays`) or of a sweep axis `name` (`rays`).
+    pub fn find(flag_or_name: &str) -> Option<&'static FlagAlias> {
+        FLAG_ALIASES
+            .iter()
+            .find(|a| a.flag == Some(flag_or_name) || a.name == flag_or_name)
+    }
+
+    /// Whether `a` and `b` differ at any of its paths.
+    pub fn differs(&self, a: &TrainConfig, b: &TrainConfig) -> bool {
+        let (a, b) = (serde_json::to_value(a).ok(), serde_json::to_value(b).ok());
+        self.paths.iter().any(|p| {
+            let at = |v: &Option<serde_json::Value>| {
+                v.as_ref()
+                    .and_then(|v| v.pointer(&format!("/{}", p.replace('.', "/"))))
+                    .cloned()
+            };
+            at(&a) != at(&b)
+        })
+    }
+}
+
 impl TrainConfig {
+    /// Sets every path of `alias` to `value` (JSON, or a bare word as a string); a stage
+    /// length scales its stage's schedule along.
+    pub fn set_alias(&mut self, alias: &FlagAlias, value: &str) -> Result<(), ConfigError> {
+        if alias.stage_length {
+            let n: u32 = value.parse().map_err(|_| ConfigError::BadValue {
+                key: alias.paths[0].into(),
+                value: value.into(),
+                message: "not a whole number".into(),
+            })?;
+            for path in alias.paths {
+                match path.split('.').next() {
+                    Some("coarse") => self.coarse.scale_schedule_to(n),
+                    _ => self.fine.scale_schedule_to(n),
+                }
+            }
+            return Ok(());
+        }
+        for path in alias.paths {
+            self.set(path, value)?;
+        }
+        Ok(())
+    }
+
     /// Sets the field at `key` (a dotted path such as `fine.deform_voxels`) from `value`
     /// (JSON, or a bare string), keeping the result a valid configuration document.
     pub fn set(&mut self, key: &str, value: &str) -> Result<(), ConfigError> {
@@ -679,6 +800,38 @@ mod tests {
         let mut longer = TrainConfig::tiny().fine;
         longer.scale_schedule_to(1200);
         assert_eq!(longer.scaling_steps, vec![120, 240, 360]);
+    }
+
+    #[test]
+    fn a_flag_alias_sets_its_paths_and_tells_which_differs() {
+        let mut c = TrainConfig::tiny();
+        let rays = FlagAlias::find("--rays").expect("in the table");
+        c.set_alias(rays, "64").unwrap();
+        assert_eq!((c.coarse.rays, c.fine.rays), (64, 64));
+        assert!(rays.differs(&c, &TrainConfig::tiny()));
+        assert!(!FlagAlias::find("seed")
+            .expect("by name")
+            .differs(&c, &TrainConfig::tiny()));
+        // A stage length scales its schedule, as --fine-iters does.
+        c.set_alias(FlagAlias::find("fine_iters").expect("by name"), "1200")
+            .unwrap();
+        assert_eq!(
+            (c.fine.iters, c.fine.scaling_steps.clone()),
+            (1200, vec![120, 240, 360])
+        );
+        c.set_alias(
+            FlagAlias::find("--large-motion").expect("in the table"),
+            "\"on\"",
+        )
+        .unwrap();
+        assert_eq!(c.effects.large_motion, crate::train::effects::Switch::On);
+        assert!(c
+            .set_alias(
+                FlagAlias::find("--coarse-iters").expect("in the table"),
+                "many"
+            )
+            .is_err());
+        assert!(FLAG_ALIASES.iter().all(|a| !a.paths.is_empty()));
     }
 
     #[test]

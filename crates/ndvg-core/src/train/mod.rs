@@ -10,7 +10,9 @@ pub mod process;
 mod rng;
 pub mod stage;
 
-pub use config::{ConfigError, DeviceBudget, Preset, StageConfig, TrainConfig};
+pub use config::{
+    ConfigError, DeviceBudget, FlagAlias, Preset, StageConfig, TrainConfig, FLAG_ALIASES,
+};
 pub use optim::{GroupSpec, Optimizer};
 pub use rng::Pcg32;
 pub use stage::{radiance_voxel_ratio, GradientPass, RayDraw, Stage, StepStats};
