@@ -77,3 +77,16 @@ pub enum DataError {
         height: u32,
     },
 }
+
+/// [`DataError::BadValue`]: `field` of `path` holds something unusable.
+pub(crate) fn bad_value(
+    path: &std::path::Path,
+    field: &str,
+    message: impl Into<String>,
+) -> DataError {
+    DataError::BadValue {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        message: message.into(),
+    }
+}

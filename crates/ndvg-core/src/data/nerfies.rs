@@ -24,7 +24,7 @@ use serde::Deserialize;
 use glam::{Mat3, Vec2, Vec3};
 
 use super::camera::{Aabb, Camera, Lens};
-use super::error::DataError;
+use super::error::{bad_value as bad, DataError};
 use super::image_io;
 use super::lens::Distortion;
 use super::scene::{Frame, Scene, SceneFormat, Split, SplitKind, OPAQUE_BACKGROUND};
@@ -162,14 +162,6 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, DataError> 
         path: path.to_path_buf(),
         message: e.to_string(),
     })
-}
-
-fn bad(path: &Path, field: &str, message: impl Into<String>) -> DataError {
-    DataError::BadValue {
-        path: path.to_path_buf(),
-        field: field.to_string(),
-        message: message.into(),
-    }
 }
 
 impl NerfiesCapture {
