@@ -123,9 +123,8 @@ pub struct EffectSettings {
 pub const LARGE_MOTION_SILHOUETTE: Option<f64> = None;
 
 /// What the occlusion decision line says: `auto` keeps the occlusion weights wherever there
-/// is motion, a rule rather than a measure of the scene. The deformation leans on w_occ for
-/// any motion, not only for things that appear: without it the synthetic moving scene,
-/// where nothing appears, trained 3.2 dB worse (`docs/effects.md`).
+/// is motion, a rule rather than a measure of the scene: the deformation leans on w_occ for
+/// any motion, not only for things that appear (`docs/effects.md`).
 pub const OCCLUSION_RULE: &str =
     "rule: the occlusion weights go with motion; nothing of this scene is measured for it";
 

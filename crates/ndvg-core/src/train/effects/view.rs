@@ -99,28 +99,19 @@ pub fn seen_by_coarse_stage(
 pub const LARGE_DIFFERENCE: f64 = 0.2;
 
 /// The excess of [`ViewEvidence`] (share of far pairs differing by much, less the share of
-/// near pairs) from which `auto` keeps the view-dependent colour MLP. Measured on `tiny`
-/// coarse models, the synthetic scenes at 64x64 (`synth --size 64 --seed 7`) and at the
-/// tests' 32x32 (40 frames): matte static 0.000 and 0.011, moving -0.022 and 0.015,
-/// appearing 0.000 and 0.009; specular 0.084 and 0.073. The D-NeRF scenes at 100x100:
-/// hellwarrior 0.029, bouncingballs 0.056, hook 0.091, lego 0.129, standup 0.179. The
-/// threshold sits between the matte scenes' highest and the specular scene's lowest (their
-/// geometric mean, 0.033, rounded up). The mean difference, the first cut's measure, grew
-/// with the angle in the matte scenes nearly as in the specular one (excesses 0.023-0.029
-/// against 0.038-0.046).
+/// near pairs) from which `auto` keeps the view-dependent colour MLP: between the highest
+/// excess of the matte synthetic scenes and the lowest of the specular one (the measures
+/// are in `docs/effects.md`, "Where the thresholds came from").
 pub const VIEW_DEPENDENT_EXCESS: f64 = 0.035;
 
 /// The [`ViewEvidence::motion_error`] from which the coarse model counts as not following the
 /// motion: its pairs are not of one point, so their differences say nothing of the material.
-/// Measured (as above): the synthetic large-motion scene 0.332 (at 32x32 too few pairs
-/// are found at all); moving 0.055, appearing 0.006, the still scenes under 0.002; the
-/// D-NeRF scenes 0.029 (lego) to 0.113 (standup).
+/// It lies above every scene measured whose coarse model follows its motion and below the
+/// synthetic large-motion scene (`docs/effects.md`).
 pub const MOTION_ERROR_LIMIT: f64 = 0.15;
 /// What `auto` decides there, and why: the colour grid. The fine stage starts from the coarse
 /// motion, and where that is wrong the colour MLP has little to learn from the view but the
-/// motion's errors. On the synthetic large-motion scene (`train --preset tiny`, 64x64) the
-/// fine model scored the same with either, 16.23 dB with the colour grid in 296 s against
-/// 16.20 dB with the MLP in 409 s.
+/// motion's errors; it scores as the grid does there, in more time (`docs/effects.md`).
 pub(super) const MOTION_FALLBACK: bool = false;
 pub(super) const MOTION_FALLBACK_WHY: &str = "the colour grid, which scored as the colour MLP did where the coarse model did not follow the motion";
 
