@@ -212,7 +212,26 @@ impl ViewerApp {
                 )),
             }
         }
-        if let Some(size) = startup.size {
+        // The camera selector names the start camera even when --size frees it.
+        if let Some(s) = &state.snapped {
+            (self.snap_split, self.snap_index) = (s.split, s.index);
+        }
+        let own_size = |s: &Snapped| (s.camera.width, s.camera.height);
+        if let Some(size) = startup
+            .size
+            .filter(|&z| state.snapped.as_ref().map(own_size) != Some(z))
+        {
+            if let Some(s) = &state.snapped {
+                log::info!(
+                    "--size {}x{}: the free camera from {} {}'s pose (the dataset image is {}x{})",
+                    size.0,
+                    size.1,
+                    s.split.name(),
+                    s.index,
+                    s.camera.width,
+                    s.camera.height
+                );
+            }
             state.unsnap();
             state.size = size;
         }
@@ -222,9 +241,6 @@ impl ViewerApp {
         if self.startup.screenshot.is_some() {
             // One refined frame is all a screenshot needs.
             state.preview_scale = 1.0;
-        }
-        if let Some(s) = &state.snapped {
-            (self.snap_split, self.snap_index) = (s.split, s.index);
         }
         self.errors.extend(info.warnings.iter().cloned());
         self.state = Some(state);
@@ -890,6 +906,16 @@ impl ViewerApp {
     /// Errors shown in the interface.
     pub fn errors(&self) -> &[String] {
         &self.errors
+    }
+
+    /// The camera selector's split and index.
+    pub fn camera_selector(&self) -> (SplitKind, usize) {
+        (self.snap_split, self.snap_index)
+    }
+
+    /// The view's state, once a checkpoint is open.
+    pub fn view_state(&self) -> Option<&ViewerState> {
+        self.state.as_ref()
     }
 }
 

@@ -29,7 +29,8 @@ struct Args {
     /// Start from a dataset camera: train:K, val:K or test:K.
     #[arg(long)]
     camera: Option<String>,
-    /// Render the free camera at WxH.
+    /// Render the free camera at WxH (from --camera's pose when given; the dataset image
+    /// then stays beside it only at that camera's own size).
     #[arg(long)]
     size: Option<String>,
     /// Draw one refined frame of the interface, save it to this PNG, and exit.

@@ -634,6 +634,55 @@ fn the_views_get_at_least_half_the_window_beside_the_effects_rows() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `--camera test:K` names its camera in the selector; with `--size` at another size the
+/// free camera starts from its pose at that size, at its own size it stays snapped.
+#[test]
+fn the_start_camera_is_kept_with_or_without_a_size() {
+    use ndvg_core::data::SplitKind;
+    let open_with = |size: Option<(u32, u32)>| {
+        let app = ndvg_viewer::ViewerApp::new(
+            RenderWorker::spawn(ctx(), || {}),
+            OpenRequest {
+                path: fixture(),
+                data: Some(scene_dir()),
+            },
+            ndvg_viewer::app::Startup {
+                camera: Some((SplitKind::Test, 1)),
+                size,
+                ..Default::default()
+            },
+        );
+        let mut harness = egui_kittest::Harness::builder()
+            .with_size([1280.0, 800.0])
+            .build_ui_state(
+                |ui, app: &mut ndvg_viewer::ViewerApp| {
+                    app.logic_pass(ui.ctx());
+                    app.draw(ui);
+                },
+                app,
+            );
+        wait_for_label(&mut harness, "coarse @ iteration");
+        let app = harness.state();
+        assert_eq!(app.camera_selector(), (SplitKind::Test, 1));
+        let state = app.view_state().expect("opened").clone();
+        (state.snapped.is_some(), state.camera())
+    };
+    let (snapped, own) = open_with(None);
+    assert!(snapped, "--camera alone snaps to the camera");
+    let (snapped, same) = open_with(Some((own.width, own.height)));
+    assert!(snapped, "--size at the camera's own size keeps it snapped");
+    assert_eq!(same, own);
+    let (snapped, free) = open_with(Some((64, 48)));
+    assert!(!snapped, "--size at another size frees the camera");
+    assert_eq!((free.width, free.height), (64, 48));
+    assert!(
+        free.origin.distance(own.origin) < 1e-3,
+        "the free camera starts at the dataset camera's pose: {:?} against {:?}",
+        free.origin,
+        own.origin
+    );
+}
+
 /// A real capture's cameras carry lenses: the viewer opens a checkpoint over a synthetic
 /// HyperNeRF capture (two distorted cameras, opaque images), snaps to a test camera with its
 /// lens, and shows what the library renders through that lens beside the capture's image.
