@@ -4,7 +4,8 @@
 //   p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
 // The host folds the step into the two bias corrections and the decayed learning rate.
 // With skip_zero_grad, elements whose gradient is exactly zero this step keep their
-// parameter and both moments (the reference's masked update for sparse voxel grids).
+// parameter and both moments (the reference's masked update for sparse voxel grids). With
+// lr_scaled, element i's rate is lr x lr_scale[i] (the reference's per-voxel rate).
 // Guards, unlike PyTorch: an element whose gradient is not finite keeps its parameter and
 // moments (one NaN would poison its moments for good), and |g| is clamped to GRAD_LIMIT so
 // that g^2 stays finite in f32 (a 1e30 spike would make v infinite and freeze the element).
@@ -25,7 +26,8 @@ struct Params {
     bias_correction2: f32,   // 1 - beta2^t
     // Slots of `guard` to consult: any set means this step is not applied (0: unguarded).
     guard_len: u32,
-    _pad0: u32,
+    // 1: multiply element i's rate by lr_scale[i].
+    lr_scaled: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -49,6 +51,8 @@ struct GuardParams {
 @group(0) @binding(6) var<uniform> G: GuardParams;
 // Per group, the steps not applied because of it; the last entry counts the steps.
 @group(0) @binding(7) var<storage, read_write> totals: array<u32>;
+// Per-element factors of the learning rate (read where P.lr_scaled is 1).
+@group(0) @binding(8) var<storage, read> lr_scale: array<f32>;
 
 fn non_finite(x: f32) -> bool {
     // Exponent bits all set: infinite or NaN (a bit test, which no float optimisation
@@ -72,7 +76,9 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     moment1[i] = m;
     moment2[i] = v;
     let denom = sqrt(v) / sqrt(P.bias_correction2) + P.eps;
-    param[i] -= (P.lr / P.bias_correction1) * m / denom;
+    var lr = P.lr;
+    if P.lr_scaled != 0u { lr *= lr_scale[i]; }
+    param[i] -= (lr / P.bias_correction1) * m / denom;
 }
 
 // Sets the guard slot of the checked gradient's group where any of its values is not finite.

@@ -1,5 +1,5 @@
 use ndvg_core::kernels::{Adam, AdamHyper};
-use ndvg_core::reference::adam::adam_step;
+use ndvg_core::reference::adam::{adam_step, adam_step_scaled};
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
 
@@ -50,6 +50,78 @@ fn check(skip_zero_grad: bool) {
 #[test]
 fn adam_matches_reference() {
     check(false);
+}
+
+/// Per-element rates (the view-count learning rate): element i moves at lr x scale[i], a
+/// zero factor holds it, and a factor list of another length is refused.
+#[test]
+fn adam_with_per_element_rates_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(31);
+    let n = 3000;
+    let h = AdamHyper {
+        lr: 0.1,
+        beta1: 0.9,
+        beta2: 0.99,
+        eps: 1e-8,
+        skip_zero_grad: false,
+    };
+    let mut p = f64s(&noise(&mut r, n, -1.0, 1.0));
+    let mut m = vec![0.0; n];
+    let mut v = vec![0.0; n];
+    let mut scale = f64s(&noise(&mut r, n, 0.0, 1.0));
+    for s in scale.iter_mut().step_by(7) {
+        *s = 0.0;
+    }
+    let to32 = |x: &[f64]| x.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+    let (pg, mg, vg) = (
+        upload(ctx, "p", &to32(&p)),
+        upload(ctx, "m", &to32(&m)),
+        upload(ctx, "v", &to32(&v)),
+    );
+    let sg = upload(ctx, "scale", &to32(&scale));
+    let guard = GpuTensor::zeros(ctx, "guard", 1).unwrap();
+    let adam = Adam::new(ctx).unwrap();
+    let before = p.clone();
+    for t in 1..=3u32 {
+        let g = noise(&mut r, n, -1.0, 1.0);
+        let gg = upload(ctx, "g", &g);
+        run(ctx, "adam", |e| {
+            adam.guarded_step(ctx, e, &h, t, &pg, &gg, &mg, &vg, &guard, 0, Some(&sg))
+        });
+        adam_step_scaled(&h, t, Some(&scale), &mut p, &f64s(&g), &mut m, &mut v);
+    }
+    let got = read(ctx, &pg);
+    assert_close("scaled adam params", &got, &p, 1e-5, 1e-5);
+    for i in (0..n).step_by(7) {
+        assert_eq!(
+            got[i] as f64, before[i] as f32 as f64,
+            "element {i} has factor 0"
+        );
+    }
+    let short = upload(ctx, "short scale", &[1.0f32; 10]);
+    let g = upload(ctx, "g", &vec![0.5f32; n]);
+    let mut enc = ctx.encoder("adam");
+    let err = adam
+        .guarded_step(
+            ctx,
+            &mut enc,
+            &h,
+            4,
+            &pg,
+            &g,
+            &mg,
+            &vg,
+            &guard,
+            0,
+            Some(&short),
+        )
+        .expect_err("10 factors for 3000 parameters");
+    assert!(
+        err.to_string()
+            .contains("10 learning-rate factors for 3000"),
+        "{err}"
+    );
 }
 
 #[test]

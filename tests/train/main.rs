@@ -16,6 +16,8 @@ use ndvg_core::train::TrainConfig;
 use ndvg_core::NdvgError;
 use ndvg_tests::ctx;
 
+mod view_counts;
+
 /// Test PSNR the shortened run must clear on the first four test views of bouncingballs
 /// at 50x50. Measured on lavapipe: 18.0 dB (views 17.2 / 17.7 / 18.5 / 18.7), so 16 dB
 /// leaves about 2 dB for run-to-run variation (float atomics reorder between runs).

@@ -19,7 +19,7 @@ struct Params {
     bias_correction1: f32,
     bias_correction2: f32,
     guard_len: u32,
-    _pad0: u32,
+    lr_scaled: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -39,6 +39,8 @@ pub struct Adam {
     tally_guard: Arc<ComputeKernel>,
     /// The guard of unguarded steps (never set).
     no_guard: GpuTensor,
+    /// Bound as `lr_scale` where the rate is not scaled per element (never read).
+    no_scale: GpuTensor,
 }
 
 impl Adam {
@@ -48,6 +50,7 @@ impl Adam {
             check_finite: ctx.kernel(&KernelSpec::new("adam", "check_finite"))?,
             tally_guard: ctx.kernel(&KernelSpec::new("adam", "tally_guard"))?,
             no_guard: GpuTensor::zeros(ctx, "no step guard", 1)?,
+            no_scale: GpuTensor::zeros(ctx, "no learning-rate scale", 1)?,
         })
     }
 
@@ -63,11 +66,12 @@ impl Adam {
         m: &GpuTensor,
         v: &GpuTensor,
     ) -> Result<()> {
-        self.guarded_step(ctx, enc, h, t, param, grad, m, v, &self.no_guard, 0)
+        self.guarded_step(ctx, enc, h, t, param, grad, m, v, &self.no_guard, 0, None)
     }
 
     /// [`Self::step`], not applied (parameter and moments kept) where any of the first
-    /// `guard_len` slots of `guard` is set ([`Self::check_finite`]).
+    /// `guard_len` slots of `guard` is set ([`Self::check_finite`]); with `lr_scale` (one
+    /// value per element), element i's rate is the group's times `lr_scale[i]`.
     #[allow(clippy::too_many_arguments)]
     pub fn guarded_step(
         &self,
@@ -81,8 +85,15 @@ impl Adam {
         v: &GpuTensor,
         guard: &GpuTensor,
         guard_len: u32,
+        lr_scale: Option<&GpuTensor>,
     ) -> Result<()> {
         let n = param.len;
+        if let Some(scale) = lr_scale.filter(|s| s.len != n) {
+            return Err(NdvgError::invalid(
+                &self.step.name,
+                format!("{} learning-rate factors for {n} parameters", scale.len),
+            ));
+        }
         if [grad.len, m.len, v.len].iter().any(|&l| l != n) || t == 0 {
             return Err(NdvgError::invalid(
                 &self.step.name,
@@ -99,7 +110,7 @@ impl Adam {
             bias_correction1: (1.0 - h.beta1.powi(t as i32)) as f32,
             bias_correction2: (1.0 - h.beta2.powi(t as i32)) as f32,
             guard_len,
-            _pad0: 0,
+            lr_scaled: lr_scale.is_some() as u32,
             _pad1: 0,
             _pad2: 0,
         };
@@ -120,6 +131,7 @@ impl Adam {
                 ("moment1", m.binding()),
                 ("moment2", v.binding()),
                 ("guard", guard.binding()),
+                ("lr_scale", lr_scale.unwrap_or(&self.no_scale).binding()),
             ],
             groups_1d(n as u64, 256),
         )
@@ -217,7 +229,8 @@ pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
                 eps,
                 bias_correction1,
                 bias_correction2,
-                guard_len
+                guard_len,
+                lr_scaled
             }
         ),
         crate::gpu::contract::uniform_layout!("adam", "GuardParams", GuardParams { n, slot }),

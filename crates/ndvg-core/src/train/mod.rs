@@ -9,6 +9,7 @@ pub mod optim;
 pub mod process;
 mod rng;
 pub mod stage;
+pub mod view_counts;
 
 pub use config::{
     ConfigError, DeviceBudget, FlagAlias, Preset, StageConfig, TrainConfig, FLAG_ALIASES,

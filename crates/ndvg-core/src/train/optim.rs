@@ -27,6 +27,8 @@ struct Group {
     spec: GroupSpec,
     /// (first moment, second moment) for each tensor of the group.
     moments: Vec<(GpuTensor, GpuTensor)>,
+    /// Per tensor, factors of its elements' rates ([`Optimizer::set_element_lr`]).
+    lr_scales: Vec<Option<GpuTensor>>,
 }
 
 /// Steps the guard did not apply since the last [`Optimizer::take_skipped`].
@@ -76,7 +78,12 @@ impl Optimizer {
                     ))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            groups.push(Group { spec, moments });
+            let lr_scales = moments.iter().map(|_| None).collect();
+            groups.push(Group {
+                spec,
+                moments,
+                lr_scales,
+            });
         }
         let guard = GpuTensor::zeros(ctx, "optimiser guard", groups.len() + 1)?;
         let totals = GpuTensor::zeros(ctx, "optimiser skipped steps", groups.len() + 2)?;
@@ -161,7 +168,7 @@ impl Optimizer {
                 eps: self.eps,
                 skip_zero_grad: g.spec.skip_zero_grad,
             };
-            for ((p, grad), (m, v)) in ps.iter().zip(&g.moments) {
+            for (((p, grad), (m, v)), scale) in ps.iter().zip(&g.moments).zip(&g.lr_scales) {
                 self.adam.guarded_step(
                     ctx,
                     enc,
@@ -173,10 +180,46 @@ impl Optimizer {
                     v,
                     &self.guard,
                     slots,
+                    scale.as_ref(),
                 )?;
             }
         }
         self.adam.tally(ctx, enc, &self.guard, &self.totals, slots)
+    }
+
+    /// Multiplies the rate of each element of tensor `tensor` of group `group` by its value
+    /// in `scale` from the next step on (the view-count learning rate), until the optimiser
+    /// is rebuilt.
+    pub fn set_element_lr(
+        &mut self,
+        ctx: &GpuContext,
+        group: &str,
+        tensor: usize,
+        scale: &[f32],
+    ) -> Result<()> {
+        let bad = |m: String| NdvgError::invalid("Optimizer::set_element_lr", m);
+        let g = self
+            .groups
+            .iter_mut()
+            .find(|g| g.spec.name == group)
+            .ok_or_else(|| bad(format!("no group '{group}'")))?;
+        let (m, _) = g
+            .moments
+            .get(tensor)
+            .ok_or_else(|| bad(format!("group '{group}' has no tensor {tensor}")))?;
+        if m.len != scale.len() {
+            return Err(bad(format!(
+                "{} factors for the {} elements of group '{group}' tensor {tensor}",
+                scale.len(),
+                m.len
+            )));
+        }
+        g.lr_scales[tensor] = Some(GpuTensor::from_slice(
+            ctx,
+            &format!("{group} learning-rate factors"),
+            scale,
+        )?);
+        Ok(())
     }
 
     /// The steps the guard did not apply since the last call, and the groups whose

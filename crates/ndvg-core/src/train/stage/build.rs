@@ -2,6 +2,8 @@
 //! each one's optimiser, and the grids again at every progressive scaling.
 
 use super::*;
+use crate::train::empty_space::EMPTY_DENSITY;
+use crate::train::view_counts::{count_sampling, count_views, FEW_VIEWS};
 
 pub(super) fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
     OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
@@ -182,7 +184,7 @@ impl<'a> Stage<'a> {
                 (true, false) => format!("{deform_res:?} (occlusion weights off)"),
             }
         );
-        Self::assemble(
+        let mut stage = Self::assemble(
             ctx,
             scene,
             cfg,
@@ -193,7 +195,11 @@ impl<'a> Stage<'a> {
             None,
             None,
             Vec::new(),
-        )
+        )?;
+        if cfg.pervoxel_lr {
+            stage.apply_view_counts(true)?;
+        }
+        Ok(stage)
     }
 
     /// The parts both stages build the same way around their model.
@@ -345,7 +351,7 @@ impl<'a> Stage<'a> {
             .zip(levels.into_iter().skip(1))
             .collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        Self::assemble(
+        let mut stage = Self::assemble(
             ctx,
             scene,
             cfg,
@@ -356,7 +362,52 @@ impl<'a> Stage<'a> {
             deform_mask,
             Some(prep.canonical_mask.clone()),
             pending,
-        )
+        )?;
+        if cfg.pervoxel_lr {
+            stage.apply_view_counts(true)?;
+        }
+        Ok(stage)
+    }
+
+    /// The view-count learning rate ([`StageConfig::pervoxel_lr`]): counts the training views
+    /// that see each density voxel and scales the density grid's Adam step by its count over
+    /// the largest; with `fresh` (a stage's start, not a resumed one) the voxels seen by
+    /// [`FEW_VIEWS`] views or fewer start empty.
+    pub(super) fn apply_view_counts(&mut self, fresh: bool) -> Result<()> {
+        let started = std::time::Instant::now();
+        let res = self.model.density.res;
+        let (near, far) = (self.scene.near, self.scene.far);
+        let sampling = count_sampling(&self.model.bounds, res, near, far, self.cfg.stepsize);
+        let counts = count_views(
+            self.ctx,
+            &self.scene.train.cameras(),
+            &self.cameras,
+            &sampling,
+            res,
+            self.cfg.pervoxel_lr_downrate,
+        )?;
+        self.optim
+            .set_element_lr(self.ctx, "density", 0, &counts.lr_scale())?;
+        let few = (0..counts.counts.len())
+            .filter(|&i| counts.seen_by_few(i))
+            .count();
+        if fresh && few > 0 {
+            let mut density = self.model.density.read(self.ctx)?;
+            for (i, d) in density.iter_mut().enumerate() {
+                if counts.seen_by_few(i) {
+                    *d = EMPTY_DENSITY;
+                }
+            }
+            self.model.density.write(self.ctx, &density)?;
+        }
+        log::info!(
+            "view-count learning rate: {} views over a {res:?} density grid, at most {} see a voxel; {few} voxels seen by {FEW_VIEWS} or fewer{} ({:.1} s)",
+            self.scene.train.frames.len(),
+            counts.max(),
+            if fresh { " start empty" } else { "" },
+            started.elapsed().as_secs_f64()
+        );
+        Ok(())
     }
 
     /// At a progressive-scaling step: resample every grid (trilinear, corners aligned),

@@ -333,6 +333,10 @@ impl<'a> Stage<'a> {
                 Ok(ckpt.tensor(name, &[len])?.data.clone())
             })?;
         }
+        // Until the first scaling rebuilds the optimiser, its density steps were scaled.
+        if cfg.pervoxel_lr && done == 0 {
+            stage.apply_view_counts(false)?;
+        }
         Ok(stage)
     }
 }

@@ -138,10 +138,25 @@ pub struct StageConfig {
     /// ablation: the fine stage keeps the coarse box and masks nothing.
     #[serde(default = "yes")]
     pub empty_space_filter: bool,
+    /// The view-count learning rate (the reference's `pervoxel_lr`, on in its real-scene
+    /// configs): before the stage's first step, each density voxel counts the training views
+    /// whose samples weigh it by more than 1 in all; Adam's step on the density grid is
+    /// scaled by count / the largest count, and voxels seen by 2 views or fewer start empty.
+    /// The first progressive scaling rebuilds the optimiser without it.
+    #[serde(default)]
+    pub pervoxel_lr: bool,
+    /// The count casts every this many pixels' ray in each direction (the reference's
+    /// `pervoxel_lr_downrate`).
+    #[serde(default = "one")]
+    pub pervoxel_lr_downrate: u32,
 }
 
 fn yes() -> bool {
     true
+}
+
+fn one() -> u32 {
+    1
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -219,6 +234,8 @@ impl TrainConfig {
                 skip_zero_grad: false,
                 deform_grid: true,
                 empty_space_filter: true,
+                pervoxel_lr: false,
+                pervoxel_lr_downrate: 1,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -240,6 +257,8 @@ impl TrainConfig {
                 skip_zero_grad: false,
                 deform_grid: true,
                 empty_space_filter: true,
+                pervoxel_lr: false,
+                pervoxel_lr_downrate: 1,
             },
             effects: Default::default(),
         }
@@ -287,12 +306,15 @@ impl TrainConfig {
         c
     }
 
-    /// [`Preset::Real`]: the paper's stages, downscale 2 and a black background (the authors'
-    /// `white_bkgd = False` for real scenes).
+    /// [`Preset::Real`]: the paper's stages, downscale 2, a black background (the authors'
+    /// `white_bkgd = False` for real scenes) and the view-count learning rate in both
+    /// stages (their `pervoxel_lr`).
     pub fn real() -> Self {
         let mut c = Self::paper();
         c.preset = "real".into();
         c.effects.background = crate::train::effects::Background::Black;
+        c.coarse.pervoxel_lr = true;
+        c.fine.pervoxel_lr = true;
         c
     }
 
@@ -337,388 +359,11 @@ impl TrainConfig {
     }
 }
 
-/// A short name for configuration paths: a `train` flag (and `bench train`'s), a `sweep`
-/// axis, and what `--resume` compares. The one table of them is [`FLAG_ALIASES`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct FlagAlias {
-    /// The `train` flag, where there is one.
-    pub flag: Option<&'static str>,
-    /// The name a sweep axis takes.
-    pub name: &'static str,
-    /// The paths it sets, all to the same value.
-    pub paths: &'static [&'static str],
-    /// A stage length: setting it scales the stage's schedule along
-    /// ([`StageConfig::scale_schedule_to`]).
-    pub stage_length: bool,
-}
+mod flags;
+mod validate;
 
-const fn alias(
-    flag: Option<&'static str>,
-    name: &'static str,
-    paths: &'static [&'static str],
-    stage_length: bool,
-) -> FlagAlias {
-    FlagAlias {
-        flag,
-        name,
-        paths,
-        stage_length,
-    }
-}
-
-/// Every flag and sweep axis that stands for configuration paths.
-pub const FLAG_ALIASES: &[FlagAlias] = &[
-    alias(Some("--downscale"), "downscale", &["downscale"], false),
-    alias(
-        Some("--coarse-iters"),
-        "coarse_iters",
-        &["coarse.iters"],
-        true,
-    ),
-    alias(Some("--fine-iters"), "fine_iters", &["fine.iters"], true),
-    alias(Some("--rays"), "rays", &["coarse.rays", "fine.rays"], false),
-    alias(Some("--seed"), "seed", &["seed"], false),
-    alias(Some("--motion"), "motion", &["effects.motion"], false),
-    alias(
-        Some("--silhouette"),
-        "silhouette",
-        &["coarse.weights.alpha", "fine.weights.alpha"],
-        false,
-    ),
-    alias(
-        Some("--large-motion"),
-        "large_motion",
-        &["effects.large_motion"],
-        false,
-    ),
-    alias(
-        Some("--occlusion"),
-        "occlusion",
-        &["effects.occlusion"],
-        false,
-    ),
-    alias(
-        Some("--view-dependent"),
-        "view_dependent",
-        &["effects.view_dependent"],
-        false,
-    ),
-    alias(
-        Some("--background"),
-        "background",
-        &["effects.background"],
-        false,
-    ),
-    alias(None, "deform_voxels", &["fine.deform_voxels"], false),
-    alias(None, "radiance_voxels", &["fine.radiance_voxels"], false),
-];
-
-impl FlagAlias {
-    /// The alias of `flag` (`--rays`) or of a sweep axis `name` (`rays`).
-    pub fn find(flag_or_name: &str) -> Option<&'static FlagAlias> {
-        FLAG_ALIASES
-            .iter()
-            .find(|a| a.flag == Some(flag_or_name) || a.name == flag_or_name)
-    }
-
-    /// Whether `a` and `b` differ at any of its paths.
-    pub fn differs(&self, a: &TrainConfig, b: &TrainConfig) -> bool {
-        let (a, b) = (serde_json::to_value(a).ok(), serde_json::to_value(b).ok());
-        self.paths.iter().any(|p| {
-            let at = |v: &Option<serde_json::Value>| {
-                v.as_ref()
-                    .and_then(|v| v.pointer(&format!("/{}", p.replace('.', "/"))))
-                    .cloned()
-            };
-            at(&a) != at(&b)
-        })
-    }
-}
-
-impl TrainConfig {
-    /// Sets every path of `alias` to `value` (JSON, or a bare word as a string); a stage
-    /// length scales its stage's schedule along.
-    pub fn set_alias(&mut self, alias: &FlagAlias, value: &str) -> Result<(), ConfigError> {
-        if alias.stage_length {
-            let n: u32 = value.parse().map_err(|_| ConfigError::BadValue {
-                key: alias.paths[0].into(),
-                value: value.into(),
-                message: "not a whole number".into(),
-            })?;
-            for path in alias.paths {
-                match path.split('.').next() {
-                    Some("coarse") => self.coarse.scale_schedule_to(n),
-                    _ => self.fine.scale_schedule_to(n),
-                }
-            }
-            return Ok(());
-        }
-        for path in alias.paths {
-            self.set(path, value)?;
-        }
-        Ok(())
-    }
-
-    /// Sets the field at `key` (a dotted path such as `fine.deform_voxels`) from `value`
-    /// (JSON, or a bare string), keeping the result a valid configuration document.
-    pub fn set(&mut self, key: &str, value: &str) -> Result<(), ConfigError> {
-        let mut doc = serde_json::to_value(&*self).map_err(|e| invalid(key, e.to_string()))?;
-        let mut node = &mut doc;
-        let mut path = Vec::new();
-        for part in key.split('.') {
-            path.push(part);
-            let here = path.join(".");
-            let obj = node
-                .as_object_mut()
-                .ok_or_else(|| invalid(&here, "is not a group of fields"))?;
-            let known = obj.keys().cloned().collect::<Vec<_>>().join(", ");
-            node = obj.get_mut(part).ok_or_else(|| ConfigError::UnknownKey {
-                key: here.clone(),
-                known,
-            })?;
-        }
-        let parsed = serde_json::from_str::<serde_json::Value>(value)
-            .unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
-        *node = parsed;
-        *self = serde_json::from_value(doc).map_err(|e| ConfigError::BadValue {
-            key: key.into(),
-            value: value.into(),
-            message: e.to_string(),
-        })?;
-        Ok(())
-    }
-
-    /// Refuses values that cannot train: zero steps, rays or budgets, non-positive learning
-    /// rates or decay, alpha_init outside (0, 1), scaling steps out of order or past the
-    /// stage's end, and (with `budget`) a grid channel over the device's largest buffer.
-    pub fn validate(&self, budget: Option<DeviceBudget>) -> Result<(), ConfigError> {
-        if self.downscale == 0 {
-            return Err(invalid("downscale", "must be at least 1"));
-        }
-        if self.log_every == 0 {
-            return Err(invalid("log_every", "must be at least 1"));
-        }
-        for (name, s) in [("coarse", &self.coarse), ("fine", &self.fine)] {
-            s.validate(name, budget)?;
-        }
-        Ok(())
-    }
-}
-
-/// Image sides (pixels, after downscaling) under which training is refused: too few pixels
-/// for a grid or a silhouette to mean anything.
-pub const MIN_TRAINING_SIDE: u32 = 16;
-/// Image sides under which training is warned of: the run works, but the images hold little
-/// of the scene.
-pub const SMALL_TRAINING_SIDE: u32 = 32;
-
-impl TrainConfig {
-    /// Checks the size the images train at, `width` x `height` after this configuration's
-    /// downscale of images of `source` size: an error under [`MIN_TRAINING_SIDE`] pixels a
-    /// side, a warning (returned) under [`SMALL_TRAINING_SIDE`]; both name the downscale,
-    /// the preset it came from, the flag that changes it and a downscale that fits.
-    pub fn check_training_size(
-        &self,
-        width: u32,
-        height: u32,
-        source: (u32, u32),
-    ) -> Result<Option<String>, ConfigError> {
-        let side = width.min(height);
-        if side >= SMALL_TRAINING_SIDE {
-            return Ok(None);
-        }
-        let source_side = source.0.min(source.1);
-        let fitting = (source_side / SMALL_TRAINING_SIDE).max(1);
-        let advice = if fitting < self.downscale {
-            format!(
-                "--downscale {fitting} trains at {}x{}",
-                source.0 / fitting,
-                source.1 / fitting
-            )
-        } else {
-            format!("the images themselves are {}x{}", source.0, source.1)
-        };
-        let what = format!(
-            "downscale {} (the '{}' configuration's; --downscale sets it) turns the {}x{} images into {width}x{height}, under {} pixels a side; {advice}",
-            self.downscale,
-            self.preset,
-            source.0,
-            source.1,
-            if side < MIN_TRAINING_SIDE { MIN_TRAINING_SIDE } else { SMALL_TRAINING_SIDE },
-        );
-        if side < MIN_TRAINING_SIDE {
-            return Err(invalid(
-                "downscale",
-                format!("{what}: too few pixels to train on"),
-            ));
-        }
-        Ok(Some(format!(
-            "{what}: the run will see little of the scene"
-        )))
-    }
-}
-
-impl TrainConfig {
-    /// An upper bound on the disk space the run's checkpoints take at once (bytes): the
-    /// coarse file, and twice the fine one (the rolling checkpoint and the new copy that
-    /// replaces it). Parameters with their two Adam moments in f32, 10% and 1 MiB over for
-    /// grid rounding, masks and metadata.
-    pub fn checkpoint_disk_bytes(&self) -> u64 {
-        use crate::shared::MlpShape;
-        let stage = |s: &StageConfig, colour_channels: u64, colour_mlp: u64| {
-            let params = s.radiance_voxels * (1 + colour_channels)
-                + s.deform_voxels * crate::model::DEFORM_CHANNELS as u64
-                + MlpShape::DEFORMATION.n_params() as u64
-                + colour_mlp;
-            params * 3 * 4 * 11 / 10 + (1 << 20)
-        };
-        stage(&self.coarse, 3, 0)
-            + 2 * stage(
-                &self.fine,
-                crate::model::FEATURE_CHANNELS as u64,
-                MlpShape::COLOR.n_params() as u64,
-            )
-    }
-}
-
-impl StageConfig {
-    fn validate(&self, stage: &str, budget: Option<DeviceBudget>) -> Result<(), ConfigError> {
-        let key = |f: &str| format!("{stage}.{f}");
-        let positive = |f: &str, v: f64| {
-            if v > 0.0 && v.is_finite() {
-                Ok(())
-            } else {
-                Err(invalid(
-                    key(f),
-                    format!("is {v}; it must be a positive number"),
-                ))
-            }
-        };
-        if self.iters == 0 {
-            return Err(invalid(
-                key("iters"),
-                "is 0; a stage needs at least one step",
-            ));
-        }
-        if self.rays == 0 {
-            return Err(invalid(key("rays"), "is 0; a batch needs at least one ray"));
-        }
-        positive("lr_grid", self.lr_grid)?;
-        positive("lr_mlp", self.lr_mlp)?;
-        positive("lr_decay_steps", self.lr_decay_steps)?;
-        positive("stepsize", self.stepsize as f64)?;
-        if !(self.alpha_init > 0.0 && self.alpha_init < 1.0) {
-            return Err(invalid(
-                key("alpha_init"),
-                format!("is {}; it must lie in (0, 1)", self.alpha_init),
-            ));
-        }
-        if !(0.0..1.0).contains(&self.fast_color_thres) {
-            return Err(invalid(
-                key("fast_color_thres"),
-                format!("is {}; it must lie in [0, 1)", self.fast_color_thres),
-            ));
-        }
-        for (f, v) in [
-            ("radiance_voxels", Some(self.radiance_voxels)),
-            ("deform_voxels", Some(self.deform_voxels)),
-            ("radiance_voxels_base", self.radiance_voxels_base),
-            ("deform_voxels_base", self.deform_voxels_base),
-        ] {
-            if let Some(v) = v {
-                if v < 8 {
-                    return Err(invalid(
-                        key(f),
-                        format!("is {v}; a grid needs at least 8 voxels (2 per axis)"),
-                    ));
-                }
-            }
-        }
-        let w = &self.weights;
-        for (f, v) in [
-            ("bg", w.bg),
-            ("alpha", w.alpha),
-            ("deform_norm", w.deform_norm),
-            ("deform_tv", w.deform_tv),
-            ("canonical", w.canonical),
-            ("ptc", w.ptc),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err(invalid(
-                    key(&format!("weights.{f}")),
-                    format!("is {v}; a loss weight must be finite and at least 0"),
-                ));
-            }
-        }
-        let mut last = 0;
-        for &s in &self.scaling_steps {
-            if s <= last {
-                return Err(invalid(
-                    key("scaling_steps"),
-                    format!("{:?} must be increasing and above 0", self.scaling_steps),
-                ));
-            }
-            if s >= self.iters {
-                return Err(invalid(
-                    key("scaling_steps"),
-                    format!("step {s} is past the stage's end (iters = {})", self.iters),
-                ));
-            }
-            last = s;
-        }
-        if let Some(b) = budget {
-            // One channel of a grid is one buffer; the largest is a radiance or deformation
-            // channel at the full budget (about budget voxels, up to a few percent more).
-            for (f, v) in [
-                ("radiance_voxels", self.radiance_voxels),
-                ("deform_voxels", self.deform_voxels),
-            ] {
-                let bytes = v.saturating_mul(4) + v / 8;
-                if bytes > b.max_buffer_bytes {
-                    return Err(invalid(key(f), format!("is {v}: one grid channel would take about {} MiB, over the device's largest buffer of {} MiB", bytes >> 20, b.max_buffer_bytes >> 20)));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Sets the stage's length to `iters` and scales what is counted in steps along with it:
-    /// the progressive scaling steps, the learning-rate decay and the progressive image
-    /// sampling's pace, so a shorter run passes through the same schedule. Scaling steps
-    /// that round onto each other or onto either end are dropped; the image pace stays at
-    /// least one step per image.
-    pub fn scale_schedule_to(&mut self, iters: u32) {
-        let factor = iters as f64 / self.iters.max(1) as f64;
-        let mut steps: Vec<u32> = self
-            .scaling_steps
-            .iter()
-            .map(|&s| (s as f64 * factor).round() as u32)
-            .filter(|&s| s > 0 && s < iters)
-            .collect();
-        steps.dedup();
-        self.scaling_steps = steps;
-        self.lr_decay_steps *= factor;
-        if self.images_every > 0 {
-            self.images_every = ((self.images_every as f64 * factor).round() as u32).max(1);
-        }
-        self.iters = iters;
-    }
-
-    /// Learning-rate factor at `step`.
-    pub fn lr_scale(&self, step: u32) -> f64 {
-        0.1f64.powf(step as f64 / self.lr_decay_steps)
-    }
-
-    /// Training images visible at `step` under progressive image sampling.
-    pub fn images_at(&self, step: u32, n_images: u32) -> u32 {
-        if self.images_every == 0 {
-            return n_images;
-        }
-        self.images_min
-            .max(step / self.images_every)
-            .clamp(1, n_images)
-    }
-}
+pub use flags::{FlagAlias, FLAG_ALIASES};
+pub use validate::{MIN_TRAINING_SIDE, SMALL_TRAINING_SIDE};
 
 #[cfg(test)]
 mod tests {
