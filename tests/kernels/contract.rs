@@ -1,6 +1,6 @@
-//! The Rust<->WGSL contract: every uniform struct a kernel wrapper uploads has the size and
-//! field offsets of the WGSL struct it fills (reflected with naga), and every uniform a shader
-//! declares has a Rust side listed in `ndvg_core::gpu::contract`.
+//! The Rust<->WGSL contract: every uniform struct generated from the shaders
+//! (`ndvg_core::kernels::uniforms`, build.rs) has the size, members and offsets of the WGSL
+//! struct it fills (reflected with naga here), and every uniform a shader declares has one.
 use ndvg_core::gpu::shader_source;
 
 /// The text of `struct NAME { ... }` in `source`.
@@ -37,11 +37,7 @@ fn reflect(source: &str, name: &str) -> (u32, Vec<(String, u32)>) {
 
 #[test]
 fn every_uniform_struct_matches_its_shader() {
-    let layouts = [
-        ndvg_core::kernels::uniform_layouts(),
-        ndvg_core::model::uniform_layouts(),
-    ]
-    .concat();
+    let layouts = ndvg_core::kernels::uniforms::layouts();
     for l in &layouts {
         let source = shader_source(l.shader).expect("shader source");
         let (size, members) = reflect(source, l.wgsl_struct);
@@ -51,44 +47,28 @@ fn every_uniform_struct_matches_its_shader() {
             "{what}: Rust writes {} bytes, WGSL reads {size}",
             l.size
         );
-        for (field, offset) in &l.fields {
-            let m = members
-                .iter()
-                .find(|(n, _)| n == field)
-                .unwrap_or_else(|| panic!("{what}: no member '{field}' (members: {members:?})"));
-            assert_eq!(
-                *offset as u32, m.1,
-                "{what}: '{field}' at byte {offset} in Rust, {} in WGSL",
-                m.1
-            );
-        }
-        let named: Vec<&String> = members
+        let rust: Vec<(String, u32)> = l
+            .fields
             .iter()
-            .map(|(n, _)| n)
-            .filter(|n| !n.starts_with('_'))
+            .map(|(f, o)| (f.to_string(), *o as u32))
             .collect();
         assert_eq!(
-            named.len(),
-            l.fields.len(),
-            "{what}: WGSL members {named:?}, Rust fields {:?}",
-            l.fields
+            rust, members,
+            "{what}: Rust members and offsets against WGSL's"
         );
     }
-    // Every `var<uniform> X: T;` of every shader is covered.
-    for shader in [
-        "adam",
-        "composite",
-        "encoding",
-        "grid_ops",
-        "grid_sample",
-        "losses",
-        "mlp_layout",
-        "ndvg",
-        "rays",
-        "scan",
-        "total_variation",
-    ] {
-        let source = shader_source(shader).unwrap();
+    // Every `var<uniform> X: T;` (T a struct) of every shader is generated.
+    let shaders =
+        std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders")).expect("shaders/");
+    let mut uniforms = 0;
+    for entry in shaders {
+        let path = entry.expect("entry").path();
+        let shader = path
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .expect("name")
+            .to_string();
+        let source = shader_source(&shader).expect("an embedded shader for every file");
         for line in source.lines().filter(|l| l.contains("var<uniform>")) {
             let ty = line
                 .rsplit(':')
@@ -97,9 +77,21 @@ fn every_uniform_struct_matches_its_shader() {
                 .trim()
                 .trim_end_matches(';')
                 .trim();
-            assert!(layouts.iter().any(|l| l.shader == shader && l.wgsl_struct == ty), "{shader}.wgsl: uniform of type {ty} has no Rust layout in ndvg_core::gpu::contract");
+            if ty.starts_with("array<") {
+                continue;
+            }
+            uniforms += 1;
+            assert!(
+                layouts.iter().any(|l| l.shader == shader && l.wgsl_struct == ty),
+                "{shader}.wgsl: uniform of type {ty} has no generated struct in ndvg_core::kernels::uniforms"
+            );
         }
     }
+    assert!(
+        uniforms >= layouts.len(),
+        "{uniforms} uniforms, {} structs",
+        layouts.len()
+    );
     println!("{} uniform structs match their shaders", layouts.len());
 }
 

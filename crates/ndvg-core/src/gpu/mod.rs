@@ -3,7 +3,6 @@
 
 mod bindings;
 mod context;
-pub mod contract;
 mod kernel;
 mod late_read;
 mod profiler;

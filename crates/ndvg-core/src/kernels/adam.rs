@@ -3,35 +3,10 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::uniforms::adam::{GuardParams, Params};
 use crate::{NdvgError, Result};
 
 pub use crate::shared::AdamHyper;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    skip_zero_grad: u32,
-    lr: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    bias_correction1: f32,
-    bias_correction2: f32,
-    guard_len: u32,
-    lr_scaled: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct GuardParams {
-    n: u32,
-    slot: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
 
 pub struct Adam {
     step: Arc<ComputeKernel>,
@@ -111,8 +86,7 @@ impl Adam {
             bias_correction2: (1.0 - h.beta2.powi(t as i32)) as f32,
             guard_len,
             lr_scaled: lr_scale.is_some() as u32,
-            _pad1: 0,
-            _pad2: 0,
+            ..bytemuck::Zeroable::zeroed()
         };
         if guard_len as usize > guard.len {
             return Err(NdvgError::invalid(
@@ -157,8 +131,7 @@ impl Adam {
             &GuardParams {
                 n: grad.len as u32,
                 slot,
-                _pad0: 0,
-                _pad1: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         self.check_finite.dispatch(
@@ -197,8 +170,7 @@ impl Adam {
             &GuardParams {
                 n: groups,
                 slot: 0,
-                _pad0: 0,
-                _pad1: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         self.tally_guard.dispatch(
@@ -212,27 +184,4 @@ impl Adam {
             [1, 1, 1],
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![
-        crate::gpu::contract::uniform_layout!(
-            "adam",
-            "Params",
-            Params {
-                n,
-                skip_zero_grad,
-                lr,
-                beta1,
-                beta2,
-                eps,
-                bias_correction1,
-                bias_correction2,
-                guard_len,
-                lr_scaled
-            }
-        ),
-        crate::gpu::contract::uniform_layout!("adam", "GuardParams", GuardParams { n, slot }),
-    ]
 }

@@ -4,25 +4,13 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::uniforms::composite::Params;
 use crate::{NdvgError, Result};
 
 pub use crate::shared::CompositeSettings;
 
 /// The compositor's row widths (defined in [`crate::shared::rows`], which every shader sees).
 pub use crate::shared::rows::{MARCH_STATE, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n_rays: u32,
-    use_grad_weights: u32,
-    shift: f32,
-    interval: f32,
-    bg: f32,
-    far: f32,
-    t_stop: f32,
-    _pad: u32,
-}
 
 pub struct Compositor {
     forward: Arc<ComputeKernel>,
@@ -40,7 +28,7 @@ fn params(s: &CompositeSettings, n_rays: u32, use_grad_weights: bool) -> Params 
         bg: s.bg as f32,
         far: s.far as f32,
         t_stop: s.t_stop as f32,
-        _pad: 0,
+        ..bytemuck::Zeroable::zeroed()
     }
 }
 
@@ -274,21 +262,4 @@ impl Marcher {
             groups_1d(n_rays as u64, 64),
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "composite",
-        "Params",
-        Params {
-            n_rays,
-            use_grad_weights,
-            shift,
-            interval,
-            bg,
-            far,
-            t_stop
-        }
-    )]
 }

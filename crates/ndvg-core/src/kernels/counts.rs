@@ -5,23 +5,8 @@
 use std::sync::Arc;
 
 use crate::gpu::{ComputeKernel, DeviceRows, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::uniforms::counts::{Params, TallyParams};
 use crate::{NdvgError, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    capacity: u32,
-    n_sizes: u32,
-    _pad: [u32; 2],
-    sizes: [u32; DeviceRows::MAX_SIZES],
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct TallyParams {
-    slot: u32,
-    _pad: [u32; 3],
-}
 
 pub struct RowCounter {
     row_args: Arc<ComputeKernel>,
@@ -51,7 +36,13 @@ impl RowCounter {
                 format!("slot {slot} of '{}' ({} words)", tally.label, tally.len),
             ));
         }
-        let u = crate::gpu_uniform(ctx, &TallyParams { slot, _pad: [0; 3] });
+        let u = crate::gpu_uniform(
+            ctx,
+            &TallyParams {
+                slot,
+                ..bytemuck::Zeroable::zeroed()
+            },
+        );
         self.add_count.dispatch(
             ctx,
             enc,
@@ -85,15 +76,18 @@ impl RowCounter {
                 ),
             ));
         }
-        let mut sizes = [0u32; DeviceRows::MAX_SIZES];
-        sizes[..n_sizes].copy_from_slice(&rows.rows_per_group);
+        // Four records' sizes to a vec4, as the shader reads them.
+        let mut sizes = [[0u32; 4]; DeviceRows::MAX_SIZES / 4];
+        for (k, &per) in rows.rows_per_group.iter().enumerate() {
+            sizes[k / 4][k % 4] = per;
+        }
         let u = crate::gpu_uniform(
             ctx,
             &Params {
                 capacity: rows.capacity,
                 n_sizes: n_sizes as u32,
-                _pad: [0; 2],
                 sizes,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         self.row_args.dispatch(
@@ -107,20 +101,4 @@ impl RowCounter {
             [1, 1, 1],
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![
-        crate::gpu::contract::uniform_layout!(
-            "counts",
-            "Params",
-            Params {
-                capacity,
-                n_sizes,
-                sizes
-            }
-        ),
-        crate::gpu::contract::uniform_layout!("counts", "TallyParams", TallyParams { slot }),
-    ]
 }

@@ -3,24 +3,9 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, KernelSpec, Rows};
+use crate::kernels::uniforms::encoding::Params;
 use crate::kernels::MatrixView;
 use crate::Result;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n_rows: u32,
-    dims: u32,
-    n_freqs: u32,
-    in_stride: u32,
-    in_offset: u32,
-    out_stride: u32,
-    out_offset: u32,
-    accumulate: u32,
-    gin_stride: u32,
-    gin_offset: u32,
-    _pad: [u32; 2],
-}
 
 /// Rows per workgroup.
 pub const WG: u32 = 64;
@@ -63,7 +48,7 @@ impl PositionalEncoding {
             accumulate: accumulate as u32,
             gin_stride: grad_input.stride,
             gin_offset: grad_input.offset,
-            _pad: [0; 2],
+            ..bytemuck::Zeroable::zeroed()
         }
     }
 
@@ -149,24 +134,4 @@ impl PositionalEncoding {
             WG,
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "encoding",
-        "Params",
-        Params {
-            n_rows,
-            dims,
-            n_freqs,
-            in_stride,
-            in_offset,
-            out_stride,
-            out_offset,
-            accumulate,
-            gin_stride,
-            gin_offset
-        }
-    )]
 }

@@ -3,6 +3,7 @@
 use std::sync::Arc;
 
 use crate::gpu::{ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::uniforms::grid_sample::Params;
 use crate::kernels::MatrixView;
 use crate::shared::GridShape;
 use crate::{NdvgError, Result};
@@ -255,21 +256,6 @@ fn transpose(m: &[f32], rows: usize) -> Vec<f32> {
     out
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    res: [u32; 3],
-    n_points: u32,
-    xyz_min: [f32; 3],
-    channels: u32,
-    xyz_max: [f32; 3],
-    row_stride: u32,
-    first_channel: u32,
-    point_grad: u32,
-    point_stride: u32,
-    _pad: u32,
-}
-
 /// Points per workgroup of the sampling kernels.
 pub const WG: u32 = 64;
 
@@ -335,7 +321,7 @@ impl GridSample {
             first_channel: col + chunk.first_channel,
             point_grad: point_grad as u32,
             point_stride,
-            _pad: 0,
+            ..bytemuck::Zeroable::zeroed()
         }
     }
 
@@ -459,23 +445,4 @@ impl GridSample {
         }
         Ok(())
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "grid_sample",
-        "Params",
-        Params {
-            res,
-            n_points,
-            xyz_min,
-            channels,
-            xyz_max,
-            row_stride,
-            first_channel,
-            point_grad,
-            point_stride
-        }
-    )]
 }

@@ -3,17 +3,9 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, KernelSpec};
+use crate::kernels::uniforms::grid_ops::Params;
 use crate::kernels::DenseGrid;
 use crate::{NdvgError, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    src_res: [u32; 3],
-    channels: u32,
-    dst_res: [u32; 3],
-    n_out: u32,
-}
 
 pub struct GridOps {
     resample: Arc<ComputeKernel>,
@@ -157,18 +149,4 @@ impl GridOps {
         self.run(&self.max_pool, ctx, src, &dst)?;
         Ok(dst)
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "grid_ops",
-        "Params",
-        Params {
-            src_res,
-            channels,
-            dst_res,
-            n_out
-        }
-    )]
 }

@@ -8,26 +8,11 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::uniforms::mlp_layout::Params;
 use crate::kernels::MatrixView;
 use crate::{NdvgError, Result};
 
 pub use crate::shared::{EncodedSegment, InputEncoding, MlpKernels, MlpShape};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n_rows: u32,
-    in_stride: u32,
-    in_offset: u32,
-    out_stride: u32,
-    out_offset: u32,
-    input_grad_v4: u32,
-    n_slots: u32,
-    n_params_v4: u32,
-    gin_stride: u32,
-    gin_offset: u32,
-    _pad: [u32; 2],
-}
 
 /// Rows per forward workgroup.
 const WG: u32 = 64;
@@ -437,7 +422,7 @@ impl Mlp {
             n_params_v4: self.n_params_v4(),
             gin_stride: input.stride,
             gin_offset: input.offset,
-            _pad: [0; 2],
+            ..bytemuck::Zeroable::zeroed()
         };
         let u = crate::gpu_uniform(ctx, &p);
         let mut bindings = vec![
@@ -519,7 +504,7 @@ impl Mlp {
             n_params_v4: self.n_params_v4(),
             gin_stride: grad_input.as_ref().map_or(input.stride, |g| g.stride),
             gin_offset: grad_input.as_ref().map_or(input.offset, |g| g.offset),
-            _pad: [0; 2],
+            ..bytemuck::Zeroable::zeroed()
         };
         let gi = grad_input
             .map(|g| g.tensor)
@@ -802,24 +787,4 @@ impl UniformWeights {
             .map(|(n, r)| (n, params_t.range(r.0, r.1)))
             .collect()
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "mlp_layout",
-        "Params",
-        Params {
-            n_rows,
-            in_stride,
-            in_offset,
-            out_stride,
-            out_offset,
-            input_grad_v4,
-            n_slots,
-            n_params_v4,
-            gin_stride,
-            gin_offset
-        }
-    )]
 }

@@ -12,6 +12,7 @@ pub mod mlp;
 pub mod rays;
 pub mod scan;
 pub mod total_variation;
+pub mod uniforms;
 
 pub use adam::{Adam, AdamHyper};
 pub use composite::{CompositeSettings, Compositor, Marcher};
@@ -86,22 +87,4 @@ impl<'a> MatrixView<'a> {
         }
         Ok(())
     }
-}
-
-/// Every uniform struct of the kernel wrappers (the contract test checks them against the
-/// shaders).
-pub fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    [
-        adam::uniform_layouts(),
-        composite::uniform_layouts(),
-        counts::uniform_layouts(),
-        encoding::uniform_layouts(),
-        grid::uniform_layouts(),
-        grid_ops::uniform_layouts(),
-        mlp::uniform_layouts(),
-        rays::uniform_layouts(),
-        scan::uniform_layouts(),
-        total_variation::uniform_layouts(),
-    ]
-    .concat()
 }

@@ -13,31 +13,9 @@ use std::sync::Arc;
 
 use crate::data::{Aabb, Camera};
 use crate::gpu::{groups_1d, ComputeKernel, DeviceRows, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::uniforms::rays::Params;
 use crate::kernels::{RowCounter, Scan};
 use crate::{NdvgError, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    box_min: [f32; 3],
-    n_rays: u32,
-    box_max: [f32; 3],
-    steps_per_ray: u32,
-    mask_min: [f32; 3],
-    use_mask: u32,
-    mask_max: [f32; 3],
-    seed: u32,
-    mask_res: [u32; 3],
-    jitter: u32,
-    near: f32,
-    far: f32,
-    step_dist: f32,
-    n_samples: u32,
-    ray_offset: u32,
-    step_offset: u32,
-    step_limit: u32,
-    _pad: u32,
-}
 
 /// Floats per ray record on the GPU (origin, t_min, dir, t_max, jitter, padding).
 pub const RAY_FLOATS: usize = crate::shared::rows::RAY_FLOATS as usize;
@@ -534,7 +512,7 @@ impl RaySampler {
             ray_offset: batch.first_ray,
             step_offset,
             step_limit: s.steps_per_ray,
-            _pad: 0,
+            ..bytemuck::Zeroable::zeroed()
         }
     }
 
@@ -706,33 +684,6 @@ impl RaySampler {
         batch.on_device = true;
         Ok(())
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "rays",
-        "Params",
-        Params {
-            box_min,
-            n_rays,
-            box_max,
-            steps_per_ray,
-            mask_min,
-            use_mask,
-            mask_max,
-            seed,
-            mask_res,
-            jitter,
-            near,
-            far,
-            step_dist,
-            n_samples,
-            ray_offset,
-            step_offset,
-            step_limit
-        }
-    )]
 }
 
 #[cfg(test)]

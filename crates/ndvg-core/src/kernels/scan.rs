@@ -4,16 +4,8 @@
 use std::sync::{Arc, Mutex};
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::uniforms::scan::Params;
 use crate::{NdvgError, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    binarize: u32,
-    has_offsets: u32,
-    _pad: u32,
-}
 
 /// Invocations per scan workgroup (WG in the shader).
 const WORKGROUP: u32 = 256;
@@ -124,7 +116,7 @@ impl Scan {
                     n,
                     binarize: binarize as u32,
                     has_offsets: 1,
-                    _pad: 0,
+                    ..bytemuck::Zeroable::zeroed()
                 },
             );
             self.add_offsets.dispatch(
@@ -177,7 +169,7 @@ impl Scan {
                 n,
                 binarize: binarize as u32,
                 has_offsets: 0,
-                _pad: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         self.scan_blocks.dispatch(
@@ -237,7 +229,7 @@ impl Scan {
                 n,
                 binarize: 1,
                 has_offsets: offsets.is_some() as u32,
-                _pad: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         // With one block there are no offsets to read: prefix stands in for the binding.
@@ -256,17 +248,4 @@ impl Scan {
             groups_1d(n as u64, WORKGROUP),
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "scan",
-        "Params",
-        Params {
-            n,
-            binarize,
-            has_offsets
-        }
-    )]
 }

@@ -3,18 +3,10 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec};
+use crate::kernels::uniforms::total_variation::Params;
 use crate::kernels::DenseGrid;
 use crate::shared::stencil_counts;
 use crate::{NdvgError, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    res: [u32; 3],
-    n: u32,
-    coef: [f32; 3],
-    channels: u32,
-}
 
 const WG: u32 = 256;
 
@@ -108,18 +100,4 @@ impl TotalVariation {
         }
         Ok(total)
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![crate::gpu::contract::uniform_layout!(
-        "total_variation",
-        "Params",
-        Params {
-            res,
-            n,
-            coef,
-            channels
-        }
-    )]
 }

@@ -4,17 +4,9 @@
 use std::sync::Arc;
 
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::uniforms::ndvg::{CopyParams, MaskParams, Params, RowParams};
 use crate::kernels::MatrixView;
 use crate::Result;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    /// The warp kernels: 1 where w_occ = sigmoid(logit), 0 where w_occ = 1.
-    occlusion: u32,
-    _pad: [u32; 2],
-}
 
 pub struct Glue {
     gather_time: Arc<ComputeKernel>,
@@ -33,28 +25,6 @@ pub struct Glue {
     copy_columns: Arc<ComputeKernel>,
     /// Bound as the mask where there is none (the kernel then tests the box alone).
     no_mask: GpuTensor,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct CopyParams {
-    n: u32,
-    width: u32,
-    src_stride: u32,
-    src_offset: u32,
-    dst_stride: u32,
-    dst_offset: u32,
-    gather: u32,
-    _pad: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RowParams {
-    n: u32,
-    width: u32,
-    value: f32,
-    scale: f32,
 }
 
 /// Rows per workgroup of every glue kernel.
@@ -77,28 +47,13 @@ fn rows(ctx: &GpuContext, n: u32, width: u32, value: f32, scale: f32) -> crate::
     )
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct MaskParams {
-    lo: [f32; 3],
-    n: u32,
-    hi: [f32; 3],
-    has_mask: u32,
-    res: [u32; 3],
-    _pad1: u32,
-    box_lo: [f32; 3],
-    _pad2: u32,
-    box_hi: [f32; 3],
-    _pad3: u32,
-}
-
 fn u(ctx: &GpuContext, n: u32) -> crate::gpu::UniformSlice {
     crate::gpu_uniform(
         ctx,
         &Params {
             n,
             occlusion: 0,
-            _pad: [0; 2],
+            ..bytemuck::Zeroable::zeroed()
         },
     )
 }
@@ -110,7 +65,7 @@ fn warp_params(ctx: &GpuContext, n: u32, occlusion: bool) -> crate::gpu::Uniform
         &Params {
             n,
             occlusion: occlusion as u32,
-            _pad: [0; 2],
+            ..bytemuck::Zeroable::zeroed()
         },
     )
 }
@@ -361,11 +316,9 @@ impl Glue {
             hi,
             has_mask: mask.is_some() as u32,
             res,
-            _pad1: 0,
             box_lo: bounds.min.to_array(),
-            _pad2: 0,
             box_hi: bounds.max.to_array(),
-            _pad3: 0,
+            ..bytemuck::Zeroable::zeroed()
         };
         let b = crate::gpu_uniform(ctx, &p);
         let bits = mask.map_or(&self.no_mask, |m| &m.data);
@@ -491,7 +444,7 @@ impl Glue {
             dst_stride: dst.stride,
             dst_offset: dst.offset,
             gather: idx.is_some() as u32,
-            _pad: 0,
+            ..bytemuck::Zeroable::zeroed()
         };
         let u = crate::gpu_uniform(ctx, &p);
         // Without an index the kernel never reads rows_idx, but it is bound: src stands in.
@@ -547,47 +500,4 @@ impl Glue {
         self.scatter_color
             .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![
-        crate::gpu::contract::uniform_layout!("ndvg", "Params", Params { n, occlusion }),
-        crate::gpu::contract::uniform_layout!(
-            "ndvg",
-            "RowParams",
-            RowParams {
-                n,
-                width,
-                value,
-                scale
-            }
-        ),
-        crate::gpu::contract::uniform_layout!(
-            "ndvg",
-            "MaskParams",
-            MaskParams {
-                lo,
-                n,
-                hi,
-                has_mask,
-                res,
-                box_lo,
-                box_hi
-            }
-        ),
-        crate::gpu::contract::uniform_layout!(
-            "ndvg",
-            "CopyParams",
-            CopyParams {
-                n,
-                width,
-                src_stride,
-                src_offset,
-                dst_stride,
-                dst_offset,
-                gather
-            }
-        ),
-    ]
 }

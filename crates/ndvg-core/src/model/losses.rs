@@ -8,49 +8,11 @@ use std::sync::Arc;
 
 use super::LossScope;
 use crate::gpu::{groups_1d, ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
+use crate::kernels::uniforms::losses::{PtcParams, RayLossParams, RegParams, SumParams};
 
 /// Rays or samples per workgroup of the loss kernels.
 const WG: u32 = 64;
 use crate::Result;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RayLossParams {
-    n_rays: u32,
-    loss_rays: u32,
-    bg_weight: f32,
-    alpha_weight: f32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RegParams {
-    n: u32,
-    n_rays: u32,
-    slots_per_ray: u32,
-    canonical_rays: u32,
-    norm_weight: f32,
-    can_weight: f32,
-    _pad1: [u32; 2],
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PtcParams {
-    n: u32,
-    threshold: f32,
-    scale: f32,
-    _pad: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SumParams {
-    n: u32,
-    width: u32,
-    slot: u32,
-    _pad: u32,
-}
 
 /// Where each term's total sits in a step's loss totals ([`Losses::sum_columns`]).
 pub mod totals {
@@ -119,7 +81,7 @@ impl Losses {
                 n,
                 width,
                 slot,
-                _pad: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         // One workgroup per column, whatever the count: a device count goes into the block.
@@ -206,7 +168,7 @@ impl Losses {
                 canonical_rays: scope.canonical_rays,
                 norm_weight,
                 can_weight,
-                _pad1: [0; 2],
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         let bindings = [
@@ -253,7 +215,7 @@ impl Losses {
                 n: n.bound(),
                 threshold,
                 scale: weight / scope.rays.max(1) as f32,
-                _pad: 0,
+                ..bytemuck::Zeroable::zeroed()
             },
         );
         let bindings = [
@@ -275,42 +237,4 @@ impl Losses {
             WG,
         )
     }
-}
-
-/// The uniform structs this module uploads (checked against the shaders by a test).
-pub(crate) fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    vec![
-        crate::gpu::contract::uniform_layout!(
-            "losses",
-            "RayLossParams",
-            RayLossParams {
-                n_rays,
-                loss_rays,
-                bg_weight,
-                alpha_weight
-            }
-        ),
-        crate::gpu::contract::uniform_layout!(
-            "losses",
-            "RegParams",
-            RegParams {
-                n,
-                n_rays,
-                slots_per_ray,
-                canonical_rays,
-                norm_weight,
-                can_weight
-            }
-        ),
-        crate::gpu::contract::uniform_layout!(
-            "losses",
-            "PtcParams",
-            PtcParams {
-                n,
-                threshold,
-                scale
-            }
-        ),
-        crate::gpu::contract::uniform_layout!("losses", "SumParams", SumParams { n, width, slot }),
-    ]
 }

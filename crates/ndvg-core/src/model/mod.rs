@@ -412,11 +412,6 @@ fn chunk_pairs<'a>(p: &'a DenseGrid, g: &'a DenseGrid) -> Vec<(&'a GpuTensor, &'
         .collect()
 }
 
-/// Every uniform struct of the model's own kernels (its glue and losses).
-pub fn uniform_layouts() -> Vec<crate::gpu::contract::UniformLayout> {
-    [glue::uniform_layouts(), losses::uniform_layouts()].concat()
-}
-
 impl Model {
     /// A model from host tensors (channel-major grids, flat MLPs), with gradient buffers:
     /// the deformation module where there is one, the density and the colour part over the
