@@ -307,14 +307,16 @@ impl TrainConfig {
     }
 
     /// [`Preset::Real`]: the paper's stages, downscale 2, a black background (the authors'
-    /// `white_bkgd = False` for real scenes) and the view-count learning rate in both
-    /// stages (their `pervoxel_lr`).
+    /// `white_bkgd = False` for real scenes), the view-count learning rate in both stages
+    /// (their `pervoxel_lr`) and a coarse stage that adds an image every 15 steps.
     pub fn real() -> Self {
         let mut c = Self::paper();
         c.preset = "real".into();
         c.effects.background = crate::train::effects::Background::Black;
         c.coarse.pervoxel_lr = true;
         c.fine.pervoxel_lr = true;
+        // Their real-scene coarse stage adds a training image every 15 steps, not 30.
+        c.coarse.images_every = 15;
         c
     }
 
@@ -491,8 +493,12 @@ mod tests {
         ] {
             p.config().validate(None).unwrap();
         }
-        // The real-scene preset differs from the paper's only in its name and background.
+        // The real-scene preset is the paper's on black, with the authors' real-scene
+        // view-count rate and progressive images (configs/expspaper/hypernerf/settings.py).
         let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
+        assert!(real.coarse.pervoxel_lr && real.fine.pervoxel_lr);
+        assert!(!paper.coarse.pervoxel_lr && !TrainConfig::tiny().fine.pervoxel_lr);
+        assert_eq!((real.coarse.images_min, real.coarse.images_every), (10, 15));
         assert_eq!(
             (
                 real.fine.iters,
@@ -507,8 +513,9 @@ mod tests {
                 crate::train::effects::Background::Black
             )
         );
-        let cases: [(&str, &str, &str); 8] = [
+        let cases: [(&str, &str, &str); 9] = [
             ("coarse.iters", "0", "at least one step"),
+            ("fine.pervoxel_lr_downrate", "0", "at least 1"),
             ("fine.rays", "0", "at least one ray"),
             ("fine.lr_grid", "-0.1", "positive"),
             ("coarse.lr_decay_steps", "0", "positive"),
