@@ -71,6 +71,12 @@ pub enum CheckpointError {
     },
 }
 
+impl From<CheckpointError> for crate::NdvgError {
+    fn from(e: CheckpointError) -> Self {
+        crate::NdvgError::Checkpoint(Box::new(e))
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct NamedTensor {
     pub name: String,

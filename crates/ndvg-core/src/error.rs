@@ -31,11 +31,14 @@ pub enum NdvgError {
     #[error("shader '{file}': {message}")]
     Shader { file: String, message: String },
 
-    #[error(transparent)]
-    Checkpoint(#[from] crate::checkpoint::CheckpointError),
+    /// A checkpoint that could not be read or written: a `checkpoint::CheckpointError`
+    /// (boxed, as this type sits below the modules whose errors it carries).
+    #[error("{0}")]
+    Checkpoint(Box<dyn std::error::Error + Send + Sync>),
 
-    #[error(transparent)]
-    Config(#[from] crate::train::ConfigError),
+    /// A configuration value that was refused: a `train::ConfigError`.
+    #[error("{0}")]
+    Config(Box<dyn std::error::Error + Send + Sync>),
 
     #[error("{}: {message}", path.display())]
     Io {

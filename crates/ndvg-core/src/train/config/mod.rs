@@ -54,6 +54,12 @@ pub enum ConfigError {
     },
 }
 
+impl From<ConfigError> for crate::NdvgError {
+    fn from(e: ConfigError) -> Self {
+        crate::NdvgError::Config(Box::new(e))
+    }
+}
+
 fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key: key.into(),
