@@ -20,71 +20,11 @@ use crate::{NdvgError, Result};
 /// Floats per ray record on the GPU (origin, t_min, dir, t_max, jitter, padding).
 pub const RAY_FLOATS: usize = crate::shared::rows::RAY_FLOATS as usize;
 
-/// Uploads cameras as [`camera_records`] lays them out.
-pub fn upload_cameras(ctx: &GpuContext, cameras: &[Camera]) -> Result<GpuTensor> {
-    GpuTensor::from_slice(ctx, "cameras", &camera_records(cameras)?)
-}
+mod cameras;
+mod parts;
 
-/// A direction-table entry for a pixel the lens has no ray for (`generate` gives it an
-/// empty ray).
-pub const NO_RAY: f32 = f32::MAX;
-
-/// Cameras as 4 vec4 each: camera-to-world rows (rotation | origin), then
-/// (focal, width, height, table). `table` is 0 for an ideal pinhole; for a camera with a
-/// lens it is 1 + the vec4 index, in the same buffer after the records, of its lens's
-/// direction table: per pixel (row-major, two to a vec4) the camera-space x and y (z = -1)
-/// of its ray, undistorted on the host in f64 ([`Camera::camera_direction`]), or [`NO_RAY`].
-/// Cameras with the same lens and size share one table.
-pub fn camera_records(cameras: &[Camera]) -> Result<Vec<f32>> {
-    let mut data = Vec::with_capacity(cameras.len() * 16);
-    let mut tables: Vec<f32> = Vec::new();
-    let mut made: Vec<(Camera, usize)> = Vec::new();
-    for c in cameras {
-        for r in 0..3 {
-            let row = c.rotation.row(r);
-            data.extend([row.x, row.y, row.z, c.origin[r]]);
-        }
-        let table = match c.lens {
-            None => 0.0,
-            Some(lens) => {
-                let same = |m: &Camera| {
-                    m.lens == Some(lens)
-                        && m.focal == c.focal
-                        && (m.width, m.height) == (c.width, c.height)
-                };
-                let start = match made.iter().find(|(m, _)| same(m)) {
-                    Some(&(_, start)) => start,
-                    None => {
-                        let start = tables.len() / 4;
-                        for j in 0..c.height {
-                            for i in 0..c.width {
-                                let d = c
-                                    .camera_direction(i, j)
-                                    .unwrap_or(glam::Vec3::new(NO_RAY, NO_RAY, -1.0));
-                                tables.extend([d.x, d.y]);
-                            }
-                        }
-                        tables.resize(tables.len().next_multiple_of(4), 0.0);
-                        made.push((*c, start));
-                        start
-                    }
-                };
-                let index = cameras.len() * 4 + start + 1;
-                // The index travels as an f32, exact below 2^24.
-                if index >= 1 << 24 {
-                    return Err(NdvgError::invalid(
-                        "rays::upload_cameras",
-                        format!("the lens direction tables of {} cameras end at vec4 {index}, past the 2^24 a camera record can address", cameras.len()),
-                    ));
-                }
-                index as f32
-            }
-        };
-        data.extend([c.focal, c.width as f32, c.height as f32, table]);
-    }
-    data.extend(tables);
-    Ok(data)
-}
+pub use cameras::{camera_records, upload_cameras, NO_RAY};
+pub use parts::{split_by_samples, PartsSummary};
 
 /// A binary occupancy grid (one u32 per voxel, z fastest) over a box, looked up by nearest
 /// voxel: the mask caches of the fine stage.
@@ -261,44 +201,6 @@ impl SampleBatch {
             .chunks(2)
             .map(|s| s[1].saturating_sub(s[0]))
             .collect())
-    }
-}
-
-/// Splits rays with `counts[i]` samples each into consecutive ranges (offsets into `counts`)
-/// of at most `max_samples` samples; `None` where one ray alone has more.
-pub fn split_by_samples(counts: &[u32], max_samples: u32) -> Option<Vec<std::ops::Range<usize>>> {
-    let mut parts = Vec::new();
-    let (mut start, mut total) = (0usize, 0u64);
-    for (i, &c) in counts.iter().enumerate() {
-        if c > max_samples {
-            return None;
-        }
-        if total + c as u64 > max_samples as u64 {
-            parts.push(start..i);
-            (start, total) = (i, 0);
-        }
-        total += c as u64;
-    }
-    if start < counts.len() {
-        parts.push(start..counts.len());
-    }
-    Some(parts)
-}
-
-/// What [`RaySampler::sample_in_parts`] measured over the whole request list.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct PartsSummary {
-    /// Surviving samples over all rays.
-    pub samples: u64,
-    /// Candidate samples over all rays.
-    pub candidates: u64,
-    /// Parts the work was run in (1 where everything fit at once).
-    pub parts: u32,
-}
-
-impl PartsSummary {
-    pub fn kept_fraction(&self) -> f64 {
-        self.samples as f64 / (self.candidates as f64).max(1.0)
     }
 }
 
@@ -683,27 +585,5 @@ impl RaySampler {
         batch.n_samples = capacity;
         batch.on_device = true;
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::split_by_samples;
-
-    #[test]
-    fn rays_split_at_their_boundaries_into_parts_that_fit() {
-        let counts = [3, 0, 4, 2, 5, 1, 0, 0, 6];
-        let parts = split_by_samples(&counts, 7).expect("every ray fits");
-        assert_eq!(parts, vec![0..3, 3..5, 5..9]);
-        for p in &parts {
-            assert!(counts[p.clone()].iter().sum::<u32>() <= 7);
-        }
-        // One part where everything fits; nothing where a single ray is too long.
-        assert_eq!(
-            split_by_samples(&counts, 100),
-            Some(std::iter::once(0..9).collect())
-        );
-        assert_eq!(split_by_samples(&counts, 5), None);
-        assert_eq!(split_by_samples(&[], 5), Some(vec![]));
     }
 }
