@@ -29,6 +29,7 @@ mod forward;
 pub(crate) mod glue;
 pub mod losses;
 
+pub use buffers::{modules, BufferParts, StepBuffers};
 pub use glue::Glue;
 pub use losses::Losses;
 
@@ -272,114 +273,6 @@ impl LossScope {
             canonical_rays: times.iter().filter(|&&t| t == 0.0).count() as u32,
         }
     }
-}
-
-/// Floats per sample in the widest per-sample buffer (the colour MLP's input gradient): what
-/// bounds the samples one batch may hold.
-const WIDEST_SAMPLE_ROW: u32 = COLOR_GRAD_COLS;
-
-/// Which optional parts of the model a batch's buffers serve: a part a model lacks gets
-/// none of its buffers (each holds one value).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct BufferParts {
-    /// The deformation module.
-    pub motion: bool,
-    /// The fine stage's view-dependent colour (feature grid + colour MLP).
-    pub color_mlp: bool,
-}
-
-impl BufferParts {
-    /// Every part: buffers that serve any model.
-    pub const ALL: Self = Self {
-        motion: true,
-        color_mlp: true,
-    };
-}
-
-/// Per-batch intermediate buffers, sized for a batch's capacity.
-pub struct StepBuffers {
-    capacity: u32,
-    max_rays: u32,
-    /// The parts of the model whose buffers are allocated.
-    parts: BufferParts,
-    /// Whether the gradient buffers are allocated (training, not rendering).
-    gradients: bool,
-    pub sample_time: GpuTensor,
-    /// The deformation MLP's raw input rows [features, x, t].
-    pub deform_raw: GpuTensor,
-    pub deform_out: GpuTensor,
-    pub warped: GpuTensor,
-    pub comp: GpuTensor,
-    pub sample_out: GpuTensor,
-    pub ray_out: GpuTensor,
-    ray_grad: GpuTensor,
-    pub ray_loss: GpuTensor,
-    comp_grad: GpuTensor,
-    grad_warped: GpuTensor,
-    grad_color_raw: GpuTensor,
-    grad_deform: GpuTensor,
-    grad_mlp_in: GpuTensor,
-    grad_feat: GpuTensor,
-    pub reg_loss: GpuTensor,
-    view_dir: GpuTensor,
-    /// The colour MLP's raw input rows [k0, x', view dir] of the coloured samples.
-    color_raw: GpuTensor,
-    grad_color_in: GpuTensor,
-    /// The deformation MLP's backward workspace (none for a static model).
-    mlp_ws: Option<MlpWorkspace>,
-    /// The colour MLP's backward workspace (fine stage, view-dependent colour).
-    color_ws: Option<MlpWorkspace>,
-    /// Fine stage: the samples that get colour, packed.
-    color_flags: GpuTensor,
-    color_prefix: GpuTensor,
-    color_idx: GpuTensor,
-    color_count: GpuTensor,
-    warped_k: GpuTensor,
-    raw_k: GpuTensor,
-    grad_raw_k: GpuTensor,
-    grad_warped_k: GpuTensor,
-    /// Fine stage: how many samples got colour, kept on the device, with the dispatch
-    /// records of the colour branch's kernels (no wait for the count).
-    color_k: DeviceRows,
-    /// Rows of the last forward's colour batch where the host knows them (every sample
-    /// with a colour grid); `None` where they are the device count `color_k`.
-    color_rows: std::cell::Cell<Option<u32>>,
-    /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
-    pub ptc_loss: GpuTensor,
-}
-
-/// The parts of the model a step's dispatches are attributed to in the profiler
-/// ([`GpuContext::in_module`]): the rows of `ndvg-train bench train`'s table.
-pub mod modules {
-    pub const SAMPLING: &str = "sampling and filtering";
-    pub const DEFORM_GRID: &str = "deformation grid";
-    pub const DEFORM_MLP: &str = "deformation MLP";
-    pub const CANONICAL_GRIDS: &str = "canonical grids";
-    pub const COLOR_MLP: &str = "colour MLP";
-    pub const COMPOSITING: &str = "compositing";
-    pub const LOSSES: &str = "losses";
-    pub const COMPOSITING_BACKWARD: &str = "compositing backward";
-    pub const COLOR_MLP_BACKWARD: &str = "colour MLP backward";
-    pub const CANONICAL_GRIDS_BACKWARD: &str = "canonical grids backward";
-    pub const DEFORM_MLP_BACKWARD: &str = "deformation MLP backward";
-    pub const DEFORM_GRID_BACKWARD: &str = "deformation grid backward";
-    pub const OPTIMISER: &str = "optimiser";
-    /// Every module in the order of a step.
-    pub const ALL: [&str; 13] = [
-        SAMPLING,
-        DEFORM_GRID,
-        DEFORM_MLP,
-        CANONICAL_GRIDS,
-        COLOR_MLP,
-        COMPOSITING,
-        LOSSES,
-        COMPOSITING_BACKWARD,
-        COLOR_MLP_BACKWARD,
-        CANONICAL_GRIDS_BACKWARD,
-        DEFORM_MLP_BACKWARD,
-        DEFORM_GRID_BACKWARD,
-        OPTIMISER,
-    ];
 }
 
 /// Options of an MLP that encodes its raw input rows with `e`.
