@@ -331,7 +331,7 @@ impl ComputeKernel {
         bindings: &[(&str, Bind<'_>)],
         launch: Launch<'_>,
     ) -> Result<()> {
-        super::context::Counters::add(&ctx.counters.dispatches);
+        super::counters::Counters::add(&ctx.counters.dispatches);
         let mut numbered = Vec::with_capacity(bindings.len());
         for (var, b) in bindings {
             let n = self.binding(var)?;
@@ -371,7 +371,7 @@ impl ComputeKernel {
         let bind_group = match ctx.bind_groups.get(&key) {
             Some(g) => g,
             None => {
-                super::context::Counters::add(&ctx.counters.bind_groups);
+                super::counters::Counters::add(&ctx.counters.bind_groups);
                 let entries: Vec<wgpu::BindGroupEntry> = numbered
                     .iter()
                     .map(|(n, b)| wgpu::BindGroupEntry {

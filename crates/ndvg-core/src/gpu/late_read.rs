@@ -52,7 +52,7 @@ impl LateRead {
         let size = (words.max(1) as u64 * 4).next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
         let slots = (0..depth.max(1))
             .map(|_| {
-                super::context::Counters::add(&ctx.counters.buffers);
+                super::counters::Counters::add(&ctx.counters.buffers);
                 let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some(label),
                     size,

@@ -3,6 +3,7 @@
 
 mod bindings;
 mod context;
+mod counters;
 mod kernel;
 mod late_read;
 mod profiler;
@@ -11,7 +12,8 @@ mod shader;
 mod tensor;
 
 pub use bindings::{Bind, UniformSlice};
-pub use context::{GpuContext, GpuOptions, HostCounts};
+pub use context::{GpuContext, GpuOptions};
+pub use counters::HostCounts;
 pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};
 pub use late_read::LateRead;
 pub use profiler::KernelTiming;

@@ -20,7 +20,7 @@ pub struct GpuTensor {
 /// The tensor's share of its context's memory tally, given back when it is dropped, with
 /// the bind groups that hold its buffer.
 struct Held {
-    memory: std::sync::Arc<super::context::TensorMemory>,
+    memory: std::sync::Arc<super::counters::TensorMemory>,
     bind_groups: std::sync::Arc<BindGroupCache>,
     bytes: u64,
     id: u64,
@@ -68,7 +68,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         // Zero-length bindings are invalid; keep at least one element.
         let size = (len.max(1) as u64 * 4).next_multiple_of(16);
-        super::context::Counters::add(&ctx.counters.buffers);
+        super::counters::Counters::add(&ctx.counters.buffers);
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || {
             ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(label),
@@ -85,7 +85,7 @@ impl GpuTensor {
         Self::check_size(ctx, label, len)?;
         let mut bytes = bytemuck::cast_slice::<T, u8>(data).to_vec();
         bytes.resize((bytes.len().max(4)).next_multiple_of(16), 0);
-        super::context::Counters::add(&ctx.counters.buffers);
+        super::counters::Counters::add(&ctx.counters.buffers);
         let size = bytes.len() as u64;
         let buffer = ctx.scoped(label, &|| format!("{len} elements"), || {
             ctx.device
@@ -152,7 +152,7 @@ impl GpuTensor {
         }
         if bytes.len() as u64 * 2 > ctx.max_binding_bytes() {
             // Too large for the ring: a staging buffer of its own, copied at the same point.
-            super::context::Counters::add(&ctx.counters.buffers);
+            super::counters::Counters::add(&ctx.counters.buffers);
             let staging = ctx
                 .device
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -232,7 +232,7 @@ pub(crate) fn read_buffer<T: bytemuck::Pod>(
     }
     let padded = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
     let create = |size: u64| {
-        super::context::Counters::add(&ctx.counters.buffers);
+        super::counters::Counters::add(&ctx.counters.buffers);
         ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size,
