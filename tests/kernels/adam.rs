@@ -3,17 +3,22 @@ use ndvg_core::reference::adam::{adam_step, adam_step_scaled};
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
 
-fn check(skip_zero_grad: bool) {
-    let ctx = ctx();
-    let mut r = rng(30);
-    let n = 5000;
-    let h = AdamHyper {
+/// The reference's rates at lr 0.1.
+fn hyper(skip_zero_grad: bool) -> AdamHyper {
+    AdamHyper {
         lr: 0.1,
         beta1: 0.9,
         beta2: 0.99,
         eps: 1e-8,
         skip_zero_grad,
-    };
+    }
+}
+
+fn check(skip_zero_grad: bool) {
+    let ctx = ctx();
+    let mut r = rng(30);
+    let n = 5000;
+    let h = hyper(skip_zero_grad);
     let mut p = f64s(&noise(&mut r, n, -1.0, 1.0));
     let mut m = f64s(&noise(&mut r, n, -0.1, 0.1));
     let mut v = f64s(&noise(&mut r, n, 0.0, 0.1));
@@ -59,13 +64,7 @@ fn adam_with_per_element_rates_matches_reference() {
     let ctx = ctx();
     let mut r = rng(31);
     let n = 3000;
-    let h = AdamHyper {
-        lr: 0.1,
-        beta1: 0.9,
-        beta2: 0.99,
-        eps: 1e-8,
-        skip_zero_grad: false,
-    };
+    let h = hyper(false);
     let mut p = f64s(&noise(&mut r, n, -1.0, 1.0));
     let mut m = vec![0.0; n];
     let mut v = vec![0.0; n];
