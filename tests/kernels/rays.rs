@@ -124,7 +124,7 @@ fn rays_and_slab_match_reference() {
 
 /// Cameras with lenses: a phone-like radial-tangential lens off centre (two cameras share
 /// it, so one table serves both), a fisheye strong enough that its corners have no ray.
-fn lens_cameras() -> Vec<Camera> {
+pub fn lens_cameras() -> Vec<Camera> {
     let phone = Lens {
         principal_point: Vec2::new(11.3, 7.1),
         aspect: 1.02,

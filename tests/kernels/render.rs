@@ -250,6 +250,43 @@ fn renderer_matches_the_training_forward_fine() {
     check(true);
 }
 
+/// A lens camera's record (every pixel undistorted on the host) is uploaded once for views
+/// of the same camera: the second view of it creates no buffer, the same image comes back,
+/// and another camera is uploaded anew.
+#[test]
+fn the_same_lens_camera_again_is_not_uploaded_again() {
+    let ctx = ctx();
+    let deform_mlp = crate::model::he_init(&MlpShape::DEFORMATION, &mut rng(6));
+    let m = model(false, &deform_mlp);
+    let cams = crate::rays::lens_cameras();
+    let (lens, other) = (cams[1], cams[0]);
+    assert!(lens.lens.is_some() && lens != other);
+    let mut renderer = Renderer::new(ctx).unwrap();
+    let mut view = |camera: &Camera| {
+        let before = ctx.host_counts();
+        let v = renderer
+            .render(
+                ctx,
+                &RenderModel {
+                    model: &m,
+                    deform_mask: None,
+                    time_masks: None,
+                    geometry: geometry(0.0, 0.0),
+                },
+                camera,
+                &RenderOptions::at(TIME),
+            )
+            .unwrap();
+        (v.rgb, ctx.host_counts().since(&before).buffers_created)
+    };
+    let (first, _) = view(&lens);
+    let (again, created) = view(&lens);
+    assert_eq!(first, again, "the same view");
+    assert_eq!(created, 0, "the same camera again creates no buffer");
+    let (_, created) = view(&other);
+    assert!(created >= 1, "another camera is uploaded");
+}
+
 /// Render-time occupancy masks (`TimeMasks`) skip samples where the model has no density at
 /// any time of their bucket and change no pixel there: a model whose density is empty over
 /// the lower-x half of its box (and dense elsewhere), with a moving deformation, renders the

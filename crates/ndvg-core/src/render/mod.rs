@@ -185,6 +185,10 @@ pub struct Renderer {
     work: Option<Work>,
     /// What [`Renderer::score_view`] renders with (its time is the frame's).
     defaults: RenderOptions,
+    /// The last camera rendered, as the ray kernels read it: a lens camera's record holds
+    /// every pixel's undistorted ray, worked out on the host, so the same camera again (a
+    /// viewer scrubbing time) reuses it.
+    last_camera: Option<(Camera, GpuTensor)>,
 }
 
 struct Work {
@@ -206,6 +210,7 @@ impl Renderer {
             marcher: Marcher::new(ctx)?,
             work: None,
             defaults: RenderOptions::at(0.0),
+            last_camera: None,
         })
     }
 
@@ -301,7 +306,10 @@ impl Renderer {
         let window = opts
             .window
             .clamp(1, m.geometry.sampling.steps_per_ray.max(1));
-        let cameras = upload_cameras(ctx, std::slice::from_ref(camera))?;
+        let cameras = match self.last_camera.take() {
+            Some((c, t)) if c == *camera => t,
+            _ => upload_cameras(ctx, std::slice::from_ref(camera))?,
+        };
         let n_px = camera.width * camera.height;
         let mut view = RenderedView {
             width: camera.width,
@@ -411,6 +419,7 @@ impl Renderer {
             RAY_FLOATS, 12,
             "march_accumulate closes rays in 12-float records"
         );
+        self.last_camera = Some((*camera, cameras));
         Ok(view)
     }
 }
