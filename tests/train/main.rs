@@ -424,6 +424,57 @@ fn training_process_lowers_the_loss_resumes_exactly_and_scores_the_test_split() 
 /// The silhouette loss compares the rendered opacity with the images' alpha: on images
 /// without alpha (every pixel opaque) it is refused before training, naming the field and
 /// the scene.
+/// `coarse_stage` off (the authors' real-scene command): the fine stage alone over the
+/// camera frustums' box trains (its photometric loss falls), writes no coarse checkpoint,
+/// takes view-dependent colour by rule and scores its test split.
+#[test]
+fn the_fine_stage_trains_alone_without_a_coarse_stage() {
+    let _turn = one_run_at_a_time();
+    let ctx = ctx();
+    let scene = scene();
+    let mut cfg = config();
+    cfg.coarse_stage = false;
+    let opts = RunOptions {
+        eval_split: Some(SplitKind::Test),
+        eval_limit: Some(2),
+        ..bare_options("fine-alone")
+    };
+    let (mut photo, mut lines, mut coarse_steps) = (Vec::new(), Vec::new(), 0);
+    let outcome = run_training(
+        ctx,
+        &scene,
+        &cfg,
+        &opts,
+        &Control::default(),
+        &mut |e| match e {
+            TrainEvent::Step {
+                stage: StageKind::Fine,
+                stats,
+                ..
+            } => photo.push(stats.photo),
+            TrainEvent::Step { .. } => coarse_steps += 1,
+            TrainEvent::EffectDecided { line, .. } => lines.push(line.clone()),
+            _ => {}
+        },
+    )
+    .expect("a fine-only run");
+    let Outcome::Finished { metrics, .. } = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(coarse_steps, 0, "no coarse step");
+    assert!(!opts.out.join(StageKind::Coarse.file()).exists());
+    assert!(opts.out.join(StageKind::Fine.file()).exists());
+    let (first, last) = (photo[0], photo[photo.len() - 1]);
+    println!("fine stage alone: photometric loss {first:.4} -> {last:.4}, metrics {metrics:?}");
+    assert!(last < 0.7 * first, "the loss falls: {first} -> {last}");
+    assert!(
+        lines.iter().any(|l| l.contains("no coarse stage")),
+        "view dependence by rule: {lines:?}"
+    );
+    let psnr = metrics.expect("test metrics").mean_psnr;
+    assert!(psnr.is_finite() && psnr > 10.0, "{psnr}");
+}
+
 #[test]
 fn the_silhouette_loss_is_refused_on_images_without_alpha() {
     let ctx = ctx();

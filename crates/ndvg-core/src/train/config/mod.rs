@@ -176,6 +176,11 @@ pub struct TrainConfig {
     /// each stage and on Ctrl-C).
     #[serde(default = "default_checkpoint_every")]
     pub checkpoint_every: u32,
+    /// Train the coarse stage first (its model gives the fine stage a tight box and the mask
+    /// caches). Off: the fine stage alone over the camera frustums' box, unmasked, as the
+    /// authors' real-scene command runs it.
+    #[serde(default = "yes")]
+    pub coarse_stage: bool,
     pub coarse: StageConfig,
     pub fine: StageConfig,
     /// Which effects the model simulates (`auto` ones are decided from the data before
@@ -217,6 +222,7 @@ impl TrainConfig {
             seed: 0,
             log_every: 100,
             checkpoint_every: 1000,
+            coarse_stage: true,
             coarse: StageConfig {
                 iters: 5000,
                 rays: 8192,
@@ -312,9 +318,10 @@ impl TrainConfig {
         c
     }
 
-    /// [`Preset::Real`]: the paper's stages, downscale 2, a black background (the authors'
-    /// `white_bkgd = False` for real scenes), the view-count learning rate in both stages
-    /// (their `pervoxel_lr`) and a coarse stage that adds an image every 15 steps.
+    /// [`Preset::Real`]: the authors' real-scene settings: the paper's fine stage alone
+    /// (`coarse_stage` off) at downscale 2 on black (their `white_bkgd = False`), with the
+    /// view-count learning rate (`pervoxel_lr`); with `--set coarse_stage=true`, a coarse
+    /// stage first that adds an image every 15 steps.
     pub fn real() -> Self {
         let mut c = Self::paper();
         c.preset = "real".into();
@@ -323,6 +330,8 @@ impl TrainConfig {
         c.fine.pervoxel_lr = true;
         // Their real-scene coarse stage adds a training image every 15 steps, not 30.
         c.coarse.images_every = 15;
+        // Their command trains the fine stage alone (`--use_fine_voxgrid` only).
+        c.coarse_stage = false;
         c
     }
 
@@ -502,7 +511,8 @@ mod tests {
         // The real-scene preset is the paper's on black, with the authors' real-scene
         // view-count rate and progressive images (configs/expspaper/hypernerf/settings.py).
         let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
-        assert!(real.coarse.pervoxel_lr && real.fine.pervoxel_lr);
+        assert!(real.coarse.pervoxel_lr && real.fine.pervoxel_lr && !real.coarse_stage);
+        assert!(paper.coarse_stage);
         assert!(!paper.coarse.pervoxel_lr && !TrainConfig::tiny().fine.pervoxel_lr);
         assert_eq!((real.coarse.images_min, real.coarse.images_every), (10, 15));
         assert_eq!(

@@ -319,6 +319,25 @@ impl EffectSettings {
             }
             None => switch_decision(VIEW_DEPENDENT, true, format!("under {MIN_PAIRS} pairs of views of one coarse surface point, near and far apart, to measure with: the paper's colour MLP")),
         };
+        Some(self.record_view_dependence(decision))
+    }
+
+    /// View-dependent colour on `auto` where no coarse stage runs to measure it on
+    /// (`coarse_stage` off): the paper's colour MLP, by rule. `None` where it is not `auto`.
+    pub fn decide_view_dependence_without_coarse(&mut self) -> Option<Decision> {
+        if self.view_dependent != Switch::Auto {
+            return None;
+        }
+        let decision = switch_decision(
+            VIEW_DEPENDENT,
+            true,
+            "rule: no coarse stage runs to measure it on (coarse_stage is off): the paper's colour MLP".into(),
+        );
+        Some(self.record_view_dependence(decision))
+    }
+
+    /// Sets view-dependent colour from `decision` and puts its line among the decisions.
+    fn record_view_dependence(&mut self, decision: Decision) -> Decision {
         self.view_dependent = if decision.on { Switch::On } else { Switch::Off };
         let line = decision.line();
         let prefix = format!("{VIEW_DEPENDENT}:");
@@ -326,7 +345,7 @@ impl EffectSettings {
             Some(l) => *l = line,
             None => self.decisions.push(line),
         }
-        Some(decision)
+        decision
     }
 }
 

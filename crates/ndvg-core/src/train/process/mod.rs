@@ -438,6 +438,22 @@ pub fn run_training(
 
     let mut fine = match (resume, resumed) {
         (Some(c), Some((StageKind::Fine, _))) => Stage::from_checkpoint(ctx, scene, c)?,
+        _ if !cfg.coarse_stage => {
+            let mut effects = cfg.effects.clone();
+            if let Some(decision) = effects.decide_view_dependence_without_coarse() {
+                run.config_json = config_document(&TrainConfig {
+                    effects: effects.clone(),
+                    ..cfg.clone()
+                })?;
+                emit(TrainEvent::EffectDecided {
+                    line: decision.line(),
+                    effects: effects.clone(),
+                    seconds: 0.0,
+                });
+            }
+            log::info!("no coarse stage (coarse_stage is off): the fine stage alone over the camera frustums' box, unmasked");
+            Stage::new_fine_alone(ctx, scene, &cfg.fine, cfg.seed.wrapping_add(1), &effects)?
+        }
         _ => {
             let mut coarse = match resume {
                 Some(c) => Stage::from_checkpoint(ctx, scene, c)?,

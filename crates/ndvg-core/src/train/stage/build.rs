@@ -291,20 +291,81 @@ impl<'a> Stage<'a> {
         seed: u64,
         view_dependent: bool,
     ) -> Result<Self> {
-        let (ctx, scene) = (coarse.ctx, coarse.scene);
+        let ctx = coarse.ctx;
+        // The deformation module (where the coarse model has one) carries over.
+        Self::fine_with(
+            ctx,
+            coarse.scene,
+            prep,
+            cfg,
+            seed,
+            view_dependent,
+            |first, bounds, _| match &coarse.model.deformation {
+                Some(d) => Ok(Some((
+                    sample_grid_at_vertices(ctx, &d.grid, first.deform, bounds)?,
+                    d.mlp.read_f32(ctx)?,
+                    d.occlusion,
+                ))),
+                None => Ok(None),
+            },
+        )
+    }
+
+    /// The fine stage with no coarse stage before it (the authors' real-scene command): over
+    /// the camera frustums' box enlarged by 5%, no masks, and (with motion) a deformation
+    /// module that starts at zero.
+    pub fn new_fine_alone(
+        ctx: &'a GpuContext,
+        scene: &'a Scene,
+        cfg: &StageConfig,
+        seed: u64,
+        effects: &EffectSettings,
+    ) -> Result<Self> {
+        let bounds = scene.frustum_box().scaled(1.05);
+        let first = grid_levels(&bounds, cfg)[0];
+        let prep = FinePrep::unfiltered(bounds, first.deform, first.radiance);
+        let (motion, occlusion) = (effects.motion_on(), effects.occlusion_on());
+        Self::fine_with(
+            ctx,
+            scene,
+            &prep,
+            cfg,
+            seed,
+            effects.view_dependent_on(),
+            |first, _, rng| {
+                let voxels = first.deform.iter().map(|&r| r as usize).product::<usize>();
+                Ok(motion.then(|| {
+                    (
+                        vec![0.0; DEFORM_CHANNELS as usize * voxels],
+                        init_mlp(&MlpShape::DEFORMATION, rng, true),
+                        occlusion,
+                    )
+                }))
+            },
+        )
+    }
+
+    /// The fine stage over `prep`, its deformation module (grid, MLP, occlusion weights on)
+    /// from `deformation` at the first level.
+    #[allow(clippy::too_many_arguments)]
+    fn fine_with(
+        ctx: &'a GpuContext,
+        scene: &'a Scene,
+        prep: &FinePrep,
+        cfg: &StageConfig,
+        seed: u64,
+        view_dependent: bool,
+        deformation: impl FnOnce(
+            &GridLevel,
+            &Aabb,
+            &mut Pcg32,
+        ) -> Result<Option<(Vec<f32>, Vec<f32>, bool)>>,
+    ) -> Result<Self> {
         let bounds = prep.bounds;
         let levels = grid_levels(&bounds, cfg);
         let first = levels[0];
         let mut rng = Pcg32::new(seed);
-        // The deformation module (where the coarse model has one) carries over.
-        let deformation = match &coarse.model.deformation {
-            Some(d) => Some((
-                sample_grid_at_vertices(ctx, &d.grid, first.deform, &bounds)?,
-                d.mlp.read_f32(ctx)?,
-                d.occlusion,
-            )),
-            None => None,
-        };
+        let deformation = deformation(&first, &bounds, &mut rng)?;
         let nr = first
             .radiance
             .iter()
