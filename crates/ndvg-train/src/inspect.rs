@@ -249,13 +249,26 @@ fn inspect_capture(args: &InspectArgs) -> Result<()> {
     let b = c.frustum_box();
     let e = b.extent();
     println!("camera-frustum box  [{:.3}, {:.3}, {:.3}] .. [{:.3}, {:.3}, {:.3}]  (extent {:.3} x {:.3} x {:.3})", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z, e.x, e.y, e.z);
-    println!(
-        "points.npy   {}",
-        c.points.as_ref().map_or("absent".to_string(), |p| format!(
-            "present ({})",
-            p.display()
-        ))
-    );
+    match &c.points {
+        None => println!(
+            "points.npy   absent (the background-points loss, use_bg_points, has nothing to use)"
+        ),
+        Some(p) => {
+            let inside = c
+                .background_points
+                .iter()
+                .filter(|q| {
+                    let q = glam::Vec3::new(q[0] as f32, q[1] as f32, q[2] as f32);
+                    q.cmpge(b.min).all() && q.cmple(b.max).all()
+                })
+                .count();
+            println!(
+                "points.npy   {} background points ({inside} inside the camera-frustum box), {}",
+                c.background_points.len(),
+                p.display()
+            );
+        }
+    }
     Ok(())
 }
 

@@ -189,6 +189,7 @@ pub fn load_dnerf(root: &Path, opts: &LoadOptions) -> Result<Scene, DataError> {
         val,
         test,
         background: 1.0,
+        background_points: Vec::new(),
         notes: Vec::new(),
     })
 }

@@ -10,6 +10,7 @@ mod image_io;
 pub mod lens;
 pub mod nerfies;
 pub mod nerfstudio;
+pub mod npy;
 pub mod ply;
 mod scene;
 pub mod synth;

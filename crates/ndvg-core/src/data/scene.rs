@@ -5,6 +5,8 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+use glam::Vec3;
+
 use super::camera::{frustum_bounds, Aabb, Camera};
 use super::error::DataError;
 use super::{dnerf, nerfies, nerfstudio};
@@ -159,6 +161,9 @@ pub struct Scene {
     pub test: Split,
     /// Grey level the images are composited on (1: white, as loaded; 0: black).
     pub background: f32,
+    /// Points of the static background (a capture's `points.npy`), in the scene's frame: the
+    /// background-points loss keeps them from deforming. Empty where the scene has none.
+    pub background_points: Vec<Vec3>,
     /// What the loader decided where the files left it open (times, split, near and far).
     pub notes: Vec<String>,
 }

@@ -95,6 +95,8 @@ pub struct NerfiesCapture {
     pub far: f64,
     /// `points.npy`, where the capture has it.
     pub points: Option<PathBuf>,
+    /// Its points (static background), in world units (the scene's centre and scale applied).
+    pub background_points: Vec<[f64; 3]>,
     /// The split came from `val_ids` (several cameras: the authors' `add_cam`), not from
     /// every 4th image.
     pub split_from_val_ids: bool,
@@ -308,6 +310,11 @@ impl NerfiesCapture {
             val,
             test,
             background: OPAQUE_BACKGROUND,
+            background_points: self
+                .background_points
+                .iter()
+                .map(|p| Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32))
+                .collect(),
             notes: Vec::new(),
         })
     }
@@ -455,6 +462,13 @@ pub fn read_nerfies(root: &Path, downscale: u32) -> Result<NerfiesCapture, DataE
         return Err(bad(&dataset_path, "train_ids", "no training image"));
     }
     let points = Some(root.join("points.npy")).filter(|p| p.is_file());
+    let background_points = match &points {
+        Some(path) => super::npy::read_npy_points(path)?
+            .into_iter()
+            .map(|p| [0, 1, 2].map(|k| (p[k] - scene.center[k]) * scene.scale))
+            .collect(),
+        None => Vec::new(),
+    };
     Ok(NerfiesCapture {
         root: root.to_path_buf(),
         frames,
@@ -463,6 +477,7 @@ pub fn read_nerfies(root: &Path, downscale: u32) -> Result<NerfiesCapture, DataE
         near: scene.near,
         far: scene.far,
         points,
+        background_points,
         split_from_val_ids,
     })
 }

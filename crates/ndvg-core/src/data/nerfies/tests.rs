@@ -162,6 +162,34 @@ fn val_ids_give_the_split() {
 }
 
 #[test]
+fn background_points_load_in_the_scenes_frame() {
+    let root = write_capture("points", 3, &[], camera_json);
+    let c = read_nerfies(&root, 1).expect("reads");
+    assert!(c.points.is_none() && c.background_points.is_empty());
+    let world = [[3.0, 2.0, -1.0], [1.0, -4.0, 0.5]];
+    std::fs::write(
+        root.join("points.npy"),
+        crate::data::npy::npy_points_bytes(&world),
+    )
+    .expect("writes");
+    // scene.json: centre (1, 0, -1), scale 0.5, as the cameras' positions.
+    let c = read_nerfies(&root, 1).expect("reads");
+    assert_eq!(
+        c.background_points,
+        vec![[1.0, 1.0, 0.0], [0.0, -2.0, 0.75]]
+    );
+    let scene = c.into_scene(1).expect("a scene");
+    assert_eq!(
+        scene.background_points,
+        vec![
+            glam::Vec3::new(1.0, 1.0, 0.0),
+            glam::Vec3::new(0.0, -2.0, 0.75)
+        ]
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
 fn each_defect_is_refused_naming_its_file_and_field() {
     type Damage = Box<dyn Fn(&Path)>;
     let cases: Vec<(&str, Damage, &str)> = vec![
@@ -225,6 +253,13 @@ fn each_defect_is_refused_naming_its_file_and_field() {
                 .expect("writes")
             }),
             "scene.json: near/far: ",
+        ),
+        (
+            "points",
+            Box::new(|r: &Path| {
+                std::fs::write(r.join("points.npy"), b"not an array").expect("writes")
+            }),
+            "points.npy: magic: ",
         ),
     ];
     for (name, damage, expected) in cases {

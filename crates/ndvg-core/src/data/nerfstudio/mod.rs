@@ -405,6 +405,7 @@ pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> 
         val,
         test,
         background: OPAQUE_BACKGROUND,
+        background_points: Vec::new(),
         notes,
     })
 }

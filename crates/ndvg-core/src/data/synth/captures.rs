@@ -112,8 +112,9 @@ fn create_dirs(root: &Path, dirs: &[&str]) -> crate::Result<()> {
 /// The Nerfies/HyperNeRF layout of the same scene [`write_scene`] writes as D-NeRF (the
 /// same cameras' positions and times; the validation frames left out, the test frames as
 /// `val_ids`): cameras 0 and 1 alternate with their own lenses ([`capture_lens`]), images are
-/// opaque (the floor, white elsewhere), and times are frame numbers (`time_id`), a
-/// D-NeRF time t becoming the nearest of 4 (train - 1) + 1 evenly spaced ones.
+/// opaque (the floor, white elsewhere), times are frame numbers (`time_id`), a D-NeRF time t
+/// becoming the nearest of 4 (train - 1) + 1 evenly spaced ones, and `points.npy` holds
+/// points of the floor.
 pub(super) fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSummary> {
     let steps = 4 * (opts.train - 1);
     let shots = capture_shots(opts);
@@ -171,7 +172,26 @@ pub(super) fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<S
         &root.join("scene.json"),
         &serde_json::json!({"center": [0.0, 0.0, 0.0], "scale": 1.0, "near": 2.0, "far": 6.0}),
     )?;
+    let points_path = root.join("points.npy");
+    std::fs::write(
+        &points_path,
+        crate::data::npy::npy_points_bytes(&floor_points(opts.seed)),
+    )
+    .map_err(|e| io_error(&points_path, e))?;
     write_record(root, opts, shots.len())
+}
+
+/// Points of the floor (the capture's static background), as `points.npy` holds a capture's
+/// sparse background points: 1,024 spread evenly over its disc.
+fn floor_points(seed: u64) -> Vec<[f64; 3]> {
+    let mut draws = Draws(seed ^ 0xf100_0000);
+    (0..1024)
+        .map(|_| {
+            let r = FLOOR_RADIUS * draws.next().sqrt();
+            let a = std::f32::consts::TAU * draws.next();
+            [r * a.cos(), r * a.sin(), FLOOR_Z].map(f64::from)
+        })
+        .collect()
 }
 
 /// The nerfstudio layout of the same scene (as [`write_capture`]): `transforms.json` with
