@@ -1,6 +1,7 @@
 //! GPU kernels against their f64 references and finite differences, on one shared device.
 
 mod adam;
+mod background_points;
 mod bindings;
 mod checked;
 mod composite;

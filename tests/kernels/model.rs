@@ -62,6 +62,7 @@ pub(crate) fn all_terms(fine: bool) -> LossWeights {
         deform_tv: 0.5,
         deform_norm: 3.0,
         canonical: 2.0,
+        bg_points: 0.0,
         ptc: 0.1,
         color_thres: if fine { 0.03 } else { 0.0 },
         deform_grid: true,

@@ -104,6 +104,7 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
         deform_tv: 0.0,
         deform_norm: 0.0,
         canonical: 0.0,
+        bg_points: 0.0,
         ptc: 0.0,
         color_thres: g.color_thres,
         deform_grid: true,

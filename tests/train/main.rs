@@ -16,6 +16,7 @@ use ndvg_core::train::TrainConfig;
 use ndvg_core::NdvgError;
 use ndvg_tests::ctx;
 
+mod background_points;
 mod synthetic;
 mod view_counts;
 

@@ -142,6 +142,7 @@ fn each_loss_term_on_its_own_matches_finite_differences_per_element_with_masks()
         deform_tv: 0.0,
         deform_norm: 0.0,
         canonical: 0.0,
+        bg_points: 0.0,
         ptc: 0.0,
         color_thres: 0.03,
         deform_grid: true,

@@ -300,12 +300,6 @@ impl ModelKernels {
             let Some((d, gd)) = motion else {
                 return Ok(());
             };
-            let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| {
-                crate::NdvgError::invalid(
-                    "ModelKernels::accumulate_backward",
-                    "buffers made for a model without motion",
-                )
-            })?;
             ctx.in_module(modules::DEFORM_MLP_BACKWARD, || {
                 self.glue.warp_backward(
                     ctx,
@@ -334,54 +328,161 @@ impl ModelKernels {
                     &b.reg_loss,
                 )
             })?;
-            ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
-                // The input gradient leads only to the deformation grid.
-                let grad_in = w
-                    .deform_grid
-                    .then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
-                self.mlp.backward(
-                    ctx,
-                    enc,
-                    &d.mlp,
-                    rows,
-                    MatrixView::dense(&b.deform_raw, DEFORM_RAW),
-                    MatrixView::dense(&b.grad_deform, 4),
-                    grad_in,
-                    &gd.mlp,
-                    mlp_ws,
-                )?;
-                if w.deform_grid {
-                    let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
-                    self.pe.backward(
-                        ctx,
-                        enc,
-                        rows,
-                        4,
-                        TIME_FREQS,
-                        feat,
-                        MatrixView::dense(&b.grad_mlp_in, FEAT_COLS),
-                        MatrixView::dense(&b.grad_feat, 4),
-                        false,
-                    )?;
-                }
-                Ok(())
-            })?;
-            if w.deform_grid {
-                ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
-                    self.grid.backward(
-                        ctx,
-                        enc,
-                        &d.grid,
-                        MatrixView::dense(&batch.sample_geom, 4),
-                        rows,
-                        MatrixView::dense(&b.grad_feat, 4),
-                        &gd.grid,
-                        None,
-                    )
-                })?;
-            }
+            self.deformation_backward(ctx, enc, d, gd, w.deform_grid, &batch.sample_geom, rows, b)?;
         }
         Ok(())
+    }
+
+    /// The deformation module's backward for `n` points (rows of `geom`, their forward in
+    /// `b`) from the gradient in `b.grad_deform`: adds to the MLP's gradient and, where the
+    /// deformation grid trains, through the MLP's input to the grid's.
+    #[allow(clippy::too_many_arguments)]
+    fn deformation_backward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        d: &Deformation,
+        gd: &Deformation,
+        deform_grid: bool,
+        geom: &GpuTensor,
+        rows: impl Into<Rows<'r>>,
+        b: &StepBuffers,
+    ) -> Result<()> {
+        let rows: Rows = rows.into();
+        let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| {
+            crate::NdvgError::invalid(
+                "ModelKernels::deformation_backward",
+                "buffers made for a model without motion",
+            )
+        })?;
+        ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
+            // The input gradient leads only to the deformation grid.
+            let grad_in = deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
+            self.mlp.backward(
+                ctx,
+                enc,
+                &d.mlp,
+                rows,
+                MatrixView::dense(&b.deform_raw, DEFORM_RAW),
+                MatrixView::dense(&b.grad_deform, 4),
+                grad_in,
+                &gd.mlp,
+                mlp_ws,
+            )?;
+            if deform_grid {
+                let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
+                self.pe.backward(
+                    ctx,
+                    enc,
+                    rows,
+                    4,
+                    TIME_FREQS,
+                    feat,
+                    MatrixView::dense(&b.grad_mlp_in, FEAT_COLS),
+                    MatrixView::dense(&b.grad_feat, 4),
+                    false,
+                )?;
+            }
+            Ok(())
+        })?;
+        if deform_grid {
+            ctx.in_module(modules::DEFORM_GRID_BACKWARD, || {
+                self.grid.backward(
+                    ctx,
+                    enc,
+                    &d.grid,
+                    MatrixView::dense(geom, 4),
+                    rows,
+                    MatrixView::dense(&b.grad_feat, 4),
+                    &gd.grid,
+                    None,
+                )
+            })?;
+        }
+        Ok(())
+    }
+
+    /// The background-points term: `w.bg_points` x the mean |dx| (over points and axes) of the
+    /// deformation at `n` points of the static background (rows of `geom`: x, y, z, 0) at
+    /// the times `time`, its gradient added to the deformation module's; where `totals` is
+    /// given, the term's value is added to its [`losses::totals::BG_POINTS`] slot. It uses
+    /// `b` as scratch: record it after the step's batches (and their loss sums).
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_background_points(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: &Model,
+        w: &LossWeights,
+        geom: &GpuTensor,
+        time: &GpuTensor,
+        n: u32,
+        b: &StepBuffers,
+        totals: Option<&GpuTensor>,
+    ) -> Result<()> {
+        let weight = w.bg_points;
+        let (Some(d), Some(gd)) = (&m.deformation, &m.gradients()?.deformation) else {
+            return Ok(());
+        };
+        if n == 0 || weight == 0.0 {
+            return Ok(());
+        }
+        b.check_serves(m, "ModelKernels::add_background_points")?;
+        if n > b.capacity || geom.len < 4 * n as usize || time.len < n as usize {
+            return Err(crate::NdvgError::invalid(
+                "ModelKernels::add_background_points",
+                format!(
+                    "{n} points exceed buffers for {} samples, {} geometry rows, {} times",
+                    b.capacity,
+                    geom.len / 4,
+                    time.len
+                ),
+            ));
+        }
+        enc.copy_buffer_to_buffer(
+            &time.buffer,
+            0,
+            &b.sample_time.buffer,
+            0,
+            Some(4 * n as u64),
+        );
+        self.deformation_forward(ctx, enc, d, geom, n, b)?;
+        enc.clear_buffer(&b.grad_deform.buffer, 0, Some(16 * n as u64));
+        // The norm regulariser over n "rays" of one slot each, at the same weight whatever
+        // a point's time: the mean over the points.
+        let scope = LossScope {
+            rays: n,
+            canonical_rays: n,
+        };
+        ctx.in_module(modules::LOSSES, || {
+            self.losses.deform_regularizers(
+                ctx,
+                enc,
+                n,
+                &scope,
+                1,
+                weight,
+                weight,
+                &b.sample_time,
+                &b.deform_out,
+                &b.grad_deform,
+                &b.reg_loss,
+            )
+        })?;
+        if let Some(totals) = totals {
+            ctx.in_module(modules::LOSSES, || {
+                self.losses.sum_columns(
+                    ctx,
+                    enc,
+                    n,
+                    1,
+                    &b.reg_loss,
+                    totals,
+                    losses::totals::BG_POINTS,
+                )
+            })?;
+        }
+        self.deformation_backward(ctx, enc, d, gd, w.deform_grid, geom, n, b)
     }
 
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's

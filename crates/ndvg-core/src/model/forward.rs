@@ -107,6 +107,36 @@ impl ModelKernels {
         let Some(d) = &m.deformation else {
             return self.canonical_and_density(ctx, enc, m, geom_t, n, b);
         };
+        self.deformation_forward(ctx, enc, d, geom_t, n, b)?;
+        ctx.in_module(modules::DEFORM_MLP, || {
+            self.glue.warp_forward(
+                ctx,
+                enc,
+                n,
+                geom_t,
+                &b.sample_time,
+                &b.deform_out,
+                d.occlusion,
+                &b.warped,
+                &b.comp,
+            )
+        })?;
+        self.density_at_warped(ctx, enc, m, n, b)
+    }
+
+    /// The deformation module alone for `n` points (rows of `geom`: x, y, z, distance) at the
+    /// times in `b.sample_time`: the grid's features, the MLP's input rows and its output
+    /// (dx, occlusion logit) in `b.deform_out`.
+    pub(crate) fn deformation_forward<'r>(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        d: &Deformation,
+        geom_t: &GpuTensor,
+        n: impl Into<Rows<'r>>,
+        b: &StepBuffers,
+    ) -> Result<()> {
+        let n: Rows = n.into();
         let geom = MatrixView::dense(geom_t, 4);
         let raw = |column| MatrixView::columns(&b.deform_raw, DEFORM_RAW, column);
         ctx.in_module(modules::DEFORM_GRID, || -> Result<()> {
@@ -123,7 +153,7 @@ impl ModelKernels {
                 raw(DEFORM_CHANNELS + 3),
             )
         })?;
-        ctx.in_module(modules::DEFORM_MLP, || -> Result<()> {
+        ctx.in_module(modules::DEFORM_MLP, || {
             self.mlp.forward(
                 ctx,
                 enc,
@@ -131,20 +161,8 @@ impl ModelKernels {
                 n,
                 MatrixView::dense(&b.deform_raw, DEFORM_RAW),
                 MatrixView::dense(&b.deform_out, 4),
-            )?;
-            self.glue.warp_forward(
-                ctx,
-                enc,
-                n,
-                geom_t,
-                &b.sample_time,
-                &b.deform_out,
-                d.occlusion,
-                &b.warped,
-                &b.comp,
             )
-        })?;
-        self.density_at_warped(ctx, enc, m, n, b)
+        })
     }
 
     /// The density at x' = x, with w_occ = 1: a model without a deformation module, or any

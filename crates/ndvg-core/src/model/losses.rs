@@ -25,8 +25,10 @@ pub mod totals {
     /// the survivors' count stayed on the device) the samples.
     pub const COLOURED: u32 = 5;
     pub const SAMPLES: u32 = 6;
+    /// The background-points term ([`super::super::ModelKernels::add_background_points`]).
+    pub const BG_POINTS: u32 = 7;
     /// Words in the totals buffer.
-    pub const LEN: usize = 7;
+    pub const LEN: usize = 8;
 }
 
 pub struct Losses {

@@ -242,6 +242,9 @@ pub struct LossWeights {
     pub deform_norm: f32,
     /// Mean |dx| over samples at t == 0.
     pub canonical: f32,
+    /// Mean |dx| over points of the static background drawn each step
+    /// ([`ModelKernels::add_background_points`]; 0: off).
+    pub bg_points: f32,
     /// Point-colour loss: sum over rays and kept samples of stopgrad(w) |occ c - C_gt|^2 / rays
     /// (the colour after occlusion, as the compositor uses it).
     pub ptc: f32,

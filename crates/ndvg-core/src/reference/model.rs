@@ -95,6 +95,34 @@ pub fn model_loss(
     evaluate(p, b, s, w, frozen_weights).0
 }
 
+/// The deformation MLP's output rows (dx, dy, dz, occlusion logit) at points `xyz` [n][3]
+/// and times `t` [n].
+pub fn deformation_output(p: &ModelParams, xyz: &[f64], t: &[f64]) -> Vec<f64> {
+    let n = t.len();
+    let feat = grid_sample(&p.deform_shape, &p.deform_grid, xyz);
+    let pe_f = positional_encoding(&feat, 4, 5);
+    let pe_x = positional_encoding(xyz, 3, 5);
+    let pe_t = positional_encoding(t, 1, 5);
+    let mut mlp_in = Vec::with_capacity(n * 88);
+    for i in 0..n {
+        mlp_in.extend_from_slice(&pe_f[i * 44..(i + 1) * 44]);
+        mlp_in.extend_from_slice(&pe_x[i * 33..(i + 1) * 33]);
+        mlp_in.extend_from_slice(&pe_t[i * 11..(i + 1) * 11]);
+    }
+    mlp_forward(&MlpShape::DEFORMATION, &p.deform_mlp, &mlp_in)
+}
+
+/// The background-points term: `weight` x the mean |dx| over the points `xyz` [n][3] (at
+/// times `t`) and the three axes.
+pub fn background_points_loss(p: &ModelParams, xyz: &[f64], t: &[f64], weight: f64) -> f64 {
+    let out = deformation_output(p, xyz, t);
+    let sum: f64 = out
+        .chunks_exact(4)
+        .map(|r| r[0].abs() + r[1].abs() + r[2].abs())
+        .sum();
+    weight * sum / (3.0 * t.len() as f64)
+}
+
 /// Each sample's compositing weight w_i = alpha_i T_i under `p`.
 pub fn sample_weights(
     p: &ModelParams,
@@ -126,17 +154,7 @@ fn evaluate(
     // The deformation output per sample (dx, occlusion logit); a static model's is dx = 0
     // with w_occ = 1.
     let out = if p.motion {
-        let feat = grid_sample(&p.deform_shape, &p.deform_grid, &xyz);
-        let pe_f = positional_encoding(&feat, 4, 5);
-        let pe_x = positional_encoding(&xyz, 3, 5);
-        let pe_t = positional_encoding(&t, 1, 5);
-        let mut mlp_in = Vec::with_capacity(n * 88);
-        for i in 0..n {
-            mlp_in.extend_from_slice(&pe_f[i * 44..(i + 1) * 44]);
-            mlp_in.extend_from_slice(&pe_x[i * 33..(i + 1) * 33]);
-            mlp_in.extend_from_slice(&pe_t[i * 11..(i + 1) * 11]);
-        }
-        mlp_forward(&MlpShape::DEFORMATION, &p.deform_mlp, &mlp_in)
+        deformation_output(p, &xyz, &t)
     } else {
         vec![0.0; 4 * n]
     };

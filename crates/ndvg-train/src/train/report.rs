@@ -57,11 +57,11 @@ impl Reporter {
             TrainEvent::Step { stage, stats: s, iters, wall_s, rays_per_s, eta_s } => {
                 let row = serde_json::json!({
                     "stage": stage, "iteration": s.step, "wall_s": wall_s,
-                    "loss": {"photo": s.photo, "bg": s.bg, "alpha": s.alpha, "deform_reg": s.deform_reg, "ptc": s.ptc},
+                    "loss": {"photo": s.photo, "bg": s.bg, "alpha": s.alpha, "deform_reg": s.deform_reg, "ptc": s.ptc, "bg_points": s.bg_points},
                     "psnr": s.psnr, "samples": s.samples, "kept_fraction": s.kept_fraction, "color_fraction": s.color_fraction,
                 });
                 writeln!(self.log, "{row}")?;
-                let loss = s.photo + s.bg + s.alpha + s.deform_reg + s.ptc;
+                let loss = s.total();
                 match &self.bar {
                     Some(bar) => {
                         bar.set_position(s.step as u64);

@@ -88,6 +88,14 @@ pub struct LossConfig {
     pub deform_tv: f32,
     pub canonical: f32,
     pub ptc: f32,
+    /// The background-points term's weight (`use_bg_points`): mean |dx| over the points
+    /// drawn each step.
+    #[serde(default = "unit_weight")]
+    pub bg_points: f32,
+}
+
+fn unit_weight() -> f32 {
+    1.0
 }
 
 /// One stage of the schedule.
@@ -155,6 +163,13 @@ pub struct StageConfig {
     /// `pervoxel_lr_downrate`).
     #[serde(default = "one")]
     pub pervoxel_lr_downrate: u32,
+    /// The background-points loss (the reference's `use_bg_points`, on in its real-scene
+    /// configs): each step, a third as many points of the scene's static background (a
+    /// capture's `points.npy`) as the step has rays, each at a training image's time, add
+    /// `weights.bg_points` x their mean |dx| to the loss, so the background does not deform.
+    /// Off where the scene has no such points or the model no deformation.
+    #[serde(default)]
+    pub use_bg_points: bool,
 }
 
 fn yes() -> bool {
@@ -207,6 +222,7 @@ impl TrainConfig {
             deform_tv: 1.0,
             canonical: 1000.0,
             ptc: 0.1,
+            bg_points: 1.0,
         };
         let weights_fine = LossConfig {
             bg: 0.001,
@@ -215,6 +231,7 @@ impl TrainConfig {
             deform_tv: 1.0,
             canonical: 1000.0,
             ptc: 0.01,
+            bg_points: 1.0,
         };
         Self {
             preset: "paper".into(),
@@ -248,6 +265,7 @@ impl TrainConfig {
                 empty_space_filter: true,
                 pervoxel_lr: false,
                 pervoxel_lr_downrate: 1,
+                use_bg_points: false,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -271,6 +289,7 @@ impl TrainConfig {
                 empty_space_filter: true,
                 pervoxel_lr: false,
                 pervoxel_lr_downrate: 1,
+                use_bg_points: false,
             },
             effects: Default::default(),
         }
@@ -320,7 +339,8 @@ impl TrainConfig {
 
     /// [`Preset::Real`]: the authors' real-scene settings: the paper's fine stage alone
     /// (`coarse_stage` off) at downscale 2 on black (their `white_bkgd = False`), with the
-    /// view-count learning rate (`pervoxel_lr`); with `--set coarse_stage=true`, a coarse
+    /// view-count learning rate (`pervoxel_lr`) and the background-points loss
+    /// (`use_bg_points`); with `--set coarse_stage=true`, a coarse
     /// stage first that adds an image every 15 steps.
     pub fn real() -> Self {
         let mut c = Self::paper();
@@ -328,6 +348,8 @@ impl TrainConfig {
         c.effects.background = crate::train::effects::Background::Black;
         c.coarse.pervoxel_lr = true;
         c.fine.pervoxel_lr = true;
+        c.coarse.use_bg_points = true;
+        c.fine.use_bg_points = true;
         // Their real-scene coarse stage adds a training image every 15 steps, not 30.
         c.coarse.images_every = 15;
         // Their command trains the fine stage alone (`--use_fine_voxgrid` only).
@@ -512,6 +534,7 @@ mod tests {
         // view-count rate and progressive images (configs/expspaper/hypernerf/settings.py).
         let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
         assert!(real.coarse.pervoxel_lr && real.fine.pervoxel_lr && !real.coarse_stage);
+        assert!(real.coarse.use_bg_points && real.fine.use_bg_points);
         assert!(paper.coarse_stage);
         assert!(!paper.coarse.pervoxel_lr && !TrainConfig::tiny().fine.pervoxel_lr);
         assert_eq!((real.coarse.images_min, real.coarse.images_every), (10, 15));

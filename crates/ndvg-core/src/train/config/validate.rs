@@ -164,6 +164,7 @@ impl StageConfig {
             ("deform_tv", w.deform_tv),
             ("canonical", w.canonical),
             ("ptc", w.ptc),
+            ("bg_points", w.bg_points),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(invalid(

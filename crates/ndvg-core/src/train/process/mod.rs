@@ -230,7 +230,7 @@ impl<'r> Run<'r> {
                 });
             }
             if let Some(stats) = stats {
-                let total = stats.photo + stats.bg + stats.alpha + stats.deform_reg + stats.ptc;
+                let total = stats.total();
                 if !total.is_finite() {
                     // The parameters may be broken: back to the last good state, slower.
                     incidents += 1;

@@ -229,6 +229,9 @@ impl<'a> Stage<'a> {
         );
         // Training jitters every ray's first sample (a new seed per step).
         geometry.sampling.jitter_seed = Some(0);
+        let mut notices = Vec::new();
+        let bg_points =
+            background_points::BackgroundPoints::for_stage(ctx, scene, cfg, &model, &mut notices)?;
         Ok(Self {
             ctx,
             scene,
@@ -256,6 +259,11 @@ impl<'a> Stage<'a> {
                 deform_tv: w.deform_tv,
                 deform_norm: w.deform_norm,
                 canonical: w.canonical,
+                bg_points: if bg_points.is_some() {
+                    w.bg_points
+                } else {
+                    0.0
+                },
                 ptc: w.ptc,
                 color_thres: geometry.color_thres,
                 deform_grid: cfg.deform_grid,
@@ -267,7 +275,8 @@ impl<'a> Stage<'a> {
             host_step_due: true,
             counter: RowCounter::new(ctx)?,
             late_counts: LateRead::new(ctx, "survivor counts", DeviceRows::HEADER_WORDS, 4),
-            notices: Vec::new(),
+            notices,
+            bg_points,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * RAY_TARGET)?,
             model,
             step: 0,

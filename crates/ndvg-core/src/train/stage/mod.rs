@@ -28,6 +28,7 @@ use crate::Result;
 
 const RAY_TARGET: usize = crate::shared::rows::RAY_TARGET as usize;
 
+mod background_points;
 mod build;
 mod checkpoint;
 mod geometry;
@@ -49,6 +50,8 @@ pub struct StepStats {
     pub alpha: f64,
     pub deform_reg: f64,
     pub ptc: f64,
+    /// The background-points term (0 where `use_bg_points` is off).
+    pub bg_points: f64,
     /// PSNR of the batch's rays against their pixels.
     pub psnr: f64,
     pub samples: u32,
@@ -95,6 +98,8 @@ pub struct Stage<'a> {
     late_counts: LateRead,
     /// Warnings for the run's log (overflows handled), taken by [`Self::take_notices`].
     notices: Vec<String>,
+    /// The background-points loss, where it is on and has points to use.
+    bg_points: Option<background_points::BackgroundPoints>,
     pub step: u32,
     /// Fine stage: world-space samples in empty voxels of this mask are dropped.
     deform_mask: Option<OccupancyMask>,
@@ -115,6 +120,13 @@ pub struct Stage<'a> {
 }
 
 pub use crate::render::RenderedView;
+
+impl StepStats {
+    /// The step's loss: the sum of its terms.
+    pub fn total(&self) -> f64 {
+        self.photo + self.bg + self.alpha + self.deform_reg + self.ptc + self.bg_points
+    }
+}
 
 /// Per-view and mean quality of a rendered split.
 #[derive(Clone, Debug, serde::Serialize)]

@@ -64,6 +64,7 @@ pub struct GradientPass {
     pub alpha: f64,
     pub deform_reg: f64,
     pub ptc: f64,
+    pub bg_points: f64,
     /// Samples that got colour, over all parts.
     pub coloured: u64,
     /// Samples, candidates and parts of the step's rays.
@@ -80,6 +81,7 @@ impl GradientPass {
             t(loss_slots::ALPHA),
         );
         (self.deform_reg, self.ptc) = (t(loss_slots::DEFORM_REG), t(loss_slots::POINT_COLOR));
+        self.bg_points = t(loss_slots::BG_POINTS);
         let count = |slot: u32| totals.get(slot as usize).map_or(0, |c| c.to_bits() as u64);
         self.coloured += count(loss_slots::COLOURED);
         self.parts.samples += count(loss_slots::SAMPLES);
@@ -100,6 +102,7 @@ impl<'a> Stage<'a> {
         let rays = self.draw_rays();
         let mut pass = self.record_gradients(&rays, measure)?;
         let mut enc = ctx.encoder("optimiser step");
+        self.record_background_points(&mut enc, &rays.times, measure)?;
         self.kernels
             .add_step_terms(ctx, &mut enc, &self.model, &self.weights)?;
         // Where the survivors' count stayed on the device, a step whose samples overflowed
@@ -161,6 +164,7 @@ impl<'a> Stage<'a> {
             alpha: pass.alpha,
             deform_reg: pass.deform_reg,
             ptc: pass.ptc,
+            bg_points: pass.bg_points,
             color_fraction: pass.coloured as f64 / n.max(1) as f64,
             psnr: -10.0 * pass.photo.max(1e-12).log10(),
             samples: n.min(u32::MAX as u64) as u32,
