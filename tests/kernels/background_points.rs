@@ -9,7 +9,7 @@ use ndvg_core::reference::model::{background_points_loss, ModelParams};
 use ndvg_tests::*;
 use rand::Rng;
 
-use crate::model::{all_terms, he_init};
+use crate::model::{all_terms, fd_pairs, he_init, Field};
 
 #[test]
 fn background_points_gradients_match_finite_differences() {
@@ -130,7 +130,6 @@ fn background_points_gradients_match_finite_differences() {
     ] {
         assert!(g.iter().all(|&v| v == 0.0), "{name} got a gradient");
     }
-    type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
     let groups: [(&str, Vec<f32>, Field); 2] = [
         ("deformation grid", deform.grid.read(ctx).unwrap(), |p| {
             &mut p.deform_grid
@@ -140,29 +139,7 @@ fn background_points_gradients_match_finite_differences() {
         }),
     ];
     for (name, grad, field) in groups {
-        let mut order: Vec<usize> = (0..grad.len()).collect();
-        order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
-        let mut picks: Vec<usize> = order[..12].to_vec();
-        picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
-        let fd_at = |i: usize, h: f64| {
-            let mut p = params.clone();
-            field(&mut p)[i] += h;
-            let a = loss(&p);
-            field(&mut p)[i] -= 2.0 * h;
-            (a - loss(&p)) / (2.0 * h)
-        };
-        // |dx| has a kink at 0: a pick whose differences at h and h/4 disagree sits on one.
-        let (mut gpu, mut fd, mut on_kink) = (Vec::new(), Vec::new(), 0);
-        for &i in &picks {
-            let (a, b) = (fd_at(i, 1e-6), fd_at(i, 2.5e-7));
-            if (a - b).abs() > 1e-4 * a.abs().max(1e-3) {
-                on_kink += 1;
-                continue;
-            }
-            gpu.push(grad[i] as f64);
-            fd.push(a);
-        }
-        assert!(on_kink <= 3, "{name}: {on_kink} picks on kinks");
+        let (gpu, fd) = fd_pairs(name, &grad, &params, field, &loss, &mut r);
         assert!(gpu.iter().any(|&g| g != 0.0), "{name}: no gradient");
         assert_rel(
             &format!("{name} gradient vs finite differences"),

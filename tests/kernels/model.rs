@@ -403,7 +403,6 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         "loss {gpu_loss} vs {want_loss}"
     );
 
-    type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
     let mut fields: Vec<Field> = if case.motion {
         vec![|p| &mut p.deform_grid, |p| &mut p.deform_mlp]
     } else {
@@ -451,40 +450,7 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
     }
     let mut report = Vec::new();
     for (name, grad, field) in groups {
-        // The 12 largest gradients and 6 random entries of each parameter group.
-        let mut order: Vec<usize> = (0..grad.len()).collect();
-        order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
-        let mut picks: Vec<usize> = order[..12.min(order.len())].to_vec();
-        picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
-        // The loss has kinks (ReLU, |dx|, voxel faces). A pick whose central differences at h
-        // and at h/4 disagree sits on one; it is left out (at most three per group).
-        let fd_at = |i: usize, h: f64| {
-            let mut p = params.clone();
-            field(&mut p)[i] += h;
-            let a = loss(&p);
-            field(&mut p)[i] -= 2.0 * h;
-            (a - loss(&p)) / (2.0 * h)
-        };
-        let mut got = Vec::new();
-        let mut fd = Vec::new();
-        let mut on_kink = 0;
-        for &i in &picks {
-            let (a, b) = (fd_at(i, 1e-6), fd_at(i, 2.5e-7));
-            if (a - b).abs() > 1e-4 * a.abs().max(1e-3) {
-                on_kink += 1;
-                continue;
-            }
-            if std::env::var_os("NDVG_DEBUG_FD").is_some() {
-                println!("{name} idx {i}: gpu {:.6e} fd {a:.6e}", grad[i]);
-            }
-            got.push(grad[i] as f64);
-            fd.push(a);
-        }
-        assert!(
-            on_kink <= 3,
-            "{name}: {on_kink} of {} picks on kinks",
-            picks.len()
-        );
+        let (got, fd) = fd_pairs(name, &grad, &params, field, &loss, &mut r);
         // A term on its own may not reach every group (d_tv touches only the deformation
         // grid). Its GPU difference is then zero, up to the order of the float atomics in the
         // two runs' gradient scatters: at most 1e-5 of the group's gradient without the term.
@@ -525,6 +491,53 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         report.push((name, worst_abs, worst_ratio));
     }
     report
+}
+
+/// A parameter group of [`ModelParams`], as a gradient check varies it.
+pub(crate) type Field = fn(&mut ModelParams) -> &mut Vec<f64>;
+
+/// The GPU gradient `grad` of group `name` (`field` of `params`) against central differences
+/// of `loss`, at its 12 largest entries and 6 at random: the (GPU, difference) pairs. The
+/// loss has kinks (ReLU, |dx|, voxel faces): a pick whose differences at h and at h/4
+/// disagree sits on one and is left out, at most three per group.
+pub(crate) fn fd_pairs(
+    name: &str,
+    grad: &[f32],
+    params: &ModelParams,
+    field: Field,
+    loss: &dyn Fn(&ModelParams) -> f64,
+    r: &mut rand::rngs::StdRng,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut order: Vec<usize> = (0..grad.len()).collect();
+    order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
+    let mut picks: Vec<usize> = order[..12.min(order.len())].to_vec();
+    picks.extend((0..6).map(|_| r.random_range(0..grad.len())));
+    let fd_at = |i: usize, h: f64| {
+        let mut p = params.clone();
+        field(&mut p)[i] += h;
+        let a = loss(&p);
+        field(&mut p)[i] -= 2.0 * h;
+        (a - loss(&p)) / (2.0 * h)
+    };
+    let (mut got, mut fd, mut on_kink) = (Vec::new(), Vec::new(), 0);
+    for &i in &picks {
+        let (a, b) = (fd_at(i, 1e-6), fd_at(i, 2.5e-7));
+        if (a - b).abs() > 1e-4 * a.abs().max(1e-3) {
+            on_kink += 1;
+            continue;
+        }
+        if std::env::var_os("NDVG_DEBUG_FD").is_some() {
+            println!("{name} idx {i}: gpu {:.6e} fd {a:.6e}", grad[i]);
+        }
+        got.push(grad[i] as f64);
+        fd.push(a);
+    }
+    assert!(
+        on_kink <= 3,
+        "{name}: {on_kink} of {} picks on kinks",
+        picks.len()
+    );
+    (got, fd)
 }
 
 /// Every gradient buffer of the model, by group name, channel-major, in [`ModelParams`]' order.

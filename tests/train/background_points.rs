@@ -58,13 +58,8 @@ fn the_background_points_loss_keeps_the_floor_still() {
     let ctx = ctx();
     let dir = super::out_dir("bg-points-capture");
     let opts = SynthOptions {
-        size: 32,
-        train: 40,
-        val: 2,
-        test: 4,
-        seed: 3,
         format: SynthFormat::Hypernerf,
-        ..SynthOptions::new(SynthKind::Moving)
+        ..super::synthetic::ci_synth(SynthKind::Moving)
     };
     write_scene(&dir, &opts).expect("synthetic capture");
     let scene = load_scene(&dir, &LoadOptions { downscale: 1 }).expect("loads");

@@ -4,23 +4,23 @@
 
 use super::*;
 
+/// The procedural scene of `kind` at CI size: 32x32, 40 training images, 4 test images.
+pub(super) fn ci_synth(
+    kind: ndvg_core::data::synth::SynthKind,
+) -> ndvg_core::data::synth::SynthOptions {
+    ndvg_core::data::synth::SynthOptions {
+        size: 32,
+        train: 40,
+        val: 2,
+        test: 4,
+        seed: 3,
+        ..ndvg_core::data::synth::SynthOptions::new(kind)
+    }
+}
+
 fn synthetic_scene(kind: ndvg_core::data::synth::SynthKind, name: &str) -> (PathBuf, Scene) {
-    use ndvg_core::data::synth::{write_scene, SynthOptions};
     let dir = out_dir(name);
-    write_scene(
-        &dir,
-        &SynthOptions {
-            kind,
-            size: 32,
-            train: 40,
-            val: 2,
-            test: 4,
-            seed: 3,
-            motion_scale: 1.0,
-            ..SynthOptions::new(kind)
-        },
-    )
-    .expect("synthetic scene");
+    ndvg_core::data::synth::write_scene(&dir, &ci_synth(kind)).expect("synthetic scene");
     let scene = load_dnerf(&dir, &LoadOptions { downscale: 1 }).expect("synthetic scene loads");
     (dir, scene)
 }
@@ -362,13 +362,8 @@ fn a_capture_trains_as_well_as_the_same_scene_written_as_dnerf() {
     use ndvg_core::data::synth::{write_scene, SynthFormat, SynthKind, SynthOptions};
     let _turn = one_run_at_a_time();
     let opts = SynthOptions {
-        size: 32,
-        train: 40,
-        val: 2,
-        test: 4,
-        seed: 3,
         floor: true,
-        ..SynthOptions::new(SynthKind::Moving)
+        ..ci_synth(SynthKind::Moving)
     };
     let mut psnr = Vec::new();
     for (format, name) in [
