@@ -107,6 +107,7 @@ fn ball(fine: bool, speed: f32) -> (TrainedModel, Vec<f32>, Vec<f32>) {
         geometry: geometry(),
         stage: "test".into(),
         step: 0,
+        camera_gains: None,
     };
     (trained, features, color_mlp)
 }

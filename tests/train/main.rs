@@ -17,6 +17,7 @@ use ndvg_core::NdvgError;
 use ndvg_tests::ctx;
 
 mod background_points;
+mod camera_gains;
 mod synthetic;
 mod view_counts;
 

@@ -35,6 +35,10 @@ pub struct SynthArgs {
     /// capture format writes, for comparing the two).
     #[arg(long)]
     pub floor: bool,
+    /// In the capture formats, the exposure of camera 1 against camera 0 (0.8: its images
+    /// are 20% darker), as two phones see one scene.
+    #[arg(long, default_value_t = 1.0)]
+    pub camera_gain: f32,
 }
 
 impl SynthArgs {
@@ -49,6 +53,7 @@ impl SynthArgs {
             motion_scale: self.motion_scale,
             format: self.format,
             floor: self.floor,
+            camera_gain: self.camera_gain,
         }
     }
 }

@@ -146,6 +146,7 @@ fn load_split(
             image_path: path,
             time: f.time as f32,
             camera,
+            camera_id: 0,
             rgb: image_io::composite_white(&small),
             alpha,
         });

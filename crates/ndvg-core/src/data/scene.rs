@@ -47,6 +47,9 @@ pub struct Frame {
     pub image_path: PathBuf,
     pub time: f32,
     pub camera: Camera,
+    /// Which of the scene's cameras took the image (a capture's `camera_id`; in a
+    /// nerfstudio folder, its distinct set of intrinsics; 0 where the format has one).
+    pub camera_id: u32,
     /// RGB on white, row-major, at the loaded resolution.
     pub rgb: Vec<f32>,
     /// Alpha (coverage) of each pixel, row-major.

@@ -25,9 +25,12 @@
 
 mod backward;
 mod buffers;
+pub mod camera_gains;
 mod forward;
 pub(crate) mod glue;
 pub mod losses;
+
+pub use camera_gains::CameraGains;
 
 pub use buffers::{modules, BufferParts, StepBuffers};
 pub use glue::Glue;

@@ -52,6 +52,9 @@ pub struct RenderModel<'m> {
     /// their time's bucket instead: a tighter mask built from the trained model.
     pub time_masks: Option<&'m TimeMasks>,
     pub geometry: RenderGeometry,
+    /// Where the model learned per-camera gains (`add_cam`): a scored view of a trained
+    /// camera is compared times its camera's gain.
+    pub camera_gains: Option<&'m crate::model::CameraGains>,
 }
 
 /// A trained model that owns its parameters: what a renderer needs and nothing a training
@@ -66,6 +69,8 @@ pub struct TrainedModel {
     /// The stage ("coarse" or "fine") and iteration the parameters are from.
     pub stage: String,
     pub step: u32,
+    /// Per-camera gains (`add_cam`), where the model learned them.
+    pub camera_gains: Option<crate::model::CameraGains>,
 }
 
 // A viewer shares one model between its training thread and its renderer.
@@ -93,6 +98,7 @@ impl TrainedModel {
             deform_mask: self.deform_mask.as_ref(),
             time_masks: self.time_masks.as_ref(),
             geometry: self.geometry,
+            camera_gains: self.camera_gains.as_ref(),
         }
     }
 
@@ -270,6 +276,10 @@ impl Renderer {
             },
         )?;
         let render_s = t0.elapsed().as_secs_f64();
+        let mut view = view;
+        if let Some(g) = m.camera_gains {
+            g.apply(frame.camera_id, &mut view.rgb);
+        }
         let psnr = crate::metrics::psnr(&view.rgb, &frame.rgb);
         let ssim = if view.width >= 11 && view.height >= 11 {
             crate::metrics::ssim(

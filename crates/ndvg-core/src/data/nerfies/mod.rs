@@ -269,6 +269,7 @@ impl NerfiesCapture {
                     image_path: f.image.clone(),
                     time: f.time as f32,
                     camera: f.camera.to_camera(),
+                    camera_id: f.camera_id,
                     rgb,
                     alpha,
                 });

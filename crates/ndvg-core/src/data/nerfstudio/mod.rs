@@ -235,6 +235,7 @@ pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> 
         notes.push(format!("times: not every frame has one; {} frames get times evenly over [0, 1] in the file's order", frames.len()));
     }
     let mut loaded = Vec::with_capacity(frames.len());
+    let mut lenses: Vec<String> = Vec::new();
     for (k, f) in frames.iter().enumerate() {
         let file = f
             .get("file_path")
@@ -278,12 +279,25 @@ pub fn load_nerfstudio(root: &Path, downscale: u32) -> Result<Scene, DataError> 
             .flat_map(|p| [p[0], p[1], p[2]])
             .collect();
         let alpha = vec![1.0; (img.width * img.height) as usize];
+        // A camera is a distinct set of intrinsics, numbered in the order they appear.
+        let intrinsics = format!(
+            "{} {} {} {:?}",
+            camera.focal, camera.width, camera.height, camera.lens
+        );
+        let camera_id = match lenses.iter().position(|l| *l == intrinsics) {
+            Some(i) => i as u32,
+            None => {
+                lenses.push(intrinsics);
+                lenses.len() as u32 - 1
+            }
+        };
         loaded.push((
             file.to_string(),
             Frame {
                 image_path: path,
                 time: time as f32,
                 camera,
+                camera_id,
                 rgb,
                 alpha,
             },

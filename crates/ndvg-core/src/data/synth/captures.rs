@@ -48,6 +48,15 @@ fn capture_lens(id: usize, size: u32, fisheye: bool) -> (f32, Lens) {
     )
 }
 
+/// Capture camera `id`'s exposure: camera 1 sees [`SynthOptions::camera_gain`] of camera 0.
+fn exposure(opts: &SynthOptions, id: usize) -> f32 {
+    if id == 1 {
+        opts.camera_gain
+    } else {
+        1.0
+    }
+}
+
 /// One image of a synthetic capture: its time as D-NeRF's writer drew it, the camera (an
 /// ideal pinhole; the capture gives it a lens) and whether it is a test image.
 struct Shot {
@@ -85,14 +94,23 @@ fn capture_shots(opts: &SynthOptions) -> Vec<Shot> {
     shots
 }
 
-/// The capture's image of `cam` at `time`: opaque, what the lens saw, white where nothing was.
-fn capture_image(opts: &SynthOptions, cam: &Camera, time: f32, path: &Path) -> crate::Result<()> {
+/// The capture's image of `cam` at `time`: opaque, what the lens saw, white where nothing was,
+/// scaled by `exposure`.
+fn capture_image(
+    opts: &SynthOptions,
+    cam: &Camera,
+    time: f32,
+    exposure: f32,
+    path: &Path,
+) -> crate::Result<()> {
     let rgba = render(&balls(opts.kind, time, opts.motion_scale), true, cam);
     let rgb: Vec<u8> = rgba
         .chunks_exact(4)
         .flat_map(|p| {
-            [0, 1, 2]
-                .map(|c| (p[c] as f32 * p[3] as f32 / 255.0 + 255.0 - p[3] as f32).round() as u8)
+            [0, 1, 2].map(|c| {
+                let v = p[c] as f32 * p[3] as f32 / 255.0 + 255.0 - p[3] as f32;
+                (v * exposure).round().clamp(0.0, 255.0) as u8
+            })
         })
         .collect();
     image::RgbImage::from_raw(cam.width, cam.height, rgb)
@@ -135,6 +153,7 @@ pub(super) fn write_capture(root: &Path, opts: &SynthOptions) -> crate::Result<S
             opts,
             &cam,
             time_id as f32 / steps as f32,
+            exposure(opts, camera_id),
             &root.join("rgb/1x").join(format!("{id}.png")),
         )?;
         // World-to-camera rows in OpenCV's axes (y down, looking along +z).
@@ -213,6 +232,7 @@ pub(super) fn write_nerfstudio(root: &Path, opts: &SynthOptions) -> crate::Resul
             opts,
             &cam,
             k as f32 / (shots.len() - 1) as f32,
+            exposure(opts, k % 2),
             &root.join(&file),
         )?;
         let mut frame = serde_json::json!({

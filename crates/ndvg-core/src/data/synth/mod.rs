@@ -93,6 +93,9 @@ pub struct SynthOptions {
     /// A textured floor under the objects, seen by every camera (opaque where it is): the
     /// non-uniform background of a real capture. The capture format always has it.
     pub floor: bool,
+    /// In the capture formats, camera 1's exposure against camera 0's: its images are
+    /// scaled by it (1: the two cameras see the same colours).
+    pub camera_gain: f32,
 }
 
 /// The layout [`write_scene`] writes.
@@ -122,6 +125,7 @@ impl SynthOptions {
             motion_scale: 1.0,
             format: SynthFormat::Dnerf,
             floor: false,
+            camera_gain: 1.0,
         }
     }
 
@@ -375,10 +379,11 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
         || opts.val == 0
         || opts.test == 0
         || !(0.0..=4.0).contains(&opts.motion_scale)
+        || !(opts.camera_gain > 0.0 && opts.camera_gain <= 4.0)
     {
         return Err(crate::NdvgError::invalid(
             "synth",
-            format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each), motion scale {} (0 to 4)", opts.size, opts.train, opts.val, opts.test, opts.motion_scale),
+            format!("size {} (8 to 4096), {} train (at least 2), {} val and {} test frames (at least 1 each), motion scale {} (0 to 4), camera gain {} (above 0, at most 4)", opts.size, opts.train, opts.val, opts.test, opts.motion_scale, opts.camera_gain),
         ));
     }
     match opts.format {
@@ -429,7 +434,7 @@ pub fn write_scene(root: &Path, opts: &SynthOptions) -> crate::Result<SynthSumma
 fn write_record(root: &Path, opts: &SynthOptions, images: usize) -> crate::Result<SynthSummary> {
     let truth = opts.kind.truth();
     let path = root.join("synth.json");
-    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "format": opts.format, "floor": opts.has_floor(), "effects": truth});
+    let record = serde_json::json!({"kind": opts.kind, "size": opts.size, "seed": opts.seed, "motion_scale": opts.motion_scale, "format": opts.format, "floor": opts.has_floor(), "camera_gain": opts.camera_gain, "effects": truth});
     write_json(&path, &record)?;
     Ok(SynthSummary {
         root: root.to_path_buf(),

@@ -170,6 +170,13 @@ pub struct StageConfig {
     /// Off where the scene has no such points or the model no deformation.
     #[serde(default)]
     pub use_bg_points: bool,
+    /// Per-camera colour gains (the reference's `add_cam`, on in its real-scene configs,
+    /// where it tags each ray with its camera): where the training images come from two or
+    /// more cameras, each camera's pixels are matched by the render times a gain per colour
+    /// channel, fitted by least squares on the logging steps' rays and normalised to a
+    /// geometric mean of 1; a test view from a trained camera is scored with its gain.
+    #[serde(default)]
+    pub add_cam: bool,
 }
 
 fn yes() -> bool {
@@ -266,6 +273,7 @@ impl TrainConfig {
                 pervoxel_lr: false,
                 pervoxel_lr_downrate: 1,
                 use_bg_points: false,
+                add_cam: false,
             },
             fine: StageConfig {
                 iters: 10_000,
@@ -290,6 +298,7 @@ impl TrainConfig {
                 pervoxel_lr: false,
                 pervoxel_lr_downrate: 1,
                 use_bg_points: false,
+                add_cam: false,
             },
             effects: Default::default(),
         }
@@ -339,8 +348,8 @@ impl TrainConfig {
 
     /// [`Preset::Real`]: the authors' real-scene settings: the paper's fine stage alone
     /// (`coarse_stage` off) at downscale 2 on black (their `white_bkgd = False`), with the
-    /// view-count learning rate (`pervoxel_lr`) and the background-points loss
-    /// (`use_bg_points`); with `--set coarse_stage=true`, a coarse
+    /// view-count learning rate (`pervoxel_lr`), the background-points loss
+    /// (`use_bg_points`) and per-camera gains (`add_cam`); with `--set coarse_stage=true`, a coarse
     /// stage first that adds an image every 15 steps.
     pub fn real() -> Self {
         let mut c = Self::paper();
@@ -350,6 +359,8 @@ impl TrainConfig {
         c.fine.pervoxel_lr = true;
         c.coarse.use_bg_points = true;
         c.fine.use_bg_points = true;
+        c.coarse.add_cam = true;
+        c.fine.add_cam = true;
         // Their real-scene coarse stage adds a training image every 15 steps, not 30.
         c.coarse.images_every = 15;
         // Their command trains the fine stage alone (`--use_fine_voxgrid` only).
@@ -535,6 +546,7 @@ mod tests {
         let (real, paper) = (TrainConfig::real(), TrainConfig::paper());
         assert!(real.coarse.pervoxel_lr && real.fine.pervoxel_lr && !real.coarse_stage);
         assert!(real.coarse.use_bg_points && real.fine.use_bg_points);
+        assert!(real.coarse.add_cam && real.fine.add_cam);
         assert!(paper.coarse_stage);
         assert!(!paper.coarse.pervoxel_lr && !TrainConfig::tiny().fine.pervoxel_lr);
         assert_eq!((real.coarse.images_min, real.coarse.images_every), (10, 15));

@@ -232,6 +232,7 @@ impl<'a> Stage<'a> {
         let mut notices = Vec::new();
         let bg_points =
             background_points::BackgroundPoints::for_stage(ctx, scene, cfg, &model, &mut notices)?;
+        let camera_gains = camera_gains::gains_for_stage(scene, cfg, &mut notices);
         Ok(Self {
             ctx,
             scene,
@@ -277,6 +278,7 @@ impl<'a> Stage<'a> {
             late_counts: LateRead::new(ctx, "survivor counts", DeviceRows::HEADER_WORDS, 4),
             notices,
             bg_points,
+            camera_gains,
             target: GpuTensor::empty(ctx, "ray targets", cfg.rays as usize * RAY_TARGET)?,
             model,
             step: 0,
@@ -301,8 +303,9 @@ impl<'a> Stage<'a> {
         view_dependent: bool,
     ) -> Result<Self> {
         let ctx = coarse.ctx;
-        // The deformation module (where the coarse model has one) carries over.
-        Self::fine_with(
+        // The deformation module (where the coarse model has one) carries over, as do the
+        // cameras' gains.
+        let mut fine = Self::fine_with(
             ctx,
             coarse.scene,
             prep,
@@ -317,7 +320,13 @@ impl<'a> Stage<'a> {
                 ))),
                 None => Ok(None),
             },
-        )
+        )?;
+        if fine.camera_gains.is_some() {
+            if let Some(g) = &coarse.camera_gains {
+                fine.camera_gains = Some(g.clone());
+            }
+        }
+        Ok(fine)
     }
 
     /// The fine stage with no coarse stage before it (the authors' real-scene command): over

@@ -208,6 +208,30 @@ impl SavedModel {
     }
 }
 
+/// The per-camera gains a checkpoint holds (`add_cam`), where it has them.
+fn saved_gains(ckpt: &Checkpoint) -> Result<Option<crate::model::CameraGains>> {
+    let key = super::camera_gains::CAMERA_GAINS_KEY;
+    if !ckpt.meta.contains_key(key) {
+        return Ok(None);
+    }
+    let gains: crate::model::CameraGains = ckpt.meta_json(key)?;
+    let valid = gains.ids.len() == gains.gains.len()
+        && gains
+            .gains
+            .iter()
+            .flatten()
+            .all(|g| g.is_finite() && *g > 0.0);
+    if !valid {
+        return Err(CheckpointError::BadMeta {
+            path: ckpt.path.clone(),
+            key: key.into(),
+            message: "each camera needs three finite, positive gains".into(),
+        }
+        .into());
+    }
+    Ok(Some(gains))
+}
+
 impl TrainedModel {
     /// The model a stage checkpoint holds, for rendering: parameters and masks only (no
     /// gradient or optimiser buffers). Its near and far planes are the ones the checkpoint
@@ -261,6 +285,7 @@ impl TrainedModel {
             geometry,
             stage: saved.stage_name,
             step: saved.step,
+            camera_gains: saved_gains(ckpt)?,
         })
     }
 }
@@ -336,6 +361,11 @@ impl<'a> Stage<'a> {
         // Until the first scaling rebuilds the optimiser, its density steps were scaled.
         if cfg.pervoxel_lr && done == 0 {
             stage.apply_view_counts(false)?;
+        }
+        if stage.camera_gains.is_some() {
+            if let Some(g) = saved_gains(ckpt)? {
+                stage.camera_gains = Some(g);
+            }
         }
         Ok(stage)
     }
@@ -418,6 +448,12 @@ impl Stage<'_> {
                 .unwrap_or_default(),
         );
         c.meta.insert(keys::CONFIG.into(), config_json.into());
+        if let Some(g) = &self.camera_gains {
+            c.meta.insert(
+                super::camera_gains::CAMERA_GAINS_KEY.into(),
+                serde_json::to_string(g).unwrap_or_default(),
+            );
+        }
         Ok(c)
     }
 }

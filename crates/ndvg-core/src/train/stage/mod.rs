@@ -27,9 +27,11 @@ use crate::train::{grid_for_budget, steps_per_ray, GroupSpec, Optimizer, Pcg32, 
 use crate::Result;
 
 const RAY_TARGET: usize = crate::shared::rows::RAY_TARGET as usize;
+const RAY_OUT: usize = crate::shared::rows::RAY_OUT as usize;
 
 mod background_points;
 mod build;
+mod camera_gains;
 mod checkpoint;
 mod geometry;
 mod step;
@@ -100,6 +102,9 @@ pub struct Stage<'a> {
     notices: Vec<String>,
     /// The background-points loss, where it is on and has points to use.
     bg_points: Option<background_points::BackgroundPoints>,
+    /// Per-camera gains (`add_cam`), where on and the training images have two or more
+    /// cameras.
+    camera_gains: Option<crate::model::CameraGains>,
     pub step: u32,
     /// Fine stage: world-space samples in empty voxels of this mask are dropped.
     deform_mask: Option<OccupancyMask>,
@@ -151,6 +156,7 @@ impl Stage<'_> {
             deform_mask: self.deform_mask.as_ref(),
             time_masks: None,
             geometry: self.render_geometry(),
+            camera_gains: self.camera_gains.as_ref(),
         }
     }
 
@@ -174,6 +180,7 @@ impl Stage<'_> {
             deform_mask: self.deform_mask.as_ref(),
             time_masks: None,
             geometry: self.render_geometry(),
+            camera_gains: None,
         };
         match self.renderer.as_mut() {
             Some(r) => r.render(self.ctx, &model, camera, &RenderOptions::at(time)),
@@ -202,6 +209,7 @@ impl Stage<'_> {
             geometry,
             stage: stage_name.into(),
             step: self.step,
+            camera_gains: self.camera_gains.clone(),
         })
     }
 }

@@ -124,9 +124,16 @@ impl<'a> Stage<'a> {
                 skip_if,
             )
         })?;
+        // The gains refit on the rays of a step that ran in one batch: its output rows are
+        // the step's rays, in order.
+        let rendered_words = match (&self.camera_gains, pass.parts.parts) {
+            (Some(_), 1) if measure => rays.requests.len() * RAY_OUT,
+            _ => 0,
+        };
+        let count_words = self.optim.count_words();
         if measure {
             // The loss totals and the guard's counts into one buffer, read in one wait.
-            let words = loss_slots::LEN + self.optim.count_words();
+            let words = loss_slots::LEN + count_words + rendered_words;
             if self.readout.len != words {
                 self.readout = GpuTensor::zeros(ctx, "step readout", words)?;
             }
@@ -139,6 +146,15 @@ impl<'a> Stage<'a> {
             );
             self.optim
                 .record_counts_copy(&mut enc, &self.readout, loss_slots::LEN);
+            if rendered_words > 0 {
+                enc.copy_buffer_to_buffer(
+                    &self.bufs.ray_out.buffer,
+                    0,
+                    &self.readout.buffer,
+                    4 * (loss_slots::LEN + count_words) as u64,
+                    Some(4 * rendered_words as u64),
+                );
+            }
         }
         ctx.submit("optimiser step", enc)?;
         // The step's work goes to the device now, while the host draws the next step's rays.
@@ -154,7 +170,17 @@ impl<'a> Stage<'a> {
             .map(|&w| f32::from_bits(w))
             .collect();
         pass.set_losses(&totals);
-        let skipped = self.optim.skipped_from(ctx, &words[loss_slots::LEN..])?;
+        let counts_end = loss_slots::LEN + count_words;
+        let skipped = self
+            .optim
+            .skipped_from(ctx, &words[loss_slots::LEN..counts_end])?;
+        if rendered_words > 0 {
+            let rendered: Vec<f32> = words[counts_end..]
+                .iter()
+                .map(|&w| f32::from_bits(w))
+                .collect();
+            self.refit_camera_gains(&rays, &rendered);
+        }
         let n = pass.parts.samples;
         Ok(Some(StepStats {
             skipped,
@@ -189,8 +215,15 @@ impl<'a> Stage<'a> {
             let px = self.rng.below(w * h);
             let f = &split.frames[img as usize];
             draw.requests.push([img, px]);
-            draw.target
-                .extend_from_slice(&f.rgb[px as usize * 3..px as usize * 3 + 3]);
+            let rgb = &f.rgb[px as usize * 3..px as usize * 3 + 3];
+            // With per-camera gains, the render matches the pixel over its camera's gain.
+            match self.camera_gains.as_ref().and_then(|g| g.gain(f.camera_id)) {
+                Some(g) => {
+                    draw.target
+                        .extend_from_slice(&[rgb[0] / g[0], rgb[1] / g[1], rgb[2] / g[2]])
+                }
+                None => draw.target.extend_from_slice(rgb),
+            }
             draw.target.push(f.alpha[px as usize]);
             draw.times.push(f.time);
         }
