@@ -123,7 +123,7 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
             &bufs,
         )
     });
-    let out = read(ctx, &bufs.ray_out);
+    let out = read(ctx, &bufs.composite.ray_out);
     let rays = out[..6 * n_rays as usize].chunks(6);
     (
         rays.clone().flat_map(|r| r[..3].to_vec()).collect(),

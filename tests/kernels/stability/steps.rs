@@ -109,7 +109,7 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
             k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)?;
             optim.step(ctx, e, &model.param_groups()?, 1.0, None)
         });
-        let loss = read(ctx, &bufs.ray_loss);
+        let loss = read(ctx, &bufs.composite.ray_loss);
         assert!(
             loss.iter().take(192).all(|v| v.is_finite()),
             "a non-finite loss"
@@ -306,12 +306,12 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
                 k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)
             });
-            let alpha: Vec<f32> = read(ctx, &bufs.sample_out)
+            let alpha: Vec<f32> = read(ctx, &bufs.composite.sample_out)
                 .chunks(SAMPLE_OUT as usize)
                 .take(n)
                 .map(|c| c[0])
                 .collect();
-            let rays = read(ctx, &bufs.ray_out);
+            let rays = read(ctx, &bufs.composite.ray_out);
             let grads = model
                 .param_groups()
                 .unwrap()

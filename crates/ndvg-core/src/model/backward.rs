@@ -73,7 +73,7 @@ impl ModelKernels {
                 enc,
                 batch.n_rays,
                 crate::shared::rows::RAY_LOSS,
-                &b.ray_loss,
+                &b.composite.ray_loss,
                 totals,
                 slot::PHOTO,
             )?;
@@ -84,7 +84,7 @@ impl ModelKernels {
                     enc,
                     rows,
                     1,
-                    &b.reg_loss,
+                    &b.motion.reg_loss,
                     totals,
                     slot::DEFORM_REG,
                 )?;
@@ -95,7 +95,7 @@ impl ModelKernels {
                     enc,
                     rows,
                     1,
-                    &b.ptc_loss,
+                    &b.composite.ptc_loss,
                     totals,
                     slot::POINT_COLOR,
                 )?;
@@ -105,10 +105,10 @@ impl ModelKernels {
             if let Rows::Device(d) = rows {
                 self.rows.add_count(ctx, enc, d, totals, slot::SAMPLES)?;
             }
-            if n > 0 && b.color_rows.get().is_none() {
+            if n > 0 && b.color.color_rows.get().is_none() {
                 let coloured = match (&m.canonical, rows) {
                     (Canonical::ColorGrid { .. }, Rows::Device(d)) => d,
-                    _ => &b.color_k,
+                    _ => &b.color.color_k,
                 };
                 self.rows
                     .add_count(ctx, enc, coloured, totals, slot::COLOURED)?;
@@ -150,22 +150,22 @@ impl ModelKernels {
                     s,
                     batch.n_rays,
                     n,
-                    &b.comp,
+                    &b.composite.comp,
                     &batch.segments,
-                    &b.sample_out,
-                    &b.ray_out,
-                    &b.ray_grad,
+                    &b.composite.sample_out,
+                    &b.composite.ray_out,
+                    &b.composite.ray_grad,
                     None,
-                    &b.comp_grad,
+                    &b.composite.comp_grad,
                 )
             })?;
             // The gradient to x' leads to a parameter only through the deformation module.
             let motion = m.deformation.as_ref().zip(g.deformation.as_ref());
-            let grad_warped = motion.map(|_| &b.grad_warped);
+            let grad_warped = motion.map(|_| &b.motion.grad_warped);
             if let Some(gw) = grad_warped {
                 enc.clear_buffer(&gw.buffer, 0, None);
             }
-            let warped = MatrixView::dense(&b.warped, 3);
+            let warped = MatrixView::dense(&b.composite.warped, 3);
             let thres = if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
                 w.color_thres
             } else {
@@ -182,16 +182,22 @@ impl ModelKernels {
                         thres,
                         &batch.sample_ray,
                         target,
-                        &b.comp,
-                        &b.sample_out,
-                        &b.comp_grad,
-                        &b.ptc_loss,
+                        &b.composite.comp,
+                        &b.composite.sample_out,
+                        &b.composite.comp_grad,
+                        &b.composite.ptc_loss,
                     )
                 })?;
             }
             ctx.in_module(modules::COMPOSITING_BACKWARD, || {
-                self.glue
-                    .color_backward(ctx, enc, rows, &b.comp, &b.comp_grad, &b.grad_color_raw)
+                self.glue.color_backward(
+                    ctx,
+                    enc,
+                    rows,
+                    &b.composite.comp,
+                    &b.composite.comp_grad,
+                    &b.composite.grad_color_raw,
+                )
             })?;
             match &m.canonical {
                 Canonical::ColorGrid { grid } => {
@@ -202,7 +208,7 @@ impl ModelKernels {
                             grid,
                             warped,
                             rows,
-                            MatrixView::dense(&b.grad_color_raw, 3),
+                            MatrixView::dense(&b.composite.grad_color_raw, 3),
                             &g.canonical_grid,
                             grad_warped,
                         )
@@ -215,22 +221,23 @@ impl ModelKernels {
                             "a fine model without a colour-MLP gradient buffer",
                         )
                     })?;
-                    let k = &b.color_k;
+                    let k = &b.color.color_k;
                     {
-                        let grad_in =
-                            |column| MatrixView::columns(&b.grad_color_in, COLOR_GRAD_COLS, column);
+                        let grad_in = |column| {
+                            MatrixView::columns(&b.color.grad_color_in, COLOR_GRAD_COLS, column)
+                        };
                         ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
                             self.glue.gather_rows(
                                 ctx,
                                 enc,
                                 k,
                                 3,
-                                &b.color_idx,
-                                &b.grad_color_raw,
-                                &b.grad_raw_k,
+                                &b.color.color_idx,
+                                &b.composite.grad_color_raw,
+                                &b.color.grad_raw_k,
                             )?;
-                            let color_raw = MatrixView::dense(&b.color_raw, COLOR_RAW);
-                            let ws = b.color_ws.as_ref().ok_or_else(|| {
+                            let color_raw = MatrixView::dense(&b.color.color_raw, COLOR_RAW);
+                            let ws = b.color.color_ws.as_ref().ok_or_else(|| {
                                 crate::NdvgError::invalid(
                                     "ModelKernels::accumulate_backward",
                                     "buffers made for a model without a colour MLP",
@@ -242,14 +249,14 @@ impl ModelKernels {
                                 mlp,
                                 k,
                                 color_raw,
-                                MatrixView::dense(&b.grad_raw_k, 3),
+                                MatrixView::dense(&b.color.grad_raw_k, 3),
                                 Some(grad_in(0)),
                                 grad_mlp,
                                 ws,
                             )
                         })?;
-                        let warped_k = MatrixView::dense(&b.warped_k, 3);
-                        let grad_warped_k = grad_warped.map(|_| &b.grad_warped_k);
+                        let warped_k = MatrixView::dense(&b.color.warped_k, 3);
+                        let grad_warped_k = grad_warped.map(|_| &b.color.grad_warped_k);
                         if let Some(gk) = grad_warped_k {
                             enc.clear_buffer(&gk.buffer, 0, None);
                         }
@@ -278,8 +285,15 @@ impl ModelKernels {
                                     MatrixView::dense(gk, 3),
                                     true,
                                 )?;
-                                self.glue
-                                    .scatter_add_rows(ctx, enc, k, 3, &b.color_idx, gk, gw)
+                                self.glue.scatter_add_rows(
+                                    ctx,
+                                    enc,
+                                    k,
+                                    3,
+                                    &b.color.color_idx,
+                                    gk,
+                                    gw,
+                                )
                             })?;
                         }
                     }
@@ -292,7 +306,7 @@ impl ModelKernels {
                     &m.density,
                     warped,
                     rows,
-                    MatrixView::columns(&b.comp_grad, SAMPLE_GRAD, 0),
+                    MatrixView::columns(&b.composite.comp_grad, SAMPLE_GRAD, 0),
                     &g.density,
                     grad_warped,
                 )
@@ -305,12 +319,12 @@ impl ModelKernels {
                     ctx,
                     enc,
                     rows,
-                    &b.sample_time,
-                    &b.deform_out,
+                    &b.motion.sample_time,
+                    &b.motion.deform_out,
                     d.occlusion,
-                    &b.grad_warped,
-                    &b.comp_grad,
-                    &b.grad_deform,
+                    &b.motion.grad_warped,
+                    &b.composite.comp_grad,
+                    &b.motion.grad_deform,
                 )
             })?;
             ctx.in_module(modules::LOSSES, || {
@@ -322,10 +336,10 @@ impl ModelKernels {
                     batch.steps_per_ray,
                     w.deform_norm,
                     w.canonical,
-                    &b.sample_time,
-                    &b.deform_out,
-                    &b.grad_deform,
-                    &b.reg_loss,
+                    &b.motion.sample_time,
+                    &b.motion.deform_out,
+                    &b.motion.grad_deform,
+                    &b.motion.reg_loss,
                 )
             })?;
             self.deformation_backward(ctx, enc, d, gd, w.deform_grid, &batch.sample_geom, rows, b)?;
@@ -334,7 +348,7 @@ impl ModelKernels {
     }
 
     /// The deformation module's backward for `n` points (rows of `geom`, their forward in
-    /// `b`) from the gradient in `b.grad_deform`: adds to the MLP's gradient and, where the
+    /// `b`) from the gradient in `b.motion.grad_deform`: adds to the MLP's gradient and, where the
     /// deformation grid trains, through the MLP's input to the grid's.
     #[allow(clippy::too_many_arguments)]
     fn deformation_backward<'r>(
@@ -349,7 +363,7 @@ impl ModelKernels {
         b: &StepBuffers,
     ) -> Result<()> {
         let rows: Rows = rows.into();
-        let mlp_ws = b.mlp_ws.as_ref().ok_or_else(|| {
+        let mlp_ws = b.motion.mlp_ws.as_ref().ok_or_else(|| {
             crate::NdvgError::invalid(
                 "ModelKernels::deformation_backward",
                 "buffers made for a model without motion",
@@ -357,20 +371,20 @@ impl ModelKernels {
         })?;
         ctx.in_module(modules::DEFORM_MLP_BACKWARD, || -> Result<()> {
             // The input gradient leads only to the deformation grid.
-            let grad_in = deform_grid.then(|| MatrixView::dense(&b.grad_mlp_in, FEAT_COLS));
+            let grad_in = deform_grid.then(|| MatrixView::dense(&b.motion.grad_mlp_in, FEAT_COLS));
             self.mlp.backward(
                 ctx,
                 enc,
                 &d.mlp,
                 rows,
-                MatrixView::dense(&b.deform_raw, DEFORM_RAW),
-                MatrixView::dense(&b.grad_deform, 4),
+                MatrixView::dense(&b.motion.deform_raw, DEFORM_RAW),
+                MatrixView::dense(&b.motion.grad_deform, 4),
                 grad_in,
                 &gd.mlp,
                 mlp_ws,
             )?;
             if deform_grid {
-                let feat = MatrixView::columns(&b.deform_raw, DEFORM_RAW, 0);
+                let feat = MatrixView::columns(&b.motion.deform_raw, DEFORM_RAW, 0);
                 self.pe.backward(
                     ctx,
                     enc,
@@ -378,8 +392,8 @@ impl ModelKernels {
                     4,
                     TIME_FREQS,
                     feat,
-                    MatrixView::dense(&b.grad_mlp_in, FEAT_COLS),
-                    MatrixView::dense(&b.grad_feat, 4),
+                    MatrixView::dense(&b.motion.grad_mlp_in, FEAT_COLS),
+                    MatrixView::dense(&b.motion.grad_feat, 4),
                     false,
                 )?;
             }
@@ -393,7 +407,7 @@ impl ModelKernels {
                     &d.grid,
                     MatrixView::dense(geom, 4),
                     rows,
-                    MatrixView::dense(&b.grad_feat, 4),
+                    MatrixView::dense(&b.motion.grad_feat, 4),
                     &gd.grid,
                     None,
                 )
@@ -442,12 +456,12 @@ impl ModelKernels {
         enc.copy_buffer_to_buffer(
             &time.buffer,
             0,
-            &b.sample_time.buffer,
+            &b.motion.sample_time.buffer,
             0,
             Some(4 * n as u64),
         );
         self.deformation_forward(ctx, enc, d, geom, n, b)?;
-        enc.clear_buffer(&b.grad_deform.buffer, 0, Some(16 * n as u64));
+        enc.clear_buffer(&b.motion.grad_deform.buffer, 0, Some(16 * n as u64));
         // The norm regulariser over n "rays" of one slot each, at the same weight whatever
         // a point's time: the mean over the points.
         let scope = LossScope {
@@ -463,10 +477,10 @@ impl ModelKernels {
                 1,
                 weight,
                 weight,
-                &b.sample_time,
-                &b.deform_out,
-                &b.grad_deform,
-                &b.reg_loss,
+                &b.motion.sample_time,
+                &b.motion.deform_out,
+                &b.motion.grad_deform,
+                &b.motion.reg_loss,
             )
         })?;
         if let Some(totals) = totals {
@@ -476,7 +490,7 @@ impl ModelKernels {
                     enc,
                     n,
                     1,
-                    &b.reg_loss,
+                    &b.motion.reg_loss,
                     totals,
                     losses::totals::BG_POINTS,
                 )

@@ -25,7 +25,8 @@ impl BufferParts {
     };
 }
 
-/// Per-batch intermediate buffers, sized for a batch's capacity.
+/// Per-batch intermediate buffers, sized for a batch's capacity, grouped by the part of
+/// the model that owns them.
 pub struct StepBuffers {
     pub(super) capacity: u32,
     pub(super) max_rays: u32,
@@ -33,10 +34,16 @@ pub struct StepBuffers {
     pub(super) parts: BufferParts,
     /// Whether the gradient buffers are allocated (training, not rendering).
     pub(super) gradients: bool,
-    pub sample_time: GpuTensor,
-    /// The deformation MLP's raw input rows [features, x, t].
-    pub deform_raw: GpuTensor,
-    pub deform_out: GpuTensor,
+    /// Every model's: warped points, the compositor's rows, the rays' outputs and losses.
+    pub composite: CompositeBuffers,
+    /// The deformation module's (one value each for a static model).
+    pub motion: MotionBuffers,
+    /// The fine stage's colour MLP and its packed batch (one value each without it).
+    pub color: ColorBuffers,
+}
+
+/// [`StepBuffers`] of the compositing chain every model runs.
+pub struct CompositeBuffers {
     pub warped: GpuTensor,
     pub comp: GpuTensor,
     pub sample_out: GpuTensor,
@@ -44,18 +51,32 @@ pub struct StepBuffers {
     pub(super) ray_grad: GpuTensor,
     pub ray_loss: GpuTensor,
     pub(super) comp_grad: GpuTensor,
-    pub(super) grad_warped: GpuTensor,
     pub(super) grad_color_raw: GpuTensor,
+    /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
+    pub ptc_loss: GpuTensor,
+}
+
+/// [`StepBuffers`] of the deformation module.
+pub struct MotionBuffers {
+    pub sample_time: GpuTensor,
+    /// The deformation MLP's raw input rows [features, x, t].
+    pub deform_raw: GpuTensor,
+    pub deform_out: GpuTensor,
+    pub(super) grad_warped: GpuTensor,
     pub(super) grad_deform: GpuTensor,
     pub(super) grad_mlp_in: GpuTensor,
     pub(super) grad_feat: GpuTensor,
     pub reg_loss: GpuTensor,
+    /// The deformation MLP's backward workspace (none for a static model).
+    pub(super) mlp_ws: Option<MlpWorkspace>,
+}
+
+/// [`StepBuffers`] of the colour MLP's branch: the samples that get colour, packed.
+pub struct ColorBuffers {
     pub(super) view_dir: GpuTensor,
     /// The colour MLP's raw input rows [k0, x', view dir] of the coloured samples.
     pub(super) color_raw: GpuTensor,
     pub(super) grad_color_in: GpuTensor,
-    /// The deformation MLP's backward workspace (none for a static model).
-    pub(super) mlp_ws: Option<MlpWorkspace>,
     /// The colour MLP's backward workspace (fine stage, view-dependent colour).
     pub(super) color_ws: Option<MlpWorkspace>,
     /// Fine stage: the samples that get colour, packed.
@@ -63,18 +84,16 @@ pub struct StepBuffers {
     pub(super) color_prefix: GpuTensor,
     pub(super) color_idx: GpuTensor,
     pub(super) color_count: GpuTensor,
+    /// Fine stage: how many samples got colour, kept on the device, with the dispatch
+    /// records of the colour branch's kernels (no wait for the count).
+    pub(super) color_k: DeviceRows,
     pub(super) warped_k: GpuTensor,
     pub(super) raw_k: GpuTensor,
     pub(super) grad_raw_k: GpuTensor,
     pub(super) grad_warped_k: GpuTensor,
-    /// Fine stage: how many samples got colour, kept on the device, with the dispatch
-    /// records of the colour branch's kernels (no wait for the count).
-    pub(super) color_k: DeviceRows,
     /// Rows of the last forward's colour batch where the host knows them (every sample
     /// with a colour grid); `None` where they are the device count `color_k`.
     pub(super) color_rows: std::cell::Cell<Option<u32>>,
-    /// Per-sample share of the point-colour loss (written by the backward when ptc > 0).
-    pub ptc_loss: GpuTensor,
 }
 
 /// The parts of the model a step's dispatches are attributed to in the profiler
@@ -142,15 +161,15 @@ impl StepBuffers {
     /// with a colour grid); `None` where the count stayed on the device (the colour MLP's
     /// batch: [`ModelKernels::sum_losses`] adds it to the loss totals).
     pub fn color_rows(&self) -> Option<u32> {
-        self.color_rows.get()
+        self.color.color_rows.get()
     }
 
     /// Samples that got colour in the last forward, read from the device where the count
     /// stayed there (a blocking wait: for tests and tools, not for a training step).
     pub fn read_color_rows(&self, ctx: &GpuContext) -> Result<u32> {
-        match self.color_rows.get() {
+        match self.color.color_rows.get() {
             Some(n) => Ok(n),
-            None => Ok(self.color_k.words.read_u32(ctx)?[0]),
+            None => Ok(self.color.color_k.words.read_u32(ctx)?[0]),
         }
     }
 }
@@ -253,70 +272,76 @@ impl ModelKernels {
             max_rays,
             parts,
             gradients,
-            sample_time: d("sample time", n)?,
-            deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
-            // The renderer's marcher reads the offsets (zero for a static model).
-            deform_out: if gradients {
-                d("deformation MLP output", n * 4)?
-            } else {
-                t("deformation MLP output", n * 4)?
+            composite: CompositeBuffers {
+                warped: t("warped points", n * 3)?,
+                comp: t("compositor input", n * SAMPLE_IN as usize)?,
+                sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
+                ray_out: t("ray outputs", r * RAY_OUT as usize)?,
+                ray_grad: g("ray gradients", r * RAY_GRAD as usize)?,
+                ray_loss: t("ray losses", r * crate::shared::rows::RAY_LOSS as usize)?,
+                comp_grad: g("sample gradients", n * SAMPLE_GRAD as usize)?,
+                grad_color_raw: g("raw colour gradients", n * 3)?,
+                ptc_loss: g("point-colour losses", n)?,
             },
-            warped: t("warped points", n * 3)?,
-            comp: t("compositor input", n * SAMPLE_IN as usize)?,
-            sample_out: t("sample weights", n * SAMPLE_OUT as usize)?,
-            ray_out: t("ray outputs", r * RAY_OUT as usize)?,
-            ray_grad: g("ray gradients", r * RAY_GRAD as usize)?,
-            ray_loss: t("ray losses", r * crate::shared::rows::RAY_LOSS as usize)?,
-            comp_grad: g("sample gradients", n * SAMPLE_GRAD as usize)?,
-            grad_warped: dg("warped point gradients", n * 3)?,
-            grad_color_raw: g("raw colour gradients", n * 3)?,
-            grad_deform: dg("deformation output gradients", n * 4)?,
-            grad_mlp_in: dg("deformation MLP input gradients", n * FEAT_COLS as usize)?,
-            grad_feat: dg("feature gradients", n * 4)?,
-            reg_loss: dg("regulariser losses", n)?,
-            view_dir: t("view directions", n * 3)?,
-            color_raw: c("colour MLP raw input", n * COLOR_RAW as usize)?,
-            grad_color_in: cg("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
-            mlp_ws: if motion && gradients {
-                Some(self.mlp.workspace(ctx)?)
-            } else {
-                None
-            },
-            color_ws: if color_mlp && gradients {
-                Some(self.color_mlp.workspace(ctx)?)
-            } else {
-                None
-            },
-            color_flags: c("colour flags", n)?,
-            color_prefix: c("colour flag prefix", n)?,
-            color_idx: c("coloured samples", n)?,
-            color_count: t("coloured sample count", 1)?,
-            // Workgroup sizes of the kernels that run over the coloured samples.
-            color_k: DeviceRows::new(
-                ctx,
-                "coloured samples (device count)",
-                n as u32,
-                &[
-                    Glue::ROWS_PER_GROUP,
-                    crate::kernels::grid::WG,
-                    crate::kernels::encoding::WG,
-                    self.color_mlp.rows_per_group(),
-                ],
-            )?,
-            warped_k: c("coloured warped points", n * 3)?,
-            raw_k: c("coloured raw colours", n * 3)?,
-            grad_raw_k: cg("coloured raw colour gradients", n * 3)?,
-            grad_warped_k: GpuTensor::empty(
-                ctx,
-                "coloured warped point gradients",
-                if motion && color_mlp && gradients {
-                    n * 3
+            motion: MotionBuffers {
+                sample_time: d("sample time", n)?,
+                deform_raw: d("deformation MLP raw input", n * DEFORM_RAW as usize)?,
+                // The renderer's marcher reads the offsets (zero for a static model).
+                deform_out: if gradients {
+                    d("deformation MLP output", n * 4)?
                 } else {
-                    1
+                    t("deformation MLP output", n * 4)?
                 },
-            )?,
-            color_rows: std::cell::Cell::new(None),
-            ptc_loss: g("point-colour losses", n)?,
+                grad_warped: dg("warped point gradients", n * 3)?,
+                grad_deform: dg("deformation output gradients", n * 4)?,
+                grad_mlp_in: dg("deformation MLP input gradients", n * FEAT_COLS as usize)?,
+                grad_feat: dg("feature gradients", n * 4)?,
+                reg_loss: dg("regulariser losses", n)?,
+                mlp_ws: if motion && gradients {
+                    Some(self.mlp.workspace(ctx)?)
+                } else {
+                    None
+                },
+            },
+            color: ColorBuffers {
+                view_dir: t("view directions", n * 3)?,
+                color_raw: c("colour MLP raw input", n * COLOR_RAW as usize)?,
+                grad_color_in: cg("colour MLP input gradients", n * COLOR_GRAD_COLS as usize)?,
+                color_ws: if color_mlp && gradients {
+                    Some(self.color_mlp.workspace(ctx)?)
+                } else {
+                    None
+                },
+                color_flags: c("colour flags", n)?,
+                color_prefix: c("colour flag prefix", n)?,
+                color_idx: c("coloured samples", n)?,
+                color_count: t("coloured sample count", 1)?,
+                // Workgroup sizes of the kernels that run over the coloured samples.
+                color_k: DeviceRows::new(
+                    ctx,
+                    "coloured samples (device count)",
+                    n as u32,
+                    &[
+                        Glue::ROWS_PER_GROUP,
+                        crate::kernels::grid::WG,
+                        crate::kernels::encoding::WG,
+                        self.color_mlp.rows_per_group(),
+                    ],
+                )?,
+                warped_k: c("coloured warped points", n * 3)?,
+                raw_k: c("coloured raw colours", n * 3)?,
+                grad_raw_k: cg("coloured raw colour gradients", n * 3)?,
+                grad_warped_k: GpuTensor::empty(
+                    ctx,
+                    "coloured warped point gradients",
+                    if motion && color_mlp && gradients {
+                        n * 3
+                    } else {
+                        1
+                    },
+                )?,
+                color_rows: std::cell::Cell::new(None),
+            },
         })
     }
 }

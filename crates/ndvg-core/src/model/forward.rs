@@ -51,10 +51,10 @@ impl ModelKernels {
                         s,
                         batch.n_rays,
                         n,
-                        &b.comp,
+                        &b.composite.comp,
                         &batch.segments,
-                        &b.sample_out,
-                        &b.ray_out,
+                        &b.composite.sample_out,
+                        &b.composite.ray_out,
                     )
                 })?;
             }
@@ -67,10 +67,10 @@ impl ModelKernels {
                 s,
                 batch.n_rays,
                 n,
-                &b.comp,
+                &b.composite.comp,
                 &batch.segments,
-                &b.sample_out,
-                &b.ray_out,
+                &b.composite.sample_out,
+                &b.composite.ray_out,
             )
         })?;
         ctx.in_module(modules::LOSSES, || {
@@ -81,16 +81,16 @@ impl ModelKernels {
                 scope,
                 w.bg,
                 w.alpha,
-                &b.ray_out,
+                &b.composite.ray_out,
                 target,
-                &b.ray_grad,
-                &b.ray_loss,
+                &b.composite.ray_grad,
+                &b.composite.ray_loss,
             )
         })
     }
 
     /// The deformation module and the density at x' for `n` points (rows of `geom`: x, y, z,
-    /// distance) at the times already in `b.sample_time`: fills the MLP input and output,
+    /// distance) at the times already in `b.motion.sample_time`: fills the MLP input and output,
     /// the warped points, and columns 0 (density), 1 (w_occ) and 5 of the compositor input.
     /// A model without a deformation module takes x' = x (see [`Self::canonical_and_density`]).
     pub fn deform_and_density<'r>(
@@ -114,19 +114,19 @@ impl ModelKernels {
                 enc,
                 n,
                 geom_t,
-                &b.sample_time,
-                &b.deform_out,
+                &b.motion.sample_time,
+                &b.motion.deform_out,
                 d.occlusion,
-                &b.warped,
-                &b.comp,
+                &b.composite.warped,
+                &b.composite.comp,
             )
         })?;
         self.density_at_warped(ctx, enc, m, n, b)
     }
 
     /// The deformation module alone for `n` points (rows of `geom`: x, y, z, distance) at the
-    /// times in `b.sample_time`: the grid's features, the MLP's input rows and its output
-    /// (dx, occlusion logit) in `b.deform_out`.
+    /// times in `b.motion.sample_time`: the grid's features, the MLP's input rows and its output
+    /// (dx, occlusion logit) in `b.motion.deform_out`.
     pub(crate) fn deformation_forward<'r>(
         &self,
         ctx: &GpuContext,
@@ -138,7 +138,7 @@ impl ModelKernels {
     ) -> Result<()> {
         let n: Rows = n.into();
         let geom = MatrixView::dense(geom_t, 4);
-        let raw = |column| MatrixView::columns(&b.deform_raw, DEFORM_RAW, column);
+        let raw = |column| MatrixView::columns(&b.motion.deform_raw, DEFORM_RAW, column);
         ctx.in_module(modules::DEFORM_GRID, || -> Result<()> {
             self.grid.forward(ctx, enc, &d.grid, geom, n, raw(0))?;
             self.glue
@@ -149,7 +149,7 @@ impl ModelKernels {
                 n,
                 1,
                 None,
-                MatrixView::dense(&b.sample_time, 1),
+                MatrixView::dense(&b.motion.sample_time, 1),
                 raw(DEFORM_CHANNELS + 3),
             )
         })?;
@@ -159,8 +159,8 @@ impl ModelKernels {
                 enc,
                 &d.mlp,
                 n,
-                MatrixView::dense(&b.deform_raw, DEFORM_RAW),
-                MatrixView::dense(&b.deform_out, 4),
+                MatrixView::dense(&b.motion.deform_raw, DEFORM_RAW),
+                MatrixView::dense(&b.motion.deform_out, 4),
             )
         })
     }
@@ -179,7 +179,7 @@ impl ModelKernels {
         let n: Rows = n.into();
         ctx.in_module(modules::CANONICAL_GRIDS, || {
             self.glue
-                .identity_warp(ctx, enc, n, geom_t, &b.warped, &b.comp)
+                .identity_warp(ctx, enc, n, geom_t, &b.composite.warped, &b.composite.comp)
         })?;
         self.density_at_warped(ctx, enc, m, n, b)
     }
@@ -198,16 +198,16 @@ impl ModelKernels {
                 ctx,
                 enc,
                 &m.density,
-                MatrixView::dense(&b.warped, 3),
+                MatrixView::dense(&b.composite.warped, 3),
                 n,
-                MatrixView::columns(&b.comp, SAMPLE_IN, 0),
+                MatrixView::columns(&b.composite.comp, SAMPLE_IN, 0),
             )
         })
     }
 
     /// Canonical-space filtering (fine stage) and the colour of every sample of `batch`
-    /// whose weight in `b.sample_out` exceeds `color_thres` (the colour grid colours them
-    /// all): the colour columns of `b.comp`, 0 for the rest. The fine stage submits `enc`
+    /// whose weight in `b.composite.sample_out` exceeds `color_thres` (the colour grid colours them
+    /// all): the colour columns of `b.composite.comp`, 0 for the rest. The fine stage submits `enc`
     /// and reads back the coloured count once, to size the colour MLP's dispatch.
     pub fn color_weighted_samples(
         &self,
@@ -246,70 +246,84 @@ impl ModelKernels {
                     ctx,
                     enc,
                     grid,
-                    MatrixView::dense(&b.warped, 3),
+                    MatrixView::dense(&b.composite.warped, 3),
                     rows,
-                    MatrixView::columns(&b.comp, SAMPLE_IN, 2),
+                    MatrixView::columns(&b.composite.comp, SAMPLE_IN, 2),
                 )?;
-                self.glue.color_forward(ctx, enc, rows, &b.comp)?;
+                self.glue.color_forward(ctx, enc, rows, &b.composite.comp)?;
                 // Every sample is coloured: as many as there are samples, if the host knows them.
-                b.color_rows.set(match rows {
+                b.color.color_rows.set(match rows {
                     Rows::Host(n) => Some(n),
                     Rows::Device(_) => None,
                 });
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
-                if n > b.color_k.capacity {
+                if n > b.color.color_k.capacity {
                     return Err(crate::NdvgError::invalid(
                         "ModelKernels::color_weighted_samples",
-                        format!("{n} samples for buffers of {}", b.color_k.capacity),
+                        format!("{n} samples for buffers of {}", b.color.color_k.capacity),
                     ));
                 }
                 if let Rows::Device(_) = rows {
                     // The compaction runs over every slot: those past the count keep no flag.
-                    enc.clear_buffer(&b.color_flags.buffer, 0, None);
+                    enc.clear_buffer(&b.color.color_flags.buffer, 0, None);
                 }
                 self.glue.color_keep_flags(
                     ctx,
                     enc,
                     rows,
                     color_thres,
-                    &b.sample_out,
-                    &b.color_flags,
+                    &b.composite.sample_out,
+                    &b.color.color_flags,
                 )?;
                 self.scan.compact(
                     ctx,
                     enc,
-                    &b.color_flags,
+                    &b.color.color_flags,
                     n,
-                    &b.color_prefix,
-                    &b.color_idx,
-                    &b.color_count,
+                    &b.color.color_prefix,
+                    &b.color.color_idx,
+                    &b.color.color_count,
                 )?;
                 // The count k stays on the device: the branch's kernels run over it by
                 // indirect dispatch, so the host records on without waiting for it.
-                self.rows.record(ctx, enc, &b.color_count, &b.color_k)?;
-                b.color_rows.set(None);
-                let k = &b.color_k;
+                self.rows
+                    .record(ctx, enc, &b.color.color_count, &b.color.color_k)?;
+                b.color.color_rows.set(None);
+                let k = &b.color.color_k;
                 // x' of the coloured samples stays in a buffer of its own too: the grid
                 // lookup writes k0 into the raw rows, so it cannot read x' there.
-                let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
+                let raw = |column| MatrixView::columns(&b.color.color_raw, COLOR_RAW, column);
                 let (warped, warped_k) = (
-                    MatrixView::dense(&b.warped, 3),
-                    MatrixView::dense(&b.warped_k, 3),
+                    MatrixView::dense(&b.composite.warped, 3),
+                    MatrixView::dense(&b.color.warped_k, 3),
                 );
-                self.glue
-                    .copy_columns(ctx, enc, k, 3, Some(&b.color_idx), warped, warped_k)?;
-                self.glue
-                    .copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
-                self.glue
-                    .view_dirs(ctx, enc, rows, &batch.sample_ray, &batch.rays, &b.view_dir)?;
                 self.glue.copy_columns(
                     ctx,
                     enc,
                     k,
                     3,
-                    Some(&b.color_idx),
-                    MatrixView::dense(&b.view_dir, 3),
+                    Some(&b.color.color_idx),
+                    warped,
+                    warped_k,
+                )?;
+                self.glue
+                    .copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
+                self.glue.view_dirs(
+                    ctx,
+                    enc,
+                    rows,
+                    &batch.sample_ray,
+                    &batch.rays,
+                    &b.color.view_dir,
+                )?;
+                self.glue.copy_columns(
+                    ctx,
+                    enc,
+                    k,
+                    3,
+                    Some(&b.color.color_idx),
+                    MatrixView::dense(&b.color.view_dir, 3),
                     raw(FEATURE_CHANNELS + 3),
                 )?;
                 ctx.in_module(modules::CANONICAL_GRIDS, || {
@@ -320,19 +334,26 @@ impl ModelKernels {
                     enc,
                     mlp,
                     k,
-                    MatrixView::dense(&b.color_raw, COLOR_RAW),
-                    MatrixView::dense(&b.raw_k, 3),
+                    MatrixView::dense(&b.color.color_raw, COLOR_RAW),
+                    MatrixView::dense(&b.color.raw_k, 3),
                 )?;
-                self.glue
-                    .scatter_color(ctx, enc, n, k, &b.color_idx, &b.raw_k, &b.comp)?;
+                self.glue.scatter_color(
+                    ctx,
+                    enc,
+                    n,
+                    k,
+                    &b.color.color_idx,
+                    &b.color.raw_k,
+                    &b.composite.comp,
+                )?;
             }
         }
         Ok(())
     }
 
     /// The colour of `n` points already deformed by [`Self::deform_and_density`] (x' in
-    /// `b.warped`), each seen along its unit direction in `dirs` [n][3]: the compositor's
-    /// colour columns of `b.comp`, after the sigmoid. What a scene export colours its mesh
+    /// `b.composite.warped`), each seen along its unit direction in `dirs` [n][3]: the compositor's
+    /// colour columns of `b.composite.comp`, after the sigmoid. What a scene export colours its mesh
     /// with; no weights or threshold are involved.
     pub fn colors_at(
         &self,
@@ -353,7 +374,7 @@ impl ModelKernels {
                 ),
             ));
         }
-        let warped = MatrixView::dense(&b.warped, 3);
+        let warped = MatrixView::dense(&b.composite.warped, 3);
         match &m.canonical {
             Canonical::ColorGrid { grid, .. } => {
                 self.grid.forward(
@@ -362,12 +383,12 @@ impl ModelKernels {
                     grid,
                     warped,
                     n,
-                    MatrixView::columns(&b.comp, SAMPLE_IN, 2),
+                    MatrixView::columns(&b.composite.comp, SAMPLE_IN, 2),
                 )?;
-                self.glue.color_forward(ctx, enc, n, &b.comp)
+                self.glue.color_forward(ctx, enc, n, &b.composite.comp)
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
-                let raw = |column| MatrixView::columns(&b.color_raw, COLOR_RAW, column);
+                let raw = |column| MatrixView::columns(&b.color.color_raw, COLOR_RAW, column);
                 self.glue
                     .copy_columns(ctx, enc, n, 3, None, warped, raw(FEATURE_CHANNELS))?;
                 self.glue.copy_columns(
@@ -385,13 +406,22 @@ impl ModelKernels {
                     enc,
                     mlp,
                     n,
-                    MatrixView::dense(&b.color_raw, COLOR_RAW),
-                    MatrixView::dense(&b.raw_k, 3),
+                    MatrixView::dense(&b.color.color_raw, COLOR_RAW),
+                    MatrixView::dense(&b.color.raw_k, 3),
                 )?;
                 // Every point is "coloured": the packed rows are the identity.
-                b.color_idx.write(ctx, &(0..n).collect::<Vec<u32>>())?;
-                self.glue
-                    .scatter_color(ctx, enc, n, n, &b.color_idx, &b.raw_k, &b.comp)
+                b.color
+                    .color_idx
+                    .write(ctx, &(0..n).collect::<Vec<u32>>())?;
+                self.glue.scatter_color(
+                    ctx,
+                    enc,
+                    n,
+                    n,
+                    &b.color.color_idx,
+                    &b.color.raw_k,
+                    &b.composite.comp,
+                )
             }
         }
     }
@@ -413,12 +443,12 @@ impl ModelKernels {
             n,
             &m.bounds,
             m.canonical_mask.as_ref(),
-            &b.warped,
-            &b.comp,
+            &b.composite.warped,
+            &b.composite.comp,
         )
     }
 
-    /// Each sample's time from its ray's (`ray_time` [rays]) into `b.sample_time`.
+    /// Each sample's time from its ray's (`ray_time` [rays]) into `b.motion.sample_time`.
     pub fn gather_time(
         &self,
         ctx: &GpuContext,
@@ -433,7 +463,7 @@ impl ModelKernels {
             batch.rows(),
             &batch.sample_ray,
             ray_time,
-            &b.sample_time,
+            &b.motion.sample_time,
         )
     }
 }

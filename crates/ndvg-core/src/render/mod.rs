@@ -368,7 +368,7 @@ impl Renderer {
                     kernels.deform_and_density(ctx, &mut enc, m.model, &batch.sample_geom, n, b)?;
                 } else {
                     // The canonical space (or a static model): no offsets to accumulate.
-                    enc.clear_buffer(&b.deform_out.buffer, 0, None);
+                    enc.clear_buffer(&b.motion.deform_out.buffer, 0, None);
                     kernels.canonical_and_density(
                         ctx,
                         &mut enc,
@@ -385,10 +385,10 @@ impl Renderer {
                     &composite,
                     rays,
                     n,
-                    &b.comp,
+                    &b.composite.comp,
                     &batch.segments,
                     &w.state,
-                    &b.sample_out,
+                    &b.composite.sample_out,
                 )?;
                 kernels.color_weighted_samples(
                     ctx,
@@ -404,19 +404,26 @@ impl Renderer {
                     &composite,
                     rays,
                     n,
-                    &b.comp,
+                    &b.composite.comp,
                     &batch.segments,
-                    &b.sample_out,
-                    &b.deform_out,
+                    &b.composite.sample_out,
+                    &b.motion.deform_out,
                     &w.state,
                     &batch.rays,
                 )?;
                 ctx.submit("render window", enc)?;
             }
             let mut enc = ctx.encoder("render finish");
-            marcher.finish(ctx, &mut enc, &composite, rays, &w.state, &w.bufs.ray_out)?;
+            marcher.finish(
+                ctx,
+                &mut enc,
+                &composite,
+                rays,
+                &w.state,
+                &w.bufs.composite.ray_out,
+            )?;
             ctx.submit("render finish", enc)?;
-            let out = w.bufs.ray_out.read_f32(ctx)?;
+            let out = w.bufs.composite.ray_out.read_f32(ctx)?;
             let state = w.state.read_f32(ctx)?;
             for r in 0..rays as usize {
                 view.rgb.extend_from_slice(&out[6 * r..6 * r + 3]);

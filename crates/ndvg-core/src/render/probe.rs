@@ -193,7 +193,10 @@ impl<'k> PointProbe<'k> {
                 .flat_map(|&i| points[i].extend(0.0).to_array())
                 .collect();
             self.geom.write(ctx, &g)?;
-            self.bufs.sample_time.write(ctx, &vec![t; part.len()])?;
+            self.bufs
+                .motion
+                .sample_time
+                .write(ctx, &vec![t; part.len()])?;
             let mut enc = ctx.encoder("point probe");
             self.kernels
                 .deform_and_density(ctx, &mut enc, m.model, &self.geom, n, &self.bufs)?;
@@ -210,9 +213,9 @@ impl<'k> PointProbe<'k> {
             }
             ctx.submit("point probe", enc)?;
             let out = ChunkOutputs {
-                comp: self.bufs.comp.read_f32(ctx)?,
+                comp: self.bufs.composite.comp.read_f32(ctx)?,
                 deform: match (offsets, &m.model.deformation) {
-                    (true, Some(_)) => self.bufs.deform_out.read_f32(ctx)?,
+                    (true, Some(_)) => self.bufs.motion.deform_out.read_f32(ctx)?,
                     // A static model moves nothing.
                     (true, None) => vec![0.0; 4 * part.len()],
                     (false, _) => Vec::new(),

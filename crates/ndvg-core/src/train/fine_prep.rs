@@ -136,12 +136,12 @@ pub fn prepare_fine(
         geom.write(ctx, &g)?;
         for &t in times {
             if motion {
-                bufs.sample_time.write(ctx, &vec![t; m])?;
+                bufs.motion.sample_time.write(ctx, &vec![t; m])?;
             }
             let mut enc = ctx.encoder("deformed alpha");
             kernels.deform_and_density(ctx, &mut enc, model, &geom, m as u32, &bufs)?;
             ctx.submit("deformed alpha", enc)?;
-            let comp = bufs.comp.read_f32(ctx)?;
+            let comp = bufs.composite.comp.read_f32(ctx)?;
             for k in 0..m {
                 let a = alpha(comp[6 * k] as f64, shift, interval);
                 if a > max_alpha[start + k] {

@@ -148,7 +148,7 @@ impl<'a> Stage<'a> {
                 .record_counts_copy(&mut enc, &self.readout, loss_slots::LEN);
             if rendered_words > 0 {
                 enc.copy_buffer_to_buffer(
-                    &self.bufs.ray_out.buffer,
+                    &self.bufs.composite.ray_out.buffer,
                     0,
                     &self.readout.buffer,
                     4 * (loss_slots::LEN + count_words) as u64,
