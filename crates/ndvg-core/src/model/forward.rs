@@ -31,6 +31,21 @@ impl ModelKernels {
                 ),
             ));
         }
+        let composite = |enc: &mut wgpu::CommandEncoder| {
+            ctx.in_module(modules::COMPOSITING, || {
+                self.compositor.forward(
+                    ctx,
+                    enc,
+                    s,
+                    batch.n_rays,
+                    n,
+                    &b.composite.comp,
+                    &batch.segments,
+                    &b.composite.sample_out,
+                    &b.composite.ray_out,
+                )
+            })
+        };
         if n > 0 {
             if m.deformation.is_some() {
                 ctx.in_module(modules::DEFORM_GRID, || {
@@ -44,35 +59,11 @@ impl ModelKernels {
             // The fine stage needs the weights first (they do not depend on colour), to
             // colour only the samples whose weight exceeds the threshold.
             if matches!(m.canonical, Canonical::FeatureMlp { .. }) {
-                ctx.in_module(modules::COMPOSITING, || {
-                    self.compositor.forward(
-                        ctx,
-                        enc,
-                        s,
-                        batch.n_rays,
-                        n,
-                        &b.composite.comp,
-                        &batch.segments,
-                        &b.composite.sample_out,
-                        &b.composite.ray_out,
-                    )
-                })?;
+                composite(enc)?;
             }
             self.color_weighted_samples(ctx, enc, m, w.color_thres, batch, b)?;
         }
-        ctx.in_module(modules::COMPOSITING, || {
-            self.compositor.forward(
-                ctx,
-                enc,
-                s,
-                batch.n_rays,
-                n,
-                &b.composite.comp,
-                &batch.segments,
-                &b.composite.sample_out,
-                &b.composite.ray_out,
-            )
-        })?;
+        composite(enc)?;
         ctx.in_module(modules::LOSSES, || {
             self.losses.ray_losses(
                 ctx,

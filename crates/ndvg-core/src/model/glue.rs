@@ -377,16 +377,8 @@ impl Glue {
         src: &GpuTensor,
         dst: &GpuTensor,
     ) -> Result<()> {
-        let m = m.into();
-        let b = rows(ctx, m.bound(), width, 0.0, 0.0);
-        let bindings = [
-            ("Q", b.binding()),
-            ("rows_idx", idx.binding()),
-            ("rows_src", src.binding()),
-            ("rows_dst", dst.binding()),
-        ];
-        self.gather_rows
-            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        let kernel = &self.gather_rows;
+        Self::indexed_rows(kernel, ctx, enc, m.into(), width, [idx, src, dst])
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
@@ -401,7 +393,20 @@ impl Glue {
         src: &GpuTensor,
         dst: &GpuTensor,
     ) -> Result<()> {
-        let m = m.into();
+        let kernel = &self.scatter_add_rows;
+        Self::indexed_rows(kernel, ctx, enc, m.into(), width, [idx, src, dst])
+    }
+
+    /// One of the indexed row copies ([`Self::gather_rows`], [`Self::scatter_add_rows`]):
+    /// their bindings are the same.
+    fn indexed_rows(
+        kernel: &ComputeKernel,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        m: Rows,
+        width: u32,
+        [idx, src, dst]: [&GpuTensor; 3],
+    ) -> Result<()> {
         let b = rows(ctx, m.bound(), width, 0.0, 0.0);
         let bindings = [
             ("Q", b.binding()),
@@ -409,8 +414,7 @@ impl Glue {
             ("rows_src", src.binding()),
             ("rows_dst", dst.binding()),
         ];
-        self.scatter_add_rows
-            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        kernel.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
     }
 
     /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
