@@ -1,9 +1,11 @@
 //! Per-camera gains (`add_cam`) on a synthetic capture whose second camera sees the scene
-//! darker: the gains find the ratio, and the test views score better through them.
+//! darker: the gains find the ratio, the view-dependence measure looks through them, and the
+//! test views score better through them.
 
 use ndvg_core::data::synth::{write_scene, SynthFormat, SynthKind, SynthOptions};
 use ndvg_core::data::{load_scene, LoadOptions};
 use ndvg_core::render::Renderer;
+use ndvg_core::train::effects::measure_view_dependence;
 use ndvg_core::train::Stage;
 use ndvg_tests::ctx;
 
@@ -29,6 +31,25 @@ fn per_camera_gains_find_the_second_cameras_exposure() {
     for step in 0..cfg.iters {
         stage.step(step % 10 == 9).expect("a step");
     }
+    // The view-dependence measure sees each frame as its camera does: the exposure of the
+    // darker camera is not view-dependent colour.
+    let mut view = stage.render_model();
+    view.geometry.sampling.jitter_seed = None;
+    let excess = |view: &ndvg_core::render::RenderModel| {
+        measure_view_dependence(ctx, view, &scene.train, None)
+            .expect("measures")
+            .expect("evidence")
+            .excess
+    };
+    let (through_gains, plain) = (
+        excess(&view),
+        excess(&ndvg_core::render::RenderModel {
+            camera_gains: None,
+            ..view
+        }),
+    );
+    println!("view-dependence excess: {through_gains:.3} through the gains, {plain:.3} without");
+    assert!(through_gains < plain, "{through_gains} against {plain}");
     let trained = stage.snapshot("coarse").expect("snapshot");
     let gains = trained.camera_gains.clone().expect("two cameras: gains");
     assert_eq!(gains.ids, vec![0, 1]);

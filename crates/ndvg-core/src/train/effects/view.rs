@@ -161,7 +161,12 @@ pub fn measure_view_dependence(
         let cam = f
             .camera
             .with_size(f.camera.width / k, f.camera.height / k, 1.0 / k as f32);
-        let r = renderer.render(ctx, &view, &cam, &crate::render::RenderOptions::at(f.time))?;
+        let mut r = renderer.render(ctx, &view, &cam, &crate::render::RenderOptions::at(f.time))?;
+        // The model as this frame's camera sees it (per-camera gains, `add_cam`): a camera's
+        // exposure is not view-dependent colour.
+        if let Some(g) = view.camera_gains {
+            g.apply(f.camera_id, &mut r.rgb);
+        }
         let mut points = Vec::new();
         let mut rest = Vec::new();
         for j in 0..cam.height {
