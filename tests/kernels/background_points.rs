@@ -4,12 +4,11 @@ use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::model::losses::totals;
 use ndvg_core::model::{BufferParts, HostColor, HostDeformation, LossWeights, Model, ModelKernels};
-use ndvg_core::reference::grid::GridShape;
 use ndvg_core::reference::model::{background_points_loss, ModelParams};
 use ndvg_tests::*;
 use rand::Rng;
 
-use crate::model::{all_terms, fd_pairs, he_init, Field};
+use crate::model::{all_terms, box_shape, fd_pairs, he_init, Field};
 
 #[test]
 fn background_points_gradients_match_finite_differences() {
@@ -82,25 +81,11 @@ fn background_points_gradients_match_finite_differences() {
         k.add_background_points(ctx, e, &model, &w, &geom_t, &time_t, n, &bufs, Some(&sums))
     });
 
-    let (bmin, bmax) = (
-        bounds.min.to_array().map(|v| v as f64),
-        bounds.max.to_array().map(|v| v as f64),
-    );
     let params = ModelParams {
         motion: true,
         occlusion: true,
-        deform_shape: GridShape {
-            channels: 4,
-            res: dres.map(|v| v as usize),
-            xyz_min: bmin,
-            xyz_max: bmax,
-        },
-        radiance_shape: GridShape {
-            channels: 1,
-            res: rres.map(|v| v as usize),
-            xyz_min: bmin,
-            xyz_max: bmax,
-        },
+        deform_shape: box_shape(4, dres, &bounds),
+        radiance_shape: box_shape(1, rres, &bounds),
         deform_grid: f64s(&dgrid),
         deform_mlp: f64s(&mlp),
         density: f64s(&density),

@@ -328,23 +328,11 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         view_dir: &view_dir,
         slots_per_ray: batch.steps_per_ray as usize,
     };
-    let bmin = bounds.min.to_array().map(|v| v as f64);
-    let bmax = bounds.max.to_array().map(|v| v as f64);
     let params = ModelParams {
         motion: case.motion,
         occlusion: case.occlusion,
-        deform_shape: GridShape {
-            channels: 4,
-            res: [5, 6, 4],
-            xyz_min: bmin,
-            xyz_max: bmax,
-        },
-        radiance_shape: GridShape {
-            channels: 1,
-            res: [6, 5, 7],
-            xyz_min: bmin,
-            xyz_max: bmax,
-        },
+        deform_shape: box_shape(4, dres, &bounds),
+        radiance_shape: box_shape(1, rres, &bounds),
         deform_grid: f64s(&dgrid),
         deform_mlp: f64s(&mlp),
         density: f64s(&density),
@@ -491,6 +479,16 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         report.push((name, worst_abs, worst_ratio));
     }
     report
+}
+
+/// The f64 twin's shape of a grid of `channels` at `res` over `bounds`.
+pub(crate) fn box_shape(channels: usize, res: [u32; 3], bounds: &Aabb) -> GridShape {
+    GridShape {
+        channels,
+        res: res.map(|v| v as usize),
+        xyz_min: bounds.min.to_array().map(f64::from),
+        xyz_max: bounds.max.to_array().map(f64::from),
+    }
 }
 
 /// A parameter group of [`ModelParams`], as a gradient check varies it.
