@@ -1,4 +1,4 @@
-use ndvg_core::kernels::{Adam, AdamHyper};
+use ndvg_core::kernels::{Adam, AdamGroup, AdamHyper, StepGuard};
 use ndvg_core::reference::adam::{adam_step, adam_step_scaled};
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
@@ -43,7 +43,7 @@ fn check(skip_zero_grad: bool) {
             ..h
         };
         run(ctx, "adam", |e| {
-            adam.step(ctx, e, &hl, t, &pg, &gg, &mg, &vg)
+            adam.step(ctx, e, &hl, t, AdamGroup::new(&pg, &gg, &mg, &vg))
         });
         adam_step(&hl, t, &mut p, &f64s(&g), &mut m, &mut v);
     }
@@ -86,7 +86,15 @@ fn adam_with_per_element_rates_matches_reference() {
         let g = noise(&mut r, n, -1.0, 1.0);
         let gg = upload(ctx, "g", &g);
         run(ctx, "adam", |e| {
-            adam.guarded_step(ctx, e, &h, t, &pg, &gg, &mg, &vg, &guard, 0, Some(&sg))
+            let group = AdamGroup {
+                lr_scale: Some(&sg),
+                ..AdamGroup::new(&pg, &gg, &mg, &vg)
+            };
+            let guard = StepGuard {
+                flags: &guard,
+                slots: 0,
+            };
+            adam.guarded_step(ctx, e, &h, t, group, guard)
         });
         adam_step_scaled(&h, t, Some(&scale), &mut p, &f64s(&g), &mut m, &mut v);
     }
@@ -107,13 +115,14 @@ fn adam_with_per_element_rates_matches_reference() {
             &mut enc,
             &h,
             4,
-            &pg,
-            &g,
-            &mg,
-            &vg,
-            &guard,
-            0,
-            Some(&short),
+            AdamGroup {
+                lr_scale: Some(&short),
+                ..AdamGroup::new(&pg, &g, &mg, &vg)
+            },
+            StepGuard {
+                flags: &guard,
+                slots: 0,
+            },
         )
         .expect_err("10 factors for 3000 parameters");
     assert!(
@@ -167,7 +176,7 @@ fn adam_survives_nan_huge_and_long_zero_gradients() {
             .collect();
         let gg = upload(ctx, "g", &g);
         run(ctx, "adam", |e| {
-            adam.step(ctx, e, &h, t, &pg, &gg, &mg, &vg)
+            adam.step(ctx, e, &h, t, AdamGroup::new(&pg, &gg, &mg, &vg))
         });
         adam_step(&h, t, &mut p, &f64s(&g), &mut m, &mut v);
         let (gp, gm, gv) = (read(ctx, &pg), read(ctx, &mg), read(ctx, &vg));

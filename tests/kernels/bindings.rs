@@ -2,7 +2,7 @@
 //! offsets, uploads staged in order inside an encoder, and bind groups cached while their
 //! tensors live.
 
-use ndvg_core::kernels::{Adam, AdamHyper};
+use ndvg_core::kernels::{Adam, AdamGroup, AdamHyper};
 use ndvg_core::reference::adam::adam_step;
 use ndvg_tests::*;
 
@@ -55,7 +55,8 @@ fn warm_dispatches_create_nothing_and_read_their_own_parameters() {
             };
             let t = first_t + k / 2;
             let [p, g, m, v] = &gpu[which];
-            adam.step(ctx, &mut enc, &hk, t, p, g, m, v).unwrap();
+            adam.step(ctx, &mut enc, &hk, t, AdamGroup::new(p, g, m, v))
+                .unwrap();
             let [p, g, m, v] = &mut host[which];
             adam_step(&hk, t, p, g, m, v);
         }
@@ -95,9 +96,11 @@ fn warm_dispatches_create_nothing_and_read_their_own_parameters() {
     let [p, g, m, v] = &gpu[0];
     let new_grad = noise(&mut r, n, -1.0, 1.0);
     let mut enc = ctx.encoder("write between steps");
-    adam.step(ctx, &mut enc, &h, 7, p, g, m, v).unwrap();
+    adam.step(ctx, &mut enc, &h, 7, AdamGroup::new(p, g, m, v))
+        .unwrap();
     g.write_in(ctx, &mut enc, &new_grad).unwrap();
-    adam.step(ctx, &mut enc, &h, 8, p, g, m, v).unwrap();
+    adam.step(ctx, &mut enc, &h, 8, AdamGroup::new(p, g, m, v))
+        .unwrap();
     ctx.submit("write between steps", enc).unwrap();
     let [hp, hg, hm, hv] = &mut host[0];
     adam_step(&h, 7, hp, hg, hm, hv);

@@ -4,7 +4,9 @@
 //! something else with the checks on.
 
 use ndvg_core::gpu::GpuOptions;
-use ndvg_core::kernels::composite::{RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
+use ndvg_core::kernels::composite::{
+    CompositeGrads, CompositeInput, Composited, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
+};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{CompositeSettings, Compositor, MatrixView, Mlp, MlpKernels};
 use ndvg_core::reference::render::alpha_shift;
@@ -54,31 +56,24 @@ fn outputs(ctx: &GpuContext, seed: u64) -> Vec<Vec<f32>> {
     let sample_grad = GpuTensor::zeros(ctx, "sample grad", (n * SAMPLE_GRAD) as usize).unwrap();
     let k = Compositor::new(ctx).unwrap();
     run(ctx, "composite", |e| {
-        k.forward(
-            ctx,
-            e,
-            &s,
-            nr,
-            n,
-            &samples,
-            &segments,
-            &sample_out,
-            &ray_out,
-        )?;
-        k.backward(
-            ctx,
-            e,
-            &s,
-            nr,
-            n,
-            &samples,
-            &segments,
-            &sample_out,
-            &ray_out,
-            &ray_grad,
-            Some(&grad_w),
-            &sample_grad,
-        )
+        let input = CompositeInput {
+            settings: &s,
+            n_rays: nr,
+            n_samples: n,
+            samples: &samples,
+            segments: &segments,
+        };
+        let out = Composited {
+            samples: &sample_out,
+            rays: &ray_out,
+        };
+        let grads = CompositeGrads {
+            rays: &ray_grad,
+            weights: Some(&grad_w),
+            samples: &sample_grad,
+        };
+        k.forward(ctx, e, input, out)?;
+        k.backward(ctx, e, input, out, grads)
     });
 
     // The MLP tests' small shape (its kernels are compiled once for them all); one workgroup

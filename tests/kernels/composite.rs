@@ -1,4 +1,7 @@
-use ndvg_core::kernels::composite::{RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
+use ndvg_core::kernels::composite::{
+    CompositeGrads, CompositeInput, Composited, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN,
+    SAMPLE_OUT,
+};
 use ndvg_core::kernels::{CompositeSettings, Compositor};
 use ndvg_core::reference::render::{alpha_shift, composite, ray_loss, Sample};
 use ndvg_core::GpuTensor;
@@ -53,21 +56,24 @@ fn run_gpu(
     );
     let k = Compositor::new(ctx).unwrap();
     run(ctx, "composite", |e| {
-        k.forward(ctx, e, s, nr, n, &samples, &segments, &sample_out, &ray_out)?;
-        k.backward(
-            ctx,
-            e,
-            s,
-            nr,
-            n,
-            &samples,
-            &segments,
-            &sample_out,
-            &ray_out,
-            &rg,
-            gw.as_ref(),
-            &sample_grad,
-        )
+        let input = CompositeInput {
+            settings: s,
+            n_rays: nr,
+            n_samples: n,
+            samples: &samples,
+            segments: &segments,
+        };
+        let out = Composited {
+            samples: &sample_out,
+            rays: &ray_out,
+        };
+        let grads = CompositeGrads {
+            rays: &rg,
+            weights: gw.as_ref(),
+            samples: &sample_grad,
+        };
+        k.forward(ctx, e, input, out)?;
+        k.backward(ctx, e, input, out, grads)
     });
     Out {
         ray: read(ctx, &ray_out),

@@ -1,3 +1,4 @@
+use ndvg_core::kernels::encoding::{EncodingGrads, EncodingShape};
 use ndvg_core::kernels::{MatrixView, PositionalEncoding};
 use ndvg_core::reference::encoding::{
     encoded_width, positional_encoding, positional_encoding_backward,
@@ -17,13 +18,16 @@ fn forward_matches_reference_in_strided_columns() {
     let out = noisy(ctx, &mut r, "pe", n * 50);
     let before = read(ctx, &out);
     let k = PositionalEncoding::new(ctx).unwrap();
+    let shape = EncodingShape {
+        dims: dims as u32,
+        n_freqs: freqs as u32,
+    };
     run(ctx, "pe", |e| {
         k.forward(
             ctx,
             e,
             n as u32,
-            dims as u32,
-            freqs as u32,
+            shape,
             MatrixView::columns(&input, 5, 1),
             MatrixView::columns(&out, 50, 7),
         )
@@ -55,17 +59,22 @@ fn backward_matches_finite_differences_and_accumulates() {
     let init = noise(&mut r, n * dims, -1.0, 1.0);
     let grad_in = upload(ctx, "gx", &init);
     let k = PositionalEncoding::new(ctx).unwrap();
+    let shape = EncodingShape {
+        dims: dims as u32,
+        n_freqs: freqs as u32,
+    };
     run(ctx, "pe backward", |e| {
         k.backward(
             ctx,
             e,
             n as u32,
-            dims as u32,
-            freqs as u32,
+            shape,
             MatrixView::dense(&input, dims as u32),
-            MatrixView::dense(&grad_out, width as u32),
-            MatrixView::dense(&grad_in, dims as u32),
-            true,
+            EncodingGrads {
+                output: MatrixView::dense(&grad_out, width as u32),
+                input: MatrixView::dense(&grad_in, dims as u32),
+                accumulate: true,
+            },
         )
     });
     let got: Vec<f64> = read(ctx, &grad_in)
@@ -89,12 +98,13 @@ fn backward_matches_finite_differences_and_accumulates() {
             ctx,
             e,
             n as u32,
-            dims as u32,
-            freqs as u32,
+            shape,
             MatrixView::dense(&input, dims as u32),
-            MatrixView::dense(&grad_out, width as u32),
-            MatrixView::dense(&grad_in, dims as u32),
-            false,
+            EncodingGrads {
+                output: MatrixView::dense(&grad_out, width as u32),
+                input: MatrixView::dense(&grad_in, dims as u32),
+                accumulate: false,
+            },
         )
     });
     assert_rel(

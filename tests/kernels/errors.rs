@@ -1,4 +1,5 @@
 //! Misuse comes back as errors naming the kernel, never as a panic or a lost device.
+use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{DenseGrid, GridSample, MatrixView, Mlp};
 use ndvg_core::{GpuTensor, NdvgError};
@@ -7,7 +8,7 @@ use ndvg_tests::*;
 #[test]
 fn undersized_buffers_are_rejected_with_the_kernel_name() {
     let ctx = ctx();
-    let grid = DenseGrid::zeros(ctx, "g", 4, [3, 3, 3], [0.0; 3], [1.0; 3]).unwrap();
+    let grid = DenseGrid::zeros(ctx, "g", 4, [3, 3, 3], Aabb::new([0.0; 3], [1.0; 3])).unwrap();
     let points = GpuTensor::empty(ctx, "points", 30).unwrap();
     let small = GpuTensor::empty(ctx, "values", 10).unwrap();
     let k = GridSample::new(ctx).unwrap();
@@ -48,8 +49,10 @@ fn undersized_buffers_are_rejected_with_the_kernel_name() {
 #[test]
 fn invalid_grids_and_shapes_are_errors() {
     let ctx = ctx();
-    assert!(DenseGrid::zeros(ctx, "g", 1, [1, 3, 3], [0.0; 3], [1.0; 3]).is_err());
-    assert!(DenseGrid::zeros(ctx, "g", 1, [3, 3, 3], [0.0; 3], [0.0, 1.0, 1.0]).is_err());
+    assert!(DenseGrid::zeros(ctx, "g", 1, [1, 3, 3], Aabb::new([0.0; 3], [1.0; 3])).is_err());
+    assert!(
+        DenseGrid::zeros(ctx, "g", 1, [3, 3, 3], Aabb::new([0.0; 3], [0.0, 1.0, 1.0])).is_err()
+    );
     assert!(Mlp::new(
         ctx,
         MlpShape {
@@ -67,7 +70,7 @@ fn invalid_grids_and_shapes_are_errors() {
 fn gpu_validation_errors_become_results() {
     let ctx = ctx();
     // Binding a buffer twice, read-only and writable, in one dispatch is a validation error.
-    let grid = DenseGrid::zeros(ctx, "g", 1, [3, 3, 3], [0.0; 3], [1.0; 3]).unwrap();
+    let grid = DenseGrid::zeros(ctx, "g", 1, [3, 3, 3], Aabb::new([0.0; 3], [1.0; 3])).unwrap();
     let t = GpuTensor::empty(ctx, "aliased", 64).unwrap();
     let k = GridSample::new(ctx).unwrap();
     let mut enc = ctx.encoder("aliasing");

@@ -1,3 +1,4 @@
+use ndvg_core::data::Aabb;
 use ndvg_core::kernels::{DenseGrid, GridOps};
 use ndvg_core::reference::grid::{max_pool3, resample};
 use ndvg_tests::*;
@@ -15,8 +16,7 @@ fn resample_up_and_down_matches_reference() {
             "src",
             c,
             src_res,
-            [0.0; 3],
-            [1.0; 3],
+            Aabb::new([0.0; 3], [1.0; 3]),
             Some(&data),
             chunk,
         )
@@ -44,8 +44,7 @@ fn resample_to_same_size_is_identity() {
         "src",
         2,
         [3, 4, 5],
-        [0.0; 3],
-        [1.0; 3],
+        Aabb::new([0.0; 3], [1.0; 3]),
         Some(&data),
         None,
     )
@@ -68,8 +67,7 @@ fn max_pool_matches_reference() {
         "src",
         2,
         res,
-        [0.0; 3],
-        [1.0; 3],
+        Aabb::new([0.0; 3], [1.0; 3]),
         Some(&data),
         Some(120 * 4),
     )

@@ -1,4 +1,5 @@
-use ndvg_core::kernels::{DenseGrid, GridSample, MatrixView};
+use ndvg_core::data::Aabb;
+use ndvg_core::kernels::{DenseGrid, GridGrads, GridSample, MatrixView};
 use ndvg_core::reference::finite_difference;
 use ndvg_core::reference::grid::{grid_sample, grid_sample_backward, GridShape};
 use ndvg_core::GpuContext;
@@ -67,8 +68,7 @@ fn make_grid(
         "grid",
         channels,
         res,
-        MIN,
-        MAX,
+        Aabb::new(MIN, MAX),
         Some(data),
         chunk_bytes,
     )
@@ -129,10 +129,18 @@ fn forward_split_into_channel_chunks() {
 fn vec4_and_scalar_chunks_in_one_grid() {
     let ctx = ctx();
     // Room for 5 channels of 210 voxels: a split chunk keeps whole vec4s, so 4 + 2.
-    let grid = DenseGrid::zeros(ctx, "g", 6, [7, 6, 5], MIN, MAX).unwrap();
+    let grid = DenseGrid::zeros(ctx, "g", 6, [7, 6, 5], Aabb::new(MIN, MAX)).unwrap();
     assert_eq!(grid.chunks.len(), 1);
-    let split =
-        DenseGrid::from_data(ctx, "g", 6, [7, 6, 5], MIN, MAX, None, Some(5 * 210 * 4)).unwrap();
+    let split = DenseGrid::from_data(
+        ctx,
+        "g",
+        6,
+        [7, 6, 5],
+        Aabb::new(MIN, MAX),
+        None,
+        Some(5 * 210 * 4),
+    )
+    .unwrap();
     assert_eq!(
         split.chunks.iter().map(|c| c.channels).collect::<Vec<_>>(),
         vec![4, 2]
@@ -177,9 +185,11 @@ fn backward_matches_reference(ctx: &GpuContext, c: u32, chunk_bytes: Option<u64>
             &grid,
             MatrixView::dense(&points, 3),
             n as u32,
-            MatrixView::dense(&grad_values, c),
-            &grad_grid,
-            Some(&grad_points),
+            GridGrads {
+                values: MatrixView::dense(&grad_values, c),
+                grid: &grad_grid,
+                points: Some(&grad_points),
+            },
         )
     });
     let shape = grid.shape();
@@ -318,9 +328,11 @@ fn grid_larger_than_one_binding() {
             &grid,
             MatrixView::dense(&points, 3),
             n as u32,
-            MatrixView::dense(&grad_values, c),
-            &grad_grid,
-            None,
+            GridGrads {
+                values: MatrixView::dense(&grad_values, c),
+                grid: &grad_grid,
+                points: None,
+            },
         )
     });
     let (want_g, _) = grid_sample_backward(&shape, &f64s(&data), &f64s(&pts), &f64s(&gv));

@@ -1,4 +1,4 @@
-use ndvg_core::kernels::{Adam, AdamHyper};
+use ndvg_core::kernels::{Adam, AdamGroup, AdamHyper};
 use ndvg_tests::*;
 
 #[test]
@@ -19,12 +19,14 @@ fn profiler_times_every_dispatch_by_kernel_name() {
     };
     ctx.begin_profiling(16);
     run(ctx, "profiled", |e| {
-        adam.step(ctx, e, &h, 1, &p, &g, &m, &v)?;
+        adam.step(ctx, e, &h, 1, AdamGroup::new(&p, &g, &m, &v))?;
         // Dispatches are attributed to the innermost module around them, and the outer one
         // is restored after.
         ctx.in_module("outer", || -> ndvg_core::Result<()> {
-            ctx.in_module("inner", || adam.step(ctx, e, &h, 2, &p, &g, &m, &v))?;
-            adam.step(ctx, e, &h, 3, &p, &g, &m, &v)
+            ctx.in_module("inner", || {
+                adam.step(ctx, e, &h, 2, AdamGroup::new(&p, &g, &m, &v))
+            })?;
+            adam.step(ctx, e, &h, 3, AdamGroup::new(&p, &g, &m, &v))
         })
     });
     let timings = ctx.end_profiling().unwrap();

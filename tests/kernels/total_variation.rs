@@ -1,3 +1,4 @@
+use ndvg_core::data::Aabb;
 use ndvg_core::kernels::{DenseGrid, TotalVariation};
 use ndvg_core::reference::finite_difference;
 use ndvg_core::reference::total_variation::{total_variation, total_variation_grad};
@@ -16,8 +17,7 @@ fn value_and_gradient_match_reference_and_finite_differences() {
         "g",
         c,
         res,
-        [0.0; 3],
-        [1.0; 3],
+        Aabb::new([0.0; 3], [1.0; 3]),
         Some(&data),
         Some(2 * 210 * 4),
     )
@@ -39,8 +39,7 @@ fn value_and_gradient_match_reference_and_finite_differences() {
         "grad",
         c,
         res,
-        [0.0; 3],
-        [1.0; 3],
+        Aabb::new([0.0; 3], [1.0; 3]),
         Some(&init),
         Some(2 * 210 * 4),
     )

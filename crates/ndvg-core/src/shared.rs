@@ -49,6 +49,12 @@ pub struct Aabb {
 }
 
 impl Aabb {
+    pub fn new(min: impl Into<glam::Vec3>, max: impl Into<glam::Vec3>) -> Self {
+        Self {
+            min: min.into(),
+            max: max.into(),
+        }
+    }
     pub fn empty() -> Self {
         Self {
             min: glam::Vec3::splat(f32::INFINITY),

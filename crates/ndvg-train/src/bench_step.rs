@@ -11,6 +11,7 @@ use anyhow::Result;
 use glam::Vec3;
 use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::gpu::{DeviceRows, GpuContext};
+use ndvg_core::kernels::composite::{CompositeGrads, CompositeInput, Composited};
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{
     CompositeSettings, Compositor, MatrixView, OccupancyMask, RaySampler, RowCounter, SampleBatch,
@@ -269,6 +270,17 @@ pub(crate) fn run(
         far: 6.0,
         t_stop: 0.0,
     };
+    let input = CompositeInput {
+        settings: &settings,
+        n_rays,
+        n_samples: n,
+        samples: &comp,
+        segments: &segments,
+    };
+    let out = Composited {
+        samples: &sample_out,
+        rays: &ray_out,
+    };
     let comp_size = format!("{n_rays} rays x {samples_per_ray} samples");
     let per_ray = rays_f * (2 + RAY_OUT) as f64 * F;
     b.case(
@@ -277,19 +289,7 @@ pub(crate) fn run(
         n as u64,
         None,
         Some(nf * (SAMPLE_IN + SAMPLE_OUT) as f64 * F + per_ray),
-        &mut |e| {
-            compositor.forward(
-                ctx,
-                e,
-                &settings,
-                n_rays,
-                n,
-                &comp,
-                &segments,
-                &sample_out,
-                &ray_out,
-            )
-        },
+        &mut |e| compositor.forward(ctx, e, input, out),
     )?;
     let sample_grad = zeros("sample grad", n as usize * SAMPLE_GRAD as usize)?;
     b.case(
@@ -303,20 +303,12 @@ pub(crate) fn run(
                 + rays_f * RAY_GRAD as f64 * F,
         ),
         &mut |e| {
-            compositor.backward(
-                ctx,
-                e,
-                &settings,
-                n_rays,
-                n,
-                &comp,
-                &segments,
-                &sample_out,
-                &ray_out,
-                &ray_grad,
-                None,
-                &sample_grad,
-            )
+            let grads = CompositeGrads {
+                rays: &ray_grad,
+                weights: None,
+                samples: &sample_grad,
+            };
+            compositor.backward(ctx, e, input, out, grads)
         },
     )?;
 

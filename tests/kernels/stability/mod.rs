@@ -9,11 +9,13 @@
 
 use glam::{Mat3, Vec3};
 use ndvg_core::data::{Aabb, Camera};
-use ndvg_core::kernels::composite::{RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
+use ndvg_core::kernels::composite::{
+    CompositeGrads, CompositeInput, Composited, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
+};
 use ndvg_core::kernels::rays::{upload_cameras, RAY_FLOATS};
 use ndvg_core::kernels::{
-    CompositeSettings, Compositor, DenseGrid, GridSample, MatrixView, RaySampler, SampleBatch,
-    SampleSettings,
+    CompositeSettings, Compositor, DenseGrid, GridGrads, GridSample, MatrixView, RaySampler,
+    SampleBatch, SampleSettings,
 };
 use ndvg_core::model::LossWeights;
 use ndvg_core::reference::render::{alpha_shift, camera_ray, composite, ray_loss, slab, Sample};
@@ -54,21 +56,24 @@ fn composite_gpu(
         GpuTensor::zeros(ctx, "sample grad", (n * SAMPLE_GRAD).max(1) as usize).unwrap();
     let k = Compositor::new(ctx).unwrap();
     run(ctx, "composite", |e| {
-        k.forward(ctx, e, s, nr, n, &samples, &segments, &sample_out, &ray_out)?;
-        k.backward(
-            ctx,
-            e,
-            s,
-            nr,
-            n,
-            &samples,
-            &segments,
-            &sample_out,
-            &ray_out,
-            &rg,
-            Some(&gw),
-            &sample_grad,
-        )
+        let input = CompositeInput {
+            settings: s,
+            n_rays: nr,
+            n_samples: n,
+            samples: &samples,
+            segments: &segments,
+        };
+        let out = Composited {
+            samples: &sample_out,
+            rays: &ray_out,
+        };
+        let grads = CompositeGrads {
+            rays: &rg,
+            weights: Some(&gw),
+            samples: &sample_grad,
+        };
+        k.forward(ctx, e, input, out)?;
+        k.backward(ctx, e, input, out, grads)
     });
     (
         read(ctx, &ray_out),

@@ -164,8 +164,7 @@ fn every_sample_in_one_voxel_accumulates_to_the_f64_sum() {
         "grid",
         c,
         res,
-        [-1.0; 3],
-        [1.0; 3],
+        Aabb::new([-1.0; 3], [1.0; 3]),
         Some(&vec![0.0; c as usize * 210]),
         None,
     )
@@ -180,8 +179,7 @@ fn every_sample_in_one_voxel_accumulates_to_the_f64_sum() {
         "grad grid",
         c,
         res,
-        [-1.0; 3],
-        [1.0; 3],
+        Aabb::new([-1.0; 3], [1.0; 3]),
         Some(&vec![0.0; c as usize * 210]),
         None,
     )
@@ -195,9 +193,11 @@ fn every_sample_in_one_voxel_accumulates_to_the_f64_sum() {
             &grid,
             MatrixView::dense(&points, 3),
             n as u32,
-            MatrixView::dense(&grad_values, c),
-            &grad_grid,
-            None,
+            GridGrads {
+                values: MatrixView::dense(&grad_values, c),
+                grid: &grad_grid,
+                points: None,
+            },
         )
     });
     let got = grad_grid.read(ctx).unwrap();

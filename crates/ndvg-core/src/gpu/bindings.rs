@@ -41,6 +41,18 @@ impl UniformSlice {
     pub fn binding(&self) -> Bind<'_> {
         Bind::Uniform(self)
     }
+
+    /// The u32 at byte `byte` of this block (a row count a device count may overwrite).
+    pub fn field(&self, byte: usize) -> UniformField<'_> {
+        UniformField { block: self, byte }
+    }
+}
+
+/// One u32 of a parameter block, named by its byte offset.
+#[derive(Clone, Copy, Debug)]
+pub struct UniformField<'a> {
+    pub block: &'a UniformSlice,
+    pub byte: usize,
 }
 
 /// Bytes the first ring buffer holds: 16384 blocks at the usual 256-byte offset alignment,

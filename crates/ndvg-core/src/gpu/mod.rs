@@ -11,7 +11,7 @@ mod rows;
 mod shader;
 mod tensor;
 
-pub use bindings::{Bind, UniformSlice};
+pub use bindings::{Bind, UniformField, UniformSlice};
 pub use context::{GpuContext, GpuOptions};
 pub use counters::HostCounts;
 pub use kernel::{groups_1d, reflect_bindings, ComputeKernel, KernelSpec};

@@ -7,7 +7,7 @@
 //! [`DeviceRows`] holds the count and one indirect-dispatch record per workgroup size its
 //! consumers use; `kernels::counts::RowCounter` fills it from a raw count.
 
-use super::bindings::UniformSlice;
+use super::bindings::UniformField;
 use super::{groups_1d, Bind, ComputeKernel, GpuContext, GpuTensor};
 use crate::{NdvgError, Result};
 
@@ -98,22 +98,21 @@ impl DeviceRows {
     }
 }
 
-/// Where `rows` is a device count, records its copy into the u32 at byte `count_field` of
-/// the parameter block `block` (for a dispatch whose workgroups do not follow the count, such
+/// Where `rows` is a device count, records its copy into the parameter block's `field` (for a dispatch whose workgroups do not follow the count, such
 /// as one looping over tiles or one workgroup per column); nothing for a host count.
 pub fn patch_count(
     kernel: &str,
     encoder: &mut wgpu::CommandEncoder,
     rows: Rows<'_>,
-    block: &UniformSlice,
-    count_field: usize,
+    field: UniformField<'_>,
 ) -> Result<()> {
+    let UniformField { block, byte } = field;
     if let Rows::Device(d) = rows {
-        if count_field + 4 > block.size as usize {
+        if byte + 4 > block.size as usize {
             return Err(NdvgError::invalid(
                 kernel,
                 format!(
-                    "count field at byte {count_field} of a {}-byte parameter block",
+                    "count field at byte {byte} of a {}-byte parameter block",
                     block.size
                 ),
             ));
@@ -122,7 +121,7 @@ pub fn patch_count(
             &d.words.buffer,
             0,
             &block.buffer,
-            block.offset as u64 + count_field as u64,
+            block.offset as u64 + byte as u64,
             Some(4),
         );
     }
@@ -131,16 +130,15 @@ pub fn patch_count(
 
 impl ComputeKernel {
     /// Dispatches over `rows` in workgroups of `rows_per_group` rows. Where the rows are a
-    /// device count, the u32 at byte `count_field` of the parameter block `block` (bound
-    /// among `bindings`) is overwritten with the count first, by a copy on the device, and
-    /// the workgroups come from the count's dispatch record.
+    /// device count, the parameter block's `count` field (the block bound among `bindings`)
+    /// is overwritten with the count first, by a copy on the device, and the workgroups come
+    /// from the count's dispatch record.
     pub fn dispatch_rows(
         &self,
         ctx: &GpuContext,
         encoder: &mut wgpu::CommandEncoder,
         bindings: &[(&str, Bind<'_>)],
-        block: &UniformSlice,
-        count_field: usize,
+        count: UniformField<'_>,
         rows: Rows<'_>,
         rows_per_group: u32,
     ) -> Result<()> {
@@ -150,7 +148,7 @@ impl ComputeKernel {
             }
             Rows::Device(d) => {
                 let offset = d.args_offset(&self.name, rows_per_group)?;
-                patch_count(&self.name, encoder, rows, block, count_field)?;
+                patch_count(&self.name, encoder, rows, count)?;
                 self.dispatch_indirect(ctx, encoder, bindings, &d.words, offset)
             }
         }

@@ -8,6 +8,43 @@ use crate::{NdvgError, Result};
 
 pub use crate::shared::AdamHyper;
 
+/// One parameter group's buffers, each of `param.len` values: the parameters, their
+/// gradient, Adam's two moments and, optionally, a factor per element on the group's rate.
+#[derive(Clone, Copy)]
+pub struct AdamGroup<'a> {
+    pub param: &'a GpuTensor,
+    pub grad: &'a GpuTensor,
+    pub moment1: &'a GpuTensor,
+    pub moment2: &'a GpuTensor,
+    pub lr_scale: Option<&'a GpuTensor>,
+}
+
+impl<'a> AdamGroup<'a> {
+    /// A group whose elements all step at the group's rate.
+    pub fn new(
+        param: &'a GpuTensor,
+        grad: &'a GpuTensor,
+        moment1: &'a GpuTensor,
+        moment2: &'a GpuTensor,
+    ) -> Self {
+        Self {
+            param,
+            grad,
+            moment1,
+            moment2,
+            lr_scale: None,
+        }
+    }
+}
+
+/// What stops a step: it is skipped where any of the first `slots` words of `flags` is set
+/// ([`Adam::check_finite`] sets them).
+#[derive(Clone, Copy)]
+pub struct StepGuard<'a> {
+    pub flags: &'a GpuTensor,
+    pub slots: u32,
+}
+
 pub struct Adam {
     step: Arc<ComputeKernel>,
     check_finite: Arc<ComputeKernel>,
@@ -29,39 +66,43 @@ impl Adam {
         })
     }
 
-    /// One step (1-based `t`) over one parameter group; all four buffers hold `param.len` values.
+    /// One step (1-based `t`) over one parameter group.
     pub fn step(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         h: &AdamHyper,
         t: u32,
-        param: &GpuTensor,
-        grad: &GpuTensor,
-        m: &GpuTensor,
-        v: &GpuTensor,
+        group: AdamGroup<'_>,
     ) -> Result<()> {
-        self.guarded_step(ctx, enc, h, t, param, grad, m, v, &self.no_guard, 0, None)
+        let unguarded = StepGuard {
+            flags: &self.no_guard,
+            slots: 0,
+        };
+        self.guarded_step(ctx, enc, h, t, group, unguarded)
     }
 
-    /// [`Self::step`], not applied (parameter and moments kept) where any of the first
-    /// `guard_len` slots of `guard` is set ([`Self::check_finite`]); with `lr_scale` (one
-    /// value per element), element i's rate is the group's times `lr_scale[i]`.
-    #[allow(clippy::too_many_arguments)]
+    /// [`Self::step`], not applied (parameter and moments kept) where `guard` is raised.
     pub fn guarded_step(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         h: &AdamHyper,
         t: u32,
-        param: &GpuTensor,
-        grad: &GpuTensor,
-        m: &GpuTensor,
-        v: &GpuTensor,
-        guard: &GpuTensor,
-        guard_len: u32,
-        lr_scale: Option<&GpuTensor>,
+        group: AdamGroup<'_>,
+        guard: StepGuard<'_>,
     ) -> Result<()> {
+        let AdamGroup {
+            param,
+            grad,
+            moment1: m,
+            moment2: v,
+            lr_scale,
+        } = group;
+        let StepGuard {
+            flags: guard,
+            slots: guard_len,
+        } = guard;
         let n = param.len;
         if let Some(scale) = lr_scale.filter(|s| s.len != n) {
             return Err(NdvgError::invalid(

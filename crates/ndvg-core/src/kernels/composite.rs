@@ -12,6 +12,42 @@ pub use crate::shared::CompositeSettings;
 /// The compositor's row widths (defined in [`crate::shared::rows`], which every shader sees).
 pub use crate::shared::rows::{MARCH_STATE, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT};
 
+/// Rays to composite and how: `n_samples` samples ([n][SAMPLE_IN] in `samples`) and each
+/// ray's segment of them ([rays][2] in `segments`).
+#[derive(Clone, Copy)]
+pub struct CompositeInput<'a> {
+    pub settings: &'a CompositeSettings,
+    pub n_rays: u32,
+    pub n_samples: u32,
+    pub samples: &'a GpuTensor,
+    pub segments: &'a GpuTensor,
+}
+
+/// What compositing writes: per-sample (alpha, T, w) ([n][SAMPLE_OUT]) and per-ray results
+/// ([rays][RAY_OUT]); the backward reads both.
+#[derive(Clone, Copy)]
+pub struct Composited<'a> {
+    pub samples: &'a GpuTensor,
+    pub rays: &'a GpuTensor,
+}
+
+/// The compositing backward's gradients: given per ray ([rays][RAY_GRAD]) and, optionally,
+/// per sample weight ([n]); computed per sample ([n][SAMPLE_GRAD]).
+#[derive(Clone, Copy)]
+pub struct CompositeGrads<'a> {
+    pub rays: &'a GpuTensor,
+    pub weights: Option<&'a GpuTensor>,
+    pub samples: &'a GpuTensor,
+}
+
+/// The marching rays: each ray's compositing state ([rays][MARCH_STATE]) and its record
+/// (rays.wgsl's), closed once the ray is opaque.
+#[derive(Clone, Copy)]
+pub struct MarchRays<'a> {
+    pub state: &'a GpuTensor,
+    pub records: &'a GpuTensor,
+}
+
 pub struct Compositor {
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
@@ -51,21 +87,25 @@ impl Compositor {
         })
     }
 
-    /// Composites every ray's segment of `samples` ([n][6]) into `ray_out` ([rays][6]) and
-    /// per-sample (alpha, T, w) into `sample_out`.
-    #[allow(clippy::too_many_arguments)]
+    /// Composites every ray's segment of samples into `out`.
     pub fn forward(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        s: &CompositeSettings,
-        n_rays: u32,
-        n_samples: u32,
-        samples: &GpuTensor,
-        segments: &GpuTensor,
-        sample_out: &GpuTensor,
-        ray_out: &GpuTensor,
+        input: CompositeInput<'_>,
+        out: Composited<'_>,
     ) -> Result<()> {
+        let CompositeInput {
+            settings: s,
+            n_rays,
+            n_samples,
+            samples,
+            segments,
+        } = input;
+        let Composited {
+            samples: sample_out,
+            rays: ray_out,
+        } = out;
         let name = &self.forward.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;
@@ -86,24 +126,32 @@ impl Compositor {
         )
     }
 
-    /// Gradients per sample ([n][5]: density, w_occ, rgb) from per-ray gradients ([rays][5])
-    /// and, optionally, per-sample gradients of the weights.
-    #[allow(clippy::too_many_arguments)]
+    /// Gradients per sample (density, w_occ, rgb) from per-ray gradients and, optionally,
+    /// per-sample gradients of the weights, given the forward's `fwd`.
     pub fn backward(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        s: &CompositeSettings,
-        n_rays: u32,
-        n_samples: u32,
-        samples: &GpuTensor,
-        segments: &GpuTensor,
-        sample_out: &GpuTensor,
-        ray_out: &GpuTensor,
-        ray_grad: &GpuTensor,
-        grad_weights: Option<&GpuTensor>,
-        sample_grad: &GpuTensor,
+        input: CompositeInput<'_>,
+        fwd: Composited<'_>,
+        grads: CompositeGrads<'_>,
     ) -> Result<()> {
+        let CompositeInput {
+            settings: s,
+            n_rays,
+            n_samples,
+            samples,
+            segments,
+        } = input;
+        let Composited {
+            samples: sample_out,
+            rays: ray_out,
+        } = fwd;
+        let CompositeGrads {
+            rays: ray_grad,
+            weights: grad_weights,
+            samples: sample_grad,
+        } = grads;
         let name = &self.backward.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;
@@ -162,19 +210,21 @@ impl Marcher {
     }
 
     /// (alpha, T, w) of the window's samples into `sample_out`, from each ray's state.
-    #[allow(clippy::too_many_arguments)]
     pub fn weights(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        s: &CompositeSettings,
-        n_rays: u32,
-        n_samples: u32,
-        samples: &GpuTensor,
-        segments: &GpuTensor,
+        window: CompositeInput<'_>,
         state: &GpuTensor,
         sample_out: &GpuTensor,
     ) -> Result<()> {
+        let CompositeInput {
+            settings: s,
+            n_rays,
+            n_samples,
+            samples,
+            segments,
+        } = window;
         let name = &self.weights.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;
@@ -195,24 +245,29 @@ impl Marcher {
         )
     }
 
-    /// Adds the window's samples (with their colours now in `samples`, and the deformation
-    /// `deform` [n][4]) to each ray's state, and closes the rays in `rays` (rays.wgsl's
-    /// records) whose T fell below `s.t_stop`.
-    #[allow(clippy::too_many_arguments)]
+    /// Adds the window's samples (with their colours now in its samples, their weights in
+    /// `sample_out` and the deformation `deform` [n][4]) to each ray's state, and closes the
+    /// rays whose T fell below the settings' `t_stop`.
     pub fn accumulate(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        s: &CompositeSettings,
-        n_rays: u32,
-        n_samples: u32,
-        samples: &GpuTensor,
-        segments: &GpuTensor,
+        window: CompositeInput<'_>,
         sample_out: &GpuTensor,
         deform: &GpuTensor,
-        state: &GpuTensor,
-        rays: &GpuTensor,
+        march: MarchRays<'_>,
     ) -> Result<()> {
+        let CompositeInput {
+            settings: s,
+            n_rays,
+            n_samples,
+            samples,
+            segments,
+        } = window;
+        let MarchRays {
+            state,
+            records: rays,
+        } = march;
         let name = &self.accumulate.name;
         check(name, samples, n_samples, SAMPLE_IN)?;
         check(name, sample_out, n_samples, SAMPLE_OUT)?;

@@ -10,6 +10,29 @@ use crate::Result;
 /// Rows per workgroup.
 pub const WG: u32 = 64;
 
+/// PE_L of a D-dimensional input: `dims` = D, `n_freqs` = L.
+#[derive(Clone, Copy, Debug)]
+pub struct EncodingShape {
+    pub dims: u32,
+    pub n_freqs: u32,
+}
+
+impl EncodingShape {
+    /// Width of the encoding: D * (1 + 2L).
+    pub fn width(self) -> u32 {
+        PositionalEncoding::width(self.dims, self.n_freqs)
+    }
+}
+
+/// The backward's gradients: `output`'s is given ([rows][width]); `input`'s ([rows][dims])
+/// is added to what `input` holds where `accumulate`, written over it otherwise.
+#[derive(Clone, Copy)]
+pub struct EncodingGrads<'a> {
+    pub output: MatrixView<'a>,
+    pub input: MatrixView<'a>,
+    pub accumulate: bool,
+}
+
 pub struct PositionalEncoding {
     forward: Arc<ComputeKernel>,
     backward: Arc<ComputeKernel>,
@@ -30,8 +53,7 @@ impl PositionalEncoding {
 
     fn params(
         n_rows: u32,
-        dims: u32,
-        n_freqs: u32,
+        shape: EncodingShape,
         input: &MatrixView,
         output: &MatrixView,
         grad_input: &MatrixView,
@@ -39,8 +61,8 @@ impl PositionalEncoding {
     ) -> Params {
         Params {
             n_rows,
-            dims,
-            n_freqs,
+            dims: shape.dims,
+            n_freqs: shape.n_freqs,
             in_stride: input.stride,
             in_offset: input.offset,
             out_stride: output.stride,
@@ -58,21 +80,15 @@ impl PositionalEncoding {
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n_rows: u32,
-        dims: u32,
-        n_freqs: u32,
+        shape: EncodingShape,
         input: MatrixView,
         output: MatrixView,
     ) -> Result<()> {
-        input.check(&self.forward.name, "input", n_rows, dims)?;
-        output.check(
-            &self.forward.name,
-            "output",
-            n_rows,
-            Self::width(dims, n_freqs),
-        )?;
+        input.check(&self.forward.name, "input", n_rows, shape.dims)?;
+        output.check(&self.forward.name, "output", n_rows, shape.width())?;
         let u = crate::gpu_uniform(
             ctx,
-            &Self::params(n_rows, dims, n_freqs, &input, &output, &input, false),
+            &Self::params(n_rows, shape, &input, &output, &input, false),
         );
         self.forward.dispatch(
             ctx,
@@ -87,36 +103,29 @@ impl PositionalEncoding {
     }
 
     /// grad_input[r][..dims] (+)= d/dinput of sum(grad_output * PE(input)).
-    #[allow(clippy::too_many_arguments)]
     pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n_rows: impl Into<Rows<'r>>,
-        dims: u32,
-        n_freqs: u32,
+        shape: EncodingShape,
         input: MatrixView,
-        grad_output: MatrixView,
-        grad_input: MatrixView,
-        accumulate: bool,
+        grads: EncodingGrads<'_>,
     ) -> Result<()> {
         let rows = n_rows.into();
         let n_rows = rows.bound();
         let name = &self.backward.name;
-        input.check(name, "input", n_rows, dims)?;
-        grad_output.check(name, "grad_output", n_rows, Self::width(dims, n_freqs))?;
-        grad_input.check(name, "grad_input", n_rows, dims)?;
+        let EncodingGrads {
+            output: grad_output,
+            input: grad_input,
+            accumulate,
+        } = grads;
+        input.check(name, "input", n_rows, shape.dims)?;
+        grad_output.check(name, "grad_output", n_rows, shape.width())?;
+        grad_input.check(name, "grad_input", n_rows, shape.dims)?;
         let u = crate::gpu_uniform(
             ctx,
-            &Self::params(
-                n_rows,
-                dims,
-                n_freqs,
-                &input,
-                &grad_output,
-                &grad_input,
-                accumulate,
-            ),
+            &Self::params(n_rows, shape, &input, &grad_output, &grad_input, accumulate),
         );
         let bindings = [
             ("P", u.binding()),
@@ -128,8 +137,7 @@ impl PositionalEncoding {
             ctx,
             enc,
             &bindings,
-            &u,
-            std::mem::offset_of!(Params, n_rows),
+            u.field(std::mem::offset_of!(Params, n_rows)),
             rows,
             WG,
         )

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use crate::gpu::{ComputeKernel, GpuContext, GpuTensor, KernelSpec, Rows};
 use crate::kernels::uniforms::grid_sample::Params;
 use crate::kernels::MatrixView;
-use crate::shared::GridShape;
+use crate::shared::{Aabb, GridShape};
 use crate::{NdvgError, Result};
 
 /// A run of whole channels stored in one buffer (one storage binding), each voxel's
@@ -45,18 +45,19 @@ impl DenseGrid {
         Ok(per)
     }
 
-    /// A grid filled from `data` (channel-major, length channels * voxels). `max_chunk_bytes`
-    /// lowers the chunk size below the device limit (tests use it to exercise splitting).
+    /// A grid of `res` over `bounds` (corners aligned), filled from `data` (channel-major,
+    /// length channels * voxels) or zero. `max_chunk_bytes` lowers the chunk size below the
+    /// device limit (tests use it to exercise splitting).
     pub fn from_data(
         ctx: &GpuContext,
         label: &str,
         channels: u32,
         res: [u32; 3],
-        xyz_min: [f32; 3],
-        xyz_max: [f32; 3],
+        bounds: Aabb,
         data: Option<&[f32]>,
         max_chunk_bytes: Option<u64>,
     ) -> Result<Self> {
+        let (xyz_min, xyz_max) = (bounds.min.to_array(), bounds.max.to_array());
         if res.iter().any(|&r| r < 2) {
             return Err(NdvgError::invalid(
                 "DenseGrid",
@@ -122,10 +123,14 @@ impl DenseGrid {
         label: &str,
         channels: u32,
         res: [u32; 3],
-        xyz_min: [f32; 3],
-        xyz_max: [f32; 3],
+        bounds: Aabb,
     ) -> Result<Self> {
-        Self::from_data(ctx, label, channels, res, xyz_min, xyz_max, None, None)
+        Self::from_data(ctx, label, channels, res, bounds, None, None)
+    }
+
+    /// The box the grid spans.
+    pub fn bounds(&self) -> Aabb {
+        Aabb::new(self.xyz_min, self.xyz_max)
     }
 
     /// A zero grid with the same shape and chunking (for gradients and Adam moments).
@@ -137,8 +142,7 @@ impl DenseGrid {
             label,
             self.channels,
             self.res,
-            self.xyz_min,
-            self.xyz_max,
+            self.bounds(),
             None,
             Some(bytes),
         )
@@ -260,6 +264,16 @@ fn transpose(m: &[f32], rows: usize) -> Vec<f32> {
 pub const WG: u32 = 64;
 
 /// Trilinear interpolation of a [`DenseGrid`] at points, forward and backward.
+/// The sampling backward's gradients: the sampled values' is given ([n][channels]); the
+/// grid's is added to `grid` (same shape and chunking as the sampled grid) and, optionally,
+/// the points' to `points` (dense [n][3]).
+#[derive(Clone, Copy)]
+pub struct GridGrads<'a> {
+    pub values: MatrixView<'a>,
+    pub grid: &'a DenseGrid,
+    pub points: Option<&'a GpuTensor>,
+}
+
 pub struct GridSample {
     /// Each kernel in two builds: scalar loads, and (index 1) vec4 loads for chunks whose
     /// channels are a multiple of 4.
@@ -374,8 +388,7 @@ impl GridSample {
                 ctx,
                 enc,
                 &bindings,
-                &u,
-                std::mem::offset_of!(Params, n_points),
+                u.field(std::mem::offset_of!(Params, n_points)),
                 rows,
                 WG,
             )?;
@@ -383,9 +396,8 @@ impl GridSample {
         Ok(())
     }
 
-    /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points` (dense [n][3]),
-    /// also grad_points += d/dpoints of the same (needed where points depend on parameters).
-    #[allow(clippy::too_many_arguments)]
+    /// grad_grid += d/dgrid of sum(grad_values * values); with `grad_points`, also
+    /// grad_points += d/dpoints of the same (needed where points depend on parameters).
     pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
@@ -393,10 +405,13 @@ impl GridSample {
         grid: &DenseGrid,
         points: MatrixView,
         n_points: impl Into<Rows<'r>>,
-        grad_values: MatrixView,
-        grad_grid: &DenseGrid,
-        grad_points: Option<&GpuTensor>,
+        grads: GridGrads<'_>,
     ) -> Result<()> {
+        let GridGrads {
+            values: grad_values,
+            grid: grad_grid,
+            points: grad_points,
+        } = grads;
         let rows = n_points.into();
         let n_points = rows.bound();
         let name = &self.backward[0].name;
@@ -437,8 +452,7 @@ impl GridSample {
                 ctx,
                 enc,
                 &bindings,
-                &u,
-                std::mem::offset_of!(Params, n_points),
+                u.field(std::mem::offset_of!(Params, n_points)),
                 rows,
                 WG,
             )?;

@@ -115,7 +115,7 @@ impl GridOps {
         res: [u32; 3],
         label: &str,
     ) -> Result<DenseGrid> {
-        let dst = DenseGrid::zeros(ctx, label, src.channels, res, src.xyz_min, src.xyz_max)?;
+        let dst = DenseGrid::zeros(ctx, label, src.channels, res, src.bounds())?;
         // Chunking follows the destination's size; re-chunk the source to match if needed.
         if dst.chunks.len() != src.chunks.len()
             || dst
@@ -131,8 +131,7 @@ impl GridOps {
                 "resample source",
                 src.channels,
                 src.res,
-                src.xyz_min,
-                src.xyz_max,
+                src.bounds(),
                 Some(&host),
                 Some(per),
             )?;

@@ -14,11 +14,11 @@ pub mod scan;
 pub mod total_variation;
 pub mod uniforms;
 
-pub use adam::{Adam, AdamHyper};
+pub use adam::{Adam, AdamGroup, AdamHyper, StepGuard};
 pub use composite::{CompositeSettings, Compositor, Marcher};
 pub use counts::RowCounter;
 pub use encoding::PositionalEncoding;
-pub use grid::{DenseGrid, GridChunk, GridSample};
+pub use grid::{DenseGrid, GridChunk, GridGrads, GridSample};
 pub use grid_ops::GridOps;
 pub use mlp::{InputEncoding, Mlp, MlpKernels, MlpOptions, MlpWorkspace};
 pub use rays::{OccupancyMask, PartsSummary, RaySampler, SampleBatch, SampleSettings};

@@ -95,7 +95,6 @@ impl Scan {
         self.exclusive_scan_at(ctx, enc, values, prefix, n, binarize, 0)
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn exclusive_scan_at(
         &self,
         ctx: &GpuContext,
@@ -137,7 +136,6 @@ impl Scan {
     /// block, every block's offset (the exclusive scan of the block totals) for the caller
     /// to add.
     /// Returns the level's scratch, whose second tensor holds the offsets.
-    #[allow(clippy::too_many_arguments)]
     fn scan_within_blocks(
         &self,
         ctx: &GpuContext,

@@ -6,7 +6,6 @@ use super::*;
 impl ModelKernels {
     /// Records the backward chain of a step that is one batch: clears the model's gradient
     /// buffers, accumulates the batch's gradients and adds the step-wide terms.
-    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         ctx: &GpuContext,
@@ -53,7 +52,6 @@ impl ModelKernels {
     /// Adds the batch's loss shares (its forward and backward just recorded into `b`) to
     /// `totals`, on the device ([`losses::totals`]): what a logging step reads back, in
     /// place of every ray's and sample's share.
-    #[allow(clippy::too_many_arguments)]
     pub fn sum_losses(
         &self,
         ctx: &GpuContext,
@@ -119,7 +117,6 @@ impl ModelKernels {
 
     /// Adds the gradients of one batch's losses (its forward just recorded into `b`) to the
     /// model's gradient buffers.
-    #[allow(clippy::too_many_arguments)]
     pub fn accumulate_backward(
         &self,
         ctx: &GpuContext,
@@ -144,19 +141,17 @@ impl ModelKernels {
         }
         if n > 0 {
             ctx.in_module(modules::COMPOSITING_BACKWARD, || {
+                let grads = CompositeGrads {
+                    rays: &b.composite.ray_grad,
+                    weights: None,
+                    samples: &b.composite.comp_grad,
+                };
                 self.compositor.backward(
                     ctx,
                     enc,
-                    s,
-                    batch.n_rays,
-                    n,
-                    &b.composite.comp,
-                    &batch.segments,
-                    &b.composite.sample_out,
-                    &b.composite.ray_out,
-                    &b.composite.ray_grad,
-                    None,
-                    &b.composite.comp_grad,
+                    b.composite_input(s, batch),
+                    b.composited(),
+                    grads,
                 )
             })?;
             // The gradient to x' leads to a parameter only through the deformation module.
@@ -208,9 +203,11 @@ impl ModelKernels {
                             grid,
                             warped,
                             rows,
-                            MatrixView::dense(&b.composite.grad_color_raw, 3),
-                            &g.canonical_grid,
-                            grad_warped,
+                            GridGrads {
+                                values: MatrixView::dense(&b.composite.grad_color_raw, 3),
+                                grid: &g.canonical_grid,
+                                points: grad_warped,
+                            },
                         )
                     })?
                 }
@@ -267,24 +264,22 @@ impl ModelKernels {
                                 grid,
                                 warped_k,
                                 k,
-                                grad_in(0),
-                                &g.canonical_grid,
-                                grad_warped_k,
+                                GridGrads {
+                                    values: grad_in(0),
+                                    grid: &g.canonical_grid,
+                                    points: grad_warped_k,
+                                },
                             )
                         })?;
                         if let (Some(gk), Some(gw)) = (grad_warped_k, grad_warped) {
                             ctx.in_module(modules::COLOR_MLP_BACKWARD, || -> Result<()> {
-                                self.pe.backward(
-                                    ctx,
-                                    enc,
-                                    k,
-                                    3,
-                                    POS_FREQS,
-                                    warped_k,
-                                    grad_in(FEATURE_CHANNELS),
-                                    MatrixView::dense(gk, 3),
-                                    true,
-                                )?;
+                                let grads = EncodingGrads {
+                                    output: grad_in(FEATURE_CHANNELS),
+                                    input: MatrixView::dense(gk, 3),
+                                    accumulate: true,
+                                };
+                                self.pe
+                                    .backward(ctx, enc, k, POS_ENCODING, warped_k, grads)?;
                                 self.glue.scatter_add_rows(
                                     ctx,
                                     enc,
@@ -306,9 +301,11 @@ impl ModelKernels {
                     &m.density,
                     warped,
                     rows,
-                    MatrixView::columns(&b.composite.comp_grad, SAMPLE_GRAD, 0),
-                    &g.density,
-                    grad_warped,
+                    GridGrads {
+                        values: MatrixView::columns(&b.composite.comp_grad, SAMPLE_GRAD, 0),
+                        grid: &g.density,
+                        points: grad_warped,
+                    },
                 )
             })?;
             let Some((d, gd)) = motion else {
@@ -350,7 +347,6 @@ impl ModelKernels {
     /// The deformation module's backward for `n` points (rows of `geom`, their forward in
     /// `b`) from the gradient in `b.motion.grad_deform`: adds to the MLP's gradient and, where the
     /// deformation grid trains, through the MLP's input to the grid's.
-    #[allow(clippy::too_many_arguments)]
     fn deformation_backward<'r>(
         &self,
         ctx: &GpuContext,
@@ -385,17 +381,13 @@ impl ModelKernels {
             )?;
             if deform_grid {
                 let feat = MatrixView::columns(&b.motion.deform_raw, DEFORM_RAW, 0);
-                self.pe.backward(
-                    ctx,
-                    enc,
-                    rows,
-                    4,
-                    TIME_FREQS,
-                    feat,
-                    MatrixView::dense(&b.motion.grad_mlp_in, FEAT_COLS),
-                    MatrixView::dense(&b.motion.grad_feat, 4),
-                    false,
-                )?;
+                let grads = EncodingGrads {
+                    output: MatrixView::dense(&b.motion.grad_mlp_in, FEAT_COLS),
+                    input: MatrixView::dense(&b.motion.grad_feat, 4),
+                    accumulate: false,
+                };
+                self.pe
+                    .backward(ctx, enc, rows, FEATURE_ENCODING, feat, grads)?;
             }
             Ok(())
         })?;
@@ -407,9 +399,11 @@ impl ModelKernels {
                     &d.grid,
                     MatrixView::dense(geom, 4),
                     rows,
-                    MatrixView::dense(&b.motion.grad_feat, 4),
-                    &gd.grid,
-                    None,
+                    GridGrads {
+                        values: MatrixView::dense(&b.motion.grad_feat, 4),
+                        grid: &gd.grid,
+                        points: None,
+                    },
                 )
             })?;
         }
@@ -421,7 +415,6 @@ impl ModelKernels {
     /// the times `time`, its gradient added to the deformation module's; where `totals` is
     /// given, the term's value is added to its [`losses::totals::BG_POINTS`] slot. It uses
     /// `b` as scratch: record it after the step's batches (and their loss sums).
-    #[allow(clippy::too_many_arguments)]
     pub fn add_background_points(
         &self,
         ctx: &GpuContext,

@@ -131,6 +131,30 @@ pub mod modules {
 }
 
 impl StepBuffers {
+    /// The compositor's input for `batch`, whose samples' colour and density these buffers
+    /// hold.
+    pub fn composite_input<'a>(
+        &'a self,
+        settings: &'a CompositeSettings,
+        batch: &'a SampleBatch,
+    ) -> CompositeInput<'a> {
+        CompositeInput {
+            settings,
+            n_rays: batch.n_rays,
+            n_samples: batch.rows().bound(),
+            samples: &self.composite.comp,
+            segments: &batch.segments,
+        }
+    }
+
+    /// Where the compositor writes its per-sample and per-ray results.
+    pub fn composited(&self) -> Composited<'_> {
+        Composited {
+            samples: &self.composite.sample_out,
+            rays: &self.composite.ray_out,
+        }
+    }
+
     /// (samples, rays) these buffers hold.
     pub fn capacity(&self) -> (u32, u32) {
         (self.capacity, self.max_rays)

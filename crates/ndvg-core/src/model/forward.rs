@@ -6,7 +6,6 @@ use super::*;
 impl ModelKernels {
     /// Records the forward chain and the losses for `batch` (rays with times `ray_time` and
     /// target colours `target` [rays][3]), as shares of means over `scope`.
-    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         ctx: &GpuContext,
@@ -33,17 +32,8 @@ impl ModelKernels {
         }
         let composite = |enc: &mut wgpu::CommandEncoder| {
             ctx.in_module(modules::COMPOSITING, || {
-                self.compositor.forward(
-                    ctx,
-                    enc,
-                    s,
-                    batch.n_rays,
-                    n,
-                    &b.composite.comp,
-                    &batch.segments,
-                    &b.composite.sample_out,
-                    &b.composite.ray_out,
-                )
+                self.compositor
+                    .forward(ctx, enc, b.composite_input(s, batch), b.composited())
             })
         };
         if n > 0 {

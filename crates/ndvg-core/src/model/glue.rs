@@ -116,14 +116,12 @@ impl Glue {
                 ("ray_time", ray_time.binding()),
                 ("sample_time", sample_time.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
     }
 
-    #[allow(clippy::too_many_arguments)]
     pub fn warp_forward<'r>(
         &self,
         ctx: &GpuContext,
@@ -149,8 +147,7 @@ impl Glue {
                 ("warped", warped.binding()),
                 ("comp", comp.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
@@ -178,14 +175,12 @@ impl Glue {
                 ("warped", warped.binding()),
                 ("comp", comp.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
     }
 
-    #[allow(clippy::too_many_arguments)]
     pub fn warp_backward<'r>(
         &self,
         ctx: &GpuContext,
@@ -211,8 +206,7 @@ impl Glue {
                 ("comp_grad", comp_grad.binding()),
                 ("grad_deform", grad_deform.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
@@ -231,8 +225,7 @@ impl Glue {
             ctx,
             enc,
             &[("P", b.binding()), ("comp", comp.binding())],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
@@ -258,8 +251,7 @@ impl Glue {
                 ("comp_grad", comp_grad.binding()),
                 ("grad_color_raw", grad_color_raw.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
@@ -286,8 +278,7 @@ impl Glue {
                 ("rays", rays.binding()),
                 ("view_dir", view_dir.binding()),
             ],
-            &b,
-            SAMPLE_COUNT,
+            b.field(SAMPLE_COUNT),
             n,
             WG,
         )
@@ -295,7 +286,6 @@ impl Glue {
 
     /// Sets the density column of `comp` to "empty" where the warped point lies outside
     /// `bounds` (the model's box) or, with a mask, in an empty voxel of it.
-    #[allow(clippy::too_many_arguments)]
     pub fn mask_canonical<'r>(
         &self,
         ctx: &GpuContext,
@@ -331,8 +321,7 @@ impl Glue {
                 ("warped_in", warped.binding()),
                 ("comp", comp.binding()),
             ],
-            &b,
-            std::mem::offset_of!(MaskParams, n),
+            b.field(std::mem::offset_of!(MaskParams, n)),
             n,
             WG,
         )
@@ -358,15 +347,13 @@ impl Glue {
                 ("sample_w", sample_out.binding()),
                 ("flags", flags.binding()),
             ],
-            &b,
-            ROW_COUNT,
+            b.field(ROW_COUNT),
             n,
             WG,
         )
     }
 
     /// dst[j] = src[idx[j]] for `m` packed rows of `width` floats.
-    #[allow(clippy::too_many_arguments)]
     pub fn gather_rows<'r>(
         &self,
         ctx: &GpuContext,
@@ -382,7 +369,6 @@ impl Glue {
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
-    #[allow(clippy::too_many_arguments)]
     pub fn scatter_add_rows<'r>(
         &self,
         ctx: &GpuContext,
@@ -414,12 +400,11 @@ impl Glue {
             ("rows_src", src.binding()),
             ("rows_dst", dst.binding()),
         ];
-        kernel.dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+        kernel.dispatch_rows(ctx, enc, &bindings, b.field(ROW_COUNT), m, WG)
     }
 
     /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
     /// from the rows `idx[r]` of `src` where an index is given.
-    #[allow(clippy::too_many_arguments)]
     pub fn copy_columns<'r>(
         &self,
         ctx: &GpuContext,
@@ -463,8 +448,7 @@ impl Glue {
             ctx,
             enc,
             &bindings,
-            &u,
-            std::mem::offset_of!(CopyParams, n),
+            u.field(std::mem::offset_of!(CopyParams, n)),
             rows,
             WG,
         )
@@ -472,7 +456,6 @@ impl Glue {
 
     /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
     /// `m` packed rows idx[j].
-    #[allow(clippy::too_many_arguments)]
     pub fn scatter_color<'r>(
         &self,
         ctx: &GpuContext,
@@ -502,6 +485,6 @@ impl Glue {
             ("comp", comp.binding()),
         ];
         self.scatter_color
-            .dispatch_rows(ctx, enc, &bindings, &b, ROW_COUNT, m, WG)
+            .dispatch_rows(ctx, enc, &bindings, b.field(ROW_COUNT), m, WG)
     }
 }

@@ -51,7 +51,6 @@ impl Losses {
 
     /// Adds the sum of each column of `shares` ([n][width] loss shares) to
     /// `totals[slot + column]`, on the device.
-    #[allow(clippy::too_many_arguments)]
     pub fn sum_columns<'r>(
         &self,
         ctx: &GpuContext,
@@ -87,7 +86,7 @@ impl Losses {
             },
         );
         // One workgroup per column, whatever the count: a device count goes into the block.
-        crate::gpu::patch_count(name, enc, rows, &b, std::mem::offset_of!(SumParams, n))?;
+        crate::gpu::patch_count(name, enc, rows, b.field(std::mem::offset_of!(SumParams, n)))?;
         self.sum_columns.dispatch(
             ctx,
             enc,
@@ -103,7 +102,6 @@ impl Losses {
     /// Per-ray photometric, background and silhouette losses and their gradients for
     /// `n_rays` rays (`ray_out` [rays][6] against `target` [rays][4], rgb and alpha), as
     /// shares of means over `scope.rays`.
-    #[allow(clippy::too_many_arguments)]
     pub fn ray_losses(
         &self,
         ctx: &GpuContext,
@@ -145,7 +143,6 @@ impl Losses {
     /// step's rays (`scope.rays` of `slots_per_ray` each; dropped samples count as dx = 0),
     /// as the reference takes them over its dense [rays, samples, 3] tensor, the canonical
     /// one over the `scope.canonical_rays` rays at t = 0.
-    #[allow(clippy::too_many_arguments)]
     pub fn deform_regularizers<'r>(
         &self,
         ctx: &GpuContext,
@@ -184,8 +181,7 @@ impl Losses {
             ctx,
             enc,
             &bindings,
-            &b,
-            std::mem::offset_of!(RegParams, n),
+            b.field(std::mem::offset_of!(RegParams, n)),
             n,
             WG,
         )
@@ -194,7 +190,6 @@ impl Losses {
     /// The point-colour loss over the samples with weight above `threshold`: adds its
     /// gradient to the occlusion and colour columns of `comp_grad` and writes each sample's
     /// share to `loss`.
-    #[allow(clippy::too_many_arguments)]
     pub fn ptc_backward<'r>(
         &self,
         ctx: &GpuContext,
@@ -233,8 +228,7 @@ impl Losses {
             ctx,
             enc,
             &bindings,
-            &b,
-            std::mem::offset_of!(PtcParams, n),
+            b.field(std::mem::offset_of!(PtcParams, n)),
             n,
             WG,
         )

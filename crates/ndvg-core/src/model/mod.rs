@@ -39,18 +39,30 @@ pub use losses::Losses;
 use crate::data::Aabb;
 use crate::gpu::{DeviceRows, GpuContext, GpuTensor, Rows};
 use crate::kernels::composite::{
-    CompositeSettings, Compositor, RAY_GRAD, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
+    CompositeGrads, CompositeInput, CompositeSettings, Composited, Compositor, RAY_GRAD, RAY_OUT,
+    SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
 };
+use crate::kernels::encoding::{EncodingGrads, EncodingShape};
 use crate::kernels::mlp::{InputEncoding, MlpShape};
 use crate::kernels::{
-    DenseGrid, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace, PositionalEncoding,
-    RowCounter, SampleBatch, Scan, TotalVariation,
+    DenseGrid, GridGrads, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace,
+    PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation,
 };
 use crate::Result;
 
 /// Positional-encoding frequencies (ALGORITHM.md section 2).
 pub const POS_FREQS: u32 = 5;
 pub const TIME_FREQS: u32 = 5;
+/// The colour MLP's encoding of the warped point.
+const POS_ENCODING: EncodingShape = EncodingShape {
+    dims: 3,
+    n_freqs: POS_FREQS,
+};
+/// The deformation MLP's encoding of the deformation grid's features.
+const FEATURE_ENCODING: EncodingShape = EncodingShape {
+    dims: DEFORM_CHANNELS,
+    n_freqs: TIME_FREQS,
+};
 /// Channels of the deformation feature grid.
 pub const DEFORM_CHANNELS: u32 = 4;
 /// Channels of the fine stage's feature grid k0.
@@ -323,7 +335,6 @@ impl Model {
         density: &[f32],
         color: HostColor,
     ) -> Result<Self> {
-        let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
         let deformation = deformation
             .map(|d| -> Result<Deformation> {
                 Ok(Deformation {
@@ -332,8 +343,7 @@ impl Model {
                         "deformation grid",
                         DEFORM_CHANNELS,
                         d.res,
-                        lo,
-                        hi,
+                        bounds,
                         Some(d.grid),
                         None,
                     )?,
@@ -343,7 +353,7 @@ impl Model {
             })
             .transpose()?;
         let density =
-            DenseGrid::from_data(ctx, "density", 1, radiance_res, lo, hi, Some(density), None)?;
+            DenseGrid::from_data(ctx, "density", 1, radiance_res, bounds, Some(density), None)?;
         let canonical = match color {
             HostColor::Grid(c) => Canonical::ColorGrid {
                 grid: DenseGrid::from_data(
@@ -351,8 +361,7 @@ impl Model {
                     "colour grid",
                     3,
                     radiance_res,
-                    lo,
-                    hi,
+                    bounds,
                     Some(c),
                     None,
                 )?,
@@ -363,8 +372,7 @@ impl Model {
                     "feature grid",
                     FEATURE_CHANNELS,
                     radiance_res,
-                    lo,
-                    hi,
+                    bounds,
                     Some(features),
                     None,
                 )?,
@@ -451,7 +459,6 @@ impl Model {
 
     /// A coarse-stage model (colour grid) with a deformation module (occlusion weights on) from host tensors
     /// (channel-major grids, flat MLP).
-    #[allow(clippy::too_many_arguments)]
     pub fn from_host(
         ctx: &GpuContext,
         bounds: Aabb,
@@ -479,7 +486,6 @@ impl Model {
 
     /// A fine-stage model (feature grid + colour MLP) with a deformation module (occlusion weights on) from host
     /// tensors.
-    #[allow(clippy::too_many_arguments)]
     pub fn fine_from_host(
         ctx: &GpuContext,
         bounds: Aabb,

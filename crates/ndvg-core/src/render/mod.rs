@@ -24,7 +24,7 @@ pub use occupancy::{TimeMaskSettings, TimeMasks};
 
 use crate::data::Camera;
 use crate::gpu::{GpuContext, GpuTensor};
-use crate::kernels::composite::MARCH_STATE;
+use crate::kernels::composite::{CompositeInput, MarchRays, MARCH_STATE};
 use crate::kernels::rays::{upload_cameras, RAY_FLOATS};
 use crate::kernels::{
     CompositeSettings, Marcher, OccupancyMask, RaySampler, SampleBatch, SampleSettings,
@@ -379,17 +379,14 @@ impl Renderer {
                     )?;
                 }
                 kernels.mask_canonical(ctx, &mut enc, m.model, n, b)?;
-                marcher.weights(
-                    ctx,
-                    &mut enc,
-                    &composite,
-                    rays,
-                    n,
-                    &b.composite.comp,
-                    &batch.segments,
-                    &w.state,
-                    &b.composite.sample_out,
-                )?;
+                let window = CompositeInput {
+                    settings: &composite,
+                    n_rays: rays,
+                    n_samples: n,
+                    samples: &b.composite.comp,
+                    segments: &batch.segments,
+                };
+                marcher.weights(ctx, &mut enc, window, &w.state, &b.composite.sample_out)?;
                 kernels.color_weighted_samples(
                     ctx,
                     &mut enc,
@@ -398,18 +395,17 @@ impl Renderer {
                     batch,
                     b,
                 )?;
+                let march = MarchRays {
+                    state: &w.state,
+                    records: &batch.rays,
+                };
                 marcher.accumulate(
                     ctx,
                     &mut enc,
-                    &composite,
-                    rays,
-                    n,
-                    &b.composite.comp,
-                    &batch.segments,
+                    window,
                     &b.composite.sample_out,
                     &b.motion.deform_out,
-                    &w.state,
-                    &batch.rays,
+                    march,
                 )?;
                 ctx.submit("render window", enc)?;
             }

@@ -103,16 +103,7 @@ impl TimeMasks {
                         .fold(0.0, f32::max)
                 })
                 .collect();
-            let grid = DenseGrid::from_data(
-                ctx,
-                "bucket alpha",
-                1,
-                res,
-                bounds.min.to_array(),
-                bounds.max.to_array(),
-                Some(&max),
-                None,
-            )?;
+            let grid = DenseGrid::from_data(ctx, "bucket alpha", 1, res, bounds, Some(&max), None)?;
             let pooled = ops
                 .max_pool3(ctx, &grid, "pooled bucket alpha")?
                 .read(ctx)?;

@@ -173,7 +173,6 @@ impl<'k> PointProbe<'k> {
 
     /// Runs the chain on the kept points, a chunk per submission, and hands `read` each
     /// point's (row in the chunk, index in `points`, the chunk's outputs).
-    #[allow(clippy::too_many_arguments)]
     fn for_chunks(
         &self,
         ctx: &GpuContext,

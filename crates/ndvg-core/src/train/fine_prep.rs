@@ -75,16 +75,7 @@ fn mask(
     thres: f64,
 ) -> Result<OccupancyGrid> {
     let values: Vec<f32> = alpha.iter().map(|&a| a as f32).collect();
-    let grid = DenseGrid::from_data(
-        ctx,
-        "alpha",
-        1,
-        res,
-        bounds.min.to_array(),
-        bounds.max.to_array(),
-        Some(&values),
-        None,
-    )?;
+    let grid = DenseGrid::from_data(ctx, "alpha", 1, res, bounds, Some(&values), None)?;
     let pooled = GridOps::new(ctx)?
         .max_pool3(ctx, &grid, "pooled alpha")?
         .read(ctx)?;
@@ -97,7 +88,6 @@ fn mask(
 
 /// Deforms every vertex of the coarse deformation grid at every training time and
 /// evaluates the coarse alpha there (density activated with `shift` over `interval`).
-#[allow(clippy::too_many_arguments)]
 pub fn prepare_fine(
     ctx: &GpuContext,
     kernels: &ModelKernels,

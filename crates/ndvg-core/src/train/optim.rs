@@ -9,7 +9,7 @@
 //! the buffers that hold them (their count stayed on the device) is not applied either.
 
 use crate::gpu::{GpuContext, GpuTensor};
-use crate::kernels::{Adam, AdamHyper};
+use crate::kernels::{Adam, AdamGroup, AdamHyper, StepGuard};
 use crate::{NdvgError, Result};
 
 #[derive(Clone, Debug)]
@@ -169,19 +169,16 @@ impl Optimizer {
                 skip_zero_grad: g.spec.skip_zero_grad,
             };
             for (((p, grad), (m, v)), scale) in ps.iter().zip(&g.moments).zip(&g.lr_scales) {
-                self.adam.guarded_step(
-                    ctx,
-                    enc,
-                    &h,
-                    self.step,
-                    p,
-                    grad,
-                    m,
-                    v,
-                    &self.guard,
+                let group = AdamGroup {
+                    lr_scale: scale.as_ref(),
+                    ..AdamGroup::new(p, grad, m, v)
+                };
+                let guard = StepGuard {
+                    flags: &self.guard,
                     slots,
-                    scale.as_ref(),
-                )?;
+                };
+                self.adam
+                    .guarded_step(ctx, enc, &h, self.step, group, guard)?;
             }
         }
         self.adam.tally(ctx, enc, &self.guard, &self.totals, slots)

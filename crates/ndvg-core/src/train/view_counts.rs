@@ -12,7 +12,9 @@
 
 use crate::data::{Aabb, Camera};
 use crate::gpu::{GpuContext, GpuTensor};
-use crate::kernels::{DenseGrid, GridSample, MatrixView, RaySampler, SampleBatch, SampleSettings};
+use crate::kernels::{
+    DenseGrid, GridGrads, GridSample, MatrixView, RaySampler, SampleBatch, SampleSettings,
+};
 use crate::train::steps_per_ray;
 use crate::{NdvgError, Result};
 
@@ -92,11 +94,10 @@ pub fn count_views(
             "the pixel stride must be at least 1",
         ));
     }
-    let (lo, hi) = (s.bounds.min.to_array(), s.bounds.max.to_array());
-    let weights = DenseGrid::zeros(ctx, "view-count weights", 1, res, lo, hi)?;
+    let weights = DenseGrid::zeros(ctx, "view-count weights", 1, res, s.bounds)?;
     // The backward reads the grid it differentiates only for point gradients: a second
     // buffer of the same shape, never written.
-    let shape = DenseGrid::zeros(ctx, "view-count grid", 1, res, lo, hi)?;
+    let shape = DenseGrid::zeros(ctx, "view-count grid", 1, res, s.bounds)?;
     let rays = RAYS_PER_PASS.min(SampleBatch::rays_that_fit(ctx, s.steps_per_ray).max(1));
     let mut batch = SampleBatch::new(ctx, rays, s.steps_per_ray)?;
     let most = rays as usize * s.steps_per_ray as usize;
@@ -132,9 +133,11 @@ pub fn count_views(
                     &shape,
                     MatrixView::dense(&batch.sample_geom, 4),
                     batch.n_samples,
-                    MatrixView::dense(&ones, 1),
-                    &weights,
-                    None,
+                    GridGrads {
+                        values: MatrixView::dense(&ones, 1),
+                        grid: &weights,
+                        points: None,
+                    },
                 )?;
                 ctx.submit("view-count splat", enc)
             },

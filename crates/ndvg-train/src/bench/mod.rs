@@ -9,11 +9,13 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use ndvg_core::data::Aabb;
 use ndvg_core::gpu::{GpuContext, KernelTiming};
+use ndvg_core::kernels::encoding::{EncodingGrads, EncodingShape};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{
-    Adam, AdamHyper, DenseGrid, GridOps, GridSample, InputEncoding, MatrixView, Mlp, MlpOptions,
-    PositionalEncoding, Scan, TotalVariation,
+    Adam, AdamGroup, AdamHyper, DenseGrid, GridGrads, GridOps, GridSample, InputEncoding,
+    MatrixView, Mlp, MlpOptions, PositionalEncoding, Scan, TotalVariation,
 };
 use ndvg_core::GpuTensor;
 use serde::Serialize;
@@ -92,8 +94,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
 
     // Grid sampling.
     let gs = GridSample::new(&ctx)?;
-    let lo = [-1.0f32; 3];
-    let hi = [1.0f32; 3];
+    let bounds = Aabb::new([-1.0; 3], [1.0; 3]);
     // The deformation and feature grids, and the density and (coarse, or view-independent)
     // colour grids, whose chunks are read with scalar loads.
     for (channels, res, label) in [
@@ -110,8 +111,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
             label,
             channels,
             [res; 3],
-            lo,
-            hi,
+            bounds,
             Some(&noise(nvox * channels as usize, 2, -1.0, 1.0)),
             None,
         )?;
@@ -156,9 +156,11 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
                     &grid,
                     MatrixView::dense(&points, 3),
                     n_samples,
-                    MatrixView::dense(&gv, channels),
-                    &grad,
-                    Some(&gp),
+                    GridGrads {
+                        values: MatrixView::dense(&gv, channels),
+                        grid: &grad,
+                        points: Some(&gp),
+                    },
                 )
             },
         )?;
@@ -187,17 +189,16 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         &mut |e| {
             for c in 0..pe_chunks {
                 let n = pe_chunk.min(n_samples - c * pe_chunk);
-                pe.backward(
-                    &ctx,
-                    e,
-                    n,
-                    3,
-                    5,
-                    MatrixView::dense(&points, 3),
-                    MatrixView::dense(&enc_out, 33),
-                    MatrixView::dense(&gpe, 3),
-                    false,
-                )?;
+                let shape = EncodingShape {
+                    dims: 3,
+                    n_freqs: 5,
+                };
+                let grads = EncodingGrads {
+                    output: MatrixView::dense(&enc_out, 33),
+                    input: MatrixView::dense(&gpe, 3),
+                    accumulate: false,
+                };
+                pe.backward(&ctx, e, n, shape, MatrixView::dense(&points, 3), grads)?;
             }
             Ok(())
         },
@@ -310,8 +311,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         "deformation grid",
         4,
         [deform_res; 3],
-        lo,
-        hi,
+        bounds,
         Some(&noise(nvox * 4, 6, -1.0, 1.0)),
         None,
     )?;
@@ -320,8 +320,7 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         "grad",
         4,
         [deform_res; 3],
-        lo,
-        hi,
+        bounds,
         Some(&noise(nvox * 4, 7, -1.0, 1.0)),
         None,
     )?;
@@ -351,7 +350,13 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
                 .zip(&m.chunks)
                 .zip(&v.chunks)
             {
-                adam.step(&ctx, e, &h, 1, &p.data, &g.data, &m.data, &v.data)?;
+                adam.step(
+                    &ctx,
+                    e,
+                    &h,
+                    1,
+                    AdamGroup::new(&p.data, &g.data, &m.data, &v.data),
+                )?;
             }
             Ok(())
         },
@@ -388,12 +393,11 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         "half",
         4,
         [deform_res / 2; 3],
-        lo,
-        hi,
+        bounds,
         Some(&noise((deform_res as usize / 2).pow(3) * 4, 8, -1.0, 1.0)),
         None,
     )?;
-    let upsampled = DenseGrid::zeros(&ctx, "upsampled", 4, [deform_res; 3], lo, hi)?;
+    let upsampled = DenseGrid::zeros(&ctx, "upsampled", 4, [deform_res; 3], bounds)?;
     b.case(
         "grid_ops.resample",
         format!("{}^3 -> {deform_res}^3 x4", deform_res / 2),

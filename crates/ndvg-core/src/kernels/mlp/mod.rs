@@ -442,8 +442,7 @@ impl Mlp {
             ctx,
             enc,
             &bindings,
-            &u,
-            std::mem::offset_of!(Params, n_rows),
+            u.field(std::mem::offset_of!(Params, n_rows)),
             rows,
             self.rows_per_group,
         )
@@ -457,7 +456,6 @@ impl Mlp {
     /// grad_params += d/dparams, and (if given) grad_input = d/dinput (the columns of
     /// [`Mlp::with_input_grad_columns`]), of
     /// sum(grad_output * MLP(input)). Recomputes the forward activations.
-    #[allow(clippy::too_many_arguments)]
     pub fn backward<'r>(
         &self,
         ctx: &GpuContext,
@@ -516,7 +514,12 @@ impl Mlp {
         let u = crate::gpu_uniform(ctx, &p);
         // A device count into the block before any kernel reads it (the slot reduction reads
         // the same block but not the count).
-        crate::gpu::patch_count(name, enc, rows, &u, std::mem::offset_of!(Params, n_rows))?;
+        crate::gpu::patch_count(
+            name,
+            enc,
+            rows,
+            u.field(std::mem::offset_of!(Params, n_rows)),
+        )?;
         // The tiled backward writes whole slots; the others add into them.
         if self.kernels != MlpKernels::Tiled {
             let slot_bytes = n_slots as u64 * self.n_params_v4() as u64 * 16;

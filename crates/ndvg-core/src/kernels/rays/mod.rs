@@ -248,7 +248,6 @@ impl RaySampler {
     /// `batch.max_rays` rays or `max_samples` surviving samples. Each ray's jitter is the one
     /// it gets when the whole list is sampled at once. A part over `max_samples` is split by
     /// its rays' measured sample counts and sampled again (one extra sampling per split part).
-    #[allow(clippy::too_many_arguments)]
     pub fn sample_in_parts(
         &self,
         ctx: &GpuContext,
@@ -304,7 +303,6 @@ impl RaySampler {
 
     /// [`Self::sample`] for requests that start at index `first_ray` of a longer list (the
     /// jitter hash counts rays from the list's start).
-    #[allow(clippy::too_many_arguments)]
     pub fn sample_range(
         &self,
         ctx: &GpuContext,
@@ -566,8 +564,14 @@ impl RaySampler {
             ("sample_ray", batch.sample_ray.binding()),
             ("sample_geom", batch.sample_geom.binding()),
         ];
-        self.gather
-            .dispatch_rows(ctx, enc, &gather, &u, count_field, Rows::Device(rows), WG)?;
+        self.gather.dispatch_rows(
+            ctx,
+            enc,
+            &gather,
+            u.field(count_field),
+            Rows::Device(rows),
+            WG,
+        )?;
         let segments = [
             ("P", u.binding()),
             ("sample_ray_in", batch.sample_ray.binding()),
@@ -577,8 +581,7 @@ impl RaySampler {
             ctx,
             enc,
             &segments,
-            &u,
-            count_field,
+            u.field(count_field),
             Rows::Device(rows),
             WG,
         )?;

@@ -5,7 +5,6 @@ use super::*;
 /// Renders and scores the views of `kind` (the first `limit` of them), emitting one
 /// [`TrainEvent::EvalView`] per view (its image path names `out/eval/<split>/r_NNN.png`, for the
 /// consumer to write) and then [`TrainEvent::Evaluated`]. Stops early when `control` asks.
-#[allow(clippy::too_many_arguments)]
 pub fn evaluate_split(
     ctx: &GpuContext,
     renderer: &mut Renderer,

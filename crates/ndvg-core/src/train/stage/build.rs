@@ -203,7 +203,6 @@ impl<'a> Stage<'a> {
     }
 
     /// The parts both stages build the same way around their model.
-    #[allow(clippy::too_many_arguments)]
     pub(super) fn assemble(
         ctx: &'a GpuContext,
         scene: &'a Scene,
@@ -365,7 +364,6 @@ impl<'a> Stage<'a> {
 
     /// The fine stage over `prep`, its deformation module (grid, MLP, occlusion weights on)
     /// from `deformation` at the first level.
-    #[allow(clippy::too_many_arguments)]
     fn fine_with(
         ctx: &'a GpuContext,
         scene: &'a Scene,
