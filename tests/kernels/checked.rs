@@ -8,7 +8,7 @@ use ndvg_core::kernels::composite::{
     CompositeGrads, CompositeInput, Composited, RAY_OUT, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
 };
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{CompositeSettings, Compositor, MatrixView, Mlp, MlpKernels};
+use ndvg_core::kernels::{CompositeSettings, Compositor, MatrixView, Mlp, MlpGrads, MlpKernels};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::{GpuContext, GpuTensor};
 use ndvg_tests::*;
@@ -110,10 +110,12 @@ fn outputs(ctx: &GpuContext, seed: u64) -> Vec<Vec<f32>> {
             &params,
             rows as u32,
             MatrixView::dense(&x, 16),
-            MatrixView::dense(&go, 5),
-            Some(MatrixView::dense(&gx, 16)),
-            &gp,
-            &ws,
+            MlpGrads {
+                output: MatrixView::dense(&go, 5),
+                input: Some(MatrixView::dense(&gx, 16)),
+                params: &gp,
+                workspace: &ws,
+            },
         )
     });
     vec![

@@ -5,7 +5,7 @@
 
 use ndvg_core::gpu::{groups_1d, DeviceRows, Rows};
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{MatrixView, Mlp, MlpKernels, RowCounter, Scan};
+use ndvg_core::kernels::{Compaction, MatrixView, Mlp, MlpGrads, MlpKernels, RowCounter, Scan};
 use ndvg_core::model::Glue;
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
@@ -88,7 +88,17 @@ fn kernels_over_a_device_count_match_the_host_count() {
         )
         .unwrap();
         run(ctx, "compact and count", |e| {
-            scan.compact(ctx, e, &flags_t, n, &prefix, &idx, &count)?;
+            scan.compact(
+                ctx,
+                e,
+                n,
+                Compaction {
+                    flags: &flags_t,
+                    prefix: &prefix,
+                    indices: &idx,
+                    count: &count,
+                },
+            )?;
             counter.record(ctx, e, &count, &rows)
         });
         let k = flags.iter().sum::<u32>();
@@ -124,10 +134,12 @@ fn kernels_over_a_device_count_match_the_host_count() {
                     &params,
                     count,
                     MatrixView::dense(&x, 16),
-                    MatrixView::dense(&go, 5),
-                    None,
-                    &grad,
-                    &ws,
+                    MlpGrads {
+                        output: MatrixView::dense(&go, 5),
+                        input: None,
+                        params: &grad,
+                        workspace: &ws,
+                    },
                 )?;
                 glue.gather_rows(ctx, e, count, 3, &idx, &src, &gathered)
             });

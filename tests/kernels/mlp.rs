@@ -1,5 +1,5 @@
 use ndvg_core::kernels::mlp::MlpShape;
-use ndvg_core::kernels::{MatrixView, Mlp, MlpKernels};
+use ndvg_core::kernels::{MatrixView, Mlp, MlpGrads, MlpKernels};
 use ndvg_core::reference::finite_difference;
 use ndvg_core::reference::mlp::{mlp_backward, mlp_forward};
 use ndvg_tests::*;
@@ -59,10 +59,12 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
             &p_gpu,
             n as u32,
             MatrixView::dense(&x_gpu, shape.in_dim as u32),
-            MatrixView::dense(&go_gpu, shape.out_dim as u32),
-            Some(MatrixView::dense(&gx, shape.in_dim as u32)),
-            &gp,
-            &ws,
+            MlpGrads {
+                output: MatrixView::dense(&go_gpu, shape.out_dim as u32),
+                input: Some(MatrixView::dense(&gx, shape.in_dim as u32)),
+                params: &gp,
+                workspace: &ws,
+            },
         )
     });
     let (want_p, want_x) = mlp_backward(&shape, &f64s(&params), &f64s(&x), &f64s(&go));
@@ -126,10 +128,12 @@ fn check_mlp(mlp: Mlp, n: usize, seed: u64) {
             &p_gpu,
             rows as u32,
             MatrixView::dense(&x_gpu, shape.in_dim as u32),
-            MatrixView::dense(&go_gpu, shape.out_dim as u32),
-            Some(MatrixView::dense(&gx, shape.in_dim as u32)),
-            &gp_rows,
-            &ws,
+            MlpGrads {
+                output: MatrixView::dense(&go_gpu, shape.out_dim as u32),
+                input: Some(MatrixView::dense(&gx, shape.in_dim as u32)),
+                params: &gp_rows,
+                workspace: &ws,
+            },
         )
     });
     let gpu_x = f64s(&read(ctx, &gx)[..rows * shape.in_dim]);
@@ -258,10 +262,12 @@ fn check_encoded(
             &p_gpu,
             n as u32,
             input,
-            MatrixView::dense(&go_gpu, shape.out_dim as u32),
-            Some(MatrixView::dense(&gx, ew as u32)),
-            &gp,
-            &ws,
+            MlpGrads {
+                output: MatrixView::dense(&go_gpu, shape.out_dim as u32),
+                input: Some(MatrixView::dense(&gx, ew as u32)),
+                params: &gp,
+                workspace: &ws,
+            },
         )
     });
     assert_rel(
@@ -429,10 +435,12 @@ fn backward_accumulates_across_calls() {
                     &p_gpu,
                     rows as u32,
                     MatrixView::dense(&x_gpu, 16),
-                    MatrixView::dense(&go_gpu, 5),
-                    None,
-                    &gp,
-                    &ws,
+                    MlpGrads {
+                        output: MatrixView::dense(&go_gpu, 5),
+                        input: None,
+                        params: &gp,
+                        workspace: &ws,
+                    },
                 )
             });
         }
@@ -501,10 +509,12 @@ fn input_gradient_of_the_asked_columns_only() {
                 &p_gpu,
                 n as u32,
                 MatrixView::dense(&x_gpu, 16),
-                MatrixView::dense(&go_gpu, 5),
-                Some(MatrixView::dense(&gx, 16)),
-                &gp,
-                &ws,
+                MlpGrads {
+                    output: MatrixView::dense(&go_gpu, 5),
+                    input: Some(MatrixView::dense(&gx, 16)),
+                    params: &gp,
+                    workspace: &ws,
+                },
             )
         });
         check_input_gradient(

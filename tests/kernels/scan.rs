@@ -1,4 +1,4 @@
-use ndvg_core::kernels::Scan;
+use ndvg_core::kernels::{Compaction, Scan};
 use ndvg_core::reference::scan::{compact, exclusive_scan};
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
@@ -69,7 +69,17 @@ fn compaction_keeps_flagged_indices_in_order() {
         let idx = GpuTensor::from_slice(ctx, "indices", &vec![u32::MAX; n]).unwrap();
         let count = GpuTensor::from_slice(ctx, "count", &[12345u32]).unwrap();
         run(ctx, "compact", |e| {
-            scan.compact(ctx, e, &f, n as u32, &prefix, &idx, &count)
+            scan.compact(
+                ctx,
+                e,
+                n as u32,
+                Compaction {
+                    flags: &f,
+                    prefix: &prefix,
+                    indices: &idx,
+                    count: &count,
+                },
+            )
         });
         let want = compact(&flags);
         let k = count.read_u32(ctx).unwrap()[0] as usize;
@@ -89,7 +99,17 @@ fn compaction_of_nothing_gives_zero_count() {
     let f = GpuTensor::empty(ctx, "flags", 1).unwrap();
     let count = GpuTensor::from_slice(ctx, "count", &[7u32]).unwrap();
     run(ctx, "compact none", |e| {
-        scan.compact(ctx, e, &f, 0, &f, &f, &count)
+        scan.compact(
+            ctx,
+            e,
+            0,
+            Compaction {
+                flags: &f,
+                prefix: &f,
+                indices: &f,
+                count: &count,
+            },
+        )
     });
     assert_eq!(count.read_u32(ctx).unwrap()[0], 0);
 }

@@ -20,9 +20,11 @@ pub use counts::RowCounter;
 pub use encoding::PositionalEncoding;
 pub use grid::{DenseGrid, GridChunk, GridGrads, GridSample};
 pub use grid_ops::GridOps;
-pub use mlp::{InputEncoding, Mlp, MlpKernels, MlpOptions, MlpWorkspace};
-pub use rays::{OccupancyMask, PartsSummary, RaySampler, SampleBatch, SampleSettings};
-pub use scan::Scan;
+pub use mlp::{InputEncoding, Mlp, MlpGrads, MlpKernels, MlpOptions, MlpWorkspace};
+pub use rays::{
+    OccupancyMask, PartsSummary, RaySampler, SampleBatch, SampleRequest, SampleSettings,
+};
+pub use scan::{Compaction, Scan};
 pub use total_variation::TotalVariation;
 
 /// A matrix stored in a flat buffer: row r, column c lives at `r * stride + offset + c`.

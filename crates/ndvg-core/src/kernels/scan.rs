@@ -12,6 +12,26 @@ const WORKGROUP: u32 = 256;
 /// Values per invocation by default: 4096 values per block, so two levels cover 16.7M values.
 const DEFAULT_ITEMS: u32 = 16;
 
+/// A compaction's buffers: `flags` in, the indices of the set ones and their number out
+/// (`count[0]`), and `prefix` as scratch; each but `count` holds at least n values.
+#[derive(Clone, Copy)]
+pub struct Compaction<'a> {
+    pub flags: &'a GpuTensor,
+    pub prefix: &'a GpuTensor,
+    pub indices: &'a GpuTensor,
+    pub count: &'a GpuTensor,
+}
+
+/// One level of a scan: `n` values (or `values != 0` with `binarize`) into `prefix`.
+#[derive(Clone, Copy)]
+struct ScanLevel<'a> {
+    values: &'a GpuTensor,
+    prefix: &'a GpuTensor,
+    n: u32,
+    binarize: bool,
+    level: usize,
+}
+
 pub struct Scan {
     scan_blocks: Arc<ComputeKernel>,
     add_offsets: Arc<ComputeKernel>,
@@ -92,22 +112,29 @@ impl Scan {
         n: u32,
         binarize: bool,
     ) -> Result<()> {
-        self.exclusive_scan_at(ctx, enc, values, prefix, n, binarize, 0)
+        let top = ScanLevel {
+            values,
+            prefix,
+            n,
+            binarize,
+            level: 0,
+        };
+        self.exclusive_scan_at(ctx, enc, top)
     }
 
     fn exclusive_scan_at(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        values: &GpuTensor,
-        prefix: &GpuTensor,
-        n: u32,
-        binarize: bool,
-        level: usize,
+        scan: ScanLevel<'_>,
     ) -> Result<()> {
-        if let Some(scratch) =
-            self.scan_within_blocks(ctx, enc, values, prefix, n, binarize, level)?
-        {
+        let ScanLevel {
+            prefix,
+            n,
+            binarize,
+            ..
+        } = scan;
+        if let Some(scratch) = self.scan_within_blocks(ctx, enc, scan)? {
             let offsets = &scratch.1;
             let u = crate::gpu_uniform(
                 ctx,
@@ -140,12 +167,15 @@ impl Scan {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        values: &GpuTensor,
-        prefix: &GpuTensor,
-        n: u32,
-        binarize: bool,
-        level: usize,
+        scan: ScanLevel<'_>,
     ) -> Result<Option<Arc<(GpuTensor, GpuTensor)>>> {
+        let ScanLevel {
+            values,
+            prefix,
+            n,
+            binarize,
+            level,
+        } = scan;
         if values.len < n as usize || prefix.len < n as usize {
             return Err(NdvgError::invalid(
                 &self.scan_blocks.name,
@@ -184,30 +214,32 @@ impl Scan {
         if n_blocks == 1 {
             return Ok(None);
         }
-        self.exclusive_scan_at(
-            ctx,
-            enc,
-            block_sums,
-            block_prefix,
-            n_blocks,
-            false,
-            level + 1,
-        )?;
+        let sums = ScanLevel {
+            values: block_sums,
+            prefix: block_prefix,
+            n: n_blocks,
+            binarize: false,
+            level: level + 1,
+        };
+        self.exclusive_scan_at(ctx, enc, sums)?;
         Ok(Some(scratch.clone()))
     }
 
     /// Writes the indices i < n with flags[i] != 0, in order, to `indices`, and their number
-    /// to count[0]. `prefix` is scratch of at least n values.
+    /// to count[0].
     pub fn compact(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        flags: &GpuTensor,
         n: u32,
-        prefix: &GpuTensor,
-        indices: &GpuTensor,
-        count: &GpuTensor,
+        buffers: Compaction<'_>,
     ) -> Result<()> {
+        let Compaction {
+            flags,
+            prefix,
+            indices,
+            count,
+        } = buffers;
         if indices.len < n as usize || count.len < 1 {
             return Err(NdvgError::invalid(
                 &self.compact.name,
@@ -219,7 +251,14 @@ impl Scan {
             return Ok(());
         }
         // The block offsets are added by the compaction itself, saving a pass over prefix.
-        let scratch = self.scan_within_blocks(ctx, enc, flags, prefix, n, true, 0)?;
+        let flag_scan = ScanLevel {
+            values: flags,
+            prefix,
+            n,
+            binarize: true,
+            level: 0,
+        };
+        let scratch = self.scan_within_blocks(ctx, enc, flag_scan)?;
         let offsets = scratch.as_ref().map(|s| &s.1);
         let u = crate::gpu_uniform(
             ctx,

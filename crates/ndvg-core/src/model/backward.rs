@@ -246,10 +246,12 @@ impl ModelKernels {
                                 mlp,
                                 k,
                                 color_raw,
-                                MatrixView::dense(&b.color.grad_raw_k, 3),
-                                Some(grad_in(0)),
-                                grad_mlp,
-                                ws,
+                                MlpGrads {
+                                    output: MatrixView::dense(&b.color.grad_raw_k, 3),
+                                    input: Some(grad_in(0)),
+                                    params: grad_mlp,
+                                    workspace: ws,
+                                },
                             )
                         })?;
                         let warped_k = MatrixView::dense(&b.color.warped_k, 3);
@@ -374,10 +376,12 @@ impl ModelKernels {
                 &d.mlp,
                 rows,
                 MatrixView::dense(&b.motion.deform_raw, DEFORM_RAW),
-                MatrixView::dense(&b.motion.grad_deform, 4),
-                grad_in,
-                &gd.mlp,
-                mlp_ws,
+                MlpGrads {
+                    output: MatrixView::dense(&b.motion.grad_deform, 4),
+                    input: grad_in,
+                    params: &gd.mlp,
+                    workspace: mlp_ws,
+                },
             )?;
             if deform_grid {
                 let feat = MatrixView::columns(&b.motion.deform_raw, DEFORM_RAW, 0);

@@ -260,11 +260,13 @@ impl ModelKernels {
                 self.scan.compact(
                     ctx,
                     enc,
-                    &b.color.color_flags,
                     n,
-                    &b.color.color_prefix,
-                    &b.color.color_idx,
-                    &b.color.color_count,
+                    Compaction {
+                        flags: &b.color.color_flags,
+                        prefix: &b.color.color_prefix,
+                        indices: &b.color.color_idx,
+                        count: &b.color.color_count,
+                    },
                 )?;
                 // The count k stays on the device: the branch's kernels run over it by
                 // indirect dispatch, so the host records on without waiting for it.

@@ -45,8 +45,8 @@ use crate::kernels::composite::{
 use crate::kernels::encoding::{EncodingGrads, EncodingShape};
 use crate::kernels::mlp::{InputEncoding, MlpShape};
 use crate::kernels::{
-    DenseGrid, GridGrads, GridSample, MatrixView, Mlp, MlpOptions, MlpWorkspace,
-    PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation,
+    Compaction, DenseGrid, GridGrads, GridSample, MatrixView, Mlp, MlpGrads, MlpOptions,
+    MlpWorkspace, PositionalEncoding, RowCounter, SampleBatch, Scan, TotalVariation,
 };
 use crate::Result;
 

@@ -13,7 +13,8 @@
 use crate::data::{Aabb, Camera};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::kernels::{
-    DenseGrid, GridGrads, GridSample, MatrixView, RaySampler, SampleBatch, SampleSettings,
+    DenseGrid, GridGrads, GridSample, MatrixView, RaySampler, SampleBatch, SampleRequest,
+    SampleSettings,
 };
 use crate::train::steps_per_ray;
 use crate::{NdvgError, Result};
@@ -117,10 +118,12 @@ pub fn count_views(
         sampler.sample_in_parts(
             ctx,
             &mut batch,
-            gpu_cameras,
-            &requests,
-            s,
-            None,
+            &SampleRequest {
+                cameras: gpu_cameras,
+                requests: &requests,
+                settings: s,
+                mask: None,
+            },
             most as u32,
             |batch, _| {
                 if batch.n_samples == 0 {

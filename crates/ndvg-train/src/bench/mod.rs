@@ -14,8 +14,8 @@ use ndvg_core::gpu::{GpuContext, KernelTiming};
 use ndvg_core::kernels::encoding::{EncodingGrads, EncodingShape};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{
-    Adam, AdamGroup, AdamHyper, DenseGrid, GridGrads, GridOps, GridSample, InputEncoding,
-    MatrixView, Mlp, MlpOptions, PositionalEncoding, Scan, TotalVariation,
+    Adam, AdamGroup, AdamHyper, Compaction, DenseGrid, GridGrads, GridOps, GridSample,
+    InputEncoding, MatrixView, Mlp, MlpGrads, MlpOptions, PositionalEncoding, Scan, TotalVariation,
 };
 use ndvg_core::GpuTensor;
 use serde::Serialize;
@@ -293,10 +293,12 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
                         &params,
                         n,
                         MatrixView::dense(&input, raw_w),
-                        MatrixView::dense(&output, shape.out_dim as u32),
-                        Some(MatrixView::dense(&ginput, grad_w)),
-                        &gparams,
-                        &ws,
+                        MlpGrads {
+                            output: MatrixView::dense(&output, shape.out_dim as u32),
+                            input: Some(MatrixView::dense(&ginput, grad_w)),
+                            params: &gparams,
+                            workspace: &ws,
+                        },
                     )?;
                 }
                 Ok(())
@@ -434,7 +436,19 @@ pub fn run_kernels(args: &KernelBenchArgs, gpu: &ndvg_core::gpu::GpuOptions) -> 
         n_flags as u64,
         None,
         Some(n_flags as f64 * 20.0),
-        &mut |e| scan.compact(&ctx, e, &flags, n_flags, &prefix, &indices, &count),
+        &mut |e| {
+            scan.compact(
+                &ctx,
+                e,
+                n_flags,
+                Compaction {
+                    flags: &flags,
+                    prefix: &prefix,
+                    indices: &indices,
+                    count: &count,
+                },
+            )
+        },
     )?;
     drop((flags, prefix, indices, count));
 

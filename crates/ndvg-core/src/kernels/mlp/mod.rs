@@ -66,6 +66,17 @@ pub struct Mlp {
     max_slots: u32,
 }
 
+/// The backward's gradients: the output's is given ([rows][out_dim]); the parameters' is
+/// added to `params`, summed per workgroup slot in `workspace`; the input's, where asked,
+/// is written to `input`.
+#[derive(Clone, Copy)]
+pub struct MlpGrads<'a> {
+    pub output: MatrixView<'a>,
+    pub input: Option<MatrixView<'a>>,
+    pub params: &'a GpuTensor,
+    pub workspace: &'a MlpWorkspace,
+}
+
 /// Scratch for [`Mlp::backward`]: per-workgroup weight-gradient slots, and (subgroup
 /// kernels) the transposed weights.
 pub struct MlpWorkspace {
@@ -463,11 +474,14 @@ impl Mlp {
         params: &GpuTensor,
         n_rows: impl Into<Rows<'r>>,
         input: MatrixView,
-        grad_output: MatrixView,
-        grad_input: Option<MatrixView>,
-        grad_params: &GpuTensor,
-        workspace: &MlpWorkspace,
+        grads: MlpGrads<'_>,
     ) -> Result<()> {
+        let MlpGrads {
+            output: grad_output,
+            input: grad_input,
+            params: grad_params,
+            workspace,
+        } = grads;
         let rows = n_rows.into();
         let n_rows = rows.bound();
         let name = &self.backward.name;

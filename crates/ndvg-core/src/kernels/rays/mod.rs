@@ -14,7 +14,7 @@ use std::sync::Arc;
 use crate::data::{Aabb, Camera};
 use crate::gpu::{groups_1d, ComputeKernel, DeviceRows, GpuContext, GpuTensor, KernelSpec, Rows};
 use crate::kernels::uniforms::rays::Params;
-use crate::kernels::{RowCounter, Scan};
+use crate::kernels::{Compaction, RowCounter, Scan};
 use crate::{NdvgError, Result};
 
 /// Floats per ray record on the GPU (origin, t_min, dir, t_max, jitter, padding).
@@ -77,6 +77,16 @@ pub struct SampleSettings {
     pub steps_per_ray: u32,
     /// Per-ray jitter seed (training); `None` places the first sample at t_min (rendering).
     pub jitter_seed: Option<u32>,
+}
+
+/// Which rays to sample and how: `requests` are (camera, pixel) pairs against the uploaded
+/// `cameras`; with a `mask`, only samples in its occupied voxels survive.
+#[derive(Clone, Copy)]
+pub struct SampleRequest<'a> {
+    pub cameras: &'a GpuTensor,
+    pub requests: &'a [[u32; 2]],
+    pub settings: &'a SampleSettings,
+    pub mask: Option<&'a OccupancyMask>,
 }
 
 /// Buffers of one batch, reused across calls (sized for `max_rays` x `steps_per_ray`).
@@ -240,7 +250,13 @@ impl RaySampler {
         s: &SampleSettings,
         mask: Option<&OccupancyMask>,
     ) -> Result<()> {
-        self.sample_range(ctx, batch, cameras, requests, 0, s, mask)
+        let request = SampleRequest {
+            cameras,
+            requests,
+            settings: s,
+            mask,
+        };
+        self.sample_range(ctx, batch, &request, 0)
     }
 
     /// Runs `each(batch, range)` over `requests` in consecutive ranges of rays, with `batch`
@@ -252,26 +268,20 @@ impl RaySampler {
         &self,
         ctx: &GpuContext,
         batch: &mut SampleBatch,
-        cameras: &GpuTensor,
-        requests: &[[u32; 2]],
-        s: &SampleSettings,
-        mask: Option<&OccupancyMask>,
+        request: &SampleRequest<'_>,
         max_samples: u32,
         mut each: impl FnMut(&mut SampleBatch, std::ops::Range<usize>) -> Result<()>,
     ) -> Result<PartsSummary> {
+        let (requests, s) = (request.requests, request.settings);
         let mut summary = PartsSummary::default();
         let step = (batch.max_rays as usize).max(1);
         for start in (0..requests.len()).step_by(step) {
             let end = (start + step).min(requests.len());
-            self.sample_range(
-                ctx,
-                batch,
-                cameras,
-                &requests[start..end],
-                start as u32,
-                s,
-                mask,
-            )?;
+            let part = SampleRequest {
+                requests: &requests[start..end],
+                ..*request
+            };
+            self.sample_range(ctx, batch, &part, start as u32)?;
             summary.samples += batch.n_samples as u64;
             summary.candidates += (end - start) as u64 * s.steps_per_ray as u64;
             if batch.n_samples <= max_samples {
@@ -285,15 +295,11 @@ impl RaySampler {
             })?;
             for part in parts {
                 let range = start + part.start..start + part.end;
-                self.sample_range(
-                    ctx,
-                    batch,
-                    cameras,
-                    &requests[range.clone()],
-                    range.start as u32,
-                    s,
-                    mask,
-                )?;
+                let part = SampleRequest {
+                    requests: &requests[range.clone()],
+                    ..*request
+                };
+                self.sample_range(ctx, batch, &part, range.start as u32)?;
                 summary.parts += 1;
                 each(batch, range)?;
             }
@@ -307,12 +313,15 @@ impl RaySampler {
         &self,
         ctx: &GpuContext,
         batch: &mut SampleBatch,
-        cameras: &GpuTensor,
-        requests: &[[u32; 2]],
+        request: &SampleRequest<'_>,
         first_ray: u32,
-        s: &SampleSettings,
-        mask: Option<&OccupancyMask>,
     ) -> Result<()> {
+        let SampleRequest {
+            cameras,
+            requests,
+            settings: s,
+            mask,
+        } = *request;
         if s.steps_per_ray != batch.steps_per_ray {
             return Err(NdvgError::invalid(
                 &self.generate.name,
@@ -452,11 +461,13 @@ impl RaySampler {
         self.scan.compact(
             ctx,
             &mut enc,
-            &batch.flags,
             n_cand,
-            &batch.prefix,
-            &batch.survivors,
-            &batch.count,
+            Compaction {
+                flags: &batch.flags,
+                prefix: &batch.prefix,
+                indices: &batch.survivors,
+                count: &batch.count,
+            },
         )?;
         ctx.submit("ray sampling", enc)?;
         batch.n_samples = batch.count.read_u32(ctx)?[0];
@@ -546,11 +557,13 @@ impl RaySampler {
         self.scan.compact(
             ctx,
             enc,
-            &batch.flags,
             n_cand,
-            &batch.prefix,
-            &batch.survivors,
-            &batch.count,
+            Compaction {
+                flags: &batch.flags,
+                prefix: &batch.prefix,
+                indices: &batch.survivors,
+                count: &batch.count,
+            },
         )?;
         counter.record(ctx, enc, &batch.count, rows)?;
         p.n_samples = capacity;

@@ -3,6 +3,7 @@
 //! needed at once), and the optimiser step; the step buffers grow with headroom.
 
 use super::*;
+use crate::kernels::SampleRequest;
 
 /// A sample batch for up to `rays` rays of `steps` candidates, fewer where their candidates
 /// exceed one storage binding (the step then samples its rays in several passes).
@@ -421,10 +422,12 @@ impl<'a> Stage<'a> {
             sampler.sample_in_parts(
                 ctx,
                 batch,
-                cameras,
-                &rays.requests,
-                sampling,
-                deform_mask.as_ref(),
+                &SampleRequest {
+                    cameras: cameras,
+                    requests: &rays.requests,
+                    settings: sampling,
+                    mask: deform_mask.as_ref(),
+                },
                 ModelKernels::max_samples(ctx),
                 |batch, range| {
                     let n = batch.n_samples;
