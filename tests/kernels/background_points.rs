@@ -3,7 +3,9 @@ use glam::Vec3;
 use ndvg_core::data::Aabb;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::model::losses::totals;
-use ndvg_core::model::{BufferParts, HostColor, HostDeformation, LossWeights, Model, ModelKernels};
+use ndvg_core::model::{
+    BackgroundBatch, BufferParts, HostColor, HostDeformation, LossWeights, Model, ModelKernels,
+};
 use ndvg_core::reference::model::{background_points_loss, ModelParams};
 use ndvg_tests::*;
 use rand::Rng;
@@ -78,7 +80,13 @@ fn background_points_gradients_match_finite_differences() {
     let sums = upload(ctx, "totals", &[0.0; totals::LEN]);
     run(ctx, "background points", |e| {
         k.clear_gradients(e, &model)?;
-        k.add_background_points(ctx, e, &model, &w, &geom_t, &time_t, n, &bufs, Some(&sums))
+        let points = BackgroundBatch {
+            geom: &geom_t,
+            time: &time_t,
+            n,
+            totals: Some(&sums),
+        };
+        k.add_background_points(ctx, e, &model, &w, points, &bufs)
     });
 
     let params = ModelParams {

@@ -8,6 +8,7 @@ use ndvg_core::kernels::{
 };
 use ndvg_core::model::{
     Canonical, HostColor, HostDeformation, LossScope, LossWeights, Model, ModelKernels,
+    TrainingBatch,
 };
 use ndvg_core::reference::grid::GridShape;
 use ndvg_core::reference::model::{
@@ -285,8 +286,17 @@ pub(crate) fn check_chain(case: &ChainCase) -> ChainReport {
         .unwrap();
     let step = |w: &LossWeights| {
         run(ctx, "model step", |e| {
-            k.forward(ctx, e, &model, &s, w, &scope, &batch, &rt, &tg, &bufs)?;
-            k.backward(ctx, e, &model, &s, w, &scope, &batch, &tg, &bufs)
+            let t = TrainingBatch {
+                model: &model,
+                composite: &s,
+                weights: w,
+                scope: &scope,
+                batch: &batch,
+                ray_time: &rt,
+                target: &tg,
+            };
+            k.forward(ctx, e, &t, &bufs)?;
+            k.backward(ctx, e, &t, &bufs)
         })
     };
     // With a term on its own: the gradients without it first, subtracted below.

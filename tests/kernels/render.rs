@@ -5,7 +5,7 @@ use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{LossScope, LossWeights, Model, ModelKernels};
+use ndvg_core::model::{LossScope, LossWeights, Model, ModelKernels, TrainingBatch};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use ndvg_tests::*;
@@ -110,18 +110,16 @@ fn training_forward(m: &Model, g: &RenderGeometry) -> (Vec<f32>, Vec<f32>, Vec<f
         deform_grid: true,
     };
     run(ctx, "training forward", |e| {
-        k.forward(
-            ctx,
-            e,
-            m,
-            &g.composite,
-            &w,
-            &LossScope::of_times(&times),
-            &batch,
-            &rt,
-            &tg,
-            &bufs,
-        )
+        let t = TrainingBatch {
+            model: m,
+            composite: &g.composite,
+            weights: &w,
+            scope: &LossScope::of_times(&times),
+            batch: &batch,
+            ray_time: &rt,
+            target: &tg,
+        };
+        k.forward(ctx, e, &t, &bufs)
     });
     let out = read(ctx, &bufs.composite.ray_out);
     let rays = out[..6 * n_rays as usize].chunks(6);

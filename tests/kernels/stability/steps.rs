@@ -10,7 +10,7 @@ use super::*;
 #[test]
 fn batches_that_miss_everything_change_nothing_for_many_steps() {
     use ndvg_core::kernels::mlp::MlpShape;
-    use ndvg_core::model::{LossScope, Model, ModelKernels};
+    use ndvg_core::model::{LossScope, Model, ModelKernels, TrainingBatch};
     use ndvg_core::train::optim::{GroupSpec, Optimizer};
     let ctx = ctx();
     let mut r = rng(303);
@@ -105,8 +105,17 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
             .unwrap();
         assert_eq!(batch.n_samples, 0, "every ray misses");
         run(ctx, "missing step", |e| {
-            k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
-            k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)?;
+            let t = TrainingBatch {
+                model: &model,
+                composite: &s,
+                weights: &w,
+                scope: &scope,
+                batch: &batch,
+                ray_time: &rt,
+                target: &tg,
+            };
+            k.forward(ctx, e, &t, &bufs)?;
+            k.backward(ctx, e, &t, &bufs)?;
             optim.step(ctx, e, &model.param_groups()?, 1.0, None)
         });
         let loss = read(ctx, &bufs.composite.ray_loss);
@@ -219,7 +228,7 @@ fn each_loss_term_on_its_own_matches_finite_differences_per_element_with_masks()
 fn points_deformed_out_of_the_box_become_empty_samples() {
     use ndvg_core::kernels::mlp::MlpShape;
     use ndvg_core::kernels::OccupancyMask;
-    use ndvg_core::model::{LossScope, Model, ModelKernels};
+    use ndvg_core::model::{LossScope, Model, ModelKernels, TrainingBatch};
     let ctx = ctx();
     let bounds = Aabb {
         min: Vec3::splat(-1.0),
@@ -303,8 +312,17 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 ..all_terms(fine)
             };
             run(ctx, "deformed step", |e| {
-                k.forward(ctx, e, &model, &s, &w, &scope, &batch, &rt, &tg, &bufs)?;
-                k.backward(ctx, e, &model, &s, &w, &scope, &batch, &tg, &bufs)
+                let t = TrainingBatch {
+                    model: &model,
+                    composite: &s,
+                    weights: &w,
+                    scope: &scope,
+                    batch: &batch,
+                    ray_time: &rt,
+                    target: &tg,
+                };
+                k.forward(ctx, e, &t, &bufs)?;
+                k.backward(ctx, e, &t, &bufs)
             });
             let alpha: Vec<f32> = read(ctx, &bufs.composite.sample_out)
                 .chunks(SAMPLE_OUT as usize)

@@ -3,6 +3,25 @@
 
 use super::*;
 
+/// The deformation module, where its gradients go, and whether its grid trains.
+#[derive(Clone, Copy)]
+struct MotionGrads<'a> {
+    module: &'a Deformation,
+    grads: &'a Deformation,
+    train_grid: bool,
+}
+
+/// Points of the static background for [`ModelKernels::add_background_points`]: `n` rows of
+/// `geom` (x, y, z, 0) at the times `time`; where `totals` is given, the term's value is added
+/// to its [`losses::totals::BG_POINTS`] slot.
+#[derive(Clone, Copy)]
+pub struct BackgroundBatch<'a> {
+    pub geom: &'a GpuTensor,
+    pub time: &'a GpuTensor,
+    pub n: u32,
+    pub totals: Option<&'a GpuTensor>,
+}
+
 impl ModelKernels {
     /// Records the backward chain of a step that is one batch: clears the model's gradient
     /// buffers, accumulates the batch's gradients and adds the step-wide terms.
@@ -10,17 +29,12 @@ impl ModelKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &Model,
-        s: &CompositeSettings,
-        w: &LossWeights,
-        scope: &LossScope,
-        batch: &SampleBatch,
-        target: &GpuTensor,
+        t: &TrainingBatch<'_>,
         b: &StepBuffers,
     ) -> Result<()> {
-        self.clear_gradients(enc, m)?;
-        self.accumulate_backward(ctx, enc, m, s, w, scope, batch, target, b)?;
-        self.add_step_terms(ctx, enc, m, w)
+        self.clear_gradients(enc, t.model)?;
+        self.accumulate_backward(ctx, enc, t, b)?;
+        self.add_step_terms(ctx, enc, t.model, t.weights)
     }
 
     /// Zeroes every gradient buffer of `m` (once per step, before its batches' backwards).
@@ -56,12 +70,11 @@ impl ModelKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &Model,
-        w: &LossWeights,
-        batch: &SampleBatch,
+        t: &TrainingBatch<'_>,
         b: &StepBuffers,
         totals: &GpuTensor,
     ) -> Result<()> {
+        let (m, w, batch) = (t.model, t.weights, t.batch);
         use losses::totals as slot;
         let rows = batch.rows();
         let n = rows.bound();
@@ -121,14 +134,18 @@ impl ModelKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &Model,
-        s: &CompositeSettings,
-        w: &LossWeights,
-        scope: &LossScope,
-        batch: &SampleBatch,
-        target: &GpuTensor,
+        t: &TrainingBatch<'_>,
         b: &StepBuffers,
     ) -> Result<()> {
+        let TrainingBatch {
+            model: m,
+            composite: s,
+            weights: w,
+            scope,
+            batch,
+            target,
+            ..
+        } = *t;
         let rows = batch.rows();
         let n = rows.bound();
         let g = m.gradients()?;
@@ -341,7 +358,12 @@ impl ModelKernels {
                     &b.motion.reg_loss,
                 )
             })?;
-            self.deformation_backward(ctx, enc, d, gd, w.deform_grid, &batch.sample_geom, rows, b)?;
+            let motion = MotionGrads {
+                module: d,
+                grads: gd,
+                train_grid: w.deform_grid,
+            };
+            self.deformation_backward(ctx, enc, motion, &batch.sample_geom, rows, b)?;
         }
         Ok(())
     }
@@ -353,13 +375,16 @@ impl ModelKernels {
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        d: &Deformation,
-        gd: &Deformation,
-        deform_grid: bool,
+        motion: MotionGrads<'_>,
         geom: &GpuTensor,
         rows: impl Into<Rows<'r>>,
         b: &StepBuffers,
     ) -> Result<()> {
+        let MotionGrads {
+            module: d,
+            grads: gd,
+            train_grid: deform_grid,
+        } = motion;
         let rows: Rows = rows.into();
         let mlp_ws = b.motion.mlp_ws.as_ref().ok_or_else(|| {
             crate::NdvgError::invalid(
@@ -415,9 +440,7 @@ impl ModelKernels {
     }
 
     /// The background-points term: `w.bg_points` x the mean |dx| (over points and axes) of the
-    /// deformation at `n` points of the static background (rows of `geom`: x, y, z, 0) at
-    /// the times `time`, its gradient added to the deformation module's; where `totals` is
-    /// given, the term's value is added to its [`losses::totals::BG_POINTS`] slot. It uses
+    /// deformation at the points, its gradient added to the deformation module's. It uses
     /// `b` as scratch: record it after the step's batches (and their loss sums).
     pub fn add_background_points(
         &self,
@@ -425,12 +448,15 @@ impl ModelKernels {
         enc: &mut wgpu::CommandEncoder,
         m: &Model,
         w: &LossWeights,
-        geom: &GpuTensor,
-        time: &GpuTensor,
-        n: u32,
+        points: BackgroundBatch<'_>,
         b: &StepBuffers,
-        totals: Option<&GpuTensor>,
     ) -> Result<()> {
+        let BackgroundBatch {
+            geom,
+            time,
+            n,
+            totals,
+        } = points;
         let weight = w.bg_points;
         let (Some(d), Some(gd)) = (&m.deformation, &m.gradients()?.deformation) else {
             return Ok(());
@@ -493,7 +519,12 @@ impl ModelKernels {
                 )
             })?;
         }
-        self.deformation_backward(ctx, enc, d, gd, w.deform_grid, geom, n, b)
+        let motion = MotionGrads {
+            module: d,
+            grads: gd,
+            train_grid: w.deform_grid,
+        };
+        self.deformation_backward(ctx, enc, motion, geom, n, b)
     }
 
     /// The gradient terms of a step that do not depend on its rays (the deformation grid's

@@ -4,21 +4,24 @@
 use super::*;
 
 impl ModelKernels {
-    /// Records the forward chain and the losses for `batch` (rays with times `ray_time` and
-    /// target colours `target` [rays][3]), as shares of means over `scope`.
+    /// Records the forward chain and the losses of one batch, as shares of means over its
+    /// loss scope.
     pub fn forward(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
-        m: &Model,
-        s: &CompositeSettings,
-        w: &LossWeights,
-        scope: &LossScope,
-        batch: &SampleBatch,
-        ray_time: &GpuTensor,
-        target: &GpuTensor,
+        t: &TrainingBatch<'_>,
         b: &StepBuffers,
     ) -> Result<()> {
+        let TrainingBatch {
+            model: m,
+            composite: s,
+            weights: w,
+            scope,
+            batch,
+            ray_time,
+            target,
+        } = *t;
         let rows = batch.rows();
         let n = rows.bound();
         if n > b.capacity || batch.n_rays > b.max_rays {

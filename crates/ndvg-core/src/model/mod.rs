@@ -32,6 +32,7 @@ pub mod losses;
 
 pub use camera_gains::CameraGains;
 
+pub use backward::BackgroundBatch;
 pub use buffers::{modules, BufferParts, StepBuffers};
 pub use glue::Glue;
 pub use losses::Losses;
@@ -271,6 +272,20 @@ pub struct LossWeights {
     /// columns (the same function class as an MLP on [PE(x), PE(t)] alone), and its
     /// backward, total variation and input gradient are not dispatched.
     pub deform_grid: bool,
+}
+
+/// One batch of a training step as the model's forward and backward see it: the model, how
+/// its samples composite, the losses' weights and scope, the sampled batch, and its rays'
+/// times ([rays]) and target colours ([rays][3]).
+#[derive(Clone, Copy)]
+pub struct TrainingBatch<'a> {
+    pub model: &'a Model,
+    pub composite: &'a CompositeSettings,
+    pub weights: &'a LossWeights,
+    pub scope: &'a LossScope,
+    pub batch: &'a SampleBatch,
+    pub ray_time: &'a GpuTensor,
+    pub target: &'a GpuTensor,
 }
 
 /// What the losses of a batch are means over: the whole step's rays, of which the batch may

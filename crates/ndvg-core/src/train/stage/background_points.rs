@@ -3,6 +3,7 @@
 //! pulls to zero ([`ModelKernels::add_background_points`]).
 
 use super::*;
+use crate::model::BackgroundBatch;
 
 /// The points a stage draws from and its device buffers for one step's draw.
 pub(super) struct BackgroundPoints {
@@ -90,16 +91,12 @@ impl Stage<'_> {
         let time: Vec<f32> = (0..n).map(|i| times[i % times.len()]).collect();
         bg.geom.write_in(ctx, enc, &geom)?;
         bg.time.write_in(ctx, enc, &time)?;
-        kernels.add_background_points(
-            ctx,
-            enc,
-            model,
-            weights,
-            &bg.geom,
-            &bg.time,
-            n as u32,
-            bufs,
-            measure.then_some(&*loss_totals),
-        )
+        let points = BackgroundBatch {
+            geom: &bg.geom,
+            time: &bg.time,
+            n: n as u32,
+            totals: measure.then_some(&*loss_totals),
+        };
+        kernels.add_background_points(ctx, enc, model, weights, points, bufs)
     }
 }

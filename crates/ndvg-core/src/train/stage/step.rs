@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::kernels::SampleRequest;
+use crate::model::TrainingBatch;
 
 /// A sample batch for up to `rays` rays of `steps` candidates, fewer where their candidates
 /// exceed one storage binding (the step then samples its rays in several passes).
@@ -307,14 +308,19 @@ impl<'a> Stage<'a> {
                 counter,
             )
         })?;
-        kernels.forward(
-            ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target, bufs,
-        )?;
-        kernels.accumulate_backward(
-            ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs,
-        )?;
+        let t = TrainingBatch {
+            model,
+            composite,
+            weights,
+            scope: &scope,
+            batch,
+            ray_time,
+            target,
+        };
+        kernels.forward(ctx, &mut enc, &t, bufs)?;
+        kernels.accumulate_backward(ctx, &mut enc, &t, bufs)?;
         if measure {
-            kernels.sum_losses(ctx, &mut enc, model, weights, batch, bufs, loss_totals)?;
+            kernels.sum_losses(ctx, &mut enc, &t, bufs, loss_totals)?;
         }
         ctx.submit("training step", enc)?;
         // The samples and coloured samples come with the loss totals where measured.
@@ -423,7 +429,7 @@ impl<'a> Stage<'a> {
                 ctx,
                 batch,
                 &SampleRequest {
-                    cameras: cameras,
+                    cameras,
                     requests: &rays.requests,
                     settings: sampling,
                     mask: deform_mask.as_ref(),
@@ -451,23 +457,19 @@ impl<'a> Stage<'a> {
                         enc.clear_buffer(&loss_totals.buffer, 0, None);
                         cleared = true;
                     }
-                    kernels.forward(
-                        ctx, &mut enc, model, composite, weights, &scope, batch, ray_time, target,
-                        bufs,
-                    )?;
-                    kernels.accumulate_backward(
-                        ctx, &mut enc, model, composite, weights, &scope, batch, target, bufs,
-                    )?;
+                    let t = TrainingBatch {
+                        model,
+                        composite,
+                        weights,
+                        scope: &scope,
+                        batch,
+                        ray_time,
+                        target,
+                    };
+                    kernels.forward(ctx, &mut enc, &t, bufs)?;
+                    kernels.accumulate_backward(ctx, &mut enc, &t, bufs)?;
                     if measure {
-                        kernels.sum_losses(
-                            ctx,
-                            &mut enc,
-                            model,
-                            weights,
-                            batch,
-                            bufs,
-                            loss_totals,
-                        )?;
+                        kernels.sum_losses(ctx, &mut enc, &t, bufs, loss_totals)?;
                     }
                     ctx.submit("training step", enc)?;
                     // Where the count stayed on the device, the loss totals carry it.
