@@ -6,7 +6,7 @@
 use ndvg_core::gpu::{groups_1d, DeviceRows, Rows};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{Compaction, MatrixView, Mlp, MlpGrads, MlpKernels, RowCounter, Scan};
-use ndvg_core::model::Glue;
+use ndvg_core::model::{Glue, IndexedRows};
 use ndvg_core::GpuTensor;
 use ndvg_tests::*;
 use rand::Rng;
@@ -141,7 +141,17 @@ fn kernels_over_a_device_count_match_the_host_count() {
                         workspace: &ws,
                     },
                 )?;
-                glue.gather_rows(ctx, e, count, 3, &idx, &src, &gathered)
+                glue.gather_rows(
+                    ctx,
+                    e,
+                    count,
+                    3,
+                    IndexedRows {
+                        idx: &idx,
+                        src: &src,
+                        dst: &gathered,
+                    },
+                )
             });
             got.push((read(ctx, &out), read(ctx, &gathered), read(ctx, &grad)));
         }
@@ -182,7 +192,17 @@ fn kernels_over_a_device_count_match_the_host_count() {
     );
     let mut enc = ctx.encoder("refused");
     let err = glue
-        .gather_rows(ctx, &mut enc, &rows, 3, &idx, &src, &dst)
+        .gather_rows(
+            ctx,
+            &mut enc,
+            &rows,
+            3,
+            IndexedRows {
+                idx: &idx,
+                src: &src,
+                dst: &dst,
+            },
+        )
         .unwrap_err()
         .to_string();
     assert!(err.contains("sixteens") && err.contains("64"), "{err}");

@@ -17,7 +17,10 @@ use ndvg_core::kernels::{
     CompositeSettings, Compositor, MatrixView, OccupancyMask, RaySampler, RowCounter, SampleBatch,
     SampleSettings,
 };
-use ndvg_core::model::{Glue, LossScope, Losses};
+use ndvg_core::model::{
+    CanonicalRegion, ColumnCopy, DeformRows, Glue, IndexedRows, LossScope, Losses, WarpGrads,
+    WarpOutput,
+};
 use ndvg_core::shared::rows::{
     RAY_FLOATS, RAY_GRAD, RAY_LOSS, RAY_OUT, RAY_TARGET, SAMPLE_GRAD, SAMPLE_IN, SAMPLE_OUT,
 };
@@ -119,11 +122,15 @@ pub(crate) fn run(
                 e,
                 n,
                 &geom,
-                &sample_time,
-                &deform,
-                true,
-                &warped,
-                &comp,
+                DeformRows {
+                    sample_time: &sample_time,
+                    deform: &deform,
+                    occlusion: true,
+                },
+                WarpOutput {
+                    warped: &warped,
+                    comp: &comp,
+                },
             )
         },
     )?;
@@ -146,12 +153,16 @@ pub(crate) fn run(
                 ctx,
                 e,
                 n,
-                &sample_time,
-                &deform,
-                true,
-                &grad_warped,
-                &comp_grad,
-                &grad_deform,
+                DeformRows {
+                    sample_time: &sample_time,
+                    deform: &deform,
+                    occlusion: true,
+                },
+                WarpGrads {
+                    warped: &grad_warped,
+                    comp: &comp_grad,
+                    deform: &grad_deform,
+                },
             )
         },
     )?;
@@ -170,7 +181,19 @@ pub(crate) fn run(
         n as u64,
         None,
         Some(nf * 5.0 * F),
-        &mut |e| glue.mask_canonical(ctx, e, n, &bounds, Some(&mask), &warped, &comp),
+        &mut |e| {
+            glue.mask_canonical(
+                ctx,
+                e,
+                n,
+                CanonicalRegion {
+                    bounds: &bounds,
+                    mask: Some(&mask),
+                },
+                &warped,
+                &comp,
+            )
+        },
     )?;
     b.case(
         "ndvg.view_dirs",
@@ -217,9 +240,11 @@ pub(crate) fn run(
                 e,
                 k,
                 3,
-                Some(&color_idx),
-                MatrixView::dense(&warped, 3),
-                MatrixView::dense(&packed, 3),
+                ColumnCopy::gathered(
+                    &color_idx,
+                    MatrixView::dense(&warped, 3),
+                    MatrixView::dense(&packed, 3),
+                ),
             )
         },
     )?;
@@ -229,7 +254,19 @@ pub(crate) fn run(
         k as u64,
         None,
         Some(kf * 7.0 * F),
-        &mut |e| glue.gather_rows(ctx, e, k, 3, &color_idx, &grad_color_raw, &packed),
+        &mut |e| {
+            glue.gather_rows(
+                ctx,
+                e,
+                k,
+                3,
+                IndexedRows {
+                    idx: &color_idx,
+                    src: &grad_color_raw,
+                    dst: &packed,
+                },
+            )
+        },
     )?;
     b.case(
         "ndvg.scatter_add_rows",
@@ -237,7 +274,19 @@ pub(crate) fn run(
         k as u64,
         None,
         Some(kf * 10.0 * F),
-        &mut |e| glue.scatter_add_rows(ctx, e, k, 3, &color_idx, &packed, &grad_warped),
+        &mut |e| {
+            glue.scatter_add_rows(
+                ctx,
+                e,
+                k,
+                3,
+                IndexedRows {
+                    idx: &color_idx,
+                    src: &packed,
+                    dst: &grad_warped,
+                },
+            )
+        },
     )?;
     // Clears every sample's colour, then writes the packed rows'.
     b.case(
@@ -246,7 +295,19 @@ pub(crate) fn run(
         n as u64,
         None,
         Some((nf * 3.0 + kf * 7.0) * F),
-        &mut |e| glue.scatter_color(ctx, e, n, k, &color_idx, &raw_k, &comp),
+        &mut |e| {
+            glue.scatter_color(
+                ctx,
+                e,
+                n,
+                k,
+                IndexedRows {
+                    idx: &color_idx,
+                    src: &raw_k,
+                    dst: &comp,
+                },
+            )
+        },
     )?;
 
     // Compositing: contiguous segments of `samples_per_ray` samples, distances increasing.

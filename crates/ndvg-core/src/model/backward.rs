@@ -246,9 +246,11 @@ impl ModelKernels {
                                 enc,
                                 k,
                                 3,
-                                &b.color.color_idx,
-                                &b.composite.grad_color_raw,
-                                &b.color.grad_raw_k,
+                                IndexedRows {
+                                    idx: &b.color.color_idx,
+                                    src: &b.composite.grad_color_raw,
+                                    dst: &b.color.grad_raw_k,
+                                },
                             )?;
                             let color_raw = MatrixView::dense(&b.color.color_raw, COLOR_RAW);
                             let ws = b.color.color_ws.as_ref().ok_or_else(|| {
@@ -304,9 +306,11 @@ impl ModelKernels {
                                     enc,
                                     k,
                                     3,
-                                    &b.color.color_idx,
-                                    gk,
-                                    gw,
+                                    IndexedRows {
+                                        idx: &b.color.color_idx,
+                                        src: gk,
+                                        dst: gw,
+                                    },
                                 )
                             })?;
                         }
@@ -335,12 +339,16 @@ impl ModelKernels {
                     ctx,
                     enc,
                     rows,
-                    &b.motion.sample_time,
-                    &b.motion.deform_out,
-                    d.occlusion,
-                    &b.motion.grad_warped,
-                    &b.composite.comp_grad,
-                    &b.motion.grad_deform,
+                    DeformRows {
+                        sample_time: &b.motion.sample_time,
+                        deform: &b.motion.deform_out,
+                        occlusion: d.occlusion,
+                    },
+                    WarpGrads {
+                        warped: &b.motion.grad_warped,
+                        comp: &b.composite.comp_grad,
+                        deform: &b.motion.grad_deform,
+                    },
                 )
             })?;
             ctx.in_module(modules::LOSSES, || {

@@ -98,11 +98,15 @@ impl ModelKernels {
                 enc,
                 n,
                 geom_t,
-                &b.motion.sample_time,
-                &b.motion.deform_out,
-                d.occlusion,
-                &b.composite.warped,
-                &b.composite.comp,
+                DeformRows {
+                    sample_time: &b.motion.sample_time,
+                    deform: &b.motion.deform_out,
+                    occlusion: d.occlusion,
+                },
+                WarpOutput {
+                    warped: &b.composite.warped,
+                    comp: &b.composite.comp,
+                },
             )
         })?;
         self.density_at_warped(ctx, enc, m, n, b)
@@ -126,15 +130,16 @@ impl ModelKernels {
         ctx.in_module(modules::DEFORM_GRID, || -> Result<()> {
             self.grid.forward(ctx, enc, &d.grid, geom, n, raw(0))?;
             self.glue
-                .copy_columns(ctx, enc, n, 3, None, geom, raw(DEFORM_CHANNELS))?;
+                .copy_columns(ctx, enc, n, 3, ColumnCopy::rows(geom, raw(DEFORM_CHANNELS)))?;
             self.glue.copy_columns(
                 ctx,
                 enc,
                 n,
                 1,
-                None,
-                MatrixView::dense(&b.motion.sample_time, 1),
-                raw(DEFORM_CHANNELS + 3),
+                ColumnCopy::rows(
+                    MatrixView::dense(&b.motion.sample_time, 1),
+                    raw(DEFORM_CHANNELS + 3),
+                ),
             )
         })?;
         ctx.in_module(modules::DEFORM_MLP, || {
@@ -289,12 +294,15 @@ impl ModelKernels {
                     enc,
                     k,
                     3,
-                    Some(&b.color.color_idx),
-                    warped,
-                    warped_k,
+                    ColumnCopy::gathered(&b.color.color_idx, warped, warped_k),
                 )?;
-                self.glue
-                    .copy_columns(ctx, enc, k, 3, None, warped_k, raw(FEATURE_CHANNELS))?;
+                self.glue.copy_columns(
+                    ctx,
+                    enc,
+                    k,
+                    3,
+                    ColumnCopy::rows(warped_k, raw(FEATURE_CHANNELS)),
+                )?;
                 self.glue.view_dirs(
                     ctx,
                     enc,
@@ -308,9 +316,11 @@ impl ModelKernels {
                     enc,
                     k,
                     3,
-                    Some(&b.color.color_idx),
-                    MatrixView::dense(&b.color.view_dir, 3),
-                    raw(FEATURE_CHANNELS + 3),
+                    ColumnCopy::gathered(
+                        &b.color.color_idx,
+                        MatrixView::dense(&b.color.view_dir, 3),
+                        raw(FEATURE_CHANNELS + 3),
+                    ),
                 )?;
                 ctx.in_module(modules::CANONICAL_GRIDS, || {
                     self.grid.forward(ctx, enc, grid, warped_k, k, raw(0))
@@ -328,9 +338,11 @@ impl ModelKernels {
                     enc,
                     n,
                     k,
-                    &b.color.color_idx,
-                    &b.color.raw_k,
-                    &b.composite.comp,
+                    IndexedRows {
+                        idx: &b.color.color_idx,
+                        src: &b.color.raw_k,
+                        dst: &b.composite.comp,
+                    },
                 )?;
             }
         }
@@ -375,16 +387,19 @@ impl ModelKernels {
             }
             Canonical::FeatureMlp { grid, mlp, .. } => {
                 let raw = |column| MatrixView::columns(&b.color.color_raw, COLOR_RAW, column);
-                self.glue
-                    .copy_columns(ctx, enc, n, 3, None, warped, raw(FEATURE_CHANNELS))?;
                 self.glue.copy_columns(
                     ctx,
                     enc,
                     n,
                     3,
-                    None,
-                    MatrixView::dense(dirs, 3),
-                    raw(FEATURE_CHANNELS + 3),
+                    ColumnCopy::rows(warped, raw(FEATURE_CHANNELS)),
+                )?;
+                self.glue.copy_columns(
+                    ctx,
+                    enc,
+                    n,
+                    3,
+                    ColumnCopy::rows(MatrixView::dense(dirs, 3), raw(FEATURE_CHANNELS + 3)),
                 )?;
                 self.grid.forward(ctx, enc, grid, warped, n, raw(0))?;
                 self.color_mlp.forward(
@@ -404,9 +419,11 @@ impl ModelKernels {
                     enc,
                     n,
                     n,
-                    &b.color.color_idx,
-                    &b.color.raw_k,
-                    &b.composite.comp,
+                    IndexedRows {
+                        idx: &b.color.color_idx,
+                        src: &b.color.raw_k,
+                        dst: &b.composite.comp,
+                    },
                 )
             }
         }
@@ -427,8 +444,10 @@ impl ModelKernels {
             ctx,
             enc,
             n,
-            &m.bounds,
-            m.canonical_mask.as_ref(),
+            CanonicalRegion {
+                bounds: &m.bounds,
+                mask: m.canonical_mask.as_ref(),
+            },
             &b.composite.warped,
             &b.composite.comp,
         )

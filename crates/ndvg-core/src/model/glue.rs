@@ -8,6 +8,78 @@ use crate::kernels::uniforms::ndvg::{CopyParams, MaskParams, Params, RowParams};
 use crate::kernels::MatrixView;
 use crate::Result;
 
+/// The deformation at each sample: its time ([n]), the deformation MLP's output row (dx,
+/// occlusion logit: [n][4]), and whether the occlusion weight applies (w_occ = 1 without).
+#[derive(Clone, Copy)]
+pub struct DeformRows<'a> {
+    pub sample_time: &'a GpuTensor,
+    pub deform: &'a GpuTensor,
+    pub occlusion: bool,
+}
+
+/// What the warp writes: x' = x + dx ([n][3]) and the compositor's distance and w_occ
+/// columns of `comp`.
+#[derive(Clone, Copy)]
+pub struct WarpOutput<'a> {
+    pub warped: &'a GpuTensor,
+    pub comp: &'a GpuTensor,
+}
+
+/// The warp backward's gradients: given for x' ([n][3]) and the compositor's rows
+/// (`comp`), written for the deformation MLP's output ([n][4]).
+#[derive(Clone, Copy)]
+pub struct WarpGrads<'a> {
+    pub warped: &'a GpuTensor,
+    pub comp: &'a GpuTensor,
+    pub deform: &'a GpuTensor,
+}
+
+/// Where canonical points may have density: inside `bounds` and, with a mask, in its
+/// occupied voxels.
+#[derive(Clone, Copy)]
+pub struct CanonicalRegion<'a> {
+    pub bounds: &'a crate::data::Aabb,
+    pub mask: Option<&'a crate::kernels::OccupancyMask>,
+}
+
+/// An indexed row copy's buffers: `idx` names, for each packed row, its row in the full
+/// buffer (`src` when gathering, `dst` when scattering).
+#[derive(Clone, Copy)]
+pub struct IndexedRows<'a> {
+    pub idx: &'a GpuTensor,
+    pub src: &'a GpuTensor,
+    pub dst: &'a GpuTensor,
+}
+
+/// A column copy between matrices: row r of `dst` from row r of `src`, or from row
+/// `idx[r]` where an index is given.
+#[derive(Clone, Copy)]
+pub struct ColumnCopy<'a> {
+    pub idx: Option<&'a GpuTensor>,
+    pub src: MatrixView<'a>,
+    pub dst: MatrixView<'a>,
+}
+
+impl<'a> ColumnCopy<'a> {
+    /// Row r to row r.
+    pub fn rows(src: MatrixView<'a>, dst: MatrixView<'a>) -> Self {
+        Self {
+            idx: None,
+            src,
+            dst,
+        }
+    }
+
+    /// Row `idx[r]` of `src` to row r of `dst`.
+    pub fn gathered(idx: &'a GpuTensor, src: MatrixView<'a>, dst: MatrixView<'a>) -> Self {
+        Self {
+            idx: Some(idx),
+            src,
+            dst,
+        }
+    }
+}
+
 pub struct Glue {
     gather_time: Arc<ComputeKernel>,
     warp_forward: Arc<ComputeKernel>,
@@ -128,12 +200,15 @@ impl Glue {
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
         geom: &GpuTensor,
-        sample_time: &GpuTensor,
-        deform: &GpuTensor,
-        occlusion: bool,
-        warped: &GpuTensor,
-        comp: &GpuTensor,
+        deformed: DeformRows<'_>,
+        out: WarpOutput<'_>,
     ) -> Result<()> {
+        let DeformRows {
+            sample_time,
+            deform,
+            occlusion,
+        } = deformed;
+        let WarpOutput { warped, comp } = out;
         let n = n.into();
         let b = warp_params(ctx, n.bound(), occlusion);
         self.warp_forward.dispatch_rows(
@@ -186,13 +261,19 @@ impl Glue {
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
-        sample_time: &GpuTensor,
-        deform: &GpuTensor,
-        occlusion: bool,
-        grad_warped: &GpuTensor,
-        comp_grad: &GpuTensor,
-        grad_deform: &GpuTensor,
+        deformed: DeformRows<'_>,
+        grads: WarpGrads<'_>,
     ) -> Result<()> {
+        let DeformRows {
+            sample_time,
+            deform,
+            occlusion,
+        } = deformed;
+        let WarpGrads {
+            warped: grad_warped,
+            comp: comp_grad,
+            deform: grad_deform,
+        } = grads;
         let n = n.into();
         let b = warp_params(ctx, n.bound(), occlusion);
         self.warp_backward.dispatch_rows(
@@ -285,17 +366,17 @@ impl Glue {
     }
 
     /// Sets the density column of `comp` to "empty" where the warped point lies outside
-    /// `bounds` (the model's box) or, with a mask, in an empty voxel of it.
+    /// the region.
     pub fn mask_canonical<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
-        bounds: &crate::data::Aabb,
-        mask: Option<&crate::kernels::OccupancyMask>,
+        region: CanonicalRegion<'_>,
         warped: &GpuTensor,
         comp: &GpuTensor,
     ) -> Result<()> {
+        let CanonicalRegion { bounds, mask } = region;
         let n = n.into();
         let (lo, hi, res) = mask.map_or(([0.0; 3], [1.0; 3], [2; 3]), |m| {
             (m.bounds.min.to_array(), m.bounds.max.to_array(), m.res)
@@ -360,12 +441,9 @@ impl Glue {
         enc: &mut wgpu::CommandEncoder,
         m: impl Into<Rows<'r>>,
         width: u32,
-        idx: &GpuTensor,
-        src: &GpuTensor,
-        dst: &GpuTensor,
+        rows: IndexedRows<'_>,
     ) -> Result<()> {
-        let kernel = &self.gather_rows;
-        Self::indexed_rows(kernel, ctx, enc, m.into(), width, [idx, src, dst])
+        Self::indexed_rows(&self.gather_rows, ctx, enc, m.into(), width, rows)
     }
 
     /// dst[idx[j]] += src[j] for `m` packed rows of `width` floats.
@@ -375,12 +453,9 @@ impl Glue {
         enc: &mut wgpu::CommandEncoder,
         m: impl Into<Rows<'r>>,
         width: u32,
-        idx: &GpuTensor,
-        src: &GpuTensor,
-        dst: &GpuTensor,
+        rows: IndexedRows<'_>,
     ) -> Result<()> {
-        let kernel = &self.scatter_add_rows;
-        Self::indexed_rows(kernel, ctx, enc, m.into(), width, [idx, src, dst])
+        Self::indexed_rows(&self.scatter_add_rows, ctx, enc, m.into(), width, rows)
     }
 
     /// One of the indexed row copies ([`Self::gather_rows`], [`Self::scatter_add_rows`]):
@@ -391,7 +466,7 @@ impl Glue {
         enc: &mut wgpu::CommandEncoder,
         m: Rows,
         width: u32,
-        [idx, src, dst]: [&GpuTensor; 3],
+        IndexedRows { idx, src, dst }: IndexedRows<'_>,
     ) -> Result<()> {
         let b = rows(ctx, m.bound(), width, 0.0, 0.0);
         let bindings = [
@@ -403,18 +478,16 @@ impl Glue {
         kernel.dispatch_rows(ctx, enc, &bindings, b.field(ROW_COUNT), m, WG)
     }
 
-    /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets),
-    /// from the rows `idx[r]` of `src` where an index is given.
+    /// `width` columns of `n` rows from `src` into `dst` (at their strides and offsets).
     pub fn copy_columns<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
         width: u32,
-        idx: Option<&GpuTensor>,
-        src: MatrixView,
-        dst: MatrixView,
+        copy: ColumnCopy<'_>,
     ) -> Result<()> {
+        let ColumnCopy { idx, src, dst } = copy;
         let rows = n.into();
         let n = rows.bound();
         let name = &self.copy_columns.name;
@@ -454,18 +527,21 @@ impl Glue {
         )
     }
 
-    /// The compositor's colour columns of all `n` samples: 0, except sigmoid(raw[j]) at the
-    /// `m` packed rows idx[j].
+    /// The compositor's colour columns (`packed.dst`) of all `n` samples: 0, except
+    /// sigmoid(raw[j]) (`packed.src`) at the `m` packed rows idx[j].
     pub fn scatter_color<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n: u32,
         m: impl Into<Rows<'r>>,
-        idx: &GpuTensor,
-        raw: &GpuTensor,
-        comp: &GpuTensor,
+        packed: IndexedRows<'_>,
     ) -> Result<()> {
+        let IndexedRows {
+            idx,
+            src: raw,
+            dst: comp,
+        } = packed;
         let m = m.into();
         let b = rows(ctx, n, 0, 0.0, 0.0);
         self.clear_color.dispatch(

@@ -34,7 +34,7 @@ pub use camera_gains::CameraGains;
 
 pub use backward::BackgroundBatch;
 pub use buffers::{modules, BufferParts, StepBuffers};
-pub use glue::Glue;
+pub use glue::{CanonicalRegion, ColumnCopy, DeformRows, Glue, IndexedRows, WarpGrads, WarpOutput};
 pub use losses::Losses;
 
 use crate::data::Aabb;
