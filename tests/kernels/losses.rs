@@ -3,7 +3,7 @@
 //! buffers are too small.
 
 use ndvg_core::model::losses::totals;
-use ndvg_core::model::Losses;
+use ndvg_core::model::{Losses, TotalsSlot};
 use ndvg_tests::*;
 
 #[test]
@@ -27,8 +27,28 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
             upload(ctx, "sample shares", &sample_shares),
         );
         run(ctx, "sum", |e| {
-            losses.sum_columns(ctx, e, rays, 3, &ray_t, &sums, totals::PHOTO)?;
-            losses.sum_columns(ctx, e, n, 1, &sample_t, &sums, totals::DEFORM_REG)
+            losses.sum_columns(
+                ctx,
+                e,
+                rays,
+                3,
+                &ray_t,
+                TotalsSlot {
+                    totals: &sums,
+                    slot: totals::PHOTO,
+                },
+            )?;
+            losses.sum_columns(
+                ctx,
+                e,
+                n,
+                1,
+                &sample_t,
+                TotalsSlot {
+                    totals: &sums,
+                    slot: totals::DEFORM_REG,
+                },
+            )
         });
         for (i, v) in ray_shares.iter().enumerate() {
             want[i % 3] += *v as f64;
@@ -42,7 +62,17 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
     let short = upload(ctx, "short shares", &[0.0; 5]);
     let mut enc = ctx.encoder("refused");
     let err = losses
-        .sum_columns(ctx, &mut enc, 2, 3, &short, &sums, 0)
+        .sum_columns(
+            ctx,
+            &mut enc,
+            2,
+            3,
+            &short,
+            TotalsSlot {
+                totals: &sums,
+                slot: 0,
+            },
+        )
         .unwrap_err()
         .to_string();
     assert!(
@@ -50,7 +80,17 @@ fn loss_totals_are_the_sums_of_the_shares_over_every_part() {
         "{err}"
     );
     let err = losses
-        .sum_columns(ctx, &mut enc, 5, 1, &short, &sums, totals::LEN as u32)
+        .sum_columns(
+            ctx,
+            &mut enc,
+            5,
+            1,
+            &short,
+            TotalsSlot {
+                totals: &sums,
+                slot: totals::LEN as u32,
+            },
+        )
         .unwrap_err()
         .to_string();
     assert!(err.contains("loss totals"), "{err}");

@@ -18,7 +18,8 @@ use ndvg_core::kernels::{
     SampleSettings,
 };
 use ndvg_core::model::{
-    CanonicalRegion, ColumnCopy, DeformRows, Glue, IndexedRows, LossScope, Losses, WarpGrads,
+    CanonicalRegion, ColumnCopy, DeformRegBuffers, DeformRegTerms, DeformRows, Glue, IndexedRows,
+    LossScope, Losses, PtcBuffers, PtcTerm, RayLossBuffers, RayLossWeights, TotalsSlot, WarpGrads,
     WarpOutput,
 };
 use ndvg_core::shared::rows::{
@@ -395,7 +396,20 @@ pub(crate) fn run(
         Some(rays_f * (RAY_OUT + RAY_TARGET + RAY_GRAD + RAY_LOSS) as f64 * F),
         &mut |e| {
             losses.ray_losses(
-                ctx, e, n_rays, &scope, 0.001, 0.0, &ray_out, &target, &ray_grad, &ray_loss,
+                ctx,
+                e,
+                n_rays,
+                &scope,
+                RayLossWeights {
+                    background: 0.001,
+                    alpha: 0.0,
+                },
+                RayLossBuffers {
+                    ray_out: &ray_out,
+                    target: &target,
+                    ray_grad: &ray_grad,
+                    ray_loss: &ray_loss,
+                },
             )
         },
     )?;
@@ -412,13 +426,17 @@ pub(crate) fn run(
                 e,
                 n,
                 &scope,
-                samples_per_ray,
-                1.0,
-                0.01,
-                &sample_time,
-                &deform,
-                &grad_deform,
-                &reg_loss,
+                DeformRegTerms {
+                    slots_per_ray: samples_per_ray,
+                    norm_weight: 1.0,
+                    canonical_weight: 0.01,
+                },
+                DeformRegBuffers {
+                    sample_time: &sample_time,
+                    deform: &deform,
+                    grad_deform: &grad_deform,
+                    reg_loss: &reg_loss,
+                },
             )
         },
     )?;
@@ -435,14 +453,18 @@ pub(crate) fn run(
                 e,
                 n,
                 &scope,
-                0.01,
-                0.5,
-                &sample_ray,
-                &target,
-                &comp,
-                &sample_out,
-                &comp_grad,
-                &ptc_loss,
+                PtcTerm {
+                    weight: 0.01,
+                    threshold: 0.5,
+                },
+                PtcBuffers {
+                    sample_ray: &sample_ray,
+                    target: &target,
+                    comp: &comp,
+                    sample_out: &sample_out,
+                    comp_grad: &comp_grad,
+                    loss: &ptc_loss,
+                },
             )
         },
     )?;
@@ -474,9 +496,39 @@ pub(crate) fn run(
         None,
         Some((rays_f * 3.0 + nf * 2.0) * F),
         &mut |e| {
-            losses.sum_columns(ctx, e, n_rays, RAY_LOSS, &ray_loss, &totals, 0)?;
-            losses.sum_columns(ctx, e, n, 1, &reg_loss, &totals, 3)?;
-            losses.sum_columns(ctx, e, n, 1, &ptc_loss, &totals, 4)
+            losses.sum_columns(
+                ctx,
+                e,
+                n_rays,
+                RAY_LOSS,
+                &ray_loss,
+                TotalsSlot {
+                    totals: &totals,
+                    slot: 0,
+                },
+            )?;
+            losses.sum_columns(
+                ctx,
+                e,
+                n,
+                1,
+                &reg_loss,
+                TotalsSlot {
+                    totals: &totals,
+                    slot: 3,
+                },
+            )?;
+            losses.sum_columns(
+                ctx,
+                e,
+                n,
+                1,
+                &ptc_loss,
+                TotalsSlot {
+                    totals: &totals,
+                    slot: 4,
+                },
+            )
         },
     )?;
     Ok(())

@@ -85,8 +85,10 @@ impl ModelKernels {
                 batch.n_rays,
                 crate::shared::rows::RAY_LOSS,
                 &b.composite.ray_loss,
-                totals,
-                slot::PHOTO,
+                TotalsSlot {
+                    totals,
+                    slot: slot::PHOTO,
+                },
             )?;
             // The per-sample terms are written by the backward, where there are samples.
             if n > 0 && m.deformation.is_some() {
@@ -96,8 +98,10 @@ impl ModelKernels {
                     rows,
                     1,
                     &b.motion.reg_loss,
-                    totals,
-                    slot::DEFORM_REG,
+                    TotalsSlot {
+                        totals,
+                        slot: slot::DEFORM_REG,
+                    },
                 )?;
             }
             if n > 0 && w.ptc != 0.0 {
@@ -107,8 +111,10 @@ impl ModelKernels {
                     rows,
                     1,
                     &b.composite.ptc_loss,
-                    totals,
-                    slot::POINT_COLOR,
+                    TotalsSlot {
+                        totals,
+                        slot: slot::POINT_COLOR,
+                    },
                 )?;
             }
             // The counts that stayed on the device: the samples, and the coloured ones (the
@@ -190,14 +196,18 @@ impl ModelKernels {
                         enc,
                         rows,
                         scope,
-                        w.ptc,
-                        thres,
-                        &batch.sample_ray,
-                        target,
-                        &b.composite.comp,
-                        &b.composite.sample_out,
-                        &b.composite.comp_grad,
-                        &b.composite.ptc_loss,
+                        PtcTerm {
+                            weight: w.ptc,
+                            threshold: thres,
+                        },
+                        PtcBuffers {
+                            sample_ray: &batch.sample_ray,
+                            target,
+                            comp: &b.composite.comp,
+                            sample_out: &b.composite.sample_out,
+                            comp_grad: &b.composite.comp_grad,
+                            loss: &b.composite.ptc_loss,
+                        },
                     )
                 })?;
             }
@@ -357,13 +367,17 @@ impl ModelKernels {
                     enc,
                     rows,
                     scope,
-                    batch.steps_per_ray,
-                    w.deform_norm,
-                    w.canonical,
-                    &b.motion.sample_time,
-                    &b.motion.deform_out,
-                    &b.motion.grad_deform,
-                    &b.motion.reg_loss,
+                    DeformRegTerms {
+                        slots_per_ray: batch.steps_per_ray,
+                        norm_weight: w.deform_norm,
+                        canonical_weight: w.canonical,
+                    },
+                    DeformRegBuffers {
+                        sample_time: &b.motion.sample_time,
+                        deform: &b.motion.deform_out,
+                        grad_deform: &b.motion.grad_deform,
+                        reg_loss: &b.motion.reg_loss,
+                    },
                 )
             })?;
             let motion = MotionGrads {
@@ -505,13 +519,17 @@ impl ModelKernels {
                 enc,
                 n,
                 &scope,
-                1,
-                weight,
-                weight,
-                &b.motion.sample_time,
-                &b.motion.deform_out,
-                &b.motion.grad_deform,
-                &b.motion.reg_loss,
+                DeformRegTerms {
+                    slots_per_ray: 1,
+                    norm_weight: weight,
+                    canonical_weight: weight,
+                },
+                DeformRegBuffers {
+                    sample_time: &b.motion.sample_time,
+                    deform: &b.motion.deform_out,
+                    grad_deform: &b.motion.grad_deform,
+                    reg_loss: &b.motion.reg_loss,
+                },
             )
         })?;
         if let Some(totals) = totals {
@@ -522,8 +540,10 @@ impl ModelKernels {
                     n,
                     1,
                     &b.motion.reg_loss,
-                    totals,
-                    losses::totals::BG_POINTS,
+                    TotalsSlot {
+                        totals,
+                        slot: losses::totals::BG_POINTS,
+                    },
                 )
             })?;
         }

@@ -63,12 +63,16 @@ impl ModelKernels {
                 enc,
                 batch.n_rays,
                 scope,
-                w.bg,
-                w.alpha,
-                &b.composite.ray_out,
-                target,
-                &b.composite.ray_grad,
-                &b.composite.ray_loss,
+                RayLossWeights {
+                    background: w.bg,
+                    alpha: w.alpha,
+                },
+                RayLossBuffers {
+                    ray_out: &b.composite.ray_out,
+                    target,
+                    ray_grad: &b.composite.ray_grad,
+                    ray_loss: &b.composite.ray_loss,
+                },
             )
         })
     }

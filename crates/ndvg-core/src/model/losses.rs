@@ -31,6 +31,69 @@ pub mod totals {
     pub const LEN: usize = 8;
 }
 
+/// Where column sums go: `totals[slot..]`.
+#[derive(Clone, Copy)]
+pub struct TotalsSlot<'a> {
+    pub totals: &'a GpuTensor,
+    pub slot: u32,
+}
+
+/// The weights of the per-ray terms beside the photometric loss.
+#[derive(Clone, Copy, Debug)]
+pub struct RayLossWeights {
+    pub background: f32,
+    pub alpha: f32,
+}
+
+/// The per-ray losses' buffers: the composited rays (`ray_out` [rays][6]) and targets
+/// ([rays][4], rgb and alpha) in; each ray's gradient and loss shares out.
+#[derive(Clone, Copy)]
+pub struct RayLossBuffers<'a> {
+    pub ray_out: &'a GpuTensor,
+    pub target: &'a GpuTensor,
+    pub ray_grad: &'a GpuTensor,
+    pub ray_loss: &'a GpuTensor,
+}
+
+/// The deformation regularisers: `slots_per_ray` candidate slots per ray, and the weights of
+/// the d_norm and canonical terms.
+#[derive(Clone, Copy, Debug)]
+pub struct DeformRegTerms {
+    pub slots_per_ray: u32,
+    pub norm_weight: f32,
+    pub canonical_weight: f32,
+}
+
+/// The regularisers' buffers: each sample's time and deformation (dx, logit) in; the
+/// deformation's gradient (added to) and each sample's loss share out.
+#[derive(Clone, Copy)]
+pub struct DeformRegBuffers<'a> {
+    pub sample_time: &'a GpuTensor,
+    pub deform: &'a GpuTensor,
+    pub grad_deform: &'a GpuTensor,
+    pub reg_loss: &'a GpuTensor,
+}
+
+/// The point-colour loss's weight, and the sample weight above which a sample counts.
+#[derive(Clone, Copy, Debug)]
+pub struct PtcTerm {
+    pub weight: f32,
+    pub threshold: f32,
+}
+
+/// The point-colour loss's buffers: each sample's ray, the rays' targets, the compositor's
+/// per-sample input and output in; the gradient of `comp` (added to) and each sample's loss
+/// share out.
+#[derive(Clone, Copy)]
+pub struct PtcBuffers<'a> {
+    pub sample_ray: &'a GpuTensor,
+    pub target: &'a GpuTensor,
+    pub comp: &'a GpuTensor,
+    pub sample_out: &'a GpuTensor,
+    pub comp_grad: &'a GpuTensor,
+    pub loss: &'a GpuTensor,
+}
+
 pub struct Losses {
     ray_losses: Arc<ComputeKernel>,
     deform_reg: Arc<ComputeKernel>,
@@ -58,9 +121,9 @@ impl Losses {
         n: impl Into<Rows<'r>>,
         width: u32,
         shares: &GpuTensor,
-        totals: &GpuTensor,
-        slot: u32,
+        into: TotalsSlot<'_>,
     ) -> Result<()> {
+        let TotalsSlot { totals, slot } = into;
         let rows = n.into();
         let n = rows.bound();
         let name = &self.sum_columns.name;
@@ -100,21 +163,26 @@ impl Losses {
     }
 
     /// Per-ray photometric, background and silhouette losses and their gradients for
-    /// `n_rays` rays (`ray_out` [rays][6] against `target` [rays][4], rgb and alpha), as
-    /// shares of means over `scope.rays`.
+    /// `n_rays` rays, as shares of means over `scope.rays`.
     pub fn ray_losses(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n_rays: u32,
         scope: &LossScope,
-        bg_weight: f32,
-        alpha_weight: f32,
-        ray_out: &GpuTensor,
-        target: &GpuTensor,
-        ray_grad: &GpuTensor,
-        ray_loss: &GpuTensor,
+        weights: RayLossWeights,
+        buffers: RayLossBuffers<'_>,
     ) -> Result<()> {
+        let RayLossWeights {
+            background: bg_weight,
+            alpha: alpha_weight,
+        } = weights;
+        let RayLossBuffers {
+            ray_out,
+            target,
+            ray_grad,
+            ray_loss,
+        } = buffers;
         let b = crate::gpu_uniform(
             ctx,
             &RayLossParams {
@@ -149,14 +217,20 @@ impl Losses {
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
         scope: &LossScope,
-        slots_per_ray: u32,
-        norm_weight: f32,
-        can_weight: f32,
-        sample_time: &GpuTensor,
-        deform: &GpuTensor,
-        grad_deform: &GpuTensor,
-        reg_loss: &GpuTensor,
+        terms: DeformRegTerms,
+        buffers: DeformRegBuffers<'_>,
     ) -> Result<()> {
+        let DeformRegTerms {
+            slots_per_ray,
+            norm_weight,
+            canonical_weight: can_weight,
+        } = terms;
+        let DeformRegBuffers {
+            sample_time,
+            deform,
+            grad_deform,
+            reg_loss,
+        } = buffers;
         let n = n.into();
         let b = crate::gpu_uniform(
             ctx,
@@ -187,24 +261,26 @@ impl Losses {
         )
     }
 
-    /// The point-colour loss over the samples with weight above `threshold`: adds its
-    /// gradient to the occlusion and colour columns of `comp_grad` and writes each sample's
-    /// share to `loss`.
+    /// The point-colour loss over the samples whose weight exceeds the term's threshold: adds its gradient to the occlusion and colour columns of `comp_grad` and writes each
+    /// sample's share to `loss`.
     pub fn ptc_backward<'r>(
         &self,
         ctx: &GpuContext,
         enc: &mut wgpu::CommandEncoder,
         n: impl Into<Rows<'r>>,
         scope: &LossScope,
-        weight: f32,
-        threshold: f32,
-        sample_ray: &GpuTensor,
-        target: &GpuTensor,
-        comp: &GpuTensor,
-        sample_out: &GpuTensor,
-        comp_grad: &GpuTensor,
-        loss: &GpuTensor,
+        term: PtcTerm,
+        buffers: PtcBuffers<'_>,
     ) -> Result<()> {
+        let PtcTerm { weight, threshold } = term;
+        let PtcBuffers {
+            sample_ray,
+            target,
+            comp,
+            sample_out,
+            comp_grad,
+            loss,
+        } = buffers;
         let n = n.into();
         let b = crate::gpu_uniform(
             ctx,

@@ -35,7 +35,10 @@ pub use camera_gains::CameraGains;
 pub use backward::BackgroundBatch;
 pub use buffers::{modules, BufferParts, StepBuffers};
 pub use glue::{CanonicalRegion, ColumnCopy, DeformRows, Glue, IndexedRows, WarpGrads, WarpOutput};
-pub use losses::Losses;
+pub use losses::{
+    DeformRegBuffers, DeformRegTerms, Losses, PtcBuffers, PtcTerm, RayLossBuffers, RayLossWeights,
+    TotalsSlot,
+};
 
 use crate::data::Aabb;
 use crate::gpu::{DeviceRows, GpuContext, GpuTensor, Rows};
