@@ -91,7 +91,7 @@ fn gpu_validation_errors_become_results() {
 /// for those parts' intermediates: a model that has them is refused, naming the kernel.
 #[test]
 fn buffers_without_a_part_refuse_a_model_that_has_it() {
-    use ndvg_core::model::{BufferParts, Model, ModelKernels};
+    use ndvg_core::model::{BufferParts, HostColor, HostDeformation, Model, ModelKernels};
     let ctx = ctx();
     let bounds = ndvg_core::data::Aabb {
         min: glam::Vec3::splat(-1.0),
@@ -99,15 +99,18 @@ fn buffers_without_a_part_refuse_a_model_that_has_it() {
     };
     let (dres, rres) = ([3u32; 3], [3u32; 3]);
     let mlp = vec![0.0; MlpShape::DEFORMATION.n_params()];
-    let model = Model::from_host(
+    let model = Model::build(
         ctx,
         bounds,
-        dres,
+        Some(HostDeformation {
+            res: dres,
+            grid: &[0.0; 4 * 27],
+            mlp: &mlp,
+            occlusion: true,
+        }),
         rres,
-        &[0.0; 4 * 27],
-        &mlp,
         &[0.0; 27],
-        &[0.0; 81],
+        HostColor::Grid(&[0.0; 81]),
     )
     .unwrap();
     let k = ModelKernels::new(ctx).unwrap();

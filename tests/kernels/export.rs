@@ -5,7 +5,7 @@ use ndvg_core::data::Aabb;
 use ndvg_core::export::{scene_at_time, ExportSettings};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::{CompositeSettings, SampleSettings};
-use ndvg_core::model::Model;
+use ndvg_core::model::{HostColor, HostDeformation, Model};
 use ndvg_core::reference::encoding::encode_rows;
 use ndvg_core::reference::grid::{grid_sample, GridShape};
 use ndvg_core::reference::mlp::mlp_forward;
@@ -74,29 +74,37 @@ fn ball(fine: bool, speed: f32) -> (TrainedModel, Vec<f32>, Vec<f32>) {
         crate::model::he_init(&MlpShape::COLOR, &mut r),
     );
     let model = if fine {
-        Model::fine_from_host(
+        Model::build(
             ctx,
             BOUNDS,
-            dres,
+            Some(HostDeformation {
+                res: dres,
+                grid: &dgrid,
+                mlp: &deformation(speed),
+                occlusion: true,
+            }),
             RES,
-            &dgrid,
-            &deformation(speed),
             &density,
-            &features,
-            &color_mlp,
+            HostColor::FeatureMlp {
+                features: &features,
+                mlp: &color_mlp,
+            },
         )
         .unwrap()
     } else {
         let color: Vec<f32> = RAW_COLOR.iter().flat_map(|&c| vec![c; n]).collect();
-        Model::from_host(
+        Model::build(
             ctx,
             BOUNDS,
-            dres,
+            Some(HostDeformation {
+                res: dres,
+                grid: &dgrid,
+                mlp: &deformation(speed),
+                occlusion: true,
+            }),
             RES,
-            &dgrid,
-            &deformation(speed),
             &density,
-            &color,
+            HostColor::Grid(&color),
         )
         .unwrap()
     };

@@ -5,7 +5,9 @@ use ndvg_core::data::{Aabb, Camera};
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::kernels::rays::upload_cameras;
 use ndvg_core::kernels::{CompositeSettings, RaySampler, SampleBatch, SampleSettings};
-use ndvg_core::model::{LossScope, LossWeights, Model, ModelKernels, TrainingBatch};
+use ndvg_core::model::{
+    HostColor, HostDeformation, LossScope, LossWeights, Model, ModelKernels, TrainingBatch,
+};
 use ndvg_core::reference::render::alpha_shift;
 use ndvg_core::render::{RenderGeometry, RenderModel, RenderOptions, Renderer};
 use ndvg_tests::*;
@@ -28,14 +30,37 @@ fn model(fine: bool, deform_mlp: &[f32]) -> Model {
     if fine {
         let features = noise(&mut r, 12 * nr, -2.0, 2.0);
         let color_mlp = crate::model::he_init(&MlpShape::COLOR, &mut r);
-        Model::fine_from_host(
-            ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &features, &color_mlp,
+        Model::build(
+            ctx,
+            BOUNDS,
+            Some(HostDeformation {
+                res: dres,
+                grid: &dgrid,
+                mlp: deform_mlp,
+                occlusion: true,
+            }),
+            rres,
+            &density,
+            HostColor::FeatureMlp {
+                features: &features,
+                mlp: &color_mlp,
+            },
         )
         .unwrap()
     } else {
         let color = noise(&mut r, 3 * nr, -2.0, 2.0);
-        Model::from_host(
-            ctx, BOUNDS, dres, rres, &dgrid, deform_mlp, &density, &color,
+        Model::build(
+            ctx,
+            BOUNDS,
+            Some(HostDeformation {
+                res: dres,
+                grid: &dgrid,
+                mlp: deform_mlp,
+                occlusion: true,
+            }),
+            rres,
+            &density,
+            HostColor::Grid(&color),
         )
         .unwrap()
     }
@@ -313,7 +338,20 @@ fn time_masks_skip_empty_space_and_keep_the_image() {
     let mut mlp = crate::model::he_init(&shape, &mut r);
     let (w_last, _) = *shape.offsets().last().unwrap();
     mlp[w_last..].iter_mut().for_each(|v| *v *= 0.05);
-    let m = Model::from_host(ctx, BOUNDS, dres, rres, &dgrid, &mlp, &density, &color).unwrap();
+    let m = Model::build(
+        ctx,
+        BOUNDS,
+        Some(HostDeformation {
+            res: dres,
+            grid: &dgrid,
+            mlp: &mlp,
+            occlusion: true,
+        }),
+        rres,
+        &density,
+        HostColor::Grid(&color),
+    )
+    .unwrap();
     let g = geometry(0.0, 0.0);
     let settings = TimeMaskSettings {
         buckets: 4,

@@ -10,7 +10,9 @@ use super::*;
 #[test]
 fn batches_that_miss_everything_change_nothing_for_many_steps() {
     use ndvg_core::kernels::mlp::MlpShape;
-    use ndvg_core::model::{LossScope, Model, ModelKernels, TrainingBatch};
+    use ndvg_core::model::{
+        HostColor, HostDeformation, LossScope, Model, ModelKernels, TrainingBatch,
+    };
     use ndvg_core::train::optim::{GroupSpec, Optimizer};
     let ctx = ctx();
     let mut r = rng(303);
@@ -40,15 +42,18 @@ fn batches_that_miss_everything_change_nothing_for_many_steps() {
     let mut batch = SampleBatch::new(ctx, 64, 32).unwrap();
     let (dres, rres) = ([4u32, 4, 4], [5u32, 5, 5]);
     let mlp = crate::model::he_init(&MlpShape::DEFORMATION, &mut r);
-    let model = Model::from_host(
+    let model = Model::build(
         ctx,
         bounds,
-        dres,
+        Some(HostDeformation {
+            res: dres,
+            grid: &noise(&mut r, 4 * 64, -1.0, 1.0),
+            mlp: &mlp,
+            occlusion: true,
+        }),
         rres,
-        &noise(&mut r, 4 * 64, -1.0, 1.0),
-        &mlp,
         &noise(&mut r, 125, -2.0, 2.0),
-        &noise(&mut r, 375, -1.0, 1.0),
+        HostColor::Grid(&noise(&mut r, 375, -1.0, 1.0)),
     )
     .unwrap();
     let before: Vec<Vec<f32>> = model
@@ -228,7 +233,9 @@ fn each_loss_term_on_its_own_matches_finite_differences_per_element_with_masks()
 fn points_deformed_out_of_the_box_become_empty_samples() {
     use ndvg_core::kernels::mlp::MlpShape;
     use ndvg_core::kernels::OccupancyMask;
-    use ndvg_core::model::{LossScope, Model, ModelKernels, TrainingBatch};
+    use ndvg_core::model::{
+        HostColor, HostDeformation, LossScope, Model, ModelKernels, TrainingBatch,
+    };
     let ctx = ctx();
     let bounds = Aabb {
         min: Vec3::splat(-1.0),
@@ -282,20 +289,36 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
             let mut model = if fine {
                 let features = noise(&mut r, 12 * 125, -1.0, 1.0);
                 let color_mlp = crate::model::he_init(&MlpShape::COLOR, &mut r);
-                Model::fine_from_host(
-                    ctx, bounds, dres, rres, &dgrid, &mlp, &density, &features, &color_mlp,
+                Model::build(
+                    ctx,
+                    bounds,
+                    Some(HostDeformation {
+                        res: dres,
+                        grid: &dgrid,
+                        mlp: &mlp,
+                        occlusion: true,
+                    }),
+                    rres,
+                    &density,
+                    HostColor::FeatureMlp {
+                        features: &features,
+                        mlp: &color_mlp,
+                    },
                 )
                 .unwrap()
             } else {
-                Model::from_host(
+                Model::build(
                     ctx,
                     bounds,
-                    dres,
+                    Some(HostDeformation {
+                        res: dres,
+                        grid: &dgrid,
+                        mlp: &mlp,
+                        occlusion: true,
+                    }),
                     rres,
-                    &dgrid,
-                    &mlp,
                     &density,
-                    &noise(&mut r, 375, -1.0, 1.0),
+                    HostColor::Grid(&noise(&mut r, 375, -1.0, 1.0)),
                 )
                 .unwrap()
             };

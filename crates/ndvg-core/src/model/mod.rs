@@ -475,64 +475,6 @@ impl Model {
         })
     }
 
-    /// A coarse-stage model (colour grid) with a deformation module (occlusion weights on) from host tensors
-    /// (channel-major grids, flat MLP).
-    pub fn from_host(
-        ctx: &GpuContext,
-        bounds: Aabb,
-        deform_res: [u32; 3],
-        radiance_res: [u32; 3],
-        deform_grid: &[f32],
-        deform_mlp: &[f32],
-        density: &[f32],
-        color: &[f32],
-    ) -> Result<Self> {
-        Self::build(
-            ctx,
-            bounds,
-            Some(HostDeformation {
-                res: deform_res,
-                grid: deform_grid,
-                mlp: deform_mlp,
-                occlusion: true,
-            }),
-            radiance_res,
-            density,
-            HostColor::Grid(color),
-        )
-    }
-
-    /// A fine-stage model (feature grid + colour MLP) with a deformation module (occlusion weights on) from host
-    /// tensors.
-    pub fn fine_from_host(
-        ctx: &GpuContext,
-        bounds: Aabb,
-        deform_res: [u32; 3],
-        radiance_res: [u32; 3],
-        deform_grid: &[f32],
-        deform_mlp: &[f32],
-        density: &[f32],
-        features: &[f32],
-        color_mlp: &[f32],
-    ) -> Result<Self> {
-        Self::build(
-            ctx,
-            bounds,
-            Some(HostDeformation {
-                res: deform_res,
-                grid: deform_grid,
-                mlp: deform_mlp,
-                occlusion: true,
-            }),
-            radiance_res,
-            density,
-            HostColor::FeatureMlp {
-                features,
-                mlp: color_mlp,
-            },
-        )
-    }
-
     /// (parameter, gradient) pairs of every optimised tensor, grouped as
     /// [deformation grid, deformation MLP (both where the model has motion), density, colour
     /// grid or feature grid (+ colour MLP)].
