@@ -12,7 +12,7 @@ use ndvg_core::gpu::GpuOptions;
 use ndvg_core::kernels::mlp::MlpShape;
 use ndvg_core::model::{Canonical, ModelKernels};
 use ndvg_core::reference::render::alpha_shift;
-use ndvg_core::train::fine_prep::prepare_fine;
+use ndvg_core::train::fine_prep::{prepare_fine, MaskAlpha};
 use ndvg_core::train::stage::init_mlp;
 use ndvg_core::train::{radiance_voxel_ratio, Pcg32, Stage, StageConfig, TrainConfig};
 use ndvg_core::GpuContext;
@@ -234,9 +234,11 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
         &big.model,
         big.deform_res,
         &times,
-        shift,
-        ratio,
-        1e-3,
+        MaskAlpha {
+            shift,
+            interval: ratio,
+            threshold: 1e-3,
+        },
     )
     .unwrap();
     let prep_small = prepare_fine(
@@ -245,9 +247,11 @@ fn work_split_by_the_binding_limit_matches_the_whole() {
         &small.model,
         small.deform_res,
         &times,
-        shift,
-        ratio,
-        1e-3,
+        MaskAlpha {
+            shift,
+            interval: ratio,
+            threshold: 1e-3,
+        },
     )
     .unwrap();
     assert_eq!(prep_big.bounds, prep_small.bounds, "fine box");

@@ -13,7 +13,7 @@ use ndvg_core::render::images::unit_to_u8;
 use ndvg_core::render::{
     Channel, ChannelScale, RenderOptions, RenderedView, Renderer, TimeMaskSettings, TrainedModel,
 };
-use ndvg_core::train::process::{evaluate_split, Control, TrainEvent};
+use ndvg_core::train::process::{evaluate_split, Control, EvalViews, TrainEvent};
 use ndvg_core::train::TrainConfig;
 use ndvg_core::GpuContext;
 
@@ -395,9 +395,11 @@ pub fn run_eval(args: &EvalArgs, gpu: &ndvg_core::gpu::GpuOptions) -> Result<()>
         &ctx,
         &mut renderer,
         &model.view(),
-        &scene,
-        kind,
-        None,
+        EvalViews {
+            scene: &scene,
+            kind,
+            limit: None,
+        },
         &args.out,
         &Control::default(),
         &mut |e| {

@@ -17,6 +17,16 @@ use crate::Result;
 /// Most points one submission evaluates.
 const CHUNK: usize = 1 << 16;
 
+/// What a probe asks at time `t`: the `kept` ones of `points`, with view directions where
+/// colours are asked, and whether the deformation's offsets are read back.
+struct ProbeQuery<'a> {
+    points: &'a [Vec3],
+    kept: &'a [bool],
+    t: f32,
+    dirs: Option<&'a [Vec3]>,
+    offsets: bool,
+}
+
 /// What one chunk's chain left on the GPU, read back.
 struct ChunkOutputs {
     /// The compositor input rows (density, occlusion, colour, ...).
@@ -85,7 +95,14 @@ impl<'k> PointProbe<'k> {
         let kept = Self::kept(ctx, m, points)?;
         let shift = m.geometry.composite.shift;
         let mut out = vec![0.0f32; points.len()];
-        self.for_chunks(ctx, m, points, &kept, t, None, false, |k, i, c| {
+        let query = ProbeQuery {
+            points,
+            kept: &kept,
+            t,
+            dirs: None,
+            offsets: false,
+        };
+        self.for_chunks(ctx, m, &query, |k, i, c| {
             out[i] = softplus(c.comp[SAMPLE_IN as usize * k] as f64 + shift) as f32;
         })?;
         Ok(out)
@@ -109,7 +126,14 @@ impl<'k> PointProbe<'k> {
             offset: vec![Vec3::ZERO; n],
             occlusion: vec![1.0; n],
         };
-        self.for_chunks(ctx, m, points, &kept, t, None, true, |k, i, c| {
+        let query = ProbeQuery {
+            points,
+            kept: &kept,
+            t,
+            dirs: None,
+            offsets: true,
+        };
+        self.for_chunks(ctx, m, &query, |k, i, c| {
             let row = SAMPLE_IN as usize * k;
             out.sigma[i] = softplus(c.comp[row] as f64 + shift) as f32;
             out.occlusion[i] = c.comp[row + 1];
@@ -155,19 +179,17 @@ impl<'k> PointProbe<'k> {
             ));
         }
         let mut out = vec![[0.0f32; 3]; points.len()];
-        self.for_chunks(
-            ctx,
-            m,
+        let query = ProbeQuery {
             points,
-            &vec![true; points.len()],
+            kept: &vec![true; points.len()],
             t,
-            Some(dirs),
-            false,
-            |k, i, c| {
-                let row = SAMPLE_IN as usize * k;
-                out[i] = [c.comp[row + 2], c.comp[row + 3], c.comp[row + 4]];
-            },
-        )?;
+            dirs: Some(dirs),
+            offsets: false,
+        };
+        self.for_chunks(ctx, m, &query, |k, i, c| {
+            let row = SAMPLE_IN as usize * k;
+            out[i] = [c.comp[row + 2], c.comp[row + 3], c.comp[row + 4]];
+        })?;
         Ok(out)
     }
 
@@ -177,13 +199,16 @@ impl<'k> PointProbe<'k> {
         &self,
         ctx: &GpuContext,
         m: &RenderModel,
-        points: &[Vec3],
-        kept: &[bool],
-        t: f32,
-        dirs: Option<&[Vec3]>,
-        offsets: bool,
+        query: &ProbeQuery<'_>,
         mut read: impl FnMut(usize, usize, &ChunkOutputs),
     ) -> Result<()> {
+        let ProbeQuery {
+            points,
+            kept,
+            t,
+            dirs,
+            offsets,
+        } = *query;
         let todo: Vec<usize> = (0..points.len()).filter(|&i| kept[i]).collect();
         for part in todo.chunks(self.chunk) {
             let n = part.len() as u32;

@@ -55,6 +55,15 @@ impl FinePrep {
     }
 }
 
+/// How the coarse density becomes the fine stage's masks: alpha = 1 - exp(-softplus(raw +
+/// shift) x interval), a voxel occupied where its (pooled) alpha reaches `threshold`.
+#[derive(Clone, Copy, Debug)]
+pub struct MaskAlpha {
+    pub shift: f64,
+    pub interval: f64,
+    pub threshold: f64,
+}
+
 /// Alpha of a raw density at the coarse stage's shift over `interval`: the reference's mask
 /// cache and box search activate density over the coarse radiance grid's voxel-size ratio
 /// (1 when its base budget is its own), not over the rendering interval (stepsize x ratio).
@@ -87,17 +96,20 @@ fn mask(
 }
 
 /// Deforms every vertex of the coarse deformation grid at every training time and
-/// evaluates the coarse alpha there (density activated with `shift` over `interval`).
+/// evaluates the coarse alpha there.
 pub fn prepare_fine(
     ctx: &GpuContext,
     kernels: &ModelKernels,
     model: &Model,
     deform_res: [u32; 3],
     times: &[f32],
-    shift: f64,
-    interval: f64,
-    thres: f64,
+    masks: MaskAlpha,
 ) -> Result<FinePrep> {
+    let MaskAlpha {
+        shift,
+        interval,
+        threshold: thres,
+    } = masks;
     let bounds = model.bounds;
     let n = deform_res.iter().map(|&r| r as usize).product::<usize>();
     // Vertices per pass: at most what one batch's buffers hold on this device.

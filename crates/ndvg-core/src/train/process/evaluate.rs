@@ -2,20 +2,28 @@
 
 use super::*;
 
-/// Renders and scores the views of `kind` (the first `limit` of them), emitting one
-/// [`TrainEvent::EvalView`] per view (its image path names `out/eval/<split>/r_NNN.png`, for the
-/// consumer to write) and then [`TrainEvent::Evaluated`]. Stops early when `control` asks.
+/// The views an evaluation scores: the first `limit` (all without one) of `scene`'s split
+/// `kind`.
+#[derive(Clone, Copy)]
+pub struct EvalViews<'a> {
+    pub scene: &'a Scene,
+    pub kind: SplitKind,
+    pub limit: Option<usize>,
+}
+
+/// Renders and scores `views`, emitting one [`TrainEvent::EvalView`] per view (its image
+/// path names `out/eval/<split>/r_NNN.png`, for the consumer to write) and then
+/// [`TrainEvent::Evaluated`]. Stops early when `control` asks.
 pub fn evaluate_split(
     ctx: &GpuContext,
     renderer: &mut Renderer,
     model: &RenderModel,
-    scene: &Scene,
-    kind: SplitKind,
-    limit: Option<usize>,
+    views: EvalViews<'_>,
     out: &Path,
     control: &Control,
     emit: &mut dyn FnMut(TrainEvent),
 ) -> Result<SplitMetrics> {
+    let EvalViews { scene, kind, limit } = views;
     let split = scene.split(kind);
     let total = limit.unwrap_or(usize::MAX).min(split.frames.len());
     let dir = out.join("eval").join(kind.name());

@@ -23,7 +23,7 @@ use crate::shared::alpha_shift;
 use crate::train::effects::{
     measure_view_dependence, seen_by_coarse_stage, EffectSettings, Switch,
 };
-use crate::train::fine_prep::{prepare_fine, FinePrep};
+use crate::train::fine_prep::{prepare_fine, FinePrep, MaskAlpha};
 use crate::train::stage::SplitMetrics;
 use crate::train::{radiance_voxel_ratio, Stage, StageConfig, StepStats, TrainConfig};
 use crate::{NdvgError, Result};
@@ -31,7 +31,7 @@ use crate::{NdvgError, Result};
 mod evaluate;
 mod messages;
 
-pub use evaluate::evaluate_split;
+pub use evaluate::{evaluate_split, EvalViews};
 pub use messages::*;
 
 /// The newest checkpoint in a run folder (fine before coarse, then the higher iteration),
@@ -506,9 +506,11 @@ pub fn run_training(
                     &coarse.model,
                     coarse.deform_res,
                     &times,
-                    alpha_shift(cfg.coarse.alpha_init),
-                    mask_interval,
-                    1e-3,
+                    MaskAlpha {
+                        shift: alpha_shift(cfg.coarse.alpha_init),
+                        interval: mask_interval,
+                        threshold: 1e-3,
+                    },
                 )?
             } else {
                 log::info!("empty-space filtering is off: the fine stage keeps the coarse box and masks nothing");
@@ -580,9 +582,11 @@ pub fn run_training(
                     ctx,
                     &mut renderer,
                     &model,
-                    scene,
-                    kind,
-                    opts.eval_limit,
+                    EvalViews {
+                        scene,
+                        kind,
+                        limit: opts.eval_limit,
+                    },
                     &opts.out,
                     control,
                     emit,

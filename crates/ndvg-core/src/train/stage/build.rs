@@ -5,6 +5,19 @@ use super::*;
 use crate::train::empty_space::EMPTY_DENSITY;
 use crate::train::view_counts::{count_sampling, count_views, FEW_VIEWS};
 
+/// What a stage is assembled from beside its scene and configuration: its model and
+/// kernels, its random stream, its grid level and the levels still to come (with the step
+/// each starts at), and, in the fine stage, what it takes from the coarse model.
+pub(super) struct StageParts {
+    pub model: Model,
+    pub kernels: ModelKernels,
+    pub rng: Pcg32,
+    pub level: GridLevel,
+    pub deform_mask: Option<OccupancyMask>,
+    pub empty_prior: Option<OccupancyGrid>,
+    pub pending_scales: Vec<(u32, GridLevel)>,
+}
+
 pub(super) fn mask_on_gpu(ctx: &GpuContext, m: &OccupancyGrid) -> Result<OccupancyMask> {
     OccupancyMask::from_host(ctx, m.res, m.bounds, &m.occupied)
 }
@@ -184,18 +197,16 @@ impl<'a> Stage<'a> {
                 (true, false) => format!("{deform_res:?} (occlusion weights off)"),
             }
         );
-        let mut stage = Self::assemble(
-            ctx,
-            scene,
-            cfg,
+        let parts = StageParts {
             model,
             kernels,
             rng,
             level,
-            None,
-            None,
-            Vec::new(),
-        )?;
+            deform_mask: None,
+            empty_prior: None,
+            pending_scales: Vec::new(),
+        };
+        let mut stage = Self::assemble(ctx, scene, cfg, parts)?;
         if cfg.pervoxel_lr {
             stage.apply_view_counts(true)?;
         }
@@ -207,14 +218,17 @@ impl<'a> Stage<'a> {
         ctx: &'a GpuContext,
         scene: &'a Scene,
         cfg: &StageConfig,
-        model: Model,
-        kernels: ModelKernels,
-        rng: Pcg32,
-        level: GridLevel,
-        deform_mask: Option<OccupancyMask>,
-        empty_prior: Option<OccupancyGrid>,
-        pending_scales: Vec<(u32, GridLevel)>,
+        parts: StageParts,
     ) -> Result<Self> {
+        let StageParts {
+            model,
+            kernels,
+            rng,
+            level,
+            deform_mask,
+            empty_prior,
+            pending_scales,
+        } = parts;
         let steps = steps_per_ray(level.deform, cfg.stepsize);
         let w = &cfg.weights;
         let model_bounds = model.bounds;
@@ -428,18 +442,16 @@ impl<'a> Stage<'a> {
             .zip(levels.into_iter().skip(1))
             .collect();
         let deform_mask = Some(mask_on_gpu(ctx, &prep.deform_mask)?);
-        let mut stage = Self::assemble(
-            ctx,
-            scene,
-            cfg,
+        let parts = StageParts {
             model,
-            ModelKernels::new(ctx)?,
+            kernels: ModelKernels::new(ctx)?,
             rng,
-            first,
+            level: first,
             deform_mask,
-            Some(prep.canonical_mask.clone()),
-            pending,
-        )?;
+            empty_prior: Some(prep.canonical_mask.clone()),
+            pending_scales: pending,
+        };
+        let mut stage = Self::assemble(ctx, scene, cfg, parts)?;
         if cfg.pervoxel_lr {
             stage.apply_view_counts(true)?;
         }

@@ -336,18 +336,16 @@ impl<'a> Stage<'a> {
         };
         let kernels = ModelKernels::new(ctx)?;
         let empty_prior = if fine { canonical_mask } else { None };
-        let mut stage = Self::assemble(
-            ctx,
-            scene,
-            &cfg,
+        let parts = StageParts {
             model,
             kernels,
             rng,
             level,
             deform_mask,
             empty_prior,
-            pending,
-        )?;
+            pending_scales: pending,
+        };
+        let mut stage = Self::assemble(ctx, scene, &cfg, parts)?;
         stage.step = step;
         stage.lr_origin = lr_origin;
         if let Some(adam_step) = ckpt.meta.get(keys::ADAM_STEP) {

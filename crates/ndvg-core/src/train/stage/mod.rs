@@ -37,7 +37,7 @@ mod geometry;
 mod step;
 
 pub use build::init_mlp;
-use build::mask_on_gpu;
+use build::{mask_on_gpu, StageParts};
 
 pub use geometry::*;
 pub use step::*;
