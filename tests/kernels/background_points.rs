@@ -43,12 +43,7 @@ fn background_points_gradients_match_finite_differences() {
     let dgrid = noise(&mut r, 4 * 5 * 6 * 4, -1.0, 1.0);
     let density = noise(&mut r, nr, 0.0, 6.0);
     let color = noise(&mut r, 3 * nr, -2.0, 2.0);
-    let deformation = HostDeformation {
-        res: dres,
-        grid: &dgrid,
-        mlp: &mlp,
-        occlusion: true,
-    };
+    let deformation = HostDeformation::new(dres, &dgrid, &mlp);
     let model = Model::build(
         ctx,
         bounds,

@@ -102,12 +102,7 @@ fn buffers_without_a_part_refuse_a_model_that_has_it() {
     let model = Model::build(
         ctx,
         bounds,
-        Some(HostDeformation {
-            res: dres,
-            grid: &[0.0; 4 * 27],
-            mlp: &mlp,
-            occlusion: true,
-        }),
+        Some(HostDeformation::new(dres, &[0.0; 4 * 27], &mlp)),
         rres,
         &[0.0; 27],
         HostColor::Grid(&[0.0; 81]),

@@ -77,12 +77,7 @@ fn ball(fine: bool, speed: f32) -> (TrainedModel, Vec<f32>, Vec<f32>) {
         Model::build(
             ctx,
             BOUNDS,
-            Some(HostDeformation {
-                res: dres,
-                grid: &dgrid,
-                mlp: &deformation(speed),
-                occlusion: true,
-            }),
+            Some(HostDeformation::new(dres, &dgrid, &deformation(speed))),
             RES,
             &density,
             HostColor::FeatureMlp {
@@ -96,12 +91,7 @@ fn ball(fine: bool, speed: f32) -> (TrainedModel, Vec<f32>, Vec<f32>) {
         Model::build(
             ctx,
             BOUNDS,
-            Some(HostDeformation {
-                res: dres,
-                grid: &dgrid,
-                mlp: &deformation(speed),
-                occlusion: true,
-            }),
+            Some(HostDeformation::new(dres, &dgrid, &deformation(speed))),
             RES,
             &density,
             HostColor::Grid(&color),

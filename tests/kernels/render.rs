@@ -33,12 +33,7 @@ fn model(fine: bool, deform_mlp: &[f32]) -> Model {
         Model::build(
             ctx,
             BOUNDS,
-            Some(HostDeformation {
-                res: dres,
-                grid: &dgrid,
-                mlp: deform_mlp,
-                occlusion: true,
-            }),
+            Some(HostDeformation::new(dres, &dgrid, deform_mlp)),
             rres,
             &density,
             HostColor::FeatureMlp {
@@ -52,12 +47,7 @@ fn model(fine: bool, deform_mlp: &[f32]) -> Model {
         Model::build(
             ctx,
             BOUNDS,
-            Some(HostDeformation {
-                res: dres,
-                grid: &dgrid,
-                mlp: deform_mlp,
-                occlusion: true,
-            }),
+            Some(HostDeformation::new(dres, &dgrid, deform_mlp)),
             rres,
             &density,
             HostColor::Grid(&color),
@@ -341,12 +331,7 @@ fn time_masks_skip_empty_space_and_keep_the_image() {
     let m = Model::build(
         ctx,
         BOUNDS,
-        Some(HostDeformation {
-            res: dres,
-            grid: &dgrid,
-            mlp: &mlp,
-            occlusion: true,
-        }),
+        Some(HostDeformation::new(dres, &dgrid, &mlp)),
         rres,
         &density,
         HostColor::Grid(&color),

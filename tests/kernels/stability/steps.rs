@@ -292,12 +292,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 Model::build(
                     ctx,
                     bounds,
-                    Some(HostDeformation {
-                        res: dres,
-                        grid: &dgrid,
-                        mlp: &mlp,
-                        occlusion: true,
-                    }),
+                    Some(HostDeformation::new(dres, &dgrid, &mlp)),
                     rres,
                     &density,
                     HostColor::FeatureMlp {
@@ -310,12 +305,7 @@ fn points_deformed_out_of_the_box_become_empty_samples() {
                 Model::build(
                     ctx,
                     bounds,
-                    Some(HostDeformation {
-                        res: dres,
-                        grid: &dgrid,
-                        mlp: &mlp,
-                        occlusion: true,
-                    }),
+                    Some(HostDeformation::new(dres, &dgrid, &mlp)),
                     rres,
                     &density,
                     HostColor::Grid(&noise(&mut r, 375, -1.0, 1.0)),

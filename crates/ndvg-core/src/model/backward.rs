@@ -349,11 +349,7 @@ impl ModelKernels {
                     ctx,
                     enc,
                     rows,
-                    DeformRows {
-                        sample_time: &b.motion.sample_time,
-                        deform: &b.motion.deform_out,
-                        occlusion: d.occlusion,
-                    },
+                    b.deform_rows(d.occlusion),
                     WarpGrads {
                         warped: &b.motion.grad_warped,
                         comp: &b.composite.comp_grad,

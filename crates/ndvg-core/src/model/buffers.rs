@@ -147,6 +147,16 @@ impl StepBuffers {
         }
     }
 
+    /// The deformation at each of the samples these buffers hold (`occlusion`: whether the
+    /// model's occlusion weights are on).
+    pub fn deform_rows(&self, occlusion: bool) -> DeformRows<'_> {
+        DeformRows {
+            sample_time: &self.motion.sample_time,
+            deform: &self.motion.deform_out,
+            occlusion,
+        }
+    }
+
     /// Where the compositor writes its per-sample and per-ray results.
     pub fn composited(&self) -> Composited<'_> {
         Composited {

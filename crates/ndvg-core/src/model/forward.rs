@@ -102,11 +102,7 @@ impl ModelKernels {
                 enc,
                 n,
                 geom_t,
-                DeformRows {
-                    sample_time: &b.motion.sample_time,
-                    deform: &b.motion.deform_out,
-                    occlusion: d.occlusion,
-                },
+                b.deform_rows(d.occlusion),
                 WarpOutput {
                     warped: &b.composite.warped,
                     comp: &b.composite.comp,

@@ -261,7 +261,8 @@ impl Losses {
         )
     }
 
-    /// The point-colour loss over the samples whose weight exceeds the term's threshold: adds its gradient to the occlusion and colour columns of `comp_grad` and writes each
+    /// The point-colour loss over the samples whose weight exceeds the term's threshold:
+    /// adds its gradient to the occlusion and colour columns of `comp_grad` and writes each
     /// sample's share to `loss`.
     pub fn ptc_backward<'r>(
         &self,

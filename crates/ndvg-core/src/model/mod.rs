@@ -154,6 +154,18 @@ pub struct HostDeformation<'a> {
     pub occlusion: bool,
 }
 
+impl<'a> HostDeformation<'a> {
+    /// A module with its occlusion weights on.
+    pub fn new(res: [u32; 3], grid: &'a [f32], mlp: &'a [f32]) -> Self {
+        Self {
+            res,
+            grid,
+            mlp,
+            occlusion: true,
+        }
+    }
+}
+
 /// The deformation MLP without its occlusion output: 88-64-64-64-3, as a checkpoint holds it
 /// where the occlusion weights are off.
 pub const DEFORMATION_WITHOUT_OCCLUSION: MlpShape = MlpShape {
