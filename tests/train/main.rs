@@ -61,8 +61,9 @@ fn config() -> TrainConfig {
     cfg
 }
 
-/// The training tests of this file take turns: the GPU profiler is the context's, so a run
-/// profiled beside another would time the other's dispatches too.
+/// Every test of this binary that uses the GPU takes its turn: the profiler and the host
+/// counts are the context's, which the tests of one process share, so a run measured beside
+/// another would count the other's dispatches and submits too.
 static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn one_run_at_a_time() -> std::sync::MutexGuard<'static, ()> {
@@ -479,6 +480,7 @@ fn the_fine_stage_trains_alone_without_a_coarse_stage() {
 
 #[test]
 fn the_silhouette_loss_is_refused_on_images_without_alpha() {
+    let _turn = one_run_at_a_time();
     let ctx = ctx();
     let mut scene = scene();
     for f in &mut scene.train.frames {

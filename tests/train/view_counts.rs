@@ -73,6 +73,7 @@ fn host_counts(
 /// (there float order may tip it either way).
 #[test]
 fn view_counts_match_the_host_twin() {
+    let _turn = super::one_run_at_a_time();
     let ctx = ctx();
     let scene = super::scene();
     let cameras: Vec<Camera> = scene.train.cameras().into_iter().take(12).collect();
@@ -111,6 +112,7 @@ fn view_counts_match_the_host_twin() {
 /// what it holds empty without it, and trains on.
 #[test]
 fn a_stage_with_the_view_count_rate_starts_unseen_voxels_empty() {
+    let _turn = super::one_run_at_a_time();
     let ctx = ctx();
     let scene = super::scene();
     let mut cfg = super::config().coarse;

@@ -208,6 +208,11 @@ impl<'r> Run<'r> {
                 && (!measure || log_every == 1)
                 && !profiling
                 && it > first + 5;
+            if counting {
+                // Late survivor counts from the steps before would otherwise land in the
+                // counted step, with the buffers they grow.
+                stage.settle()?;
+            }
             let before = self.ctx.host_counts();
             let stats = stage.step(measure)?;
             for notice in stage.take_notices() {

@@ -395,6 +395,14 @@ impl<'a> Stage<'a> {
         matches!(self.batch.rows(), Rows::Device(_))
     }
 
+    /// Waits for the device and handles every survivor count still on its way (the buffers
+    /// grow where a step overflowed them), so that the next step starts settled: what the
+    /// per-step host counts of a warm step are taken after.
+    pub fn settle(&mut self) -> Result<()> {
+        self.ctx.wait()?;
+        self.handle_late_counts()
+    }
+
     /// Warnings since the last call (overflowing samples handled), for the run's log.
     pub fn take_notices(&mut self) -> Vec<String> {
         std::mem::take(&mut self.notices)
