@@ -15,7 +15,10 @@
 // - a workgroup is one subgroup of LANES = 8 invocations and each owns two rows of the
 //   tile's ROWS = 16 (rows lid and lid + LANES), so each gathered and broadcast weight
 //   feeds two rows, and the weight gradient can take every row's inputs from the lanes'
-//   registers by broadcast instead of from workgroup memory.
+//   registers by broadcast instead of from workgroup memory;
+// - the forward keeps each row's activations between layers in private arrays, read at
+//   constant indices (vector loads); only the backward, which recomputes them, keeps them
+//   in workgroup memory for the tile.
 // The forward dots a row's activations with W's rows; the backward dots a row's output
 // gradient with the rows of W^T (`transpose_weights`) for the input gradient, and sums
 // g[s][o] x[s][.] over the tile's rows for the weight gradient, with lane o holding the
@@ -191,6 +194,74 @@ fn dense_$NAME(l: u32, lid: u32, lane8: u32, row: u32, valid: bool, valid_b: boo
 #expand DENSE hidden HID_F8 HID_T HID_V4 w_hidden4
 #expand DENSE last HID_F8 HID_T HID_V4 w_last4
 
+// The forward alone keeps each row's activations in private arrays instead of workgroup
+// memory: a private array read at a constant index is one vector load, where a workgroup
+// read at a per-lane offset is a loop over the lanes. REG as in LOAD, from array ARR.
+#macro LOADP REG ARR F8 T
+#unroll c $F8
+#unroll k 8
+    let $REG_$c_$k = $ARR[8u * $cu + $ku];
+#endunroll
+#endunroll
+#unroll k $T
+    let $REG_t_$k = $ARR[8u * $F8 + $ku];
+#endunroll
+#endmacro
+
+// Layer l's forward as DENSE, from the private arrays xin / yin of both rows into xout /
+// yout (hidden layers) or `output` (the last).
+#macro DENSEP NAME F8 T NV WSRC
+fn densep_$NAME(l: u32, lane8: u32, row: u32, valid: bool, valid_b: bool,
+                xin: ptr<function, array<vec4<f32>, MAXV>>, yin: ptr<function, array<vec4<f32>, MAXV>>,
+                xout: ptr<function, array<vec4<f32>, MAXV>>, yout: ptr<function, array<vec4<f32>, MAXV>>) {
+#expand LOADP x (*xin) $F8 $T
+#expand LOADP y (*yin) $F8 $T
+    let w0 = w_base(l);
+    let nout = layer_out(l);
+    let last = l + 1u == N_LAYERS;
+    let obase = row * P.out_stride + P.out_offset;
+    let obase_b = (row + LANES) * P.out_stride + P.out_offset;
+    for (var o4 = 0u; 4u * o4 < nout; o4++) {
+#unroll r 4
+        let at_$r = w0 + min(4u * o4 + $ru, nout - 1u) * $NV;
+#endunroll
+#expand DOT4X2 $WSRC x y $F8 $T
+        let b = bias_offset(l) + 4u * o4;
+        if last {
+            for (var j = 0u; j < 4u && 4u * o4 + j < nout; j++) {
+                let bj = param(b + j);
+                if valid { output[obase + 4u * o4 + j] = s[j] + bj; }
+                if valid_b { output[obase_b + 4u * o4 + j] = sb[j] + bj; }
+            }
+        } else {
+            let bias = params[b / 4u];
+            (*xout)[o4] = max(s + bias, vec4<f32>(0.0));
+            (*yout)[o4] = max(sb + bias, vec4<f32>(0.0));
+        }
+    }
+}
+#endmacro
+#expand DENSEP first IN_F8 IN_T IN_V4 w_first4
+#expand DENSEP hidden HID_F8 HID_T HID_V4 w_hidden4
+#expand DENSEP last HID_F8 HID_T HID_V4 w_last4
+
+// Input row `row` into x (zeros past the last row), encoded where the input is raw.
+fn load_input_p(row: u32, valid: bool, x: ptr<function, array<vec4<f32>, MAXV>>) {
+    let base = row * P.in_stride + P.in_offset;
+#ifdef ENCODED_INPUT
+    encode_input(base, valid, x);
+#else
+    for (var i = 0u; i < IN_V4; i++) {
+        var v = vec4<f32>(0.0);
+        if valid {
+            let b = base + 4u * i;
+            v = vec4<f32>(input[b], input[b + 1u], input[b + 2u], input[b + 3u]);
+        }
+        (*x)[i] = v;
+    }
+#endif
+}
+
 // One input vec4 V of the weight gradient for lane o's output: sum over the tile's 16 rows
 // of g[s][o] x[s][V], x[s] broadcast from the lane that owns row s (XA: the lanes' first
 // rows 0..7, XB: their second rows 8..15), added into this workgroup's slot.
@@ -328,8 +399,20 @@ fn forward_subgroups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     let row = (wid.x + wid.y * nwg.x) * ROWS + lid;
     let valid = row < P.n_rows;
     let valid_b = row + LANES < P.n_rows;
-    recompute_hidden(row, valid, valid_b, lid, lane % 8u);
-    dense_last(N_LAYERS - 1u, lid, lane % 8u, row, valid, valid_b);
+    let lane8 = lane % 8u;
+    var xa: array<vec4<f32>, MAXV>;
+    var ya: array<vec4<f32>, MAXV>;
+    var xb: array<vec4<f32>, MAXV>;
+    var yb: array<vec4<f32>, MAXV>;
+    load_input_p(row, valid, &xa);
+    load_input_p(row + LANES, valid_b, &ya);
+    densep_first(0u, lane8, row, valid, valid_b, &xa, &ya, &xb, &yb);
+    for (var l = 1u; l + 1u < N_LAYERS; l++) {
+        densep_hidden(l, lane8, row, valid, valid_b, &xb, &yb, &xa, &ya);
+        xb = xa;
+        yb = ya;
+    }
+    densep_last(N_LAYERS - 1u, lane8, row, valid, valid_b, &xb, &yb, &xa, &ya);
 }
 
 // params_t = W^T of every layer (see wt_offset), one vec4 per invocation.
