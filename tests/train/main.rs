@@ -571,6 +571,8 @@ fn a_diverging_run_halves_its_rates_three_times_then_stops_naming_its_last_good_
 struct EffectRun {
     psnr: f64,
     gpu_ms: Vec<(StageKind, f64)>,
+    /// Of each profiled step, the GPU time of the deformation module's kernels.
+    deformation_ms: Vec<(StageKind, f64)>,
     modules: std::collections::BTreeSet<String>,
     out: PathBuf,
     /// The effects decided during the run (after the coarse stage), as their lines.
